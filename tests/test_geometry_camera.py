@@ -1,0 +1,119 @@
+"""Camera model (eq. 2, 6-7, 14-16, 20-21) and rigid-transform helpers."""
+
+import cv2
+import numpy as np
+import pytest
+
+from viscut import camera as cam
+from viscut.geometry import compose, inv_T, is_rotation, look_at, make_T, rot_rpy, rpy_of, transform_points
+
+
+def _random_pose(rng):
+    R = rot_rpy(*rng.uniform(-np.pi, np.pi, 3))
+    return make_T(R, rng.uniform(-1, 1, 3))
+
+
+def test_inverse_and_composition(rng=np.random.default_rng(1)):
+    for _ in range(20):
+        T_a_b, T_b_c = _random_pose(rng), _random_pose(rng)
+        np.testing.assert_allclose(compose(T_a_b, inv_T(T_a_b)), np.eye(4), atol=1e-12)
+        p_c = rng.normal(size=(5, 3))
+        np.testing.assert_allclose(
+            transform_points(compose(T_a_b, T_b_c), p_c),
+            transform_points(T_a_b, transform_points(T_b_c, p_c)),
+            atol=1e-12,
+        )
+
+
+def test_rpy_round_trip_and_convention():
+    rpy = np.array([0.3, -0.4, 1.2])
+    R = rot_rpy(*rpy)
+    assert is_rotation(R)
+    np.testing.assert_allclose(rpy_of(R), rpy, atol=1e-12)
+    # URDF convention: R = Rz(yaw) Ry(pitch) Rx(roll)
+    cr, sr = np.cos(0.3), np.sin(0.3)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    np.testing.assert_allclose(rot_rpy(0.3, 0, 0), Rx, atol=1e-15)
+
+
+def test_look_at_points_optical_axis_at_target():
+    T_w_c = look_at([1.0, -0.5, 0.8], [0.3, 0.1, 0.0])
+    assert is_rotation(T_w_c[:3, :3])
+    p_c = transform_points(inv_T(T_w_c), np.array([0.3, 0.1, 0.0]))
+    np.testing.assert_allclose(p_c[:2], 0.0, atol=1e-12)
+    assert p_c[2] > 0
+    # world up appears upwards in the image: camera y (down) has a negative world-z component
+    assert T_w_c[2, 1] < 0
+    with pytest.raises(ValueError, match="parallel"):
+        look_at([0, 0, 1], [0, 0, 0])
+
+
+def test_projection_matches_opencv():
+    rng = np.random.default_rng(7)
+    for _ in range(25):
+        K = cam.intrinsic_matrix(*rng.uniform(300, 900, 2), *rng.uniform(200, 400, 2))
+        T_cam_obj = make_T(rot_rpy(*rng.uniform(-0.5, 0.5, 3)), [0.0, 0.0, 0.0])
+        P = rng.uniform(-0.3, 0.3, (40, 3)) + [0, 0, 1.5]
+        T_cam_obj[:3, 3] = rng.uniform(-0.2, 0.2, 3)
+        uv, z = cam.project(cam.projection_matrix(K, T_cam_obj), P)
+        rvec, _ = cv2.Rodrigues(T_cam_obj[:3, :3])
+        ref, _ = cv2.projectPoints(P, rvec, T_cam_obj[:3, 3], K, None)
+        np.testing.assert_allclose(uv, ref.reshape(-1, 2), atol=1e-9, rtol=0)
+        np.testing.assert_allclose(z, transform_points(T_cam_obj, P)[:, 2], atol=1e-12)
+
+
+def test_split_and_depth_eq7():
+    rng = np.random.default_rng(3)
+    K = cam.intrinsic_matrix(600, 610, 320, 240)
+    M = cam.projection_matrix(K, _random_pose(rng))
+    m12, m3 = cam.split_projection(M)
+    X = rng.normal(size=(6, 3))
+    Xh = np.column_stack([X, np.ones(6)])
+    np.testing.assert_allclose(cam.depth(M, X), Xh @ m3, atol=1e-14)
+    z = Xh @ m3
+    y = (Xh @ m12.T) / z[:, None]
+    uv, _ = cam.project(M, X, on_behind="nan")
+    ok = z > 1e-6
+    np.testing.assert_allclose(uv[ok], y[ok], atol=1e-12)
+    assert np.all(np.isnan(uv[~ok]))
+
+
+def test_eq20_against_finite_difference():
+    rng = np.random.default_rng(11)
+    K = cam.intrinsic_matrix(600, 600, 320, 240)
+    T_cam_world = inv_T(look_at([1.0, -0.4, 0.7], [0.45, 0.0, 0.05]))
+    M = cam.projection_matrix(K, T_cam_world)
+    X = rng.uniform(-0.1, 0.1, (10, 3)) + [0.45, 0.0, 0.05]
+    V = rng.normal(size=(10, 3))
+    h = 1e-6
+    fd = (cam.project(M, X + h * V)[0] - cam.project(M, X - h * V)[0]) / (2 * h)
+    ana = cam.image_velocity(M, X, V)
+    np.testing.assert_allclose(ana, fd, rtol=1e-7, atol=1e-6)
+    # D really is depth independent: scaling X_dot and z together leaves y_dot's direction
+    D = cam.interaction_matrix(M, cam.project(M, X)[0])
+    assert D.shape == (10, 2, 3)
+
+
+def test_points_behind_camera_are_reported():
+    M = cam.projection_matrix(cam.intrinsic_matrix(500, 500, 320, 240), np.eye(4))
+    X = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, -0.5], [0.0, 0.0, 0.0]])
+    with pytest.raises(cam.PointsBehindCamera) as info:
+        cam.project(M, X)
+    assert list(info.value.indices) == [1, 2]
+    uv, z = cam.project(M, X, on_behind="nan")
+    np.testing.assert_allclose(uv[0], [320, 240])
+    assert np.isnan(uv[1:]).all() and z[1] == -0.5
+
+
+def test_camera_object_world_frame_and_in_image():
+    c = cam.Camera(cam.intrinsic_matrix(600, 600, 319.5, 239.5), look_at([0.5, -0.5, 0.5], [0.5, 0, 0]), 640, 480)
+    uv, z = c.project(np.array([[0.5, 0.0, 0.0]]))
+    np.testing.assert_allclose(uv, [[319.5, 239.5]], atol=1e-9)
+    np.testing.assert_allclose(z, [np.sqrt(0.5)])
+    T_w_o = make_T(rot_rpy(0, 0, 0.3), [0.5, 0.0, 0.0])
+    # M_o (eq. 2) applied to object points equals M (eq. 16) applied to their world positions
+    P_o = np.array([[0.01, 0.02, 0.03], [-0.02, 0.0, 0.01]])
+    np.testing.assert_allclose(
+        cam.project(c.M(T_w_o), P_o)[0], c.project(transform_points(T_w_o, P_o))[0], atol=1e-10
+    )
+    assert list(c.in_image(np.array([[0, 0], [639.4, 479.4], [-1, 5], [100, 480]]))) == [True, True, False, False]

@@ -1,0 +1,113 @@
+"""Scenario schema, TOML round trip and the CLI's bad-input contract (exit 2, one line)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from viscut.cli import main
+from viscut.scenario import (
+    ScenarioError,
+    apply_overrides,
+    default_scenario,
+    dumps_scenario,
+    loads_scenario,
+    parse_set,
+    scenario_sha256,
+)
+
+
+def test_default_is_the_papers_experiment():
+    s = default_scenario()
+    assert s.object.markers.count == 7 and s.object.fixed == "bottom"
+    assert len(s.knife.markers) == 3 and s.robot.model == "ur5"
+    assert (s.camera.width, s.camera.height) == (640, 480)
+    assert s.estimator.theta0 == (0.0, 0.0) and s.path.tension == 0.0
+    assert default_scenario("paper").rates.vision_hz == pytest.approx(1 / 0.125)
+
+
+def test_toml_round_trip_is_identical():
+    s = apply_overrides(default_scenario(), {"camera": {"fx": 812.5}, "controller": {"lambda": 4.0}})
+    s2 = loads_scenario(dumps_scenario(s))
+    assert s2 == s and scenario_sha256(s2) == scenario_sha256(s)
+    assert s2.controller.lambda_ == 4.0
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("[camera]\nfx = -5.0\n", "camera.fx: must be > 0, got -5.0"),
+        ("[camera]\nfx = '600'\n", "camera.fx: input should be a valid number"),
+        ("[camera]\nzoom = 2\n", "camera.zoom: unknown key"),
+        ("[noise]\ndropout = 1.5\n", "noise.dropout: must be <= 1, got 1.5"),
+        ("[object]\nsize = [0.1, 0.1]\n", "object.size[2]: required"),
+        ("[path]\npoints = [[0.5, 0.0], [0.0, 0.0]]\n", "path.points[0]"),
+        ("[knife]\nmarkers = [[0,0,0],[1,0,0],[2,0,0]]\n", "knife.markers: the three knife markers must be non-collinear"),
+        ("camera = [\n", "<toml>:"),
+    ],
+)
+def test_bad_scenarios_name_the_field(text, expected):
+    with pytest.raises(ScenarioError) as info:
+        loads_scenario(text)
+    assert any(p.startswith(expected) for p in info.value.problems), info.value.problems
+
+
+def test_several_problems_are_all_reported():
+    with pytest.raises(ScenarioError) as info:
+        loads_scenario("[camera]\nfx = -1.0\nfy = 'x'\n[rates]\nvision_hz = 0\n")
+    assert len(info.value.problems) == 3
+
+
+def test_parse_set_types():
+    over = parse_set(["camera.fx=800", "planner.compensate_deformation=false", "name=abc", "path.points=[[0,0],[0.01,0]]"])
+    assert over["camera"]["fx"] == 800 and over["planner"]["compensate_deformation"] is False
+    assert over["name"] == "abc" and over["path"]["points"][1] == [0.01, 0]
+    with pytest.raises(ScenarioError):
+        parse_set(["novalue"])
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cli_show_validate_round_trip(tmp_path):
+    r = _cli("scenario", "show")
+    assert r.returncode == 0
+    f = tmp_path / "s.toml"
+    f.write_text(r.stdout)
+    r2 = _cli("scenario", "validate", str(f))
+    assert r2.returncode == 0, r2.stderr
+    assert loads_scenario(r.stdout) == default_scenario()
+
+
+@pytest.mark.parametrize(
+    "body, field",
+    [("[camera]\nfx = -5.0\n", "camera.fx"), ("[object]\nspacing = 'a'\n", "object.spacing"), ("bogus = 1\n", "bogus")],
+)
+def test_cli_bad_file_exit_2_one_line_no_traceback(tmp_path, body, field):
+    f = tmp_path / "bad.toml"
+    f.write_text(body)
+    r = _cli("scenario", "validate", str(f))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"scenario error: {field}:")
+    assert "Traceback" not in r.stderr
+
+
+def test_cli_missing_and_invalid_toml(tmp_path):
+    r = _cli("scenario", "validate", str(tmp_path / "nope.toml"))
+    assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
+    f = tmp_path / "broken.toml"
+    f.write_text("a = 1\nb = [\n")
+    r = _cli("scenario", "validate", str(f))
+    assert r.returncode == 2 and "line" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_run_refuses_non_empty_folder_and_bad_set(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "old.txt").write_text("x")
+    assert main(["run", "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert main(["run", "--out", str(tmp_path / "r2"), "--set", "camera.fx=-1"]) == 2
+    assert not (tmp_path / "r2").exists()

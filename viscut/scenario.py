@@ -1,0 +1,436 @@
+"""Scenario schema: everything a run needs, typed and validated (pydantic v2).
+
+A scenario is a TOML file whose tables mirror the classes below. SI units throughout
+(metres, seconds, radians, kilograms, newtons); pixels only for image quantities.
+Unknown keys, wrong types and out-of-range values are refused with one message per
+problem naming the dotted field path (:class:`ScenarioError`).
+
+The built-in default (:func:`default_scenario`) is the paper's experiment (section V): a
+sponge fixed on its bottom face with 7 red feature markers zig-zagging around a straight
+desired cut, a knife with 3 green markers held by a 6-DOF revolute arm (UR5), and a fixed
+640x480 camera. The paper samples vision every 0.125 s; that is the ``paper`` preset
+(:data:`PRESETS`). viscut's default vision rate is 30 Hz.
+
+Validation is strict: a TOML string where a number belongs is an error, not a silent
+conversion (the TOML is validated through pydantic's JSON mode with ``strict=True``,
+which still accepts integers for floats and arrays for tuples).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+__all__ = [
+    "Scenario",
+    "ScenarioError",
+    "default_scenario",
+    "load_scenario",
+    "loads_scenario",
+    "scenario_from_dict",
+    "dumps_scenario",
+    "scenario_sha256",
+    "apply_overrides",
+    "PRESETS",
+]
+
+Vec2 = tuple[float, float]
+Vec3 = tuple[float, float, float]
+Pos = Annotated[float, Field(gt=0)]
+NonNeg = Annotated[float, Field(ge=0)]
+Prob = Annotated[float, Field(ge=0, le=1)]
+
+
+class ScenarioError(ValueError):
+    """Bad scenario input. ``problems`` holds one ``"field.path: reason"`` line per problem."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        super().__init__("\n".join(f"scenario error: {p}" for p in problems))
+
+
+class _Block(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Pose(_Block):
+    """A rigid pose: position (m) and roll-pitch-yaw (rad, URDF convention Rz Ry Rx)."""
+
+    xyz: Vec3 = (0.0, 0.0, 0.0)
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+
+
+class Markers(_Block):
+    """Red feature markers on the object's top surface (the paper's P, eq. 5).
+
+    ``layout = "zigzag"`` places ``count`` markers evenly along the desired path, alternately
+    ``offset`` metres to its left and right. ``layout = "points"`` uses ``points``: (x, y) on
+    the rest top surface in object coordinates.
+    """
+
+    layout: Literal["zigzag", "points"] = "zigzag"
+    count: Annotated[int, Field(ge=1, le=64)] = 7
+    offset: Annotated[float, Field(ge=0)] = 0.012
+    points: list[Vec2] = []
+    radius: Pos = 0.003
+
+    @model_validator(mode="after")
+    def _points_given(self) -> "Markers":
+        if self.layout == "points" and not self.points:
+            raise ValueError("layout 'points' needs a non-empty 'points' list")
+        return self
+
+
+class ObjectSpec(_Block):
+    """The deformable object: a box ``size`` (m) meshed at ``spacing`` (m).
+
+    The object frame F_o has its origin at the centre of the bottom face, x along the
+    length, z up; the top surface is at z = size[2]. ``stiffness`` is the nominal spring
+    stiffness k (N/m), ``density`` (kg/m^3) gives the node masses. The plant draws every
+    spring's stiffness as ``k * (1 + U(-v, v))`` with v = ``stiffness_variation``, so the
+    controller's homogeneous model is never exactly right. A spring breaks when the blade
+    has crossed it and its strain exceeds ``fracture_strain``.
+    """
+
+    size: tuple[Pos, Pos, Pos] = (0.16, 0.08, 0.04)
+    spacing: Pos = 0.008
+    mesh_file: str = ""
+    stiffness: Pos = 40.0
+    density: Pos = 30.0
+    stiffness_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    fixed: Literal["bottom", "none"] = "bottom"
+    fracture_strain: NonNeg = 0.05
+    pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
+    markers: Markers = Markers()
+
+
+class PathSpec(_Block):
+    """Desired cut: control points (x, y) on the rest top surface, object frame (m).
+
+    The path is a Cardinal spline through the points with ``tension`` (0 = Catmull-Rom).
+    ``depth`` is the desired cutting depth below the (deformed) top surface; the cut phase
+    lasts ``duration`` seconds, after ``approach`` and ``plunge`` phases and before
+    ``withdraw``.
+    """
+
+    points: list[Vec2] = [(-0.05, 0.0), (-0.017, 0.006), (0.017, -0.006), (0.05, 0.0)]
+    depth: Pos = 0.01
+    tension: Annotated[float, Field(ge=0, le=1)] = 0.0
+    approach: NonNeg = 1.0
+    plunge: Pos = 1.0
+    duration: Pos = 6.0
+    withdraw: NonNeg = 1.0
+
+    @model_validator(mode="after")
+    def _enough_points(self) -> "PathSpec":
+        if len(self.points) < 2:
+            raise ValueError("points: needs at least 2 control points")
+        return self
+
+
+class CameraSpec(_Block):
+    """Fixed pinhole camera: intrinsics (px) and pose (world = robot base frame).
+
+    The pose is given by the camera ``position`` and a ``look_at`` point (m), with ``up``
+    the world direction shown upwards in the image.
+    """
+
+    fx: Pos = 600.0
+    fy: Pos = 600.0
+    cx: float = 319.5
+    cy: float = 239.5
+    width: Annotated[int, Field(gt=0, le=8192)] = 640
+    height: Annotated[int, Field(gt=0, le=8192)] = 480
+    position: Vec3 = (0.45, -0.42, 0.36)
+    look_at: Vec3 = (0.45, 0.0, 0.06)
+    up: Vec3 = (0.0, 0.0, 1.0)
+
+
+class RobotSpec(_Block):
+    """The arm: a URDF model name (``ur3``, ``ur5``, ``ur10`` from example-robot-data) or a
+    path to a URDF file; its base pose in the world; the initial joint configuration (rad).
+    An empty ``q0`` means: solve inverse kinematics for the knife above the path start."""
+
+    model: str = "ur5"
+    base: Pose = Pose()
+    q0: list[float] = []
+    flange_frame: str = "tool0"
+    friction: NonNeg = 0.0
+
+
+class KnifeSpec(_Block):
+    """The knife: a thin planar blade and three non-collinear green markers.
+
+    Knife frame F_k: origin at the cutting point X_R (the front-most point of the blade's
+    edge), x forward along the cut, z up the blade (the surface normal when cutting), y
+    completing a right-handed frame. The blade is the quadrilateral from (0,0,0) back to
+    (-length,0,0) and up to height ``height``. ``mount`` is the pose of F_k in the flange
+    frame. ``markers`` are the 3 marked points X_1..3 (eq. 17) in F_k (m).
+    """
+
+    length: Pos = 0.06
+    height: Pos = 0.06
+    mount: Pose = Pose(xyz=(0.03, 0.0, 0.16), rpy=(3.141592653589793, 0.0, 0.0))
+    markers: tuple[Vec3, Vec3, Vec3] = (
+        (0.02, 0.0, 0.09),
+        (-0.10, 0.0, 0.09),
+        (-0.04, -0.05, 0.14),
+    )
+    marker_radius: Pos = 0.006
+
+    @model_validator(mode="after")
+    def _non_collinear(self) -> "KnifeSpec":
+        import numpy as np
+
+        a, b, c = (np.asarray(m) for m in self.markers)
+        area2 = np.linalg.norm(np.cross(b - a, c - a))
+        if area2 < 1e-6:
+            raise ValueError("markers: the three knife markers must be non-collinear")
+        return self
+
+
+class EstimatorSpec(_Block):
+    """Online estimation of theta = [alpha*k, alpha*m] (eq. 8-11).
+
+    ``mode``: ``gradient`` (eq. 11 with the per-parameter scaled, normalised gain),
+    ``gradient_paper`` (eq. 11 with the printed scalar Gamma), ``rls`` (recursive least
+    squares with ``forgetting``), ``known`` (true nominal parameters, an oracle), ``none``.
+    """
+
+    mode: Literal["gradient", "gradient_paper", "rls", "known", "none"] = "rls"
+    gamma: Pos = 0.5
+    gamma_paper: Pos = 6e-9
+    B: Pos = 0.1
+    theta0: tuple[NonNeg, NonNeg] = (0.0, 0.0)
+    forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
+
+
+class PlannerSpec(_Block):
+    """Desired trajectories (eq. 12-15). ``compensate_deformation = false`` plans on the
+    rest-shape path (the ablation that shows what the prediction is worth)."""
+
+    compensate_deformation: bool = True
+    predictor_iterations: Annotated[int, Field(ge=0)] = 0
+
+
+class ControllerSpec(_Block):
+    """Visual tracking controller (eq. 24-29) with SI units.
+
+    ``lambda_`` is the paper's lambda (1/s). K1 = ``kappa`` * H(q0) (1/s), scaled by the
+    inertia because a uniform K1 cannot suit both the shoulder and wrist 3; K2 = ``k2`` I6.
+    ``ki`` is an integral gain on the image error (not in the paper; 0 disables it). The
+    paper's gains (K1 = 3.4e-10 I6, K2 = 1.5e-12 I6, lambda = 10) are for its own robot and
+    units and give no feedback at all in SI units on a UR5.
+    """
+
+    lambda_: Pos = Field(10.0, alias="lambda")
+    kappa: Pos = 300.0
+    k2: NonNeg = 1e-5
+    ki: NonNeg = 0.0
+    damping: NonNeg = 1e-4
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class RatesSpec(_Block):
+    """Loop rates (Hz). ``object_hz`` is how often the plant's sponge is re-solved."""
+
+    physics_hz: Pos = 1000.0
+    control_hz: Pos = 1000.0
+    vision_hz: Pos = 30.0
+    object_hz: Pos = 100.0
+
+
+class NoiseSpec(_Block):
+    """Sensor noise: image grey-level noise sigma, marker centre noise (px), dropout
+    probability per marker per frame, encoder noise (rad)."""
+
+    image_sigma: NonNeg = 2.0
+    pixel_sigma: NonNeg = 0.0
+    dropout: Prob = 0.0
+    encoder_sigma: NonNeg = 0.0
+    blur: NonNeg = 0.0
+
+
+class Scenario(_Block):
+    """A complete, validated run description. See the module docstring."""
+
+    name: str = "default"
+    seed: Annotated[int, Field(ge=0)] = 0
+    object: ObjectSpec = ObjectSpec()
+    path: PathSpec = PathSpec()
+    camera: CameraSpec = CameraSpec()
+    robot: RobotSpec = RobotSpec()
+    knife: KnifeSpec = KnifeSpec()
+    estimator: EstimatorSpec = EstimatorSpec()
+    planner: PlannerSpec = PlannerSpec()
+    controller: ControllerSpec = ControllerSpec()
+    rates: RatesSpec = RatesSpec()
+    noise: NoiseSpec = NoiseSpec()
+
+    @model_validator(mode="after")
+    def _path_on_object(self) -> "Scenario":
+        hx, hy = self.object.size[0] / 2, self.object.size[1] / 2
+        for i, (x, y) in enumerate(self.path.points):
+            if not (-hx < x < hx and -hy < y < hy):
+                raise ValueError(
+                    f"path.points[{i}]: ({x}, {y}) lies outside the object's top face "
+                    f"(|x| < {hx}, |y| < {hy})"
+                )
+        if self.path.depth >= self.object.size[2]:
+            raise ValueError(
+                f"path.depth: must be < object height {self.object.size[2]}, got {self.path.depth}"
+            )
+        if self.rates.control_hz > self.rates.physics_hz:
+            raise ValueError("rates.control_hz: must be <= rates.physics_hz")
+        return self
+
+
+#: Named partial scenarios merged over the default (``viscut run --preset NAME``).
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's sampling: vision (and estimation) every 0.125 s.
+    "paper": {"rates": {"vision_hz": 8.0}},
+}
+
+
+def _format_error(err: dict[str, Any]) -> str:
+    loc = ""
+    for part in err["loc"]:
+        if isinstance(part, int):
+            loc += f"[{part}]"
+        elif not part.startswith("function-"):
+            loc += f".{part}" if loc else part
+    typ = err["type"]
+    ctx = err.get("ctx", {})
+    given = err.get("input")
+    ops = {
+        "greater_than": ">",
+        "greater_than_equal": ">=",
+        "less_than": "<",
+        "less_than_equal": "<=",
+    }
+    if typ in ops:
+        bound = next(iter(ctx.values()))
+        reason = f"must be {ops[typ]} {bound:g}, got {given!r}"
+    elif typ == "extra_forbidden":
+        reason = "unknown key"
+    elif typ == "missing":
+        reason = "required"
+    elif typ == "value_error":
+        msg = str(ctx.get("error", err["msg"]))
+        # a model-level validator names its own field as "field: reason"
+        if ": " in msg and not loc:
+            return msg
+        if ": " in msg:
+            sub, _, reason = msg.partition(": ")
+            return f"{loc}.{sub}: {reason}" if loc else f"{sub}: {reason}"
+        reason = msg
+    else:
+        reason = f"{err['msg'][0].lower()}{err['msg'][1:]}, got {given!r}"
+    return f"{loc or '<root>'}: {reason}"
+
+
+def scenario_from_dict(data: dict[str, Any]) -> Scenario:
+    """Validate a plain dict (as from TOML) into a :class:`Scenario` or raise ScenarioError."""
+    try:
+        return Scenario.model_validate_json(json.dumps(data), strict=True)
+    except ValidationError as exc:
+        raise ScenarioError([_format_error(e) for e in exc.errors()]) from None
+
+
+def loads_scenario(text: str) -> Scenario:
+    """Parse TOML text into a scenario (missing tables and keys take their defaults)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        if "(at end of document)" in msg:
+            lines = text.splitlines() or [""]
+            where = f"(at line {len(lines)}, column {len(lines[-1]) + 1}, end of document)"
+            msg = msg.replace("(at end of document)", where)
+        raise ScenarioError([f"<toml>: {msg}"]) from None
+    return scenario_from_dict(data)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario TOML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError([f"{p}: no such file"])
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError([f"{p}: cannot read ({exc})"]) from None
+    try:
+        return loads_scenario(text)
+    except ScenarioError as exc:
+        raise ScenarioError([f"{p}: {m}" if m.startswith("<toml>") else m for m in exc.problems])
+
+
+def default_scenario(preset: str | None = None) -> Scenario:
+    """The built-in default scenario (the paper's experiment), optionally with a preset."""
+    if preset is None:
+        return Scenario()
+    if preset not in PRESETS:
+        raise ScenarioError([f"preset: unknown preset {preset!r} (known: {', '.join(PRESETS)})"])
+    return apply_overrides(Scenario(), PRESETS[preset])
+
+
+def to_dict(s: Scenario) -> dict[str, Any]:
+    """The scenario as a plain dict of TOML-able values (aliases used, tuples as lists)."""
+    return json.loads(s.model_dump_json(by_alias=True))
+
+
+def dumps_scenario(s: Scenario) -> str:
+    """The fully resolved scenario as TOML; :func:`loads_scenario` gives it back identically."""
+    return tomli_w.dumps(to_dict(s))
+
+
+def scenario_sha256(s: Scenario) -> str:
+    """A stable hash of the resolved scenario (canonical JSON)."""
+    return hashlib.sha256(json.dumps(to_dict(s), sort_keys=True).encode()).hexdigest()
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def apply_overrides(s: Scenario, over: dict[str, Any]) -> Scenario:
+    """Merge a nested dict of overrides over ``s`` and validate the result."""
+    return scenario_from_dict(_deep_merge(to_dict(s), over))
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """Turn ``["a.b=1", "c=[1, 2]"]`` (values in TOML syntax; bare words are strings) into a
+    nested dict for :func:`apply_overrides`."""
+    over: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ScenarioError([f"--set {item!r}: expected key=value"])
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        node = over
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ScenarioError([f"--set {key}: conflicts with another --set"])
+        node[parts[-1]] = value
+    return over
