@@ -111,3 +111,16 @@ def test_cli_run_refuses_non_empty_folder_and_bad_set(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert main(["run", "--out", str(tmp_path / "r2"), "--set", "camera.fx=-1"]) == 2
     assert not (tmp_path / "r2").exists()
+
+
+def test_bench_deform_json_shape():
+    import json
+
+    r = _cli("bench", "deform", "--json", "--quick")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert {"explicit_step", "equilibrium", "jit_s"} <= set(out)
+    e = out["explicit_step"][0]
+    assert {"nodes", "springs", "ms_per_step", "springs_per_s"} <= set(e) and e["springs_per_s"] > 0
+    q = out["equilibrium"][0]
+    assert {"nodes", "ms", "iterations", "residual"} <= set(q) and q["converged"]

@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 from . import __version__
 from .scenario import (
@@ -148,13 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("file", metavar="FILE")
     pv.set_defaults(func=cmd_scenario_validate)
 
-    for extra in _EXTRA_COMMANDS:
-        extra(sub)
+    from . import bench
+
+    bench.register(sub)
     return ap
-
-
-#: Other modules register sub-commands here (keeps heavy imports out of start-up).
-_EXTRA_COMMANDS: list[Callable[[Any], None]] = []
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,258 @@
+"""Mass-spring model (eq. 1), equilibrium solver, knife contact and cutting, embedding."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh, sever
+from viscut.deform.knife import segment_crosses_blade
+from viscut.deform.model import (
+    SpringModel, delta_sum, delta_sum_ref, energy_grad, energy_grad_ref, explicit_step, explicit_step_ref,
+)
+from viscut.geometry import make_T, rot_rpy
+from viscut.mesh import box_mesh, embed_points, pull_back
+
+G = 9.81
+
+
+def chain(n: int, k: float, m: float, L: float) -> SpringModel:
+    """A vertical chain: node 0 fixed at the top, n springs below it."""
+    z = -L * np.arange(n + 1)
+    node = np.column_stack([np.zeros(n + 1), np.zeros(n + 1), z])
+    springs = np.column_stack([np.arange(n), np.arange(1, n + 1)])
+    fixed = np.zeros(n + 1, bool)
+    fixed[0] = True
+    return SpringModel(node, springs, np.full(n, L), np.full(n, k), np.arange(n), np.full(n + 1, m), fixed, k_nominal=k)
+
+
+def chain_analytic(n, k, m, L):
+    # spring i (between node i and i+1) carries the weight of nodes i+1..n
+    elong = (n - np.arange(n)) * m * G / k
+    return -np.concatenate([[0.0], np.cumsum(L + elong)])
+
+
+def test_hanging_chain_equilibrium_matches_analytic():
+    n, k, m, L = 12, 50.0, 0.02, 0.01
+    mod = chain(n, k, m, L)
+    res = EquilibriumSolver(tol=1e-12).solve(mod, mod.node_rest.copy())
+    assert res.converged
+    elong = -np.diff(res.pos[:, 2]) - L
+    exact = -np.diff(chain_analytic(n, k, m, L)) - L
+    np.testing.assert_allclose(elong, exact, rtol=1e-6)
+    np.testing.assert_allclose(res.pos[:, :2], 0.0, atol=1e-15)
+
+
+def test_eq1_iteration_converges_to_the_same_equilibrium():
+    n, k, m, L = 6, 50.0, 0.02, 0.01
+    mod = chain(n, k, m, L)
+    alpha = 0.4 / (k * 2)  # theta1 * max_degree = 0.4 < 1
+    th = np.array([alpha * k, alpha * m])
+    x = mod.node_rest.copy()
+    for _ in range(4000):
+        x = explicit_step(mod, x, th)
+    np.testing.assert_allclose(x[:, 2], chain_analytic(n, k, m, L), rtol=1e-9)
+
+
+def test_lattice_column_carries_its_weight():
+    # a column of the tet lattice hanging from its top face: the fixed nodes' reaction
+    # equals the total weight (global static equilibrium) and the column stretches
+    mesh = box_mesh((0.02, 0.02, 0.12), 0.01, density=100.0, fixed="none")
+    top = mesh.node_rest[:, 2] > mesh.top_z - 1e-9
+    mod = replace(from_mesh(mesh, 80.0), node_fixed=top)
+    res = EquilibriumSolver(tol=1e-10).solve(mod, mod.node_rest.copy())
+    assert res.converged
+    f_int = delta_sum(mod, res.pos, mod.spring_stiffness)  # minus spring force on each node
+    reaction = -f_int[top].sum(axis=0)
+    w_free = mod.node_mass[~top].sum() * G  # the fixed nodes' own weight is held directly
+    np.testing.assert_allclose(reaction, [0, 0, -w_free], atol=1e-8 * w_free)
+    assert res.pos[:, 2].min() < mesh.node_rest[:, 2].min() - 1e-4
+
+
+def test_bar_compressed_between_fixed_ends_has_uniform_strain():
+    n, L, k = 10, 0.01, 30.0
+    x = L * np.arange(n + 1)
+    node = np.column_stack([x, np.zeros(n + 1), np.zeros(n + 1)])
+    fixed = np.zeros(n + 1, bool)
+    fixed[[0, n]] = True
+    mod = SpringModel(node, np.column_stack([np.arange(n), np.arange(1, n + 1)]), np.full(n, L),
+                      np.full(n, k) * (1 + 0.5 * np.sin(np.arange(n))), np.arange(n), np.full(n + 1, 1e-3),
+                      fixed, gravity=np.zeros(3), k_nominal=k)
+    start = node.copy()
+    start[:, 0] *= 0.8  # the end face moved in by 20 %
+    start[1:n, 0] += np.random.default_rng(3).uniform(-0.002, 0.002, n - 1)
+    res = EquilibriumSolver(tol=1e-12).solve(mod, start)
+    # springs in series: equal force, so strain is inversely proportional to stiffness
+    strain = np.diff(res.pos[:, 0]) / L - 1.0
+    force = mod.spring_stiffness * strain * L
+    np.testing.assert_allclose(force, force.mean(), rtol=1e-7)
+    # homogeneous stiffness: exactly uniform strain
+    mod2 = replace(mod, spring_stiffness=np.full(n, k))
+    res2 = EquilibriumSolver(tol=1e-12).solve(mod2, start)
+    np.testing.assert_allclose(np.diff(res2.pos[:, 0]) / L - 1.0, -0.2, rtol=1e-9)
+
+
+@pytest.mark.parametrize("A", [np.diag([1.1, 0.95, 1.02]), np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.05], [0.02, 0.0, 0.97]])])
+def test_patch_test_affine_deformation_is_equilibrium(A):
+    mesh = box_mesh((0.06, 0.05, 0.04), 0.01)
+    r = mesh.node_rest
+    lo, hi = r.min(axis=0), r.max(axis=0)
+    boundary = np.any(np.isclose(r, lo) | np.isclose(r, hi), axis=1)
+    mod = replace(from_mesh(mesh, 50.0), node_fixed=boundary, gravity=np.zeros(3))
+    affine = r @ A.T
+    start = affine.copy()
+    start[~boundary] += np.random.default_rng(0).normal(0, 1e-3, (int((~boundary).sum()), 3))
+    res = EquilibriumSolver(tol=1e-12).solve(mod, start)
+    assert res.converged
+    np.testing.assert_allclose(res.pos, affine, atol=1e-9)
+    # and the affine state itself has zero net force on interior nodes
+    f = delta_sum(mod, affine, mod.spring_stiffness)
+    assert np.abs(f[~boundary]).max() < 1e-12 * 50.0
+
+
+@pytest.mark.parametrize("spacing", [0.02, 0.011, 0.007])
+def test_numba_kernels_match_reference(spacing):
+    rng = np.random.default_rng(int(spacing * 1e4))
+    mesh = box_mesh((0.1, 0.06, 0.04), spacing)
+    mod = from_mesh(mesh, 40.0, 0.3, rng)
+    pos = mesh.node_rest + rng.normal(0, 2e-3, mesh.node_rest.shape)
+    ref = delta_sum_ref(mod, pos)
+    np.testing.assert_allclose(delta_sum(mod, pos), ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    th = np.array([0.02, 3e-6])
+    ref = explicit_step_ref(mod, pos, th)
+    np.testing.assert_allclose(explicit_step(mod, pos, th), ref, rtol=1e-12, atol=0)
+    E, g = energy_grad(mod, pos)
+    Er, gr = energy_grad_ref(mod, pos)
+    assert abs(E - Er) <= 1e-12 * abs(Er)
+    np.testing.assert_allclose(g, gr, rtol=1e-12, atol=1e-12 * np.abs(gr).max())
+
+
+def test_contact_energy_gradient_matches_finite_difference():
+    rng = np.random.default_rng(5)
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, rng)
+    bv = blade_vector(make_T(rot_rpy(0.05, -0.1, 0.2), [0.021, 0.0013, mesh.top_z - 0.006]), Blade(0.04, 0.05))
+    pos = mesh.node_rest + rng.normal(0, 5e-4, mesh.node_rest.shape)
+    E, g = energy_grad(mod, pos, bv)
+    assert np.any(energy_grad(mod, pos, bv)[1] != energy_grad(mod, pos)[1])
+    h = 1e-7
+    for _ in range(30):
+        i, d = rng.integers(mod.n_nodes), rng.integers(3)
+        p1, p2 = pos.copy(), pos.copy()
+        p1[i, d] += h
+        p2[i, d] -= h
+        fd = (energy_grad(mod, p1, bv)[0] - energy_grad(mod, p2, bv)[0]) / (2 * h)
+        assert fd == pytest.approx(g[i, d], rel=1e-4, abs=1e-7)
+
+
+def test_solver_reports_true_residual():
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(0))
+    solver = EquilibriumSolver(tol=1e-6)
+    blade = Blade(0.06, 0.06)
+    bv = blade_vector(make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.003]), blade)
+    res = solver.solve(mod, mesh.node_rest.copy(), bv)
+    assert res.converged and res.residual <= 1e-6
+    _, g = energy_grad(mod, res.pos, bv)
+    free = mod.node_free
+    i, j = mod.spring_nodes.T
+    f = mod.spring_stiffness * np.abs(np.linalg.norm(res.pos[i] - res.pos[j], axis=1) - mod.spring_rest_len)
+    mag = np.bincount(i, f, mod.n_nodes) + np.bincount(j, f, mod.n_nodes)
+    scale = max(np.linalg.norm(mod.node_mass[free, None] * mod.gravity), np.linalg.norm(mag[free]))
+    assert np.linalg.norm(g[free]) / scale <= 1e-6
+    # an iteration cap that is hit is reported, never passed off as converged
+    capped = EquilibriumSolver(tol=1e-12, max_iter=2).solve(mod, mesh.node_rest.copy(), bv)
+    assert not capped.converged and capped.iterations == 2 and capped.residual > 1e-12
+
+
+def test_blade_pushes_surface_down_before_it_cuts():
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(1))
+    obj = DeformableObject(mesh, mod, Blade(0.06, 0.06), fracture_strain=0.08)
+    obj.settle(None)
+    under = (np.abs(mesh.node_rest[:, 1]) < 0.005) & (np.abs(mesh.node_rest[:, 0] + 0.0) < 0.02)
+    under &= mesh.node_rest[:, 2] > mesh.top_z - 1e-9
+    rep = obj.settle(make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.002]))
+    assert rep.result.converged and rep.cut == 0
+    sink = mesh.top_z - obj.node_pos[under, 2].min()
+    assert sink > 3e-4  # the surface sinks under the edge
+    assert rep.contact.force[2] > 0.01  # and pushes the knife up
+    # deeper, it gives way: springs are severed and recorded in material coordinates
+    for d in np.linspace(0.003, 0.012, 10):
+        rep = obj.settle(make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - d]))
+        assert rep.result.converged
+    assert len(obj.cuts) > 10
+    X = np.array([c.point_material for c in obj.cuts])
+    assert np.all(np.abs(X[:, 1] - 0.0013) < 0.008) and np.all(X[:, 0] < 0.03 + 1e-9)
+
+
+def _full_blade(x0: float, depth_from_bottom: float) -> tuple[np.ndarray, Blade]:
+    # blade plane x = x0 (knife y = world x), edge along world y, from below the bottom up
+    R = np.column_stack([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return make_T(R, [x0, -0.06, depth_from_bottom]), Blade(0.12, 0.2)
+
+
+def test_cut_through_leaves_two_pieces_halfway_one_and_matches_brute_force():
+    mesh = box_mesh((0.1, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.1, np.random.default_rng(2))
+    # halfway: the blade's edge at mid height
+    T, blade = _full_blade(0.0037, 0.02)
+    half, ev = sever(mod, mesh.node_rest, blade_vector(T, blade), fracture_strain=-1.0)
+    brute = {s for s in range(mod.n_springs)
+             if segment_crosses_blade(*mesh.node_rest[mod.spring_nodes[s]], T, blade)}
+    assert {e.spring_id for e in ev} == brute and len(brute) > 0
+    assert half.components()[0] == 1
+    # all the way through
+    T, blade = _full_blade(0.0037, -0.001)
+    full, ev = sever(mod, mesh.node_rest, blade_vector(T, blade), fracture_strain=-1.0)
+    brute = {s for s in range(mod.n_springs)
+             if segment_crosses_blade(*mesh.node_rest[mod.spring_nodes[s]], T, blade)}
+    assert {e.spring_id for e in ev} == brute
+    ncomp, label = full.components()
+    assert ncomp == 2
+    assert set(np.unique(label[mesh.node_rest[:, 0] < 0.0037])) != set(np.unique(label[mesh.node_rest[:, 0] > 0.0037]))
+    # the solver keeps working on the new topology (its factorisation is refreshed)
+    solver = EquilibriumSolver()
+    r1 = solver.solve(mod, mesh.node_rest.copy())
+    r2 = solver.solve(full, mesh.node_rest.copy())
+    assert solver.factorisations() == (id(full), full.version)
+    assert r1.converged and r2.converged and np.isfinite(r2.pos).all()
+
+
+def test_solver_survives_many_cuts_and_floating_pieces():
+    rng = np.random.default_rng(9)
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, rng)
+    # slivers left hanging on one or two springs swing down (a mechanism): slow, but solved
+    solver = EquilibriumSolver(max_iter=5000)
+    pos = solver.solve(mod, mesh.node_rest.copy()).pos
+    # vertical cuts through at random angles, then a horizontal one that slices off the top
+    for _ in range(5):
+        R = rot_rpy(0.0, 0.0, rng.uniform(-np.pi, np.pi))
+        T = make_T(R, R @ [0.06, 0.0, 0.0] + [rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), -0.001])
+        mod, ev = sever(mod, pos, blade_vector(T, Blade(0.12, 0.1)), fracture_strain=-1.0)
+        assert ev
+        res = solver.solve(mod, pos)
+        assert res.converged and np.isfinite(res.pos).all()
+        pos = res.pos
+    Rh = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # blade plane z = const
+    T = make_T(Rh, [0.06, -0.05, 0.0251])
+    mod, ev = sever(mod, pos, blade_vector(T, Blade(0.12, 0.1)), fracture_strain=-1.0)
+    res = solver.solve(mod, pos)
+    assert res.converged and np.isfinite(res.pos).all()
+    assert res.floating_nodes > 0  # the top slab was cut free and is held, not lost
+    assert np.isfinite(res.energy)
+
+
+def test_pull_back_recovers_material_coordinates():
+    rng = np.random.default_rng(4)
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    P = rng.uniform([-0.075, -0.035, 0.002], [0.075, 0.035, 0.038], (60, 3))
+    P[:5, 2] = mesh.top_z  # on the top surface, as markers are
+    emb = embed_points(mesh, P)
+    pos = mesh.node_rest + 0.004 * np.sin(25 * mesh.node_rest[:, [1, 2, 0]])
+    X, inside = pull_back(mesh, pos, emb.positions(mesh, pos))
+    np.testing.assert_allclose(X, P, atol=1e-9)
+    assert inside.min() > -1e-9
+    with pytest.raises(ValueError, match="outside"):
+        embed_points(mesh, [[0.5, 0.0, 0.01]])

@@ -1,0 +1,109 @@
+"""Benchmarks: ``viscut bench deform [--json]``.
+
+Timings are wall-clock on this machine, best of several repetitions; they are reported, not
+asserted (machines are noisy).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["bench_deform", "register"]
+
+
+def _best(fn, reps: int) -> float:
+    best = np.inf
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def bench_deform(quick: bool = False) -> dict[str, Any]:
+    """Explicit eq. (1) step at ~1k/10k/100k nodes; warm equilibrium solves at ~1k/10k nodes."""
+    from .deform import Blade, EquilibriumSolver, blade_vector, from_mesh
+    from .deform import _kernels
+    from .deform.model import explicit_step
+    from .geometry import make_T
+    from .mesh import box_mesh
+
+    t0 = time.perf_counter()
+    m = box_mesh((0.02, 0.02, 0.02), 0.01)
+    mod = from_mesh(m, 40.0)
+    explicit_step(mod, m.node_rest.copy(), (0.01, 1e-6))
+    EquilibriumSolver().solve(mod, m.node_rest.copy(), blade_vector(np.eye(4), Blade(0.01, 0.01)))
+    jit_s = time.perf_counter() - t0
+    cache_hit = any(getattr(k, "stats", None) and k.stats.cache_hits for k in
+                    (_kernels.spring_delta_sum, _kernels.explicit_step, _kernels.energy_grad))
+
+    rng = np.random.default_rng(0)
+    sizes = {"1k": 0.0085, "10k": 0.0039, "100k": 0.0018}
+    if quick:
+        sizes = {"1k": 0.0085, "10k": 0.0039}
+    explicit = []
+    for spacing in sizes.values():
+        mesh = box_mesh((0.16, 0.08, 0.04), spacing)
+        mod = from_mesh(mesh, 40.0, 0.2, rng)
+        pos = mesh.node_rest.copy()
+        out = np.empty_like(pos)
+        work = np.empty_like(pos)
+        th = (0.02, 3e-6)
+        reps = 200 if mod.n_nodes < 20000 else 30
+        dt = _best(lambda: explicit_step(mod, pos, th, out, work), reps)
+        explicit.append({"nodes": mod.n_nodes, "springs": mod.n_springs, "ms_per_step": dt * 1e3,
+                         "springs_per_s": mod.n_springs / dt})
+
+    equilibrium = []
+    blade = Blade(0.06, 0.06)
+    for spacing in list(sizes.values())[:2]:
+        mesh = box_mesh((0.16, 0.08, 0.04), spacing)
+        mod = from_mesh(mesh, 40.0, 0.2, rng)
+        solver = EquilibriumSolver(tol=1e-6)
+        top = mesh.top_z
+        # settle with the blade 2 mm deep, then time the solve after it moves 0.1 mm down
+        # and 0.1 mm along the cut (one object update at 10 mm/s and 100 Hz)
+        T = make_T(np.eye(3), [0.03, 0.0013, top - 0.002])
+        base = solver.solve(mod, solver.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
+        T2 = make_T(np.eye(3), [0.0301, 0.0013, top - 0.0021])
+        bv2 = blade_vector(T2, blade)
+        res = solver.solve(mod, base, bv2)
+        dt = _best(lambda: solver.solve(mod, base, bv2), 5)
+        equilibrium.append({"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations,
+                            "residual": res.residual, "converged": res.converged})
+    return {"explicit_step": explicit, "equilibrium": equilibrium, "jit_s": jit_s,
+            "jit_from_cache": bool(cache_hit)}
+
+
+def _print_deform(r: dict[str, Any]) -> None:
+    print(f"first call (JIT {'cache load' if r['jit_from_cache'] else 'compile'}): {r['jit_s']:.2f} s")
+    print("explicit step of eq. (1):")
+    for e in r["explicit_step"]:
+        print(f"  {e['nodes']:>7} nodes {e['springs']:>8} springs  {e['ms_per_step']:8.3f} ms  "
+              f"{e['springs_per_s'] / 1e6:6.1f} M springs/s")
+    print("warm-started equilibrium after a 0.1 mm down + 0.1 mm forward knife move (tol 1e-6):")
+    for e in r["equilibrium"]:
+        print(f"  {e['nodes']:>7} nodes  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
+              f"residual {e['residual']:.1e}  converged {e['converged']}")
+
+
+def register(sub) -> None:
+    """Add ``viscut bench`` to the CLI."""
+    p = sub.add_parser("bench", help="benchmarks (deform)")
+    p.add_argument("what", choices=["deform"], help="which benchmark")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quick", action="store_true", help="skip the largest size")
+
+    def run(args) -> int:
+        r = bench_deform(quick=args.quick)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            _print_deform(r)
+        return 0
+
+    p.set_defaults(func=run)

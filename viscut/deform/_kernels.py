@@ -1,0 +1,237 @@
+"""numba kernels of the mass-spring model (eq. 1) and its knife contact.
+
+Private: arrays in, results written to ``out``; the public API is in ``model.py`` and
+``solve.py``. Every kernel has a plain numpy reference in ``model.py`` that tests compare
+against. Serial loops: on this 2-core VM the serial kernel is steady and fast (a scatter-add
+over springs does not parallelise without atomics).
+
+Blade geometry is passed as ``blade = [R_obj_knife (9, row-major), p_obj_knife (3), length,
+height, contact_radius, contact_stiffness]`` (16 floats): the blade is the quadrilateral
+x in [-length, 0], y = 0, z in [0, height] of the knife frame; nodes closer to it than
+``contact_radius`` are pushed out by a penalty of ``contact_stiffness`` (N/m).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+# --- eq. (1): sum over neighbours of k_ij * Delta_ij --------------------------------------
+
+
+@njit(cache=True, fastmath=False)
+def spring_delta_sum(pos, springs, rest_len, weight, out):  # pragma: no cover - jitted
+    """out[i] = sum_j weight_ij * Delta_ij, Delta_ij = (|x_i - x_j| - L_ij) (x_i - x_j)/|x_i - x_j|.
+
+    With ``weight = k_ij`` this is minus the spring force on each node; with
+    ``weight = k_ij / k`` it is the neighbour sum of eq. (1) and (9).
+    """
+    out[:] = 0.0
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        dx = pos[i, 0] - pos[j, 0]
+        dy = pos[i, 1] - pos[j, 1]
+        dz = pos[i, 2] - pos[j, 2]
+        l = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if l > 0.0:
+            c = weight[s] * (l - rest_len[s]) / l
+            out[i, 0] += c * dx
+            out[i, 1] += c * dy
+            out[i, 2] += c * dz
+            out[j, 0] -= c * dx
+            out[j, 1] -= c * dy
+            out[j, 2] -= c * dz
+
+
+@njit(cache=True)
+def explicit_step(pos, springs, rest_len, weight, theta1, grav_step, free, work, out):  # pragma: no cover
+    """One step of eq. (1): out = pos - theta1 * sum_j w_ij Delta_ij + grav_step on free nodes.
+
+    ``grav_step`` (3,) is theta2 * g_vec (m), with g_vec the gravity vector (pointing down).
+    ``work`` (n, 3) is scratch. Fixed nodes are copied unchanged.
+    """
+    spring_delta_sum(pos, springs, rest_len, weight, work)
+    for i in range(pos.shape[0]):
+        if free[i]:
+            for d in range(3):
+                out[i, d] = pos[i, d] - theta1 * work[i, d] + grav_step[d]
+        else:
+            for d in range(3):
+                out[i, d] = pos[i, d]
+
+
+# --- knife contact: springs routed around the blade's edges -------------------------------
+
+
+@njit(cache=True)
+def _to_local(blade, x0, x1, x2):  # pragma: no cover
+    # q = R^T (x - p)
+    d0 = x0 - blade[9]
+    d1 = x1 - blade[10]
+    d2 = x2 - blade[11]
+    return (
+        blade[0] * d0 + blade[3] * d1 + blade[6] * d2,
+        blade[1] * d0 + blade[4] * d1 + blade[7] * d2,
+        blade[2] * d0 + blade[5] * d1 + blade[8] * d2,
+    )
+
+
+@njit(cache=True)
+def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
+    """If the segment (local coords a, b) crosses the blade, the wrap point e (local) on the
+    blade's nearest edge that minimises |a - e| + |e - b|; returns (hit, ex, ez, edge_id)."""
+    L = blade[12]
+    H = blade[13]
+    if (bi >= 0.0) == (bj >= 0.0):
+        return False, 0.0, 0.0, -1
+    s = bi / (bi - bj)
+    cx = ai + s * (aj - ai)
+    cz = ci + s * (cj - ci)
+    if cx < -L or cx > 0.0 or cz < 0.0 or cz > H:
+        return False, 0.0, 0.0, -1
+    # nearest edge of the quad to the crossing point: 0 bottom, 1 front, 2 back, 3 top
+    dist = (cz, -cx, cx + L, H - cz)
+    edge = 0
+    best = dist[0]
+    for k in range(1, 4):
+        if dist[k] < best:
+            best = dist[k]
+            edge = k
+    # along-edge coordinate t and distance r of both end points to the edge line;
+    # the shortest path over a line crosses it at t = ta + (tb - ta) ra / (ra + rb)
+    if edge == 0 or edge == 3:
+        zl = 0.0 if edge == 0 else H
+        ta, tb = ai, aj
+        ra = np.sqrt(bi * bi + (ci - zl) ** 2)
+        rb = np.sqrt(bj * bj + (cj - zl) ** 2)
+        t = ta if ra + rb == 0.0 else ta + (tb - ta) * ra / (ra + rb)
+        t = min(0.0, max(-L, t))
+        return True, t, zl, edge
+    xl = 0.0 if edge == 1 else -L
+    ta, tb = ci, cj
+    ra = np.sqrt(bi * bi + (ai - xl) ** 2)
+    rb = np.sqrt(bj * bj + (aj - xl) ** 2)
+    t = ta if ra + rb == 0.0 else ta + (tb - ta) * ra / (ra + rb)
+    t = min(H, max(0.0, t))
+    return True, xl, t, edge
+
+
+@njit(cache=True)
+def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade, grad, wrapped):  # pragma: no cover
+    """Potential energy (J) and its gradient (n, 3) of the springs, gravity and the knife.
+
+    E = sum_s k_s/2 (l_s - L_s)^2 - sum_i m_i g.x_i. A spring whose straight segment crosses
+    the blade is routed over the blade's nearest edge at the shortest-path point e, and
+    l_s = |x_i - e| + |e - x_j| (the blade pushes it; by the envelope theorem the gradient is
+    k (l - L) times the unit vectors from e). ``wrapped[s]`` is set to 1 for such springs.
+    """
+    grad[:] = 0.0
+    E = 0.0
+    for i in range(pos.shape[0]):
+        m = node_mass[i]
+        for d in range(3):
+            grad[i, d] = -m * grav[d]
+            E -= m * grav[d] * pos[i, d]
+    if use_blade:
+        # nodes are kept out of the blade (a slab of half-thickness r0 around the quad)
+        L = blade[12]
+        H = blade[13]
+        r0 = blade[14]
+        kc = blade[15]
+        for i in range(pos.shape[0]):
+            a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+            qa = min(0.0, max(-L, a))
+            qc = min(H, max(0.0, c))
+            da = a - qa
+            dc = c - qc
+            dist = np.sqrt(da * da + b * b + dc * dc)
+            if dist < r0:
+                pen = r0 - dist
+                E += 0.5 * kc * pen * pen
+                if dist > 1e-12 * r0:
+                    na, nb, nc = da / dist, b / dist, dc / dist
+                else:  # on the blade itself: push to the + side
+                    na, nb, nc = 0.0, 1.0, 0.0
+                # dE/dx = -kc pen n (n in local coords, rotated back: R n)
+                for d in range(3):
+                    grad[i, d] -= kc * pen * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        hit = False
+        wrapped[s] = 0
+        if use_blade:
+            ai, bi, ci = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+            aj, bj, cj = _to_local(blade, pos[j, 0], pos[j, 1], pos[j, 2])
+            hit, ex, ez, edge = _wrap_point(blade, ai, bi, ci, aj, bj, cj)
+        if hit:
+            wrapped[s] = 1
+            # e in the object frame: p + R (ex, 0, ez)
+            e0 = blade[9] + blade[0] * ex + blade[2] * ez
+            e1 = blade[10] + blade[3] * ex + blade[5] * ez
+            e2 = blade[11] + blade[6] * ex + blade[8] * ez
+            ui0 = pos[i, 0] - e0
+            ui1 = pos[i, 1] - e1
+            ui2 = pos[i, 2] - e2
+            uj0 = pos[j, 0] - e0
+            uj1 = pos[j, 1] - e1
+            uj2 = pos[j, 2] - e2
+            li = np.sqrt(ui0 * ui0 + ui1 * ui1 + ui2 * ui2)
+            lj = np.sqrt(uj0 * uj0 + uj1 * uj1 + uj2 * uj2)
+            l = li + lj
+            f = stiff[s] * (l - rest_len[s])
+            E += 0.5 * f * (l - rest_len[s])
+            if li > 0.0:
+                grad[i, 0] += f * ui0 / li
+                grad[i, 1] += f * ui1 / li
+                grad[i, 2] += f * ui2 / li
+            if lj > 0.0:
+                grad[j, 0] += f * uj0 / lj
+                grad[j, 1] += f * uj1 / lj
+                grad[j, 2] += f * uj2 / lj
+        else:
+            dx = pos[i, 0] - pos[j, 0]
+            dy = pos[i, 1] - pos[j, 1]
+            dz = pos[i, 2] - pos[j, 2]
+            l = np.sqrt(dx * dx + dy * dy + dz * dz)
+            dl = l - rest_len[s]
+            E += 0.5 * stiff[s] * dl * dl
+            if l > 0.0:
+                c = stiff[s] * dl / l
+                grad[i, 0] += c * dx
+                grad[i, 1] += c * dy
+                grad[i, 2] += c * dz
+                grad[j, 0] -= c * dx
+                grad[j, 1] -= c * dy
+                grad[j, 2] -= c * dz
+    return E
+
+
+@njit(cache=True)
+def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, out_force):  # pragma: no cover
+    """For every spring: its wrap strain (l/L - 1, or NaN if the blade does not cross it), the
+    wrap point (object frame) and the force it puts on the blade (object frame, N)."""
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        ai, bi, ci = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+        aj, bj, cj = _to_local(blade, pos[j, 0], pos[j, 1], pos[j, 2])
+        hit, ex, ez, edge = _wrap_point(blade, ai, bi, ci, aj, bj, cj)
+        if not hit:
+            out_strain[s] = np.nan
+            continue
+        e = np.empty(3)
+        e[0] = blade[9] + blade[0] * ex + blade[2] * ez
+        e[1] = blade[10] + blade[3] * ex + blade[5] * ez
+        e[2] = blade[11] + blade[6] * ex + blade[8] * ez
+        ui = pos[i] - e
+        uj = pos[j] - e
+        li = np.sqrt(np.sum(ui * ui))
+        lj = np.sqrt(np.sum(uj * uj))
+        l = li + lj
+        out_strain[s] = l / rest_len[s] - 1.0
+        out_point[s] = e
+        f = stiff[s] * (l - rest_len[s])
+        for d in range(3):
+            out_force[s, d] = f * ((ui[d] / li if li > 0 else 0.0) + (uj[d] / lj if lj > 0 else 0.0))

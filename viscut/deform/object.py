@@ -1,0 +1,77 @@
+"""A deformable object as the plant sees it: model + state + solver + cut record.
+
+:meth:`DeformableObject.settle` is one object update: with the knife held at a pose, solve
+to equilibrium, sever the springs the blade has stretched past the fracture strain, and
+re-solve until nothing more breaks (at most ``max_rounds`` rounds; the report says if that
+cap was hit).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..mesh import TetMesh, pull_back
+from .knife import Blade, Contact, CutEvent, blade_vector, contact, sever
+from .model import SpringModel
+from .solve import EquilibriumResult, EquilibriumSolver
+
+Array = NDArray[np.float64]
+
+__all__ = ["DeformableObject", "SettleReport"]
+
+
+@dataclass(frozen=True)
+class SettleReport:
+    """Outcome of one object update: last solve, springs cut, contact, rounds used."""
+
+    result: EquilibriumResult
+    cut: int
+    contact: Contact
+    rounds: int
+    round_cap_hit: bool
+
+
+class DeformableObject:
+    """The object: an immutable-per-version :class:`SpringModel` and its node positions."""
+
+    def __init__(self, mesh: TetMesh, model: SpringModel, blade: Blade, fracture_strain: float,
+                 solver: EquilibriumSolver | None = None, max_rounds: int = 8):
+        self.mesh = mesh
+        self.model = model
+        self.blade = blade
+        self.fracture_strain = float(fracture_strain)
+        self.solver = solver or EquilibriumSolver()
+        self.max_rounds = max_rounds
+        self.node_pos = model.node_rest.copy()
+        self.cuts: list[CutEvent] = []
+
+    def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
+        """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife) and cut."""
+        bv = None if T_obj_knife is None else blade_vector(T_obj_knife, self.blade)
+        cut = 0
+        rounds = 0
+        while True:
+            rounds += 1
+            res = self.solver.solve(self.model, self.node_pos, bv)
+            self.node_pos = res.pos
+            if bv is None:
+                empty = np.zeros(0)
+                return SettleReport(res, 0, Contact(np.zeros(0, np.int64), empty, np.zeros((0, 3)),
+                                                    np.zeros(3), np.zeros(3)), rounds, False)
+            new_model, events = sever(self.model, self.node_pos, bv, self.fracture_strain, time)
+            if not events:
+                return SettleReport(res, cut, contact(self.model, self.node_pos, bv), rounds, False)
+            self.model = new_model
+            self.cuts.extend(events)
+            cut += len(events)
+            if rounds >= self.max_rounds:
+                res = self.solver.solve(self.model, self.node_pos, bv)
+                self.node_pos = res.pos
+                return SettleReport(res, cut, contact(self.model, self.node_pos, bv), rounds, True)
+
+    def material_of(self, points_obj: ArrayLike) -> tuple[Array, Array]:
+        """Pull deformed points (F_o) back to material coordinates; see :func:`mesh.pull_back`."""
+        return pull_back(self.mesh, self.node_pos, points_obj)

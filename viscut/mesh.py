@@ -1,0 +1,238 @@
+"""Volume mesh of the object: tetrahedra, springs, masses, surface, embedded points.
+
+The default object is a box split into cubes of side ``spacing``, each cube cut into six
+tetrahedra along its main diagonal (Kuhn/Freudenthal subdivision, conforming across cubes).
+The springs of the mass-spring model (eq. 1) are the tetrahedra's edges: every tetrahedron is
+then a rigid framework of 6 springs on 4 nodes, so no shear or bending links are needed for
+the lattice to resist shear (a plain cubic lattice of axis springs would not).
+
+Files: tetrahedral meshes in any format meshio reads (``.msh``, ``.vtu``, ...), in metres,
+in the object frame (origin at the centre of the bottom face, z up, by convention).
+
+Embedded points (markers, trajectory points) are stored as the containing rest tetrahedron
+and barycentric weights, so they move with the mesh: ``x = sum_k w_k node_pos[tet_k]``.
+Pull-back maps a point of the deformed configuration to material (rest) coordinates through
+the deformed tetrahedron that contains it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+Array = NDArray[np.float64]
+IArray = NDArray[np.int64]
+
+__all__ = [
+    "TetMesh",
+    "Embedding",
+    "box_mesh",
+    "load_mesh",
+    "barycentric",
+    "embed_points",
+    "pull_back",
+]
+
+
+@dataclass(frozen=True)
+class TetMesh:
+    """A tetrahedral volume mesh in its rest (material) configuration.
+
+    Attributes:
+        node_rest: (n, 3) rest positions, object frame (m).
+        tets: (t, 4) node indices, positively oriented.
+        edges: (s, 2) unique tet edges, i < j (the springs).
+        node_mass: (n,) lumped masses (kg): density * volume / 4 per tet.
+        node_fixed: (n,) bool, nodes held at their rest positions.
+        surf_tris: (f, 3) boundary triangles, counter-clockwise seen from outside.
+        top_tris: (g, 3) the subset of surf_tris on the top face (z = top_z at rest).
+        top_z: height of the top face (m).
+    """
+
+    node_rest: Array
+    tets: IArray
+    edges: IArray
+    node_mass: Array
+    node_fixed: NDArray[np.bool_]
+    surf_tris: IArray
+    top_tris: IArray
+    top_z: float
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.node_rest.shape[0])
+
+    @property
+    def n_tets(self) -> int:
+        return int(self.tets.shape[0])
+
+
+def _tet_volumes(pos: Array, tets: IArray) -> Array:
+    a, b, c, d = (pos[tets[:, k]] for k in range(4))
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
+
+
+def _finish(node_rest: Array, tets: IArray, density: float, fixed: str) -> TetMesh:
+    vol = _tet_volumes(node_rest, tets)
+    neg = vol < 0
+    tets = tets.copy()
+    tets[neg, 2], tets[neg, 3] = tets[neg, 3].copy(), tets[neg, 2].copy()
+    vol = np.abs(vol)
+    if np.any(vol <= 1e-18):
+        raise ValueError(f"mesh has {int(np.sum(vol <= 1e-18))} degenerate tetrahedra")
+    pairs = np.column_stack([tets[:, [0, 0, 0, 1, 1, 2]].ravel(), tets[:, [1, 2, 3, 2, 3, 3]].ravel()])
+    pairs.sort(axis=1)
+    edges = np.unique(pairs, axis=0)
+    mass = np.zeros(len(node_rest))
+    np.add.at(mass, tets.ravel(), np.repeat(density * vol / 4.0, 4))
+    # boundary faces: appear in exactly one tet; orient away from the opposite vertex
+    faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
+    key = np.sort(faces, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    surf = faces[cnt[inv.ravel()] == 1]
+    z = node_rest[:, 2]
+    top_z = float(z.max())
+    tol = 1e-9 * max(1.0, float(np.ptp(node_rest)))
+    top = np.all(np.abs(z[surf] - top_z) < tol, axis=1)
+    if fixed == "bottom":
+        node_fixed = np.abs(z - z.min()) < tol
+    elif fixed == "none":
+        node_fixed = np.zeros(len(z), dtype=bool)
+    else:
+        raise ValueError(f"fixed must be 'bottom' or 'none', got {fixed!r}")
+    return TetMesh(node_rest, tets.astype(np.int64), edges.astype(np.int64), mass, node_fixed,
+                   surf.astype(np.int64), surf[top].astype(np.int64), top_z)
+
+
+def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str = "bottom") -> TetMesh:
+    """Tetrahedral mesh of a box of ``size`` (m) centred on the bottom face's centre.
+
+    The number of cells along each axis is ``round(size / spacing)`` (at least 1), so the
+    actual spacing may differ slightly per axis. Six Kuhn tetrahedra per cube.
+    """
+    size = np.asarray(size, dtype=float)
+    if size.shape != (3,) or np.any(size <= 0):
+        raise ValueError(f"size must be 3 positive lengths, got {size}")
+    if spacing <= 0:
+        raise ValueError(f"spacing must be > 0, got {spacing}")
+    nc = np.maximum(1, np.round(size / spacing).astype(int))
+    axes = [np.linspace(-size[0] / 2, size[0] / 2, nc[0] + 1),
+            np.linspace(-size[1] / 2, size[1] / 2, nc[1] + 1),
+            np.linspace(0.0, size[2], nc[2] + 1)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    node_rest = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    ny, nz = nc[1] + 1, nc[2] + 1
+
+    def vid(i, j, k):
+        return (i * ny + j) * nz + k
+
+    I, J, K = np.meshgrid(np.arange(nc[0]), np.arange(nc[1]), np.arange(nc[2]), indexing="ij")
+    I, J, K = I.ravel(), J.ravel(), K.ravel()
+    e = np.eye(3, dtype=int)
+    tets = []
+    for perm in ([0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]):
+        a = e[perm[0]]
+        b = a + e[perm[1]]
+        tets.append(np.column_stack([
+            vid(I, J, K),
+            vid(I + a[0], J + a[1], K + a[2]),
+            vid(I + b[0], J + b[1], K + b[2]),
+            vid(I + 1, J + 1, K + 1),
+        ]))
+    return _finish(node_rest, np.concatenate(tets), density, fixed)
+
+
+def load_mesh(path: str | Path, density: float = 30.0, fixed: str = "bottom") -> TetMesh:
+    """Load a tetrahedral mesh with meshio (``.msh``, ``.vtu``, ...); coordinates in metres."""
+    import meshio
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"mesh file not found: {p}")
+    m = meshio.read(p)
+    tets = [c.data for c in m.cells if c.type == "tetra"]
+    if not tets:
+        raise ValueError(f"{p}: no tetrahedra (cell types: {sorted({c.type for c in m.cells})})")
+    tets = np.concatenate(tets).astype(np.int64)
+    used = np.unique(tets)
+    remap = -np.ones(len(m.points), dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return _finish(np.asarray(m.points, dtype=float)[used, :3], remap[tets], density, fixed)
+
+
+def barycentric(pos: Array, tets: IArray, x: Array) -> Array:
+    """Barycentric coordinates (t, 4) of one point ``x`` (3,) in each tetrahedron."""
+    a = pos[tets[:, 0]]
+    T = np.stack([pos[tets[:, 1]] - a, pos[tets[:, 2]] - a, pos[tets[:, 3]] - a], axis=2)
+    lam = np.linalg.solve(T, (x - a)[:, :, None])[:, :, 0]
+    return np.column_stack([1.0 - lam.sum(axis=1), lam])
+
+
+@dataclass(frozen=True)
+class Embedding:
+    """Points embedded in a mesh: containing tet (m,) and barycentric weights (m, 4)."""
+
+    tet: IArray
+    weights: Array
+
+    def positions(self, mesh: TetMesh, node_pos: Array) -> Array:
+        """Current positions (m, 3) of the embedded points for nodal positions ``node_pos``."""
+        idx = mesh.tets[self.tet]
+        return np.einsum("mk,mkd->md", self.weights, node_pos[idx])
+
+
+def _locate(mesh: TetMesh, pos: Array, x: Array, k: int = 24) -> tuple[int, Array]:
+    cent = pos[mesh.tets].mean(axis=1)
+    tree = cKDTree(cent)
+    _, cand = tree.query(x, k=min(k, mesh.n_tets))
+    cand = np.atleast_1d(cand)
+    w = barycentric(pos, mesh.tets[cand], x)
+    best = int(np.argmax(w.min(axis=1)))
+    return int(cand[best]), w[best]
+
+
+def embed_points(mesh: TetMesh, points: ArrayLike, tol: float = 1e-9) -> Embedding:
+    """Embed ``(m, 3)`` rest-configuration points in the mesh.
+
+    Raises ValueError naming the first point that lies outside the mesh by more than ``tol``
+    (in barycentric units).
+    """
+    pts = np.atleast_2d(np.asarray(points, dtype=float))
+    tets = np.empty(len(pts), dtype=np.int64)
+    ws = np.empty((len(pts), 4))
+    for i, x in enumerate(pts):
+        t, w = _locate(mesh, mesh.node_rest, x)
+        if w.min() < -tol:
+            raise ValueError(f"point {i} at {x} lies outside the mesh")
+        tets[i], ws[i] = t, w
+    return Embedding(tets, ws)
+
+
+def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike) -> tuple[Array, Array]:
+    """Map ``(m, 3)`` deformed-configuration points to material (rest) coordinates.
+
+    Each point is located in the deformed tetrahedron that contains it (or, outside the mesh
+    or in a gap opened by a cut, the one it is least outside of), and its barycentric weights
+    there are applied to the rest positions. Returns the material points ``(m, 3)`` and, per
+    point, the most negative barycentric weight (>= 0 inside the mesh; < 0 says by how much
+    the point lies outside, so callers can tell an extrapolation).
+    """
+    pts = np.atleast_2d(np.asarray(points, dtype=float))
+    out = np.empty_like(pts)
+    inside = np.empty(len(pts))
+    cent = node_pos[mesh.tets].mean(axis=1)
+    tree = cKDTree(cent)
+    k = min(24, mesh.n_tets)
+    _, cand_all = tree.query(pts, k=k)
+    cand_all = cand_all.reshape(len(pts), -1)
+    for i, x in enumerate(pts):
+        cand = cand_all[i]
+        w = barycentric(node_pos, mesh.tets[cand], x)
+        best = int(np.argmax(w.min(axis=1)))
+        out[i] = w[best] @ mesh.node_rest[mesh.tets[cand[best]]]
+        inside[i] = w[best].min()
+    return out, inside
