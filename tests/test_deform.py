@@ -256,3 +256,21 @@ def test_pull_back_recovers_material_coordinates():
     assert inside.min() > -1e-9
     with pytest.raises(ValueError, match="outside"):
         embed_points(mesh, [[0.5, 0.0, 0.01]])
+
+
+def test_cut_measurement_is_in_material_coordinates():
+    from viscut.deform.measure import distance_to_polyline, measure_cut
+
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    path = np.column_stack([np.linspace(-0.05, 0.05, 50), np.zeros(50)])
+    # the whole object slid 5 mm sideways and sank 2 mm: a knife point that "follows" the
+    # moved path is, in the material, 5 mm off and 2 mm shallower than it looks
+    shift = np.array([0.0, 0.005, -0.002])
+    pos = mesh.node_rest + shift
+    x_r = np.array([0.01, 0.005, mesh.top_z - 0.010 - 0.002])  # 10 mm below the moved surface
+    c = measure_cut(mesh, pos, x_r - np.array([0, 0.005, 0]), path)
+    assert c.depth == pytest.approx(0.010, abs=1e-9)
+    assert c.deviation == pytest.approx(-0.005, abs=1e-9)
+    assert c.arclength == pytest.approx(0.06, abs=1e-9)
+    d, s = distance_to_polyline([0.0, 0.003], path)
+    assert d == pytest.approx(0.003) and s == pytest.approx(0.05)

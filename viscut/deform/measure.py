@@ -1,0 +1,62 @@
+"""Cut-quality measurement from the plant, in material coordinates.
+
+The knife's cutting point X_R (the front-most point of the blade, section 3.2.1) is pulled
+back through the deformed mesh into material (rest) coordinates. From that, the cutting depth
+below the rest top surface and the lateral deviation from the desired path are measured in
+the material, so a cut that "followed" the path only because the object moved under the blade
+is not counted as accurate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..mesh import TetMesh, pull_back
+
+Array = NDArray[np.float64]
+
+__all__ = ["CutSample", "measure_cut", "distance_to_polyline"]
+
+
+@dataclass(frozen=True)
+class CutSample:
+    """One measurement: X_R in material coordinates (m), its depth below the rest top surface
+    (m, positive into the material), its signed lateral deviation from the desired path (m,
+    positive to the path's left), the arc length along the path (m), and ``inside`` (the most
+    negative barycentric weight of the pull-back; < 0 means X_R is outside the material)."""
+
+    material: Array
+    depth: float
+    deviation: float
+    arclength: float
+    inside: float
+
+
+def distance_to_polyline(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
+    """Signed distance (left of the direction of travel > 0) and arc length of the nearest point
+    of a 2D polyline ``poly`` (k, 2) to the point ``p`` (2,)."""
+    p = np.asarray(p, dtype=float)
+    P = np.asarray(poly, dtype=float)
+    a, b = P[:-1], P[1:]
+    ab = b - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+    q = a + t[:, None] * ab
+    d = np.linalg.norm(p - q, axis=1)
+    k = int(np.argmin(d))
+    cross = ab[k, 0] * (p[1] - a[k, 1]) - ab[k, 1] * (p[0] - a[k, 0])
+    seg = np.sqrt(L2)
+    s = float(seg[:k].sum() + t[k] * seg[k])
+    return float(np.copysign(d[k], cross) if d[k] > 0 else 0.0), s
+
+
+def measure_cut(mesh: TetMesh, node_pos: Array, x_r_obj: ArrayLike, path_xy: ArrayLike) -> CutSample:
+    """Measure the cut at one instant: X_R (3,) in F_o of the deformed object, the desired path
+    as a dense polyline (k, 2) on the rest top surface (material x, y)."""
+    X, inside = pull_back(mesh, node_pos, np.atleast_2d(x_r_obj))
+    X = X[0]
+    dev, s = distance_to_polyline(X[:2], path_xy)
+    return CutSample(X, float(mesh.top_z - X[2]), dev, s, float(inside[0]))
