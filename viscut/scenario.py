@@ -225,7 +225,7 @@ class ControllerSpec(_Block):
 
     ``lambda_`` is the paper's lambda (1/s). K1 = ``kappa`` * H(q0) (1/s), scaled by the
     inertia because a uniform K1 cannot suit both the shoulder and wrist 3; K2 = ``k2`` I6.
-    ``ki`` is an integral gain on the image error (not in the paper; 0 disables it). The
+    ``ki`` is an integral gain on the image error (not in the paper; 0 gives the paper's law). The
     paper's gains (K1 = 3.4e-10 I6, K2 = 1.5e-12 I6, lambda = 10) are for its own robot and
     units and give no feedback at all in SI units on a UR5.
     """
@@ -233,7 +233,7 @@ class ControllerSpec(_Block):
     lambda_: Pos = Field(10.0, alias="lambda")
     kappa: Pos = 300.0
     k2: NonNeg = 1e-5
-    ki: NonNeg = 0.0
+    ki: NonNeg = 20.0
     damping: NonNeg = 1e-4
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)

@@ -1,0 +1,130 @@
+"""Arm model (eq. 22-23) and the visual tracking controller (eq. 24-29) on the UR5."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import _tracking as tr
+from viscut.camera import image_velocity, project
+from viscut.control import ControllerGains, VisualTrackingController
+from viscut.geometry import make_T
+from viscut.robot import ArmSim, ArmStopped, IKError
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return tr.setup()
+
+
+def _q(arm, rng):
+    return arm.ik(tr.T_des(0.0), tr.Q_SEED) + rng.uniform(-0.3, 0.3, 6)
+
+
+def test_marker_jacobians_against_finite_differences(rig):
+    arm, _ = rig
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q, qd = _q(arm, rng), rng.normal(0, 0.5, 6)
+        kin = arm.kinematics(q, qd)
+        h = 1e-6
+        fd = (arm.markers(q + h * qd) - arm.markers(q - h * qd)) / (2 * h)
+        np.testing.assert_allclose(np.einsum("ikn,n->ik", kin.J, qd), fd, atol=1e-8)
+        # Jdot qd: the second derivative of the markers along q(t) = q + t qd
+        fd2 = (arm.markers(q + h * qd) - 2 * arm.markers(q) + arm.markers(q - h * qd)) / h**2
+        np.testing.assert_allclose(kin.Jdot_qd, fd2, atol=2e-3)
+        Jp = arm.kinematics(q + 1e-6 * qd).J
+        Jm = arm.kinematics(q - 1e-6 * qd).J
+        np.testing.assert_allclose(kin.Jdot_qd, np.einsum("ikn,n->ik", (Jp - Jm) / 2e-6, qd), atol=1e-6)
+
+
+def test_Hdot_equals_C_plus_CT(rig):
+    arm, _ = rig
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        q, qd = _q(arm, rng), rng.normal(0, 1.0, 6)
+        h = 1e-6
+        Hdot = (arm.H(q + h * qd) - arm.H(q - h * qd)) / (2 * h)
+        C = arm.C(q, qd)
+        np.testing.assert_allclose(Hdot, C + C.T, atol=1e-7 * max(1.0, np.abs(Hdot).max()))
+        assert np.allclose(arm.H(q), arm.H(q).T) and np.all(np.linalg.eigvalsh(arm.H(q)) > 0)
+        # eq. (23) with Pinocchio's C reproduces RNEA
+        qdd = rng.normal(0, 1, 6)
+        np.testing.assert_allclose(arm.H(q) @ qdd + arm.C(q, qd) @ qd + arm.G(q),
+                                   pin.rnea(arm.model, arm.data, q, qd, qdd), atol=1e-9)
+
+
+def test_eq20_chained_with_eq22_against_projected_markers(rig):
+    arm, cam = rig
+    rng = np.random.default_rng(2)
+    M = cam.M()
+    for _ in range(5):
+        q, qd = _q(arm, rng), rng.normal(0, 0.5, 6)
+        kin = arm.kinematics(q)
+        ydot = image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, qd))
+        h = 1e-6
+        fd = (project(M, arm.markers(q + h * qd))[0] - project(M, arm.markers(q - h * qd))[0]) / (2 * h)
+        np.testing.assert_allclose(ydot, fd, rtol=1e-6, atol=1e-5)
+
+
+def test_free_space_tracking_converges(rig):
+    arm, cam = rig
+    r = tr.run(arm, cam, duration=6.0)
+    assert 12.0 < r["init_err"] < 30.0  # starts about 20 px off
+    first = np.argmax(r["err"] < 0.5)
+    assert r["err"][first] < 0.5 and first * 1e-3 < 2.0
+    assert r["err"][first:].max() < 0.5, "the error must stay below 0.5 px once there"
+    # torques are clipped at the limits; the clip engages only in the first moments
+    assert r["tau_max"] <= 1.0 + 1e-12
+    assert np.flatnonzero(r["sat"]).max(initial=0) * 1e-3 < 0.2
+    assert r["damped"] == 0
+
+
+def test_constant_force_on_knife(rig):
+    arm, cam = rig
+    F = np.array([10.0, 0.0, 0.0])  # along the cut direction
+    r = tr.run(arm, cam, duration=6.0, force=F)  # viscut's default gains (with k_i)
+    steady = r["err"][2000:]
+    assert steady.max() < 1.0, steady.max()
+    # the paper's law (no integral term) keeps a steady error that the integral removes
+    rp = tr.run(arm, cam, duration=6.0, force=F, ki=0.0)
+    assert rp["err"][5000:].min() > 0.3
+    assert r["err"][5000:].max() < 0.25 * rp["err"][5000:].max()
+
+
+def test_30hz_vision_with_noise(rig, capsys):
+    arm, cam = rig
+    r = tr.run(arm, cam, duration=6.0, vision_hz=30.0, noise_px=0.3, seed=3)
+    rms = np.sqrt(np.mean(r["rms"][2000:] ** 2))
+    e3 = 1e3 * np.sqrt(np.mean(r["e3"][2000:] ** 2))
+    with capsys.disabled():
+        print(f"\n30 Hz vision, 0.3 px noise: steady image RMS {rms:.3f} px, knife 3D RMS {e3:.2f} mm")
+    assert rms <= 0.2
+    assert e3 < 20.0
+
+
+def test_unreachable_and_non_finite_requests_stop_cleanly(rig):
+    arm, cam = rig
+    with pytest.raises(IKError, match="not reached"):
+        arm.ik(make_T(np.eye(3), [2.0, 0.0, 0.5]), tr.Q_SEED, max_iter=200)
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    sim = ArmSim(arm, q0)
+    with pytest.raises(ArmStopped, match="non-finite"):
+        sim.step(np.full(6, np.nan))
+    # falling under gravity with no torque ends at a joint limit with a message, not NaN
+    sim = ArmSim(arm, q0)
+    with pytest.raises(ArmStopped, match="limit"):
+        for _ in range(5000):
+            sim.step(np.zeros(6))
+    assert np.all(np.isfinite(sim.q))
+
+
+def test_singular_DJ_is_damped_and_reported(rig):
+    arm, cam = rig
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    ctl = VisualTrackingController(arm, cam, ControllerGains(), q0)
+    A = np.random.default_rng(0).normal(size=(6, 6))
+    A[5] = A[4]  # rank 5
+    inv, damped, cond = ctl._inv(A)
+    assert damped and np.all(np.isfinite(inv)) and cond > 1e12
+    inv, damped, _ = ctl._inv(np.eye(6))
+    assert not damped and np.allclose(inv, np.eye(6))

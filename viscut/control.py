@@ -1,0 +1,223 @@
+"""Multi-point visual tracking controller, eq. (24)-(29) (after Wang et al. [22]).
+
+Given desired image trajectories y_d, yd_d, ydd_d of the three knife markers (6-vectors,
+stacked u1 v1 u2 v2 u3 v3), the marker image positions y and velocities yd (from the
+:class:`MarkerObserver`), and the encoders q, qd, the torque is (eq. 29)::
+
+    tau = H qdd_r + C qd_r + G - K1 S_q - J^T D^T K2 S_y
+
+with the nominal references (eq. 24-26)::
+
+    yd_r = yd_d - lambda Delta_y - k_i int Delta_y dt,   Delta_y = y - y_d
+    qd_r = (D J)^-1 Z yd_r
+
+``D`` (6x9) is block-diagonal with the depth-independent matrices D_i = m12^T - y_i m3^T
+(eq. 20, first three columns), ``J`` (9x6) stacks the marker Jacobians J_i (eq. 22), and
+``Z = diag(z1, z1, z2, z2, z3, z3)`` holds the marker depths z_i = m3^T X_i (eq. 21)
+computed from forward kinematics and the calibrated camera. Eq. (26) as printed inverts a
+3x6 J_i; the sound reading is this stacked 6x6 solve. Near a singular D J a damped
+least-squares inverse is used and reported (``damped``). ``qdd_r`` is the analytic
+derivative: ``(D J)^-1 [Zd yd_r + Z ydd_r - (Dd J + D Jd) qd_r]`` with Dd_i = -yd_i m3^T,
+Zd_i = m3^T J_i qd. S_y = yd - yd_r and S_q = qd - qd_r (eq. 27-28). The bracket
+``[1/2 Hdot + C_skew]`` is Pinocchio's Coriolis matrix C (see ``robot.py``).
+
+Gains: the paper's K1 = 3.4e-10 I6, K2 = 1.5e-12 I6, lambda = 10 were for its own robot
+and units (and a 0.125 s loop, surely around an inner servo); in SI units on a UR5 they are no
+feedback at all. viscut's defaults: K1 = kappa H(q0) with kappa = 300 (a uniform K1 = k I is
+capped near k = 34 by wrist 3's 0.017 kg m^2 inertia at 1 kHz), K2 = 1e-5 I6, lambda = 10.
+The integral gain k_i (not in the paper; default 20 1/s^2, set 0 for the paper's law) removes
+the steady image error a constant external force such as the cutting force leaves: measured
+1.15 px for 10 N along the cut with k_i = 0 on the default rig (FIELD-NOTES predicted
+about 2660 / (lambda kappa) px for its own camera). The integral runs only on components
+whose error is below ``ki_band`` px (conditional integration), so the approach transient does
+not wind it up.
+
+The torque is clipped to the URDF's limits (``saturated`` says when); a non-finite torque
+raises instead of being sent. The controller never reads the plant: it takes images' marker positions and encoders only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .camera import Camera, interaction_matrix, project
+from .robot import Arm, marker_jdot_times
+
+Array = NDArray[np.float64]
+
+__all__ = ["ControllerGains", "VisualTrackingController", "MarkerObserver", "ControlOutput", "PAPER_GAINS"]
+
+#: The paper's gains (section 5.2), for its own robot and units; documentation only.
+PAPER_GAINS = {"K1": 3.4e-10, "K2": 1.5e-12, "lambda": 10.0, "Gamma": 6e-9, "B": 0.1, "T_s": 0.125}
+
+
+@dataclass(frozen=True)
+class ControllerGains:
+    """lambda (1/s), K1 = kappa H(q0), K2 = k2 I6, integral k_i (1/s^2), DLS damping."""
+
+    lambda_: float = 10.0
+    kappa: float = 300.0
+    k2: float = 1e-5
+    ki: float = 20.0
+    ki_band: float = 3.0  # px: the integral runs only where |Delta_y| is below this (anti-windup)
+    damping: float = 1e-4
+    sigma_min: float = 1e-3  # relative smallest singular value of D J below which to damp
+
+
+@dataclass
+class ControlOutput:
+    """One controller step: torque and diagnostics."""
+
+    tau: Array
+    qd_r: Array
+    qdd_r: Array
+    S_q: Array
+    S_y: Array
+    image_error: Array
+    damped: bool
+    cond_DJ: float
+    saturated: bool = False
+
+
+class VisualTrackingController:
+    """Eq. (24)-(29). State: the integral of the image error (if k_i > 0)."""
+
+    def __init__(self, arm: Arm, camera: Camera, gains: ControllerGains, q0: ArrayLike):
+        self.arm = arm
+        self.camera = camera
+        self.gains = gains
+        self.M = camera.M()  # eq. (16): world = robot base frame
+        self.m3 = self.M[2, :3]
+        self.K1 = gains.kappa * arm.H(np.asarray(q0, dtype=float))
+        self.K2 = gains.k2 * np.eye(6)
+        self.int_err = np.zeros(6)
+        self.damped_steps = 0
+
+    def reset(self) -> None:
+        self.int_err[:] = 0.0
+        self.damped_steps = 0
+
+    def _inv(self, A: Array) -> tuple[Array, bool, float]:
+        s = np.linalg.svd(A, compute_uv=False)
+        cond = float(s[0] / s[-1]) if s[-1] > 0 else np.inf
+        if s[-1] < self.gains.sigma_min * s[0]:
+            mu2 = (self.gains.damping * s[0]) ** 2
+            return A.T @ np.linalg.inv(A @ A.T + mu2 * np.eye(A.shape[0])), True, cond
+        return np.linalg.inv(A), False, cond
+
+    def step(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
+             dt: float) -> ControlOutput:
+        """Torque for one control period. y, yd, y_d, yd_d, ydd_d are (6,) px, px/s, px/s^2."""
+        g = self.gains
+        kin = self.arm.kinematics(q)
+        Y = y.reshape(3, 2)
+        Yd = yd.reshape(3, 2)
+        D_i = interaction_matrix(self.M, Y)  # (3, 2, 3)
+        z = kin.X @ self.m3 + self.M[2, 3]
+        zd = np.einsum("k,ikn,n->i", self.m3, kin.J, qd)
+        DJ = np.einsum("iak,ikn->ian", D_i, kin.J).reshape(6, self.arm.nv)
+        DJinv, damped, cond = self._inv(DJ)
+        self.damped_steps += int(damped)
+        dy = y - y_d
+        # conditional integration (anti-windup): large transients do not charge the integral
+        self.int_err += np.where(np.abs(dy) < g.ki_band, dy, 0.0) * dt
+        yd_r = yd_d - g.lambda_ * dy - g.ki * self.int_err  # eq. (24)
+        ydd_r = ydd_d - g.lambda_ * (yd - yd_d) - g.ki * dy
+        Z = np.repeat(z, 2)
+        Zd = np.repeat(zd, 2)
+        qd_r = DJinv @ (Z * yd_r)  # eq. (26), stacked
+        # d/dt (D J) qd_r = (Dd J + D Jd) qd_r, Dd_i = -yd_i m3^T
+        Jqr = np.einsum("ikn,n->ik", kin.J, qd_r)  # J_i qd_r (3, 3)
+        Dd_term = -Yd * (Jqr @ self.m3)[:, None]  # (3, 2)
+        # Jd qd_r: Jdot at qd applied to qd_r; use Jdot qd scaled along qd (exact when qd_r ~ qd)
+        Jd_qr = self._jdot_times(q, qd, qd_r)
+        D_term = np.einsum("iak,ik->ia", D_i, Jd_qr)
+        qdd_r = DJinv @ (Zd * yd_r + Z * ydd_r - (Dd_term + D_term).ravel())
+        S_y = yd - yd_r  # eq. (27)
+        S_q = qd - qd_r  # eq. (28)
+        H = self.arm.H(q)
+        C = self.arm.C(q, qd)
+        G = self.arm.G(q)
+        JD = np.einsum("ikn,iak->nia", kin.J, D_i).reshape(self.arm.nv, 6)  # J^T D^T
+        tau = H @ qdd_r + C @ qd_r + G - self.K1 @ S_q - JD @ (self.K2 @ S_y)  # eq. (29)
+        if not np.all(np.isfinite(tau)):
+            raise FloatingPointError("visual tracking controller produced a non-finite torque")
+        lim = self.arm.tau_limit
+        saturated = bool(np.any(np.abs(tau) > lim))
+        return ControlOutput(np.clip(tau, -lim, lim), qd_r, qdd_r, S_q, S_y, dy, damped, cond, saturated)
+
+    def _jdot_times(self, q: Array, qd: Array, v: Array) -> Array:
+        """Jdot(q, qd) v for the three markers, (3, 3): Jdot is linear in qd, and
+        Jdot(q, qd) v = d/dt J v along qd, evaluated with Pinocchio's time variation."""
+        import pinocchio as pin
+
+        m, d = self.arm.model, self.arm.data
+        pin.computeJointJacobiansTimeVariation(m, d, q, qd)
+        pin.updateFramePlacements(m, d)
+        kf = self.arm.knife_frame
+        Jk = pin.getFrameJacobian(m, d, kf, pin.LOCAL_WORLD_ALIGNED)
+        dJ = pin.getFrameJacobianTimeVariation(m, d, kf, pin.LOCAL_WORLD_ALIGNED)
+        r = self.arm.markers_knife @ d.oMf[kf].rotation.T
+        return marker_jdot_times(dJ, Jk[3:] @ qd, Jk[3:] @ v, r, v) @ self.arm._R_wb.T
+
+
+@dataclass
+class MarkerObserver:
+    """The controller's estimate of the marker image positions and velocities between frames.
+
+    ``mode = "predict"`` (default): between camera frames, y is predicted from the encoders
+    (forward kinematics and the calibrated camera, eq. 16) plus a per-marker offset that is
+    reset at each camera frame to (measured - predicted); the velocity is D J qd / z (eq. 20,
+    22). This absorbs calibration and kinematic errors at the camera rate while using the
+    encoders' bandwidth. ``mode = "hold"``: y is the last measurement (zero-order hold) and
+    the velocity the low-passed finite difference of measurements. A marker missing from a
+    frame keeps its previous offset (its prediction continues from the encoders).
+    """
+
+    arm: Arm
+    camera: Camera
+    mode: str = "predict"
+    offset: Array = field(default_factory=lambda: np.zeros((3, 2)))
+    _last_y: Array | None = None
+    _last_t: float | None = None
+    _vel: Array = field(default_factory=lambda: np.zeros((3, 2)))
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("predict", "hold"):
+            raise ValueError(f"observer mode must be 'predict' or 'hold', got {self.mode!r}")
+        self.M = self.camera.M()
+
+    def _predict(self, q: Array, qd: Array) -> tuple[Array, Array]:
+        kin = self.arm.kinematics(q)
+        y, z = project(self.M, kin.X)
+        D = interaction_matrix(self.M, y)
+        v = np.einsum("ikn,n->ik", kin.J, qd)
+        yd = np.einsum("iak,ik->ia", D, v) / z[:, None]
+        return y, yd
+
+    def measure(self, t: float, q: Array, y_meas: Array, visible: NDArray[np.bool_]) -> None:
+        """A camera frame at time t: (3, 2) measured positions and a visibility mask."""
+        if self.mode == "predict":
+            y_pred, _ = self._predict(q, np.zeros_like(q))
+            self.offset[visible] = y_meas[visible] - y_pred[visible]
+        else:
+            if self._last_y is not None and self._last_t is not None and t > self._last_t:
+                v = (y_meas - self._last_y) / (t - self._last_t)
+                self._vel[visible] = 0.5 * self._vel[visible] + 0.5 * v[visible]
+            if self._last_y is None:
+                self._last_y = y_meas.copy()
+            self._last_y[visible] = y_meas[visible]
+            self._last_t = t
+
+    def estimate(self, q: Array, qd: Array) -> tuple[Array, Array]:
+        """(6,) y and (6,) yd for the controller now."""
+        if self.mode == "predict":
+            y, yd = self._predict(q, qd)
+            return (y + self.offset).ravel(), yd.ravel()
+        if self._last_y is None:
+            y, yd = self._predict(q, qd)
+            return y.ravel(), yd.ravel()
+        return self._last_y.ravel().copy(), self._vel.ravel().copy()

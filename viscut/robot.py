@@ -1,0 +1,252 @@
+"""The 6-DOF arm holding the knife: Pinocchio model, kinematics, dynamics, simulation.
+
+Dynamics (eq. 23): ``H(q) qdd + [1/2 Hdot + C_skew] qd + G(q) = tau``. Pinocchio's Coriolis
+matrix ``C(q, qd)`` (``computeCoriolisMatrix``) satisfies ``Hdot = C + C^T``, so
+``C - 1/2 Hdot`` is skew-symmetric and the paper's bracket is exactly Pinocchio's C:
+``[1/2 Hdot + C_skew] = C``.
+
+The knife frame F_k is fixed to the flange (``tool0`` for the UR arms) by ``T_flange_knife``.
+The three marked points X_1..3 (eq. 17) and the cutting point X_R are fixed in F_k. Their
+position Jacobians (eq. 22) are expressed in the world (= robot base) frame.
+
+The default arm is the UR5 of example-robot-data, loaded by path (its 6.x package ships
+only data). Joint limits, velocity limits and torque limits (150, 150, 150, 28, 28, 28 N m)
+come from the URDF.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from .geometry import cross, inv_T
+
+Array = NDArray[np.float64]
+
+__all__ = ["Arm", "ArmStopped", "IKError", "urdf_path", "ArmSim"]
+
+
+class IKError(RuntimeError):
+    """Inverse kinematics did not reach the requested pose."""
+
+
+class ArmStopped(RuntimeError):
+    """The arm simulation stopped: a joint limit, a velocity limit or a non-finite value."""
+
+
+def urdf_path(model: str) -> Path:
+    """Path of a URDF: ``ur3``, ``ur5``, ``ur10`` from example-robot-data, or a file path."""
+    p = Path(model)
+    if p.suffix == ".urdf":
+        if not p.is_file():
+            raise FileNotFoundError(f"robot.model: URDF file not found: {p}")
+        return p
+    rel = Path("cmeel.prefix/share/example-robot-data/robots/ur_description/urdf") / f"{model}_robot.urdf"
+    for base in sys.path:
+        cand = Path(base) / rel
+        if cand.is_file():
+            return cand
+    raise FileNotFoundError(f"robot.model: no URDF for {model!r} (known: ur3, ur5, ur10, or a .urdf path)")
+
+
+def marker_jdot_times(dJ: Array, w: Array, wv: Array, r: Array, v: Array) -> Array:
+    """Jdot_i v for points at offsets ``r`` (k, 3) from a frame origin, base-aligned.
+
+    ``dJ`` (6, nv) is the frame Jacobian's time variation (world-aligned), ``w = Jw qd`` the
+    frame's angular velocity and ``wv = Jw v``. Since J_i = Jv - [r_i]x Jw and
+    r_i' = w x r_i: Jdot_i v = dJv v - r_i x (dJw v) - (w x r_i) x (Jw v). Returns (k, 3).
+    """
+    return (dJ[:3] @ v)[None, :] - cross(r, (dJ[3:] @ v)[None, :]) - cross(cross(w[None, :], r), wv[None, :])
+
+
+def _skew(v: Array) -> Array:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+@dataclass
+class Kinematics:
+    """Knife kinematics at one (q, qd): all in the world frame.
+
+    Attributes:
+        T_world_knife: (4, 4) knife pose.
+        X: (3, 3) marker positions X_1..3 (rows, m).
+        J: (3, 3, nv) marker position Jacobians (eq. 22).
+        Jdot_qd: (3, 3) Jdot qd of each marker (m/s^2), when velocities were given.
+        J_knife: (6, nv) knife-frame Jacobian (linear; angular), world-aligned, at X_R.
+    """
+
+    T_world_knife: Array
+    X: Array
+    J: Array
+    Jdot_qd: Array | None
+    J_knife: Array
+
+
+class Arm:
+    """A Pinocchio arm model with a knife. One model; :meth:`new_data` gives workspaces."""
+
+    def __init__(self, model: str = "ur5", T_flange_knife: ArrayLike = np.eye(4),
+                 markers_knife: ArrayLike = ((0.0, 0.0, 0.1), (0.05, 0.0, 0.1), (0.0, 0.05, 0.1)),
+                 flange_frame: str = "tool0", T_world_base: ArrayLike = np.eye(4)):
+        self.urdf = urdf_path(model)
+        self.model = pin.buildModelFromUrdf(str(self.urdf))
+        if not self.model.existFrame(flange_frame):
+            raise ValueError(f"robot.flange_frame: frame {flange_frame!r} not in {self.urdf.name}")
+        fl = self.model.getFrameId(flange_frame)
+        fr = self.model.frames[fl]
+        T_fk = np.asarray(T_flange_knife, dtype=float)
+        placement = fr.placement * pin.SE3(T_fk[:3, :3], T_fk[:3, 3])
+        self.knife_frame = self.model.addFrame(pin.Frame("knife", fr.parentJoint, fl, placement, pin.FrameType.OP_FRAME))
+        self.T_world_base = np.asarray(T_world_base, dtype=float)
+        self._R_wb = self.T_world_base[:3, :3]
+        self.markers_knife = np.asarray(markers_knife, dtype=float)
+        if self.markers_knife.shape != (3, 3):
+            raise ValueError("knife.markers: need 3 points of 3 coordinates")
+        self.data = self.model.createData()
+        self.nq, self.nv = self.model.nq, self.model.nv
+        self.q_lower = self.model.lowerPositionLimit.copy()
+        self.q_upper = self.model.upperPositionLimit.copy()
+        self.qd_limit = self.model.velocityLimit.copy()
+        self.tau_limit = self.model.effortLimit.copy()
+
+    def new_data(self) -> pin.Data:
+        return self.model.createData()
+
+    # -- dynamics (eq. 23) ---------------------------------------------------------------
+    def H(self, q: Array) -> Array:
+        """Joint-space inertia matrix H(q), symmetric (kg m^2)."""
+        M = pin.crba(self.model, self.data, q)
+        return np.triu(M) + np.triu(M, 1).T
+
+    def C(self, q: Array, qd: Array) -> Array:
+        """Coriolis matrix C(q, qd) with Hdot = C + C^T (Pinocchio's)."""
+        return pin.computeCoriolisMatrix(self.model, self.data, q, qd).copy()
+
+    def G(self, q: Array) -> Array:
+        """Gravity torques G(q) (N m)."""
+        return pin.computeGeneralizedGravity(self.model, self.data, q).copy()
+
+    # -- kinematics (eq. 22) -------------------------------------------------------------
+    def kinematics(self, q: Array, qd: Array | None = None) -> Kinematics:
+        """Knife pose, marker positions and Jacobians (and Jdot qd if ``qd`` is given)."""
+        m, d = self.model, self.data
+        if qd is None:
+            pin.computeJointJacobians(m, d, q)
+        else:
+            pin.computeJointJacobians(m, d, q)
+            pin.computeJointJacobiansTimeVariation(m, d, q, qd)
+        pin.updateFramePlacements(m, d)
+        oMk = d.oMf[self.knife_frame]
+        Jk = pin.getFrameJacobian(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED)
+        Rb = self._R_wb
+        T = self.T_world_base @ oMk.homogeneous
+        r_base = self.markers_knife @ oMk.rotation.T  # offsets from X_R, base-aligned
+        Jv, Jw = Jk[:3], Jk[3:]
+        J = np.empty((3, 3, self.nv))
+        for i in range(3):
+            J[i] = Rb @ (Jv - _skew(r_base[i]) @ Jw)
+        X = T[:3, 3] + r_base @ Rb.T
+        Jdq = None
+        if qd is not None:
+            dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED)
+            Jdq = marker_jdot_times(dJ, Jw @ qd, Jw @ qd, r_base, qd) @ Rb.T
+        Jk_w = np.vstack([Rb @ Jv, Rb @ Jw])
+        return Kinematics(T, X, J, Jdq, Jk_w)
+
+    def knife_pose(self, q: Array) -> Array:
+        """T_world_knife at q."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.T_world_base @ self.data.oMf[self.knife_frame].homogeneous
+
+    def markers(self, q: Array) -> Array:
+        """(3, 3) marker positions in the world at q."""
+        T = self.knife_pose(q)
+        return self.markers_knife @ T[:3, :3].T + T[:3, 3]
+
+    def ik(self, T_world_knife: ArrayLike, q0: ArrayLike, tol: float = 1e-9, max_iter: int = 500,
+           damping: float = 1e-6) -> Array:
+        """Damped least squares inverse kinematics to place the knife at ``T_world_knife``.
+
+        Raises :class:`IKError` if the pose is not reached within ``max_iter`` iterations or the
+        solution leaves the joint limits.
+        """
+        T_base = inv_T(self.T_world_base) @ np.asarray(T_world_knife, dtype=float)
+        target = pin.SE3(T_base[:3, :3], T_base[:3, 3])
+        q = np.asarray(q0, dtype=float).copy()
+        m, d = self.model, self.data
+        for _ in range(max_iter):
+            pin.framesForwardKinematics(m, d, q)
+            err = pin.log6(d.oMf[self.knife_frame].actInv(target)).vector
+            if np.linalg.norm(err) < tol:
+                if np.any(q < self.q_lower) or np.any(q > self.q_upper):
+                    raise IKError("inverse kinematics: solution outside the joint limits")
+                return q
+            pin.computeJointJacobians(m, d, q)
+            Jl = pin.getFrameJacobian(m, d, self.knife_frame, pin.LOCAL)
+            Jlog = pin.Jlog6(d.oMf[self.knife_frame].actInv(target))
+            A = Jlog @ Jl
+            dq = A.T @ np.linalg.solve(A @ A.T + damping * np.eye(6), err)
+            step = min(1.0, 0.5 / max(np.abs(dq).max(), 1e-12))
+            q = pin.integrate(m, q, step * dq)
+        raise IKError(f"inverse kinematics: pose not reached (residual {np.linalg.norm(err):.2e}); "
+                      "is it out of reach?")
+
+
+class ArmSim:
+    """Forward dynamics of the arm (Pinocchio ABA), semi-implicit Euler at ``dt``.
+
+    ``step(tau, f_knife)`` saturates the torques at the URDF limits, adds viscous joint
+    friction ``-friction * qd`` and the torques of an external force ``f_knife`` (world, N)
+    applied at the cutting point X_R (and an optional torque, world, N m), and advances one
+    step. It raises :class:`ArmStopped` at a joint limit, a velocity twice the URDF limit or a
+    non-finite value, so a run stops cleanly instead of producing NaN.
+    """
+
+    def __init__(self, arm: Arm, q0: ArrayLike, dt: float = 1e-3, friction: float = 0.0):
+        self.arm = arm
+        self.data = arm.new_data()
+        self.q = np.asarray(q0, dtype=float).copy()
+        self.qd = np.zeros(arm.nv)
+        self.dt = float(dt)
+        self.friction = float(friction)
+        self.t = 0.0
+        self.tau_applied = np.zeros(arm.nv)
+        self.saturated = False
+
+    def step(self, tau: ArrayLike, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
+        arm, m, d = self.arm, self.arm.model, self.data
+        tau = np.asarray(tau, dtype=float)
+        if not np.all(np.isfinite(tau)):
+            raise ArmStopped(f"non-finite joint torque commanded at t = {self.t:.3f} s")
+        tau_s = np.clip(tau, -arm.tau_limit, arm.tau_limit)
+        self.saturated = bool(np.any(tau_s != tau))
+        self.tau_applied = tau_s
+        tau_tot = tau_s - self.friction * self.qd
+        if f_knife is not None or m_knife is not None:
+            pin.computeJointJacobians(m, d, self.q)
+            pin.updateFramePlacements(m, d)
+            Jk = pin.getFrameJacobian(m, d, arm.knife_frame, pin.LOCAL_WORLD_ALIGNED)
+            Rb = arm._R_wb
+            w = np.zeros(6)
+            if f_knife is not None:
+                w[:3] = Rb.T @ np.asarray(f_knife, dtype=float)
+            if m_knife is not None:
+                w[3:] = Rb.T @ np.asarray(m_knife, dtype=float)
+            tau_tot = tau_tot + Jk.T @ w
+        qdd = pin.aba(m, d, self.q, self.qd, tau_tot)
+        self.qd = self.qd + self.dt * qdd
+        self.q = pin.integrate(m, self.q, self.dt * self.qd)
+        self.t += self.dt
+        if not (np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.qd))):
+            raise ArmStopped(f"non-finite joint state at t = {self.t:.3f} s")
+        if np.any(self.q < arm.q_lower) or np.any(self.q > arm.q_upper):
+            j = int(np.flatnonzero((self.q < arm.q_lower) | (self.q > arm.q_upper))[0])
+            raise ArmStopped(f"joint {j + 1} reached its position limit at t = {self.t:.3f} s")
+        if np.any(np.abs(self.qd) > 2 * arm.qd_limit):
+            j = int(np.flatnonzero(np.abs(self.qd) > 2 * arm.qd_limit)[0])
+            raise ArmStopped(f"joint {j + 1} exceeded twice its velocity limit at t = {self.t:.3f} s")
