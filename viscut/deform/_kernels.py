@@ -19,6 +19,17 @@ from numba import njit
 # --- eq. (1): sum over neighbours of k_ij * Delta_ij --------------------------------------
 
 
+@njit(cache=True, inline="always")
+def _scatter_pair(out, i, j, c, dx, dy, dz):  # pragma: no cover
+    """out[i] += c d, out[j] -= c d: one spring's contribution to both of its nodes."""
+    out[i, 0] += c * dx
+    out[i, 1] += c * dy
+    out[i, 2] += c * dz
+    out[j, 0] -= c * dx
+    out[j, 1] -= c * dy
+    out[j, 2] -= c * dz
+
+
 @njit(cache=True, fastmath=False)
 def spring_delta_sum(pos, springs, rest_len, weight, out):  # pragma: no cover - jitted
     """out[i] = sum_j weight_ij * Delta_ij, Delta_ij = (|x_i - x_j| - L_ij) (x_i - x_j)/|x_i - x_j|.
@@ -35,13 +46,7 @@ def spring_delta_sum(pos, springs, rest_len, weight, out):  # pragma: no cover -
         dz = pos[i, 2] - pos[j, 2]
         l = np.sqrt(dx * dx + dy * dy + dz * dz)
         if l > 0.0:
-            c = weight[s] * (l - rest_len[s]) / l
-            out[i, 0] += c * dx
-            out[i, 1] += c * dy
-            out[i, 2] += c * dz
-            out[j, 0] -= c * dx
-            out[j, 1] -= c * dy
-            out[j, 2] -= c * dz
+            _scatter_pair(out, i, j, weight[s] * (l - rest_len[s]) / l, dx, dy, dz)
 
 
 @njit(cache=True)
@@ -198,13 +203,7 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
             dl = l - rest_len[s]
             E += 0.5 * stiff[s] * dl * dl
             if l > 0.0:
-                c = stiff[s] * dl / l
-                grad[i, 0] += c * dx
-                grad[i, 1] += c * dy
-                grad[i, 2] += c * dz
-                grad[j, 0] -= c * dx
-                grad[j, 1] -= c * dy
-                grad[j, 2] -= c * dz
+                _scatter_pair(grad, i, j, stiff[s] * dl / l, dx, dy, dz)
     return E
 
 
