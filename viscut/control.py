@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .camera import Camera, interaction_matrix, project
-from .robot import Arm, marker_jdot_times
+from .robot import Arm
 
 Array = NDArray[np.float64]
 
@@ -112,7 +112,7 @@ class VisualTrackingController:
              dt: float) -> ControlOutput:
         """Torque for one control period. y, yd, y_d, yd_d, ydd_d are (6,) px, px/s, px/s^2."""
         g = self.gains
-        kin = self.arm.kinematics(q)
+        kin = self.arm.kinematics(q, qd)
         Y = y.reshape(3, 2)
         Yd = yd.reshape(3, 2)
         D_i = interaction_matrix(self.M, Y)  # (3, 2, 3)
@@ -132,8 +132,7 @@ class VisualTrackingController:
         # d/dt (D J) qd_r = (Dd J + D Jd) qd_r, Dd_i = -yd_i m3^T
         Jqr = np.einsum("ikn,n->ik", kin.J, qd_r)  # J_i qd_r (3, 3)
         Dd_term = -Yd * (Jqr @ self.m3)[:, None]  # (3, 2)
-        # Jd qd_r: Jdot at qd applied to qd_r; use Jdot qd scaled along qd (exact when qd_r ~ qd)
-        Jd_qr = self._jdot_times(q, qd, qd_r)
+        Jd_qr = kin.jdot_times(qd_r)  # Jdot(q, qd) qd_r
         D_term = np.einsum("iak,ik->ia", D_i, Jd_qr)
         qdd_r = DJinv @ (Zd * yd_r + Z * ydd_r - (Dd_term + D_term).ravel())
         S_y = yd - yd_r  # eq. (27)
@@ -148,20 +147,6 @@ class VisualTrackingController:
         lim = self.arm.tau_limit
         saturated = bool(np.any(np.abs(tau) > lim))
         return ControlOutput(np.clip(tau, -lim, lim), qd_r, qdd_r, S_q, S_y, dy, damped, cond, saturated)
-
-    def _jdot_times(self, q: Array, qd: Array, v: Array) -> Array:
-        """Jdot(q, qd) v for the three markers, (3, 3): Jdot is linear in qd, and
-        Jdot(q, qd) v = d/dt J v along qd, evaluated with Pinocchio's time variation."""
-        import pinocchio as pin
-
-        m, d = self.arm.model, self.arm.data
-        pin.computeJointJacobiansTimeVariation(m, d, q, qd)
-        pin.updateFramePlacements(m, d)
-        kf = self.arm.knife_frame
-        Jk = pin.getFrameJacobian(m, d, kf, pin.LOCAL_WORLD_ALIGNED)
-        dJ = pin.getFrameJacobianTimeVariation(m, d, kf, pin.LOCAL_WORLD_ALIGNED)
-        r = self.arm.markers_knife @ d.oMf[kf].rotation.T
-        return marker_jdot_times(dJ, Jk[3:] @ qd, Jk[3:] @ v, r, v) @ self.arm._R_wb.T
 
 
 @dataclass

@@ -78,6 +78,9 @@ class Kinematics:
         J: (3, 3, nv) marker position Jacobians (eq. 22).
         Jdot_qd: (3, 3) Jdot qd of each marker (m/s^2), when velocities were given.
         J_knife: (6, nv) knife-frame Jacobian (linear; angular), world-aligned, at X_R.
+        dJ_knife: (6, nv) its time variation at the given qd (base-aligned), or None.
+        r_base: (3, 3) marker offsets from X_R, base-aligned.
+        R_world_base: (3, 3) base orientation in the world.
     """
 
     T_world_knife: Array
@@ -85,6 +88,17 @@ class Kinematics:
     J: Array
     Jdot_qd: Array | None
     J_knife: Array
+    dJ_knife: Array | None = None
+    r_base: Array | None = None
+    R_world_base: Array | None = None
+    _Jw_qd: Array | None = None
+
+    def jdot_times(self, v: Array) -> Array:
+        """Jdot_i(q, qd) v for the three markers (3, 3), world frame; needs ``qd`` given."""
+        if self.dJ_knife is None:
+            raise ValueError("kinematics was computed without joint velocities")
+        Jw = self.R_world_base.T @ self.J_knife[3:]
+        return marker_jdot_times(self.dJ_knife, self._Jw_qd, Jw @ v, self.r_base, v) @ self.R_world_base.T
 
 
 class Arm:
@@ -135,10 +149,8 @@ class Arm:
     def kinematics(self, q: Array, qd: Array | None = None) -> Kinematics:
         """Knife pose, marker positions and Jacobians (and Jdot qd if ``qd`` is given)."""
         m, d = self.model, self.data
-        if qd is None:
-            pin.computeJointJacobians(m, d, q)
-        else:
-            pin.computeJointJacobians(m, d, q)
+        pin.computeJointJacobians(m, d, q)
+        if qd is not None:
             pin.computeJointJacobiansTimeVariation(m, d, q, qd)
         pin.updateFramePlacements(m, d)
         oMk = d.oMf[self.knife_frame]
@@ -151,12 +163,13 @@ class Arm:
         for i in range(3):
             J[i] = Rb @ (Jv - _skew(r_base[i]) @ Jw)
         X = T[:3, 3] + r_base @ Rb.T
-        Jdq = None
-        if qd is not None:
-            dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED)
-            Jdq = marker_jdot_times(dJ, Jw @ qd, Jw @ qd, r_base, qd) @ Rb.T
         Jk_w = np.vstack([Rb @ Jv, Rb @ Jw])
-        return Kinematics(T, X, J, Jdq, Jk_w)
+        if qd is None:
+            return Kinematics(T, X, J, None, Jk_w, r_base=r_base, R_world_base=Rb)
+        dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED).copy()
+        w = Jw @ qd
+        Jdq = marker_jdot_times(dJ, w, w, r_base, qd) @ Rb.T
+        return Kinematics(T, X, J, Jdq, Jk_w, dJ, r_base, Rb, w)
 
     def knife_pose(self, q: Array) -> Array:
         """T_world_knife at q."""
