@@ -126,14 +126,15 @@ class CutEvent:
 
 
 def sever(model: SpringModel, pos: Array, blade_vec: Array, fracture_strain: float,
-          time: float = 0.0) -> tuple[SpringModel, list[CutEvent]]:
+          time: float = 0.0, at: Contact | None = None) -> tuple[SpringModel, list[CutEvent]]:
     """Sever every spring routed over the blade whose strain exceeds ``fracture_strain``.
 
     Returns the new model (the same object if nothing broke) and the cut events. The crossing
     point of a severed spring is where its deformed segment meets the blade plane, mapped to
-    material coordinates along the rest segment.
+    material coordinates along the rest segment. ``at`` is the contact already computed for
+    this model and ``pos`` (it is computed here when not given).
     """
-    c = contact(model, pos, blade_vec)
+    c = contact(model, pos, blade_vec) if at is None else at
     brk = c.springs[c.strain > fracture_strain]
     if len(brk) == 0:
         return model, []

@@ -61,9 +61,10 @@ class DeformableObject:
                 empty = np.zeros(0)
                 return SettleReport(res, 0, Contact(np.zeros(0, np.int64), empty, np.zeros((0, 3)),
                                                     np.zeros(3), np.zeros(3)), rounds, False)
-            new_model, events = sever(self.model, self.node_pos, bv, self.fracture_strain, time)
+            c = contact(self.model, self.node_pos, bv)
+            new_model, events = sever(self.model, self.node_pos, bv, self.fracture_strain, time, at=c)
             if not events:
-                return SettleReport(res, cut, contact(self.model, self.node_pos, bv), rounds, False)
+                return SettleReport(res, cut, c, rounds, False)
             self.model = new_model
             self.cuts.extend(events)
             cut += len(events)

@@ -131,9 +131,6 @@ class EquilibriumSolver:
         """The (model id, version) the current factorisation belongs to."""
         return self._key
 
-    def _apply_H0(self, g: Array) -> Array:
-        return self._lu(g)
-
     # -- the solve ---------------------------------------------------------------------------
     def solve(self, model: SpringModel, pos0: Array, blade: Array | None = None) -> EquilibriumResult:
         """Settle ``model`` from the warm start ``pos0`` (n, 3) with the blade (or none) fixed.
@@ -183,9 +180,6 @@ class EquilibriumSolver:
         # the scale is refreshed only when the residual test passes (it changes slowly)
         scale = scale_of(xf)
         res = float(np.linalg.norm(g)) / scale
-        if res <= self.tol:
-            scale = scale_of(xf)
-            res = float(np.linalg.norm(g)) / scale
         while res > self.tol and it < self.max_iter:
             # L-BFGS two-loop recursion with H0 = P^-1
             q = g.copy()
@@ -195,7 +189,7 @@ class EquilibriumSolver:
                 a = rho * np.vdot(s_, q)
                 alphas.append((a, rho))
                 q -= a * y_
-            r = self._apply_H0(q)
+            r = self._lu(q)
             for (a, rho), s_, y_ in zip(reversed(alphas), S, Y):
                 b = rho * np.vdot(y_, r)
                 r += s_ * (a - b)
@@ -204,7 +198,7 @@ class EquilibriumSolver:
             if gd >= 0:  # not a descent direction: restart from the preconditioned gradient
                 S.clear()
                 Y.clear()
-                d = -self._apply_H0(g)
+                d = -self._lu(g)
                 gd = float(np.vdot(g, d))
             step = 1.0
             for _ in range(40):
