@@ -35,6 +35,10 @@ __all__ = [
     "barycentric",
     "embed_points",
     "pull_back",
+    "SurfaceEmbedding",
+    "embed_top",
+    "top_vertex_normals",
+    "SurfacePatches",
 ]
 
 
@@ -236,3 +240,104 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike) -> tuple[Array,
         out[i] = w[best] @ mesh.node_rest[mesh.tets[cand[best]]]
         inside[i] = w[best].min()
     return out, inside
+
+
+@dataclass(frozen=True)
+class SurfaceEmbedding:
+    """Points on the top surface: containing top triangle (m,) and barycentric weights (m, 3)."""
+
+    tri: IArray
+    weights: Array
+
+    def positions(self, mesh: TetMesh, node_pos: Array) -> Array:
+        """(m, 3) current positions of the embedded surface points."""
+        return np.einsum("mk,mkd->md", self.weights, node_pos[mesh.top_tris[self.tri]])
+
+    def normals(self, mesh: TetMesh, node_pos: Array) -> Array:
+        """(m, 3) unit normals of the deformed top surface at the points: area-weighted vertex
+        normals interpolated with the barycentric weights (continuous across triangles)."""
+        vn = top_vertex_normals(mesh, node_pos)
+        n = np.einsum("mk,mkd->md", self.weights, vn[mesh.top_tris[self.tri]])
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def top_vertex_normals(mesh: TetMesh, node_pos: Array) -> Array:
+    """(n, 3) area-weighted outward normals of the deformed top surface at its nodes (zero
+    elsewhere)."""
+    t = mesh.top_tris
+    a, b, c = node_pos[t[:, 0]], node_pos[t[:, 1]], node_pos[t[:, 2]]
+    fn = np.cross(b - a, c - a)  # outward (counter-clockwise from outside), |fn| = 2 area
+    vn = np.zeros_like(node_pos)
+    for k in range(3):
+        np.add.at(vn, t[:, k], fn)
+    return vn
+
+
+def embed_top(mesh: TetMesh, xy: ArrayLike) -> SurfaceEmbedding:
+    """Embed points given by (x, y) on the rest top surface (m, 2). Raises ValueError naming
+    the first point that is not on the top face."""
+    xy = np.atleast_2d(np.asarray(xy, dtype=float))
+    t = mesh.top_tris
+    P = mesh.node_rest[:, :2]
+    a, b, c = P[t[:, 0]], P[t[:, 1]], P[t[:, 2]]
+    tris = np.empty(len(xy), dtype=np.int64)
+    ws = np.empty((len(xy), 3))
+    T = np.stack([b - a, c - a], axis=2)  # (g, 2, 2)
+    Tinv = np.linalg.inv(T)
+    for i, x in enumerate(xy):
+        lam = np.einsum("gij,gj->gi", Tinv, x - a)
+        w = np.column_stack([1 - lam.sum(axis=1), lam])
+        best = int(np.argmax(w.min(axis=1)))
+        if w[best].min() < -1e-9:
+            raise ValueError(f"point {i} at {tuple(x)} is not on the top face")
+        tris[i], ws[i] = best, w[best]
+    return SurfaceEmbedding(tris, ws)
+
+
+@dataclass(frozen=True)
+class SurfacePatches:
+    """For each of m points on the top surface, the k top-surface nodes nearest to it at rest
+    (``nodes`` (m, k)). :meth:`normals` fits a plane to their deformed positions: a surface
+    normal that is smooth over the patch and stays sane where a cut has opened the surface
+    (the vertex normals of a cut slot's stretched triangles do not)."""
+
+    nodes: IArray
+
+    @staticmethod
+    def build(mesh: TetMesh, xy: ArrayLike, radius: float) -> "SurfacePatches":
+        xy = np.atleast_2d(np.asarray(xy, dtype=float))
+        top = np.unique(mesh.top_tris)
+        tree = cKDTree(mesh.node_rest[top, :2])
+        k = int(min(len(top), max(6, np.max([len(i) for i in tree.query_ball_point(xy, radius)]))))
+        _, idx = tree.query(xy, k=k)
+        return SurfacePatches(top[np.asarray(idx).reshape(len(xy), k)])
+
+    def frames(self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike) -> tuple[Array, Array]:
+        """Deformed tangents and normals from a least-squares affine map of each patch.
+
+        For each patch the map x = c + A (X, Y) from the nodes' rest (X, Y) on the top face to
+        their deformed positions is fitted (A is 3x2, the surface's deformation gradient
+        averaged over the patch). The deformed tangent is A t (t the rest tangent (m, 2) or
+        (m, 3)), the normal A[:, 0] x A[:, 1]. Both unit length; the normal has z > 0 in the
+        frame of ``node_pos``'s reference (outward for the top face)."""
+        Xr = node_rest[self.nodes][:, :, :2]
+        Xr = Xr - Xr.mean(axis=1, keepdims=True)
+        P = node_pos[self.nodes]
+        P = P - P.mean(axis=1, keepdims=True)
+        G = np.einsum("mki,mkj->mij", Xr, Xr)  # (m, 2, 2)
+        B = np.einsum("mki,mkd->mid", Xr, P)  # (m, 2, 3)
+        At = np.linalg.solve(G, B)  # (m, 2, 3): A^T
+        t = np.asarray(tangents_rest, dtype=float)[:, :2]
+        tan = np.einsum("mi,mid->md", t, At)
+        nrm = np.cross(At[:, 0], At[:, 1])
+        tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        return tan, nrm
+
+    def normals(self, node_pos: Array) -> Array:
+        """(m, 3) unit normals (z > 0) of the least-squares planes through the patches."""
+        P = node_pos[self.nodes]
+        P = P - P.mean(axis=1, keepdims=True)
+        _, _, vt = np.linalg.svd(P, full_matrices=False)
+        n = vt[:, -1, :]
+        return n * np.where(n[:, 2:3] < 0, -1.0, 1.0)

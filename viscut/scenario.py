@@ -175,8 +175,8 @@ class KnifeSpec(_Block):
     frame. ``markers`` are the 3 marked points X_1..3 (eq. 17) in F_k (m).
     """
 
-    length: Pos = 0.06
-    height: Pos = 0.06
+    length: Pos = 0.02
+    height: Pos = 0.03
     mount: Pose = Pose(xyz=(0.03, 0.0, 0.16), rpy=(3.141592653589793, 0.0, 0.0))
     markers: tuple[Vec3, Vec3, Vec3] = (
         (0.02, 0.0, 0.09),

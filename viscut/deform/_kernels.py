@@ -133,6 +133,8 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
     """
     grad[:] = 0.0
     E = 0.0
+    # blade-local coordinates of every node, computed once (each spring reuses two)
+    loc = np.empty((pos.shape[0] if use_blade else 0, 3))
     for i in range(pos.shape[0]):
         m = node_mass[i]
         for d in range(3):
@@ -146,6 +148,9 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
         kc = blade[15]
         for i in range(pos.shape[0]):
             a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+            loc[i, 0] = a
+            loc[i, 1] = b
+            loc[i, 2] = c
             qa = min(0.0, max(-L, a))
             qc = min(H, max(0.0, c))
             da = a - qa
@@ -166,10 +171,8 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
         j = springs[s, 1]
         hit = False
         wrapped[s] = 0
-        if use_blade:
-            ai, bi, ci = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
-            aj, bj, cj = _to_local(blade, pos[j, 0], pos[j, 1], pos[j, 2])
-            hit, ex, ez, edge = _wrap_point(blade, ai, bi, ci, aj, bj, cj)
+        if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0):
+            hit, ex, ez, edge = _wrap_point(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
         if hit:
             wrapped[s] = 1
             # e in the object frame: p + R (ex, 0, ez)

@@ -53,9 +53,11 @@ class DeformableObject:
         bv = None if T_obj_knife is None else blade_vector(T_obj_knife, self.blade)
         cut = 0
         rounds = 0
+        start = self.node_pos
         while True:
             rounds += 1
-            res = self.solver.solve(self.model, self.node_pos, bv)
+            res = self.solver.solve(self.model, start, bv)
+            start = res.pos
             self.node_pos = res.pos
             if bv is None:
                 empty = np.zeros(0)

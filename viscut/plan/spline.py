@@ -1,0 +1,80 @@
+"""Cardinal splines (section 3.2): piecewise cubic Hermite curves through knots with tangents
+m_i = (1 - c) (P_{i+1} - P_{i-1}) / (t_{i+1} - t_{i-1}) (one-sided at the ends); tension
+c = 0 is the Catmull-Rom spline, c = 1 gives zero tangents. The curve passes through every
+knot and is C1. Works for any number of dimensions (3D paths, 6-vectors of image points over
+time).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+__all__ = ["CardinalSpline", "chord_parameter"]
+
+
+def chord_parameter(points: ArrayLike) -> Array:
+    """Cumulative chord length of a polyline (k, d): a parameter close to arc length."""
+    P = np.asarray(points, dtype=float)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+
+
+class CardinalSpline:
+    """Cardinal spline through ``values`` (k, d) at strictly increasing ``knots`` (k,).
+
+    ``__call__(t, nu)`` evaluates the value (nu = 0), first (1) or second (2) derivative at
+    ``t`` (scalar or (n,)); outside the knot range the end segments are extrapolated as
+    cubics unless ``clamp`` is True, in which case t is clamped to the range.
+    """
+
+    def __init__(self, knots: ArrayLike, values: ArrayLike, tension: float = 0.0, clamp: bool = True):
+        t = np.asarray(knots, dtype=float)
+        P = np.asarray(values, dtype=float)
+        if P.ndim == 1:
+            P = P[:, None]
+        if t.ndim != 1 or len(t) < 2 or len(t) != len(P):
+            raise ValueError(f"need >= 2 knots matching the values, got {t.shape} and {P.shape}")
+        if np.any(np.diff(t) <= 0):
+            raise ValueError("knots must be strictly increasing")
+        if not 0.0 <= tension <= 1.0:
+            raise ValueError(f"tension must be in [0, 1], got {tension}")
+        m = np.empty_like(P)
+        m[1:-1] = (P[2:] - P[:-2]) / (t[2:] - t[:-2])[:, None]
+        m[0] = (P[1] - P[0]) / (t[1] - t[0])
+        m[-1] = (P[-1] - P[-2]) / (t[-1] - t[-2])
+        self.knots, self.values, self.tangents = t, P, (1.0 - tension) * m
+        self.clamp = clamp
+
+    @property
+    def dim(self) -> int:
+        return int(self.values.shape[1])
+
+    def __call__(self, t: ArrayLike, nu: int = 0) -> Array:
+        ts = np.asarray(t, dtype=float)
+        scalar = ts.ndim == 0
+        ts = np.atleast_1d(ts)
+        k = self.knots
+        if self.clamp:
+            ts = np.clip(ts, k[0], k[-1])
+        i = np.clip(np.searchsorted(k, ts, side="right") - 1, 0, len(k) - 2)
+        h = (k[i + 1] - k[i])[:, None]
+        s = ((ts - k[i])[:, None]) / h
+        p0, p1 = self.values[i], self.values[i + 1]
+        m0, m1 = self.tangents[i] * h, self.tangents[i + 1] * h
+        if nu == 0:
+            h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+            out = h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1
+        elif nu == 1:
+            h00, h10, h01, h11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+            out = (h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1) / h
+        elif nu == 2:
+            h00, h10, h01, h11 = 12 * s - 6, 6 * s - 4, -12 * s + 6, 6 * s - 2
+            out = (h00 * p0 + h10 * m0 + h01 * p1 + h11 * m1) / h**2
+        else:
+            raise ValueError("nu must be 0, 1 or 2")
+        if self.clamp and nu > 0:
+            outside = (np.asarray(t, dtype=float).reshape(-1) < k[0]) | (np.asarray(t, dtype=float).reshape(-1) > k[-1])
+            out[outside] = 0.0
+        return out[0] if scalar else out

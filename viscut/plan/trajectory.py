@@ -1,0 +1,250 @@
+"""Desired knife poses (eq. 12-13) and desired image trajectories (eq. 14-15).
+
+The desired path is a Cardinal spline through the predicted trajectory points R_i (F_o),
+parameterised by the rest arc length sigma of the path (so a point of the plan always refers
+to the same material point however the object deforms). At each sigma the desired knife pose
+of eq. (12) is ``[s n a p]``: s the path tangent (made orthogonal to a), a the deformed
+surface normal (interpolated along the path with the same spline, then normalised), n = a x s
+(right-handed), and p = R(sigma) - depth a: the cutting point X_R at the desired depth below
+the deformed surface. The three knife markers follow by eq. (13) and are projected by eq.
+(14-15).
+
+Phases (times from the start of the run): approach (from the initial knife pose to
+``clearance`` above the path start, translation and rotation by a minimum-jerk law), plunge
+(down to the desired depth at the start), cut (sigma from 0 to the path length by a
+minimum-jerk law, so the knife starts and stops smoothly) and withdraw (straight up along a
+by depth + clearance).
+
+The image trajectory is a Cardinal spline in time through the projected markers at knots
+``knot_dt`` apart over a ``horizon`` ahead; it is rebuilt at each vision sample (online
+replanning) and the new plan is blended into the old one with a quintic smooth step over
+``blend`` seconds, so y_d and yd_d (and ydd_d) are continuous at every switch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation, Slerp
+
+from ..camera import project
+from .spline import CardinalSpline, chord_parameter
+
+Array = NDArray[np.float64]
+
+__all__ = ["knife_pose", "PathPrediction", "Phases", "PosePlan", "ImagePlan", "Planner", "min_jerk"]
+
+
+def min_jerk(s: ArrayLike) -> Array:
+    """Minimum-jerk blend 10 s^3 - 15 s^4 + 6 s^5 of s clipped to [0, 1]."""
+    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    return s**3 * (10 - 15 * s + 6 * s * s)
+
+
+def knife_pose(point: ArrayLike, tangent: ArrayLike, normal: ArrayLike, depth: float) -> Array:
+    """Eq. (12): the 4x4 desired knife pose for a trajectory point, its path tangent and the
+    surface normal; X_R lies ``depth`` below the point along the normal."""
+    a = np.asarray(normal, dtype=float)
+    a = a / np.linalg.norm(a)
+    s = np.asarray(tangent, dtype=float)
+    s = s - (s @ a) * a
+    ns = np.linalg.norm(s)
+    if ns < 1e-12:
+        raise ValueError("path tangent is parallel to the surface normal")
+    s = s / ns
+    n = np.cross(a, s)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = s, n, a
+    T[:3, 3] = np.asarray(point, dtype=float) - depth * a
+    return T
+
+
+@dataclass(frozen=True)
+class PathPrediction:
+    """Predicted trajectory points (k, 3), path tangents (k, 3) and surface normals (k, 3)
+    in F_o, at rest arc lengths ``sigma`` (k,) along the path. ``tangents`` None: use the
+    derivative of the spline through the points."""
+
+    sigma: Array
+    points: Array
+    normals: Array
+    tangents: Array | None = None
+
+
+class PosePlan:
+    """The desired knife pose in F_o over time for one path prediction."""
+
+    def __init__(self, pred: PathPrediction, phases: "Phases", T0: ArrayLike, depth: float,
+                 tension: float = 0.0):
+        self.P = CardinalSpline(pred.sigma, pred.points, tension)
+        self.N = CardinalSpline(pred.sigma, pred.normals, tension)
+        self.Tg = None if pred.tangents is None else CardinalSpline(pred.sigma, pred.tangents, tension)
+        self.length = float(pred.sigma[-1])
+        self.ph = phases
+        self.depth = depth
+        self.T0 = np.asarray(T0, dtype=float)
+        self._hover = self.at_sigma(0.0, -phases.clearance)
+        self._start = self.at_sigma(0.0, depth)
+        self._end = self.at_sigma(self.length, depth)
+        rots = Rotation.from_matrix(np.stack([self.T0[:3, :3], self._hover[:3, :3]]))
+        self._slerp = Slerp([0.0, 1.0], rots)
+
+    def at_sigma(self, sigma: float, depth: float) -> Array:
+        tg = self.P(sigma, 1) if self.Tg is None else self.Tg(sigma)
+        return knife_pose(self.P(sigma), tg, self.N(sigma), depth)
+
+    def __call__(self, t: float) -> Array:
+        ph = self.ph
+        if t < ph.t_approach:
+            s = float(min_jerk(t / ph.approach)) if ph.approach > 0 else 1.0
+            T = np.eye(4)
+            T[:3, :3] = self._slerp([s]).as_matrix()[0]
+            T[:3, 3] = (1 - s) * self.T0[:3, 3] + s * self._hover[:3, 3]
+            return T
+        if t < ph.t_plunge:
+            s = float(min_jerk((t - ph.t_approach) / ph.plunge))
+            T = self._hover.copy()
+            T[:3, 3] = (1 - s) * self._hover[:3, 3] + s * self._start[:3, 3]
+            return T
+        if t < ph.t_cut:
+            s = float(min_jerk((t - ph.t_plunge) / ph.cut))
+            return self.at_sigma(s * self.length, self.depth)
+        s = float(min_jerk((t - ph.t_cut) / ph.withdraw)) if ph.withdraw > 0 else 1.0
+        T = self._end.copy()
+        T[:3, 3] += s * (self.depth + ph.clearance) * T[:3, 2]
+        return T
+
+
+@dataclass(frozen=True)
+class Phases:
+    """Durations (s) of approach, plunge, cut and withdraw, and the hover clearance (m)."""
+
+    approach: float
+    plunge: float
+    cut: float
+    withdraw: float
+    clearance: float = 0.02
+
+    @property
+    def t_approach(self) -> float:
+        return self.approach
+
+    @property
+    def t_plunge(self) -> float:
+        return self.approach + self.plunge
+
+    @property
+    def t_cut(self) -> float:
+        return self.approach + self.plunge + self.cut
+
+    @property
+    def t_end(self) -> float:
+        return self.t_cut + self.withdraw
+
+    def phase(self, t: float) -> str:
+        if t < self.t_approach:
+            return "approach"
+        if t < self.t_plunge:
+            return "plunge"
+        if t < self.t_cut:
+            return "cut"
+        return "withdraw" if t < self.t_end else "done"
+
+
+class ImagePlan:
+    """y_d(t) (6,) for the three knife markers: a Cardinal spline in time (eq. 14-15)."""
+
+    def __init__(self, times: Array, y: Array, tension: float = 0.0):
+        self.spline = CardinalSpline(times, y, tension, clamp=True)
+
+    def __call__(self, t: float) -> tuple[Array, Array, Array]:
+        return self.spline(t), self.spline(t, 1), self.spline(t, 2)
+
+
+class _Blend:
+    """Quintic smooth-step blend from ``old`` to ``new`` over [t0, t0 + T]."""
+
+    def __init__(self, old, new, t0: float, T: float):
+        self.old, self.new, self.t0, self.T = old, new, t0, T
+
+    def __call__(self, t: float) -> tuple[Array, Array, Array]:
+        s = (t - self.t0) / self.T
+        if s >= 1.0:
+            return self.new(t)
+        if s <= 0.0:
+            return self.old(t)
+        b = s**3 * (10 - 15 * s + 6 * s * s)
+        bd = 30 * s**2 * (1 - s) ** 2 / self.T
+        bdd = (60 * s - 180 * s**2 + 120 * s**3) / self.T**2
+        y0, v0, a0 = self.old(t)
+        y1, v1, a1 = self.new(t)
+        dy, dv = y1 - y0, v1 - v0
+        return y0 + b * dy, v0 + b * dv + bd * dy, a0 + b * (a1 - a0) + 2 * bd * dv + bdd * dy
+
+
+class Planner:
+    """Online planner: rebuilds the image plan from each new path prediction (see module doc).
+
+    M: 3x4 world projection (eq. 16); T_world_obj: object pose; markers_knife: (3, 3) X_j in
+    F_k (eq. 13).
+    """
+
+    def __init__(self, M: ArrayLike, T_world_obj: ArrayLike, markers_knife: ArrayLike, phases: Phases,
+                 depth: float, T0_obj_knife: ArrayLike, knot_dt: float = 0.04, horizon: float = 1.0,
+                 blend: float = 0.05, tension: float = 0.0):
+        self.M = np.asarray(M, dtype=float)
+        self.T_world_obj = np.asarray(T_world_obj, dtype=float)
+        self.Xk = np.asarray(markers_knife, dtype=float)
+        self.phases = phases
+        self.depth = float(depth)
+        self.T0 = np.asarray(T0_obj_knife, dtype=float)
+        self.knot_dt, self.horizon, self.blend, self.tension = knot_dt, horizon, blend, tension
+        self.plan = None
+        self.pose_plan: PosePlan | None = None
+        self.replans = 0
+
+    def markers_image(self, T_obj_knife: ArrayLike) -> Array:
+        """Eq. (13)-(15): (6,) image points of the three knife markers at a knife pose."""
+        T = self.T_world_obj @ np.asarray(T_obj_knife, dtype=float)
+        X = self.Xk @ T[:3, :3].T + T[:3, 3]
+        return project(self.M, X)[0].ravel()
+
+    def replan(self, t: float, pred: PathPrediction) -> None:
+        """New plan from a new prediction, blended in from time t."""
+        pp = PosePlan(pred, self.phases, self.T0, self.depth, self.tension)
+        t_lo = max(t - 2 * self.knot_dt, 0.0)
+        t_hi = min(t + self.horizon, self.phases.t_end)
+        n = max(int(np.ceil((t_hi - t_lo) / self.knot_dt)), 1)
+        times = np.linspace(t_lo, t_lo + n * self.knot_dt, n + 1)
+        # knots at the phase boundaries keep the plan exact where the phases meet
+        bounds = [b for b in (self.phases.t_approach, self.phases.t_plunge, self.phases.t_cut, self.phases.t_end)
+                  if times[0] < b < times[-1]]
+        times = np.unique(np.concatenate([times, bounds]))
+        times = times[np.concatenate([[True], np.diff(times) > 1e-6])]
+        y = np.array([self.markers_image(pp(tk)) for tk in times])
+        new = ImagePlan(times, y, self.tension)
+        self.plan = new if self.plan is None else _Blend(self.plan, new, t, self.blend)
+        self.pose_plan = pp
+        self.replans += 1
+
+    def __call__(self, t: float) -> tuple[Array, Array, Array]:
+        if self.plan is None:
+            raise RuntimeError("planner has no plan yet: call replan first")
+        return self.plan(t)
+
+    def collapse(self, t: float) -> None:
+        """Drop blends that have finished by time t (keeps evaluation cheap)."""
+        p = self.plan
+        while isinstance(p, _Blend) and t >= p.t0 + p.T:
+            p = p.new
+        self.plan = p
+        # prune finished blends nested inside
+        q = p
+        while isinstance(q, _Blend):
+            o = q.old
+            if isinstance(o, _Blend) and t >= o.t0 + o.T:
+                q.old = o.new
+                continue
+            q = o

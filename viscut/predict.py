@@ -1,0 +1,144 @@
+"""The controller's deformation predictor (section 3.1, Fig. 4).
+
+A homogeneous mass-spring model of the object (eq. 1) that the controller runs on what it
+knows: the object's rest geometry and pose (calibration), the nominal stiffness, the
+estimated ratio r = theta2 / theta1 (the only parameter combination an equilibrium depends
+on), and the knife pose from forward kinematics of the joint encoders. The knife's contact
+and the cuts it believes it has made (springs the blade crossed past the believed fracture
+strain) are modelled as in the plant's law, with the controller's own, homogeneous model. It
+never reads the plant.
+
+Default (``iterations = 0``): the model is solved to equilibrium at each vision sample, and the
+feature markers are predicted incrementally: their measured initial positions (image
+points back-projected onto the calibrated rest top surface) plus the model's displacement
+since the start, which cancels the model's error in the initial shape. ``iterations = k > 0``
+instead applies k iterations of eq. (1) per sample with theta_hat (the paper's one step per
+sample is k = 1); these lag behind a fast knife (FIELD-NOTES: the slowest mode needs ~245
+samples).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .deform import Blade, DeformableObject, blade_vector, delta_sum, explicit_step, from_mesh
+from .deform.knife import sever
+from .mesh import Embedding, SurfaceEmbedding, SurfacePatches, TetMesh
+
+Array = NDArray[np.float64]
+
+__all__ = ["DeformationPredictor", "backproject_to_plane"]
+
+
+def backproject_to_plane(M: ArrayLike, uv: ArrayLike, z: float) -> Array:
+    """Intersect the viewing rays of image points (l, 2) with the plane z = const of the frame
+    M projects from (eq. 6-7 with the depth fixed by the plane). Returns (l, 3)."""
+    M = np.asarray(M, dtype=float)
+    uv = np.atleast_2d(np.asarray(uv, dtype=float))
+    out = np.empty((len(uv), 3))
+    for i, (u, v) in enumerate(uv):
+        # (u m3 - m1) X = 0, (v m3 - m2) X = 0, X = (x, y, z, 1) with z given
+        A = np.array([u * M[2] - M[0], v * M[2] - M[1]])
+        rhs = -(A[:, 2] * z + A[:, 3])
+        xy = np.linalg.solve(A[:, :2], rhs)
+        out[i] = (xy[0], xy[1], z)
+    return out
+
+
+class DeformationPredictor:
+    """The controller-side model; see the module docstring."""
+
+    def __init__(self, mesh: TetMesh, k_nominal: float, blade: Blade, fracture_strain: float,
+                 features: Embedding, trajectory: SurfaceEmbedding, ratio: float = 0.0,
+                 iterations: int = 0, gravity: ArrayLike = (0.0, 0.0, -9.81),
+                 patch_radius: float = 0.02):
+        self.mesh = mesh
+        base = from_mesh(mesh, k_nominal, 0.0, None, gravity=gravity)
+        self._w = mesh.node_mass / mesh.node_mass.mean()
+        self.k = float(k_nominal)
+        self.obj = DeformableObject(mesh, base, blade, fracture_strain)
+        self.features = features
+        self.trajectory = trajectory
+        self.iterations = int(iterations)
+        rest_xy = trajectory.positions(mesh, mesh.node_rest)[:, :2]
+        self.patches = SurfacePatches.build(mesh, rest_xy, patch_radius)
+        self.ratio = -1.0
+        self.set_ratio(ratio)
+        self._feat0_model: Array | None = None
+        self._feat0_meas: Array | None = None
+        self.prev_pos = self.obj.node_pos.copy()
+
+    def set_ratio(self, ratio: float) -> None:
+        """Use r = theta2/theta1 = m_mean / k (s^2) for gravity; refactors only on a change > 1 %."""
+        r = max(float(ratio), 0.0)
+        if self.ratio >= 0 and abs(r - self.ratio) <= 0.01 * max(self.ratio, 1e-300):
+            return
+        self.ratio = r
+        m = self.obj.model
+        self.obj.model = replace(m, node_mass=r * self.k * self._w, version=m.version)
+
+    def theta(self) -> Array:
+        """theta of the explicit model for the current ratio at the stability-safe step."""
+        th1 = 0.9 / int(self.obj.model.degree().max())
+        return np.array([th1, th1 * self.ratio])
+
+    def start(self, feat_uv: ArrayLike, M_o: ArrayLike, visible: ArrayLike | None = None) -> None:
+        """Settle without the knife and anchor the incremental prediction on the measured
+        initial feature image points (l, 2), back-projected onto the rest top surface."""
+        self.obj.settle(None)
+        self.prev_pos = self.obj.node_pos.copy()
+        self._feat0_model = self.features.positions(self.mesh, self.obj.node_pos)
+        meas = backproject_to_plane(M_o, feat_uv, self.mesh.top_z)
+        if visible is not None:
+            vis = np.asarray(visible, bool)
+            meas[~vis] = self._feat0_model[~vis]
+        self._feat0_meas = meas
+
+    def update(self, T_obj_knife: ArrayLike | None, time: float, theta: ArrayLike | None = None) -> None:
+        """Advance the model to the knife pose (F_o) known from the encoders."""
+        self.prev_pos = self.obj.node_pos.copy()
+        if self.iterations == 0:
+            self.obj.settle(None if T_obj_knife is None else np.asarray(T_obj_knife, float), time)
+            return
+        th = self.theta() if theta is None else np.asarray(theta, float)
+        pos = self.obj.node_pos
+        for _ in range(self.iterations):
+            pos = explicit_step(self.obj.model, pos, th)
+        self.obj.node_pos = pos
+        if T_obj_knife is not None:
+            bv = blade_vector(T_obj_knife, self.obj.blade)
+            self.obj.model, ev = sever(self.obj.model, pos, bv, self.obj.fracture_strain, time)
+            self.obj.cuts.extend(ev)
+
+    def features_now(self) -> Array:
+        """(l, 3) predicted feature positions in F_o (incremental when started)."""
+        cur = self.features.positions(self.mesh, self.obj.node_pos)
+        if self._feat0_model is None:
+            return cur
+        return self._feat0_meas + (cur - self._feat0_model)
+
+    def features_model(self, pos: Array | None = None) -> Array:
+        """(l, 3) feature positions of the model itself (no incremental anchoring)."""
+        return self.features.positions(self.mesh, self.obj.node_pos if pos is None else pos)
+
+    def feature_delta_sums(self, pos: Array) -> Array:
+        """(l, 3) the embedded weighted neighbour sums S_i of eq. (9) at nodal positions pos."""
+        S = delta_sum(self.obj.model, pos, weight=np.ones(self.obj.model.n_springs))
+        idx = self.mesh.tets[self.features.tet]
+        return np.einsum("mk,mkd->md", self.features.weights, S[idx])
+
+    def trajectory_now(self, tangents_rest: ArrayLike) -> tuple[Array, Array, Array]:
+        """Predicted trajectory points R (k, 3), path tangents (k, 3) and surface normals
+        (k, 3) there, F_o, for the rest path tangents (k, 2).
+
+        Tangent and normal come from the surface's deformation gradient averaged over a patch
+        of ``patch_radius`` around each point (:meth:`~viscut.mesh.SurfacePatches.frames`):
+        the knife drags the few millimetres of material at its front edge, and a tangent
+        taken from those dragged points would turn with the knife (a positive feedback on its
+        yaw); the patch average follows the object's deformation, not the blade's."""
+        pos = self.obj.node_pos
+        tan, nrm = self.patches.frames(self.mesh.node_rest, pos, tangents_rest)
+        return self.trajectory.positions(self.mesh, pos), tan, nrm

@@ -1,0 +1,146 @@
+"""The controller side of the loop (DESIGN.md, Fig. 2): it gets camera images and encoder
+readings, nothing else.
+
+Per camera frame: marker detection and identity tracking (red feature markers predicted from
+the deformation predictor, green knife markers from forward kinematics), the marker observer,
+the deformation predictor driven by the knife pose from the encoders, the estimator (eq.
+8-11), and online replanning (eq. 12-15). Per control period: the visual tracking controller
+(eq. 24-29) on the observer's marker estimate and the current plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..camera import project
+from ..control import ControllerGains, ControlOutput, MarkerObserver, VisualTrackingController
+from ..estimate import Estimator, EstimatorConfig, regressor
+from ..geometry import inv_T
+from ..plan import PathPrediction, Planner
+from ..predict import DeformationPredictor
+from ..vision.markers import DetectorConfig, Tracker, detect
+from .world import World
+
+Array = NDArray[np.float64]
+
+__all__ = ["ControllerSide", "FrameReport", "nominal_theta"]
+
+
+def nominal_theta(w: World) -> Array:
+    """theta = [alpha k, alpha m] (eq. 8) of the nominal material at the step size alpha that
+    puts theta1 at half the stability bound (theta1 max_degree = 1/2)."""
+    deg = int(np.bincount(w.mesh.edges.ravel()).max())
+    th1 = 0.5 / deg
+    ratio = float(w.mesh.node_mass.mean()) / w.scenario.object.stiffness
+    return np.array([th1, th1 * ratio])
+
+
+@dataclass
+class FrameReport:
+    """What the controller side made of one camera frame (for the records)."""
+
+    feat_uv: Array  # (l, 2), NaN where missing
+    feat_vis: NDArray[np.bool_]
+    knife_uv: Array  # (3, 2)
+    knife_vis: NDArray[np.bool_]
+    feat_pred: Array  # (l, 3) predicted feature positions, F_o
+
+
+class ControllerSide:
+    """Everything the controller runs; see the module docstring."""
+
+    def __init__(self, w: World, q0: Array, dt_control: float):
+        s = w.scenario
+        self.w = w
+        self.M_o = w.M_obj
+        self.M = w.M_world
+        self.T_obj_world = inv_T(w.T_world_obj)
+        g = s.controller
+        self.ctl = VisualTrackingController(w.arm, w.camera, ControllerGains(g.lambda_, g.kappa, g.k2, g.ki,
+                                                                             damping=g.damping), q0)
+        self.obs = MarkerObserver(w.arm, w.camera)
+        self.detector = DetectorConfig()
+        nl = len(w.feat_rest)
+        self.red = Tracker(nl)
+        self.green = Tracker(3)
+        self.theta_nominal = nominal_theta(w)
+        e = s.estimator
+        self.est = Estimator(EstimatorConfig(
+            mode=e.mode, theta0=tuple(e.theta0), scale=tuple(self.theta_nominal), gamma=e.gamma,
+            gamma_paper=e.gamma_paper, B=e.B, forgetting=e.forgetting,
+            max_degree=int(np.bincount(w.mesh.edges.ravel()).max()),
+            theta_known=tuple(self.theta_nominal)))
+        self.pred = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain,
+                                         w.feat_embed, w.traj_embed, ratio=self._ratio(),
+                                         iterations=s.planner.predictor_iterations, gravity=w.gravity_obj)
+        self.compensate = s.planner.compensate_deformation
+        self.planner = Planner(self.M, w.T_world_obj, w.arm.markers_knife, w.phases, s.path.depth,
+                               w.T0_obj_knife, blend=min(0.1, 1.0 / s.rates.vision_hz))
+        self.dt = dt_control
+        self.started = False
+        self._prev_feat: Array | None = None
+        self._prev_nodes: Array | None = None
+        rest = w.traj_embed.positions(w.mesh, w.mesh.node_rest)
+        self._tan_rest = w.path(w.traj_sigma, 1)
+        self._tan_rest /= np.linalg.norm(self._tan_rest, axis=1, keepdims=True)
+        self._rest_pred = PathPrediction(w.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)),
+                                         self._tan_rest)
+
+    def _ratio(self) -> float:
+        th = self.est.theta
+        nom = float(self.theta_nominal[1] / self.theta_nominal[0])
+        if th[0] <= 1e-12:
+            return 0.0
+        # the predictor's gravity ratio m/k in s^2 per (N/m): theta2/theta1 = m_mean / k
+        r = float(th[1] / th[0])
+        return float(np.clip(r, 0.0, 10.0 * nom))
+
+    def _prediction(self) -> PathPrediction:
+        if not self.compensate:
+            return self._rest_pred
+        R, tg, N = self.pred.trajectory_now(self._tan_rest)
+        return PathPrediction(self.w.traj_sigma, R, N, tg)
+
+    def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array) -> FrameReport:
+        """A camera frame taken at time t with the encoders reading q, qd."""
+        det = detect(img, self.detector)
+        T_wk = self.w.arm.knife_pose(q)
+        T_ok = self.T_obj_world @ T_wk
+        # knife markers: predicted from the encoders (plus the observer's calibration offset)
+        y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
+        kuv, kvis = self.green.update(t, det.points("green"), y_pred.reshape(3, 2))
+        if not self.started:
+            feat_guess = project(self.M_o, self.pred.features_model())[0]
+            fuv, fvis = self.red.update(t, det.points("red"), feat_guess)
+            self.pred.start(np.where(fvis[:, None], fuv, feat_guess), self.M_o, fvis)
+            self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
+            self.planner.replan(t, self._prediction())
+            self.started = True
+            self._prev_feat = self.pred.features_now()
+            self._prev_nodes = self.pred.obj.node_pos.copy()
+            return FrameReport(fuv, fvis, kuv, kvis, self._prev_feat)
+        self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
+        # deformation predictor with the knife where the encoders say (only once it is near)
+        self.pred.update(T_ok, t, self.est.theta)
+        feat_now = self.pred.features_now()
+        fuv, fvis = self.red.update(t, det.points("red"), project(self.M_o, feat_now)[0])
+        # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
+        S = self.pred.feature_delta_sums(self._prev_nodes)
+        e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S, self.w.gravity_obj)
+        self.est.update(e0, W, fvis)
+        self.pred.set_ratio(self._ratio())
+        self._prev_feat = feat_now
+        self._prev_nodes = self.pred.obj.node_pos.copy()
+        # replanned at every frame; without compensation the prediction is the rest shape
+        self.planner.replan(t, self._prediction())
+        self.planner.collapse(t)
+        return FrameReport(fuv, fvis, kuv, kvis, feat_now)
+
+    def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
+        """Torque for this control period; also returns y_d (6,)."""
+        y, yd = self.obs.estimate(q, qd)
+        y_d, yd_d, ydd_d = self.planner(t)
+        return self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt), y_d

@@ -1,0 +1,239 @@
+"""The multi-rate closed loop (DESIGN.md section 1) and its records.
+
+Rates (scenario ``rates``): physics (arm forward dynamics, default 1 kHz), control (default 1
+kHz, at most the physics rate), object (the plant's sponge solved to equilibrium with the
+knife's contact and cuts, default 100 Hz: the knife moves at most ~2.5 cm/s here, so 0.25 mm
+between solves, a third of the blade's contact radius; the object's reaction on the blade is
+held between solves), vision (camera frames, default 30 Hz; the ``paper`` preset has the
+paper's 0.125 s). Every rate's events fall on physics steps.
+
+The plant (arm, object, camera, encoders) and the controller side meet only through images
+and encoder readings (:class:`~viscut.sim.controller_side.ControllerSide`). Everything the
+metrics need from the plant's truth is recorded by the loop, never given to the controller.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..deform.measure import measure_cut
+from ..geometry import inv_T
+from ..robot import ArmSim, ArmStopped
+from ..scenario import Scenario
+from ..vision.render import SceneView, render
+from .controller_side import ControllerSide
+from .world import World, build_world, make_plant_object
+
+Array = NDArray[np.float64]
+
+__all__ = ["RunRecord", "simulate", "scene_view"]
+
+
+@dataclass
+class RunRecord:
+    """Everything a run recorded. Arrays are per control step unless named otherwise."""
+
+    world: World
+    status: str = "completed"
+    t: list = field(default_factory=list)
+    phase: list = field(default_factory=list)
+    y: list = field(default_factory=list)  # true image positions of the knife markers (6,)
+    y_d: list = field(default_factory=list)
+    tau_sat: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    qd: list = field(default_factory=list)
+    cond: list = field(default_factory=list)
+    # per object update
+    t_obj: list = field(default_factory=list)
+    force: list = field(default_factory=list)
+    cut_depth: list = field(default_factory=list)
+    cut_dev: list = field(default_factory=list)
+    cut_s: list = field(default_factory=list)
+    cut_inside: list = field(default_factory=list)
+    cut_material: list = field(default_factory=list)
+    solve_iters: list = field(default_factory=list)
+    solve_unconverged: int = 0
+    springs_cut: int = 0
+    # per vision frame
+    t_vis: list = field(default_factory=list)
+    theta: list = field(default_factory=list)
+    excitation: list = field(default_factory=list)
+    feat_err: list = field(default_factory=list)  # (l,) |predicted - true| (m)
+    feat_true_disp: list = field(default_factory=list)  # (l, 3) true displacement from rest
+    feat_pred_disp: list = field(default_factory=list)
+    feat_vis: list = field(default_factory=list)
+    knife_vis: list = field(default_factory=list)
+    swaps: int = 0
+    frames: list = field(default_factory=list)  # (t, image, y_d, detected knife uv, detected feature uv)
+    wall_time: float = 0.0
+    sim_time: float = 0.0
+    controller: ControllerSide | None = None
+
+
+def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
+               ) -> SceneView:
+    """What the camera sees: object surface, feature discs (minus ``hidden`` ones), blade and
+    knife markers, in the world frame."""
+    T = w.T_world_obj
+    R, p = T[:3, :3], T[:3, 3]
+    pts = node_pos_obj @ R.T + p
+    fc = w.feat_surface.positions(w.mesh, node_pos_obj) @ R.T + p
+    fn = w.feat_surface.normals(w.mesh, node_pos_obj) @ R.T
+    if hidden is not None:
+        fc, fn = fc[~hidden], fn[~hidden]
+    s = w.scenario
+    blade = km = None
+    if T_world_knife is not None:
+        c = w.blade.corners()
+        blade = c @ T_world_knife[:3, :3].T + T_world_knife[:3, 3]
+        km = w.arm.markers_knife @ T_world_knife[:3, :3].T + T_world_knife[:3, 3]
+    return SceneView(pts, w.mesh.surf_tris, fc, fn, s.object.markers.radius, blade, km, s.knife.marker_radius)
+
+
+def _progress(t: float, T: float, wall: float) -> None:
+    n = 30
+    k = int(n * min(t / T, 1.0))
+    sys.stderr.write(f"\r  [{'#' * k}{'.' * (n - k)}] {t:5.2f}/{T:.2f} s sim, {wall:5.1f} s wall")
+    sys.stderr.flush()
+
+
+def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None) -> RunRecord:
+    """Run scenario ``s`` to the end (or ``duration`` s); Ctrl-C stops cleanly.
+
+    ``keep_frames``: keep every n-th camera frame (with overlays' data) for the video; 0 none.
+    """
+    w = build_world(s)
+    rng = np.random.default_rng(s.seed)
+    plant_obj = make_plant_object(w, rng)
+    rec = RunRecord(w)
+    r = s.rates
+    dt = 1.0 / r.physics_hz
+    n_ctl = max(int(round(r.physics_hz / r.control_hz)), 1)
+    n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
+    n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
+    T_end = w.phases.t_end if duration is None else min(duration, w.phases.t_end)
+    n_steps = int(round(T_end / dt))
+    sim = ArmSim(w.arm, w.q0, dt, s.robot.friction)
+    ctrl = ControllerSide(w, w.q0, dt * n_ctl)
+    rec.controller = ctrl
+    T_ow = inv_T(w.T_world_obj)
+    R_wo = w.T_world_obj[:3, :3]
+    nz = s.noise
+    f_w = np.zeros(3)
+    m_w = np.zeros(3)
+    tau = np.zeros(w.arm.nv)
+    feat_rest_w = None
+    path_xy = w.path_dense
+    depth_d = s.path.depth
+    wall0 = time.perf_counter()
+    last_prog = -1.0
+    tty = progress and sys.stderr.isatty()
+    frame_no = 0
+    try:
+        plant_obj.settle(None, 0.0)
+        for k in range(n_steps):
+            t = k * dt
+            phase = w.phases.phase(t)
+            if k % n_obj == 0:
+                T_wk = w.arm.knife_pose(sim.q)
+                T_ok = T_ow @ T_wk
+                rep = plant_obj.settle(T_ok, t)
+                rec.solve_iters.append(rep.result.iterations)
+                rec.solve_unconverged += int(not rep.result.converged)
+                rec.springs_cut += rep.cut
+                f_w = R_wo @ rep.contact.force
+                m_w = R_wo @ rep.contact.torque
+                rec.t_obj.append(t)
+                rec.force.append(f_w.copy())
+                if phase == "cut":
+                    cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy)
+                    rec.cut_depth.append(cs.depth)
+                    rec.cut_dev.append(cs.deviation)
+                    rec.cut_s.append(cs.arclength)
+                    rec.cut_inside.append(cs.inside)
+                    rec.cut_material.append(cs.material)
+            q_enc = sim.q + (rng.normal(0.0, nz.encoder_sigma, sim.q.shape) if nz.encoder_sigma > 0 else 0.0)
+            qd_enc = sim.qd.copy()
+            if k % n_vis == 0:
+                hidden = rng.random(len(w.feat_rest)) < nz.dropout if nz.dropout > 0 else None
+                khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
+                T_wk = w.arm.knife_pose(sim.q)
+                view = scene_view(w, plant_obj.node_pos, T_wk, hidden)
+                if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
+                    view.feature_jitter = rng.normal(0.0, nz.pixel_sigma, (len(view.feature_centres), 2))
+                    view.knife_jitter = rng.normal(0.0, nz.pixel_sigma, (3, 2))
+                if khidden is not None and view.knife_markers is not None:
+                    view.knife_markers = view.knife_markers[~khidden]
+                    if view.knife_jitter is not None:
+                        view.knife_jitter = view.knife_jitter[~khidden]
+                img = render(w.camera, view, noise_sigma=nz.image_sigma, rng=rng, blur=nz.blur)
+                rep_f = ctrl.on_frame(t, img, q_enc, qd_enc)
+                # truth for the records (never given to the controller)
+                feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
+                if feat_rest_w is None:
+                    feat_rest_w = feat_true.copy()
+                rec.t_vis.append(t)
+                rec.theta.append(ctrl.est.theta.copy())
+                rec.excitation.append(ctrl.est.excitation)
+                rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
+                rec.feat_true_disp.append(feat_true - w.feat_rest)
+                rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
+                rec.feat_vis.append(rep_f.feat_vis.copy())
+                rec.knife_vis.append(rep_f.knife_vis.copy())
+                ytrue_k = w.camera.project(w.arm.markers(sim.q))[0]
+                ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
+                rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
+                if keep_frames and frame_no % keep_frames == 0:
+                    y_d_now = ctrl.planner(t)[0]
+                    rec.frames.append((t, img, y_d_now.copy(), rep_f.knife_uv.copy(), rep_f.feat_uv.copy(),
+                                       _path_image(ctrl, w)))
+                frame_no += 1
+            if k % n_ctl == 0:
+                out, y_d = ctrl.control(t, q_enc, qd_enc)
+                tau = out.tau
+                rec.t.append(t)
+                rec.phase.append(phase)
+                rec.y.append(w.camera.project(w.arm.markers(sim.q))[0].ravel())
+                rec.y_d.append(y_d.copy())
+                rec.tau_sat.append(out.saturated)
+                rec.q.append(sim.q.copy())
+                rec.qd.append(sim.qd.copy())
+                rec.cond.append(out.cond_DJ)
+            sim.step(tau, f_w, m_w)
+            if tty and t - last_prog >= 0.25:
+                _progress(t, T_end, time.perf_counter() - wall0)
+                last_prog = t
+        rec.sim_time = n_steps * dt
+    except KeyboardInterrupt:
+        rec.status = "stopped: interrupted"
+        rec.sim_time = rec.t[-1] if rec.t else 0.0
+    except ArmStopped as e:
+        rec.status = f"stopped: {e}"
+        rec.sim_time = rec.t[-1] if rec.t else 0.0
+    rec.wall_time = time.perf_counter() - wall0
+    if tty:
+        _progress(rec.sim_time, T_end, rec.wall_time)
+        sys.stderr.write("\n")
+    return rec
+
+
+def _swaps(uv: Array, vis: NDArray[np.bool_], truth: Array) -> int:
+    """Identity swaps in one frame: a visible track nearer another marker's true position."""
+    n = 0
+    for i in np.flatnonzero(vis):
+        d = np.linalg.norm(truth - uv[i], axis=1)
+        if int(np.argmin(d)) != i:
+            n += 1
+    return n
+
+
+def _path_image(ctrl: ControllerSide, w: World) -> Array:
+    """The controller's current predicted path (image px) for the overlay."""
+    pred = ctrl._prediction()
+    P = pred.points @ w.T_world_obj[:3, :3].T + w.T_world_obj[:3, 3]
+    return w.camera.project(P, on_behind="nan")[0]

@@ -1,0 +1,249 @@
+"""Colour-marker detection and tracking.
+
+Detection (:func:`detect`): HSV thresholding (ranges configurable; the defaults find saturated
+red and green), a morphological opening, connected components, rejection of blobs by area and
+shape (fill ratio of the bounding ellipse and elongation from the second moments), and a
+sub-pixel centroid. The centroid is coverage-weighted: around each accepted blob the pixel
+colours are projected onto the line from the local background colour (median of a ring
+outside the blob) to the marker colour (median of the blob's eroded interior), which for an
+anti-aliased or blurred edge is the fraction of the pixel the marker covers; the weighted mean
+of pixel centres is then the area centroid of the projected marker, not the centroid of a
+thresholded pixel set. The projected centroid of a disc or sphere is not exactly the
+projection of its centre (see :mod:`viscut.vision.render` for the bound, ~0.03-0.1 px here);
+no correction is applied.
+
+Tracking (:class:`Tracker`): each marker identity keeps its last positions; a prediction for
+the new frame (constant velocity from the last two frames, or positions supplied by the
+caller, e.g. from forward kinematics) is matched to the detections by an optimal assignment
+(:func:`scipy.optimize.linear_sum_assignment`) with a gate: a detection farther than the gate
+from a prediction is never assigned to it. The gate is capped at 0.45 times the smallest
+distance between two predictions, so a good prediction can never swap two identities. A
+marker without an assigned detection is reported missing (``visible = False``, NaN position),
+never a stale or made-up position.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import linear_sum_assignment
+
+Array = NDArray[np.float64]
+
+__all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN"]
+
+
+@dataclass(frozen=True)
+class ColourRange:
+    """One or more OpenCV HSV boxes (H in 0-179, S and V in 0-255) that define a colour."""
+
+    name: str
+    boxes: tuple[tuple[tuple[int, int, int], tuple[int, int, int]], ...]
+
+    def mask(self, hsv: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        m = None
+        for lo, hi in self.boxes:
+            k = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
+            m = k if m is None else cv2.bitwise_or(m, k)
+        return m
+
+
+#: Saturated red: hue wraps around 0.
+RED = ColourRange("red", (((0, 120, 70), (8, 255, 255)), ((170, 120, 70), (179, 255, 255))))
+#: Saturated green.
+GREEN = ColourRange("green", (((45, 120, 60), (85, 255, 255)),))
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Blob acceptance: area (px) range, minimum fill of the moment ellipse, maximum
+    elongation (ratio of the ellipse axes)."""
+
+    colours: tuple[ColourRange, ...] = (RED, GREEN)
+    min_area: float = 6.0
+    max_area: float = 5000.0
+    min_fill: float = 0.6
+    max_elongation: float = 6.0
+    refine: bool = True
+
+
+@dataclass(frozen=True)
+class Blob:
+    """One accepted blob: centroid (u, v) px, area (px), elongation."""
+
+    u: float
+    v: float
+    area: float
+    elongation: float
+
+
+@dataclass
+class Detections:
+    """Accepted blobs per colour, and the number rejected per colour with the reasons."""
+
+    blobs: dict[str, list[Blob]]
+    rejected: dict[str, dict[str, int]]
+
+    def points(self, colour: str) -> Array:
+        b = self.blobs.get(colour, [])
+        return np.array([[x.u, x.v] for x in b], dtype=float).reshape(-1, 2)
+
+    def as_dict(self) -> dict[str, list[list[float]]]:
+        return {c: [[x.u, x.v] for x in b] for c, b in self.blobs.items()}
+
+
+_K3 = np.ones((3, 3), np.uint8)
+
+
+def _refine(img: NDArray[np.uint8], labels: NDArray[np.int32], lab: int, x: int, y: int, w: int,
+            h: int) -> tuple[float, float] | None:
+    """Coverage-weighted centroid of blob ``lab`` (see module docstring)."""
+    H, W = labels.shape
+    pad = 3
+    x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
+    blob = (labels[y0:y1, x0:x1] == lab).astype(np.uint8)
+    roi = img[y0:y1, x0:x1].astype(np.float64)
+    grown = cv2.dilate(blob, _K3, iterations=2)
+    ring = cv2.dilate(grown, _K3, iterations=1) - grown
+    inner = cv2.erode(blob, _K3, iterations=1)
+    if not inner.any():
+        inner = blob
+    if not ring.any():
+        return None
+    fg = np.median(roi[inner.astype(bool)], axis=0)
+    bg = np.median(roi[ring.astype(bool)], axis=0)
+    d = fg - bg
+    dd = float(d @ d)
+    if dd < 100.0:  # marker colour too close to its surroundings to weigh coverage
+        return None
+    wgt = np.clip(((roi - bg) @ d) / dd, 0.0, 1.0) * grown
+    s = wgt.sum()
+    if s <= 0:
+        return None
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    return float((wgt * xx).sum() / s), float((wgt * yy).sum() / s)
+
+
+def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) -> Detections:
+    """Find the coloured markers in a BGR uint8 image."""
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError("image must be a BGR uint8 array of shape (height, width, 3)")
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    blobs: dict[str, list[Blob]] = {}
+    rejected: dict[str, dict[str, int]] = {}
+    for col in config.colours:
+        m = cv2.morphologyEx(col.mask(hsv), cv2.MORPH_OPEN, _K3) if config.min_area > 4 else col.mask(hsv)
+        n, labels, stats, cents = cv2.connectedComponentsWithStats(m, connectivity=8)
+        found: list[Blob] = []
+        rej = {"area": 0, "shape": 0}
+        for lab in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[lab])
+            if not (config.min_area <= area <= config.max_area):
+                rej["area"] += 1
+                continue
+            sub = (labels[y:y + h, x:x + w] == lab).astype(np.uint8)
+            mo = cv2.moments(sub, binaryImage=True)
+            mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
+            tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
+            disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+            l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
+            elong = float(np.sqrt(l1 / l2))
+            fill = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)  # 1 for a filled ellipse
+            if elong > config.max_elongation or fill < config.min_fill:
+                rej["shape"] += 1
+                continue
+            u, v = float(cents[lab][0]), float(cents[lab][1])
+            if config.refine:
+                r = _refine(img, labels, lab, x, y, w, h)
+                if r is not None:
+                    u, v = r
+            found.append(Blob(u, v, float(area), elong))
+        blobs[col.name] = found
+        rejected[col.name] = rej
+    return Detections(blobs, rejected)
+
+
+@dataclass
+class Tracker:
+    """Identity tracking for ``n`` markers of one colour (see module docstring).
+
+    ``gate`` (px) is the largest distance between a prediction and the detection assigned to
+    it. Initialise with known positions (``init``), or let the first frame with exactly ``n``
+    detections define the identities in order of increasing u (then v).
+    """
+
+    n: int
+    gate: float = 15.0
+    history: list[Array] = field(default_factory=list)
+    visible: NDArray[np.bool_] | None = None
+    _last: Array | None = None
+    _prev: Array | None = None
+    _last_t: float | None = None
+    _prev_t: float | None = None
+
+    def init(self, positions: ArrayLike, t: float = 0.0) -> None:
+        p = np.asarray(positions, dtype=float).reshape(self.n, 2)
+        self._last, self._prev = p.copy(), None
+        self._last_t, self._prev_t = t, None
+
+    @property
+    def initialised(self) -> bool:
+        return self._last is not None
+
+    def predict(self, t: float) -> Array:
+        """Constant-velocity prediction for time t from the last two positions of each marker."""
+        if self._last is None:
+            raise RuntimeError("tracker not initialised")
+        p = self._last.copy()
+        if self._prev is not None and self._last_t is not None and self._prev_t is not None \
+                and self._last_t > self._prev_t:
+            v = (self._last - self._prev) / (self._last_t - self._prev_t)
+            ok = np.all(np.isfinite(v), axis=1)
+            p[ok] += v[ok] * (t - self._last_t)
+        return p
+
+    def update(self, t: float, detections: ArrayLike, predicted: ArrayLike | None = None
+               ) -> tuple[Array, NDArray[np.bool_]]:
+        """Assign this frame's detections (k, 2) to identities. Returns (n, 2) positions (NaN
+        where missing) and the (n,) visibility mask."""
+        det = np.asarray(detections, dtype=float).reshape(-1, 2)
+        if self._last is None and predicted is None:
+            if len(det) != self.n:
+                return np.full((self.n, 2), np.nan), np.zeros(self.n, bool)
+            order = np.lexsort((det[:, 1], det[:, 0]))
+            self.init(det[order], t)
+            return self._last.copy(), np.ones(self.n, bool)
+        pred = np.asarray(predicted, dtype=float).reshape(self.n, 2) if predicted is not None else self.predict(t)
+        out = np.full((self.n, 2), np.nan)
+        vis = np.zeros(self.n, bool)
+        ok = np.all(np.isfinite(pred), axis=1)
+        if len(det) and ok.any():
+            pp = pred[ok]
+            gate = self.gate
+            if len(pp) > 1:
+                dm = np.linalg.norm(pp[:, None] - pp[None], axis=2)
+                dm[np.diag_indices_from(dm)] = np.inf
+                gate = min(gate, 0.45 * float(dm.min()))
+            cost = np.linalg.norm(pp[:, None] - det[None], axis=2)
+            big = 1e6
+            c = np.where(cost <= gate, cost, big)
+            rows, cols = linear_sum_assignment(c)
+            idx = np.flatnonzero(ok)
+            for r, cidx in zip(rows, cols):
+                if c[r, cidx] < big:
+                    out[idx[r]] = det[cidx]
+                    vis[idx[r]] = True
+        # history for constant-velocity prediction (only visible markers move on)
+        if self._last is None:
+            self._last = np.where(vis[:, None], out, pred)
+            self._last_t = t
+        else:
+            prev = self._last.copy()
+            self._last = np.where(vis[:, None], out, self._last)
+            self._prev = np.where(vis[:, None], prev, np.nan)
+            self._prev_t, self._last_t = self._last_t, t
+        self.visible = vis
+        return out, vis

@@ -1,0 +1,213 @@
+"""Synthetic camera images of the scene: the plant's camera.
+
+A painter's renderer on OpenCV drawing: every primitive (object surface triangles, marker
+discs, blade patches, knife-marker silhouettes) is projected through the calibrated pinhole
+model (eq. 2, 14-15) and filled far-to-near, so nearer surfaces hide farther ones. Back-facing
+object triangles are culled. Polygons are drawn with 1/16 px vertex precision; markers and the
+blade are anti-aliased so their blob centroids are sub-pixel accurate.
+
+Markers are drawn as what they physically are, not as their projected centres:
+
+* feature markers: flat discs of radius r lying on the deformed surface (tangent plane at the
+  marker, normal from the surrounding deformed top triangles), so they appear as perspective
+  ellipses;
+* knife markers: spheres of radius r, drawn as their exact silhouette (the circle on the
+  sphere where the viewing rays are tangent: centre C (1 - r^2/|C|^2), radius
+  r sqrt(1 - r^2/|C|^2), in the plane normal to C, camera frame).
+
+The centroid of such a projected shape is not exactly the projection of the marker's centre:
+for a disc or sphere of radius r at depth z the offset is of order f (r/z)^2 times the
+tangent of the viewing angle, i.e. about 0.03 px for a 3 mm disc and 0.1 px for a 6 mm sphere
+at 0.45 m with f = 600 px (measured by ``tests/test_vision.py``); detection does not correct
+it, the bound is documented and tested.
+
+Pixel convention (as OpenCV): u to the right, v down, the origin at the top-left pixel's
+centre. Images are BGR uint8.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..camera import Camera
+
+Array = NDArray[np.float64]
+
+__all__ = ["SceneView", "Style", "render", "disc_outline", "sphere_outline", "add_noise"]
+
+_SHIFT = 4
+_SCALE = float(1 << _SHIFT)
+
+
+@dataclass(frozen=True)
+class Style:
+    """Colours (BGR) and shading of the synthetic images."""
+
+    background: tuple[int, int, int] = (70, 62, 58)
+    sponge: tuple[int, int, int] = (70, 200, 225)
+    blade: tuple[int, int, int] = (185, 185, 190)
+    red: tuple[int, int, int] = (30, 20, 210)
+    green: tuple[int, int, int] = (40, 190, 30)
+    ambient: float = 0.45
+    disc_segments: int = 32
+
+
+@dataclass
+class SceneView:
+    """What the camera sees, all in the world frame (m).
+
+    Attributes:
+        surface_pts: (n, 3) object node positions.
+        surface_tris: (f, 3) boundary triangles, counter-clockwise seen from outside.
+        feature_centres, feature_normals: (p, 3) red marker discs (centre, outward normal).
+        feature_radius: disc radius (m).
+        blade_corners: (4, 3) blade quadrilateral, or None.
+        knife_markers: (3, 3) green sphere centres, or None.
+        knife_radius: sphere radius (m).
+    """
+
+    surface_pts: Array
+    surface_tris: NDArray[np.int64]
+    feature_centres: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    feature_normals: Array = field(default_factory=lambda: np.zeros((0, 3)))
+    feature_radius: float = 0.003
+    blade_corners: Array | None = None
+    knife_markers: Array | None = None
+    knife_radius: float = 0.006
+    feature_jitter: Array | None = None  # (p, 2) px added to each red marker's image (sensor noise)
+    knife_jitter: Array | None = None  # (3, 2) px added to each green marker's image
+
+
+def _basis(n: Array) -> tuple[Array, Array]:
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def disc_outline(centre: ArrayLike, normal: ArrayLike, radius: float, segments: int = 32) -> Array:
+    """(segments, 3) points on the rim of a flat disc."""
+    c = np.asarray(centre, dtype=float)
+    n = np.asarray(normal, dtype=float)
+    n = n / np.linalg.norm(n)
+    e1, e2 = _basis(n)
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    return c + radius * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+
+
+def sphere_outline(centre_cam: ArrayLike, radius: float, segments: int = 32) -> Array:
+    """(segments, 3) points of a sphere's silhouette circle seen from the camera origin
+    (everything in the camera frame)."""
+    C = np.asarray(centre_cam, dtype=float)
+    d2 = float(C @ C)
+    if d2 <= radius * radius:
+        raise ValueError("camera is inside a marker sphere")
+    k = 1.0 - radius * radius / d2
+    return disc_outline(C * k, C, radius * np.sqrt(k), segments)
+
+
+def _to_px(uv: Array) -> NDArray[np.int32]:
+    return np.round(uv * _SCALE).astype(np.int32)
+
+
+def add_noise(img: NDArray[np.uint8], sigma: float, rng: np.random.Generator | None,
+              blur: float = 0.0) -> NDArray[np.uint8]:
+    """Optional Gaussian blur (sigma in px), then additive Gaussian grey-level noise (seeded)."""
+    out = img
+    if blur > 0:
+        out = cv2.GaussianBlur(out, (0, 0), blur)
+    if sigma > 0:
+        if rng is None:
+            raise ValueError("image noise needs a numpy.random.Generator")
+        noisy = out.astype(np.float32) + rng.normal(0.0, sigma, out.shape).astype(np.float32)
+        out = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    return out
+
+
+def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma: float = 0.0,
+           rng: np.random.Generator | None = None, blur: float = 0.0) -> NDArray[np.uint8]:
+    """Render one BGR image (height, width, 3) of ``scene`` through ``camera``."""
+    T = camera.T_cam_world
+    R, t = T[:3, :3], T[:3, 3]
+    K = camera.K
+    img = np.empty((camera.height, camera.width, 3), np.uint8)
+    img[:] = style.background
+    near = 1e-3
+
+    def proj(Xc: Array) -> Array:
+        return (Xc[:, :2] / Xc[:, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
+
+    items: list[tuple[float, int, object]] = []  # (depth, kind, payload)
+
+    # object surface: cull back faces, shade by |n . view|
+    P = scene.surface_pts @ R.T + t
+    tri = scene.surface_tris
+    if len(tri):
+        a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+        n = np.cross(b - a, c - a)
+        centre = (a + b + c) / 3.0
+        front = np.einsum("ij,ij->i", n, centre) < 0
+        front &= np.all(P[tri, 2] > near, axis=1)
+        nn = np.linalg.norm(n[front], axis=1)
+        shade = np.abs(np.einsum("ij,ij->i", n[front], centre[front])) / (
+            nn * np.linalg.norm(centre[front], axis=1) + 1e-300)
+        uv = proj(P)
+        pix = _to_px(uv)[tri[front]]
+        base = np.asarray(style.sponge, float)
+        cols = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(int)
+        for d, p, col in zip(centre[front, 2], pix, cols):
+            items.append((float(d), 0, (p, (int(col[0]), int(col[1]), int(col[2])))))
+
+    # red discs on the surface: sorted as if nearer by the surface's edge length, so the
+    # triangles they lie on (whose centres may be nearer) never cover them
+    lift = 1e-4
+    if len(tri):
+        lift = float(np.median(np.linalg.norm(P[tri[:, 0]] - P[tri[:, 1]], axis=1)))
+    fj = scene.feature_jitter if scene.feature_jitter is not None else np.zeros((len(scene.feature_centres), 2))
+    for cen, nor, jit in zip(scene.feature_centres, scene.feature_normals, fj):
+        rim = disc_outline(cen, nor, scene.feature_radius, style.disc_segments) @ R.T + t
+        if np.any(rim[:, 2] <= near):
+            continue
+        nc = R @ nor
+        if nc @ (R @ cen + t) >= 0:  # seen from behind
+            continue
+        items.append((float((R @ cen + t)[2]) - lift, 1, (_to_px(proj(rim) + jit), style.red)))
+
+    # blade: split into patches so the part inside the object is hidden by it
+    if scene.blade_corners is not None:
+        c0, c1, c2, c3 = (R @ x + t for x in np.asarray(scene.blade_corners, float))
+        nu, nv = 8, 8
+        normal = np.cross(c1 - c0, c3 - c0)
+        shade = abs(normal @ (c0 + c2) * 0.5) / (np.linalg.norm(normal) * np.linalg.norm((c0 + c2) * 0.5) + 1e-300)
+        col = tuple(int(x * (0.55 + 0.45 * shade)) for x in style.blade)
+        for i in range(nu):
+            for j in range(nv):
+                s0, s1, r0, r1 = i / nu, (i + 1) / nu, j / nv, (j + 1) / nv
+                q = [c0 + s * (c1 - c0) + r * (c3 - c0) for s, r in ((s0, r0), (s1, r0), (s1, r1), (s0, r1))]
+                Q = np.array(q)
+                if np.any(Q[:, 2] <= near):
+                    continue
+                items.append((float(Q[:, 2].mean()), 2, (_to_px(proj(Q)), col)))
+
+    # green spheres
+    if scene.knife_markers is not None:
+        km = np.asarray(scene.knife_markers, float)
+        kj = scene.knife_jitter if scene.knife_jitter is not None else np.zeros((len(km), 2))
+        for x, jit in zip(km, kj):
+            C = R @ x + t
+            if C[2] <= near + scene.knife_radius:
+                continue
+            rim = sphere_outline(C, scene.knife_radius, style.disc_segments)
+            items.append((float(C[2]) - scene.knife_radius, 3, (_to_px(proj(rim) + jit), style.green)))
+
+    items.sort(key=lambda it: -it[0])
+    for _, kind, (poly, col) in items:
+        if kind == 0:
+            cv2.fillConvexPoly(img, poly, col, cv2.LINE_8, _SHIFT)
+        else:
+            cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
+    return add_noise(img, noise_sigma, rng, blur)
