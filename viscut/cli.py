@@ -32,8 +32,7 @@ class BadInput(Exception):
     """Bad command-line input: exit code 2 with this one-line message."""
 
 
-class RunFailed(Exception):
-    """The run itself failed: exit code 1 with this message."""
+from .errors import RunFailed
 
 
 SCENARIO_HELP = """\
@@ -110,14 +109,143 @@ def _prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool = True,
+                  rerun_path: str | None = None, plots: bool = True, duration: float | None = None) -> dict[str, Any]:
+    """Simulate ``scen`` and write the run folder; returns the metrics."""
+    from . import report
+    from .sim import simulate
+
+    (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
+    sink = None
+    writer = None
+    if video:
+        writer = report.VideoWriter(out / "camera.mp4", fps=min(scen.rates.vision_hz, 30.0))
+        sink = writer
+    logger = None
+    if rerun_path:
+        from .rerun_log import RerunLogger
+
+        logger = RerunLogger(rerun_path)
+    try:
+        rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
+                       frame_sink=_tee(sink, logger), duration=duration)
+    finally:
+        if writer is not None:
+            writer.close()
+    m = report.metrics(rec)
+    report.write_metrics(m, out / "metrics.json")
+    report.write_timeseries(rec, out / "timeseries.csv")
+    if plots:
+        report.write_plots(rec, out)
+    if logger is not None:
+        logger.finish(rec)
+    return m
+
+
+def _tee(*sinks):
+    live = [s for s in sinks if s is not None]
+    if not live:
+        return None
+
+    def f(*a):
+        for s in live:
+            s(*a)
+
+    return f
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    from . import report
+
     scen = _resolve_scenario(args)
     out = Path(args.out) if args.out else Path("runs") / scen.name
     _prepare_out(out, args.force)
-    (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
-    print(f"scenario resolved and written to {out / 'scenario.toml'}")
-    print("the closed loop is not built yet: no simulation was run and no metrics were written")
+    if args.rerun:
+        try:
+            import rerun  # noqa: F401
+        except ImportError:
+            raise BadInput("--rerun: the rerun-sdk is not installed (pip install 'viscut[rerun]')") from None
+    m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun)
+    print(f"run folder: {out}")
+    print(report.summary_table(m))
+    files = sorted(p.name for p in out.iterdir())
+    print("files: " + ", ".join(files) + (f", {args.rerun}" if args.rerun else ""))
+    if m["status"] != "completed":
+        raise RunFailed(f"{m['status']} (what was recorded is in {out})")
     return 0
+
+
+def _read_image(path: str):
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise BadInput(f"IMAGE: {path}: no such file")
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise BadInput(f"IMAGE: {path}: not a readable image")
+    return img
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    from .vision.markers import detect
+
+    d = detect(_read_image(args.image))
+    if args.json:
+        print(json.dumps({"red": d.as_dict().get("red", []), "green": d.as_dict().get("green", [])}))
+        return 0
+    for col in ("red", "green"):
+        blobs = d.blobs.get(col, [])
+        rej = d.rejected.get(col, {})
+        print(f"{col}: {len(blobs)} found (rejected: {rej.get('area', 0)} by area, {rej.get('shape', 0)} by shape)")
+        for i, b in enumerate(blobs):
+            print(f"  {i}: u = {b.u:8.2f} px  v = {b.v:8.2f} px  area {b.area:5.0f} px  elongation {b.elongation:.2f}")
+    return 0
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    from .vision.source import track_video
+
+    n = track_video(args.video, Path(args.out), n_red=args.red, n_green=args.green, gate=args.gate)
+    print(f"{n} frames tracked, written to {args.out}")
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .sim import build_world, make_plant_object, scene_view
+    from .vision.render import render
+
+    scen = _resolve_scenario(args)
+    out = Path(args.out)
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
+        raise BadInput(f"--out: {out}: use an image extension (.png, .jpg, ...)")
+    w = build_world(scen)
+    import numpy as np
+
+    rng = np.random.default_rng(scen.seed)
+    obj = make_plant_object(w, rng)
+    obj.settle(None)
+    img = render(w.camera, scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0)), noise_sigma=scen.noise.image_sigma,
+                 rng=rng, blur=scen.noise.blur)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), img):
+        raise BadInput(f"--out: {out}: could not write the image")
+    print(f"first camera frame written to {out}")
+    return 0
+
+
+def cmd_ablate(args: argparse.Namespace) -> int:
+    from .ablate import ablate
+
+    scen = _resolve_scenario(args)
+    out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-ablation"
+    _prepare_out(out, args.force)
+    rows = ablate(scen, out, duration=args.duration)
+    print((out / "ablation.md").read_text(encoding="utf-8"))
+    print(f"written: {out / 'ablation.md'}, {out / 'ablation.json'}")
+    return 0 if all(r["status"] == "completed" for r in rows) else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,7 +260,34 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
+    p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
+    p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording (needs viscut[rerun])")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("detect", help="find the red and green markers in an image")
+    p.add_argument("image", metavar="IMAGE")
+    p.add_argument("--json", action="store_true", help='print {"red": [[u, v], ...], "green": [...]}')
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser("track", help="track markers through a video (file or camera index)")
+    p.add_argument("video", metavar="VIDEO")
+    p.add_argument("--out", required=True, metavar="tracks.csv")
+    p.add_argument("--red", type=int, default=None, help="number of red markers (default: as in the first frame)")
+    p.add_argument("--green", type=int, default=None, help="number of green markers (default: as in the first frame)")
+    p.add_argument("--gate", type=float, default=15.0, help="largest jump of a marker between frames (px)")
+    p.set_defaults(func=cmd_track)
+
+    p = sub.add_parser("render", help="render the first camera frame of a scenario")
+    _add_scenario_args(p)
+    p.add_argument("--out", required=True, metavar="IMAGE")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("ablate", help="run the method's variants on one scenario and tabulate them")
+    _add_scenario_args(p)
+    p.add_argument("--out", metavar="DIR", help="folder for ablation.md/json (default runs/<name>-ablation)")
+    p.add_argument("--force", action="store_true", help="overwrite a non-empty folder")
+    p.add_argument("--duration", type=float, default=None, help="simulate only the first N seconds")
+    p.set_defaults(func=cmd_ablate)
 
     p = sub.add_parser(
         "scenario",
@@ -170,6 +325,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BadInput as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except ValueError as exc:  # BadSource and other input errors raised below the CLI
+        from .vision.source import BadSource
+
+        if isinstance(exc, BadSource):
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        raise
     except RunFailed as exc:
         print(f"run failed: {exc}", file=sys.stderr)
         return 1

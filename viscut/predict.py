@@ -85,16 +85,32 @@ class DeformationPredictor:
         th1 = 0.9 / int(self.obj.model.degree().max())
         return np.array([th1, th1 * self.ratio])
 
+    def unit_displacement(self, r_ref: float) -> Array:
+        """(l, 3) the feature markers' equilibrium displacement under gravity per unit ratio r
+        (solved at ``r_ref`` without the knife, from the rest shape); restores the model."""
+        keep_ratio, keep_pos = self.ratio, self.obj.node_pos.copy()
+        self.set_ratio(r_ref)
+        self.obj.node_pos = self.mesh.node_rest.copy()
+        self.obj.settle(None)
+        U = (self.features.positions(self.mesh, self.obj.node_pos)
+             - self.features.positions(self.mesh, self.mesh.node_rest)) / r_ref
+        self.ratio = -1.0
+        self.set_ratio(keep_ratio)
+        self.obj.node_pos = keep_pos
+        return U
+
     def start(self, feat_uv: ArrayLike, M_o: ArrayLike, visible: ArrayLike | None = None) -> None:
         """Settle without the knife and anchor the incremental prediction on the measured
-        initial feature image points (l, 2), back-projected onto the rest top surface."""
+        initial feature image points (l, 2), back-projected onto the model's settled height of
+        each marker (for a marker not seen, the model's own position is used)."""
         self.obj.settle(None)
         self.prev_pos = self.obj.node_pos.copy()
         self._feat0_model = self.features.positions(self.mesh, self.obj.node_pos)
-        meas = backproject_to_plane(M_o, feat_uv, self.mesh.top_z)
-        if visible is not None:
-            vis = np.asarray(visible, bool)
-            meas[~vis] = self._feat0_model[~vis]
+        uv = np.asarray(feat_uv, dtype=float)
+        vis = np.ones(len(uv), bool) if visible is None else np.asarray(visible, bool)
+        meas = self._feat0_model.copy()
+        for i in np.flatnonzero(vis & np.all(np.isfinite(uv), axis=1)):
+            meas[i] = backproject_to_plane(M_o, uv[i:i + 1], float(self._feat0_model[i, 2]))[0]
         self._feat0_meas = meas
 
     def update(self, T_obj_knife: ArrayLike | None, time: float, theta: ArrayLike | None = None) -> None:

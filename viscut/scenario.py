@@ -102,8 +102,8 @@ class ObjectSpec(_Block):
     size: tuple[Pos, Pos, Pos] = (0.16, 0.08, 0.04)
     spacing: Pos = 0.008
     mesh_file: str = ""
-    stiffness: Pos = 40.0
-    density: Pos = 30.0
+    stiffness: Pos = 20.0
+    density: Pos = 600.0
     stiffness_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     fixed: Literal["bottom", "none"] = "bottom"
     fracture_strain: NonNeg = 0.05

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from ..camera import project
 from ..control import ControllerGains, ControlOutput, MarkerObserver, VisualTrackingController
-from ..estimate import Estimator, EstimatorConfig, regressor
+from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from ..geometry import inv_T
 from ..plan import PathPrediction, Planner
 from ..predict import DeformationPredictor
@@ -73,9 +73,21 @@ class ControllerSide:
             gamma_paper=e.gamma_paper, B=e.B, forgetting=e.forgetting,
             max_degree=int(np.bincount(w.mesh.edges.ravel()).max()),
             theta_known=tuple(self.theta_nominal)))
+        self.ratio_nominal = float(self.theta_nominal[1] / self.theta_nominal[0])
+        th0 = np.asarray(e.theta0, float)
+        if e.mode == "known":
+            r0 = self.ratio_nominal
+        else:
+            r0 = float(th0[1] / th0[0]) if th0[0] > 0 else 0.0
+        self.ratio = r0
+        self.estimate_ratio = e.mode in ("rls", "gradient", "gradient_paper")
         self.pred = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain,
-                                         w.feat_embed, w.traj_embed, ratio=self._ratio(),
+                                         w.feat_embed, w.traj_embed, ratio=r0,
                                          iterations=s.planner.predictor_iterations, gravity=w.gravity_obj)
+        self._U = self.pred.unit_displacement(self.ratio_nominal) if self.estimate_ratio else None
+        self._rest_uv: list[Array] = []
+        self._rest_vis: list[NDArray[np.bool_]] = []
+        self.ratio_sigma = np.inf
         self.compensate = s.planner.compensate_deformation
         self.planner = Planner(self.M, w.T_world_obj, w.arm.markers_knife, w.phases, s.path.depth,
                                w.T0_obj_knife, blend=min(0.1, 1.0 / s.rates.vision_hz))
@@ -89,14 +101,20 @@ class ControllerSide:
         self._rest_pred = PathPrediction(w.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)),
                                          self._tan_rest)
 
-    def _ratio(self) -> float:
-        th = self.est.theta
-        nom = float(self.theta_nominal[1] / self.theta_nominal[0])
-        if th[0] <= 1e-12:
-            return 0.0
-        # the predictor's gravity ratio m/k in s^2 per (N/m): theta2/theta1 = m_mean / k
-        r = float(th[1] / th[0])
-        return float(np.clip(r, 0.0, 10.0 * nom))
+    def _rest_update(self, fuv: Array, fvis: NDArray[np.bool_]) -> None:
+        """While the knife is away (approach phase): the equilibrium ratio r = theta2/theta1 from
+        all frames so far (:func:`~viscut.estimate.equilibrium_ratio`), the predictor re-solved
+        with it and the incremental prediction re-anchored on the mean measured positions."""
+        self._rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
+        self._rest_vis.append(fvis.copy())
+        uv = np.array(self._rest_uv)
+        vis = np.array(self._rest_vis)
+        if self.estimate_ratio and self._U is not None:
+            r, sig = equilibrium_ratio(self.M_o, uv, self.w.feat_rest, self._U, vis)
+            self.ratio, self.ratio_sigma = max(r, 0.0), sig
+            self.pred.set_ratio(self.ratio)
+        mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
+        self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
 
     def _prediction(self) -> PathPrediction:
         if not self.compensate:
@@ -115,7 +133,7 @@ class ControllerSide:
         if not self.started:
             feat_guess = project(self.M_o, self.pred.features_model())[0]
             fuv, fvis = self.red.update(t, det.points("red"), feat_guess)
-            self.pred.start(np.where(fvis[:, None], fuv, feat_guess), self.M_o, fvis)
+            self._rest_update(fuv, fvis)
             self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
             self.planner.replan(t, self._prediction())
             self.started = True
@@ -123,15 +141,18 @@ class ControllerSide:
             self._prev_nodes = self.pred.obj.node_pos.copy()
             return FrameReport(fuv, fvis, kuv, kvis, self._prev_feat)
         self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
-        # deformation predictor with the knife where the encoders say (only once it is near)
+        at_rest = t < self.w.phases.t_approach
+        # deformation predictor with the knife where the encoders say
         self.pred.update(T_ok, t, self.est.theta)
         feat_now = self.pred.features_now()
         fuv, fvis = self.red.update(t, det.points("red"), project(self.M_o, feat_now)[0])
+        if at_rest:
+            self._rest_update(fuv, fvis)
+            feat_now = self.pred.features_now()
         # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
         S = self.pred.feature_delta_sums(self._prev_nodes)
         e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S, self.w.gravity_obj)
         self.est.update(e0, W, fvis)
-        self.pred.set_ratio(self._ratio())
         self._prev_feat = feat_now
         self._prev_nodes = self.pred.obj.node_pos.copy()
         # replanned at every frame; without compensation the prediction is the rest shape

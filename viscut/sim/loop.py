@@ -68,8 +68,8 @@ class RunRecord:
     feat_pred_disp: list = field(default_factory=list)
     feat_vis: list = field(default_factory=list)
     knife_vis: list = field(default_factory=list)
+    ratio: list = field(default_factory=list)
     swaps: int = 0
-    frames: list = field(default_factory=list)  # (t, image, y_d, detected knife uv, detected feature uv)
     wall_time: float = 0.0
     sim_time: float = 0.0
     controller: ControllerSide | None = None
@@ -102,10 +102,12 @@ def _progress(t: float, T: float, wall: float) -> None:
     sys.stderr.flush()
 
 
-def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None) -> RunRecord:
+def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None,
+             frame_sink=None) -> RunRecord:
     """Run scenario ``s`` to the end (or ``duration`` s); Ctrl-C stops cleanly.
 
-    ``keep_frames``: keep every n-th camera frame (with overlays' data) for the video; 0 none.
+    ``keep_frames``: pass every n-th camera frame to ``frame_sink(t, image, y_d, knife_uv,
+    feat_uv, path_uv)`` (e.g. the video writer of :mod:`viscut.report`); 0 none.
     """
     w = build_world(s)
     rng = np.random.default_rng(s.seed)
@@ -188,10 +190,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 ytrue_k = w.camera.project(w.arm.markers(sim.q))[0]
                 ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
                 rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
-                if keep_frames and frame_no % keep_frames == 0:
-                    y_d_now = ctrl.planner(t)[0]
-                    rec.frames.append((t, img, y_d_now.copy(), rep_f.knife_uv.copy(), rep_f.feat_uv.copy(),
-                                       _path_image(ctrl, w)))
+                rec.ratio.append(ctrl.ratio)
+                if frame_sink is not None and keep_frames and frame_no % keep_frames == 0:
+                    frame_sink(t, img, ctrl.planner(t)[0], rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
                 frame_no += 1
             if k % n_ctl == 0:
                 out, y_d = ctrl.control(t, q_enc, qd_enc)

@@ -19,6 +19,7 @@ from ..geometry import look_at, make_T, rot_rpy
 from ..mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points, embed_top, load_mesh
 from ..plan import CardinalSpline, Phases, chord_parameter, knife_pose
 from ..robot import Arm, IKError
+from ..errors import RunFailed
 from ..scenario import Scenario
 
 Array = NDArray[np.float64]
@@ -27,10 +28,6 @@ __all__ = ["World", "build_world", "make_plant_object", "RunFailed"]
 
 #: A well-conditioned UR5 configuration with the tool pointing down, used as the IK seed.
 Q_SEED = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
-
-
-class RunFailed(RuntimeError):
-    """The run could not be set up or stopped: exit code 1."""
 
 
 @dataclass

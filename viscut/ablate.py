@@ -1,0 +1,84 @@
+"""``viscut ablate``: the same scenario and seed under the method's variants.
+
+(a) the full method; (b) no deformation compensation (plan on the rest shape); (c) known
+parameters (the nominal material, no estimation); (d) the second estimator (RLS if the
+scenario uses a gradient law, else the scaled gradient law). One run folder per variant
+(metrics, time series, plots; no video) and a table in ``ablation.md`` / ``ablation.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from .scenario import Scenario, apply_overrides
+
+__all__ = ["variants", "ablate"]
+
+
+def variants(s: Scenario) -> list[tuple[str, str, dict[str, Any]]]:
+    """(key, description, overrides) of the four variants."""
+    second = "gradient" if s.estimator.mode == "rls" else "rls"
+    return [
+        ("full", f"full method ({s.estimator.mode}, compensation on)", {}),
+        ("no_compensation", "no deformation compensation", {"planner": {"compensate_deformation": False}}),
+        ("known_parameters", "known (nominal) parameters", {"estimator": {"mode": "known"}}),
+        ("second_estimator", f"second estimator ({second})", {"estimator": {"mode": second}}),
+    ]
+
+
+def _row(key: str, desc: str, m: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "variant": key,
+        "description": desc,
+        "status": m["status"],
+        "image_error_rms_last_2s_px": m["image_error_px"]["rms_last_2s"],
+        "depth_error_rms_mm": m["cut"]["depth_error_mm"]["rms"],
+        "depth_error_max_mm": m["cut"]["depth_error_mm"]["max"],
+        "path_deviation_rms_mm": m["cut"]["path_deviation_mm"]["rms"],
+        "feature_prediction_error_rms_mm": m["estimate"]["feature_prediction_error_mm"]["rms"],
+        "ratio_final": m["estimate"]["ratio_final"],
+        "ratio_nominal": m["estimate"]["ratio_nominal"],
+        "realtime_factor": m["timing"]["realtime_factor"],
+    }
+
+
+def _fmt(v: Any, nd: int = 3) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.{nd}e}" if (v != 0 and abs(v) < 1e-3) else f"{v:.{nd}f}"
+    return str(v)
+
+
+def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
+    """Run the four variants into ``out``/<variant>; write ablation.md and ablation.json."""
+    from .cli import run_to_folder
+
+    out = Path(out)
+    rows = []
+    for key, desc, over in variants(s):
+        sv = apply_overrides(s, over) if over else s
+        d = out / key
+        d.mkdir(parents=True, exist_ok=True)
+        if progress:
+            print(f"variant {key}: {desc}")
+        m = run_to_folder(sv, d, video=False, progress=progress, duration=duration)
+        rows.append(_row(key, desc, m))
+    (out / "ablation.json").write_text(json.dumps({"scenario": s.name, "seed": s.seed, "duration_s": duration,
+                                                   "rows": rows}, indent=2) + "\n", encoding="utf-8")
+    head = ["variant", "status", "image err rms last 2 s (px)", "depth err rms (mm)", "depth err max (mm)",
+            "path dev rms (mm)", "feature pred err rms (mm)", "ratio est (s^2)"]
+    keys = ["description", "status", "image_error_rms_last_2s_px", "depth_error_rms_mm", "depth_error_max_mm",
+            "path_deviation_rms_mm", "feature_prediction_error_rms_mm", "ratio_final"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + " |")
+    nominal = rows[0]["ratio_nominal"]
+    text = (f"# Ablation: scenario `{s.name}`, seed {s.seed}"
+            + (f", first {duration} s" if duration else "") + "\n\n" + "\n".join(lines)
+            + f"\n\nNominal ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
+              " (viscut.deform.measure).\n")
+    (out / "ablation.md").write_text(text, encoding="utf-8")
+    return rows

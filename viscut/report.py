@@ -1,0 +1,365 @@
+"""Run folder contents: metrics.json, the time series, plots (the paper's Fig. 7 and 8 and
+more) and the camera video with overlays.
+
+metrics.json keys (stable; documented in README):
+
+* ``status``, ``seed``, ``scenario_sha256``
+* ``image_error_px``: ``rms``, ``rms_last_2s``, ``max_after_settle`` over the three knife
+  markers' u and v: true projection (plant) minus the desired y_d; "after settle" skips the
+  first 0.5 s
+* ``cut``: ``depth_error_mm`` {``rms``, ``max``}, ``path_deviation_mm`` {``rms``, ``max``},
+  ``length_mm``: the cutting point X_R pulled back into material coordinates at every object
+  update of the cut phase (``viscut.deform.measure``); length is the material polyline length
+* ``estimate``: ``mode``, ``theta_final``, ``theta_nominal``, ``ratio_final``,
+  ``ratio_nominal`` (theta2/theta1 = m/k, s^2), ``excitation_final``, ``clipped``,
+  ``feature_prediction_error_mm`` {``rms``, ``final``}
+* ``planner``: ``compensate_deformation``, ``replans``
+* ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``
+* ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
+* ``timing``: ``sim_time_s``, ``wall_time_s``, ``realtime_factor`` (the only keys that may
+  differ between two runs of the same scenario and seed)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .scenario import scenario_sha256
+
+Array = NDArray[np.float64]
+
+__all__ = ["metrics", "write_metrics", "write_timeseries", "write_plots", "VideoWriter", "PLOTS",
+           "summary_table"]
+
+PLOTS = ("image_errors.png", "image_trajectories.png", "parameters.png", "cut.png", "deformation.png")
+SETTLE_S = 0.5
+
+
+def _rms(x: Array) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.sqrt(np.mean(x * x))) if x.size else float("nan")
+
+
+def _max(x: Array) -> float:
+    x = np.asarray(x, dtype=float)
+    return float(np.max(np.abs(x))) if x.size else float("nan")
+
+
+def _num(v: float) -> float | None:
+    return None if not np.isfinite(v) else float(v)
+
+
+def metrics(rec) -> dict[str, Any]:
+    """The metrics.json dictionary of a :class:`~viscut.sim.loop.RunRecord`."""
+    s = rec.world.scenario
+    t = np.asarray(rec.t)
+    e = np.asarray(rec.y) - np.asarray(rec.y_d) if rec.t else np.zeros((0, 6))
+    t_end = float(t[-1]) if len(t) else 0.0
+    last = t >= t_end - 2.0
+    settled = t >= SETTLE_S
+    dep = (np.asarray(rec.cut_depth) - s.path.depth) * 1e3
+    dev = np.asarray(rec.cut_dev) * 1e3
+    if rec.cut_material:
+        mat = np.asarray(rec.cut_material)[:, :2]
+        length = float(np.sum(np.linalg.norm(np.diff(mat, axis=0), axis=1)) * 1e3)
+    else:
+        length = 0.0
+    fe = np.asarray(rec.feat_err) * 1e3
+    c = rec.controller
+    fv = np.asarray(rec.feat_vis)
+    kv = np.asarray(rec.knife_vis)
+    m = {
+        "status": rec.status,
+        "seed": s.seed,
+        "scenario_sha256": scenario_sha256(s),
+        "image_error_px": {"rms": _num(_rms(e)), "rms_last_2s": _num(_rms(e[last])),
+                           "max_after_settle": _num(_max(e[settled]))},
+        "cut": {"depth_error_mm": {"rms": _num(_rms(dep)), "max": _num(_max(dep))},
+                "path_deviation_mm": {"rms": _num(_rms(dev)), "max": _num(_max(dev))},
+                "length_mm": length},
+        "estimate": {
+            "mode": s.estimator.mode,
+            "theta_final": [float(x) for x in (rec.theta[-1] if rec.theta else c.est.theta)],
+            "theta_nominal": [float(x) for x in c.theta_nominal],
+            "ratio_final": float(c.ratio),
+            "ratio_nominal": float(c.ratio_nominal),
+            "excitation_final": float(rec.excitation[-1]) if rec.excitation else 0.0,
+            "clipped": int(c.est.clipped),
+            "feature_prediction_error_mm": {"rms": _num(_rms(fe)),
+                                            "final": _num(float(np.mean(fe[-1]))) if len(fe) else None},
+        },
+        "planner": {"compensate_deformation": bool(s.planner.compensate_deformation),
+                    "replans": int(c.planner.replans)},
+        "vision": {"identity_swaps": int(rec.swaps),
+                   "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
+                   "feature_found_fraction": float(fv.mean()) if fv.size else 0.0},
+        "object": {"springs_cut": int(rec.springs_cut), "solves_unconverged": int(rec.solve_unconverged),
+                   "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
+        "timing": {"sim_time_s": float(rec.sim_time), "wall_time_s": float(rec.wall_time),
+                   "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0},
+    }
+    return m
+
+
+def write_metrics(m: dict[str, Any], path: Path) -> None:
+    Path(path).write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
+
+
+def _ffill(t_src: Array, v_src: Array, t: Array) -> Array:
+    """Value of the last sample at or before each t (NaN before the first)."""
+    v_src = np.asarray(v_src, dtype=float)
+    if len(t_src) == 0:
+        return np.full((len(t),) + v_src.shape[1:], np.nan)
+    idx = np.searchsorted(np.asarray(t_src), t, side="right") - 1
+    out = v_src[np.clip(idx, 0, None)].astype(float)
+    out[idx < 0] = np.nan
+    return out
+
+
+def write_timeseries(rec, path: Path) -> None:
+    """timeseries.csv at the control rate: time, phase, y, y_d and error per knife marker
+    coordinate; estimator (theta, ratio, excitation), feature prediction error and the blade
+    force held from their own rates; cut depth and deviation (NaN outside the cut phase)."""
+    t = np.asarray(rec.t)
+    y = np.asarray(rec.y)
+    yd = np.asarray(rec.y_d)
+    names = [f"{a}{i}" for i in range(1, 4) for a in ("u", "v")]
+    th = _ffill(rec.t_vis, np.asarray(rec.theta).reshape(-1, 2), t)
+    ra = _ffill(rec.t_vis, np.asarray(rec.ratio), t)
+    ex = _ffill(rec.t_vis, np.asarray(rec.excitation), t)
+    fe = _ffill(rec.t_vis, np.asarray([np.mean(f) for f in rec.feat_err]), t)
+    fo = _ffill(rec.t_obj, np.asarray(rec.force).reshape(-1, 3), t)
+    t_cut = [tt for tt, ph in zip(rec.t_obj, _phases_at(rec, rec.t_obj)) if ph == "cut"]
+    dep = _ffill(t_cut, np.asarray(rec.cut_depth), t)
+    dev = _ffill(t_cut, np.asarray(rec.cut_dev), t)
+    incut = np.array([p == "cut" for p in rec.phase])
+    dep[~incut] = np.nan
+    dev[~incut] = np.nan
+    header = (["t", "phase"] + [f"y_{n}" for n in names] + [f"yd_{n}" for n in names] + [f"err_{n}" for n in names]
+              + ["theta1", "theta2", "ratio", "excitation", "feature_err_m", "force_x", "force_y", "force_z",
+                 "cut_depth_m", "cut_deviation_m"])
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(header)
+        for k in range(len(t)):
+            row = [f"{t[k]:.4f}", rec.phase[k]]
+            row += [f"{v:.4f}" for v in y[k]] + [f"{v:.4f}" for v in yd[k]] + [f"{v:.4f}" for v in y[k] - yd[k]]
+            row += [f"{v:.6g}" for v in (th[k, 0], th[k, 1], ra[k], ex[k], fe[k], fo[k, 0], fo[k, 1], fo[k, 2],
+                                         dep[k], dev[k])]
+            wr.writerow(row)
+
+
+def _phases_at(rec, times) -> list[str]:
+    return [rec.world.phases.phase(float(tt)) for tt in times]
+
+
+def write_plots(rec, out: Path) -> list[Path]:
+    """The five PNG plots (see :data:`PLOTS`); returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    w = rec.world
+    s = w.scenario
+    t = np.asarray(rec.t)
+    y = np.asarray(rec.y)
+    yd = np.asarray(rec.y_d)
+    e = y - yd
+    cols = ["tab:red", "tab:green", "tab:blue"]
+    paths = []
+
+    def shade(ax):
+        ph = w.phases
+        for a, b, lab in ((0, ph.t_approach, "approach"), (ph.t_approach, ph.t_plunge, "plunge"),
+                          (ph.t_plunge, ph.t_cut, "cut"), (ph.t_cut, ph.t_end, "withdraw")):
+            if lab in ("plunge", "withdraw"):
+                ax.axvspan(a, b, color="0.92", zorder=0)
+
+    # Fig. 7: image errors
+    fig, axs = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    for i in range(3):
+        axs[0].plot(t, e[:, 2 * i], color=cols[i], lw=0.8, label=f"marker {i + 1}")
+        axs[1].plot(t, e[:, 2 * i + 1], color=cols[i], lw=0.8, label=f"marker {i + 1}")
+    for ax, lab in zip(axs, ("u", "v")):
+        shade(ax)
+        ax.set_ylabel(f"error in {lab} (px)")
+        ax.grid(alpha=0.3)
+    axs[0].legend(loc="upper right", fontsize=8)
+    axs[1].set_xlabel("time (s)")
+    fig.suptitle("Image tracking errors of the knife markers (y - y_d; grey: plunge, withdraw)")
+    fig.tight_layout()
+    paths.append(out / "image_errors.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    # Fig. 8: image trajectories
+    fig, ax = plt.subplots(figsize=(7, 5.5))
+    for i in range(3):
+        ax.plot(yd[:, 2 * i], yd[:, 2 * i + 1], "--", color=cols[i], lw=1.5, label=f"desired {i + 1}")
+        ax.plot(y[:, 2 * i], y[:, 2 * i + 1], "-", color=cols[i], lw=0.8, alpha=0.8, label=f"actual {i + 1}")
+    ax.set_xlim(0, w.camera.width)
+    ax.set_ylim(w.camera.height, 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    ax.legend(fontsize=7, ncol=3, loc="lower center")
+    ax.set_title("Desired and actual image trajectories of the knife markers")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    paths.append(out / "image_trajectories.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    # parameters
+    c = rec.controller
+    tv = np.asarray(rec.t_vis)
+    th = np.asarray(rec.theta).reshape(-1, 2)
+    fig, axs = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+    for k, name in enumerate(("theta1 = alpha k (-)", "theta2 = alpha m (s^2)")):
+        axs[k].plot(tv, th[:, k], color="tab:blue", label="estimate (eq. 11)")
+        axs[k].axhline(c.theta_nominal[k], color="k", ls="--", lw=1, label="nominal")
+        axs[k].set_ylabel(name)
+        axs[k].grid(alpha=0.3)
+        axs[k].legend(fontsize=8)
+    axs[2].plot(tv, np.asarray(rec.ratio), color="tab:orange", label="ratio used by the predictor")
+    axs[2].axhline(c.ratio_nominal, color="k", ls="--", lw=1, label="nominal")
+    axs[2].set_ylabel("theta2/theta1 (s^2)")
+    axs[2].set_xlabel("time (s)")
+    axs[2].grid(alpha=0.3)
+    axs[2].legend(fontsize=8)
+    fig.suptitle(f"Parameter estimates (mode {s.estimator.mode})")
+    fig.tight_layout()
+    paths.append(out / "parameters.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    # cut
+    fig, axs = plt.subplots(2, 1, figsize=(8, 6.5))
+    P = w.path_dense * 1e3
+    axs[0].plot(P[:, 0], P[:, 1], "k--", lw=1.2, label="desired path")
+    if rec.cut_material:
+        mat = np.asarray(rec.cut_material) * 1e3
+        axs[0].plot(mat[:, 0], mat[:, 1], color="tab:red", lw=1.5, label="achieved cut (X_R in material)")
+    fr = w.feat_rest * 1e3
+    axs[0].plot(fr[:, 0], fr[:, 1], "o", color="tab:red", mfc="none", label="feature markers")
+    hx, hy = s.object.size[0] * 500, s.object.size[1] * 500
+    axs[0].plot([-hx, hx, hx, -hx, -hx], [-hy, -hy, hy, hy, -hy], color="0.6", lw=1)
+    axs[0].set_aspect("equal")
+    axs[0].set_xlabel("x (mm, material)")
+    axs[0].set_ylabel("y (mm)")
+    axs[0].legend(fontsize=8, loc="upper right")
+    axs[0].set_title("Top view in material coordinates")
+    if rec.cut_s:
+        axs[1].plot(np.asarray(rec.cut_s) * 1e3, np.asarray(rec.cut_depth) * 1e3, color="tab:red", label="achieved")
+    axs[1].axhline(s.path.depth * 1e3, color="k", ls="--", label="desired")
+    axs[1].set_xlabel("arc length along the path (mm)")
+    axs[1].set_ylabel("cutting depth (mm)")
+    axs[1].invert_yaxis()
+    axs[1].grid(alpha=0.3)
+    axs[1].legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out / "cut.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    # deformation
+    td = np.asarray(rec.feat_true_disp) * 1e3
+    pd = np.asarray(rec.feat_pred_disp) * 1e3
+    fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    n = td.shape[1] if td.ndim == 3 else 0
+    cmap = plt.get_cmap("viridis")
+    for k, ax in enumerate(axs):
+        for i in range(n):
+            col = cmap(i / max(n - 1, 1))
+            ax.plot(tv, td[:, i, k], color=col, lw=1.2, label=f"true {i + 1}" if k == 0 else None)
+            ax.plot(tv, pd[:, i, k], "--", color=col, lw=1.0)
+        ax.set_ylabel(f"{'xyz'[k]} displacement (mm)")
+        ax.grid(alpha=0.3)
+    axs[0].legend(fontsize=7, ncol=4, title="solid: true, dashed: predicted", title_fontsize=7)
+    axs[2].set_xlabel("time (s)")
+    fig.suptitle("Feature marker displacement from the rest shape: predicted vs true")
+    fig.tight_layout()
+    paths.append(out / "deformation.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
+
+
+class VideoWriter:
+    """camera.mp4 (H.264 through imageio-ffmpeg) with overlays; camera.gif if no encoder.
+
+    Overlays: desired knife-marker positions (blue circles, as in the paper's video), detected
+    markers (small crosses), the controller's predicted path (thin cyan polyline)."""
+
+    def __init__(self, path: Path, fps: float):
+        import imageio.v2 as iio
+
+        self.path = Path(path)
+        self.fps = fps
+        self._frames_gif: list | None = None
+        try:
+            self._w = iio.get_writer(str(self.path), fps=fps, codec="libx264", macro_block_size=1,
+                                     quality=7)
+        except Exception:  # no ffmpeg: keep frames for a GIF
+            self._w = None
+            self.path = self.path.with_suffix(".gif")
+            self._frames_gif = []
+        self.count = 0
+
+    def __call__(self, t, img, y_d, knife_uv, feat_uv, path_uv) -> None:
+        import cv2
+
+        f = img.copy()
+        pts = np.asarray(path_uv)
+        ok = np.all(np.isfinite(pts), axis=1)
+        if ok.sum() >= 2:
+            cv2.polylines(f, [np.round(pts[ok] * 16).astype(np.int32)], False, (255, 255, 0), 1, cv2.LINE_AA, 4)
+        for u, v in np.asarray(y_d).reshape(3, 2):
+            cv2.circle(f, (int(round(u * 16)), int(round(v * 16))), 9 * 16, (255, 60, 0), 2, cv2.LINE_AA, 4)
+        for uv in list(np.asarray(knife_uv)) + list(np.asarray(feat_uv)):
+            if np.all(np.isfinite(uv)):
+                c = (int(round(uv[0])), int(round(uv[1])))
+                cv2.drawMarker(f, c, (255, 255, 255), cv2.MARKER_CROSS, 7, 1)
+        cv2.putText(f, f"t = {t:5.2f} s", (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+        rgb = f[:, :, ::-1]
+        if self._w is not None:
+            self._w.append_data(rgb)
+        else:
+            self._frames_gif.append(rgb[::2, ::2].copy())
+        self.count += 1
+
+    def close(self) -> Path:
+        if self._w is not None:
+            self._w.close()
+        else:
+            import imageio.v2 as iio
+
+            iio.mimsave(str(self.path), self._frames_gif, duration=1.0 / self.fps)
+        return self.path
+
+
+def summary_table(m: dict[str, Any]) -> str:
+    """A short text table of the key metrics."""
+    def f(v, nd=3):
+        return "n/a" if v is None else f"{v:.{nd}f}"
+    rows = [
+        ("status", m["status"]),
+        ("image error rms, last 2 s (px)", f(m["image_error_px"]["rms_last_2s"])),
+        ("cut depth error rms / max (mm)", f"{f(m['cut']['depth_error_mm']['rms'])} / {f(m['cut']['depth_error_mm']['max'])}"),
+        ("path deviation rms / max (mm)", f"{f(m['cut']['path_deviation_mm']['rms'])} / {f(m['cut']['path_deviation_mm']['max'])}"),
+        ("cut length (mm)", f(m["cut"]["length_mm"], 1)),
+        ("feature prediction error rms (mm)", f(m["estimate"]["feature_prediction_error_mm"]["rms"])),
+        ("ratio theta2/theta1 est / nominal", f"{m['estimate']['ratio_final']:.3e} / {m['estimate']['ratio_nominal']:.3e}"),
+        ("identity swaps", str(m["vision"]["identity_swaps"])),
+        ("realtime factor", f(m["timing"]["realtime_factor"], 2)),
+    ]
+    wd = max(len(a) for a, _ in rows)
+    return "\n".join(f"  {a:<{wd}}  {b}" for a, b in rows)
