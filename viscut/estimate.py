@@ -26,11 +26,15 @@ Update laws
   theta_hat(t) = theta_hat(t-1) - Gamma W^T B e with scalar Gamma and B. Kept for reproduction;
   a scalar Gamma cannot learn alpha k (its column of W is ~1e-4 times the other; FIELD-NOTES).
 * ``gradient`` (default among the gradient laws): the same law with the per-parameter scaled,
-  normalised gain Gamma = gamma S^2 / (1 + tr(S W^T B W S)), S = diag(s1, s2) the parameter
+  normalised gain Gamma = gamma S^2 / (tr(S W^T B W S) + eps), S = diag(s1, s2) the parameter
   scales (the nominal theta), 0 < gamma < 2. It is eq. (11) with Gamma chosen per
   parameter and normalised by the regressor's energy (a normalised LMS step in the scaled
-  coordinates theta/s), so the step is stable for any image scale.
-* ``rls``: recursive least squares with exponential forgetting on the same regression.
+  coordinates theta/s). FIELD-NOTES wrote the normaliser as 1 + tr(...), which assumes a
+  regressor of order one; e here is in px m, so viscut uses eps = 1e-3 max_t tr(...) and the
+  law is independent of the image and length units.
+* ``rls``: recursive least squares with exponential forgetting on the same regression, in the
+  scaled coordinates; the initial covariance is ``rls_p0`` over the first informative
+  sample's information (a prior worth 1/rls_p0 samples, whatever the units).
 * ``known`` / ``none``: no estimation (theta_hat fixed at the nominal / at theta0).
 
 Every update keeps theta_hat inside the explicit model's stability bound theta1 max_degree < 1
@@ -94,7 +98,7 @@ class EstimatorConfig:
     gamma_paper: float = 6e-9
     B: float = 0.1
     forgetting: float = 0.99
-    rls_p0: float = 1e4  # initial covariance in the scaled coordinates
+    rls_p0: float = 1e4  # initial covariance, relative to the first sample's information
     max_degree: int = 26  # for the stability bound theta1 * max_degree < 1
     window: int = 10  # samples in the excitation window
     theta_known: tuple[float, float] | None = None
@@ -126,7 +130,9 @@ class Estimator:
         self._s = np.array(c.scale, dtype=float)
         if np.any(self._s <= 0):
             raise ValueError("parameter scales must be > 0")
-        self._P = np.eye(2) * c.rls_p0
+        self._P = np.eye(2)
+        self._P_init = False
+        self._tr_max = 0.0
         self._win = deque(maxlen=c.window)
 
     @property
@@ -167,10 +173,18 @@ class Estimator:
         if c.mode == "gradient_paper":
             new = self.theta - c.gamma_paper * c.B * (W.T @ e)
         elif c.mode == "gradient":
-            norm = 1.0 + c.B * float(np.sum(Ws * Ws))
+            tr = float(np.sum(Ws * Ws))
+            self._tr_max = max(self._tr_max, tr)
+            norm = c.B * (tr + 1e-3 * self._tr_max) + 1e-300
             new = self.theta - (c.gamma / norm) * c.B * self._s * (Ws.T @ e)
         else:  # rls in scaled coordinates on y = -e0 = Ws phi
             lam = c.forgetting
+            if not self._P_init:
+                tr = float(np.sum(Ws * Ws))
+                if tr == 0.0:
+                    return self.theta.copy()
+                self._P = np.eye(2) * (c.rls_p0 / (tr / 2.0))
+                self._P_init = True
             phi = self.theta / self._s
             PW = self._P @ Ws.T
             Sm = lam * np.eye(len(e0)) + Ws @ PW

@@ -46,6 +46,29 @@ class CardinalSpline:
         m[-1] = (P[-1] - P[-2]) / (t[-1] - t[-2])
         self.knots, self.values, self.tangents = t, P, (1.0 - tension) * m
         self.clamp = clamp
+        # power-basis coefficients per segment, in the local variable s = (t - t_i) / h_i
+        h = np.diff(t)[:, None]
+        p0, p1 = P[:-1], P[1:]
+        m0, m1 = self.tangents[:-1] * h, self.tangents[1:] * h
+        self._c = np.stack([2 * p0 - 2 * p1 + m0 + m1, -3 * p0 + 3 * p1 - 2 * m0 - m1, m0, p0])  # (4, k-1, d)
+        self._h = h[:, 0]
+        self._klist = t.tolist()
+
+    def eval3(self, t: float) -> tuple[Array, Array, Array]:
+        """Value, first and second derivative at one scalar t (fast path for control loops)."""
+        import bisect
+
+        k = self._klist
+        tc = min(max(t, k[0]), k[-1]) if self.clamp else t
+        i = min(max(bisect.bisect_right(k, tc) - 1, 0), len(k) - 2)
+        h = self._h[i]
+        s = (tc - k[i]) / h
+        a, b, c, d = self._c[:, i]
+        y = ((a * s + b) * s + c) * s + d
+        if self.clamp and (t < k[0] or t > k[-1]):
+            z = np.zeros_like(y)
+            return y, z, z
+        return y, ((3 * a * s + 2 * b) * s + c) / h, (6 * a * s + 2 * b) / (h * h)
 
     @property
     def dim(self) -> int:

@@ -160,7 +160,7 @@ class ImagePlan:
         self.spline = CardinalSpline(times, y, tension, clamp=True)
 
     def __call__(self, t: float) -> tuple[Array, Array, Array]:
-        return self.spline(t), self.spline(t, 1), self.spline(t, 2)
+        return self.spline.eval3(float(t))
 
 
 class _Blend:

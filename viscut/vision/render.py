@@ -123,8 +123,11 @@ def add_noise(img: NDArray[np.uint8], sigma: float, rng: np.random.Generator | N
     if sigma > 0:
         if rng is None:
             raise ValueError("image noise needs a numpy.random.Generator")
-        noisy = out.astype(np.float32) + rng.normal(0.0, sigma, out.shape).astype(np.float32)
-        out = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        noise = rng.standard_normal(out.shape, dtype=np.float32)
+        noise *= np.float32(sigma)
+        noise += out
+        np.rint(noise, out=noise)
+        out = np.clip(noise, 0, 255).astype(np.uint8)
     return out
 
 

@@ -1,0 +1,277 @@
+"""Estimator (eq. 8-11), equilibrium ratio, deformation predictor, splines and the planner."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.interpolate import CubicHermiteSpline
+
+from viscut.camera import Camera, intrinsic_matrix, project
+from viscut.deform import delta_sum, explicit_step, from_mesh
+from viscut.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
+from viscut.geometry import inv_T, look_at
+from viscut.mesh import box_mesh
+from viscut.plan import CardinalSpline, PathPrediction, Phases, Planner, PosePlan, knife_pose
+
+THETA = np.array([0.03, 3.06e-6])
+
+
+def one_step_plant(n_rest=16, n_plunge=16, n_cut=400, noise_px=0.0, seed=0):
+    """The paper's own model (eq. 1) with known theta*, a knife modelled as prescribed
+    displacements of the top nodes under it (3 mm down, then along x). Returns per sample the
+    regressor inputs: M_o, image points p(t), true P(t-1), neighbour sums S, gravity."""
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.01)
+    rng = np.random.default_rng(seed)
+    top = np.flatnonzero(np.isclose(mesh.node_rest[:, 2], mesh.top_z))
+    rest = mesh.node_rest
+    knife = top[(np.abs(rest[top, 1]) < 1e-9) & (np.abs(rest[top, 0] + 0.03) < 0.011)]
+    fixed = mesh.node_fixed.copy()
+    fixed[knife] = True
+    model = replace(from_mesh(mesh, 1.0), node_fixed=fixed)
+    feats = top[(np.abs(np.abs(rest[top, 1]) - 0.01) < 1e-9) & (np.abs(rest[top, 0]) <= 0.05)]
+    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.0, -0.38, 0.35), (0, 0, 0.03), (0, 0, 1)),
+                 640, 480)
+    M = cam.M()
+    pos = rest.copy()
+    samples = []
+    N = n_rest + n_plunge + n_cut
+    for k in range(N):
+        prev = pos.copy()
+        if k >= n_rest:
+            a = min((k - n_rest + 1) / n_plunge, 1.0)
+            b = max(k - n_rest - n_plunge + 1, 0) / n_cut
+            pos[knife] = rest[knife] + np.array([0.02 * b, 0.0, -0.003 * a])
+        with_knife = prev.copy()
+        with_knife[knife] = pos[knife]
+        S = delta_sum(model, with_knife, weight=np.ones(model.n_springs))
+        pos = explicit_step(model, with_knife, THETA)
+        p = project(M, pos[feats])[0] + rng.normal(0.0, noise_px, (len(feats), 2))
+        samples.append((p, prev[feats], S[feats]))
+    return M, samples, model, n_rest
+
+
+def run_estimator(cfg, M, samples):
+    est = Estimator(cfg)
+    hist = []
+    exc = []
+    for p, P_prev, S in samples:
+        e0, W = regressor(M, p, P_prev, S, np.array([0.0, 0.0, -9.81]))
+        est.update(e0, W)
+        hist.append(est.theta.copy())
+        exc.append(est.excitation)
+    return np.array(hist), np.array(exc), est
+
+
+def first_within(hist, tol=0.01):
+    rel = np.abs(hist / THETA - 1).max(axis=1)
+    ok = rel < tol
+    # first sample after which it stays within tol
+    for k in range(len(ok)):
+        if ok[k:].all():
+            return k
+    return None
+
+
+def test_identification_rls_and_scaled_gradient():
+    M, samples, model, n_rest = one_step_plant()
+    scale = (0.02, 2e-6)  # nominal guesses, not the truth
+    h_rls, _, _ = run_estimator(EstimatorConfig("rls", scale=scale, forgetting=0.99, max_degree=14), M, samples)
+    h_gr, _, _ = run_estimator(EstimatorConfig("gradient", scale=scale, gamma=1.0, max_degree=14), M, samples)
+    k_rls = first_within(h_rls)
+    k_gr = first_within(h_gr)
+    print(f"within 1 % for good from sample {k_rls} (RLS) and {k_gr} (scaled gradient); the knife starts at "
+          f"{n_rest} (the model's own sag transient at rest already excites it)")
+    assert k_rls is not None and k_rls - n_rest <= 30
+    assert k_gr is not None and k_gr - n_rest <= 300
+
+
+def test_printed_scalar_gain_does_not_learn_alpha_k():
+    M, samples, model, n_rest = one_step_plant(n_cut=100)
+    h, _, _ = run_estimator(EstimatorConfig("gradient_paper", gamma_paper=6e-9, B=0.1, max_degree=14), M, samples)
+    assert abs(h[-1, 0]) < 0.1 * THETA[0]  # theta1 stays near 0 (FIELD-NOTES)
+
+
+def test_at_rest_nothing_moves_and_excitation_is_zero():
+    M, samples, model, n_rest = one_step_plant(n_rest=16, n_plunge=1, n_cut=1)
+    rest = samples[:1]  # the first sample: the model at rest, theta0 = 0 (no gravity step yet)
+    # a static object with theta0 = 0: P(t) = P(t-1), S = 0 -> e = 0 exactly
+    p, P_prev, S = rest[0]
+    p_static = project(M, P_prev)[0]
+    for mode in ("rls", "gradient", "gradient_paper"):
+        est = Estimator(EstimatorConfig(mode, scale=(0.02, 2e-6), max_degree=14))
+        for _ in range(10):
+            e0, W = regressor(M, p_static, P_prev, np.zeros_like(P_prev), np.array([0, 0, -9.81]))
+            assert np.allclose(est.error(e0, W), 0.0, atol=1e-9)
+            est.update(e0, W)
+        assert np.all(np.abs(est.theta) <= 1e-9 * np.array([0.02, 2e-6])), (mode, est.theta)  # round-off only
+        # S = 0 at rest: the regressor has rank 1 (only gravity), so the excitation is 0
+        assert est.excitation < 1e-12, mode
+
+
+def test_noise_does_not_diverge_and_masks_drop_rows():
+    M, samples, model, n_rest = one_step_plant(n_cut=150, noise_px=0.5, seed=4)
+    for mode in ("rls", "gradient", "gradient_paper"):
+        est = Estimator(EstimatorConfig(mode, scale=(0.02, 2e-6), max_degree=14))
+        rng = np.random.default_rng(1)
+        for p, P_prev, S in samples:
+            mask = rng.random(len(p)) > 0.1
+            p = p.copy()
+            p[~mask] = np.nan  # missing markers: NaN rows must not reach theta
+            e0, W = regressor(M, p, P_prev, S, np.array([0, 0, -9.81]))
+            est.update(e0, W, mask)
+            assert np.all(np.isfinite(est.theta))
+            assert 0.0 <= est.theta[0] <= est.theta1_max and est.theta[1] >= 0.0
+    assert est.samples == len(samples)
+
+
+def test_theta_clip_is_reported():
+    est = Estimator(EstimatorConfig("gradient", scale=(1.0, 1e-6), gamma=1.9, max_degree=14))
+    # a regression that pulls theta1 far beyond the stability bound
+    W = np.array([[1.0, 0.0], [0.0, 1.0]])
+    for _ in range(20):
+        est.update(np.array([-10.0, 0.0]), W)
+    assert est.theta[0] == pytest.approx(est.theta1_max)
+    assert est.clipped > 0
+
+
+def test_equilibrium_ratio_within_5_percent_under_noise():
+    """Default scenario's object: plant with +-20 % stiffness variation settles under gravity;
+    30 frames of 0.5 px noisy marker projections give the ratio within 5 %."""
+    from viscut.predict import DeformationPredictor
+    from viscut.scenario import default_scenario
+    from viscut.sim import build_world, make_plant_object, nominal_theta
+
+    s = default_scenario()
+    w = build_world(s)
+    plant = make_plant_object(w, np.random.default_rng(7))
+    plant.settle(None)
+    true = w.feat_embed.positions(w.mesh, plant.node_pos)
+    th = nominal_theta(w)
+    r_nom = th[1] / th[0]
+    pred = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain, w.feat_embed,
+                                w.traj_embed, gravity=w.gravity_obj)
+    U = pred.unit_displacement(r_nom)
+    d = true - w.feat_rest
+    r_true = float(np.sum(U * d) / np.sum(U * U))  # the best homogeneous ratio for this plant
+    rng = np.random.default_rng(0)
+    M = w.M_obj
+    p = np.array([project(M, true)[0] + rng.normal(0, 0.5, (len(true), 2)) for _ in range(30)])
+    r, sig = equilibrium_ratio(M, p, w.feat_rest, U)
+    print(f"ratio estimate {r:.4e} vs true {r_true:.4e} ({100 * (r / r_true - 1):+.2f} %), nominal {r_nom:.4e}")
+    assert abs(r / r_true - 1) < 0.05
+
+
+def test_predictor_beats_zero_parameter_prediction():
+    """Plant at equilibrium (+-20 % stiffness), knife along the rest plan: the default
+    predictor's feature error is <= 20 % of the zero-parameter prediction's (markers assumed
+    to stay where they were first seen). The paper's one step per sample is reported."""
+    from viscut.predict import DeformationPredictor
+    from viscut.scenario import default_scenario
+    from viscut.sim import build_world, make_plant_object
+    from viscut.sim.controller_side import ControllerSide
+
+    s = default_scenario()
+    w = build_world(s)
+    plant = make_plant_object(w, np.random.default_rng(1))
+    plant.settle(None)
+    c = ControllerSide(w, w.q0, 1e-3)
+    pp = PosePlan(c._rest_pred, w.phases, w.T0_obj_knife, s.path.depth)
+    res = {}
+    for iters in (0, 1):
+        pr = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain, w.feat_embed,
+                                  w.traj_embed, ratio=c.ratio_nominal, iterations=iters, gravity=w.gravity_obj)
+        res[iters] = pr
+    p0 = project(w.M_obj, w.feat_embed.positions(w.mesh, plant.node_pos))[0]
+    for pr in res.values():
+        pr.start(p0, w.M_obj)
+    init = w.feat_embed.positions(w.mesh, plant.node_pos)
+    errs = {0: [], 1: [], "zero": []}
+    for t in np.arange(1.0, 4.0, 1 / 30):
+        T = pp(t)
+        plant.settle(T, t)
+        truth = w.feat_embed.positions(w.mesh, plant.node_pos)
+        for k, pr in res.items():
+            pr.update(T, t)
+            errs[k].append(np.linalg.norm(pr.features_now() - truth, axis=1))
+        errs["zero"].append(np.linalg.norm(init - truth, axis=1))
+    last = slice(-30, None)  # the last second, after convergence
+    rms = {k: float(np.sqrt(np.mean(np.square(v[last])))) for k, v in errs.items()}
+    frac = rms[0] / rms["zero"]
+    print(f"feature error rms: predictor {rms[0] * 1e3:.3f} mm, one step/sample {rms[1] * 1e3:.3f} mm, "
+          f"zero-parameter {rms['zero'] * 1e3:.3f} mm; ratio {frac:.2f} (one-step {rms[1] / rms['zero']:.2f})")
+    assert rms["zero"] > 1e-4  # the knife moved the markers
+    assert frac <= 0.2
+
+
+def test_cardinal_spline_matches_scipy_and_is_c1():
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.2, 1.0, 9))
+    P = rng.normal(size=(9, 3))
+    for c in (0.0, 0.4, 1.0):
+        sp = CardinalSpline(t, P, c)
+        m = np.empty_like(P)
+        m[1:-1] = (P[2:] - P[:-2]) / (t[2:] - t[:-2])[:, None]
+        m[0] = (P[1] - P[0]) / (t[1] - t[0])
+        m[-1] = (P[-1] - P[-2]) / (t[-1] - t[-2])
+        ref = CubicHermiteSpline(t, P, (1 - c) * m)
+        ts = np.linspace(t[0], t[-1], 777)
+        for nu in (0, 1, 2):
+            assert np.allclose(sp(ts, nu), ref(ts, nu), atol=1e-12, rtol=0), (c, nu)
+        assert np.allclose(sp(t), P, atol=1e-14)
+        eps = 1e-9
+        for tk in t[1:-1]:
+            assert np.allclose(sp(tk - eps, 1), sp(tk + eps, 1), atol=1e-6)
+
+
+def test_knife_pose_orthonormal_depth_and_projection():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        a = rng.normal(size=3) * 0.2 + [0, 0, 1]
+        tg = rng.normal(size=3)
+        R = rng.normal(size=3) * 0.05
+        T = knife_pose(R, tg, a, 0.01)
+        Rm = T[:3, :3]
+        assert np.allclose(Rm.T @ Rm, np.eye(3), atol=1e-12) and np.linalg.det(Rm) == pytest.approx(1.0)
+        an = a / np.linalg.norm(a)
+        assert np.allclose(T[:3, 2], an, atol=1e-12)
+        assert abs((R - T[:3, 3]) @ an - 0.01) < 1e-9
+        assert np.linalg.norm(np.cross(R - T[:3, 3], an)) < 1e-9
+    # eq. (13)-(15): the planner's projected markers equal the camera's projection
+    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
+                 640, 480)
+    T_wo = np.eye(4)
+    T_wo[:3, 3] = (0.45, 0.0, 0.0)
+    Xk = np.array([[0.02, 0, 0.09], [-0.1, 0, 0.09], [-0.04, -0.05, 0.14]])
+    pl = Planner(cam.M(), T_wo, Xk, Phases(1, 1, 2, 1), 0.01, np.eye(4))
+    T = knife_pose([0.01, 0.0, 0.04], [1, 0.2, 0], [0, 0.1, 1], 0.01)
+    X = (T_wo @ T)[:3, :3] @ Xk.T
+    X = X.T + (T_wo @ T)[:3, 3]
+    assert np.allclose(pl.markers_image(T), cam.project(X)[0].ravel(), atol=1e-12)
+
+
+def test_replanning_is_continuous():
+    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
+                 640, 480)
+    T_wo = np.eye(4)
+    T_wo[:3, 3] = (0.45, 0.0, 0.0)
+    Xk = np.array([[0.02, 0, 0.09], [-0.1, 0, 0.09], [-0.04, -0.05, 0.14]])
+    sig = np.linspace(0, 0.1, 11)
+    pts = np.column_stack([sig - 0.05, np.zeros(11), np.full(11, 0.04)])
+    nrm = np.tile([0.0, 0.0, 1.0], (11, 1))
+    T0 = knife_pose(pts[0] + [0, 0, 0.05], [1, 0, 0], [0, 0, 1], 0.0)
+    pl = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.05)
+    pl.replan(0.0, PathPrediction(sig, pts, nrm))
+    t_s = 1.3
+    before = pl(t_s - 1e-9)
+    bump = pts + np.array([0.0, 0.002, -0.003])  # a perturbed prediction
+    pl.replan(t_s, PathPrediction(sig, bump, nrm))
+    after = pl(t_s)
+    assert np.allclose(before[0], after[0], atol=1e-5)  # y_d continuous
+    assert np.allclose(before[1], after[1], atol=1e-3)  # yd_d continuous
+    later = pl(t_s + 0.2)[0]
+    pl2 = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.05)
+    pl2.replan(t_s, PathPrediction(sig, bump, nrm))
+    assert np.allclose(later, pl2(t_s + 0.2)[0], atol=1e-9)  # the new plan has taken over
+    assert np.abs(later - pl.plan.old(t_s + 0.2)[0]).max() > 1.0  # and it differs from the old

@@ -1,0 +1,123 @@
+"""The closed loop end to end on a short scenario: metrics, determinism, run folder, ablation."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHORT = [
+    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
+    "path.approach=0.4", "path.plunge=0.5", "path.duration=1.5", "path.withdraw=0.3",
+    "object.markers.count=4",
+]
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def sets(extra=()):
+    out = []
+    for s in list(SHORT) + list(extra):
+        out += ["--set", s]
+    return out
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    r = run_cli("run", "--out", str(d / "a"), *sets())
+    assert r.returncode == 0, r.stderr
+    return d, r
+
+
+def load(d):
+    return json.loads((Path(d) / "metrics.json").read_text())
+
+
+def test_short_run_meets_the_targets(short_run):
+    d, r = short_run
+    m = load(d / "a")
+    print(json.dumps(m, indent=1))
+    assert m["status"] == "completed"
+    assert m["image_error_px"]["rms_last_2s"] <= 1.0
+    assert m["cut"]["depth_error_mm"]["rms"] <= 1.0
+    assert m["cut"]["path_deviation_mm"]["rms"] <= 1.0
+    assert m["cut"]["length_mm"] > 30.0  # the 40 mm path was cut
+    assert m["vision"]["identity_swaps"] == 0
+    assert "realtime factor" in r.stdout and "metrics.json" in r.stdout  # the summary
+
+
+def test_same_seed_same_metrics(short_run, tmp_path):
+    d, _ = short_run
+    r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", *sets())
+    assert r.returncode == 0, r.stderr
+    a, b = load(d / "a"), load(tmp_path / "b")
+    a.pop("timing"), b.pop("timing")
+    assert a == b
+
+
+def test_compensation_matters(short_run, tmp_path):
+    d, _ = short_run
+    r = run_cli("run", "--out", str(tmp_path / "c"), "--no-video", *sets(["planner.compensate_deformation=false"]))
+    assert r.returncode == 0, r.stderr
+    on, off = load(d / "a"), load(tmp_path / "c")
+    print("depth rms on/off", on["cut"]["depth_error_mm"]["rms"], off["cut"]["depth_error_mm"]["rms"])
+    assert off["cut"]["depth_error_mm"]["rms"] >= 2.0 * on["cut"]["depth_error_mm"]["rms"]
+
+
+def test_noise_and_dropouts(tmp_path):
+    r = run_cli("run", "--out", str(tmp_path / "n"), "--no-video",
+                *sets(["noise.pixel_sigma=0.5", "noise.dropout=0.05", "seed=3"]))
+    assert r.returncode == 0, r.stderr
+    m = load(tmp_path / "n")
+    assert m["status"] == "completed"
+    assert m["vision"]["identity_swaps"] == 0
+    assert m["vision"]["feature_found_fraction"] < 1.0  # the dropouts happened
+    assert m["image_error_px"]["rms_last_2s"] <= 0.5
+    assert m["cut"]["depth_error_mm"]["rms"] <= 2.0 and m["cut"]["path_deviation_mm"]["rms"] <= 2.0
+
+
+def test_run_folder_has_plots_with_data_and_video(short_run):
+    import imageio.v2 as iio
+
+    from viscut.report import PLOTS
+
+    d, _ = short_run
+    a = d / "a"
+    for name in ["metrics.json", "scenario.toml", "timeseries.csv", "camera.mp4", *PLOTS]:
+        assert (a / name).is_file(), name
+    for name in PLOTS:
+        img = iio.imread(a / name)[:, :, :3].astype(int)
+        # coloured (non-grey) pixels: data lines, not just axes and text
+        chroma = img.max(axis=2) - img.min(axis=2)
+        assert np.count_nonzero(chroma > 60) > 500, name
+    rd = iio.get_reader(a / "camera.mp4")
+    n = sum(1 for _ in rd)
+    assert n >= 60  # ~2.7 s at 30 Hz
+    ts = np.genfromtxt(a / "timeseries.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert len(ts) > 2000 and np.isfinite(ts["err_u1"]).all()
+
+
+def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
+    d, _ = short_run
+    r = run_cli("run", "--out", str(d / "a"))
+    assert r.returncode == 2 and "--force" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("run", "--out", str(tmp_path / "x"), "--set", "rates.vision_hz=-3")
+    assert r.returncode == 2 and "rates.vision_hz" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "x" / "metrics.json").exists()
+
+
+def test_ablate_writes_four_rows(tmp_path):
+    r = run_cli("ablate", "--out", str(tmp_path / "abl"), "--duration", "1.6", *sets())
+    assert r.returncode == 0, r.stderr
+    j = json.loads((tmp_path / "abl" / "ablation.json").read_text())
+    assert [row["variant"] for row in j["rows"]] == ["full", "no_compensation", "known_parameters",
+                                                      "second_estimator"]
+    md = (tmp_path / "abl" / "ablation.md").read_text()
+    assert md.count("\n| ") == 5  # header + 4 rows

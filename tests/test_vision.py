@@ -1,0 +1,176 @@
+"""Vision: rendering, detection against known projections, tracking, video, CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from viscut.camera import Camera, intrinsic_matrix
+from viscut.geometry import look_at
+from viscut.mesh import box_mesh, embed_top
+from viscut.vision.markers import Tracker, detect
+from viscut.vision.render import SceneView, render
+
+K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
+
+
+def scene(cam_pos, n=7, radius=0.003, knife=True):
+    """A box with red discs on its top and three green spheres above it (world = object)."""
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.01)
+    xs = np.linspace(-0.05, 0.05, n)
+    ys = np.where(np.arange(n) % 2 == 0, 0.012, -0.012)
+    emb = embed_top(mesh, np.column_stack([xs, ys]))
+    pos = mesh.node_rest.copy()
+    c = emb.positions(mesh, pos)
+    nrm = emb.normals(mesh, pos)
+    km = np.array([[0.0, 0.0, 0.10], [-0.05, 0.0, 0.10], [-0.02, -0.03, 0.13]]) if knife else None
+    blade = np.array([[0.0, 0.0, 0.06], [-0.02, 0.0, 0.06], [-0.02, 0.0, 0.09], [0.0, 0.0, 0.09]]) if knife else None
+    cam = Camera(K, look_at(cam_pos, (0.0, 0.0, 0.03), (0, 0, 1)), 640, 480)
+    view = SceneView(pos, mesh.surf_tris, c, nrm, radius, blade, km, 0.006)
+    return cam, view
+
+
+def errors(cam, view, img):
+    d = detect(img)
+    out = {}
+    for col, X in (("red", view.feature_centres), ("green", view.knife_markers)):
+        truth = cam.project(X)[0]
+        found = d.points(col)
+        if len(found) == 0:
+            out[col] = (np.inf, 0)
+            continue
+        dist = np.linalg.norm(truth[:, None] - found[None], axis=2)
+        nearest = dist.min(axis=1)
+        out[col] = (float(np.sqrt(np.mean(nearest**2))), len(found))
+    return out
+
+
+@pytest.mark.parametrize("cam_pos,label", [((0.0, -0.42, 0.36), "default"), ((0.0, -0.45, 0.24), "steep")])
+def test_detection_error_under_noise(cam_pos, label):
+    cam, view = scene(cam_pos)
+    rng = np.random.default_rng(3)
+    errs = {"red": [], "green": []}
+    for _ in range(5):
+        img = render(cam, view, noise_sigma=5.0, rng=rng)
+        e = errors(cam, view, img)
+        for col in errs:
+            rms, n = e[col]
+            assert n == (7 if col == "red" else 3), f"{label}: {col} found {n}"
+            errs[col].append(rms)
+    for col, v in errs.items():
+        rms = float(np.sqrt(np.mean(np.square(v))))
+        print(f"{label}: {col} centroid rms {rms:.3f} px")
+        assert rms <= 0.3, f"{label}: {col} centroid rms {rms:.3f} px > 0.3"
+
+
+def test_noise_free_centroid_bias_is_small():
+    """The projected disc/sphere centroid differs from the projected centre by < 0.15 px."""
+    cam, view = scene((0.0, -0.42, 0.36))
+    e = errors(cam, view, render(cam, view))
+    assert e["red"][0] < 0.15 and e["green"][0] < 0.15, e
+
+
+def test_rendering_occludes_and_is_seeded():
+    cam, view = scene((0.0, -0.42, 0.36))
+    a = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(1))
+    b = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(1))
+    c = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(2))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    # a marker on the far (bottom) face is hidden by the box
+    v2 = SceneView(view.surface_pts, view.surface_tris, np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, -1.0]]),
+                   0.005)
+    assert len(detect(render(cam, v2)).points("red")) == 0
+
+
+def test_tracker_distractor_and_occlusion():
+    """A right-coloured blob of the wrong size is rejected, a nearby one is not assigned, a
+    hidden marker is reported missing and found again; identities never swap."""
+    cam, view = scene((0.0, -0.42, 0.36), knife=False)
+    truth = cam.project(view.feature_centres)[0]
+    tr = Tracker(7)
+    tr.init(truth)
+    for k in range(12):
+        img = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(k))
+        # a large red distractor far from the markers, a tiny one 3 px from marker 2
+        cv2.circle(img, (60, 60), 25, (30, 20, 210), -1)
+        u, v = truth[2]
+        cv2.circle(img, (int(u + 12), int(v + 3)), 1, (30, 20, 210), -1)
+        hidden = 4 if 3 <= k < 7 else None
+        if hidden is not None:  # cover marker 4 with a grey patch (the knife)
+            u4, v4 = truth[4]
+            cv2.rectangle(img, (int(u4 - 10), int(v4 - 10)), (int(u4 + 10), int(v4 + 10)), (180, 180, 185), -1)
+        uv, vis = tr.update(k / 30.0, detect(img).points("red"))
+        for i in range(7):
+            if i == hidden:
+                assert not vis[i] and np.all(np.isnan(uv[i]))
+            else:
+                assert vis[i], f"frame {k}: marker {i} lost"
+                assert np.linalg.norm(uv[i] - truth[i]) < 0.5, f"frame {k}: marker {i} swapped or wrong"
+
+
+def test_video_round_trip(tmp_path):
+    """A video written with OpenCV and read back by `viscut track` gives the same tracks as
+    detection on each frame."""
+    cam, view = scene((0.0, -0.42, 0.36))
+    path = tmp_path / "clip.avi"
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 30.0, (640, 480))
+    assert wr.isOpened()
+    rng = np.random.default_rng(0)
+    base_pts = view.feature_centres.copy()
+    for k in range(8):
+        view.feature_centres = base_pts + np.array([0.0005 * k, 0.0, 0.0])
+        wr.write(render(cam, view, noise_sigma=2.0, rng=rng))
+    wr.release()
+    out = tmp_path / "tracks.csv"
+    r = subprocess.run([sys.executable, "-m", "viscut.cli", "track", str(path), "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rows = np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    cap = cv2.VideoCapture(str(path))
+    k = 0
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        d = detect(img)
+        for col in ("red", "green"):
+            mine = rows[(rows["frame"] == k) & (rows["colour"] == col)]
+            assert mine["visible"].all()
+            got = np.column_stack([mine["u"], mine["v"]])
+            det = d.points(col)
+            dist = np.linalg.norm(got[:, None] - det[None], axis=2).min(axis=1)
+            assert dist.max() < 1e-3
+        k += 1
+    assert k == 8
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True)
+
+
+def test_detect_json_and_bad_input(tmp_path):
+    cam, view = scene((0.0, -0.42, 0.36))
+    p = tmp_path / "f.png"
+    cv2.imwrite(str(p), render(cam, view))
+    r = run_cli("detect", str(p), "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    assert set(d) == {"red", "green"} and len(d["red"]) == 7 and len(d["green"]) == 3
+    truth = cam.project(view.knife_markers)[0]
+    got = np.array(d["green"])
+    assert np.linalg.norm(truth[:, None] - got[None], axis=2).min(axis=1).max() < 0.3
+    for args, word in (((str(tmp_path / "missing.png"),), "no such file"),
+                       ((str(tmp_path / "bad.png"),), "not a readable image")):
+        (tmp_path / "bad.png").write_text("not an image")
+        r = run_cli("detect", *args)
+        assert r.returncode == 2 and word in r.stderr and "Traceback" not in r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+    (tmp_path / "empty.avi").write_bytes(b"")
+    r = run_cli("track", str(tmp_path / "empty.avi"), "--out", str(tmp_path / "t.csv"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "t.csv").exists()
