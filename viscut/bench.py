@@ -1,4 +1,4 @@
-"""Benchmarks: ``viscut bench deform [--json]``.
+"""Benchmarks: ``viscut bench deform|vision|loop [--json]``.
 
 Timings are wall-clock on this machine, best of several repetitions; they are reported, not
 asserted (machines are noisy).
@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["bench_deform", "register"]
+__all__ = ["bench_deform", "bench_vision", "bench_loop", "register"]
 
 
 def _best(fn, reps: int) -> float:
@@ -79,6 +79,68 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             "jit_from_cache": bool(cache_hit)}
 
 
+def bench_vision(frames: int = 60) -> dict[str, Any]:
+    """Render the default scenario's first frame with sigma = 5 grey-level noise, then time
+    detection + tracking per frame and measure the centroid error against the true
+    projection of every marker centre."""
+    from .scenario import default_scenario
+    from .sim import build_world, make_plant_object, scene_view
+    from .vision.markers import Tracker, detect
+    from .vision.render import render
+
+    s = default_scenario()
+    w = build_world(s)
+    rng = np.random.default_rng(0)
+    obj = make_plant_object(w, rng)
+    obj.settle(None)
+    T_wk = w.arm.knife_pose(w.q0)
+    view = scene_view(w, obj.node_pos, T_wk)
+    truth = {"red": w.camera.project(view.feature_centres)[0], "green": w.camera.project(view.knife_markers)[0]}
+    imgs = [render(w.camera, view, noise_sigma=5.0, rng=rng) for _ in range(frames)]
+    t0 = time.perf_counter()
+    render(w.camera, view, noise_sigma=0.0)
+    render_ms = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    for _ in range(5):
+        render(w.camera, view, noise_sigma=5.0, rng=rng)
+    render_noise_ms = (time.perf_counter() - t0) / 5 * 1e3
+    trk = {c: Tracker(len(v)) for c, v in truth.items()}
+    for c, tr in trk.items():
+        tr.init(truth[c])
+    errs, found, total = [], 0, 0
+    detect(imgs[0])
+    times = []
+    for k, img in enumerate(imgs):
+        t0 = time.perf_counter()
+        d = detect(img)
+        out = {c: trk[c].update(k / 30.0, d.points(c), truth[c]) for c in trk}
+        times.append(time.perf_counter() - t0)
+        for c, (uv, vis) in out.items():
+            found += int(vis.sum())
+            total += len(vis)
+            errs.extend(np.linalg.norm(uv[vis] - truth[c][vis], axis=1))
+    e = np.asarray(errs)
+    return {"ms_per_frame": float(np.median(times) * 1e3), "ms_per_frame_best": float(np.min(times) * 1e3),
+            "centroid_rms_px": float(np.sqrt(np.mean(e**2))), "centroid_max_px": float(e.max()),
+            "found_fraction": found / total, "frames": frames, "noise_sigma": 5.0,
+            "render_ms": render_ms, "render_with_noise_ms": render_noise_ms,
+            "image": [w.camera.width, w.camera.height]}
+
+
+def bench_loop(duration: float | None = None) -> dict[str, Any]:
+    """The default scenario in closed loop (no video, no plots): realtime factor."""
+    from .report import metrics
+    from .scenario import default_scenario
+    from .sim import simulate
+
+    rec = simulate(default_scenario(), duration=duration)
+    m = metrics(rec)
+    out = dict(m["timing"])
+    out.update({"status": m["status"], "image_error_rms_last_2s_px": m["image_error_px"]["rms_last_2s"],
+                "depth_error_rms_mm": m["cut"]["depth_error_mm"]["rms"]})
+    return out
+
+
 def _print_deform(r: dict[str, Any]) -> None:
     print(f"first call (JIT {'cache load' if r['jit_from_cache'] else 'compile'}): {r['jit_s']:.2f} s")
     print("explicit step of eq. (1):")
@@ -93,17 +155,25 @@ def _print_deform(r: dict[str, Any]) -> None:
 
 def register(sub) -> None:
     """Add ``viscut bench`` to the CLI."""
-    p = sub.add_parser("bench", help="benchmarks (deform)")
-    p.add_argument("what", choices=["deform"], help="which benchmark")
+    p = sub.add_parser("bench", help="benchmarks (deform, vision, loop)")
+    p.add_argument("what", choices=["deform", "vision", "loop"], help="which benchmark")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--quick", action="store_true", help="skip the largest size")
+    p.add_argument("--quick", action="store_true", help="deform: skip the largest size; loop: first 2 s only")
 
     def run(args) -> int:
-        r = bench_deform(quick=args.quick)
+        if args.what == "deform":
+            r = bench_deform(quick=args.quick)
+        elif args.what == "vision":
+            r = bench_vision()
+        else:
+            r = bench_loop(duration=2.0 if args.quick else None)
         if args.json:
             print(json.dumps(r))
-        else:
+        elif args.what == "deform":
             _print_deform(r)
+        else:
+            for k, v in r.items():
+                print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
         return 0
 
     p.set_defaults(func=run)

@@ -157,7 +157,11 @@ class MarkerObserver:
     (forward kinematics and the calibrated camera, eq. 16) plus a per-marker offset that is
     reset at each camera frame to (measured - predicted); the velocity is D J qd / z (eq. 20,
     22). This absorbs calibration and kinematic errors at the camera rate while using the
-    encoders' bandwidth. ``mode = "hold"``: y is the last measurement (zero-order hold) and
+    encoders' bandwidth. The offset is low-passed across frames with ``offset_gain`` (1 = reset to
+    the latest frame, as a plain predictor would; default 0.2, a time constant of about 5
+    frames): the offset models slowly varying calibration and kinematic errors, so filtering it
+    keeps the image noise out of the controller (measured on the default run with 0.5 px marker
+    noise: knife-marker image error RMS over the last 2 s 0.43 px with gain 1). ``mode = "hold"``: y is the last measurement (zero-order hold) and
     the velocity the low-passed finite difference of measurements. A marker missing from a
     frame keeps its previous offset (its prediction continues from the encoders).
     """
@@ -165,12 +169,16 @@ class MarkerObserver:
     arm: Arm
     camera: Camera
     mode: str = "predict"
+    offset_gain: float = 0.2
     offset: Array = field(default_factory=lambda: np.zeros((3, 2)))
+    _seen: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(3, bool))
     _last_y: Array | None = None
     _last_t: float | None = None
     _vel: Array = field(default_factory=lambda: np.zeros((3, 2)))
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.offset_gain <= 1.0:
+            raise ValueError(f"observer offset_gain must be in (0, 1], got {self.offset_gain}")
         if self.mode not in ("predict", "hold"):
             raise ValueError(f"observer mode must be 'predict' or 'hold', got {self.mode!r}")
         self.M = self.camera.M()
@@ -187,7 +195,13 @@ class MarkerObserver:
         """A camera frame at time t: (3, 2) measured positions and a visibility mask."""
         if self.mode == "predict":
             y_pred, _ = self._predict(q, np.zeros_like(q))
-            self.offset[visible] = y_meas[visible] - y_pred[visible]
+            vis = np.asarray(visible, bool)
+            new = y_meas - y_pred
+            first = vis & ~self._seen
+            upd = vis & self._seen
+            self.offset[first] = new[first]
+            self.offset[upd] += self.offset_gain * (new[upd] - self.offset[upd])
+            self._seen |= vis
         else:
             if self._last_y is not None and self._last_t is not None and t > self._last_t:
                 v = (y_meas - self._last_y) / (t - self._last_t)

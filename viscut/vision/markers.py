@@ -38,23 +38,27 @@ __all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tra
 
 @dataclass(frozen=True)
 class ColourRange:
-    """One or more OpenCV HSV boxes (H in 0-179, S and V in 0-255) that define a colour."""
+    """A marker colour in OpenCV HSV (H in 0-179, S and V in 0-255): one or more hue
+    intervals (inclusive; use two to wrap around red) and saturation and value ranges."""
 
     name: str
-    boxes: tuple[tuple[tuple[int, int, int], tuple[int, int, int]], ...]
+    hues: tuple[tuple[int, int], ...]
+    sat: tuple[int, int] = (120, 255)
+    val: tuple[int, int] = (60, 255)
 
-    def mask(self, hsv: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        m = None
-        for lo, hi in self.boxes:
-            k = cv2.inRange(hsv, np.array(lo, np.uint8), np.array(hi, np.uint8))
-            m = k if m is None else cv2.bitwise_or(m, k)
-        return m
+    def __post_init__(self) -> None:
+        for lo, hi in self.hues:
+            if not (0 <= lo <= hi <= 179):
+                raise ValueError(f"colour {self.name!r}: hue interval ({lo}, {hi}) not within 0..179")
+        for nm, (lo, hi) in (("sat", self.sat), ("val", self.val)):
+            if not (0 <= lo <= hi <= 255):
+                raise ValueError(f"colour {self.name!r}: {nm} range ({lo}, {hi}) not within 0..255")
 
 
 #: Saturated red: hue wraps around 0.
-RED = ColourRange("red", (((0, 120, 70), (8, 255, 255)), ((170, 120, 70), (179, 255, 255))))
+RED = ColourRange("red", ((0, 8), (170, 179)), (120, 255), (70, 255))
 #: Saturated green.
-GREEN = ColourRange("green", (((45, 120, 60), (85, 255, 255)),))
+GREEN = ColourRange("green", ((45, 85),), (120, 255), (60, 255))
 
 
 @dataclass(frozen=True)
@@ -96,35 +100,51 @@ class Detections:
 
 
 _K3 = np.ones((3, 3), np.uint8)
+_K5 = np.ones((5, 5), np.uint8)
+_K7 = np.ones((7, 7), np.uint8)
 
 
-def _refine(img: NDArray[np.uint8], labels: NDArray[np.int32], lab: int, x: int, y: int, w: int,
-            h: int) -> tuple[float, float] | None:
-    """Coverage-weighted centroid of blob ``lab`` (see module docstring)."""
-    H, W = labels.shape
-    pad = 3
-    x0, y0, x1, y1 = max(x - pad, 0), max(y - pad, 0), min(x + w + pad, W), min(y + h + pad, H)
-    blob = (labels[y0:y1, x0:x1] == lab).astype(np.uint8)
-    roi = img[y0:y1, x0:x1].astype(np.float64)
-    grown = cv2.dilate(blob, _K3, iterations=2)
-    ring = cv2.dilate(grown, _K3, iterations=1) - grown
-    inner = cv2.erode(blob, _K3, iterations=1)
+def _refine(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
+    """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
+    module docstring)."""
+    roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float32)
+    grown = cv2.dilate(blob, _K5)
+    ring = cv2.dilate(blob, _K7) - grown
+    inner = cv2.erode(blob, _K3)
     if not inner.any():
         inner = blob
-    if not ring.any():
+    rb = ring.astype(bool)
+    if not rb.any():
         return None
-    fg = np.median(roi[inner.astype(bool)], axis=0)
-    bg = np.median(roi[ring.astype(bool)], axis=0)
+    fg = roi[inner.astype(bool)].mean(axis=0)
+    bg = np.median(roi[rb], axis=0)
     d = fg - bg
     dd = float(d @ d)
     if dd < 100.0:  # marker colour too close to its surroundings to weigh coverage
         return None
-    wgt = np.clip(((roi - bg) @ d) / dd, 0.0, 1.0) * grown
-    s = wgt.sum()
+    wgt = np.clip(((roi - bg) @ d) * (1.0 / dd), 0.0, 1.0) * grown
+    s = float(wgt.sum())
     if s <= 0:
         return None
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    return float((wgt * xx).sum() / s), float((wgt * yy).sum() / s)
+    return (x0 + float(wgt.sum(axis=0) @ np.arange(wgt.shape[1])) / s,
+            y0 + float(wgt.sum(axis=1) @ np.arange(wgt.shape[0])) / s)
+
+
+def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> NDArray[np.uint8]:
+    """uint8 image: 1 + index of the colour each pixel belongs to, 0 for none."""
+    H, S, V = cv2.split(hsv)
+    out = None
+    for k, col in enumerate(colours):
+        lut = np.zeros(256, np.uint8)
+        for lo, hi in col.hues:
+            lut[lo:hi + 1] = k + 1
+        sl = np.zeros(256, np.uint8)
+        sl[col.sat[0]:col.sat[1] + 1] = 255
+        vl = np.zeros(256, np.uint8)
+        vl[col.val[0]:col.val[1] + 1] = 255
+        m = cv2.bitwise_and(cv2.LUT(H, lut), cv2.bitwise_and(cv2.LUT(S, sl), cv2.LUT(V, vl)))
+        out = m if out is None else cv2.max(out, m)  # hue intervals of different colours are disjoint
+    return out
 
 
 def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) -> Detections:
@@ -132,37 +152,48 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
     if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError("image must be a BGR uint8 array of shape (height, width, 3)")
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
-    blobs: dict[str, list[Blob]] = {}
-    rejected: dict[str, dict[str, int]] = {}
-    for col in config.colours:
-        m = cv2.morphologyEx(col.mask(hsv), cv2.MORPH_OPEN, _K3) if config.min_area > 4 else col.mask(hsv)
-        n, labels, stats, cents = cv2.connectedComponentsWithStats(m, connectivity=8)
-        found: list[Blob] = []
-        rej = {"area": 0, "shape": 0}
-        for lab in range(1, n):
-            x, y, w, h, area = (int(v) for v in stats[lab])
-            if not (config.min_area <= area <= config.max_area):
-                rej["area"] += 1
-                continue
-            sub = (labels[y:y + h, x:x + w] == lab).astype(np.uint8)
-            mo = cv2.moments(sub, binaryImage=True)
-            mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
-            tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
-            disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
-            l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
-            elong = float(np.sqrt(l1 / l2))
-            fill = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)  # 1 for a filled ellipse
-            if elong > config.max_elongation or fill < config.min_fill:
-                rej["shape"] += 1
-                continue
-            u, v = float(cents[lab][0]), float(cents[lab][1])
-            if config.refine:
-                r = _refine(img, labels, lab, x, y, w, h)
-                if r is not None:
-                    u, v = r
-            found.append(Blob(u, v, float(area), elong))
-        blobs[col.name] = found
-        rejected[col.name] = rej
+    cls = _class_image(hsv, config.colours)
+    mask = cv2.threshold(cls, 0, 255, cv2.THRESH_BINARY)[1]
+    if config.min_area > 4:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+    # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    blobs: dict[str, list[Blob]] = {c.name: [] for c in config.colours}
+    rejected: dict[str, dict[str, int]] = {c.name: {"area": 0, "shape": 0} for c in config.colours}
+    if bw == 0 or bh == 0:
+        return Detections(blobs, rejected)
+    n, lab_c, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
+        mask[by:by + bh, bx:bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI)
+    cents = cents + (bx, by)
+    Himg, Wimg = mask.shape
+    pad = 3
+    for lab in range(1, n):
+        x, y, w, h, area = (int(v) for v in stats[lab])  # in the crop
+        x0, y0 = max(x + bx - pad, 0), max(y + by - pad, 0)
+        x1, y1 = min(x + bx + w + pad, Wimg), min(y + by + h + pad, Himg)
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        sub[y + by - y0:y + by - y0 + h, x + bx - x0:x + bx - x0 + w] = lab_c[y:y + h, x:x + w] == lab
+        k = int(np.bincount(cls[y0:y1, x0:x1][sub.astype(bool)], minlength=len(config.colours) + 1)[1:].argmax())
+        name = config.colours[k].name
+        if not (config.min_area <= area <= config.max_area):
+            rejected[name]["area"] += 1
+            continue
+        mo = cv2.moments(sub, binaryImage=True)
+        mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
+        tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
+        disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+        l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
+        elong = float(np.sqrt(l1 / l2))
+        fill = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)  # 1 for a filled ellipse
+        if elong > config.max_elongation or fill < config.min_fill:
+            rejected[name]["shape"] += 1
+            continue
+        u, v = float(cents[lab][0]), float(cents[lab][1])
+        if config.refine:
+            r = _refine(img, sub, x0, y0)
+            if r is not None:
+                u, v = r
+        blobs[name].append(Blob(u, v, float(area), elong))
     return Detections(blobs, rejected)
 
 

@@ -144,57 +144,59 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
     def proj(Xc: Array) -> Array:
         return (Xc[:, :2] / Xc[:, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
 
-    items: list[tuple[float, int, object]] = []  # (depth, kind, payload)
+    # every primitive: a depth for the sort, then drawn far to near
+    depths: list[Array] = []
+    polys: list = []  # per primitive: (int32 polygon, colour, anti-aliased)
 
     # object surface: cull back faces, shade by |n . view|
     P = scene.surface_pts @ R.T + t
     tri = scene.surface_tris
+    lift = 1e-4
     if len(tri):
         a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
         n = np.cross(b - a, c - a)
         centre = (a + b + c) / 3.0
         front = np.einsum("ij,ij->i", n, centre) < 0
         front &= np.all(P[tri, 2] > near, axis=1)
-        nn = np.linalg.norm(n[front], axis=1)
-        shade = np.abs(np.einsum("ij,ij->i", n[front], centre[front])) / (
-            nn * np.linalg.norm(centre[front], axis=1) + 1e-300)
-        uv = proj(P)
-        pix = _to_px(uv)[tri[front]]
+        nf, cf = n[front], centre[front]
+        shade = np.abs(np.einsum("ij,ij->i", nf, cf)) / (np.linalg.norm(nf, axis=1) * np.linalg.norm(cf, axis=1)
+                                                          + 1e-300)
+        pix = _to_px(proj(P))[tri[front]]
         base = np.asarray(style.sponge, float)
-        cols = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(int)
-        for d, p, col in zip(centre[front, 2], pix, cols):
-            items.append((float(d), 0, (p, (int(col[0]), int(col[1]), int(col[2])))))
+        cols = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(int).tolist()
+        depths.append(cf[:, 2])
+        polys.extend((p, tuple(col), False) for p, col in zip(pix, cols))
+        # red discs are sorted as if nearer by the surface's edge length, so the triangles
+        # they lie on (whose centres may be nearer) never cover them
+        lift = float(np.median(np.linalg.norm(a - b, axis=1)))
 
-    # red discs on the surface: sorted as if nearer by the surface's edge length, so the
-    # triangles they lie on (whose centres may be nearer) never cover them
-    lift = 1e-4
-    if len(tri):
-        lift = float(np.median(np.linalg.norm(P[tri[:, 0]] - P[tri[:, 1]], axis=1)))
     fj = scene.feature_jitter if scene.feature_jitter is not None else np.zeros((len(scene.feature_centres), 2))
     for cen, nor, jit in zip(scene.feature_centres, scene.feature_normals, fj):
         rim = disc_outline(cen, nor, scene.feature_radius, style.disc_segments) @ R.T + t
-        if np.any(rim[:, 2] <= near):
+        cc = R @ cen + t
+        if np.any(rim[:, 2] <= near) or (R @ nor) @ cc >= 0:  # behind the camera / seen from behind
             continue
-        nc = R @ nor
-        if nc @ (R @ cen + t) >= 0:  # seen from behind
-            continue
-        items.append((float((R @ cen + t)[2]) - lift, 1, (_to_px(proj(rim) + jit), style.red)))
+        depths.append(np.array([cc[2] - lift]))
+        polys.append((_to_px(proj(rim) + jit), style.red, True))
 
     # blade: split into patches so the part inside the object is hidden by it
     if scene.blade_corners is not None:
         c0, c1, c2, c3 = (R @ x + t for x in np.asarray(scene.blade_corners, float))
-        nu, nv = 8, 8
+        nu = nv = 8
         normal = np.cross(c1 - c0, c3 - c0)
-        shade = abs(normal @ (c0 + c2) * 0.5) / (np.linalg.norm(normal) * np.linalg.norm((c0 + c2) * 0.5) + 1e-300)
+        mid = (c0 + c2) * 0.5
+        shade = abs(normal @ mid) / (np.linalg.norm(normal) * np.linalg.norm(mid) + 1e-300)
         col = tuple(int(x * (0.55 + 0.45 * shade)) for x in style.blade)
-        for i in range(nu):
-            for j in range(nv):
-                s0, s1, r0, r1 = i / nu, (i + 1) / nu, j / nv, (j + 1) / nv
-                q = [c0 + s * (c1 - c0) + r * (c3 - c0) for s, r in ((s0, r0), (s1, r0), (s1, r1), (s0, r1))]
-                Q = np.array(q)
-                if np.any(Q[:, 2] <= near):
-                    continue
-                items.append((float(Q[:, 2].mean()), 2, (_to_px(proj(Q)), col)))
+        g = np.linspace(0.0, 1.0, nu + 1)
+        S, Rr = np.meshgrid(g, g, indexing="ij")
+        grid = c0 + S[..., None] * (c1 - c0) + Rr[..., None] * (c3 - c0)  # (nu+1, nv+1, 3)
+        quads = np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], axis=2).reshape(-1, 4, 3)
+        ok = np.all(quads[:, :, 2] > near, axis=1)
+        quads = quads[ok]
+        if len(quads):
+            qpix = _to_px(proj(quads.reshape(-1, 3))).reshape(-1, 4, 2)
+            depths.append(quads[:, :, 2].mean(axis=1))
+            polys.extend((q, col, True) for q in qpix)
 
     # green spheres
     if scene.knife_markers is not None:
@@ -205,12 +207,15 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
             if C[2] <= near + scene.knife_radius:
                 continue
             rim = sphere_outline(C, scene.knife_radius, style.disc_segments)
-            items.append((float(C[2]) - scene.knife_radius, 3, (_to_px(proj(rim) + jit), style.green)))
+            depths.append(np.array([C[2] - scene.knife_radius]))
+            polys.append((_to_px(proj(rim) + jit), style.green, True))
 
-    items.sort(key=lambda it: -it[0])
-    for _, kind, (poly, col) in items:
-        if kind == 0:
-            cv2.fillConvexPoly(img, poly, col, cv2.LINE_8, _SHIFT)
-        else:
-            cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
+    if polys:
+        order = np.argsort(-np.concatenate(depths), kind="stable")
+        for k in order.tolist():
+            poly, col, aa = polys[k]
+            if aa:
+                cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
+            else:
+                cv2.fillConvexPoly(img, poly, col, cv2.LINE_8, _SHIFT)
     return add_noise(img, noise_sigma, rng, blur)
