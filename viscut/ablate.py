@@ -39,6 +39,8 @@ def _row(key: str, desc: str, m: dict[str, Any]) -> dict[str, Any]:
         "path_deviation_rms_mm": m["cut"]["path_deviation_mm"]["rms"],
         "feature_prediction_error_rms_mm": m["estimate"]["feature_prediction_error_mm"]["rms"],
         "ratio_final": m["estimate"]["ratio_final"],
+        "theta_final": m["estimate"]["theta_final"],
+        "theta_nominal": m["estimate"]["theta_nominal"],
         "ratio_nominal": m["estimate"]["ratio_nominal"],
         "realtime_factor": m["timing"]["realtime_factor"],
     }
@@ -69,16 +71,18 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
     (out / "ablation.json").write_text(json.dumps({"scenario": s.name, "seed": s.seed, "duration_s": duration,
                                                    "rows": rows}, indent=2) + "\n", encoding="utf-8")
     head = ["variant", "status", "image err rms last 2 s (px)", "depth err rms (mm)", "depth err max (mm)",
-            "path dev rms (mm)", "feature pred err rms (mm)", "ratio est (s^2)"]
+            "path dev rms (mm)", "feature pred err rms (mm)", "ratio used (s^2)", "theta_hat / nominal (eq. 11)"]
     keys = ["description", "status", "image_error_rms_last_2s_px", "depth_error_rms_mm", "depth_error_max_mm",
             "path_deviation_rms_mm", "feature_prediction_error_rms_mm", "ratio_final"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + " |")
+        th = "[" + ", ".join(f"{a / b:.2f}" for a, b in zip(r["theta_final"], r["theta_nominal"])) + "]"
+        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + f" | {th} |")
     nominal = rows[0]["ratio_nominal"]
     text = (f"# Ablation: scenario `{s.name}`, seed {s.seed}"
             + (f", first {duration} s" if duration else "") + "\n\n" + "\n".join(lines)
             + f"\n\nNominal ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
-              " (viscut.deform.measure).\n")
+              " (viscut.deform.measure). The predictor uses the ratio estimated from the markers' sag"
+              " at rest in every estimating mode, so the two estimators differ only in theta_hat.\n")
     (out / "ablation.md").write_text(text, encoding="utf-8")
     return rows

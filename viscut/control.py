@@ -157,9 +157,10 @@ class MarkerObserver:
     (forward kinematics and the calibrated camera, eq. 16) plus a per-marker offset that is
     reset at each camera frame to (measured - predicted); the velocity is D J qd / z (eq. 20,
     22). This absorbs calibration and kinematic errors at the camera rate while using the
-    encoders' bandwidth. The offset is low-passed across frames with ``offset_gain`` (1 = reset to
-    the latest frame, as a plain predictor would; default 0.2, a time constant of about 5
-    frames): the offset models slowly varying calibration and kinematic errors, so filtering it
+    encoders' bandwidth. The offset is low-passed across frames with time constant
+    ``offset_tau`` (s; the gain per frame is 1 - exp(-dt/tau), 0.2 at 30 Hz with the default
+    0.15 s; 0 resets it to the latest frame, as a plain predictor would): the offset models
+    slowly varying calibration and kinematic errors, so filtering it
     keeps the image noise out of the controller (measured on the default run with 0.5 px marker
     noise: knife-marker image error RMS over the last 2 s 0.43 px with gain 1). ``mode = "hold"``: y is the last measurement (zero-order hold) and
     the velocity the low-passed finite difference of measurements. A marker missing from a
@@ -169,7 +170,7 @@ class MarkerObserver:
     arm: Arm
     camera: Camera
     mode: str = "predict"
-    offset_gain: float = 0.2
+    offset_tau: float = 0.15
     offset: Array = field(default_factory=lambda: np.zeros((3, 2)))
     _seen: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(3, bool))
     _last_y: Array | None = None
@@ -177,8 +178,9 @@ class MarkerObserver:
     _vel: Array = field(default_factory=lambda: np.zeros((3, 2)))
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.offset_gain <= 1.0:
-            raise ValueError(f"observer offset_gain must be in (0, 1], got {self.offset_gain}")
+        if self.offset_tau < 0.0:
+            raise ValueError(f"observer offset_tau must be >= 0, got {self.offset_tau}")
+        self._t_offset: float | None = None
         if self.mode not in ("predict", "hold"):
             raise ValueError(f"observer mode must be 'predict' or 'hold', got {self.mode!r}")
         self.M = self.camera.M()
@@ -199,9 +201,12 @@ class MarkerObserver:
             new = y_meas - y_pred
             first = vis & ~self._seen
             upd = vis & self._seen
+            dt = 0.0 if self._t_offset is None else max(t - self._t_offset, 0.0)
+            gain = 1.0 if self.offset_tau == 0.0 else 1.0 - np.exp(-dt / self.offset_tau)
             self.offset[first] = new[first]
-            self.offset[upd] += self.offset_gain * (new[upd] - self.offset[upd])
+            self.offset[upd] += gain * (new[upd] - self.offset[upd])
             self._seen |= vis
+            self._t_offset = t
         else:
             if self._last_y is not None and self._last_t is not None and t > self._last_t:
                 v = (y_meas - self._last_y) / (t - self._last_t)

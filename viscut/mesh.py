@@ -312,18 +312,23 @@ class SurfacePatches:
         _, idx = tree.query(xy, k=k)
         return SurfacePatches(top[np.asarray(idx).reshape(len(xy), k)])
 
-    def frames(self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike) -> tuple[Array, Array]:
+    def frames(self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike,
+               points_rest: ArrayLike | None = None) -> tuple[Array, Array] | tuple[Array, Array, Array]:
         """Deformed tangents and normals from a least-squares affine map of each patch.
 
         For each patch the map x = c + A (X, Y) from the nodes' rest (X, Y) on the top face to
         their deformed positions is fitted (A is 3x2, the surface's deformation gradient
         averaged over the patch). The deformed tangent is A t (t the rest tangent (m, 2) or
         (m, 3)), the normal A[:, 0] x A[:, 1]. Both unit length; the normal has z > 0 in the
-        frame of ``node_pos``'s reference (outward for the top face)."""
-        Xr = node_rest[self.nodes][:, :, :2]
-        Xr = Xr - Xr.mean(axis=1, keepdims=True)
-        P = node_pos[self.nodes]
-        P = P - P.mean(axis=1, keepdims=True)
+        frame of ``node_pos``'s reference (outward for the top face). With ``points_rest``
+        (m, 2 or 3) also returns the fitted positions c + A (X - X_mean) of those rest points:
+        the patch-averaged deformation, without the local drag of a few nodes."""
+        Xr0 = node_rest[self.nodes][:, :, :2]
+        Xm = Xr0.mean(axis=1)
+        Xr = Xr0 - Xm[:, None]
+        P0 = node_pos[self.nodes]
+        Pm = P0.mean(axis=1)
+        P = P0 - Pm[:, None]
         G = np.einsum("mki,mkj->mij", Xr, Xr)  # (m, 2, 2)
         B = np.einsum("mki,mkd->mid", Xr, P)  # (m, 2, 3)
         At = np.linalg.solve(G, B)  # (m, 2, 3): A^T
@@ -332,7 +337,10 @@ class SurfacePatches:
         nrm = np.cross(At[:, 0], At[:, 1])
         tan /= np.linalg.norm(tan, axis=1, keepdims=True)
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-        return tan, nrm
+        if points_rest is None:
+            return tan, nrm
+        d = np.asarray(points_rest, dtype=float)[:, :2] - Xm
+        return tan, nrm, Pm + np.einsum("mi,mid->md", d, At)
 
     def normals(self, node_pos: Array) -> Array:
         """(m, 3) unit normals (z > 0) of the least-squares planes through the patches."""

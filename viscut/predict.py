@@ -65,6 +65,7 @@ class DeformationPredictor:
         self.iterations = int(iterations)
         rest_xy = trajectory.positions(mesh, mesh.node_rest)[:, :2]
         self.patches = SurfacePatches.build(mesh, rest_xy, patch_radius)
+        self.local_path = False
         self.ratio = -1.0
         self.set_ratio(ratio)
         self._feat0_model: Array | None = None
@@ -156,5 +157,8 @@ class DeformationPredictor:
         taken from those dragged points would turn with the knife (a positive feedback on its
         yaw); the patch average follows the object's deformation, not the blade's."""
         pos = self.obj.node_pos
-        tan, nrm = self.patches.frames(self.mesh.node_rest, pos, tangents_rest)
-        return self.trajectory.positions(self.mesh, pos), tan, nrm
+        rest = self.trajectory.positions(self.mesh, self.mesh.node_rest)
+        tan, nrm, pts = self.patches.frames(self.mesh.node_rest, pos, tangents_rest, rest)
+        if self.local_path:
+            pts = self.trajectory.positions(self.mesh, pos)
+        return pts, tan, nrm
