@@ -174,3 +174,15 @@ def test_detect_json_and_bad_input(tmp_path):
     r = run_cli("track", str(tmp_path / "empty.avi"), "--out", str(tmp_path / "t.csv"))
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "t.csv").exists()
+
+
+@pytest.mark.parametrize("gain", [0.35, 1.5])
+def test_detection_under_dim_and_bright_light(gain):
+    """A scene three times darker (or brighter, saturating) than the renderer's default."""
+    cam, view = scene((0.0, -0.42, 0.36))
+    base = render(cam, view).astype(float)
+    rng = np.random.default_rng(5)
+    img = np.clip(base * gain + rng.normal(0.0, 3.0, base.shape), 0, 255).astype(np.uint8)
+    e = errors(cam, view, img)
+    assert e["red"][1] == 7 and e["green"][1] == 3, e
+    assert e["red"][0] < 0.3 and e["green"][0] < 0.3, e

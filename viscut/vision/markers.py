@@ -56,9 +56,9 @@ class ColourRange:
 
 
 #: Saturated red: hue wraps around 0.
-RED = ColourRange("red", ((0, 8), (170, 179)), (120, 255), (70, 255))
+RED = ColourRange("red", ((0, 8), (170, 179)), (120, 255), (35, 255))
 #: Saturated green.
-GREEN = ColourRange("green", ((45, 85),), (120, 255), (60, 255))
+GREEN = ColourRange("green", ((45, 85),), (120, 255), (35, 255))
 
 
 @dataclass(frozen=True)
