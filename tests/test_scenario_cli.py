@@ -124,3 +124,11 @@ def test_bench_deform_json_shape():
     assert {"nodes", "springs", "ms_per_step", "springs_per_s"} <= set(e) and e["springs_per_s"] > 0
     q = out["equilibrium"][0]
     assert {"nodes", "ms", "iterations", "residual"} <= set(q) and q["converged"]
+
+
+def test_unsupported_object_is_refused():
+    from viscut.scenario import ScenarioError, apply_overrides, default_scenario
+
+    with pytest.raises(ScenarioError) as e:
+        apply_overrides(default_scenario(), {"object": {"fixed": "none"}})
+    assert any(p.startswith("object.fixed:") and "unsupported" in p for p in e.value.problems)

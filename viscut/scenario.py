@@ -110,6 +110,14 @@ class ObjectSpec(_Block):
     pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
     markers: Markers = Markers()
 
+    @model_validator(mode="after")
+    def _supported(self) -> "ObjectSpec":
+        if self.fixed == "none":
+            raise ValueError("fixed: 'none' leaves the object unsupported under gravity, with no static "
+                             "equilibrium to cut against; use 'bottom' (a free mesh is available in "
+                             "viscut.mesh for other uses)")
+        return self
+
 
 class PathSpec(_Block):
     """Desired cut: control points (x, y) on the rest top surface, object frame (m).
