@@ -24,7 +24,7 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .deform import Blade, DeformableObject, blade_vector, delta_sum, explicit_step, from_mesh
+from .deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, delta_sum, explicit_step, from_mesh
 from .deform.knife import sever
 from .mesh import Embedding, SurfaceEmbedding, SurfacePatches, TetMesh
 
@@ -54,12 +54,13 @@ class DeformationPredictor:
     def __init__(self, mesh: TetMesh, k_nominal: float, blade: Blade, fracture_strain: float,
                  features: Embedding, trajectory: SurfaceEmbedding, ratio: float = 0.0,
                  iterations: int = 0, gravity: ArrayLike = (0.0, 0.0, -9.81),
-                 patch_radius: float = 0.02):
+                 patch_radius: float = 0.02, solver_tol: float = 1e-5):
         self.mesh = mesh
         base = from_mesh(mesh, k_nominal, 0.0, None, gravity=gravity)
         self._w = mesh.node_mass / mesh.node_mass.mean()
         self.k = float(k_nominal)
-        self.obj = DeformableObject(mesh, base, blade, fracture_strain)
+        # the controller's model: relative residual 1e-5 is far below what the camera resolves
+        self.obj = DeformableObject(mesh, base, blade, fracture_strain, EquilibriumSolver(tol=solver_tol))
         self.features = features
         self.trajectory = trajectory
         self.iterations = int(iterations)
