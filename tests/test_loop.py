@@ -121,3 +121,13 @@ def test_ablate_writes_four_rows(tmp_path):
                                                       "second_estimator"]
     md = (tmp_path / "abl" / "ablation.md").read_text()
     assert md.count("\n| ") == 5  # header + 4 rows
+
+
+def test_rerun_recording(tmp_path):
+    """Only where the optional extra is installed (``pip install 'viscut[rerun]'``)."""
+    pytest.importorskip("rerun")
+    rrd = tmp_path / "run.rrd"
+    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--rerun", str(rrd),
+                *sets(["path.duration=0.5", "path.withdraw=0.0"]))
+    assert r.returncode == 0, r.stderr
+    assert rrd.stat().st_size > 10_000

@@ -22,7 +22,7 @@ class RerunLogger:
     def __call__(self, t, img, y_d, knife_uv, feat_uv, path_uv) -> None:
         rr = self.rr
         rr.set_time("sim_time", duration=float(t))
-        rr.log("camera/image", rr.Image(img[:, :, ::-1]))
+        rr.log("camera/image", rr.Image(np.ascontiguousarray(img[:, :, ::-1])).compress(jpeg_quality=85))
         rr.log("camera/desired", rr.Points2D(np.asarray(y_d).reshape(3, 2), colors=[0, 60, 255], radii=6))
         det = np.concatenate([np.asarray(knife_uv), np.asarray(feat_uv)])
         det = det[np.all(np.isfinite(det), axis=1)]
