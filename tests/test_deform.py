@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh, sever
+from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, from_mesh, sever
 from viscut.deform.knife import segment_crosses_blade
 from viscut.deform.model import (
     SpringModel, delta_sum, delta_sum_ref, energy_grad, energy_grad_ref, explicit_step, explicit_step_ref,

@@ -11,7 +11,7 @@ from scipy.interpolate import CubicHermiteSpline
 from viscut.camera import Camera, intrinsic_matrix, project
 from viscut.deform import delta_sum, explicit_step, from_mesh
 from viscut.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
-from viscut.geometry import inv_T, look_at
+from viscut.geometry import look_at
 from viscut.mesh import box_mesh
 from viscut.plan import CardinalSpline, PathPrediction, Phases, Planner, PosePlan, knife_pose
 

@@ -161,10 +161,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / scen.name
     _prepare_out(out, args.force)
     if args.rerun:
-        try:
-            import rerun  # noqa: F401
-        except ImportError:
-            raise BadInput("--rerun: the rerun-sdk is not installed (pip install 'viscut[rerun]')") from None
+        import importlib.util
+
+        if importlib.util.find_spec("rerun") is None:
+            raise BadInput("--rerun: the rerun-sdk is not installed (pip install 'viscut[rerun]')")
     m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun)
     print(f"run folder: {out}")
     print(report.summary_table(m))

@@ -138,10 +138,6 @@ class DeformationPredictor:
             return cur
         return self._feat0_meas + (cur - self._feat0_model)
 
-    def features_model(self, pos: Array | None = None) -> Array:
-        """(l, 3) feature positions of the model itself (no incremental anchoring)."""
-        return self.features.positions(self.mesh, self.obj.node_pos if pos is None else pos)
-
     def feature_delta_sums(self, pos: Array) -> Array:
         """(l, 3) the embedded weighted neighbour sums S_i of eq. (9) at nodal positions pos."""
         S = delta_sum(self.obj.model, pos, weight=np.ones(self.obj.model.n_springs))

@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
 from ..camera import project
-from .spline import CardinalSpline, chord_parameter
+from .spline import CardinalSpline
 
 Array = NDArray[np.float64]
 

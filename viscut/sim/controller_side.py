@@ -130,34 +130,25 @@ class ControllerSide:
         # knife markers: predicted from the encoders (plus the observer's calibration offset)
         y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
         kuv, kvis = self.green.update(t, det.points("green"), y_pred.reshape(3, 2))
-        if not self.started:
-            feat_guess = project(self.M_o, self.pred.features_model())[0]
-            fuv, fvis = self.red.update(t, det.points("red"), feat_guess)
-            self._rest_update(fuv, fvis)
-            self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
-            self.planner.replan(t, self._prediction())
-            self.started = True
-            self._prev_feat = self.pred.features_now()
-            self._prev_nodes = self.pred.obj.node_pos.copy()
-            return FrameReport(fuv, fvis, kuv, kvis, self._prev_feat)
         self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
-        at_rest = t < self.w.phases.t_approach
-        # deformation predictor with the knife where the encoders say
-        self.pred.update(T_ok, t, self.est.theta)
-        feat_now = self.pred.features_now()
-        fuv, fvis = self.red.update(t, det.points("red"), project(self.M_o, feat_now)[0])
-        if at_rest:
+        if self.started:  # deformation predictor with the knife where the encoders say
+            self.pred.update(T_ok, t, self.est.theta)
+        # feature markers: tracked against the predictor's positions
+        fuv, fvis = self.red.update(t, det.points("red"), project(self.M_o, self.pred.features_now())[0])
+        if not self.started or t < self.w.phases.t_approach:  # the knife is away: learn the sag
             self._rest_update(fuv, fvis)
-            feat_now = self.pred.features_now()
-        # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
-        S = self.pred.feature_delta_sums(self._prev_nodes)
-        e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S, self.w.gravity_obj)
-        self.est.update(e0, W, fvis)
+        feat_now = self.pred.features_now()
+        if self.started:
+            # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
+            S = self.pred.feature_delta_sums(self._prev_nodes)
+            e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S, self.w.gravity_obj)
+            self.est.update(e0, W, fvis)
         self._prev_feat = feat_now
         self._prev_nodes = self.pred.obj.node_pos.copy()
         # replanned at every frame; without compensation the prediction is the rest shape
         self.planner.replan(t, self._prediction())
         self.planner.collapse(t)
+        self.started = True
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
 
     def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:

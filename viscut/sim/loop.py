@@ -54,7 +54,6 @@ class RunRecord:
     cut_depth: list = field(default_factory=list)
     cut_dev: list = field(default_factory=list)
     cut_s: list = field(default_factory=list)
-    cut_inside: list = field(default_factory=list)
     cut_material: list = field(default_factory=list)
     solve_iters: list = field(default_factory=list)
     solve_unconverged: int = 0
@@ -129,9 +128,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     f_w = np.zeros(3)
     m_w = np.zeros(3)
     tau = np.zeros(w.arm.nv)
-    feat_rest_w = None
     path_xy = w.path_dense
-    depth_d = s.path.depth
     wall0 = time.perf_counter()
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
@@ -157,7 +154,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     rec.cut_depth.append(cs.depth)
                     rec.cut_dev.append(cs.deviation)
                     rec.cut_s.append(cs.arclength)
-                    rec.cut_inside.append(cs.inside)
                     rec.cut_material.append(cs.material)
             q_enc = sim.q + (rng.normal(0.0, nz.encoder_sigma, sim.q.shape) if nz.encoder_sigma > 0 else 0.0)
             qd_enc = sim.qd.copy()
@@ -177,8 +173,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rep_f = ctrl.on_frame(t, img, q_enc, qd_enc)
                 # truth for the records (never given to the controller)
                 feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
-                if feat_rest_w is None:
-                    feat_rest_w = feat_true.copy()
                 rec.t_vis.append(t)
                 rec.theta.append(ctrl.est.theta.copy())
                 rec.excitation.append(ctrl.est.excitation)

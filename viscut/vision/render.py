@@ -182,7 +182,7 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
     # blade: split into patches so the part inside the object is hidden by it
     if scene.blade_corners is not None:
         c0, c1, c2, c3 = (R @ x + t for x in np.asarray(scene.blade_corners, float))
-        nu = nv = 8
+        nu = 8  # patches per side
         normal = np.cross(c1 - c0, c3 - c0)
         mid = (c0 + c2) * 0.5
         shade = abs(normal @ mid) / (np.linalg.norm(normal) * np.linalg.norm(mid) + 1e-300)
