@@ -176,6 +176,12 @@ def write_plots(rec, out: Path) -> list[Path]:
     cols = ["tab:red", "tab:green", "tab:blue"]
     paths = []
 
+    def save(fig, name: str) -> None:
+        fig.tight_layout()
+        paths.append(out / name)
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+
     def shade(ax):
         ph = w.phases
         for a, b, lab in ((0, ph.t_approach, "approach"), (ph.t_approach, ph.t_plunge, "plunge"),
@@ -195,10 +201,7 @@ def write_plots(rec, out: Path) -> list[Path]:
     axs[0].legend(loc="upper right", fontsize=8)
     axs[1].set_xlabel("time (s)")
     fig.suptitle("Image tracking errors of the knife markers (y - y_d; grey: plunge, withdraw)")
-    fig.tight_layout()
-    paths.append(out / "image_errors.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "image_errors.png")
 
     # Fig. 8: image trajectories
     fig, ax = plt.subplots(figsize=(7, 5.5))
@@ -213,10 +216,7 @@ def write_plots(rec, out: Path) -> list[Path]:
     ax.legend(fontsize=7, ncol=3, loc="lower center")
     ax.set_title("Desired and actual image trajectories of the knife markers")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    paths.append(out / "image_trajectories.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "image_trajectories.png")
 
     # parameters
     c = rec.controller
@@ -236,10 +236,7 @@ def write_plots(rec, out: Path) -> list[Path]:
     axs[2].grid(alpha=0.3)
     axs[2].legend(fontsize=8)
     fig.suptitle(f"Parameter estimates (mode {s.estimator.mode})")
-    fig.tight_layout()
-    paths.append(out / "parameters.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "parameters.png")
 
     # cut
     fig, axs = plt.subplots(2, 1, figsize=(8, 6.5))
@@ -265,10 +262,7 @@ def write_plots(rec, out: Path) -> list[Path]:
     axs[1].invert_yaxis()
     axs[1].grid(alpha=0.3)
     axs[1].legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "cut.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "cut.png")
 
     # deformation
     td = np.asarray(rec.feat_true_disp) * 1e3
@@ -286,10 +280,7 @@ def write_plots(rec, out: Path) -> list[Path]:
     axs[0].legend(fontsize=7, ncol=4, title="solid: true, dashed: predicted", title_fontsize=7)
     axs[2].set_xlabel("time (s)")
     fig.suptitle("Feature marker displacement from the rest shape: predicted vs true")
-    fig.tight_layout()
-    paths.append(out / "deformation.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save(fig, "deformation.png")
     return paths
 
 
