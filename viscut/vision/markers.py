@@ -56,9 +56,9 @@ class ColourRange:
 
 
 #: Saturated red: hue wraps around 0.
-RED = ColourRange("red", ((0, 8), (170, 179)), (120, 255), (35, 255))
+RED = ColourRange("red", ((0, 10), (168, 179)), (120, 255), (35, 255))
 #: Saturated green.
-GREEN = ColourRange("green", ((45, 85),), (120, 255), (35, 255))
+GREEN = ColourRange("green", ((40, 88),), (120, 255), (35, 255))
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class DetectorConfig:
 
     colours: tuple[ColourRange, ...] = (RED, GREEN)
     min_area: float = 6.0
-    max_area: float = 5000.0
+    max_area_fraction: float = 0.02  # of the image's pixels: 6144 px at 640x480
     min_fill: float = 0.6
     max_elongation: float = 6.0
     refine: bool = True
@@ -166,6 +166,7 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
         mask[by:by + bh, bx:bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI)
     cents = cents + (bx, by)
     Himg, Wimg = mask.shape
+    max_area = config.max_area_fraction * Himg * Wimg
     pad = 3
     for lab in range(1, n):
         x, y, w, h, area = (int(v) for v in stats[lab])  # in the crop
@@ -175,7 +176,7 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
         sub[y + by - y0:y + by - y0 + h, x + bx - x0:x + bx - x0 + w] = lab_c[y:y + h, x:x + w] == lab
         k = int(np.bincount(cls[y0:y1, x0:x1][sub.astype(bool)], minlength=len(config.colours) + 1)[1:].argmax())
         name = config.colours[k].name
-        if not (config.min_area <= area <= config.max_area):
+        if not (config.min_area <= area <= max_area):
             rejected[name]["area"] += 1
             continue
         mo = cv2.moments(sub, binaryImage=True)
