@@ -173,6 +173,7 @@ def test_detect_json_and_bad_input(tmp_path):
     (tmp_path / "empty.avi").write_bytes(b"")
     r = run_cli("track", str(tmp_path / "empty.avi"), "--out", str(tmp_path / "t.csv"))
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr  # OpenCV's own warnings are silenced
     assert not (tmp_path / "t.csv").exists()
 
 

@@ -24,8 +24,18 @@ class BadSource(ValueError):
     """A missing, unreadable or empty image/video source (bad input: exit code 2)."""
 
 
+def _quiet_opencv() -> None:
+    """OpenCV's backends log probing failures to stderr; our own one-line errors say what went
+    wrong, so keep only OpenCV's errors."""
+    try:
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    except AttributeError:  # pragma: no cover - older builds
+        pass
+
+
 def open_video(spec: str) -> cv2.VideoCapture:
     """Open a video file or a camera (integer index). Raises :class:`BadSource`."""
+    _quiet_opencv()
     if spec.isdigit():
         cap = cv2.VideoCapture(int(spec))
         if not cap.isOpened():
