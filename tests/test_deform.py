@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, from_mesh, sever
+from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh, sever
 from viscut.deform.knife import segment_crosses_blade
 from viscut.deform.model import (
     SpringModel, delta_sum, delta_sum_ref, energy_grad, energy_grad_ref, explicit_step, explicit_step_ref,
@@ -184,6 +184,28 @@ def test_blade_pushes_surface_down_before_it_cuts():
     assert len(obj.cuts) > 10
     X = np.array([c.point_material for c in obj.cuts])
     assert np.all(np.abs(X[:, 1] - 0.0013) < 0.008) and np.all(X[:, 0] < 0.03 + 1e-9)
+
+
+def test_per_spring_fracture_strain_is_honoured_after_cuts():
+    """Thresholds given per spring of the uncut model (by spring_id) decide which springs break,
+    also after earlier cuts renumbered the springs."""
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    mod = from_mesh(mesh, 40.0)
+    obj = DeformableObject(mesh, mod, Blade(0.06, 0.06), fracture_strain=0.08)
+    obj.settle(None)
+    for d in np.linspace(0.002, 0.008, 4):
+        obj.settle(make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - d]))
+    assert obj.cuts  # some springs are gone: current indices differ from spring ids
+    T = make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.010])
+    bv = blade_vector(T, obj.blade)
+    c = contact(obj.model, obj.node_pos, bv)
+    assert len(c.springs) >= 2
+    ids = obj.model.spring_id[c.springs]
+    thr = np.full(mod.n_springs, np.inf)
+    thr[ids[0]] = -1.0  # only this one may break
+    new, events = sever(obj.model, obj.node_pos, bv, thr)
+    assert [e.spring_id for e in events] == [int(ids[0])]
+    assert new.n_springs == obj.model.n_springs - 1
 
 
 def _full_blade(x0: float, depth_from_bottom: float) -> tuple[np.ndarray, Blade]:

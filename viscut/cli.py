@@ -41,7 +41,7 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
 
   name, seed                 run name, seed of every random generator
   [object]                   size (m, x y z), spacing (m), stiffness (N/m per spring),
-                             density (kg/m^3), stiffness_variation, fixed ("bottom"),
+                             density (kg/m^3), stiffness_variation, fixed ("bottom"), fracture_variation,
                              fracture_strain, mesh_file (.msh/.vtu, optional)
   [object.pose]              xyz (m), rpy (rad): pose of the object frame in the world
   [object.markers]           layout ("zigzag"|"points"), count, offset (m), points, radius

@@ -96,7 +96,8 @@ class ObjectSpec(_Block):
     stiffness k (N/m), ``density`` (kg/m^3) gives the node masses. The plant draws every
     spring's stiffness as ``k * (1 + U(-v, v))`` with v = ``stiffness_variation``, so the
     controller's homogeneous model is never exactly right. A spring breaks when the blade
-    has crossed it and its strain exceeds ``fracture_strain``.
+    has crossed it and its strain exceeds its fracture strain, drawn per spring as
+    ``fracture_strain * (1 + U(-w, w))`` with w = ``fracture_variation``.
     """
 
     size: tuple[Pos, Pos, Pos] = (0.16, 0.08, 0.04)
@@ -107,6 +108,7 @@ class ObjectSpec(_Block):
     stiffness_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     fixed: Literal["bottom", "none"] = "bottom"
     fracture_strain: NonNeg = 0.05
+    fracture_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
     markers: Markers = Markers()
 

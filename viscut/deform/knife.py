@@ -125,9 +125,10 @@ class CutEvent:
     point_material: Array = field(repr=False)
 
 
-def sever(model: SpringModel, pos: Array, blade_vec: Array, fracture_strain: float,
+def sever(model: SpringModel, pos: Array, blade_vec: Array, fracture_strain: float | ArrayLike,
           time: float = 0.0, at: Contact | None = None) -> tuple[SpringModel, list[CutEvent]]:
-    """Sever every spring routed over the blade whose strain exceeds ``fracture_strain``.
+    """Sever every spring routed over the blade whose strain exceeds ``fracture_strain``: one
+    value, or one per spring of the uncut model (indexed by ``spring_id``, so it survives cuts).
 
     Returns the new model (the same object if nothing broke) and the cut events. The crossing
     point of a severed spring is where its deformed segment meets the blade plane, mapped to
@@ -135,7 +136,9 @@ def sever(model: SpringModel, pos: Array, blade_vec: Array, fracture_strain: flo
     this model and ``pos`` (it is computed here when not given).
     """
     c = contact(model, pos, blade_vec) if at is None else at
-    brk = c.springs[c.strain > fracture_strain]
+    thr = (fracture_strain if np.ndim(fracture_strain) == 0
+           else np.asarray(fracture_strain, dtype=float)[model.spring_id[c.springs]])
+    brk = c.springs[c.strain > thr]
     if len(brk) == 0:
         return model, []
     R = blade_vec[:9].reshape(3, 3)

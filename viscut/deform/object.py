@@ -37,12 +37,14 @@ class SettleReport:
 class DeformableObject:
     """The object: an immutable-per-version :class:`SpringModel` and its node positions."""
 
-    def __init__(self, mesh: TetMesh, model: SpringModel, blade: Blade, fracture_strain: float,
+    def __init__(self, mesh: TetMesh, model: SpringModel, blade: Blade, fracture_strain: float | ArrayLike,
                  solver: EquilibriumSolver | None = None, max_rounds: int = 8):
         self.mesh = mesh
         self.model = model
         self.blade = blade
-        self.fracture_strain = float(fracture_strain)
+        # one value, or one per spring of the uncut model (see ``knife.sever``)
+        self.fracture_strain = (float(fracture_strain) if np.ndim(fracture_strain) == 0
+                                else np.asarray(fracture_strain, dtype=float))
         self.solver = solver or EquilibriumSolver()
         self.max_rounds = max_rounds
         self.node_pos = model.node_rest.copy()

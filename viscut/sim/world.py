@@ -138,4 +138,8 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
     """The plant's object: per-spring stiffness drawn about the nominal value (hidden truth)."""
     o = w.scenario.object
     model = from_mesh(w.mesh, o.stiffness, o.stiffness_variation, rng, gravity=w.gravity_obj)
-    return DeformableObject(w.mesh, model, w.blade, o.fracture_strain)
+    # the fracture strain varies per spring too (drawn after the stiffness), so the
+    # controller's nominal value is never exactly the plant's
+    v = o.fracture_variation
+    frac = o.fracture_strain * (1.0 + (rng.uniform(-v, v, model.n_springs) if v > 0 else 0.0))
+    return DeformableObject(w.mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy())
