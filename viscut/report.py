@@ -125,7 +125,8 @@ def _ffill(t_src: Array, v_src: Array, t: Array) -> Array:
 def write_timeseries(rec, path: Path) -> None:
     """timeseries.csv at the control rate: time, phase, y, y_d and error per knife marker
     coordinate; estimator (theta, ratio, excitation), feature prediction error and the blade
-    force held from their own rates; cut depth and deviation (NaN outside the cut phase)."""
+    force held from their own rates; cut depth and deviation (NaN outside the cut phase);
+    whether the commanded torque was clipped at the URDF limits."""
     t = np.asarray(rec.t)
     y = np.asarray(rec.y)
     yd = np.asarray(rec.y_d)
@@ -143,7 +144,7 @@ def write_timeseries(rec, path: Path) -> None:
     dev[~incut] = np.nan
     header = (["t", "phase"] + [f"y_{n}" for n in names] + [f"yd_{n}" for n in names] + [f"err_{n}" for n in names]
               + ["theta1", "theta2", "ratio", "excitation", "feature_err_m", "force_x", "force_y", "force_z",
-                 "cut_depth_m", "cut_deviation_m"])
+                 "cut_depth_m", "cut_deviation_m", "torque_saturated"])
     with open(path, "w", newline="", encoding="utf-8") as fh:
         wr = csv.writer(fh)
         wr.writerow(header)
@@ -152,6 +153,7 @@ def write_timeseries(rec, path: Path) -> None:
             row += [f"{v:.4f}" for v in y[k]] + [f"{v:.4f}" for v in yd[k]] + [f"{v:.4f}" for v in y[k] - yd[k]]
             row += [f"{v:.6g}" for v in (th[k, 0], th[k, 1], ra[k], ex[k], fe[k], fo[k, 0], fo[k, 1], fo[k, 2],
                                          dep[k], dev[k])]
+            row.append(int(rec.tau_sat[k]))
             wr.writerow(row)
 
 

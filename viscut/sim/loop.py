@@ -45,9 +45,6 @@ class RunRecord:
     y: list = field(default_factory=list)  # true image positions of the knife markers (6,)
     y_d: list = field(default_factory=list)
     tau_sat: list = field(default_factory=list)
-    q: list = field(default_factory=list)
-    qd: list = field(default_factory=list)
-    cond: list = field(default_factory=list)
     # per object update
     t_obj: list = field(default_factory=list)
     force: list = field(default_factory=list)
@@ -181,7 +178,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
                 rec.feat_vis.append(rep_f.feat_vis.copy())
                 rec.knife_vis.append(rep_f.knife_vis.copy())
-                ytrue_k = w.camera.project(w.arm.markers(sim.q))[0]
+                ytrue_k = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
                 ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
                 rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
                 rec.ratio.append(ctrl.ratio)
@@ -196,9 +193,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.y.append(w.camera.project(w.arm.markers(sim.q))[0].ravel())
                 rec.y_d.append(y_d.copy())
                 rec.tau_sat.append(out.saturated)
-                rec.q.append(sim.q.copy())
-                rec.qd.append(sim.qd.copy())
-                rec.cond.append(out.cond_DJ)
             sim.step(tau, f_w, m_w)
             if tty and t - last_prog >= 0.25:
                 _progress(t, T_end, time.perf_counter() - wall0)

@@ -24,7 +24,7 @@ never a stale or made-up position.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -209,7 +209,6 @@ class Tracker:
 
     n: int
     gate: float = 15.0
-    history: list[Array] = field(default_factory=list)
     visible: NDArray[np.bool_] | None = None
     _last: Array | None = None
     _prev: Array | None = None
