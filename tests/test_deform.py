@@ -54,19 +54,62 @@ def test_eq1_iteration_converges_to_the_same_equilibrium():
     np.testing.assert_allclose(x[:, 2], chain_analytic(n, k, m, L), rtol=1e-9)
 
 
-def test_lattice_column_carries_its_weight():
-    # a column of the tet lattice hanging from its top face: the fixed nodes' reaction
-    # equals the total weight (global static equilibrium) and the column stretches
+def newton_reference(mod: SpringModel, x0: np.ndarray, iters: int = 30) -> np.ndarray:
+    """Independent equilibrium: Newton on the exact (dense) spring Hessian, numpy only."""
+    free = np.flatnonzero(mod.node_free)
+    dof = (3 * free[:, None] + np.arange(3)).ravel()
+    i, j = mod.spring_nodes.T
+    k, L = mod.spring_stiffness, mod.spring_rest_len
+    x = x0.copy()
+    n3 = 3 * mod.n_nodes
+    for _ in range(iters):
+        d = x[i] - x[j]
+        l = np.linalg.norm(d, axis=1)
+        e = d / l[:, None]
+        f = (k * (l - L))[:, None] * e
+        g = -mod.node_mass[:, None] * mod.gravity
+        np.add.at(g, i, f)
+        np.add.at(g, j, -f)
+        B = k[:, None, None] * (e[:, :, None] * e[:, None, :] * (L / l)[:, None, None]
+                                + (1 - L / l)[:, None, None] * np.eye(3))
+        H = np.zeros((n3, n3))
+        for a_, b_, sg in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
+            for r in range(3):
+                for c in range(3):
+                    np.add.at(H, (3 * a_ + r, 3 * b_ + c), sg * B[:, r, c])
+        step = np.linalg.solve(H[np.ix_(dof, dof)], g.ravel()[dof])
+        x.reshape(-1)[dof] -= step
+        if np.abs(step).max() < 1e-16:
+            break
+    return x
+
+
+def test_lattice_column_settles_to_its_static_elongations():
+    # a column of the tet lattice hanging from its top face, stretched ~2-10 % by its weight
     mesh = box_mesh((0.02, 0.02, 0.12), 0.01, density=100.0, fixed="none")
     top = mesh.node_rest[:, 2] > mesh.top_z - 1e-9
-    mod = replace(from_mesh(mesh, 80.0), node_fixed=top)
-    res = EquilibriumSolver(tol=1e-10).solve(mod, mod.node_rest.copy())
-    assert res.converged
-    f_int = delta_sum(mod, res.pos, mod.spring_stiffness)  # minus spring force on each node
-    reaction = -f_int[top].sum(axis=0)
-    w_free = mod.node_mass[~top].sum() * G  # the fixed nodes' own weight is held directly
-    np.testing.assert_allclose(reaction, [0, 0, -w_free], atol=1e-8 * w_free)
-    assert res.pos[:, 2].min() < mesh.node_rest[:, 2].min() - 1e-4
+    mod = replace(from_mesh(mesh, 5.0), node_fixed=top)
+    for pre in ("twogrid", "pd"):
+        res = EquilibriumSolver(tol=1e-11, max_iter=3000, preconditioner=pre).solve(mod, mod.node_rest.copy())
+        assert res.converged, pre
+        ref = newton_reference(mod, res.pos)
+        i, j = mod.spring_nodes.T
+        elong = np.linalg.norm(res.pos[i] - res.pos[j], axis=1) - mod.spring_rest_len
+        elong_ref = np.linalg.norm(ref[i] - ref[j], axis=1) - mod.spring_rest_len
+        assert np.abs(elong_ref).max() > 0.02 * mod.spring_rest_len.min()  # a real deformation
+        np.testing.assert_allclose(elong, elong_ref, rtol=1e-6, atol=1e-6 * np.abs(elong_ref).max())
+        # statics, analytic for any lattice: across every horizontal cut between layers the
+        # springs' vertical forces carry exactly the weight of the nodes below
+        z0 = mod.node_rest[:, 2]
+        f = mod.spring_stiffness * elong
+        uz = (res.pos[i, 2] - res.pos[j, 2]) / np.linalg.norm(res.pos[i] - res.pos[j], axis=1)
+        for zc in np.unique(z0)[:-1] + 0.005:
+            below_i, below_j = z0[i] < zc, z0[j] < zc
+            crossing = below_i != below_j
+            sign = np.where(below_i, 1.0, -1.0)  # force on the lower node, upwards positive
+            carried = np.sum((-f * uz * sign)[crossing])
+            weight = mod.node_mass[z0 < zc].sum() * G
+            assert carried == pytest.approx(weight, rel=1e-6), (pre, zc)
 
 
 def test_bar_compressed_between_fixed_ends_has_uniform_strain():

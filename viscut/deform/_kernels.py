@@ -237,3 +237,64 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
         f = stiff[s] * (l - rest_len[s])
         for d in range(3):
             out_force[s, d] = f * ((ui[d] / li if li > 0 else 0.0) + (uj[d] / lj if lj > 0 else 0.0))
+
+
+# --- L-BFGS helpers (ring buffers of (history, m, 3) pairs) --------------------------------
+
+
+@njit(cache=True)
+def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q):  # pragma: no cover
+    """q = g, then the first loop of the two-loop recursion (newest pair first)."""
+    h = S.shape[0]
+    q[:] = g
+    for k in range(count):
+        p = (head - 1 - k) % h
+        a = 0.0
+        Sp = S[p]
+        Yp = Y[p]
+        for i in range(q.shape[0]):
+            for d in range(3):
+                a += Sp[i, d] * q[i, d]
+        a *= rho[p]
+        alpha[p] = a
+        for i in range(q.shape[0]):
+            for d in range(3):
+                q[i, d] -= a * Yp[i, d]
+
+
+@njit(cache=True)
+def lbfgs_second_loop(r, S, Y, rho, count, head, alpha):  # pragma: no cover
+    """The second loop (oldest pair first), in place on r = H0 q."""
+    h = S.shape[0]
+    for k in range(count - 1, -1, -1):
+        p = (head - 1 - k) % h
+        b = 0.0
+        Sp = S[p]
+        Yp = Y[p]
+        for i in range(r.shape[0]):
+            for d in range(3):
+                b += Yp[i, d] * r[i, d]
+        c = alpha[p] - rho[p] * b
+        for i in range(r.shape[0]):
+            for d in range(3):
+                r[i, d] += c * Sp[i, d]
+
+
+@njit(cache=True)
+def force_magnitude_norm(pos, springs, rest_len, stiff, free_idx, mag):  # pragma: no cover
+    """|(sum over each free node's springs of k |l - L|)|_2: the residual's force scale."""
+    mag[:] = 0.0
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        dx = pos[i, 0] - pos[j, 0]
+        dy = pos[i, 1] - pos[j, 1]
+        dz = pos[i, 2] - pos[j, 2]
+        f = stiff[s] * abs(np.sqrt(dx * dx + dy * dy + dz * dz) - rest_len[s])
+        mag[i] += f
+        mag[j] += f
+    t = 0.0
+    for k in range(free_idx.shape[0]):
+        v = mag[free_idx[k]]
+        t += v * v
+    return np.sqrt(t)

@@ -25,38 +25,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.linalg import splu
 
+from . import _kernels
 from .model import SpringModel, energy_grad
+from .precond import ProjectiveDynamics, TwoGrid
 
 Array = NDArray[np.float64]
 
 __all__ = ["EquilibriumResult", "EquilibriumSolver"]
 
-
-def _factor(P: sp.csc_matrix):
-    """Sparse Cholesky of the SPD matrix P; returns a solve(B) for (n, k) right-hand sides.
-
-    CHOLMOD through ``cholespy`` when installed (measured 2.5x faster solves than SuperLU
-    at 1.4k and 9.5k nodes), else SuperLU in symmetric mode.
-    """
-    try:
-        from cholespy import CholeskySolverD, MatrixType
-    except ImportError:  # pragma: no cover - depends on the environment
-        lu = splu(P, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        return lu.solve
-    C = P.tocoo()
-    ch = CholeskySolverD(P.shape[0], C.row.astype(np.int32), C.col.astype(np.int32), C.data, MatrixType.COO)
-
-    def solve(B: Array) -> Array:
-        B = np.ascontiguousarray(B)
-        X = np.empty_like(B)
-        ch.solve(B, X)
-        return X
-
-    return solve
+# iterations after which the preconditioner is re-linearised at the current state (it is also
+# re-linearised after any step the line search had to shorten)
+REFRESH = 10
 
 
 @dataclass(frozen=True)
@@ -83,14 +64,29 @@ class EquilibriumResult:
 
 
 class EquilibriumSolver:
-    """Warm-started L-BFGS equilibrium solver; keeps one factorisation per model version."""
+    """Warm-started L-BFGS equilibrium solver.
 
-    def __init__(self, tol: float = 1e-6, max_iter: int = 500, history: int = 8):
+    Args:
+        tol: relative force residual for success.
+        max_iter: iteration cap (a solve that hits it reports ``converged = False``).
+        history: L-BFGS memory.
+        preconditioner: ``"twogrid"`` (default; see ``precond.TwoGrid``) or ``"pd"`` (the
+            constant projective-dynamics matrix), or a preconditioner object with
+            ``build``/``update``/``apply``.
+    """
+
+    def __init__(self, tol: float = 1e-6, max_iter: int = 500, history: int = 8,
+                 preconditioner: str | object = "twogrid"):
         if tol <= 0 or max_iter < 1 or history < 1:
             raise ValueError("tol must be > 0, max_iter and history >= 1")
+        if isinstance(preconditioner, str):
+            if preconditioner not in ("twogrid", "pd"):
+                raise ValueError(f"preconditioner must be 'twogrid' or 'pd', got {preconditioner!r}")
+            preconditioner = TwoGrid() if preconditioner == "twogrid" else ProjectiveDynamics()
         self.tol = tol
         self.max_iter = max_iter
         self.history = history
+        self.precond = preconditioner
         self._key: tuple[int, int] | None = None
         self._model_ref: SpringModel | None = None
 
@@ -105,22 +101,15 @@ class EquilibriumSolver:
         supported = np.zeros(ncomp, dtype=bool)
         supported[np.unique(label[model.node_fixed])] = True
         floating = ~supported[label] & free
-        i, j = model.spring_nodes.T
         k = model.spring_stiffness
-        L = sp.coo_matrix(
-            (np.concatenate([k, k, -k, -k]), (np.concatenate([i, j, i, j]), np.concatenate([i, j, j, i]))),
-            shape=(n, n),
-        ).tocsr()
         w_prox = 1e-3 * float(k.mean()) if len(k) else 1.0
-        prox = np.where(floating, w_prox, 0.0)
         # isolated free nodes (all springs cut) also need the proximal term
         deg = np.bincount(model.spring_nodes.ravel(), minlength=n)
-        isolated = (deg == 0) & free
-        prox[isolated] = w_prox
-        floating |= isolated
+        floating |= (deg == 0) & free
+        prox = np.where(floating, w_prox, 0.0)
         idx = np.flatnonzero(free)
-        P = (L + sp.diags(prox))[idx][:, idx].tocsc()
-        self._lu = _factor(P) if len(idx) else None
+        if len(idx):
+            self.precond.build(model, prox, self._model_ref)
         self._free_idx = idx
         self._prox = prox
         self._floating = int(floating.sum())
@@ -144,9 +133,11 @@ class EquilibriumSolver:
             raise ValueError("pos0 contains NaN or inf")
         self._prepare(model)
         idx = self._free_idx
+        # L-BFGS works on full (n, 3) arrays whose fixed-node rows are kept at zero
+        fixed = model.node_fixed
         x = pos0.copy()
-        anchor = pos0[idx].copy()
-        prox = self._prox[idx][:, None]
+        anchor = pos0.copy()
+        prox = self._prox[:, None]
         has_prox = bool(np.any(prox))
         gbuf = np.empty_like(x)
         wrapped = np.empty(model.n_springs, dtype=np.int8)
@@ -154,51 +145,50 @@ class EquilibriumSolver:
         load = float(np.linalg.norm(mg))
 
         def fg(xf: Array) -> tuple[float, Array]:
-            x[idx] = xf
-            E, g = energy_grad(model, x, blade, gbuf, wrapped)
-            if not has_prox:
-                return E, g[idx]
-            d = xf - anchor
-            E += 0.5 * float(np.sum(prox * d * d))
-            return E, g[idx] + prox * d
+            E, g = energy_grad(model, xf, blade, np.empty_like(xf), wrapped)
+            g[fixed] = 0.0
+            if has_prox:
+                d = xf - anchor
+                E += 0.5 * float(np.sum(prox * d * d))
+                g += prox * d
+            return E, g
+
+        magbuf = np.empty(model.n_nodes)
 
         def scale_of(xf: Array) -> float:
-            x[idx] = xf
-            i, j = model.spring_nodes.T
-            f = model.spring_stiffness * np.abs(np.linalg.norm(x[i] - x[j], axis=1) - model.spring_rest_len)
-            mag = np.bincount(i, f, model.n_nodes) + np.bincount(j, f, model.n_nodes)
-            return max(load, float(np.linalg.norm(mag[idx])), 1e-300)
+            m = _kernels.force_magnitude_norm(xf, model.spring_nodes, model.spring_rest_len,
+                                              model.spring_stiffness, idx, magbuf)
+            return max(load, float(m), 1e-300)
 
-        xf = x[idx].copy()
+        xf = x
+        pre = self.precond
+        if len(idx):
+            pre.update(model, x, blade, self._prox)
         if len(idx) == 0:
             E, _ = fg(xf)
             return EquilibriumResult(x.copy(), True, 0, 0.0, E, wrapped.astype(bool), 0)
         E, g = fg(xf)
-        S: list[Array] = []
-        Y: list[Array] = []
-        it = 0
+        h = self.history
+        S = np.empty((h,) + xf.shape)
+        Y = np.empty((h,) + xf.shape)
+        rho = np.zeros(h)
+        alpha = np.zeros(h)
+        q = np.empty_like(xf)
+        count = head = 0
+        it = since = 0
         # the scale is refreshed only when the residual test passes (it changes slowly)
         scale = scale_of(xf)
         res = float(np.linalg.norm(g)) / scale
         while res > self.tol and it < self.max_iter:
-            # L-BFGS two-loop recursion with H0 = P^-1
-            q = g.copy()
-            alphas = []
-            for s_, y_ in zip(reversed(S), reversed(Y)):
-                rho = 1.0 / np.vdot(y_, s_)
-                a = rho * np.vdot(s_, q)
-                alphas.append((a, rho))
-                q -= a * y_
-            r = self._lu(q)
-            for (a, rho), s_, y_ in zip(reversed(alphas), S, Y):
-                b = rho * np.vdot(y_, r)
-                r += s_ * (a - b)
+            # L-BFGS two-loop recursion with H0 = the preconditioner
+            _kernels.lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q)
+            r = pre.apply(q)
+            _kernels.lbfgs_second_loop(r, S, Y, rho, count, head, alpha)
             d = -r
             gd = float(np.vdot(g, d))
             if gd >= 0:  # not a descent direction: restart from the preconditioned gradient
-                S.clear()
-                Y.clear()
-                d = -self._lu(g)
+                count = 0
+                d = -pre.apply(g)
                 gd = float(np.vdot(g, d))
             step = 1.0
             for _ in range(40):
@@ -207,20 +197,25 @@ class EquilibriumSolver:
                 if En <= E + 1e-4 * step * gd or abs(En - E) <= 1e-14 * max(1.0, abs(E)):
                     break
                 step *= 0.5
+            since += 1
+            if step < 1.0 or since >= REFRESH:
+                # the linearisation is stale (large motion, e.g. a sliver swinging free)
+                pre.update(model, xn, blade, self._prox)
+                since = 0
             s_new = xn - xf
             y_new = gn - g
-            if np.vdot(s_new, y_new) > 1e-16 * np.sqrt(np.vdot(s_new, s_new) * np.vdot(y_new, y_new)):
-                S.append(s_new)
-                Y.append(y_new)
-                if len(S) > self.history:
-                    S.pop(0)
-                    Y.pop(0)
+            sy = float(np.vdot(s_new, y_new))
+            if sy > 1e-16 * np.sqrt(np.vdot(s_new, s_new) * np.vdot(y_new, y_new)):
+                S[head] = s_new
+                Y[head] = y_new
+                rho[head] = 1.0 / sy
+                head = (head + 1) % h
+                count = min(count + 1, h)
             xf, E, g = xn, En, gn
             it += 1
             res = float(np.linalg.norm(g)) / scale
             if res <= self.tol:
                 scale = scale_of(xf)
                 res = float(np.linalg.norm(g)) / scale
-        x[idx] = xf
-        E, _ = energy_grad(model, x, blade, gbuf, wrapped)
-        return EquilibriumResult(x.copy(), bool(res <= self.tol), it, res, E, wrapped.astype(bool), self._floating)
+        E, _ = energy_grad(model, xf, blade, gbuf, wrapped)
+        return EquilibriumResult(xf, bool(res <= self.tol), it, res, E, wrapped.astype(bool), self._floating)

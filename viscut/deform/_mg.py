@@ -1,0 +1,387 @@
+"""numba kernels of the two-grid preconditioner (see ``precond.py``).
+
+Private. Node-block (3x3) storage: a symmetric block is 6 floats ``xx, yy, zz, xy, xz, yz``.
+The fine operator is never assembled as a sparse matrix: Gauss-Seidel sweeps and products
+walk each node's incident springs (``adj_*``, a CSR of the spring graph) and rebuild the
+off-diagonal blocks from a few numbers per spring, which keeps the working set in cache.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._kernels import _to_local, _wrap_point
+
+
+@njit(cache=True, inline="always")
+def _sym_mul(b, k, x0, x1, x2):  # pragma: no cover
+    """(B x) for the symmetric block b[k, 0:6]."""
+    return (b[k, 0] * x0 + b[k, 3] * x1 + b[k, 4] * x2,
+            b[k, 3] * x0 + b[k, 1] * x1 + b[k, 5] * x2,
+            b[k, 4] * x0 + b[k, 5] * x1 + b[k, 2] * x2)
+
+
+@njit(cache=True)
+def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B, W, wslot):  # pragma: no cover
+    """The (PSD-projected) Hessian of ``_kernels.energy_grad`` at ``pos``, in parts.
+
+    Straight spring s: block ``B[s] = k ((1 - t) e e^T + t I)``, t = max(0, 1 - L/l); its
+    node-pair coupling is -B. A spring routed over the blade (``wslot[s] = 1``) stores
+    ``W[s] = [u_i (3), u_j (3), k, f/l_i, f/l_j]`` (u the unit vectors from the wrap point,
+    f = max(0, k (l - L))): blocks ``H_ii = k u_i u_i^T + f/l_i (I - u_i u_i^T)``, the same
+    for j, and ``H_ij = k u_i u_j^T``. ``node_extra`` (n, 6) gets the blade's node penalty
+    ``k_c n n^T`` added (the caller initialises it, e.g. with the proximal term).
+    """
+    n = pos.shape[0]
+    loc = np.empty((n if use_blade else 0, 3))
+    if use_blade:
+        L = blade[12]
+        H = blade[13]
+        r0 = blade[14]
+        kc = blade[15]
+        for i in range(n):
+            a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+            loc[i, 0] = a
+            loc[i, 1] = b
+            loc[i, 2] = c
+            da = a - min(0.0, max(-L, a))
+            dc = c - min(H, max(0.0, c))
+            dist = np.sqrt(da * da + b * b + dc * dc)
+            if dist < r0:
+                if dist > 1e-12 * r0:
+                    na, nb, nc = da / dist, b / dist, dc / dist
+                else:
+                    na, nb, nc = 0.0, 1.0, 0.0
+                v0 = blade[0] * na + blade[1] * nb + blade[2] * nc
+                v1 = blade[3] * na + blade[4] * nb + blade[5] * nc
+                v2 = blade[6] * na + blade[7] * nb + blade[8] * nc
+                node_extra[i, 0] += kc * v0 * v0
+                node_extra[i, 1] += kc * v1 * v1
+                node_extra[i, 2] += kc * v2 * v2
+                node_extra[i, 3] += kc * v0 * v1
+                node_extra[i, 4] += kc * v0 * v2
+                node_extra[i, 5] += kc * v1 * v2
+    for s in range(springs.shape[0]):
+        i = springs[s, 0]
+        j = springs[s, 1]
+        wslot[s] = 0
+        hit = False
+        if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0):
+            hit, ex, ez, edge = _wrap_point(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
+        k = stiff[s]
+        if hit:
+            e0 = blade[9] + blade[0] * ex + blade[2] * ez
+            e1 = blade[10] + blade[3] * ex + blade[5] * ez
+            e2 = blade[11] + blade[6] * ex + blade[8] * ez
+            ui0 = pos[i, 0] - e0
+            ui1 = pos[i, 1] - e1
+            ui2 = pos[i, 2] - e2
+            uj0 = pos[j, 0] - e0
+            uj1 = pos[j, 1] - e1
+            uj2 = pos[j, 2] - e2
+            li = max(np.sqrt(ui0 * ui0 + ui1 * ui1 + ui2 * ui2), 1e-12)
+            lj = max(np.sqrt(uj0 * uj0 + uj1 * uj1 + uj2 * uj2), 1e-12)
+            f = max(0.0, k * (li + lj - rest_len[s]))
+            wslot[s] = 1
+            W[s, 0] = ui0 / li
+            W[s, 1] = ui1 / li
+            W[s, 2] = ui2 / li
+            W[s, 3] = uj0 / lj
+            W[s, 4] = uj1 / lj
+            W[s, 5] = uj2 / lj
+            W[s, 6] = k
+            W[s, 7] = f / li
+            W[s, 8] = f / lj
+        else:
+            dx = pos[i, 0] - pos[j, 0]
+            dy = pos[i, 1] - pos[j, 1]
+            dz = pos[i, 2] - pos[j, 2]
+            l = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if l > 0.0:
+                dx /= l
+                dy /= l
+                dz /= l
+                t = max(0.0, 1.0 - rest_len[s] / l)
+            else:
+                t = 0.0
+            a = k * (1.0 - t)
+            B[s, 0] = a * dx * dx + k * t
+            B[s, 1] = a * dy * dy + k * t
+            B[s, 2] = a * dz * dz + k * t
+            B[s, 3] = a * dx * dy
+            B[s, 4] = a * dx * dz
+            B[s, 5] = a * dy * dz
+
+
+@njit(cache=True, inline="always")
+def _wrap_diag(W, s, first):  # pragma: no cover
+    """The diagonal block H_ii (first end) or H_jj of wrapped spring s, as 6 floats."""
+    o = 0 if first else 3
+    u0 = W[s, o]
+    u1 = W[s, o + 1]
+    u2 = W[s, o + 2]
+    k = W[s, 6]
+    c = W[s, 7] if first else W[s, 8]
+    a = k - c
+    return (a * u0 * u0 + c, a * u1 * u1 + c, a * u2 * u2 + c, a * u0 * u1, a * u0 * u2, a * u1 * u2)
+
+
+@njit(cache=True)
+def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv):  # pragma: no cover
+    """D_i = node_extra_i + sum of incident diagonal blocks (+ reg * trace/3 * I); Dinv = D^-1 (n, 9)."""
+    for ii in range(free_nodes.shape[0]):
+        i = free_nodes[ii]
+        d = np.empty(6)
+        for c in range(6):
+            d[c] = node_extra[i, c]
+        for p in range(adj_ptr[i], adj_ptr[i + 1]):
+            s = adj_spring[p]
+            if wslot[s]:
+                h = _wrap_diag(W, s, adj_first[p])
+                for c in range(6):
+                    d[c] += h[c]
+            else:
+                for c in range(6):
+                    d[c] += B[s, c]
+        r = reg * (d[0] + d[1] + d[2]) / 3.0 + 1e-300
+        d[0] += r
+        d[1] += r
+        d[2] += r
+        for c in range(6):
+            D[i, c] = d[c]
+        # inverse of the symmetric 3x3 [[a, d, e], [d, b, f], [e, f, c]]
+        a, b, c, dd, e, f = d[0], d[1], d[2], d[3], d[4], d[5]
+        A00 = b * c - f * f
+        A01 = e * f - dd * c
+        A02 = dd * f - b * e
+        A11 = a * c - e * e
+        A12 = dd * e - a * f
+        A22 = a * b - dd * dd
+        det = a * A00 + dd * A01 + e * A02
+        inv = 1.0 / det
+        Dinv[i, 0] = A00 * inv
+        Dinv[i, 1] = A01 * inv
+        Dinv[i, 2] = A02 * inv
+        Dinv[i, 3] = A01 * inv
+        Dinv[i, 4] = A11 * inv
+        Dinv[i, 5] = A12 * inv
+        Dinv[i, 6] = A02 * inv
+        Dinv[i, 7] = A12 * inv
+        Dinv[i, 8] = A22 * inv
+
+
+@njit(cache=True, inline="always")
+def _offdiag_sum(i, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot):  # pragma: no cover
+    """sum_j H_ij z_j over node i's neighbours (H_ij = -B_s for straight springs)."""
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for p in range(adj_ptr[i], adj_ptr[i + 1]):
+        s = adj_spring[p]
+        j = adj_other[p]
+        z0 = z[j, 0]
+        z1 = z[j, 1]
+        z2 = z[j, 2]
+        if wslot[s]:
+            # H_ij = k u_i u_j^T (first end), H_ji = k u_j u_i^T
+            o, q = (0, 3) if adj_first[p] else (3, 0)
+            c = W[s, 6] * (W[s, q] * z0 + W[s, q + 1] * z1 + W[s, q + 2] * z2)
+            s0 += c * W[s, o]
+            s1 += c * W[s, o + 1]
+            s2 += c * W[s, o + 2]
+        else:
+            b0, b1, b2 = _sym_mul(B, s, z0, z1, z2)
+            s0 -= b0
+            s1 -= b1
+            s2 -= b2
+    return s0, s1, s2
+
+
+@njit(cache=True)
+def gs_sweep(free_nodes, forward, r, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot, Dinv):  # pragma: no cover
+    """One block Gauss-Seidel sweep on H z = r, in place on z (fixed nodes' z stay 0)."""
+    nf = free_nodes.shape[0]
+    for k in range(nf):
+        i = free_nodes[k] if forward else free_nodes[nf - 1 - k]
+        o0, o1, o2 = _offdiag_sum(i, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot)
+        x0 = r[i, 0] - o0
+        x1 = r[i, 1] - o1
+        x2 = r[i, 2] - o2
+        z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
+        z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
+        z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+
+
+@njit(cache=True)
+def residual_restrict(free_nodes, r, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot, D,
+                      cid, cw, rc):  # pragma: no cover
+    """rc = P^T (r - H z): the fine residual restricted to the coarse grid (rc zeroed here)."""
+    rc[:] = 0.0
+    for k in range(free_nodes.shape[0]):
+        i = free_nodes[k]
+        o0, o1, o2 = _offdiag_sum(i, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot)
+        d0, d1, d2 = _sym_mul(D, i, z[i, 0], z[i, 1], z[i, 2])
+        x0 = r[i, 0] - o0 - d0
+        x1 = r[i, 1] - o1 - d1
+        x2 = r[i, 2] - o2 - d2
+        for a in range(cid.shape[1]):
+            c = cid[i, a]
+            if c >= 0:
+                w = cw[i, a]
+                rc[3 * c] += w * x0
+                rc[3 * c + 1] += w * x1
+                rc[3 * c + 2] += w * x2
+
+
+@njit(cache=True)
+def prolong_add(free_nodes, ec, cid, cw, z):  # pragma: no cover
+    """z += P ec."""
+    for k in range(free_nodes.shape[0]):
+        i = free_nodes[k]
+        for a in range(cid.shape[1]):
+            c = cid[i, a]
+            if c >= 0:
+                w = cw[i, a]
+                z[i, 0] += w * ec[3 * c]
+                z[i, 1] += w * ec[3 * c + 1]
+                z[i, 2] += w * ec[3 * c + 2]
+
+
+@njit(cache=True)
+def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cover
+    """Ac += sign * sum_s (b_s b_s^T) (x) B_s for springs ``sel`` (Galerkin P^T H P).
+
+    b_s = P^T (e_i - e_j): the coarse weights of node i minus those of node j (a fixed node
+    has no coarse weights). ``Bsel[k]`` is the 6-float block of spring ``sel[k]``.
+    """
+    m = cid.shape[1]
+    ids = np.empty(2 * m, np.int64)
+    ws = np.empty(2 * m)
+    for k in range(sel.shape[0]):
+        s = sel[k]
+        n_ = 0
+        for end in range(2):
+            node = springs[s, end]
+            sg = 1.0 if end == 0 else -1.0
+            for a in range(m):
+                c = cid[node, a]
+                if c >= 0:
+                    ids[n_] = c
+                    ws[n_] = sg * cw[node, a]
+                    n_ += 1
+        b = Bsel[k]
+        for p in range(n_):
+            cp = 3 * ids[p]
+            for q in range(n_):
+                cq = 3 * ids[q]
+                f = sign * ws[p] * ws[q]
+                Ac[cp, cq] += f * b[0]
+                Ac[cp + 1, cq + 1] += f * b[1]
+                Ac[cp + 2, cq + 2] += f * b[2]
+                Ac[cp, cq + 1] += f * b[3]
+                Ac[cp + 1, cq] += f * b[3]
+                Ac[cp, cq + 2] += f * b[4]
+                Ac[cp + 2, cq] += f * b[4]
+                Ac[cp + 1, cq + 2] += f * b[5]
+                Ac[cp + 2, cq + 1] += f * b[5]
+
+
+@njit(cache=True)
+def coarse_add_nodes(Ac, nodes, value, cid, cw, sign):  # pragma: no cover
+    """Ac += sign * sum_i value_i (w_i w_i^T) (x) I for the ``nodes`` (e.g. a proximal term)."""
+    m = cid.shape[1]
+    for k in range(nodes.shape[0]):
+        i = nodes[k]
+        for p in range(m):
+            cp = cid[i, p]
+            if cp < 0:
+                continue
+            for q in range(m):
+                cq = cid[i, q]
+                if cq < 0:
+                    continue
+                f = sign * value[k] * cw[i, p] * cw[i, q]
+                for d in range(3):
+                    Ac[3 * cp + d, 3 * cq + d] += f
+
+
+@njit(cache=True)
+def adjacency_blocks(adj_spring, adj_first, B, W, wslot, AB, AW):  # pragma: no cover
+    """Copy each adjacency entry's coupling into adjacency order (sweeps then stream).
+
+    Straight spring: ``AB[p] = B[s]`` (the coupling is -B z_j), ``AW[p] = 0``. Spring routed
+    over the blade: ``AB[p] = [k u_own (3), u_other (3)]`` (coupling k u_own (u_other . z_j)),
+    ``AW[p] = 1``.
+    """
+    for p in range(adj_spring.shape[0]):
+        s = adj_spring[p]
+        if wslot[s]:
+            AW[p] = 1
+            o, q = (0, 3) if adj_first[p] else (3, 0)
+            k = W[s, 6]
+            for d in range(3):
+                AB[p, d] = k * W[s, o + d]
+                AB[p, 3 + d] = W[s, q + d]
+        else:
+            AW[p] = 0
+            for c in range(6):
+                AB[p, c] = B[s, c]
+
+
+@njit(cache=True, inline="always")
+def _offdiag_sum_adj(i, z, adj_ptr, adj_other, AB, AW):  # pragma: no cover
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    for p in range(adj_ptr[i], adj_ptr[i + 1]):
+        j = adj_other[p]
+        z0 = z[j, 0]
+        z1 = z[j, 1]
+        z2 = z[j, 2]
+        if AW[p]:
+            c = AB[p, 3] * z0 + AB[p, 4] * z1 + AB[p, 5] * z2
+            s0 += c * AB[p, 0]
+            s1 += c * AB[p, 1]
+            s2 += c * AB[p, 2]
+        else:
+            s0 -= AB[p, 0] * z0 + AB[p, 3] * z1 + AB[p, 4] * z2
+            s1 -= AB[p, 3] * z0 + AB[p, 1] * z1 + AB[p, 5] * z2
+            s2 -= AB[p, 4] * z0 + AB[p, 5] * z1 + AB[p, 2] * z2
+    return s0, s1, s2
+
+
+@njit(cache=True)
+def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Dinv):  # pragma: no cover
+    """``sweeps`` block Gauss-Seidel sweeps on H z = r, in place on z (fixed rows stay 0)."""
+    nf = free_nodes.shape[0]
+    for _ in range(sweeps):
+        for k in range(nf):
+            i = free_nodes[k] if forward else free_nodes[nf - 1 - k]
+            o0, o1, o2 = _offdiag_sum_adj(i, z, adj_ptr, adj_other, AB, AW)
+            x0 = r[i, 0] - o0
+            x1 = r[i, 1] - o1
+            x2 = r[i, 2] - o2
+            z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
+            z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
+            z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+
+
+@njit(cache=True)
+def residual_restrict_adj(free_nodes, r, z, adj_ptr, adj_other, AB, AW, D, cid, cw, rc):  # pragma: no cover
+    """rc = P^T (r - H z) (rc zeroed here)."""
+    rc[:] = 0.0
+    for k in range(free_nodes.shape[0]):
+        i = free_nodes[k]
+        o0, o1, o2 = _offdiag_sum_adj(i, z, adj_ptr, adj_other, AB, AW)
+        d0, d1, d2 = _sym_mul(D, i, z[i, 0], z[i, 1], z[i, 2])
+        x0 = r[i, 0] - o0 - d0
+        x1 = r[i, 1] - o1 - d1
+        x2 = r[i, 2] - o2 - d2
+        for a in range(cid.shape[1]):
+            c = cid[i, a]
+            if c >= 0:
+                w = cw[i, a]
+                rc[3 * c] += w * x0
+                rc[3 * c + 1] += w * x1
+                rc[3 * c + 2] += w * x2

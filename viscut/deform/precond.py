@@ -1,0 +1,266 @@
+"""Preconditioners (initial inverse Hessians) for the L-BFGS equilibrium solve.
+
+``TwoGrid`` (the default) is a symmetric two-grid cycle on the current Hessian:
+
+* Fine level: block (3x3 per node) Gauss-Seidel sweeps on the PSD-projected Hessian at the
+  solve's warm start, *including the knife*: the blade's node penalty and the springs routed
+  over its edges. That local stiffness is what a constant preconditioner gets wrong near
+  the blade. The operator is never assembled: sweeps walk each node's springs
+  (``_mg.py``), so one sweep costs about one gradient evaluation.
+* Coarse level: a regular grid over the rest (material) bounding box, trilinear
+  interpolation P, and the Galerkin operator ``P^T H_rest P``. H_rest is the springs' rest
+  Hessian ``k (e e^T + eps I)`` plus the proximal term of floating pieces. It depends only on
+  the topology, so after a cut it is updated by subtracting the cut springs' terms instead
+  of being rebuilt (the update is exact; the tests compare it with a rebuild), then
+  refactored. The coarse correction carries the long-range elastic response that a local
+  smoother cannot.
+
+Cycle: ``nu`` forward sweeps, coarse correction, ``nu`` backward sweeps. With backward =
+forward transposed and an SPD coarse matrix, ``M^-1 = S + (I - S^T H) P Ac^-1 P^T (I - H S)``
+with S the symmetrised smoother, which is SPD. That is what L-BFGS needs of H0.
+
+``ProjectiveDynamics`` is the constant isotropic matrix ``sum_s k_s (e_i - e_j)(e_i - e_j)^T``
+per coordinate (Liu, Bouaziz & Kavan, ACM TOG 2017), kept for comparison
+(``EquilibriumSolver(preconditioner="pd")``). It ignores the springs' directions and the
+knife. At 10k nodes it needs about 3x more iterations, and each costs more (see
+``viscut bench deform``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.sparse.linalg import splu
+
+from . import _mg
+from .model import SpringModel
+
+Array = NDArray[np.float64]
+
+__all__ = ["TwoGrid", "ProjectiveDynamics", "sparse_cholesky"]
+
+
+def sparse_cholesky(P: sp.spmatrix) -> Callable[[Array], Array]:
+    """Sparse Cholesky of the SPD matrix P; returns a solve(B) for (n, k) right-hand sides.
+
+    CHOLMOD through ``cholespy`` when installed (measured 2.5x faster solves than SuperLU
+    at 1.4k and 9.5k nodes), else SuperLU in symmetric mode.
+    """
+    P = sp.csc_matrix(P)
+    try:
+        from cholespy import CholeskySolverD, MatrixType
+    except ImportError:  # pragma: no cover - depends on the environment
+        lu = splu(P, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        return lu.solve
+    C = P.tocoo()
+    ch = CholeskySolverD(P.shape[0], C.row.astype(np.int32), C.col.astype(np.int32), C.data, MatrixType.COO)
+
+    def solve(B: Array) -> Array:
+        B = np.ascontiguousarray(B)
+        X = np.empty_like(B)
+        ch.solve(B, X)
+        return X
+
+    return solve
+
+
+def _rest_blocks(model: SpringModel, springs: NDArray[np.int64], eps: float) -> Array:
+    """k (e e^T + eps I) at rest for the given springs, as (m, 6) blocks."""
+    i, j = model.spring_nodes[springs].T
+    d = model.node_rest[i] - model.node_rest[j]
+    e = d / np.linalg.norm(d, axis=1)[:, None]
+    k = model.spring_stiffness[springs][:, None]
+    B = np.empty((len(springs), 6))
+    B[:, :3] = k * (e * e + eps)
+    B[:, 3:] = k * e[:, [0, 0, 1]] * e[:, [1, 2, 2]]
+    return B
+
+
+class ProjectiveDynamics:
+    """Constant isotropic preconditioner (per coordinate), refactored per model version."""
+
+    name = "pd"
+
+    def build(self, model: SpringModel, prox: Array, previous: SpringModel | None = None) -> None:
+        n = model.n_nodes
+        i, j = model.spring_nodes.T
+        k = model.spring_stiffness
+        L = sp.coo_matrix((np.concatenate([k, k, -k, -k]), (np.concatenate([i, j, i, j]), np.concatenate([i, j, j, i]))),
+                          shape=(n, n)).tocsr()
+        idx = np.flatnonzero(model.node_free)
+        self._idx = idx
+        self._solve = sparse_cholesky((L + sp.diags(prox))[idx][:, idx]) if len(idx) else None
+
+    def update(self, model: SpringModel, pos: Array, blade: Array | None, prox: Array) -> None:
+        """Nothing to do: the matrix does not depend on the state."""
+
+    def apply(self, q: Array) -> Array:
+        """z = P^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
+        z = np.zeros_like(q)
+        z[self._idx] = self._solve(q[self._idx])
+        return z
+
+
+class TwoGrid:
+    """Two-grid cycle on the current Hessian (see the module docstring).
+
+    Args:
+        nu: Gauss-Seidel sweeps before and after the coarse correction.
+        coarse_ratio: coarse spacing over the fine spacing (10th percentile of rest lengths).
+        max_coarse_nodes: the coarse grid is made coarser if it would have more nodes.
+        eps: isotropic part of the coarse rest Hessian, relative to k (keeps it SPD when cuts
+            leave mechanisms).
+        reg: relative regularisation of the node blocks (keeps them invertible).
+    """
+
+    name = "twogrid"
+
+    def __init__(self, nu: int = 2, coarse_ratio: float = 3.0, max_coarse_nodes: int = 600,
+                 eps: float = 0.02, reg: float = 1e-2):
+        if nu < 1 or coarse_ratio <= 0 or max_coarse_nodes < 8 or eps < 0 or reg < 0:
+            raise ValueError("nu >= 1, coarse_ratio > 0, max_coarse_nodes >= 8, eps >= 0, reg >= 0 required")
+        self.nu = nu
+        self.coarse_ratio = coarse_ratio
+        self.max_coarse_nodes = max_coarse_nodes
+        self.eps = eps
+        self.reg = reg
+        self.coarse_rebuilds = 0
+        self.coarse_updates = 0
+        self._rest_key: tuple[int, int] | None = None
+
+    # -- per model version ------------------------------------------------------------------
+    def _grid(self, model: SpringModel) -> None:
+        """Coarse grid and trilinear weights from the rest positions (per node set)."""
+        X = model.node_rest
+        lo, hi = X.min(axis=0), X.max(axis=0)
+        ext = np.maximum(hi - lo, 1e-12)
+        h_fine = float(np.percentile(model.spring_rest_len, 10)) if model.n_springs else float(ext.max())
+        h = max(self.coarse_ratio * h_fine, 1e-12)
+        while True:
+            nc = np.maximum(np.ceil(ext / h - 1e-9).astype(int), 1) + 1
+            if np.prod(nc) <= self.max_coarse_nodes:
+                break
+            h *= 1.1
+        hv = ext / (nc - 1)
+        f = (X - lo) / hv
+        i0 = np.clip(np.floor(f).astype(np.int64), 0, nc - 2)
+        t = np.clip(f - i0, 0.0, 1.0)
+        cid = np.empty((len(X), 8), np.int64)
+        cw = np.empty((len(X), 8))
+        a = 0
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    cw[:, a] = ((t[:, 0] if dx else 1 - t[:, 0]) * (t[:, 1] if dy else 1 - t[:, 1])
+                                * (t[:, 2] if dz else 1 - t[:, 2]))
+                    cid[:, a] = ((i0[:, 0] + dx) * nc[1] + (i0[:, 1] + dy)) * nc[2] + (i0[:, 2] + dz)
+                    a += 1
+        cid[model.node_fixed] = -1
+        cid[cw < 1e-12] = -1
+        used = np.unique(cid[cid >= 0])
+        remap = -np.ones(int(np.prod(nc)), np.int64)
+        remap[used] = np.arange(len(used))
+        self._cid = np.where(cid >= 0, remap[np.maximum(cid, 0)], -1)
+        self._cw = cw
+        self._nc = len(used)
+        self.coarse_shape = tuple(int(v) for v in nc)
+        self.coarse_spacing = hv
+
+    def build(self, model: SpringModel, prox: Array, previous: SpringModel | None = None) -> None:
+        """Prepare for ``model``; update the coarse matrix incrementally if ``previous`` is the
+        same model with springs removed (a cut), else rebuild it."""
+        n = model.n_nodes
+        free = model.node_free
+        self._free_nodes = np.flatnonzero(free).astype(np.int64)
+        ends = model.spring_nodes
+        s = model.n_springs
+        node = np.concatenate([ends[:, 0], ends[:, 1]])
+        order = np.argsort(node, kind="stable")
+        self._adj_spring = np.concatenate([np.arange(s), np.arange(s)])[order].astype(np.int64)
+        self._adj_other = np.concatenate([ends[:, 1], ends[:, 0]])[order].astype(np.int64)
+        self._adj_first = np.concatenate([np.ones(s, np.bool_), np.zeros(s, np.bool_)])[order]
+        self._adj_ptr = np.searchsorted(node[order], np.arange(n + 1)).astype(np.int64)
+        self._B = np.empty((s, 6))
+        self._W = np.empty((s, 9))
+        self._wslot = np.empty(s, np.int8)
+        self._AB = np.empty((2 * s, 6))
+        self._AW = np.empty(2 * s, np.int8)
+        self._D = np.zeros((n, 6))
+        self._Dinv = np.zeros((n, 9))
+        self._extra = np.zeros((n, 6))
+        self._rc = None
+
+        incremental = (
+            previous is not None and self._rest_key == (id(previous), previous.version)
+            and previous.n_nodes == n and np.array_equal(previous.node_fixed, model.node_fixed)
+            and previous.node_rest is not None and np.array_equal(previous.node_rest, model.node_rest)
+        )
+        if incremental:
+            gone = np.flatnonzero(~np.isin(previous.spring_id, model.spring_id, assume_unique=True))
+            incremental = len(previous.spring_id) - len(gone) == s
+        if incremental:
+            _mg.coarse_add_springs(self._Ac, gone, previous.spring_nodes, _rest_blocks(previous, gone, self.eps),
+                                   self._cid, self._cw, -1.0)
+            dp = prox - self._prox
+            ch = np.flatnonzero(dp)
+            if len(ch):
+                _mg.coarse_add_nodes(self._Ac, ch, dp[ch], self._cid, self._cw, 1.0)
+            self.coarse_updates += 1
+        else:
+            self._grid(model)
+            self._Ac = np.zeros((3 * self._nc, 3 * self._nc))
+            allsp = np.arange(s, dtype=np.int64)
+            _mg.coarse_add_springs(self._Ac, allsp, model.spring_nodes, _rest_blocks(model, allsp, self.eps),
+                                   self._cid, self._cw, 1.0)
+            nz = np.flatnonzero(prox)
+            _mg.coarse_add_nodes(self._Ac, nz, prox[nz], self._cid, self._cw, 1.0)
+            self.coarse_rebuilds += 1
+        self._prox = prox.copy()
+        self._rest_key = (id(model), model.version)
+        self._factor_coarse()
+
+    def _factor_coarse(self) -> None:
+        A = self._Ac
+        m = A.shape[0]
+        if m == 0:
+            self._csolve = lambda b: b
+            return
+        d = np.diag(A)
+        A = A + np.diag(np.full(m, 1e-10 * float(d.max())))
+        if m <= 900:
+            cf = sla.cho_factor(A, lower=True, check_finite=False)
+            self._csolve = lambda b, cf=cf: sla.cho_solve(cf, b, check_finite=False)
+        else:
+            f = sparse_cholesky(sp.csc_matrix(A))
+            self._csolve = lambda b, f=f: f(b[:, None])[:, 0]
+
+    # -- per solve ----------------------------------------------------------------------------
+    def update(self, model: SpringModel, pos: Array, blade: Array | None, prox: Array) -> None:
+        """Linearise at ``pos`` with the knife at ``blade`` (the smoother's operator)."""
+        ex = self._extra
+        ex[:] = 0.0
+        ex[:, 0] = ex[:, 1] = ex[:, 2] = prox
+        use = blade is not None
+        _mg.hessian_parts(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
+                          blade if use else np.zeros(16), use, ex, self._B, self._W, self._wslot)
+        _mg.diag_blocks(self._free_nodes, self._adj_ptr, self._adj_spring, self._adj_first, self._B, self._W,
+                        self._wslot, ex, self.reg, self._D, self._Dinv)
+        _mg.adjacency_blocks(self._adj_spring, self._adj_first, self._B, self._W, self._wslot, self._AB, self._AW)
+
+    def apply(self, q: Array) -> Array:
+        """z = M^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
+        fn = self._free_nodes
+        r = np.ascontiguousarray(q)
+        z = np.zeros_like(r)
+        adj = (self._adj_ptr, self._adj_other, self._AB, self._AW)
+        _mg.gs_sweeps(fn, True, self.nu, r, z, *adj, self._Dinv)
+        if self._nc:
+            rc = np.empty(3 * self._nc)
+            _mg.residual_restrict_adj(fn, r, z, *adj, self._D, self._cid, self._cw, rc)
+            _mg.prolong_add(fn, self._csolve(rc), self._cid, self._cw, z)
+        _mg.gs_sweeps(fn, False, self.nu, r, z, *adj, self._Dinv)
+        return z
