@@ -188,10 +188,11 @@ def test_contact_energy_gradient_matches_finite_difference():
         assert fd == pytest.approx(g[i, d], rel=1e-4, abs=1e-7)
 
 
-def test_solver_reports_true_residual():
+@pytest.mark.parametrize("pre", ["twogrid", "pd"])
+def test_solver_reports_true_residual(pre):
     mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(0))
-    solver = EquilibriumSolver(tol=1e-6)
+    solver = EquilibriumSolver(tol=1e-6, preconditioner=pre)
     blade = Blade(0.06, 0.06)
     bv = blade_vector(make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.003]), blade)
     res = solver.solve(mod, mesh.node_rest.copy(), bv)
@@ -204,8 +205,69 @@ def test_solver_reports_true_residual():
     scale = max(np.linalg.norm(mod.node_mass[free, None] * mod.gravity), np.linalg.norm(mag[free]))
     assert np.linalg.norm(g[free]) / scale <= 1e-6
     # an iteration cap that is hit is reported, never passed off as converged
-    capped = EquilibriumSolver(tol=1e-12, max_iter=2).solve(mod, mesh.node_rest.copy(), bv)
+    capped = EquilibriumSolver(tol=1e-12, max_iter=2, preconditioner=pre).solve(mod, mesh.node_rest.copy(), bv)
     assert not capped.converged and capped.iterations == 2 and capped.residual > 1e-12
+
+
+def test_preconditioners_reach_the_same_equilibrium_and_twogrid_needs_fewer_iterations():
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(1))
+    blade = Blade(0.06, 0.06)
+    T = make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.002])
+    T2 = make_T(np.eye(3), [0.0301, 0.0013, mesh.top_z - 0.0021])
+    out = {}
+    for pre in ("twogrid", "pd"):
+        s = EquilibriumSolver(tol=1e-10, max_iter=2000, preconditioner=pre)
+        base = s.solve(mod, s.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
+        res = s.solve(mod, base, blade_vector(T2, blade))
+        assert res.converged
+        out[pre] = res
+    np.testing.assert_allclose(out["twogrid"].pos, out["pd"].pos, atol=1e-9)
+    assert out["twogrid"].iterations < 0.5 * out["pd"].iterations
+
+
+def test_twogrid_preconditioner_is_symmetric_positive_definite_with_the_knife():
+    from viscut.deform.precond import TwoGrid
+    mesh = box_mesh((0.04, 0.03, 0.02), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(2))
+    pos = mesh.node_rest + np.random.default_rng(3).normal(0, 5e-4, mesh.node_rest.shape) * mod.node_free[:, None]
+    bv = blade_vector(make_T(np.eye(3), [0.02, 0.002, mesh.top_z - 0.006]), Blade(0.02, 0.02))
+    for nu in (1, 2):
+        pc = TwoGrid(nu=nu, coarse_ratio=1.5)
+        pc.build(mod, np.zeros(mod.n_nodes))
+        pc.update(mod, pos, bv, np.zeros(mod.n_nodes))
+        assert pc._wslot.sum() > 0 and pc._nc > 0  # the knife and the coarse grid both take part
+        free = np.flatnonzero(mod.node_free)
+        cols = []
+        for k in range(3 * len(free)):
+            e = np.zeros((mod.n_nodes, 3))
+            e[free[k // 3], k % 3] = 1.0
+            z = pc.apply(e)
+            assert np.all(z[mod.node_fixed] == 0.0)
+            cols.append(z[free].ravel())
+        M = np.array(cols).T
+        np.testing.assert_allclose(M, M.T, atol=1e-12 * np.abs(M).max())
+        assert np.linalg.eigvalsh(0.5 * (M + M.T)).min() > 0
+
+
+def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
+    from viscut.deform.precond import TwoGrid
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(5))
+    solver = EquilibriumSolver()
+    pos = solver.solve(mod, mesh.node_rest.copy()).pos
+    Rh = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # horizontal: frees the top slab
+    for T in (make_T(np.eye(3), [0.06, 0.001, 0.025]), make_T(Rh, [0.06, -0.05, 0.0251])):
+        mod, ev = sever(mod, pos, blade_vector(T, Blade(0.12, 0.1)), fracture_strain=-1.0)
+        assert ev
+        res = solver.solve(mod, pos)
+        assert res.converged
+        pos = res.pos
+    pc = solver.precond
+    assert pc.coarse_updates == 2 and pc.coarse_rebuilds == 1 and res.floating_nodes > 0
+    fresh = TwoGrid()
+    fresh.build(mod, solver._prox)
+    np.testing.assert_allclose(pc._Ac, fresh._Ac, rtol=0, atol=1e-12 * np.abs(fresh._Ac).max())
 
 
 def test_blade_pushes_surface_down_before_it_cuts():
@@ -284,12 +346,13 @@ def test_cut_through_leaves_two_pieces_halfway_one_and_matches_brute_force():
     assert r1.converged and r2.converged and np.isfinite(r2.pos).all()
 
 
-def test_solver_survives_many_cuts_and_floating_pieces():
+@pytest.mark.parametrize("pre", ["twogrid", "pd"])
+def test_solver_survives_many_cuts_and_floating_pieces(pre):
     rng = np.random.default_rng(9)
     mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
     mod = from_mesh(mesh, 40.0, 0.2, rng)
     # slivers left hanging on one or two springs swing down (a mechanism): slow, but solved
-    solver = EquilibriumSolver(max_iter=5000)
+    solver = EquilibriumSolver(max_iter=5000, preconditioner=pre)
     pos = solver.solve(mod, mesh.node_rest.copy()).pos
     # vertical cuts through at random angles, then a horizontal one that slices off the top
     for _ in range(5):

@@ -63,18 +63,20 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
     for spacing in list(sizes.values())[:2]:
         mesh = box_mesh((0.16, 0.08, 0.04), spacing)
         mod = from_mesh(mesh, 40.0, 0.2, rng)
-        solver = EquilibriumSolver(tol=1e-6)
         top = mesh.top_z
         # settle with the blade 2 mm deep, then time the solve after it moves 0.1 mm down
-        # and 0.1 mm along the cut (one object update at 10 mm/s and 100 Hz)
+        # and 0.1 mm along the cut (one object update at 10 mm/s and 100 Hz); the default
+        # preconditioner first, then the projective-dynamics one for comparison
         T = make_T(np.eye(3), [0.03, 0.0013, top - 0.002])
-        base = solver.solve(mod, solver.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
         T2 = make_T(np.eye(3), [0.0301, 0.0013, top - 0.0021])
         bv2 = blade_vector(T2, blade)
-        res = solver.solve(mod, base, bv2)
-        dt = _best(lambda: solver.solve(mod, base, bv2), 5)
-        equilibrium.append({"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations,
-                            "residual": res.residual, "converged": res.converged})
+        for pre in ("twogrid", "pd"):
+            solver = EquilibriumSolver(tol=1e-6, preconditioner=pre)
+            base = solver.solve(mod, solver.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
+            res = solver.solve(mod, base, bv2)
+            dt = _best(lambda: solver.solve(mod, base, bv2), 5)
+            equilibrium.append({"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations,
+                                "residual": res.residual, "converged": res.converged, "preconditioner": pre})
     return {"explicit_step": explicit, "equilibrium": equilibrium, "jit_s": jit_s,
             "jit_from_cache": bool(cache_hit)}
 
@@ -149,7 +151,7 @@ def _print_deform(r: dict[str, Any]) -> None:
               f"{e['springs_per_s'] / 1e6:6.1f} M springs/s")
     print("warm-started equilibrium after a 0.1 mm down + 0.1 mm forward knife move (tol 1e-6):")
     for e in r["equilibrium"]:
-        print(f"  {e['nodes']:>7} nodes  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
+        print(f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
               f"residual {e['residual']:.1e}  converged {e['converged']}")
 
 

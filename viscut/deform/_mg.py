@@ -128,38 +128,79 @@ def _wrap_diag(W, s, first):  # pragma: no cover
 
 
 @njit(cache=True)
-def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv):  # pragma: no cover
-    """D_i = node_extra_i + sum of incident diagonal blocks (+ reg * trace/3 * I); Dinv = D^-1 (n, 9)."""
+def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv,
+                AB, AW):  # pragma: no cover
+    """Per free node: D_i = node_extra_i + its incident diagonal blocks (+ reg * trace/3 * I),
+    Dinv_i = D_i^-1 (9 floats), and its adjacency entries' couplings in adjacency order:
+
+    straight spring: ``AB[p] = B[s]`` (coupling -B z_j), ``AW[p] = 0``; spring routed over
+    the blade: ``AB[p] = [k u_own (3), u_other (3)]`` (coupling k u_own (u_other . z_j)),
+    ``AW[p] = 1``. Sweeps then stream through AB.
+    """
     for ii in range(free_nodes.shape[0]):
         i = free_nodes[ii]
-        d = np.empty(6)
-        for c in range(6):
-            d[c] = node_extra[i, c]
+        d0 = node_extra[i, 0]
+        d1 = node_extra[i, 1]
+        d2 = node_extra[i, 2]
+        d3 = node_extra[i, 3]
+        d4 = node_extra[i, 4]
+        d5 = node_extra[i, 5]
         for p in range(adj_ptr[i], adj_ptr[i + 1]):
             s = adj_spring[p]
             if wslot[s]:
-                h = _wrap_diag(W, s, adj_first[p])
-                for c in range(6):
-                    d[c] += h[c]
+                first = adj_first[p]
+                h = _wrap_diag(W, s, first)
+                d0 += h[0]
+                d1 += h[1]
+                d2 += h[2]
+                d3 += h[3]
+                d4 += h[4]
+                d5 += h[5]
+                AW[p] = 1
+                o, q = (0, 3) if first else (3, 0)
+                k = W[s, 6]
+                for c in range(3):
+                    AB[p, c] = k * W[s, o + c]
+                    AB[p, 3 + c] = W[s, q + c]
             else:
-                for c in range(6):
-                    d[c] += B[s, c]
-        r = reg * (d[0] + d[1] + d[2]) / 3.0 + 1e-300
-        d[0] += r
-        d[1] += r
-        d[2] += r
-        for c in range(6):
-            D[i, c] = d[c]
-        # inverse of the symmetric 3x3 [[a, d, e], [d, b, f], [e, f, c]]
-        a, b, c, dd, e, f = d[0], d[1], d[2], d[3], d[4], d[5]
+                b0 = B[s, 0]
+                b1 = B[s, 1]
+                b2 = B[s, 2]
+                b3 = B[s, 3]
+                b4 = B[s, 4]
+                b5 = B[s, 5]
+                d0 += b0
+                d1 += b1
+                d2 += b2
+                d3 += b3
+                d4 += b4
+                d5 += b5
+                AW[p] = 0
+                AB[p, 0] = b0
+                AB[p, 1] = b1
+                AB[p, 2] = b2
+                AB[p, 3] = b3
+                AB[p, 4] = b4
+                AB[p, 5] = b5
+        r = reg * (d0 + d1 + d2) / 3.0 + 1e-300
+        a = d0 + r
+        b = d1 + r
+        c = d2 + r
+        dd, e, f = d3, d4, d5
+        D[i, 0] = a
+        D[i, 1] = b
+        D[i, 2] = c
+        D[i, 3] = dd
+        D[i, 4] = e
+        D[i, 5] = f
+        # inverse of the symmetric 3x3 [[a, dd, e], [dd, b, f], [e, f, c]]
         A00 = b * c - f * f
         A01 = e * f - dd * c
         A02 = dd * f - b * e
         A11 = a * c - e * e
         A12 = dd * e - a * f
         A22 = a * b - dd * dd
-        det = a * A00 + dd * A01 + e * A02
-        inv = 1.0 / det
+        inv = 1.0 / (a * A00 + dd * A01 + e * A02)
         Dinv[i, 0] = A00 * inv
         Dinv[i, 1] = A01 * inv
         Dinv[i, 2] = A02 * inv
@@ -169,69 +210,6 @@ def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_ex
         Dinv[i, 6] = A02 * inv
         Dinv[i, 7] = A12 * inv
         Dinv[i, 8] = A22 * inv
-
-
-@njit(cache=True, inline="always")
-def _offdiag_sum(i, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot):  # pragma: no cover
-    """sum_j H_ij z_j over node i's neighbours (H_ij = -B_s for straight springs)."""
-    s0 = 0.0
-    s1 = 0.0
-    s2 = 0.0
-    for p in range(adj_ptr[i], adj_ptr[i + 1]):
-        s = adj_spring[p]
-        j = adj_other[p]
-        z0 = z[j, 0]
-        z1 = z[j, 1]
-        z2 = z[j, 2]
-        if wslot[s]:
-            # H_ij = k u_i u_j^T (first end), H_ji = k u_j u_i^T
-            o, q = (0, 3) if adj_first[p] else (3, 0)
-            c = W[s, 6] * (W[s, q] * z0 + W[s, q + 1] * z1 + W[s, q + 2] * z2)
-            s0 += c * W[s, o]
-            s1 += c * W[s, o + 1]
-            s2 += c * W[s, o + 2]
-        else:
-            b0, b1, b2 = _sym_mul(B, s, z0, z1, z2)
-            s0 -= b0
-            s1 -= b1
-            s2 -= b2
-    return s0, s1, s2
-
-
-@njit(cache=True)
-def gs_sweep(free_nodes, forward, r, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot, Dinv):  # pragma: no cover
-    """One block Gauss-Seidel sweep on H z = r, in place on z (fixed nodes' z stay 0)."""
-    nf = free_nodes.shape[0]
-    for k in range(nf):
-        i = free_nodes[k] if forward else free_nodes[nf - 1 - k]
-        o0, o1, o2 = _offdiag_sum(i, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot)
-        x0 = r[i, 0] - o0
-        x1 = r[i, 1] - o1
-        x2 = r[i, 2] - o2
-        z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
-        z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
-        z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
-
-
-@njit(cache=True)
-def residual_restrict(free_nodes, r, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot, D,
-                      cid, cw, rc):  # pragma: no cover
-    """rc = P^T (r - H z): the fine residual restricted to the coarse grid (rc zeroed here)."""
-    rc[:] = 0.0
-    for k in range(free_nodes.shape[0]):
-        i = free_nodes[k]
-        o0, o1, o2 = _offdiag_sum(i, z, adj_ptr, adj_spring, adj_other, adj_first, B, W, wslot)
-        d0, d1, d2 = _sym_mul(D, i, z[i, 0], z[i, 1], z[i, 2])
-        x0 = r[i, 0] - o0 - d0
-        x1 = r[i, 1] - o1 - d1
-        x2 = r[i, 2] - o2 - d2
-        for a in range(cid.shape[1]):
-            c = cid[i, a]
-            if c >= 0:
-                w = cw[i, a]
-                rc[3 * c] += w * x0
-                rc[3 * c + 1] += w * x1
-                rc[3 * c + 2] += w * x2
 
 
 @njit(cache=True)
@@ -306,35 +284,13 @@ def coarse_add_nodes(Ac, nodes, value, cid, cw, sign):  # pragma: no cover
                     Ac[3 * cp + d, 3 * cq + d] += f
 
 
-@njit(cache=True)
-def adjacency_blocks(adj_spring, adj_first, B, W, wslot, AB, AW):  # pragma: no cover
-    """Copy each adjacency entry's coupling into adjacency order (sweeps then stream).
-
-    Straight spring: ``AB[p] = B[s]`` (the coupling is -B z_j), ``AW[p] = 0``. Spring routed
-    over the blade: ``AB[p] = [k u_own (3), u_other (3)]`` (coupling k u_own (u_other . z_j)),
-    ``AW[p] = 1``.
-    """
-    for p in range(adj_spring.shape[0]):
-        s = adj_spring[p]
-        if wslot[s]:
-            AW[p] = 1
-            o, q = (0, 3) if adj_first[p] else (3, 0)
-            k = W[s, 6]
-            for d in range(3):
-                AB[p, d] = k * W[s, o + d]
-                AB[p, 3 + d] = W[s, q + d]
-        else:
-            AW[p] = 0
-            for c in range(6):
-                AB[p, c] = B[s, c]
-
-
 @njit(cache=True, inline="always")
-def _offdiag_sum_adj(i, z, adj_ptr, adj_other, AB, AW):  # pragma: no cover
+def _offdiag_sum_adj(p0, p1, z, adj_other, AB, AW):  # pragma: no cover
+    """sum_j H_ij z_j over the adjacency entries p0..p1-1 of one node."""
     s0 = 0.0
     s1 = 0.0
     s2 = 0.0
-    for p in range(adj_ptr[i], adj_ptr[i + 1]):
+    for p in range(p0, p1):
         j = adj_other[p]
         z0 = z[j, 0]
         z1 = z[j, 1]
@@ -358,7 +314,7 @@ def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Din
     for _ in range(sweeps):
         for k in range(nf):
             i = free_nodes[k] if forward else free_nodes[nf - 1 - k]
-            o0, o1, o2 = _offdiag_sum_adj(i, z, adj_ptr, adj_other, AB, AW)
+            o0, o1, o2 = _offdiag_sum_adj(adj_ptr[i], adj_ptr[i + 1], z, adj_other, AB, AW)
             x0 = r[i, 0] - o0
             x1 = r[i, 1] - o1
             x2 = r[i, 2] - o2
@@ -368,20 +324,20 @@ def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Din
 
 
 @njit(cache=True)
-def residual_restrict_adj(free_nodes, r, z, adj_ptr, adj_other, AB, AW, D, cid, cw, rc):  # pragma: no cover
-    """rc = P^T (r - H z) (rc zeroed here)."""
+def residual_restrict(free_nodes, dz, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc):  # pragma: no cover
+    """rc = P^T (r - H z) right after a forward Gauss-Seidel sweep that changed z by ``dz``.
+
+    The sweep solved (D + L) z_new = r - U z_old, so r - H z_new = -U dz: only each node's
+    later neighbours (entries ``adj_mid[i]`` on, adjacency sorted by neighbour) are needed.
+    """
     rc[:] = 0.0
     for k in range(free_nodes.shape[0]):
         i = free_nodes[k]
-        o0, o1, o2 = _offdiag_sum_adj(i, z, adj_ptr, adj_other, AB, AW)
-        d0, d1, d2 = _sym_mul(D, i, z[i, 0], z[i, 1], z[i, 2])
-        x0 = r[i, 0] - o0 - d0
-        x1 = r[i, 1] - o1 - d1
-        x2 = r[i, 2] - o2 - d2
+        o0, o1, o2 = _offdiag_sum_adj(adj_mid[i], adj_ptr[i + 1], dz, adj_other, AB, AW)
         for a in range(cid.shape[1]):
             c = cid[i, a]
             if c >= 0:
                 w = cw[i, a]
-                rc[3 * c] += w * x0
-                rc[3 * c + 1] += w * x1
-                rc[3 * c + 2] += w * x2
+                rc[3 * c] -= w * o0
+                rc[3 * c + 1] -= w * o1
+                rc[3 * c + 2] -= w * o2

@@ -178,12 +178,17 @@ class TwoGrid:
         self._free_nodes = np.flatnonzero(free).astype(np.int64)
         ends = model.spring_nodes
         s = model.n_springs
+        # adjacency of the spring graph, each node's entries sorted by neighbour; adj_mid[i]
+        # is the first entry with a neighbour after i (the "upper" part of a sweep)
         node = np.concatenate([ends[:, 0], ends[:, 1]])
-        order = np.argsort(node, kind="stable")
+        other = np.concatenate([ends[:, 1], ends[:, 0]])
+        order = np.lexsort((other, node))
         self._adj_spring = np.concatenate([np.arange(s), np.arange(s)])[order].astype(np.int64)
-        self._adj_other = np.concatenate([ends[:, 1], ends[:, 0]])[order].astype(np.int64)
+        self._adj_other = other[order].astype(np.int64)
         self._adj_first = np.concatenate([np.ones(s, np.bool_), np.zeros(s, np.bool_)])[order]
         self._adj_ptr = np.searchsorted(node[order], np.arange(n + 1)).astype(np.int64)
+        key = node[order] * (n + 1) + self._adj_other
+        self._adj_mid = np.searchsorted(key, np.arange(n) * (n + 1) + np.arange(n) + 0.5).astype(np.int64)
         self._B = np.empty((s, 6))
         self._W = np.empty((s, 9))
         self._wslot = np.empty(s, np.int8)
@@ -248,8 +253,7 @@ class TwoGrid:
         _mg.hessian_parts(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
                           blade if use else np.zeros(16), use, ex, self._B, self._W, self._wslot)
         _mg.diag_blocks(self._free_nodes, self._adj_ptr, self._adj_spring, self._adj_first, self._B, self._W,
-                        self._wslot, ex, self.reg, self._D, self._Dinv)
-        _mg.adjacency_blocks(self._adj_spring, self._adj_first, self._B, self._W, self._wslot, self._AB, self._AW)
+                        self._wslot, ex, self.reg, self._D, self._Dinv, self._AB, self._AW)
 
     def apply(self, q: Array) -> Array:
         """z = M^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
@@ -257,10 +261,15 @@ class TwoGrid:
         r = np.ascontiguousarray(q)
         z = np.zeros_like(r)
         adj = (self._adj_ptr, self._adj_other, self._AB, self._AW)
-        _mg.gs_sweeps(fn, True, self.nu, r, z, *adj, self._Dinv)
+        if self.nu > 1:
+            _mg.gs_sweeps(fn, True, self.nu - 1, r, z, *adj, self._Dinv)
+        z_old = z.copy()
+        _mg.gs_sweeps(fn, True, 1, r, z, *adj, self._Dinv)
         if self._nc:
             rc = np.empty(3 * self._nc)
-            _mg.residual_restrict_adj(fn, r, z, *adj, self._D, self._cid, self._cw, rc)
+            z_old -= z
+            z_old *= -1.0
+            _mg.residual_restrict(fn, z_old, self._adj_mid, *adj, self._cid, self._cw, rc)
             _mg.prolong_add(fn, self._csolve(rc), self._cid, self._cw, z)
         _mg.gs_sweeps(fn, False, self.nu, r, z, *adj, self._Dinv)
         return z

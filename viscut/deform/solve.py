@@ -2,13 +2,23 @@
 
 The plant needs the object settled at each object update. We minimise the potential energy
 (springs, gravity, the springs the blade pushes; see ``_kernels.energy_grad``) over the free
-nodes by L-BFGS whose initial inverse Hessian is the prefactored, constant "projective
-dynamics" matrix ``P = sum_s k_s (e_i - e_j)(e_i - e_j)^T`` (restricted to the free nodes),
-applied per coordinate. This is the quasi-Newton method of Liu, Bouaziz & Kavan, "Quasi-Newton
-methods for real-time simulation of hyperelastic materials", ACM TOG 36(3), 2017: P is the
-exact Hessian of the springs at rest length in the axial direction, so the iteration count
-depends little on mesh size or stiffness, and P changes only when the topology changes
-(a cut), when it is refactored (the cache is keyed on the model's identity and version).
+nodes by L-BFGS (Nocedal & Wright, alg. 7.4) with a preconditioner as its initial inverse
+Hessian H0, warm-started from the last state:
+
+* ``"twogrid"`` (default, ``precond.TwoGrid``): a two-grid cycle on the Hessian linearised at
+  the warm start. It includes the knife's contact stiffness, which is what a constant
+  matrix misses. It is re-linearised every ``REFRESH`` iterations and after any step the
+  line search had to shorten (large motions, such as a sliver swinging free after a cut).
+  Measured with ``viscut bench deform``: 6 / 8 iterations at 1.2k / 10k nodes after a small
+  knife move.
+* ``"pd"``: the constant "projective dynamics" matrix ``sum_s k_s (e_i - e_j)(e_i - e_j)^T``
+  per coordinate (Liu, Bouaziz & Kavan, "Quasi-Newton methods for real-time simulation of
+  hyperelastic materials", ACM TOG 36(3), 2017). It is refactored per model version.
+  35 / 44 iterations on the same benchmark.
+
+Both follow the topology (a cut): the PD matrix is refactored; the two-grid's coarse matrix is
+updated by the cut springs' terms and refactored. The cache is keyed on the model's identity
+and version, so a factorisation is never reused for another model.
 
 A piece of the object with no fixed node (cut free) has no static equilibrium under gravity;
 its nodes get a weak proximal term ``w/2 |x - x_start|^2`` (w = 1e-3 k_mean), so the solve
