@@ -121,6 +121,8 @@ class EquilibriumSolver:
         if len(idx):
             self.precond.build(model, prox, self._model_ref)
         self._free_idx = idx
+        self._fixed_idx = np.flatnonzero(model.node_fixed)
+        self._load = float(np.linalg.norm(model.node_mass[idx, None] * model.gravity[None, :]))
         self._prox = prox
         self._floating = int(floating.sum())
         self._key = key
@@ -144,19 +146,19 @@ class EquilibriumSolver:
         self._prepare(model)
         idx = self._free_idx
         # L-BFGS works on full (n, 3) arrays whose fixed-node rows are kept at zero
-        fixed = model.node_fixed
+        fixed_idx = self._fixed_idx
         x = pos0.copy()
-        anchor = pos0.copy()
         prox = self._prox[:, None]
-        has_prox = bool(np.any(prox))
-        gbuf = np.empty_like(x)
+        has_prox = self._floating > 0
+        anchor = pos0.copy() if has_prox else pos0
         wrapped = np.empty(model.n_springs, dtype=np.int8)
-        mg = model.node_mass[idx, None] * model.gravity[None, :]
-        load = float(np.linalg.norm(mg))
+        load = self._load
+        physical = [0.0]  # the last evaluation's energy without the proximal term
 
         def fg(xf: Array) -> tuple[float, Array]:
             E, g = energy_grad(model, xf, blade, np.empty_like(xf), wrapped)
-            g[fixed] = 0.0
+            physical[0] = E
+            g[fixed_idx] = 0.0
             if has_prox:
                 d = xf - anchor
                 E += 0.5 * float(np.sum(prox * d * d))
@@ -227,5 +229,6 @@ class EquilibriumSolver:
             if res <= self.tol:
                 scale = scale_of(xf)
                 res = float(np.linalg.norm(g)) / scale
-        E, _ = energy_grad(model, xf, blade, gbuf, wrapped)
-        return EquilibriumResult(xf, bool(res <= self.tol), it, res, E, wrapped.astype(bool), self._floating)
+        # wrapped and physical[0] are from the evaluation at xf (the last accepted point)
+        return EquilibriumResult(xf, bool(res <= self.tol), it, res, physical[0], wrapped.astype(bool),
+                                 self._floating)
