@@ -250,6 +250,41 @@ def test_twogrid_preconditioner_is_symmetric_positive_definite_with_the_knife():
         assert np.linalg.eigvalsh(0.5 * (M + M.T)).min() > 0
 
 
+def test_twogrid_fine_operator_is_the_spring_hessian():
+    # numba Hessian blocks against central differences of the gradient, on a stretched mesh
+    # (all springs in tension, so the PSD projection is inactive and the blocks are exact)
+    from viscut.deform.precond import TwoGrid
+    mesh = box_mesh((0.03, 0.02, 0.02), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(6))
+    rng = np.random.default_rng(7)
+    c = mesh.node_rest.mean(axis=0)
+    pos = c + 1.08 * (mesh.node_rest - c) + rng.normal(0, 1e-4, mesh.node_rest.shape)
+    pc = TwoGrid(reg=0.0)
+    pc.build(mod, np.zeros(mod.n_nodes))
+    pc.update(mod, pos, None, np.zeros(mod.n_nodes))
+    free = np.flatnonzero(mod.node_free)
+    loc = -np.ones(mod.n_nodes, int)
+    loc[free] = np.arange(len(free))
+    H = np.zeros((3 * len(free), 3 * len(free)))
+    sym = [(0, 0, 0), (1, 1, 1), (2, 2, 2), (0, 1, 3), (1, 0, 3), (0, 2, 4), (2, 0, 4), (1, 2, 5), (2, 1, 5)]
+    for i in free:
+        for a, b, k in sym:
+            H[3 * loc[i] + a, 3 * loc[i] + b] = pc._D[i, k]
+        for p in range(pc._adj_ptr[i], pc._adj_ptr[i + 1]):
+            j = pc._adj_other[p]
+            if loc[j] >= 0:
+                for a, b, k in sym:
+                    H[3 * loc[i] + a, 3 * loc[j] + b] -= pc._AB[p, k]
+    h = 1e-7
+    Hfd = np.zeros_like(H)
+    for col in range(3 * len(free)):
+        xp, xm = pos.copy(), pos.copy()
+        xp[free[col // 3], col % 3] += h
+        xm[free[col // 3], col % 3] -= h
+        Hfd[:, col] = (energy_grad(mod, xp)[1][free].ravel() - energy_grad(mod, xm)[1][free].ravel()) / (2 * h)
+    np.testing.assert_allclose(H, Hfd, atol=1e-6 * np.abs(Hfd).max())
+
+
 def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
     from viscut.deform.precond import TwoGrid
     mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
