@@ -170,6 +170,32 @@ def test_numba_kernels_match_reference(spacing):
     np.testing.assert_allclose(g, gr, rtol=1e-12, atol=1e-12 * np.abs(gr).max())
 
 
+def test_lbfgs_kernels_match_the_numpy_two_loop_recursion():
+    from viscut.deform import _kernels
+    rng = np.random.default_rng(11)
+    h, n = 5, 40
+    S, Y = rng.normal(size=(h, n, 3)), rng.normal(size=(h, n, 3))
+    Y += 3 * S  # positive curvature s.y > 0
+    rho = 1.0 / np.einsum("kij,kij->k", S, Y)
+    g = rng.normal(size=(n, 3))
+    for count, head in ((0, 0), (3, 3), (5, 2)):
+        order = [(head - 1 - k) % h for k in range(count)]  # newest first
+        q = g.copy()
+        al = {}
+        for p in order:
+            al[p] = rho[p] * np.vdot(S[p], q)
+            q -= al[p] * Y[p]
+        r = 0.5 * q  # any H0
+        for p in reversed(order):
+            r += S[p] * (al[p] - rho[p] * np.vdot(Y[p], r))
+        qk, alpha = np.empty_like(g), np.zeros(h)
+        _kernels.lbfgs_first_loop(g, S, Y, rho, count, head, alpha, qk)
+        np.testing.assert_allclose(qk, q, rtol=1e-12, atol=1e-12 * np.abs(q).max())
+        rk = 0.5 * qk
+        _kernels.lbfgs_second_loop(rk, S, Y, rho, count, head, alpha)
+        np.testing.assert_allclose(rk, r, rtol=1e-12, atol=1e-12 * np.abs(r).max())
+
+
 def test_contact_energy_gradient_matches_finite_difference():
     rng = np.random.default_rng(5)
     mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
