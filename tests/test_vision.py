@@ -187,3 +187,16 @@ def test_detection_under_dim_and_bright_light(gain):
     e = errors(cam, view, img)
     assert e["red"][1] == 7 and e["green"][1] == 3, e
     assert e["red"][0] < 0.3 and e["green"][0] < 0.3, e
+
+
+def test_overlapping_predicted_discs_are_flagged_both_ways():
+    from viscut.vision.markers import overlapping
+
+    c = np.array([[100.0, 100.0], [112.0, 100.0], [300.0, 300.0], [np.nan, np.nan], [300.0, 330.0]])
+    r = np.array([6.0, 6.0, 5.0, 5.0, 5.0])
+    # 12 px apart with radii 6 + 6: touching discs -> both flagged; 30 px apart with 5 + 5: not
+    np.testing.assert_array_equal(overlapping(c, r), [True, True, False, False, False])
+    # the margin scales the radii: at 1.0 and no padding, discs 12 px apart with radii 5.9 are clear
+    assert not overlapping(c[:2], [5.9, 5.9], margin=1.0, pad_px=0.0).any()
+    with pytest.raises(ValueError, match="same length"):
+        overlapping(c, r[:2])

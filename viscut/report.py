@@ -14,7 +14,9 @@ metrics.json keys (stable; documented in README):
   ``ratio_nominal`` (theta2/theta1 = m/k, s^2), ``excitation_final``, ``clipped``,
   ``feature_prediction_error_mm`` {``rms``, ``final``}
 * ``planner``: ``compensate_deformation``, ``replans``
-* ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``
+* ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``,
+  ``overlap_frames`` (frames in which predicted marker discs overlapped, so those markers
+  were treated as missing)
 * ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
 * ``timing``: ``sim_time_s``, ``wall_time_s``, ``realtime_factor`` (the only keys that may
   differ between two runs of the same scenario and seed)
@@ -98,7 +100,8 @@ def metrics(rec) -> dict[str, Any]:
                     "replans": int(c.planner.replans)},
         "vision": {"identity_swaps": int(rec.swaps),
                    "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
-                   "feature_found_fraction": float(fv.mean()) if fv.size else 0.0},
+                   "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
+                   "overlap_frames": int(c.hidden_frames)},
         "object": {"springs_cut": int(rec.springs_cut), "solves_unconverged": int(rec.solve_unconverged),
                    "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
         "timing": {"sim_time_s": float(rec.sim_time), "wall_time_s": float(rec.wall_time),

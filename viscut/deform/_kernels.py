@@ -83,9 +83,41 @@ def _to_local(blade, x0, x1, x2):  # pragma: no cover
 
 
 @njit(cache=True)
+def _edge_path(L, H, edge, ai, bi, ci, aj, bj, cj):  # pragma: no cover
+    """Shortest path from a to b (local coords) over one blade edge: (length, ex, ez).
+
+    Edges: 0 bottom (z = 0, the cutting edge), 1 front (x = 0), 2 back (x = -L), 3 top (z = H).
+    Along a line the path length is convex in the crossing coordinate t, minimal at
+    t = ta + (tb - ta) ra / (ra + rb) (r: distances of the end points to the line); clamping
+    to the edge's extent gives the minimum over the segment.
+    """
+    if edge == 0 or edge == 3:
+        zl = 0.0 if edge == 0 else H
+        ra = np.sqrt(bi * bi + (ci - zl) ** 2)
+        rb = np.sqrt(bj * bj + (cj - zl) ** 2)
+        t = ai if ra + rb == 0.0 else ai + (aj - ai) * ra / (ra + rb)
+        t = min(0.0, max(-L, t))
+        ex, ez = t, zl
+    else:
+        xl = 0.0 if edge == 1 else -L
+        ra = np.sqrt(bi * bi + (ai - xl) ** 2)
+        rb = np.sqrt(bj * bj + (aj - xl) ** 2)
+        t = ci if ra + rb == 0.0 else ci + (cj - ci) * ra / (ra + rb)
+        t = min(H, max(0.0, t))
+        ex, ez = xl, t
+    la = np.sqrt((ai - ex) ** 2 + bi * bi + (ci - ez) ** 2)
+    lb = np.sqrt((aj - ex) ** 2 + bj * bj + (cj - ez) ** 2)
+    return la + lb, ex, ez
+
+
+@njit(cache=True)
 def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     """If the segment (local coords a, b) crosses the blade, the wrap point e (local) on the
-    blade's nearest edge that minimises |a - e| + |e - b|; returns (hit, ex, ez, edge_id)."""
+    blade's edge over which the path a -> e -> b is shortest; returns (hit, ex, ez, edge_id).
+
+    Taking the shortest of the four edge paths (not the edge nearest the crossing point)
+    keeps the contact energy continuous when a spring's route switches edges.
+    """
     L = blade[12]
     H = blade[13]
     if (bi >= 0.0) == (bj >= 0.0):
@@ -95,31 +127,13 @@ def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     cz = ci + s * (cj - ci)
     if cx < -L or cx > 0.0 or cz < 0.0 or cz > H:
         return False, 0.0, 0.0, -1
-    # nearest edge of the quad to the crossing point: 0 bottom, 1 front, 2 back, 3 top
-    dist = (cz, -cx, cx + L, H - cz)
+    best, bx, bz = _edge_path(L, H, 0, ai, bi, ci, aj, bj, cj)
     edge = 0
-    best = dist[0]
     for k in range(1, 4):
-        if dist[k] < best:
-            best = dist[k]
-            edge = k
-    # along-edge coordinate t and distance r of both end points to the edge line;
-    # the shortest path over a line crosses it at t = ta + (tb - ta) ra / (ra + rb)
-    if edge == 0 or edge == 3:
-        zl = 0.0 if edge == 0 else H
-        ta, tb = ai, aj
-        ra = np.sqrt(bi * bi + (ci - zl) ** 2)
-        rb = np.sqrt(bj * bj + (cj - zl) ** 2)
-        t = ta if ra + rb == 0.0 else ta + (tb - ta) * ra / (ra + rb)
-        t = min(0.0, max(-L, t))
-        return True, t, zl, edge
-    xl = 0.0 if edge == 1 else -L
-    ta, tb = ci, cj
-    ra = np.sqrt(bi * bi + (ai - xl) ** 2)
-    rb = np.sqrt(bj * bj + (aj - xl) ** 2)
-    t = ta if ra + rb == 0.0 else ta + (tb - ta) * ra / (ra + rb)
-    t = min(H, max(0.0, t))
-    return True, xl, t, edge
+        l, ex, ez = _edge_path(L, H, k, ai, bi, ci, aj, bj, cj)
+        if l < best:
+            best, bx, bz, edge = l, ex, ez, k
+    return True, bx, bz, edge
 
 
 @njit(cache=True)
@@ -127,7 +141,7 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
     """Potential energy (J) and its gradient (n, 3) of the springs, gravity and the knife.
 
     E = sum_s k_s/2 (l_s - L_s)^2 - sum_i m_i g.x_i. A spring whose straight segment crosses
-    the blade is routed over the blade's nearest edge at the shortest-path point e, and
+    the blade is routed over the blade edge that gives the shortest path, at its point e, and
     l_s = |x_i - e| + |e - x_j| (the blade pushes it; by the envelope theorem the gradient is
     k (l - L) times the unit vectors from e). ``wrapped[s]`` is set to 1 for such springs.
     """

@@ -6,7 +6,7 @@ its front edge (x = 0) meets it at the cutting point X_R = the origin of F_k (th
 "most front part of the knife", section 3.2.1).
 
 Contact is modelled at the springs: a spring whose straight segment would pass through the
-blade is routed over the blade's nearest edge along the shortest path (a string over a
+blade is routed over the blade edge that gives the shortest path (a string over a
 pulley), so the blade pushes on the material it has not yet cut: the top surface sinks in
 front of the edge during the plunge and is dragged along by the front edge while cutting.
 The sum of those spring tensions is the object's reaction on the knife. A routed spring

@@ -15,13 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..camera import project
+from ..camera import depth, project
 from ..control import ControllerGains, ControlOutput, MarkerObserver, VisualTrackingController
 from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from ..geometry import inv_T
 from ..plan import PathPrediction, Planner
 from ..predict import DeformationPredictor
-from ..vision.markers import DetectorConfig, Tracker, detect
+from ..vision.markers import DetectorConfig, Tracker, detect, overlapping
 from .world import World
 
 Array = NDArray[np.float64]
@@ -63,6 +63,11 @@ class ControllerSide:
                                                                              damping=g.damping), q0)
         self.obs = MarkerObserver(w.arm, w.camera)
         self.detector = DetectorConfig()
+        # for predicting marker discs in the image (known tool and marker design, calibrated camera)
+        self.f_px = float(max(w.camera.K[0, 0], w.camera.K[1, 1]))
+        self.r_knife = float(s.knife.marker_radius)
+        self.r_feat = float(s.object.markers.radius)
+        self.hidden_frames = 0
         nl = len(w.feat_rest)
         self.red = Tracker(nl)
         self.green = Tracker(3)
@@ -130,11 +135,23 @@ class ControllerSide:
         # knife markers: predicted from the encoders (plus the observer's calibration offset)
         y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
         kuv, kvis = self.green.update(t, det.points("green"), y_pred.reshape(3, 2))
-        self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
         if self.started:  # deformation predictor with the knife where the encoders say
             self.pred.update(T_ok, t, self.est.theta)
         # feature markers: tracked against the predictor's positions
-        fuv, fvis = self.red.update(t, det.points("red"), project(self.M_o, self.pred.features_now())[0])
+        f_pred = self.pred.features_now()
+        f_uv = project(self.M_o, f_pred)[0]
+        fuv, fvis = self.red.update(t, det.points("red"), f_uv)
+        # markers whose predicted discs overlap in the image (the knife seen end-on, a knife
+        # marker in front of a feature marker) give biased centroids: treat them as missing
+        X_k = (T_wk[:3, :3] @ self.w.arm.markers_knife.T).T + T_wk[:3, 3]
+        r_px = self.f_px * np.concatenate([self.r_knife / depth(self.M, X_k), self.r_feat / depth(self.M_o, f_pred)])
+        hidden = overlapping(np.vstack([y_pred.reshape(3, 2), f_uv]), r_px)
+        kvis = kvis & ~hidden[:3]
+        fvis = fvis & ~hidden[3:]
+        kuv[~kvis] = np.nan
+        fuv[~fvis] = np.nan
+        self.hidden_frames += int(hidden.any())
+        self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
         if not self.started or t < self.w.phases.t_approach:  # the knife is away: learn the sag
             self._rest_update(fuv, fvis)
         feat_now = self.pred.features_now()

@@ -33,7 +33,8 @@ from scipy.optimize import linear_sum_assignment
 
 Array = NDArray[np.float64]
 
-__all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN"]
+__all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN",
+           "overlapping"]
 
 
 @dataclass(frozen=True)
@@ -278,3 +279,23 @@ class Tracker:
             self._prev_t, self._last_t = self._last_t, t
         self.visible = vis
         return out, vis
+
+
+def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_px: float = 1.0) -> NDArray[np.bool_]:
+    """Markers whose predicted image discs touch another marker's: (n,) bool.
+
+    ``centres`` (n, 2) px and ``radii`` (n,) px are predictions (NaN centres are ignored).
+    Two markers overlap when their centres are closer than ``margin (r_a + r_b) + pad_px``.
+    Both are flagged: the hidden one shows only a crescent, and the front one's blob can
+    merge with it, so either centroid would be biased. Measurements of flagged markers should
+    be treated as missing (the caller falls back on its prediction).
+    """
+    c = np.asarray(centres, dtype=float).reshape(-1, 2)
+    r = np.asarray(radii, dtype=float).reshape(-1)
+    if len(c) != len(r):
+        raise ValueError(f"centres ({len(c)}) and radii ({len(r)}) must have the same length")
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    lim = margin * (r[:, None] + r[None]) + pad_px
+    close = d < lim  # NaN compares False
+    np.fill_diagonal(close, False)
+    return close.any(axis=1)
