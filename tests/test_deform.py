@@ -214,6 +214,56 @@ def test_contact_energy_gradient_matches_finite_difference():
         assert fd == pytest.approx(g[i, d], rel=1e-4, abs=1e-7)
 
 
+def test_contact_energy_is_smooth_where_routed_springs_slip_off_an_edge():
+    # springs whose crossing point is within the contact radius of a blade edge are partly
+    # engaged; the energy gradient there must match finite differences (no kink), and along a
+    # path that carries a crossing point across the edge the energy has no jump
+    rng = np.random.default_rng(8)
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, rng)
+    blade = Blade(0.04, 0.05, contact_radius=0.004)
+    T = make_T(rot_rpy(0.03, -0.05, 0.15), [0.021, 0.0013, mesh.top_z - 0.0055])
+    bv = blade_vector(T, blade)
+    pos = mesh.node_rest + rng.normal(0, 5e-4, mesh.node_rest.shape)
+    R, p = T[:3, :3], T[:3, 3]
+    loc = (pos - p) @ R
+    i, j = mod.spring_nodes.T
+    cross = (loc[i, 1] >= 0) != (loc[j, 1] >= 0)
+    sc = loc[i, 1] / np.where(cross, loc[i, 1] - loc[j, 1], 1.0)
+    c = loc[i] + sc[:, None] * (loc[j] - loc[i])
+    dmin = np.minimum.reduce([c[:, 2], -c[:, 0], c[:, 0] + blade.length, blade.height - c[:, 2]])
+    band = np.flatnonzero(cross & (dmin > 0) & (dmin < blade.contact_radius))
+    assert len(band) >= 3
+    E, g = energy_grad(mod, pos, bv)
+    h = 1e-8
+    for s_ in band:
+        for node in mod.spring_nodes[s_]:
+            for d in range(3):
+                p1, p2 = pos.copy(), pos.copy()
+                p1[node, d] += h
+                p2[node, d] -= h
+                fd = (energy_grad(mod, p1, bv)[0] - energy_grad(mod, p2, bv)[0]) / (2 * h)
+                assert fd == pytest.approx(g[node, d], rel=1e-5, abs=1e-9)
+    # one spring through the blade: (a) stretched, its free end lowered so the crossing point
+    # slips off the cutting edge; (b) compressed, its free end moved so the shortest route
+    # switches from the cutting edge to the back edge (a tie of two routes: with a hard
+    # minimum the slope jumps there and a compressed spring comes to rest on the kink).
+    # Along both paths the energy's slope has no jump.
+    bv1 = blade_vector(np.eye(4), Blade(0.04, 0.05, contact_radius=0.002))
+    for rest, start, axis, stop in ((0.01, [-0.02, -0.006, 0.004], 2, -0.012),
+                                    (0.012, [-0.034, -0.004, 0.003], 0, -0.040)):
+        node = np.array([[start[0], 0.004 if rest > 0.01 else 0.006, start[2]], start])
+        one = SpringModel(node, np.array([[0, 1]]), np.array([rest]), np.array([40.0]), np.array([0]),
+                          np.full(2, 1e-3), np.array([True, False]), gravity=np.zeros(3), k_nominal=40.0)
+        slope = []
+        for v in np.linspace(start[axis], stop, 801):
+            x = node.copy()
+            x[1, axis] = v
+            slope.append(energy_grad(one, x, bv1)[1][1, axis])
+        jumps = np.abs(np.diff(slope))
+        assert jumps.max() < 5 * np.median(jumps) + 1e-12, rest
+
+
 @pytest.mark.parametrize("pre", ["twogrid", "pd"])
 def test_solver_reports_true_residual(pre):
     mesh = box_mesh((0.16, 0.08, 0.04), 0.008)

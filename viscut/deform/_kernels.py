@@ -136,6 +136,149 @@ def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     return True, bx, bz, edge
 
 
+@njit(cache=True, inline="always")
+def _smoothstep(u):  # pragma: no cover
+    """S(u) = 3u^2 - 2u^3 on [0, 1] (0 below, 1 above) and dS/du."""
+    if u <= 0.0:
+        return 0.0, 0.0
+    if u >= 1.0:
+        return 1.0, 0.0
+    return u * u * (3.0 - 2.0 * u), 6.0 * u * (1.0 - u)
+
+
+@njit(cache=True)
+def _engagement(blade, ai, bi, ci, aj, bj, cj, dphi):  # pragma: no cover
+    """How far a crossing spring is engaged by the blade, phi in [0, 1], and d phi / d(local
+    coordinates of its two ends) into ``dphi`` (6,): [a_i, b_i, c_i, a_j, b_j, c_j].
+
+    The crossing point (cx, cz) of the segment with the blade plane has distances
+    d = (cz, -cx, cx + L, H - cz) inside the quad's four edges; phi = prod_k S(d_k / w) with
+    w the contact radius. Far inside the quad phi = 1 (the spring is routed over the blade);
+    it goes smoothly to 0 as the crossing point leaves over an edge. That is a blade whose
+    edges are rounded over w. Without it the energy has a kink where a routed spring slips
+    off an edge (the routed length meets the straight one at an angle), and a node can come to
+    rest on that kink with a nonzero gradient that no solver can remove.
+    """
+    L = blade[12]
+    H = blade[13]
+    w = blade[14]
+    den = bi - bj
+    s = bi / den
+    ds_bi = -bj / (den * den)
+    ds_bj = bi / (den * den)
+    cx = ai + s * (aj - ai)
+    cz = ci + s * (cj - ci)
+    # d(cx), d(cz) with respect to [ai, bi, ci, aj, bj, cj]
+    dcx = (1.0 - s, (aj - ai) * ds_bi, 0.0, s, (aj - ai) * ds_bj, 0.0)
+    dcz = (0.0, (cj - ci) * ds_bi, 1.0 - s, 0.0, (cj - ci) * ds_bj, s)
+    S0, D0 = _smoothstep(cz / w)
+    S1, D1 = _smoothstep(-cx / w)
+    S2, D2 = _smoothstep((cx + L) / w)
+    S3, D3 = _smoothstep((H - cz) / w)
+    phi = S0 * S1 * S2 * S3
+    for k in range(6):
+        dphi[k] = 0.0
+    if phi == 0.0:
+        return 0.0
+    c0 = D0 / w * S1 * S2 * S3  # d phi / d cz through d0 = cz
+    c1 = S0 * D1 / w * S2 * S3  # d phi / d(-cx)
+    c2 = S0 * S1 * D2 / w * S3  # d phi / d(cx + L)
+    c3 = S0 * S1 * S2 * D3 / w  # d phi / d(H - cz)
+    for k in range(6):
+        dphi[k] = (c2 - c1) * dcx[k] + (c0 - c3) * dcz[k]
+    return phi
+
+
+# the routed length is a soft minimum over the blade's four edges, with this length scale
+# relative to the contact radius (see ``_routed_spring``)
+SOFTMIN_SCALE = 0.1
+
+
+@njit(cache=True)
+def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pragma: no cover
+    """A spring whose segment crosses the blade plane: (hit, phi, l, f).
+
+    Routed length: the shortest path over each of the blade's four edges, l_k with point e_k
+    (``_edge_path``), combined by a soft minimum
+    ``l_w = -tau log sum_k exp(-l_k / tau)`` (tau = SOFTMIN_SCALE * contact radius, within
+    tau log 4 of the true minimum). A hard minimum has a kink where two routes tie. A
+    compressed spring (l < L) wants its route *longer*, so it comes to rest on that kink
+    with a nonzero gradient (the knife's heel produced such states). The soft minimum is a
+    blade with rounded corners.
+
+    Length used: l = l_s + phi (l_w - l_s), the straight length blended into the routed one
+    by the engagement phi (``_engagement``). This keeps l continuous where the crossing
+    point leaves the quad.
+
+    ``gi``, ``gj`` get dl/dx_i, dl/dx_j (object frame):
+    (1 - phi) e_s + phi sum_k w_k u_k + (l_w - l_s) grad phi, with u_k the unit vectors from
+    e_k and w_k the soft-min weights (by the envelope theorem the e_k's own motion does not
+    enter). ``e`` gets sum_k w_k e_k (object frame). f = k (l - rest). ``hit`` is geometric:
+    the segment crosses the quad. Not hit: the caller treats the spring as straight.
+    """
+    ai, bi, ci = li_loc[0], li_loc[1], li_loc[2]
+    aj, bj, cj = lj_loc[0], lj_loc[1], lj_loc[2]
+    hit, ex, ez, edge = _wrap_point(blade, ai, bi, ci, aj, bj, cj)
+    if not hit:
+        return False, 0.0, 0.0, 0.0
+    L = blade[12]
+    H = blade[13]
+    tau = SOFTMIN_SCALE * blade[14]
+    dphi = np.empty(6)
+    phi = _engagement(blade, ai, bi, ci, aj, bj, cj, dphi)
+    lk = np.empty(4)
+    xk = np.empty(4)
+    zk = np.empty(4)
+    for q in range(4):
+        lk[q], xk[q], zk[q] = _edge_path(L, H, q, ai, bi, ci, aj, bj, cj)
+    lmin = lk.min()
+    wsum = 0.0
+    wk = np.empty(4)
+    for q in range(4):
+        wk[q] = np.exp(-(lk[q] - lmin) / tau)
+        wsum += wk[q]
+    lw = lmin - tau * np.log(wsum)
+    ls = 0.0
+    for d in range(3):
+        ls += (pos[i, d] - pos[j, d]) ** 2
+        e[d] = 0.0
+        gi[d] = 0.0
+        gj[d] = 0.0
+    ls = np.sqrt(ls)
+    for q in range(4):
+        w = wk[q] / wsum
+        if w < 1e-300:
+            continue
+        eq0 = blade[9] + blade[0] * xk[q] + blade[2] * zk[q]
+        eq1 = blade[10] + blade[3] * xk[q] + blade[5] * zk[q]
+        eq2 = blade[11] + blade[6] * xk[q] + blade[8] * zk[q]
+        di0, di1, di2 = pos[i, 0] - eq0, pos[i, 1] - eq1, pos[i, 2] - eq2
+        dj0, dj1, dj2 = pos[j, 0] - eq0, pos[j, 1] - eq1, pos[j, 2] - eq2
+        ni = np.sqrt(di0 * di0 + di1 * di1 + di2 * di2)
+        nj = np.sqrt(dj0 * dj0 + dj1 * dj1 + dj2 * dj2)
+        ci_ = w * phi / ni if ni > 0.0 else 0.0
+        cj_ = w * phi / nj if nj > 0.0 else 0.0
+        gi[0] += ci_ * di0
+        gi[1] += ci_ * di1
+        gi[2] += ci_ * di2
+        gj[0] += cj_ * dj0
+        gj[1] += cj_ * dj1
+        gj[2] += cj_ * dj2
+        e[0] += w * eq0
+        e[1] += w * eq1
+        e[2] += w * eq2
+    dl = lw - ls
+    l = ls + phi * dl
+    for d in range(3):
+        es = (pos[i, d] - pos[j, d]) / ls if ls > 0.0 else 0.0
+        # grad phi in the object frame: R (d phi / d local)
+        gpi = blade[3 * d] * dphi[0] + blade[3 * d + 1] * dphi[1] + blade[3 * d + 2] * dphi[2]
+        gpj = blade[3 * d] * dphi[3] + blade[3 * d + 1] * dphi[4] + blade[3 * d + 2] * dphi[5]
+        gi[d] += (1.0 - phi) * es + dl * gpi
+        gj[d] += -(1.0 - phi) * es + dl * gpj
+    return True, phi, l, k * (l - rest)
+
+
 @njit(cache=True)
 def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade, grad, wrapped):  # pragma: no cover
     """Potential energy (J) and its gradient (n, 3) of the springs, gravity and the knife.
@@ -180,38 +323,22 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
                 # dE/dx = -kc pen n (n in local coords, rotated back: R n)
                 for d in range(3):
                     grad[i, d] -= kc * pen * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)
+    gi = np.empty(3)
+    gj = np.empty(3)
+    e = np.empty(3)
     for s in range(springs.shape[0]):
         i = springs[s, 0]
         j = springs[s, 1]
         hit = False
         wrapped[s] = 0
         if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0):
-            hit, ex, ez, edge = _wrap_point(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
+            hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], stiff[s], rest_len[s], gi, gj, e)
         if hit:
             wrapped[s] = 1
-            # e in the object frame: p + R (ex, 0, ez)
-            e0 = blade[9] + blade[0] * ex + blade[2] * ez
-            e1 = blade[10] + blade[3] * ex + blade[5] * ez
-            e2 = blade[11] + blade[6] * ex + blade[8] * ez
-            ui0 = pos[i, 0] - e0
-            ui1 = pos[i, 1] - e1
-            ui2 = pos[i, 2] - e2
-            uj0 = pos[j, 0] - e0
-            uj1 = pos[j, 1] - e1
-            uj2 = pos[j, 2] - e2
-            li = np.sqrt(ui0 * ui0 + ui1 * ui1 + ui2 * ui2)
-            lj = np.sqrt(uj0 * uj0 + uj1 * uj1 + uj2 * uj2)
-            l = li + lj
-            f = stiff[s] * (l - rest_len[s])
             E += 0.5 * f * (l - rest_len[s])
-            if li > 0.0:
-                grad[i, 0] += f * ui0 / li
-                grad[i, 1] += f * ui1 / li
-                grad[i, 2] += f * ui2 / li
-            if lj > 0.0:
-                grad[j, 0] += f * uj0 / lj
-                grad[j, 1] += f * uj1 / lj
-                grad[j, 2] += f * uj2 / lj
+            for d in range(3):
+                grad[i, d] += f * gi[d]
+                grad[j, d] += f * gj[d]
         else:
             dx = pos[i, 0] - pos[j, 0]
             dy = pos[i, 1] - pos[j, 1]
@@ -226,31 +353,30 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
 
 @njit(cache=True)
 def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, out_force):  # pragma: no cover
-    """For every spring: its wrap strain (l/L - 1, or NaN if the blade does not cross it), the
-    wrap point (object frame) and the force it puts on the blade (object frame, N)."""
+    """For every spring: its routed strain (l/L - 1 with the engagement-blended length of
+    ``_routed_spring``, or NaN if the blade does not engage it), the wrap point (object frame)
+    and the force it puts on the blade (object frame, N): minus the spring's forces on its two
+    nodes, f (dl/dx_i + dl/dx_j)."""
+    gi = np.empty(3)
+    gj = np.empty(3)
+    e = np.empty(3)
+    li = np.empty(3)
+    lj = np.empty(3)
     for s in range(springs.shape[0]):
         i = springs[s, 0]
         j = springs[s, 1]
-        ai, bi, ci = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
-        aj, bj, cj = _to_local(blade, pos[j, 0], pos[j, 1], pos[j, 2])
-        hit, ex, ez, edge = _wrap_point(blade, ai, bi, ci, aj, bj, cj)
+        li[0], li[1], li[2] = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+        lj[0], lj[1], lj[2] = _to_local(blade, pos[j, 0], pos[j, 1], pos[j, 2])
+        hit = False
+        if (li[1] >= 0.0) != (lj[1] >= 0.0):
+            hit, phi, l, f = _routed_spring(blade, pos, i, j, li, lj, stiff[s], rest_len[s], gi, gj, e)
         if not hit:
             out_strain[s] = np.nan
             continue
-        e = np.empty(3)
-        e[0] = blade[9] + blade[0] * ex + blade[2] * ez
-        e[1] = blade[10] + blade[3] * ex + blade[5] * ez
-        e[2] = blade[11] + blade[6] * ex + blade[8] * ez
-        ui = pos[i] - e
-        uj = pos[j] - e
-        li = np.sqrt(np.sum(ui * ui))
-        lj = np.sqrt(np.sum(uj * uj))
-        l = li + lj
         out_strain[s] = l / rest_len[s] - 1.0
-        out_point[s] = e
-        f = stiff[s] * (l - rest_len[s])
         for d in range(3):
-            out_force[s, d] = f * ((ui[d] / li if li > 0 else 0.0) + (uj[d] / lj if lj > 0 else 0.0))
+            out_point[s, d] = e[d]
+            out_force[s, d] = f * (gi[d] + gj[d])
 
 
 # --- L-BFGS helpers (ring buffers of (history, m, 3) pairs) --------------------------------

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _to_local, _wrap_point
+from ._kernels import _engagement, _to_local, _wrap_point
 
 
 @njit(cache=True, inline="always")
@@ -62,6 +62,7 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
                 node_extra[i, 3] += kc * v0 * v1
                 node_extra[i, 4] += kc * v0 * v2
                 node_extra[i, 5] += kc * v1 * v2
+    dphi = np.empty(6)
     for s in range(springs.shape[0]):
         i = springs[s, 0]
         j = springs[s, 1]
@@ -69,6 +70,10 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
         hit = False
         if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0):
             hit, ex, ez, edge = _wrap_point(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
+            # a spring the blade engages less than halfway is linearised as straight
+            if hit and _engagement(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2],
+                                   dphi) < 0.5:
+                hit = False
         k = stiff[s]
         if hit:
             e0 = blade[9] + blade[0] * ex + blade[2] * ez
