@@ -136,6 +136,12 @@ def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     return True, bx, bz, edge
 
 
+# rounding of the blade's edges and corners for springs routed over it, relative to the
+# contact radius: the soft minimum's length scale and the engagement width
+# (``_routed_spring``, ``_engagement``)
+SOFTMIN_SCALE = 0.1
+
+
 @njit(cache=True, inline="always")
 def _smoothstep(u):  # pragma: no cover
     """S(u) = 3u^2 - 2u^3 on [0, 1] (0 below, 1 above) and dS/du."""
@@ -153,15 +159,15 @@ def _engagement(blade, ai, bi, ci, aj, bj, cj, dphi):  # pragma: no cover
 
     The crossing point (cx, cz) of the segment with the blade plane has distances
     d = (cz, -cx, cx + L, H - cz) inside the quad's four edges; phi = prod_k S(d_k / w) with
-    w the contact radius. Far inside the quad phi = 1 (the spring is routed over the blade);
-    it goes smoothly to 0 as the crossing point leaves over an edge. That is a blade whose
-    edges are rounded over w. Without it the energy has a kink where a routed spring slips
-    off an edge (the routed length meets the straight one at an angle), and a node can come to
-    rest on that kink with a nonzero gradient that no solver can remove.
+    w = SOFTMIN_SCALE * contact radius (0.1 mm by default: the edges stay sharp on the scale
+    of the mesh). Inside the quad phi = 1 (the spring is routed over the blade); it goes
+    smoothly to 0 as the crossing point leaves over an edge. With the soft-minimum route of
+    ``_routed_spring`` this keeps the length continuous there (the soft minimum is slightly
+    below the straight length where the crossing point leaves the quad).
     """
     L = blade[12]
     H = blade[13]
-    w = blade[14]
+    w = SOFTMIN_SCALE * blade[14]
     den = bi - bj
     s = bi / den
     ds_bi = -bj / (den * den)
@@ -189,11 +195,6 @@ def _engagement(blade, ai, bi, ci, aj, bj, cj, dphi):  # pragma: no cover
     return phi
 
 
-# the routed length is a soft minimum over the blade's four edges, with this length scale
-# relative to the contact radius (see ``_routed_spring``)
-SOFTMIN_SCALE = 0.1
-
-
 @njit(cache=True)
 def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pragma: no cover
     """A spring whose segment crosses the blade plane: (hit, phi, l, f).
@@ -204,11 +205,11 @@ def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pra
     tau log 4 of the true minimum). A hard minimum has a kink where two routes tie. A
     compressed spring (l < L) wants its route *longer*, so it comes to rest on that kink
     with a nonzero gradient (the knife's heel produced such states). The soft minimum is a
-    blade with rounded corners.
+    blade with corners rounded over tau.
 
     Length used: l = l_s + phi (l_w - l_s), the straight length blended into the routed one
-    by the engagement phi (``_engagement``). This keeps l continuous where the crossing
-    point leaves the quad.
+    by the engagement phi (``_engagement``, over the same width tau). This keeps l continuous
+    where the crossing point leaves the quad.
 
     ``gi``, ``gj`` get dl/dx_i, dl/dx_j (object frame):
     (1 - phi) e_s + phi sum_k w_k u_k + (l_w - l_s) grad phi, with u_k the unit vectors from
