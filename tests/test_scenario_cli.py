@@ -124,6 +124,9 @@ def test_bench_deform_json_shape():
     assert {"nodes", "springs", "ms_per_step", "springs_per_s"} <= set(e) and e["springs_per_s"] > 0
     q = out["equilibrium"][0]
     assert {"nodes", "ms", "iterations", "residual"} <= set(q) and q["converged"]
+    # one row per size for the default solver; the projective-dynamics comparison apart
+    assert [e["preconditioner"] for e in out["equilibrium"]] == ["twogrid", "twogrid"]
+    assert [e["nodes"] for e in out["equilibrium_pd"]] == [e["nodes"] for e in out["equilibrium"]]
 
 
 def test_unsupported_object_is_refused():

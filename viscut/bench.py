@@ -59,6 +59,7 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
                          "springs_per_s": mod.n_springs / dt})
 
     equilibrium = []
+    compare = []  # the projective-dynamics preconditioner on the same solves
     blade = Blade(0.06, 0.06)
     for spacing in list(sizes.values())[:2]:
         mesh = box_mesh((0.16, 0.08, 0.04), spacing)
@@ -75,9 +76,10 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             base = solver.solve(mod, solver.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
             res = solver.solve(mod, base, bv2)
             dt = _best(lambda: solver.solve(mod, base, bv2), 5)
-            equilibrium.append({"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations,
-                                "residual": res.residual, "converged": res.converged, "preconditioner": pre})
-    return {"explicit_step": explicit, "equilibrium": equilibrium, "jit_s": jit_s,
+            (equilibrium if pre == "twogrid" else compare).append(
+                {"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations, "residual": res.residual,
+                 "converged": res.converged, "preconditioner": pre})
+    return {"explicit_step": explicit, "equilibrium": equilibrium, "equilibrium_pd": compare, "jit_s": jit_s,
             "jit_from_cache": bool(cache_hit)}
 
 
@@ -150,7 +152,7 @@ def _print_deform(r: dict[str, Any]) -> None:
         print(f"  {e['nodes']:>7} nodes {e['springs']:>8} springs  {e['ms_per_step']:8.3f} ms  "
               f"{e['springs_per_s'] / 1e6:6.1f} M springs/s")
     print("warm-started equilibrium after a 0.1 mm down + 0.1 mm forward knife move (tol 1e-6):")
-    for e in r["equilibrium"]:
+    for e in r["equilibrium"] + r["equilibrium_pd"]:
         print(f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
               f"residual {e['residual']:.1e}  converged {e['converged']}")
 
