@@ -495,6 +495,33 @@ def test_pull_back_recovers_material_coordinates():
     assert inside.min() > -1e-9
     with pytest.raises(ValueError, match="outside"):
         embed_points(mesh, [[0.5, 0.0, 0.01]])
+    # only usable tetrahedra are searched: without a point's own tetrahedron it is mapped
+    # through a neighbour (an extrapolation, inside < 0); all usable again: exact
+    usable = np.ones(mesh.n_tets, bool)
+    usable[emb.tet[10:20]] = False
+    Xu, insu = pull_back(mesh, pos, emb.positions(mesh, pos)[10:20], usable)
+    interior = np.all(emb.weights[10:20] > 1e-3, axis=1)  # not on a face shared with a neighbour
+    assert interior.sum() >= 5 and np.all(insu[interior] < -1e-4)
+    np.testing.assert_allclose(pull_back(mesh, pos, emb.positions(mesh, pos)[10:20], np.ones(mesh.n_tets, bool))[0],
+                               P[10:20], atol=1e-9)
+    with pytest.raises(ValueError, match="usable"):
+        pull_back(mesh, pos, P[:2], usable[:5])
+
+
+def test_intact_tets_exclude_every_tetrahedron_with_a_cut_spring():
+    from viscut.mesh import tet_edge_ids
+    mesh = box_mesh((0.06, 0.04, 0.03), 0.01)
+    mod = from_mesh(mesh, 40.0)
+    te = tet_edge_ids(mesh)
+    e = mesh.edges[te]  # (t, 6, 2): every tet edge is one of the tet's node pairs
+    assert np.all(np.isin(e, mesh.tets[:, None, :]).all(axis=2))
+    obj = DeformableObject(mesh, mod, Blade(0.02, 0.02), 0.05)
+    assert obj.intact_tets().all()
+    T, blade = _full_blade(0.0037, 0.015)
+    obj.model, _ = sever(mod, mesh.node_rest, blade_vector(T, blade), fracture_strain=-1.0)
+    cut = ~np.isin(np.arange(len(mesh.edges)), obj.model.spring_id)
+    np.testing.assert_array_equal(obj.intact_tets(), ~cut[te].any(axis=1))
+    assert 0 < (~obj.intact_tets()).sum() < mesh.n_tets
 
 
 def test_cut_measurement_is_in_material_coordinates():

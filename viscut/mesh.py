@@ -35,6 +35,7 @@ __all__ = [
     "barycentric",
     "embed_points",
     "pull_back",
+    "tet_edge_ids",
     "SurfaceEmbedding",
     "embed_top",
     "top_vertex_normals",
@@ -216,23 +217,51 @@ def embed_points(mesh: TetMesh, points: ArrayLike, tol: float = 1e-9) -> Embeddi
     return Embedding(tets, ws)
 
 
-def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike) -> tuple[Array, Array]:
+def tet_edge_ids(mesh: TetMesh) -> IArray:
+    """(t, 6) index into ``mesh.edges`` of each tetrahedron's six edges."""
+    n = mesh.n_nodes
+    key = mesh.edges[:, 0].astype(np.int64) * n + mesh.edges[:, 1]
+    order = np.argsort(key)
+    pairs = mesh.tets[:, [0, 0, 0, 1, 1, 2]], mesh.tets[:, [1, 2, 3, 2, 3, 3]]
+    lo, hi = np.minimum(*pairs).astype(np.int64), np.maximum(*pairs).astype(np.int64)
+    pos = np.searchsorted(key[order], lo * n + hi)
+    return order[pos]
+
+
+def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
+              usable: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:
     """Map ``(m, 3)`` deformed-configuration points to material (rest) coordinates.
 
     Each point is located in the deformed tetrahedron that contains it (or, outside the mesh
     or in a gap opened by a cut, the one it is least outside of), and its barycentric weights
-    there are applied to the rest positions. Returns the material points ``(m, 3)`` and, per
+    there are applied to the rest positions. ``usable`` (t,) restricts the search to some
+    tetrahedra; inverted ones (negative deformed volume) are never used. Pass the intact
+    tetrahedra after cuts (see ``DeformableObject.intact_tets``): a tetrahedron whose springs
+    were severed is stretched across the gap, and mapping through it can move the point
+    a whole tetrahedron in the material. Returns the material points ``(m, 3)`` and, per
     point, the most negative barycentric weight (>= 0 inside the mesh; < 0 says by how much
     the point lies outside, so callers can tell an extrapolation).
     """
     pts = np.atleast_2d(np.asarray(points, dtype=float))
     out = np.empty_like(pts)
     inside = np.empty(len(pts))
-    cent = node_pos[mesh.tets].mean(axis=1)
-    tree = cKDTree(cent)
-    k = min(24, mesh.n_tets)
+    def signed_volume6(P: Array) -> Array:
+        return np.einsum("ij,ij->i", np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), P[:, 3] - P[:, 0])
+
+    P = node_pos[mesh.tets]
+    vol = signed_volume6(P) * np.sign(signed_volume6(mesh.node_rest[mesh.tets]))
+    ok = vol > 1e-12 * np.abs(vol).max()  # not inverted (orientation as at rest)
+    if usable is not None:
+        if usable.shape != (mesh.n_tets,):
+            raise ValueError(f"usable must have shape ({mesh.n_tets},), got {usable.shape}")
+        ok &= usable
+    ids = np.flatnonzero(ok)
+    if len(ids) == 0:
+        raise ValueError("no usable tetrahedron to pull points back through")
+    tree = cKDTree(P[ids].mean(axis=1))
+    k = min(24, len(ids))
     _, cand_all = tree.query(pts, k=k)
-    cand_all = cand_all.reshape(len(pts), -1)
+    cand_all = ids[np.asarray(cand_all).reshape(len(pts), -1)]
     for i, x in enumerate(pts):
         cand = cand_all[i]
         w = barycentric(node_pos, mesh.tets[cand], x)

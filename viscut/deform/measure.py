@@ -53,10 +53,12 @@ def distance_to_polyline(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
     return float(np.copysign(d[k], cross) if d[k] > 0 else 0.0), s
 
 
-def measure_cut(mesh: TetMesh, node_pos: Array, x_r_obj: ArrayLike, path_xy: ArrayLike) -> CutSample:
+def measure_cut(mesh: TetMesh, node_pos: Array, x_r_obj: ArrayLike, path_xy: ArrayLike,
+                usable: NDArray[np.bool_] | None = None) -> CutSample:
     """Measure the cut at one instant: X_R (3,) in F_o of the deformed object, the desired path
-    as a dense polyline (k, 2) on the rest top surface (material x, y)."""
-    X, inside = pull_back(mesh, node_pos, np.atleast_2d(x_r_obj))
+    as a dense polyline (k, 2) on the rest top surface (material x, y). ``usable``: the
+    tetrahedra to pull X_R back through (the intact ones, ``DeformableObject.intact_tets``)."""
+    X, inside = pull_back(mesh, node_pos, np.atleast_2d(x_r_obj), usable)
     X = X[0]
     dev, s = distance_to_polyline(X[:2], path_xy)
     return CutSample(X, float(mesh.top_z - X[2]), dev, s, float(inside[0]))

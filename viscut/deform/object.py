@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..mesh import TetMesh, pull_back
+from ..mesh import TetMesh, pull_back, tet_edge_ids
 from .knife import Blade, Contact, CutEvent, blade_vector, contact, sever
 from .model import SpringModel
 from .solve import EquilibriumResult, EquilibriumSolver
@@ -77,6 +77,19 @@ class DeformableObject:
                 self.node_pos = res.pos
                 return SettleReport(res, cut, contact(self.model, self.node_pos, bv), rounds, True)
 
+    def intact_tets(self) -> NDArray[np.bool_]:
+        """(t,) tetrahedra none of whose springs has been cut (cached per model version)."""
+        key = (id(self.model), self.model.version)
+        if getattr(self, "_intact_key", None) != key:
+            if not hasattr(self, "_tet_edges"):
+                self._tet_edges = tet_edge_ids(self.mesh)
+            alive = np.zeros(len(self.mesh.edges), dtype=bool)
+            alive[self.model.spring_id] = True
+            self._intact = alive[self._tet_edges].all(axis=1)
+            self._intact_key = key
+        return self._intact
+
     def material_of(self, points_obj: ArrayLike) -> tuple[Array, Array]:
-        """Pull deformed points (F_o) back to material coordinates; see :func:`mesh.pull_back`."""
-        return pull_back(self.mesh, self.node_pos, points_obj)
+        """Pull deformed points (F_o) back to material coordinates through the intact
+        tetrahedra; see :func:`mesh.pull_back`."""
+        return pull_back(self.mesh, self.node_pos, points_obj, self.intact_tets())

@@ -147,7 +147,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.t_obj.append(t)
                 rec.force.append(f_w.copy())
                 if phase == "cut":
-                    cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy)
+                    cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy, plant_obj.intact_tets())
                     rec.cut_depth.append(cs.depth)
                     rec.cut_dev.append(cs.deviation)
                     rec.cut_s.append(cs.arclength)
