@@ -94,8 +94,12 @@ class ControllerSide:
         self._rest_vis: list[NDArray[np.bool_]] = []
         self.ratio_sigma = np.inf
         self.compensate = s.planner.compensate_deformation
+        # each frame's new plan is blended in over 0.1 s (or one frame interval, if longer): a
+        # burst of predicted cuts can move the predicted path by a millimetre between two
+        # frames, and blending that in over one 30 Hz frame saturated the arm's torques
+        # (stiff sponge: depth error max 1.37 mm; over 0.1 s: 0.37 mm)
         self.planner = Planner(self.M, w.T_world_obj, w.arm.markers_knife, w.phases, s.path.depth,
-                               w.T0_obj_knife, blend=min(0.1, 1.0 / s.rates.vision_hz))
+                               w.T0_obj_knife, blend=max(0.1, 1.0 / s.rates.vision_hz))
         self.dt = dt_control
         self.started = False
         self._prev_feat: Array | None = None
