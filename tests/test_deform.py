@@ -540,3 +540,37 @@ def test_cut_measurement_is_in_material_coordinates():
     assert c.arclength == pytest.approx(0.06, abs=1e-9)
     d, s = distance_to_polyline([0.0, 0.003], path)
     assert d == pytest.approx(0.003) and s == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("ext", [".vtu", ".msh"])
+def test_meshes_load_from_files_and_solve(tmp_path, ext):
+    import meshio
+
+    from viscut.mesh import load_mesh
+    box = box_mesh((0.06, 0.04, 0.03), 0.01)
+    # an unstructured variant: interior nodes jittered (the lattice regularity is not assumed),
+    # orientation of the tetrahedra flipped, plus a stray triangle and an unused point
+    rng = np.random.default_rng(12)
+    r = box.node_rest
+    lo, hi = r.min(axis=0), r.max(axis=0)
+    interior = np.all((r > lo + 1e-9) & (r < hi - 1e-9), axis=1)
+    pts = r + 0.002 * rng.uniform(-1, 1, r.shape) * interior[:, None]
+    pts = np.vstack([pts, [[1.0, 1.0, 1.0]]])
+    cells = [("tetra", box.tets[:, [0, 2, 1, 3]]), ("triangle", box.tets[:1, :3])]
+    f = tmp_path / f"sponge{ext}"
+    meshio.write(f, meshio.Mesh(pts, cells), **({"file_format": "gmsh22", "binary": False} if ext == ".msh" else {}))
+    mesh = load_mesh(f, density=100.0)
+    assert mesh.n_nodes == box.n_nodes and mesh.n_tets == box.n_tets
+    np.testing.assert_allclose(mesh.node_rest, pts[:-1], atol=1e-12)
+    np.testing.assert_array_equal(mesh.node_fixed, box.node_fixed)  # the bottom face
+    mod = from_mesh(mesh, 40.0)
+    for pre in ("twogrid", "pd"):
+        res = EquilibriumSolver(tol=1e-8, preconditioner=pre).solve(mod, mesh.node_rest.copy())
+        assert res.converged and res.pos[:, 2].min() < mesh.node_rest[:, 2].min() + 1e-12
+        assert res.pos[mesh.node_fixed].tolist() == mesh.node_rest[mesh.node_fixed].tolist()
+        assert np.all(res.pos[~mesh.node_fixed, 2] < mesh.node_rest[~mesh.node_fixed, 2])  # sag
+    with pytest.raises(FileNotFoundError):
+        load_mesh(tmp_path / "missing.vtu")
+    meshio.write(tmp_path / "tri.vtu", meshio.Mesh(pts, [("triangle", box.tets[:, :3])]))
+    with pytest.raises(ValueError, match="no tetrahedra"):
+        load_mesh(tmp_path / "tri.vtu")
