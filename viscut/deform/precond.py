@@ -22,8 +22,8 @@ with S the symmetrised smoother, which is SPD. That is what L-BFGS needs of H0.
 ``ProjectiveDynamics`` is the constant isotropic matrix ``sum_s k_s (e_i - e_j)(e_i - e_j)^T``
 per coordinate (Liu, Bouaziz & Kavan, ACM TOG 2017), kept for comparison
 (``EquilibriumSolver(preconditioner="pd")``). It ignores the springs' directions and the
-knife. At 10k nodes it needs about 3x more iterations, and each costs more (see
-``viscut bench deform``).
+knife. At 10k nodes it needs about 5x more iterations (43 against 8) at about the same cost
+per iteration (about 5.5 ms; see ``viscut bench deform``).
 """
 
 from __future__ import annotations
