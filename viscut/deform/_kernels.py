@@ -111,6 +111,30 @@ def _edge_path(L, H, edge, ai, bi, ci, aj, bj, cj):  # pragma: no cover
 
 
 @njit(cache=True)
+def _crosses_quad(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
+    """Does the segment (local coords a, b) cross the blade quad? End points with y >= 0 are
+    on the + side (as ``knife.segment_crosses_blade``)."""
+    if (bi >= 0.0) == (bj >= 0.0):
+        return False
+    s = bi / (bi - bj)
+    cx = ai + s * (aj - ai)
+    cz = ci + s * (cj - ci)
+    return not (cx < -blade[12] or cx > 0.0 or cz < 0.0 or cz > blade[13])
+
+
+@njit(cache=True)
+def _blade_distance(blade, a, b, c):  # pragma: no cover
+    """Distance of a node (local coords) from the blade quad and the unit normal pointing
+    from the quad to it (local coords): (dist, na, nb, nc). On the blade itself: + side."""
+    da = a - min(0.0, max(-blade[12], a))
+    dc = c - min(blade[13], max(0.0, c))
+    dist = np.sqrt(da * da + b * b + dc * dc)
+    if dist > 1e-12 * blade[14]:
+        return dist, da / dist, b / dist, dc / dist
+    return dist, 0.0, 1.0, 0.0
+
+
+@njit(cache=True)
 def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     """If the segment (local coords a, b) crosses the blade, the wrap point e (local) on the
     blade's edge over which the path a -> e -> b is shortest; returns (hit, ex, ez, edge_id).
@@ -120,12 +144,7 @@ def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     """
     L = blade[12]
     H = blade[13]
-    if (bi >= 0.0) == (bj >= 0.0):
-        return False, 0.0, 0.0, -1
-    s = bi / (bi - bj)
-    cx = ai + s * (aj - ai)
-    cz = ci + s * (cj - ci)
-    if cx < -L or cx > 0.0 or cz < 0.0 or cz > H:
+    if not _crosses_quad(blade, ai, bi, ci, aj, bj, cj):
         return False, 0.0, 0.0, -1
     best, bx, bz = _edge_path(L, H, 0, ai, bi, ci, aj, bj, cj)
     edge = 0
@@ -219,8 +238,7 @@ def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pra
     """
     ai, bi, ci = li_loc[0], li_loc[1], li_loc[2]
     aj, bj, cj = lj_loc[0], lj_loc[1], lj_loc[2]
-    hit, ex, ez, edge = _wrap_point(blade, ai, bi, ci, aj, bj, cj)
-    if not hit:
+    if not _crosses_quad(blade, ai, bi, ci, aj, bj, cj):
         return False, 0.0, 0.0, 0.0
     L = blade[12]
     H = blade[13]
@@ -285,9 +303,9 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
     """Potential energy (J) and its gradient (n, 3) of the springs, gravity and the knife.
 
     E = sum_s k_s/2 (l_s - L_s)^2 - sum_i m_i g.x_i. A spring whose straight segment crosses
-    the blade is routed over the blade edge that gives the shortest path, at its point e, and
-    l_s = |x_i - e| + |e - x_j| (the blade pushes it; by the envelope theorem the gradient is
-    k (l - L) times the unit vectors from e). ``wrapped[s]`` is set to 1 for such springs.
+    the blade is routed over its edges, with the length and gradient of ``_routed_spring``
+    (the blade pushes it); ``wrapped[s]`` is set to 1 for such springs. Nodes nearer the
+    blade than the contact radius are pushed out by the penalty.
     """
     grad[:] = 0.0
     E = 0.0
@@ -300,8 +318,6 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
             E -= m * grav[d] * pos[i, d]
     if use_blade:
         # nodes are kept out of the blade (a slab of half-thickness r0 around the quad)
-        L = blade[12]
-        H = blade[13]
         r0 = blade[14]
         kc = blade[15]
         for i in range(pos.shape[0]):
@@ -309,18 +325,10 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
             loc[i, 0] = a
             loc[i, 1] = b
             loc[i, 2] = c
-            qa = min(0.0, max(-L, a))
-            qc = min(H, max(0.0, c))
-            da = a - qa
-            dc = c - qc
-            dist = np.sqrt(da * da + b * b + dc * dc)
+            dist, na, nb, nc = _blade_distance(blade, a, b, c)
             if dist < r0:
                 pen = r0 - dist
                 E += 0.5 * kc * pen * pen
-                if dist > 1e-12 * r0:
-                    na, nb, nc = da / dist, b / dist, dc / dist
-                else:  # on the blade itself: push to the + side
-                    na, nb, nc = 0.0, 1.0, 0.0
                 # dE/dx = -kc pen n (n in local coords, rotated back: R n)
                 for d in range(3):
                     grad[i, d] -= kc * pen * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)

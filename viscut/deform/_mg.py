@@ -11,15 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _engagement, _to_local, _wrap_point
-
-
-@njit(cache=True, inline="always")
-def _sym_mul(b, k, x0, x1, x2):  # pragma: no cover
-    """(B x) for the symmetric block b[k, 0:6]."""
-    return (b[k, 0] * x0 + b[k, 3] * x1 + b[k, 4] * x2,
-            b[k, 3] * x0 + b[k, 1] * x1 + b[k, 5] * x2,
-            b[k, 4] * x0 + b[k, 5] * x1 + b[k, 2] * x2)
+from ._kernels import _blade_distance, _engagement, _to_local, _wrap_point
 
 
 @njit(cache=True)
@@ -36,8 +28,6 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
     n = pos.shape[0]
     loc = np.empty((n if use_blade else 0, 3))
     if use_blade:
-        L = blade[12]
-        H = blade[13]
         r0 = blade[14]
         kc = blade[15]
         for i in range(n):
@@ -45,14 +35,8 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
             loc[i, 0] = a
             loc[i, 1] = b
             loc[i, 2] = c
-            da = a - min(0.0, max(-L, a))
-            dc = c - min(H, max(0.0, c))
-            dist = np.sqrt(da * da + b * b + dc * dc)
+            dist, na, nb, nc = _blade_distance(blade, a, b, c)
             if dist < r0:
-                if dist > 1e-12 * r0:
-                    na, nb, nc = da / dist, b / dist, dc / dist
-                else:
-                    na, nb, nc = 0.0, 1.0, 0.0
                 v0 = blade[0] * na + blade[1] * nb + blade[2] * nc
                 v1 = blade[3] * na + blade[4] * nb + blade[5] * nc
                 v2 = blade[6] * na + blade[7] * nb + blade[8] * nc

@@ -49,6 +49,9 @@ class DeformableObject:
         self.max_rounds = max_rounds
         self.node_pos = model.node_rest.copy()
         self.cuts: list[CutEvent] = []
+        self._tet_edges = tet_edge_ids(mesh)
+        self._intact_key: tuple[int, int] | None = None
+        self._intact = np.ones(mesh.n_tets, dtype=bool)
 
     def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
         """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife) and cut."""
@@ -80,9 +83,7 @@ class DeformableObject:
     def intact_tets(self) -> NDArray[np.bool_]:
         """(t,) tetrahedra none of whose springs has been cut (cached per model version)."""
         key = (id(self.model), self.model.version)
-        if getattr(self, "_intact_key", None) != key:
-            if not hasattr(self, "_tet_edges"):
-                self._tet_edges = tet_edge_ids(self.mesh)
+        if self._intact_key != key:
             alive = np.zeros(len(self.mesh.edges), dtype=bool)
             alive[self.model.spring_id] = True
             self._intact = alive[self._tet_edges].all(axis=1)

@@ -197,7 +197,6 @@ class TwoGrid:
         self._D = np.zeros((n, 6))
         self._Dinv = np.zeros((n, 9))
         self._extra = np.zeros((n, 6))
-        self._rc = None
 
         incremental = (
             previous is not None and self._rest_key == (id(previous), previous.version)
