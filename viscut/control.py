@@ -48,7 +48,8 @@ from .robot import Arm
 
 Array = NDArray[np.float64]
 
-__all__ = ["ControllerGains", "VisualTrackingController", "MarkerObserver", "ControlOutput", "PAPER_GAINS"]
+__all__ = ["ControllerGains", "VisualTrackingController", "MarkerObserver", "ControlOutput", "JointTracker",
+           "PAPER_GAINS"]
 
 #: The paper's gains (section 5.2), for its own robot and units; documentation only.
 PAPER_GAINS = {"K1": 3.4e-10, "K2": 1.5e-12, "lambda": 10.0, "Gamma": 6e-9, "B": 0.1, "T_s": 0.125}
@@ -96,9 +97,18 @@ class VisualTrackingController:
         self.int_err = np.zeros(6)
         self.damped_steps = 0
 
-    def reset(self) -> None:
+    def reset(self, q: ArrayLike | None = None) -> None:
+        """Clear the integral (and, given ``q``, take K1 = kappa H(q) there)."""
         self.int_err[:] = 0.0
         self.damped_steps = 0
+        if q is not None:
+            self.K1 = self.gains.kappa * self.arm.H(np.asarray(q, dtype=float))
+
+    def set_model(self, arm: Arm, camera: Camera) -> None:
+        """Use a new calibration: the arm (knife mount) and camera the Jacobians come from."""
+        self.arm, self.camera = arm, camera
+        self.M = camera.M()
+        self.m3 = self.M[2, :3]
 
     def _inv(self, A: Array) -> tuple[Array, bool, float]:
         s = np.linalg.svd(A, compute_uv=False)
@@ -185,6 +195,13 @@ class MarkerObserver:
             raise ValueError(f"observer mode must be 'predict' or 'hold', got {self.mode!r}")
         self.M = self.camera.M()
 
+    def set_model(self, arm: Arm, camera: Camera) -> None:
+        """Use a new calibration; the offsets restart from the next frame's measurement."""
+        self.arm, self.camera = arm, camera
+        self.M = camera.M()
+        self._seen[:] = False
+        self.offset[:] = 0.0
+
     def _predict(self, q: Array, qd: Array) -> tuple[Array, Array]:
         kin = self.arm.kinematics(q)
         y, z = project(self.M, kin.X)
@@ -225,3 +242,24 @@ class MarkerObserver:
             y, yd = self._predict(q, qd)
             return y.ravel(), yd.ravel()
         return self._last_y.ravel().copy(), self._vel.ravel().copy()
+
+
+@dataclass
+class JointTracker:
+    """Computed-torque tracking of a joint trajectory (the calibration motion, which must not
+    depend on the camera): ``tau = H (qdd_d + Kd (qd_d - qd) + Kp (q_d - q)) + C qd + G`` with
+    ``Kp = omega^2``, ``Kd = 2 zeta omega`` (critically damped at ``omega`` rad/s), torques
+    clipped to the URDF limits."""
+
+    arm: Arm
+    omega: float = 25.0
+    zeta: float = 1.0
+
+    def step(self, q: Array, qd: Array, q_d: Array, qd_d: Array, qdd_d: Array) -> ControlOutput:
+        kp, kd = self.omega**2, 2.0 * self.zeta * self.omega
+        a = qdd_d + kd * (qd_d - qd) + kp * (q_d - q)
+        tau = self.arm.H(q) @ a + self.arm.C(q, qd) @ qd + self.arm.G(q)
+        lim = self.arm.tau_limit
+        z = np.zeros(6)
+        return ControlOutput(np.clip(tau, -lim, lim), qd_d, qdd_d, qd - qd_d, z, z, False, 1.0,
+                             bool(np.any(np.abs(tau) > lim)))

@@ -62,9 +62,13 @@ def metrics(rec) -> dict[str, Any]:
     s = rec.world.scenario
     t = np.asarray(rec.t)
     e = np.asarray(rec.y) - np.asarray(rec.y_d) if rec.t else np.zeros((0, 6))
+    # image errors count while the visual controller runs (not during a calibration motion,
+    # which tracks joints and has no y_d)
+    servo = np.all(np.isfinite(e), axis=1) if len(e) else np.zeros(0, bool)
+    t, e = t[servo], e[servo]
     t_end = float(t[-1]) if len(t) else 0.0
     last = t >= t_end - 2.0
-    settled = t >= SETTLE_S
+    settled = t >= (t[0] if len(t) else 0.0) + SETTLE_S
     dep = (np.asarray(rec.cut_depth) - s.path.depth) * 1e3
     dev = np.asarray(rec.cut_dev) * 1e3
     if rec.cut_material:
@@ -104,6 +108,7 @@ def metrics(rec) -> dict[str, Any]:
                    "overlap_frames": int(c.hidden_frames)},
         "object": {"springs_cut": int(rec.springs_cut), "solves_unconverged": int(rec.solve_unconverged),
                    "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
+        "calibration": rec.calibration,
         "timing": {"sim_time_s": float(rec.sim_time), "wall_time_s": float(rec.wall_time),
                    "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0},
     }
@@ -161,7 +166,7 @@ def write_timeseries(rec, path: Path) -> None:
 
 
 def _phases_at(rec, times) -> list[str]:
-    return [rec.world.phases.phase(float(tt)) for tt in times]
+    return [rec.phases.phase(float(tt)) for tt in times]
 
 
 def write_plots(rec, out: Path) -> list[Path]:
@@ -188,10 +193,10 @@ def write_plots(rec, out: Path) -> list[Path]:
         plt.close(fig)
 
     def shade(ax):
-        ph = w.phases
-        for a, b, lab in ((0, ph.t_approach, "approach"), (ph.t_approach, ph.t_plunge, "plunge"),
+        ph = rec.phases
+        for a, b, lab in ((0, ph.start, "calibrate"), (ph.start, ph.t_approach, "approach"), (ph.t_approach, ph.t_plunge, "plunge"),
                           (ph.t_plunge, ph.t_cut, "cut"), (ph.t_cut, ph.t_end, "withdraw")):
-            if lab in ("plunge", "withdraw"):
+            if lab in ("calibrate", "plunge", "withdraw") and b > a:
                 ax.axvspan(a, b, color="0.92", zorder=0)
 
     # Fig. 7: image errors

@@ -108,6 +108,9 @@ class Arm:
                  markers_knife: ArrayLike = ((0.0, 0.0, 0.1), (0.05, 0.0, 0.1), (0.0, 0.05, 0.1)),
                  flange_frame: str = "tool0", T_world_base: ArrayLike = np.eye(4)):
         self.urdf = urdf_path(model)
+        self._model_name, self.flange_frame = model, flange_frame
+        self.T_flange_knife = np.asarray(T_flange_knife, dtype=float).copy()
+        self._T_knife_flange = inv_T(self.T_flange_knife)
         self.model = pin.buildModelFromUrdf(str(self.urdf))
         if not self.model.existFrame(flange_frame):
             raise ValueError(f"robot.flange_frame: frame {flange_frame!r} not in {self.urdf.name}")
@@ -127,6 +130,14 @@ class Arm:
         self.q_upper = self.model.upperPositionLimit.copy()
         self.qd_limit = self.model.velocityLimit.copy()
         self.tau_limit = self.model.effortLimit.copy()
+
+    def with_mount(self, T_flange_knife: ArrayLike) -> "Arm":
+        """The same arm and marker design with another knife mount (a calibrated one)."""
+        return Arm(self._model_name, T_flange_knife, self.markers_knife, self.flange_frame, self.T_world_base)
+
+    def flange_pose(self, q: Array) -> Array:
+        """(4, 4) pose of the flange in the world at q."""
+        return self.knife_pose(q) @ self._T_knife_flange
 
     def new_data(self) -> pin.Data:
         return self.model.createData()

@@ -269,6 +269,53 @@ class NoiseSpec(_Block):
     blur: NonNeg = 0.0
 
 
+class CalibrationSpec(_Block):
+    """How the controller's *belief* of the calibration differs from the plant's truth
+    (DESIGN.md section 5), and what the controller does about it.
+
+    The ``[camera]``, ``[object.pose]`` and ``[knife.mount]`` tables are the physical truth the
+    plant renders and simulates with; the controller believes them changed by these errors:
+    ``camera_xyz`` (m, world frame), ``camera_rpy`` (rad, a rotation of the camera about its
+    own axes), ``focal`` (relative: 0.01 = believed fx and fy 1 % longer), ``principal_point``
+    ([du, dv] px), ``object_xyz`` (m, object frame), ``object_rpy`` (rad, object frame),
+    ``knife_xyz`` (m, flange frame), ``knife_rpy`` (rad, knife frame).
+
+    ``mode``: ``"given"`` uses the belief as it is; ``"online"`` anchors the plan on what the
+    camera sees (object pose by PnP from the feature markers, desired knife-marker images
+    through that estimate) and, when the knife markers do not reproject within
+    ``excite_above_px`` at the start, first runs an ``excitation`` (s) motion in joint space
+    and calibrates the camera (intrinsics and pose in the robot base) and the knife mount
+    from the knife markers and the encoders. The cut does not start unless that calibration
+    reprojects within ``max_reprojection_px`` with standard deviations below
+    ``max_position_sd`` (m) and ``max_rotation_sd`` (rad).
+    """
+
+    mode: Literal["given", "online"] = "online"
+    camera_xyz: Vec3 = (0.0, 0.0, 0.0)
+    camera_rpy: Vec3 = (0.0, 0.0, 0.0)
+    focal: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
+    principal_point: Vec2 = (0.0, 0.0)
+    object_xyz: Vec3 = (0.0, 0.0, 0.0)
+    object_rpy: Vec3 = (0.0, 0.0, 0.0)
+    knife_xyz: Vec3 = (0.0, 0.0, 0.0)
+    knife_rpy: Vec3 = (0.0, 0.0, 0.0)
+    excitation: Annotated[float, Field(ge=0, le=30)] = 3.0
+    excite_above_px: NonNeg = 1.0
+    max_reprojection_px: Pos = 1.5
+    max_position_sd: Pos = 0.003
+    max_rotation_sd: Pos = 0.005
+
+
+#: What a careful lab still gets wrong: camera 2 mm and 0.3 deg, focal 1 %, principal point 3 px,
+#: object 2 mm and 1 deg, knife mount 1 mm and 0.5 deg (directions mixed on purpose).
+_LAB_ERRORS: dict[str, Any] = {
+    "camera_xyz": (0.0014, -0.0010, 0.0010), "camera_rpy": (0.0030, -0.0035, 0.0025),
+    "focal": 0.01, "principal_point": (3.0, -2.0),
+    "object_xyz": (0.0015, -0.0013, 0.0), "object_rpy": (0.0, 0.0, 0.0175),
+    "knife_xyz": (0.0007, 0.0, -0.0007), "knife_rpy": (0.0, 0.0087, 0.0)}
+_NO_ERRORS: dict[str, Any] = {k: (0.0,) * len(v) if isinstance(v, tuple) else 0.0 for k, v in _LAB_ERRORS.items()}
+
+
 class Scenario(_Block):
     """A complete, validated run description. See the module docstring."""
 
@@ -284,6 +331,9 @@ class Scenario(_Block):
     controller: ControllerSpec = ControllerSpec()
     rates: RatesSpec = RatesSpec()
     noise: NoiseSpec = NoiseSpec()
+    # every key of [calibration] defaults to 0, but a scenario without the table is a real lab:
+    # the built-in default believes the calibration with the lab preset's errors (see PRESETS)
+    calibration: CalibrationSpec = Field(default_factory=lambda: CalibrationSpec(**_LAB_ERRORS))
 
     @model_validator(mode="after")
     def _path_on_object(self) -> "Scenario":
@@ -307,6 +357,17 @@ class Scenario(_Block):
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's sampling: vision (and estimation) every 0.125 s.
     "paper": {"rates": {"vision_hz": 8.0}},
+    # Typical lab calibration errors (the built-in default's belief).
+    "lab": {"calibration": {k: list(v) if isinstance(v, tuple) else v for k, v in _LAB_ERRORS.items()}},
+    # The controller believes the plant's exact calibration (before issue #13, every run).
+    "exact": {"calibration": {k: list(v) if isinstance(v, tuple) else v for k, v in _NO_ERRORS.items()}},
+    # A rough start (issue #13 item 3): camera 2 cm and 3 deg, focal 5 %, principal point
+    # 10 px, object 1 cm and 5 deg, knife mount 2 mm and 1 deg.
+    "rough": {"calibration": {
+        "camera_xyz": [0.014, -0.010, 0.010], "camera_rpy": [0.030, -0.035, 0.025],
+        "focal": 0.05, "principal_point": [10.0, -7.0],
+        "object_xyz": [0.007, -0.007, 0.0], "object_rpy": [0.0, 0.0, 0.087],
+        "knife_xyz": [0.0014, 0.0, -0.0014], "knife_rpy": [0.0, 0.0175, 0.0]}},
 }
 
 

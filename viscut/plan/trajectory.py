@@ -23,7 +23,7 @@ replanning) and the new plan is blended into the old one with a quintic smooth s
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -98,7 +98,7 @@ class PosePlan:
     def __call__(self, t: float) -> Array:
         ph = self.ph
         if t < ph.t_approach:
-            s = float(min_jerk(t / ph.approach)) if ph.approach > 0 else 1.0
+            s = float(min_jerk((t - ph.start) / ph.approach)) if ph.approach > 0 else 1.0
             T = np.eye(4)
             T[:3, :3] = self._slerp([s]).as_matrix()[0]
             T[:3, 3] = (1 - s) * self.T0[:3, 3] + s * self._hover[:3, 3]
@@ -119,31 +119,41 @@ class PosePlan:
 
 @dataclass(frozen=True)
 class Phases:
-    """Durations (s) of approach, plunge, cut and withdraw, and the hover clearance (m)."""
+    """Durations (s) of approach, plunge, cut and withdraw, and the hover clearance (m).
+
+    ``start`` (s) is when the approach begins: before it, the controller may run a calibration
+    motion (phase ``"calibrate"``, :meth:`shifted`)."""
 
     approach: float
     plunge: float
     cut: float
     withdraw: float
     clearance: float = 0.02
+    start: float = 0.0
+
+    def shifted(self, start: float) -> "Phases":
+        """The same phases, the approach beginning at ``start``."""
+        return replace(self, start=float(start))
 
     @property
     def t_approach(self) -> float:
-        return self.approach
+        return self.start + self.approach
 
     @property
     def t_plunge(self) -> float:
-        return self.approach + self.plunge
+        return self.t_approach + self.plunge
 
     @property
     def t_cut(self) -> float:
-        return self.approach + self.plunge + self.cut
+        return self.t_plunge + self.cut
 
     @property
     def t_end(self) -> float:
         return self.t_cut + self.withdraw
 
     def phase(self, t: float) -> str:
+        if t < self.start:
+            return "calibrate"
         if t < self.t_approach:
             return "approach"
         if t < self.t_plunge:
@@ -219,7 +229,7 @@ class Planner:
         n = max(int(np.ceil((t_hi - t_lo) / self.knot_dt)), 1)
         times = np.linspace(t_lo, t_lo + n * self.knot_dt, n + 1)
         # knots at the phase boundaries keep the plan exact where the phases meet
-        bounds = [b for b in (self.phases.t_approach, self.phases.t_plunge, self.phases.t_cut, self.phases.t_end)
+        bounds = [b for b in (self.phases.start, self.phases.t_approach, self.phases.t_plunge, self.phases.t_cut, self.phases.t_end)
                   if times[0] < b < times[-1]]
         times = np.unique(np.concatenate([times, bounds]))
         times = times[np.concatenate([[True], np.diff(times) > 1e-6])]

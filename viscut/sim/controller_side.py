@@ -1,11 +1,43 @@
 """The controller side of the loop (DESIGN.md, Fig. 2): it gets camera images and encoder
-readings, nothing else.
+readings, and its :class:`~viscut.sim.world.ControllerSetup` (the design and its *belief* of
+the calibration), nothing else.
 
 Per camera frame: marker detection and identity tracking (red feature markers predicted from
 the deformation predictor, green knife markers from forward kinematics), the marker observer,
 the deformation predictor driven by the knife pose from the encoders, the estimator (eq.
 8-11), and online replanning (eq. 12-15). Per control period: the visual tracking controller
 (eq. 24-29) on the observer's marker estimate and the current plan.
+
+Calibration (``calibration_mode``):
+
+* ``"given"``: the believed camera, object pose and knife mount are used as they are. The
+  desired knife-marker images are the desired pose relative to the object projected through
+  the believed M_o = Omega T_cam_world T_world_obj, so any calibration error moves the cut.
+* ``"online"``: vision anchors the plan.
+
+  1. At the first frame the knife markers are compared with their projection through the
+     belief. If they miss by more than ``excite_above_px`` (RMS), the approach is put off by
+     ``excitation`` seconds, and the arm runs the calibration motion
+     (:class:`~viscut.plan.excitation.ExcitationPlan`) in joint space (it needs no camera).
+  2. The camera's intrinsics and pose in the robot base and the knife mount are estimated
+     from the knife markers and forward kinematics over that motion
+     (:func:`~viscut.calib.calibrate_camera_arm`). A calibration that does not reproject within
+     ``max_reprojection_px`` or whose standard deviations exceed ``max_position_sd`` /
+     ``max_rotation_sd`` stops the run before the approach (``stopped: calibration did not
+     converge ...``): no blind cut.
+  3. While the knife is away, the object's pose in the camera T_cam_obj is estimated by PnP
+     (:func:`~viscut.calib.estimate_object_pose`) from the feature markers, all rest frames
+     stacked, against the model's positions of the markers (rest shape plus the predictor's
+     sag). It is then held: the object is fixed on its support, and during the cut its markers
+     move with a deformation the model predicts only approximately.
+  4. M_o = K T_cam_obj: the desired knife-marker images (eq. 13-15) are computed through what
+     the camera saw, so errors of the camera-to-base transform cancel to first order; the
+     camera estimate enters only the Jacobians (eq. 20-22) and the prediction between frames.
+
+  From one camera, a uniform sag of the top surface and a lower object look the same, so in
+  online mode the predictor's sag comes from the nominal material (``ratio_nominal``) and the
+  PnP pose absorbs the rest; the equilibrium-ratio estimate of given mode needs an absolute
+  object pose that only the (erroneous) calibration provides.
 """
 
 from __future__ import annotations
@@ -15,26 +47,30 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..camera import depth, project
-from ..control import ControllerGains, ControlOutput, MarkerObserver, VisualTrackingController
+from ..calib import CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose
+from ..camera import Camera, depth, project, projection_matrix
+from ..deform import GRAVITY
+from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
 from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from ..geometry import inv_T
 from ..plan import PathPrediction, Planner
+from ..plan.excitation import ExcitationPlan
 from ..predict import DeformationPredictor
-from ..vision.markers import DetectorConfig, Tracker, detect, overlapping
-from .world import World
+from ..robot import Arm
+from ..vision.markers import DetectorConfig, Tracker, align_predictions, detect, overlapping
+from .world import ControllerSetup
 
 Array = NDArray[np.float64]
 
 __all__ = ["ControllerSide", "FrameReport", "nominal_theta"]
 
 
-def nominal_theta(w: World) -> Array:
+def nominal_theta(c: ControllerSetup) -> Array:
     """theta = [alpha k, alpha m] (eq. 8) of the nominal material at the step size alpha that
     puts theta1 at half the stability bound (theta1 max_degree = 1/2)."""
-    deg = int(np.bincount(w.mesh.edges.ravel()).max())
+    deg = int(np.bincount(c.mesh.edges.ravel()).max())
     th1 = 0.5 / deg
-    ratio = float(w.mesh.node_mass.mean()) / w.scenario.object.stiffness
+    ratio = float(c.mesh.node_mass.mean()) / c.stiffness
     return np.array([th1, th1 * ratio])
 
 
@@ -52,128 +88,261 @@ class FrameReport:
 class ControllerSide:
     """Everything the controller runs; see the module docstring."""
 
-    def __init__(self, w: World, q0: Array, dt_control: float):
-        s = w.scenario
-        self.w = w
-        self.M_o = w.M_obj
-        self.M = w.M_world
-        self.T_obj_world = inv_T(w.T_world_obj)
-        g = s.controller
-        self.ctl = VisualTrackingController(w.arm, w.camera, ControllerGains(g.lambda_, g.kappa, g.k2, g.ki,
-                                                                             damping=g.damping), q0)
-        self.obs = MarkerObserver(w.arm, w.camera)
+    def __init__(self, c: ControllerSetup, dt_control: float):
+        self.c = c
+        self.online = c.calibration_mode == "online"
+        # the current calibration (belief, refined online)
+        self.arm: Arm = c.arm
+        self.camera: Camera = c.camera
+        self.T_cam_obj = self.camera.T_cam_world @ c.T_world_obj
+        self.camera_estimate: CameraEstimate | None = None
+        self.object_estimate: PoseEstimate | None = None
+        self.calibration_reprojection_px = float("nan")  # knife markers through the belief, first frame
+        self.excited = False
+        self.stop_reason: str | None = None
+        g = c.controller
+        self.gains = ControllerGains(g.lambda_, g.kappa, g.k2, g.ki, damping=g.damping)
+        self.ctl: VisualTrackingController | None = None
+        self.obs = MarkerObserver(self.arm, self.camera)
+        self.joint = JointTracker(self.arm)
+        self.excitation: ExcitationPlan | None = None
         self.detector = DetectorConfig()
-        # for predicting marker discs in the image (known tool and marker design, calibrated camera)
-        self.f_px = float(max(w.camera.K[0, 0], w.camera.K[1, 1]))
-        self.r_knife = float(s.knife.marker_radius)
-        self.r_feat = float(s.object.markers.radius)
+        self.r_knife = float(c.knife_marker_radius)
+        self.r_feat = float(c.feat_radius)
         self.hidden_frames = 0
-        nl = len(w.feat_rest)
+        nl = len(c.feat_rest)
         self.red = Tracker(nl)
         self.green = Tracker(3)
-        self.theta_nominal = nominal_theta(w)
-        e = s.estimator
+        self.theta_nominal = nominal_theta(c)
+        e = c.estimator
         self.est = Estimator(EstimatorConfig(
             mode=e.mode, theta0=tuple(e.theta0), scale=tuple(self.theta_nominal), gamma=e.gamma,
             gamma_paper=e.gamma_paper, B=e.B, forgetting=e.forgetting,
-            max_degree=int(np.bincount(w.mesh.edges.ravel()).max()),
+            max_degree=int(np.bincount(c.mesh.edges.ravel()).max()),
             theta_known=tuple(self.theta_nominal)))
         self.ratio_nominal = float(self.theta_nominal[1] / self.theta_nominal[0])
         th0 = np.asarray(e.theta0, float)
-        if e.mode == "known":
+        if e.mode == "known" or (self.online and e.mode != "none"):
             r0 = self.ratio_nominal
         else:
             r0 = float(th0[1] / th0[0]) if th0[0] > 0 else 0.0
         self.ratio = r0
-        self.estimate_ratio = e.mode in ("rls", "gradient", "gradient_paper")
-        self.pred = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain,
-                                         w.feat_embed, w.traj_embed, ratio=r0,
-                                         iterations=s.planner.predictor_iterations, gravity=w.gravity_obj)
+        self.estimate_ratio = e.mode in ("rls", "gradient", "gradient_paper") and not self.online
+        self.pred = DeformationPredictor(c.mesh, c.stiffness, c.blade, c.fracture_strain,
+                                         c.feat_embed, c.traj_embed, ratio=r0,
+                                         iterations=c.planner.predictor_iterations, gravity=c.gravity_obj)
         self._U = self.pred.unit_displacement(self.ratio_nominal) if self.estimate_ratio else None
         self._rest_uv: list[Array] = []
         self._rest_vis: list[NDArray[np.bool_]] = []
+        self._calib_T: list[Array] = []  # flange poses (belief FK) during the calibration motion
+        self._calib_uv: list[Array] = []
         self.ratio_sigma = np.inf
-        self.compensate = s.planner.compensate_deformation
-        # each frame's new plan is blended in over 0.1 s (or one frame interval, if longer): a
-        # burst of predicted cuts can move the predicted path by a millimetre between two
-        # frames, and blending that in over one 30 Hz frame saturated the arm's torques
-        # (stiff sponge: depth error max 1.37 mm; over 0.1 s: 0.37 mm)
-        self.planner = Planner(self.M, w.T_world_obj, w.arm.markers_knife, w.phases, s.path.depth,
-                               w.T0_obj_knife, blend=max(0.1, 1.0 / s.rates.vision_hz))
+        self.compensate = c.planner.compensate_deformation
+        self.phases = c.phases
+        self.planner: Planner | None = None
         self.dt = dt_control
         self.started = False
         self._prev_feat: Array | None = None
         self._prev_nodes: Array | None = None
-        rest = w.traj_embed.positions(w.mesh, w.mesh.node_rest)
-        self._tan_rest = w.path(w.traj_sigma, 1)
+        rest = c.traj_embed.positions(c.mesh, c.mesh.node_rest)
+        self._tan_rest = c.path(c.traj_sigma, 1)
         self._tan_rest /= np.linalg.norm(self._tan_rest, axis=1, keepdims=True)
-        self._rest_pred = PathPrediction(w.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)),
+        self._rest_pred = PathPrediction(c.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)),
                                          self._tan_rest)
+        if self.online:
+            self.pred.obj.settle(None)
+        self._update_projections()
 
+    # -- the current calibration -----------------------------------------------------------
+    def _update_projections(self) -> None:
+        self.M = self.camera.M()
+        self.M_o = projection_matrix(self.camera.K, self.T_cam_obj)
+        self.T_world_obj = self.camera.T_world_cam @ self.T_cam_obj
+        self.T_obj_world = inv_T(self.T_world_obj)
+        self.f_px = float(max(self.camera.K[0, 0], self.camera.K[1, 1]))
+        if self.planner is not None:
+            self.planner.M = self.M_o
+
+    def _pnp_points(self) -> Array:
+        """(l, 3) the feature markers where the plan puts them (F_o): the model's settled
+        positions with compensation, the rest design without."""
+        if not self.compensate:
+            return self.c.feat_rest
+        return self.pred.features.positions(self.c.mesh, self.pred.obj.node_pos)
+
+    def _estimate_object(self) -> None:
+        """PnP of the stacked rest frames (online mode)."""
+        uv = np.array(self._rest_uv)
+        P = np.broadcast_to(self._pnp_points(), (len(uv),) + self.c.feat_rest.shape)
+        try:
+            est = estimate_object_pose(self.camera.K, P.reshape(-1, 3), uv.reshape(-1, 2),
+                                       T_guess=self.T_cam_obj)
+        except CalibrationError:
+            return  # too few markers seen so far: keep the current estimate
+        self.object_estimate = est
+        self.T_cam_obj = est.T_cam_obj
+        self._update_projections()
+
+    def _calibrate_camera(self) -> None:
+        """Camera and knife mount from the calibration motion (online mode)."""
+        c = self.c
+        n = len(self._calib_T)
+        try:
+            est = calibrate_camera_arm(np.array(self._calib_T), c.arm.markers_knife, np.array(self._calib_uv),
+                                       self.camera.K, self.arm.T_flange_knife, (self.camera.width, self.camera.height))
+        except CalibrationError as e:
+            self.stop_reason = f"calibration did not converge ({e}; {n} frames)"
+            return
+        sd = est.sd
+        figures = (f"reprojection {est.rms_px:.2f} px, camera position sd {sd['position'] * 1e3:.2f} mm, "
+                   f"rotation sd {np.degrees(sd['rotation']):.3f} deg, focal sd {sd['focal'] * 100:.2f} %, "
+                   f"{est.n_frames} frames")
+        if (not est.rms_px <= c.max_reprojection_px or not sd["position"] <= c.max_position_sd
+                or not sd["rotation"] <= c.max_rotation_sd):
+            self.stop_reason = f"calibration did not converge ({figures})"
+            self.camera_estimate = est
+            return
+        self.camera_estimate = est
+        self.camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height)
+        self.arm = c.arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else self.arm
+        # the object pose the controller believes in the world stays where the belief put it
+        # until PnP (below) measures it in the new camera
+        self.T_cam_obj = self.camera.T_cam_world @ self.T_world_obj
+        self.obs.set_model(self.arm, self.camera)
+        self.joint.arm = self.arm
+        self._update_projections()
+
+    # -- per frame -------------------------------------------------------------------------
     def _rest_update(self, fuv: Array, fvis: NDArray[np.bool_]) -> None:
-        """While the knife is away (approach phase): the equilibrium ratio r = theta2/theta1 from
-        all frames so far (:func:`~viscut.estimate.equilibrium_ratio`), the predictor re-solved
-        with it and the incremental prediction re-anchored on the mean measured positions."""
+        """While the knife is away: (given mode) the equilibrium ratio r = theta2/theta1 from
+        all frames so far (:func:`~viscut.estimate.equilibrium_ratio`), (online mode) the
+        object's pose by PnP; then the incremental prediction re-anchored on the mean measured
+        positions."""
         self._rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
         self._rest_vis.append(fvis.copy())
+        if self.online:
+            self._estimate_object()
         uv = np.array(self._rest_uv)
         vis = np.array(self._rest_vis)
         if self.estimate_ratio and self._U is not None:
-            r, sig = equilibrium_ratio(self.M_o, uv, self.w.feat_rest, self._U, vis)
+            r, sig = equilibrium_ratio(self.M_o, uv, self.c.feat_rest, self._U, vis)
             self.ratio, self.ratio_sigma = max(r, 0.0), sig
             self.pred.set_ratio(self.ratio)
-        mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
+        with np.errstate(all="ignore"):
+            mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
         self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
 
     def _prediction(self) -> PathPrediction:
         if not self.compensate:
             return self._rest_pred
         R, tg, N = self.pred.trajectory_now(self._tan_rest)
-        return PathPrediction(self.w.traj_sigma, R, N, tg)
+        return PathPrediction(self.c.traj_sigma, R, N, tg)
+
+    def _first_frame(self, t: float, q: Array, kdet: Array) -> None:
+        """Decide whether to run the calibration motion (online mode)."""
+        y_b = project(self.M, self.arm.markers(q))[0]
+        if len(kdet) >= 3:
+            a = align_predictions(y_b, kdet)
+            d = np.linalg.norm(kdet[None] - a[:, None], axis=2).min(axis=1)
+            if np.all(d < 3.0):
+                match = kdet[np.argmin(np.linalg.norm(kdet[None] - a[:, None], axis=2), axis=1)]
+                self.calibration_reprojection_px = float(np.sqrt(np.mean(np.sum((match - y_b) ** 2, axis=1))))
+        c = self.c
+        if not self.online or c.excitation <= 0:
+            return
+        if not (self.calibration_reprojection_px <= c.excite_above_px):  # NaN (not seen) excites too
+            self.phases = c.phases.shifted(t + c.excitation)
+            self.excitation = ExcitationPlan(self.arm, q, t, c.excitation)
+            self.excited = True
+
+    def _start_visual(self, t: float, q: Array) -> None:
+        """Hand over to the visual tracking controller: plan from the knife's pose now."""
+        T_ok = self.T_obj_world @ self.arm.knife_pose(q)
+        self.ctl = VisualTrackingController(self.arm, self.camera, self.gains, q)
+        # each frame's new plan is blended in over 0.1 s (or one frame interval, if longer): a
+        # burst of predicted cuts can move the predicted path by a millimetre between two
+        # frames, and blending that in over one 30 Hz frame saturated the arm's torques
+        # (stiff sponge: depth error max 1.37 mm; over 0.1 s: 0.37 mm)
+        self.planner = Planner(self.M_o, np.eye(4), self.arm.markers_knife, self.phases, self.c.depth, T_ok,
+                               blend=max(0.1, 1.0 / self.c.vision_hz))
 
     def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array) -> FrameReport:
         """A camera frame taken at time t with the encoders reading q, qd."""
         det = detect(img, self.detector)
-        T_wk = self.w.arm.knife_pose(q)
+        kdet = det.points("green")
+        fdet = det.points("red")
+        if not self.started:
+            self._first_frame(t, q, kdet)
+        calibrating = self.excitation is not None and t < self.phases.start
+        T_wk = self.arm.knife_pose(q)
         T_ok = self.T_obj_world @ T_wk
-        # knife markers: predicted from the encoders (plus the observer's calibration offset)
+        # knife markers: predicted from the encoders (plus the observer's calibration offset);
+        # before any marker was seen, or while a rough calibration is being refined, the
+        # prediction is first aligned on the detections by a 2D similarity
         y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
-        kuv, kvis = self.green.update(t, det.points("green"), y_pred.reshape(3, 2))
-        if self.started:  # deformation predictor with the knife where the encoders say
+        y_pred = y_pred.reshape(3, 2)
+        if not self.obs._seen.any() or (calibrating and self.camera_estimate is None):
+            y_pred = align_predictions(y_pred, kdet)
+        kuv, kvis = self.green.update(t, kdet, y_pred)
+        if self.started and not calibrating:  # deformation predictor with the knife where the encoders say
             self.pred.update(T_ok, t, self.est.theta)
         # feature markers: tracked against the predictor's positions
         f_pred = self.pred.features_now()
-        f_uv = project(self.M_o, f_pred)[0]
-        fuv, fvis = self.red.update(t, det.points("red"), f_uv)
+        f_uv = project(self.M_o, f_pred, on_behind="nan")[0]
+        if self.online and self.object_estimate is None:
+            f_uv = align_predictions(f_uv, fdet)
+        fuv, fvis = self.red.update(t, fdet, f_uv)
         # markers whose predicted discs overlap in the image (the knife seen end-on, a knife
         # marker in front of a feature marker) give biased centroids: treat them as missing
-        X_k = (T_wk[:3, :3] @ self.w.arm.markers_knife.T).T + T_wk[:3, 3]
+        X_k = (T_wk[:3, :3] @ self.arm.markers_knife.T).T + T_wk[:3, 3]
         r_px = self.f_px * np.concatenate([self.r_knife / depth(self.M, X_k), self.r_feat / depth(self.M_o, f_pred)])
-        hidden = overlapping(np.vstack([y_pred.reshape(3, 2), f_uv]), r_px)
+        hidden = overlapping(np.vstack([y_pred, f_uv]), r_px)
         kvis = kvis & ~hidden[:3]
         fvis = fvis & ~hidden[3:]
         kuv[~kvis] = np.nan
         fuv[~fvis] = np.nan
         self.hidden_frames += int(hidden.any())
         self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
-        if not self.started or t < self.w.phases.t_approach:  # the knife is away: learn the sag
+        if calibrating:
+            if self.camera_estimate is None and self.stop_reason is None:
+                self._calib_T.append(self.arm.flange_pose(q))
+                self._calib_uv.append(kuv.copy())
+                if t >= self.excitation.motion_end:
+                    self._calibrate_camera()
+        if t < self.phases.t_approach:  # the knife is away: learn the sag / the object's pose
             self._rest_update(fuv, fvis)
         feat_now = self.pred.features_now()
-        if self.started:
+        if self.started and not calibrating:
             # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
             S = self.pred.feature_delta_sums(self._prev_nodes)
-            e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S, self.w.gravity_obj)
+            e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S,
+                              self.T_obj_world[:3, :3] @ GRAVITY)
             self.est.update(e0, W, fvis)
         self._prev_feat = feat_now
         self._prev_nodes = self.pred.obj.node_pos.copy()
-        # replanned at every frame; without compensation the prediction is the rest shape
-        self.planner.replan(t, self._prediction())
-        self.planner.collapse(t)
+        if not calibrating:
+            if self.planner is None:
+                self._start_visual(t, q)
+            # replanned at every frame; without compensation the prediction is the rest shape
+            self.planner.replan(t, self._prediction())
+            self.planner.collapse(t)
         self.started = True
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
 
+    def phase(self, t: float) -> str:
+        """The controller's phase at time t (its schedule, after any calibration motion)."""
+        return self.phases.phase(t)
+
     def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-        """Torque for this control period; also returns y_d (6,)."""
+        """Torque for this control period; also returns y_d (6,) (NaN during the calibration
+        motion, which tracks a joint trajectory)."""
+        if self.planner is None or t < self.phases.start:
+            if self.excitation is None:
+                raise RuntimeError("control before the first camera frame")
+            out = self.joint.step(q, qd, *self.excitation(t))
+            return out, np.full(6, np.nan)
+        if self.ctl is None:
+            raise RuntimeError("control before the first camera frame")
         y, yd = self.obs.estimate(q, qd)
         y_d, yd_d, ydd_d = self.planner(t)
         return self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt), y_d

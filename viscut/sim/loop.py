@@ -21,8 +21,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from ..camera import project
 from ..deform.measure import measure_cut
 from ..geometry import inv_T
+from ..calib import pose_error
+from ..plan import Phases
 from ..robot import ArmSim, ArmStopped
 from ..scenario import Scenario
 from ..vision.render import SceneView, render
@@ -69,6 +72,8 @@ class RunRecord:
     wall_time: float = 0.0
     sim_time: float = 0.0
     controller: ControllerSide | None = None
+    phases: Phases | None = None  # the controller's schedule (after any calibration motion)
+    calibration: dict = field(default_factory=dict)  # the controller's estimates against the truth
 
 
 def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
@@ -114,10 +119,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     n_ctl = max(int(round(r.physics_hz / r.control_hz)), 1)
     n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
     n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
-    T_end = w.phases.t_end if duration is None else min(duration, w.phases.t_end)
-    n_steps = int(round(T_end / dt))
     sim = ArmSim(w.arm, w.q0, dt, s.robot.friction)
-    ctrl = ControllerSide(w, w.q0, dt * n_ctl)
+    ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
     rec.controller = ctrl
     T_ow = inv_T(w.T_world_obj)
     R_wo = w.T_world_obj[:3, :3]
@@ -130,11 +133,18 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
     frame_no = 0
+    # the schedule is the controller's (a calibration motion may put the approach off); the
+    # loop runs until it is over, or for ``duration`` s
+    def t_end() -> float:
+        return ctrl.phases.t_end if duration is None else min(duration, ctrl.phases.t_end)
+
+    T_end = t_end()
+    k = 0
     try:
         plant_obj.settle(None, 0.0)
-        for k in range(n_steps):
+        while k < int(round(t_end() / dt)):
             t = k * dt
-            phase = w.phases.phase(t)
+            phase = ctrl.phase(t)
             if k % n_obj == 0:
                 T_wk = w.arm.knife_pose(sim.q)
                 T_ok = T_ow @ T_wk
@@ -168,6 +178,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                         view.knife_jitter = view.knife_jitter[~khidden]
                 img = render(w.camera, view, noise_sigma=nz.image_sigma, rng=rng, blur=nz.blur)
                 rep_f = ctrl.on_frame(t, img, q_enc, qd_enc)
+                T_end = t_end()
                 # truth for the records (never given to the controller)
                 feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
                 rec.t_vis.append(t)
@@ -185,6 +196,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 if frame_sink is not None and keep_frames and frame_no % keep_frames == 0:
                     frame_sink(t, img, ctrl.planner(t)[0], rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
                 frame_no += 1
+                if ctrl.stop_reason is not None:
+                    rec.status = f"stopped: {ctrl.stop_reason}"
+                    break
             if k % n_ctl == 0:
                 out, y_d = ctrl.control(t, q_enc, qd_enc)
                 tau = out.tau
@@ -197,7 +211,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
             if tty and t - last_prog >= 0.25:
                 _progress(t, T_end, time.perf_counter() - wall0)
                 last_prog = t
-        rec.sim_time = n_steps * dt
+            k += 1
+        rec.sim_time = k * dt
     except KeyboardInterrupt:
         rec.status = "stopped: interrupted"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
@@ -205,10 +220,42 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         rec.status = f"stopped: {e}"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
     rec.wall_time = time.perf_counter() - wall0
+    rec.phases = ctrl.phases
+    rec.calibration = calibration_errors(w, ctrl)
     if tty:
         _progress(rec.sim_time, T_end, rec.wall_time)
         sys.stderr.write("\n")
     return rec
+
+
+def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
+    """The controller's final calibration against the plant's truth (for metrics.json)."""
+    def mm_deg(T_est, T_true) -> tuple[float, float]:
+        dp, dr = pose_error(T_est, T_true)
+        return round(dp * 1e3, 6), round(float(np.degrees(dr)), 6)
+
+    tr, cam = w.truth, ctrl.camera
+    cp, cr = mm_deg(cam.T_world_cam, tr.camera.T_world_cam)
+    op, orot = mm_deg(ctrl.T_world_obj, tr.T_world_obj)
+    ip, ir = mm_deg(ctrl.T_cam_obj, tr.camera.T_cam_world @ tr.T_world_obj)
+    kp, kr = mm_deg(ctrl.arm.T_flange_knife, tr.T_flange_knife)
+    f_est = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+    f_true = 0.5 * (tr.camera.K[0, 0] + tr.camera.K[1, 1])
+    ce, oe = ctrl.camera_estimate, ctrl.object_estimate
+    r0 = ctrl.calibration_reprojection_px
+    return {
+        "mode": ctrl.c.calibration_mode,
+        "excitation_s": float(ctrl.phases.start),
+        "initial_reprojection_px": None if not np.isfinite(r0) else round(float(r0), 6),
+        "camera_reprojection_px": None if ce is None else round(float(ce.rms_px), 6),
+        "object_reprojection_px": None if oe is None else round(float(oe.rms_px), 6),
+        "camera_position_mm": cp, "camera_rotation_deg": cr,
+        "focal_pct": round(float((f_est / f_true - 1.0) * 100.0), 6),
+        "principal_point_px": round(float(np.linalg.norm(cam.K[:2, 2] - tr.camera.K[:2, 2])), 6),
+        "object_position_mm": op, "object_rotation_deg": orot,
+        "object_in_camera_mm": ip, "object_in_camera_deg": ir,
+        "knife_mount_mm": kp, "knife_mount_deg": kr,
+    }
 
 
 def _swaps(uv: Array, vis: NDArray[np.bool_], truth: Array) -> int:
@@ -222,7 +269,6 @@ def _swaps(uv: Array, vis: NDArray[np.bool_], truth: Array) -> int:
 
 
 def _path_image(ctrl: ControllerSide, w: World) -> Array:
-    """The controller's current predicted path (image px) for the overlay."""
-    pred = ctrl._prediction()
-    P = pred.points @ w.T_world_obj[:3, :3].T + w.T_world_obj[:3, 3]
-    return w.camera.project(P, on_behind="nan")[0]
+    """The controller's current predicted path (image px) for the overlay, as the controller
+    sees it (through its own estimate of M_o)."""
+    return project(ctrl.M_o, ctrl._prediction().points, on_behind="nan")[0]

@@ -1,9 +1,16 @@
 """Build everything a run needs from a validated :class:`~viscut.scenario.Scenario`.
 
-The :class:`World` holds the fixed geometry both sides of the loop agree on (the calibrated
-camera, the object's rest mesh and pose, the path, where the markers were put, the arm
-model); the plant's hidden truth (the per-spring stiffness draw) is made by
-:func:`make_plant_object` and handed only to the plant.
+One builder turns a scenario into design, truth and belief (DESIGN.md section 5):
+
+* the :class:`World` is the plant's: the design (rest mesh, path, markers, blade, arm model,
+  schedule) with the *true* calibration (camera, object pose, knife mount), the scenario and
+  the initial configuration; the material's hidden draw is made by
+  :func:`make_plant_object`;
+* the :class:`ControllerSetup` (``World.controller_setup``) is all the controller side may
+  know: the same design, its *belief* of the calibration (the truth changed by the
+  scenario's ``[calibration]`` errors, :func:`believed_calibration`), the nominal material
+  and its own settings. It holds no reference to the scenario or to the truth, so the
+  controller cannot read them.
 """
 
 from __future__ import annotations
@@ -20,14 +27,86 @@ from ..mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points,
 from ..plan import CardinalSpline, Phases, chord_parameter, knife_pose
 from ..robot import Arm, IKError
 from ..errors import RunFailed
-from ..scenario import Scenario
+from ..scenario import CalibrationSpec, ControllerSpec, EstimatorSpec, PlannerSpec, Scenario
 
 Array = NDArray[np.float64]
 
-__all__ = ["World", "build_world", "make_plant_object", "RunFailed"]
+__all__ = ["World", "Calibration", "ControllerSetup", "build_world", "believed_calibration", "make_plant_object",
+           "RunFailed"]
 
 #: A well-conditioned UR5 configuration with the tool pointing down, used as the IK seed.
 Q_SEED = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Camera (intrinsics and T_world_cam), object pose T_world_obj, knife mount T_flange_knife:
+    the plant's truth or the controller's belief of it."""
+
+    camera: Camera
+    T_world_obj: Array
+    T_flange_knife: Array
+
+
+def believed_calibration(truth: Calibration, c: CalibrationSpec) -> Calibration:
+    """The truth changed by the scenario's calibration errors (see
+    :class:`~viscut.scenario.CalibrationSpec` for the frames of each error)."""
+    cam = truth.camera
+    K = cam.K.copy()
+    K[0, 0] *= 1.0 + c.focal
+    K[1, 1] *= 1.0 + c.focal
+    K[0, 2] += c.principal_point[0]
+    K[1, 2] += c.principal_point[1]
+    T_wc = cam.T_world_cam @ make_T(rot_rpy(*c.camera_rpy))
+    T_wc[:3, 3] += np.asarray(c.camera_xyz, dtype=float)
+    T_wo = truth.T_world_obj @ make_T(rot_rpy(*c.object_rpy), c.object_xyz)
+    T_fk = truth.T_flange_knife @ make_T(rot_rpy(*c.knife_rpy))
+    T_fk[:3, 3] += np.asarray(c.knife_xyz, dtype=float)
+    return Calibration(Camera(K, T_wc, cam.width, cam.height), T_wo, T_fk)
+
+
+@dataclass(frozen=True)
+class ControllerSetup:
+    """What the controller side may know: the design and its belief of the calibration.
+
+    Design (exact, both sides): ``mesh`` (rest geometry and node masses from the nominal
+    density), the path and where its trajectory points and the feature markers were put, the
+    blade, the schedule, the knife's marker design (inside ``arm``) and the marker radii.
+    Belief: ``camera``, ``T_world_obj`` and the knife mount inside ``arm`` (an :class:`Arm`
+    built with the believed mount). Nominal material: ``stiffness``, ``fracture_strain``.
+    """
+
+    mesh: TetMesh
+    blade: Blade
+    path: CardinalSpline
+    traj_sigma: Array
+    traj_embed: SurfaceEmbedding
+    feat_rest: Array
+    feat_embed: Embedding
+    phases: Phases
+    depth: float
+    camera: Camera
+    T_world_obj: Array
+    arm: Arm
+    stiffness: float
+    fracture_strain: float
+    feat_radius: float
+    knife_marker_radius: float
+    controller: ControllerSpec
+    estimator: EstimatorSpec
+    planner: PlannerSpec
+    vision_hz: float
+    calibration_mode: str
+    excitation: float
+    excite_above_px: float
+    max_reprojection_px: float
+    max_position_sd: float
+    max_rotation_sd: float
+
+    @property
+    def gravity_obj(self) -> Array:
+        """Gravity (m/s^2) in the believed object frame."""
+        return self.T_world_obj[:3, :3].T @ GRAVITY
 
 
 @dataclass
@@ -49,6 +128,9 @@ class World:
     phases: Phases
     q0: Array
     T0_obj_knife: Array
+    truth: Calibration
+    belief: Calibration
+    controller_setup: ControllerSetup
 
     @property
     def M_world(self) -> Array:
@@ -87,10 +169,13 @@ def build_world(s: Scenario) -> World:
     c = s.camera
     cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), look_at(c.position, c.look_at, c.up), c.width, c.height)
     k = s.knife
-    arm = Arm(s.robot.model, make_T(rot_rpy(*k.mount.rpy), k.mount.xyz), k.markers, s.robot.flange_frame,
-              make_T(rot_rpy(*s.robot.base.rpy), s.robot.base.xyz))
+    T_fk = make_T(rot_rpy(*k.mount.rpy), k.mount.xyz)
+    T_wb = make_T(rot_rpy(*s.robot.base.rpy), s.robot.base.xyz)
+    arm = Arm(s.robot.model, T_fk, k.markers, s.robot.flange_frame, T_wb)
     blade = Blade(k.length, k.height)
     T_wo = make_T(rot_rpy(*o.pose.rpy), o.pose.xyz)
+    truth = Calibration(cam, T_wo, T_fk)
+    belief = believed_calibration(truth, s.calibration)
     path, L = _path(s, mesh.top_z)
     dense = path(np.linspace(0.0, L, 400))[:, :2]
     n_traj = max(int(np.ceil(L / 0.005)), 3) + 1
@@ -131,7 +216,15 @@ def build_world(s: Scenario) -> World:
         except IKError as e:
             raise RunFailed(f"robot.q0: cannot place the knife above the path start: {e}") from e
         T0 = T_start
-    return World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0)
+    cal = s.calibration
+    setup = ControllerSetup(
+        mesh, blade, path, sig, traj, feat, fe, ph, s.path.depth, belief.camera, belief.T_world_obj,
+        Arm(s.robot.model, belief.T_flange_knife, k.markers, s.robot.flange_frame, T_wb),
+        o.stiffness, o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
+        s.rates.vision_hz, cal.mode, cal.excitation, cal.excite_above_px, cal.max_reprojection_px,
+        cal.max_position_sd, cal.max_rotation_sd)
+    return World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
+                 setup)
 
 
 def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:

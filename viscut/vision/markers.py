@@ -299,3 +299,73 @@ def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_p
     close = d < lim  # NaN compares False
     np.fill_diagonal(close, False)
     return close.any(axis=1)
+
+
+def _similarity(src: Array, dst: Array) -> tuple[Array, float]:
+    """Least-squares 2D similarity dst ~ s R src + t (Umeyama 1991); returns (2x3 matrix, RMS)."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    S, D = src - mu_s, dst - mu_d
+    U, sv, Vt = np.linalg.svd(D.T @ S)
+    d = np.sign(np.linalg.det(U @ Vt))
+    R = U @ np.diag([1.0, d]) @ Vt
+    var = float((S * S).sum())
+    s = float(sv[0] + d * sv[1]) / var if var > 0 else 1.0
+    A = np.hstack([s * R, (mu_d - s * R @ mu_s)[:, None]])
+    res = src @ A[:, :2].T + A[:, 2] - dst
+    return A, float(np.sqrt(np.mean(np.sum(res * res, axis=1))))
+
+
+def _plausible(A: Array, max_turn: float = 0.35, scale: tuple[float, float] = (0.75, 1.33)) -> bool:
+    """A similarity a calibration error can cause: turned by less than ``max_turn`` rad, scaled
+    within ``scale``. (A zigzag of markers also matches itself turned half round.)"""
+    s = float(np.hypot(A[0, 0], A[1, 0]))
+    return scale[0] <= s <= scale[1] and abs(float(np.arctan2(A[1, 0], A[0, 0]))) <= max_turn
+
+
+def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: int = 8) -> Array:
+    """Predictions (n, 2) moved by the 2D similarity that best maps them onto the detections.
+
+    For a first frame whose predictions come from a rough calibration (tens of pixels off, a
+    few degrees turned): the error of a calibration is nearly a similarity of the image over a
+    small marker set, so identities follow from the assignment after that similarity is
+    removed. With at most 4 predictions every assignment of detections is tried (a scalene
+    marker triangle has one good fit); with more, assignment and fit alternate from the
+    centroid shift. Only similarities a calibration error can cause are considered (turned by
+    less than 20 deg, scaled by less than a third). With fewer than 3 usable pairs the centroid shift alone is applied.
+    """
+    from itertools import permutations
+
+    P = np.asarray(predicted, dtype=float).reshape(-1, 2)
+    D = np.asarray(detections, dtype=float).reshape(-1, 2)
+    ok = np.all(np.isfinite(P), axis=1)
+    out = P.copy()
+    if len(D) == 0 or ok.sum() == 0:
+        return out
+    Pv = P[ok]
+    if len(D) < 3 or len(Pv) < 3:
+        return out + (D.mean(axis=0) - Pv.mean(axis=0))
+    k = min(len(Pv), len(D))
+    best = None
+    if len(Pv) <= 4 and len(D) <= 6:
+        for rows in permutations(range(len(Pv)), k):
+            for cols in permutations(range(len(D)), k):
+                if rows != tuple(sorted(rows)):
+                    continue
+                A, rms = _similarity(Pv[list(rows)], D[list(cols)])
+                if _plausible(A) and (best is None or rms < best[1]):
+                    best = (A, rms)
+    else:
+        A = np.hstack([np.eye(2), (np.median(D, axis=0) - np.median(Pv, axis=0))[:, None]])
+        for _ in range(iterations):
+            Q = Pv @ A[:, :2].T + A[:, 2]
+            r, c = linear_sum_assignment(np.linalg.norm(Q[:, None] - D[None], axis=2))
+            A_new, rms = _similarity(Pv[r], D[c])
+            if not _plausible(A_new) or np.allclose(A_new, A, atol=1e-6):
+                break
+            A = A_new
+        best = (A, 0.0)
+    if best is None:  # no plausible assignment: the centroid shift alone
+        return out + (D.mean(axis=0) - Pv.mean(axis=0))
+    A = best[0]
+    out[ok] = Pv @ A[:, :2].T + A[:, 2]
+    return out

@@ -1,0 +1,313 @@
+"""Pose and camera estimators from image correspondences (DESIGN.md section 5).
+
+The block that lets vision correct what calibration gets wrong. It takes correspondences
+(3D points in some frame, their image points) and returns poses and cameras with their
+uncertainty; it imports nothing from ``sim``. Frames and units as everywhere in viscut:
+``T_a_b`` is the pose of b in a, metres, radians, pixels (OpenCV's convention, no lens
+distortion: undistort a real camera's points first).
+
+* :func:`estimate_object_pose`: T_cam_obj from the feature markers, whose positions in F_o
+  are known from the design plus the predictor's deformation (the paper's M_o of eq. 2, now
+  measured instead of calibrated). OpenCV's SQPnP (Terzakis and Lourakis, ECCV 2020) for the
+  global solution, ``solvePnPRefineLM`` to polish it.
+* :func:`calibrate_camera_arm`: the camera's intrinsics K and pose T_cam_world (eq. 16's M)
+  and, optionally, the knife mount T_flange_knife, from the knife markers seen in many frames
+  with the arm's forward kinematics giving their positions: a hand-eye problem with the
+  markers as the target. ``cv2.calibrateCamera`` on the non-planar point cloud (one "view":
+  every point is in the world frame) gives the start; the joint refinement of camera and mount
+  is a least-squares problem in pixels (``scipy.optimize.least_squares``), with a weak prior on
+  the mount at its believed value so that it stays well posed when the motion rotates the
+  knife little.
+
+Covariances are the Gauss-Newton ones, ``s^2 (J^T J)^-1`` with ``s`` the residual's RMS (at
+least ``noise_px``), in the parameters' own units (rotation vectors in rad, translations in m).
+Degenerate inputs (too few points, points nearly collinear, a motion that does not constrain
+the camera) raise :class:`CalibrationError` with the reason instead of returning a wrong pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+
+from .geometry import inv_T, make_T
+
+Array = NDArray[np.float64]
+
+__all__ = ["CalibrationError", "PoseEstimate", "CameraEstimate", "estimate_object_pose", "calibrate_camera_arm",
+           "pose_error", "rvec_T"]
+
+
+class CalibrationError(ValueError):
+    """A pose or camera cannot be estimated from these correspondences; the message says why."""
+
+
+def rvec_T(rvec: ArrayLike, tvec: ArrayLike) -> Array:
+    """4x4 transform from an OpenCV rotation vector (rad) and translation (m)."""
+    R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3, 1))
+    return make_T(R, np.asarray(tvec, dtype=float).ravel())
+
+
+def _T_rvec(T: Array) -> tuple[Array, Array]:
+    r, _ = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))
+    return r.ravel(), T[:3, 3].copy()
+
+
+def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
+    """(position error m, rotation error rad) between two 4x4 poses of the same frame."""
+    T_est, T_true = np.asarray(T_est, float), np.asarray(T_true, float)
+    dR = T_est[:3, :3].T @ T_true[:3, :3]
+    ang = float(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])), ang
+
+
+def _check_spread(pts: Array, what: str, min_ratio: float = 0.05) -> None:
+    c = pts - pts.mean(axis=0)
+    s = np.linalg.svd(c, compute_uv=False)
+    if s[0] <= 1e-9 or s[1] < min_ratio * s[0]:
+        raise CalibrationError(f"{what}: the points are nearly collinear (spread ratio {s[1] / max(s[0], 1e-300):.3f} "
+                               f"< {min_ratio}); their pose is not determined")
+
+
+def _cov(J: Array, r: Array, n_params: int, noise_px: float) -> Array:
+    dof = max(len(r) - n_params, 1)
+    s2 = max(float(r @ r) / dof, noise_px**2)
+    JTJ = J.T @ J
+    try:
+        return s2 * np.linalg.inv(JTJ)
+    except np.linalg.LinAlgError:
+        return np.full((n_params, n_params), np.inf)
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """T_cam_obj with its residual and covariance (6x6 over rotation vector rad, translation m)."""
+
+    T_cam_obj: Array
+    rms_px: float
+    n_points: int
+    cov: Array
+
+    @property
+    def sd_position(self) -> float:
+        """Largest standard deviation of the position (m), along its weakest direction."""
+        return float(np.sqrt(max(np.linalg.eigvalsh(self.cov[3:, 3:]).max(), 0.0)))
+
+    @property
+    def sd_rotation(self) -> float:
+        """Largest standard deviation of the rotation (rad)."""
+        return float(np.sqrt(max(np.linalg.eigvalsh(self.cov[:3, :3]).max(), 0.0)))
+
+
+def estimate_object_pose(K: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike, T_guess: ArrayLike | None = None,
+                         min_points: int = 4, noise_px: float = 0.3) -> PoseEstimate:
+    """Pose of a frame in the camera, T_cam_obj, from (n, 3) points in that frame and their (n, 2)
+    image points (rows with a NaN are ignored). Eq. (2): ``uv ~ K [R t] X``.
+
+    Several frames of a static object may be stacked (the same points repeated). Without
+    ``T_guess`` the global SQPnP solution is taken; with it, the iterative solver starts there.
+    Raises :class:`CalibrationError` with fewer than ``min_points`` distinct points or nearly
+    collinear ones.
+    """
+    K = np.asarray(K, dtype=float)
+    X = np.asarray(pts_obj, dtype=float).reshape(-1, 3)
+    y = np.asarray(uv, dtype=float).reshape(-1, 2)
+    if len(X) != len(y):
+        raise ValueError(f"pts_obj and uv must have the same length, got {len(X)} and {len(y)}")
+    ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(y), axis=1)
+    X, y = X[ok], y[ok]
+    distinct = np.unique(np.round(X, 5), axis=0) if len(X) else X
+    if len(distinct) < min_points:
+        raise CalibrationError(f"object pose: {len(distinct)} visible marker(s), need at least {min_points}")
+    _check_spread(distinct, "object pose")
+    Xc, yc = np.ascontiguousarray(X), np.ascontiguousarray(y)
+    cands = []
+    ok_, r, t = cv2.solvePnP(Xc, yc, K, None, flags=cv2.SOLVEPNP_SQPNP)
+    if ok_:
+        cands.append((r, t))
+    if T_guess is not None:
+        r0, t0 = _T_rvec(np.asarray(T_guess, dtype=float))
+        ok_, r, t = cv2.solvePnP(Xc, yc, K, None, r0.reshape(3, 1).copy(), t0.reshape(3, 1).copy(),
+                                 useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        if ok_:
+            cands.append((r, t))
+    sols = []
+    for r, t in cands:
+        r, t = cv2.solvePnPRefineLM(Xc, yc, K, None, r, t)
+        T = rvec_T(r, t)
+        if np.any((Xc @ T[:3, :3].T + T[:3, 3])[:, 2] <= 0):
+            continue
+        proj, jac = cv2.projectPoints(Xc, r, t, K, None)
+        res = (proj.reshape(-1, 2) - yc).ravel()
+        sols.append((float(np.sqrt(np.mean(res**2))), T, res, jac))
+    if not sols:
+        raise CalibrationError("object pose: PnP found no solution in front of the camera")
+    sols.sort(key=lambda x: x[0])
+    if T_guess is not None and len(sols) > 1 and sols[1][0] < 2.0 * sols[0][0] + noise_px:
+        # nearly planar markers have two poses that fit about as well (a flip): the guess decides
+        sols.sort(key=lambda x: pose_error(x[1], T_guess)[1])
+    _, T, res, jac = sols[0]
+    cov = _cov(jac[:, :6], res, 6, noise_px)
+    return PoseEstimate(T, float(np.sqrt(np.mean(res**2))), int(len(distinct)), cov)
+
+
+
+@dataclass(frozen=True)
+class CameraEstimate:
+    """A camera calibrated against the arm.
+
+    Attributes:
+        K: 3x3 intrinsics (px).
+        T_cam_world: 4x4 extrinsics (world = robot base).
+        T_flange_knife: 4x4 knife mount, or None if it was not estimated.
+        rms_px: reprojection RMS over all points (px).
+        n_frames, n_points: data used.
+        sd: standard deviations: ``position`` (m, camera centre, weakest direction),
+            ``rotation`` (rad), ``focal`` (relative), ``principal`` (px), ``mount_position`` (m),
+            ``mount_rotation`` (rad).
+    """
+
+    K: Array
+    T_cam_world: Array
+    T_flange_knife: Array | None
+    rms_px: float
+    n_frames: int
+    n_points: int
+    sd: dict[str, float]
+
+    @property
+    def T_world_cam(self) -> Array:
+        return inv_T(self.T_cam_world)
+
+
+def _max_sd(C: Array) -> float:
+    return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (C + C.T)).max(), 0.0))) if np.all(np.isfinite(C)) else np.inf
+
+
+def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv: ArrayLike, K0: ArrayLike,
+                         T_flange_knife0: ArrayLike, image_size: tuple[int, int], *,
+                         estimate_intrinsics: bool = True, estimate_mount: bool = True,
+                         mount_prior: tuple[float, float] = (0.005, 0.05), noise_px: float = 0.3,
+                         min_frames: int = 8) -> CameraEstimate:
+    """Camera intrinsics and pose in the robot base (and the knife mount) from the knife markers.
+
+    Args:
+        T_world_flange: (F, 4, 4) flange poses from forward kinematics at each frame's capture.
+        markers_knife: (m, 3) marker positions in the knife frame (design).
+        uv: (F, m, 2) their detected image points (NaN where missing).
+        K0: believed intrinsics (start; fx/fy ratio kept, no distortion).
+        T_flange_knife0: believed mount (start, and the centre of the prior).
+        image_size: (width, height) px.
+        estimate_intrinsics: also estimate f and the principal point (else K0 is kept).
+        estimate_mount: jointly estimate the mount (hand-eye), with a Gaussian prior of
+            ``mount_prior`` = (sd position m, sd rotation rad) around ``T_flange_knife0``.
+
+    The residual is the reprojection error in px, eq. (14)-(16). Raises CalibrationError with
+    fewer than ``min_frames`` frames that see all markers, or points spanning too little.
+    """
+    Tf = np.asarray(T_world_flange, dtype=float)
+    Xk = np.asarray(markers_knife, dtype=float)
+    Y = np.asarray(uv, dtype=float)
+    F, m = Y.shape[0], Y.shape[1]
+    if Tf.shape != (F, 4, 4) or Xk.shape != (m, 3):
+        raise ValueError(f"shapes: T_world_flange {Tf.shape}, markers_knife {Xk.shape}, uv {Y.shape}")
+    vis = np.all(np.isfinite(Y), axis=2)
+    n_full = int(np.count_nonzero(vis.all(axis=1)))
+    if n_full < min_frames:
+        raise CalibrationError(f"camera calibration: {n_full} frame(s) see every knife marker, need {min_frames}")
+    Tfk0 = np.asarray(T_flange_knife0, dtype=float)
+    K0 = np.asarray(K0, dtype=float)
+    aspect = K0[1, 1] / K0[0, 0]
+
+    def world_points(Tfk: Array) -> Array:
+        Xf = Xk @ Tfk[:3, :3].T + Tfk[:3, 3]
+        return np.einsum("fij,mj->fmi", Tf[:, :3, :3], Xf) + Tf[:, None, :3, 3]
+
+    Xw0 = world_points(Tfk0)
+    _check_spread(Xw0[vis], "camera calibration", 0.05)
+    # the point cloud must not be nearly planar either: depth spread is what separates focal
+    # length from distance
+    c = Xw0[vis] - Xw0[vis].mean(axis=0)
+    sv = np.linalg.svd(c, compute_uv=False)
+    if sv[2] < 0.02 * sv[0]:
+        raise CalibrationError(f"camera calibration: the knife markers span nearly a plane (ratio "
+                               f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)")
+    obj = np.ascontiguousarray(Xw0[vis], dtype=np.float32)
+    img = np.ascontiguousarray(Y[vis], dtype=np.float32)
+    flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
+             | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3)
+    if not estimate_intrinsics:
+        flags |= cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    _, Kc, _, rv, tv = cv2.calibrateCamera([obj], [img], tuple(int(v) for v in image_size), K0.copy(),
+                                           np.zeros(5), flags=flags, criteria=crit)
+    Kc = np.asarray(Kc, dtype=float)
+    r_cw, t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
+
+    n_int = 3 if estimate_intrinsics else 0
+    n_mnt = 6 if estimate_mount else 0
+    r_fk0, t_fk0 = _T_rvec(Tfk0)
+    sd_t, sd_r = mount_prior
+    Yv = Y[vis]
+
+    def unpack(p: Array) -> tuple[Array, Array, Array]:
+        if estimate_intrinsics:
+            f, cx, cy = p[:3]
+            K = np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
+        else:
+            K = K0
+        T_cw = rvec_T(p[n_int:n_int + 3], p[n_int + 3:n_int + 6])
+        Tfk = rvec_T(p[n_int + 6:n_int + 9], p[n_int + 9:n_int + 12]) if estimate_mount else Tfk0
+        return K, T_cw, Tfk
+
+    def residual(p: Array) -> Array:
+        K, T_cw, Tfk = unpack(p)
+        Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
+        h = Xc @ K.T
+        r = (h[:, :2] / h[:, 2:3] - Yv).ravel()
+        if estimate_mount:
+            prior = np.concatenate([(p[n_int + 6:n_int + 9] - r_fk0) / sd_r, (p[n_int + 9:] - t_fk0) / sd_t]) * noise_px
+            r = np.concatenate([r, prior])
+        return r
+
+    p0 = []
+    if estimate_intrinsics:
+        p0 += [Kc[0, 0], Kc[0, 2], Kc[1, 2]]
+    p0 += [*r_cw, *t_cw]
+    if estimate_mount:
+        p0 += [*r_fk0, *t_fk0]
+    p0 = np.asarray(p0, dtype=float)
+    sol = least_squares(residual, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
+    K, T_cw, Tfk = unpack(sol.x)
+    r_all = sol.fun
+    n_pix = 2 * int(np.count_nonzero(vis))
+    rms = float(np.sqrt(np.mean(r_all[:n_pix] ** 2)))
+    cov = _cov(sol.jac, r_all, len(p0), noise_px)
+    # camera centre c = -R^T t: its covariance from the pose block by the chain rule (numerically)
+    ip = n_int
+    idx = np.arange(ip, ip + 6)
+
+    def centre(q: Array) -> Array:
+        T = rvec_T(q[:3], q[3:])
+        return -T[:3, :3].T @ T[:3, 3]
+
+    q0 = sol.x[idx]
+    Jc = np.empty((3, 6))
+    for j in range(6):
+        d = np.zeros(6)
+        d[j] = 1e-7
+        Jc[:, j] = (centre(q0 + d) - centre(q0 - d)) / 2e-7
+    C_pose = cov[np.ix_(idx, idx)]
+    sd = {
+        "position": _max_sd(Jc @ C_pose @ Jc.T),
+        "rotation": _max_sd(C_pose[:3, :3]),
+        "focal": float(np.sqrt(max(cov[0, 0], 0.0)) / K[0, 0]) if estimate_intrinsics else 0.0,
+        "principal": _max_sd(cov[1:3, 1:3]) if estimate_intrinsics else 0.0,
+        "mount_position": _max_sd(cov[-3:, -3:]) if estimate_mount else 0.0,
+        "mount_rotation": _max_sd(cov[-6:-3, -6:-3]) if estimate_mount else 0.0,
+    }
+    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_full, int(np.count_nonzero(vis)), sd)
