@@ -62,11 +62,16 @@ def test_same_seed_same_metrics(short_run, tmp_path):
     assert a == b
 
 
-def test_compensation_matters(short_run, tmp_path):
-    d, _ = short_run
-    r = run_cli("run", "--out", str(tmp_path / "c"), "--no-video", *sets(["planner.compensate_deformation=false"]))
+def test_compensation_matters(tmp_path):
+    # the sag compensation of the predictor, on the calibration the controller is given (in
+    # online mode the PnP pose of the object absorbs a uniform sag as well: see test_calib.py)
+    exact = ["calibration.mode='given'"]
+    r = run_cli("run", "--out", str(tmp_path / "e"), "--no-video", "--preset", "exact", *sets(exact))
     assert r.returncode == 0, r.stderr
-    on, off = load(d / "a"), load(tmp_path / "c")
+    r = run_cli("run", "--out", str(tmp_path / "c"), "--no-video", "--preset", "exact",
+                *sets(exact + ["planner.compensate_deformation=false"]))
+    assert r.returncode == 0, r.stderr
+    on, off = load(tmp_path / "e"), load(tmp_path / "c")
     print("depth rms on/off", on["cut"]["depth_error_mm"]["rms"], off["cut"]["depth_error_mm"]["rms"])
     assert off["cut"]["depth_error_mm"]["rms"] >= 2.0 * on["cut"]["depth_error_mm"]["rms"]
 
@@ -113,14 +118,16 @@ def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
     assert not (tmp_path / "x" / "metrics.json").exists()
 
 
-def test_ablate_writes_four_rows(tmp_path):
-    r = run_cli("ablate", "--out", str(tmp_path / "abl"), "--duration", "1.6", *sets())
+def test_ablate_writes_six_rows(tmp_path):
+    # exact calibration: no calibration motion, so 1.6 s reach the cut
+    r = run_cli("ablate", "--out", str(tmp_path / "abl"), "--duration", "1.6", "--preset", "exact", *sets())
     assert r.returncode == 0, r.stderr
     j = json.loads((tmp_path / "abl" / "ablation.json").read_text())
     assert [row["variant"] for row in j["rows"]] == ["full", "no_compensation", "known_parameters",
-                                                      "second_estimator"]
+                                                      "second_estimator", "calibration_given", "exact_calibration"]
+    assert [row["calibration_mode"] for row in j["rows"]] == ["online"] * 4 + ["given"] * 2
     md = (tmp_path / "abl" / "ablation.md").read_text()
-    assert md.count("\n| ") == 5  # header + 4 rows
+    assert md.count("\n| ") == 7  # header + 6 rows
 
 
 def test_rerun_recording(tmp_path):

@@ -2,7 +2,9 @@
 
 (a) the full method; (b) no deformation compensation (plan on the rest shape); (c) known
 parameters (the nominal material, no estimation); (d) the second estimator (RLS if the
-scenario uses a gradient law, else the scaled gradient law). One run folder per variant
+scenario uses a gradient law, else the scaled gradient law); (e) the scenario's calibration
+errors used as believed (mode ``given``: what vision does not correct); (f) the exact
+calibration (the plant's own, mode ``given``: the best a calibration can be). One run folder per variant
 (metrics, time series, plots; no video) and a table in ``ablation.md`` / ``ablation.json``.
 """
 
@@ -12,19 +14,22 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .scenario import Scenario, apply_overrides
+from .scenario import PRESETS, Scenario, apply_overrides
 
 __all__ = ["variants", "ablate"]
 
 
 def variants(s: Scenario) -> list[tuple[str, str, dict[str, Any]]]:
-    """(key, description, overrides) of the four variants."""
+    """(key, description, overrides) of the six variants."""
     second = "gradient" if s.estimator.mode == "rls" else "rls"
     return [
         ("full", f"full method ({s.estimator.mode}, compensation on)", {}),
         ("no_compensation", "no deformation compensation", {"planner": {"compensate_deformation": False}}),
         ("known_parameters", "known (nominal) parameters", {"estimator": {"mode": "known"}}),
         ("second_estimator", f"second estimator ({second})", {"estimator": {"mode": second}}),
+        ("calibration_given", "calibration used as believed (given)", {"calibration": {"mode": "given"}}),
+        ("exact_calibration", "exact calibration (given)",
+         {"calibration": {**PRESETS["exact"]["calibration"], "mode": "given"}}),
     ]
 
 
@@ -43,6 +48,7 @@ def _row(key: str, desc: str, m: dict[str, Any]) -> dict[str, Any]:
         "theta_nominal": m["estimate"]["theta_nominal"],
         "ratio_nominal": m["estimate"]["ratio_nominal"],
         "realtime_factor": m["timing"]["realtime_factor"],
+        "calibration_mode": m["calibration"]["mode"],
     }
 
 
@@ -55,7 +61,7 @@ def _fmt(v: Any, nd: int = 3) -> str:
 
 
 def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
-    """Run the four variants into ``out``/<variant>; write ablation.md and ablation.json."""
+    """Run the six variants into ``out``/<variant>; write ablation.md and ablation.json."""
     from .cli import run_to_folder
 
     out = Path(out)

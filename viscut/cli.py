@@ -65,7 +65,12 @@ Presets: """ + ", ".join(f"{k} ({v})" for k, v in PRESETS.items())
 
 
 def _resolve_scenario(args: argparse.Namespace) -> Scenario:
-    scen = load_scenario(args.scenario) if args.scenario else default_scenario()
+    files = args.scenario or []
+    if isinstance(files, str):
+        files = [files]
+    scen = load_scenario(files[0]) if files else default_scenario()
+    for f in files[1:]:  # later files merge over earlier ones (e.g. a calib.toml fragment)
+        scen = apply_overrides(scen, _toml_fragment(f))
     over: dict[str, Any] = {}
     if getattr(args, "preset", None):
         if args.preset not in PRESETS:
@@ -78,8 +83,21 @@ def _resolve_scenario(args: argparse.Namespace) -> Scenario:
     return apply_overrides(scen, over) if over else scen
 
 
+def _toml_fragment(path: str) -> dict[str, Any]:
+    import tomllib
+
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError([f"{p}: no such file"])
+    try:
+        return tomllib.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ScenarioError([f"{p}: <toml>: {exc}"]) from None
+
+
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", metavar="FILE", help="scenario TOML file (default: built-in)")
+    p.add_argument("--scenario", metavar="FILE", action="append",
+                   help="scenario TOML file (default: built-in); repeat to merge fragments over it in order")
     p.add_argument("--preset", metavar="NAME", help=f"preset over the scenario: {', '.join(PRESETS)}")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument(
@@ -109,9 +127,26 @@ def _prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def _recording_scenario(scen: Scenario) -> str:
+    """The setup as the controller believes it (camera, knife mount; no calibration errors)."""
+    from .recording import belief_tables
+    from .scenario import PRESETS, to_dict
+    from .sim.world import scenario_calibration
+
+    _, belief = scenario_calibration(scen)
+    d = to_dict(scen)
+    t = belief_tables(belief.camera, belief.T_flange_knife)
+    d["camera"] = t["camera"]
+    d["knife"]["mount"] = t["knife"]["mount"]
+    d["calibration"] = {**PRESETS["exact"]["calibration"], "mode": "given"}
+    return dumps_scenario(apply_overrides(default_scenario(), d))
+
+
 def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool = True,
-                  rerun_path: str | None = None, plots: bool = True, duration: float | None = None) -> dict[str, Any]:
-    """Simulate ``scen`` and write the run folder; returns the metrics."""
+                  rerun_path: str | None = None, plots: bool = True, duration: float | None = None,
+                  record: Path | None = None) -> dict[str, Any]:
+    """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
+    metrics."""
     from . import report
     from .sim import simulate
 
@@ -126,12 +161,19 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
         from .rerun_log import RerunLogger
 
         logger = RerunLogger(rerun_path)
+    recorder = None
+    if record is not None:
+        from .recording import RecordingWriter
+
+        recorder = RecordingWriter(record, _recording_scenario(scen))
     try:
         rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
-                       frame_sink=_tee(sink, logger), duration=duration)
+                       frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder)
     finally:
         if writer is not None:
             writer.close()
+        if recorder is not None:
+            recorder.close()
     m = report.metrics(rec)
     report.write_metrics(m, out / "metrics.json")
     report.write_timeseries(rec, out / "timeseries.csv")
@@ -165,8 +207,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         if importlib.util.find_spec("rerun") is None:
             raise BadInput("--rerun: the rerun-sdk is not installed (pip install 'viscut[rerun]')")
-    m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun)
+    record = None
+    if args.record:
+        record = Path(args.record)
+        _prepare_out(record, args.force)
+    if args.duration is not None and not args.duration > 0:
+        raise BadInput(f"--duration: must be > 0, got {args.duration}")
+    m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun,
+                      duration=args.duration, record=record)
     print(f"run folder: {out}")
+    if record is not None:
+        print(f"recording: {record}")
     print(report.summary_table(m))
     files = sorted(p.name for p in out.iterdir())
     print("files: " + ", ".join(files) + (f", {args.rerun}" if args.rerun else ""))
@@ -236,6 +287,46 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .calib import CalibrationError
+    from .recording import BadRecording, calibrate_recording, calibration_toml
+    from .robot import Arm
+    from .sim.world import scenario_calibration
+    from .geometry import make_T, rot_rpy
+
+    rec = Path(args.recording)
+    if not rec.is_dir():
+        raise BadInput(f"RECORDING: {rec}: not a folder")
+    args.scenario = args.scenario or ([str(rec / "scenario.toml")] if (rec / "scenario.toml").is_file() else None)
+    scen = _resolve_scenario(args)
+    _, belief = scenario_calibration(scen)
+    try:
+        arm = Arm(scen.robot.model, belief.T_flange_knife, scen.knife.markers, scen.robot.flange_frame,
+                  make_T(rot_rpy(*scen.robot.base.rpy), scen.robot.base.xyz))
+    except (FileNotFoundError, ValueError) as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        cal = calibrate_recording(rec, arm, belief.camera)
+    except BadRecording as exc:
+        raise BadInput(str(exc)) from None
+    except CalibrationError as exc:
+        raise RunFailed(str(exc)) from None
+    e = cal.estimate
+    text = calibration_toml(cal, belief.camera)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    print(f"{cal.frames_used} of {cal.frames_total} frames show all knife markers")
+    print(f"reprojection error {e.rms_px:.3f} px RMS")
+    print(f"camera: f = {e.K[0, 0]:.2f} / {e.K[1, 1]:.2f} px, principal point ({e.K[0, 2]:.2f}, {e.K[1, 2]:.2f}) px, "
+          f"position {np.array2string(e.T_world_cam[:3, 3], precision=5)} m (sd {e.sd['position'] * 1e3:.2f} mm, "
+          f"rotation sd {np.degrees(e.sd['rotation']):.3f} deg)")
+    print(f"written: {out}")
+    return 0
+
+
 def cmd_ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate
 
@@ -262,7 +353,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording (needs viscut[rerun])")
+    p.add_argument("--record", metavar="DIR", help="also write a recording (raw frames, times, joints) for "
+                                                   "viscut calibrate")
+    p.add_argument("--duration", type=float, default=None, help="simulate only the first S seconds")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("calibrate", help="calibrate the camera and knife mount from a recording")
+    p.add_argument("recording", metavar="RECORDING", help="folder written by viscut run --record (or a real rig)")
+    p.add_argument("--out", required=True, metavar="calib.toml", help="TOML fragment to merge with --scenario")
+    _add_scenario_args(p)
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("detect", help="find the red and green markers in an image")
     p.add_argument("image", metavar="IMAGE")

@@ -104,8 +104,11 @@ def _progress(t: float, T: float, wall: float) -> None:
 
 
 def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None,
-             frame_sink=None) -> RunRecord:
+             frame_sink=None, record_sink=None) -> RunRecord:
     """Run scenario ``s`` to the end (or ``duration`` s); Ctrl-C stops cleanly.
+
+    ``record_sink(t, image, q)``: every raw camera frame with the encoder reading at capture
+    (a recording, :class:`~viscut.recording.RecordingWriter`).
 
     ``keep_frames``: pass every n-th camera frame to ``frame_sink(t, image, y_d, knife_uv,
     feat_uv, path_uv)`` (e.g. the video writer of :mod:`viscut.report`); 0 none.
@@ -177,6 +180,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     if view.knife_jitter is not None:
                         view.knife_jitter = view.knife_jitter[~khidden]
                 img = render(w.camera, view, noise_sigma=nz.image_sigma, rng=rng, blur=nz.blur)
+                if record_sink is not None:
+                    record_sink(t, img, q_enc)
                 rep_f = ctrl.on_frame(t, img, q_enc, qd_enc)
                 T_end = t_end()
                 # truth for the records (never given to the controller)

@@ -31,7 +31,7 @@ from ..scenario import CalibrationSpec, ControllerSpec, EstimatorSpec, PlannerSp
 
 Array = NDArray[np.float64]
 
-__all__ = ["World", "Calibration", "ControllerSetup", "build_world", "believed_calibration", "make_plant_object",
+__all__ = ["World", "Calibration", "ControllerSetup", "build_world", "believed_calibration", "scenario_calibration", "make_plant_object",
            "RunFailed"]
 
 #: A well-conditioned UR5 configuration with the tool pointing down, used as the IK seed.
@@ -159,6 +159,14 @@ def _path(s: Scenario, top_z: float) -> tuple[CardinalSpline, float]:
     return sp, float(arc[-1])
 
 
+def scenario_calibration(s: Scenario) -> tuple[Calibration, Calibration]:
+    """(truth, belief) of the calibration of scenario ``s``."""
+    c, k, o = s.camera, s.knife, s.object
+    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), look_at(c.position, c.look_at, c.up), c.width, c.height)
+    truth = Calibration(cam, make_T(rot_rpy(*o.pose.rpy), o.pose.xyz), make_T(rot_rpy(*k.mount.rpy), k.mount.xyz))
+    return truth, believed_calibration(truth, s.calibration)
+
+
 def build_world(s: Scenario) -> World:
     """Geometry, camera, arm and initial configuration for scenario ``s``."""
     o = s.object
@@ -166,16 +174,12 @@ def build_world(s: Scenario) -> World:
         mesh = load_mesh(o.mesh_file, o.density, o.fixed) if o.mesh_file else box_mesh(o.size, o.spacing, o.density, o.fixed)
     except (OSError, ValueError) as e:
         raise RunFailed(f"object mesh: {e}") from e
-    c = s.camera
-    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), look_at(c.position, c.look_at, c.up), c.width, c.height)
+    truth, belief = scenario_calibration(s)
+    cam, T_wo, T_fk = truth.camera, truth.T_world_obj, truth.T_flange_knife
     k = s.knife
-    T_fk = make_T(rot_rpy(*k.mount.rpy), k.mount.xyz)
     T_wb = make_T(rot_rpy(*s.robot.base.rpy), s.robot.base.xyz)
     arm = Arm(s.robot.model, T_fk, k.markers, s.robot.flange_frame, T_wb)
     blade = Blade(k.length, k.height)
-    T_wo = make_T(rot_rpy(*o.pose.rpy), o.pose.xyz)
-    truth = Calibration(cam, T_wo, T_fk)
-    belief = believed_calibration(truth, s.calibration)
     path, L = _path(s, mesh.top_z)
     dense = path(np.linspace(0.0, L, 400))[:, :2]
     n_traj = max(int(np.ceil(L / 0.005)), 3) + 1

@@ -1,0 +1,232 @@
+"""Calibration: truth vs belief, the pose and camera estimators against known truth, and the
+online mode end to end (issue #13)."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import numpy as np
+import pytest
+
+from viscut.calib import CalibrationError, calibrate_camera_arm, estimate_object_pose, pose_error, rvec_T
+from viscut.camera import Camera, intrinsic_matrix, project
+from viscut.geometry import inv_T, look_at, make_T, rot_rpy
+from viscut.scenario import apply_overrides, default_scenario
+from viscut.vision.markers import align_predictions
+
+from test_loop import load, run_cli, sets
+
+K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
+
+
+def _zigzag(n=7):
+    x = np.linspace(-0.05, 0.05, n)
+    y = np.where(np.arange(n) % 2 == 0, 0.012, -0.012)
+    return np.column_stack([x, y, np.full(n, 0.04)])
+
+
+def _T_cam_obj():
+    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
+    T_wo = make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
+    return inv_T(T_wc) @ T_wo
+
+
+def test_object_pose_recovers_the_truth_with_noise():
+    rng = np.random.default_rng(0)
+    T = _T_cam_obj()
+    P = _zigzag()
+    uv = project(K @ T[:3], P)[0]
+    est = estimate_object_pose(K, P, uv)
+    dp, dr = pose_error(est.T_cam_obj, T)
+    assert dp < 1e-7 and dr < 1e-7 and est.rms_px < 1e-6
+    # 60 frames of a static object with 0.3 px noise: the stacked estimate is near the truth, and
+    # its error is within 3 of its own standard deviations
+    frames = [uv + rng.normal(0, 0.3, uv.shape) for _ in range(60)]
+    est = estimate_object_pose(K, np.tile(P, (60, 1)), np.vstack(frames), T_guess=T @ make_T(rot_rpy(0.05, 0, 0.05)))
+    dp, dr = pose_error(est.T_cam_obj, T)
+    assert dp < 3 * est.sd_position + 1e-4 and dp < 2e-3
+    assert np.degrees(dr) < 0.3 and dr < 3 * est.sd_rotation + 1e-4
+    assert 0.2 < est.rms_px < 0.4
+
+
+def test_object_pose_refuses_degenerate_input():
+    T = _T_cam_obj()
+    P = _zigzag()
+    uv = project(K @ T[:3], P)[0]
+    with pytest.raises(CalibrationError, match="need at least 4"):
+        estimate_object_pose(K, P[:3], uv[:3])
+    uv_missing = uv.copy()
+    uv_missing[:4] = np.nan  # markers not seen
+    with pytest.raises(CalibrationError, match="3 visible"):
+        estimate_object_pose(K, P, uv_missing)
+    line = P.copy()
+    line[:, 1] = 1e-5 * np.arange(len(P))  # markers nearly on a line
+    with pytest.raises(CalibrationError, match="collinear"):
+        estimate_object_pose(K, line, project(K @ T[:3], line)[0])
+
+
+@pytest.fixture(scope="module")
+def arm_motion():
+    """Knife-marker images over 90 random arm poses about the default start (true camera and mount)."""
+    from viscut.sim import build_world
+
+    s = default_scenario("exact")
+    w = build_world(s)
+    rng = np.random.default_rng(0)
+    Tf, uv = [], []
+    for _ in range(90):
+        q = w.q0 + rng.normal(0, 1, 6) * np.array([0.06, 0.06, 0.06, 0.2, 0.2, 0.2])
+        Tf.append(w.arm.flange_pose(q))
+        uv.append(w.camera.project(w.arm.markers(q))[0] + rng.normal(0, 0.3, (3, 2)))
+    return s, w, np.array(Tf), np.array(uv)
+
+
+@pytest.mark.parametrize("preset", ["lab", "rough"])
+def test_camera_and_mount_from_the_knife_markers(arm_motion, preset):
+    from viscut.sim.world import believed_calibration
+
+    s, w, Tf, uv = arm_motion
+    b = believed_calibration(w.truth, apply_overrides(s, {"calibration": default_scenario(preset).calibration
+                                                          .model_dump()}).calibration)
+    est = calibrate_camera_arm(Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480))
+    dp, dr = pose_error(est.T_world_cam, w.camera.T_world_cam)
+    assert dp < 1e-3 and np.degrees(dr) < 0.3, (dp, np.degrees(dr))
+    assert abs(est.K[0, 0] / w.camera.K[0, 0] - 1) < 0.003
+    mp, mr = pose_error(est.T_flange_knife, w.truth.T_flange_knife)
+    assert mp < 0.5e-3 and np.degrees(mr) < 0.2
+    assert 0.2 < est.rms_px < 0.4
+    # without the mount in the fit, the mount error is blamed on the camera
+    est2 = calibrate_camera_arm(Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480),
+                                estimate_mount=False)
+    assert pose_error(est2.T_world_cam, w.camera.T_world_cam)[0] > 2 * dp
+
+
+def test_camera_calibration_refuses_a_knife_that_does_not_move(arm_motion):
+    _, w, Tf, uv = arm_motion
+    still = np.repeat(Tf[:1], 30, axis=0)
+    uv_still = np.repeat(uv[:1], 30, axis=0)
+    with pytest.raises(CalibrationError, match="plane"):
+        calibrate_camera_arm(still, w.arm.markers_knife, uv_still, K, w.truth.T_flange_knife, (640, 480))
+    with pytest.raises(CalibrationError, match="need 8"):
+        calibrate_camera_arm(Tf[:5], w.arm.markers_knife, uv[:5], K, w.truth.T_flange_knife, (640, 480))
+
+
+def test_align_predictions_undoes_a_rough_calibration():
+    rng = np.random.default_rng(2)
+    th = 0.06
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    for n in (3, 7):
+        P = rng.uniform(150, 450, (n, 2)) if n == 3 else project(K @ _T_cam_obj()[:3], _zigzag())[0]
+        D = P @ R.T * 1.05 + [35.0, -28.0]
+        perm = rng.permutation(n)
+        A = align_predictions(P, D[perm])
+        assert np.abs(A - D).max() < 1e-6
+
+
+def test_controller_side_gets_only_the_belief():
+    """The plant renders with the truth; the controller's setup is the belief and holds no
+    reference to the scenario or the truth."""
+    from viscut.sim import build_world, make_plant_object, scene_view
+    from viscut.sim.controller_side import ControllerSide
+    from viscut.scenario import Scenario
+    from viscut.vision.markers import detect
+    from viscut.vision.render import render
+
+    s = apply_overrides(default_scenario("exact"), {"calibration": {"camera_xyz": [0.01, 0.0, 0.0],
+                                                                    "focal": 0.03}})
+    w = build_world(s)
+    setup = w.controller_setup
+    assert np.allclose(setup.camera.K[0, 0], 1.03 * w.camera.K[0, 0])
+    assert np.allclose(setup.camera.T_world_cam[:3, 3] - w.camera.T_world_cam[:3, 3], [0.01, 0, 0])
+    # the plant's image shows the markers where the true camera projects them
+    obj = make_plant_object(w, np.random.default_rng(0))
+    obj.settle(None)
+    img = render(w.camera, scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0)), noise_sigma=0.0)
+    green = detect(img).points("green")
+    truth = w.camera.project(w.arm.markers(w.q0))[0]
+    belief = setup.camera.project(setup.arm.markers(w.q0))[0]
+    d_truth = np.linalg.norm(green[:, None] - truth[None], axis=2).min(axis=0)
+    d_belief = np.linalg.norm(green[:, None] - belief[None], axis=2).min(axis=0)
+    assert d_truth.max() < 0.5 and d_belief.min() > 5.0
+    # nothing the controller holds is the scenario, the world or the truth
+    ctrl = ControllerSide(setup, 1e-3)
+    forbidden = [w, s, w.truth, w.camera, w.arm, w.truth.T_world_obj, w.truth.T_flange_knife]
+    seen = set()
+
+    def walk(x, depth=0):
+        if id(x) in seen or depth > 4:
+            return
+        seen.add(id(x))
+        assert not any(x is f for f in forbidden), type(x)
+        assert not isinstance(x, Scenario)
+        for v in (vars(x).values() if hasattr(x, "__dict__") else (x if isinstance(x, (list, tuple)) else ())):
+            walk(v, depth + 1)
+
+    walk(ctrl)
+
+
+@pytest.fixture(scope="module")
+def lab_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("lab")
+    out = {}
+    for mode in ("online", "given"):
+        r = run_cli("run", "--out", str(d / mode), "--no-video", *sets([f"calibration.mode='{mode}'"]))
+        assert r.returncode == 0, r.stderr
+        out[mode] = load(d / mode)
+    return out
+
+
+def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
+    on, given = lab_runs["online"], lab_runs["given"]
+    print({k: (m["cut"]["depth_error_mm"], m["cut"]["path_deviation_mm"]) for k, m in lab_runs.items()})
+    assert on["status"] == "completed" and given["status"] == "completed"
+    assert on["cut"]["depth_error_mm"]["rms"] <= 0.5 and on["cut"]["path_deviation_mm"]["rms"] <= 0.7
+    assert given["cut"]["depth_error_mm"]["rms"] > 1.0 or given["cut"]["path_deviation_mm"]["rms"] > 1.0
+    c = on["calibration"]
+    assert c["mode"] == "online" and c["excitation_s"] > 0  # the lab belief reprojects several px off
+    assert c["camera_position_mm"] < 1.0 and c["camera_rotation_deg"] < 0.1 and abs(c["focal_pct"]) < 0.2
+    assert given["calibration"]["camera_position_mm"] == pytest.approx(1.99, abs=0.01)  # the lab belief
+
+
+def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
+    rec = tmp_path / "rec"
+    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec),
+                *sets())
+    assert r.returncode == 0, r.stderr
+    m = load(tmp_path / "r")
+    assert m["status"] == "completed"
+    assert m["calibration"]["initial_reprojection_px"] > 10.0  # the belief misses by tens of px
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.7 and m["cut"]["path_deviation_mm"]["rms"] <= 1.0
+    # the recording holds raw frames and joints; viscut calibrate finds the true camera from it
+    assert (rec / "frames.csv").is_file() and (rec / "frames" / "000000.png").is_file()
+    r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
+    assert r.returncode == 0, r.stderr
+    assert "reprojection error" in r.stdout
+    frag = tomllib.loads((tmp_path / "calib.toml").read_text())
+    truth = default_scenario().camera
+    cam = frag["camera"]
+    T_est = look_at(cam["position"], cam["look_at"], cam["up"])
+    T_true = look_at(truth.position, truth.look_at, truth.up)
+    dp, dr = pose_error(T_est, T_true)
+    assert dp < 2e-3 and np.degrees(dr) < 0.2, (dp, np.degrees(dr))
+    assert abs(cam["fx"] / truth.fx - 1) < 0.005
+    # the fragment merges over a scenario
+    r = run_cli("scenario", "show", "--scenario", str(rec / "scenario.toml"), "--scenario", str(tmp_path / "calib.toml"))
+    assert r.returncode == 0, r.stderr
+    assert f"fx = {cam['fx']}" in r.stdout
+
+
+def test_unconverged_calibration_stops_before_the_cut(tmp_path):
+    r = run_cli("run", "--out", str(tmp_path / "u"), "--no-video", "--duration", "4.0",
+                *sets(["calibration.max_position_sd=1e-6"]))
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    m = load(tmp_path / "u")
+    assert m["status"].startswith("stopped: calibration did not converge")
+    assert "reprojection" in m["status"] and "mm" in m["status"]
+    assert m["cut"]["length_mm"] == 0.0  # it did not cut blind
+
+
+def test_calibrate_refuses_a_bad_recording(tmp_path):
+    r = run_cli("calibrate", str(tmp_path), "--out", str(tmp_path / "c.toml"))
+    assert r.returncode == 2 and "frames.csv" in r.stderr and "Traceback" not in r.stderr

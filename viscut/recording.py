@@ -1,0 +1,170 @@
+"""Recordings: camera frames with their capture times and the joint readings at capture
+(DESIGN.md section 5), and offline calibration from them (``viscut calibrate``).
+
+A recording is a folder:
+
+* ``frames/000000.png``, ...: the raw camera images (BGR, no overlay), as a real camera
+  delivers them (undistorted, if the lens distorts: viscut models no distortion);
+* ``frames.csv``: one row per frame, ``frame,t,file,q1,...,qn``: the frame number, the capture
+  time (s), the image file relative to the folder and the joint angles (rad) read at capture;
+* ``scenario.toml``: the setup as the recorder believed it: the robot, the knife and its
+  markers, the believed knife mount and camera (intrinsics and pose) as the starting guess.
+
+``viscut run --record DIR`` writes one from simulation (:class:`RecordingWriter`); a real rig
+writes the same files. :func:`calibrate_recording` runs the online mode's estimator
+(:func:`~viscut.calib.calibrate_camera_arm`) in batch over every frame that shows all knife
+markers and returns a TOML fragment that ``viscut run --scenario`` merges.
+"""
+
+from __future__ import annotations
+
+import csv
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import tomli_w
+from numpy.typing import NDArray
+
+from .calib import CameraEstimate, calibrate_camera_arm
+from .camera import Camera, project
+from .geometry import rpy_of
+
+Array = NDArray[np.float64]
+
+__all__ = ["RecordingWriter", "BadRecording", "calibrate_recording", "belief_tables", "calibration_toml"]
+
+
+class BadRecording(ValueError):
+    """A recording folder that cannot be read; the message names the file and the reason."""
+
+
+def belief_tables(camera: Camera, T_flange_knife: Array) -> dict[str, Any]:
+    """``[camera]`` and ``[knife.mount]`` tables for a camera and a knife mount."""
+    T = camera.T_world_cam
+    pos = T[:3, 3]
+    K = camera.K
+    return {
+        "camera": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+                   "width": int(camera.width), "height": int(camera.height),
+                   "position": [float(v) for v in pos], "look_at": [float(v) for v in pos + 0.5 * T[:3, 2]],
+                   "up": [float(v) for v in -T[:3, 1]]},
+        "knife": {"mount": {"xyz": [float(v) for v in T_flange_knife[:3, 3]],
+                            "rpy": [float(v) for v in rpy_of(T_flange_knife[:3, :3])]}},
+    }
+
+
+class RecordingWriter:
+    """Writes a recording folder; call it with (t, image, q) per frame, then :meth:`close`."""
+
+    def __init__(self, folder: Path, scenario_toml: str):
+        self.folder = Path(folder)
+        (self.folder / "frames").mkdir(parents=True, exist_ok=True)
+        (self.folder / "scenario.toml").write_text(scenario_toml, encoding="utf-8")
+        self._fh = open(self.folder / "frames.csv", "w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._fh)
+        self.n = 0
+
+    def __call__(self, t: float, img: NDArray[np.uint8], q: Array) -> None:
+        name = f"frames/{self.n:06d}.png"
+        if not cv2.imwrite(str(self.folder / name), img):
+            raise OSError(f"--record: cannot write {self.folder / name}")
+        if self.n == 0:
+            self._csv.writerow(["frame", "t", "file"] + [f"q{i + 1}" for i in range(len(q))])
+        self._csv.writerow([self.n, f"{t:.6f}", name] + [f"{v:.9f}" for v in q])
+        self.n += 1
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+@dataclass(frozen=True)
+class RecordingCalibration:
+    estimate: CameraEstimate
+    frames_used: int
+    frames_total: int
+
+
+def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
+    p = folder / "frames.csv"
+    if not p.is_file():
+        raise BadRecording(f"{p}: no such file (a recording folder holds frames.csv, frames/ and scenario.toml)")
+    files, ts, qs = [], [], []
+    try:
+        with open(p, newline="", encoding="utf-8") as fh:
+            rd = csv.reader(fh)
+            head = next(rd, None)
+            if not head or head[:3] != ["frame", "t", "file"] or len(head) < 4:
+                raise BadRecording(f"{p}: header must be frame,t,file,q1,...,qn, got {head}")
+            for i, row in enumerate(rd, start=2):
+                if len(row) != len(head):
+                    raise BadRecording(f"{p}: line {i}: {len(row)} fields, expected {len(head)}")
+                ts.append(float(row[1]))
+                files.append(row[2])
+                qs.append([float(v) for v in row[3:]])
+    except (ValueError, UnicodeDecodeError) as e:
+        if isinstance(e, BadRecording):
+            raise
+        raise BadRecording(f"{p}: not a frames table ({e})") from None
+    if not files:
+        raise BadRecording(f"{p}: no frames")
+    return files, np.asarray(ts), np.asarray(qs)
+
+
+def calibrate_recording(folder: Path, arm, camera: Camera, progress: bool = False) -> RecordingCalibration:
+    """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
+    believed mount and marker design, ``camera`` the believed camera (the starting guess)."""
+    from .vision.markers import align_predictions, detect
+
+    folder = Path(folder)
+    files, _, qs = _read_frames(folder)
+    if qs.shape[1] != arm.nq:
+        raise BadRecording(f"{folder / 'frames.csv'}: {qs.shape[1]} joint columns, the arm has {arm.nq}")
+    M = camera.M()
+    T_f, UV = [], []
+    for i, (f, q) in enumerate(zip(files, qs)):
+        img = cv2.imread(str(folder / f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise BadRecording(f"{folder / f}: missing or not an image")
+        det = detect(img).points("green")
+        y_b = project(M, arm.markers(q), on_behind="nan")[0]
+        uv = np.full((3, 2), np.nan)
+        if len(det) >= 3 and np.all(np.isfinite(y_b)):
+            a = align_predictions(y_b, det)
+            d = np.linalg.norm(a[:, None] - det[None], axis=2)
+            spacing = np.linalg.norm(a[:, None] - a[None], axis=2)[np.triu_indices(3, 1)].min()
+            j = np.argmin(d, axis=1)
+            if len(set(j)) == 3 and np.all(d[np.arange(3), j] < 0.3 * spacing):
+                uv = det[j]
+        T_f.append(arm.flange_pose(q))
+        UV.append(uv)
+    UV = np.array(UV)
+    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife,
+                               (camera.width, camera.height))
+    return RecordingCalibration(est, int(np.count_nonzero(np.all(np.isfinite(UV), axis=(1, 2)))), len(files))
+
+
+def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
+    """The TOML fragment (``[camera]``, ``[knife.mount]``) with the figures as comments."""
+    e = cal.estimate
+    cam = Camera(e.K, e.T_world_cam, camera.width, camera.height)
+    tables = belief_tables(cam, e.T_flange_knife if e.T_flange_knife is not None else np.eye(4))
+    if e.T_flange_knife is None:
+        tables.pop("knife")
+    sd = e.sd
+    head = (f"# viscut calibrate: {cal.frames_used} of {cal.frames_total} frames, reprojection {e.rms_px:.3f} px RMS\n"
+            f"# sd: camera position {sd['position'] * 1e3:.2f} mm, rotation {np.degrees(sd['rotation']):.3f} deg, "
+            f"focal {sd['focal'] * 100:.3f} %, principal point {sd['principal']:.2f} px, "
+            f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg\n"
+            "# merge with: viscut run --scenario SETUP.toml --scenario THIS.toml\n")
+    return head + tomli_w.dumps(tables)
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise BadRecording(f"{path}: {e}") from None
