@@ -101,7 +101,7 @@ def metrics(rec) -> dict[str, Any]:
                                             "final": _num(float(np.mean(fe[-1]))) if len(fe) else None},
         },
         "planner": {"compensate_deformation": bool(s.planner.compensate_deformation),
-                    "replans": int(c.planner.replans)},
+                    "replans": int(c.planner.replans) if c.planner is not None else 0},
         "vision": {"identity_swaps": int(rec.swaps),
                    "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
                    "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
@@ -324,6 +324,8 @@ class VideoWriter:
         if ok.sum() >= 2:
             cv2.polylines(f, [np.round(pts[ok] * 16).astype(np.int32)], False, (255, 255, 0), 1, cv2.LINE_AA, 4)
         for u, v in np.asarray(y_d).reshape(3, 2):
+            if not (np.isfinite(u) and np.isfinite(v)):  # calibration motion: no desired image
+                continue
             cv2.circle(f, (int(round(u * 16)), int(round(v * 16))), 9 * 16, (255, 60, 0), 2, cv2.LINE_AA, 4)
         for uv in list(np.asarray(knife_uv)) + list(np.asarray(feat_uv)):
             if np.all(np.isfinite(uv)):

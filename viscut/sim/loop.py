@@ -199,7 +199,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
                 rec.ratio.append(ctrl.ratio)
                 if frame_sink is not None and keep_frames and frame_no % keep_frames == 0:
-                    frame_sink(t, img, ctrl.planner(t)[0], rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
+                    frame_sink(t, img, ctrl.planner(t)[0] if ctrl.planner is not None else np.full(6, np.nan), rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
                 frame_no += 1
                 if ctrl.stop_reason is not None:
                     rec.status = f"stopped: {ctrl.stop_reason}"
