@@ -148,7 +148,7 @@ def test_equilibrium_ratio_within_5_percent_under_noise():
     plant = make_plant_object(w, np.random.default_rng(7))
     plant.settle(None)
     true = w.feat_embed.positions(w.mesh, plant.node_pos)
-    th = nominal_theta(w)
+    th = nominal_theta(w.controller_setup)
     r_nom = th[1] / th[0]
     pred = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain, w.feat_embed,
                                 w.traj_embed, gravity=w.gravity_obj)
@@ -180,7 +180,7 @@ def test_predictor_beats_zero_parameter_prediction():
     w = build_world(s)
     plant = make_plant_object(w, np.random.default_rng(1))
     plant.settle(None)
-    c = ControllerSide(w, w.q0, 1e-3)
+    c = ControllerSide(w.controller_setup, 1e-3)
     pp = PosePlan(c._rest_pred, w.phases, w.T0_obj_knife, s.path.depth)
     res = {}
     for iters in (0, 1):

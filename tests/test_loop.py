@@ -106,7 +106,10 @@ def test_run_folder_has_plots_with_data_and_video(short_run):
     n = sum(1 for _ in rd)
     assert n >= 60  # ~2.7 s at 30 Hz
     ts = np.genfromtxt(a / "timeseries.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
-    assert len(ts) > 2000 and np.isfinite(ts["err_u1"]).all()
+    # the default (lab) belief starts with a calibration motion, which tracks joints: no y_d
+    servo = ts["phase"] != "calibrate"
+    assert (~servo).sum() > 2000 and servo.sum() > 2000
+    assert np.isfinite(ts["err_u1"][servo]).all() and np.isnan(ts["err_u1"][~servo]).all()
 
 
 def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):

@@ -61,6 +61,12 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   [rates]                    physics_hz, control_hz, vision_hz, object_hz
   [noise]                    image_sigma (grey levels), pixel_sigma (px), dropout (0-1),
                              encoder_sigma (rad), blur (px)
+  [calibration]              mode ("online"|"given"); how the controller's belief differs from
+                             the truth: camera_xyz (m), camera_rpy (rad), focal (relative),
+                             principal_point (px), object_xyz, object_rpy, knife_xyz, knife_rpy
+                             (0 if the table is given, the lab errors if absent); excitation (s),
+                             excite_above_px, max_reprojection_px, max_position_sd (m),
+                             max_rotation_sd (rad)
 Presets: """ + ", ".join(f"{k} ({v})" for k, v in PRESETS.items())
 
 

@@ -18,6 +18,11 @@ metrics.json keys (stable; documented in README):
   ``overlap_frames`` (frames in which predicted marker discs overlapped, so those markers
   were treated as missing)
 * ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
+* ``calibration``: ``mode``, ``excitation_s``, ``initial_reprojection_px``,
+  ``camera_reprojection_px``, ``object_reprojection_px`` and the controller's final estimates
+  against the plant's truth: ``camera_position_mm``, ``camera_rotation_deg``, ``focal_pct``,
+  ``principal_point_px``, ``object_position_mm``, ``object_rotation_deg``,
+  ``object_in_camera_mm``, ``object_in_camera_deg``, ``knife_mount_mm``, ``knife_mount_deg``
 * ``timing``: ``sim_time_s``, ``wall_time_s``, ``realtime_factor`` (the only keys that may
   differ between two runs of the same scenario and seed)
 """

@@ -350,6 +350,11 @@ class Scenario(_Block):
             )
         if self.rates.control_hz > self.rates.physics_hz:
             raise ValueError("rates.control_hz: must be <= rates.physics_hz")
+        m = self.object.markers
+        n_feat = m.count if m.layout == "zigzag" else len(m.points)
+        if self.calibration.mode == "online" and n_feat < 4:
+            raise ValueError(f"calibration.mode: 'online' measures the object's pose from at least 4 feature "
+                             f"markers, the scenario has {n_feat} (add markers or use mode 'given')")
         return self
 
 

@@ -208,7 +208,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 out, y_d = ctrl.control(t, q_enc, qd_enc)
                 tau = out.tau
                 rec.t.append(t)
-                rec.phase.append(phase)
+                rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
                 rec.y.append(w.camera.project(w.arm.markers(sim.q))[0].ravel())
                 rec.y_d.append(y_d.copy())
                 rec.tau_sat.append(out.saturated)
