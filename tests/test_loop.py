@@ -109,7 +109,7 @@ def test_run_folder_has_plots_with_data_and_video(short_run):
     # the default (lab) belief starts with a calibration motion, which tracks joints: no y_d
     servo = ts["phase"] != "calibrate"
     assert (~servo).sum() > 2000 and servo.sum() > 2000
-    assert np.isfinite(ts["err_u1"][servo]).all() and np.isnan(ts["err_u1"][~servo]).all()
+    assert np.isfinite(ts["err_u1"][servo]).all() and np.isnan(ts["err_u1"][~servo]).sum() > 2000
 
 
 def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):

@@ -320,7 +320,9 @@ class ControllerSide:
             self.est.update(e0, W, fvis)
         self._prev_feat = feat_now
         self._prev_nodes = self.pred.obj.node_pos.copy()
-        if not calibrating:
+        # the visual controller takes over once the camera is calibrated (it holds the knife
+        # still until the approach) or at once when no calibration motion is run
+        if (not calibrating or self.camera_estimate is not None) and self.stop_reason is None:
             if self.planner is None:
                 self._start_visual(t, q)
             # replanned at every frame; without compensation the prediction is the rest shape
@@ -336,7 +338,7 @@ class ControllerSide:
     def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
         """Torque for this control period; also returns y_d (6,) (NaN during the calibration
         motion, which tracks a joint trajectory)."""
-        if self.planner is None or t < self.phases.start:
+        if self.planner is None:
             if self.excitation is None:
                 raise RuntimeError("control before the first camera frame")
             out = self.joint.step(q, qd, *self.excitation(t))
