@@ -88,7 +88,9 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
     text = (f"# Ablation: scenario `{s.name}`, seed {s.seed}"
             + (f", first {duration} s" if duration else "") + "\n\n" + "\n".join(lines)
             + f"\n\nNominal ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
-              " (viscut.deform.measure). The predictor uses the ratio estimated from the markers' sag"
-              " at rest in every estimating mode, so the two estimators differ only in theta_hat.\n")
+              " (viscut.deform.measure). With a given calibration the predictor uses the ratio estimated"
+              " from the markers' sag at rest in every estimating mode; online it uses the nominal ratio"
+              " (the sag is not separable from the object's pose by one camera). Either way the two"
+              " estimators differ only in theta_hat.\n")
     (out / "ablation.md").write_text(text, encoding="utf-8")
     return rows
