@@ -218,7 +218,7 @@ def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
 
 
 def test_unconverged_calibration_stops_before_the_cut(tmp_path):
-    r = run_cli("run", "--out", str(tmp_path / "u"), "--no-video", "--duration", "4.0",
+    r = run_cli("run", "--out", str(tmp_path / "u"), "--no-video", "--duration", "5.0",
                 *sets(["calibration.max_position_sd=1e-6"]))
     assert r.returncode == 1 and "Traceback" not in r.stderr
     m = load(tmp_path / "u")
@@ -230,3 +230,30 @@ def test_unconverged_calibration_stops_before_the_cut(tmp_path):
 def test_calibrate_refuses_a_bad_recording(tmp_path):
     r = run_cli("calibrate", str(tmp_path), "--out", str(tmp_path / "c.toml"))
     assert r.returncode == 2 and "frames.csv" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_excitation_motion_is_smooth_visible_and_above_the_object():
+    from viscut.plan.excitation import ExcitationPlan
+    from viscut.sim import build_world
+
+    w = build_world(default_scenario())
+    c = w.controller_setup
+    ex = ExcitationPlan(c.arm, w.q0, 0.5, 4.5, camera=c.camera)
+    assert len(ex.q) == 8  # every pose reached: start, six offsets, back
+    ts = np.arange(0.5, 5.0, 1e-3)
+    qs = np.array([ex(t)[0] for t in ts])
+    qd = np.array([ex(t)[1] for t in ts])
+    assert np.allclose(qs[0], w.q0) and np.allclose(qs[-1], w.q0)
+    # velocity is the derivative of position (finite differences), and stays under the URDF limits
+    assert np.allclose(np.gradient(qs, ts, axis=0)[5:-5], qd[5:-5], atol=2e-3)
+    assert np.abs(qd).max(axis=0).max() < 0.8 * c.arm.qd_limit.min() and ex.peak_velocity_ratio < 0.8
+    spread = []
+    for q in qs[::50]:
+        uv = w.camera.project(w.arm.markers(q))[0]  # the true camera sees every marker
+        assert np.all(w.camera.in_image(uv, 10.0))
+        corners = w.blade.corners() @ w.arm.knife_pose(q)[:3, :3].T + w.arm.knife_pose(q)[:3, 3]
+        # the blade stays well clear of the object's top (0.04 m; it starts 5 cm above it)
+        assert corners[:, 2].min() > 0.04 + 0.03
+        spread.append(w.arm.markers(q).mean(axis=0))
+    spread = np.ptp(np.array(spread), axis=0)
+    assert spread.max() > 0.08  # centimetres of motion, not a wiggle

@@ -169,6 +169,7 @@ class CameraEstimate:
         sd: standard deviations: ``position`` (m, camera centre, weakest direction),
             ``rotation`` (rad), ``focal`` (relative), ``principal`` (px), ``mount_position`` (m),
             ``mount_rotation`` (rad).
+        T_cam_static: pose of the static points' frame, if they were given.
     """
 
     K: Array
@@ -178,6 +179,7 @@ class CameraEstimate:
     n_frames: int
     n_points: int
     sd: dict[str, float]
+    T_cam_static: Array | None = None
 
     @property
     def T_world_cam(self) -> Array:
@@ -192,7 +194,9 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
                          T_flange_knife0: ArrayLike, image_size: tuple[int, int], *,
                          estimate_intrinsics: bool = True, estimate_mount: bool = True,
                          mount_prior: tuple[float, float] = (0.005, 0.05), noise_px: float = 0.3,
-                         min_frames: int = 8) -> CameraEstimate:
+                         min_frames: int = 8, static_points: ArrayLike | None = None,
+                         static_uv: ArrayLike | None = None, T_cam_static0: ArrayLike | None = None
+                         ) -> CameraEstimate:
     """Camera intrinsics and pose in the robot base (and the knife mount) from the knife markers.
 
     Args:
@@ -205,6 +209,10 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
         estimate_intrinsics: also estimate f and the principal point (else K0 is kept).
         estimate_mount: jointly estimate the mount (hand-eye), with a Gaussian prior of
             ``mount_prior`` = (sd position m, sd rotation rad) around ``T_flange_knife0``.
+        static_points, static_uv, T_cam_static0: optionally (l, 3) points fixed in a static
+            frame (the feature markers on the object at rest), their (G, l, 2) image points over
+            G frames and a guess of T_cam_static: their pose is estimated in the same fit
+            (``T_cam_static``), so the intrinsics are also constrained where the object is.
 
     The residual is the reprojection error in px, eq. (14)-(16). Raises CalibrationError with
     fewer than ``min_frames`` frames that see all markers, or points spanning too little.
@@ -249,30 +257,49 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
     r_cw, t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
 
     n_int = 3 if estimate_intrinsics else 0
-    n_mnt = 6 if estimate_mount else 0
+    i_cam = n_int
+    i_mnt = i_cam + 6
+    i_sta = i_mnt + (6 if estimate_mount else 0)
     r_fk0, t_fk0 = _T_rvec(Tfk0)
     sd_t, sd_r = mount_prior
     Yv = Y[vis]
+    use_static = static_points is not None and static_uv is not None
+    if use_static:
+        Ps = np.asarray(static_points, dtype=float)
+        Ys = np.asarray(static_uv, dtype=float).reshape(-1, len(Ps), 2)
+        vs = np.all(np.isfinite(Ys), axis=2)
+        Ps_all = np.broadcast_to(Ps, Ys.shape[:1] + Ps.shape)[vs]
+        try:
+            T_cs0 = estimate_object_pose(Kc, Ps_all, Ys[vs],
+                                         T_guess=None if T_cam_static0 is None else T_cam_static0).T_cam_obj
+        except CalibrationError:
+            use_static = False
 
-    def unpack(p: Array) -> tuple[Array, Array, Array]:
+    def unpack(p: Array) -> tuple[Array, Array, Array, Array | None]:
         if estimate_intrinsics:
             f, cx, cy = p[:3]
             K = np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
         else:
             K = K0
-        T_cw = rvec_T(p[n_int:n_int + 3], p[n_int + 3:n_int + 6])
-        Tfk = rvec_T(p[n_int + 6:n_int + 9], p[n_int + 9:n_int + 12]) if estimate_mount else Tfk0
-        return K, T_cw, Tfk
+        T_cw = rvec_T(p[i_cam:i_cam + 3], p[i_cam + 3:i_cam + 6])
+        Tfk = rvec_T(p[i_mnt:i_mnt + 3], p[i_mnt + 3:i_mnt + 6]) if estimate_mount else Tfk0
+        T_cs = rvec_T(p[i_sta:i_sta + 3], p[i_sta + 3:i_sta + 6]) if use_static else None
+        return K, T_cw, Tfk, T_cs
+
+    def proj(K: Array, Xc: Array) -> Array:
+        h = Xc @ K.T
+        return h[:, :2] / h[:, 2:3]
 
     def residual(p: Array) -> Array:
-        K, T_cw, Tfk = unpack(p)
+        K, T_cw, Tfk, T_cs = unpack(p)
         Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
-        h = Xc @ K.T
-        r = (h[:, :2] / h[:, 2:3] - Yv).ravel()
+        r = [(proj(K, Xc) - Yv).ravel()]
+        if use_static:
+            r.append((proj(K, Ps_all @ T_cs[:3, :3].T + T_cs[:3, 3]) - Ys[vs]).ravel())
         if estimate_mount:
-            prior = np.concatenate([(p[n_int + 6:n_int + 9] - r_fk0) / sd_r, (p[n_int + 9:] - t_fk0) / sd_t]) * noise_px
-            r = np.concatenate([r, prior])
-        return r
+            r.append(np.concatenate([(p[i_mnt:i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3:i_mnt + 6] - t_fk0) / sd_t])
+                     * noise_px)
+        return np.concatenate(r)
 
     p0 = []
     if estimate_intrinsics:
@@ -280,16 +307,17 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
     p0 += [*r_cw, *t_cw]
     if estimate_mount:
         p0 += [*r_fk0, *t_fk0]
+    if use_static:
+        p0 += [*np.concatenate(_T_rvec(T_cs0))]
     p0 = np.asarray(p0, dtype=float)
     sol = least_squares(residual, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
-    K, T_cw, Tfk = unpack(sol.x)
+    K, T_cw, Tfk, T_cs = unpack(sol.x)
     r_all = sol.fun
     n_pix = 2 * int(np.count_nonzero(vis))
     rms = float(np.sqrt(np.mean(r_all[:n_pix] ** 2)))
     cov = _cov(sol.jac, r_all, len(p0), noise_px)
     # camera centre c = -R^T t: its covariance from the pose block by the chain rule (numerically)
-    ip = n_int
-    idx = np.arange(ip, ip + 6)
+    idx = np.arange(i_cam, i_cam + 6)
 
     def centre(q: Array) -> Array:
         T = rvec_T(q[:3], q[3:])
@@ -302,12 +330,13 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
         d[j] = 1e-7
         Jc[:, j] = (centre(q0 + d) - centre(q0 - d)) / 2e-7
     C_pose = cov[np.ix_(idx, idx)]
+    im = np.arange(i_mnt, i_mnt + 6)
     sd = {
         "position": _max_sd(Jc @ C_pose @ Jc.T),
         "rotation": _max_sd(C_pose[:3, :3]),
         "focal": float(np.sqrt(max(cov[0, 0], 0.0)) / K[0, 0]) if estimate_intrinsics else 0.0,
         "principal": _max_sd(cov[1:3, 1:3]) if estimate_intrinsics else 0.0,
-        "mount_position": _max_sd(cov[-3:, -3:]) if estimate_mount else 0.0,
-        "mount_rotation": _max_sd(cov[-6:-3, -6:-3]) if estimate_mount else 0.0,
+        "mount_position": _max_sd(cov[np.ix_(im[3:], im[3:])]) if estimate_mount else 0.0,
+        "mount_rotation": _max_sd(cov[np.ix_(im[:3], im[:3])]) if estimate_mount else 0.0,
     }
-    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_full, int(np.count_nonzero(vis)), sd)
+    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_full, int(np.count_nonzero(vis)), sd, T_cs)

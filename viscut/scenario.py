@@ -299,7 +299,7 @@ class CalibrationSpec(_Block):
     object_rpy: Vec3 = (0.0, 0.0, 0.0)
     knife_xyz: Vec3 = (0.0, 0.0, 0.0)
     knife_rpy: Vec3 = (0.0, 0.0, 0.0)
-    excitation: Annotated[float, Field(ge=0, le=30)] = 3.0
+    excitation: Annotated[float, Field(ge=0, le=30)] = 4.5
     excite_above_px: NonNeg = 1.0
     max_reprojection_px: Pos = 1.5
     max_position_sd: Pos = 0.003

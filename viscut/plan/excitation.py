@@ -3,11 +3,13 @@
 Self-calibration of the camera against the arm needs the knife markers seen in many distinct
 poses spread over centimetres and tens of degrees (FIELD-NOTES: 30 poses over +-5 cm and
 +-20 deg pin the camera to about a millimetre; the approach alone, +-1 cm and +-3 deg, does
-not). The motion is planned from the encoders and the arm model only, never from the camera,
-so a rough calibration cannot make it go astray: knife poses offset from the initial one
-(translations up and sideways, rotations about the markers' centroid, so the blade's tip
-only rises), solved by inverse kinematics and joined in joint space by minimum-jerk segments
-that start and stop at rest. It ends back at the initial configuration and holds there.
+not). The motion is planned
+from the encoders and the arm model only, never from the camera's images, so a rough
+calibration cannot make it go astray: knife poses offset from the initial one (translations
+up, sideways and towards the camera, rotations about the markers' centroid, so the blade's
+tip rises and its heel dips 5 mm at most on the default rig), solved by inverse kinematics
+and joined in joint space by minimum-jerk segments that start and stop at rest. It ends back
+at the initial configuration and holds there.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..camera import Camera, project
 from ..geometry import make_T, rot_rpy
 from ..robot import Arm, IKError
 
@@ -22,15 +25,19 @@ Array = NDArray[np.float64]
 
 __all__ = ["ExcitationPlan", "EXCITATION_OFFSETS"]
 
-#: (dx, dy, dz) m in the world, (rx, ry, rz) rad about the world axes through the markers'
-#: centroid: the knife poses visited, relative to the initial one.
+#: The knife poses visited, relative to the initial one: (a, b, c) m along the image's
+#: horizontal towards the image centre, horizontally towards the camera, and up; then
+#: (rx, ry, rz) rad about the world axes through the markers' centroid. Moving towards the
+#: camera spreads the markers in depth, which is what separates the focal length from the
+#: camera's distance (with 0.5 px marker noise, 6 seeds, default rig: camera 0.5 mm / 0.13 deg
+#: and focal 0.07 % against 2-2.8 mm / 0.3 deg and 0.3-0.5 % for moves in a horizontal plane).
 EXCITATION_OFFSETS = np.array([
-    [0.045, 0.000, 0.010, 0.00, 0.00, 0.35],
-    [-0.040, 0.025, 0.035, 0.30, 0.00, 0.00],
-    [0.000, -0.030, 0.045, 0.00, 0.30, -0.25],
-    [0.035, 0.030, 0.005, -0.25, -0.25, 0.00],
-    [-0.035, -0.020, 0.025, 0.00, 0.30, 0.30],
-    [0.020, 0.000, 0.040, 0.25, -0.20, -0.30],
+    [0.07, 0.12, 0.00, 0.00, 0.00, 0.42],
+    [-0.02, 0.03, 0.03, 0.36, 0.00, 0.00],
+    [0.10, 0.07, 0.01, 0.00, 0.36, -0.30],
+    [0.02, 0.14, 0.04, -0.30, -0.30, 0.00],
+    [0.10, -0.02, 0.00, 0.00, 0.36, 0.36],
+    [0.05, 0.09, 0.02, 0.30, -0.24, -0.36],
 ])
 
 
@@ -38,33 +45,65 @@ class ExcitationPlan:
     """Joint trajectory q_d(t), qd_d(t), qdd_d(t) through the excitation poses over
     [t0, t0 + duration - hold], then holding q0 until t0 + duration.
 
-    Poses that inverse kinematics cannot reach within the joint limits are visited at half,
-    then a quarter of their offset, or dropped.
+    ``camera`` (the believed one) orients the offsets (towards the image centre and the camera)
+    and rejects poses whose markers it would not see ``margin_px`` inside the image. Poses that
+    inverse kinematics cannot reach within the joint limits, or that would leave the view, are
+    visited at half, then a quarter of their offset, or dropped. Segment durations are
+    proportional to the largest joint-velocity ratio each needs, so no segment is faster than
+    the others require.
     """
 
     def __init__(self, arm: Arm, q0: ArrayLike, t0: float, duration: float, hold: float = 0.3,
-                 offsets: ArrayLike = EXCITATION_OFFSETS):
+                 offsets: ArrayLike = EXCITATION_OFFSETS, camera: Camera | None = None, margin_px: float = 40.0):
         q0 = np.asarray(q0, dtype=float)
         T0 = arm.knife_pose(q0)
-        c = arm.markers(q0).mean(axis=0)
+        X0 = arm.markers(q0)
+        c = X0.mean(axis=0)
+        right, toward = np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
+        if camera is not None:
+            Rwc = camera.T_world_cam[:3, :3]
+            h = np.array([Rwc[0, 0], Rwc[1, 0], 0.0])
+            if np.linalg.norm(h) > 1e-6:
+                right = h / np.linalg.norm(h)
+            tw = -np.array([Rwc[0, 2], Rwc[1, 2], 0.0])
+            if np.linalg.norm(tw) > 1e-6:
+                toward = tw / np.linalg.norm(tw)
+            uv, _ = project(camera.M(), X0, on_behind="nan")
+            if np.all(np.isfinite(uv)) and uv[:, 0].mean() > camera.K[0, 2]:
+                right = -right  # the knife is right of the centre: move it left
+
+        def sees(q: Array) -> bool:
+            if camera is None:
+                return True
+            uv, _ = project(camera.M(), arm.markers(q), on_behind="nan")
+            return bool(np.all(np.isfinite(uv)) and np.all(camera.in_image(uv, margin_px)))
+
         qs = [q0]
         for off in np.asarray(offsets, dtype=float):
             for scale in (1.0, 0.5, 0.25):
                 o = scale * off
                 R = rot_rpy(*o[3:])
-                T = make_T(R, R @ (T0[:3, 3] - c) + c + o[:3])
+                d = o[0] * right + o[1] * toward + np.array([0.0, 0.0, o[2]])
+                T = make_T(R, R @ (T0[:3, 3] - c) + c + d)
                 T[:3, :3] = R @ T0[:3, :3]
                 try:
-                    qs.append(arm.ik(T, qs[-1], tol=1e-7))
-                    break
+                    q = arm.ik(T, qs[-1], tol=1e-7)
                 except IKError:
                     continue
+                if sees(q):
+                    qs.append(q)
+                    break
         qs.append(q0)
         self.q = np.array(qs)
         self.t0 = float(t0)
         self.t_motion = max(float(duration) - hold, 1e-3)
         self.t_end = self.t0 + float(duration)
-        self.seg = self.t_motion / (len(self.q) - 1)
+        need = np.array([np.max(np.abs(b - a) / arm.qd_limit) for a, b in zip(self.q[:-1], self.q[1:])])
+        need = np.maximum(need, 1e-9)
+        self.seg = self.t_motion * need / need.sum()
+        self.knots = self.t0 + np.concatenate([[0.0], np.cumsum(self.seg)])
+        #: peak joint speed of the motion as a fraction of the URDF limits (min-jerk: 1.875 x mean)
+        self.peak_velocity_ratio = float(1.875 * need.sum() / self.t_motion) if len(need) else 0.0
 
     @property
     def motion_end(self) -> float:
@@ -73,16 +112,16 @@ class ExcitationPlan:
 
     def __call__(self, t: float) -> tuple[Array, Array, Array]:
         """(q_d, qd_d, qdd_d) at time t."""
-        u = (t - self.t0) / self.seg
-        n = len(self.q) - 1
-        if u <= 0.0:
-            return self.q[0].copy(), np.zeros_like(self.q[0]), np.zeros_like(self.q[0])
-        if u >= n:
-            return self.q[-1].copy(), np.zeros_like(self.q[0]), np.zeros_like(self.q[0])
-        i = int(u)
-        s = u - i
+        z = np.zeros_like(self.q[0])
+        if t <= self.t0 or len(self.seg) == 0:
+            return self.q[0].copy(), z, z.copy()
+        if t >= self.knots[-1]:
+            return self.q[-1].copy(), z, z.copy()
+        i = min(int(np.searchsorted(self.knots, t, side="right")) - 1, len(self.seg) - 1)
+        T = self.seg[i]
+        s = (t - self.knots[i]) / T
         dq = self.q[i + 1] - self.q[i]
         b = s**3 * (10 - 15 * s + 6 * s * s)
-        bd = 30 * s**2 * (1 - s) ** 2 / self.seg
-        bdd = (60 * s - 180 * s**2 + 120 * s**3) / self.seg**2
+        bd = 30 * s**2 * (1 - s) ** 2 / T
+        bdd = (60 * s - 180 * s**2 + 120 * s**3) / T**2
         return self.q[i] + b * dq, bd * dq, bdd * dq

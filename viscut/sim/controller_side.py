@@ -252,7 +252,7 @@ class ControllerSide:
             return
         if not (self.calibration_reprojection_px <= c.excite_above_px):  # NaN (not seen) excites too
             self.phases = c.phases.shifted(t + c.excitation)
-            self.excitation = ExcitationPlan(self.arm, q, t, c.excitation)
+            self.excitation = ExcitationPlan(self.arm, q, t, c.excitation, camera=self.camera)
             self.excited = True
 
     def _start_visual(self, t: float, q: Array) -> None:
