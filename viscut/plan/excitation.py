@@ -3,9 +3,8 @@
 Self-calibration of the camera against the arm needs the knife markers seen in many distinct
 poses spread over centimetres and tens of degrees (FIELD-NOTES: 30 poses over +-5 cm and
 +-20 deg pin the camera to about a millimetre; the approach alone, +-1 cm and +-3 deg, does
-not). The motion is planned
-from the encoders and the arm model only, never from the camera's images, so a rough
-calibration cannot make it go astray: knife poses offset from the initial one (translations
+not). The motion is planned from the encoders and the arm model only, never from the
+camera's images, so a rough calibration cannot make it go astray: knife poses offset from the initial one (translations
 up, sideways and towards the camera, rotations about the markers' centroid, so the blade's
 tip rises and its heel dips 5 mm at most on the default rig), solved by inverse kinematics
 and joined in joint space by minimum-jerk segments that start and stop at rest. It ends back
