@@ -184,7 +184,12 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
     report.write_metrics(m, out / "metrics.json")
     report.write_timeseries(rec, out / "timeseries.csv")
     if plots:
-        report.write_plots(rec, out)
+        try:
+            report.write_plots(rec, out)
+        except Exception as exc:  # a run that ended early may not have what every plot needs
+            if m["status"] == "completed":
+                raise
+            print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
     if logger is not None:
         logger.finish(rec)
     return m
@@ -254,7 +259,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     for col in ("red", "green"):
         blobs = d.blobs.get(col, [])
         rej = d.rejected.get(col, {})
-        print(f"{col}: {len(blobs)} found (rejected: {rej.get('area', 0)} by area, {rej.get('shape', 0)} by shape)")
+        print(f"{col}: {len(blobs)} found (rejected: {rej.get('area', 0)} by area, {rej.get('shape', 0)} by shape, "
+              f"{rej.get('size', 0)} by size against the others)")
         for i, b in enumerate(blobs):
             print(f"  {i}: u = {b.u:8.2f} px  v = {b.v:8.2f} px  area {b.area:5.0f} px  elongation {b.elongation:.2f}")
     return 0

@@ -16,7 +16,7 @@ metrics.json keys (stable; documented in README):
 * ``planner``: ``compensate_deformation``, ``replans``
 * ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``,
   ``overlap_frames`` (frames in which predicted marker discs overlapped, so those markers
-  were treated as missing)
+  were treated as missing), ``longest_blind_s`` (longest time without any knife marker seen)
 * ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
 * ``calibration``: ``mode``, ``excitation_s``, ``initial_reprojection_px``,
   ``camera_reprojection_px``, ``object_reprojection_px`` and the controller's final estimates
@@ -110,7 +110,8 @@ def metrics(rec) -> dict[str, Any]:
         "vision": {"identity_swaps": int(rec.swaps),
                    "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
                    "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
-                   "overlap_frames": int(c.hidden_frames)},
+                   "overlap_frames": int(c.hidden_frames),
+                   "longest_blind_s": float(c.longest_blind)},
         "object": {"springs_cut": int(rec.springs_cut), "solves_unconverged": int(rec.solve_unconverged),
                    "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
         "calibration": rec.calibration,
@@ -149,10 +150,9 @@ def write_timeseries(rec, path: Path) -> None:
     ex = _ffill(rec.t_vis, np.asarray(rec.excitation), t)
     fe = _ffill(rec.t_vis, np.asarray([np.mean(f) for f in rec.feat_err]), t)
     fo = _ffill(rec.t_obj, np.asarray(rec.force).reshape(-1, 3), t)
-    t_cut = [tt for tt, ph in zip(rec.t_obj, _phases_at(rec, rec.t_obj)) if ph == "cut"]
-    dep = _ffill(t_cut, np.asarray(rec.cut_depth), t)
-    dev = _ffill(t_cut, np.asarray(rec.cut_dev), t)
-    incut = np.array([p == "cut" for p in rec.phase])
+    dep = _ffill(rec.cut_t, np.asarray(rec.cut_depth), t)
+    dev = _ffill(rec.cut_t, np.asarray(rec.cut_dev), t)
+    incut = np.array([p == "cut" for p in rec.phase], dtype=bool)
     dep[~incut] = np.nan
     dev[~incut] = np.nan
     header = (["t", "phase"] + [f"y_{n}" for n in names] + [f"yd_{n}" for n in names] + [f"err_{n}" for n in names]
@@ -168,10 +168,6 @@ def write_timeseries(rec, path: Path) -> None:
                                          dep[k], dev[k])]
             row.append(int(rec.tau_sat[k]))
             wr.writerow(row)
-
-
-def _phases_at(rec, times) -> list[str]:
-    return [rec.phases.phase(float(tt)) for tt in times]
 
 
 def write_plots(rec, out: Path) -> list[Path]:

@@ -45,6 +45,15 @@ def urdf_path(model: str) -> Path:
     if p.suffix == ".urdf":
         if not p.is_file():
             raise FileNotFoundError(f"robot.model: URDF file not found: {p}")
+        # check the XML before Pinocchio's parser sees it (which prints C++ errors to stderr)
+        import xml.etree.ElementTree as ET
+
+        try:
+            root = ET.parse(p).getroot()
+        except (ET.ParseError, OSError, UnicodeDecodeError) as e:
+            raise ValueError(f"robot.model: {p}: not a URDF (not XML: {e})") from None
+        if root.tag != "robot":
+            raise ValueError(f"robot.model: {p}: not a URDF (root element <{root.tag}>, expected <robot>)")
         return p
     rel = Path("cmeel.prefix/share/example-robot-data/robots/ur_description/urdf") / f"{model}_robot.urdf"
     for base in sys.path:

@@ -111,6 +111,9 @@ class ObjectSpec(_Block):
     fracture_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
     markers: Markers = Markers()
+    #: refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has
+    #: half a million nodes and would not finish); raise it to run a finer mesh anyway
+    max_nodes: Annotated[int, Field(ge=8)] = 60000
 
     @model_validator(mode="after")
     def _supported(self) -> "ObjectSpec":
@@ -142,6 +145,11 @@ class PathSpec(_Block):
     def _enough_points(self) -> "PathSpec":
         if len(self.points) < 2:
             raise ValueError("points: needs at least 2 control points")
+        for i in range(1, len(self.points)):
+            (x0, y0), (x1, y1) = self.points[i - 1], self.points[i]
+            if (x1 - x0) ** 2 + (y1 - y0) ** 2 < 1e-10:
+                raise ValueError(f"points[{i}]: repeats points[{i - 1}] ({x1}, {y1}); consecutive control "
+                                 "points must differ (by 10 um at least)")
         return self
 
 
@@ -245,6 +253,11 @@ class ControllerSpec(_Block):
     k2: NonNeg = 1e-5
     ki: NonNeg = 20.0
     damping: NonNeg = 1e-4
+    #: with no knife marker seen for longer than this (s) during plunge or cut, the knife is
+    #: withdrawn along the blade's up direction and the run stops ("vision lost")
+    max_blind: Pos = 0.5
+    #: torques saturated for longer than this (s) without a break stop the run the same way
+    max_saturated: Pos = 0.25
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 

@@ -22,7 +22,7 @@ from ..robot import Arm, IKError
 
 Array = NDArray[np.float64]
 
-__all__ = ["ExcitationPlan", "EXCITATION_OFFSETS"]
+__all__ = ["ExcitationPlan", "JointPath", "EXCITATION_OFFSETS"]
 
 #: The knife poses visited, relative to the initial one: (a, b, c) m along the image's
 #: horizontal towards the image centre, horizontally towards the camera, and up; then
@@ -40,7 +40,47 @@ EXCITATION_OFFSETS = np.array([
 ])
 
 
-class ExcitationPlan:
+class JointPath:
+    """Joint trajectory q_d(t), qd_d(t), qdd_d(t) through joint waypoints ``qs`` (k, nq) by
+    minimum-jerk segments starting at ``t0`` and lasting ``t_motion`` in all, then holding the
+    last waypoint. Segment durations are proportional to the largest joint-velocity ratio
+    (against ``qd_limit``) each needs."""
+
+    def __init__(self, qs: ArrayLike, t0: float, t_motion: float, qd_limit: ArrayLike):
+        self.q = np.asarray(qs, dtype=float)
+        self.t0 = float(t0)
+        self.t_motion = max(float(t_motion), 1e-3)
+        lim = np.asarray(qd_limit, dtype=float)
+        need = np.array([np.max(np.abs(b - a) / lim) for a, b in zip(self.q[:-1], self.q[1:])])
+        need = np.maximum(need, 1e-9)
+        self.seg = self.t_motion * need / need.sum() if len(need) else need
+        self.knots = self.t0 + np.concatenate([[0.0], np.cumsum(self.seg)])
+        #: peak joint speed as a fraction of the limits (min-jerk: 1.875 x the mean)
+        self.peak_velocity_ratio = float(1.875 * need.sum() / self.t_motion) if len(need) else 0.0
+
+    @property
+    def motion_end(self) -> float:
+        """Time at which the motion is over (the last waypoint is held from then on)."""
+        return self.t0 + self.t_motion
+
+    def __call__(self, t: float) -> tuple[Array, Array, Array]:
+        """(q_d, qd_d, qdd_d) at time t."""
+        z = np.zeros_like(self.q[0])
+        if t <= self.t0 or len(self.seg) == 0:
+            return self.q[0].copy(), z, z.copy()
+        if t >= self.knots[-1]:
+            return self.q[-1].copy(), z, z.copy()
+        i = min(int(np.searchsorted(self.knots, t, side="right")) - 1, len(self.seg) - 1)
+        T = self.seg[i]
+        s = (t - self.knots[i]) / T
+        dq = self.q[i + 1] - self.q[i]
+        b = s**3 * (10 - 15 * s + 6 * s * s)
+        bd = 30 * s**2 * (1 - s) ** 2 / T
+        bdd = (60 * s - 180 * s**2 + 120 * s**3) / T**2
+        return self.q[i] + b * dq, bd * dq, bdd * dq
+
+
+class ExcitationPlan(JointPath):
     """Joint trajectory q_d(t), qd_d(t), qdd_d(t) through the excitation poses over
     [t0, t0 + duration - hold], then holding q0 until t0 + duration.
 
@@ -93,34 +133,5 @@ class ExcitationPlan:
                     qs.append(q)
                     break
         qs.append(q0)
-        self.q = np.array(qs)
-        self.t0 = float(t0)
-        self.t_motion = max(float(duration) - hold, 1e-3)
+        super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
         self.t_end = self.t0 + float(duration)
-        need = np.array([np.max(np.abs(b - a) / arm.qd_limit) for a, b in zip(self.q[:-1], self.q[1:])])
-        need = np.maximum(need, 1e-9)
-        self.seg = self.t_motion * need / need.sum()
-        self.knots = self.t0 + np.concatenate([[0.0], np.cumsum(self.seg)])
-        #: peak joint speed of the motion as a fraction of the URDF limits (min-jerk: 1.875 x mean)
-        self.peak_velocity_ratio = float(1.875 * need.sum() / self.t_motion) if len(need) else 0.0
-
-    @property
-    def motion_end(self) -> float:
-        """Time at which the motion is over (the arm holds q0 from then on)."""
-        return self.t0 + self.t_motion
-
-    def __call__(self, t: float) -> tuple[Array, Array, Array]:
-        """(q_d, qd_d, qdd_d) at time t."""
-        z = np.zeros_like(self.q[0])
-        if t <= self.t0 or len(self.seg) == 0:
-            return self.q[0].copy(), z, z.copy()
-        if t >= self.knots[-1]:
-            return self.q[-1].copy(), z, z.copy()
-        i = min(int(np.searchsorted(self.knots, t, side="right")) - 1, len(self.seg) - 1)
-        T = self.seg[i]
-        s = (t - self.knots[i]) / T
-        dq = self.q[i + 1] - self.q[i]
-        b = s**3 * (10 - 15 * s + 6 * s * s)
-        bd = 30 * s**2 * (1 - s) ** 2 / T
-        bdd = (60 * s - 180 * s**2 + 120 * s**3) / T**2
-        return self.q[i] + b * dq, bd * dq, bdd * dq

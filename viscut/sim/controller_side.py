@@ -54,7 +54,7 @@ from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserv
 from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from ..geometry import inv_T
 from ..plan import PathPrediction, Planner
-from ..plan.excitation import ExcitationPlan
+from ..plan.excitation import ExcitationPlan, JointPath
 from ..predict import DeformationPredictor
 from ..robot import Arm
 from ..vision.markers import DetectorConfig, Tracker, align_predictions, detect, overlapping
@@ -100,6 +100,16 @@ class ControllerSide:
         self.calibration_reprojection_px = float("nan")  # knife markers through the belief, first frame
         self.excited = False
         self.stop_reason: str | None = None
+        # safe stop (issue #15): no knife marker seen for max_blind s in plunge or cut, or the
+        # torques saturated for max_saturated s: withdraw along the blade's up direction, stop
+        self.max_blind = float(c.controller.max_blind)
+        self.max_saturated = float(c.controller.max_saturated)
+        self._last_knife_seen: float | None = None
+        self._t_first: float | None = None
+        self.longest_blind = 0.0
+        self._sat_since: float | None = None
+        self.safe_stop: JointPath | None = None
+        self._safe_reason = ""
         g = c.controller
         self.gains = ControllerGains(g.lambda_, g.kappa, g.k2, g.ki, damping=g.damping)
         self.ctl: VisualTrackingController | None = None
@@ -303,6 +313,7 @@ class ControllerSide:
         fuv[~fvis] = np.nan
         self.hidden_frames += int(hidden.any())
         self.obs.measure(t, q, np.where(kvis[:, None], kuv, 0.0), kvis)
+        self._watch_vision(t, q, bool(kvis.any()))
         if calibrating:
             if self.camera_estimate is None and self.stop_reason is None:
                 self._calib_T.append(self.arm.flange_pose(q))
@@ -332,12 +343,48 @@ class ControllerSide:
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
 
     def phase(self, t: float) -> str:
-        """The controller's phase at time t (its schedule, after any calibration motion)."""
+        """The controller's phase at time t (its schedule, after any calibration motion;
+        ``"withdraw"`` once a safe stop has begun)."""
+        if self.safe_stop is not None and t >= self.safe_stop.t0:
+            return "withdraw"
         return self.phases.phase(t)
+
+    def _watch_vision(self, t: float, q: Array, seen: bool) -> None:
+        """Blind time: since the last frame that showed a knife marker (or since the first
+        frame); past ``max_blind`` in plunge or cut, the safe stop."""
+        if self._t_first is None:
+            self._t_first = t
+        if seen:
+            self._last_knife_seen = t
+        ref = self._last_knife_seen if self._last_knife_seen is not None else self._t_first
+        blind = t - ref
+        self.longest_blind = max(self.longest_blind, blind)
+        if blind > self.max_blind and self.phase(t) in ("plunge", "cut"):
+            self._begin_safe_stop(t, q, f"vision lost at t = {t:.3f} s (no knife marker seen for {blind:.2f} s)")
+
+    def _begin_safe_stop(self, t: float, q: Array, reason: str) -> None:
+        """Withdraw the knife along the blade's up direction (from the encoders only: the
+        camera may be what failed) by the cut depth plus the hover clearance, then stop."""
+        if self.safe_stop is not None:
+            return
+        T = self.arm.knife_pose(q)
+        T_up = T.copy()
+        T_up[:3, 3] += (self.c.depth + self.phases.clearance) * T[:3, 2]
+        try:
+            q_up = self.arm.ik(T_up, q, tol=1e-7)
+        except Exception:  # unreachable: hold where it is (the stop still happens)
+            q_up = np.asarray(q, dtype=float).copy()
+        self.safe_stop = JointPath([q, q_up], t, 1.0, self.arm.qd_limit)
+        self._safe_reason = reason
 
     def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
         """Torque for this control period; also returns y_d (6,) (NaN during the calibration
         motion, which tracks a joint trajectory)."""
+        if self.safe_stop is not None:
+            out = self.joint.step(q, qd, *self.safe_stop(t))
+            if t >= self.safe_stop.motion_end + 0.2 and self.stop_reason is None:
+                self.stop_reason = self._safe_reason + "; knife withdrawn"
+            return out, np.full(6, np.nan)
         if self.planner is None:
             if self.excitation is None:
                 raise RuntimeError("control before the first camera frame")
@@ -347,4 +394,11 @@ class ControllerSide:
             raise RuntimeError("control before the first camera frame")
         y, yd = self.obs.estimate(q, qd)
         y_d, yd_d, ydd_d = self.planner(t)
-        return self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt), y_d
+        out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt)
+        if out.saturated:
+            self._sat_since = t if self._sat_since is None else self._sat_since
+            if t - self._sat_since > self.max_saturated:
+                self._begin_safe_stop(t, q, f"torques saturated for {t - self._sat_since:.2f} s at t = {t:.3f} s")
+        else:
+            self._sat_since = None
+        return out, y_d

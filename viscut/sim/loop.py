@@ -51,6 +51,7 @@ class RunRecord:
     # per object update
     t_obj: list = field(default_factory=list)
     force: list = field(default_factory=list)
+    cut_t: list = field(default_factory=list)  # times of the cut measurements
     cut_depth: list = field(default_factory=list)
     cut_dev: list = field(default_factory=list)
     cut_s: list = field(default_factory=list)
@@ -161,6 +162,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.force.append(f_w.copy())
                 if phase == "cut":
                     cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy, plant_obj.intact_tets())
+                    rec.cut_t.append(t)
                     rec.cut_depth.append(cs.depth)
                     rec.cut_dev.append(cs.deviation)
                     rec.cut_s.append(cs.arclength)
@@ -206,6 +208,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     break
             if k % n_ctl == 0:
                 out, y_d = ctrl.control(t, q_enc, qd_enc)
+                if ctrl.stop_reason is not None:  # a safe stop has brought the knife out
+                    rec.status = f"stopped: {ctrl.stop_reason}"
+                    break
                 tau = out.tau
                 rec.t.append(t)
                 rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
@@ -224,9 +229,16 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     except ArmStopped as e:
         rec.status = f"stopped: {e}"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
+    except Exception as e:  # anything else ends the run as failed, keeping what it recorded
+        msg = " ".join(str(e).split()) or "(no message)"
+        rec.status = f"failed: {type(e).__name__}: {msg[:300]} at t = {k * dt:.3f} s"
+        rec.sim_time = rec.t[-1] if rec.t else 0.0
     rec.wall_time = time.perf_counter() - wall0
     rec.phases = ctrl.phases
-    rec.calibration = calibration_errors(w, ctrl)
+    try:
+        rec.calibration = calibration_errors(w, ctrl)
+    except Exception:  # a failed run may not have the estimates to compare
+        rec.calibration = {"mode": ctrl.c.calibration_mode}
     if tty:
         _progress(rec.sim_time, T_end, rec.wall_time)
         sys.stderr.write("\n")

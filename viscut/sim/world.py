@@ -27,7 +27,7 @@ from ..mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points,
 from ..plan import CardinalSpline, Phases, chord_parameter, knife_pose
 from ..robot import Arm, IKError
 from ..errors import RunFailed
-from ..scenario import CalibrationSpec, ControllerSpec, EstimatorSpec, PlannerSpec, Scenario
+from ..scenario import CalibrationSpec, ControllerSpec, EstimatorSpec, PlannerSpec, Scenario, ScenarioError
 
 Array = NDArray[np.float64]
 
@@ -169,16 +169,24 @@ def scenario_calibration(s: Scenario) -> tuple[Calibration, Calibration]:
 
 def build_world(s: Scenario) -> World:
     """Geometry, camera, arm and initial configuration for scenario ``s``."""
+    from .preflight import motion_problems, static_problems
+
+    problems = static_problems(s)
+    if problems:
+        raise ScenarioError(problems)
     o = s.object
     try:
         mesh = load_mesh(o.mesh_file, o.density, o.fixed) if o.mesh_file else box_mesh(o.size, o.spacing, o.density, o.fixed)
-    except (OSError, ValueError) as e:
-        raise RunFailed(f"object mesh: {e}") from e
+    except FileNotFoundError:
+        raise ScenarioError([f"object.mesh_file: {o.mesh_file}: no such file"]) from None
+    except Exception as e:  # meshio raises its own ReadError, or anything a foreign file provokes
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ScenarioError([f"object.mesh_file: {o.mesh_file}: not a tetrahedral mesh viscut can read ({msg})"]) from None
     truth, belief = scenario_calibration(s)
     cam, T_wo, T_fk = truth.camera, truth.T_world_obj, truth.T_flange_knife
     k = s.knife
     T_wb = make_T(rot_rpy(*s.robot.base.rpy), s.robot.base.xyz)
-    arm = Arm(s.robot.model, T_fk, k.markers, s.robot.flange_frame, T_wb)
+    arm = _arm(s, T_fk, T_wb)
     blade = Blade(k.length, k.height)
     path, L = _path(s, mesh.top_z)
     dense = path(np.linspace(0.0, L, 400))[:, :2]
@@ -187,7 +195,7 @@ def build_world(s: Scenario) -> World:
     try:
         traj = embed_top(mesh, path(sig)[:, :2])
     except ValueError as e:
-        raise RunFailed(f"path: {e}") from e
+        raise ScenarioError([f"path.points: {e}"]) from None
     m = o.markers
     if m.layout == "zigzag":
         ss = L * (np.arange(m.count) + 0.5) / m.count
@@ -204,31 +212,50 @@ def build_world(s: Scenario) -> World:
         fe = embed_points(mesh, feat)
         fs = embed_top(mesh, xy)
     except ValueError as e:
-        raise RunFailed(f"object.markers: {e}") from e
+        raise ScenarioError([f"object.markers: {e}"]) from None
     ph = Phases(s.path.approach, s.path.plunge, s.path.duration, s.path.withdraw)
     # initial knife pose: above the path start, hover clearance plus 3 cm
     T_start = knife_pose(path(0.0), path(0.0, 1), [0.0, 0.0, 1.0], -(ph.clearance + 0.03))
     if s.robot.q0:
         q0 = np.asarray(s.robot.q0, dtype=float)
         if q0.shape != (arm.nq,):
-            raise RunFailed(f"robot.q0: needs {arm.nq} joint values, got {len(q0)}")
+            raise ScenarioError([f"robot.q0: needs {arm.nq} joint values, got {len(q0)}"])
         T0 = np.linalg.inv(T_wo) @ arm.knife_pose(q0)
     else:
         seed = Q_SEED if arm.nq == 6 else np.zeros(arm.nq)
         try:
             q0 = arm.ik(T_wo @ T_start, seed)
         except IKError as e:
-            raise RunFailed(f"robot.q0: cannot place the knife above the path start: {e}") from e
+            raise ScenarioError([f"robot.q0: cannot place the knife above the path start: {e}"]) from None
         T0 = T_start
     cal = s.calibration
     setup = ControllerSetup(
         mesh, blade, path, sig, traj, feat, fe, ph, s.path.depth, belief.camera, belief.T_world_obj,
-        Arm(s.robot.model, belief.T_flange_knife, k.markers, s.robot.flange_frame, T_wb),
+        arm.with_mount(belief.T_flange_knife),
         o.stiffness, o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
         s.rates.vision_hz, cal.mode, cal.excitation, cal.excite_above_px, cal.max_reprojection_px,
         cal.max_position_sd, cal.max_rotation_sd)
-    return World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
-                 setup)
+    w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
+              setup)
+    problems = motion_problems(w)
+    if problems:
+        raise ScenarioError(problems)
+    return w
+
+
+def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
+    """The arm of ``s``; a URDF that is missing or not one is bad input (names the file)."""
+    try:
+        return Arm(s.robot.model, T_fk, s.knife.markers, s.robot.flange_frame, T_wb)
+    except FileNotFoundError as e:
+        raise ScenarioError([str(e)]) from None
+    except ValueError as e:
+        msg = " ".join(str(e).split())
+        raise ScenarioError([msg if msg.startswith("robot.") else
+                             f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg[:200]})"]) from None
+    except Exception as e:  # Pinocchio's parser raises RuntimeError (or worse) on a file that is not URDF
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise ScenarioError([f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg[:200]})"]) from None
 
 
 def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:

@@ -65,7 +65,7 @@ GREEN = ColourRange("green", ((40, 88),), (120, 255), (35, 255))
 @dataclass(frozen=True)
 class DetectorConfig:
     """Blob acceptance: area (px) range, minimum fill of the moment ellipse, maximum
-    elongation (ratio of the ellipse axes)."""
+    elongation (ratio of the ellipse axes), size consistency within a colour."""
 
     colours: tuple[ColourRange, ...] = (RED, GREEN)
     min_area: float = 6.0
@@ -73,6 +73,9 @@ class DetectorConfig:
     min_fill: float = 0.6
     max_elongation: float = 6.0
     refine: bool = True
+    #: with 3 or more blobs of a colour, blobs whose area is more than this factor above or
+    #: below the colour's median area are not markers (a red object in view, a merged blob)
+    size_ratio: float = 4.0
 
 
 @dataclass(frozen=True)
@@ -160,7 +163,7 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
     # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
     bx, by, bw, bh = cv2.boundingRect(mask)
     blobs: dict[str, list[Blob]] = {c.name: [] for c in config.colours}
-    rejected: dict[str, dict[str, int]] = {c.name: {"area": 0, "shape": 0} for c in config.colours}
+    rejected: dict[str, dict[str, int]] = {c.name: {"area": 0, "shape": 0, "size": 0} for c in config.colours}
     if bw == 0 or bh == 0:
         return Detections(blobs, rejected)
     n, lab_c, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
@@ -196,6 +199,12 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
             if r is not None:
                 u, v = r
         blobs[name].append(Blob(u, v, float(area), elong))
+    for name, bl in blobs.items():  # size consistency: markers of one colour have similar areas
+        if len(bl) >= 3:
+            med = float(np.median([b.area for b in bl]))
+            keep = [b for b in bl if med / config.size_ratio <= b.area <= med * config.size_ratio]
+            rejected[name]["size"] += len(bl) - len(keep)
+            blobs[name] = keep
     return Detections(blobs, rejected)
 
 

@@ -1,0 +1,176 @@
+"""Every input gets an answer, every failure keeps its data, the controller stops safely
+(issue #15)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from viscut.cli import main
+
+from test_loop import SHORT, load, run_cli, sets
+
+
+@pytest.mark.parametrize("setting, field", [
+    ("object.spacing=0.5", "object.spacing"),
+    ("object.spacing=0.001", "object.spacing"),
+    ("path.points=[[0,0],[0,0]]", "path.points[1]"),
+    ("camera.look_at=[0,0,5]", "camera:"),
+    ("camera.position=[0.45,0,0.02]", "camera.up"),
+    ('robot.model="/nonexistent.urdf"', "robot.model"),
+    ('object.mesh_file="/etc/passwd"', "object.mesh_file: /etc/passwd"),
+    ("path.duration=0.6", "path.duration"),
+])
+def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
+    t0 = time.perf_counter()
+    code = main(["run", "--no-video", "--out", str(tmp_path / "x"), "--set", setting])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"scenario error: {field}"), err
+    assert "Traceback" not in err
+    assert not (tmp_path / "x" / "metrics.json").exists()
+    assert time.perf_counter() - t0 < 30.0
+
+
+def test_a_file_that_is_not_a_urdf_names_the_file(tmp_path, capsys):
+    bad = tmp_path / "arm.urdf"
+    bad.write_text("this is not xml\n")
+    code = main(["scenario", "show", "--set", f'robot.model="{bad}"'])
+    assert code == 0  # the schema alone accepts a path...
+    code = main(["render", "--out", str(tmp_path / "a.png"), "--set", f'robot.model="{bad}"'])
+    err = capsys.readouterr().err
+    assert code == 2 and f"robot.model: {bad}" in err and "Traceback" not in err  # ...the model does not
+
+
+def test_failure_mid_run_keeps_what_was_recorded(tmp_path, monkeypatch):
+    from viscut.cli import run_to_folder
+    from viscut.scenario import apply_overrides, default_scenario, parse_set
+    from viscut.sim import controller_side
+
+    calls = {"n": 0}
+    orig = controller_side.ControllerSide.on_frame
+
+    def flaky(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise np.linalg.LinAlgError("injected failure")
+        return orig(self, *a, **k)
+
+    monkeypatch.setattr(controller_side.ControllerSide, "on_frame", flaky)
+    s = apply_overrides(default_scenario("exact"), parse_set(SHORT))
+    m = run_to_folder(s, tmp_path, video=False, progress=False)
+    assert m["status"].startswith("failed: LinAlgError: injected failure at t = 0.6")
+    assert json.loads((tmp_path / "metrics.json").read_text())["status"] == m["status"]
+    ts = np.genfromtxt(tmp_path / "timeseries.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert 500 < len(ts) < 700  # 0.6 s at 1 kHz: everything up to the failure
+    assert (tmp_path / "image_errors.png").is_file()
+
+
+def test_failure_mid_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
+    from viscut.sim import controller_side
+
+    def broken(self, *a, **k):
+        raise RuntimeError("camera driver gone")
+
+    monkeypatch.setattr(controller_side.ControllerSide, "control", broken)
+    code = main(["run", "--no-video", "--preset", "exact", "--out", str(tmp_path / "f"), *sets()])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert [ln for ln in err.splitlines() if ln.startswith("run failed")] == [
+        f"run failed: failed: RuntimeError: camera driver gone at t = 0.000 s (what was recorded is in {tmp_path / 'f'})"]
+    assert "Traceback" not in err and (tmp_path / "f" / "metrics.json").is_file()
+
+
+def test_blind_controller_withdraws_and_stops(tmp_path):
+    r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", "--preset", "exact",
+                *sets(["noise.dropout=1.0", "calibration.mode='given'"]))
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    m = load(tmp_path / "b")
+    assert m["status"].startswith("stopped: vision lost at t = ") and "knife withdrawn" in m["status"]
+    t_stop = float(m["status"].split("t = ")[1].split(" s")[0])
+    plunge = 0.4  # SHORT: approach 0.4 s, then plunge
+    assert plunge < t_stop <= plunge + 0.5 + 0.04  # within max_blind (+ one frame) of the plunge start
+    assert m["vision"]["longest_blind_s"] > 0.5 and m["cut"]["length_mm"] == 0.0
+    ts = np.genfromtxt(tmp_path / "b" / "timeseries.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert ts["phase"][-1] == "withdraw"
+    assert (tmp_path / "b" / "image_errors.png").is_file()
+
+
+def test_a_half_second_outage_is_ridden_through(tmp_path):
+    """A shorter outage than max_blind does not stop the run (the encoders carry it)."""
+    r = run_cli("run", "--out", str(tmp_path / "o"), "--no-video", "--preset", "exact",
+                *sets(["controller.max_blind=2.0", "noise.dropout=0.3", "seed=2"]))
+    assert r.returncode == 0, r.stderr
+    m = load(tmp_path / "o")
+    assert m["status"] == "completed" and 0.0 < m["vision"]["longest_blind_s"] < 2.0
+
+
+def test_detect_rejects_a_disc_far_larger_than_the_markers(tmp_path):
+    from test_vision import scene
+    from viscut.vision.markers import detect
+    from viscut.vision.render import render
+
+    cam, view = scene((0.0, -0.42, 0.36), knife=False)
+    img = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(0))
+    d0 = detect(img)
+    areas = [b.area for b in d0.blobs["red"]]
+    r = int(np.sqrt(20 * np.median(areas) / np.pi))  # twenty times a marker's area
+    cv2.circle(img, (560, 400), r, (30, 20, 210), -1, cv2.LINE_AA)
+    d = detect(img)
+    assert len(d.blobs["red"]) == 7 and d.rejected["red"]["size"] == 1
+    assert not any(np.hypot(b.u - 560, b.v - 400) < r for b in d.blobs["red"])
+    path = tmp_path / "big.png"
+    cv2.imwrite(str(path), img)
+    out = run_cli("detect", str(path), "--json")
+    assert out.returncode == 0 and len(json.loads(out.stdout)["red"]) == 7
+
+
+FIELDS = {
+    "object.spacing": st.floats(-0.01, 0.2),
+    "object.stiffness": st.floats(-5.0, 500.0),
+    "object.density": st.floats(-10.0, 5000.0),
+    "object.fracture_strain": st.floats(-0.1, 2.0),
+    "object.markers.count": st.integers(-2, 70),
+    "object.markers.offset": st.floats(-0.01, 0.1),
+    "path.depth": st.floats(-0.01, 0.06),
+    "path.duration": st.floats(-1.0, 8.0),
+    "camera.fx": st.floats(-100.0, 3000.0),
+    "camera.cx": st.floats(-500.0, 1500.0),
+    "camera.position": st.tuples(st.floats(-1, 1), st.floats(-1, 1), st.floats(-0.5, 1.5)),
+    "rates.vision_hz": st.floats(-1.0, 200.0),
+    "noise.dropout": st.floats(-0.2, 1.2),
+    "calibration.focal": st.floats(-0.6, 0.6),
+    "calibration.camera_xyz": st.tuples(st.floats(-0.05, 0.05), st.floats(-0.05, 0.05), st.floats(-0.05, 0.05)),
+}
+
+
+def _toml(v) -> str:
+    return "[" + ", ".join(repr(float(x)) for x in v) + "]" if isinstance(v, tuple) else repr(v)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.dictionaries(st.sampled_from(sorted(FIELDS)), st.none(), min_size=1, max_size=3).flatmap(
+    lambda d: st.fixed_dictionaries({k: FIELDS[k] for k in d})))
+def test_any_scenario_value_gets_an_answer(tmp_path_factory, values):
+    """Values across and beyond their ranges: exit code 0, 1 or 2, never a traceback, bounded
+    time (0.3 s simulated)."""
+    out = tmp_path_factory.mktemp("prop")
+    args = ["run", "--no-video", "--force", "--out", str(out), "--duration", "0.3"]
+    for k, v in values.items():
+        args += ["--set", f"{k}={_toml(v)}"]
+    t0 = time.perf_counter()
+    r = run_cli(*args)
+    assert r.returncode in (0, 1, 2), r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+    assert time.perf_counter() - t0 < 120.0
+    if r.returncode == 2:
+        assert not (out / "metrics.json").exists()
+    else:
+        assert (out / "metrics.json").is_file()

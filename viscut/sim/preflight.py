@@ -1,0 +1,98 @@
+"""Checks a scenario must pass before anything runs (issue #15): values each valid on its own
+that together cannot work.
+
+:func:`static_problems` needs no model (mesh size and memory, the camera's view of the path);
+:func:`motion_problems` runs on a built :class:`~viscut.sim.world.World` (can the arm follow the
+nominal motion at the requested speed). Each problem is one ``"field: reason"`` line, as
+:class:`~viscut.scenario.ScenarioError` reports them (exit code 2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..camera import Camera, intrinsic_matrix, project
+from ..geometry import look_at, make_T, rot_rpy
+from ..scenario import Scenario
+
+__all__ = ["static_problems", "motion_problems", "BYTES_PER_NODE"]
+
+#: Memory of a run per mesh node, plant and predictor together (about; measured order of magnitude).
+BYTES_PER_NODE = 6_000
+
+
+def static_problems(s: Scenario) -> list[str]:
+    """Problems found from the scenario's values alone."""
+    out: list[str] = []
+    o = s.object
+    if not o.mesh_file:
+        size = np.asarray(o.size, dtype=float)
+        nc = np.maximum(1, np.round(size / o.spacing).astype(int))
+        for ax, name in enumerate(("length", "width", "height")):
+            if nc[ax] < 2:
+                out.append(f"object.spacing: {o.spacing:g} m leaves fewer than 2 cells across the object's {name} "
+                           f"({size[ax]:g} m): the path and markers cannot be embedded; use <= {size[ax] / 2:g} m")
+                break
+        nodes = int(np.prod(nc + 1))
+        if nodes > o.max_nodes:
+            out.append(f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "
+                       f"{nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
+                       f"use a coarser spacing or raise object.max_nodes")
+    c = s.camera
+    try:
+        T_wc = look_at(c.position, c.look_at, c.up)
+    except ValueError as e:
+        field = "camera.up" if "parallel" in str(e) else "camera.look_at"
+        out.append(f"{field}: {e}")
+        return out
+    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), T_wc, c.width, c.height)
+    T_wo = make_T(rot_rpy(*o.pose.rpy), o.pose.xyz)
+    top = o.size[2]
+    P = np.array([[x, y, top] for x, y in s.path.points])
+    P = P @ T_wo[:3, :3].T + T_wo[:3, 3]
+    uv, z = project(cam.M(), P, on_behind="nan")
+    seen = np.all(np.isfinite(uv), axis=1) & cam.in_image(uv)
+    if not seen.all():
+        out.append(f"camera: {int((~seen).sum())} of {len(P)} path points are behind the camera or outside its "
+                   f"{c.width}x{c.height} image (camera.position {list(c.position)}, look_at {list(c.look_at)})")
+    return out
+
+
+def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
+    """Can the arm follow the nominal motion (rest-shape plan, true calibration)? Joint speeds
+    from inverse kinematics along each phase, against the URDF limits."""
+    from ..plan import PathPrediction, PosePlan
+    from ..robot import IKError
+
+    s = w.scenario
+    rest = w.traj_embed.positions(w.mesh, w.mesh.node_rest)
+    tan = w.path(w.traj_sigma, 1)
+    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+    pred = PathPrediction(w.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)), tan)
+    ph = w.phases
+    plan = PosePlan(pred, ph, w.T0_obj_knife, s.path.depth)
+    fields = {"approach": ("path.approach", 0.0, ph.t_approach), "plunge": ("path.plunge", ph.t_approach, ph.t_plunge),
+              "cut": ("path.duration", ph.t_plunge, ph.t_cut), "withdraw": ("path.withdraw", ph.t_cut, ph.t_end)}
+    q = w.q0.copy()
+    out: list[str] = []
+    for name, (field, a, b) in fields.items():
+        if b - a <= 0:
+            continue
+        n = max(int(np.ceil((b - a) * samples_per_s)), 8)
+        ts = np.linspace(a, b, n + 1)
+        qs = []
+        try:
+            for t in ts:
+                q = w.arm.ik(w.T_world_obj @ plan(float(t)), q, tol=1e-8)
+                qs.append(q)
+        except IKError as e:
+            out.append(f"{field}: the arm cannot follow the {name} phase ({e})")
+            continue
+        qd = np.abs(np.diff(np.array(qs), axis=0)) / np.diff(ts)[:, None]
+        ratio = qd / w.arm.qd_limit
+        j = int(np.argmax(ratio.max(axis=0)))
+        worst = float(ratio.max())
+        if worst > 1.0:
+            out.append(f"{field}: {b - a:g} s needs joint {j + 1} at {qd[:, j].max():.2f} rad/s, above its "
+                       f"{w.arm.qd_limit[j]:.2f} rad/s limit; use {field} >= {(b - a) * worst * 1.1:.2g} s")
+    return out
