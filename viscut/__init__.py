@@ -2,6 +2,18 @@
 
 Reproduces and extends Yang, Wang, Chen, Wang, "Vision-Based Cutting Control of Deformable
 Objects", IEEE RCAR 2016. See DESIGN.md for the blocks and the data flow.
+
+Reproducibility: a scenario and seed give the same metrics on any machine only if the linear
+algebra's reductions run in the same order. A multi-threaded OpenBLAS changes the last bits
+with the thread count, and the closed loop (the RLS estimate above all) amplifies them, so
+viscut asks for one BLAS/OpenMP thread unless the environment already says otherwise. This
+takes effect when viscut is imported before numpy (the ``viscut`` command, sweep workers);
+the matrices here are small, and one thread is not slower.
 """
+
+import os as _os
+
+for _k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_k, "1")
 
 __version__ = "0.1.0"

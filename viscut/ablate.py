@@ -62,7 +62,7 @@ def _fmt(v: Any, nd: int = 3) -> str:
 
 def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run the six variants into ``out``/<variant>; write ablation.md and ablation.json."""
-    from .cli import run_to_folder
+    from .runner import run_to_folder
 
     out = Path(out)
     rows = []

@@ -33,6 +33,7 @@ class BadInput(Exception):
 
 
 from .errors import RunFailed
+from .runner import run_to_folder
 
 
 SCENARIO_HELP = """\
@@ -42,7 +43,7 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   name, seed                 run name, seed of every random generator
   [object]                   size (m, x y z), spacing (m), stiffness (N/m per spring),
                              density (kg/m^3), stiffness_variation, fixed ("bottom"), fracture_variation,
-                             fracture_strain, mesh_file (.msh/.vtu, optional)
+                             fracture_strain, mesh_file (.msh/.vtu, optional), max_nodes
   [object.pose]              xyz (m), rpy (rad): pose of the object frame in the world
   [object.markers]           layout ("zigzag"|"points"), count, offset (m), points, radius
   [path]                     points [[x, y], ...] on the top face (object frame, m), depth (m),
@@ -57,7 +58,8 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   [estimator]                mode ("gradient"|"gradient_paper"|"rls"|"known"|"none"), gamma,
                              gamma_paper, B, theta0, forgetting
   [planner]                  compensate_deformation (bool), predictor_iterations
-  [controller]               lambda (1/s), kappa, k2, ki, damping
+  [controller]               lambda (1/s), kappa, k2, ki, damping, max_blind (s),
+                             max_saturated (s)
   [rates]                    physics_hz, control_hz, vision_hz, object_hz
   [noise]                    image_sigma (grey levels), pixel_sigma (px), dropout (0-1),
                              encoder_sigma (rad), blur (px)
@@ -131,80 +133,6 @@ def _prepare_out(out: Path, force: bool) -> None:
     if out.is_dir() and any(out.iterdir()) and not force:
         raise BadInput(f"--out: {out} is not empty (use --force to overwrite)")
     out.mkdir(parents=True, exist_ok=True)
-
-
-def _recording_scenario(scen: Scenario) -> str:
-    """The setup as the controller believes it (camera, knife mount; no calibration errors)."""
-    from .recording import belief_tables
-    from .scenario import PRESETS, to_dict
-    from .sim.world import scenario_calibration
-
-    _, belief = scenario_calibration(scen)
-    d = to_dict(scen)
-    t = belief_tables(belief.camera, belief.T_flange_knife)
-    d["camera"] = t["camera"]
-    d["knife"]["mount"] = t["knife"]["mount"]
-    d["calibration"] = {**PRESETS["exact"]["calibration"], "mode": "given"}
-    return dumps_scenario(apply_overrides(default_scenario(), d))
-
-
-def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool = True,
-                  rerun_path: str | None = None, plots: bool = True, duration: float | None = None,
-                  record: Path | None = None) -> dict[str, Any]:
-    """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
-    metrics."""
-    from . import report
-    from .sim import simulate
-
-    (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
-    sink = None
-    writer = None
-    if video:
-        writer = report.VideoWriter(out / "camera.mp4", fps=min(scen.rates.vision_hz, 30.0))
-        sink = writer
-    logger = None
-    if rerun_path:
-        from .rerun_log import RerunLogger
-
-        logger = RerunLogger(rerun_path)
-    recorder = None
-    if record is not None:
-        from .recording import RecordingWriter
-
-        recorder = RecordingWriter(record, _recording_scenario(scen))
-    try:
-        rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
-                       frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder)
-    finally:
-        if writer is not None:
-            writer.close()
-        if recorder is not None:
-            recorder.close()
-    m = report.metrics(rec)
-    report.write_metrics(m, out / "metrics.json")
-    report.write_timeseries(rec, out / "timeseries.csv")
-    if plots:
-        try:
-            report.write_plots(rec, out)
-        except Exception as exc:  # a run that ended early may not have what every plot needs
-            if m["status"] == "completed":
-                raise
-            print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
-    if logger is not None:
-        logger.finish(rec)
-    return m
-
-
-def _tee(*sinks):
-    live = [s for s in sinks if s is not None]
-    if not live:
-        return None
-
-    def f(*a):
-        for s in live:
-            s(*a)
-
-    return f
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -339,6 +267,32 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import SweepError, load_sweep, run_sweep
+
+    try:
+        sw = load_sweep(args.file)
+    except SweepError as exc:
+        for prob in exc.problems:
+            print(f"sweep error: {prob}", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        raise BadInput(f"--workers: must be >= 1, got {args.workers}")
+    if args.timeout is not None and not args.timeout > 0:
+        raise BadInput(f"--timeout: must be > 0, got {args.timeout}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out: {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"sweep {sw.name}: {len({p.id for p in sw.points})} points into {out}")
+    rows = run_sweep(sw, out, workers=args.workers, address=args.address, timeout=args.timeout,
+                     progress=not args.no_progress)
+    bad = sum(r["status"] != "completed" for r in rows)
+    print((out / "summary.md").read_text(encoding="utf-8"))
+    print(f"written: {out / 'results.parquet'}, {out / 'results.csv'}, {out / 'summary.md'}, {out / 'plots'}")
+    return 0 if bad == 0 else 1
+
+
 def cmd_ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate
 
@@ -393,6 +347,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--out", required=True, metavar="IMAGE")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("sweep", help="run a robustness study (a sweep file) on Ray, resumable")
+    p.add_argument("file", metavar="FILE", help="sweep TOML file (see viscut.sweep)")
+    p.add_argument("--out", required=True, metavar="DIR", help="sweep folder: points/, results.parquet/.csv, "
+                                                              "summary.md, plots/")
+    p.add_argument("--workers", type=int, default=None, help="local Ray workers (default: the cores)")
+    p.add_argument("--address", default=None, help="join an existing Ray cluster instead (e.g. auto, host:6379)")
+    p.add_argument("--timeout", type=float, default=None, help="seconds per point before it is killed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("ablate", help="run the method's variants on one scenario and tabulate them")
     _add_scenario_args(p)

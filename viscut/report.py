@@ -42,7 +42,7 @@ from .scenario import scenario_sha256
 Array = NDArray[np.float64]
 
 __all__ = ["metrics", "write_metrics", "write_timeseries", "write_plots", "VideoWriter", "PLOTS",
-           "summary_table"]
+           "summary_table", "save_figure_to"]
 
 PLOTS = ("image_errors.png", "image_trajectories.png", "parameters.png", "cut.png", "deformation.png")
 SETTLE_S = 0.5
@@ -170,6 +170,16 @@ def write_timeseries(rec, path: Path) -> None:
             wr.writerow(row)
 
 
+def save_figure_to(fig, path: Path) -> Path:
+    """Lay out, save (PNG, 110 dpi) and close a matplotlib figure; returns the path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 def write_plots(rec, out: Path) -> list[Path]:
     """The five PNG plots (see :data:`PLOTS`); returns their paths."""
     import matplotlib
@@ -188,10 +198,7 @@ def write_plots(rec, out: Path) -> list[Path]:
     paths = []
 
     def save(fig, name: str) -> None:
-        fig.tight_layout()
-        paths.append(out / name)
-        fig.savefig(paths[-1], dpi=110)
-        plt.close(fig)
+        paths.append(save_figure_to(fig, out / name))
 
     def shade(ax):
         ph = rec.phases

@@ -30,6 +30,7 @@ from ..robot import ArmSim, ArmStopped
 from ..scenario import Scenario
 from ..vision.render import SceneView, render
 from .controller_side import ControllerSide
+from ..errors import RunFailed
 from .world import World, build_world, make_plant_object
 
 Array = NDArray[np.float64]
@@ -116,7 +117,10 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     """
     w = build_world(s)
     rng = np.random.default_rng(s.seed)
-    plant_obj = make_plant_object(w, rng)
+    try:
+        plant_obj = make_plant_object(w, rng)
+    except Exception as e:  # nothing recorded yet: one line, exit 1
+        raise RunFailed(f"setting up the plant's object: {type(e).__name__}: {' '.join(str(e).split())[:300]}") from e
     rec = RunRecord(w)
     r = s.rates
     dt = 1.0 / r.physics_hz
@@ -124,7 +128,10 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
     n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
     sim = ArmSim(w.arm, w.q0, dt, s.robot.friction)
-    ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
+    try:
+        ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
+    except Exception as e:
+        raise RunFailed(f"setting up the controller: {type(e).__name__}: {' '.join(str(e).split())[:300]}") from e
     rec.controller = ctrl
     T_ow = inv_T(w.T_world_obj)
     R_wo = w.T_world_obj[:3, :3]

@@ -33,6 +33,14 @@ def static_problems(s: Scenario) -> list[str]:
                 out.append(f"object.spacing: {o.spacing:g} m leaves fewer than 2 cells across the object's {name} "
                            f"({size[ax]:g} m): the path and markers cannot be embedded; use <= {size[ax] / 2:g} m")
                 break
+        # static sag of the top under the object's weight, with the lattice's Young's modulus
+        # E ~ k / spacing: rho g H^2 / (2 E) (1.9 mm for the default sponge; measured 1.8 mm)
+        E = o.stiffness / o.spacing
+        sag = o.density * 9.81 * size[2] ** 2 / (2.0 * E)
+        if not sag < 0.5 * size[2]:
+            out.append(f"object.stiffness: {o.stiffness:g} N/m is too soft for density {o.density:g} kg/m^3: the "
+                       f"object would collapse under its own weight (estimated sag {sag:.3g} m of its "
+                       f"{size[2]:g} m height)")
         nodes = int(np.prod(nc + 1))
         if nodes > o.max_nodes:
             out.append(f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "

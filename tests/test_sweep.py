@@ -1,0 +1,130 @@
+"""`viscut sweep`: validation, a local Ray run, resume, timeouts, and results equal to single
+runs (issue #17)."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import pytest
+
+from viscut.cli import main
+
+SHORT_BASE = textwrap.dedent('''
+    [base]
+    preset = "exact"
+    set = ["path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]", "path.approach=0.4", "path.plunge=0.5",
+           "path.duration=1.5", "path.withdraw=0.3", "object.markers.count=4"]
+''')
+
+
+def write(tmp_path, body: str, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(SHORT_BASE + textwrap.dedent(body), encoding="utf-8")
+    return p
+
+
+@pytest.mark.parametrize("body, expected", [
+    ("[[axis]]\nkey = 'camera.zoom'\nvalues = [1.0]\n", "axis[0].key: 'camera.zoom' is not a scenario field"),
+    ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0, -5.0]\n", "axis camera.fx: value -5: camera.fx: must be > 0"),
+    ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0]\ncount = 3\n", "axis camera.fx: range needs"),
+    ("[[axis]]\nkey = 'camera.fx'\ndistribution = 'uniform'\nlow = 1.0\nhigh = 2.0\n",
+     "axis camera.fx: a distribution needs combine.mode = 'random'"),
+    ("[combine]\nseeds = 0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "combine.seeds"),
+    ("[run]\nvideos = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.videos: unknown key"),
+])
+def test_bad_sweep_files_name_the_axis(tmp_path, capsys, body, expected):
+    code = main(["sweep", str(write(tmp_path, body)), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    assert any(ln.startswith(f"sweep error: {expected}") for ln in err.splitlines()), err
+    assert not (tmp_path / "o" / "results.csv").exists()
+
+
+def test_grid_random_and_seeds_make_the_points(tmp_path):
+    from viscut.sweep import load_sweep
+
+    sw = load_sweep(write(tmp_path, """
+        [combine]
+        seeds = [0, 4]
+        [[axis]]
+        key = "noise.pixel_sigma"
+        range = [0.0, 0.5]
+        count = 3
+        [[axis]]
+        key = "calibration"
+        values = [{mode = "given"}, {mode = "online", focal = 0.01}]
+        labels = ["given", "online 1 %"]
+    """))
+    assert len(sw.points) == 3 * 2 * 2 and len({p.id for p in sw.points}) == 12
+    assert {p.scenario.noise.pixel_sigma for p in sw.points} == {0.0, 0.25, 0.5}
+    assert {p.scenario.seed for p in sw.points} == {0, 4}
+    assert {p.labels["calibration"] for p in sw.points} == {"given", "online 1 %"}
+    sw = load_sweep(write(tmp_path, """
+        [combine]
+        mode = "random"
+        count = 5
+        [[axis]]
+        key = "object.stiffness"
+        distribution = "loguniform"
+        low = 10.0
+        high = 40.0
+    """))
+    k = [p.scenario.object.stiffness for p in sw.points]
+    assert len(k) == 5 and all(10.0 <= v <= 40.0 for v in k) and len(set(k)) == 5
+
+
+def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
+    """Two points on a local Ray instance; the same scenario run alone gives the same metrics;
+    a point killed by the timeout is recorded, and the resumed sweep runs only that one."""
+    import pyarrow.parquet as pq
+
+    from test_loop import run_cli
+    from viscut.sweep import load_sweep
+
+    f = write(tmp_path, """
+        [[axis]]
+        key = "object.stiffness"
+        values = [20.0, 40.0]
+        [metrics]
+        collect = ["cut.depth_error_mm.rms", "image_error_px.rms", "object.springs_cut"]
+        [run]
+        duration = 1.2
+    """)
+    out = tmp_path / "sw"
+    assert main(["sweep", str(f), "--out", str(out), "--workers", "2", "--no-progress"]) == 0
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    assert [r["object.stiffness"] for r in rows] == [20.0, 40.0]
+    assert all(r["status"] == "completed" and r["wall_time_s"] > 0 for r in rows)
+    assert (out / "summary.md").read_text().count("| 20 |") == 1
+    assert any((out / "plots").glob("*.png"))
+    # the same scenario and seed run alone by `viscut run`: identical metrics (timing aside)
+    sw = load_sweep(f)
+    (tmp_path / "p1.toml").write_text((out / "points" / sw.points[1].id / "scenario.toml").read_text())
+    r = run_cli("run", "--scenario", str(tmp_path / "p1.toml"), "--duration", "1.2", "--no-video",
+                "--out", str(tmp_path / "alone"))
+    assert r.returncode == 0, r.stderr
+    alone = json.loads((tmp_path / "alone" / "metrics.json").read_text())
+    swept = json.loads((out / "points" / sw.points[1].id / "metrics.json").read_text())
+    alone.pop("timing"), swept.pop("timing"), swept.pop("_wall_time_s", None)
+    assert swept == alone
+    # a timeout kills a point; finished points are not run again
+    g = write(tmp_path, """
+        [[axis]]
+        key = "object.stiffness"
+        values = [20.0, 40.0, 30.0]
+        [metrics]
+        collect = ["cut.depth_error_mm.rms"]
+        [run]
+        duration = 1.2
+    """, "g.toml")
+    kept = (out / "points" / sw.points[0].id / "metrics.json").stat().st_mtime_ns
+    code = main(["sweep", str(g), "--out", str(out), "--workers", "1", "--timeout", "0.5", "--no-progress"])
+    assert code == 1
+    rows = {r["object.stiffness"]: r for r in pq.read_table(out / "results.parquet").to_pylist()}
+    assert rows[30.0]["status"].startswith("timeout") and rows[20.0]["status"] == "completed"
+    assert (out / "points" / sw.points[0].id / "metrics.json").stat().st_mtime_ns == kept
+    assert main(["sweep", str(g), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    rows = {r["object.stiffness"]: r for r in pq.read_table(out / "results.parquet").to_pylist()}
+    assert rows[30.0]["status"] == "completed"
+    assert (out / "points" / sw.points[0].id / "metrics.json").stat().st_mtime_ns == kept

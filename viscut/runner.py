@@ -1,0 +1,89 @@
+"""Running one point: a scenario simulated into a run folder (metrics.json, timeseries.csv,
+plots, video, optionally a recording and a Rerun file). ``viscut run``, ``viscut ablate`` and
+``viscut sweep`` all run their points through :func:`run_to_folder`."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from .scenario import Scenario, apply_overrides, default_scenario, dumps_scenario
+
+__all__ = ["run_to_folder"]
+
+
+def _recording_scenario(scen: Scenario) -> str:
+    """The setup as the controller believes it (camera, knife mount; no calibration errors)."""
+    from .recording import belief_tables
+    from .scenario import PRESETS, to_dict
+    from .sim.world import scenario_calibration
+
+    _, belief = scenario_calibration(scen)
+    d = to_dict(scen)
+    t = belief_tables(belief.camera, belief.T_flange_knife)
+    d["camera"] = t["camera"]
+    d["knife"]["mount"] = t["knife"]["mount"]
+    d["calibration"] = {**PRESETS["exact"]["calibration"], "mode": "given"}
+    return dumps_scenario(apply_overrides(default_scenario(), d))
+
+
+def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool = True,
+                  rerun_path: str | None = None, plots: bool = True, duration: float | None = None,
+                  record: Path | None = None) -> dict[str, Any]:
+    """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
+    metrics."""
+    from . import report
+    from .sim import simulate
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
+    sink = None
+    writer = None
+    if video:
+        writer = report.VideoWriter(out / "camera.mp4", fps=min(scen.rates.vision_hz, 30.0))
+        sink = writer
+    logger = None
+    if rerun_path:
+        from .rerun_log import RerunLogger
+
+        logger = RerunLogger(rerun_path)
+    recorder = None
+    if record is not None:
+        from .recording import RecordingWriter
+
+        recorder = RecordingWriter(record, _recording_scenario(scen))
+    try:
+        rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
+                       frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder)
+    finally:
+        if writer is not None:
+            writer.close()
+        if recorder is not None:
+            recorder.close()
+    m = report.metrics(rec)
+    report.write_metrics(m, out / "metrics.json")
+    report.write_timeseries(rec, out / "timeseries.csv")
+    if plots:
+        try:
+            report.write_plots(rec, out)
+        except Exception as exc:  # a run that ended early may not have what every plot needs
+            if m["status"] == "completed":
+                raise
+            print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
+    if logger is not None:
+        logger.finish(rec)
+    return m
+
+
+def _tee(*sinks):
+    live = [s for s in sinks if s is not None]
+    if not live:
+        return None
+
+    def f(*a):
+        for s in live:
+            s(*a)
+
+    return f

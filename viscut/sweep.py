@@ -1,0 +1,575 @@
+"""``viscut sweep``: robustness studies over many scenario points, run on Ray.
+
+A sweep file (TOML) says what to vary and what to collect::
+
+    name = "calibration"
+    [base]                      # the scenario every point starts from
+    scenario = "setup.toml"     # optional, relative to the sweep file
+    preset = "lab"              # optional
+    set = ["path.duration=4.0"] # optional, --set syntax
+    [combine]
+    mode = "grid"               # "grid": every combination; "random": count draws
+    count = 10                  # random only
+    seed = 0                    # random only: the sampling seed
+    seeds = 3                   # scenario seeds per point (0, 1, 2), or a list [0, 5]
+    [[axis]]                    # one table per axis; key: a scenario field (dotted path)
+    key = "noise.pixel_sigma"
+    values = [0.0, 0.5]         # a list of values (any TOML value valid for the field) ...
+    labels = ["none", "0.5 px"] # optional names for the values
+    [[axis]]
+    key = "calibration.focal"
+    range = [0.0, 0.05]         # ... or a range with a count ...
+    count = 3
+    [[axis]]
+    key = "object.stiffness"
+    distribution = "loguniform" # ... or a distribution (random mode): uniform, loguniform, normal
+    low = 10.0                  # (normal: mean, sd)
+    high = 60.0
+    [metrics]
+    collect = ["cut.depth_error_mm.rms", "cut.path_deviation_mm.rms"]
+    [run]
+    video = false
+    duration = 0.0              # s; 0 = the whole run
+    timeout = 0.0               # s per point; 0 = none
+
+Every point's scenario is resolved and validated before anything runs (exit 2, one line
+naming the axis). Each point writes its run folder ``DIR/points/<id>/`` (``id``: the resolved
+scenario's hash, which includes its seed) and a row of ``results.parquet`` / ``results.csv``
+(the axis values, seed, status, the collected metrics, wall time). A failing point, or one
+that exceeds the timeout, is recorded with its status and never stops the sweep; the same
+command again resumes, skipping points whose folder holds a finished ``metrics.json``.
+``summary.md`` gives the median and worst of each metric per axis value, and ``plots/`` each
+metric against each numeric axis.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, load_scenario, \
+    parse_set, scenario_sha256, to_dict
+
+__all__ = ["SweepError", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
+
+
+class SweepError(ValueError):
+    """A bad sweep file: one ``"where: reason"`` line per problem."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        super().__init__("\n".join(problems))
+
+
+@dataclass(frozen=True)
+class Axis:
+    key: str
+    values: tuple[Any, ...]
+    labels: tuple[str, ...]
+    distribution: dict[str, Any] | None = None  # random mode: drawn instead of listed
+
+
+@dataclass(frozen=True)
+class Point:
+    """One run: its axis values (by key), labels, the scenario seed and the resolved scenario."""
+
+    values: dict[str, Any]
+    labels: dict[str, str]
+    seed: int
+    scenario: Scenario
+
+    @property
+    def id(self) -> str:
+        return scenario_sha256(self.scenario)[:16]
+
+
+@dataclass
+class Sweep:
+    name: str
+    axes: list[Axis]
+    points: list[Point]
+    metrics: list[str]
+    video: bool = False
+    duration: float | None = None
+    timeout: float | None = None
+    source: Path | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _nested(key: str, value: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    node = out
+    parts = key.split(".")
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+    return out
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _is_field(s: Scenario, key: str) -> bool:
+    node: Any = to_dict(s)
+    for p in key.split("."):
+        if not isinstance(node, dict) or p not in node:
+            return False
+        node = node[p]
+    return True
+
+
+def _label(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    if isinstance(v, dict):
+        return json.dumps(v, sort_keys=True)
+    return str(v)
+
+
+_KNOWN = {"name", "base", "combine", "axis", "metrics", "run"}
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read and validate a sweep file; every point's scenario is resolved here."""
+    p = Path(path)
+    if not p.is_file():
+        raise SweepError([f"{p}: no such file"])
+    try:
+        d = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise SweepError([f"{p}: {e}"]) from None
+    return sweep_from_dict(d, p.parent, p)
+
+
+def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path | None = None) -> Sweep:
+    problems: list[str] = [f"{k}: unknown table or key" for k in d if k not in _KNOWN]
+    base = d.get("base", {})
+    try:
+        scen = load_scenario(base_dir / base["scenario"]) if base.get("scenario") else default_scenario()
+        if base.get("preset"):
+            if base["preset"] not in PRESETS:
+                raise ScenarioError([f"base.preset: unknown preset {base['preset']!r} (known: {', '.join(PRESETS)})"])
+            scen = apply_overrides(scen, PRESETS[base["preset"]])
+        if base.get("set"):
+            scen = apply_overrides(scen, parse_set(list(base["set"])))
+    except ScenarioError as e:
+        raise SweepError([f"base: {m}" for m in e.problems]) from None
+    comb = d.get("combine", {})
+    mode = comb.get("mode", "grid")
+    if mode not in ("grid", "random"):
+        problems.append(f"combine.mode: must be 'grid' or 'random', got {mode!r}")
+    seeds_v = comb.get("seeds", 1)
+    if isinstance(seeds_v, int) and not isinstance(seeds_v, bool) and seeds_v >= 1:
+        seeds = list(range(seeds_v))
+    elif isinstance(seeds_v, list) and seeds_v and all(isinstance(x, int) and x >= 0 for x in seeds_v):
+        seeds = list(seeds_v)
+    else:
+        problems.append(f"combine.seeds: a count >= 1 or a list of seeds >= 0, got {seeds_v!r}")
+        seeds = [0]
+    axes: list[Axis] = []
+    for i, a in enumerate(d.get("axis", [])):
+        where = f"axis[{i}]"
+        key = a.get("key")
+        if not isinstance(key, str) or not _is_field(scen, key):
+            problems.append(f"{where}.key: {key!r} is not a scenario field")
+            continue
+        where = f"axis {key}"
+        if "seed" == key:
+            problems.append(f"{where}: vary seeds with combine.seeds")
+            continue
+        kinds = [k for k in ("values", "range", "distribution") if k in a]
+        if len(kinds) != 1:
+            problems.append(f"{where}: give exactly one of values, range (with count) or distribution")
+            continue
+        dist = None
+        if "values" in a:
+            vals = list(a["values"])
+            if not vals:
+                problems.append(f"{where}.values: empty")
+                continue
+        elif "range" in a:
+            r, n = a["range"], a.get("count", 0)
+            if not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, (int, float)) for x in r)) \
+                    or not isinstance(n, int) or n < 1:
+                problems.append(f"{where}: range needs [low, high] numbers and count >= 1")
+                continue
+            vals = [float(x) for x in np.linspace(r[0], r[1], n)] if n > 1 else [float(r[0])]
+        else:
+            dist = {k: a[k] for k in ("distribution", "low", "high", "mean", "sd") if k in a}
+            if mode != "random":
+                problems.append(f"{where}: a distribution needs combine.mode = 'random'")
+                continue
+            if dist["distribution"] not in ("uniform", "loguniform", "normal"):
+                problems.append(f"{where}.distribution: uniform, loguniform or normal, got {dist['distribution']!r}")
+                continue
+            need = ("mean", "sd") if dist["distribution"] == "normal" else ("low", "high")
+            if not all(isinstance(dist.get(k), (int, float)) for k in need):
+                problems.append(f"{where}: {dist['distribution']} needs {' and '.join(need)}")
+                continue
+            if dist["distribution"] == "loguniform" and not 0 < dist["low"] < dist["high"]:
+                problems.append(f"{where}: loguniform needs 0 < low < high")
+                continue
+            vals = []
+        labels = a.get("labels")
+        if labels is not None and (not isinstance(labels, list) or len(labels) != len(vals)):
+            problems.append(f"{where}.labels: one label per value")
+            labels = None
+        axes.append(Axis(key, tuple(vals), tuple(str(x) for x in labels) if labels else tuple(_label(v) for v in vals),
+                         dist))
+    if not axes and not problems:
+        problems.append("axis: a sweep needs at least one [[axis]]")
+    metrics = d.get("metrics", {}).get("collect", ["cut.depth_error_mm.rms", "cut.path_deviation_mm.rms",
+                                                     "image_error_px.rms_last_2s"])
+    if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
+        problems.append("metrics.collect: a list of dotted paths into metrics.json")
+        metrics = []
+    run = d.get("run", {})
+    for k in run:
+        if k not in ("video", "duration", "timeout"):
+            problems.append(f"run.{k}: unknown key")
+    duration = float(run.get("duration", 0.0)) or None
+    timeout = float(run.get("timeout", 0.0)) or None
+    if problems:
+        raise SweepError(problems)
+    # the combinations
+    combos: list[dict[str, tuple[Any, str]]] = []
+    if mode == "grid":
+        for vs in itertools.product(*[list(zip(a.values, a.labels)) for a in axes]):
+            combos.append({a.key: v for a, v in zip(axes, vs)})
+    else:
+        n = comb.get("count", 0)
+        if not isinstance(n, int) or n < 1:
+            raise SweepError(["combine.count: random mode needs count >= 1"])
+        rng = np.random.default_rng(int(comb.get("seed", 0)))
+        for _ in range(n):
+            c = {}
+            for a in axes:
+                if a.distribution is None:
+                    j = int(rng.integers(len(a.values)))
+                    c[a.key] = (a.values[j], a.labels[j])
+                else:
+                    v = _draw(a.distribution, rng)
+                    c[a.key] = (v, f"{v:.4g}")
+            combos.append(c)
+    points: list[Point] = []
+    bad: dict[str, str] = {}
+    for c in combos:
+        over: dict[str, Any] = {}
+        for k, (v, _) in c.items():
+            over = _merge(over, _nested(k, v))
+        for sd in seeds:
+            try:
+                sc = apply_overrides(scen, _merge(over, {"seed": sd}))
+            except ScenarioError as e:
+                for m in e.problems:
+                    k = next((k for k in c if m.startswith(k)), None) or ", ".join(c)
+                    bad.setdefault(f"axis {k}: value {_label(c[k][0]) if k in c else ''}".rstrip(), m)
+                continue
+            points.append(Point({k: v for k, (v, _) in c.items()}, {k: lab for k, (_, lab) in c.items()}, sd, sc))
+    if bad:
+        raise SweepError([f"{k}: {m}" for k, m in bad.items()])
+    return Sweep(d.get("name", source.stem if source else "sweep"), axes, points, metrics,
+                 bool(run.get("video", False)), duration, timeout, source)
+
+
+def _draw(dist: dict[str, Any], rng: np.random.Generator) -> float:
+    kind = dist["distribution"]
+    if kind == "uniform":
+        return float(rng.uniform(dist["low"], dist["high"]))
+    if kind == "loguniform":
+        return float(np.exp(rng.uniform(np.log(dist["low"]), np.log(dist["high"]))))
+    return float(rng.normal(dist["mean"], dist["sd"]))
+
+
+def _get(m: dict[str, Any], path: str) -> Any:
+    node: Any = m
+    for p in path.split("."):
+        if not isinstance(node, dict) or p not in node:
+            return None
+        node = node[p]
+    return node
+
+
+def _finished(folder: Path) -> dict[str, Any] | None:
+    p = folder / "metrics.json"
+    if not p.is_file():
+        return None
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | None) -> dict[str, Any]:
+    """Ray task: one point into its run folder (imports inside: runs in a worker process)."""
+    import cv2
+
+    from .runner import run_to_folder
+    from .scenario import loads_scenario
+
+    cv2.setNumThreads(1)
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    try:
+        m = run_to_folder(loads_scenario(scenario_toml), out, video=video, progress=False, duration=duration)
+    except ScenarioError as e:  # refused by the checks that need the built model
+        m = {"status": "refused: " + "; ".join(e.problems)}
+        (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
+    except Exception as e:  # a point never stops the sweep
+        m = {"status": f"failed: {type(e).__name__}: {' '.join(str(e).split())[:300]}"}
+        (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
+    m["_wall_time_s"] = time.perf_counter() - t0
+    return m
+
+
+def _row(sw: Sweep, pt: Point, m: dict[str, Any] | None, status: str | None = None,
+         wall: float | None = None) -> dict[str, Any]:
+    row: dict[str, Any] = {"id": pt.id}
+    for a in sw.axes:
+        v = pt.values[a.key]
+        row[a.key] = v if isinstance(v, (int, float, str, bool)) else pt.labels[a.key]
+        if isinstance(v, (dict, list)):
+            row[a.key] = pt.labels[a.key]
+    row["seed"] = pt.seed
+    row["status"] = status if status is not None else (m or {}).get("status", "missing")
+    for k in sw.metrics:
+        v = _get(m or {}, k)
+        row[k] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+    row["wall_time_s"] = wall if wall is not None else _get(m or {}, "timing.wall_time_s")
+    return row
+
+
+def _write_tables(rows: list[dict[str, Any]], out: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not rows:
+        return
+    cols = list(rows[0].keys())
+    with open(out / "results.csv", "w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+    pq.write_table(pa.Table.from_pylist(rows), out / "results.parquet")
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled = total, enabled
+        self.t0 = time.perf_counter()
+        self.done = self.failed = self.running = 0
+        self.times: list[float] = []
+
+    def show(self) -> None:
+        if not self.enabled:
+            return
+        n = 30
+        k = int(n * self.done / max(self.total, 1))
+        left = ""
+        if self.times and self.done < self.total:
+            rate = (time.perf_counter() - self.t0) / max(self.done, 1)
+            left = f", ~{rate * (self.total - self.done):.0f} s left"
+        sys.stderr.write(f"\r  [{'#' * k}{'.' * (n - k)}] {self.done}/{self.total} done, {self.failed} failed, "
+                         f"{self.running} running{left}   ")
+        sys.stderr.flush()
+
+    def end(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def run_sweep(sw: Sweep, out: Path, workers: int | None = None, address: str | None = None,
+              timeout: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
+    """Run every point not already finished in ``out``; write the tables, summary and plots."""
+    import ray
+
+    out = Path(out)
+    (out / "points").mkdir(parents=True, exist_ok=True)
+    timeout = timeout if timeout is not None else sw.timeout
+    rows: dict[str, dict[str, Any]] = {}
+    todo: list[Point] = []
+    seen: set[str] = set()
+    for pt in sw.points:
+        if pt.id in seen:  # the same resolved scenario twice (e.g. an axis value equal to the base)
+            continue
+        seen.add(pt.id)
+        m = _finished(out / "points" / pt.id)
+        if m is not None and not str(m.get("status", "")).startswith("timeout"):
+            rows[pt.id] = _row(sw, pt, m, wall=m.get("_wall_time_s", _get(m, "timing.wall_time_s")))
+        else:
+            todo.append(pt)
+    pts = {pt.id: pt for pt in sw.points}
+    prog = _Progress(len(seen), progress and sys.stderr.isatty())
+    prog.done = len(rows)
+    if todo:
+        import os
+
+        if address:
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        else:
+            n = workers or os.cpu_count() or 1
+            # one core per point: keep BLAS, OpenMP and numba in each worker to one thread, or two
+            # points on two cores fight over four threads
+            one = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                    "NUMBA_NUM_THREADS")}
+            ray.init(num_cpus=n, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False,
+                     configure_logging=False, runtime_env={"env_vars": one})
+        task = ray.remote(num_cpus=1, max_retries=0)(_run_point)
+        started: dict[Any, tuple[str, float]] = {}
+        pending = list(todo)
+        cap = int(ray.available_resources().get("CPU", 1)) or 1
+        try:
+            while pending or started:
+                while pending and len(started) < cap:
+                    pt = pending.pop(0)
+                    ref = task.remote(_scenario_toml(pt.scenario), str(out / "points" / pt.id), sw.video, sw.duration)
+                    started[ref] = (pt.id, time.perf_counter())
+                prog.running = len(started)
+                prog.show()
+                ready, _ = ray.wait(list(started), num_returns=1, timeout=0.5)
+                now = time.perf_counter()
+                for ref in ready:
+                    pid, t0 = started.pop(ref)
+                    try:
+                        m = ray.get(ref)
+                        rows[pid] = _row(sw, pts[pid], m, wall=m.get("_wall_time_s"))
+                    except Exception as e:  # the worker died
+                        rows[pid] = _row(sw, pts[pid], None, status=f"failed: {type(e).__name__}", wall=now - t0)
+                    prog.done += 1
+                    prog.failed += int(rows[pid]["status"] != "completed")
+                    prog.times.append(now - t0)
+                    _write_tables(_ordered(sw, rows), out)
+                if timeout:
+                    for ref, (pid, t0) in list(started.items()):
+                        if now - t0 > timeout:
+                            ray.cancel(ref, force=True)
+                            started.pop(ref)
+                            m = {"status": f"timeout: killed after {timeout:g} s"}
+                            (out / "points" / pid).mkdir(parents=True, exist_ok=True)
+                            (out / "points" / pid / "metrics.json").write_text(json.dumps(m) + "\n", encoding="utf-8")
+                            rows[pid] = _row(sw, pts[pid], m, wall=now - t0)
+                            prog.done += 1
+                            prog.failed += 1
+                            _write_tables(_ordered(sw, rows), out)
+        finally:
+            prog.end()
+            ray.shutdown()
+    table = _ordered(sw, rows)
+    _write_tables(table, out)
+    (out / "summary.md").write_text(summarise(sw, table), encoding="utf-8")
+    plot_sweep(sw, table, out / "plots")
+    return table
+
+
+def _ordered(sw: Sweep, rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    order, seen = [], set()
+    for pt in sw.points:
+        if pt.id in rows and pt.id not in seen:
+            order.append(rows[pt.id])
+            seen.add(pt.id)
+    return order
+
+
+def _scenario_toml(s: Scenario) -> str:
+    from .scenario import dumps_scenario
+
+    return dumps_scenario(s)
+
+
+def _fmt(v: float | None) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+
+
+def summarise(sw: Sweep, rows: list[dict[str, Any]]) -> str:
+    """summary.md: per axis value, the median and worst (largest) of each metric and the
+    number of points that did not complete."""
+    lines = [f"# Sweep `{sw.name}`: {len(rows)} points", ""]
+    n_bad = sum(r["status"] != "completed" for r in rows)
+    lines.append(f"{len(rows) - n_bad} completed, {n_bad} not (failed, stopped, refused or timed out).")
+    for a in sw.axes:
+        lines += ["", f"## {a.key}", ""]
+        head = ["value", "points", "not completed"] + [f"{m} median / worst" for m in sw.metrics]
+        lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        groups: dict[str, list[dict[str, Any]]] = {}
+        for r in rows:
+            groups.setdefault(_label(r[a.key]) if not isinstance(r[a.key], str) else r[a.key], []).append(r)
+        keys = list(groups)
+        try:
+            keys.sort(key=float)
+        except ValueError:
+            pass
+        for k in keys:
+            g = groups[k]
+            cells = [k, str(len(g)), str(sum(r["status"] != "completed" for r in g))]
+            for m in sw.metrics:
+                v = np.array([r[m] for r in g if r["status"] == "completed" and r[m] is not None], dtype=float)
+                cells.append(f"{_fmt(float(np.median(v)))} / {_fmt(float(np.max(v)))}" if v.size else "n/a")
+            lines.append("| " + " | ".join(cells) + " |")
+    fails = [r for r in rows if r["status"] != "completed"]
+    if fails:
+        lines += ["", "## Points that did not complete", ""]
+        for r in fails:
+            lines.append(f"- `{r['id']}` (" + ", ".join(f"{a.key} = {r[a.key]}" for a in sw.axes)
+                         + f", seed {r['seed']}): {r['status']}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_sweep(sw: Sweep, rows: list[dict[str, Any]], folder: Path) -> list[Path]:
+    """Each metric against each numeric axis: one line (median over seeds and the remaining
+    axes) per value of another axis, with the spread (min to max) shaded."""
+    from .report import save_figure_to
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    ok = [r for r in rows if r["status"] == "completed"]
+    if not ok:
+        return paths
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    numeric = [a for a in sw.axes if all(isinstance(r[a.key], (int, float)) and not isinstance(r[a.key], bool)
+                                         for r in ok)]
+    for a in numeric:
+        others = [b for b in sw.axes if b.key != a.key]
+        by = others[0] if others else None
+        for m in sw.metrics:
+            fig, ax = plt.subplots(figsize=(6.4, 4.2))
+            groups: dict[str, list[dict[str, Any]]] = {}
+            for r in ok:
+                groups.setdefault(str(r[by.key]) if by else "all", []).append(r)
+            for gname, g in groups.items():
+                xs = sorted({r[a.key] for r in g})
+                med, lo, hi = [], [], []
+                for x in xs:
+                    v = np.array([r[m] for r in g if r[a.key] == x and r[m] is not None], dtype=float)
+                    med.append(np.median(v) if v.size else np.nan)
+                    lo.append(v.min() if v.size else np.nan)
+                    hi.append(v.max() if v.size else np.nan)
+                line, = ax.plot(xs, med, "o-", label=f"{by.key} = {gname}" if by else "median")
+                ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
+            ax.set_xlabel(a.key)
+            ax.set_ylabel(m)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+            ax.set_title(f"{m} (median, band: min-max over seeds)", fontsize=9)
+            paths.append(save_figure_to(fig, folder / f"{m}__{a.key}.png"))
+    return paths
