@@ -128,3 +128,14 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     rows = {r["object.stiffness"]: r for r in pq.read_table(out / "results.parquet").to_pylist()}
     assert rows[30.0]["status"] == "completed"
     assert (out / "points" / sw.points[0].id / "metrics.json").stat().st_mtime_ns == kept
+
+
+def test_the_shipped_example_sweep_is_valid():
+    from pathlib import Path
+
+    from viscut.sweep import load_sweep
+
+    sw = load_sweep(Path(__file__).parent.parent / "examples" / "sweeps" / "calibration.toml")
+    assert len(sw.points) == 4 * 2 * 3
+    focal = sorted({p.scenario.calibration.focal for p in sw.points})
+    assert focal == [0.0, 0.005, 0.01, 0.02]

@@ -28,16 +28,18 @@ def static_problems(s: Scenario) -> list[str]:
     if not o.mesh_file:
         size = np.asarray(o.size, dtype=float)
         nc = np.maximum(1, np.round(size / o.spacing).astype(int))
+        coarse = False
         for ax, name in enumerate(("length", "width", "height")):
             if nc[ax] < 2:
                 out.append(f"object.spacing: {o.spacing:g} m leaves fewer than 2 cells across the object's {name} "
                            f"({size[ax]:g} m): the path and markers cannot be embedded; use <= {size[ax] / 2:g} m")
+                coarse = True
                 break
         # static sag of the top under the object's weight, with the lattice's Young's modulus
         # E ~ k / spacing: rho g H^2 / (2 E) (1.9 mm for the default sponge; measured 1.8 mm)
-        E = o.stiffness / o.spacing
+        E = o.stiffness / float(np.mean(size / nc))
         sag = o.density * 9.81 * size[2] ** 2 / (2.0 * E)
-        if not sag < 0.5 * size[2]:
+        if not coarse and not sag < 0.5 * size[2]:
             out.append(f"object.stiffness: {o.stiffness:g} N/m is too soft for density {o.density:g} kg/m^3: the "
                        f"object would collapse under its own weight (estimated sag {sag:.3g} m of its "
                        f"{size[2]:g} m height)")
