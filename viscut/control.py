@@ -195,6 +195,11 @@ class MarkerObserver:
             raise ValueError(f"observer mode must be 'predict' or 'hold', got {self.mode!r}")
         self.M = self.camera.M()
 
+    @property
+    def has_offset(self) -> bool:
+        """Whether any marker has been measured since the start (or the last :meth:`set_model`)."""
+        return bool(self._seen.any())
+
     def set_model(self, arm: Arm, camera: Camera) -> None:
         """Use a new calibration; the offsets restart from the next frame's measurement."""
         self.arm, self.camera = arm, camera

@@ -3,3 +3,10 @@
 
 class RunFailed(RuntimeError):
     """The run could not be set up, or stopped: exit code 1 with this message."""
+
+
+def one_line(e: BaseException, limit: int = 300) -> str:
+    """An exception's message on one line (whitespace collapsed, at most ``limit`` characters),
+    or its type's name when it has none: for the one-line errors of the CLI and the records."""
+    msg = " ".join(str(e).split())
+    return msg[:limit] if msg else type(e).__name__

@@ -57,6 +57,7 @@ from typing import Any
 
 import numpy as np
 
+from .errors import one_line
 from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, load_scenario, \
     parse_set, scenario_sha256, to_dict
 
@@ -331,7 +332,7 @@ def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | N
         m = {"status": "refused: " + "; ".join(e.problems)}
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
     except Exception as e:  # a point never stops the sweep
-        m = {"status": f"failed: {type(e).__name__}: {' '.join(str(e).split())[:300]}"}
+        m = {"status": f"failed: {type(e).__name__}: {one_line(e)}"}
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
     m["_wall_time_s"] = time.perf_counter() - t0
     return m

@@ -98,7 +98,6 @@ class ControllerSide:
         self.camera_estimate: CameraEstimate | None = None
         self.object_estimate: PoseEstimate | None = None
         self.calibration_reprojection_px = float("nan")  # knife markers through the belief, first frame
-        self.excited = False
         self.stop_reason: str | None = None
         # safe stop (issue #15): no knife marker seen for max_blind s in plunge or cut, or the
         # torques saturated for max_saturated s: withdraw along the blade's up direction, stop
@@ -263,7 +262,6 @@ class ControllerSide:
         if not (self.calibration_reprojection_px <= c.excite_above_px):  # NaN (not seen) excites too
             self.phases = c.phases.shifted(t + c.excitation)
             self.excitation = ExcitationPlan(self.arm, q, t, c.excitation, camera=self.camera)
-            self.excited = True
 
     def _start_visual(self, t: float, q: Array) -> None:
         """Hand over to the visual tracking controller: plan from the knife's pose now."""
@@ -291,7 +289,7 @@ class ControllerSide:
         # prediction is first aligned on the detections by a 2D similarity
         y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
         y_pred = y_pred.reshape(3, 2)
-        if not self.obs._seen.any() or (calibrating and self.camera_estimate is None):
+        if not self.obs.has_offset or (calibrating and self.camera_estimate is None):
             y_pred = align_predictions(y_pred, kdet)
         kuv, kvis = self.green.update(t, kdet, y_pred)
         if self.started and not calibrating:  # deformation predictor with the knife where the encoders say

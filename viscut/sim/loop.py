@@ -30,7 +30,7 @@ from ..robot import ArmSim, ArmStopped
 from ..scenario import Scenario
 from ..vision.render import SceneView, render
 from .controller_side import ControllerSide
-from ..errors import RunFailed
+from ..errors import RunFailed, one_line
 from .world import World, build_world, make_plant_object
 
 Array = NDArray[np.float64]
@@ -120,7 +120,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     try:
         plant_obj = make_plant_object(w, rng)
     except Exception as e:  # nothing recorded yet: one line, exit 1
-        raise RunFailed(f"setting up the plant's object: {type(e).__name__}: {' '.join(str(e).split())[:300]}") from e
+        raise RunFailed(f"setting up the plant's object: {type(e).__name__}: {one_line(e)}") from e
     rec = RunRecord(w)
     r = s.rates
     dt = 1.0 / r.physics_hz
@@ -131,7 +131,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     try:
         ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
     except Exception as e:
-        raise RunFailed(f"setting up the controller: {type(e).__name__}: {' '.join(str(e).split())[:300]}") from e
+        raise RunFailed(f"setting up the controller: {type(e).__name__}: {one_line(e)}") from e
     rec.controller = ctrl
     T_ow = inv_T(w.T_world_obj)
     R_wo = w.T_world_obj[:3, :3]
@@ -210,20 +210,17 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 if frame_sink is not None and keep_frames and frame_no % keep_frames == 0:
                     frame_sink(t, img, ctrl.planner(t)[0] if ctrl.planner is not None else np.full(6, np.nan), rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
                 frame_no += 1
-                if ctrl.stop_reason is not None:
-                    rec.status = f"stopped: {ctrl.stop_reason}"
-                    break
             if k % n_ctl == 0:
                 out, y_d = ctrl.control(t, q_enc, qd_enc)
-                if ctrl.stop_reason is not None:  # a safe stop has brought the knife out
-                    rec.status = f"stopped: {ctrl.stop_reason}"
-                    break
                 tau = out.tau
                 rec.t.append(t)
                 rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
                 rec.y.append(w.camera.project(w.arm.markers(sim.q))[0].ravel())
                 rec.y_d.append(y_d.copy())
                 rec.tau_sat.append(out.saturated)
+            if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
+                rec.status = f"stopped: {ctrl.stop_reason}"
+                break
             sim.step(tau, f_w, m_w)
             if tty and t - last_prog >= 0.25:
                 _progress(t, T_end, time.perf_counter() - wall0)
@@ -237,8 +234,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         rec.status = f"stopped: {e}"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
     except Exception as e:  # anything else ends the run as failed, keeping what it recorded
-        msg = " ".join(str(e).split()) or "(no message)"
-        rec.status = f"failed: {type(e).__name__}: {msg[:300]} at t = {k * dt:.3f} s"
+        rec.status = f"failed: {type(e).__name__}: {one_line(e)} at t = {k * dt:.3f} s"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
     rec.wall_time = time.perf_counter() - wall0
     rec.phases = ctrl.phases

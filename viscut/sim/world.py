@@ -26,7 +26,7 @@ from ..geometry import look_at, make_T, rot_rpy
 from ..mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points, embed_top, load_mesh
 from ..plan import CardinalSpline, Phases, chord_parameter, knife_pose
 from ..robot import Arm, IKError
-from ..errors import RunFailed
+from ..errors import RunFailed, one_line
 from ..scenario import CalibrationSpec, ControllerSpec, EstimatorSpec, PlannerSpec, Scenario, ScenarioError
 
 Array = NDArray[np.float64]
@@ -180,8 +180,8 @@ def build_world(s: Scenario) -> World:
     except FileNotFoundError:
         raise ScenarioError([f"object.mesh_file: {o.mesh_file}: no such file"]) from None
     except Exception as e:  # meshio raises its own ReadError, or anything a foreign file provokes
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ScenarioError([f"object.mesh_file: {o.mesh_file}: not a tetrahedral mesh viscut can read ({msg})"]) from None
+        raise ScenarioError([f"object.mesh_file: {o.mesh_file}: not a tetrahedral mesh viscut can read "
+                             f"({one_line(e, 200)})"]) from None
     truth, belief = scenario_calibration(s)
     cam, T_wo, T_fk = truth.camera, truth.T_world_obj, truth.T_flange_knife
     k = s.knife
@@ -249,13 +249,10 @@ def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
         return Arm(s.robot.model, T_fk, s.knife.markers, s.robot.flange_frame, T_wb)
     except FileNotFoundError as e:
         raise ScenarioError([str(e)]) from None
-    except ValueError as e:
-        msg = " ".join(str(e).split())
+    except Exception as e:  # Pinocchio's parser raises ValueError or RuntimeError on a file that is not URDF
+        msg = one_line(e, 200)
         raise ScenarioError([msg if msg.startswith("robot.") else
-                             f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg[:200]})"]) from None
-    except Exception as e:  # Pinocchio's parser raises RuntimeError (or worse) on a file that is not URDF
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ScenarioError([f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg[:200]})"]) from None
+                             f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg})"]) from None
 
 
 def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
