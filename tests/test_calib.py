@@ -257,3 +257,20 @@ def test_excitation_motion_is_smooth_visible_and_above_the_object():
         spread.append(w.arm.markers(q).mean(axis=0))
     spread = np.ptp(np.array(spread), axis=0)
     assert spread.max() > 0.08  # centimetres of motion, not a wiggle
+
+
+def test_excitation_recentres_when_the_markers_start_near_the_border():
+    """Camera on the other side: the markers start 16 px from the top of the image, where the
+    moves (which go up) would leave the view; the motion first brings them towards the centre."""
+    from viscut.plan.excitation import ExcitationPlan
+    from viscut.sim import build_world
+
+    s = apply_overrides(default_scenario(), {"camera": {"position": [0.45, 0.42, 0.36]}})
+    w = build_world(s)
+    c = w.controller_setup
+    assert w.camera.project(w.arm.markers(w.q0))[0][:, 1].min() < 40.0
+    ex = ExcitationPlan(c.arm, w.q0, 0.0, 4.5, camera=c.camera)
+    assert ex.full_offsets == 6 and len(ex.q) == 9  # start, the re-centred pose, six offsets, back
+    assert ex.peak_velocity_ratio < 0.8
+    for t in np.arange(0.0, 4.5, 0.05):
+        assert np.all(w.camera.in_image(w.camera.project(w.arm.markers(ex(t)[0]))[0], 5.0))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import lsq_linear
 
 from ..camera import Camera, project
 from ..geometry import make_T, rot_rpy
@@ -85,7 +86,9 @@ class ExcitationPlan(JointPath):
     [t0, t0 + duration - hold], then holding q0 until t0 + duration.
 
     ``camera`` (the believed one) orients the offsets (towards the image centre and the camera)
-    and rejects poses whose markers it would not see ``margin_px`` inside the image. Poses that
+    and rejects poses whose markers it would not see ``margin_px`` inside the image; if that
+    costs full-size poses, the knife is first moved to bring the markers halfway to the image
+    centre (:meth:`_recentre`) and the poses are taken around there, if more fit. Poses that
     inverse kinematics cannot reach within the joint limits, or that would leave the view, are
     visited at half, then a quarter of their offset, or dropped. Segment durations are
     proportional to the largest joint-velocity ratio each needs, so no segment is faster than
@@ -117,21 +120,66 @@ class ExcitationPlan(JointPath):
             uv, _ = project(camera.M(), arm.markers(q), on_behind="nan")
             return bool(np.all(np.isfinite(uv)) and np.all(camera.in_image(uv, margin_px)))
 
-        qs = [q0]
-        for off in np.asarray(offsets, dtype=float):
-            for scale in (1.0, 0.5, 0.25):
-                o = scale * off
-                R = rot_rpy(*o[3:])
-                d = o[0] * right + o[1] * toward + np.array([0.0, 0.0, o[2]])
-                T = make_T(R, R @ (T0[:3, 3] - c) + c + d)
-                T[:3, :3] = R @ T0[:3, :3]
+        up = np.array([0.0, 0.0, 1.0])
+
+        def visit(base: Array, q_start: Array) -> tuple[list[Array], int]:
+            """Waypoints around the knife pose T0 moved by ``base``; how many at full offset."""
+            qs, full = [q_start], 0
+            for off in np.asarray(offsets, dtype=float):
+                for scale in (1.0, 0.5, 0.25):
+                    o = scale * off
+                    R = rot_rpy(*o[3:])
+                    d = base + o[0] * right + o[1] * toward + o[2] * up
+                    T = make_T(R, R @ (T0[:3, 3] - c) + c + d)
+                    T[:3, :3] = R @ T0[:3, :3]
+                    try:
+                        q = arm.ik(T, qs[-1], tol=1e-7)
+                    except IKError:
+                        continue
+                    if sees(q):
+                        qs.append(q)
+                        full += int(scale == 1.0)
+                        break
+            return qs, full
+
+        qs, full = visit(np.zeros(3), q0)
+        if camera is not None and full < len(offsets):
+            # the markers start near the image's border (a camera on the other side, a high
+            # knife): first move the knife so that they come towards the image centre, and
+            # excite around there
+            base = self._recentre(arm, camera, X0, right, toward, up)
+            if base is not None:
+                T = T0.copy()
+                T[:3, 3] += base
                 try:
-                    q = arm.ik(T, qs[-1], tol=1e-7)
+                    q_base = arm.ik(T, q0, tol=1e-7)
                 except IKError:
-                    continue
-                if sees(q):
-                    qs.append(q)
-                    break
+                    q_base = None
+                if q_base is not None and sees(q_base):
+                    qs2, full2 = visit(base, q_base)
+                    if full2 > full:
+                        qs, full = [q0] + qs2, full2
         qs.append(q0)
+        self.full_offsets = full
         super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
         self.t_end = self.t0 + float(duration)
+
+    @staticmethod
+    def _recentre(arm: Arm, camera: Camera, X0: Array, right: Array, toward: Array, up: Array,
+                  bounds: tuple[float, float, float, float] = (0.08, 0.10, -0.005, 0.04)) -> Array | None:
+        """A translation (world, m) that brings the markers' image centroid halfway to the image
+        centre: bounded least squares on the believed camera's image Jacobian of the centroid
+        along (right, toward, up), within +-bounds[0], +-bounds[1] and [bounds[2], bounds[3]]."""
+        M = camera.M()
+        uv0, _ = project(M, X0, on_behind="nan")
+        if not np.all(np.isfinite(uv0)):
+            return None
+        m0 = uv0.mean(axis=0)
+        target = 0.5 * (m0 + camera.K[:2, 2])
+        J = np.empty((2, 3))
+        for j, e in enumerate((right, toward, up)):
+            uv, _ = project(M, X0 + 0.01 * e, on_behind="nan")
+            J[:, j] = (uv.mean(axis=0) - m0) / 0.01
+        sol = lsq_linear(J, target - m0, bounds=([-bounds[0], -bounds[1], bounds[2]], [bounds[0], bounds[1], bounds[3]]))
+        a = sol.x
+        return a[0] * right + a[1] * toward + a[2] * up
