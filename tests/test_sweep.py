@@ -139,3 +139,10 @@ def test_the_shipped_example_sweep_is_valid():
     assert len(sw.points) == 4 * 2 * 3
     focal = sorted({p.scenario.calibration.focal for p in sw.points})
     assert focal == [0.0, 0.005, 0.01, 0.02]
+
+
+def test_an_address_where_no_cluster_listens_is_refused(tmp_path, capsys):
+    f = write(tmp_path, "[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n")
+    code = main(["sweep", str(f), "--out", str(tmp_path / "o"), "--address", "127.0.0.1:1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "sweep error: --address: nothing answers at 127.0.0.1:1" in err

@@ -285,8 +285,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         raise BadInput(f"--out: {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     print(f"sweep {sw.name}: {len({p.id for p in sw.points})} points into {out}")
-    rows = run_sweep(sw, out, workers=args.workers, address=args.address, timeout=args.timeout,
-                     progress=not args.no_progress)
+    try:
+        rows = run_sweep(sw, out, workers=args.workers, address=args.address, timeout=args.timeout,
+                         progress=not args.no_progress)
+    except SweepError as exc:
+        for prob in exc.problems:
+            print(f"sweep error: {prob}", file=sys.stderr)
+        return 2
     bad = sum(r["status"] != "completed" for r in rows)
     print((out / "summary.md").read_text(encoding="utf-8"))
     print(f"written: {out / 'results.parquet'}, {out / 'results.csv'}, {out / 'summary.md'}, {out / 'plots'}")

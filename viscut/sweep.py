@@ -421,7 +421,11 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, address: str | N
         import os
 
         if address:
-            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+            _reachable(address)
+            try:
+                ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+            except Exception as e:  # no cluster there
+                raise SweepError([f"--address: cannot join a Ray cluster at {address!r} ({one_line(e, 200)})"]) from None
         else:
             n = workers or os.cpu_count() or 1
             # one core per point: keep BLAS, OpenMP and numba in each worker to one thread, or two
@@ -475,6 +479,20 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, address: str | N
     (out / "summary.md").write_text(summarise(sw, table), encoding="utf-8")
     plot_sweep(sw, table, out / "plots")
     return table
+
+
+def _reachable(address: str, timeout: float = 3.0) -> None:
+    """Refuse a ``host:port`` Ray address nobody listens on (Ray itself retries for minutes)."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto" or a name Ray resolves itself
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as e:
+        raise SweepError([f"--address: nothing answers at {address} ({one_line(e, 120)})"]) from None
 
 
 def _ordered(sw: Sweep, rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
