@@ -574,3 +574,32 @@ def test_meshes_load_from_files_and_solve(tmp_path, ext):
     meshio.write(tmp_path / "tri.vtu", meshio.Mesh(pts, [("triangle", box.tets[:, :3])]))
     with pytest.raises(ValueError, match="no tetrahedra"):
         load_mesh(tmp_path / "tri.vtu")
+
+
+def test_mirrored_lattice_is_conforming_and_sags_straight_down():
+    """Issue #16 item 1: the Kuhn lattice drifts sideways under gravity (every cell split along
+    the same diagonal); the mirrored one has the box's reflection symmetries, so the top's mean
+    lateral displacement vanishes. Both tilings are conforming (interior faces shared by two)."""
+    from viscut.deform import Blade, DeformableObject, from_mesh
+    from viscut.mesh import box_mesh
+
+    out = {}
+    for mirrored in (False, True):
+        m = box_mesh((0.16, 0.08, 0.04), 0.008, 600.0, "bottom", mirrored=mirrored)
+        f = np.sort(np.concatenate([m.tets[:, [1, 2, 3]], m.tets[:, [0, 3, 2]], m.tets[:, [0, 1, 3]],
+                                    m.tets[:, [0, 2, 1]]]), axis=1)
+        uf, cnt = np.unique(f, axis=0, return_counts=True)
+        assert cnt.max() == 2  # no face shared by three tets
+        # a face seen once lies on one face of the box (a non-conforming split would leave
+        # faces seen once inside)
+        P = m.node_rest[uf[cnt == 1]]  # (faces, 3 vertices, 3)
+        planes = [np.isclose(P[..., 0], -0.08), np.isclose(P[..., 0], 0.08), np.isclose(P[..., 1], -0.04),
+                  np.isclose(P[..., 1], 0.04), np.isclose(P[..., 2], 0.0), np.isclose(P[..., 2], 0.04)]
+        assert np.all(np.any([pl.all(axis=1) for pl in planes], axis=0))
+        obj = DeformableObject(m, from_mesh(m, 20.0, 0.0, None, gravity=(0, 0, -9.81)), Blade(0.02, 0.03), 0.05)
+        obj.settle(None)
+        top = np.flatnonzero(np.isclose(m.node_rest[:, 2], m.top_z))
+        d = (obj.node_pos - m.node_rest)[top].mean(axis=0)
+        out[mirrored] = np.linalg.norm(d[:2]) / abs(d[2])
+    assert out[False] > 1.0  # the Kuhn lattice: lateral drift larger than the sag (111 %)
+    assert out[True] <= 0.05  # the issue's bound: <= 5 % of the sag

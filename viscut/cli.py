@@ -43,7 +43,8 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   name, seed                 run name, seed of every random generator
   [object]                   size (m, x y z), spacing (m), stiffness (N/m per spring),
                              density (kg/m^3), stiffness_variation, fixed ("bottom"), fracture_variation,
-                             fracture_strain, mesh_file (.msh/.vtu, optional), max_nodes
+                             fracture_strain, mesh_file (.msh/.vtu, optional), max_nodes,
+                             lattice ("kuhn"|"mirrored")
   [object.pose]              xyz (m), rpy (rad): pose of the object frame in the world
   [object.markers]           layout ("zigzag"|"points"), count, offset (m), points, radius
   [path]                     points [[x, y], ...] on the top face (object frame, m), depth (m),

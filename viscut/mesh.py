@@ -113,11 +113,16 @@ def _finish(node_rest: Array, tets: IArray, density: float, fixed: str) -> TetMe
                    surf.astype(np.int64), surf[top].astype(np.int64), top_z)
 
 
-def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str = "bottom") -> TetMesh:
+def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str = "bottom",
+             mirrored: bool = False) -> TetMesh:
     """Tetrahedral mesh of a box of ``size`` (m) centred on the bottom face's centre.
 
     The number of cells along each axis is ``round(size / spacing)`` (at least 1), so the
-    actual spacing may differ slightly per axis. Six Kuhn tetrahedra per cube.
+    actual spacing may differ slightly per axis. Six Kuhn tetrahedra per cube, all split along
+    the same main diagonal; with ``mirrored`` every cell is the reflection of its neighbours
+    across their shared face (cell (i, j, k) reflected in each axis whose index is odd), so
+    the diagonals alternate and the lattice has the box's reflection symmetries. Both tilings
+    are conforming: a shared face is split by the same diagonal from either side.
     """
     size = np.asarray(size, dtype=float)
     if size.shape != (3,) or np.any(size <= 0):
@@ -139,15 +144,16 @@ def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str 
     I, J, K = I.ravel(), J.ravel(), K.ravel()
     e = np.eye(3, dtype=int)
     tets = []
+    # reflection of the unit cell's local corner offsets: 0 <-> 1 along each mirrored axis
+    mi, mj, mk = ((I % 2, J % 2, K % 2) if mirrored else (0 * I, 0 * J, 0 * K))
+
+    def corner(off):
+        return vid(I + (off[0] ^ mi), J + (off[1] ^ mj), K + (off[2] ^ mk))
+
     for perm in ([0, 1, 2], [0, 2, 1], [1, 0, 2], [1, 2, 0], [2, 0, 1], [2, 1, 0]):
         a = e[perm[0]]
         b = a + e[perm[1]]
-        tets.append(np.column_stack([
-            vid(I, J, K),
-            vid(I + a[0], J + a[1], K + a[2]),
-            vid(I + b[0], J + b[1], K + b[2]),
-            vid(I + 1, J + 1, K + 1),
-        ]))
+        tets.append(np.column_stack([corner((0, 0, 0)), corner(a), corner(b), corner((1, 1, 1))]))
     return _finish(node_rest, np.concatenate(tets), density, fixed)
 
 

@@ -111,6 +111,10 @@ class ObjectSpec(_Block):
     fracture_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
     markers: Markers = Markers()
+    #: box tiling: "kuhn" (every cell split along the same diagonal: the lattice shears
+    #: sideways under gravity) or "mirrored" (cells reflected across shared faces: sags
+    #: straight down); ignored with mesh_file
+    lattice: Literal["kuhn", "mirrored"] = "kuhn"
     #: refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has
     #: half a million nodes and would not finish); raise it to run a finer mesh anyway
     max_nodes: Annotated[int, Field(ge=8)] = 60000

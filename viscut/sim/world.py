@@ -176,7 +176,8 @@ def build_world(s: Scenario) -> World:
         raise ScenarioError(problems)
     o = s.object
     try:
-        mesh = load_mesh(o.mesh_file, o.density, o.fixed) if o.mesh_file else box_mesh(o.size, o.spacing, o.density, o.fixed)
+        mesh = (load_mesh(o.mesh_file, o.density, o.fixed) if o.mesh_file
+                else box_mesh(o.size, o.spacing, o.density, o.fixed, mirrored=o.lattice == "mirrored"))
     except FileNotFoundError:
         raise ScenarioError([f"object.mesh_file: {o.mesh_file}: no such file"]) from None
     except Exception as e:  # meshio raises its own ReadError, or anything a foreign file provokes
