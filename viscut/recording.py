@@ -19,7 +19,6 @@ markers and returns a TOML fragment that ``viscut run --scenario`` merges.
 from __future__ import annotations
 
 import csv
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import tomli_w
 from numpy.typing import NDArray
 
 from .calib import CameraEstimate, calibrate_camera_arm
+from .robot import Arm
 from .camera import Camera, project
 from .geometry import rpy_of
 
@@ -114,7 +114,7 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
     return files, np.asarray(ts), np.asarray(qs)
 
 
-def calibrate_recording(folder: Path, arm, camera: Camera, progress: bool = False) -> RecordingCalibration:
+def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCalibration:
     """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
     believed mount and marker design, ``camera`` the believed camera (the starting guess)."""
     from .vision.markers import align_predictions, detect
@@ -161,10 +161,3 @@ def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
             f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg\n"
             "# merge with: viscut run --scenario SETUP.toml --scenario THIS.toml\n")
     return head + tomli_w.dumps(tables)
-
-
-def read_toml(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
-        raise BadRecording(f"{path}: {e}") from None
