@@ -218,7 +218,7 @@ def write_plots(rec, out: Path) -> list[Path]:
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8)
     axs[1].set_xlabel("time (s)")
-    fig.suptitle("Image tracking errors of the knife markers (y - y_d; grey: plunge, withdraw)")
+    fig.suptitle("Image tracking errors of the knife markers (y - y_d; grey: calibration motion, plunge, withdraw)")
     save(fig, "image_errors.png")
 
     # Fig. 8: image trajectories
