@@ -132,14 +132,25 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
 
 
 def bench_loop(duration: float | None = None) -> dict[str, Any]:
-    """The default scenario in closed loop (no video, no plots): realtime factor."""
+    """The default scenario in closed loop (no video, no plots): realtime factor, CPU seconds
+    per simulated second of each part of the loop (:data:`~viscut.sim.loop.CPU_PARTS`) and the
+    controller step's wall time (p50 / p99 / max, ms)."""
     from .report import metrics
     from .scenario import default_scenario
     from .sim import simulate
 
+    import numpy as np
+
     rec = simulate(default_scenario(), duration=duration)
     m = metrics(rec)
     out = dict(m["timing"])
+    sim_t = max(rec.sim_time, 1e-9)
+    out["cpu_s_per_sim_s"] = {k: round(v / sim_t, 4) for k, v in rec.cpu.items()}
+    out["cpu_s_per_sim_s"]["total_timed"] = round(sum(rec.cpu.values()) / sim_t, 4)
+    st = np.asarray(rec.control_step_s) * 1e3
+    out["control_step_ms"] = ({"p50": round(float(np.percentile(st, 50)), 4),
+                               "p99": round(float(np.percentile(st, 99)), 4), "max": round(float(st.max()), 4)}
+                              if st.size else {})
     out.update({"status": m["status"], "image_error_rms_last_2s_px": m["image_error_px"]["rms_last_2s"],
                 "depth_error_rms_mm": m["cut"]["depth_error_mm"]["rms"]})
     return out

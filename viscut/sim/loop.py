@@ -35,7 +35,11 @@ from .world import World, build_world, make_plant_object
 
 Array = NDArray[np.float64]
 
-__all__ = ["RunRecord", "simulate", "scene_view"]
+__all__ = ["RunRecord", "simulate", "scene_view", "CPU_PARTS"]
+
+#: The parts of the loop whose CPU time a run records (``viscut bench loop --json``).
+CPU_PARTS = ("controller_control", "controller_frame", "plant_object", "plant_render", "plant_arm", "measure")
+cpu = time.process_time
 
 
 @dataclass
@@ -76,6 +80,9 @@ class RunRecord:
     controller: ControllerSide | None = None
     phases: Phases | None = None  # the controller's schedule (after any calibration motion)
     calibration: dict = field(default_factory=dict)  # the controller's estimates against the truth
+    #: CPU seconds spent in each part of the loop (process time; BLAS is one thread)
+    cpu: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
+    control_step_s: list = field(default_factory=list)  # wall time of each controller step
 
 
 def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
@@ -159,7 +166,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
             if k % n_obj == 0:
                 T_wk = w.arm.knife_pose(sim.q)
                 T_ok = T_ow @ T_wk
+                c0 = cpu()
                 rep = plant_obj.settle(T_ok, t)
+                rec.cpu["plant_object"] += cpu() - c0
                 rec.solve_iters.append(rep.result.iterations)
                 rec.solve_unconverged += int(not rep.result.converged)
                 rec.springs_cut += rep.cut
@@ -168,7 +177,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.t_obj.append(t)
                 rec.force.append(f_w.copy())
                 if phase == "cut":
+                    c0 = cpu()
                     cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy, plant_obj.intact_tets())
+                    rec.cpu["measure"] += cpu() - c0
                     rec.cut_t.append(t)
                     rec.cut_depth.append(cs.depth)
                     rec.cut_dev.append(cs.deviation)
@@ -180,6 +191,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 hidden = rng.random(len(w.feat_rest)) < nz.dropout if nz.dropout > 0 else None
                 khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
                 T_wk = w.arm.knife_pose(sim.q)
+                c0 = cpu()
                 view = scene_view(w, plant_obj.node_pos, T_wk, hidden)
                 if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
                     view.feature_jitter = rng.normal(0.0, nz.pixel_sigma, (len(view.feature_centres), 2))
@@ -189,9 +201,12 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     if view.knife_jitter is not None:
                         view.knife_jitter = view.knife_jitter[~khidden]
                 img = render(w.camera, view, noise_sigma=nz.image_sigma, rng=rng, blur=nz.blur)
+                rec.cpu["plant_render"] += cpu() - c0
                 if record_sink is not None:
                     record_sink(t, img, q_enc)
+                c0 = cpu()
                 rep_f = ctrl.on_frame(t, img, q_enc, qd_enc)
+                rec.cpu["controller_frame"] += cpu() - c0
                 T_end = t_end()
                 # truth for the records (never given to the controller)
                 feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
@@ -211,7 +226,10 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     frame_sink(t, img, ctrl.planner(t)[0] if ctrl.planner is not None else np.full(6, np.nan), rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
                 frame_no += 1
             if k % n_ctl == 0:
+                c0, w0 = cpu(), time.perf_counter()
                 out, y_d = ctrl.control(t, q_enc, qd_enc)
+                rec.control_step_s.append(time.perf_counter() - w0)
+                rec.cpu["controller_control"] += cpu() - c0
                 tau = out.tau
                 rec.t.append(t)
                 rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
@@ -221,7 +239,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
             if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
                 rec.status = f"stopped: {ctrl.stop_reason}"
                 break
+            c0 = cpu()
             sim.step(tau, f_w, m_w)
+            rec.cpu["plant_arm"] += cpu() - c0
             if tty and t - last_prog >= 0.25:
                 _progress(t, T_end, time.perf_counter() - wall0)
                 last_prog = t
