@@ -26,6 +26,7 @@ from test_loop import SHORT, load, run_cli, sets
     ('robot.model="/nonexistent.urdf"', "robot.model"),
     ('object.mesh_file="/etc/passwd"', "object.mesh_file: /etc/passwd"),
     ("path.duration=0.6", "path.duration"),
+    ("camera.position=[0.45,-0.20,0.20]", "camera: the knife markers leave"),
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()

@@ -70,7 +70,8 @@ def static_problems(s: Scenario) -> list[str]:
 
 def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
     """Can the arm follow the nominal motion (rest-shape plan, true calibration)? Joint speeds
-    from inverse kinematics along each phase, against the URDF limits."""
+    from inverse kinematics along each phase, against the URDF limits; and does the camera see
+    the knife markers while the knife plunges and cuts?"""
     from ..plan import PathPrediction, PosePlan
     from ..robot import IKError
 
@@ -98,6 +99,14 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
         except IKError as e:
             out.append(f"{field}: the arm cannot follow the {name} phase ({e})")
             continue
+        if name in ("plunge", "cut"):  # the camera must see the knife's markers where it cuts
+            for t, qq in zip(ts, qs):
+                uv, _ = project(w.camera.M(), w.arm.markers(qq), on_behind="nan")
+                if not (np.all(np.isfinite(uv)) and np.all(w.camera.in_image(uv))):
+                    out.append(f"camera: the knife markers leave the {w.camera.width}x{w.camera.height} image "
+                               f"during the {name} phase (at t = {t:.2f} s of the nominal motion); move or turn "
+                               "the camera (camera.position, camera.look_at)")
+                    break
         qd = np.abs(np.diff(np.array(qs), axis=0)) / np.diff(ts)[:, None]
         ratio = qd / w.arm.qd_limit
         j = int(np.argmax(ratio.max(axis=0)))
