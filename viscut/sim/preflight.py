@@ -86,6 +86,7 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
               "cut": ("path.duration", ph.t_plunge, ph.t_cut), "withdraw": ("path.withdraw", ph.t_cut, ph.t_end)}
     q = w.q0.copy()
     out: list[str] = []
+    lost = False
     for name, (field, a, b) in fields.items():
         if b - a <= 0:
             continue
@@ -99,13 +100,14 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
         except IKError as e:
             out.append(f"{field}: the arm cannot follow the {name} phase ({e})")
             continue
-        if name in ("plunge", "cut"):  # the camera must see the knife's markers where it cuts
+        if name in ("plunge", "cut") and not lost:  # the camera must see the knife's markers where it cuts
             for t, qq in zip(ts, qs):
                 uv, _ = project(w.camera.M(), w.arm.markers(qq), on_behind="nan")
                 if not (np.all(np.isfinite(uv)) and np.all(w.camera.in_image(uv))):
                     out.append(f"camera: the knife markers leave the {w.camera.width}x{w.camera.height} image "
                                f"during the {name} phase (at t = {t:.2f} s of the nominal motion); move or turn "
                                "the camera (camera.position, camera.look_at)")
+                    lost = True
                     break
         qd = np.abs(np.diff(np.array(qs), axis=0)) / np.diff(ts)[:, None]
         ratio = qd / w.arm.qd_limit
