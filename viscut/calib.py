@@ -65,12 +65,14 @@ def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
     return float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])), ang
 
 
-def _check_spread(pts: Array, what: str, min_ratio: float = 0.05) -> None:
+def _check_spread(pts: Array, what: str, min_ratio: float = 0.05) -> Array:
+    """Refuse nearly collinear points; returns the singular values of the centred cloud."""
     c = pts - pts.mean(axis=0)
     s = np.linalg.svd(c, compute_uv=False)
     if s[0] <= 1e-9 or s[1] < min_ratio * s[0]:
         raise CalibrationError(f"{what}: the points are nearly collinear (spread ratio {s[1] / max(s[0], 1e-300):.3f} "
                                f"< {min_ratio}); their pose is not determined")
+    return s
 
 
 def _cov(J: Array, r: Array, n_params: int, noise_px: float) -> Array:
@@ -236,11 +238,9 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
         return np.einsum("fij,mj->fmi", Tf[:, :3, :3], Xf) + Tf[:, None, :3, 3]
 
     Xw0 = world_points(Tfk0)
-    _check_spread(Xw0[vis], "camera calibration", 0.05)
+    sv = _check_spread(Xw0[vis], "camera calibration", 0.05)
     # the point cloud must not be nearly planar either: depth spread is what separates focal
     # length from distance
-    c = Xw0[vis] - Xw0[vis].mean(axis=0)
-    sv = np.linalg.svd(c, compute_uv=False)
     if sv[2] < 0.02 * sv[0]:
         raise CalibrationError(f"camera calibration: the knife markers span nearly a plane (ratio "
                                f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)")

@@ -117,7 +117,7 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
 def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCalibration:
     """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
     believed mount and marker design, ``camera`` the believed camera (the starting guess)."""
-    from .vision.markers import align_predictions, detect
+    from .vision.markers import detect, match_aligned
 
     folder = Path(folder)
     files, _, qs = _read_frames(folder)
@@ -131,14 +131,12 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
             raise BadRecording(f"{folder / f}: missing or not an image")
         det = detect(img).points("green")
         y_b = project(M, arm.markers(q), on_behind="nan")[0]
-        uv = np.full((3, 2), np.nan)
-        if len(det) >= 3 and np.all(np.isfinite(y_b)):
-            a = align_predictions(y_b, det)
-            d = np.linalg.norm(a[:, None] - det[None], axis=2)
-            spacing = np.linalg.norm(a[:, None] - a[None], axis=2)[np.triu_indices(3, 1)].min()
-            j = np.argmin(d, axis=1)
-            if len(set(j)) == 3 and np.all(d[np.arange(3), j] < 0.3 * spacing):
-                uv = det[j]
+        # identities from the believed projection (aligned on the detections), within 0.3 of the
+        # markers' smallest image spacing; a frame that does not show all three is not used
+        spacing = np.linalg.norm(y_b[:, None] - y_b[None], axis=2)[np.triu_indices(3, 1)].min()
+        uv = match_aligned(y_b, det, 0.3 * spacing) if len(det) >= 3 else np.full((3, 2), np.nan)
+        if not np.all(np.isfinite(uv)):
+            uv = np.full((3, 2), np.nan)
         T_f.append(arm.flange_pose(q))
         UV.append(uv)
     UV = np.array(UV)

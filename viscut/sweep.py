@@ -51,15 +51,15 @@ import math
 import sys
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .errors import one_line
-from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, load_scenario, \
-    parse_set, scenario_sha256, to_dict
+from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
+    load_scenario, parse_set, scenario_sha256, to_dict
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
 
@@ -104,7 +104,6 @@ class Sweep:
     duration: float | None = None
     timeout: float | None = None
     source: Path | None = None
-    meta: dict[str, Any] = field(default_factory=dict)
 
 
 def _nested(key: str, value: Any) -> dict[str, Any]:
@@ -344,8 +343,6 @@ def _row(sw: Sweep, pt: Point, m: dict[str, Any] | None, status: str | None = No
     for a in sw.axes:
         v = pt.values[a.key]
         row[a.key] = v if isinstance(v, (int, float, str, bool)) else pt.labels[a.key]
-        if isinstance(v, (dict, list)):
-            row[a.key] = pt.labels[a.key]
     row["seed"] = pt.seed
     row["status"] = status if status is not None else (m or {}).get("status", "missing")
     for k in sw.metrics:
@@ -442,7 +439,7 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, address: str | N
             while pending or started:
                 while pending and len(started) < cap:
                     pt = pending.pop(0)
-                    ref = task.remote(_scenario_toml(pt.scenario), str(out / "points" / pt.id), sw.video, sw.duration)
+                    ref = task.remote(dumps_scenario(pt.scenario), str(out / "points" / pt.id), sw.video, sw.duration)
                     started[ref] = (pt.id, time.perf_counter())
                 prog.running = len(started)
                 prog.show()
@@ -502,12 +499,6 @@ def _ordered(sw: Sweep, rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]
             order.append(rows[pt.id])
             seen.add(pt.id)
     return order
-
-
-def _scenario_toml(s: Scenario) -> str:
-    from .scenario import dumps_scenario
-
-    return dumps_scenario(s)
 
 
 def _fmt(v: float | None) -> str:

@@ -57,7 +57,7 @@ from ..plan import PathPrediction, Planner
 from ..plan.excitation import ExcitationPlan, JointPath
 from ..predict import DeformationPredictor
 from ..robot import Arm
-from ..vision.markers import DetectorConfig, Tracker, align_predictions, detect, overlapping
+from ..vision.markers import DetectorConfig, Tracker, align_predictions, detect, match_aligned, overlapping
 from .world import ControllerSetup
 
 Array = NDArray[np.float64]
@@ -250,12 +250,9 @@ class ControllerSide:
     def _first_frame(self, t: float, q: Array, kdet: Array) -> None:
         """Decide whether to run the calibration motion (online mode)."""
         y_b = project(self.M, self.arm.markers(q))[0]
-        if len(kdet) >= 3:
-            a = align_predictions(y_b, kdet)
-            d = np.linalg.norm(kdet[None] - a[:, None], axis=2).min(axis=1)
-            if np.all(d < 3.0):
-                match = kdet[np.argmin(np.linalg.norm(kdet[None] - a[:, None], axis=2), axis=1)]
-                self.calibration_reprojection_px = float(np.sqrt(np.mean(np.sum((match - y_b) ** 2, axis=1))))
+        match = match_aligned(y_b, kdet, 3.0)
+        if np.all(np.isfinite(match)):
+            self.calibration_reprojection_px = float(np.sqrt(np.mean(np.sum((match - y_b) ** 2, axis=1))))
         c = self.c
         if not self.online or c.excitation <= 0:
             return

@@ -11,8 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera, intrinsic_matrix, project
-from ..geometry import look_at, make_T, rot_rpy
+from ..camera import project
 from ..scenario import Scenario
 
 __all__ = ["static_problems", "motion_problems", "BYTES_PER_NODE"]
@@ -48,15 +47,16 @@ def static_problems(s: Scenario) -> list[str]:
             out.append(f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "
                        f"{nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
                        f"use a coarser spacing or raise object.max_nodes")
+    from .world import scenario_calibration
+
     c = s.camera
     try:
-        T_wc = look_at(c.position, c.look_at, c.up)
-    except ValueError as e:
+        truth, _ = scenario_calibration(s)
+    except ValueError as e:  # look_at: up parallel to the view, or position = look_at
         field = "camera.up" if "parallel" in str(e) else "camera.look_at"
         out.append(f"{field}: {e}")
         return out
-    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), T_wc, c.width, c.height)
-    T_wo = make_T(rot_rpy(*o.pose.rpy), o.pose.xyz)
+    cam, T_wo = truth.camera, truth.T_world_obj
     top = o.size[2]
     P = np.array([[x, y, top] for x, y in s.path.points])
     P = P @ T_wo[:3, :3].T + T_wo[:3, 3]

@@ -378,3 +378,20 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
     A = best[0]
     out[ok] = Pv @ A[:, :2].T + A[:, 2]
     return out
+
+
+def match_aligned(predicted: ArrayLike, detections: ArrayLike, gate: float) -> Array:
+    """Detections (k, 2) assigned to predictions (n, 2) after :func:`align_predictions`: (n, 2),
+    NaN for a prediction with no detection within ``gate`` px of its aligned position (each
+    detection used once, by ``linear_sum_assignment``)."""
+    P = np.asarray(predicted, dtype=float).reshape(-1, 2)
+    D = np.asarray(detections, dtype=float).reshape(-1, 2)
+    out = np.full(P.shape, np.nan)
+    if len(D) == 0 or not np.all(np.isfinite(P)):
+        return out
+    a = align_predictions(P, D)
+    d = np.linalg.norm(a[:, None] - D[None], axis=2)
+    r, c = linear_sum_assignment(d)
+    ok = d[r, c] < gate
+    out[r[ok]] = D[c[ok]]
+    return out
