@@ -39,7 +39,7 @@ from .geometry import inv_T, make_T
 Array = NDArray[np.float64]
 
 __all__ = ["CalibrationError", "PoseEstimate", "CameraEstimate", "estimate_object_pose", "calibrate_camera_arm",
-           "pose_error", "rvec_T"]
+           "pose_error", "rvec_T", "refine_pose_with_prior"]
 
 
 class CalibrationError(ValueError):
@@ -156,6 +156,73 @@ def estimate_object_pose(K: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike, T_gues
     cov = _cov(jac[:, :6], res, 6, noise_px)
     return PoseEstimate(T, float(np.sqrt(np.mean(res**2))), int(len(distinct)), cov)
 
+
+
+def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike,
+                           T_world_prior: ArrayLike, sd: ArrayLike, T_cam_start: ArrayLike | None = None,
+                           noise_px: float = 0.3) -> PoseEstimate:
+    """Maximum a posteriori pose of an object from its image points and a prior on its pose in
+    the world (robot base) frame.
+
+    The pose is ``T_world_obj = [exp([w]x) R_p, p_p + d]`` about the prior (R_p, p_p), with
+    ``delta = (d, w)`` (world axes: m, rad) ~ N(0, diag(sd^2)); ``sd`` (6,) holds the
+    standard deviations of x, y, z, roll, pitch, yaw, ``inf`` for a direction the prior
+    says nothing about. The cost is ``|reprojection / noise_px|^2 + |delta / sd|^2``
+    (Gauss-Newton, scipy's least_squares), started from ``T_cam_start`` (e.g. a PnP solution).
+
+    Why: the feature markers of a sponge are nearly coplanar and seen obliquely, so moving
+    them along the surface normal looks almost like sliding them sideways. A marker model that
+    is slightly wrong (a real material is never exactly the controller's model) then moves the
+    PnP pose sideways by millimetres (measured on the FEM plant: 1.0 mm sideways and 1.3 mm up
+    for marker positions 0.1-0.4 mm off). An object lying on the robot's table has a height
+    and tilt known far better than that; the prior says so and the image fixes the rest.
+    Returns a :class:`PoseEstimate` (T_cam_obj; covariance over the camera-frame rotation
+    vector and translation, from the posterior).
+    """
+    K = np.asarray(K, dtype=float)
+    T_cw = np.asarray(T_cam_world, dtype=float)
+    T_wc = inv_T(T_cw)
+    X = np.asarray(pts_obj, dtype=float).reshape(-1, 3)
+    y = np.asarray(uv, dtype=float).reshape(-1, 2)
+    ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(y), axis=1)
+    X, y = np.ascontiguousarray(X[ok]), y[ok]
+    if len(X) < 3:
+        raise CalibrationError(f"object pose: {len(X)} visible marker point(s), need at least 3")
+    Tp = np.asarray(T_world_prior, dtype=float)
+    sd = np.asarray(sd, dtype=float)
+    w_prior = np.where(np.isfinite(sd) & (sd > 0), 1.0 / np.where(sd > 0, sd, 1.0), 0.0)
+    w_prior = np.where(sd == 0, 1e9, w_prior)
+
+    def T_of(delta: Array) -> Array:
+        R = cv2.Rodrigues(delta[3:].reshape(3, 1))[0] @ Tp[:3, :3]
+        return make_T(R, Tp[:3, 3] + delta[:3])
+
+    def resid(delta: Array) -> Array:
+        T = T_cw @ T_of(delta)
+        r, t = _T_rvec(T)
+        proj = cv2.projectPoints(X, r, t, K, None)[0].reshape(-1, 2)
+        return np.concatenate([((proj - y) / noise_px).ravel(), w_prior * delta])
+
+    d0 = np.zeros(6)
+    if T_cam_start is not None:
+        Ts = T_wc @ np.asarray(T_cam_start, dtype=float)
+        d0[:3] = Ts[:3, 3] - Tp[:3, 3]
+        d0[3:] = cv2.Rodrigues(Ts[:3, :3] @ Tp[:3, :3].T)[0].ravel()
+    sol = least_squares(resid, d0, method="lm", x_scale=np.array([1e-3] * 3 + [1e-2] * 3))
+    T_cam = T_cw @ T_of(sol.x)
+    res_px = sol.fun[: 2 * len(X)] * noise_px
+    # posterior covariance of delta, mapped to the camera frame's (rotation vector, translation)
+    try:
+        C = np.linalg.inv(sol.jac.T @ sol.jac)
+    except np.linalg.LinAlgError:
+        C = np.full((6, 6), np.inf)
+    R_cw = T_cw[:3, :3]
+    A = np.zeros((6, 6))
+    A[:3, 3:] = R_cw  # rotation: world rotation vector -> camera frame
+    A[3:, :3] = R_cw  # translation (approximately; rotation about the prior's origin neglected)
+    cov = A @ C @ A.T
+    distinct = np.unique(np.round(X, 5), axis=0)
+    return PoseEstimate(T_cam, float(np.sqrt(np.mean(res_px**2))), int(len(distinct)), cov)
 
 
 @dataclass(frozen=True)

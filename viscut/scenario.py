@@ -111,10 +111,22 @@ class ObjectSpec(_Block):
     fracture_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
     markers: Markers = Markers()
-    #: box tiling: "kuhn" (every cell split along the same diagonal: the lattice shears
-    #: sideways under gravity) or "mirrored" (cells reflected across shared faces: sags
-    #: straight down); ignored with mesh_file
-    lattice: Literal["kuhn", "mirrored"] = "kuhn"
+    #: box tiling: "mirrored" (cells reflected across shared faces: the lattice has the box's
+    #: symmetries and sags straight down) or "kuhn" (every cell split along the same diagonal:
+    #: the lattice shears sideways under gravity, by more than it sags); ignored with mesh_file
+    lattice: Literal["kuhn", "mirrored"] = "mirrored"
+    #: the plant's material model: "springs" (the paper's mass-spring model, eq. 1, with
+    #: ``stiffness`` per spring) or "fem" (linear tetrahedra, stable Neo-Hookean, with
+    #: ``youngs_modulus``, ``poisson_ratio`` and element removal past ``fracture_energy``).
+    #: The controller keeps the mass-spring model with the nominal ``stiffness`` either way.
+    model: Literal["springs", "fem"] = "springs"
+    #: FEM plant only: Young's modulus (Pa; varied per element by ``stiffness_variation``)
+    youngs_modulus: Pos = 20000.0
+    #: FEM plant only: Poisson's ratio
+    poisson_ratio: Annotated[float, Field(gt=-1, lt=0.5)] = 0.3
+    #: FEM plant only: critical strain-energy density (J/m^3) past which an element the blade
+    #: bears on is removed (varied per element by ``fracture_variation``)
+    fracture_energy: Pos = 1000.0
     #: refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has
     #: half a million nodes and would not finish); raise it to run a finer mesh anyway
     max_nodes: Annotated[int, Field(ge=8)] = 60000
@@ -305,6 +317,12 @@ class CalibrationSpec(_Block):
     from the knife markers and the encoders. The cut does not start unless that calibration
     reprojects within ``max_reprojection_px`` with standard deviations below
     ``max_position_sd`` (m) and ``max_rotation_sd`` (rad).
+
+    ``table_sd`` (m, rad): online mode's prior on the object lying on the robot's table, the
+    standard deviation of its believed height and tilt (roll, pitch); x, y and yaw come from
+    the image alone. The feature markers are nearly coplanar and seen obliquely, so without
+    it a marker model a fraction of a millimetre off moves the PnP pose sideways by
+    millimetres. ``table_prior = false`` uses plain PnP.
     """
 
     mode: Literal["given", "online"] = "online"
@@ -321,6 +339,8 @@ class CalibrationSpec(_Block):
     max_reprojection_px: Pos = 1.5
     max_position_sd: Pos = 0.003
     max_rotation_sd: Pos = 0.005
+    table_prior: bool = True
+    table_sd: tuple[Pos, Pos] = (0.001, 0.005)
 
 
 #: What a careful lab still gets wrong: camera 2 mm and 0.3 deg, focal 1 %, principal point 3 px,

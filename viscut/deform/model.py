@@ -98,6 +98,17 @@ class SpringModel:
         """The paper's theta = [alpha k, alpha m] (eq. 8) for step size alpha (mean mass)."""
         return np.array([alpha * self.k_nominal, alpha * float(self.node_mass.mean())])
 
+    def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array,
+                        wrapped: NDArray[np.int8]) -> float:
+        """Potential energy (J) and its gradient into ``grad`` (n, 3), knife included (the
+        interface the equilibrium solver calls; see :func:`energy_grad`)."""
+        return energy_grad(self, pos, blade, grad, wrapped)[0]
+
+    def force_scale(self, pos: Array, free_idx: NDArray[np.int64], buf: Array) -> float:
+        """The residual's force scale: the norm over free nodes of sum_s k_s |l_s - L_s|."""
+        return float(_kernels.force_magnitude_norm(pos, self.spring_nodes, self.spring_rest_len,
+                                                   self.spring_stiffness, free_idx, buf))
+
     def without_springs(self, remove: ArrayLike) -> "SpringModel":
         """A new model (version + 1) with the springs at positions ``remove`` severed."""
         keep = np.ones(self.n_springs, dtype=bool)

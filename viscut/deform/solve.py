@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import _kernels
-from .model import SpringModel, energy_grad
+from .model import SpringModel
 from .precond import ProjectiveDynamics, TwoGrid
 
 Array = NDArray[np.float64]
@@ -156,7 +156,8 @@ class EquilibriumSolver:
         physical = [0.0]  # the last evaluation's energy without the proximal term
 
         def fg(xf: Array) -> tuple[float, Array]:
-            E, g = energy_grad(model, xf, blade, np.empty_like(xf), wrapped)
+            g = np.empty_like(xf)
+            E = model.energy_and_grad(xf, blade, g, wrapped)
             physical[0] = E
             g[fixed_idx] = 0.0
             if has_prox:
@@ -168,9 +169,7 @@ class EquilibriumSolver:
         magbuf = np.empty(model.n_nodes)
 
         def scale_of(xf: Array) -> float:
-            m = _kernels.force_magnitude_norm(xf, model.spring_nodes, model.spring_rest_len,
-                                              model.spring_stiffness, idx, magbuf)
-            return max(load, float(m), 1e-300)
+            return max(load, model.force_scale(xf, idx, magbuf), 1e-300)
 
         xf = x
         pre = self.precond

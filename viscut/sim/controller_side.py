@@ -47,7 +47,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..calib import CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose
+from ..calib import (CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose,
+                     refine_pose_with_prior)
 from ..camera import Camera, depth, project, projection_matrix
 from ..deform import GRAVITY
 from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
@@ -188,6 +189,15 @@ class ControllerSide:
                                        T_guess=self.T_cam_obj)
         except CalibrationError:
             return  # too few markers seen so far: keep the current estimate
+        if self.c.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
+            # the markers' mean image positions over the rest frames, weighted as one frame: the
+            # marker model's errors are systematic and do not average out over frames, so N
+            # stacked frames must not outweigh the prior N times
+            h, a = self.c.table_sd
+            with np.errstate(all="ignore"):
+                mean_uv = np.nanmean(uv, axis=0)
+            est = refine_pose_with_prior(self.camera.K, self.camera.T_cam_world, self._pnp_points(), mean_uv,
+                                         self.c.T_world_obj, (np.inf, np.inf, h, a, a, np.inf), est.T_cam_obj)
         self.object_estimate = est
         self.T_cam_obj = est.T_cam_obj
         self._update_projections()

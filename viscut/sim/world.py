@@ -15,7 +15,7 @@ One builder turns a scenario into design, truth and belief (DESIGN.md section 5)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -102,6 +102,7 @@ class ControllerSetup:
     max_reprojection_px: float
     max_position_sd: float
     max_rotation_sd: float
+    table_sd: tuple[float, float] | None  # prior on the object's height and tilt (online mode)
 
     @property
     def gravity_obj(self) -> Array:
@@ -235,7 +236,7 @@ def build_world(s: Scenario) -> World:
         arm.with_mount(belief.T_flange_knife),
         o.stiffness, o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
         s.rates.vision_hz, cal.mode, cal.excitation, cal.excite_above_px, cal.max_reprojection_px,
-        cal.max_position_sd, cal.max_rotation_sd)
+        cal.max_position_sd, cal.max_rotation_sd, tuple(cal.table_sd) if cal.table_prior else None)
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
               setup)
     problems = motion_problems(w)
@@ -257,8 +258,18 @@ def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
 
 
 def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
-    """The plant's object: per-spring stiffness drawn about the nominal value (hidden truth)."""
+    """The plant's object (hidden truth): the mass-spring model with per-spring stiffness and
+    fracture strain drawn about the nominal values, or (``object.model = "fem"``) the FEM plant
+    with per-element Young's modulus and fracture energy drawn likewise."""
     o = w.scenario.object
+    if o.model == "fem":
+        from ..deform.fem import FemObject, fem_from_mesh
+
+        fm = fem_from_mesh(w.mesh, o.youngs_modulus, o.poisson_ratio, 1.0, o.stiffness_variation, rng,
+                           gravity=w.gravity_obj)
+        v = o.fracture_variation
+        Wc = o.fracture_energy * (1.0 + (rng.uniform(-v, v, fm.n_tets) if v > 0 else 0.0))
+        return FemObject(w.mesh, replace(fm, fracture_energy=Wc), w.blade)
     model = from_mesh(w.mesh, o.stiffness, o.stiffness_variation, rng, gravity=w.gravity_obj)
     # the fracture strain varies per spring too (drawn after the stiffness), so the
     # controller's nominal value is never exactly the plant's
