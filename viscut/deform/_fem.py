@@ -7,7 +7,7 @@ tests compare against are in ``fem.py``. The knife geometry is the 16-vector of
 Energy density (Smith, de Goes & Kim, "Stable Neo-Hookean flesh simulation", ACM TOG 37(2),
 2018, the form without the log(I_C + 1) term)::
 
-    Psi(F) = mu/2 (I_C - 3) + lam/2 (J - alpha)^2,    alpha = 1 + mu / lam
+    Psi(F) = mu/2 (I_C - 3) + lam/2 [(J - alpha)^2 - (1 - alpha)^2],    alpha = 1 + mu / lam
 
 with I_C = |F|_F^2, J = det F, and ``lam`` = Lame lambda + mu so that the small-strain limit is
 linear elasticity with the Lame parameters (lambda, mu). Psi is defined and smooth for every F,
@@ -37,7 +37,7 @@ def _deformation(pos, tets, Dm_inv, t, F):  # pragma: no cover - jitted
 
 @njit(cache=True, inline="always")
 def _snh(F, mu, lam, alpha, P):  # pragma: no cover - jitted
-    """Psi(F) and P(F) (into P) of the stable Neo-Hookean energy."""
+    """Psi(F) and P(F) (into P) of the stable Neo-Hookean energy (Psi(I) = 0)."""
     # cofactor columns: f1 x f2, f2 x f0, f0 x f1
     c00 = F[1, 1] * F[2, 2] - F[2, 1] * F[1, 2]
     c10 = F[2, 1] * F[0, 2] - F[0, 1] * F[2, 2]
@@ -63,7 +63,7 @@ def _snh(F, mu, lam, alpha, P):  # pragma: no cover - jitted
     P[0, 2] = mu * F[0, 2] + s * c02
     P[1, 2] = mu * F[1, 2] + s * c12
     P[2, 2] = mu * F[2, 2] + s * c22
-    return 0.5 * mu * (Ic - 3.0) + 0.5 * lam * (J - alpha) ** 2
+    return 0.5 * mu * (Ic - 3.0) + 0.5 * lam * ((J - alpha) ** 2 - (1.0 - alpha) ** 2)
 
 
 @njit(cache=True, inline="always")

@@ -9,7 +9,8 @@ Elasticity. Each tetrahedron t of the rest mesh has the deformation gradient
 Neo-Hookean energy density of Smith, de Goes & Kim (ACM TOG 37(2), 2018), in the form without
 the ``log(I_C + 1)`` term::
 
-    Psi(F) = mu/2 (I_C - 3) + lam'/2 (J - alpha)^2,  lam' = lambda + mu,  alpha = 1 + mu / lam'
+    Psi(F) = mu/2 (I_C - 3) + lam'/2 [(J - alpha)^2 - (1 - alpha)^2],
+    lam' = lambda + mu,  alpha = 1 + mu / lam'
 
 with the Lame parameters (lambda, mu) of ``youngs_modulus`` E and ``poisson_ratio`` nu. At
 F = I it is at rest (P = 0); its small-strain limit is linear elasticity with (lambda, mu)
@@ -239,7 +240,7 @@ def energy_grad_ref(model: FemModel, pos: Array) -> tuple[float, Array]:
     Ic = np.einsum("tij,tij->t", F, F)
     cof = J[:, None, None] * np.transpose(np.linalg.inv(F), (0, 2, 1))
     mu, lam, al = model.mu[:, None, None], model.lam[:, None, None], model.alpha
-    Psi = 0.5 * model.mu * (Ic - 3.0) + 0.5 * model.lam * (J - al) ** 2
+    Psi = 0.5 * model.mu * (Ic - 3.0) + 0.5 * model.lam * ((J - al) ** 2 - (1.0 - al) ** 2)
     P = mu * F + lam * (J - al)[:, None, None] * cof
     G = model.vol[:, None, None] * P @ np.transpose(model.Dm_inv, (0, 2, 1))  # (t, 3, 3) columns 1..3
     g = np.zeros_like(pos)
@@ -250,10 +251,8 @@ def energy_grad_ref(model: FemModel, pos: Array) -> tuple[float, Array]:
     return E, g - model.node_mass[:, None] * model.gravity
 
 
-def linear_stiffness(model: FemModel, prox: Array | None = None) -> sp.csr_matrix:
-    """Linear-elastic stiffness at rest (3n x 3n, dof 3 i + d) of the live elements, plus a
-    diagonal ``prox`` (n,) per node: the Hessian of the energy at F = I."""
-    n = model.n_nodes
+def element_stiffness(model: FemModel) -> Array:
+    """(t, 12, 12) linear-elastic stiffness at rest of each live element (dof 3 a + d)."""
     T = model.tets
     g = np.empty((model.n_tets, 4, 3))  # shape-function gradients
     g[:, 1:] = model.Dm_inv  # row a-1 of Dm^-1 is grad N_a
@@ -266,10 +265,20 @@ def linear_stiffness(model: FemModel, prox: Array | None = None) -> sp.csr_matri
          + mu[:, None, None, None, None] * np.einsum("taj,tbi->taibj", g, g)
          + mu[:, None, None, None, None] * np.einsum("tak,tbk,ij->taibj", g, g, np.eye(3)))
     K *= V[:, None, None, None, None]
+    return K.reshape(len(T), 12, 12)
+
+
+def linear_stiffness(model: FemModel, prox: Array | None = None, blocks: Array | None = None) -> sp.csr_matrix:
+    """Linear-elastic stiffness at rest (3n x 3n, dof 3 i + d) of the live elements, plus a
+    diagonal ``prox`` (n,) per node: the Hessian of the energy at F = I. ``blocks``: the
+    live elements' :func:`element_stiffness`, if already known."""
+    n = model.n_nodes
+    T = model.tets
+    K = element_stiffness(model) if blocks is None else blocks
     dof = (3 * T[:, :, None] + np.arange(3)).reshape(len(T), 12)
     rows = np.repeat(dof, 12, axis=1).ravel()
     cols = np.tile(dof, (1, 12)).ravel()
-    A = sp.coo_matrix((K.reshape(len(T), 12, 12).ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
+    A = sp.coo_matrix((K.ravel(), (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
     if prox is not None:
         A = A + sp.diags(np.repeat(prox, 3))
     return A
@@ -285,20 +294,32 @@ class LinearElasticPreconditioner:
 
     def __init__(self, refactor_fraction: float = 0.02):
         #: a cut that leaves at least 1 - this fraction of the elements of the last
-        #: factorisation keeps it: removing a few elements changes K by a low-rank term that
-        #: L-BFGS's updates absorb, and the stiffer old matrix is still SPD
+        #: factorisation keeps it (``stale``): removing a few elements changes K by a low-rank
+        #: term that L-BFGS's updates absorb, and the stiffer old matrix is still SPD. A piece
+        #: left hanging on an edge is a mechanism the old matrix does not know of: the caller
+        #: refactors (:meth:`invalidate`) when a solve with a stale factor does not converge.
         self.refactor_fraction = float(refactor_fraction)
         self.factorisations = 0
+        self.stale = False
         self._lineage: tuple[int, int] | None = None
+        self._blocks: Array | None = None  # element stiffness of the uncut mesh, by tet_id
+
+    def invalidate(self) -> None:
+        """Refactor at the next :meth:`build`."""
+        self._lineage = None
 
     def build(self, model: FemModel, prox: Array, previous: FemModel | None = None) -> None:
         lineage = (model.n_nodes, int(model.node_fixed.sum()))
         if (self._lineage == lineage and previous is not None and np.array_equal(prox > 0, self._prox_on)
                 and model.n_tets >= (1.0 - self.refactor_fraction) * self._n_tets):
+            self.stale = model.n_tets != self._n_tets
             return
         self._lineage, self._n_tets, self._prox_on = lineage, model.n_tets, prox > 0
+        self.stale = False
         self.factorisations += 1
-        K = linear_stiffness(model, prox)
+        if self._blocks is None or model.version == 0 or len(self._blocks) <= int(model.tet_id.max(initial=-1)):
+            self._blocks = element_stiffness(model) if model.version == 0 else None
+        K = linear_stiffness(model, prox, None if self._blocks is None else self._blocks[model.tet_id])
         idx = np.flatnonzero(model.node_free)
         dof = (3 * idx[:, None] + np.arange(3)).ravel()
         A = K[dof][:, dof].tocsc()
@@ -349,6 +370,16 @@ class FemObject:
         self.max_rounds = max_rounds
         self.node_pos = model.node_rest.copy()
         self.cuts: list[CutEvent] = []
+        self.crumbs = 0  # elements removed because a cut left them hanging on a hinge
+        #: the blade's node penalty, at most 3x the median edge penalty E L_e: a blade far
+        #: stiffer than a soft material leaves the solve ill-conditioned (measured: E = 2 kPa
+        #: with the default 400 N/m stalled at a residual of 5e-6 after a few cuts)
+        self.node_penalty = min(blade.contact_stiffness, 3.0 * float(np.median(model.spring_stiffness)))
+
+    def _blade_vector(self, T_obj_knife: ArrayLike) -> Array:
+        bv = blade_vector(T_obj_knife, self.blade)
+        bv[15] = self.node_penalty
+        return bv
 
     def _fracture(self, c: Contact, time: float) -> NDArray[np.int64]:
         """Positions (into ``model.tets``) of the live elements to remove, and their events."""
@@ -372,12 +403,12 @@ class FemObject:
     def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
         """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife), remove the
         elements the blade has crushed past the fracture energy, re-solve until none is."""
-        bv = None if T_obj_knife is None else blade_vector(T_obj_knife, self.blade)
+        bv = None if T_obj_knife is None else self._blade_vector(T_obj_knife)
         cut = 0
         rounds = 0
         while True:
             rounds += 1
-            res = self.solver.solve(self.model, self.node_pos, bv)
+            res = self._solve(bv)
             self.node_pos = res.pos
             if bv is None:
                 e = np.zeros(0)
@@ -389,10 +420,55 @@ class FemObject:
                 return SettleReport(res, cut, c, rounds, False)
             self.model = self.model.without_tets(gone)
             cut += len(gone)
+            hinged = self._hinged()
+            if len(hinged):
+                self.model = self.model.without_tets(hinged)
+                self.crumbs += len(hinged)
             if rounds >= self.max_rounds:
-                res = self.solver.solve(self.model, self.node_pos, bv)
+                res = self._solve(bv)
                 self.node_pos = res.pos
                 return SettleReport(res, cut, fem_contact(self.model, self.node_pos, bv)[0], rounds, True)
+
+    def _hinged(self) -> NDArray[np.int64]:
+        """Live elements in face-connected pieces that have no fixed node but share a node or
+        an edge with another piece: crumbs the removal left hanging on a hinge (a mechanism
+        with no static equilibrium near where it is, which only swings). They are removed
+        too. Pieces cut entirely free stay (the solver's proximal term holds them)."""
+        m = self.model
+        T = m.tets
+        t = len(T)
+        if t == 0:
+            return np.zeros(0, np.int64)
+        faces = np.sort(np.concatenate([T[:, [1, 2, 3]], T[:, [0, 2, 3]], T[:, [0, 1, 3]], T[:, [0, 1, 2]]]), axis=1)
+        owner = np.tile(np.arange(t), 4)
+        _, inv, cnt = np.unique(faces, axis=0, return_inverse=True, return_counts=True)
+        inv = inv.ravel()
+        order = np.argsort(inv, kind="stable")
+        shared = cnt[inv[order]] == 2
+        a = owner[order][shared][0::2]
+        b = owner[order][shared][1::2]
+        from scipy.sparse.csgraph import connected_components
+
+        ncomp, lab = connected_components(sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(t, t)), directed=False)
+        if ncomp == 1:
+            return np.zeros(0, np.int64)
+        fixed_comp = np.zeros(ncomp, bool)
+        fixed_comp[lab[np.any(m.node_fixed[T], axis=1)]] = True
+        # how many pieces each node belongs to
+        node_comp = np.unique(np.column_stack([T.ravel(), np.repeat(lab, 4)]), axis=0)
+        pieces_per_node = np.bincount(node_comp[:, 0], minlength=m.n_nodes)
+        hinge_comp = np.zeros(ncomp, bool)
+        hinge_comp[node_comp[pieces_per_node[node_comp[:, 0]] > 1, 1]] = True
+        return np.flatnonzero(hinge_comp[lab] & ~fixed_comp[lab])
+
+    def _solve(self, bv: Array | None):
+        res = self.solver.solve(self.model, self.node_pos, bv)
+        pre = self.solver.precond
+        if not res.converged and getattr(pre, "stale", False):  # refactor and try again
+            pre.invalidate()
+            self.solver._key = None
+            res = self.solver.solve(self.model, self.node_pos, bv)
+        return res
 
     def intact_tets(self) -> NDArray[np.bool_]:
         """(t,) the mesh's tetrahedra that are still live."""
