@@ -126,7 +126,7 @@ class ObjectSpec(_Block):
     poisson_ratio: Annotated[float, Field(gt=-1, lt=0.5)] = 0.3
     #: FEM plant only: critical strain-energy density (J/m^3) past which an element the blade
     #: bears on is removed (varied per element by ``fracture_variation``)
-    fracture_energy: Pos = 1000.0
+    fracture_energy: Pos = 100.0
     #: refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has
     #: half a million nodes and would not finish); raise it to run a finer mesh anyway
     max_nodes: Annotated[int, Field(ge=8)] = 60000

@@ -88,7 +88,8 @@ class FemModel:
         Dm_inv: (t, 3, 3) inverse rest edge matrices; vol: (t,) rest volumes (m^3).
         mu, lam, alpha: (t,) stable Neo-Hookean parameters (``lam`` = Lame lambda + mu).
         youngs: (t,) Young's modulus per element (Pa).
-        node_mass: (n,) lumped masses (kg); node_fixed: (n,) bool; gravity: (3,) in F_o.
+        node_mass: (n,) lumped masses (kg); node_fixed: (n,) bool (the support, and nodes a cut
+            left in no element); gravity: (3,) in F_o.
         spring_nodes: (s, 2) the live edges (the knife's contact edges; also the graph the
             solver finds cut-free pieces on); spring_rest_len: (s,) their rest lengths;
             spring_stiffness: (s,) their contact penalty k_e (N/m).
@@ -169,7 +170,10 @@ class FemModel:
         L = np.linalg.norm(self.node_rest[edges[:, 0]] - self.node_rest[edges[:, 1]], axis=1)
         # contact penalty of an edge: the stiffest element it belongs to (E L_e)
         k = _edge_stiffness(edges, L, tets, self.youngs[keep], self.contact_scale, self.n_nodes)
-        return replace(self, tets=tets, tet_id=self.tet_id[keep], Dm_inv=self.Dm_inv[keep], vol=self.vol[keep],
+        # a node left in no element is debris with no stiffness: it is held where it is
+        # (under the solver's proximal term alone it would creep down at every solve)
+        orphan = np.bincount(tets.ravel(), minlength=self.n_nodes) == 0
+        return replace(self, tets=tets, node_fixed=self.node_fixed | orphan, tet_id=self.tet_id[keep], Dm_inv=self.Dm_inv[keep], vol=self.vol[keep],
                        mu=self.mu[keep], lam=self.lam[keep], alpha=self.alpha[keep], youngs=self.youngs[keep],
                        fracture_energy=self.fracture_energy[keep], spring_nodes=edges, spring_rest_len=L,
                        spring_stiffness=k, version=self.version + 1)
@@ -371,6 +375,7 @@ class FemObject:
         self.node_pos = model.node_rest.copy()
         self.cuts: list[CutEvent] = []
         self.crumbs = 0  # elements removed because a cut left them hanging on a hinge
+        self.crumb_fraction = 0.01  # largest hinged piece removed, as a fraction of the elements
         #: the blade's node penalty, at most 3x the median edge penalty E L_e: a blade far
         #: stiffer than a soft material leaves the solve ill-conditioned (measured: E = 2 kPa
         #: with the default 400 N/m stalled at a residual of 5e-6 after a few cuts)
@@ -430,10 +435,10 @@ class FemObject:
                 return SettleReport(res, cut, fem_contact(self.model, self.node_pos, bv)[0], rounds, True)
 
     def _hinged(self) -> NDArray[np.int64]:
-        """Live elements in face-connected pieces that have no fixed node but share a node or
-        an edge with another piece: crumbs the removal left hanging on a hinge (a mechanism
-        with no static equilibrium near where it is, which only swings). They are removed
-        too. Pieces cut entirely free stay (the solver's proximal term holds them)."""
+        """Live elements in face-connected pieces that have no face on the support but share a
+        node or an edge with another piece or the support, and hold at most ``crumb_fraction``
+        of the elements: crumbs the removal left hanging on a hinge (a mechanism with no
+        static equilibrium near where it is, which only swings). They are removed too. Pieces cut entirely free stay (the solver's proximal term holds them)."""
         m = self.model
         T = m.tets
         t = len(T)
@@ -452,14 +457,22 @@ class FemObject:
         ncomp, lab = connected_components(sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(t, t)), directed=False)
         if ncomp == 1:
             return np.zeros(0, np.int64)
+        # supported: an element with a face on the support (three fixed nodes); a piece that
+        # touches the support at a vertex or along an edge only is a hinge too
         fixed_comp = np.zeros(ncomp, bool)
-        fixed_comp[lab[np.any(m.node_fixed[T], axis=1)]] = True
+        fixed_comp[lab[m.node_fixed[T].sum(axis=1) >= 3]] = True
+        touches = np.zeros(ncomp, bool)
+        touches[lab[np.any(m.node_fixed[T], axis=1)]] = True
         # how many pieces each node belongs to
         node_comp = np.unique(np.column_stack([T.ravel(), np.repeat(lab, 4)]), axis=0)
         pieces_per_node = np.bincount(node_comp[:, 0], minlength=m.n_nodes)
         hinge_comp = np.zeros(ncomp, bool)
         hinge_comp[node_comp[pieces_per_node[node_comp[:, 0]] > 1, 1]] = True
-        return np.flatnonzero(hinge_comp[lab] & ~fixed_comp[lab])
+        hinge_comp |= touches
+        # only crumbs: a large piece hanging on a hinge stays (it swings; the solve copes)
+        size = np.bincount(lab, minlength=ncomp)
+        small = size <= max(8, int(self.crumb_fraction * len(self.mesh.tets)))
+        return np.flatnonzero((hinge_comp & small & ~fixed_comp)[lab])
 
     def _solve(self, bv: Array | None):
         res = self.solver.solve(self.model, self.node_pos, bv)
