@@ -192,7 +192,7 @@ def test_predictor_beats_zero_parameter_prediction():
         pr.start(p0, w.M_obj)
     init = w.feat_embed.positions(w.mesh, plant.node_pos)
     errs = {0: [], 1: [], "zero": []}
-    for t in np.arange(1.0, 4.0, 1 / 30):
+    for t in np.arange(1.0, 7.0, 1 / 30):
         T = pp(t)
         plant.settle(T, t)
         truth = w.feat_embed.positions(w.mesh, plant.node_pos)

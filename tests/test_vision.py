@@ -200,3 +200,29 @@ def test_overlapping_predicted_discs_are_flagged_both_ways():
     assert not overlapping(c[:2], [5.9, 5.9], margin=1.0, pad_px=0.0).any()
     with pytest.raises(ValueError, match="same length"):
         overlapping(c, r[:2])
+
+
+def test_noise_bank_is_the_per_pixel_noise_at_a_random_window():
+    """NoiseBank.apply(img) == clip(img + rint(sigma z), 0, 255) for the window its offsets pick
+    (the saturating uint8 arithmetic is exact), with add_noise's statistics per frame, and
+    successive frames get different windows."""
+    from viscut.vision.render import NoiseBank, add_noise
+
+    img = np.full((48, 64, 3), 120, np.uint8)
+    img[:6] = 252
+    img[6:12] = 2
+    bank = NoiseBank(img.shape, 3.0, np.random.default_rng(0))
+    field = bank._pos.astype(int) - bank._neg.astype(int)
+    rng = np.random.default_rng(5)
+    oy, ox = np.random.default_rng(5).integers(0, (48, 64))
+    a = bank.apply(img, rng)
+    assert np.array_equal(a, np.clip(img + field[oy:oy + 48, ox:ox + 64], 0, 255).astype(np.uint8))
+    b = bank.apply(img, rng)
+    assert not np.array_equal(a, b)
+    # per-frame statistics as add_noise's (grey 120, far from the clipping bounds)
+    big = np.full((480, 640, 3), 120, np.uint8)
+    nb = NoiseBank(big.shape, 2.0, np.random.default_rng(1))
+    d1 = nb.apply(big, np.random.default_rng(2)).astype(float) - 120
+    d2 = add_noise(big, 2.0, np.random.default_rng(3)).astype(float) - 120
+    assert abs(d1.mean()) < 0.01 and abs(d1.std() - d2.std()) < 0.01
+    assert abs(np.mean(d1 == 0) - np.mean(d2 == 0)) < 0.005  # the same rounded distribution

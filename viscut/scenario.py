@@ -279,12 +279,19 @@ class ControllerSpec(_Block):
 
 
 class RatesSpec(_Block):
-    """Loop rates (Hz). ``object_hz`` is how often the plant's sponge is re-solved."""
+    """Loop rates (Hz). ``object_hz`` is how often the plant's sponge is re-solved.
+
+    ``vision_latency`` (s): from a frame's capture to its results (marker estimate, plan,
+    predictor state) taking effect in the controller; the frame carries its capture time and
+    the encoder reading at capture, which the controller uses (a USB camera delivers frames
+    30-60 ms late). Rounded to physics steps.
+    """
 
     physics_hz: Pos = 1000.0
     control_hz: Pos = 1000.0
     vision_hz: Pos = 30.0
     object_hz: Pos = 100.0
+    vision_latency: Annotated[float, Field(ge=0, le=1.0)] = 0.04
 
 
 class NoiseSpec(_Block):

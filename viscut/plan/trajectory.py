@@ -221,8 +221,9 @@ class Planner:
         X = self.Xk @ T[:3, :3].T + T[:3, 3]
         return project(self.M, X)[0].ravel()
 
-    def replan(self, t: float, pred: PathPrediction) -> None:
-        """New plan from a new prediction, blended in from time t."""
+    def replan(self, t: float, pred: PathPrediction, t_apply: float | None = None) -> None:
+        """New plan from a new prediction made at time t, blended in from ``t_apply`` (when it
+        takes effect: t, or later when the frame's results arrive late)."""
         pp = PosePlan(pred, self.phases, self.T0, self.depth, self.tension)
         t_lo = max(t - 2 * self.knot_dt, 0.0)
         t_hi = min(t + self.horizon, self.phases.t_end)
@@ -235,7 +236,8 @@ class Planner:
         times = times[np.concatenate([[True], np.diff(times) > 1e-6])]
         y = np.array([self.markers_image(pp(tk)) for tk in times])
         new = ImagePlan(times, y, self.tension)
-        self.plan = new if self.plan is None else _Blend(self.plan, new, t, self.blend)
+        t0 = t if t_apply is None else max(float(t_apply), t)
+        self.plan = new if self.plan is None else _Blend(self.plan, new, t0, self.blend)
         self.pose_plan = pp
         self.replans += 1
 

@@ -152,6 +152,7 @@ class ControllerSide:
         self.planner: Planner | None = None
         self.dt = dt_control
         self.started = False
+        self._hold_q: Array | None = None  # before the first frame's results arrive
         self._prev_feat: Array | None = None
         self._prev_nodes: Array | None = None
         rest = c.traj_embed.positions(c.mesh, c.mesh.node_rest)
@@ -281,8 +282,14 @@ class ControllerSide:
         self.planner = Planner(self.M_o, np.eye(4), self.arm.markers_knife, self.phases, self.c.depth, T_ok,
                                blend=max(0.1, 1.0 / self.c.vision_hz))
 
-    def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array) -> FrameReport:
-        """A camera frame taken at time t with the encoders reading q, qd."""
+    def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array,
+                 t_now: float | None = None) -> FrameReport:
+        """A camera frame captured at time t with the encoders reading q, qd at capture.
+
+        ``t_now``: when its results take effect (the frame processed late, e.g. after the
+        camera's latency); the new plan is blended in from then. Everything else uses the
+        capture time and the capture-time encoders, so a late frame is a correct, older
+        measurement, not a wrong current one."""
         det = detect(img, self.detector)
         kdet = det.points("green")
         fdet = det.points("red")
@@ -342,7 +349,7 @@ class ControllerSide:
             if self.planner is None:
                 self._start_visual(t, q)
             # replanned at every frame; without compensation the prediction is the rest shape
-            self.planner.replan(t, self._prediction())
+            self.planner.replan(t, self._prediction(), t_now)
             self.planner.collapse(t)
         self.started = True
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
@@ -392,7 +399,13 @@ class ControllerSide:
             return out, np.full(6, np.nan)
         if self.planner is None:
             if self.excitation is None:
-                raise RuntimeError("control before the first camera frame")
+                if self.started:
+                    raise RuntimeError("control before the first camera frame")
+                # no frame has arrived yet (capture-to-result latency): hold where the arm is
+                if self._hold_q is None:
+                    self._hold_q = np.asarray(q, dtype=float).copy()
+                z = np.zeros_like(self._hold_q)
+                return self.joint.step(q, qd, self._hold_q, z, z), np.full(6, np.nan)
             out = self.joint.step(q, qd, *self.excitation(t))
             return out, np.full(6, np.nan)
         if self.ctl is None:

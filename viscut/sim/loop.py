@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,7 @@ from ..calib import pose_error
 from ..plan import Phases
 from ..robot import ArmSim, ArmStopped
 from ..scenario import Scenario
-from ..vision.render import SceneView, render
+from ..vision.render import NoiseBank, SceneView, render
 from .controller_side import ControllerSide
 from ..errors import RunFailed, one_line
 from .world import World, build_world, make_plant_object
@@ -151,6 +152,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
     frame_no = 0
+    bank: NoiseBank | None = None  # image noise (drawn at the first frame)
+    n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
+    pending: deque = deque()  # frames captured, not yet delivered
     # the schedule is the controller's (a calibration motion may put the approach off); the
     # loop runs until it is over, or for ``duration`` s
     def t_end() -> float:
@@ -200,17 +204,26 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     view.knife_markers = view.knife_markers[~khidden]
                     if view.knife_jitter is not None:
                         view.knife_jitter = view.knife_jitter[~khidden]
-                img = render(w.camera, view, noise_sigma=nz.image_sigma, rng=rng, blur=nz.blur)
+                if bank is None and nz.image_sigma > 0:
+                    bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
+                img = render(w.camera, view, rng=rng, blur=nz.blur, noise=bank)
                 rec.cpu["plant_render"] += cpu() - c0
                 if record_sink is not None:
                     record_sink(t, img, q_enc)
+                # truth at capture for the records (never given to the controller)
+                feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
+                ytrue_k = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
+                ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
+                # the frame reaches the controller vision_latency after capture, with its
+                # capture time and the encoders at capture
+                pending.append((k + n_lat, t, img, q_enc.copy(), qd_enc, feat_true, ytrue_k, ytrue_f))
+            while pending and pending[0][0] <= k:
+                _, t_c, img, q_c, qd_c, feat_true, ytrue_k, ytrue_f = pending.popleft()
                 c0 = cpu()
-                rep_f = ctrl.on_frame(t, img, q_enc, qd_enc)
+                rep_f = ctrl.on_frame(t_c, img, q_c, qd_c, t_now=t)
                 rec.cpu["controller_frame"] += cpu() - c0
                 T_end = t_end()
-                # truth for the records (never given to the controller)
-                feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
-                rec.t_vis.append(t)
+                rec.t_vis.append(t_c)
                 rec.theta.append(ctrl.est.theta.copy())
                 rec.excitation.append(ctrl.est.excitation)
                 rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
@@ -218,12 +231,10 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
                 rec.feat_vis.append(rep_f.feat_vis.copy())
                 rec.knife_vis.append(rep_f.knife_vis.copy())
-                ytrue_k = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
-                ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
                 rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
                 rec.ratio.append(ctrl.ratio)
                 if frame_sink is not None and keep_frames and frame_no % keep_frames == 0:
-                    frame_sink(t, img, ctrl.planner(t)[0] if ctrl.planner is not None else np.full(6, np.nan), rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
+                    frame_sink(t_c, img, ctrl.planner(t_c)[0] if ctrl.planner is not None else np.full(6, np.nan), rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
                 frame_no += 1
             if k % n_ctl == 0:
                 c0, w0 = cpu(), time.perf_counter()

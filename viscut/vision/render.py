@@ -37,7 +37,7 @@ from ..camera import Camera
 
 Array = NDArray[np.float64]
 
-__all__ = ["SceneView", "Style", "render", "disc_outline", "sphere_outline", "add_noise"]
+__all__ = ["SceneView", "Style", "render", "disc_outline", "sphere_outline", "add_noise", "NoiseBank"]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -131,9 +131,52 @@ def add_noise(img: NDArray[np.uint8], sigma: float, rng: np.random.Generator | N
     return out
 
 
+class NoiseBank:
+    """Image noise without drawing a normal per pixel per frame.
+
+    :func:`add_noise` draws 900k normals per 640x480 frame (about 15 ms, the largest part of
+    rendering). The bank draws once, per run, a field of rounded noise ``rint(sigma z)`` twice
+    the image's height and width (z standard normal, from the run's seeded generator); each
+    frame adds the window at a random offset (two integers from the generator) with uint8
+    saturation, which is exactly ``clip(img + rint(sigma z), 0, 255)`` as :func:`add_noise`
+    computes it for integer images.
+
+    Statistics: within a frame the noise is that of :func:`add_noise` (every pixel and
+    channel an independent draw of the same distribution). Across frames the windows overlap,
+    so two frames share noise values, but shifted by the offsets' difference (aligned only
+    with probability 1 / (h w) per pair): no pixel sees correlated noise from frame to frame,
+    which is what the detector's centroid statistics depend on.
+    """
+
+    def __init__(self, shape: tuple[int, int, int], sigma: float, rng: np.random.Generator):
+        h, w, c = shape
+        if sigma < 0:
+            raise ValueError(f"noise sigma must be >= 0, got {sigma}")
+        self.shape = (h, w, c)
+        self.sigma = float(sigma)
+        n = np.rint(rng.standard_normal((2 * h, 2 * w, c), dtype=np.float32) * np.float32(sigma))
+        n = np.clip(n, -255, 255).astype(np.int16)
+        self._pos = np.clip(n, 0, 255).astype(np.uint8)
+        self._neg = np.clip(-n, 0, 255).astype(np.uint8)
+
+    def apply(self, img: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
+        """``img`` plus the bank's noise at a random window (a new array)."""
+        h, w, _ = self.shape
+        if img.shape != self.shape:
+            raise ValueError(f"image shape {img.shape} is not the bank's {self.shape}")
+        oy, ox = (int(v) for v in rng.integers(0, (h, w)))
+        out = cv2.add(img, self._pos[oy:oy + h, ox:ox + w])
+        return cv2.subtract(out, self._neg[oy:oy + h, ox:ox + w])
+
+
 def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma: float = 0.0,
-           rng: np.random.Generator | None = None, blur: float = 0.0) -> NDArray[np.uint8]:
-    """Render one BGR image (height, width, 3) of ``scene`` through ``camera``."""
+           rng: np.random.Generator | None = None, blur: float = 0.0,
+           noise: NoiseBank | None = None) -> NDArray[np.uint8]:
+    """Render one BGR image (height, width, 3) of ``scene`` through ``camera``.
+
+    Noise: ``noise_sigma`` > 0 draws fresh per-pixel noise from ``rng`` (:func:`add_noise`);
+    a :class:`NoiseBank` in ``noise`` (with ``rng`` for its offsets) is the fast equivalent
+    the closed loop uses."""
     T = camera.T_cam_world
     R, t = T[:3, :3], T[:3, 3]
     K = camera.K
@@ -218,4 +261,9 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
                 cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
             else:
                 cv2.fillConvexPoly(img, poly, col, cv2.LINE_8, _SHIFT)
+    if noise is not None:
+        if rng is None:
+            raise ValueError("a noise bank needs a numpy.random.Generator for its offsets")
+        img = add_noise(img, 0.0, None, blur)
+        return noise.apply(img, rng) if noise.sigma > 0 else img
     return add_noise(img, noise_sigma, rng, blur)
