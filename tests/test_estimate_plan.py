@@ -279,3 +279,26 @@ def test_replanning_is_continuous():
     pl2.replan(t_s, PathPrediction(sig, bump, nrm))
     assert np.allclose(later, pl2(t_s + 0.2)[0], atol=1e-9)  # the new plan has taken over
     assert np.abs(later - pl.plan.old(t_s + 0.2)[0]).max() > 1.0  # and it differs from the old
+
+
+def test_tabulated_plan_matches_direct_evaluation():
+    """Planner.precompute (the control grid's table, issue #14) returns what evaluating the
+    nested blends of splines returns, on the grid and (falling back) off it."""
+    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
+                 640, 480)
+    T_wo = np.eye(4)
+    T_wo[:3, 3] = (0.45, 0.0, 0.0)
+    Xk = np.array([[0.02, 0, 0.09], [-0.1, 0, 0.09], [-0.04, -0.05, 0.14]])
+    sig = np.linspace(0, 0.1, 11)
+    pts = np.column_stack([sig - 0.05, np.zeros(11), np.full(11, 0.04)])
+    nrm = np.tile([0.0, 0.0, 1.0], (11, 1))
+    T0 = knife_pose(pts[0] + [0, 0, 0.05], [1, 0, 0], [0, 0, 1], 0.0)
+    pl = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.1)
+    rng = np.random.default_rng(0)
+    for k, t in enumerate((0.0, 1.20, 1.233, 1.266, 1.30)):  # blends still running when the next comes
+        pl.replan(t, PathPrediction(sig, pts + rng.normal(0, 0.002, pts.shape), nrm), t_apply=t + 0.04)
+    pl.precompute(1.34, 0.15, 1e-3)
+    for t in np.concatenate([np.arange(1340, 1490) * 1e-3, [1.3405, 1.6]]):
+        a, b = pl(t), pl.plan(t)
+        for x, y in zip(a, b):
+            assert np.allclose(x, y, rtol=1e-10, atol=1e-9)

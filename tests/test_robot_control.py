@@ -128,3 +128,34 @@ def test_singular_DJ_is_damped_and_reported(rig):
     assert damped and np.all(np.isfinite(inv)) and cond > 1e12
     inv, damped, _ = ctl._inv(np.eye(6))
     assert not damped and np.allclose(inv, np.eye(6))
+
+
+def test_numba_controller_step_matches_the_numpy_reference(rig):
+    """VisualTrackingController.step (the fused numba kernel) against step_ref (the equations in
+    numpy) at random states, and a near-singular D J (the damped branch); the integral state
+    evolves identically."""
+    arm, cam = rig
+    rng = np.random.default_rng(3)
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    a = VisualTrackingController(arm, cam, ControllerGains(), q0)
+    b = VisualTrackingController(arm, cam, ControllerGains(), q0)
+    for k in range(30):
+        q = _q(arm, rng)
+        qd = rng.normal(0, 0.3, 6)
+        y = project(cam.M(), arm.markers(q))[0].ravel() + rng.normal(0, 2.0, 6)
+        yd = rng.normal(0, 20.0, 6)
+        y_d = y + rng.normal(0, 2.0, 6)
+        yd_d, ydd_d = rng.normal(0, 20.0, 6), rng.normal(0, 50.0, 6)
+        if k == 29:  # the markers nearly in a line through the camera centre: D J near-singular
+            a.gains = b.gains = ControllerGains(sigma_min=0.5)
+        oa = a.step(q, qd, y, yd, y_d, yd_d, ydd_d, 1e-3)
+        ob = b.step_ref(q, qd, y, yd, y_d, yd_d, ydd_d, 1e-3)
+        for f in ("qd_r", "qdd_r", "S_q", "S_y", "image_error"):
+            va, vb = getattr(oa, f), getattr(ob, f)
+            assert np.allclose(va, vb, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(vb).max())), f
+        scale = max(1.0, np.abs(ob.tau).max())
+        assert np.abs(oa.tau - ob.tau).max() < 1e-9 * scale
+        assert oa.damped == ob.damped and oa.saturated == ob.saturated
+        assert np.isclose(oa.cond_DJ, ob.cond_DJ, rtol=1e-9)
+        assert np.array_equal(a.int_err, b.int_err)
+    assert a.damped_steps == b.damped_steps == 1

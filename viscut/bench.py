@@ -79,8 +79,29 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             (equilibrium if pre == "twogrid" else compare).append(
                 {"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations, "residual": res.residual,
                  "converged": res.converged, "preconditioner": pre})
-    return {"explicit_step": explicit, "equilibrium": equilibrium, "equilibrium_pd": compare, "jit_s": jit_s,
-            "jit_from_cache": bool(cache_hit)}
+    # the FEM plant (issue #16) on the same solve: the example sponge's material
+    from .deform.fem import LinearElasticPreconditioner, fem_from_mesh
+
+    fem = []
+    for spacing in list(sizes.values())[:2]:
+        mesh = box_mesh((0.16, 0.08, 0.04), spacing, density=6000.0)
+        fm = fem_from_mesh(mesh, 2.0e4, 0.3, 100.0, 0.2, rng)
+        top = mesh.top_z
+        T = make_T(np.eye(3), [0.03, 0.0013, top - 0.002])
+        T2 = make_T(np.eye(3), [0.0301, 0.0013, top - 0.0021])
+        bv2 = blade_vector(T2, blade)
+        solver = EquilibriumSolver(tol=1e-6, preconditioner=LinearElasticPreconditioner())
+        t_f = time.perf_counter()
+        rest = solver.solve(fm, mesh.node_rest.copy()).pos
+        factor_s = time.perf_counter() - t_f
+        base = solver.solve(fm, rest, blade_vector(T, blade)).pos
+        res = solver.solve(fm, base, bv2)
+        dt = _best(lambda: solver.solve(fm, base, bv2), 5)
+        fem.append({"nodes": fm.n_nodes, "tets": fm.n_tets, "ms": dt * 1e3, "iterations": res.iterations,
+                    "residual": res.residual, "converged": res.converged, "preconditioner": "linear-elastic",
+                    "first_solve_with_factorisation_s": factor_s})
+    return {"explicit_step": explicit, "equilibrium": equilibrium, "equilibrium_pd": compare,
+            "equilibrium_fem": fem, "jit_s": jit_s, "jit_from_cache": bool(cache_hit)}
 
 
 def bench_vision(frames: int = 60) -> dict[str, Any]:
@@ -131,17 +152,21 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
             "image": [w.camera.width, w.camera.height]}
 
 
-def bench_loop(duration: float | None = None) -> dict[str, Any]:
-    """The default scenario in closed loop (no video, no plots): realtime factor, CPU seconds
-    per simulated second of each part of the loop (:data:`~viscut.sim.loop.CPU_PARTS`) and the
-    controller step's wall time (p50 / p99 / max, ms)."""
+def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The default scenario (with ``overrides``, as ``--set``) in closed loop (no video, no
+    plots): realtime factor, CPU seconds per simulated second of each part of the loop
+    (:data:`~viscut.sim.loop.CPU_PARTS`) and the controller step's wall time (p50 / p99 /
+    max, ms)."""
     from .report import metrics
-    from .scenario import default_scenario
+    from .scenario import apply_overrides, default_scenario
     from .sim import simulate
 
     import numpy as np
 
-    rec = simulate(default_scenario(), duration=duration)
+    s = default_scenario()
+    if overrides:
+        s = apply_overrides(s, overrides)
+    rec = simulate(s, duration=duration)
     m = metrics(rec)
     out = dict(m["timing"])
     sim_t = max(rec.sim_time, 1e-9)
@@ -166,6 +191,11 @@ def _print_deform(r: dict[str, Any]) -> None:
     for e in r["equilibrium"] + r["equilibrium_pd"]:
         print(f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
               f"residual {e['residual']:.1e}  converged {e['converged']}")
+    print("the same on the FEM plant (stable Neo-Hookean, E = 20 kPa, nu = 0.3):")
+    for e in r["equilibrium_fem"]:
+        print(f"  {e['nodes']:>7} nodes {e['tets']:>7} tets  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
+              f"residual {e['residual']:.1e}  converged {e['converged']}  "
+              f"(first solve with the factorisation {e['first_solve_with_factorisation_s']:.2f} s)")
 
 
 def register(sub) -> None:
@@ -174,6 +204,8 @@ def register(sub) -> None:
     p.add_argument("what", choices=["deform", "vision", "loop"], help="which benchmark")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="deform: skip the largest size; loop: first 2 s only")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="loop: override a scenario field (repeatable), e.g. noise.image_sigma=0")
 
     def run(args) -> int:
         if args.what == "deform":
@@ -181,7 +213,9 @@ def register(sub) -> None:
         elif args.what == "vision":
             r = bench_vision()
         else:
-            r = bench_loop(duration=2.0 if args.quick else None)
+            from .scenario import parse_set
+
+            r = bench_loop(duration=2.0 if args.quick else None, overrides=parse_set(args.set))
         if args.json:
             print(json.dumps(r))
         elif args.what == "deform":

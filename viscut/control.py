@@ -44,7 +44,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .camera import Camera, interaction_matrix, project
-from .robot import Arm
+from ._ctl_kernels import vtc_core
+from .robot import Arm, Kinematics
 
 Array = NDArray[np.float64]
 
@@ -119,8 +120,38 @@ class VisualTrackingController:
         return np.linalg.inv(A), False, cond
 
     def step(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
-             dt: float) -> ControlOutput:
-        """Torque for one control period. y, yd, y_d, yd_d, ydd_d are (6,) px, px/s, px/s^2."""
+             dt: float, kin: Kinematics | None = None) -> ControlOutput:
+        """Torque for one control period. y, yd, y_d, yd_d, ydd_d are (6,) px, px/s, px/s^2.
+
+        ``kin``: the arm's kinematics at (q, qd) if the caller already has them (one forward
+        kinematics pass per control step). The algebra runs in a numba kernel
+        (``viscut._ctl_kernels.vtc_core``); :meth:`step_ref` is the numpy reference."""
+        g = self.gains
+        if kin is None:
+            kin = self.arm.kinematics(q, qd)
+        nv = self.arm.nv
+        out = self._out if getattr(self, "_out", None) is not None else np.empty((6, max(nv, 6)))
+        self._out = out
+        Rb = kin.R_world_base
+        Jw = Rb.T @ kin.J_knife[3:]
+        H = self.arm.H(q)
+        C = self.arm.C(q, qd)
+        G = self.arm.G(q)
+        damped, cond = vtc_core(self.M, y, yd, y_d, yd_d, ydd_d, self.int_err, kin.X, kin.J, kin.dJ_knife, Jw,
+                                kin._Jw_qd, kin.r_base, Rb, H, C, G, self.K1, self.K2, np.asarray(qd, float),
+                                g.lambda_, g.ki, g.ki_band, dt, g.sigma_min, g.damping, out)
+        self.damped_steps += int(damped)
+        tau = out[0, :nv].copy()
+        if not np.all(np.isfinite(tau)):
+            raise FloatingPointError("visual tracking controller produced a non-finite torque")
+        lim = self.arm.tau_limit
+        saturated = bool(np.any(np.abs(tau) > lim))
+        return ControlOutput(np.clip(tau, -lim, lim), out[1, :nv].copy(), out[2, :nv].copy(), out[3, :nv].copy(),
+                             out[4, :6].copy(), out[5, :6].copy(), bool(damped), float(cond), saturated)
+
+    def step_ref(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
+                 dt: float) -> ControlOutput:
+        """Numpy reference of :meth:`step` (the equations as written)."""
         g = self.gains
         kin = self.arm.kinematics(q, qd)
         Y = y.reshape(3, 2)
@@ -207,8 +238,8 @@ class MarkerObserver:
         self._seen[:] = False
         self.offset[:] = 0.0
 
-    def _predict(self, q: Array, qd: Array) -> tuple[Array, Array]:
-        kin = self.arm.kinematics(q)
+    def _predict(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
+        kin = self.arm.kinematics(q) if kin is None else kin
         y, z = project(self.M, kin.X)
         D = interaction_matrix(self.M, y)
         v = np.einsum("ikn,n->ik", kin.J, qd)
@@ -238,10 +269,10 @@ class MarkerObserver:
             self._last_y[visible] = y_meas[visible]
             self._last_t = t
 
-    def estimate(self, q: Array, qd: Array) -> tuple[Array, Array]:
-        """(6,) y and (6,) yd for the controller now."""
+    def estimate(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
+        """(6,) y and (6,) yd for the controller now (``kin``: the kinematics at q if known)."""
         if self.mode == "predict":
-            y, yd = self._predict(q, qd)
+            y, yd = self._predict(q, qd, kin)
             return (y + self.offset).ravel(), yd.ravel()
         if self._last_y is None:
             y, yd = self._predict(q, qd)

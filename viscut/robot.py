@@ -95,12 +95,19 @@ class Kinematics:
     T_world_knife: Array
     X: Array
     J: Array
-    Jdot_qd: Array | None
     J_knife: Array
     dJ_knife: Array | None = None
     r_base: Array | None = None
     R_world_base: Array | None = None
     _Jw_qd: Array | None = None
+    _qd: Array | None = None
+
+    @property
+    def Jdot_qd(self) -> Array | None:
+        """(3, 3) Jdot qd of each marker (m/s^2), when velocities were given (computed on use)."""
+        if self.dJ_knife is None:
+            return None
+        return marker_jdot_times(self.dJ_knife, self._Jw_qd, self._Jw_qd, self.r_base, self._qd) @ self.R_world_base.T
 
     def jdot_times(self, v: Array) -> Array:
         """Jdot_i(q, qd) v for the three markers (3, 3), world frame; needs ``qd`` given."""
@@ -139,6 +146,7 @@ class Arm:
         self.q_upper = self.model.upperPositionLimit.copy()
         self.qd_limit = self.model.velocityLimit.copy()
         self.tau_limit = self.model.effortLimit.copy()
+        self._lower = np.tril_indices(self.nv, -1)
 
     def with_mount(self, T_flange_knife: ArrayLike) -> "Arm":
         """The same arm and marker design with another knife mount (a calibrated one)."""
@@ -154,8 +162,9 @@ class Arm:
     # -- dynamics (eq. 23) ---------------------------------------------------------------
     def H(self, q: Array) -> Array:
         """Joint-space inertia matrix H(q), symmetric (kg m^2)."""
-        M = pin.crba(self.model, self.data, q)
-        return np.triu(M) + np.triu(M, 1).T
+        M = pin.crba(self.model, self.data, q).copy()  # upper triangle filled
+        M[self._lower] = M.T[self._lower]
+        return M
 
     def C(self, q: Array, qd: Array) -> Array:
         """Coriolis matrix C(q, qd) with Hdot = C + C^T (Pinocchio's)."""
@@ -185,11 +194,10 @@ class Arm:
         X = T[:3, 3] + r_base @ Rb.T
         Jk_w = np.vstack([Rb @ Jv, Rb @ Jw])
         if qd is None:
-            return Kinematics(T, X, J, None, Jk_w, r_base=r_base, R_world_base=Rb)
+            return Kinematics(T, X, J, Jk_w, r_base=r_base, R_world_base=Rb)
         dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED).copy()
-        w = Jw @ qd
-        Jdq = marker_jdot_times(dJ, w, w, r_base, qd) @ Rb.T
-        return Kinematics(T, X, J, Jdq, Jk_w, dJ, r_base, Rb, w)
+        qd = np.asarray(qd, dtype=float)
+        return Kinematics(T, X, J, Jk_w, dJ, r_base, Rb, Jw @ qd, qd)
 
     def knife_pose(self, q: Array) -> Array:
         """T_world_knife at q."""

@@ -173,6 +173,24 @@ class ImagePlan:
         return self.spline.eval3(float(t))
 
 
+def _eval_many(plan, ts: Array) -> tuple[Array, Array, Array]:
+    """y_d, yd_d, ydd_d (n, 6) of an :class:`ImagePlan` or a :class:`_Blend` at times ``ts``
+    (n,), vectorised (the same values as calling it at each time)."""
+    if isinstance(plan, ImagePlan):
+        sp = plan.spline
+        return sp(ts, 0), sp(ts, 1), sp(ts, 2)
+    s = (ts - plan.t0) / plan.T
+    y0, v0, a0 = _eval_many(plan.old, ts)
+    y1, v1, a1 = _eval_many(plan.new, ts)
+    sc = np.clip(s, 0.0, 1.0)[:, None]
+    inside = ((s > 0.0) & (s < 1.0))[:, None]
+    b = sc**3 * (10 - 15 * sc + 6 * sc * sc)
+    bd = np.where(inside, 30 * sc**2 * (1 - sc) ** 2 / plan.T, 0.0)
+    bdd = np.where(inside, (60 * sc - 180 * sc**2 + 120 * sc**3) / plan.T**2, 0.0)
+    dy, dv = y1 - y0, v1 - v0
+    return y0 + b * dy, v0 + b * dv + bd * dy, a0 + b * (a1 - a0) + 2 * bd * dv + bdd * dy
+
+
 class _Blend:
     """Quintic smooth-step blend from ``old`` to ``new`` over [t0, t0 + T]."""
 
@@ -214,6 +232,7 @@ class Planner:
         self.plan = None
         self.pose_plan: PosePlan | None = None
         self.replans = 0
+        self._table: tuple | None = None  # the plan on the control grid (``precompute``)
 
     def markers_image(self, T_obj_knife: ArrayLike) -> Array:
         """Eq. (13)-(15): (6,) image points of the three knife markers at a knife pose."""
@@ -238,12 +257,32 @@ class Planner:
         new = ImagePlan(times, y, self.tension)
         t0 = t if t_apply is None else max(float(t_apply), t)
         self.plan = new if self.plan is None else _Blend(self.plan, new, t0, self.blend)
+        self._table = None
         self.pose_plan = pp
         self.replans += 1
+
+    def precompute(self, t0: float, duration: float, dt: float) -> None:
+        """Tabulate the current plan on the control grid (multiples of ``dt``) from ``t0`` for
+        ``duration`` s, so that each control step reads a row instead of evaluating nested
+        blends of splines (issue #14: the plan changes only when a frame's results arrive).
+        Times off the table are evaluated directly."""
+        if self.plan is None:
+            raise RuntimeError("planner has no plan yet: call replan first")
+        k0 = int(np.ceil(t0 / dt - 1e-9))
+        n = max(int(np.ceil(duration / dt)), 1)
+        ts = (k0 + np.arange(n)) * dt
+        self._table = (k0, dt, _eval_many(self.plan, ts))
 
     def __call__(self, t: float) -> tuple[Array, Array, Array]:
         if self.plan is None:
             raise RuntimeError("planner has no plan yet: call replan first")
+        tab = self._table
+        if tab is not None:
+            k0, dt, (Y, V, A) = tab
+            x = t / dt - k0
+            i = int(round(x))
+            if 0 <= i < len(Y) and abs(x - i) < 1e-6:
+                return Y[i], V[i], A[i]
         return self.plan(t)
 
     def collapse(self, t: float) -> None:

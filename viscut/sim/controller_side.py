@@ -351,14 +351,20 @@ class ControllerSide:
             # replanned at every frame; without compensation the prediction is the rest shape
             self.planner.replan(t, self._prediction(), t_now)
             self.planner.collapse(t)
+            # the control steps until a few frames later read the plan from a table
+            t_eff = t if t_now is None else max(t, t_now)
+            self.planner.precompute(t_eff, 3.0 / self.c.vision_hz, self.dt)
         self.started = True
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
 
     def phase(self, t: float) -> str:
         """The controller's phase at time t (its schedule, after any calibration motion;
-        ``"withdraw"`` once a safe stop has begun)."""
+        ``"calibrate"`` until the first frame's results arrive, the arm held; ``"withdraw"``
+        once a safe stop has begun)."""
         if self.safe_stop is not None and t >= self.safe_stop.t0:
             return "withdraw"
+        if not self.started:  # no frame's results yet (latency): the arm is held
+            return "calibrate"
         return self.phases.phase(t)
 
     def _watch_vision(self, t: float, q: Array, seen: bool) -> None:
@@ -410,9 +416,10 @@ class ControllerSide:
             return out, np.full(6, np.nan)
         if self.ctl is None:
             raise RuntimeError("control before the first camera frame")
-        y, yd = self.obs.estimate(q, qd)
+        kin = self.arm.kinematics(q, qd)  # one forward-kinematics pass for the whole step
+        y, yd = self.obs.estimate(q, qd, kin)
         y_d, yd_d, ydd_d = self.planner(t)
-        out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt)
+        out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt, kin)
         if out.saturated:
             self._sat_since = t if self._sat_since is None else self._sat_since
             if t - self._sat_since > self.max_saturated:

@@ -1,0 +1,141 @@
+"""numba kernel of the visual tracking controller's algebra (eq. 24-29), for the 1 kHz step.
+
+Private: the reference is :meth:`viscut.control.VisualTrackingController.step_ref` (plain
+numpy, the equations as written); ``tests/test_robot_control.py`` checks that both agree.
+The numpy version spends about 0.3 ms per step in a few dozen small-array calls (einsum,
+SVD, inverse on 6x6 matrices); fused here it takes a few microseconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H, C, G, K1, K2, qd,
+             lam, ki, ki_band, dt, sigma_min, damping, out):  # pragma: no cover - jitted
+    """Eq. (24)-(29) after forward kinematics. Updates ``int_err`` in place; writes
+    ``out`` (6, nv): rows tau, qd_r, qdd_r, S_q, and S_y, dy in the first 6 columns of rows
+    4, 5. Returns (damped, cond).
+
+    J: (3, 3, nv) marker Jacobians (world); X: (3, 3) markers; dJ: (6, nv) knife Jacobian's
+    time variation (base-aligned); Jw: (3, nv) its angular part (base-aligned); w = Jw qd.
+    """
+    nv = qd.shape[0]
+    m3 = M[2, :3]
+    D = np.empty((3, 2, 3))
+    z = np.empty(3)
+    zd = np.empty(3)
+    for i in range(3):
+        for a in range(2):
+            for k in range(3):
+                D[i, a, k] = M[a, k] - y[2 * i + a] * m3[k]
+        z[i] = X[i, 0] * m3[0] + X[i, 1] * m3[1] + X[i, 2] * m3[2] + M[2, 3]
+        s = 0.0
+        for k in range(3):
+            jq = 0.0
+            for n in range(nv):
+                jq += J[i, k, n] * qd[n]
+            s += m3[k] * jq
+        zd[i] = s
+    DJ = np.zeros((6, nv))
+    for i in range(3):
+        for a in range(2):
+            for n in range(nv):
+                s = 0.0
+                for k in range(3):
+                    s += D[i, a, k] * J[i, k, n]
+                DJ[2 * i + a, n] = s
+    sv = np.linalg.svd(DJ)[1]
+    cond = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
+    damped = sv[-1] < sigma_min * sv[0]
+    if damped:
+        mu2 = (damping * sv[0]) ** 2
+        A = DJ @ DJ.T
+        for r in range(6):
+            A[r, r] += mu2
+        DJinv = DJ.T @ np.linalg.inv(A)
+    else:
+        DJinv = np.linalg.inv(DJ)
+    dy = np.empty(6)
+    yd_r = np.empty(6)
+    ydd_r = np.empty(6)
+    b1 = np.empty(6)
+    for r in range(6):
+        dy[r] = y[r] - y_d[r]
+        if abs(dy[r]) < ki_band:
+            int_err[r] += dy[r] * dt
+        yd_r[r] = yd_d[r] - lam * dy[r] - ki * int_err[r]
+        ydd_r[r] = ydd_d[r] - lam * (yd[r] - yd_d[r]) - ki * dy[r]
+        b1[r] = z[r // 2] * yd_r[r]
+    qd_r = DJinv @ b1
+    # Jdot_i qd_r (world): Rb [dJv v - r_i x (dJw v) - (w x r_i) x (Jw v)], v = qd_r
+    dJv = np.zeros(3)
+    dJw = np.zeros(3)
+    wv = np.zeros(3)
+    for k in range(3):
+        for n in range(nv):
+            dJv[k] += dJ[k, n] * qd_r[n]
+            dJw[k] += dJ[3 + k, n] * qd_r[n]
+            wv[k] += Jw[k, n] * qd_r[n]
+    b2 = np.empty(6)
+    for i in range(3):
+        r0, r1, r2 = r_base[i, 0], r_base[i, 1], r_base[i, 2]
+        # r x dJw
+        c0 = r1 * dJw[2] - r2 * dJw[1]
+        c1 = r2 * dJw[0] - r0 * dJw[2]
+        c2 = r0 * dJw[1] - r1 * dJw[0]
+        # (w x r) x wv
+        e0 = w[1] * r2 - w[2] * r1
+        e1 = w[2] * r0 - w[0] * r2
+        e2 = w[0] * r1 - w[1] * r0
+        f0 = e1 * wv[2] - e2 * wv[1]
+        f1 = e2 * wv[0] - e0 * wv[2]
+        f2 = e0 * wv[1] - e1 * wv[0]
+        jb0 = dJv[0] - c0 - f0
+        jb1 = dJv[1] - c1 - f1
+        jb2 = dJv[2] - c2 - f2
+        jdq = np.empty(3)
+        for k in range(3):
+            jdq[k] = Rb[k, 0] * jb0 + Rb[k, 1] * jb1 + Rb[k, 2] * jb2
+        # J_i qd_r . m3
+        jm = 0.0
+        for k in range(3):
+            s = 0.0
+            for n in range(nv):
+                s += J[i, k, n] * qd_r[n]
+            jm += s * m3[k]
+        for a in range(2):
+            dterm = 0.0
+            for k in range(3):
+                dterm += D[i, a, k] * jdq[k]
+            r = 2 * i + a
+            b2[r] = zd[i] * yd_r[r] + z[i] * ydd_r[r] - (-yd[r] * jm + dterm)
+    qdd_r = DJinv @ b2
+    S_y = np.empty(6)
+    for r in range(6):
+        S_y[r] = yd[r] - yd_r[r]
+    k2s = K2 @ S_y
+    tau = H @ qdd_r + C @ qd_r + G
+    for n in range(nv):
+        sq = qd[n] - qd_r[n]
+        out[3, n] = sq
+    tau -= K1 @ out[3]
+    for n in range(nv):
+        s = 0.0
+        for i in range(3):
+            for a in range(2):
+                jd = 0.0
+                for k in range(3):
+                    jd += J[i, k, n] * D[i, a, k]
+                s += jd * k2s[2 * i + a]
+        tau[n] -= s
+    for n in range(nv):
+        out[0, n] = tau[n]
+        out[1, n] = qd_r[n]
+        out[2, n] = qdd_r[n]
+    for r in range(6):
+        out[4, r] = S_y[r]
+        out[5, r] = dy[r]
+    return damped, cond
