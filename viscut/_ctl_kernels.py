@@ -55,7 +55,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
         A = DJ @ DJ.T
         for r in range(6):
             A[r, r] += mu2
-        DJinv = DJ.T @ np.linalg.inv(A)
+        DJinv = np.ascontiguousarray(DJ.T @ np.linalg.inv(A))
     else:
         DJinv = np.linalg.inv(DJ)
     dy = np.empty(6)

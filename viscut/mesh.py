@@ -234,6 +234,9 @@ def tet_edge_ids(mesh: TetMesh) -> IArray:
     return order[pos]
 
 
+_REST_SIGN: dict = {}  # rest orientation of the last mesh pulled back through
+
+
 def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
               usable: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:
     """Map ``(m, 3)`` deformed-configuration points to material (rest) coordinates.
@@ -255,7 +258,13 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
         return np.einsum("ij,ij->i", np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), P[:, 3] - P[:, 0])
 
     P = node_pos[mesh.tets]
-    vol = signed_volume6(P) * np.sign(signed_volume6(mesh.node_rest[mesh.tets]))
+    key = id(mesh.tets)
+    sign = _REST_SIGN.get(key)
+    if sign is None or sign[0] is not mesh.tets:  # the rest orientation, once per mesh
+        sign = (mesh.tets, np.sign(signed_volume6(mesh.node_rest[mesh.tets])))
+        _REST_SIGN.clear()
+        _REST_SIGN[key] = sign
+    vol = signed_volume6(P) * sign[1]
     ok = vol > 1e-12 * np.abs(vol).max()  # not inverted (orientation as at rest)
     if usable is not None:
         if usable.shape != (mesh.n_tets,):
@@ -264,9 +273,16 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
     ids = np.flatnonzero(ok)
     if len(ids) == 0:
         raise ValueError("no usable tetrahedron to pull points back through")
-    tree = cKDTree(P[ids].mean(axis=1))
     k = min(24, len(ids))
-    _, cand_all = tree.query(pts, k=k)
+    cent = P[ids].mean(axis=1)
+    if len(pts) <= 8:  # a few points (the cut's X_R): a partial sort beats building a tree
+        cand_all = np.empty((len(pts), k), np.int64)
+        for i, x in enumerate(pts):
+            d2 = np.einsum("ij,ij->i", cent - x, cent - x)
+            near = np.argpartition(d2, k - 1)[:k] if k < len(ids) else np.arange(len(ids))
+            cand_all[i] = near[np.argsort(d2[near], kind="stable")]
+    else:
+        _, cand_all = cKDTree(cent).query(pts, k=k)
     cand_all = ids[np.asarray(cand_all).reshape(len(pts), -1)]
     for i, x in enumerate(pts):
         cand = cand_all[i]
