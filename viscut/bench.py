@@ -129,6 +129,13 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
     for _ in range(5):
         render(w.camera, view, noise_sigma=5.0, rng=rng)
     render_noise_ms = (time.perf_counter() - t0) / 5 * 1e3
+    from .vision.render import NoiseBank
+
+    bank = NoiseBank((w.camera.height, w.camera.width, 3), 5.0, rng)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        render(w.camera, view, rng=rng, noise=bank)
+    render_bank_ms = (time.perf_counter() - t0) / 5 * 1e3
     trk = {c: Tracker(len(v)) for c, v in truth.items()}
     for c, tr in trk.items():
         tr.init(truth[c])
@@ -149,6 +156,7 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
             "centroid_rms_px": float(np.sqrt(np.mean(e**2))), "centroid_max_px": float(e.max()),
             "found_fraction": found / total, "frames": frames, "noise_sigma": 5.0,
             "render_ms": render_ms, "render_with_noise_ms": render_noise_ms,
+            "render_with_noise_bank_ms": render_bank_ms,
             "image": [w.camera.width, w.camera.height]}
 
 

@@ -44,7 +44,9 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   [object]                   size (m, x y z), spacing (m), stiffness (N/m per spring),
                              density (kg/m^3), stiffness_variation, fixed ("bottom"), fracture_variation,
                              fracture_strain, mesh_file (.msh/.vtu, optional), max_nodes,
-                             lattice ("kuhn"|"mirrored")
+                             lattice ("mirrored"|"kuhn"), model ("springs"|"fem"; the plant's
+                             material), youngs_modulus (Pa), poisson_ratio, fracture_energy
+                             (J/m^3; the FEM plant's)
   [object.pose]              xyz (m), rpy (rad): pose of the object frame in the world
   [object.markers]           layout ("zigzag"|"points"), count, offset (m), points, radius
   [path]                     points [[x, y], ...] on the top face (object frame, m), depth (m),
@@ -61,7 +63,7 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   [planner]                  compensate_deformation (bool), predictor_iterations
   [controller]               lambda (1/s), kappa, k2, ki, damping, max_blind (s),
                              max_saturated (s)
-  [rates]                    physics_hz, control_hz, vision_hz, object_hz
+  [rates]                    physics_hz, control_hz, vision_hz, object_hz, vision_latency (s)
   [noise]                    image_sigma (grey levels), pixel_sigma (px), dropout (0-1),
                              encoder_sigma (rad), blur (px)
   [calibration]              mode ("online"|"given"); how the controller's belief differs from
@@ -69,7 +71,7 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
                              principal_point (px), object_xyz, object_rpy, knife_xyz, knife_rpy
                              (0 if the table is given, the lab errors if absent); excitation (s),
                              excite_above_px, max_reprojection_px, max_position_sd (m),
-                             max_rotation_sd (rad)
+                             max_rotation_sd (rad), table_prior (bool), table_sd (m, rad)
 Presets: """ + ", ".join(f"{k} ({v})" for k, v in PRESETS.items())
 
 
