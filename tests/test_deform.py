@@ -603,3 +603,27 @@ def test_mirrored_lattice_is_conforming_and_sags_straight_down():
         out[mirrored] = np.linalg.norm(d[:2]) / abs(d[2])
     assert out[False] > 1.0  # the Kuhn lattice: lateral drift larger than the sag (111 %)
     assert out[True] <= 0.05  # the issue's bound: <= 5 % of the sag
+
+
+def test_settle_skips_the_solve_only_when_the_blade_is_clear_and_nothing_changed():
+    """A knife pose clear of the object's bounding box cannot change its equilibrium: settle
+    returns the last result without a solve (rounds 0). A blade near the object, a replaced
+    model or positions set from outside solve again, and the skip gives what the solve would."""
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01, 600.0, "bottom", mirrored=True)
+    mod = from_mesh(mesh, 20.0, 0.2, np.random.default_rng(0))
+    obj = DeformableObject(mesh, mod, Blade(0.03, 0.03), 0.05)
+    obj.settle(None)
+    far = make_T(np.eye(3), [0.0, 0.0, 0.2])
+    rep = obj.settle(far)
+    assert rep.rounds == 0 and rep.cut == 0 and not np.any(rep.contact.force)
+    ref = DeformableObject(mesh, mod, Blade(0.03, 0.03), 0.05)
+    ref.settle(None)
+    ref._free_result = None
+    assert np.array_equal(obj.node_pos, ref.node_pos)
+    near = make_T(np.eye(3), [0.011, 0.0013, 0.0385])  # pressing into the top
+    assert obj.settle(near).rounds >= 1
+    obj.settle(None)
+    obj.model = replace(obj.model, node_mass=2.0 * obj.model.node_mass)  # a new ratio
+    assert obj.settle(far).rounds >= 1
+    obj.node_pos = obj.node_pos.copy()  # positions set from outside
+    assert obj.settle(far).rounds >= 1

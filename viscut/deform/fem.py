@@ -49,10 +49,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..mesh import TetMesh, pull_back
 from . import _fem
-from .knife import Blade, Contact, CutEvent, _node_contact, blade_vector
+from .knife import Blade, Contact, CutEvent, _node_contact, blade_clear_of, blade_vector
 from .model import GRAVITY
 from .precond import sparse_cholesky
-from .object import SettleReport
+from .object import SettleReport, _no_contact
 from .solve import EquilibriumSolver
 
 Array = NDArray[np.float64]
@@ -374,6 +374,7 @@ class FemObject:
         self.max_rounds = max_rounds
         self.node_pos = model.node_rest.copy()
         self.cuts: list[CutEvent] = []
+        self._free_result = None  # last solve without contact (see DeformableObject.settle)
         self.crumbs = 0  # elements removed because a cut left them hanging on a hinge
         self.crumb_fraction = 0.01  # largest hinged piece removed, as a fraction of the elements
         #: the blade's node penalty, at most 3x the median edge penalty E L_e: a blade far
@@ -408,6 +409,19 @@ class FemObject:
     def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
         """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife), remove the
         elements the blade has crushed past the fracture energy, re-solve until none is."""
+        free = self._free_result
+        if (T_obj_knife is not None and free is not None and free[0] is self.model
+                and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
+            return SettleReport(free[1], 0, _no_contact(), 0, False)
+        rep = self._settle(T_obj_knife, time)
+        # the model and the positions it holds for: a new ratio or positions set from outside
+        # make it stale
+        self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
+                                                          and not np.any(rep.contact.force)
+                                                          and rep.result.converged) else None)
+        return rep
+
+    def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
         bv = None if T_obj_knife is None else self._blade_vector(T_obj_knife)
         cut = 0
         rounds = 0

@@ -26,7 +26,7 @@ from .model import SpringModel
 
 Array = NDArray[np.float64]
 
-__all__ = ["Blade", "blade_vector", "Contact", "contact", "CutEvent", "sever", "segment_crosses_blade"]
+__all__ = ["Blade", "blade_clear_of", "blade_vector", "Contact", "contact", "CutEvent", "sever", "segment_crosses_blade"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,17 @@ class Blade:
         """(4, 3) corners in F_k: X_R, heel, top back, top front."""
         L, H = self.length, self.height
         return np.array([[0.0, 0.0, 0.0], [-L, 0.0, 0.0], [-L, 0.0, H], [0.0, 0.0, H]])
+
+
+def blade_clear_of(node_pos: Array, T_obj_knife: ArrayLike, blade: Blade, margin: float = 0.0) -> bool:
+    """Whether the blade (its quadrilateral grown by the contact radius and ``margin``) lies
+    entirely outside the nodes' bounding box, so that it can touch no node and cross no
+    spring or edge (a conservative test: False does not mean contact)."""
+    T = np.asarray(T_obj_knife, dtype=float)
+    c = blade.corners() @ T[:3, :3].T + T[:3, 3]
+    pad = blade.contact_radius + margin
+    lo, hi = node_pos.min(axis=0), node_pos.max(axis=0)
+    return bool(np.any(c.min(axis=0) - pad > hi) or np.any(c.max(axis=0) + pad < lo))
 
 
 def blade_vector(T_obj_knife: ArrayLike, blade: Blade) -> Array:

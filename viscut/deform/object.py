@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..mesh import TetMesh, pull_back, tet_edge_ids
-from .knife import Blade, Contact, CutEvent, blade_vector, contact, sever
+from .knife import Blade, Contact, CutEvent, blade_clear_of, blade_vector, contact, sever
 from .model import SpringModel
 from .solve import EquilibriumResult, EquilibriumSolver
 
@@ -32,6 +32,11 @@ class SettleReport:
     contact: Contact
     rounds: int
     round_cap_hit: bool
+
+
+def _no_contact() -> Contact:
+    e = np.zeros(0)
+    return Contact(np.zeros(0, np.int64), e, np.zeros((0, 3)), np.zeros(3), np.zeros(3))
 
 
 class DeformableObject:
@@ -52,9 +57,27 @@ class DeformableObject:
         self._tet_edges = tet_edge_ids(mesh)
         self._intact_key: tuple[int, int] | None = None
         self._intact = np.ones(mesh.n_tets, dtype=bool)
+        self._free_result: tuple | None = None  # (model, last result) of a solve without contact
 
     def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
-        """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife) and cut."""
+        """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife) and cut.
+
+        When the object is already at its equilibrium without the knife and the blade is clear
+        of it (:func:`~viscut.deform.knife.blade_clear_of`), nothing can change: the last
+        result is returned without a solve (``rounds = 0``)."""
+        free = self._free_result
+        if (T_obj_knife is not None and free is not None and free[0] is self.model
+                and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
+            return SettleReport(free[1], 0, _no_contact(), 0, False)
+        rep = self._settle(T_obj_knife, time)
+        # the model and the positions it holds for: a new ratio or positions set from outside
+        # make it stale
+        self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
+                                                          and not np.any(rep.contact.force)
+                                                          and rep.result.converged) else None)
+        return rep
+
+    def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
         bv = None if T_obj_knife is None else blade_vector(T_obj_knife, self.blade)
         cut = 0
         rounds = 0

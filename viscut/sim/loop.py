@@ -173,8 +173,9 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 c0 = cpu()
                 rep = plant_obj.settle(T_ok, t)
                 rec.cpu["plant_object"] += cpu() - c0
-                rec.solve_iters.append(rep.result.iterations)
-                rec.solve_unconverged += int(not rep.result.converged)
+                if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
+                    rec.solve_iters.append(rep.result.iterations)
+                    rec.solve_unconverged += int(not rep.result.converged)
                 rec.springs_cut += rep.cut
                 f_w = R_wo @ rep.contact.force
                 m_w = R_wo @ rep.contact.torque
