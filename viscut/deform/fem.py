@@ -49,10 +49,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..mesh import TetMesh, pull_back
 from . import _fem
-from .knife import Blade, Contact, CutEvent, _node_contact, blade_clear_of, blade_vector
+from .knife import Blade, Contact, CutEvent, blade_vector, blade_wrench
 from .model import GRAVITY
 from .precond import sparse_cholesky
-from .object import SettleReport, _no_contact
+from .object import SettleReport, Settling, _no_contact
 from .solve import EquilibriumSolver
 
 Array = NDArray[np.float64]
@@ -352,16 +352,11 @@ def fem_contact(model: FemModel, pos: Array, blade_vec: Array) -> tuple[Contact,
     frc = np.zeros((s, 3))
     _fem.edge_contact(pos, model.spring_nodes, model.spring_stiffness, blade_vec, det, pts, frc)
     hit = np.flatnonzero(~np.isnan(det))
-    xr = blade_vec[9:12]
-    npts, nfrc = _node_contact(pos, blade_vec)
-    pts_all = np.concatenate([pts[hit], npts])
-    frc_all = np.concatenate([frc[hit], nfrc])
-    f = frc_all.sum(axis=0)
-    tq = np.cross(pts_all - xr, frc_all).sum(axis=0)
+    f, tq = blade_wrench(pos, blade_vec, pts[hit], frc[hit])
     return Contact(hit, det[hit] / model.spring_rest_len[hit], pts[hit], f, tq), det[hit]
 
 
-class FemObject:
+class FemObject(Settling):
     """The FEM plant's object, with the interface of :class:`~viscut.deform.object.DeformableObject`
     (``settle``, ``node_pos``, ``intact_tets``, ``material_of``, ``cuts``, ``mesh``)."""
 
@@ -374,7 +369,6 @@ class FemObject:
         self.max_rounds = max_rounds
         self.node_pos = model.node_rest.copy()
         self.cuts: list[CutEvent] = []
-        self._free_result = None  # last solve without contact (see DeformableObject.settle)
         self.crumbs = 0  # elements removed because a cut left them hanging on a hinge
         self.crumb_fraction = 0.01  # largest hinged piece removed, as a fraction of the elements
         #: the blade's node penalty, at most 3x the median edge penalty E L_e: a blade far
@@ -406,22 +400,9 @@ class FemObject:
             self.cuts.append(CutEvent(int(m.tet_id[t]), float(time), X))
         return gone
 
-    def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
+    def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
         """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife), remove the
         elements the blade has crushed past the fracture energy, re-solve until none is."""
-        free = self._free_result
-        if (T_obj_knife is not None and free is not None and free[0] is self.model
-                and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
-            return SettleReport(free[1], 0, _no_contact(), 0, False)
-        rep = self._settle(T_obj_knife, time)
-        # the model and the positions it holds for: a new ratio or positions set from outside
-        # make it stale
-        self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
-                                                          and not np.any(rep.contact.force)
-                                                          and rep.result.converged) else None)
-        return rep
-
-    def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
         bv = None if T_obj_knife is None else self._blade_vector(T_obj_knife)
         cut = 0
         rounds = 0
@@ -430,9 +411,7 @@ class FemObject:
             res = self._solve(bv)
             self.node_pos = res.pos
             if bv is None:
-                e = np.zeros(0)
-                return SettleReport(res, 0, Contact(np.zeros(0, np.int64), e, np.zeros((0, 3)), np.zeros(3), np.zeros(3)),
-                               rounds, False)
+                return SettleReport(res, 0, _no_contact(), rounds, False)
             c, _ = fem_contact(self.model, self.node_pos, bv)
             gone = self._fracture(c, time)
             if len(gone) == 0:

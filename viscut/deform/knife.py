@@ -26,7 +26,7 @@ from .model import SpringModel
 
 Array = NDArray[np.float64]
 
-__all__ = ["Blade", "blade_clear_of", "blade_vector", "Contact", "contact", "CutEvent", "sever", "segment_crosses_blade"]
+__all__ = ["Blade", "blade_clear_of", "blade_vector", "blade_wrench", "Contact", "contact", "CutEvent", "sever", "segment_crosses_blade"]
 
 
 @dataclass(frozen=True)
@@ -98,14 +98,18 @@ def contact(model: SpringModel, pos: Array, blade_vec: Array) -> Contact:
     _kernels.blade_contact(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
                            blade_vec, strain, pts, frc)
     hit = np.flatnonzero(~np.isnan(strain))
-    xr = blade_vec[9:12]
-    # nodes pressed against the blade's faces push it back (the penalty of the kernels)
-    npts, nfrc = _node_contact(pos, blade_vec)
-    pts_all = np.concatenate([pts[hit], npts])
-    frc_all = np.concatenate([frc[hit], nfrc])
-    f = frc_all.sum(axis=0)
-    tq = np.cross(pts_all - xr, frc_all).sum(axis=0)
+    f, tq = blade_wrench(pos, blade_vec, pts[hit], frc[hit])
     return Contact(hit, strain[hit], pts[hit], f, tq)
+
+
+def blade_wrench(pos: Array, blade_vec: Array, points: Array, forces: Array) -> tuple[Array, Array]:
+    """Total force (3,) and torque about X_R (3,) on the blade (F_o) from the routed springs
+    or edges (``points``, ``forces``: (c, 3)) and the nodes pressed against its faces (the
+    kernels' penalty)."""
+    npts, nfrc = _node_contact(pos, blade_vec)
+    pts_all = np.concatenate([points, npts])
+    frc_all = np.concatenate([forces, nfrc])
+    return frc_all.sum(axis=0), np.cross(pts_all - blade_vec[9:12], frc_all).sum(axis=0)
 
 
 def _node_contact(pos: Array, blade_vec: Array) -> tuple[Array, Array]:

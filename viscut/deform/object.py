@@ -20,7 +20,7 @@ from .solve import EquilibriumResult, EquilibriumSolver
 
 Array = NDArray[np.float64]
 
-__all__ = ["DeformableObject", "SettleReport"]
+__all__ = ["DeformableObject", "SettleReport", "Settling"]
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,35 @@ def _no_contact() -> Contact:
     return Contact(np.zeros(0, np.int64), e, np.zeros((0, 3)), np.zeros(3), np.zeros(3))
 
 
-class DeformableObject:
+class Settling:
+    """The object update both plants share (:class:`DeformableObject`, the FEM plant's
+    ``FemObject``): :meth:`settle` calls the plant's ``_settle`` unless nothing can change.
+
+    When the object is already at its equilibrium without the knife and the blade is clear
+    of it (:func:`~viscut.deform.knife.blade_clear_of`), the last result is returned without
+    a solve (``rounds = 0``). The cached result is tied to the model and the positions it
+    holds for: a new model (a new ratio, a cut) or positions set from outside make it stale.
+    """
+
+    _free_result: tuple | None = None  # (model, last result) of a solve without contact
+
+    def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
+        raise NotImplementedError
+
+    def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
+        """One object update with the knife at ``T_obj_knife`` (F_o; None: no knife)."""
+        free = self._free_result
+        if (T_obj_knife is not None and free is not None and free[0] is self.model
+                and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
+            return SettleReport(free[1], 0, _no_contact(), 0, False)
+        rep = self._settle(T_obj_knife, time)
+        self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
+                                                          and not np.any(rep.contact.force)
+                                                          and rep.result.converged) else None)
+        return rep
+
+
+class DeformableObject(Settling):
     """The object: an immutable-per-version :class:`SpringModel` and its node positions."""
 
     def __init__(self, mesh: TetMesh, model: SpringModel, blade: Blade, fracture_strain: float | ArrayLike,
@@ -57,27 +85,9 @@ class DeformableObject:
         self._tet_edges = tet_edge_ids(mesh)
         self._intact_key: tuple[int, int] | None = None
         self._intact = np.ones(mesh.n_tets, dtype=bool)
-        self._free_result: tuple | None = None  # (model, last result) of a solve without contact
-
-    def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
-        """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife) and cut.
-
-        When the object is already at its equilibrium without the knife and the blade is clear
-        of it (:func:`~viscut.deform.knife.blade_clear_of`), nothing can change: the last
-        result is returned without a solve (``rounds = 0``)."""
-        free = self._free_result
-        if (T_obj_knife is not None and free is not None and free[0] is self.model
-                and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
-            return SettleReport(free[1], 0, _no_contact(), 0, False)
-        rep = self._settle(T_obj_knife, time)
-        # the model and the positions it holds for: a new ratio or positions set from outside
-        # make it stale
-        self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
-                                                          and not np.any(rep.contact.force)
-                                                          and rep.result.converged) else None)
-        return rep
 
     def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
+        """Solve to equilibrium with the knife at ``T_obj_knife`` (None: no knife) and cut."""
         bv = None if T_obj_knife is None else blade_vector(T_obj_knife, self.blade)
         cut = 0
         rounds = 0
@@ -88,9 +98,7 @@ class DeformableObject:
             start = res.pos
             self.node_pos = res.pos
             if bv is None:
-                empty = np.zeros(0)
-                return SettleReport(res, 0, Contact(np.zeros(0, np.int64), empty, np.zeros((0, 3)),
-                                                    np.zeros(3), np.zeros(3)), rounds, False)
+                return SettleReport(res, 0, _no_contact(), rounds, False)
             c = contact(self.model, self.node_pos, bv)
             new_model, events = sever(self.model, self.node_pos, bv, self.fracture_strain, time, at=c)
             if not events:
