@@ -255,7 +255,8 @@ def test_knife_pose_orthonormal_depth_and_projection():
     assert np.allclose(pl.markers_image(T), cam.project(X)[0].ravel(), atol=1e-12)
 
 
-def test_replanning_is_continuous():
+def _straight_rig():
+    """A camera, object pose, knife markers and a straight predicted path for planner tests."""
     cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
                  640, 480)
     T_wo = np.eye(4)
@@ -265,6 +266,11 @@ def test_replanning_is_continuous():
     pts = np.column_stack([sig - 0.05, np.zeros(11), np.full(11, 0.04)])
     nrm = np.tile([0.0, 0.0, 1.0], (11, 1))
     T0 = knife_pose(pts[0] + [0, 0, 0.05], [1, 0, 0], [0, 0, 1], 0.0)
+    return cam, T_wo, Xk, sig, pts, nrm, T0
+
+
+def test_replanning_is_continuous():
+    cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
     pl = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.05)
     pl.replan(0.0, PathPrediction(sig, pts, nrm))
     t_s = 1.3
@@ -284,15 +290,7 @@ def test_replanning_is_continuous():
 def test_tabulated_plan_matches_direct_evaluation():
     """Planner.precompute (the control grid's table, issue #14) returns what evaluating the
     nested blends of splines returns, on the grid and (falling back) off it."""
-    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
-                 640, 480)
-    T_wo = np.eye(4)
-    T_wo[:3, 3] = (0.45, 0.0, 0.0)
-    Xk = np.array([[0.02, 0, 0.09], [-0.1, 0, 0.09], [-0.04, -0.05, 0.14]])
-    sig = np.linspace(0, 0.1, 11)
-    pts = np.column_stack([sig - 0.05, np.zeros(11), np.full(11, 0.04)])
-    nrm = np.tile([0.0, 0.0, 1.0], (11, 1))
-    T0 = knife_pose(pts[0] + [0, 0, 0.05], [1, 0, 0], [0, 0, 1], 0.0)
+    cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
     pl = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.1)
     rng = np.random.default_rng(0)
     for k, t in enumerate((0.0, 1.20, 1.233, 1.266, 1.30)):  # blends still running when the next comes
