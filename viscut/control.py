@@ -97,6 +97,7 @@ class VisualTrackingController:
         self.K2 = gains.k2 * np.eye(6)
         self.int_err = np.zeros(6)
         self.damped_steps = 0
+        self._out = np.empty((6, max(arm.nv, 6)))  # the kernel's output rows (see ``step``)
 
     def reset(self, q: ArrayLike | None = None) -> None:
         """Clear the integral (and, given ``q``, take K1 = kappa H(q) there)."""
@@ -130,8 +131,7 @@ class VisualTrackingController:
         if kin is None:
             kin = self.arm.kinematics(q, qd)
         nv = self.arm.nv
-        out = self._out if getattr(self, "_out", None) is not None else np.empty((6, max(nv, 6)))
-        self._out = out
+        out = self._out
         Rb = kin.R_world_base
         Jw = Rb.T @ kin.J_knife[3:]
         H = self.arm.H(q)

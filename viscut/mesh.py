@@ -234,9 +234,6 @@ def tet_edge_ids(mesh: TetMesh) -> IArray:
     return order[pos]
 
 
-_REST_SIGN: dict = {}  # rest orientation of the last mesh pulled back through
-
-
 def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
               usable: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:
     """Map ``(m, 3)`` deformed-configuration points to material (rest) coordinates.
@@ -258,13 +255,7 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
         return np.einsum("ij,ij->i", np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), P[:, 3] - P[:, 0])
 
     P = node_pos[mesh.tets]
-    key = id(mesh.tets)
-    sign = _REST_SIGN.get(key)
-    if sign is None or sign[0] is not mesh.tets:  # the rest orientation, once per mesh
-        sign = (mesh.tets, np.sign(signed_volume6(mesh.node_rest[mesh.tets])))
-        _REST_SIGN.clear()
-        _REST_SIGN[key] = sign
-    vol = signed_volume6(P) * sign[1]
+    vol = signed_volume6(P)  # TetMesh's tets are positively oriented at rest (``_finish``)
     ok = vol > 1e-12 * np.abs(vol).max()  # not inverted (orientation as at rest)
     if usable is not None:
         if usable.shape != (mesh.n_tets,):

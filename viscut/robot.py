@@ -105,9 +105,7 @@ class Kinematics:
     @property
     def Jdot_qd(self) -> Array | None:
         """(3, 3) Jdot qd of each marker (m/s^2), when velocities were given (computed on use)."""
-        if self.dJ_knife is None:
-            return None
-        return marker_jdot_times(self.dJ_knife, self._Jw_qd, self._Jw_qd, self.r_base, self._qd) @ self.R_world_base.T
+        return None if self.dJ_knife is None else self.jdot_times(self._qd)
 
     def jdot_times(self, v: Array) -> Array:
         """Jdot_i(q, qd) v for the three markers (3, 3), world frame; needs ``qd`` given."""

@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..mesh import TetMesh, pull_back
 from . import _fem
 from .knife import Blade, Contact, CutEvent, blade_vector, blade_wrench
-from .model import GRAVITY
+from .model import GRAVITY, graph_components
 from .precond import sparse_cholesky
 from .object import SettleReport, Settling, _no_contact
 from .solve import EquilibriumSolver
@@ -70,10 +70,17 @@ def lame(E: float, nu: float) -> tuple[float, float]:
     return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
 
 
-def _edges_of(tets: NDArray[np.int64]) -> NDArray[np.int64]:
-    pairs = np.column_stack([tets[:, [0, 0, 0, 1, 1, 2]].ravel(), tets[:, [1, 2, 3, 2, 3, 3]].ravel()])
-    pairs.sort(axis=1)
-    return np.unique(pairs, axis=0).astype(np.int64) if len(pairs) else np.zeros((0, 2), np.int64)
+def _edge_keys(tets: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+    """(t, 6) key ``i n + j`` (i < j) of each tetrahedron's six edges, ``n`` nodes."""
+    a = tets[:, [0, 0, 0, 1, 1, 2]]
+    b = tets[:, [1, 2, 3, 2, 3, 3]]
+    return np.minimum(a, b) * n + np.maximum(a, b)
+
+
+def _edges_of(tets: NDArray[np.int64], n: int) -> NDArray[np.int64]:
+    """(s, 2) the unique edges (i < j) of ``tets``, sorted."""
+    key = np.unique(_edge_keys(tets, n))
+    return np.column_stack([key // n, key % n]).astype(np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,12 +140,7 @@ class FemModel:
 
     def components(self) -> tuple[int, NDArray[np.int64]]:
         """Connected components of the live elements' edge graph: (count, label per node)."""
-        from scipy.sparse.csgraph import connected_components
-
-        n = self.n_nodes
-        e = self.spring_nodes
-        a = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-        return connected_components(a, directed=False)
+        return graph_components(self.n_nodes, self.spring_nodes)
 
     # -- what the equilibrium solver calls ------------------------------------------------
     def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array,
@@ -166,16 +168,16 @@ class FemModel:
         keep = np.ones(self.n_tets, dtype=bool)
         keep[np.asarray(remove, dtype=np.int64)] = False
         tets = self.tets[keep]
-        edges = _edges_of(tets)
+        edges = _edges_of(tets, self.n_nodes)
         L = np.linalg.norm(self.node_rest[edges[:, 0]] - self.node_rest[edges[:, 1]], axis=1)
         # contact penalty of an edge: the stiffest element it belongs to (E L_e)
         k = _edge_stiffness(edges, L, tets, self.youngs[keep], self.contact_scale, self.n_nodes)
         # a node left in no element is debris with no stiffness: it is held where it is
         # (under the solver's proximal term alone it would creep down at every solve)
         orphan = np.bincount(tets.ravel(), minlength=self.n_nodes) == 0
-        return replace(self, tets=tets, node_fixed=self.node_fixed | orphan, tet_id=self.tet_id[keep], Dm_inv=self.Dm_inv[keep], vol=self.vol[keep],
-                       mu=self.mu[keep], lam=self.lam[keep], alpha=self.alpha[keep], youngs=self.youngs[keep],
-                       fracture_energy=self.fracture_energy[keep], spring_nodes=edges, spring_rest_len=L,
+        return replace(self, tets=tets, node_fixed=self.node_fixed | orphan, tet_id=self.tet_id[keep],
+                       Dm_inv=self.Dm_inv[keep], vol=self.vol[keep], mu=self.mu[keep], lam=self.lam[keep],
+                       alpha=self.alpha[keep], youngs=self.youngs[keep], fracture_energy=self.fracture_energy[keep], spring_nodes=edges, spring_rest_len=L,
                        spring_stiffness=k, version=self.version + 1)
 
 
@@ -185,10 +187,7 @@ def _edge_stiffness(edges: NDArray[np.int64], L: Array, tets: NDArray[np.int64],
     if len(edges) == 0:
         return np.zeros(0)
     key = edges[:, 0] * n + edges[:, 1]
-    a = tets[:, [0, 0, 0, 1, 1, 2]]
-    b = tets[:, [1, 2, 3, 2, 3, 3]]
-    tk = np.minimum(a, b) * n + np.maximum(a, b)
-    pos = np.searchsorted(key, tk.ravel())
+    pos = np.searchsorted(key, _edge_keys(tets, n).ravel())
     Emax = np.zeros(len(edges))
     np.maximum.at(Emax, pos, np.repeat(youngs, 6))
     return scale * Emax * L
@@ -321,9 +320,11 @@ class LinearElasticPreconditioner:
         self._lineage, self._n_tets, self._prox_on = lineage, model.n_tets, prox > 0
         self.stale = False
         self.factorisations += 1
-        if self._blocks is None or model.version == 0 or len(self._blocks) <= int(model.tet_id.max(initial=-1)):
-            self._blocks = element_stiffness(model) if model.version == 0 else None
-        K = linear_stiffness(model, prox, None if self._blocks is None else self._blocks[model.tet_id])
+        if model.version == 0:  # the uncut mesh's element stiffness, indexed by tet_id after cuts
+            self._blocks = element_stiffness(model)
+        blocks = (self._blocks[model.tet_id] if self._blocks is not None
+                  and len(self._blocks) > int(model.tet_id.max(initial=-1)) else None)
+        K = linear_stiffness(model, prox, blocks)
         idx = np.flatnonzero(model.node_free)
         dof = (3 * idx[:, None] + np.arange(3)).ravel()
         A = K[dof][:, dof].tocsc()
@@ -387,12 +388,8 @@ class FemObject(Settling):
         if len(c.springs) == 0:
             return np.zeros(0, np.int64)
         n = m.n_nodes
-        e = m.spring_nodes[c.springs]
-        key = np.sort(e, axis=1) @ np.array([n, 1])
-        a = m.tets[:, [0, 0, 0, 1, 1, 2]]
-        b = m.tets[:, [1, 2, 3, 2, 3, 3]]
-        tk = np.minimum(a, b) * n + np.maximum(a, b)
-        touched = np.flatnonzero(np.isin(tk, key).any(axis=1))
+        key = np.sort(m.spring_nodes[c.springs], axis=1) @ np.array([n, 1])
+        touched = np.flatnonzero(np.isin(_edge_keys(m.tets, n), key).any(axis=1))
         W = m.energy_density(self.node_pos, touched)
         gone = touched[W > m.fracture_energy[touched]]
         for t in gone:
@@ -431,7 +428,8 @@ class FemObject(Settling):
         """Live elements in face-connected pieces that have no face on the support but share a
         node or an edge with another piece or the support, and hold at most ``crumb_fraction``
         of the elements: crumbs the removal left hanging on a hinge (a mechanism with no
-        static equilibrium near where it is, which only swings). They are removed too. Pieces cut entirely free stay (the solver's proximal term holds them)."""
+        static equilibrium near where it is, which only swings). They are removed too. Pieces
+        cut entirely free stay (the solver's proximal term holds them)."""
         m = self.model
         T = m.tets
         t = len(T)
@@ -445,9 +443,7 @@ class FemObject(Settling):
         shared = cnt[inv[order]] == 2
         a = owner[order][shared][0::2]
         b = owner[order][shared][1::2]
-        from scipy.sparse.csgraph import connected_components
-
-        ncomp, lab = connected_components(sp.coo_matrix((np.ones(len(a)), (a, b)), shape=(t, t)), directed=False)
+        ncomp, lab = graph_components(t, np.column_stack([a, b]))
         if ncomp == 1:
             return np.zeros(0, np.int64)
         # supported: an element with a face on the support (three fixed nodes); a piece that
@@ -472,7 +468,7 @@ class FemObject(Settling):
         pre = self.solver.precond
         if not res.converged and getattr(pre, "stale", False):  # refactor and try again
             pre.invalidate()
-            self.solver._key = None
+            self.solver.reset()
             res = self.solver.solve(self.model, self.node_pos, bv)
         return res
 

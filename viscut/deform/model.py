@@ -40,6 +40,7 @@ __all__ = [
     "energy_grad",
     "energy_grad_ref",
     "GRAVITY",
+    "graph_components",
 ]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
@@ -128,12 +129,17 @@ class SpringModel:
 
     def components(self) -> tuple[int, NDArray[np.int64]]:
         """Connected components of the spring graph: (count, label per node)."""
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
+        return graph_components(self.n_nodes, self.spring_nodes)
 
-        n = self.n_nodes
-        a = coo_matrix((np.ones(self.n_springs), (self.spring_nodes[:, 0], self.spring_nodes[:, 1])), shape=(n, n))
-        return connected_components(a, directed=False)
+
+def graph_components(n: int, pairs: NDArray[np.int64]) -> tuple[int, NDArray[np.int64]]:
+    """Connected components of the graph on ``n`` vertices with edges ``pairs`` (m, 2):
+    (count, label per vertex)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    a = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(a, directed=False)
 
 
 def from_mesh(

@@ -128,6 +128,12 @@ class EquilibriumSolver:
         self._key = key
         self._model_ref = model
 
+    def reset(self) -> None:
+        """Forget the per-model cache: the next solve prepares (and builds the preconditioner)
+        again, even for the same model version."""
+        self._key = None
+        self._model_ref = None
+
     def factorisations(self) -> tuple[int, int] | None:
         """The (model id, version) the current factorisation belongs to."""
         return self._key

@@ -155,7 +155,6 @@ class NoiseBank:
         self.shape = (h, w, c)
         self.sigma = float(sigma)
         n = np.rint(rng.standard_normal((2 * h, 2 * w, c), dtype=np.float32) * np.float32(sigma))
-        n = np.clip(n, -255, 255).astype(np.int16)
         self._pos = np.clip(n, 0, 255).astype(np.uint8)
         self._neg = np.clip(-n, 0, 255).astype(np.uint8)
 
