@@ -300,3 +300,54 @@ def test_tabulated_plan_matches_direct_evaluation():
         a, b = pl(t), pl.plan(t)
         for x, y in zip(a, b):
             assert np.allclose(x, y, rtol=1e-10, atol=1e-9)
+
+
+def test_vectorised_pose_plan_matches_its_definition():
+    """PosePlan.many (issue #14: every knot of every frame at once) against eq. (12) written
+    point by point: approach from T0 to the hover pose (slerp), plunge straight down to the
+    cut depth, the cut along the spline, the withdraw up the blade's axis; and
+    Planner.markers_images against projecting each pose's markers."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
+    rng = np.random.default_rng(3)
+    pts = pts + rng.normal(0, 0.002, pts.shape)
+    nrm = nrm + rng.normal(0, 0.05, nrm.shape)
+    ph = Phases(0.5, 0.5, 2.0, 0.5, clearance=0.02, start=0.3)
+    depth = 0.01
+    pp = PosePlan(PathPrediction(sig, pts, nrm), ph, T0, depth)
+    P, N = CardinalSpline(sig, pts), CardinalSpline(sig, nrm)
+
+    def pose(sg: float, d: float) -> np.ndarray:
+        return knife_pose(P(sg), P(sg, 1), N(sg), d)
+
+    def mj(s: float) -> float:
+        s = min(max(s, 0.0), 1.0)
+        return s**3 * (10 - 15 * s + 6 * s * s)
+
+    hover, start, end = pose(0.0, -ph.clearance), pose(0.0, depth), pose(sig[-1], depth)
+    slerp = Slerp([0, 1], Rotation.from_matrix([T0[:3, :3], hover[:3, :3]]))
+    ts = np.concatenate([rng.uniform(0.0, ph.t_end + 0.2, 200), [ph.start, ph.t_approach, ph.t_plunge, ph.t_cut]])
+    got = pp.many(ts)
+    for t, G in zip(ts, got):
+        if t < ph.t_approach:
+            s = mj((t - ph.start) / ph.approach)
+            ref = np.eye(4)
+            ref[:3, :3] = slerp(s).as_matrix()
+            ref[:3, 3] = (1 - s) * T0[:3, 3] + s * hover[:3, 3]
+        elif t < ph.t_plunge:
+            s = mj((t - ph.t_approach) / ph.plunge)
+            ref = hover.copy()
+            ref[:3, 3] = (1 - s) * hover[:3, 3] + s * start[:3, 3]
+        elif t < ph.t_cut:
+            ref = pose(mj((t - ph.t_plunge) / ph.cut) * sig[-1], depth)
+        else:
+            ref = end.copy()
+            ref[:3, 3] += mj((t - ph.t_cut) / ph.withdraw) * (depth + ph.clearance) * end[:3, 2]
+        assert np.allclose(G, ref, atol=1e-12), t
+        assert np.allclose(pp(t), G, atol=1e-15)
+    pl = Planner(cam.M(), T_wo, Xk, ph, depth, T0)
+    Y = pl.markers_images(got)
+    for T, y in zip(got, Y):
+        Tw = T_wo @ T
+        assert np.allclose(y, cam.project(Xk @ Tw[:3, :3].T + Tw[:3, 3])[0].ravel(), atol=1e-9)

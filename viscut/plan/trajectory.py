@@ -34,7 +34,7 @@ from .spline import CardinalSpline
 
 Array = NDArray[np.float64]
 
-__all__ = ["knife_pose", "PathPrediction", "Phases", "PosePlan", "ImagePlan", "Planner", "min_jerk"]
+__all__ = ["knife_pose", "knife_poses", "PathPrediction", "Phases", "PosePlan", "ImagePlan", "Planner", "min_jerk"]
 
 
 def min_jerk(s: ArrayLike) -> Array:
@@ -46,18 +46,24 @@ def min_jerk(s: ArrayLike) -> Array:
 def knife_pose(point: ArrayLike, tangent: ArrayLike, normal: ArrayLike, depth: float) -> Array:
     """Eq. (12): the 4x4 desired knife pose for a trajectory point, its path tangent and the
     surface normal; X_R lies ``depth`` below the point along the normal."""
-    a = np.asarray(normal, dtype=float)
-    a = a / np.linalg.norm(a)
-    s = np.asarray(tangent, dtype=float)
-    s = s - (s @ a) * a
-    ns = np.linalg.norm(s)
-    if ns < 1e-12:
+    return knife_poses(np.asarray(point, float)[None], np.asarray(tangent, float)[None],
+                       np.asarray(normal, float)[None], depth)[0]
+
+
+def knife_poses(points: Array, tangents: Array, normals: Array, depth: float | Array) -> Array:
+    """Eq. (12) for many points at once: (n, 4, 4) knife poses from (n, 3) trajectory points,
+    path tangents and surface normals (``depth`` scalar or (n,))."""
+    a = normals / np.sqrt(np.sum(normals * normals, axis=1))[:, None]
+    s = tangents - np.sum(tangents * a, axis=1)[:, None] * a
+    ns = np.sqrt(np.sum(s * s, axis=1))
+    if np.any(ns < 1e-12):
         raise ValueError("path tangent is parallel to the surface normal")
-    s = s / ns
+    s = s / ns[:, None]
     n = np.cross(a, s)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2] = s, n, a
-    T[:3, 3] = np.asarray(point, dtype=float) - depth * a
+    T = np.zeros((len(points), 4, 4))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = s, n, a
+    T[:, :3, 3] = points - np.asarray(depth, float).reshape(-1, 1) * a
+    T[:, 3, 3] = 1.0
     return T
 
 
@@ -92,29 +98,48 @@ class PosePlan:
         self._slerp = Slerp([0.0, 1.0], rots)
 
     def at_sigma(self, sigma: float, depth: float) -> Array:
+        """The knife pose of eq. (12) at rest arc length sigma, ``depth`` below the surface."""
+        return self.at_sigmas(np.array([float(sigma)]), depth)[0]
+
+    def at_sigmas(self, sigma: Array, depth: float | Array) -> Array:
+        """(n, 4, 4) knife poses at rest arc lengths sigma (n,)."""
         tg = self.P(sigma, 1) if self.Tg is None else self.Tg(sigma)
-        return knife_pose(self.P(sigma), tg, self.N(sigma), depth)
+        return knife_poses(self.P(sigma), tg, self.N(sigma), depth)
 
     def __call__(self, t: float) -> Array:
+        return self.many(np.array([float(t)]))[0]
+
+    def many(self, ts: ArrayLike) -> Array:
+        """(n, 4, 4) desired knife poses at times ts (n,), vectorised (issue #14: the planner
+        evaluates the plan at every knot of every frame)."""
+        ts = np.atleast_1d(np.asarray(ts, dtype=float))
         ph = self.ph
-        if t < ph.t_approach:
-            s = float(min_jerk((t - ph.start) / ph.approach)) if ph.approach > 0 else 1.0
-            T = np.eye(4)
-            T[:3, :3] = self._slerp([s]).as_matrix()[0]
-            T[:3, 3] = (1 - s) * self.T0[:3, 3] + s * self._hover[:3, 3]
-            return T
-        if t < ph.t_plunge:
-            s = float(min_jerk((t - ph.t_approach) / ph.plunge))
-            T = self._hover.copy()
-            T[:3, 3] = (1 - s) * self._hover[:3, 3] + s * self._start[:3, 3]
-            return T
-        if t < ph.t_cut:
-            s = float(min_jerk((t - ph.t_plunge) / ph.cut))
-            return self.at_sigma(s * self.length, self.depth)
-        s = float(min_jerk((t - ph.t_cut) / ph.withdraw)) if ph.withdraw > 0 else 1.0
-        T = self._end.copy()
-        T[:3, 3] += s * (self.depth + ph.clearance) * T[:3, 2]
-        return T
+        out = np.empty((len(ts), 4, 4))
+        app = ts < ph.t_approach
+        plu = ~app & (ts < ph.t_plunge)
+        cut = ~app & ~plu & (ts < ph.t_cut)
+        wd = ~app & ~plu & ~cut
+        if app.any():
+            s = min_jerk((ts[app] - ph.start) / ph.approach) if ph.approach > 0 else np.ones(int(app.sum()))
+            T = np.zeros((len(s), 4, 4))
+            T[:, :3, :3] = self._slerp(s).as_matrix()
+            T[:, :3, 3] = (1 - s)[:, None] * self.T0[:3, 3] + s[:, None] * self._hover[:3, 3]
+            T[:, 3, 3] = 1.0
+            out[app] = T
+        if plu.any():
+            s = min_jerk((ts[plu] - ph.t_approach) / ph.plunge)[:, None]
+            T = np.broadcast_to(self._hover, (len(s), 4, 4)).copy()
+            T[:, :3, 3] = (1 - s) * self._hover[:3, 3] + s * self._start[:3, 3]
+            out[plu] = T
+        if cut.any():
+            s = min_jerk((ts[cut] - ph.t_plunge) / ph.cut)
+            out[cut] = self.at_sigmas(s * self.length, self.depth)
+        if wd.any():
+            s = min_jerk((ts[wd] - ph.t_cut) / ph.withdraw) if ph.withdraw > 0 else np.ones(int(wd.sum()))
+            T = np.broadcast_to(self._end, (len(s), 4, 4)).copy()
+            T[:, :3, 3] += (s * (self.depth + ph.clearance))[:, None] * self._end[:3, 2]
+            out[wd] = T
+        return out
 
 
 @dataclass(frozen=True)
@@ -236,9 +261,13 @@ class Planner:
 
     def markers_image(self, T_obj_knife: ArrayLike) -> Array:
         """Eq. (13)-(15): (6,) image points of the three knife markers at a knife pose."""
-        T = self.T_world_obj @ np.asarray(T_obj_knife, dtype=float)
-        X = self.Xk @ T[:3, :3].T + T[:3, 3]
-        return project(self.M, X)[0].ravel()
+        return self.markers_images(np.asarray(T_obj_knife, dtype=float)[None])[0]
+
+    def markers_images(self, T_obj_knife: Array) -> Array:
+        """(n, 6) the knife markers' image points at n knife poses (n, 4, 4), vectorised."""
+        T = self.T_world_obj @ T_obj_knife
+        X = np.einsum("nab,jb->nja", T[:, :3, :3], self.Xk) + T[:, None, :3, 3]  # (n, 3, 3)
+        return project(self.M, X.reshape(-1, 3))[0].reshape(len(T), 6)
 
     def replan(self, t: float, pred: PathPrediction, t_apply: float | None = None) -> None:
         """New plan from a new prediction made at time t, blended in from ``t_apply`` (when it
@@ -253,7 +282,7 @@ class Planner:
                   if times[0] < b < times[-1]]
         times = np.unique(np.concatenate([times, bounds]))
         times = times[np.concatenate([[True], np.diff(times) > 1e-6])]
-        y = np.array([self.markers_image(pp(tk)) for tk in times])
+        y = self.markers_images(pp.many(times))
         new = ImagePlan(times, y, self.tension)
         t0 = t if t_apply is None else max(float(t_apply), t)
         self.plan = new if self.plan is None else _Blend(self.plan, new, t0, self.blend)

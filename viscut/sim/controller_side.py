@@ -58,7 +58,8 @@ from ..plan import PathPrediction, Planner
 from ..plan.excitation import ExcitationPlan, JointPath
 from ..predict import DeformationPredictor
 from ..robot import Arm
-from ..vision.markers import DetectorConfig, Tracker, align_predictions, detect, match_aligned, overlapping
+from ..vision.markers import (Detections, DetectorConfig, Tracker, align_predictions, detect, match_aligned,
+                              overlapping)
 from .world import ControllerSetup
 
 Array = NDArray[np.float64]
@@ -282,6 +283,20 @@ class ControllerSide:
         self.planner = Planner(self.M_o, np.eye(4), self.arm.markers_knife, self.phases, self.c.depth, T_ok,
                                blend=max(0.1, 1.0 / self.c.vision_hz))
 
+    def _detect_near(self, img: NDArray[np.uint8], uv: Array, r_px: Array) -> Detections | None:
+        """Detection in windows around the predicted markers (issue #14), or None (detect on
+        the whole frame) when a prediction is unknown or a blob reaches a window's edge.
+
+        A window reaches the trackers' gate plus the marker's diameter beyond its prediction.
+        The trackers accept only a detection within the gate of a prediction, so every blob
+        they could accept from the whole frame lies wholly inside a window and is found there
+        with the same centroid; blobs elsewhere in the frame are never looked at."""
+        if not np.all(np.isfinite(uv)) or not np.all(np.isfinite(r_px)):
+            return None
+        half = max(self.green.gate, self.red.gate) + 2.0 * r_px + 8.0
+        det = detect(img, self.detector, np.column_stack([uv - half[:, None], uv + half[:, None]]))
+        return None if det.clipped else det
+
     def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array,
                  t_now: float | None = None) -> FrameReport:
         """A camera frame captured at time t with the encoders reading q, qd at capture.
@@ -290,34 +305,42 @@ class ControllerSide:
         camera's latency); the new plan is blended in from then. Everything else uses the
         capture time and the capture-time encoders, so a late frame is a correct, older
         measurement, not a wrong current one."""
-        det = detect(img, self.detector)
+        calibrating = self.excitation is not None and t < self.phases.start
+        T_wk = self.arm.knife_pose(q)
+        T_ok = self.T_obj_world @ T_wk
+        # knife markers: predicted from the encoders (plus the observer's calibration offset)
+        y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
+        y_pred = y_pred.reshape(3, 2)
+        if self.started and not calibrating:  # deformation predictor with the knife where the encoders say
+            self.pred.update(T_ok, t, self.est.theta)
+        f_pred = self.pred.features_now()
+        f_uv = project(self.M_o, f_pred, on_behind="nan")[0]
+        X_k = (T_wk[:3, :3] @ self.arm.markers_knife.T).T + T_wk[:3, 3]
+        r_px = self.f_px * np.concatenate([self.r_knife / depth(self.M, X_k), self.r_feat / depth(self.M_o, f_pred)])
+        # before any marker was seen, or while a rough calibration is being refined, the
+        # predictions are first aligned on the detections by a 2D similarity
+        aligned_k = not self.obs.has_offset or (calibrating and self.camera_estimate is None)
+        aligned_f = self.online and self.object_estimate is None
+        det = None
+        if self.started and not aligned_k and not aligned_f:
+            det = self._detect_near(img, np.vstack([y_pred, f_uv]), r_px)
+        if det is None:
+            det = detect(img, self.detector)
         kdet = det.points("green")
         fdet = det.points("red")
         if not self.started:
             self._first_frame(t, q, kdet)
-        calibrating = self.excitation is not None and t < self.phases.start
-        T_wk = self.arm.knife_pose(q)
-        T_ok = self.T_obj_world @ T_wk
-        # knife markers: predicted from the encoders (plus the observer's calibration offset);
-        # before any marker was seen, or while a rough calibration is being refined, the
-        # prediction is first aligned on the detections by a 2D similarity
-        y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
-        y_pred = y_pred.reshape(3, 2)
-        if not self.obs.has_offset or (calibrating and self.camera_estimate is None):
+            calibrating = self.excitation is not None and t < self.phases.start
+            aligned_k = not self.obs.has_offset or (calibrating and self.camera_estimate is None)
+        if aligned_k:
             y_pred = align_predictions(y_pred, kdet)
         kuv, kvis = self.green.update(t, kdet, y_pred)
-        if self.started and not calibrating:  # deformation predictor with the knife where the encoders say
-            self.pred.update(T_ok, t, self.est.theta)
         # feature markers: tracked against the predictor's positions
-        f_pred = self.pred.features_now()
-        f_uv = project(self.M_o, f_pred, on_behind="nan")[0]
-        if self.online and self.object_estimate is None:
+        if aligned_f:
             f_uv = align_predictions(f_uv, fdet)
         fuv, fvis = self.red.update(t, fdet, f_uv)
         # markers whose predicted discs overlap in the image (the knife seen end-on, a knife
         # marker in front of a feature marker) give biased centroids: treat them as missing
-        X_k = (T_wk[:3, :3] @ self.arm.markers_knife.T).T + T_wk[:3, 3]
-        r_px = self.f_px * np.concatenate([self.r_knife / depth(self.M, X_k), self.r_feat / depth(self.M_o, f_pred)])
         hidden = overlapping(np.vstack([y_pred, f_uv]), r_px)
         kvis = kvis & ~hidden[:3]
         fvis = fvis & ~hidden[3:]

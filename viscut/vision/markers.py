@@ -94,6 +94,9 @@ class Detections:
 
     blobs: dict[str, list[Blob]]
     rejected: dict[str, dict[str, int]]
+    #: with ``windows``: a candidate blob reached a window's edge inside the image (it may be
+    #: cut off, so the caller should detect on the whole frame instead)
+    clipped: bool = False
 
     def points(self, colour: str) -> Array:
         b = self.blobs.get(colour, [])
@@ -151,19 +154,53 @@ def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> ND
     return out
 
 
-def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) -> Detections:
-    """Find the coloured markers in a BGR uint8 image."""
+def _windows(windows: ArrayLike, shape: tuple[int, int]) -> NDArray[np.int64]:
+    """(k, 4) integer windows [x0, y0, x1, y1) clipped to an image of ``shape`` (h, w)."""
+    w = np.asarray(windows, dtype=float).reshape(-1, 4)
+    w = w[np.all(np.isfinite(w), axis=1)]
+    H, W = shape
+    x0 = np.clip(np.floor(w[:, 0]), 0, W).astype(np.int64)
+    y0 = np.clip(np.floor(w[:, 1]), 0, H).astype(np.int64)
+    x1 = np.clip(np.ceil(w[:, 2]), 0, W).astype(np.int64)
+    y1 = np.clip(np.ceil(w[:, 3]), 0, H).astype(np.int64)
+    keep = (x1 > x0) & (y1 > y0)
+    return np.column_stack([x0, y0, x1, y1])[keep]
+
+
+def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
+           windows: ArrayLike | None = None) -> Detections:
+    """Find the coloured markers in a BGR uint8 image.
+
+    ``windows`` (k, 4) px, [x0, y0, x1, y1): look only inside these rectangles (issue #14: a
+    tracker that knows where its markers will be need not classify the whole frame). A blob
+    that lies inside a window with a few pixels to spare is found exactly as on the whole
+    frame (every step is local; the opening and the sub-pixel refinement reach 3 px beyond
+    the blob); one that reaches a window's edge sets :attr:`Detections.clipped`, and the
+    caller should then detect on the whole frame."""
     if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError("image must be a BGR uint8 array of shape (height, width, 3)")
-    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
-    cls = _class_image(hsv, config.colours)
-    mask = cv2.threshold(cls, 0, 255, cv2.THRESH_BINARY)[1]
-    if config.min_area > 4:
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
-    # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
-    bx, by, bw, bh = cv2.boundingRect(mask)
     blobs: dict[str, list[Blob]] = {c.name: [] for c in config.colours}
     rejected: dict[str, dict[str, int]] = {c.name: {"area": 0, "shape": 0, "size": 0} for c in config.colours}
+    Himg, Wimg = img.shape[:2]
+    if windows is None:
+        cls = _class_image(cv2.cvtColor(img, cv2.COLOR_BGR2HSV), config.colours)
+        mask = cv2.threshold(cls, 0, 255, cv2.THRESH_BINARY)[1]
+        if config.min_area > 4:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+        win = None
+    else:
+        win = _windows(windows, (Himg, Wimg))
+        cls = np.zeros((Himg, Wimg), np.uint8)
+        mask = np.zeros((Himg, Wimg), np.uint8)
+        for x0, y0, x1, y1 in win:
+            c = _class_image(cv2.cvtColor(img[y0:y1, x0:x1], cv2.COLOR_BGR2HSV), config.colours)
+            m = cv2.threshold(c, 0, 255, cv2.THRESH_BINARY)[1]
+            if config.min_area > 4:
+                m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _K3)
+            np.maximum(cls[y0:y1, x0:x1], c, out=cls[y0:y1, x0:x1])
+            np.maximum(mask[y0:y1, x0:x1], m, out=mask[y0:y1, x0:x1])
+    # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
+    bx, by, bw, bh = cv2.boundingRect(mask)
     if bw == 0 or bh == 0:
         return Detections(blobs, rejected)
     n, lab_c, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
@@ -172,8 +209,11 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
     Himg, Wimg = mask.shape
     max_area = config.max_area_fraction * Himg * Wimg
     pad = 3
+    clipped = False
     for lab in range(1, n):
         x, y, w, h, area = (int(v) for v in stats[lab])  # in the crop
+        if win is not None and not clipped:
+            clipped = _reaches_edge(x + bx, y + by, x + bx + w, y + by + h, win, Wimg, Himg, pad + 1)
         x0, y0 = max(x + bx - pad, 0), max(y + by - pad, 0)
         x1, y1 = min(x + bx + w + pad, Wimg), min(y + by + h + pad, Himg)
         sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
@@ -205,7 +245,18 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig()) ->
             keep = [b for b in bl if med / config.size_ratio <= b.area <= med * config.size_ratio]
             rejected[name]["size"] += len(bl) - len(keep)
             blobs[name] = keep
-    return Detections(blobs, rejected)
+    return Detections(blobs, rejected, clipped)
+
+
+def _reaches_edge(x0: int, y0: int, x1: int, y1: int, win: NDArray[np.int64], W: int, H: int, margin: int) -> bool:
+    """Whether the box [x0, x1) x [y0, y1) comes within ``margin`` px of the inner edge of
+    every window containing it (an image border is not an edge: nothing lies beyond it)."""
+    for wx0, wy0, wx1, wy1 in win:
+        if x0 >= wx0 and y0 >= wy0 and x1 <= wx1 and y1 <= wy1:
+            if ((wx0 == 0 or x0 - wx0 >= margin) and (wy0 == 0 or y0 - wy0 >= margin)
+                    and (wx1 == W or wx1 - x1 >= margin) and (wy1 == H or wy1 - y1 >= margin)):
+                return False
+    return True
 
 
 @dataclass
