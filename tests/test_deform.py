@@ -508,6 +508,28 @@ def test_pull_back_recovers_material_coordinates():
         pull_back(mesh, pos, P[:2], usable[:5])
 
 
+
+def test_pull_back_kernel_matches_brute_force_barycentric_search():
+    """The numba search (issue #14) against numpy: barycentric weights of every point in
+    every usable, non-inverted tetrahedron (``mesh.barycentric``), the largest smallest
+    weight chosen; points inside, outside the mesh and in a region of unusable tetrahedra."""
+    from viscut.mesh import barycentric
+
+    rng = np.random.default_rng(7)
+    mesh = box_mesh((0.06, 0.04, 0.03), 0.008)
+    pos = mesh.node_rest + 0.002 * np.sin(40 * mesh.node_rest[:, [2, 0, 1]])
+    usable = rng.random(mesh.n_tets) > 0.2
+    pts = np.vstack([rng.uniform([-0.03, -0.02, 0.0], [0.03, 0.02, 0.03], (25, 3)),
+                     rng.uniform([-0.05, -0.04, -0.02], [0.05, 0.04, 0.05], (15, 3))])  # many outside
+    X, inside = pull_back(mesh, pos, pts, usable)
+    ids = np.flatnonzero(usable)
+    for x, Xk, ik in zip(pts, X, inside):
+        w = barycentric(pos, mesh.tets[ids], x)
+        best = int(np.argmax(w.min(axis=1)))
+        assert ik == pytest.approx(w[best].min(), abs=1e-12)
+        np.testing.assert_allclose(Xk, w[best] @ mesh.node_rest[mesh.tets[ids[best]]], atol=1e-12)
+    assert (inside < 0).sum() >= 10 and (inside >= 0).sum() >= 10
+
 def test_intact_tets_exclude_every_tetrahedron_with_a_cut_spring():
     from viscut.mesh import tet_edge_ids
     mesh = box_mesh((0.06, 0.04, 0.03), 0.01)

@@ -239,8 +239,9 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
     """Map ``(m, 3)`` deformed-configuration points to material (rest) coordinates.
 
     Each point is located in the deformed tetrahedron that contains it (or, outside the mesh
-    or in a gap opened by a cut, the one it is least outside of), and its barycentric weights
-    there are applied to the rest positions. ``usable`` (t,) restricts the search to some
+    or in a gap opened by a cut, the one it is least outside of: the largest smallest
+    barycentric weight over all usable tetrahedra), and its barycentric weights there are
+    applied to the rest positions (numba kernel ``viscut._mesh_kernels.locate``). ``usable`` (t,) restricts the search to some
     tetrahedra; inverted ones (negative deformed volume) are never used. Pass the intact
     tetrahedra after cuts (see ``DeformableObject.intact_tets``): a tetrahedron whose springs
     were severed is stretched across the gap, and mapping through it can move the point
@@ -248,39 +249,24 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
     point, the most negative barycentric weight (>= 0 inside the mesh; < 0 says by how much
     the point lies outside, so callers can tell an extrapolation).
     """
-    pts = np.atleast_2d(np.asarray(points, dtype=float))
-    out = np.empty_like(pts)
-    inside = np.empty(len(pts))
-    def signed_volume6(P: Array) -> Array:
-        return np.einsum("ij,ij->i", np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]), P[:, 3] - P[:, 0])
+    from ._mesh_kernels import locate, tet_volumes6
 
-    P = node_pos[mesh.tets]
-    vol = signed_volume6(P)  # TetMesh's tets are positively oriented at rest (``_finish``)
+    pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, dtype=float)))
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (m, 3), got {pts.shape}")
+    pos = np.ascontiguousarray(node_pos, dtype=float)
+    vol = np.empty(mesh.n_tets)
+    tet_volumes6(pos, mesh.tets, vol)  # TetMesh's tets are positively oriented at rest (``_finish``)
     ok = vol > 1e-12 * np.abs(vol).max()  # not inverted (orientation as at rest)
     if usable is not None:
         if usable.shape != (mesh.n_tets,):
             raise ValueError(f"usable must have shape ({mesh.n_tets},), got {usable.shape}")
         ok &= usable
-    ids = np.flatnonzero(ok)
-    if len(ids) == 0:
+    if not ok.any():
         raise ValueError("no usable tetrahedron to pull points back through")
-    k = min(24, len(ids))
-    cent = P[ids].mean(axis=1)
-    if len(pts) <= 8:  # a few points (the cut's X_R): a partial sort beats building a tree
-        cand_all = np.empty((len(pts), k), np.int64)
-        for i, x in enumerate(pts):
-            d2 = np.einsum("ij,ij->i", cent - x, cent - x)
-            near = np.argpartition(d2, k - 1)[:k] if k < len(ids) else np.arange(len(ids))
-            cand_all[i] = near[np.argsort(d2[near], kind="stable")]
-    else:
-        _, cand_all = cKDTree(cent).query(pts, k=k)
-    cand_all = ids[np.asarray(cand_all).reshape(len(pts), -1)]
-    for i, x in enumerate(pts):
-        cand = cand_all[i]
-        w = barycentric(node_pos, mesh.tets[cand], x)
-        best = int(np.argmax(w.min(axis=1)))
-        out[i] = w[best] @ mesh.node_rest[mesh.tets[cand[best]]]
-        inside[i] = w[best].min()
+    out = np.empty_like(pts)
+    inside = np.empty(len(pts))
+    locate(pos, np.ascontiguousarray(mesh.node_rest, dtype=float), mesh.tets, vol, ok, pts, out, inside)
     return out, inside
 
 

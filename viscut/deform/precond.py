@@ -115,21 +115,30 @@ class TwoGrid:
         eps: isotropic part of the coarse rest Hessian, relative to k (keeps it SPD when cuts
             leave mechanisms).
         reg: relative regularisation of the node blocks (keeps them invertible).
+        refactor_fraction: a cut updates the coarse matrix at once, but its factorisation is
+            kept until the springs removed since it was made exceed this fraction of the
+            springs (or a piece comes loose). A coarse operator a few springs too stiff is
+            still a good preconditioner: only the convergence rate depends on it, not the
+            equilibrium the solver converges to (issue #14; 0 refactors at every cut).
     """
 
     name = "twogrid"
 
     def __init__(self, nu: int = 2, coarse_ratio: float = 3.0, max_coarse_nodes: int = 600,
-                 eps: float = 0.02, reg: float = 1e-2):
-        if nu < 1 or coarse_ratio <= 0 or max_coarse_nodes < 8 or eps < 0 or reg < 0:
-            raise ValueError("nu >= 1, coarse_ratio > 0, max_coarse_nodes >= 8, eps >= 0, reg >= 0 required")
+                 eps: float = 0.02, reg: float = 1e-2, refactor_fraction: float = 0.01):
+        if nu < 1 or coarse_ratio <= 0 or max_coarse_nodes < 8 or eps < 0 or reg < 0 or refactor_fraction < 0:
+            raise ValueError("nu >= 1, coarse_ratio > 0, max_coarse_nodes >= 8, eps >= 0, reg >= 0, "
+                             "refactor_fraction >= 0 required")
         self.nu = nu
         self.coarse_ratio = coarse_ratio
         self.max_coarse_nodes = max_coarse_nodes
         self.eps = eps
         self.reg = reg
+        self.refactor_fraction = refactor_fraction
         self.coarse_rebuilds = 0
         self.coarse_updates = 0
+        self.coarse_factorisations = 0
+        self._stale = 0  # springs removed since the coarse factorisation
         self._rest_key: tuple[int, int] | None = None
 
     # -- per model version ------------------------------------------------------------------
@@ -214,6 +223,8 @@ class TwoGrid:
             if len(ch):
                 _mg.coarse_add_nodes(self._Ac, ch, dp[ch], self._cid, self._cw, 1.0)
             self.coarse_updates += 1
+            self._stale += len(gone)
+            refactor = len(ch) > 0 or self._stale > self.refactor_fraction * s
         else:
             self._grid(model)
             self._Ac = np.zeros((3 * self._nc, 3 * self._nc))
@@ -223,11 +234,15 @@ class TwoGrid:
             nz = np.flatnonzero(prox)
             _mg.coarse_add_nodes(self._Ac, nz, prox[nz], self._cid, self._cw, 1.0)
             self.coarse_rebuilds += 1
+            refactor = True
         self._prox = prox.copy()
         self._rest_key = (id(model), model.version)
-        self._factor_coarse()
+        if refactor:
+            self._factor_coarse()
 
     def _factor_coarse(self) -> None:
+        self._stale = 0
+        self.coarse_factorisations += 1
         A = self._Ac
         m = A.shape[0]
         if m == 0:
@@ -236,8 +251,11 @@ class TwoGrid:
         d = np.diag(A)
         A = A + np.diag(np.full(m, 1e-10 * float(d.max())))
         if m <= 900:
+            # small: the explicit inverse from the Cholesky factor (one matrix-vector product
+            # per cycle is several times faster than two triangular solves through LAPACK)
             cf = sla.cho_factor(A, lower=True, check_finite=False)
-            self._csolve = lambda b, cf=cf: sla.cho_solve(cf, b, check_finite=False)
+            Ainv = sla.cho_solve(cf, np.eye(m), check_finite=False)
+            self._csolve = lambda b, Ainv=Ainv: Ainv @ b
         else:
             f = sparse_cholesky(sp.csc_matrix(A))
             self._csolve = lambda b, f=f: f(b[:, None])[:, 0]

@@ -99,6 +99,7 @@ class ControllerSide:
         self.T_cam_obj = self.camera.T_cam_world @ c.T_world_obj
         self.camera_estimate: CameraEstimate | None = None
         self.object_estimate: PoseEstimate | None = None
+        self._pose_camera: Camera | None = None  # the camera the last MAP object pose was made in
         self.calibration_reprojection_px = float("nan")  # knife markers through the belief, first frame
         self.stop_reason: str | None = None
         # safe stop (issue #15): no knife marker seen for max_blind s in plunge or cut, or the
@@ -183,14 +184,23 @@ class ControllerSide:
         return self.pred.features.positions(self.c.mesh, self.pred.obj.node_pos)
 
     def _estimate_object(self) -> None:
-        """PnP of the stacked rest frames (online mode)."""
+        """The object's pose from the rest frames so far (online mode): PnP of the stacked
+        frames, then (with the table prior) the MAP refinement on the mean image positions.
+        With the prior, once a MAP pose exists for the current camera, the next refinement
+        starts from it instead of a new PnP: the stacked PnP grows with every frame (issue
+        #14) and is only the MAP's starting point."""
         uv = np.array(self._rest_uv)
-        P = np.broadcast_to(self._pnp_points(), (len(uv),) + self.c.feat_rest.shape)
-        try:
-            est = estimate_object_pose(self.camera.K, P.reshape(-1, 3), uv.reshape(-1, 2),
-                                       T_guess=self.T_cam_obj)
-        except CalibrationError:
-            return  # too few markers seen so far: keep the current estimate
+        start = None
+        if self.c.table_sd is None or self._pose_camera is not self.camera:
+            P = np.broadcast_to(self._pnp_points(), (len(uv),) + self.c.feat_rest.shape)
+            try:
+                est = estimate_object_pose(self.camera.K, P.reshape(-1, 3), uv.reshape(-1, 2),
+                                           T_guess=self.T_cam_obj)
+            except CalibrationError:
+                return  # too few markers seen so far: keep the current estimate
+            start = est.T_cam_obj
+        else:
+            start = self.T_cam_obj
         if self.c.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
             # the markers' mean image positions over the rest frames, weighted as one frame: the
             # marker model's errors are systematic and do not average out over frames, so N
@@ -198,8 +208,12 @@ class ControllerSide:
             h, a = self.c.table_sd
             with np.errstate(all="ignore"):
                 mean_uv = np.nanmean(uv, axis=0)
-            est = refine_pose_with_prior(self.camera.K, self.camera.T_cam_world, self._pnp_points(), mean_uv,
-                                         self.c.T_world_obj, (np.inf, np.inf, h, a, a, np.inf), est.T_cam_obj)
+            try:
+                est = refine_pose_with_prior(self.camera.K, self.camera.T_cam_world, self._pnp_points(), mean_uv,
+                                             self.c.T_world_obj, (np.inf, np.inf, h, a, a, np.inf), start)
+            except CalibrationError:
+                return
+            self._pose_camera = self.camera
         self.object_estimate = est
         self.T_cam_obj = est.T_cam_obj
         self._update_projections()
