@@ -37,7 +37,7 @@ from ..camera import Camera
 
 Array = NDArray[np.float64]
 
-__all__ = ["SceneView", "Style", "render", "disc_outline", "sphere_outline", "add_noise", "NoiseBank"]
+__all__ = ["SceneView", "Style", "render", "disc_outline", "disc_outlines", "sphere_outline", "add_noise", "NoiseBank"]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -83,20 +83,27 @@ class SceneView:
 
 
 def _basis(n: Array) -> tuple[Array, Array]:
-    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    """Two unit vectors (m, 3) completing the unit normals n (m, 3) to right-handed frames."""
+    a = np.where((np.abs(n[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
     e1 = np.cross(n, a)
-    e1 /= np.linalg.norm(e1)
+    e1 /= np.sqrt(np.sum(e1 * e1, axis=1))[:, None]
     return e1, np.cross(n, e1)
+
+
+def disc_outlines(centres: ArrayLike, normals: ArrayLike, radius: float | ArrayLike, segments: int = 32) -> Array:
+    """(m, segments, 3) points on the rims of m flat discs (centres, normals (m, 3))."""
+    c = np.atleast_2d(np.asarray(centres, dtype=float))
+    n = np.atleast_2d(np.asarray(normals, dtype=float))
+    n = n / np.sqrt(np.sum(n * n, axis=1))[:, None]
+    e1, e2 = _basis(n)
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    r = np.broadcast_to(np.asarray(radius, dtype=float), (len(c),))[:, None, None]
+    return c[:, None] + r * (np.cos(a)[None, :, None] * e1[:, None] + np.sin(a)[None, :, None] * e2[:, None])
 
 
 def disc_outline(centre: ArrayLike, normal: ArrayLike, radius: float, segments: int = 32) -> Array:
     """(segments, 3) points on the rim of a flat disc."""
-    c = np.asarray(centre, dtype=float)
-    n = np.asarray(normal, dtype=float)
-    n = n / np.linalg.norm(n)
-    e1, e2 = _basis(n)
-    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
-    return c + radius * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+    return disc_outlines(np.asarray(centre, float)[None], np.asarray(normal, float)[None], radius, segments)[0]
 
 
 def sphere_outline(centre_cam: ArrayLike, radius: float, segments: int = 32) -> Array:
@@ -212,14 +219,19 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
         # they lie on (whose centres may be nearer) never cover them
         lift = float(np.median(np.linalg.norm(a - b, axis=1)))
 
-    fj = scene.feature_jitter if scene.feature_jitter is not None else np.zeros((len(scene.feature_centres), 2))
-    for cen, nor, jit in zip(scene.feature_centres, scene.feature_normals, fj):
-        rim = disc_outline(cen, nor, scene.feature_radius, style.disc_segments) @ R.T + t
-        cc = R @ cen + t
-        if np.any(rim[:, 2] <= near) or (R @ nor) @ cc >= 0:  # behind the camera / seen from behind
-            continue
-        depths.append(np.array([cc[2] - lift]))
-        polys.append((_to_px(proj(rim) + jit), style.red, True))
+    nfeat = len(scene.feature_centres)
+    if nfeat:
+        fj = scene.feature_jitter if scene.feature_jitter is not None else np.zeros((nfeat, 2))
+        cen = np.asarray(scene.feature_centres, float)
+        rims = disc_outlines(cen, scene.feature_normals, scene.feature_radius, style.disc_segments) @ R.T + t
+        cc = cen @ R.T + t
+        facing = np.einsum("ij,ij->i", np.asarray(scene.feature_normals, float) @ R.T, cc) < 0
+        show = facing & np.all(rims[:, :, 2] > near, axis=1)  # not behind the camera / seen from behind
+        if show.any():
+            seg = style.disc_segments
+            px = _to_px(proj(rims[show].reshape(-1, 3)).reshape(-1, seg, 2) + fj[show][:, None])
+            depths.append(cc[show, 2] - lift)
+            polys.extend((p, style.red, True) for p in px)
 
     # blade: split into patches so the part inside the object is hidden by it
     if scene.blade_corners is not None:
@@ -254,12 +266,13 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
 
     if polys:
         order = np.argsort(-np.concatenate(depths), kind="stable")
+        fill, fill_convex, aa_line, line8 = cv2.fillPoly, cv2.fillConvexPoly, cv2.LINE_AA, cv2.LINE_8
         for k in order.tolist():
             poly, col, aa = polys[k]
             if aa:
-                cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
+                fill(img, [poly], col, aa_line, _SHIFT)
             else:
-                cv2.fillConvexPoly(img, poly, col, cv2.LINE_8, _SHIFT)
+                fill_convex(img, poly, col, line8, _SHIFT)
     if noise is not None:
         if rng is None:
             raise ValueError("a noise bank needs a numpy.random.Generator for its offsets")
