@@ -361,6 +361,41 @@ def test_twogrid_fine_operator_is_the_spring_hessian():
     np.testing.assert_allclose(H, Hfd, atol=1e-6 * np.abs(Hfd).max())
 
 
+
+def test_extrapolated_warm_start_reaches_the_same_equilibrium_in_fewer_iterations():
+    """Issue #14: the object update starts from the last equilibrium moved on by its last
+    change when that has the lower energy. A knife pressing steadily into the surface (no
+    cut): the same equilibria to the solver's tolerance, fewer iterations; a guess with a
+    higher energy is not used."""
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(1))
+    Ts = [make_T(np.eye(3), [0.03 + 3e-4 * k, 0.0013, mesh.top_z - 0.0005 - 1e-4 * k]) for k in range(12)]
+    objs = {}
+    for extrapolate in (True, False):
+        obj = DeformableObject(mesh, mod, Blade(0.06, 0.06), fracture_strain=10.0,
+                               solver=EquilibriumSolver(tol=1e-6))
+        if not extrapolate:
+            obj._extrapolated = lambda T: None
+        obj.settle(None)
+        its, pos = [], []
+        for T in Ts:
+            rep = obj.settle(T)
+            assert rep.result.converged and rep.cut == 0
+            its.append(rep.result.iterations)
+            pos.append(obj.node_pos.copy())
+        objs[extrapolate] = (its, pos)
+    sag = mesh.top_z - objs[False][1][-1][:, 2].min()
+    for a, b in zip(objs[True][1], objs[False][1]):
+        assert np.abs(a - b).max() < 1e-4 * sag
+    print("iterations with / without the extrapolated start:", objs[True][0], objs[False][0])
+    assert sum(objs[True][0][2:]) < 0.9 * sum(objs[False][0][2:])
+    solver = EquilibriumSolver(tol=1e-8)
+    bv = blade_vector(Ts[-1], Blade(0.06, 0.06))
+    base = objs[False][1][-2]
+    plain = solver.solve(mod, base, bv)
+    bad = solver.solve(mod, base, bv, guess=base + np.random.default_rng(0).normal(0, 0.003, base.shape))
+    assert bad.iterations == plain.iterations and np.array_equal(bad.pos, plain.pos)
+
 def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
     from viscut.deform.precond import TwoGrid
     mesh = box_mesh((0.08, 0.06, 0.04), 0.01)

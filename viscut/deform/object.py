@@ -50,6 +50,32 @@ class Settling:
     """
 
     _free_result: tuple | None = None  # (model, last result) of a solve without contact
+    _motion: tuple | None = None  # (knife position, equilibrium) of the last two solves with the knife
+
+    def _extrapolated(self, T_obj_knife: ArrayLike | None) -> Array | None:
+        """A second warm start for the next solve (issue #14): the last equilibrium moved on
+        by its last change, scaled by how far the knife moves now against how far it moved
+        then (the knife moves steadily between object updates, and so does the material in
+        front of it). The solver starts from it only if its energy is lower."""
+        hist = self._motion
+        if T_obj_knife is None or hist is None or len(hist) < 2:
+            return None
+        (p0, x0), (p1, x1) = hist
+        if x1 is not self.node_pos or x0.shape != x1.shape:
+            return None  # positions set from outside since
+        d_prev = p1 - p0
+        dd = float(d_prev @ d_prev)
+        if dd <= 0.0:
+            return None
+        alpha = min(max(float((np.asarray(T_obj_knife, float)[:3, 3] - p1) @ d_prev) / dd, 0.0), 1.5)
+        return x1 + alpha * (x1 - x0)
+
+    def _record_motion(self, T_obj_knife: ArrayLike | None) -> None:
+        if T_obj_knife is None:
+            self._motion = None
+            return
+        entry = (np.asarray(T_obj_knife, float)[:3, 3].copy(), self.node_pos)
+        self._motion = ((self._motion[-1], entry) if self._motion else (entry,))
 
     def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
         raise NotImplementedError
@@ -61,6 +87,7 @@ class Settling:
                 and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
             return SettleReport(free[1], 0, _no_contact(), 0, False)
         rep = self._settle(T_obj_knife, time)
+        self._record_motion(T_obj_knife)
         self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
                                                           and not np.any(rep.contact.force)
                                                           and rep.result.converged) else None)
@@ -92,9 +119,10 @@ class DeformableObject(Settling):
         cut = 0
         rounds = 0
         start = self.node_pos
+        guess = self._extrapolated(T_obj_knife)
         while True:
             rounds += 1
-            res = self.solver.solve(self.model, start, bv)
+            res = self.solver.solve(self.model, start, bv, guess if rounds == 1 else None)
             start = res.pos
             self.node_pos = res.pos
             if bv is None:

@@ -139,11 +139,14 @@ class EquilibriumSolver:
         return self._key
 
     # -- the solve ---------------------------------------------------------------------------
-    def solve(self, model: SpringModel, pos0: Array, blade: Array | None = None) -> EquilibriumResult:
+    def solve(self, model: SpringModel, pos0: Array, blade: Array | None = None,
+              guess: Array | None = None) -> EquilibriumResult:
         """Settle ``model`` from the warm start ``pos0`` (n, 3) with the blade (or none) fixed.
 
-        ``blade`` is the 16-vector of ``knife.blade_vector``. Returns an
-        :class:`EquilibriumResult`; ``pos0`` is not modified.
+        ``blade`` is the 16-vector of ``knife.blade_vector``. ``guess`` (n, 3): another
+        starting point (e.g. extrapolated from the last two equilibria); the solve starts from
+        whichever of the two has the lower energy (the proximal term of floating pieces stays
+        anchored at ``pos0``). Returns an :class:`EquilibriumResult`; ``pos0`` is not modified.
         """
         if pos0.shape != (model.n_nodes, 3):
             raise ValueError(f"pos0 must have shape ({model.n_nodes}, 3), got {pos0.shape}")
@@ -185,6 +188,14 @@ class EquilibriumSolver:
             E, _ = fg(xf)
             return EquilibriumResult(x.copy(), True, 0, 0.0, E, wrapped.astype(bool), 0)
         E, g = fg(xf)
+        if guess is not None and guess.shape == xf.shape and np.all(np.isfinite(guess)):
+            xg = guess.copy()
+            xg[fixed_idx] = pos0[fixed_idx]
+            Eg, gg = fg(xg)
+            if Eg < E:
+                xf, E, g = xg, Eg, gg
+            else:  # the evaluation at pos0 again (``wrapped`` and ``physical`` are of the last one)
+                E, g = fg(xf)
         h = self.history
         S = np.empty((h,) + xf.shape)
         Y = np.empty((h,) + xf.shape)
