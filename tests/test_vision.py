@@ -226,3 +226,53 @@ def test_noise_bank_is_the_per_pixel_noise_at_a_random_window():
     d2 = add_noise(big, 2.0, np.random.default_rng(3)).astype(float) - 120
     assert abs(d1.mean()) < 0.01 and abs(d1.std() - d2.std()) < 0.01
     assert abs(np.mean(d1 == 0) - np.mean(d2 == 0)) < 0.005  # the same rounded distribution
+
+
+def test_windowed_detection_equals_whole_frame_and_flags_a_cut_blob():
+    """Issue #14: detection in windows around predictions finds what the whole frame finds
+    there (same centroids to the bit), ignores blobs outside every window, and says so when a
+    window cuts a blob; the numba centroid equals its numpy reference."""
+    from viscut.vision import markers as mk
+
+    cam, view = scene((0.0, -0.42, 0.36))
+    img = render(cam, view, noise_sigma=4.0, rng=np.random.default_rng(5))
+    cv2.circle(img, (60, 60), 6, (30, 20, 210), -1)  # a marker-sized red blob outside every window
+    full = detect(img)
+    truth = np.vstack([cam.project(view.knife_markers)[0], cam.project(view.feature_centres)[0]])
+    win = np.column_stack([truth - 20.0, truth + 20.0])
+    part = detect(img, windows=win)
+    assert not part.clipped
+
+    def rows(p):
+        return p[np.lexsort(p.T[::-1])]
+
+    for col, n in (("green", 3), ("red", 7)):
+        got = rows(part.points(col))
+        assert len(got) == n
+        ref = full.points(col)
+        near = ref[np.linalg.norm(ref - np.array([60.0, 60.0]), axis=1) > 10]  # the full frame also has the blob
+        assert len(ref) == len(near) + (col == "red")
+        np.testing.assert_array_equal(got, rows(near))
+    cut = win.copy()
+    cut[0, 0] = truth[0, 0] - 1.0  # the window's left edge through the first knife marker
+    only = detect(img, windows=cut[:1])
+    assert only.clipped
+    # the sub-pixel centroid: numba kernel against the numpy reference, blob by blob
+    seen = []
+    real = mk._refine
+
+    def both(im, sub, x0, y0):
+        a, b = real(im, sub, x0, y0), mk._refine_ref(im, sub, x0, y0)
+        seen.append((a, b))
+        return a
+
+    mk._refine = both
+    try:
+        detect(img)
+    finally:
+        mk._refine = real
+    assert len(seen) >= 10
+    for a, b in seen:
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert np.allclose(a, b, atol=1e-9)

@@ -191,11 +191,12 @@ class EquilibriumSolver:
         if guess is not None and guess.shape == xf.shape and np.all(np.isfinite(guess)):
             xg = guess.copy()
             xg[fixed_idx] = pos0[fixed_idx]
+            kept = (wrapped.copy(), physical[0])  # what fg leaves of the evaluation at pos0
             Eg, gg = fg(xg)
             if Eg < E:
                 xf, E, g = xg, Eg, gg
-            else:  # the evaluation at pos0 again (``wrapped`` and ``physical`` are of the last one)
-                E, g = fg(xf)
+            else:
+                wrapped[:], physical[0] = kept
         h = self.history
         S = np.empty((h,) + xf.shape)
         Y = np.empty((h,) + xf.shape)

@@ -31,6 +31,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
+from ._kernels import coverage_centroid
+
 Array = NDArray[np.float64]
 
 __all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN",
@@ -111,15 +113,29 @@ _K5 = np.ones((5, 5), np.uint8)
 _K7 = np.ones((7, 7), np.uint8)
 
 
-def _refine(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
-    """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
-    module docstring)."""
-    roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float32)
+def _refine_masks(blob: NDArray[np.uint8]) -> tuple[NDArray[np.uint8], NDArray[np.uint8], NDArray[np.uint8]]:
+    """The grown blob (5x5 dilation), the ring around it (7x7 dilation minus the grown blob)
+    and the eroded interior (3x3; the blob itself when that is empty)."""
     grown = cv2.dilate(blob, _K5)
     ring = cv2.dilate(blob, _K7) - grown
     inner = cv2.erode(blob, _K3)
     if not inner.any():
         inner = blob
+    return grown, ring, inner
+
+
+def _refine(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
+    """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
+    module docstring); numba kernel ``viscut.vision._kernels.coverage_centroid``."""
+    roi = np.ascontiguousarray(img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]])
+    ok, u, v = coverage_centroid(roi, *_refine_masks(blob))
+    return (x0 + u, y0 + v) if ok else None
+
+
+def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
+    """Numpy reference of :func:`_refine`."""
+    roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float64)
+    grown, ring, inner = _refine_masks(blob)
     rb = ring.astype(bool)
     if not rb.any():
         return None
@@ -155,7 +171,9 @@ def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> ND
 
 
 def _windows(windows: ArrayLike, shape: tuple[int, int]) -> NDArray[np.int64]:
-    """(k, 4) integer windows [x0, y0, x1, y1) clipped to an image of ``shape`` (h, w)."""
+    """(k, 4) integer windows [x0, y0, x1, y1) clipped to an image of ``shape`` (h, w), those
+    that overlap merged into their bounding rectangle (so the windows are disjoint and each
+    blob lies in at most one)."""
     w = np.asarray(windows, dtype=float).reshape(-1, 4)
     w = w[np.all(np.isfinite(w), axis=1)]
     H, W = shape
@@ -164,7 +182,21 @@ def _windows(windows: ArrayLike, shape: tuple[int, int]) -> NDArray[np.int64]:
     x1 = np.clip(np.ceil(w[:, 2]), 0, W).astype(np.int64)
     y1 = np.clip(np.ceil(w[:, 3]), 0, H).astype(np.int64)
     keep = (x1 > x0) & (y1 > y0)
-    return np.column_stack([x0, y0, x1, y1])[keep]
+    boxes = np.column_stack([x0, y0, x1, y1])[keep].tolist()
+    merged = True
+    while merged:
+        merged = False
+        out: list[list[int]] = []
+        for b in boxes:
+            for o in out:
+                if b[0] < o[2] and o[0] < b[2] and b[1] < o[3] and o[1] < b[3]:
+                    o[0], o[1], o[2], o[3] = min(o[0], b[0]), min(o[1], b[1]), max(o[2], b[2]), max(o[3], b[3])
+                    merged = True
+                    break
+            else:
+                out.append(list(b))
+        boxes = out
+    return np.array(boxes, dtype=np.int64).reshape(-1, 4)
 
 
 def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
@@ -182,63 +214,55 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
     blobs: dict[str, list[Blob]] = {c.name: [] for c in config.colours}
     rejected: dict[str, dict[str, int]] = {c.name: {"area": 0, "shape": 0, "size": 0} for c in config.colours}
     Himg, Wimg = img.shape[:2]
-    if windows is None:
-        cls = _class_image(cv2.cvtColor(img, cv2.COLOR_BGR2HSV), config.colours)
-        mask = cv2.threshold(cls, 0, 255, cv2.THRESH_BINARY)[1]
-        if config.min_area > 4:
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
-        win = None
-    else:
-        win = _windows(windows, (Himg, Wimg))
-        cls = np.zeros((Himg, Wimg), np.uint8)
-        mask = np.zeros((Himg, Wimg), np.uint8)
-        for x0, y0, x1, y1 in win:
-            c = _class_image(cv2.cvtColor(img[y0:y1, x0:x1], cv2.COLOR_BGR2HSV), config.colours)
-            m = cv2.threshold(c, 0, 255, cv2.THRESH_BINARY)[1]
-            if config.min_area > 4:
-                m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _K3)
-            np.maximum(cls[y0:y1, x0:x1], c, out=cls[y0:y1, x0:x1])
-            np.maximum(mask[y0:y1, x0:x1], m, out=mask[y0:y1, x0:x1])
-    # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
-    bx, by, bw, bh = cv2.boundingRect(mask)
-    if bw == 0 or bh == 0:
-        return Detections(blobs, rejected)
-    n, lab_c, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
-        mask[by:by + bh, bx:bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI)
-    cents = cents + (bx, by)
-    Himg, Wimg = mask.shape
+    win = None if windows is None else _windows(windows, (Himg, Wimg))
+    regions = [(0, 0, Wimg, Himg)] if win is None else win.tolist()
     max_area = config.max_area_fraction * Himg * Wimg
     pad = 3
     clipped = False
-    for lab in range(1, n):
-        x, y, w, h, area = (int(v) for v in stats[lab])  # in the crop
-        if win is not None and not clipped:
-            clipped = _reaches_edge(x + bx, y + by, x + bx + w, y + by + h, win, Wimg, Himg, pad + 1)
-        x0, y0 = max(x + bx - pad, 0), max(y + by - pad, 0)
-        x1, y1 = min(x + bx + w + pad, Wimg), min(y + by + h + pad, Himg)
-        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        sub[y + by - y0:y + by - y0 + h, x + bx - x0:x + bx - x0 + w] = lab_c[y:y + h, x:x + w] == lab
-        k = int(np.bincount(cls[y0:y1, x0:x1][sub.astype(bool)], minlength=len(config.colours) + 1)[1:].argmax())
-        name = config.colours[k].name
-        if not (config.min_area <= area <= max_area):
-            rejected[name]["area"] += 1
+    for rx0, ry0, rx1, ry1 in regions:
+        crop = img[ry0:ry1, rx0:rx1]
+        cls = _class_image(cv2.cvtColor(crop, cv2.COLOR_BGR2HSV), config.colours)
+        mask = cv2.threshold(cls, 0, 255, cv2.THRESH_BINARY)[1]
+        if config.min_area > 4:
+            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+        # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
+        bx, by, bw, bh = cv2.boundingRect(mask)
+        if bw == 0 or bh == 0:
             continue
-        mo = cv2.moments(sub, binaryImage=True)
-        mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
-        tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
-        disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
-        l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
-        elong = float(np.sqrt(l1 / l2))
-        fill = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)  # 1 for a filled ellipse
-        if elong > config.max_elongation or fill < config.min_fill:
-            rejected[name]["shape"] += 1
-            continue
-        u, v = float(cents[lab][0]), float(cents[lab][1])
-        if config.refine:
-            r = _refine(img, sub, x0, y0)
-            if r is not None:
-                u, v = r
-        blobs[name].append(Blob(u, v, float(area), elong))
+        n, lab_c, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
+            mask[by:by + bh, bx:bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI)
+        ox, oy = bx + rx0, by + ry0  # the labelled box in the image
+        cents = cents + (ox, oy)
+        for lab in range(1, n):
+            x, y, w, h, area = (int(v) for v in stats[lab])  # in the labelled box
+            if win is not None and not clipped:
+                clipped = _reaches_edge(x + ox, y + oy, x + ox + w, y + oy + h, win, Wimg, Himg, pad + 1)
+            x0, y0 = max(x + ox - pad, rx0), max(y + oy - pad, ry0)
+            x1, y1 = min(x + ox + w + pad, rx1), min(y + oy + h + pad, ry1)
+            sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            sub[y + oy - y0:y + oy - y0 + h, x + ox - x0:x + ox - x0 + w] = lab_c[y:y + h, x:x + w] == lab
+            k = int(np.bincount(cls[y0 - ry0:y1 - ry0, x0 - rx0:x1 - rx0][sub.astype(bool)],
+                                minlength=len(config.colours) + 1)[1:].argmax())
+            name = config.colours[k].name
+            if not (config.min_area <= area <= max_area):
+                rejected[name]["area"] += 1
+                continue
+            mo = cv2.moments(sub, binaryImage=True)
+            mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
+            tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
+            disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+            l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
+            elong = float(np.sqrt(l1 / l2))
+            fill = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)  # 1 for a filled ellipse
+            if elong > config.max_elongation or fill < config.min_fill:
+                rejected[name]["shape"] += 1
+                continue
+            u, v = float(cents[lab][0]), float(cents[lab][1])
+            if config.refine:
+                r = _refine(img, sub, x0, y0)
+                if r is not None:
+                    u, v = r
+            blobs[name].append(Blob(u, v, float(area), elong))
     for name, bl in blobs.items():  # size consistency: markers of one colour have similar areas
         if len(bl) >= 3:
             med = float(np.median([b.area for b in bl]))
