@@ -223,6 +223,17 @@ def test_cardinal_spline_matches_scipy_and_is_c1():
         ts = np.linspace(t[0], t[-1], 777)
         for nu in (0, 1, 2):
             assert np.allclose(sp(ts, nu), ref(ts, nu), atol=1e-12, rtol=0), (c, nu)
+        # the planner's forms: three derivatives at once, vectorised and scalar (clamped
+        # outside the knots: the end value, zero derivatives)
+        tx = np.concatenate([ts, [t[0] - 1.0, t[-1] + 1.0]])
+        many = sp.eval3_many(tx)
+        for j, tj in enumerate(tx):
+            for nu, (m_, s_) in enumerate(zip(many, sp.eval3(float(tj)))):
+                assert np.allclose(m_[j], s_, atol=1e-12), (c, nu, tj)
+        for nu in (0, 1, 2):
+            assert np.allclose(many[nu][:-2], ref(ts, nu), atol=1e-9, rtol=1e-9)
+        assert np.allclose(many[0][-2], P[0]) and np.allclose(many[0][-1], P[-1])
+        assert not np.any(many[1][-2:]) and not np.any(many[2][-2:])
         assert np.allclose(sp(t), P, atol=1e-14)
         eps = 1e-9
         for tk in t[1:-1]:

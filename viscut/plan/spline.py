@@ -70,6 +70,25 @@ class CardinalSpline:
             return y, z, z
         return y, ((3 * a * s + 2 * b) * s + c) / h, (6 * a * s + 2 * b) / (h * h)
 
+    def eval3_many(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """Value, first and second derivative at many times (n,) at once: (n, d) each, the
+        values of :meth:`eval3` (one segment search for all three; the power-basis form)."""
+        ts = np.asarray(t, dtype=float).reshape(-1)
+        k = self.knots
+        tc = np.clip(ts, k[0], k[-1]) if self.clamp else ts
+        i = np.clip(np.searchsorted(k, tc, side="right") - 1, 0, len(k) - 2)
+        h = self._h[i][:, None]
+        s = ((tc - k[i]) / self._h[i])[:, None]
+        a, b, c, d = self._c[0][i], self._c[1][i], self._c[2][i], self._c[3][i]
+        y = ((a * s + b) * s + c) * s + d
+        yd = ((3 * a * s + 2 * b) * s + c) / h
+        ydd = (6 * a * s + 2 * b) / (h * h)
+        if self.clamp:
+            out = (ts < k[0]) | (ts > k[-1])
+            yd[out] = 0.0
+            ydd[out] = 0.0
+        return y, yd, ydd
+
     @property
     def dim(self) -> int:
         return int(self.values.shape[1])

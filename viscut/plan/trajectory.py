@@ -202,8 +202,7 @@ def _eval_many(plan, ts: Array) -> tuple[Array, Array, Array]:
     """y_d, yd_d, ydd_d (n, 6) of an :class:`ImagePlan` or a :class:`_Blend` at times ``ts``
     (n,), vectorised (the same values as calling it at each time)."""
     if isinstance(plan, ImagePlan):
-        sp = plan.spline
-        return sp(ts, 0), sp(ts, 1), sp(ts, 2)
+        return plan.spline.eval3_many(ts)
     s = (ts - plan.t0) / plan.T
     y0, v0, a0 = _eval_many(plan.old, ts)
     y1, v1, a1 = _eval_many(plan.new, ts)
