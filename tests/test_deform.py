@@ -662,7 +662,7 @@ def test_mirrored_lattice_is_conforming_and_sags_straight_down():
     assert out[True] <= 0.05  # the issue's bound: <= 5 % of the sag
 
 
-def test_settle_skips_the_solve_only_when_the_blade_is_clear_and_nothing_changed():
+def test_settle_skips_the_solve_only_when_no_blade_or_a_clear_one_and_nothing_changed():
     """A knife pose clear of the object's bounding box cannot change its equilibrium: settle
     returns the last result without a solve (rounds 0). A blade near the object, a replaced
     model or positions set from outside solve again, and the skip gives what the solve would."""
@@ -684,3 +684,8 @@ def test_settle_skips_the_solve_only_when_the_blade_is_clear_and_nothing_changed
     assert obj.settle(far).rounds >= 1
     obj.node_pos = obj.node_pos.copy()  # positions set from outside
     assert obj.settle(far).rounds >= 1
+    # no knife at all: the same skip (the predictor re-anchors on every rest frame)
+    obj.settle(None)
+    assert obj.settle(None).rounds == 0
+    obj.node_pos = obj.node_pos.copy()
+    assert obj.settle(None).rounds >= 1

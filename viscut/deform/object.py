@@ -43,9 +43,9 @@ class Settling:
     """The object update both plants share (:class:`DeformableObject`, the FEM plant's
     ``FemObject``): :meth:`settle` calls the plant's ``_settle`` unless nothing can change.
 
-    When the object is already at its equilibrium without the knife and the blade is clear
-    of it (:func:`~viscut.deform.knife.blade_clear_of`), the last result is returned without
-    a solve (``rounds = 0``). The cached result is tied to the model and the positions it
+    When the object is already at its equilibrium without the knife and there is no knife or
+    the blade is clear of it (:func:`~viscut.deform.knife.blade_clear_of`), the last result
+    is returned without a solve (``rounds = 0``). The cached result is tied to the model and the positions it
     holds for: a new model (a new ratio, a cut) or positions set from outside make it stale.
     """
 
@@ -83,8 +83,8 @@ class Settling:
     def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
         """One object update with the knife at ``T_obj_knife`` (F_o; None: no knife)."""
         free = self._free_result
-        if (T_obj_knife is not None and free is not None and free[0] is self.model
-                and free[1].pos is self.node_pos and blade_clear_of(self.node_pos, T_obj_knife, self.blade)):
+        if (free is not None and free[0] is self.model and free[1].pos is self.node_pos
+                and (T_obj_knife is None or blade_clear_of(self.node_pos, T_obj_knife, self.blade))):
             return SettleReport(free[1], 0, _no_contact(), 0, False)
         rep = self._settle(T_obj_knife, time)
         self._record_motion(T_obj_knife)

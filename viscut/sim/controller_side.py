@@ -248,14 +248,20 @@ class ControllerSide:
         self._update_projections()
 
     # -- per frame -------------------------------------------------------------------------
-    def _rest_update(self, fuv: Array, fvis: NDArray[np.bool_]) -> None:
+    def _rest_update(self, t: float, fuv: Array, fvis: NDArray[np.bool_]) -> None:
         """While the knife is away: (given mode) the equilibrium ratio r = theta2/theta1 from
         all frames so far (:func:`~viscut.estimate.equilibrium_ratio`), (online mode) the
         object's pose by PnP; then the incremental prediction re-anchored on the mean measured
-        positions."""
+        positions.
+
+        The object pose is estimated on each of the first 5 rest frames, then on every 5th,
+        and always on the last one before the approach (issue #14: one more frame in a mean
+        over many moves the pose by little, and the plan of the approach uses the last)."""
         self._rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
         self._rest_vis.append(fvis.copy())
-        if self.online:
+        n = len(self._rest_uv)
+        last = t + 1.0 / self.c.vision_hz >= self.phases.t_approach
+        if self.online and (n <= 5 or n % 5 == 0 or last or self.object_estimate is None):
             self._estimate_object()
         uv = np.array(self._rest_uv)
         vis = np.array(self._rest_vis)
@@ -370,7 +376,7 @@ class ControllerSide:
                 if t >= self.excitation.motion_end:
                     self._calibrate_camera()
         if t < self.phases.t_approach:  # the knife is away: learn the sag / the object's pose
-            self._rest_update(fuv, fvis)
+            self._rest_update(t, fuv, fvis)
         feat_now = self.pred.features_now()
         if self.started and not calibrating:
             # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
