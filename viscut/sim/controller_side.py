@@ -76,6 +76,11 @@ def nominal_theta(c: ControllerSetup) -> Array:
     return np.array([th1, th1 * ratio])
 
 
+#: px: how far a rough calibration's aligned knife-marker prediction may lie from the
+#: marker's track for windowed detection to stand for the whole frame (issue #14)
+_ALIGN_SLACK_PX = 12.0
+
+
 @dataclass
 class FrameReport:
     """What the controller side made of one camera frame (for the records)."""
@@ -303,17 +308,19 @@ class ControllerSide:
         self.planner = Planner(self.M_o, np.eye(4), self.arm.markers_knife, self.phases, self.c.depth, T_ok,
                                blend=max(0.1, 1.0 / self.c.vision_hz))
 
-    def _detect_near(self, img: NDArray[np.uint8], uv: Array, r_px: Array) -> Detections | None:
+    def _detect_near(self, img: NDArray[np.uint8], uv: Array, r_px: Array, slack: Array | float = 0.0
+                     ) -> Detections | None:
         """Detection in windows around the predicted markers (issue #14), or None (detect on
         the whole frame) when a prediction is unknown or a blob reaches a window's edge.
 
-        A window reaches the trackers' gate plus the marker's diameter beyond its prediction.
+        A window reaches the trackers' gate plus the marker's diameter (plus ``slack`` px, per
+        marker, for a prediction that may still move by that much) beyond its prediction.
         The trackers accept only a detection within the gate of a prediction, so every blob
         they could accept from the whole frame lies wholly inside a window and is found there
         with the same centroid; blobs elsewhere in the frame are never looked at."""
         if not np.all(np.isfinite(uv)) or not np.all(np.isfinite(r_px)):
             return None
-        half = max(self.green.gate, self.red.gate) + 2.0 * r_px + 8.0
+        half = max(self.green.gate, self.red.gate) + 2.0 * r_px + 8.0 + slack
         det = detect(img, self.detector, np.column_stack([uv - half[:, None], uv + half[:, None]]))
         return None if det.clipped else det
 
@@ -342,9 +349,19 @@ class ControllerSide:
         aligned_k = not self.obs.has_offset or (calibrating and self.camera_estimate is None)
         aligned_f = self.online and self.object_estimate is None
         det = None
-        if self.started and not aligned_k and not aligned_f:
-            det = self._detect_near(img, np.vstack([y_pred, f_uv]), r_px)
+        k_guess = None  # windows around the knife markers' tracks instead of their predictions
+        if self.started and not aligned_f:
+            if not aligned_k:
+                det = self._detect_near(img, np.vstack([y_pred, f_uv]), r_px)
+            elif self.green.visible is not None and self.green.visible.all():
+                # a rough calibration: the prediction is aligned on the detections below, so
+                # look around where the tracks go (constant velocity), with room for the
+                # aligned prediction to differ; checked after the alignment
+                k_guess = self.green.predict(t)
+                slack = np.concatenate([np.full(3, _ALIGN_SLACK_PX), np.zeros(len(f_uv))])
+                det = self._detect_near(img, np.vstack([k_guess, f_uv]), r_px, slack)
         if det is None:
+            k_guess = None
             det = detect(img, self.detector)
         kdet = det.points("green")
         fdet = det.points("red")
@@ -353,7 +370,12 @@ class ControllerSide:
             calibrating = self.excitation is not None and t < self.phases.start
             aligned_k = not self.obs.has_offset or (calibrating and self.camera_estimate is None)
         if aligned_k:
-            y_pred = align_predictions(y_pred, kdet)
+            y_al = align_predictions(y_pred, kdet)
+            if k_guess is not None and not np.all(np.linalg.norm(y_al - k_guess, axis=1) <= _ALIGN_SLACK_PX):
+                det = detect(img, self.detector)  # the windows may not hold what the alignment needs
+                kdet, fdet = det.points("green"), det.points("red")
+                y_al = align_predictions(y_pred, kdet)
+            y_pred = y_al
         kuv, kvis = self.green.update(t, kdet, y_pred)
         # feature markers: tracked against the predictor's positions
         if aligned_f:
