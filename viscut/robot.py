@@ -73,10 +73,6 @@ def marker_jdot_times(dJ: Array, w: Array, wv: Array, r: Array, v: Array) -> Arr
     return (dJ[:3] @ v)[None, :] - cross(r, (dJ[3:] @ v)[None, :]) - cross(cross(w[None, :], r), wv[None, :])
 
 
-def _skew(v: Array) -> Array:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
 @dataclass
 class Kinematics:
     """Knife kinematics at one (q, qd): all in the world frame.
@@ -186,11 +182,15 @@ class Arm:
         T = self.T_world_base @ oMk.homogeneous
         r_base = self.markers_knife @ oMk.rotation.T  # offsets from X_R, base-aligned
         Jv, Jw = Jk[:3], Jk[3:]
-        J = np.empty((3, 3, self.nv))
-        for i in range(3):
-            J[i] = Rb @ (Jv - _skew(r_base[i]) @ Jw)
+        # eq. (22): J_i = Rb (Jv - [r_i]x Jw), all three markers in one broadcast product
+        rx = r_base[:, :, None]
+        rJw = np.stack([rx[:, 1] * Jw[2] - rx[:, 2] * Jw[1], rx[:, 2] * Jw[0] - rx[:, 0] * Jw[2],
+                        rx[:, 0] * Jw[1] - rx[:, 1] * Jw[0]], axis=1)  # (3, 3, nv): [r_i]x Jw
+        J = Rb @ (Jv - rJw)
         X = T[:3, 3] + r_base @ Rb.T
-        Jk_w = np.vstack([Rb @ Jv, Rb @ Jw])
+        Jk_w = np.empty((6, self.nv))
+        Jk_w[:3] = Rb @ Jv
+        Jk_w[3:] = Rb @ Jw
         if qd is None:
             return Kinematics(T, X, J, Jk_w, r_base=r_base, R_world_base=Rb)
         dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED).copy()
