@@ -44,6 +44,9 @@ def test_toml_round_trip_is_identical():
         ("[object]\npoisson_ratio = 0.5\n", "object.poisson_ratio: must be < 0.5, got 0.5"),
         ("[object]\nyoungs_modulus = 0.0\n", "object.youngs_modulus: must be > 0"),
         ("[rates]\nvision_latency = -0.01\n", "rates.vision_latency: must be >= 0"),
+        # a subnormal rate once made the loop's frame period infinite (found by hypothesis)
+        ("[rates]\nvision_hz = 2.2e-311\n", "rates.vision_hz: must be >= 0.001"),
+        ("[rates]\nobject_hz = 5000.0\n", "rates.object_hz: must be <= rates.physics_hz"),
         ("[calibration]\ntable_sd = [0.0, 0.005]\n", "calibration.table_sd[0]: must be > 0"),
         ("[object]\nsize = [0.1, 0.1]\n", "object.size[2]: required"),
         ("[path]\npoints = [[0.5, 0.0], [0.0, 0.0]]\n", "path.points[0]"),

@@ -44,6 +44,8 @@ __all__ = [
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 Pos = Annotated[float, Field(gt=0)]
+#: a loop rate (Hz): at least one event per 1000 s, so that its period is a finite number of steps
+Rate = Annotated[float, Field(ge=1e-3, le=1e7)]
 NonNeg = Annotated[float, Field(ge=0)]
 Prob = Annotated[float, Field(ge=0, le=1)]
 
@@ -287,10 +289,10 @@ class RatesSpec(_Block):
     30-60 ms late). Rounded to physics steps.
     """
 
-    physics_hz: Pos = 1000.0
-    control_hz: Pos = 1000.0
-    vision_hz: Pos = 30.0
-    object_hz: Pos = 100.0
+    physics_hz: Rate = 1000.0
+    control_hz: Rate = 1000.0
+    vision_hz: Rate = 30.0
+    object_hz: Rate = 100.0
     vision_latency: Annotated[float, Field(ge=0, le=1.0)] = 0.04
 
 
@@ -392,8 +394,10 @@ class Scenario(_Block):
             raise ValueError(
                 f"path.depth: must be < object height {self.object.size[2]}, got {self.path.depth}"
             )
-        if self.rates.control_hz > self.rates.physics_hz:
-            raise ValueError("rates.control_hz: must be <= rates.physics_hz")
+        for name in ("control_hz", "vision_hz", "object_hz"):
+            if getattr(self.rates, name) > self.rates.physics_hz:
+                raise ValueError(f"rates.{name}: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), "
+                                 f"got {getattr(self.rates, name)}")
         m = self.object.markers
         n_feat = m.count if m.layout == "zigzag" else len(m.points)
         if self.calibration.mode == "online" and n_feat < 4:
