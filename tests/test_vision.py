@@ -276,3 +276,43 @@ def test_windowed_detection_equals_whole_frame_and_flags_a_cut_blob():
         assert (a is None) == (b is None)
         if a is not None:
             assert np.allclose(a, b, atol=1e-9)
+
+
+def test_triangle_rasteriser_tiles_like_opencv():
+    """The numba rasteriser of the object's triangles (issue #14) against cv2.fillConvexPoly
+    on a deformed triangulated grid: no pixel inside the grid left unfilled (neighbours tile),
+    nothing filled outside what OpenCV fills, the two differing only within a pixel of the
+    grid's outline; and later triangles over earlier ones (painter's order)."""
+    from viscut.vision._raster import fill_triangles
+
+    rng = np.random.default_rng(0)
+    n = 16
+    xs, ys = np.meshgrid(np.linspace(100, 500, n), np.linspace(100, 380, n))
+    P = np.stack([xs, ys], -1) + rng.normal(0, 3, (n, n, 2))
+    tris = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = P[i, j], P[i, j + 1], P[i + 1, j + 1], P[i + 1, j]
+            tris += [[a, b, c], [a, c, d]] if (i + j) % 2 else [[a, c, b], [a, d, c]]  # both windings
+    tri = np.round(np.array(tris) * 16).astype(np.int32)
+    col = np.full((len(tri), 3), 200, np.uint8)
+    mine = np.zeros((480, 640, 3), np.uint8)
+    ref = mine.copy()
+    fill_triangles(mine, tri, col, np.arange(len(tri)), 4)
+    for t in tri:
+        cv2.fillConvexPoly(ref, t, (200, 200, 200), cv2.LINE_8, 4)
+    a, b = mine[..., 0] > 0, ref[..., 0] > 0
+    inner = cv2.erode(b.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert not np.any(inner & ~a) and not np.any(a & ~b)
+    assert (b & ~a).sum() < 0.02 * b.sum()
+    # painter's order: a second triangle drawn over the first wins where they overlap
+    img = np.zeros((60, 60, 3), np.uint8)
+    two = np.array([[[5, 5], [50, 5], [5, 50]], [[10, 10], [55, 10], [10, 55]]], np.int32) * 16
+    fill_triangles(img, two, np.array([[255, 0, 0], [0, 255, 0]], np.uint8), np.array([0, 1]), 4)
+    assert tuple(img[20, 20]) == (0, 255, 0) and tuple(img[7, 7]) == (255, 0, 0)
+    # one pixel: its centre (integer coordinates) inside
+    img[:] = 0
+    fill_triangles(img, np.array([[[19, 19], [22, 19], [19, 22]]], np.int32),
+                   np.array([[9, 9, 9]], np.uint8), np.array([0]), 0)
+    assert np.argwhere(img[..., 0] > 0).tolist() == [[19, 19], [19, 20], [19, 21], [19, 22], [20, 19],
+                                                     [20, 20], [20, 21], [21, 19], [21, 20], [22, 19]]

@@ -4,7 +4,9 @@ A painter's renderer on OpenCV drawing: every primitive (object surface triangle
 discs, blade patches, knife-marker silhouettes) is projected through the calibrated pinhole
 model (eq. 2, 14-15) and filled far-to-near, so nearer surfaces hide farther ones. Back-facing
 object triangles are culled. Polygons are drawn with 1/16 px vertex precision; markers and the
-blade are anti-aliased so their blob centroids are sub-pixel accurate.
+blade are anti-aliased (OpenCV) so their blob centroids are sub-pixel accurate; the object's
+flat-shaded triangles are filled by a numba rasteriser (``viscut.vision._raster``), in runs
+between the anti-aliased primitives of the drawing order.
 
 Markers are drawn as what they physically are, not as their projected centres:
 
@@ -34,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..camera import Camera
+from ._raster import fill_triangles
 
 Array = NDArray[np.float64]
 
@@ -193,9 +196,14 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
     def proj(Xc: Array) -> Array:
         return (Xc[:, :2] / Xc[:, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
 
-    # every primitive: a depth for the sort, then drawn far to near
+    # every primitive: a depth for the sort, then drawn far to near; the object's triangles
+    # come first in ``depths`` (indices 0..ntri-1, drawn by the numba rasteriser in runs), the
+    # anti-aliased primitives after them (``polys``, drawn by OpenCV)
     depths: list[Array] = []
-    polys: list = []  # per primitive: (int32 polygon, colour, anti-aliased)
+    polys: list = []  # per anti-aliased primitive: (int32 polygon, colour)
+    ntri = 0
+    tri_px = np.empty((0, 3, 2), np.int32)
+    tri_col = np.empty((0, 3), np.uint8)
 
     # object surface: cull back faces, shade by |n . view|
     P = scene.surface_pts @ R.T + t
@@ -210,11 +218,11 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
         nf, cf = n[front], centre[front]
         shade = np.abs(np.einsum("ij,ij->i", nf, cf)) / (np.linalg.norm(nf, axis=1) * np.linalg.norm(cf, axis=1)
                                                           + 1e-300)
-        pix = _to_px(proj(P))[tri[front]]
+        tri_px = np.ascontiguousarray(_to_px(proj(P))[tri[front]])
         base = np.asarray(style.sponge, float)
-        cols = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(int).tolist()
+        tri_col = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(np.uint8)
+        ntri = len(tri_px)
         depths.append(cf[:, 2])
-        polys.extend((p, tuple(col), False) for p, col in zip(pix, cols))
         # red discs are sorted as if nearer by the surface's edge length, so the triangles
         # they lie on (whose centres may be nearer) never cover them
         lift = float(np.median(np.linalg.norm(a - b, axis=1)))
@@ -231,7 +239,7 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
             seg = style.disc_segments
             px = _to_px(proj(rims[show].reshape(-1, 3)).reshape(-1, seg, 2) + fj[show][:, None])
             depths.append(cc[show, 2] - lift)
-            polys.extend((p, style.red, True) for p in px)
+            polys.extend((p, style.red) for p in px)
 
     # blade: split into patches so the part inside the object is hidden by it
     if scene.blade_corners is not None:
@@ -250,7 +258,7 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
         if len(quads):
             qpix = _to_px(proj(quads.reshape(-1, 3))).reshape(-1, 4, 2)
             depths.append(quads[:, :, 2].mean(axis=1))
-            polys.extend((q, col, True) for q in qpix)
+            polys.extend((q, col) for q in qpix)
 
     # green spheres
     if scene.knife_markers is not None:
@@ -262,17 +270,20 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
                 continue
             rim = sphere_outline(C, scene.knife_radius, style.disc_segments)
             depths.append(np.array([C[2] - scene.knife_radius]))
-            polys.append((_to_px(proj(rim) + jit), style.green, True))
+            polys.append((_to_px(proj(rim) + jit), style.green))
 
-    if polys:
+    if depths:
         order = np.argsort(-np.concatenate(depths), kind="stable")
-        fill, fill_convex, aa_line, line8 = cv2.fillPoly, cv2.fillConvexPoly, cv2.LINE_AA, cv2.LINE_8
-        for k in order.tolist():
-            poly, col, aa = polys[k]
-            if aa:
-                fill(img, [poly], col, aa_line, _SHIFT)
-            else:
-                fill_convex(img, poly, col, line8, _SHIFT)
+        # runs of consecutive triangles in the drawing order go to the rasteriser at once
+        aa_at = np.flatnonzero(order >= ntri)
+        start = 0
+        for k in list(aa_at) + [len(order)]:
+            if k > start:
+                fill_triangles(img, tri_px, tri_col, order[start:k], _SHIFT)
+            if k < len(order):
+                poly, col = polys[int(order[k]) - ntri]
+                cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
+            start = k + 1
     if noise is not None:
         if rng is None:
             raise ValueError("a noise bank needs a numpy.random.Generator for its offsets")
