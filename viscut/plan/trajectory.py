@@ -91,9 +91,9 @@ class PosePlan:
         self.ph = phases
         self.depth = depth
         self.T0 = np.asarray(T0, dtype=float)
-        self._hover = self.at_sigma(0.0, -phases.clearance)
-        self._start = self.at_sigma(0.0, depth)
-        self._end = self.at_sigma(self.length, depth)
+        # the hover pose above the start, the start at depth and the end, in one evaluation
+        self._hover, self._start, self._end = self.at_sigmas(np.array([0.0, 0.0, self.length]),
+                                                             np.array([-phases.clearance, depth, depth]))
         rots = Rotation.from_matrix(np.stack([self.T0[:3, :3], self._hover[:3, :3]]))
         self._slerp = Slerp([0.0, 1.0], rots)
 
@@ -102,7 +102,7 @@ class PosePlan:
         return self.at_sigmas(np.array([float(sigma)]), depth)[0]
 
     def at_sigmas(self, sigma: Array, depth: float | Array) -> Array:
-        """(n, 4, 4) knife poses at rest arc lengths sigma (n,)."""
+        """(n, 4, 4) knife poses at rest arc lengths sigma (n,), ``depth`` scalar or (n,)."""
         tg = self.P(sigma, 1) if self.Tg is None else self.Tg(sigma)
         return knife_poses(self.P(sigma), tg, self.N(sigma), depth)
 
