@@ -6,7 +6,7 @@ import pytest
 
 import _tracking as tr
 from viscut.camera import image_velocity, project
-from viscut.control import ControllerGains, VisualTrackingController
+from viscut.control import ControllerGains, MarkerObserver, VisualTrackingController
 from viscut.geometry import make_T
 from viscut.robot import ArmSim, ArmStopped, IKError
 
@@ -64,6 +64,11 @@ def test_eq20_chained_with_eq22_against_projected_markers(rig):
         h = 1e-6
         fd = (project(M, arm.markers(q + h * qd))[0] - project(M, arm.markers(q - h * qd))[0]) / (2 * h)
         np.testing.assert_allclose(ydot, fd, rtol=1e-6, atol=1e-5)
+        # the observer's per-step form of the same (eq. 16, 20-22 written out, issue #14)
+        obs = MarkerObserver(arm, cam)
+        y, yd = obs.estimate(q, qd, arm.kinematics(q, qd))
+        np.testing.assert_allclose(y, project(M, arm.markers(q))[0].ravel(), atol=1e-9)
+        np.testing.assert_allclose(yd, fd.ravel(), rtol=1e-6, atol=1e-5)
 
 
 def test_free_space_tracking_converges(rig):

@@ -239,11 +239,17 @@ class MarkerObserver:
         self.offset[:] = 0.0
 
     def _predict(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
+        """Eq. (16) and (20)-(22): y = m12 X / m3 X and yd = D J qd / z, with D v written out
+        as m12 v - y (m3 v) (a few small products: this runs at every control step)."""
         kin = self.arm.kinematics(q) if kin is None else kin
-        y, z = project(self.M, kin.X)
-        D = interaction_matrix(self.M, y)
-        v = np.einsum("ikn,n->ik", kin.J, qd)
-        yd = np.einsum("iak,ik->ia", D, v) / z[:, None]
+        M = self.M
+        Xh = kin.X @ M[:, :3].T + M[:, 3]
+        z = Xh[:, 2]
+        if not np.all(z > 1e-6):
+            project(M, kin.X)  # raises PointsBehindCamera, naming the markers
+        y = Xh[:, :2] / z[:, None]
+        Mv = (kin.J @ qd) @ M[:, :3].T  # (3, 3): M's rows applied to each marker's velocity
+        yd = (Mv[:, :2] - y * Mv[:, 2:3]) / z[:, None]
         return y, yd
 
     def measure(self, t: float, q: Array, y_meas: Array, visible: NDArray[np.bool_]) -> None:
