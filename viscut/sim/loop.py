@@ -14,6 +14,7 @@ metrics need from the plant's truth is recorded by the loop, never given to the 
 
 from __future__ import annotations
 
+import gc
 import sys
 import time
 from collections import deque
@@ -162,6 +163,11 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
 
     T_end = t_end()
     k = 0
+    # everything built so far lives for the whole run: moved out of the garbage collector's
+    # generations, a full collection no longer walks it (one took 15-30 ms, inside a control
+    # step); a real-time host does the same before it starts its control thread
+    gc.collect()
+    gc.freeze()
     try:
         plant_obj.settle(None, 0.0)
         while k < int(round(t_end() / dt)):
@@ -269,6 +275,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         rec.status = f"failed: {type(e).__name__}: {one_line(e)} at t = {k * dt:.3f} s"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
     rec.wall_time = time.perf_counter() - wall0
+    gc.unfreeze()
     rec.phases = ctrl.phases
     try:
         rec.calibration = calibration_errors(w, ctrl)
