@@ -403,9 +403,10 @@ class FemObject(Settling):
         bv = None if T_obj_knife is None else self._blade_vector(T_obj_knife)
         cut = 0
         rounds = 0
+        guess = self._extrapolated(T_obj_knife)  # a second warm start (``Settling``)
         while True:
             rounds += 1
-            res = self._solve(bv)
+            res = self._solve(bv, guess if rounds == 1 else None)
             self.node_pos = res.pos
             if bv is None:
                 return SettleReport(res, 0, _no_contact(), rounds, False)
@@ -463,8 +464,8 @@ class FemObject(Settling):
         small = size <= max(8, int(self.crumb_fraction * len(self.mesh.tets)))
         return np.flatnonzero((hinge_comp & small & ~fixed_comp)[lab])
 
-    def _solve(self, bv: Array | None):
-        res = self.solver.solve(self.model, self.node_pos, bv)
+    def _solve(self, bv: Array | None, guess: Array | None = None):
+        res = self.solver.solve(self.model, self.node_pos, bv, guess)
         pre = self.solver.precond
         if not res.converged and getattr(pre, "stale", False):  # refactor and try again
             pre.invalidate()
