@@ -35,6 +35,9 @@ def test_marker_jacobians_against_finite_differences(rig):
         Jp = arm.kinematics(q + 1e-6 * qd).J
         Jm = arm.kinematics(q - 1e-6 * qd).J
         np.testing.assert_allclose(kin.Jdot_qd, np.einsum("ikn,n->ik", (Jp - Jm) / 2e-6, qd), atol=1e-6)
+        # the numba assembly of eq. (22) against its numpy reference
+        for got, ref in zip((kin.T_world_knife, kin.X, kin.J, kin.J_knife, kin.r_base), arm._kinematics_ref(q)):
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-13)
 
 
 def test_Hdot_equals_C_plus_CT(rig):

@@ -98,6 +98,17 @@ class VisualTrackingController:
         self.int_err = np.zeros(6)
         self.damped_steps = 0
         self._out = np.empty((6, max(arm.nv, 6)))  # the kernel's output rows (see ``step``)
+        # one step now, its state discarded: the numba kernel is compiled or loaded from the
+        # cache here, not inside the first control period (a 15 ms step)
+        q = np.asarray(q0, dtype=float)
+        y = project(self.M, arm.markers(q), on_behind="nan")[0].ravel()
+        y = np.where(np.isfinite(y), y, 0.0)
+        try:
+            self.step(q, np.zeros(arm.nv), y, np.zeros(6), y, np.zeros(6), np.zeros(6), 1e-3)
+        except (FloatingPointError, np.linalg.LinAlgError):
+            pass  # a warm-up only: the real steps report their own failures
+        self.int_err[:] = 0.0
+        self.damped_steps = 0
 
     def reset(self, q: ArrayLike | None = None) -> None:
         """Clear the integral (and, given ``q``, take K1 = kappa H(q) there)."""
@@ -133,7 +144,7 @@ class VisualTrackingController:
         nv = self.arm.nv
         out = self._out
         Rb = kin.R_world_base
-        Jw = Rb.T @ kin.J_knife[3:]
+        Jw = kin.Jw_base
         H = self.arm.H(q)
         C = self.arm.C(q, qd)
         G = self.arm.G(q)
@@ -141,13 +152,14 @@ class VisualTrackingController:
                                 kin._Jw_qd, kin.r_base, Rb, H, C, G, self.K1, self.K2, np.asarray(qd, float),
                                 g.lambda_, g.ki, g.ki_band, dt, g.sigma_min, g.damping, out)
         self.damped_steps += int(damped)
-        tau = out[0, :nv].copy()
-        if not np.all(np.isfinite(tau)):
+        o = out.copy()  # the step's rows; the outputs are views of this copy
+        tau = o[0, :nv]
+        if not np.isfinite(tau).all():
             raise FloatingPointError("visual tracking controller produced a non-finite torque")
         lim = self.arm.tau_limit
-        saturated = bool(np.any(np.abs(tau) > lim))
-        return ControlOutput(np.clip(tau, -lim, lim), out[1, :nv].copy(), out[2, :nv].copy(), out[3, :nv].copy(),
-                             out[4, :6].copy(), out[5, :6].copy(), bool(damped), float(cond), saturated)
+        saturated = bool((np.abs(tau) > lim).any())
+        return ControlOutput(np.minimum(np.maximum(tau, -lim), lim), o[1, :nv], o[2, :nv], o[3, :nv],
+                             o[4, :6], o[5, :6], bool(damped), float(cond), saturated)
 
     def step_ref(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
                  dt: float) -> ControlOutput:
@@ -303,5 +315,5 @@ class JointTracker:
         tau = self.arm.H(q) @ a + self.arm.C(q, qd) @ qd + self.arm.G(q)
         lim = self.arm.tau_limit
         z = np.zeros(6)
-        return ControlOutput(np.clip(tau, -lim, lim), qd_d, qdd_d, qd - qd_d, z, z, False, 1.0,
-                             bool(np.any(np.abs(tau) > lim)))
+        return ControlOutput(np.minimum(np.maximum(tau, -lim), lim), qd_d, qdd_d, qd - qd_d, z, z, False, 1.0,
+                             bool((np.abs(tau) > lim).any()))

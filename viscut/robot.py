@@ -24,6 +24,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from ._ctl_kernels import marker_kinematics
 from .geometry import cross, inv_T
 
 Array = NDArray[np.float64]
@@ -97,18 +98,23 @@ class Kinematics:
     R_world_base: Array | None = None
     _Jw_qd: Array | None = None
     _qd: Array | None = None
+    _Jw: Array | None = None  # base-aligned angular Jacobian (``Jw_base``)
 
     @property
     def Jdot_qd(self) -> Array | None:
         """(3, 3) Jdot qd of each marker (m/s^2), when velocities were given (computed on use)."""
         return None if self.dJ_knife is None else self.jdot_times(self._qd)
 
+    @property
+    def Jw_base(self) -> Array:
+        """(3, nv) the knife frame's angular Jacobian, base-aligned."""
+        return self.R_world_base.T @ self.J_knife[3:] if self._Jw is None else self._Jw
+
     def jdot_times(self, v: Array) -> Array:
         """Jdot_i(q, qd) v for the three markers (3, 3), world frame; needs ``qd`` given."""
         if self.dJ_knife is None:
             raise ValueError("kinematics was computed without joint velocities")
-        Jw = self.R_world_base.T @ self.J_knife[3:]
-        return marker_jdot_times(self.dJ_knife, self._Jw_qd, Jw @ v, self.r_base, v) @ self.R_world_base.T
+        return marker_jdot_times(self.dJ_knife, self._Jw_qd, self.Jw_base @ v, self.r_base, v) @ self.R_world_base.T
 
 
 class Arm:
@@ -170,11 +176,33 @@ class Arm:
 
     # -- kinematics (eq. 22) -------------------------------------------------------------
     def kinematics(self, q: Array, qd: Array | None = None) -> Kinematics:
-        """Knife pose, marker positions and Jacobians (and Jdot qd if ``qd`` is given)."""
+        """Knife pose, marker positions and Jacobians (and Jdot qd if ``qd`` is given).
+
+        Pinocchio's frame Jacobians, then eq. (22) for the three markers in one numba kernel
+        (``viscut._ctl_kernels.marker_kinematics``; numpy reference :meth:`_kinematics_ref`):
+        this runs at every control step."""
         m, d = self.model, self.data
         pin.computeJointJacobians(m, d, q)
         if qd is not None:
             pin.computeJointJacobiansTimeVariation(m, d, q, qd)
+        pin.updateFramePlacements(m, d)
+        oMk = d.oMf[self.knife_frame].homogeneous
+        Jk = pin.getFrameJacobian(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED)
+        nv = self.nv
+        T, X, r_base = np.empty((4, 4)), np.empty((3, 3)), np.empty((3, 3))
+        J, Jk_w = np.empty((3, 3, nv)), np.empty((6, nv))
+        marker_kinematics(self.T_world_base, oMk, Jk, self.markers_knife, T, X, J, Jk_w, r_base)
+        Rb = self._R_wb
+        if qd is None:
+            return Kinematics(T, X, J, Jk_w, r_base=r_base, R_world_base=Rb)
+        dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED).copy()
+        qd = np.asarray(qd, dtype=float)
+        return Kinematics(T, X, J, Jk_w, dJ, r_base, Rb, Jk[3:] @ qd, qd, Jk[3:])
+
+    def _kinematics_ref(self, q: Array) -> tuple[Array, Array, Array, Array, Array]:
+        """Numpy reference of :meth:`kinematics`'s eq. (22): (T, X, J, J_knife, r_base)."""
+        m, d = self.model, self.data
+        pin.computeJointJacobians(m, d, q)
         pin.updateFramePlacements(m, d)
         oMk = d.oMf[self.knife_frame]
         Jk = pin.getFrameJacobian(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED)
@@ -182,20 +210,9 @@ class Arm:
         T = self.T_world_base @ oMk.homogeneous
         r_base = self.markers_knife @ oMk.rotation.T  # offsets from X_R, base-aligned
         Jv, Jw = Jk[:3], Jk[3:]
-        # eq. (22): J_i = Rb (Jv - [r_i]x Jw), all three markers in one broadcast product
-        rx = r_base[:, :, None]
-        rJw = np.stack([rx[:, 1] * Jw[2] - rx[:, 2] * Jw[1], rx[:, 2] * Jw[0] - rx[:, 0] * Jw[2],
-                        rx[:, 0] * Jw[1] - rx[:, 1] * Jw[0]], axis=1)  # (3, 3, nv): [r_i]x Jw
-        J = Rb @ (Jv - rJw)
+        J = np.stack([Rb @ (Jv - np.cross(r, Jw.T).T) for r in r_base])
         X = T[:3, 3] + r_base @ Rb.T
-        Jk_w = np.empty((6, self.nv))
-        Jk_w[:3] = Rb @ Jv
-        Jk_w[3:] = Rb @ Jw
-        if qd is None:
-            return Kinematics(T, X, J, Jk_w, r_base=r_base, R_world_base=Rb)
-        dJ = pin.getFrameJacobianTimeVariation(m, d, self.knife_frame, pin.LOCAL_WORLD_ALIGNED).copy()
-        qd = np.asarray(qd, dtype=float)
-        return Kinematics(T, X, J, Jk_w, dJ, r_base, Rb, Jw @ qd, qd)
+        return T, X, J, np.vstack([Rb @ Jv, Rb @ Jw]), r_base
 
     def knife_pose(self, q: Array) -> Array:
         """T_world_knife at q."""
