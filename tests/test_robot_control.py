@@ -138,6 +138,23 @@ def test_singular_DJ_is_damped_and_reported(rig):
     assert not damped and np.allclose(inv, np.eye(6))
 
 
+def test_jacobi_singular_values_match_lapack():
+    """The control kernel's one-sided Jacobi singular values (issue #14) against
+    numpy.linalg.svd: random, ill-conditioned (down to 1e-14) and rank-deficient 6x6."""
+    from viscut._ctl_kernels import singular_values
+
+    rng = np.random.default_rng(11)
+    for k in range(300):
+        A = rng.normal(size=(6, 6))
+        if k % 3 == 0:
+            U, _, Vt = np.linalg.svd(A)
+            A = U @ np.diag(np.logspace(0, -rng.uniform(1, 14), 6)) @ Vt
+        if k % 5 == 0:
+            A[:, 2] = 2.0 * A[:, 1]
+        ref = np.linalg.svd(A, compute_uv=False)
+        np.testing.assert_allclose(singular_values(A), ref, rtol=0, atol=1e-14 * ref[0])
+
+
 def test_numba_controller_step_matches_the_numpy_reference(rig):
     """VisualTrackingController.step (the fused numba kernel) against step_ref (the equations in
     numpy) at random states, and a near-singular D J (the damped branch); the integral state

@@ -13,6 +13,54 @@ from numba import njit
 
 
 @njit(cache=True)
+def singular_values(A):  # pragma: no cover - jitted
+    """Singular values of a small square matrix, descending: one-sided Jacobi (Hestenes
+    1958) on the columns of a copy, sweeps until every pair is orthogonal to 1e-15 (a few
+    sweeps for 6x6). Accurate for small singular values too (relative to the column norms),
+    and without LAPACK's workspace allocation and call: the control step needs only these
+    (issue #14). Tested against ``numpy.linalg.svd``."""
+    n = A.shape[1]
+    m = A.shape[0]
+    U = A.copy()
+    for _ in range(30):
+        off = 0.0
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                alpha = 0.0
+                beta = 0.0
+                gamma = 0.0
+                for i in range(m):
+                    alpha += U[i, p] * U[i, p]
+                    beta += U[i, q] * U[i, q]
+                    gamma += U[i, p] * U[i, q]
+                if gamma == 0.0:
+                    continue
+                c = abs(gamma) / np.sqrt(alpha * beta)
+                if c > off:
+                    off = c
+                if c < 1e-15:
+                    continue
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = np.sign(zeta) / (abs(zeta) + np.sqrt(1.0 + zeta * zeta)) if zeta != 0.0 else 1.0
+                cs = 1.0 / np.sqrt(1.0 + t * t)
+                sn = cs * t
+                for i in range(m):
+                    up = U[i, p]
+                    uq = U[i, q]
+                    U[i, p] = cs * up - sn * uq
+                    U[i, q] = sn * up + cs * uq
+        if off < 1e-15:
+            break
+    sv = np.empty(n)
+    for j in range(n):
+        s = 0.0
+        for i in range(m):
+            s += U[i, j] * U[i, j]
+        sv[j] = np.sqrt(s)
+    return -np.sort(-sv)
+
+
+@njit(cache=True)
 def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H, C, G, K1, K2, qd,
              lam, ki, ki_band, dt, sigma_min, damping, out):  # pragma: no cover - jitted
     """Eq. (24)-(29) after forward kinematics. Updates ``int_err`` in place; writes
@@ -47,7 +95,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
                 for k in range(3):
                     s += D[i, a, k] * J[i, k, n]
                 DJ[2 * i + a, n] = s
-    sv = np.linalg.svd(DJ)[1]
+    sv = singular_values(DJ)
     cond = sv[0] / sv[-1] if sv[-1] > 0 else np.inf
     damped = sv[-1] < sigma_min * sv[0]
     if damped:
@@ -57,7 +105,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
             A[r, r] += mu2
         DJinv = np.ascontiguousarray(DJ.T @ np.linalg.inv(A))
     else:
-        DJinv = np.linalg.inv(DJ)
+        DJinv = np.ascontiguousarray(np.linalg.inv(DJ))
     dy = np.empty(6)
     yd_r = np.empty(6)
     ydd_r = np.empty(6)
