@@ -8,6 +8,12 @@ the deformation predictor driven by the knife pose from the encoders, the estima
 8-11), and online replanning (eq. 12-15). Per control period: the visual tracking controller
 (eq. 24-29) on the observer's marker estimate and the current plan.
 
+Once the markers are being tracked, detection looks only in windows around where they are
+predicted (``_detect_near``): a window reaches the tracker's gate plus a marker's diameter
+beyond the prediction, so it finds every blob the trackers could accept from the whole frame,
+with the same centroid; the whole frame is searched at the first frame, before the object's
+pose is known, and whenever a blob reaches a window's edge.
+
 Calibration (``calibration_mode``):
 
 * ``"given"``: the believed camera, object pose and knife mount are used as they are. The
@@ -28,8 +34,11 @@ Calibration (``calibration_mode``):
   3. While the knife is away, the object's pose in the camera T_cam_obj is estimated by PnP
      (:func:`~viscut.calib.estimate_object_pose`) from the feature markers, all rest frames
      stacked, against the model's positions of the markers (rest shape plus the predictor's
-     sag). It is then held: the object is fixed on its support, and during the cut its markers
-     move with a deformation the model predicts only approximately.
+     sag), then refined with the table prior (:func:`~viscut.calib.refine_pose_with_prior`;
+     later rest frames refine from the last refined pose: on the first 5, every 5th and the
+     last before the approach). It is then held: the object is fixed on its support, and
+     during the cut its markers move with a deformation the model predicts only
+     approximately.
   4. M_o = K T_cam_obj: the desired knife-marker images (eq. 13-15) are computed through what
      the camera saw, so errors of the camera-to-base transform cancel to first order; the
      camera estimate enters only the Jacobians (eq. 20-22) and the prediction between frames.
@@ -195,7 +204,6 @@ class ControllerSide:
         starts from it instead of a new PnP: the stacked PnP grows with every frame (issue
         #14) and is only the MAP's starting point."""
         uv = np.array(self._rest_uv)
-        start = None
         if self.c.table_sd is None or self._pose_camera is not self.camera:
             P = np.broadcast_to(self._pnp_points(), (len(uv),) + self.c.feat_rest.shape)
             try:
