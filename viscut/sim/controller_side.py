@@ -212,8 +212,9 @@ class ControllerSide:
             except CalibrationError:
                 return  # too few markers seen so far: keep the current estimate
             start = est.T_cam_obj
+            fresh = True
         else:
-            start = self.T_cam_obj
+            start, fresh = self.T_cam_obj, False
         if self.c.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
             # the markers' mean image positions over the rest frames, weighted as one frame: the
             # marker model's errors are systematic and do not average out over frames, so N
@@ -225,8 +226,9 @@ class ControllerSide:
                 est = refine_pose_with_prior(self.camera.K, self.camera.T_cam_world, self._pnp_points(), mean_uv,
                                              self.c.T_world_obj, (np.inf, np.inf, h, a, a, np.inf), start)
             except CalibrationError:
-                return
-            self._pose_camera = self.camera
+                if not fresh:
+                    return
+        self._pose_camera = self.camera
         self.object_estimate = est
         self.T_cam_obj = est.T_cam_obj
         self._update_projections()
@@ -268,13 +270,14 @@ class ControllerSide:
         positions.
 
         The object pose is estimated on each of the first 5 rest frames, then on every 5th,
-        and always on the last one before the approach (issue #14: one more frame in a mean
-        over many moves the pose by little, and the plan of the approach uses the last)."""
+        at once when the camera estimate changed (the calibration motion ended), and always on
+        the last one before the approach (issue #14: one more frame in a mean over many moves
+        the pose by little, and the plan of the approach uses the last)."""
         self._rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
         self._rest_vis.append(fvis.copy())
         n = len(self._rest_uv)
         last = t + 1.0 / self.c.vision_hz >= self.phases.t_approach
-        if self.online and (n <= 5 or n % 5 == 0 or last or self.object_estimate is None):
+        if self.online and (n <= 5 or n % 5 == 0 or last or self._pose_camera is not self.camera):
             self._estimate_object()
         uv = np.array(self._rest_uv)
         vis = np.array(self._rest_vis)
