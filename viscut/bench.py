@@ -151,8 +151,22 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
             found += int(vis.sum())
             total += len(vis)
             errs.extend(np.linalg.norm(uv[vis] - truth[c][vis], axis=1))
+    # the loop's steady state: windows around the predictions (here the truth), as the
+    # controller side's ``_detect_near`` makes them (the gate, a marker's diameter and 8 px)
+    allp = np.vstack([truth["red"], truth["green"]])
+    f = float(max(w.camera.K[0, 0], w.camera.K[1, 1]))
+    zr = w.camera.T_cam_world[2, :3] @ view.feature_centres.T + w.camera.T_cam_world[2, 3]
+    zk = w.camera.T_cam_world[2, :3] @ np.asarray(view.knife_markers).T + w.camera.T_cam_world[2, 3]
+    half = 15.0 + 2.0 * f * np.concatenate([view.feature_radius / zr, view.knife_radius / zk]) + 8.0
+    win = np.column_stack([allp - half[:, None], allp + half[:, None]])
+    wtimes = []
+    for img in imgs:
+        t0 = time.perf_counter()
+        detect(img, windows=win)
+        wtimes.append(time.perf_counter() - t0)
     e = np.asarray(errs)
     return {"ms_per_frame": float(np.median(times) * 1e3), "ms_per_frame_best": float(np.min(times) * 1e3),
+            "windowed_detect_ms": float(np.median(wtimes) * 1e3),
             "centroid_rms_px": float(np.sqrt(np.mean(e**2))), "centroid_max_px": float(e.max()),
             "found_fraction": found / total, "frames": frames, "noise_sigma": 5.0,
             "render_ms": render_ms, "render_with_noise_ms": render_noise_ms,
