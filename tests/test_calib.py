@@ -187,6 +187,10 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
     assert c["mode"] == "online" and c["excitation_s"] > 0  # the lab belief reprojects several px off
     assert c["camera_position_mm"] < 1.0 and c["camera_rotation_deg"] < 0.1 and abs(c["focal_pct"]) < 0.2
     assert given["calibration"]["camera_position_mm"] == pytest.approx(1.99, abs=0.01)  # the lab belief
+    # the predictor follows the feature markers from the frame the camera is calibrated on: the
+    # object's pose is re-estimated in the new camera at once (left standing for a few frames,
+    # the believed pose gave 0.26 mm RMS here; 0.15 mm with it)
+    assert on["estimate"]["feature_prediction_error_mm"]["rms"] <= 0.2
 
 
 def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
