@@ -24,6 +24,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from ._mesh_kernels import locate, tet_volumes6
+
 Array = NDArray[np.float64]
 IArray = NDArray[np.int64]
 
@@ -241,16 +243,15 @@ def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
     Each point is located in the deformed tetrahedron that contains it (or, outside the mesh
     or in a gap opened by a cut, the one it is least outside of: the largest smallest
     barycentric weight over all usable tetrahedra), and its barycentric weights there are
-    applied to the rest positions (numba kernel ``viscut._mesh_kernels.locate``). ``usable`` (t,) restricts the search to some
-    tetrahedra; inverted ones (negative deformed volume) are never used. Pass the intact
+    applied to the rest positions (numba kernel ``viscut._mesh_kernels.locate``). ``usable``
+    (t,) restricts the search to some tetrahedra; inverted ones (negative deformed volume) are
+    never used. Pass the intact
     tetrahedra after cuts (see ``DeformableObject.intact_tets``): a tetrahedron whose springs
     were severed is stretched across the gap, and mapping through it can move the point
     a whole tetrahedron in the material. Returns the material points ``(m, 3)`` and, per
     point, the most negative barycentric weight (>= 0 inside the mesh; < 0 says by how much
     the point lies outside, so callers can tell an extrapolation).
     """
-    from ._mesh_kernels import locate, tet_volumes6
-
     pts = np.ascontiguousarray(np.atleast_2d(np.asarray(points, dtype=float)))
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (m, 3), got {pts.shape}")

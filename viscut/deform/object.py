@@ -45,8 +45,9 @@ class Settling:
 
     When the object is already at its equilibrium without the knife and there is no knife or
     the blade is clear of it (:func:`~viscut.deform.knife.blade_clear_of`), the last result
-    is returned without a solve (``rounds = 0``). The cached result is tied to the model and the positions it
-    holds for: a new model (a new ratio, a cut) or positions set from outside make it stale.
+    is returned without a solve (``rounds = 0``). The cached result is tied to the model and
+    the positions it holds for: a new model (a new ratio, a cut) or positions set from
+    outside make it stale.
     """
 
     _free_result: tuple | None = None  # (model, last result) of a solve without contact
