@@ -362,3 +362,39 @@ def test_vectorised_pose_plan_matches_its_definition():
     for T, y in zip(got, Y):
         Tw = T_wo @ T
         assert np.allclose(y, cam.project(Xk @ Tw[:3, :3].T + Tw[:3, 3])[0].ravel(), atol=1e-9)
+
+
+def test_predictor_budget_caps_each_update_and_catches_up():
+    """planner.predictor_budget (issue #14): an update with the knife runs at most that many
+    L-BFGS iterations, the knife-free sag converges regardless, and with the knife held still
+    the capped predictor reaches the uncapped one's equilibrium within a few updates."""
+    from viscut.geometry import make_T
+    from viscut.predict import DeformationPredictor
+    from viscut.scenario import default_scenario
+    from viscut.sim import build_world
+
+    s = default_scenario()
+    w = build_world(s)
+    preds = {b: DeformationPredictor(w.mesh, s.object.stiffness, w.blade, 10.0, w.feat_embed, w.traj_embed,
+                                     ratio=1e-5, gravity=w.gravity_obj, budget=b) for b in (0, 2)}
+    its = {b: [] for b in preds}
+    for b, pr in preds.items():
+        orig = pr.obj.solver.solve
+
+        def solve(*a, _orig=orig, _b=b, **k):
+            r = _orig(*a, **k)
+            its[_b].append(r.iterations)
+            return r
+
+        pr.obj.solver.solve = solve
+        pr.obj.settle(None)
+    assert its[2][-1] > 2 and preds[2].obj.node_pos == pytest.approx(preds[0].obj.node_pos, abs=1e-12)
+    top = w.mesh.top_z
+    poses = [make_T(np.eye(3), [0.0, 0.0013, top - d]) for d in np.linspace(0.0005, 0.003, 6)]
+    for T in poses + [poses[-1]] * 12:  # pressing in, then held
+        for b, pr in preds.items():
+            pr.update(T, 0.0)
+    assert max(its[2][1:]) <= 2 and max(its[0][1:]) > 2
+    sink = top - preds[0].obj.node_pos[:, 2].min()
+    assert sink > 1e-3  # the knife pressed the surface down
+    np.testing.assert_allclose(preds[2].obj.node_pos, preds[0].obj.node_pos, atol=1e-3 * sink)

@@ -60,10 +60,12 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
   [knife.mount]              xyz, rpy: knife frame in the flange frame
   [estimator]                mode ("gradient"|"gradient_paper"|"rls"|"known"|"none"), gamma,
                              gamma_paper, B, theta0, forgetting
-  [planner]                  compensate_deformation (bool), predictor_iterations
+  [planner]                  compensate_deformation (bool), predictor_iterations,
+                             predictor_budget (L-BFGS iterations per frame, 0: no cap)
   [controller]               lambda (1/s), kappa, k2, ki, damping, max_blind (s),
                              max_saturated (s)
-  [rates]                    physics_hz, control_hz, vision_hz, object_hz, vision_latency (s)
+  [rates]                    physics_hz, control_hz, vision_hz, object_hz (Hz, >= 0.001),
+                             vision_latency (s)
   [noise]                    image_sigma (grey levels), pixel_sigma (px), dropout (0-1),
                              encoder_sigma (rad), blur (px)
   [calibration]              mode ("online"|"given"); how the controller's belief differs from

@@ -250,10 +250,17 @@ class EstimatorSpec(_Block):
 
 class PlannerSpec(_Block):
     """Desired trajectories (eq. 12-15). ``compensate_deformation = false`` plans on the
-    rest-shape path (the ablation that shows what the prediction is worth)."""
+    rest-shape path (the ablation that shows what the prediction is worth).
+
+    ``predictor_iterations``: 0 (default) solves the predictor to equilibrium at each frame;
+    k > 0 applies k steps of eq. (1) instead. ``predictor_budget``: with the equilibrium solve,
+    at most this many L-BFGS iterations per frame (issue #14: a real-time budget); a solve
+    cut short goes on from where it stopped at the next frame, warm-started. 0: solve to
+    the tolerance every frame."""
 
     compensate_deformation: bool = True
     predictor_iterations: Annotated[int, Field(ge=0)] = 0
+    predictor_budget: Annotated[int, Field(ge=0)] = 3
 
 
 class ControllerSpec(_Block):

@@ -156,7 +156,8 @@ class ControllerSide:
         self.estimate_ratio = e.mode in ("rls", "gradient", "gradient_paper") and not self.online
         self.pred = DeformationPredictor(c.mesh, c.stiffness, c.blade, c.fracture_strain,
                                          c.feat_embed, c.traj_embed, ratio=r0,
-                                         iterations=c.planner.predictor_iterations, gravity=c.gravity_obj)
+                                         iterations=c.planner.predictor_iterations, gravity=c.gravity_obj,
+                                         budget=c.planner.predictor_budget)
         self._U = self.pred.unit_displacement(self.ratio_nominal) if self.estimate_ratio else None
         self._rest_uv: list[Array] = []
         self._rest_vis: list[NDArray[np.bool_]] = []
