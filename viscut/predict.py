@@ -16,16 +16,19 @@ instead applies k iterations of eq. (1) per sample with theta_hat (the paper's o
 sample is k = 1); these lag behind a fast knife (FIELD-NOTES: the slowest mode needs ~245
 samples).
 
-Real-time budget (``budget``, the scenario's ``planner.predictor_budget``, default 3): each
-update with the knife gets at most that many L-BFGS iterations of the equilibrium solve, and
-one cut short goes on from where it stopped at the next frame. The solve is warm-started
-from the last state (and its extrapolation), so a few iterations per frame keep it within a
-frame of the equilibrium. Measured (feature prediction error / depth / path RMS, mm, solved to
-the tolerance every frame -> budget 3): default run 0.142 / 0.064 / 0.280 -> 0.145 / 0.063 /
-0.279; FEM sponge 0.446 / 0.235 / 0.474 -> 0.446 / 0.238 / 0.473; 0.5 px noise with dropouts
-0.128 / 0.450 / 0.601 -> 0.129 / 0.451 / 0.601; a sponge 10x stiffer and 5x denser 0.149 /
-0.072 / 0.194 -> 0.148 / 0.073 / 0.193. The predictor's time per frame fell from 5.8 ms to
-4.2 ms. The knife-free solves (the sag at rest) always converge.
+Real-time budget (``budget``, the scenario's ``planner.predictor_budget``, default 3): the
+first solve of each update with the knife gets at most that many L-BFGS iterations, and one
+cut short goes on from where it stopped at the next frame; it is warm-started from the last
+state (and its extrapolation), so a few iterations per frame keep it close to the
+equilibrium. The re-solves after the predictor's own cuts, and the knife-free solves (the sag
+at rest), always converge: a cut changes the model, and with those re-solves capped too the
+predictor fell behind after every cut (FEM sponge, seed 2: depth error 0.29 mm RMS against
+0.24 mm). Measured (feature prediction error / depth / path RMS, mm; no budget -> budget
+3): default run 0.142 / 0.064 / 0.280 -> 0.143 / 0.065 / 0.278; FEM sponge, seeds 0, 1, 2,
+depth 0.235, 0.184, 0.237 -> 0.235, 0.186, 0.229, path 0.474, 0.331, 0.466 -> 0.474, 0.332,
+0.460; 0.5 px marker noise with 5 % dropouts 0.128 / 0.450 / 0.601 -> 0.128 / 0.449 / 0.606;
+a sponge 10x stiffer and 5x denser 0.149 / 0.072 / 0.194 -> 0.148 / 0.071 / 0.193. The
+predictor's time per frame fell by about 30 % (8.6-8.9 -> 5.8-6.9 ms in one slow hour).
 """
 
 from __future__ import annotations
@@ -71,15 +74,11 @@ class DeformationPredictor:
         self._w = mesh.node_mass / mesh.node_mass.mean()
         self.k = float(k_nominal)
         # the controller's model: relative residual 1e-5 is far below what the camera resolves.
-        # ``budget`` > 0 caps the L-BFGS iterations of each update with the knife (a real-time
-        # budget; a solve cut short goes on from where it stopped at the next update); the
-        # knife-free solves (the sag at rest, the unit displacement) always converge
-        if budget < 0:
-            raise ValueError(f"predictor budget must be >= 0, got {budget}")
-        self.budget = int(budget)
-        solver = EquilibriumSolver(tol=solver_tol)
-        self._max_iter = solver.max_iter
-        self.obj = DeformableObject(mesh, base, blade, fracture_strain, solver)
+        # ``budget`` > 0 caps the L-BFGS iterations of the first solve of each update with the
+        # knife (a real-time budget, ``DeformableObject``); knife-free solves (the sag at rest,
+        # the unit displacement) and re-solves after a cut always converge
+        self.obj = DeformableObject(mesh, base, blade, fracture_strain, EquilibriumSolver(tol=solver_tol),
+                                    budget=budget)
         self.features = features
         self.trajectory = trajectory
         self.iterations = int(iterations)
@@ -138,12 +137,7 @@ class DeformationPredictor:
         """Advance the model to the knife pose (F_o) known from the encoders."""
         self.prev_pos = self.obj.node_pos.copy()
         if self.iterations == 0:
-            capped = T_obj_knife is not None and self.budget > 0
-            self.obj.solver.max_iter = self.budget if capped else self._max_iter
-            try:
-                self.obj.settle(None if T_obj_knife is None else np.asarray(T_obj_knife, float), time)
-            finally:
-                self.obj.solver.max_iter = self._max_iter
+            self.obj.settle(None if T_obj_knife is None else np.asarray(T_obj_knife, float), time)
             return
         th = self.theta() if theta is None else np.asarray(theta, float)
         pos = self.obj.node_pos

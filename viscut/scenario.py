@@ -254,9 +254,10 @@ class PlannerSpec(_Block):
 
     ``predictor_iterations``: 0 (default) solves the predictor to equilibrium at each frame;
     k > 0 applies k steps of eq. (1) instead. ``predictor_budget``: with the equilibrium solve,
-    at most this many L-BFGS iterations per frame (issue #14: a real-time budget); a solve
-    cut short goes on from where it stopped at the next frame, warm-started. 0: solve to
-    the tolerance every frame."""
+    at most this many L-BFGS iterations for the first solve of each frame with the knife
+    (issue #14: a real-time budget); a solve cut short goes on from where it stopped at the
+    next frame, warm-started; the re-solves after the predictor's cuts always converge. 0:
+    solve to the tolerance every frame."""
 
     compensate_deformation: bool = True
     predictor_iterations: Annotated[int, Field(ge=0)] = 0

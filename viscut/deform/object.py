@@ -99,7 +99,7 @@ class DeformableObject(Settling):
     """The object: an immutable-per-version :class:`SpringModel` and its node positions."""
 
     def __init__(self, mesh: TetMesh, model: SpringModel, blade: Blade, fracture_strain: float | ArrayLike,
-                 solver: EquilibriumSolver | None = None, max_rounds: int = 8):
+                 solver: EquilibriumSolver | None = None, max_rounds: int = 8, budget: int = 0):
         self.mesh = mesh
         self.model = model
         self.blade = blade
@@ -108,6 +108,13 @@ class DeformableObject(Settling):
                                 else np.asarray(fracture_strain, dtype=float))
         self.solver = solver or EquilibriumSolver()
         self.max_rounds = max_rounds
+        # L-BFGS iterations for the first solve of an update with the knife (0: to the
+        # tolerance; the controller's predictor sets a real-time budget). A solve cut short
+        # goes on from where it stopped at the next update; the re-solves after a cut always
+        # converge, since the next cut test needs the new model's equilibrium
+        if budget < 0:
+            raise ValueError(f"budget must be >= 0, got {budget}")
+        self.budget = int(budget)
         self.node_pos = model.node_rest.copy()
         self.cuts: list[CutEvent] = []
         self._tet_edges = tet_edge_ids(mesh)
@@ -123,7 +130,14 @@ class DeformableObject(Settling):
         guess = self._extrapolated(T_obj_knife)
         while True:
             rounds += 1
-            res = self.solver.solve(self.model, start, bv, guess if rounds == 1 else None)
+            if rounds == 1 and bv is not None and self.budget > 0:
+                full, self.solver.max_iter = self.solver.max_iter, self.budget
+                try:
+                    res = self.solver.solve(self.model, start, bv, guess)
+                finally:
+                    self.solver.max_iter = full
+            else:
+                res = self.solver.solve(self.model, start, bv, guess if rounds == 1 else None)
             start = res.pos
             self.node_pos = res.pos
             if bv is None:
