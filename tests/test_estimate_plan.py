@@ -398,3 +398,23 @@ def test_predictor_budget_caps_each_update_and_catches_up():
     sink = top - preds[0].obj.node_pos[:, 2].min()
     assert sink > 1e-3  # the knife pressed the surface down
     np.testing.assert_allclose(preds[2].obj.node_pos, preds[0].obj.node_pos, atol=1e-3 * sink)
+    # with cuts: the first solve of each update is capped, the re-solves after a cut are not
+    pr = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, 0.05, w.feat_embed, w.traj_embed,
+                              ratio=1e-5, gravity=w.gravity_obj, budget=2)
+    pr.obj.settle(None)
+    calls = []
+    orig = pr.obj.solver.solve
+
+    def counted(*a, **k):
+        r = orig(*a, **k)
+        calls.append(r.iterations)
+        return r
+
+    pr.obj.solver.solve = counted
+    for d in np.linspace(0.001, 0.012, 12):
+        n0, cuts0 = len(calls), len(pr.obj.cuts)
+        pr.update(make_T(np.eye(3), [0.0, 0.0013, top - d]), 0.0)
+        assert calls[n0] <= 2  # the update's first solve
+        if len(pr.obj.cuts) > cuts0:
+            assert len(calls) > n0 + 1  # a cut: solved again
+    assert len(pr.obj.cuts) > 0 and max(calls) > 2
