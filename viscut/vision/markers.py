@@ -236,7 +236,8 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
         for lab in range(1, n):
             x, y, w, h, area = (int(v) for v in stats[lab])  # in the labelled box
             if win is not None and not clipped:
-                clipped = _reaches_edge(x + ox, y + oy, x + ox + w, y + oy + h, win, Wimg, Himg, pad + 1)
+                clipped = _reaches_edge(x + ox, y + oy, x + ox + w, y + oy + h, (rx0, ry0, rx1, ry1),
+                                        Wimg, Himg, pad + 1)
             x0, y0 = max(x + ox - pad, rx0), max(y + oy - pad, ry0)
             x1, y1 = min(x + ox + w + pad, rx1), min(y + oy + h + pad, ry1)
             sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
@@ -272,15 +273,14 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
     return Detections(blobs, rejected, clipped)
 
 
-def _reaches_edge(x0: int, y0: int, x1: int, y1: int, win: NDArray[np.int64], W: int, H: int, margin: int) -> bool:
-    """Whether the box [x0, x1) x [y0, y1) comes within ``margin`` px of the inner edge of
-    every window containing it (an image border is not an edge: nothing lies beyond it)."""
-    for wx0, wy0, wx1, wy1 in win:
-        if x0 >= wx0 and y0 >= wy0 and x1 <= wx1 and y1 <= wy1:
-            if ((wx0 == 0 or x0 - wx0 >= margin) and (wy0 == 0 or y0 - wy0 >= margin)
-                    and (wx1 == W or wx1 - x1 >= margin) and (wy1 == H or wy1 - y1 >= margin)):
-                return False
-    return True
+def _reaches_edge(x0: int, y0: int, x1: int, y1: int, region: tuple[int, int, int, int], W: int, H: int,
+                  margin: int) -> bool:
+    """Whether the box [x0, x1) x [y0, y1), labelled inside ``region`` (one of the disjoint
+    merged windows), comes within ``margin`` px of the region's edge (an image border is not
+    an edge: nothing lies beyond it)."""
+    wx0, wy0, wx1, wy1 = region
+    return not ((wx0 == 0 or x0 - wx0 >= margin) and (wy0 == 0 or y0 - wy0 >= margin)
+                and (wx1 == W or wx1 - x1 >= margin) and (wy1 == H or wy1 - y1 >= margin))
 
 
 @dataclass
