@@ -416,6 +416,25 @@ def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
     np.testing.assert_allclose(pc._Ac, fresh._Ac, rtol=0, atol=1e-12 * np.abs(fresh._Ac).max())
 
 
+
+def test_twogrid_keeps_its_coarse_factor_over_small_cuts():
+    """Issue #14: a cut of fewer than ``refactor_fraction`` of the springs updates the coarse
+    matrix but keeps its factorisation; the solve still reaches the equilibrium a freshly
+    built preconditioner reaches; past the fraction, it is factorised again."""
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(5))
+    solver = EquilibriumSolver(tol=1e-9)
+    pos = solver.solve(mod, mesh.node_rest.copy()).pos
+    pc = solver.precond
+    assert pc.coarse_factorisations == 1
+    few = mod.without_springs(np.arange(0, int(0.005 * mod.n_springs)))  # 0.5 % of the springs
+    res = solver.solve(few, pos)
+    assert res.converged and pc.coarse_updates == 1 and pc.coarse_factorisations == 1
+    ref = EquilibriumSolver(tol=1e-9).solve(few, pos)
+    np.testing.assert_allclose(res.pos, ref.pos, atol=1e-9)
+    more = few.without_springs(np.arange(0, int(0.01 * mod.n_springs)))  # 1.5 % in all since the factor
+    assert solver.solve(more, res.pos).converged and pc.coarse_factorisations == 2
+
 def test_blade_pushes_surface_down_before_it_cuts():
     mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(1))
