@@ -155,6 +155,55 @@ def test_jacobi_singular_values_match_lapack():
         np.testing.assert_allclose(singular_values(A), ref, rtol=0, atol=1e-14 * ref[0])
 
 
+def test_gauss_jordan_inverse_matches_lapack():
+    """The control kernel's small-matrix inverse (issue #14) against numpy.linalg.inv: random,
+    ill-conditioned (to 1e-10) and permuted 6x6 (pivoting needed); a singular one is refused."""
+    from viscut._ctl_kernels import inverse
+
+    rng = np.random.default_rng(12)
+    out = np.empty((6, 6))
+    for k in range(200):
+        A = rng.normal(size=(6, 6))
+        if k % 4 == 0:
+            U, _, Vt = np.linalg.svd(A)
+            A = U @ np.diag(np.logspace(0, -rng.uniform(1, 10), 6)) @ Vt
+        if k % 4 == 1:
+            A = np.triu(A, 1)[rng.permutation(6)] + 1e-3 * np.eye(6)[rng.permutation(6)]
+        assert inverse(A, out)
+        ref = np.linalg.inv(A)
+        cond = np.linalg.cond(A)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-13 * cond * np.abs(ref).max())
+        np.testing.assert_allclose(out @ A, np.eye(6), rtol=0, atol=1e-12 * cond)
+    S = rng.normal(size=(6, 6))
+    S[3] = 0.0
+    assert not inverse(S, out)
+
+
+def test_observer_kernel_matches_the_numpy_reference(rig):
+    """The observer's per-step prediction (one numba kernel, issue #14) against the numpy
+    form of eq. (16), (20)-(22), with and without the per-marker offset."""
+    arm, cam = rig
+    rng = np.random.default_rng(13)
+    obs = MarkerObserver(arm, cam)
+    for k in range(10):
+        q, qd = _q(arm, rng), rng.normal(0, 0.5, 6)
+        kin = arm.kinematics(q, qd)
+        y, yd = obs._predict(q, qd, kin)
+        y_ref, yd_ref = obs._predict_ref(q, qd, kin)
+        np.testing.assert_allclose(y, y_ref, rtol=1e-14, atol=1e-10)
+        np.testing.assert_allclose(yd, yd_ref, rtol=1e-12, atol=1e-9)
+        obs.offset[:] = rng.normal(0, 3.0, (3, 2))
+        ye, yde = obs.estimate(q, qd, kin)
+        np.testing.assert_allclose(ye, (y_ref + obs.offset).ravel(), rtol=1e-14, atol=1e-10)
+        np.testing.assert_allclose(yde, yd_ref.ravel(), rtol=1e-12, atol=1e-9)
+    # a camera looking away: the kernel refuses and the observer names the markers
+    from viscut.camera import Camera, PointsBehindCamera
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    away = MarkerObserver(arm, Camera(cam.K, cam.T_world_cam @ flip, cam.width, cam.height))
+    with pytest.raises(PointsBehindCamera):
+        away.estimate(q, qd, kin)
+
+
 def test_numba_controller_step_matches_the_numpy_reference(rig):
     """VisualTrackingController.step (the fused numba kernel) against step_ref (the equations in
     numpy) at random states, and a near-singular D J (the damped branch); the integral state

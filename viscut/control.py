@@ -41,10 +41,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from .camera import Camera, interaction_matrix, project
-from ._ctl_kernels import vtc_core
+from ._ctl_kernels import observe, vtc_core
 from .robot import Arm, Kinematics
 
 Array = NDArray[np.float64]
@@ -97,7 +98,7 @@ class VisualTrackingController:
         self.K2 = gains.k2 * np.eye(6)
         self.int_err = np.zeros(6)
         self.damped_steps = 0
-        self._out = np.empty((6, max(arm.nv, 6)))  # the kernel's output rows (see ``step``)
+        self._out = np.empty((7, max(arm.nv, 6)))  # the kernel's output rows (see ``step``)
         # one step now, its state discarded: the numba kernel is compiled or loaded from the
         # cache here, not inside the first control period (a 15 ms step)
         q = np.asarray(q0, dtype=float)
@@ -141,25 +142,26 @@ class VisualTrackingController:
         g = self.gains
         if kin is None:
             kin = self.arm.kinematics(q, qd)
-        nv = self.arm.nv
+        arm = self.arm
+        nv = arm.nv
         out = self._out
-        Rb = kin.R_world_base
-        Jw = kin.Jw_base
-        H = self.arm.H(q)
-        C = self.arm.C(q, qd)
-        G = self.arm.G(q)
-        damped, cond = vtc_core(self.M, y, yd, y_d, yd_d, ydd_d, self.int_err, kin.X, kin.J, kin.dJ_knife, Jw,
-                                kin._Jw_qd, kin.r_base, Rb, H, C, G, self.K1, self.K2, np.asarray(qd, float),
-                                g.lambda_, g.ki, g.ki_band, dt, g.sigma_min, g.damping, out)
+        qd = np.asarray(qd, float)
+        # eq. (23)'s terms straight from Pinocchio's buffers (the kernel reads them at once):
+        # H's upper triangle (crba), C, G
+        m, d = arm.model, arm.data
+        H = pin.crba(m, d, q)
+        C = pin.computeCoriolisMatrix(m, d, q, qd)
+        G = pin.computeGeneralizedGravity(m, d, q)
+        damped, cond, finite, saturated = vtc_core(
+            self.M, y, yd, y_d, yd_d, ydd_d, self.int_err, kin.X, kin.J, kin.dJ_knife, kin.Jw_base, kin._Jw_qd,
+            kin.r_base, kin.R_world_base, H, C, G, self.K1, self.K2, qd, g.lambda_, g.ki, g.ki_band, dt,
+            g.sigma_min, g.damping, arm.tau_limit, out)
+        if not finite:
+            raise FloatingPointError("visual tracking controller produced a non-finite torque")
         self.damped_steps += int(damped)
         o = out.copy()  # the step's rows; the outputs are views of this copy
-        tau = o[0, :nv]
-        if not np.isfinite(tau).all():
-            raise FloatingPointError("visual tracking controller produced a non-finite torque")
-        lim = self.arm.tau_limit
-        saturated = bool((np.abs(tau) > lim).any())
-        return ControlOutput(np.minimum(np.maximum(tau, -lim), lim), o[1, :nv], o[2, :nv], o[3, :nv],
-                             o[4, :6], o[5, :6], bool(damped), float(cond), saturated)
+        return ControlOutput(o[6, :nv], o[1, :nv], o[2, :nv], o[3, :nv], o[4, :6], o[5, :6], bool(damped),
+                             float(cond), bool(saturated))
 
     def step_ref(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
                  dt: float) -> ControlOutput:
@@ -200,6 +202,9 @@ class VisualTrackingController:
         lim = self.arm.tau_limit
         saturated = bool(np.any(np.abs(tau) > lim))
         return ControlOutput(np.clip(tau, -lim, lim), qd_r, qdd_r, S_q, S_y, dy, damped, cond, saturated)
+
+
+_NO_OFFSET = np.zeros((3, 2))  # the observer kernel's offset for a bare prediction
 
 
 @dataclass
@@ -251,8 +256,17 @@ class MarkerObserver:
         self.offset[:] = 0.0
 
     def _predict(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
-        """Eq. (16) and (20)-(22): y = m12 X / m3 X and yd = D J qd / z, with D v written out
-        as m12 v - y (m3 v) (a few small products: this runs at every control step)."""
+        """Eq. (16) and (20)-(22): y = m12 X / m3 X and yd = D J qd / z, (3, 2) each, in one
+        numba kernel (``viscut._ctl_kernels.observe``; this runs at every control step, issue
+        #14); :meth:`_predict_ref` is the numpy reference."""
+        kin = self.arm.kinematics(q) if kin is None else kin
+        out = np.empty((2, 6))
+        if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), _NO_OFFSET, out[0], out[1]):
+            project(self.M, kin.X)  # raises PointsBehindCamera, naming the markers
+        return out[0].reshape(3, 2), out[1].reshape(3, 2)
+
+    def _predict_ref(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
+        """Numpy reference of :meth:`_predict`: D v written out as m12 v - y (m3 v)."""
         kin = self.arm.kinematics(q) if kin is None else kin
         M = self.M
         Xh = kin.X @ M[:, :3].T + M[:, 3]
@@ -289,9 +303,12 @@ class MarkerObserver:
 
     def estimate(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
         """(6,) y and (6,) yd for the controller now (``kin``: the kinematics at q if known)."""
-        if self.mode == "predict":
-            y, yd = self._predict(q, qd, kin)
-            return (y + self.offset).ravel(), yd.ravel()
+        if self.mode == "predict":  # eq. (16), (20)-(22) plus the offset, one kernel call
+            kin = self.arm.kinematics(q) if kin is None else kin
+            out = np.empty((2, 6))
+            if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), self.offset, out[0], out[1]):
+                project(self.M, kin.X)  # raises PointsBehindCamera, naming the markers
+            return out[0], out[1]
         if self._last_y is None:
             y, yd = self._predict(q, qd)
             return y.ravel(), yd.ravel()
