@@ -214,6 +214,53 @@ def test_contact_energy_gradient_matches_finite_difference():
         assert fd == pytest.approx(g[i, d], rel=1e-4, abs=1e-7)
 
 
+def test_blade_wrench_kernels_match_the_numpy_reference_and_the_energy():
+    """The contact's wrench on the blade (numba kernels, issue #14) against the numpy
+    reference, and its force against Newton's third law from the energy: the object's force
+    on the blade is the sum over nodes of the gradient of the contact's share of the energy
+    (the straight springs' gradients sum to zero)."""
+    from viscut.deform.knife import _blade_wrench_ref, blade_wrench
+
+    rng = np.random.default_rng(9)
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, rng)
+    blade = Blade(0.04, 0.05, contact_radius=0.004)
+    seen_nodes = 0
+    for k in range(12):
+        T = make_T(rot_rpy(*rng.normal(0, 0.1, 3)),
+                   [rng.uniform(0.01, 0.07), rng.uniform(-0.01, 0.01), mesh.top_z - rng.uniform(0.0, 0.01)])
+        bv = blade_vector(T, blade)
+        pos = mesh.node_rest + rng.normal(0, 5e-4, mesh.node_rest.shape)
+        c = contact(mod, pos, bv)
+        assert len(c.springs) > 0
+        F = _routed_forces(mod, pos, bv, c)
+        f_ref, t_ref = _blade_wrench_ref(pos, bv, c.points, F)
+        f, t = blade_wrench(pos, bv, c.points, F)
+        scale = np.abs(f_ref).max() + 1e-12
+        np.testing.assert_allclose(f, f_ref, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(c.force, f, rtol=0, atol=1e-12 * scale)
+        g_with = energy_grad(mod, pos, bv)[1]
+        g_without = energy_grad(mod, pos)[1]
+        np.testing.assert_allclose(c.force, (g_with - g_without).sum(axis=0), rtol=1e-9, atol=1e-9 * scale)
+        # the node penalty is exercised: nodes within the contact radius of the quad
+        loc = (pos - T[:3, 3]) @ T[:3, :3]
+        da = loc[:, 0] - np.clip(loc[:, 0], -blade.length, 0.0)
+        dc = loc[:, 2] - np.clip(loc[:, 2], 0.0, blade.height)
+        seen_nodes += int(np.sum(np.sqrt(da**2 + loc[:, 1]**2 + dc**2) < blade.contact_radius))
+    assert seen_nodes > 10
+
+
+def _routed_forces(mod, pos, bv, c):
+    """The routed springs' forces on the blade, from the kernel's full output."""
+    from viscut.deform import _kernels
+
+    s = mod.n_springs
+    strain, pts, frc = np.empty(s), np.zeros((s, 3)), np.zeros((s, 3))
+    _kernels.blade_contact(pos, mod.spring_nodes, mod.spring_rest_len, mod.spring_stiffness, bv, strain, pts, frc)
+    return frc[c.springs]
+
+
 def test_contact_energy_is_smooth_where_routed_springs_slip_off_an_edge():
     # springs whose crossing point is within the contact radius of a blade edge are partly
     # engaged; the energy gradient there must match finite differences (no kink), and along a
@@ -414,6 +461,16 @@ def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
     fresh = TwoGrid()
     fresh.build(mod, solver._prox)
     np.testing.assert_allclose(pc._Ac, fresh._Ac, rtol=0, atol=1e-12 * np.abs(fresh._Ac).max())
+    # the smoother's adjacency, carried over the cuts (issue #14), is the one a rebuild makes
+    for name in ("_adj_spring", "_adj_other", "_adj_first", "_adj_ptr", "_adj_mid"):
+        assert np.array_equal(getattr(pc, name), getattr(fresh, name)), name
+    # and so is the operator: the same preconditioned vector at the current state
+    bv = blade_vector(make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.004]), Blade(0.06, 0.06))
+    for p_ in (pc, fresh):
+        p_.update(mod, pos, bv, solver._prox)
+    r = np.random.default_rng(1).normal(size=pos.shape)
+    r[mod.node_fixed] = 0.0
+    np.testing.assert_allclose(pc.apply(r), fresh.apply(r), rtol=1e-9, atol=1e-12)
 
 
 

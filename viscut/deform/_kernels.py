@@ -365,27 +365,84 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
     """For every spring: its routed strain (l/L - 1 with the engagement-blended length of
     ``_routed_spring``, or NaN if the blade does not engage it), the wrap point (object frame)
     and the force it puts on the blade (object frame, N): minus the spring's forces on its two
-    nodes, f (dl/dx_i + dl/dx_j)."""
+    nodes, f (dl/dx_i + dl/dx_j). Returns how many springs the blade engages.
+
+    Only the engaged springs' rows of ``out_point`` and ``out_force`` are written. The
+    blade-local coordinates of every node are computed once, as in ``energy_grad``."""
     gi = np.empty(3)
     gj = np.empty(3)
     e = np.empty(3)
-    li = np.empty(3)
-    lj = np.empty(3)
+    loc = np.empty((pos.shape[0], 3))
+    for i in range(pos.shape[0]):
+        a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+        loc[i, 0] = a
+        loc[i, 1] = b
+        loc[i, 2] = c
+    n_hit = 0
     for s in range(springs.shape[0]):
         i = springs[s, 0]
         j = springs[s, 1]
-        li[0], li[1], li[2] = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
-        lj[0], lj[1], lj[2] = _to_local(blade, pos[j, 0], pos[j, 1], pos[j, 2])
         hit = False
-        if (li[1] >= 0.0) != (lj[1] >= 0.0):
-            hit, phi, l, f = _routed_spring(blade, pos, i, j, li, lj, stiff[s], rest_len[s], gi, gj, e)
+        if (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0):
+            hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], stiff[s], rest_len[s], gi, gj, e)
         if not hit:
             out_strain[s] = np.nan
             continue
+        n_hit += 1
         out_strain[s] = l / rest_len[s] - 1.0
         for d in range(3):
             out_point[s, d] = e[d]
             out_force[s, d] = f * (gi[d] + gj[d])
+    return n_hit
+
+
+@njit(cache=True)
+def node_contact(pos, blade, out_point, out_force):  # pragma: no cover
+    """The nodes nearer the blade quad than the contact radius (the penalty of
+    ``energy_grad``): for each, the nearest point of the quad (object frame) and the force
+    the node puts on the blade, -kc (r0 - dist) n (object frame, N), into the first rows of
+    ``out_point``, ``out_force`` (n, 3). Returns how many. Reference:
+    ``viscut.deform.knife._node_contact_ref``."""
+    r0 = blade[14]
+    kc = blade[15]
+    m = 0
+    for i in range(pos.shape[0]):
+        a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+        dist, na, nb, nc = _blade_distance(blade, a, b, c)
+        if not dist < r0:
+            continue
+        ca = min(0.0, max(-blade[12], a))
+        cc = min(blade[13], max(0.0, c))
+        fm = -kc * (r0 - dist)
+        for d in range(3):
+            # local -> object frame: x = R q + p, R row-major in blade[0:9]
+            out_point[m, d] = blade[3 * d] * ca + blade[3 * d + 2] * cc + blade[9 + d]
+            out_force[m, d] = fm * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)
+        m += 1
+    return m
+
+
+@njit(cache=True)
+def wrench_sum(points, forces, npts, nfrc, n_node, origin, out):  # pragma: no cover
+    """out[:3] = total force, out[3:] = total torque about ``origin`` of every row of
+    (points, forces) and the first ``n_node`` rows of (npts, nfrc)."""
+    for d in range(6):
+        out[d] = 0.0
+    nr = points.shape[0]
+    for k in range(nr + n_node):
+        if k < nr:
+            px, py, pz = points[k, 0] - origin[0], points[k, 1] - origin[1], points[k, 2] - origin[2]
+            fx, fy, fz = forces[k, 0], forces[k, 1], forces[k, 2]
+        else:
+            s = k - nr
+            px, py, pz = npts[s, 0] - origin[0], npts[s, 1] - origin[1], npts[s, 2] - origin[2]
+            fx, fy, fz = nfrc[s, 0], nfrc[s, 1], nfrc[s, 2]
+        out[0] += fx
+        out[1] += fy
+        out[2] += fz
+        out[3] += py * fz - pz * fy
+        out[4] += pz * fx - px * fz
+        out[5] += px * fy - py * fx
 
 
 # --- L-BFGS helpers (ring buffers of (history, m, 3) pairs) --------------------------------

@@ -93,8 +93,8 @@ def contact(model: SpringModel, pos: Array, blade_vec: Array) -> Contact:
     """The springs the blade bears on, their strain, and the wrench on the blade."""
     s = model.n_springs
     strain = np.empty(s)
-    pts = np.zeros((s, 3))
-    frc = np.zeros((s, 3))
+    pts = np.empty((s, 3))  # the kernel writes only the engaged springs' rows
+    frc = np.empty((s, 3))
     _kernels.blade_contact(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
                            blade_vec, strain, pts, frc)
     hit = np.flatnonzero(~np.isnan(strain))
@@ -105,15 +105,30 @@ def contact(model: SpringModel, pos: Array, blade_vec: Array) -> Contact:
 def blade_wrench(pos: Array, blade_vec: Array, points: Array, forces: Array) -> tuple[Array, Array]:
     """Total force (3,) and torque about X_R (3,) on the blade (F_o) from the routed springs
     or edges (``points``, ``forces``: (c, 3)) and the nodes pressed against its faces (the
-    kernels' penalty)."""
-    npts, nfrc = _node_contact(pos, blade_vec)
+    kernels' penalty). Numba kernels (``_kernels.node_contact``, ``_kernels.wrench_sum``;
+    issue #14: this runs after every equilibrium solve of the plant and of the predictor);
+    :func:`_blade_wrench_ref` is the numpy reference."""
+    n = len(pos)
+    npts = np.empty((n, 3))
+    nfrc = np.empty((n, 3))
+    m = _kernels.node_contact(pos, blade_vec, npts, nfrc)
+    out = np.empty(6)
+    _kernels.wrench_sum(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(forces, dtype=float),
+                        npts, nfrc, m, blade_vec[9:12], out)
+    return out[:3], out[3:]
+
+
+def _blade_wrench_ref(pos: Array, blade_vec: Array, points: Array, forces: Array) -> tuple[Array, Array]:
+    """Numpy reference of :func:`blade_wrench`."""
+    npts, nfrc = _node_contact_ref(pos, blade_vec)
     pts_all = np.concatenate([points, npts])
     frc_all = np.concatenate([forces, nfrc])
     return frc_all.sum(axis=0), np.cross(pts_all - blade_vec[9:12], frc_all).sum(axis=0)
 
 
-def _node_contact(pos: Array, blade_vec: Array) -> tuple[Array, Array]:
-    """Contact points on the blade (F_o) and forces on it from nodes within the radius."""
+def _node_contact_ref(pos: Array, blade_vec: Array) -> tuple[Array, Array]:
+    """Contact points on the blade (F_o) and forces on it from nodes within the radius
+    (numpy reference of ``_kernels.node_contact``)."""
     R = blade_vec[:9].reshape(3, 3)
     p = blade_vec[9:12]
     L, H, r0, kc = blade_vec[12:16]

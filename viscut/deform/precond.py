@@ -185,36 +185,39 @@ class TwoGrid:
         n = model.n_nodes
         free = model.node_free
         self._free_nodes = np.flatnonzero(free).astype(np.int64)
-        ends = model.spring_nodes
         s = model.n_springs
-        # adjacency of the spring graph, each node's entries sorted by neighbour; adj_mid[i]
-        # is the first entry with a neighbour after i (the "upper" part of a sweep)
-        node = np.concatenate([ends[:, 0], ends[:, 1]])
-        other = np.concatenate([ends[:, 1], ends[:, 0]])
-        order = np.lexsort((other, node))
-        self._adj_spring = np.concatenate([np.arange(s), np.arange(s)])[order].astype(np.int64)
-        self._adj_other = other[order].astype(np.int64)
-        self._adj_first = np.concatenate([np.ones(s, np.bool_), np.zeros(s, np.bool_)])[order]
-        self._adj_ptr = np.searchsorted(node[order], np.arange(n + 1)).astype(np.int64)
-        key = node[order] * (n + 1) + self._adj_other
-        self._adj_mid = np.searchsorted(key, np.arange(n) * (n + 1) + np.arange(n) + 0.5).astype(np.int64)
-        self._B = np.empty((s, 6))
-        self._W = np.empty((s, 9))
-        self._wslot = np.empty(s, np.int8)
-        self._AB = np.empty((2 * s, 6))
-        self._AW = np.empty(2 * s, np.int8)
-        self._D = np.zeros((n, 6))
-        self._Dinv = np.zeros((n, 9))
-        self._extra = np.zeros((n, 6))
-
         incremental = (
             previous is not None and self._rest_key == (id(previous), previous.version)
             and previous.n_nodes == n and np.array_equal(previous.node_fixed, model.node_fixed)
             and previous.node_rest is not None and np.array_equal(previous.node_rest, model.node_rest)
         )
         if incremental:
-            gone = np.flatnonzero(~np.isin(previous.spring_id, model.spring_id, assume_unique=True))
-            incremental = len(previous.spring_id) - len(gone) == s
+            keep = np.isin(previous.spring_id, model.spring_id, assume_unique=True)
+            gone = np.flatnonzero(~keep)
+            # springs removed, the others in their order (``SpringModel.without_springs``)
+            incremental = (len(previous.spring_id) - len(gone) == s
+                           and np.array_equal(previous.spring_id[keep], model.spring_id))
+        if incremental:
+            self._drop_adjacency(keep)
+        else:
+            self._build_adjacency(model)
+        # per-spring and per-entry buffers: kept over a cut (it only removes springs); the
+        # kernels read the first s (springs) / 2 s (entries) rows
+        if not incremental or len(self._Bbuf) < s:
+            self._Bbuf = np.empty((s, 6))
+            self._Wbuf = np.empty((s, 9))
+            self._wslotbuf = np.empty(s, np.int8)
+            self._ABbuf = np.empty((2 * s, 6))
+            self._AWbuf = np.empty(2 * s, np.int8)
+            self._D = np.zeros((n, 6))
+            self._Dinv = np.zeros((n, 9))
+            self._extra = np.zeros((n, 6))
+        self._B = self._Bbuf[:s]
+        self._W = self._Wbuf[:s]
+        self._wslot = self._wslotbuf[:s]
+        self._AB = self._ABbuf[:2 * s]
+        self._AW = self._AWbuf[:2 * s]
+
         if incremental:
             _mg.coarse_add_springs(self._Ac, gone, previous.spring_nodes, _rest_blocks(previous, gone, self.eps),
                                    self._cid, self._cw, -1.0)
@@ -239,6 +242,36 @@ class TwoGrid:
         self._rest_key = (id(model), model.version)
         if refactor:
             self._factor_coarse()
+
+    def _build_adjacency(self, model: SpringModel) -> None:
+        """Adjacency of the spring graph, each node's entries sorted by neighbour; adj_mid[i]
+        is the first entry with a neighbour after i (the "upper" part of a sweep)."""
+        n = model.n_nodes
+        ends = model.spring_nodes
+        s = model.n_springs
+        node = np.concatenate([ends[:, 0], ends[:, 1]])
+        other = np.concatenate([ends[:, 1], ends[:, 0]])
+        order = np.lexsort((other, node))
+        self._adj_spring = np.concatenate([np.arange(s), np.arange(s)])[order].astype(np.int64)
+        self._adj_other = other[order].astype(np.int64)
+        self._adj_first = np.concatenate([np.ones(s, np.bool_), np.zeros(s, np.bool_)])[order]
+        self._adj_ptr = np.searchsorted(node[order], np.arange(n + 1)).astype(np.int64)
+        key = node[order] * (n + 1) + self._adj_other
+        self._adj_mid = np.searchsorted(key, np.arange(n) * (n + 1) + np.arange(n) + 0.5).astype(np.int64)
+
+    def _drop_adjacency(self, keep: NDArray[np.bool_]) -> None:
+        """The adjacency after a cut, from the previous one (issue #14: the lexsort of a
+        rebuild took about 1 ms per cut): the entries of the springs kept (``keep``, per
+        spring of the previous model), springs renumbered, pointers moved back by the entries
+        dropped before them. The same arrays as a rebuild (tested)."""
+        entry = keep[self._adj_spring]
+        new_id = np.cumsum(keep) - 1
+        kept_before = np.concatenate([[0], np.cumsum(entry)])
+        self._adj_spring = new_id[self._adj_spring[entry]]
+        self._adj_other = self._adj_other[entry]
+        self._adj_first = self._adj_first[entry]
+        self._adj_ptr = kept_before[self._adj_ptr]
+        self._adj_mid = kept_before[self._adj_mid]
 
     def _factor_coarse(self) -> None:
         self._stale = 0
