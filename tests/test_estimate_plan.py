@@ -234,6 +234,12 @@ def test_cardinal_spline_matches_scipy_and_is_c1():
             assert np.allclose(many[nu][:-2], ref(ts, nu), atol=1e-9, rtol=1e-9)
         assert np.allclose(many[0][-2], P[0]) and np.allclose(many[0][-1], P[-1])
         assert not np.any(many[1][-2:]) and not np.any(many[2][-2:])
+        # the numba kernel against its numpy reference, to the bit (knots included, where
+        # the segment search decides), clamped and extrapolated
+        tk = np.concatenate([tx, t])
+        for sp_ in (sp, CardinalSpline(t, P, c, clamp=False)):
+            for a_, b_ in zip(sp_.eval3_many(tk), sp_._eval3_many_ref(tk)):
+                assert np.array_equal(a_, b_)
         assert np.allclose(sp(t), P, atol=1e-14)
         eps = 1e-9
         for tk in t[1:-1]:

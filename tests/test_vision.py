@@ -257,25 +257,31 @@ def test_windowed_detection_equals_whole_frame_and_flags_a_cut_blob():
     cut[0, 0] = truth[0, 0] - 1.0  # the window's left edge through the first knife marker
     only = detect(img, windows=cut[:1])
     assert only.clipped
-    # the sub-pixel centroid: numba kernel against the numpy reference, blob by blob
+    # colour, shape and sub-pixel centroid of every blob: the numba kernel against the
+    # OpenCV/numpy reference (masks by cv2.dilate/erode, cv2.moments, the numpy centroid)
     seen = []
-    real = mk._refine
+    real = mk.blob_features
 
-    def both(im, sub, x0, y0):
-        a, b = real(im, sub, x0, y0), mk._refine_ref(im, sub, x0, y0)
-        seen.append((a, b))
-        return a
+    def both(im, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out):
+        real(im, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out)
+        seen.append((out.copy(), mk._blob_features_ref(im, cls, lab, stats, ox, oy, (rx0, ry0, rx1, ry1),
+                                                       ncol, pad, refine)))
 
-    mk._refine = both
+    mk.blob_features = both
     try:
         detect(img)
+        detect(img, windows=win)
+        edge = img.copy()
+        cv2.circle(edge, (2, 240), 6, (30, 20, 210), -1)  # a blob cut by the image border
+        detect(edge)
     finally:
-        mk._refine = real
-    assert len(seen) >= 10
-    for a, b in seen:
-        assert (a is None) == (b is None)
-        if a is not None:
-            assert np.allclose(a, b, atol=1e-9)
+        mk.blob_features = real
+    got = np.vstack([a for a, _ in seen])
+    ref = np.vstack([b for _, b in seen])
+    assert len(got) >= 12 and got[:, 3].sum() >= 10
+    np.testing.assert_array_equal(got[:, [0, 3]], ref[:, [0, 3]])  # colour, refined
+    np.testing.assert_allclose(got[:, 1:3], ref[:, 1:3], rtol=1e-12)  # elongation, fill
+    np.testing.assert_allclose(got[:, 4:], ref[:, 4:], rtol=0, atol=1e-9)  # centroid (px)
 
 
 def test_triangle_rasteriser_tiles_like_opencv():

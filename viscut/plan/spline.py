@@ -8,6 +8,7 @@ time).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 Array = NDArray[np.float64]
@@ -72,7 +73,17 @@ class CardinalSpline:
 
     def eval3_many(self, t: ArrayLike) -> tuple[Array, Array, Array]:
         """Value, first and second derivative at many times (n,) at once: (n, d) each, the
-        values of :meth:`eval3` (one segment search for all three; the power-basis form)."""
+        values of :meth:`eval3` (one segment search for all three; the power-basis form). One
+        numba kernel (issue #14: the planner tabulates nested blends of these at every
+        frame); :meth:`_eval3_many_ref` is the numpy reference, to the bit."""
+        ts = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
+        d = self.values.shape[1]
+        out = np.empty((3, len(ts), d))
+        _eval3_kernel(self.knots, self._h, self._c, ts, self.clamp, out)
+        return out[0], out[1], out[2]
+
+    def _eval3_many_ref(self, t: ArrayLike) -> tuple[Array, Array, Array]:
+        """Numpy reference of :meth:`eval3_many`."""
         ts = np.asarray(t, dtype=float).reshape(-1)
         k = self.knots
         tc = np.clip(ts, k[0], k[-1]) if self.clamp else ts
@@ -120,3 +131,40 @@ class CardinalSpline:
             outside = (np.asarray(t, dtype=float).reshape(-1) < k[0]) | (np.asarray(t, dtype=float).reshape(-1) > k[-1])
             out[outside] = 0.0
         return out[0] if scalar else out
+
+
+@njit(cache=True)
+def _eval3_kernel(knots, hs, coef, ts, clamp, out):  # pragma: no cover - jitted
+    """out[0], out[1], out[2] (n, d): value, first and second derivative of the power-basis
+    segments ``coef`` (4, k-1, d) at times ts (n,); the same operations, in the same order,
+    as :meth:`CardinalSpline._eval3_many_ref`."""
+    k = knots.shape[0]
+    d = coef.shape[2]
+    lo = knots[0]
+    hi = knots[k - 1]
+    for n in range(ts.shape[0]):
+        t = ts[n]
+        tc = min(max(t, lo), hi) if clamp else t
+        # searchsorted(side="right") - 1, clipped to a segment
+        a_, b_ = 0, k
+        while a_ < b_:
+            m = (a_ + b_) // 2
+            if knots[m] <= tc:
+                a_ = m + 1
+            else:
+                b_ = m
+        i = min(max(a_ - 1, 0), k - 2)
+        h = hs[i]
+        s = (tc - knots[i]) / h
+        outside = clamp and (t < lo or t > hi)
+        for j in range(d):
+            a = coef[0, i, j]
+            b = coef[1, i, j]
+            c = coef[2, i, j]
+            out[0, n, j] = ((a * s + b) * s + c) * s + coef[3, i, j]
+            if outside:
+                out[1, n, j] = 0.0
+                out[2, n, j] = 0.0
+            else:
+                out[1, n, j] = ((3 * a * s + 2 * b) * s + c) / h
+                out[2, n, j] = (6 * a * s + 2 * b) / (h * h)

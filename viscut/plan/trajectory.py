@@ -94,8 +94,16 @@ class PosePlan:
         # the hover pose above the start, the start at depth and the end, in one evaluation
         self._hover, self._start, self._end = self.at_sigmas(np.array([0.0, 0.0, self.length]),
                                                              np.array([-phases.clearance, depth, depth]))
-        rots = Rotation.from_matrix(np.stack([self.T0[:3, :3], self._hover[:3, :3]]))
-        self._slerp = Slerp([0.0, 1.0], rots)
+        self._slerp_cache: Slerp | None = None
+
+    @property
+    def _slerp(self) -> Slerp:
+        """The approach's rotation from T0 to the hover pose (built on first use: a plan made
+        after the approach never needs it, and its construction was a quarter of a replan)."""
+        if self._slerp_cache is None:
+            rots = Rotation.from_matrix(np.stack([self.T0[:3, :3], self._hover[:3, :3]]))
+            self._slerp_cache = Slerp([0.0, 1.0], rots)
+        return self._slerp_cache
 
     def at_sigma(self, sigma: float, depth: float) -> Array:
         """The knife pose of eq. (12) at rest arc length sigma, ``depth`` below the surface."""

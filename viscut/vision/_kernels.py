@@ -66,3 +66,117 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
     if s <= 0.0:
         return False, 0.0, 0.0
     return True, su / s, sv / s
+
+
+@njit(cache=True)
+def _square_dilate(mask, r):  # pragma: no cover
+    """Dilation of a 0/1 mask by a (2r+1) x (2r+1) square, pixels outside ignored (OpenCV's
+    ``dilate`` with its default border), separably."""
+    h, w = mask.shape
+    tmp = np.zeros((h, w), np.uint8)
+    for y in range(h):
+        for x in range(w):
+            for xx in range(max(x - r, 0), min(x + r + 1, w)):
+                if mask[y, xx]:
+                    tmp[y, x] = 1
+                    break
+    out = np.zeros((h, w), np.uint8)
+    for y in range(h):
+        for x in range(w):
+            for yy in range(max(y - r, 0), min(y + r + 1, h)):
+                if tmp[yy, x]:
+                    out[y, x] = 1
+                    break
+    return out
+
+
+@njit(cache=True)
+def _erode3(mask):  # pragma: no cover
+    """Erosion of a 0/1 mask by a 3x3 square, pixels outside ignored (OpenCV's ``erode``
+    with its default border: the border never erodes)."""
+    h, w = mask.shape
+    out = np.zeros((h, w), np.uint8)
+    for y in range(h):
+        for x in range(w):
+            if not mask[y, x]:
+                continue
+            keep = 1
+            for yy in range(max(y - 1, 0), min(y + 2, h)):
+                for xx in range(max(x - 1, 0), min(x + 2, w)):
+                    if not mask[yy, xx]:
+                        keep = 0
+            out[y, x] = keep
+    return out
+
+
+@njit(cache=True)
+def blob_features(img, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out):  # pragma: no cover
+    """Per connected component l = 1..n-1 of ``lab`` (the labels of a box at ``ox, oy`` in
+    the image, inside the region [rx0, rx1) x [ry0, ry1) whose class image is ``cls``), into
+    ``out[l - 1]``: [colour index (the most frequent class of its pixels), elongation, fill
+    ratio (from the second moments, as ``cv2.moments``), refined (1/0), u, v] with (u, v)
+    the coverage-weighted centroid (:func:`coverage_centroid` on the blob's 5x5-grown mask,
+    the ring of the 7x7 growth and its 3x3-eroded interior, or the blob itself when that is
+    empty) in image pixels. The blob's mask spans its bounding box plus ``pad`` px, within
+    the region. Reference: ``viscut.vision.markers._blob_features_ref``."""
+    counts = np.zeros(ncol + 1, np.int64)
+    for l in range(1, stats.shape[0]):
+        x, y, w, h, area = stats[l, 0], stats[l, 1], stats[l, 2], stats[l, 3], stats[l, 4]
+        x0 = max(x + ox - pad, rx0)
+        y0 = max(y + oy - pad, ry0)
+        x1 = min(x + ox + w + pad, rx1)
+        y1 = min(y + oy + h + pad, ry1)
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        counts[:] = 0
+        m00 = 0.0
+        m10 = 0.0
+        m01 = 0.0
+        m20 = 0.0
+        m11 = 0.0
+        m02 = 0.0
+        for yy in range(h):
+            for xx in range(w):
+                if lab[y + yy, x + xx] == l:
+                    sy = y + oy - y0 + yy
+                    sx = x + ox - x0 + xx
+                    sub[sy, sx] = 1
+                    counts[cls[y0 - ry0 + sy, x0 - rx0 + sx]] += 1
+                    m00 += 1.0
+                    m10 += sx
+                    m01 += sy
+                    m20 += sx * sx
+                    m11 += sx * sy
+                    m02 += sy * sy
+        k = 0
+        for c in range(1, ncol):
+            if counts[c + 1] > counts[k + 1]:
+                k = c
+        inv = 1.0 / m00 if m00 > 2.220446049250313e-16 else 0.0
+        cx = m10 * inv
+        cy = m01 * inv
+        mu20 = (m20 - m10 * cx) / area
+        mu11 = (m11 - m10 * cy) / area
+        mu02 = (m02 - m01 * cy) / area
+        tr = mu20 + mu02
+        det = mu20 * mu02 - mu11 * mu11
+        disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+        l1 = tr / 2 + disc
+        l2 = max(tr / 2 - disc, 1e-12)
+        out[l - 1, 0] = k
+        out[l - 1, 1] = np.sqrt(l1 / l2)
+        out[l - 1, 2] = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)
+        out[l - 1, 3] = 0.0
+        out[l - 1, 4] = np.nan
+        out[l - 1, 5] = np.nan
+        if refine:
+            grown = _square_dilate(sub, 2)
+            ring = _square_dilate(sub, 3) - grown
+            inner = _erode3(sub)
+            if not inner.any():
+                inner = sub
+            roi = np.ascontiguousarray(img[y0:y1, x0:x1])
+            ok, u, v = coverage_centroid(roi, grown, ring, inner)
+            if ok:
+                out[l - 1, 3] = 1.0
+                out[l - 1, 4] = x0 + u
+                out[l - 1, 5] = y0 + v

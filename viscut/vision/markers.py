@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from ._kernels import coverage_centroid
+from ._kernels import blob_features, coverage_centroid
 
 Array = NDArray[np.float64]
 
@@ -233,37 +233,26 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
             mask[by:by + bh, bx:bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI)
         ox, oy = bx + rx0, by + ry0  # the labelled box in the image
         cents = cents + (ox, oy)
+        # colour, shape and refined centroid of every blob of the region in one kernel call
+        # (issue #14: per blob, a dozen small OpenCV and numpy calls were half the detector)
+        feat = np.empty((n - 1, 6))
+        blob_features(img, cls, lab_c, stats, ox, oy, rx0, ry0, rx1, ry1, len(config.colours), pad,
+                      bool(config.refine), feat)
         for lab in range(1, n):
             x, y, w, h, area = (int(v) for v in stats[lab])  # in the labelled box
             if win is not None and not clipped:
                 clipped = _reaches_edge(x + ox, y + oy, x + ox + w, y + oy + h, (rx0, ry0, rx1, ry1),
                                         Wimg, Himg, pad + 1)
-            x0, y0 = max(x + ox - pad, rx0), max(y + oy - pad, ry0)
-            x1, y1 = min(x + ox + w + pad, rx1), min(y + oy + h + pad, ry1)
-            sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            sub[y + oy - y0:y + oy - y0 + h, x + ox - x0:x + ox - x0 + w] = lab_c[y:y + h, x:x + w] == lab
-            k = int(np.bincount(cls[y0 - ry0:y1 - ry0, x0 - rx0:x1 - rx0][sub.astype(bool)],
-                                minlength=len(config.colours) + 1)[1:].argmax())
-            name = config.colours[k].name
+            k, elong, fill, refined, ur, vr = feat[lab - 1]
+            name = config.colours[int(k)].name
             if not (config.min_area <= area <= max_area):
                 rejected[name]["area"] += 1
                 continue
-            mo = cv2.moments(sub, binaryImage=True)
-            mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
-            tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
-            disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
-            l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
-            elong = float(np.sqrt(l1 / l2))
-            fill = area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12)  # 1 for a filled ellipse
             if elong > config.max_elongation or fill < config.min_fill:
                 rejected[name]["shape"] += 1
                 continue
-            u, v = float(cents[lab][0]), float(cents[lab][1])
-            if config.refine:
-                r = _refine(img, sub, x0, y0)
-                if r is not None:
-                    u, v = r
-            blobs[name].append(Blob(u, v, float(area), elong))
+            u, v = (float(ur), float(vr)) if refined else (float(cents[lab][0]), float(cents[lab][1]))
+            blobs[name].append(Blob(u, v, float(area), float(elong)))
     for name, bl in blobs.items():  # size consistency: markers of one colour have similar areas
         if len(bl) >= 3:
             med = float(np.median([b.area for b in bl]))
@@ -271,6 +260,32 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
             rejected[name]["size"] += len(bl) - len(keep)
             blobs[name] = keep
     return Detections(blobs, rejected, clipped)
+
+
+def _blob_features_ref(img: NDArray[np.uint8], cls: NDArray[np.uint8], lab_c: NDArray[np.int32],
+                       stats: NDArray[np.int32], ox: int, oy: int, region: tuple[int, int, int, int],
+                       ncol: int, pad: int = 3, refine: bool = True) -> Array:
+    """OpenCV/numpy reference of ``_kernels.blob_features`` (what :func:`detect` computed per
+    blob before issue #14): (n - 1, 6) rows [colour, elongation, fill, refined, u, v]."""
+    rx0, ry0, rx1, ry1 = region
+    out = np.empty((len(stats) - 1, 6))
+    for lab in range(1, len(stats)):
+        x, y, w, h, area = (int(v) for v in stats[lab])
+        x0, y0 = max(x + ox - pad, rx0), max(y + oy - pad, ry0)
+        x1, y1 = min(x + ox + w + pad, rx1), min(y + oy + h + pad, ry1)
+        sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        sub[y + oy - y0:y + oy - y0 + h, x + ox - x0:x + ox - x0 + w] = lab_c[y:y + h, x:x + w] == lab
+        k = int(np.bincount(cls[y0 - ry0:y1 - ry0, x0 - rx0:x1 - rx0][sub.astype(bool)],
+                            minlength=ncol + 1)[1:].argmax())
+        mo = cv2.moments(sub, binaryImage=True)
+        mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
+        tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
+        disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+        l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
+        r = _refine_ref(img, sub, x0, y0) if refine else None
+        out[lab - 1] = (k, np.sqrt(l1 / l2), area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12),
+                        r is not None, *(r if r is not None else (np.nan, np.nan)))
+    return out
 
 
 def _reaches_edge(x0: int, y0: int, x1: int, y1: int, region: tuple[int, int, int, int], W: int, H: int,
