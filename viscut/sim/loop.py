@@ -149,6 +149,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     m_w = np.zeros(3)
     tau = np.zeros(w.arm.nv)
     path_xy = w.path_dense
+    M_true = w.camera.M()  # the plant's camera (for the records of the true image positions)
     wall0 = time.perf_counter()
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
@@ -251,7 +252,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 tau = out.tau
                 rec.t.append(t)
                 rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
-                rec.y.append(w.camera.project(w.arm.markers(sim.q))[0].ravel())
+                rec.y.append(project(M_true, w.arm.markers(sim.q))[0].ravel())
                 rec.y_d.append(y_d.copy())
                 rec.tau_sat.append(out.saturated)
             if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
