@@ -202,6 +202,9 @@ def test_observer_kernel_matches_the_numpy_reference(rig):
     away = MarkerObserver(arm, Camera(cam.K, cam.T_world_cam @ flip, cam.width, cam.height))
     with pytest.raises(PointsBehindCamera):
         away.estimate(q, qd, kin)
+    # NaN joints: NaN out (never the kernel's unwritten buffer), as the reference gives
+    y_nan, yd_nan = obs.estimate(np.full_like(q, np.nan), qd)
+    assert np.isnan(y_nan).all() and np.isnan(yd_nan).all()
 
 
 def test_numba_controller_step_matches_the_numpy_reference(rig):

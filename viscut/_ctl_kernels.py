@@ -306,11 +306,12 @@ def marker_kinematics(T_wb, oMk, Jk, markers, T, X, J, Jk_w, r_base):  # pragma:
 def observe(M, X, J, qd, offset, y, yd):  # pragma: no cover - jitted
     """The marker observer's per-step prediction (eq. 16, 20-22): y_i = m12 X_i / m3 X_i plus
     the observer's offset, yd_i = (m12 v_i - y_i m3 v_i) / z_i with v_i = J_i qd, into ``y``,
-    ``yd`` (6,). Returns False (nothing written) if a marker is not in front of the camera.
+    ``yd`` (6,). Returns False (nothing written) if a marker is not in front of the camera
+    (or its depth is NaN).
     Reference: ``viscut.control.MarkerObserver._predict_ref``."""
     nv = qd.shape[0]
     for i in range(3):
-        if X[i, 0] * M[2, 0] + X[i, 1] * M[2, 1] + X[i, 2] * M[2, 2] + M[2, 3] <= 1e-6:
+        if not X[i, 0] * M[2, 0] + X[i, 1] * M[2, 1] + X[i, 2] * M[2, 2] + M[2, 3] > 1e-6:  # NaN too
             return False
     for i in range(3):
         h0 = X[i, 0] * M[0, 0] + X[i, 1] * M[0, 1] + X[i, 2] * M[0, 2] + M[0, 3]

@@ -263,6 +263,7 @@ class MarkerObserver:
         out = np.empty((2, 6))
         if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), _NO_OFFSET, out[0], out[1]):
             project(self.M, kin.X)  # raises PointsBehindCamera, naming the markers
+            return self._predict_ref(q, qd, kin)  # NaN positions: NaN out, as the reference
         return out[0].reshape(3, 2), out[1].reshape(3, 2)
 
     def _predict_ref(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
@@ -308,6 +309,8 @@ class MarkerObserver:
             out = np.empty((2, 6))
             if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), self.offset, out[0], out[1]):
                 project(self.M, kin.X)  # raises PointsBehindCamera, naming the markers
+                y, yd = self._predict_ref(q, qd, kin)  # NaN positions: NaN out, as the reference
+                return (y + self.offset).ravel(), yd.ravel()
             return out[0], out[1]
         if self._last_y is None:
             y, yd = self._predict(q, qd)
