@@ -138,6 +138,12 @@ def test_singular_DJ_is_damped_and_reported(rig):
     assert not damped and np.allclose(inv, np.eye(6))
 
 
+def _random_6x6(rng, decades: float) -> np.ndarray:
+    """A random 6x6 whose singular values span up to ``decades`` orders of magnitude."""
+    U, _, Vt = np.linalg.svd(rng.normal(size=(6, 6)))
+    return U @ np.diag(np.logspace(0, -rng.uniform(1, decades), 6)) @ Vt
+
+
 def test_jacobi_singular_values_match_lapack():
     """The control kernel's one-sided Jacobi singular values (issue #14) against
     numpy.linalg.svd: random, ill-conditioned (down to 1e-14) and rank-deficient 6x6."""
@@ -145,10 +151,7 @@ def test_jacobi_singular_values_match_lapack():
 
     rng = np.random.default_rng(11)
     for k in range(300):
-        A = rng.normal(size=(6, 6))
-        if k % 3 == 0:
-            U, _, Vt = np.linalg.svd(A)
-            A = U @ np.diag(np.logspace(0, -rng.uniform(1, 14), 6)) @ Vt
+        A = _random_6x6(rng, 14) if k % 3 == 0 else rng.normal(size=(6, 6))
         if k % 5 == 0:
             A[:, 2] = 2.0 * A[:, 1]
         ref = np.linalg.svd(A, compute_uv=False)
@@ -163,10 +166,7 @@ def test_gauss_jordan_inverse_matches_lapack():
     rng = np.random.default_rng(12)
     out = np.empty((6, 6))
     for k in range(200):
-        A = rng.normal(size=(6, 6))
-        if k % 4 == 0:
-            U, _, Vt = np.linalg.svd(A)
-            A = U @ np.diag(np.logspace(0, -rng.uniform(1, 10), 6)) @ Vt
+        A = _random_6x6(rng, 10) if k % 4 == 0 else rng.normal(size=(6, 6))
         if k % 4 == 1:
             A = np.triu(A, 1)[rng.permutation(6)] + 1e-3 * np.eye(6)[rng.permutation(6)]
         assert inverse(A, out)

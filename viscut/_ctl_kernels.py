@@ -60,6 +60,18 @@ def singular_values(A):  # pragma: no cover - jitted
     return -np.sort(-sv)
 
 
+@njit(cache=True, inline="always")
+def _matvec(A, b):  # pragma: no cover - jitted
+    """A b for a small matrix, summed in column order."""
+    out = np.empty(A.shape[0])
+    for n in range(A.shape[0]):
+        s = 0.0
+        for r in range(A.shape[1]):
+            s += A[n, r] * b[r]
+        out[n] = s
+    return out
+
+
 @njit(cache=True)
 def inverse(A, Ainv):  # pragma: no cover - jitted
     """Ainv = A^-1 for a small square matrix: Gauss-Jordan elimination with partial pivoting
@@ -174,12 +186,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
         yd_r[r] = yd_d[r] - lam * dy[r] - ki * int_err[r]
         ydd_r[r] = ydd_d[r] - lam * (yd[r] - yd_d[r]) - ki * dy[r]
         b1[r] = z[r // 2] * yd_r[r]
-    qd_r = np.empty(nv)
-    for n in range(nv):
-        s = 0.0
-        for r in range(6):
-            s += DJinv[n, r] * b1[r]
-        qd_r[n] = s
+    qd_r = _matvec(DJinv, b1)
     # Jdot_i qd_r (world): Rb [dJv v - r_i x (dJw v) - (w x r_i) x (Jw v)], v = qd_r
     dJv = np.zeros(3)
     dJw = np.zeros(3)
@@ -222,12 +229,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
                 dterm += D[i, a, k] * jdq[k]
             r = 2 * i + a
             b2[r] = zd[i] * yd_r[r] + z[i] * ydd_r[r] - (-yd[r] * jm + dterm)
-    qdd_r = np.empty(nv)
-    for n in range(nv):
-        s = 0.0
-        for r in range(6):
-            s += DJinv[n, r] * b2[r]
-        qdd_r[n] = s
+    qdd_r = _matvec(DJinv, b2)
     S_y = np.empty(6)
     for r in range(6):
         S_y[r] = yd[r] - yd_r[r]
