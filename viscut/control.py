@@ -255,16 +255,22 @@ class MarkerObserver:
         self._seen[:] = False
         self.offset[:] = 0.0
 
-    def _predict(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
-        """Eq. (16) and (20)-(22): y = m12 X / m3 X and yd = D J qd / z, (3, 2) each, in one
-        numba kernel (``viscut._ctl_kernels.observe``; this runs at every control step, issue
-        #14); :meth:`_predict_ref` is the numpy reference."""
+    def _observe(self, q: Array, qd: Array, kin: Kinematics | None, offset: Array) -> tuple[Array, Array]:
+        """(6,) y + ``offset`` and (6,) yd by eq. (16), (20)-(22) in one numba kernel call
+        (``viscut._ctl_kernels.observe``; this runs at every control step, issue #14)."""
         kin = self.arm.kinematics(q) if kin is None else kin
         out = np.empty((2, 6))
-        if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), _NO_OFFSET, out[0], out[1]):
+        if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), offset, out[0], out[1]):
             project(self.M, kin.X)  # raises PointsBehindCamera, naming the markers
-            return self._predict_ref(q, qd, kin)  # NaN positions: NaN out, as the reference
-        return out[0].reshape(3, 2), out[1].reshape(3, 2)
+            y, yd = self._predict_ref(q, qd, kin)  # NaN positions: NaN out, as the reference
+            return (y + offset).ravel(), yd.ravel()
+        return out[0], out[1]
+
+    def _predict(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
+        """Eq. (16) and (20)-(22): y = m12 X / m3 X and yd = D J qd / z, (3, 2) each (the
+        kernel of :meth:`_observe`); :meth:`_predict_ref` is the numpy reference."""
+        y, yd = self._observe(q, qd, kin, _NO_OFFSET)
+        return y.reshape(3, 2), yd.reshape(3, 2)
 
     def _predict_ref(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
         """Numpy reference of :meth:`_predict`: D v written out as m12 v - y (m3 v)."""
@@ -305,13 +311,7 @@ class MarkerObserver:
     def estimate(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
         """(6,) y and (6,) yd for the controller now (``kin``: the kinematics at q if known)."""
         if self.mode == "predict":  # eq. (16), (20)-(22) plus the offset, one kernel call
-            kin = self.arm.kinematics(q) if kin is None else kin
-            out = np.empty((2, 6))
-            if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), self.offset, out[0], out[1]):
-                project(self.M, kin.X)  # raises PointsBehindCamera, naming the markers
-                y, yd = self._predict_ref(q, qd, kin)  # NaN positions: NaN out, as the reference
-                return (y + self.offset).ravel(), yd.ravel()
-            return out[0], out[1]
+            return self._observe(q, qd, kin, self.offset)
         if self._last_y is None:
             y, yd = self._predict(q, qd)
             return y.ravel(), yd.ravel()
