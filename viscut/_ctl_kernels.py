@@ -1,9 +1,18 @@
-"""numba kernel of the visual tracking controller's algebra (eq. 24-29), for the 1 kHz step.
+"""numba kernels of the 1 kHz control step (issue #14), each with a numpy reference that
+``tests/test_robot_control.py`` checks it against:
 
-Private: the reference is :meth:`viscut.control.VisualTrackingController.step_ref` (plain
-numpy, the equations as written); ``tests/test_robot_control.py`` checks that both agree.
-The numpy version spends about 0.3 ms per step in a few dozen small-array calls (einsum,
-SVD, inverse on 6x6 matrices); fused here it takes a few microseconds.
+* ``vtc_core``: the visual tracking controller's algebra (eq. 24-29); reference
+  :meth:`viscut.control.VisualTrackingController.step_ref` (the equations as written). The
+  numpy version spends about 0.3 ms per step in a few dozen small-array calls (einsum, SVD,
+  inverse on 6x6 matrices); fused here it takes about 10 us. Its helpers
+  ``singular_values`` (one-sided Jacobi) and ``inverse`` (Gauss-Jordan) are tested against
+  LAPACK.
+* ``observe``: the marker observer's prediction (eq. 16, 20-22); reference
+  :meth:`viscut.control.MarkerObserver._predict_ref`.
+* ``marker_kinematics``: eq. (22) for the three markers; reference
+  :meth:`viscut.robot.Arm._kinematics_ref`.
+
+Private to viscut.
 """
 
 from __future__ import annotations
