@@ -4,7 +4,7 @@
 * ``vtc_core``: the visual tracking controller's algebra (eq. 24-29); reference
   :meth:`viscut.control.VisualTrackingController.step_ref` (the equations as written). The
   numpy version spends about 0.3 ms per step in a few dozen small-array calls (einsum, SVD,
-  inverse on 6x6 matrices); fused here it takes about 10 us. Its helpers
+  inverse on 6x6 matrices); fused here it takes about 6 us. Its helpers
   ``singular_values`` (one-sided Jacobi) and ``inverse`` (Gauss-Jordan) are tested against
   LAPACK.
 * ``observe``: the marker observer's prediction (eq. 16, 20-22); reference
