@@ -242,12 +242,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
     S_y = np.empty(6)
     for r in range(6):
         S_y[r] = yd[r] - yd_r[r]
-    k2s = np.empty(6)
-    for r in range(6):
-        s = 0.0
-        for c in range(6):
-            s += K2[r, c] * S_y[c]
-        k2s[r] = s
+    k2s = _matvec(K2, S_y)
     for n in range(nv):
         out[3, n] = qd[n] - qd_r[n]
     finite = True

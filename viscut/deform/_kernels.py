@@ -365,7 +365,7 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
     """For every spring: its routed strain (l/L - 1 with the engagement-blended length of
     ``_routed_spring``, or NaN if the blade does not engage it), the wrap point (object frame)
     and the force it puts on the blade (object frame, N): minus the spring's forces on its two
-    nodes, f (dl/dx_i + dl/dx_j). Returns how many springs the blade engages.
+    nodes, f (dl/dx_i + dl/dx_j).
 
     Only the engaged springs' rows of ``out_point`` and ``out_force`` are written. The
     blade-local coordinates of every node are computed once, as in ``energy_grad``."""
@@ -378,7 +378,6 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
         loc[i, 0] = a
         loc[i, 1] = b
         loc[i, 2] = c
-    n_hit = 0
     for s in range(springs.shape[0]):
         i = springs[s, 0]
         j = springs[s, 1]
@@ -388,12 +387,10 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
         if not hit:
             out_strain[s] = np.nan
             continue
-        n_hit += 1
         out_strain[s] = l / rest_len[s] - 1.0
         for d in range(3):
             out_point[s, d] = e[d]
             out_force[s, d] = f * (gi[d] + gj[d])
-    return n_hit
 
 
 @njit(cache=True)

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from ._kernels import blob_features, coverage_centroid
+from ._kernels import blob_features
 
 Array = NDArray[np.float64]
 
@@ -124,16 +124,10 @@ def _refine_masks(blob: NDArray[np.uint8]) -> tuple[NDArray[np.uint8], NDArray[n
     return grown, ring, inner
 
 
-def _refine(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
-    """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
-    module docstring); numba kernel ``viscut.vision._kernels.coverage_centroid``."""
-    roi = np.ascontiguousarray(img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]])
-    ok, u, v = coverage_centroid(roi, *_refine_masks(blob))
-    return (x0 + u, y0 + v) if ok else None
-
-
 def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
-    """Numpy reference of :func:`_refine`."""
+    """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
+    module docstring) in numpy: the reference of the centroid that
+    ``viscut.vision._kernels.blob_features`` computes with ``coverage_centroid``."""
     roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float64)
     grown, ring, inner = _refine_masks(blob)
     rb = ring.astype(bool)
