@@ -54,10 +54,14 @@ def test_short_run_meets_the_targets(short_run):
 
 
 def test_same_seed_same_metrics(short_run, tmp_path):
+    # the fixture's run had its frames in a worker process where one helps (auto), this one
+    # inline, without video: the same metrics
     d, _ = short_run
-    r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", *sets())
+    r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", "--frame-path", "inline", *sets())
     assert r.returncode == 0, r.stderr
     a, b = load(d / "a"), load(tmp_path / "b")
+    print("frame paths:", a["timing"]["frame_path"], b["timing"]["frame_path"])
+    assert b["timing"]["frame_path"] == "inline"
     a.pop("timing"), b.pop("timing")
     assert a == b
 

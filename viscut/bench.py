@@ -174,11 +174,13 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
             "image": [w.camera.width, w.camera.height]}
 
 
-def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None = None,
+               frame_path: str = "auto") -> dict[str, Any]:
     """The default scenario (with ``overrides``, as ``--set``) in closed loop (no video, no
     plots): realtime factor, CPU seconds per simulated second of each part of the loop
-    (:data:`~viscut.sim.loop.CPU_PARTS`) and the controller step's wall time (p50 / p99 /
-    max, ms)."""
+    (:data:`~viscut.sim.loop.CPU_PARTS`; with the frame-path worker, rendering and the
+    controller's frame path are the worker's CPU time) and the controller step's wall time
+    (p50 / p99 / max, ms)."""
     from .report import metrics
     from .scenario import apply_overrides, default_scenario
     from .sim import simulate
@@ -188,9 +190,10 @@ def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None =
     s = default_scenario()
     if overrides:
         s = apply_overrides(s, overrides)
-    rec = simulate(s, duration=duration)
+    rec = simulate(s, duration=duration, frame_path=frame_path)
     m = metrics(rec)
     out = dict(m["timing"])
+    out["frame_path"] = rec.frame_path
     sim_t = max(rec.sim_time, 1e-9)
     out["cpu_s_per_sim_s"] = {k: round(v / sim_t, 4) for k, v in rec.cpu.items()}
     out["cpu_s_per_sim_s"]["total_timed"] = round(sum(rec.cpu.values()) / sim_t, 4)
@@ -228,6 +231,8 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true", help="deform: skip the largest size; loop: first 2 s only")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="loop: override a scenario field (repeatable), e.g. noise.image_sigma=0")
+    p.add_argument("--frame-path", choices=["auto", "worker", "inline"], default="auto",
+                   help="loop: camera frames in a worker process or inline (see viscut run --help)")
 
     def run(args) -> int:
         if args.what == "deform":
@@ -237,7 +242,8 @@ def register(sub) -> None:
         else:
             from .scenario import parse_set
 
-            r = bench_loop(duration=2.0 if args.quick else None, overrides=parse_set(args.set))
+            r = bench_loop(duration=2.0 if args.quick else None, overrides=parse_set(args.set),
+                           frame_path=args.frame_path)
         if args.json:
             print(json.dumps(r))
         elif args.what == "deform":

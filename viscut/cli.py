@@ -158,7 +158,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise BadInput(f"--duration: must be > 0, got {args.duration}")
     m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun,
-                      duration=args.duration, record=record)
+                      duration=args.duration, record=record, frame_path=args.frame_path)
     print(f"run folder: {out}")
     if record is not None:
         print(f"recording: {record}")
@@ -332,6 +332,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="DIR", help="also write a recording (raw frames, times, joints) for "
                                                    "viscut calibrate")
     p.add_argument("--duration", type=float, default=None, help="simulate only the first S seconds")
+    p.add_argument("--frame-path", choices=["auto", "worker", "inline"], default="auto",
+                   help="where camera frames are rendered and processed: a worker process beside the "
+                        "loop, or inline (auto: a worker where fork and 2 CPUs are available); "
+                        "the same results either way")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("calibrate", help="calibrate the camera and knife mount from a recording")

@@ -116,7 +116,8 @@ def metrics(rec) -> dict[str, Any]:
                    "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
         "calibration": rec.calibration,
         "timing": {"sim_time_s": float(rec.sim_time), "wall_time_s": float(rec.wall_time),
-                   "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0},
+                   "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0,
+                   "frame_path": rec.frame_path},
     }
     return m
 

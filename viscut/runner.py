@@ -30,9 +30,9 @@ def _recording_scenario(scen: Scenario) -> str:
 
 def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool = True,
                   rerun_path: str | None = None, plots: bool = True, duration: float | None = None,
-                  record: Path | None = None) -> dict[str, Any]:
+                  record: Path | None = None, frame_path: str = "auto") -> dict[str, Any]:
     """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
-    metrics."""
+    metrics. ``frame_path``: see :func:`viscut.sim.simulate`."""
     from . import report
     from .sim import simulate
 
@@ -56,7 +56,8 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
         recorder = RecordingWriter(record, _recording_scenario(scen))
     try:
         rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
-                       frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder)
+                       frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder,
+                       frame_path=frame_path)
     finally:
         if writer is not None:
             writer.close()

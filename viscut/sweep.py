@@ -326,7 +326,10 @@ def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | N
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     try:
-        m = run_to_folder(loads_scenario(scenario_toml), out, video=video, progress=False, duration=duration)
+        # inline frames: the sweep's workers already fill the cores (and a Ray worker is not a
+        # process to fork)
+        m = run_to_folder(loads_scenario(scenario_toml), out, video=video, progress=False, duration=duration,
+                          frame_path="inline")
     except ScenarioError as e:  # refused by the checks that need the built model
         m = {"status": "refused: " + "; ".join(e.problems)}
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")

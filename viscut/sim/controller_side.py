@@ -434,6 +434,47 @@ class ControllerSide:
         self.started = True
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
 
+    # -- what the frame path hands to the control path ---------------------------------------
+    #: attributes a frame changes in place or replaces and that the control path, the loop or
+    #: the run's records read: sent after every frame when the frame path runs in another
+    #: process (:mod:`viscut.sim.frame_path`)
+    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma",
+                   "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint",
+                   "_last_knife_seen", "_t_first")
+    #: attributes a frame only ever replaces (sent when replaced): the calibration, the
+    #: calibration motion, the visual controller (created once, then stepped by the control
+    #: path alone) and a safe stop the frame path began
+    FRAME_STATE_NEW = ("arm", "camera", "camera_estimate", "object_estimate", "excitation", "ctl", "safe_stop")
+
+    def frame_state(self, sent: dict) -> dict:
+        """The state the last frame left for the control path (see :attr:`FRAME_STATE`);
+        ``sent`` holds what was handed over before and is updated."""
+        st = {n: getattr(self, n) for n in self.FRAME_STATE}
+        for n in self.FRAME_STATE_NEW:
+            v = getattr(self, n)
+            if n not in sent or sent[n] is not v:
+                st[n] = v
+                sent[n] = v
+        if "safe_stop" in st:
+            st["_safe_reason"] = self._safe_reason
+        st["_pred_pos"] = self.pred.obj.node_pos  # the predicted object (the run's 3D log)
+        return st
+
+    def adopt_frame_state(self, st: dict) -> None:
+        """Take the state a frame processed elsewhere left (:meth:`frame_state`), as if
+        :meth:`on_frame` had run here. What the control path decided itself stays: a safe
+        stop it began (torque saturation) and a stop reason it set."""
+        st = dict(st)
+        safe, reason = st.pop("safe_stop", None), st.pop("_safe_reason", None)
+        if safe is not None and self.safe_stop is None:
+            self.safe_stop, self._safe_reason = safe, reason
+        if self.stop_reason is not None:
+            st.pop("stop_reason", None)
+        self.pred.obj.node_pos = st.pop("_pred_pos")
+        for n, v in st.items():
+            setattr(self, n, v)
+        self._update_projections()
+
     def phase(self, t: float) -> str:
         """The controller's phase at time t (its schedule, after any calibration motion;
         ``"calibrate"`` until the first frame's results arrive, the arm held; ``"withdraw"``

@@ -30,8 +30,9 @@ from ..calib import pose_error
 from ..plan import Phases
 from ..robot import ArmSim, ArmStopped
 from ..scenario import Scenario
-from ..vision.render import NoiseBank, SceneView, render
+from ..vision.render import NoiseBank, SceneView
 from .controller_side import ControllerSide
+from .frame_path import FramePathFailed, make_frame_path
 from ..errors import RunFailed, one_line
 from .world import World, build_world, make_plant_object
 
@@ -85,6 +86,7 @@ class RunRecord:
     #: CPU seconds spent in each part of the loop (process time; BLAS is one thread)
     cpu: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     control_step_s: list = field(default_factory=list)  # wall time of each controller step
+    frame_path: str = "inline"  # where the frames were rendered and processed (``simulate``)
 
 
 def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
@@ -115,8 +117,13 @@ def _progress(t: float, T: float, wall: float) -> None:
 
 
 def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None,
-             frame_sink=None, record_sink=None) -> RunRecord:
+             frame_sink=None, record_sink=None, frame_path: str = "auto") -> RunRecord:
     """Run scenario ``s`` to the end (or ``duration`` s); Ctrl-C stops cleanly.
+
+    ``frame_path``: where each camera frame is rendered and processed
+    (:mod:`viscut.sim.frame_path`): ``"worker"``, a second process from the capture on, in
+    parallel with the loop; ``"inline"``, in this process; ``"auto"`` (default), a worker
+    where ``fork`` exists and two CPUs are available. Both give the same records.
 
     ``record_sink(t, image, q)``: every raw camera frame with the encoder reading at capture
     (a recording, :class:`~viscut.recording.RecordingWriter`).
@@ -153,10 +160,13 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     wall0 = time.perf_counter()
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
-    frame_no = 0
     bank: NoiseBank | None = None  # image noise (drawn at the first frame)
     n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
-    pending: deque = deque()  # frames captured, not yet delivered
+    pending: deque = deque()  # frames captured, not yet delivered (the truth at capture)
+    # a recording needs every image at its capture: its frames are rendered here
+    frames = make_frame_path("inline" if record_sink is not None else frame_path, ctrl, w.camera, nz.blur)
+    rec.frame_path = frames.name
+    captured = 0
     # the schedule is the controller's (a calibration motion may put the approach off); the
     # loop runs until it is over, or for ``duration`` s
     def t_end() -> float:
@@ -214,8 +224,12 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                         view.knife_jitter = view.knife_jitter[~khidden]
                 if bank is None and nz.image_sigma > 0:
                     bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
-                img = render(w.camera, view, rng=rng, blur=nz.blur, noise=bank)
+                offset = bank.draw_offset(rng) if bank is not None else None
+                # rendered now (inline) or from now on in the worker, with the frame's work
+                overlay = frame_sink is not None and keep_frames > 0 and captured % keep_frames == 0
+                img = frames.capture(t, (k + n_lat) * dt, view, bank, offset, q_enc.copy(), qd_enc, overlay)
                 rec.cpu["plant_render"] += cpu() - c0
+                captured += 1
                 if record_sink is not None:
                     record_sink(t, img, q_enc)
                 # truth at capture for the records (never given to the controller)
@@ -224,12 +238,13 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
                 # the frame reaches the controller vision_latency after capture, with its
                 # capture time and the encoders at capture
-                pending.append((k + n_lat, t, img, q_enc.copy(), qd_enc, feat_true, ytrue_k, ytrue_f))
+                pending.append((k + n_lat, t, feat_true, ytrue_k, ytrue_f))
             while pending and pending[0][0] <= k:
-                _, t_c, img, q_c, qd_c, feat_true, ytrue_k, ytrue_f = pending.popleft()
-                c0 = cpu()
-                rep_f = ctrl.on_frame(t_c, img, q_c, qd_c, t_now=t)
-                rec.cpu["controller_frame"] += cpu() - c0
+                _, t_c, feat_true, ytrue_k, ytrue_f = pending.popleft()
+                fr = frames.deliver()
+                rep_f = fr.report
+                rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
+                rec.cpu["controller_frame"] += fr.cpu_frame
                 T_end = t_end()
                 rec.t_vis.append(t_c)
                 rec.theta.append(ctrl.est.theta.copy())
@@ -241,9 +256,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.knife_vis.append(rep_f.knife_vis.copy())
                 rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
                 rec.ratio.append(ctrl.ratio)
-                if frame_sink is not None and keep_frames and frame_no % keep_frames == 0:
-                    frame_sink(t_c, img, ctrl.planner(t_c)[0] if ctrl.planner is not None else np.full(6, np.nan), rep_f.knife_uv, rep_f.feat_uv, _path_image(ctrl, w))
-                frame_no += 1
+                if fr.overlay is not None:
+                    frame_sink(t_c, fr.image, fr.overlay[0], rep_f.knife_uv, rep_f.feat_uv, fr.overlay[1])
             if k % n_ctl == 0:
                 c0, w0 = cpu(), time.perf_counter()
                 out, y_d = ctrl.control(t, q_enc, qd_enc)
@@ -273,8 +287,11 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         rec.status = f"stopped: {e}"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
     except Exception as e:  # anything else ends the run as failed, keeping what it recorded
-        rec.status = f"failed: {type(e).__name__}: {one_line(e)} at t = {k * dt:.3f} s"
+        name = e.name if isinstance(e, FramePathFailed) else type(e).__name__
+        rec.status = f"failed: {name}: {one_line(e)} at t = {k * dt:.3f} s"
         rec.sim_time = rec.t[-1] if rec.t else 0.0
+    finally:
+        frames.close()
     rec.wall_time = time.perf_counter() - wall0
     gc.unfreeze()
     rec.phases = ctrl.phases
@@ -326,9 +343,3 @@ def _swaps(uv: Array, vis: NDArray[np.bool_], truth: Array) -> int:
         if int(np.argmin(d)) != i:
             n += 1
     return n
-
-
-def _path_image(ctrl: ControllerSide, w: World) -> Array:
-    """The controller's current predicted path (image px) for the overlay, as the controller
-    sees it (through its own estimate of M_o)."""
-    return project(ctrl.M_o, ctrl._prediction().points, on_behind="nan")[0]

@@ -168,24 +168,39 @@ class NoiseBank:
         self._pos = np.clip(n, 0, 255).astype(np.uint8)
         self._neg = np.clip(-n, 0, 255).astype(np.uint8)
 
-    def apply(self, img: NDArray[np.uint8], rng: np.random.Generator) -> NDArray[np.uint8]:
-        """``img`` plus the bank's noise at a random window (a new array)."""
+    def draw_offset(self, rng: np.random.Generator) -> tuple[int, int]:
+        """The window of one frame's noise (row, column offsets into the bank)."""
+        h, w, _ = self.shape
+        oy, ox = (int(v) for v in rng.integers(0, (h, w)))
+        return oy, ox
+
+    def apply(self, img: NDArray[np.uint8], rng: np.random.Generator | None = None,
+              offset: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+        """``img`` plus the bank's noise at a random window (drawn from ``rng``, or the
+        ``offset`` of :meth:`draw_offset`); a new array."""
         h, w, _ = self.shape
         if img.shape != self.shape:
             raise ValueError(f"image shape {img.shape} is not the bank's {self.shape}")
-        oy, ox = (int(v) for v in rng.integers(0, (h, w)))
+        if offset is None:
+            if rng is None:
+                raise ValueError("a noise bank needs a numpy.random.Generator (or an offset) for its window")
+            offset = self.draw_offset(rng)
+        oy, ox = offset
+        if not (0 <= oy < h and 0 <= ox < w):
+            raise ValueError(f"noise offset {offset} outside the bank's {h} x {w} windows")
         out = cv2.add(img, self._pos[oy:oy + h, ox:ox + w])
         return cv2.subtract(out, self._neg[oy:oy + h, ox:ox + w])
 
 
 def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma: float = 0.0,
            rng: np.random.Generator | None = None, blur: float = 0.0,
-           noise: NoiseBank | None = None) -> NDArray[np.uint8]:
+           noise: NoiseBank | None = None, noise_offset: tuple[int, int] | None = None) -> NDArray[np.uint8]:
     """Render one BGR image (height, width, 3) of ``scene`` through ``camera``.
 
     Noise: ``noise_sigma`` > 0 draws fresh per-pixel noise from ``rng`` (:func:`add_noise`);
-    a :class:`NoiseBank` in ``noise`` (with ``rng`` for its offsets) is the fast equivalent
-    the closed loop uses."""
+    a :class:`NoiseBank` in ``noise`` (with ``rng`` for its offsets, or the frame's
+    ``noise_offset`` drawn beforehand by :meth:`NoiseBank.draw_offset`) is the fast
+    equivalent the closed loop uses."""
     T = camera.T_cam_world
     R, t = T[:3, :3], T[:3, 3]
     K = camera.K
@@ -285,8 +300,8 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
                 cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
             start = k + 1
     if noise is not None:
-        if rng is None:
-            raise ValueError("a noise bank needs a numpy.random.Generator for its offsets")
+        if rng is None and noise_offset is None and noise.sigma > 0:
+            raise ValueError("a noise bank needs a numpy.random.Generator (or a noise_offset) for its window")
         img = add_noise(img, 0.0, None, blur)
-        return noise.apply(img, rng) if noise.sigma > 0 else img
+        return noise.apply(img, rng, noise_offset) if noise.sigma > 0 else img
     return add_noise(img, noise_sigma, rng, blur)

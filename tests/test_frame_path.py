@@ -1,0 +1,114 @@
+"""The frame path in a worker process (viscut.sim.frame_path): the same records as inline,
+failures inside the worker reported as inline, and the worker never left behind."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+
+import numpy as np
+import pytest
+
+from viscut.scenario import apply_overrides, default_scenario, parse_set
+from viscut.sim import loop
+from viscut.sim.controller_side import ControllerSide
+
+pytestmark = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="needs the fork start method")
+
+SHORT = parse_set([
+    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
+    "path.approach=0.4", "path.plunge=0.5", "path.duration=1.0", "path.withdraw=0.2",
+    "object.markers.count=4",
+])
+
+RECORDS = ("t", "phase", "y", "y_d", "tau_sat", "t_obj", "force", "cut_t", "cut_depth", "cut_dev", "cut_s",
+           "cut_material", "solve_iters", "t_vis", "theta", "excitation", "feat_err", "feat_true_disp",
+           "feat_pred_disp", "feat_vis", "knife_vis", "ratio")
+
+
+def _eq(x, y) -> bool:
+    x, y = np.asarray(x), np.asarray(y)
+    return np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+
+
+def _same(a, b) -> bool:
+    return len(a) == len(b) and all(_eq(x, y) for x, y in zip(a, b))
+
+
+def _compare(s, **kw):
+    recs = {m: loop.simulate(s, frame_path=m, **kw) for m in ("inline", "worker")}
+    a, b = recs["inline"], recs["worker"]
+    assert (a.frame_path, b.frame_path) == ("inline", "worker")
+    differ = [f for f in RECORDS if not _same(getattr(a, f), getattr(b, f))]
+    assert not differ, f"records differ between inline and worker frames: {differ}"
+    assert a.status == b.status and a.springs_cut == b.springs_cut and a.swaps == b.swaps
+    ca, cb = a.controller, b.controller
+    assert ca.hidden_frames == cb.hidden_frames and ca.longest_blind == cb.longest_blind
+    assert ca.planner.replans == cb.planner.replans and ca.est.clipped == cb.est.clipped
+    assert np.array_equal(ca.pred.obj.node_pos, cb.pred.obj.node_pos)
+    assert a.calibration == b.calibration
+    return a, b
+
+
+def test_worker_frames_give_the_inline_records_with_calibration_motion_noise_and_latency():
+    # the online calibration (a new camera and knife mount handed over mid-run), image noise,
+    # dropouts and a 0.1 s latency (three to four frames in flight)
+    s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 3.0},
+                                             "noise": {"dropout": 0.05}, "rates": {"vision_latency": 0.1}})
+    a, b = _compare(s)
+    assert a.status == "completed" and a.springs_cut > 0
+    assert a.calibration["camera_reprojection_px"] is not None  # the calibration motion ran
+    assert b.cpu["controller_frame"] > 0 and b.cpu["plant_render"] > 0  # the worker's CPU time came back
+
+
+def test_worker_frames_without_latency_and_with_the_video_overlay():
+    s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 0.0},
+                                             "rates": {"vision_latency": 0.0}})
+    seen = {}
+    for m in ("inline", "worker"):
+        frames = []
+        rec = loop.simulate(s, keep_frames=7, frame_path=m, duration=1.2,
+                            frame_sink=lambda t, img, yd, kuv, fuv, path: frames.append((t, img.copy(), yd, path)))
+        assert rec.status == "completed"
+        seen[m] = frames
+    assert len(seen["inline"]) == len(seen["worker"]) > 3
+    for (t0, i0, y0, p0), (t1, i1, y1, p1) in zip(seen["inline"], seen["worker"]):
+        assert t0 == t1 and np.array_equal(i0, i1)
+        assert _eq(y0, y1) and _eq(p0, p1)
+
+
+def _failing(kind):
+    orig = ControllerSide.on_frame
+
+    def on_frame(self, t, *a, **k):
+        if t > 0.3:
+            if kind == "die" and mp.parent_process() is not None:
+                os._exit(3)  # the worker dies without a word
+            if kind == "raise":
+                raise ValueError("feature marker 2 lost its colour")
+        return orig(self, t, *a, **k)
+    return on_frame
+
+
+def test_an_exception_in_the_worker_fails_the_run_as_inline(monkeypatch):
+    s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 0.0}})
+    monkeypatch.setattr(ControllerSide, "on_frame", _failing("raise"))
+    a = loop.simulate(s, frame_path="inline")
+    b = loop.simulate(s, frame_path="worker")
+    assert a.status.startswith("failed: ValueError: feature marker 2 lost its colour at t = ")
+    assert b.status == a.status
+    assert len(a.t) == len(b.t) > 0 and _same(a.y, b.y)  # what was recorded is kept
+
+
+def test_a_dead_worker_fails_the_run_with_a_clear_status(monkeypatch):
+    s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 0.0}})
+    monkeypatch.setattr(ControllerSide, "on_frame", _failing("die"))
+    rec = loop.simulate(s, frame_path="worker")
+    assert rec.status.startswith("failed: FramePathFailed: the frame-path worker died (exit code 3) at t = ")
+    assert len(rec.t) > 0
+    assert not mp.active_children()  # nothing left behind
+
+
+def test_bad_frame_path_is_refused():
+    with pytest.raises(ValueError, match="frame_path must be"):
+        loop.simulate(default_scenario(), frame_path="threads", duration=0.01)

@@ -1,0 +1,324 @@
+"""Where the loop runs each camera frame's work: inline, or in a worker process beside it.
+
+A frame's work is the plant's rendering of the image and the controller side's
+:meth:`~viscut.sim.controller_side.ControllerSide.on_frame`. Its results take effect
+``rates.vision_latency`` after the capture (DESIGN.md section 1), and nothing the frame path
+computes depends on what the loop does in between (the arm, the object, the control steps), so
+the work can start at the capture and run in parallel with the next physics and control steps:
+
+* :class:`InlineFramePath`: the image is rendered at the capture and the frame processed when
+  it is delivered, in the loop's own process (one core; the only choice where ``fork`` is not
+  available, and what sweeps use: their workers already fill the cores);
+* :class:`WorkerFramePath`: a process forked when the first frame is captured renders and
+  processes every frame as soon as it is captured; at the delivery the loop takes the
+  state the frame left for the control path (:meth:`ControllerSide.frame_state`: the
+  observer's offsets, the plan, the estimator, the phases, a new calibration or safe stop) and
+  adopts it (:meth:`ControllerSide.adopt_frame_state`). This is the two-thread structure of a
+  real controller (README, "Real time"), with processes: Python threads share one interpreter
+  lock.
+
+Both give the same records and metrics, to the bit (tested): the worker is a copy of the
+controller side made by ``fork`` before any frame, it processes the same frames in the same
+order with the same inputs, and the random numbers are all drawn in the loop's process (the
+noise bank's offsets included). The arm and camera models are not copied back and forth:
+objects both processes already hold are sent as references (:class:`_Pickler`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import pickle
+import queue
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from ..camera import Camera, project
+from ..robot import Arm
+from ..vision.render import NoiseBank, SceneView, render
+from .controller_side import ControllerSide, FrameReport
+
+Array = NDArray[np.float64]
+
+__all__ = ["FrameResult", "InlineFramePath", "WorkerFramePath", "FramePathFailed", "worker_available",
+           "make_frame_path"]
+
+cpu = time.process_time
+
+
+@dataclass
+class FrameResult:
+    """One frame's outcome as the loop gets it at the delivery."""
+
+    report: FrameReport
+    image: NDArray[np.uint8] | None  # the rendered image (inline: always; worker: when asked for)
+    overlay: tuple | None  # (y_d (6,), path image (n, 2)) for the video, when asked for
+    cpu_render: float  # CPU s of the rendering (in whichever process rendered)
+    cpu_frame: float  # CPU s of the frame's processing (and, with a worker, of handing it over)
+
+
+class FramePathFailed(RuntimeError):
+    """An exception inside the worker's frame work, re-raised in the loop at the frame's
+    delivery under the original type's name (``name``)."""
+
+    def __init__(self, name: str, message: str):
+        super().__init__(message)
+        self.name = name
+
+
+def overlay_of(ctrl: ControllerSide, t_capture: float) -> tuple[Array, Array]:
+    """The video overlay's plan and predicted path after a frame, as the controller sees them."""
+    y_d = ctrl.planner(t_capture)[0] if ctrl.planner is not None else np.full(6, np.nan)
+    return y_d, project(ctrl.M_o, ctrl._prediction().points, on_behind="nan")[0]
+
+
+class InlineFramePath:
+    """Render at the capture, process at the delivery, in the loop's process."""
+
+    name = "inline"
+
+    def __init__(self, ctrl: ControllerSide, camera: Camera, blur: float):
+        self.ctrl, self.camera, self.blur = ctrl, camera, blur
+        self._queue: deque = deque()
+
+    def capture(self, t: float, t_now: float, view: SceneView, bank: NoiseBank | None, offset: tuple | None,
+                q: Array, qd: Array, overlay: bool) -> NDArray[np.uint8]:
+        """The frame captured at t (delivered at ``t_now``): rendered now; returns the image."""
+        img = render(self.camera, view, blur=self.blur, noise=bank, noise_offset=offset)
+        self._queue.append((t, t_now, img, q, qd, overlay))
+        return img
+
+    def deliver(self) -> FrameResult:
+        """The oldest frame not yet delivered, processed now."""
+        t, t_now, img, q, qd, overlay = self._queue.popleft()
+        c0 = cpu()
+        rep = self.ctrl.on_frame(t, img, q, qd, t_now=t_now)
+        c_frame = cpu() - c0
+        return FrameResult(rep, img, overlay_of(self.ctrl, t) if overlay else None, 0.0, c_frame)
+
+    def close(self) -> None:
+        self._queue.clear()
+
+
+def worker_available() -> bool:
+    """A worker process helps: ``fork`` exists and this process may run on 2 or more CPUs."""
+    if "fork" not in mp.get_all_start_methods():
+        return False
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        n = os.cpu_count() or 1
+    return n >= 2
+
+
+class _Pickler(pickle.Pickler):
+    """Sends the arm and camera models both processes already hold as references (their ids
+    in the forked copy, which are the ids of the same objects in the parent)."""
+
+    def __init__(self, file, known: dict[int, Any]):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.known = known
+
+    def persistent_id(self, obj):
+        if isinstance(obj, (Arm, Camera)) and self.known.get(id(obj)) is obj:
+            return id(obj)
+        return None
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, file, known: dict[int, Any]):
+        super().__init__(file)
+        self.known = known
+
+    def persistent_load(self, pid):
+        return self.known[pid]
+
+
+def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
+    objs = [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera, ctrl.obs.arm, ctrl.obs.camera, ctrl.joint.arm]
+    return {id(o): o for o in objs}
+
+
+def _dumps(obj, known: dict[int, Any]) -> bytes:
+    import io
+
+    f = io.BytesIO()
+    _Pickler(f, known).dump(obj)
+    return f.getvalue()
+
+
+def _loads(data: bytes, known: dict[int, Any]):
+    import io
+
+    return _Unpickler(io.BytesIO(data), known).load()
+
+
+def _new_models(st: dict) -> dict[int, Any]:
+    return {id(st[n]): st[n] for n in ("arm", "camera") if n in st}
+
+
+def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, camera: Camera, blur: float,
+                 bank: NoiseBank | None) -> None:
+    """The worker's loop: frames in, the state they leave out, until told to stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
+    for c in parent_ends:  # the fork's copies of the loop's ends: with them open, no EOF
+        c.close()
+    known = _known_models(ctrl)
+    sent: dict = {n: getattr(ctrl, n) for n in ControllerSide.FRAME_STATE_NEW}
+    # the pipes are drained and filled by two threads, so neither side ever waits for the
+    # other's reading (with a long latency many frames are in flight, and a result with an
+    # image is larger than a pipe's buffer)
+    inbox: queue.Queue = queue.Queue()
+    outbox: queue.Queue = queue.Queue()
+
+    def read() -> None:
+        while True:
+            try:
+                m = conn_in.recv()
+            except (EOFError, OSError):
+                m = None
+            inbox.put(m)
+            if m is None:
+                return
+
+    def write() -> None:
+        while True:
+            d = outbox.get()
+            if d is None:
+                return
+            try:
+                conn_out.send_bytes(d)
+            except (OSError, BrokenPipeError):
+                return
+
+    threading.Thread(target=read, daemon=True).start()
+    writer = threading.Thread(target=write, daemon=True)
+    writer.start()
+    while True:
+        msg = inbox.get()
+        if msg is None:
+            outbox.put(None)
+            writer.join()
+            return
+        t, t_now, view, offset, q, qd, want_image, want_overlay = msg
+        try:
+            c0 = cpu()
+            img = render(camera, view, blur=blur, noise=bank, noise_offset=offset)
+            c1 = cpu()
+            rep = ctrl.on_frame(t, img, q, qd, t_now=t_now)
+            st = ctrl.frame_state(sent)
+            new = _new_models(st)
+            out = (rep, img if want_image else None, overlay_of(ctrl, t) if want_overlay else None, new, st)
+            inner = _dumps(out, known)
+            known.update(new)
+            data = pickle.dumps(("ok", c1 - c0, cpu() - c1, inner), protocol=pickle.HIGHEST_PROTOCOL)
+        except BaseException as e:  # sent to the loop, which fails the run at this frame's delivery
+            data = pickle.dumps(("error", type(e).__name__, str(e), traceback.format_exc()))
+        outbox.put(data)
+
+
+class WorkerFramePath:
+    """Render and process each frame in a forked worker from its capture on (see the module
+    docstring); the loop adopts the state it left at the delivery."""
+
+    name = "worker"
+
+    def __init__(self, ctrl: ControllerSide, camera: Camera, blur: float):
+        self.ctrl, self.camera, self.blur = ctrl, camera, blur
+        self._proc = None
+        self._known = _known_models(ctrl)
+
+    def _start(self, bank: NoiseBank | None) -> None:
+        ctx = mp.get_context("fork")
+        req_r, req_w = ctx.Pipe(duplex=False)
+        res_r, res_w = ctx.Pipe(duplex=False)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self._proc = ctx.Process(target=_worker_main, args=(req_r, res_w, (req_w, res_r), self.ctrl, self.camera, self.blur, bank),
+                                 daemon=True, name="viscut-frame-path")
+        # OpenCV's thread pool does not survive a fork (the child hangs on the pool's locks the
+        # first time it resizes or uses it): the pool is shut down for the fork, and the
+        # worker runs OpenCV on one thread (the other core is the loop's)
+        n_cv = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            self._proc.start()
+        finally:
+            cv2.setNumThreads(n_cv)
+        req_r.close()
+        res_w.close()
+        self._send, self._recv = req_w, res_r
+
+    def capture(self, t: float, t_now: float, view: SceneView, bank: NoiseBank | None, offset: tuple | None,
+                q: Array, qd: Array, overlay: bool) -> None:
+        """The frame captured at t (delivered at ``t_now``), sent to the worker (forked at the
+        first frame, when the noise bank exists). Returns None: the image is the worker's."""
+        if self._proc is None:
+            self._start(bank)
+        try:
+            self._send.send((t, t_now, view, offset, q, qd, overlay, overlay))
+        except OSError:  # BrokenPipeError included
+            self._died()
+        return None
+
+    def _died(self):
+        self._proc.join(timeout=2.0)
+        raise FramePathFailed("FramePathFailed", f"the frame-path worker died (exit code {self._proc.exitcode})"
+                              ) from None
+
+    def deliver(self) -> FrameResult:
+        """The oldest frame not yet delivered: waits for the worker, adopts the state it left."""
+        try:
+            data = self._recv.recv_bytes()
+        except (EOFError, OSError):
+            self._died()
+        c0 = cpu()
+        msg = pickle.loads(data)
+        if msg[0] == "error":
+            _, name, text, tb = msg
+            if os.environ.get("VISCUT_DEBUG"):
+                sys.stderr.write(tb)
+            raise FramePathFailed(name, text)
+        _, c_render, c_work, inner = msg
+        rep, img, overlay, new, st = _loads(inner, self._known)
+        self._known.update(new)
+        self.ctrl.adopt_frame_state(st)
+        return FrameResult(rep, img, overlay, c_render, c_work + cpu() - c0)
+
+    def close(self) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._send.send(None)
+        except (OSError, BrokenPipeError):
+            pass
+        self._send.close()
+        self._recv.close()  # results still in flight are dropped (the worker's writer ends)
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=5.0)
+        self._proc = None
+
+
+def make_frame_path(mode: str, ctrl: ControllerSide, camera: Camera, blur: float
+                    ) -> InlineFramePath | WorkerFramePath:
+    """``mode``: ``"inline"``, ``"worker"`` or ``"auto"`` (a worker where one helps,
+    :func:`worker_available`)."""
+    if mode not in ("auto", "inline", "worker"):
+        raise ValueError(f"frame_path must be 'auto', 'inline' or 'worker', got {mode!r}")
+    if mode == "worker" and "fork" not in mp.get_all_start_methods():
+        raise ValueError("frame_path = 'worker' needs the 'fork' start method, which this platform lacks")
+    if mode == "worker" or (mode == "auto" and worker_available()):
+        return WorkerFramePath(ctrl, camera, blur)
+    return InlineFramePath(ctrl, camera, blur)
