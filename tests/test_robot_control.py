@@ -126,6 +126,37 @@ def test_unreachable_and_non_finite_requests_stop_cleanly(rig):
     assert np.all(np.isfinite(sim.q))
 
 
+def test_arm_step_kernels_match_the_numpy_reference(rig):
+    # ArmSim.step (numba torque clip and state checks, no Jacobian for a zero wrench) against
+    # ArmSim._step_ref: the same states to the bit and the same stops, with random torques
+    # (some past the limits), knife forces and torques, zero wrenches and none
+    arm, _ = rig
+    rng = np.random.default_rng(5)
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    for trial in range(6):
+        a, b = ArmSim(arm, q0, friction=0.5), ArmSim(arm, q0, friction=0.5)
+        stops = []
+        for k in range(400):
+            tau = rng.normal(0.0, 1.5, 6) * arm.tau_limit * (0.2 if trial < 3 else 1.0)
+            f = (None, np.zeros(3), rng.normal(0.0, 5.0, 3))[k % 3]
+            m = None if k % 2 else rng.normal(0.0, 0.2, 3)
+            out = []
+            for sim, fn in ((a, ArmSim.step), (b, ArmSim._step_ref)):
+                try:
+                    fn(sim, tau, f, m)
+                    out.append(None)
+                except ArmStopped as e:
+                    out.append(str(e))
+            assert out[0] == out[1]
+            assert np.array_equal(a.q, b.q) and np.array_equal(a.qd, b.qd)
+            assert np.array_equal(a.tau_applied, b.tau_applied) and a.saturated == b.saturated
+            if out[0] is not None:
+                stops.append(out[0])
+                break
+        if trial >= 3:
+            assert stops  # the large torques end at a limit, both ways alike
+
+
 def test_singular_DJ_is_damped_and_reported(rig):
     arm, cam = rig
     q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)

@@ -24,7 +24,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._ctl_kernels import marker_kinematics
+from ._ctl_kernels import arm_state_fault, clip_torques, marker_kinematics
 from .geometry import cross, inv_T
 
 Array = NDArray[np.float64]
@@ -275,6 +275,45 @@ class ArmSim:
         self.saturated = False
 
     def step(self, tau: ArrayLike, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
+        """One step (see the class docstring). The torque and state checks are numba kernels
+        (``_ctl_kernels.clip_torques``, ``arm_state_fault``; issue #14: eight numpy reductions
+        were a third of a step), and a zero knife wrench adds no joint torques, so its
+        Jacobian is not computed; :meth:`_step_ref` is the numpy reference."""
+        arm, m, d = self.arm, self.arm.model, self.data
+        tau = np.ascontiguousarray(tau, dtype=float)
+        tau_s = np.empty_like(tau)
+        finite, self.saturated = clip_torques(tau, arm.tau_limit, tau_s)
+        if not finite:
+            raise ArmStopped(f"non-finite joint torque commanded at t = {self.t:.3f} s")
+        self.tau_applied = tau_s
+        tau_tot = tau_s - self.friction * self.qd
+        w = None
+        if f_knife is not None or m_knife is not None:
+            w = np.zeros(6)
+            Rb = arm._R_wb
+            if f_knife is not None:
+                w[:3] = Rb.T @ np.asarray(f_knife, dtype=float)
+            if m_knife is not None:
+                w[3:] = Rb.T @ np.asarray(m_knife, dtype=float)
+        if w is not None and w.any():
+            pin.computeJointJacobians(m, d, self.q)
+            pin.updateFramePlacements(m, d)
+            Jk = pin.getFrameJacobian(m, d, arm.knife_frame, pin.LOCAL_WORLD_ALIGNED)
+            tau_tot = tau_tot + Jk.T @ w
+        qdd = pin.aba(m, d, self.q, self.qd, tau_tot)
+        self.qd = self.qd + self.dt * qdd
+        self.q = pin.integrate(m, self.q, self.dt * self.qd)
+        self.t += self.dt
+        fault, j = arm_state_fault(self.q, self.qd, arm.q_lower, arm.q_upper, arm.qd_limit)
+        if fault == 1:
+            raise ArmStopped(f"non-finite joint state at t = {self.t:.3f} s")
+        if fault == 2:
+            raise ArmStopped(f"joint {j + 1} reached its position limit at t = {self.t:.3f} s")
+        if fault == 3:
+            raise ArmStopped(f"joint {j + 1} exceeded twice its velocity limit at t = {self.t:.3f} s")
+
+    def _step_ref(self, tau: ArrayLike, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
+        """Numpy reference of :meth:`step`."""
         arm, m, d = self.arm, self.arm.model, self.data
         tau = np.asarray(tau, dtype=float)
         if not np.all(np.isfinite(tau)):

@@ -76,6 +76,23 @@ class FramePathFailed(RuntimeError):
         self.name = name
 
 
+def frame_view(w, scene: tuple) -> SceneView:
+    """The camera's view of one frame from what the loop drew at the capture: ``scene`` =
+    (node positions F_o, knife pose T_world_knife, hidden feature markers or None, hidden
+    knife markers or None, feature-marker centre jitter (px, one row per shown marker) or
+    None, knife-marker jitter (3, 2) or None)."""
+    from .loop import scene_view
+
+    node_pos, T_wk, hidden, khidden, fj, kj = scene
+    view = scene_view(w, node_pos, T_wk, hidden)
+    view.feature_jitter, view.knife_jitter = fj, kj
+    if khidden is not None and view.knife_markers is not None:
+        view.knife_markers = view.knife_markers[~khidden]
+        if view.knife_jitter is not None:
+            view.knife_jitter = view.knife_jitter[~khidden]
+    return view
+
+
 def overlay_of(ctrl: ControllerSide, t_capture: float) -> tuple[Array, Array]:
     """The video overlay's plan and predicted path after a frame, as the controller sees them."""
     y_d = ctrl.planner(t_capture)[0] if ctrl.planner is not None else np.full(6, np.nan)
@@ -87,14 +104,16 @@ class InlineFramePath:
 
     name = "inline"
 
-    def __init__(self, ctrl: ControllerSide, camera: Camera, blur: float):
-        self.ctrl, self.camera, self.blur = ctrl, camera, blur
+    def __init__(self, ctrl: ControllerSide, world, blur: float):
+        self.ctrl, self.world, self.blur = ctrl, world, blur
         self._queue: deque = deque()
 
-    def capture(self, t: float, t_now: float, view: SceneView, bank: NoiseBank | None, offset: tuple | None,
+    def capture(self, t: float, t_now: float, scene: tuple, bank: NoiseBank | None, offset: tuple | None,
                 q: Array, qd: Array, overlay: bool) -> NDArray[np.uint8]:
-        """The frame captured at t (delivered at ``t_now``): rendered now; returns the image."""
-        img = render(self.camera, view, blur=self.blur, noise=bank, noise_offset=offset)
+        """The frame captured at t (delivered at ``t_now``; ``scene`` as :func:`frame_view`):
+        rendered now; returns the image."""
+        img = render(self.world.camera, frame_view(self.world, scene), blur=self.blur, noise=bank,
+                     noise_offset=offset)
         self._queue.append((t, t_now, img, q, qd, overlay))
         return img
 
@@ -167,7 +186,7 @@ def _new_models(st: dict) -> dict[int, Any]:
     return {id(st[n]): st[n] for n in ("arm", "camera") if n in st}
 
 
-def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, camera: Camera, blur: float,
+def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, blur: float,
                  bank: NoiseBank | None) -> None:
     """The worker's loop: frames in, the state they leave out, until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
@@ -210,10 +229,10 @@ def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, camera: C
             outbox.put(None)
             writer.join()
             return
-        t, t_now, view, offset, q, qd, want_image, want_overlay = msg
+        t, t_now, scene, offset, q, qd, want_image, want_overlay = msg
         try:
             c0 = cpu()
-            img = render(camera, view, blur=blur, noise=bank, noise_offset=offset)
+            img = render(world.camera, frame_view(world, scene), blur=blur, noise=bank, noise_offset=offset)
             c1 = cpu()
             rep = ctrl.on_frame(t, img, q, qd, t_now=t_now)
             st = ctrl.frame_state(sent)
@@ -233,8 +252,8 @@ class WorkerFramePath:
 
     name = "worker"
 
-    def __init__(self, ctrl: ControllerSide, camera: Camera, blur: float):
-        self.ctrl, self.camera, self.blur = ctrl, camera, blur
+    def __init__(self, ctrl: ControllerSide, world, blur: float):
+        self.ctrl, self.world, self.blur = ctrl, world, blur
         self._proc = None
         self._known = _known_models(ctrl)
 
@@ -244,7 +263,7 @@ class WorkerFramePath:
         res_r, res_w = ctx.Pipe(duplex=False)
         sys.stdout.flush()
         sys.stderr.flush()
-        self._proc = ctx.Process(target=_worker_main, args=(req_r, res_w, (req_w, res_r), self.ctrl, self.camera, self.blur, bank),
+        self._proc = ctx.Process(target=_worker_main, args=(req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank),
                                  daemon=True, name="viscut-frame-path")
         # OpenCV's thread pool does not survive a fork (the child hangs on the pool's locks the
         # first time it resizes or uses it): the pool is shut down for the fork, and the
@@ -259,14 +278,14 @@ class WorkerFramePath:
         res_w.close()
         self._send, self._recv = req_w, res_r
 
-    def capture(self, t: float, t_now: float, view: SceneView, bank: NoiseBank | None, offset: tuple | None,
+    def capture(self, t: float, t_now: float, scene: tuple, bank: NoiseBank | None, offset: tuple | None,
                 q: Array, qd: Array, overlay: bool) -> None:
         """The frame captured at t (delivered at ``t_now``), sent to the worker (forked at the
         first frame, when the noise bank exists). Returns None: the image is the worker's."""
         if self._proc is None:
             self._start(bank)
         try:
-            self._send.send((t, t_now, view, offset, q, qd, overlay, overlay))
+            self._send.send((t, t_now, scene, offset, q, qd, overlay, overlay))
         except OSError:  # BrokenPipeError included
             self._died()
         return None
@@ -311,8 +330,7 @@ class WorkerFramePath:
         self._proc = None
 
 
-def make_frame_path(mode: str, ctrl: ControllerSide, camera: Camera, blur: float
-                    ) -> InlineFramePath | WorkerFramePath:
+def make_frame_path(mode: str, ctrl: ControllerSide, world, blur: float) -> InlineFramePath | WorkerFramePath:
     """``mode``: ``"inline"``, ``"worker"`` or ``"auto"`` (a worker where one helps,
     :func:`worker_available`)."""
     if mode not in ("auto", "inline", "worker"):
@@ -320,5 +338,5 @@ def make_frame_path(mode: str, ctrl: ControllerSide, camera: Camera, blur: float
     if mode == "worker" and "fork" not in mp.get_all_start_methods():
         raise ValueError("frame_path = 'worker' needs the 'fork' start method, which this platform lacks")
     if mode == "worker" or (mode == "auto" and worker_available()):
-        return WorkerFramePath(ctrl, camera, blur)
-    return InlineFramePath(ctrl, camera, blur)
+        return WorkerFramePath(ctrl, world, blur)
+    return InlineFramePath(ctrl, world, blur)

@@ -164,7 +164,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
     pending: deque = deque()  # frames captured, not yet delivered (the truth at capture)
     # a recording needs every image at its capture: its frames are rendered here
-    frames = make_frame_path("inline" if record_sink is not None else frame_path, ctrl, w.camera, nz.blur)
+    frames = make_frame_path("inline" if record_sink is not None else frame_path, ctrl, w, nz.blur)
     rec.frame_path = frames.name
     captured = 0
     # the schedule is the controller's (a calibration motion may put the approach off); the
@@ -214,20 +214,19 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
                 T_wk = w.arm.knife_pose(sim.q)
                 c0 = cpu()
-                view = scene_view(w, plant_obj.node_pos, T_wk, hidden)
+                fj = kj = None
                 if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
-                    view.feature_jitter = rng.normal(0.0, nz.pixel_sigma, (len(view.feature_centres), 2))
-                    view.knife_jitter = rng.normal(0.0, nz.pixel_sigma, (3, 2))
-                if khidden is not None and view.knife_markers is not None:
-                    view.knife_markers = view.knife_markers[~khidden]
-                    if view.knife_jitter is not None:
-                        view.knife_jitter = view.knife_jitter[~khidden]
+                    n_shown = len(w.feat_rest) - (int(hidden.sum()) if hidden is not None else 0)
+                    fj = rng.normal(0.0, nz.pixel_sigma, (n_shown, 2))
+                    kj = rng.normal(0.0, nz.pixel_sigma, (3, 2))
                 if bank is None and nz.image_sigma > 0:
                     bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
                 offset = bank.draw_offset(rng) if bank is not None else None
-                # rendered now (inline) or from now on in the worker, with the frame's work
+                # the scene (``frame_view``) is built and rendered now (inline) or from now on in
+                # the worker, with the frame's work
                 overlay = frame_sink is not None and keep_frames > 0 and captured % keep_frames == 0
-                img = frames.capture(t, (k + n_lat) * dt, view, bank, offset, q_enc.copy(), qd_enc, overlay)
+                scene = (plant_obj.node_pos, T_wk, hidden, khidden, fj, kj)
+                img = frames.capture(t, (k + n_lat) * dt, scene, bank, offset, q_enc.copy(), qd_enc, overlay)
                 rec.cpu["plant_render"] += cpu() - c0
                 captured += 1
                 if record_sink is not None:

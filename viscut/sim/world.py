@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..camera import Camera, intrinsic_matrix
-from ..deform import GRAVITY, Blade, DeformableObject, from_mesh
+from ..deform import GRAVITY, Blade, DeformableObject, EquilibriumSolver, from_mesh
 from ..geometry import look_at, make_T, rot_rpy
 from ..mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points, embed_top, load_mesh
 from ..plan import CardinalSpline, Phases, chord_parameter, knife_pose
@@ -257,6 +257,14 @@ def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
                              f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg})"]) from None
 
 
+#: relative force residual of the plant's equilibrium solves (``EquilibriumSolver.tol``).
+#: On 30 states of the default cut (t = 8-11 s, each solved from the previous equilibrium)
+#: 1e-5 leaves the nodes at most 0.18 um (median 0.09 um) from the equilibrium solved to
+#: 1e-10, for updates of 80 um (median) between solves, in 5.0 L-BFGS iterations against
+#: 6.7 at 1e-6 (0.03 um): a pixel here is about 0.7 mm. Issue #14 (the plant's time per solve)
+PLANT_TOL = 1e-5
+
+
 def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
     """The plant's object (hidden truth): the mass-spring model with per-spring stiffness and
     fracture strain drawn about the nominal values, or (``object.model = "fem"``) the FEM plant
@@ -275,4 +283,5 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
     # controller's nominal value is never exactly the plant's
     v = o.fracture_variation
     frac = o.fracture_strain * (1.0 + (rng.uniform(-v, v, model.n_springs) if v > 0 else 0.0))
-    return DeformableObject(w.mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy())
+    return DeformableObject(w.mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy(),
+                            EquilibriumSolver(tol=PLANT_TOL))

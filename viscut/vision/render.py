@@ -30,12 +30,14 @@ centre. Images are BGR uint8.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..camera import Camera
+from ..geometry import cross
 from ._raster import fill_triangles
 
 Array = NDArray[np.float64]
@@ -88,9 +90,9 @@ class SceneView:
 def _basis(n: Array) -> tuple[Array, Array]:
     """Two unit vectors (m, 3) completing the unit normals n (m, 3) to right-handed frames."""
     a = np.where((np.abs(n[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    e1 = np.cross(n, a)
+    e1 = cross(n, a)  # np.cross's products, without its per-call overhead (issue #14)
     e1 /= np.sqrt(np.sum(e1 * e1, axis=1))[:, None]
-    return e1, np.cross(n, e1)
+    return e1, cross(n, e1)
 
 
 def disc_outlines(centres: ArrayLike, normals: ArrayLike, radius: float | ArrayLike, segments: int = 32) -> Array:
@@ -118,6 +120,16 @@ def sphere_outline(centre_cam: ArrayLike, radius: float, segments: int = 32) -> 
         raise ValueError("camera is inside a marker sphere")
     k = 1.0 - radius * radius / d2
     return disc_outline(C * k, C, radius * np.sqrt(k), segments)
+
+
+@lru_cache(maxsize=8)
+def _background(h: int, w: int, colour: tuple[int, int, int]) -> NDArray[np.uint8]:
+    """A read-only image of the background colour (copying it is about 20x faster than
+    filling a new image with a colour triple)."""
+    img = np.empty((h, w, 3), np.uint8)
+    img[:] = colour
+    img.setflags(write=False)
+    return img
 
 
 def _to_px(uv: Array) -> NDArray[np.int32]:
@@ -204,8 +216,7 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
     T = camera.T_cam_world
     R, t = T[:3, :3], T[:3, 3]
     K = camera.K
-    img = np.empty((camera.height, camera.width, 3), np.uint8)
-    img[:] = style.background
+    img = _background(camera.height, camera.width, style.background).copy()
     near = 1e-3
 
     def proj(Xc: Array) -> Array:
@@ -260,7 +271,7 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
     if scene.blade_corners is not None:
         c0, c1, c2, c3 = (R @ x + t for x in np.asarray(scene.blade_corners, float))
         nu = 8  # patches per side
-        normal = np.cross(c1 - c0, c3 - c0)
+        normal = cross(c1 - c0, c3 - c0)
         mid = (c0 + c2) * 0.5
         shade = abs(normal @ mid) / (np.linalg.norm(normal) * np.linalg.norm(mid) + 1e-300)
         col = tuple(int(x * (0.55 + 0.45 * shade)) for x in style.blade)
