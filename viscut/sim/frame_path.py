@@ -22,6 +22,10 @@ controller side made by ``fork`` before any frame, it processes the same frames 
 order with the same inputs, and the random numbers are all drawn in the loop's process (the
 noise bank's offsets included). The arm and camera models are not copied back and forth:
 objects both processes already hold are sent as references (:class:`_Pickler`).
+
+One difference: an exception while rendering (a marker sphere around the camera, say) fails
+an inline run at the frame's capture, and a run with a worker at its delivery, with the same
+status otherwise. An exception in ``on_frame`` fails both at the delivery, alike.
 """
 
 from __future__ import annotations
