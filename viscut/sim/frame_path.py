@@ -233,7 +233,7 @@ def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, bl
             outbox.put(None)
             writer.join()
             return
-        t, t_now, scene, offset, q, qd, want_image, want_overlay = msg
+        t, t_now, scene, offset, q, qd, overlay = msg  # overlay: the video wants this frame
         try:
             c0 = cpu()
             img = render(world.camera, frame_view(world, scene), blur=blur, noise=bank, noise_offset=offset)
@@ -241,7 +241,7 @@ def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, bl
             rep = ctrl.on_frame(t, img, q, qd, t_now=t_now)
             st = ctrl.frame_state(sent)
             new = _new_models(st)
-            out = (rep, img if want_image else None, overlay_of(ctrl, t) if want_overlay else None, new, st)
+            out = (rep, img if overlay else None, overlay_of(ctrl, t) if overlay else None, new, st)
             inner = _dumps(out, known)
             known.update(new)
             data = pickle.dumps(("ok", c1 - c0, cpu() - c1, inner), protocol=pickle.HIGHEST_PROTOCOL)
@@ -267,8 +267,8 @@ class WorkerFramePath:
         res_r, res_w = ctx.Pipe(duplex=False)
         sys.stdout.flush()
         sys.stderr.flush()
-        self._proc = ctx.Process(target=_worker_main, args=(req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank),
-                                 daemon=True, name="viscut-frame-path")
+        self._proc = ctx.Process(target=_worker_main, daemon=True, name="viscut-frame-path",
+                                 args=(req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank))
         # OpenCV's thread pool does not survive a fork (the child hangs on the pool's locks the
         # first time it resizes or uses it): the pool is shut down for the fork, and the
         # worker runs OpenCV on one thread (the other core is the loop's)
@@ -289,7 +289,7 @@ class WorkerFramePath:
         if self._proc is None:
             self._start(bank)
         try:
-            self._send.send((t, t_now, scene, offset, q, qd, overlay, overlay))
+            self._send.send((t, t_now, scene, offset, q, qd, overlay))
         except OSError:  # BrokenPipeError included
             self._died()
         return None
