@@ -334,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="simulate only the first S seconds")
     p.add_argument("--frame-path", choices=["auto", "worker", "inline"], default="auto",
                    help="where camera frames are rendered and processed: a worker process beside the "
-                        "loop, or inline (auto: a worker where fork and 2 CPUs are available); "
+                        "loop, or inline (auto: a worker on Linux with 2 or more CPUs); "
                         "the same results either way")
     p.set_defaults(func=cmd_run)
 

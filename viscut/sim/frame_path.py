@@ -134,8 +134,10 @@ class InlineFramePath:
 
 
 def worker_available() -> bool:
-    """A worker process helps: ``fork`` exists and this process may run on 2 or more CPUs."""
-    if "fork" not in mp.get_all_start_methods():
+    """A worker process helps and is safe to fork: Linux (on macOS a forked child may crash in
+    the system's libraries, which is why Python spawns there), and this process may run on 2
+    or more CPUs."""
+    if not sys.platform.startswith("linux") or "fork" not in mp.get_all_start_methods():
         return False
     try:
         n = len(os.sched_getaffinity(0))

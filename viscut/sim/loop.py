@@ -123,7 +123,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     ``frame_path``: where each camera frame is rendered and processed
     (:mod:`viscut.sim.frame_path`): ``"worker"``, a second process from the capture on, in
     parallel with the loop; ``"inline"``, in this process; ``"auto"`` (default), a worker
-    where ``fork`` exists and two CPUs are available. Both give the same records.
+    on Linux with two or more CPUs available. Both give the same records.
 
     ``record_sink(t, image, q)``: every raw camera frame with the encoder reading at capture
     (a recording, :class:`~viscut.recording.RecordingWriter`).
