@@ -765,3 +765,30 @@ def test_settle_skips_the_solve_only_when_no_blade_or_a_clear_one_and_nothing_ch
     assert obj.settle(None).rounds == 0
     obj.node_pos = obj.node_pos.copy()
     assert obj.settle(None).rounds >= 1
+
+
+def test_graph_components_match_scipy_on_random_graphs():
+    # the union-find kernel against scipy's connected components: the same count and the
+    # same label per vertex (numbered by each component's smallest vertex), on random graphs
+    # with isolated vertices, repeated edges and self-loops, and on a cut sponge's springs
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from viscut.deform.model import _graph_components_ref, graph_components
+
+    @settings(max_examples=200, deadline=None)
+    @given(st.integers(1, 60).flatmap(lambda n: st.tuples(
+        st.just(n), st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=80))))
+    def check(case):
+        n, edges = case
+        pairs = np.array(edges, dtype=np.int64).reshape(-1, 2)
+        c, lab = graph_components(n, pairs)
+        c_ref, lab_ref = _graph_components_ref(n, pairs)
+        assert c == c_ref and np.array_equal(lab, lab_ref)
+
+    check()
+    mesh = box_mesh((0.08, 0.04, 0.02), 0.005)
+    sp = mesh.edges[np.random.default_rng(3).random(len(mesh.edges)) < 0.55]  # many pieces
+    c, lab = graph_components(mesh.n_nodes, sp)
+    c_ref, lab_ref = _graph_components_ref(mesh.n_nodes, sp)
+    assert c == c_ref > 1 and np.array_equal(lab, lab_ref)

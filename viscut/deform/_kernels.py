@@ -501,3 +501,39 @@ def force_magnitude_norm(pos, springs, rest_len, stiff, free_idx, mag):  # pragm
         v = mag[free_idx[k]]
         t += v * v
     return np.sqrt(t)
+
+
+@njit(cache=True)
+def graph_labels(n, pairs, label):  # pragma: no cover (numba)
+    """Connected components of the graph on n vertices with edges ``pairs`` (m, 2) by union-find;
+    ``label`` (n,) int32 numbers them in the order of their smallest vertex, as
+    ``scipy.sparse.csgraph.connected_components`` does (the reference, tested). Returns the
+    count. A cut's equilibrium solve prepares with it (issue #14: scipy's call, with its sparse
+    matrix, took about 0.65 ms per cut)."""
+    parent = np.arange(n)
+    for e in range(pairs.shape[0]):
+        a = pairs[e, 0]
+        b = pairs[e, 1]
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a != b:
+            if a < b:
+                parent[b] = a
+            else:
+                parent[a] = b
+    count = 0
+    for v in range(n):
+        label[v] = -1
+    for v in range(n):
+        r = v
+        while parent[r] != r:
+            r = parent[r]
+        if label[r] < 0:
+            label[r] = count
+            count += 1
+        label[v] = label[r]
+    return count

@@ -132,9 +132,17 @@ class SpringModel:
         return graph_components(self.n_nodes, self.spring_nodes)
 
 
-def graph_components(n: int, pairs: NDArray[np.int64]) -> tuple[int, NDArray[np.int64]]:
+def graph_components(n: int, pairs: NDArray[np.int64]) -> tuple[int, NDArray[np.int32]]:
     """Connected components of the graph on ``n`` vertices with edges ``pairs`` (m, 2):
-    (count, label per vertex)."""
+    (count, label per vertex), numbered in the order of each component's smallest vertex (the
+    numba union-find ``_kernels.graph_labels``; :func:`_graph_components_ref` is scipy's)."""
+    label = np.empty(n, np.int32)
+    p = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
+    return int(_kernels.graph_labels(n, p, label)), label
+
+
+def _graph_components_ref(n: int, pairs: NDArray[np.int64]) -> tuple[int, NDArray[np.int32]]:
+    """Reference of :func:`graph_components`: scipy's connected components."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
