@@ -122,6 +122,13 @@ def test_cli_run_refuses_non_empty_folder_and_bad_set(tmp_path, capsys):
     assert not (tmp_path / "r2").exists()
 
 
+def test_cli_bad_frame_path_exit_2(tmp_path):
+    for cmd in (["run", "--out", str(tmp_path / "r")], ["bench", "loop", "--quick"]):
+        r = _cli(*cmd, "--frame-path", "threads")
+        assert r.returncode == 2 and "--frame-path" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "r").exists()
+
+
 def test_bench_deform_json_shape():
     import json
 
