@@ -439,8 +439,7 @@ class ControllerSide:
     #: the run's records read: sent after every frame when the frame path runs in another
     #: process (:mod:`viscut.sim.frame_path`)
     FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma",
-                   "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint",
-                   "_last_knife_seen", "_t_first")
+                   "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint")
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control
     #: path alone) and a safe stop the frame path began
