@@ -112,3 +112,36 @@ def test_a_dead_worker_fails_the_run_with_a_clear_status(monkeypatch):
 def test_bad_frame_path_is_refused():
     with pytest.raises(ValueError, match="frame_path must be"):
         loop.simulate(default_scenario(), frame_path="threads", duration=0.01)
+
+
+def test_adopting_a_frame_keeps_what_the_control_path_decided():
+    # the control path's own safe stop (torque saturation) and stop reason survive a frame's
+    # state handed over from the worker; a safe stop the frame path began is taken when the
+    # control path has none; the plan, observer and phases are the frame's
+    from viscut.sim.world import build_world
+
+    w = build_world(apply_overrides(default_scenario(), SHORT))
+    main, worker = ControllerSide(w.controller_setup, 1e-3), ControllerSide(w.controller_setup, 1e-3)
+    sent = {n: getattr(worker, n) for n in ControllerSide.FRAME_STATE_NEW}
+    q = w.q0
+    worker._begin_safe_stop(2.0, q, "vision lost (frame path)")
+    worker.stop_reason = "calibration did not converge (frame path)"
+    worker.phases = worker.phases.shifted(1.25)
+    st = worker.frame_state(sent)
+    assert "safe_stop" in st and "arm" not in st  # only what the frame replaced is sent whole
+
+    main._begin_safe_stop(1.5, q, "torques saturated (control path)")
+    own = main.safe_stop
+    main.stop_reason = "knife withdrawn (control path)"
+    main.adopt_frame_state(st)
+    assert main.safe_stop is own and main._safe_reason == "torques saturated (control path)"
+    assert main.stop_reason == "knife withdrawn (control path)"
+    assert main.phases.start == 1.25 and main.obs is worker.obs
+
+    fresh = ControllerSide(w.controller_setup, 1e-3)
+    fresh.adopt_frame_state(st)
+    assert fresh.safe_stop is worker.safe_stop and fresh._safe_reason == "vision lost (frame path)"
+    assert fresh.stop_reason == "calibration did not converge (frame path)"
+    assert fresh.phase(2.5) == "withdraw"
+    # nothing new since: the next state sends no safe stop again
+    assert "safe_stop" not in worker.frame_state(sent)
