@@ -28,10 +28,15 @@ def sets(extra=()):
     return out
 
 
+# the fixture's run writes a video, for which ``auto`` keeps the frames inline: its frames go
+# through the worker here where that can run, so that the same-seed test compares the two
+WORKER = ["--frame-path", "worker"] if "fork" in __import__("multiprocessing").get_all_start_methods() else []
+
+
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("run")
-    r = run_cli("run", "--out", str(d / "a"), *sets())
+    r = run_cli("run", "--out", str(d / "a"), *WORKER, *sets())
     assert r.returncode == 0, r.stderr
     return d, r
 
@@ -54,7 +59,7 @@ def test_short_run_meets_the_targets(short_run):
 
 
 def test_same_seed_same_metrics(short_run, tmp_path):
-    # the fixture's run had its frames in a worker process where one helps (auto), this one
+    # the fixture's run had its frames in the worker process (where fork exists), this one
     # inline, without video: the same metrics
     d, _ = short_run
     r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", "--frame-path", "inline", *sets())

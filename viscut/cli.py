@@ -140,6 +140,14 @@ def _prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def _check_frame_path(mode: str) -> None:
+    import multiprocessing
+
+    if mode == "worker" and "fork" not in multiprocessing.get_all_start_methods():
+        raise BadInput("--frame-path: 'worker' needs the fork start method, which this platform lacks "
+                       "(use auto or inline)")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from . import report
 
@@ -157,6 +165,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         _prepare_out(record, args.force)
     if args.duration is not None and not args.duration > 0:
         raise BadInput(f"--duration: must be > 0, got {args.duration}")
+    _check_frame_path(args.frame_path)
     m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun,
                       duration=args.duration, record=record, frame_path=args.frame_path)
     print(f"run folder: {out}")
@@ -334,7 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="simulate only the first S seconds")
     p.add_argument("--frame-path", choices=["auto", "worker", "inline"], default="auto",
                    help="where camera frames are rendered and processed: a worker process beside the "
-                        "loop, or inline (auto: a worker on Linux with 2 or more CPUs); "
+                        "loop, or inline (auto: a worker on Linux with 2 or more CPUs, inline when "
+                        "writing a video); "
                         "the same results either way")
     p.set_defaults(func=cmd_run)
 

@@ -123,7 +123,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     ``frame_path``: where each camera frame is rendered and processed
     (:mod:`viscut.sim.frame_path`): ``"worker"``, a second process from the capture on, in
     parallel with the loop; ``"inline"``, in this process; ``"auto"`` (default), a worker
-    on Linux with two or more CPUs available. Both give the same records.
+    on Linux with two or more CPUs available, unless the images go to a ``frame_sink`` (a
+    video's encoder takes the second core) or a ``record_sink``. Both give the same records.
 
     ``record_sink(t, image, q)``: every raw camera frame with the encoder reading at capture
     (a recording, :class:`~viscut.recording.RecordingWriter`).
@@ -163,8 +164,13 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     bank: NoiseBank | None = None  # image noise (drawn at the first frame)
     n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
     pending: deque = deque()  # frames captured, not yet delivered (the truth at capture)
-    # a recording needs every image at its capture: its frames are rendered here
-    frames = make_frame_path("inline" if record_sink is not None else frame_path, ctrl, w, nz.blur)
+    # a recording needs every image at its capture: its frames are rendered here; and where
+    # the images go to a video (or Rerun), its encoder already takes the second core, so
+    # ``auto`` keeps the frames inline (default run with video: 1.14-1.16x inline, 0.97-1.05x
+    # with the worker, the images sent back)
+    if record_sink is not None or (frame_path == "auto" and frame_sink is not None and keep_frames > 0):
+        frame_path = "inline"
+    frames = make_frame_path(frame_path, ctrl, w, nz.blur)
     rec.frame_path = frames.name
     captured = 0
     # the schedule is the controller's (a calibration motion may put the approach off); the
