@@ -140,14 +140,6 @@ def _prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _check_frame_path(mode: str) -> None:
-    import multiprocessing
-
-    if mode == "worker" and "fork" not in multiprocessing.get_all_start_methods():
-        raise BadInput("--frame-path: 'worker' needs the fork start method, which this platform lacks "
-                       "(use auto or inline)")
-
-
 def cmd_run(args: argparse.Namespace) -> int:
     from . import report
 
@@ -165,7 +157,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         _prepare_out(record, args.force)
     if args.duration is not None and not args.duration > 0:
         raise BadInput(f"--duration: must be > 0, got {args.duration}")
-    _check_frame_path(args.frame_path)
+    from .sim.frame_path import check_mode
+
+    try:  # before anything is written
+        check_mode(args.frame_path)
+    except ValueError as e:
+        raise BadInput(f"--frame-path: {e}") from None
     m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun,
                       duration=args.duration, record=record, frame_path=args.frame_path)
     print(f"run folder: {out}")

@@ -30,6 +30,7 @@ status otherwise. An exception in ``on_frame`` fails both at the delivery, alike
 
 from __future__ import annotations
 
+import io
 import multiprocessing as mp
 import os
 import pickle
@@ -55,7 +56,7 @@ from .controller_side import ControllerSide, FrameReport
 Array = NDArray[np.float64]
 
 __all__ = ["FrameResult", "InlineFramePath", "WorkerFramePath", "FramePathFailed", "worker_available",
-           "make_frame_path"]
+           "check_mode", "make_frame_path"]
 
 cpu = time.process_time
 
@@ -175,16 +176,12 @@ def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
 
 
 def _dumps(obj, known: dict[int, Any]) -> bytes:
-    import io
-
     f = io.BytesIO()
     _Pickler(f, known).dump(obj)
     return f.getvalue()
 
 
 def _loads(data: bytes, known: dict[int, Any]):
-    import io
-
     return _Unpickler(io.BytesIO(data), known).load()
 
 
@@ -336,13 +333,27 @@ class WorkerFramePath:
         self._proc = None
 
 
-def make_frame_path(mode: str, ctrl: ControllerSide, world, blur: float) -> InlineFramePath | WorkerFramePath:
-    """``mode``: ``"inline"``, ``"worker"`` or ``"auto"`` (a worker where one helps,
-    :func:`worker_available`)."""
+def check_mode(mode: str) -> None:
+    """Refuse a frame-path mode that is not one, or a worker where ``fork`` is missing
+    (ValueError, one line)."""
     if mode not in ("auto", "inline", "worker"):
         raise ValueError(f"frame_path must be 'auto', 'inline' or 'worker', got {mode!r}")
     if mode == "worker" and "fork" not in mp.get_all_start_methods():
-        raise ValueError("frame_path = 'worker' needs the 'fork' start method, which this platform lacks")
-    if mode == "worker" or (mode == "auto" and worker_available()):
+        raise ValueError("frame_path = 'worker' needs the 'fork' start method, which this platform lacks "
+                         "(use auto or inline)")
+
+
+def make_frame_path(mode: str, ctrl: ControllerSide, world, blur: float, recording: bool = False,
+                    video: bool = False) -> InlineFramePath | WorkerFramePath:
+    """``mode``: ``"inline"``, ``"worker"`` or ``"auto"`` (checked by :func:`check_mode`).
+
+    ``auto`` is a worker where one helps (:func:`worker_available`), but inline when the images
+    go to a ``video`` (or Rerun): its encoder already takes the second core (default run with
+    video: 1.14-1.16x inline, 0.97-1.05x with the worker, every image sent back). A
+    ``recording`` needs every image at its capture: its frames are always inline."""
+    check_mode(mode)
+    if recording:
+        return InlineFramePath(ctrl, world, blur)
+    if mode == "worker" or (mode == "auto" and not video and worker_available()):
         return WorkerFramePath(ctrl, world, blur)
     return InlineFramePath(ctrl, world, blur)

@@ -164,13 +164,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     bank: NoiseBank | None = None  # image noise (drawn at the first frame)
     n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
     pending: deque = deque()  # frames captured, not yet delivered (the truth at capture)
-    # a recording needs every image at its capture: its frames are rendered here; and where
-    # the images go to a video (or Rerun), its encoder already takes the second core, so
-    # ``auto`` keeps the frames inline (default run with video: 1.14-1.16x inline, 0.97-1.05x
-    # with the worker, the images sent back)
-    if record_sink is not None or (frame_path == "auto" and frame_sink is not None and keep_frames > 0):
-        frame_path = "inline"
-    frames = make_frame_path(frame_path, ctrl, w, nz.blur)
+    frames = make_frame_path(frame_path, ctrl, w, nz.blur, recording=record_sink is not None,
+                             video=frame_sink is not None and keep_frames > 0)
     rec.frame_path = frames.name
     captured = 0
     # the schedule is the controller's (a calibration motion may put the approach off); the

@@ -310,9 +310,7 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
                 poly, col = polys[int(order[k]) - ntri]
                 cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
             start = k + 1
-    if noise is not None:
-        if rng is None and noise_offset is None and noise.sigma > 0:
-            raise ValueError("a noise bank needs a numpy.random.Generator (or a noise_offset) for its window")
+    if noise is not None:  # NoiseBank.apply refuses a missing generator and offset
         img = add_noise(img, 0.0, None, blur)
         return noise.apply(img, rng, noise_offset) if noise.sigma > 0 else img
     return add_noise(img, noise_sigma, rng, blur)
