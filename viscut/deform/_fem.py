@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _blade_distance, _routed_spring, _to_local
+from ._kernels import _blade_distance, _crosses_quad, _routed_spring, _to_local
 
 
 @njit(cache=True, inline="always")
@@ -146,7 +146,8 @@ def energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, node_mass, grav, edges, 
     for s in range(edges.shape[0]):
         i = edges[s, 0]
         j = edges[s, 1]
-        if (loc[i, 1] >= 0.0) == (loc[j, 1] >= 0.0):
+        if (loc[i, 1] >= 0.0) == (loc[j, 1] >= 0.0) or not _crosses_quad(  # as _kernels.energy_grad
+                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
             continue
         hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], 1.0, 0.0, gi, gj, e)
         if not hit:

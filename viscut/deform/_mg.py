@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _blade_distance, _engagement, _to_local, _wrap_point
+from ._kernels import _blade_distance, _crosses_quad, _engagement, _to_local, _wrap_point
 
 
 @njit(cache=True)
@@ -52,7 +52,8 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
         j = springs[s, 1]
         wslot[s] = 0
         hit = False
-        if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0):
+        if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0) and _crosses_quad(  # as _kernels.energy_grad
+                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
             hit, ex, ez, edge = _wrap_point(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
             # a spring the blade engages less than halfway is linearised as straight
             if hit and _engagement(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2],
@@ -310,6 +311,24 @@ def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Din
             z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
             z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
             z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+
+
+@njit(cache=True)
+def gs_forward_from_zero(free_nodes, r, z, adj_ptr, adj_mid, adj_other, AB, AW, Dinv):  # pragma: no cover
+    """One forward block Gauss-Seidel sweep on H z = r from z = 0, into z: ``gs_sweeps(...,
+    True, 1, ...)`` on a zero z, which it equals. The neighbours after a node are still zero
+    when it is updated, so only its entries before ``adj_mid`` are summed: half the work of
+    the cycle's first sweep (issue #14)."""
+    nf = free_nodes.shape[0]
+    for k in range(nf):
+        i = free_nodes[k]
+        o0, o1, o2 = _offdiag_sum_adj(adj_ptr[i], adj_mid[i], z, adj_other, AB, AW)
+        x0 = r[i, 0] - o0
+        x1 = r[i, 1] - o1
+        x2 = r[i, 2] - o2
+        z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
+        z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
+        z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
 
 
 @njit(cache=True)

@@ -278,6 +278,7 @@ class TwoGrid:
         self.coarse_factorisations += 1
         A = self._Ac
         m = A.shape[0]
+        self._Ainv = np.zeros((0, 0))  # the explicit coarse inverse (None: a sparse factor)
         if m == 0:
             self._csolve = lambda b: b
             return
@@ -289,9 +290,21 @@ class TwoGrid:
             cf = sla.cho_factor(A, lower=True, check_finite=False)
             Ainv = sla.cho_solve(cf, np.eye(m), check_finite=False)
             self._csolve = lambda b, Ainv=Ainv: Ainv @ b
+            self._Ainv = Ainv
         else:
             f = sparse_cholesky(sp.csc_matrix(A))
             self._csolve = lambda b, f=f: f(b[:, None])[:, 0]
+            self._Ainv = None
+
+    def fused_arrays(self) -> tuple | None:
+        """The arrays of :meth:`update` and :meth:`apply` for the one-call solve
+        (``_lbfgs.solve_twogrid``), or None when the coarse solve is a sparse factorisation
+        (more than 900 coarse unknowns), which that solve cannot call."""
+        if self._Ainv is None:
+            return None
+        return (self._free_nodes, self.nu, self._adj_ptr, self._adj_mid, self._adj_other, self._adj_spring,
+                self._adj_first, self._AB, self._AW, self._D, self._Dinv, self._B, self._W, self._wslot,
+                self._extra, float(self.reg), self._cid, self._cw, self._Ainv)
 
     # -- per solve ----------------------------------------------------------------------------
     def update(self, model: SpringModel, pos: Array, blade: Array | None, prox: Array) -> None:
@@ -311,8 +324,11 @@ class TwoGrid:
         r = np.ascontiguousarray(q)
         z = np.zeros_like(r)
         adj = (self._adj_ptr, self._adj_other, self._AB, self._AW)
-        if self.nu > 1:
-            _mg.gs_sweeps(fn, True, self.nu - 1, r, z, *adj, self._Dinv)
+        if self.nu > 1:  # the first sweep starts from zero
+            _mg.gs_forward_from_zero(fn, r, z, self._adj_ptr, self._adj_mid, self._adj_other, self._AB, self._AW,
+                                     self._Dinv)
+            if self.nu > 2:
+                _mg.gs_sweeps(fn, True, self.nu - 2, r, z, *adj, self._Dinv)
         z_old = z.copy()
         _mg.gs_sweeps(fn, True, 1, r, z, *adj, self._Dinv)
         if self._nc:

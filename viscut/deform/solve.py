@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _kernels
+from . import _kernels, _lbfgs
 from .model import SpringModel
 from .precond import ProjectiveDynamics, TwoGrid
 
@@ -83,10 +83,14 @@ class EquilibriumSolver:
         preconditioner: ``"twogrid"`` (default; see ``precond.TwoGrid``) or ``"pd"`` (the
             constant projective-dynamics matrix), or a preconditioner object with
             ``build``/``update``/``apply``.
+        fused: solve a :class:`SpringModel` with the two-grid preconditioner in one numba
+            call (``_lbfgs.solve_twogrid``, issue #14) when its coarse matrix has an explicit
+            inverse. False, or any other model or preconditioner: the Python loop of
+            :meth:`solve`, which is the reference (the two agree to rounding, tested).
     """
 
     def __init__(self, tol: float = 1e-6, max_iter: int = 500, history: int = 8,
-                 preconditioner: str | object = "twogrid"):
+                 preconditioner: str | object = "twogrid", fused: bool = True):
         if tol <= 0 or max_iter < 1 or history < 1:
             raise ValueError("tol must be > 0, max_iter and history >= 1")
         if isinstance(preconditioner, str):
@@ -97,6 +101,7 @@ class EquilibriumSolver:
         self.max_iter = max_iter
         self.history = history
         self.precond = preconditioner
+        self.fused = bool(fused)
         self._key: tuple[int, int] | None = None
         self._model_ref: SpringModel | None = None
 
@@ -182,11 +187,23 @@ class EquilibriumSolver:
 
         xf = x
         pre = self.precond
-        if len(idx):
-            pre.update(model, x, blade, self._prox)
         if len(idx) == 0:
             E, _ = fg(xf)
             return EquilibriumResult(x.copy(), True, 0, 0.0, E, wrapped.astype(bool), 0)
+        arrays = (pre.fused_arrays() if self.fused and type(pre) is TwoGrid and type(model) is SpringModel
+                  else None)
+        if arrays is not None:
+            use_guess = guess is not None and guess.shape == xf.shape and bool(np.all(np.isfinite(guess)))
+            use_blade = blade is not None
+            xf, ok, it, res, E = _lbfgs.solve_twogrid(
+                pos0, guess if use_guess else pos0, use_guess,
+                (model.spring_nodes, model.spring_rest_len, model.spring_stiffness, model.node_mass, model.gravity),
+                np.asarray(blade, dtype=float) if use_blade else np.zeros(16), use_blade, fixed_idx, idx,
+                self._prox, has_prox, arrays, float(self.tol), int(self.max_iter), int(self.history), float(load),
+                REFRESH, wrapped, np.empty(model.n_nodes))
+            return EquilibriumResult(xf, bool(ok), int(it), float(res), float(E), wrapped.astype(bool),
+                                     self._floating)
+        pre.update(model, x, blade, self._prox)
         E, g = fg(xf)
         if guess is not None and guess.shape == xf.shape and np.all(np.isfinite(guess)):
             xg = guess.copy()

@@ -38,7 +38,7 @@ from .world import World, build_world, make_plant_object
 
 Array = NDArray[np.float64]
 
-__all__ = ["RunRecord", "simulate", "scene_view", "CPU_PARTS"]
+__all__ = ["RunRecord", "simulate", "scene_view", "true_knife_image", "CPU_PARTS"]
 
 #: The parts of the loop whose CPU time a run records (``viscut bench loop --json``).
 CPU_PARTS = ("controller_control", "controller_frame", "plant_object", "plant_render", "plant_arm", "measure")
@@ -53,7 +53,9 @@ class RunRecord:
     status: str = "completed"
     t: list = field(default_factory=list)
     phase: list = field(default_factory=list)
-    y: list = field(default_factory=list)  # true image positions of the knife markers (6,)
+    #: true image positions of the knife markers (6,) per control step, from ``q`` after the run
+    y: list = field(default_factory=list)
+    q: list = field(default_factory=list)  # the plant's joint angles at each control step (truth)
     y_d: list = field(default_factory=list)
     tau_sat: list = field(default_factory=list)
     # per object update
@@ -157,7 +159,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     m_w = np.zeros(3)
     tau = np.zeros(w.arm.nv)
     path_xy = w.path_dense
-    M_true = w.camera.M()  # the plant's camera (for the records of the true image positions)
     wall0 = time.perf_counter()
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
@@ -266,7 +267,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 tau = out.tau
                 rec.t.append(t)
                 rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
-                rec.y.append(project(M_true, w.arm.markers(sim.q))[0].ravel())
+                rec.q.append(sim.q.copy())  # y from these after the run (true_knife_image)
                 rec.y_d.append(y_d.copy())
                 rec.tau_sat.append(out.saturated)
             if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
@@ -293,6 +294,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     finally:
         frames.close()
     rec.wall_time = time.perf_counter() - wall0
+    rec.y = list(true_knife_image(w, rec.q))
     gc.unfreeze()
     rec.phases = ctrl.phases
     try:
@@ -303,6 +305,19 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         _progress(rec.sim_time, T_end, rec.wall_time)
         sys.stderr.write("\n")
     return rec
+
+
+def true_knife_image(w: World, q: list | Array) -> Array:
+    """(steps, 6) true image positions (u1, v1, u2, v2, u3, v3) of the knife markers at the
+    plant's joint angles ``q`` (steps, nq), through the plant's camera; NaN where a marker is
+    behind it. The loop records q and projects them all after the run (issue #14: projecting
+    at every control step was 40 us of each, 7 % of the loop's time)."""
+    q = np.asarray(q, dtype=float).reshape(len(q), -1)
+    if not len(q):
+        return np.zeros((0, 6))
+    T = np.array([w.arm.knife_pose(qk) for qk in q])
+    X = np.einsum("mk,njk->nmj", w.arm.markers_knife, T[:, :3, :3]) + T[:, None, :3, 3]
+    return project(w.camera.M(), X.reshape(-1, 3), on_behind="nan")[0].reshape(len(q), -1)
 
 
 def calibration_errors(w: World, ctrl: ControllerSide) -> dict:

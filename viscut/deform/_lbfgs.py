@@ -1,0 +1,205 @@
+"""The whole equilibrium solve of a spring model with the two-grid preconditioner, in one
+numba call (issue #14).
+
+Private. ``solve.EquilibriumSolver.solve`` calls :func:`solve_twogrid` for a
+:class:`~viscut.deform.model.SpringModel` with the :class:`~viscut.deform.precond.TwoGrid`
+preconditioner whose coarse matrix has an explicit inverse (up to 900 coarse unknowns; the
+default plant and the controller's predictor). It is the same algorithm, step for step, as
+the Python loop of ``EquilibriumSolver.solve`` (which stays the reference, ``fused=False``,
+and the path of every other model and preconditioner): the energy and gradient of
+``_kernels.energy_grad`` with the proximal term of floating pieces, the L-BFGS two-loop
+recursion with H0 = the two-grid cycle of ``TwoGrid.apply``, the backtracking line search,
+and the re-linearisation after a shortened step or ``refresh`` iterations. Only the sums
+differ: here they are plain loops, there numpy's (BLAS) dot products, so the two agree to
+rounding, not to the bit (tested: the same iterations and equilibria to 1e-12 m on a cut
+sequence).
+
+Measured on the default run's plant (``/tmp/s9`` replay of its 1351 object updates): the
+Python loop spent about 140 us per iteration outside its kernels (small numpy operations,
+calls), a fifth of the solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop
+from ._mg import diag_blocks, gs_forward_from_zero, gs_sweeps, hessian_parts, prolong_add, residual_restrict
+
+
+@njit(cache=True)
+def _dot(a, b):  # pragma: no cover
+    """sum_ij a_ij b_ij of two (n, 3) arrays."""
+    s = 0.0
+    for i in range(a.shape[0]):
+        for d in range(3):
+            s += a[i, d] * b[i, d]
+    return s
+
+
+@njit(cache=True)
+def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_prox):  # pragma: no cover
+    """(E with the proximal term, E without it) at x; the gradient into g (zero at fixed nodes)."""
+    springs, rest_len, stiff, node_mass, grav = model
+    E = energy_grad(x, springs, rest_len, stiff, node_mass, grav, blade, use_blade, g, wrapped)
+    phys = E
+    for k in range(fixed_idx.shape[0]):
+        for d in range(3):
+            g[fixed_idx[k], d] = 0.0
+    if has_prox:
+        acc = 0.0
+        for i in range(x.shape[0]):
+            w = prox[i]
+            for d in range(3):
+                dd = x[i, d] - anchor[i, d]
+                acc += w * dd * dd
+                g[i, d] += w * dd
+        E += 0.5 * acc
+    return E, phys
+
+
+@njit(cache=True)
+def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
+    """``TwoGrid.update``: the smoother's blocks at x."""
+    springs, rest_len, stiff, node_mass, grav = model
+    fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
+        cid, cw, Ainv = pre
+    extra[:] = 0.0
+    for i in range(extra.shape[0]):
+        extra[i, 0] = prox[i]
+        extra[i, 1] = prox[i]
+        extra[i, 2] = prox[i]
+    hessian_parts(x, springs, rest_len, stiff, blade, use_blade, extra, B, W, wslot)
+    diag_blocks(fn, adj_ptr, adj_spring, adj_first, B, W, wslot, extra, reg, D, Dinv, AB, AW)
+
+
+@njit(cache=True)
+def _cycle(q, z, zold, rc, ec, pre):  # pragma: no cover
+    """``TwoGrid.apply``: z = M^-1 q (the two-grid cycle; the coarse solve is Ainv rc)."""
+    fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
+        cid, cw, Ainv = pre
+    z[:] = 0.0
+    if nu > 1:
+        gs_forward_from_zero(fn, q, z, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
+        if nu > 2:
+            gs_sweeps(fn, True, nu - 2, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    zold[:] = z
+    gs_sweeps(fn, True, 1, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    m = Ainv.shape[0]
+    if m:
+        for i in range(z.shape[0]):
+            for d in range(3):
+                zold[i, d] = z[i, d] - zold[i, d]
+        residual_restrict(fn, zold, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
+        # ec = Ainv rc by columns (Ainv is symmetric: its rows, contiguous)
+        ec[:] = 0.0
+        for j in range(m):
+            c = rc[j]
+            for i in range(m):
+                ec[i] += Ainv[j, i] * c
+        prolong_add(fn, ec, cid, cw, z)
+    gs_sweeps(fn, False, nu, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+
+
+@njit(cache=True)
+def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, free_idx, prox, has_prox, pre,
+                  tol, max_iter, history, load, refresh, wrapped, magbuf):  # pragma: no cover
+    """The L-BFGS solve of ``EquilibriumSolver.solve`` (see there) from ``pos0``, or from
+    ``guess`` if its energy is lower. ``model`` = (springs, rest_len, stiff, node_mass,
+    gravity); ``pre`` the TwoGrid's arrays (``TwoGrid.fused_arrays``). ``wrapped`` gets the
+    springs routed over the blade at the result. Returns (pos, converged, iterations,
+    residual, energy without the proximal term)."""
+    n = pos0.shape[0]
+    anchor = pos0
+    xf = pos0.copy()
+    g = np.empty((n, 3))
+    _linearise(xf, model, blade, use_blade, prox, pre)
+    E, phys = _fg(xf, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_prox)
+    if use_guess:
+        xg = guess.copy()
+        for k in range(fixed_idx.shape[0]):
+            for d in range(3):
+                xg[fixed_idx[k], d] = pos0[fixed_idx[k], d]
+        kept = wrapped.copy()
+        gg = np.empty((n, 3))
+        Eg, physg = _fg(xg, model, blade, use_blade, gg, wrapped, fixed_idx, prox, anchor, has_prox)
+        if Eg < E:
+            xf, E, g, phys = xg, Eg, gg, physg
+        else:
+            wrapped[:] = kept
+    springs, rest_len, stiff, node_mass, grav = model
+    h = history
+    S = np.empty((h, n, 3))
+    Y = np.empty((h, n, 3))
+    rho = np.zeros(h)
+    alpha = np.zeros(h)
+    q = np.empty((n, 3))
+    r = np.empty((n, 3))
+    d = np.empty((n, 3))
+    zold = np.empty((n, 3))
+    m = pre[18].shape[0]
+    rc = np.empty(m)
+    ec = np.empty(m)
+    xn = np.empty((n, 3))
+    gn = np.empty((n, 3))
+    s_new = np.empty((n, 3))
+    y_new = np.empty((n, 3))
+    count = 0
+    head = 0
+    it = 0
+    since = 0
+    scale = max(load, force_magnitude_norm(xf, springs, rest_len, stiff, free_idx, magbuf), 1e-300)
+    res = np.sqrt(_dot(g, g)) / scale
+    while res > tol and it < max_iter:
+        lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q)
+        _cycle(q, r, zold, rc, ec, pre)
+        lbfgs_second_loop(r, S, Y, rho, count, head, alpha)
+        for i in range(n):
+            for k in range(3):
+                d[i, k] = -r[i, k]
+        gd = _dot(g, d)
+        if gd >= 0:  # not a descent direction: restart from the preconditioned gradient
+            count = 0
+            _cycle(g, r, zold, rc, ec, pre)
+            for i in range(n):
+                for k in range(3):
+                    d[i, k] = -r[i, k]
+            gd = _dot(g, d)
+        step = 1.0
+        En = 0.0
+        physn = 0.0
+        for _ in range(40):
+            for i in range(n):
+                for k in range(3):
+                    xn[i, k] = xf[i, k] + step * d[i, k]
+            En, physn = _fg(xn, model, blade, use_blade, gn, wrapped, fixed_idx, prox, anchor, has_prox)
+            if En <= E + 1e-4 * step * gd or abs(En - E) <= 1e-14 * max(1.0, abs(E)):
+                break
+            step *= 0.5
+        since += 1
+        if step < 1.0 or since >= refresh:
+            _linearise(xn, model, blade, use_blade, prox, pre)
+            since = 0
+        for i in range(n):
+            for k in range(3):
+                s_new[i, k] = xn[i, k] - xf[i, k]
+                y_new[i, k] = gn[i, k] - g[i, k]
+        sy = _dot(s_new, y_new)
+        if sy > 1e-16 * np.sqrt(_dot(s_new, s_new) * _dot(y_new, y_new)):
+            S[head] = s_new
+            Y[head] = y_new
+            rho[head] = 1.0 / sy
+            head = (head + 1) % h
+            count = min(count + 1, h)
+        # accept: swap the buffers
+        xf, xn = xn, xf
+        g, gn = gn, g
+        E = En
+        phys = physn
+        it += 1
+        res = np.sqrt(_dot(g, g)) / scale
+        if res <= tol:
+            scale = max(load, force_magnitude_norm(xf, springs, rest_len, stiff, free_idx, magbuf), 1e-300)
+            res = np.sqrt(_dot(g, g)) / scale
+    return xf, res <= tol, it, res, phys
