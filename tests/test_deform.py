@@ -792,3 +792,83 @@ def test_graph_components_match_scipy_on_random_graphs():
     c, lab = graph_components(mesh.n_nodes, sp)
     c_ref, lab_ref = _graph_components_ref(mesh.n_nodes, sp)
     assert c == c_ref > 1 and np.array_equal(lab, lab_ref)
+
+
+def _cutting_poses(mesh, n: int = 40) -> list:
+    """A knife pressing into the top surface, then cutting along x at a fixed depth."""
+    z0 = mesh.top_z
+    Ts = [make_T(np.eye(3), [0.02, 0.0013, z0 + 0.001 - 0.0008 * k]) for k in range(8)]
+    Ts += [make_T(np.eye(3), [0.02 + 0.0015 * k, 0.0013, z0 - 0.0054]) for k in range(1, n - 7)]
+    return Ts
+
+
+def test_fused_solve_follows_the_python_reference_through_a_cut(monkeypatch):
+    """Issue #14: the one-call solve (``_lbfgs.solve_twogrid``) is the Python loop's
+    algorithm. A knife pressing in and cutting: at every object update (extrapolated warm
+    starts, cuts and their re-solves) the same iterations, cuts and routed springs, and
+    equilibria within 1e-11 m; the fused path was taken."""
+    from viscut.deform import _lbfgs
+
+    calls = []
+    fused = _lbfgs.solve_twogrid
+    monkeypatch.setattr(_lbfgs, "solve_twogrid", lambda *a: calls.append(1) or fused(*a))
+    mesh = box_mesh((0.08, 0.04, 0.03), 0.006)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(3))
+    frac = 0.05 * (1.0 + np.random.default_rng(4).uniform(-0.2, 0.2, mod.n_springs))
+    objs = [DeformableObject(mesh, mod, Blade(0.03, 0.05), frac, solver=EquilibriumSolver(tol=1e-8, fused=f))
+            for f in (True, False)]
+    for o in objs:
+        o.settle(None)
+    n_ref = len(calls)
+    cuts = 0
+    for T in _cutting_poses(mesh):
+        a, b = (o.settle(T) for o in objs)
+        assert a.result.iterations == b.result.iterations and a.cut == b.cut and a.rounds == b.rounds
+        assert a.result.converged and b.result.converged
+        assert np.array_equal(a.result.wrapped, b.result.wrapped)
+        assert np.abs(objs[0].node_pos - objs[1].node_pos).max() < 1e-11
+        assert abs(a.result.energy - b.result.energy) <= 1e-9 * abs(b.result.energy)
+        cuts += a.cut
+    assert cuts > 10 and len(calls) > n_ref + 30
+
+
+def test_fused_solve_holds_floating_pieces_like_the_reference():
+    """The proximal term of pieces cut free (``EquilibriumSolver``) in the one-call solve: a
+    horizontal cut slices the top off; both solves hold it, to the same equilibrium."""
+    mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(9))
+    pos = EquilibriumSolver(tol=1e-9).solve(mod, mesh.node_rest.copy()).pos
+    Rh = np.column_stack([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # blade plane z = const
+    mod, ev = sever(mod, pos, blade_vector(make_T(Rh, [0.06, -0.05, 0.0251]), Blade(0.12, 0.1)), fracture_strain=-1.0)
+    assert ev
+    a, b = (EquilibriumSolver(tol=1e-9, max_iter=5000, fused=f).solve(mod, pos) for f in (True, False))
+    assert a.floating_nodes == b.floating_nodes > 0
+    assert a.converged and b.converged and a.iterations == b.iterations
+    assert np.abs(a.pos - b.pos).max() < 1e-11
+
+
+def test_first_sweep_from_zero_equals_a_full_sweep():
+    """``_mg.gs_forward_from_zero`` (half a sweep: a node's later neighbours are still zero)
+    gives the full sweep's result on a zero start, with the knife's routed springs in the
+    operator."""
+    from viscut.deform import _mg
+    from viscut.deform.precond import TwoGrid
+
+    mesh = box_mesh((0.08, 0.04, 0.03), 0.006)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(3))
+    T = make_T(np.eye(3), [0.03, 0.0013, mesh.top_z - 0.004])
+    bv = blade_vector(T, Blade(0.03, 0.05))
+    pos = EquilibriumSolver(tol=1e-8).solve(mod, mesh.node_rest.copy(), bv).pos
+    pre = TwoGrid()
+    prox = np.zeros(mod.n_nodes)
+    pre.build(mod, prox)
+    pre.update(mod, pos, bv, prox)
+    assert pre._AW.any()  # springs routed over the blade: the non-symmetric couplings
+    r = np.random.default_rng(0).normal(size=(mod.n_nodes, 3))
+    r[mod.node_fixed] = 0.0
+    adj = (pre._adj_ptr, pre._adj_other, pre._AB, pre._AW)
+    full, half = np.zeros_like(r), np.zeros_like(r)
+    _mg.gs_sweeps(pre._free_nodes, True, 1, r, full, *adj, pre._Dinv)
+    _mg.gs_forward_from_zero(pre._free_nodes, r, half, pre._adj_ptr, pre._adj_mid, pre._adj_other, pre._AB,
+                             pre._AW, pre._Dinv)
+    assert np.array_equal(full, half) and np.abs(full).max() > 0
