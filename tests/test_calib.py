@@ -124,6 +124,46 @@ def test_align_predictions_undoes_a_rough_calibration():
         assert np.abs(A - D).max() < 1e-6
 
 
+def test_similarity_closed_form_matches_umeyama_svd_and_alignment_picks_the_same_fit():
+    """Issue #14: the 2D similarity's closed form equals Umeyama's SVD form (reflected and
+    noisy point sets included), and the alignment's all-assignments search, now fitted at
+    once, picks what fitting one assignment after another with the SVD picked."""
+    from itertools import permutations
+
+    from viscut.vision.markers import _plausible, _similarity, _similarity_svd
+
+    rng = np.random.default_rng(5)
+    for k in range(300):
+        n = int(rng.integers(2, 8))
+        src = rng.normal(size=(n, 2)) * 100
+        th, sc = rng.uniform(-np.pi, np.pi), rng.uniform(0.5, 2.0)
+        R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        dst = src @ (sc * R).T + rng.normal(size=2) * 50 + rng.normal(size=(n, 2)) * rng.uniform(0, 30)
+        if k % 4 == 0:
+            dst[:, 1] *= -1.0  # a reflection: the nearest proper rotation
+        (A1, r1), (A2, r2) = _similarity(src, dst), _similarity_svd(src, dst)
+        assert np.abs(A1 - A2).max() <= 1e-9 * (1 + np.abs(A2).max()) and abs(r1 - r2) <= 1e-9 * (1 + r2)
+
+    def reference(P, D):  # the loop the alignment had, with the SVD form
+        best = None
+        for cols in permutations(range(len(D)), len(P)):
+            A, rms = _similarity_svd(P, D[list(cols)])
+            if _plausible(A) and (best is None or rms < best[1]):
+                best = (A, rms)
+        return None if best is None else P @ best[0][:, :2].T + best[0][:, 2]
+
+    th = 0.1
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    for trial in range(40):
+        P = rng.uniform(150, 450, (3, 2))
+        D = P @ R.T * rng.uniform(0.9, 1.1) + rng.normal(0, 20, 2) + rng.normal(0, 2.0, (3, 2))
+        D = np.vstack([D, rng.uniform(100, 500, (int(rng.integers(0, 3)), 2))])  # and stray blobs
+        D = D[rng.permutation(len(D))]
+        ref = reference(P, D)
+        if ref is not None:
+            assert np.abs(align_predictions(P, D) - ref).max() < 1e-9
+
+
 def test_controller_side_gets_only_the_belief():
     """The plant renders with the truth; the controller's setup is the belief and holds no
     reference to the scenario or the truth."""

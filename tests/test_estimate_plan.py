@@ -424,3 +424,22 @@ def test_predictor_budget_caps_each_update_and_catches_up():
         if len(pr.obj.cuts) > cuts0:
             assert len(calls) > n0 + 1  # a cut: solved again
     assert len(pr.obj.cuts) > 0 and max(calls) > 2
+
+
+def test_backprojection_to_planes_inverts_the_projection():
+    """``predict.backproject_to_plane`` (eq. 6-7 with the depth fixed by a plane z = const):
+    projected points come back, with one plane for all or one per point."""
+    from viscut.predict import backproject_to_plane
+
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+    th = 0.3
+    R = np.array([[1, 0, 0], [0, np.cos(th), -np.sin(th)], [0, np.sin(th), np.cos(th)]])
+    M = K @ np.hstack([R, [[0.01], [0.02], [0.6]]])
+    X = np.column_stack([rng.uniform(-0.1, 0.1, (9, 2)), rng.uniform(0.0, 0.05, 9)])
+    uv = project(M, X)[0]
+    assert np.abs(backproject_to_plane(M, uv, X[:, 2]) - X).max() < 1e-12
+    flat = X.copy()
+    flat[:, 2] = 0.02
+    assert np.abs(backproject_to_plane(M, project(M, flat)[0], 0.02) - flat).max() < 1e-12
+    assert backproject_to_plane(M, np.zeros((0, 2)), 0.0).shape == (0, 3)

@@ -47,19 +47,19 @@ Array = NDArray[np.float64]
 __all__ = ["DeformationPredictor", "backproject_to_plane"]
 
 
-def backproject_to_plane(M: ArrayLike, uv: ArrayLike, z: float) -> Array:
-    """Intersect the viewing rays of image points (l, 2) with the plane z = const of the frame
-    M projects from (eq. 6-7 with the depth fixed by the plane). Returns (l, 3)."""
+def backproject_to_plane(M: ArrayLike, uv: ArrayLike, z: float | ArrayLike) -> Array:
+    """Intersect the viewing rays of image points (l, 2) with the planes z = const of the
+    frame M projects from (eq. 6-7 with the depth fixed by the plane): one z for all points,
+    or one per point (l,). Returns (l, 3)."""
     M = np.asarray(M, dtype=float)
     uv = np.atleast_2d(np.asarray(uv, dtype=float))
-    out = np.empty((len(uv), 3))
-    for i, (u, v) in enumerate(uv):
-        # (u m3 - m1) X = 0, (v m3 - m2) X = 0, X = (x, y, z, 1) with z given
-        A = np.array([u * M[2] - M[0], v * M[2] - M[1]])
-        rhs = -(A[:, 2] * z + A[:, 3])
-        xy = np.linalg.solve(A[:, :2], rhs)
-        out[i] = (xy[0], xy[1], z)
-    return out
+    z = np.broadcast_to(np.asarray(z, dtype=float), (len(uv),))
+    # (u m3 - m1) X = 0, (v m3 - m2) X = 0, X = (x, y, z, 1) with z given: one 2x2 system per
+    # point, solved as a stack
+    A = uv[:, :, None] * M[2][None, None, :] - M[None, :2, :]  # (l, 2, 4)
+    rhs = -(A[:, :, 2] * z[:, None] + A[:, :, 3])
+    xy = np.linalg.solve(A[:, :, :2], rhs[:, :, None])[:, :, 0] if len(uv) else np.zeros((0, 2))
+    return np.column_stack([xy, z])
 
 
 class DeformationPredictor:
@@ -129,8 +129,8 @@ class DeformationPredictor:
         uv = np.asarray(feat_uv, dtype=float)
         vis = np.ones(len(uv), bool) if visible is None else np.asarray(visible, bool)
         meas = self._feat0_model.copy()
-        for i in np.flatnonzero(vis & np.all(np.isfinite(uv), axis=1)):
-            meas[i] = backproject_to_plane(M_o, uv[i:i + 1], float(self._feat0_model[i, 2]))[0]
+        seen = np.flatnonzero(vis & np.all(np.isfinite(uv), axis=1))
+        meas[seen] = backproject_to_plane(M_o, uv[seen], self._feat0_model[seen, 2])
         self._feat0_meas = meas
 
     def update(self, T_obj_knife: ArrayLike | None, time: float, theta: ArrayLike | None = None) -> None:

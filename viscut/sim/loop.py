@@ -159,7 +159,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     m_w = np.zeros(3)
     tau = np.zeros(w.arm.nv)
     path_xy = w.path_dense
-    wall0 = time.perf_counter()
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
     bank: NoiseBank | None = None  # image noise (drawn at the first frame)
@@ -181,8 +180,13 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     # step); a real-time host does the same before it starts its control thread
     gc.collect()
     gc.freeze()
+    wall0 = time.perf_counter()
     try:
         plant_obj.settle(None, 0.0)
+        # the run's wall time (``wall_time``, the realtime factor) starts after the setup: the
+        # world, the controller, the collection above and the plant's object settled under
+        # gravity (issue #14: the collection and the settling were 70-100 ms of a 4.5 s run)
+        wall0 = time.perf_counter()
         while k < int(round(t_end() / dt)):
             t = k * dt
             phase = ctrl.phase(t)

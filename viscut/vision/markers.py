@@ -395,7 +395,44 @@ def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_p
 
 
 def _similarity(src: Array, dst: Array) -> tuple[Array, float]:
-    """Least-squares 2D similarity dst ~ s R src + t (Umeyama 1991); returns (2x3 matrix, RMS)."""
+    """Least-squares 2D similarity dst ~ s R src + t (Umeyama 1991, a proper rotation);
+    returns (2x3 matrix, RMS). See :func:`_similarities`."""
+    A, rms = _similarities(src, dst[None])
+    return A[0], float(rms[0])
+
+
+def _similarities(src: Array, dsts: Array) -> tuple[Array, Array]:
+    """:func:`_similarity` of ``src`` (k, 2) onto each of ``dsts`` (m, k, 2) at once:
+    (m, 2, 3) matrices and (m,) RMS residuals.
+
+    In 2D Umeyama's SVD has a closed form: with the centred points S, D, a = sum S.D and
+    b = sum S x D, the rotation is atan2(b, a) and s = sqrt(a^2 + b^2) / sum |S|^2 (the SVD's
+    sv1 + d sv2 is twice the norm of the covariance's rotation part). Issue #14: an
+    alignment fitted every assignment by an SVD, 0.8 ms per frame while calibrating; the same
+    fits to rounding (tested against the SVD form, :func:`_similarity_svd`)."""
+    mu_s = src.mean(axis=0)
+    mu_d = dsts.mean(axis=1)  # (m, 2)
+    S = src - mu_s
+    D = dsts - mu_d[:, None]
+    a = np.einsum("kj,mkj->m", S, D)
+    b = D[:, :, 1] @ S[:, 0] - D[:, :, 0] @ S[:, 1]
+    var = float((S * S).sum())
+    h = np.hypot(a, b)
+    pos = h > 0
+    c = np.where(pos, a / np.where(pos, h, 1.0), 1.0)
+    sn = np.where(pos, b / np.where(pos, h, 1.0), 0.0)
+    sc = h / var if var > 0 else np.ones_like(h)
+    A = np.empty((len(dsts), 2, 3))
+    A[:, 0, 0] = A[:, 1, 1] = sc * c
+    A[:, 1, 0] = sc * sn
+    A[:, 0, 1] = -A[:, 1, 0]
+    A[:, :, 2] = mu_d - np.einsum("mij,j->mi", A[:, :, :2], mu_s)
+    res = np.einsum("mij,kj->mki", A[:, :, :2], src) + A[:, None, :, 2] - dsts
+    return A, np.sqrt(np.mean(np.sum(res * res, axis=2), axis=1))
+
+
+def _similarity_svd(src: Array, dst: Array) -> tuple[Array, float]:
+    """Reference of :func:`_similarity`: Umeyama's SVD form."""
     mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
     S, D = src - mu_s, dst - mu_d
     U, sv, Vt = np.linalg.svd(D.T @ S)
@@ -408,11 +445,12 @@ def _similarity(src: Array, dst: Array) -> tuple[Array, float]:
     return A, float(np.sqrt(np.mean(np.sum(res * res, axis=1))))
 
 
-def _plausible(A: Array, max_turn: float = 0.35, scale: tuple[float, float] = (0.75, 1.33)) -> bool:
-    """A similarity a calibration error can cause: turned by less than ``max_turn`` rad, scaled
-    within ``scale``. (A zigzag of markers also matches itself turned half round.)"""
-    s = float(np.hypot(A[0, 0], A[1, 0]))
-    return scale[0] <= s <= scale[1] and abs(float(np.arctan2(A[1, 0], A[0, 0]))) <= max_turn
+def _plausible(A: Array, max_turn: float = 0.35, scale: tuple[float, float] = (0.75, 1.33)) -> NDArray[np.bool_]:
+    """Similarities (2, 3) or (m, 2, 3) a calibration error can cause: turned by less than
+    ``max_turn`` rad, scaled within ``scale``. (A zigzag of markers also matches itself
+    turned half round.)"""
+    s = np.hypot(A[..., 0, 0], A[..., 1, 0])
+    return (scale[0] <= s) & (s <= scale[1]) & (np.abs(np.arctan2(A[..., 1, 0], A[..., 0, 0])) <= max_turn)
 
 
 def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: int = 8) -> Array:
@@ -426,7 +464,7 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
     centroid shift. Only similarities a calibration error can cause are considered (turned by
     less than 20 deg, scaled by less than a third). With fewer than 3 usable pairs the centroid shift alone is applied.
     """
-    from itertools import permutations
+    from itertools import combinations, permutations
 
     P = np.asarray(predicted, dtype=float).reshape(-1, 2)
     D = np.asarray(detections, dtype=float).reshape(-1, 2)
@@ -440,13 +478,14 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
     k = min(len(Pv), len(D))
     best = None
     if len(Pv) <= 4 and len(D) <= 6:
-        for rows in permutations(range(len(Pv)), k):
-            for cols in permutations(range(len(D)), k):
-                if rows != tuple(sorted(rows)):
-                    continue
-                A, rms = _similarity(Pv[list(rows)], D[list(cols)])
-                if _plausible(A) and (best is None or rms < best[1]):
-                    best = (A, rms)
+        cols = np.array(list(permutations(range(len(D)), k)), dtype=np.int64)
+        for rows in combinations(range(len(Pv)), k):  # every assignment, all fitted at once
+            As, rms = _similarities(Pv[list(rows)], D[cols])
+            ok_ = _plausible(As)
+            if ok_.any():  # the first of the smallest, as one fit after another kept it
+                j = int(np.flatnonzero(ok_)[np.argmin(rms[ok_])])
+                if best is None or rms[j] < best[1]:
+                    best = (As[j], float(rms[j]))
     else:
         A = np.hstack([np.eye(2), (np.median(D, axis=0) - np.median(Pv, axis=0))[:, None]])
         for _ in range(iterations):
