@@ -804,9 +804,10 @@ def _cutting_poses(mesh, n: int = 40) -> list:
 
 def test_fused_solve_follows_the_python_reference_through_a_cut(monkeypatch):
     """Issue #14: the one-call solve (``_lbfgs.solve_twogrid``) is the Python loop's
-    algorithm. A knife pressing in and cutting: at every object update (extrapolated warm
-    starts, cuts and their re-solves) the same iterations, cuts and routed springs, and
-    equilibria within 1e-11 m; the fused path was taken."""
+    algorithm with the same sums. A knife pressing in and cutting: at every object update
+    (extrapolated warm starts, cuts and their re-solves) the same iterations, cuts, routed
+    springs and equilibria (to the bit where numba's BLAS is numpy's; within 1e-11 m is
+    asked, since the two packages may ship different builds); the fused path was taken."""
     from viscut.deform import _lbfgs
 
     calls = []
@@ -827,7 +828,7 @@ def test_fused_solve_follows_the_python_reference_through_a_cut(monkeypatch):
         assert a.result.converged and b.result.converged
         assert np.array_equal(a.result.wrapped, b.result.wrapped)
         assert np.abs(objs[0].node_pos - objs[1].node_pos).max() < 1e-11
-        assert abs(a.result.energy - b.result.energy) <= 1e-9 * abs(b.result.energy)
+        assert abs(a.result.energy - b.result.energy) <= 1e-12 * abs(b.result.energy)
         cuts += a.cut
     assert cuts > 10 and len(calls) > n_ref + 30
 
@@ -844,6 +845,7 @@ def test_fused_solve_holds_floating_pieces_like_the_reference():
     a, b = (EquilibriumSolver(tol=1e-9, max_iter=5000, fused=f).solve(mod, pos) for f in (True, False))
     assert a.floating_nodes == b.floating_nodes > 0
     assert a.converged and b.converged and a.iterations == b.iterations
+    # the proximal term's sum is a loop there and numpy's pairwise sum here
     assert np.abs(a.pos - b.pos).max() < 1e-11
 
 

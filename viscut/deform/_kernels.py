@@ -451,19 +451,23 @@ def wrench_sum(points, forces, npts, nfrc, n_node, origin, out):  # pragma: no c
 
 
 @njit(cache=True)
+def vdot(a, b):  # pragma: no cover
+    """sum_ij a_ij b_ij of two C-contiguous arrays: BLAS's dot (as numpy's ``vdot``). Issue
+    #14: a plain loop's sum is bound by the latency of its additions (2.4 us at 1.4k nodes,
+    0.5 us here)."""
+    return np.dot(a.reshape(a.size), b.reshape(b.size))
+
+
+@njit(cache=True)
 def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q):  # pragma: no cover
     """q = g, then the first loop of the two-loop recursion (newest pair first)."""
     h = S.shape[0]
     q[:] = g
     for k in range(count):
         p = (head - 1 - k) % h
-        a = 0.0
         Sp = S[p]
         Yp = Y[p]
-        for i in range(q.shape[0]):
-            for d in range(3):
-                a += Sp[i, d] * q[i, d]
-        a *= rho[p]
+        a = vdot(Sp, q) * rho[p]
         alpha[p] = a
         for i in range(q.shape[0]):
             for d in range(3):
@@ -476,13 +480,9 @@ def lbfgs_second_loop(r, S, Y, rho, count, head, alpha):  # pragma: no cover
     h = S.shape[0]
     for k in range(count - 1, -1, -1):
         p = (head - 1 - k) % h
-        b = 0.0
         Sp = S[p]
         Yp = Y[p]
-        for i in range(r.shape[0]):
-            for d in range(3):
-                b += Yp[i, d] * r[i, d]
-        c = alpha[p] - rho[p] * b
+        c = alpha[p] - rho[p] * vdot(Yp, r)
         for i in range(r.shape[0]):
             for d in range(3):
                 r[i, d] += c * Sp[i, d]

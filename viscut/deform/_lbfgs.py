@@ -4,19 +4,23 @@ numba call (issue #14).
 Private. ``solve.EquilibriumSolver.solve`` calls :func:`solve_twogrid` for a
 :class:`~viscut.deform.model.SpringModel` with the :class:`~viscut.deform.precond.TwoGrid`
 preconditioner whose coarse matrix has an explicit inverse (up to 900 coarse unknowns; the
-default plant and the controller's predictor). It is the same algorithm, step for step, as
-the Python loop of ``EquilibriumSolver.solve`` (which stays the reference, ``fused=False``,
-and the path of every other model and preconditioner): the energy and gradient of
-``_kernels.energy_grad`` with the proximal term of floating pieces, the L-BFGS two-loop
-recursion with H0 = the two-grid cycle of ``TwoGrid.apply``, the backtracking line search,
-and the re-linearisation after a shortened step or ``refresh`` iterations. Only the sums
-differ: here they are plain loops, there numpy's (BLAS) dot products, so the two agree to
-rounding, not to the bit (tested: the same iterations and equilibria to 1e-12 m on a cut
-sequence).
+default plant and the controller's predictor). It is the same algorithm, step for step and
+with the same sums, as the Python loop of ``EquilibriumSolver.solve`` (which stays the
+reference, ``fused=False``, and the path of every other model and preconditioner): the
+energy and gradient of ``_kernels.energy_grad`` with the proximal term of floating pieces,
+the L-BFGS two-loop recursion with H0 = the two-grid cycle of ``TwoGrid.apply``, the
+backtracking line search, and the re-linearisation after a shortened step or ``refresh``
+iterations. Dot products and the coarse matrix-vector product are BLAS's, as numpy's are
+there, so the two give the same iterates (to the bit here, where numba's BLAS, scipy's,
+computes as numpy's: on a default run's 1351 object updates every one was identical; the
+test through a cut asks for 1e-11 m, since the two packages may ship different builds). Only the proximal term of pieces cut free
+is summed in another order (a loop here, numpy's pairwise sum there).
 
-Measured on the default run's plant (``/tmp/s9`` replay of its 1351 object updates): the
-Python loop spent about 140 us per iteration outside its kernels (small numpy operations,
-calls), a fifth of the solve.
+Measured on the default run's plant (its object updates recorded and replayed): 2.3 -> 1.7
+s of CPU, with the other changes of that session (issue #14). Plain
+loops for the dot products and the coarse product were slower than BLAS by 2 us per dot
+product (the sum waits on each addition) and by about 100 us per solve in the coarse
+product.
 """
 
 from __future__ import annotations
@@ -24,18 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop
+from ._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop, vdot
 from ._mg import diag_blocks, gs_forward_from_zero, gs_sweeps, hessian_parts, prolong_add, residual_restrict
-
-
-@njit(cache=True)
-def _dot(a, b):  # pragma: no cover
-    """sum_ij a_ij b_ij of two (n, 3) arrays."""
-    s = 0.0
-    for i in range(a.shape[0]):
-        for d in range(3):
-            s += a[i, d] * b[i, d]
-    return s
 
 
 @njit(cache=True)
@@ -75,7 +69,7 @@ def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
 
 
 @njit(cache=True)
-def _cycle(q, z, zold, rc, ec, pre):  # pragma: no cover
+def _cycle(q, z, zold, rc, pre):  # pragma: no cover
     """``TwoGrid.apply``: z = M^-1 q (the two-grid cycle; the coarse solve is Ainv rc)."""
     fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
         cid, cw, Ainv = pre
@@ -92,13 +86,7 @@ def _cycle(q, z, zold, rc, ec, pre):  # pragma: no cover
             for d in range(3):
                 zold[i, d] = z[i, d] - zold[i, d]
         residual_restrict(fn, zold, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
-        # ec = Ainv rc by columns (Ainv is symmetric: its rows, contiguous)
-        ec[:] = 0.0
-        for j in range(m):
-            c = rc[j]
-            for i in range(m):
-                ec[i] += Ainv[j, i] * c
-        prolong_add(fn, ec, cid, cw, z)
+        prolong_add(fn, np.dot(Ainv, rc), cid, cw, z)  # BLAS, as ``TwoGrid``'s coarse solve
     gs_sweeps(fn, False, nu, q, z, adj_ptr, adj_other, AB, AW, Dinv)
 
 
@@ -140,7 +128,6 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
     zold = np.empty((n, 3))
     m = pre[18].shape[0]
     rc = np.empty(m)
-    ec = np.empty(m)
     xn = np.empty((n, 3))
     gn = np.empty((n, 3))
     s_new = np.empty((n, 3))
@@ -150,22 +137,22 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
     it = 0
     since = 0
     scale = max(load, force_magnitude_norm(xf, springs, rest_len, stiff, free_idx, magbuf), 1e-300)
-    res = np.sqrt(_dot(g, g)) / scale
+    res = np.sqrt(vdot(g, g)) / scale
     while res > tol and it < max_iter:
         lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q)
-        _cycle(q, r, zold, rc, ec, pre)
+        _cycle(q, r, zold, rc, pre)
         lbfgs_second_loop(r, S, Y, rho, count, head, alpha)
         for i in range(n):
             for k in range(3):
                 d[i, k] = -r[i, k]
-        gd = _dot(g, d)
+        gd = vdot(g, d)
         if gd >= 0:  # not a descent direction: restart from the preconditioned gradient
             count = 0
-            _cycle(g, r, zold, rc, ec, pre)
+            _cycle(g, r, zold, rc, pre)
             for i in range(n):
                 for k in range(3):
                     d[i, k] = -r[i, k]
-            gd = _dot(g, d)
+            gd = vdot(g, d)
         step = 1.0
         En = 0.0
         physn = 0.0
@@ -185,8 +172,8 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
             for k in range(3):
                 s_new[i, k] = xn[i, k] - xf[i, k]
                 y_new[i, k] = gn[i, k] - g[i, k]
-        sy = _dot(s_new, y_new)
-        if sy > 1e-16 * np.sqrt(_dot(s_new, s_new) * _dot(y_new, y_new)):
+        sy = vdot(s_new, y_new)
+        if sy > 1e-16 * np.sqrt(vdot(s_new, s_new) * vdot(y_new, y_new)):
             S[head] = s_new
             Y[head] = y_new
             rho[head] = 1.0 / sy
@@ -198,8 +185,8 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
         E = En
         phys = physn
         it += 1
-        res = np.sqrt(_dot(g, g)) / scale
+        res = np.sqrt(vdot(g, g)) / scale
         if res <= tol:
             scale = max(load, force_magnitude_norm(xf, springs, rest_len, stiff, free_idx, magbuf), 1e-300)
-            res = np.sqrt(_dot(g, g)) / scale
+            res = np.sqrt(vdot(g, g)) / scale
     return xf, res <= tol, it, res, phys
