@@ -4,6 +4,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh, sever
 from viscut.deform.knife import segment_crosses_blade
@@ -771,9 +773,6 @@ def test_graph_components_match_scipy_on_random_graphs():
     # the union-find kernel against scipy's connected components: the same count and the
     # same label per vertex (numbered by each component's smallest vertex), on random graphs
     # with isolated vertices, repeated edges and self-loops, and on a cut sponge's springs
-    from hypothesis import given, settings
-    from hypothesis import strategies as st
-
     from viscut.deform.model import _graph_components_ref, graph_components
 
     @settings(max_examples=200, deadline=None)
@@ -874,3 +873,19 @@ def test_first_sweep_from_zero_equals_a_full_sweep():
     _mg.gs_forward_from_zero(pre._free_nodes, r, half, pre._adj_ptr, pre._adj_mid, pre._adj_other, pre._AB,
                              pre._AW, pre._Dinv)
     assert np.array_equal(full, half) and np.abs(full).max() > 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(2, 40), st.integers(0, 2**32 - 1), st.booleans())
+def test_distance_to_polyline_kernel_matches_the_numpy_reference(n, seed, on_vertex):
+    """The cut measurement's lateral deviation and arc length (numba) against the numpy form,
+    with zero-length segments and points on a vertex (where the sign is copysign's)."""
+    from viscut.deform.measure import _distance_to_polyline_ref, distance_to_polyline
+
+    rng = np.random.default_rng(seed)
+    P = np.cumsum(rng.normal(size=(n, 2)), axis=0)
+    P[int(rng.integers(1, n))] = P[int(rng.integers(0, n))] if n > 2 else P[1]
+    p = P[int(rng.integers(0, n))].copy() if on_vertex else rng.normal(size=2) * 3
+    (d, s), (d0, s0) = distance_to_polyline(p, P), _distance_to_polyline_ref(p, P)
+    assert abs(d - d0) <= 1e-12 * (1 + abs(d0)) and abs(s - s0) <= 1e-12 * (1 + abs(s0))
+    assert np.signbit(d) == np.signbit(d0) or d == 0.0

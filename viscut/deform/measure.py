@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from ..mesh import TetMesh, pull_back
@@ -37,7 +38,44 @@ class CutSample:
 
 def distance_to_polyline(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
     """Signed distance (left of the direction of travel > 0) and arc length of the nearest point
-    of a 2D polyline ``poly`` (k, 2) to the point ``p`` (2,)."""
+    of a 2D polyline ``poly`` (k, 2) to the point ``p`` (2,). A numba kernel (issue #14: the
+    numpy form, :func:`_distance_to_polyline_ref`, was a third of a cut measurement at 100 Hz)."""
+    p = np.asarray(p, dtype=float)
+    P = np.ascontiguousarray(poly, dtype=float)
+    if p.shape != (2,) or P.ndim != 2 or P.shape[1] != 2 or len(P) < 2:
+        raise ValueError(f"need a point (2,) and a polyline (k >= 2, 2), got {p.shape} and {P.shape}")
+    d, s = _polyline_kernel(p[0], p[1], P)
+    return float(d), float(s)
+
+
+@njit(cache=True)
+def _polyline_kernel(px, py, P):  # pragma: no cover
+    best = np.inf
+    k = 0
+    tk = 0.0
+    for i in range(P.shape[0] - 1):
+        ax, ay = P[i, 0], P[i, 1]
+        abx, aby = P[i + 1, 0] - ax, P[i + 1, 1] - ay
+        L2 = abx * abx + aby * aby
+        t = min(max(((px - ax) * abx + (py - ay) * aby) / (L2 if L2 > 0 else 1.0), 0.0), 1.0)
+        dx, dy = px - (ax + t * abx), py - (ay + t * aby)
+        d = np.sqrt(dx * dx + dy * dy)
+        if d < best:  # the first nearest, as argmin
+            best, k, tk = d, i, t
+    s = 0.0
+    for i in range(k):
+        abx, aby = P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1]
+        s += np.sqrt(abx * abx + aby * aby)
+    abx, aby = P[k + 1, 0] - P[k, 0], P[k + 1, 1] - P[k, 1]
+    s += tk * np.sqrt(abx * abx + aby * aby)
+    cross = abx * (py - P[k, 1]) - aby * (px - P[k, 0])
+    if best > 0:
+        return np.copysign(best, cross), s
+    return 0.0, s
+
+
+def _distance_to_polyline_ref(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
+    """Numpy reference of :func:`distance_to_polyline`."""
     p = np.asarray(p, dtype=float)
     P = np.asarray(poly, dtype=float)
     a, b = P[:-1], P[1:]
