@@ -262,7 +262,6 @@ class Planner:
         self.T0 = np.asarray(T0_obj_knife, dtype=float)
         self.knot_dt, self.horizon, self.blend, self.tension = knot_dt, horizon, blend, tension
         self.plan = None
-        self.pose_plan: PosePlan | None = None
         self.replans = 0
         self._table: tuple | None = None  # the plan on the control grid (``precompute``)
 
@@ -294,7 +293,6 @@ class Planner:
         t0 = t if t_apply is None else max(float(t_apply), t)
         self.plan = new if self.plan is None else _Blend(self.plan, new, t0, self.blend)
         self._table = None
-        self.pose_plan = pp
         self.replans += 1
 
     def precompute(self, t0: float, duration: float, dt: float) -> None:
