@@ -150,3 +150,28 @@ def test_rerun_recording(tmp_path):
                 *sets(["path.duration=0.5", "path.withdraw=0.0"]))
     assert r.returncode == 0, r.stderr
     assert rrd.stat().st_size > 10_000
+
+
+def test_true_knife_image_is_the_projection_at_each_recorded_joint_angle():
+    """Issue #14: the loop records the plant's joint angles and projects the knife markers
+    after the run: the same image points as projecting at each step through the plant's
+    camera, and NaN (not a failed run) for a marker behind the camera."""
+    from viscut.camera import project
+    from viscut.scenario import default_scenario
+    from viscut.sim.loop import true_knife_image
+    from viscut.sim.world import build_world
+
+    w = build_world(default_scenario())
+    rng = np.random.default_rng(0)
+    q = w.q0 + rng.normal(0.0, 0.05, (50, len(w.q0)))
+    Y = true_knife_image(w, q)
+    ref = np.array([project(w.camera.M(), w.arm.markers(qk))[0].ravel() for qk in q])
+    assert Y.shape == (50, 6) and np.abs(Y - ref).max() < 1e-9
+    assert true_knife_image(w, []).shape == (0, 6)
+    # a camera turned away: every marker behind it
+    from dataclasses import replace
+
+    from viscut.geometry import make_T, rot_rpy
+
+    back = replace(w, camera=replace(w.camera, T_world_cam=w.camera.T_world_cam @ make_T(rot_rpy(np.pi, 0.0, 0.0))))
+    assert np.isnan(true_knife_image(back, q[:3])).all()

@@ -316,9 +316,9 @@ def true_knife_image(w: World, q: list | Array) -> Array:
     plant's joint angles ``q`` (steps, nq), through the plant's camera; NaN where a marker is
     behind it. The loop records q and projects them all after the run (issue #14: projecting
     at every control step was 40 us of each, 7 % of the loop's time)."""
-    q = np.asarray(q, dtype=float).reshape(len(q), -1)
     if not len(q):
         return np.zeros((0, 6))
+    q = np.asarray(q, dtype=float).reshape(len(q), -1)
     T = np.array([w.arm.knife_pose(qk) for qk in q])
     X = np.einsum("mk,njk->nmj", w.arm.markers_knife, T[:, :3, :3]) + T[:, None, :3, 3]
     return project(w.camera.M(), X.reshape(-1, 3), on_behind="nan")[0].reshape(len(q), -1)
