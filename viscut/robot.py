@@ -136,7 +136,9 @@ class Arm:
         placement = fr.placement * pin.SE3(T_fk[:3, :3], T_fk[:3, 3])
         self.knife_frame = self.model.addFrame(pin.Frame("knife", fr.parentJoint, fl, placement, pin.FrameType.OP_FRAME))
         self.T_world_base = np.asarray(T_world_base, dtype=float)
-        self._R_wb = self.T_world_base[:3, :3]
+        # contiguous: an unpickled arm's copy is, and the kernels take one array layout only
+        # (a second one is compiled in the run, issue #14)
+        self._R_wb = np.ascontiguousarray(self.T_world_base[:3, :3])
         self.markers_knife = np.asarray(markers_knife, dtype=float)
         if self.markers_knife.shape != (3, 3):
             raise ValueError("knife.markers: need 3 points of 3 coordinates")

@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 
 from ..calib import (CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose,
                      refine_pose_with_prior)
-from ..camera import Camera, depth, project, projection_matrix
+from ..camera import Camera, PointsBehindCamera, depth, project, projection_matrix
 from ..deform import GRAVITY
 from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
 from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
@@ -180,6 +180,21 @@ class ControllerSide:
         if self.online:
             self.pred.obj.settle(None)
         self._update_projections()
+        self._load_control_kernels()
+
+    def _load_control_kernels(self) -> None:
+        """Run the visual control step's kernels once on throwaway objects, so that they are
+        compiled or loaded from numba's cache now and not inside a control period. Issue #14:
+        with the frames in a worker process the visual controller is built there, and the
+        loop's process loaded three kernels (``marker_kinematics``, ``observe``, ``vtc_core``)
+        in its first visual control step, which took 14-25 ms."""
+        q = np.zeros(self.arm.nq)
+        qd = np.zeros(self.arm.nv)
+        try:
+            MarkerObserver(self.arm, self.camera).estimate(q, qd, self.arm.kinematics(q, qd))
+        except PointsBehindCamera:  # the kernel ran; only the check after it refused
+            pass
+        VisualTrackingController(self.arm, self.camera, self.gains, q)  # it takes one step itself
 
     # -- the current calibration -----------------------------------------------------------
     def _update_projections(self) -> None:

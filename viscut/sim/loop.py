@@ -178,6 +178,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     # everything built so far lives for the whole run: moved out of the garbage collector's
     # generations, a full collection no longer walks it (one took 15-30 ms, inside a control
     # step); a real-time host does the same before it starts its control thread
+    _load_plant_kernels(w, sim, plant_obj)
     gc.collect()
     gc.freeze()
     wall0 = time.perf_counter()
@@ -309,6 +310,24 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         _progress(rec.sim_time, T_end, rec.wall_time)
         sys.stderr.write("\n")
     return rec
+
+
+def _load_plant_kernels(w: World, sim: ArmSim, plant_obj) -> None:
+    """Call the plant's numba kernels that the run would first call inside it (the arm's
+    step, the blade's contact with a spring plant, the cut measurement) once on throwaway
+    inputs, so that they are loaded from numba's cache before the run's clock starts
+    (issue #14: about 20 ms, 10 of them inside the first physics step)."""
+    from ..deform import DeformableObject, blade_vector, contact
+
+    try:
+        ArmSim(w.arm, sim.q.copy(), sim.dt, sim.friction).step(np.zeros(w.arm.nv))
+    except ArmStopped:  # a start at a joint limit: the run itself will say so
+        pass
+    if isinstance(plant_obj, DeformableObject):
+        far = np.eye(4)
+        far[:3, 3] = plant_obj.node_pos.max(axis=0) + 1.0  # a blade clear of the object
+        contact(plant_obj.model, plant_obj.node_pos, blade_vector(far, w.blade))
+    measure_cut(w.mesh, plant_obj.node_pos, plant_obj.node_pos[0], w.path_dense, plant_obj.intact_tets())
 
 
 def true_knife_image(w: World, q: list | Array) -> Array:
