@@ -190,12 +190,13 @@ def test_lbfgs_kernels_match_the_numpy_two_loop_recursion():
         r = 0.5 * q  # any H0
         for p in reversed(order):
             r += S[p] * (al[p] - rho[p] * np.vdot(Y[p], r))
-        qk, alpha = np.empty_like(g), np.zeros(h)
-        _kernels.lbfgs_first_loop(g, S, Y, rho, count, head, alpha, qk)
-        np.testing.assert_allclose(qk, q, rtol=1e-12, atol=1e-12 * np.abs(q).max())
-        rk = 0.5 * qk
-        _kernels.lbfgs_second_loop(rk, S, Y, rho, count, head, alpha)
-        np.testing.assert_allclose(rk, r, rtol=1e-12, atol=1e-12 * np.abs(r).max())
+        for blas in (False, True):  # the dot products by a loop or by BLAS (the one-call solve)
+            qk, alpha = np.empty_like(g), np.zeros(h)
+            _kernels.lbfgs_first_loop(g, S, Y, rho, count, head, alpha, qk, blas)
+            np.testing.assert_allclose(qk, q, rtol=1e-12, atol=1e-12 * np.abs(q).max())
+            rk = 0.5 * qk
+            _kernels.lbfgs_second_loop(rk, S, Y, rho, count, head, alpha, blas)
+            np.testing.assert_allclose(rk, r, rtol=1e-12, atol=1e-12 * np.abs(r).max())
 
 
 def test_contact_energy_gradient_matches_finite_difference():
@@ -803,10 +804,9 @@ def _cutting_poses(mesh, n: int = 40) -> list:
 
 def test_fused_solve_follows_the_python_reference_through_a_cut(monkeypatch):
     """Issue #14: the one-call solve (``_lbfgs.solve_twogrid``) is the Python loop's
-    algorithm with the same sums. A knife pressing in and cutting: at every object update
-    (extrapolated warm starts, cuts and their re-solves) the same iterations, cuts, routed
-    springs and equilibria (to the bit where numba's BLAS is numpy's; within 1e-11 m is
-    asked, since the two packages may ship different builds); the fused path was taken."""
+    algorithm. A knife pressing in and cutting: at every object update (extrapolated warm
+    starts, cuts and their re-solves) the same iterations, cuts and routed springs, and
+    equilibria within 1e-11 m (their sums differ in order only); the fused path was taken."""
     from viscut.deform import _lbfgs
 
     calls = []

@@ -459,15 +459,30 @@ def vdot(a, b):  # pragma: no cover
 
 
 @njit(cache=True)
-def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q):  # pragma: no cover
-    """q = g, then the first loop of the two-loop recursion (newest pair first)."""
+def _dot(a, b, blas):  # pragma: no cover
+    """sum_ij a_ij b_ij of two (n, 3) arrays: :func:`vdot`, or (``blas`` False) a plain loop."""
+    if blas:
+        return vdot(a, b)
+    s = 0.0
+    for i in range(a.shape[0]):
+        for d in range(3):
+            s += a[i, d] * b[i, d]
+    return s
+
+
+@njit(cache=True)
+def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q, blas=False):  # pragma: no cover
+    """q = g, then the first loop of the two-loop recursion (newest pair first). ``blas``:
+    the dot products by BLAS (the one-call solve, ``_lbfgs``), else by a plain loop (the
+    Python loop of ``EquilibriumSolver.solve``, whose FEM solves of a badly conditioned
+    cut, ``test_fem``, converge or stall depending on these sums' rounding)."""
     h = S.shape[0]
     q[:] = g
     for k in range(count):
         p = (head - 1 - k) % h
         Sp = S[p]
         Yp = Y[p]
-        a = vdot(Sp, q) * rho[p]
+        a = _dot(Sp, q, blas) * rho[p]
         alpha[p] = a
         for i in range(q.shape[0]):
             for d in range(3):
@@ -475,14 +490,14 @@ def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q):  # pragma: no cover
 
 
 @njit(cache=True)
-def lbfgs_second_loop(r, S, Y, rho, count, head, alpha):  # pragma: no cover
-    """The second loop (oldest pair first), in place on r = H0 q."""
+def lbfgs_second_loop(r, S, Y, rho, count, head, alpha, blas=False):  # pragma: no cover
+    """The second loop (oldest pair first), in place on r = H0 q (``blas``: as above)."""
     h = S.shape[0]
     for k in range(count - 1, -1, -1):
         p = (head - 1 - k) % h
         Sp = S[p]
         Yp = Y[p]
-        c = alpha[p] - rho[p] * vdot(Yp, r)
+        c = alpha[p] - rho[p] * _dot(Yp, r, blas)
         for i in range(r.shape[0]):
             for d in range(3):
                 r[i, d] += c * Sp[i, d]

@@ -4,17 +4,17 @@ numba call (issue #14).
 Private. ``solve.EquilibriumSolver.solve`` calls :func:`solve_twogrid` for a
 :class:`~viscut.deform.model.SpringModel` with the :class:`~viscut.deform.precond.TwoGrid`
 preconditioner whose coarse matrix has an explicit inverse (up to 900 coarse unknowns; the
-default plant and the controller's predictor). It is the same algorithm, step for step and
-with the same sums, as the Python loop of ``EquilibriumSolver.solve`` (which stays the
-reference, ``fused=False``, and the path of every other model and preconditioner): the
-energy and gradient of ``_kernels.energy_grad`` with the proximal term of floating pieces,
-the L-BFGS two-loop recursion with H0 = the two-grid cycle of ``TwoGrid.apply``, the
-backtracking line search, and the re-linearisation after a shortened step or ``refresh``
-iterations. Dot products and the coarse matrix-vector product are BLAS's, as numpy's are
-there, so the two give the same iterates (to the bit here, where numba's BLAS, scipy's,
-computes as numpy's: on a default run's 1351 object updates every one was identical; the
-test through a cut asks for 1e-11 m, since the two packages may ship different builds). Only the proximal term of pieces cut free
-is summed in another order (a loop here, numpy's pairwise sum there).
+default plant and the controller's predictor). It is the same algorithm, step for step, as
+the Python loop of ``EquilibriumSolver.solve`` (which stays the reference, ``fused=False``,
+and the path of every other model and preconditioner): the energy and gradient of
+``_kernels.energy_grad`` with the proximal term of floating pieces, the L-BFGS two-loop
+recursion with H0 = the two-grid cycle of ``TwoGrid.apply``, the backtracking line search,
+and the re-linearisation after a shortened step or ``refresh`` iterations. Its dot products
+and the coarse matrix-vector product are BLAS's. The Python loop's are numpy's (BLAS) too,
+except in the two-loop recursion, which sums by a plain loop there: the FEM plant's solves of
+a badly conditioned cut (``test_fem``) converge or stall depending on those sums' rounding,
+so that path keeps them. On a default run's 1351 object updates the two gave the same
+iterations and equilibria within 4e-16 m (the test through a cut asks for 1e-11 m).
 
 Measured on the default run's plant (its object updates recorded and replayed): 2.3 -> 1.7
 s of CPU, with the other changes of that session (issue #14). Plain
@@ -139,9 +139,9 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
     scale = max(load, force_magnitude_norm(xf, springs, rest_len, stiff, free_idx, magbuf), 1e-300)
     res = np.sqrt(vdot(g, g)) / scale
     while res > tol and it < max_iter:
-        lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q)
+        lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q, True)
         _cycle(q, r, zold, rc, pre)
-        lbfgs_second_loop(r, S, Y, rho, count, head, alpha)
+        lbfgs_second_loop(r, S, Y, rho, count, head, alpha, True)
         for i in range(n):
             for k in range(3):
                 d[i, k] = -r[i, k]
