@@ -154,6 +154,10 @@ class Arm:
         """The same arm and marker design with another knife mount (a calibrated one)."""
         return Arm(self._model_name, T_flange_knife, self.markers_knife, self.flange_frame, self.T_world_base)
 
+    def neutral(self) -> Array:
+        """The model's neutral configuration (Pinocchio's; zero angles for revolute joints)."""
+        return pin.neutral(self.model)
+
     def flange_pose(self, q: Array) -> Array:
         """(4, 4) pose of the flange in the world at q."""
         return self.knife_pose(q) @ self._T_knife_flange

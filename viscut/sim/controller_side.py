@@ -188,13 +188,13 @@ class ControllerSide:
         with the frames in a worker process the visual controller is built there, and the
         loop's process loaded three kernels (``marker_kinematics``, ``observe``, ``vtc_core``)
         in its first visual control step, which took 14-25 ms."""
-        q = np.zeros(self.arm.nq)
+        q = self.arm.neutral()
         qd = np.zeros(self.arm.nv)
         try:
             MarkerObserver(self.arm, self.camera).estimate(q, qd, self.arm.kinematics(q, qd))
-        except PointsBehindCamera:  # the kernel ran; only the check after it refused
-            pass
-        VisualTrackingController(self.arm, self.camera, self.gains, q)  # it takes one step itself
+            VisualTrackingController(self.arm, self.camera, self.gains, q)  # it takes one step itself
+        except (PointsBehindCamera, FloatingPointError, np.linalg.LinAlgError):
+            pass  # a warm-up only (markers behind the camera at this pose): the kernels ran
 
     # -- the current calibration -----------------------------------------------------------
     def _update_projections(self) -> None:

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..camera import project
+from ..deform import DeformableObject, blade_vector, contact
 from ..deform.measure import measure_cut
 from ..geometry import inv_T
 from ..calib import pose_error
@@ -175,10 +176,10 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
 
     T_end = t_end()
     k = 0
+    _load_plant_kernels(w, sim, plant_obj)
     # everything built so far lives for the whole run: moved out of the garbage collector's
     # generations, a full collection no longer walks it (one took 15-30 ms, inside a control
     # step); a real-time host does the same before it starts its control thread
-    _load_plant_kernels(w, sim, plant_obj)
     gc.collect()
     gc.freeze()
     wall0 = time.perf_counter()
@@ -317,8 +318,6 @@ def _load_plant_kernels(w: World, sim: ArmSim, plant_obj) -> None:
     step, the blade's contact with a spring plant, the cut measurement) once on throwaway
     inputs, so that they are loaded from numba's cache before the run's clock starts
     (issue #14: about 20 ms, 10 of them inside the first physics step)."""
-    from ..deform import DeformableObject, blade_vector, contact
-
     try:
         ArmSim(w.arm, sim.q.copy(), sim.dt, sim.friction).step(np.zeros(w.arm.nv))
     except ArmStopped:  # a start at a joint limit: the run itself will say so
