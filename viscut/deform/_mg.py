@@ -297,6 +297,18 @@ def _offdiag_sum_adj(p0, p1, z, adj_other, AB, AW):  # pragma: no cover
     return s0, s1, s2
 
 
+@njit(cache=True, inline="always")
+def _gs_node(i, p0, p1, r, z, adj_other, AB, AW, Dinv):  # pragma: no cover
+    """z_i = D_i^-1 (r_i - sum_j H_ij z_j) over node i's adjacency entries p0..p1-1."""
+    o0, o1, o2 = _offdiag_sum_adj(p0, p1, z, adj_other, AB, AW)
+    x0 = r[i, 0] - o0
+    x1 = r[i, 1] - o1
+    x2 = r[i, 2] - o2
+    z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
+    z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
+    z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+
+
 @njit(cache=True)
 def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Dinv):  # pragma: no cover
     """``sweeps`` block Gauss-Seidel sweeps on H z = r, in place on z (fixed rows stay 0)."""
@@ -304,13 +316,7 @@ def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Din
     for _ in range(sweeps):
         for k in range(nf):
             i = free_nodes[k] if forward else free_nodes[nf - 1 - k]
-            o0, o1, o2 = _offdiag_sum_adj(adj_ptr[i], adj_ptr[i + 1], z, adj_other, AB, AW)
-            x0 = r[i, 0] - o0
-            x1 = r[i, 1] - o1
-            x2 = r[i, 2] - o2
-            z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
-            z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
-            z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+            _gs_node(i, adj_ptr[i], adj_ptr[i + 1], r, z, adj_other, AB, AW, Dinv)
 
 
 @njit(cache=True)
@@ -319,16 +325,9 @@ def gs_forward_from_zero(free_nodes, r, z, adj_ptr, adj_mid, adj_other, AB, AW, 
     True, 1, ...)`` on a zero z, which it equals. The neighbours after a node are still zero
     when it is updated, so only its entries before ``adj_mid`` are summed: half the work of
     the cycle's first sweep (issue #14)."""
-    nf = free_nodes.shape[0]
-    for k in range(nf):
+    for k in range(free_nodes.shape[0]):
         i = free_nodes[k]
-        o0, o1, o2 = _offdiag_sum_adj(adj_ptr[i], adj_mid[i], z, adj_other, AB, AW)
-        x0 = r[i, 0] - o0
-        x1 = r[i, 1] - o1
-        x2 = r[i, 2] - o2
-        z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
-        z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
-        z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+        _gs_node(i, adj_ptr[i], adj_mid[i], r, z, adj_other, AB, AW, Dinv)
 
 
 @njit(cache=True)
