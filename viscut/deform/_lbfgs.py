@@ -29,7 +29,7 @@ import numpy as np
 from numba import njit
 
 from ._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop, vdot
-from ._mg import diag_blocks, gs_forward_from_zero, gs_sweeps, hessian_parts, prolong_add, residual_restrict
+from ._mg import cycle_down, cycle_up, linearise
 
 
 @njit(cache=True)
@@ -55,39 +55,21 @@ def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_pro
 
 @njit(cache=True)
 def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
-    """``TwoGrid.update``: the smoother's blocks at x."""
+    """``TwoGrid.update`` (``_mg.linearise``) on the TwoGrid's arrays ``pre``."""
     springs, rest_len, stiff, node_mass, grav = model
     fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
         cid, cw, Ainv = pre
-    extra[:] = 0.0
-    for i in range(extra.shape[0]):
-        extra[i, 0] = prox[i]
-        extra[i, 1] = prox[i]
-        extra[i, 2] = prox[i]
-    hessian_parts(x, springs, rest_len, stiff, blade, use_blade, extra, B, W, wslot)
-    diag_blocks(fn, adj_ptr, adj_spring, adj_first, B, W, wslot, extra, reg, D, Dinv, AB, AW)
+    linearise(x, springs, rest_len, stiff, blade, use_blade, prox, fn, adj_ptr, adj_spring, adj_first, B, W, wslot,
+              extra, reg, D, Dinv, AB, AW)
 
 
 @njit(cache=True)
 def _cycle(q, z, zold, rc, pre):  # pragma: no cover
-    """``TwoGrid.apply``: z = M^-1 q (the two-grid cycle; the coarse solve is Ainv rc)."""
+    """``TwoGrid.apply``: z = M^-1 q (the coarse solve is Ainv rc, by BLAS as there)."""
     fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
         cid, cw, Ainv = pre
-    z[:] = 0.0
-    if nu > 1:
-        gs_forward_from_zero(fn, q, z, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
-        if nu > 2:
-            gs_sweeps(fn, True, nu - 2, q, z, adj_ptr, adj_other, AB, AW, Dinv)
-    zold[:] = z
-    gs_sweeps(fn, True, 1, q, z, adj_ptr, adj_other, AB, AW, Dinv)
-    m = Ainv.shape[0]
-    if m:
-        for i in range(z.shape[0]):
-            for d in range(3):
-                zold[i, d] = z[i, d] - zold[i, d]
-        residual_restrict(fn, zold, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
-        prolong_add(fn, np.dot(Ainv, rc), cid, cw, z)  # BLAS, as ``TwoGrid``'s coarse solve
-    gs_sweeps(fn, False, nu, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    cycle_down(fn, nu, q, z, zold, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw, rc)
+    cycle_up(fn, nu, q, z, np.dot(Ainv, rc) if rc.shape[0] else rc, adj_ptr, adj_other, AB, AW, Dinv, cid, cw)
 
 
 @njit(cache=True)
@@ -126,7 +108,7 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
     r = np.empty((n, 3))
     d = np.empty((n, 3))
     zold = np.empty((n, 3))
-    m = pre[18].shape[0]
+    m = pre[-1].shape[0]  # the coarse unknowns (Ainv)
     rc = np.empty(m)
     xn = np.empty((n, 3))
     gn = np.empty((n, 3))

@@ -104,6 +104,21 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
             B[s, 5] = a * dy * dz
 
 
+@njit(cache=True)
+def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes, adj_ptr, adj_spring, adj_first,
+              B, W, wslot, node_extra, reg, D, Dinv, AB, AW):  # pragma: no cover
+    """The smoother's operator at ``pos`` (``TwoGrid.update``, and the one-call solve's):
+    ``node_extra`` set to the proximal term ``prox`` (n,), then :func:`hessian_parts` and
+    :func:`diag_blocks`."""
+    node_extra[:] = 0.0
+    for i in range(node_extra.shape[0]):
+        node_extra[i, 0] = prox[i]
+        node_extra[i, 1] = prox[i]
+        node_extra[i, 2] = prox[i]
+    hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B, W, wslot)
+    diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv, AB, AW)
+
+
 @njit(cache=True, inline="always")
 def _wrap_diag(W, s, first):  # pragma: no cover
     """The diagonal block H_ii (first end) or H_jj of wrapped spring s, as 6 floats."""
@@ -200,6 +215,36 @@ def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_ex
         Dinv[i, 6] = A02 * inv
         Dinv[i, 7] = A12 * inv
         Dinv[i, 8] = A22 * inv
+
+
+@njit(cache=True)
+def cycle_down(free_nodes, nu, q, z, zold, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw,
+               rc):  # pragma: no cover
+    """The two-grid cycle's first half (``TwoGrid.apply``, and the one-call solve's): ``nu``
+    forward sweeps on H z = q from z = 0 into z (the first one half a sweep,
+    :func:`gs_forward_from_zero`), then rc = P^T (q - H z) (:func:`residual_restrict`; rc of
+    length 0: no coarse grid). ``zold`` is scratch."""
+    z[:] = 0.0
+    if nu > 1:
+        gs_forward_from_zero(free_nodes, q, z, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
+        if nu > 2:
+            gs_sweeps(free_nodes, True, nu - 2, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    zold[:] = z
+    gs_sweeps(free_nodes, True, 1, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    if rc.shape[0]:
+        for i in range(z.shape[0]):
+            for d in range(3):
+                zold[i, d] = z[i, d] - zold[i, d]
+        residual_restrict(free_nodes, zold, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
+
+
+@njit(cache=True)
+def cycle_up(free_nodes, nu, q, z, ec, adj_ptr, adj_other, AB, AW, Dinv, cid, cw):  # pragma: no cover
+    """The cycle's second half: z += P ec (the coarse correction; ec of length 0: none), then
+    ``nu`` backward sweeps."""
+    if ec.shape[0]:
+        prolong_add(free_nodes, ec, cid, cw, z)
+    gs_sweeps(free_nodes, False, nu, q, z, adj_ptr, adj_other, AB, AW, Dinv)
 
 
 @njit(cache=True)

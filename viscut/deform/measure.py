@@ -50,6 +50,7 @@ def distance_to_polyline(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
 
 @njit(cache=True)
 def _polyline_kernel(px, py, P):  # pragma: no cover
+    """(signed distance, arc length) of :func:`distance_to_polyline` for the point (px, py)."""
     best = np.inf
     k = 0
     tk = 0.0

@@ -309,33 +309,20 @@ class TwoGrid:
     # -- per solve ----------------------------------------------------------------------------
     def update(self, model: SpringModel, pos: Array, blade: Array | None, prox: Array) -> None:
         """Linearise at ``pos`` with the knife at ``blade`` (the smoother's operator)."""
-        ex = self._extra
-        ex[:] = 0.0
-        ex[:, 0] = ex[:, 1] = ex[:, 2] = prox
         use = blade is not None
-        _mg.hessian_parts(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
-                          blade if use else np.zeros(16), use, ex, self._B, self._W, self._wslot)
-        _mg.diag_blocks(self._free_nodes, self._adj_ptr, self._adj_spring, self._adj_first, self._B, self._W,
-                        self._wslot, ex, self.reg, self._D, self._Dinv, self._AB, self._AW)
+        _mg.linearise(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
+                      blade if use else np.zeros(16), use, prox, self._free_nodes, self._adj_ptr, self._adj_spring,
+                      self._adj_first, self._B, self._W, self._wslot, self._extra, self.reg, self._D, self._Dinv,
+                      self._AB, self._AW)
 
     def apply(self, q: Array) -> Array:
         """z = M^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
         fn = self._free_nodes
         r = np.ascontiguousarray(q)
-        z = np.zeros_like(r)
-        adj = (self._adj_ptr, self._adj_other, self._AB, self._AW)
-        if self.nu > 1:  # the first sweep starts from zero
-            _mg.gs_forward_from_zero(fn, r, z, self._adj_ptr, self._adj_mid, self._adj_other, self._AB, self._AW,
-                                     self._Dinv)
-            if self.nu > 2:
-                _mg.gs_sweeps(fn, True, self.nu - 2, r, z, *adj, self._Dinv)
-        z_old = z.copy()
-        _mg.gs_sweeps(fn, True, 1, r, z, *adj, self._Dinv)
-        if self._nc:
-            rc = np.empty(3 * self._nc)
-            z_old -= z
-            z_old *= -1.0
-            _mg.residual_restrict(fn, z_old, self._adj_mid, *adj, self._cid, self._cw, rc)
-            _mg.prolong_add(fn, self._csolve(rc), self._cid, self._cw, z)
-        _mg.gs_sweeps(fn, False, self.nu, r, z, *adj, self._Dinv)
+        z = np.empty_like(r)
+        rc = np.empty(3 * self._nc)
+        _mg.cycle_down(fn, self.nu, r, z, np.empty_like(r), self._adj_ptr, self._adj_mid, self._adj_other, self._AB,
+                       self._AW, self._Dinv, self._cid, self._cw, rc)
+        _mg.cycle_up(fn, self.nu, r, z, self._csolve(rc) if self._nc else rc, self._adj_ptr, self._adj_other,
+                     self._AB, self._AW, self._Dinv, self._cid, self._cw)
         return z

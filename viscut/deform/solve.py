@@ -190,10 +190,10 @@ class EquilibriumSolver:
         if len(idx) == 0:
             E, _ = fg(xf)
             return EquilibriumResult(x.copy(), True, 0, 0.0, E, wrapped.astype(bool), 0)
+        use_guess = guess is not None and guess.shape == xf.shape and bool(np.all(np.isfinite(guess)))
         arrays = (pre.fused_arrays() if self.fused and type(pre) is TwoGrid and type(model) is SpringModel
                   else None)
         if arrays is not None:
-            use_guess = guess is not None and guess.shape == xf.shape and bool(np.all(np.isfinite(guess)))
             use_blade = blade is not None
             xf, ok, it, res, E = _lbfgs.solve_twogrid(
                 pos0, guess if use_guess else pos0, use_guess,
@@ -205,7 +205,7 @@ class EquilibriumSolver:
                                      self._floating)
         pre.update(model, x, blade, self._prox)
         E, g = fg(xf)
-        if guess is not None and guess.shape == xf.shape and np.all(np.isfinite(guess)):
+        if use_guess:
             xg = guess.copy()
             xg[fixed_idx] = pos0[fixed_idx]
             kept = (wrapped.copy(), physical[0])  # what fg leaves of the evaluation at pos0
