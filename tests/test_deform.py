@@ -848,10 +848,13 @@ def test_fused_solve_holds_floating_pieces_like_the_reference():
     assert np.abs(a.pos - b.pos).max() < 1e-11
 
 
-def test_first_sweep_from_zero_equals_a_full_sweep():
-    """``_mg.gs_forward_from_zero`` (half a sweep: a node's later neighbours are still zero)
-    gives the full sweep's result on a zero start, with the knife's routed springs in the
-    operator."""
+def test_split_sweeps_equal_plain_gauss_seidel_sweeps():
+    """``_mg.gs_sweep_split`` (a sweep after one in the other direction sums half of each
+    node's entries, reading the other half's sums from the previous sweep) gives the plain
+    sweeps' iterates, to rounding: from zero (forward, backward, forward) and from a nonzero z
+    (a full forward sweep, then a half backward one), with the knife's routed springs in the
+    operator; and the cycle built from them is a symmetric positive definite operator (what
+    L-BFGS's H0 must be)."""
     from viscut.deform import _mg
     from viscut.deform.precond import TwoGrid
 
@@ -865,14 +868,29 @@ def test_first_sweep_from_zero_equals_a_full_sweep():
     pre.build(mod, prox)
     pre.update(mod, pos, bv, prox)
     assert pre._AW.any()  # springs routed over the blade: the non-symmetric couplings
-    r = np.random.default_rng(0).normal(size=(mod.n_nodes, 3))
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(mod.n_nodes, 3))
     r[mod.node_fixed] = 0.0
+    fn = pre._free_nodes
     adj = (pre._adj_ptr, pre._adj_other, pre._AB, pre._AW)
-    full, half = np.zeros_like(r), np.zeros_like(r)
-    _mg.gs_sweeps(pre._free_nodes, True, 1, r, full, *adj, pre._Dinv)
-    _mg.gs_forward_from_zero(pre._free_nodes, r, half, pre._adj_ptr, pre._adj_mid, pre._adj_other, pre._AB,
-                             pre._AW, pre._Dinv)
-    assert np.array_equal(full, half) and np.abs(full).max() > 0
+    split = (pre._adj_ptr, pre._adj_mid, pre._adj_other, pre._AB, pre._AW, pre._Dinv)
+    for z0 in (np.zeros_like(r), rng.normal(size=r.shape) * (~mod.node_fixed)[:, None]):
+        plain, fast, part = z0.copy(), z0.copy(), np.zeros_like(r)
+        start_zero = not z0.any()
+        for k, forward in enumerate((True, False, True)):
+            _mg.gs_sweeps(fn, forward, 1, r, plain, *adj, pre._Dinv)
+            # from zero every sweep may reuse (part = 0 is the zero start's sum); from a
+            # nonzero z the first must sum all of its entries
+            _mg.gs_sweep_split(fn, forward, start_zero or k > 0, r, fast, part, *split)
+            scale = np.abs(plain).max()
+            assert scale > 0 and np.abs(fast - plain).max() <= 1e-12 * scale
+    q1, q2 = rng.normal(size=(2, mod.n_nodes, 3))
+    q1[mod.node_fixed] = q2[mod.node_fixed] = 0.0
+    for nu in (1, 2, 3):
+        pre.nu = nu
+        a, b = np.sum(q2 * pre.apply(q1)), np.sum(q1 * pre.apply(q2))
+        assert abs(a - b) <= 1e-12 * abs(a)
+        assert np.sum(q1 * pre.apply(q1)) > 0 and np.sum(q2 * pre.apply(q2)) > 0
 
 
 @settings(max_examples=300, deadline=None)

@@ -325,6 +325,8 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
             loc[i, 0] = a
             loc[i, 1] = b
             loc[i, 2] = c
+            if abs(b) >= r0:  # dist >= |b|: no penalty (skips the distance's root and divisions)
+                continue
             dist, na, nb, nc = _blade_distance(blade, a, b, c)
             if dist < r0:
                 pen = r0 - dist

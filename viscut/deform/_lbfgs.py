@@ -32,7 +32,7 @@ from ._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs
 from ._mg import cycle_down, cycle_up, linearise
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_prox):  # pragma: no cover
     """(E with the proximal term, E without it) at x; the gradient into g (zero at fixed nodes)."""
     springs, rest_len, stiff, node_mass, grav = model
@@ -53,7 +53,7 @@ def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_pro
     return E, phys
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
     """``TwoGrid.update`` (``_mg.linearise``) on the TwoGrid's arrays ``pre``."""
     springs, rest_len, stiff, node_mass, grav = model
@@ -63,16 +63,17 @@ def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
               extra, reg, D, Dinv, AB, AW)
 
 
-@njit(cache=True)
-def _cycle(q, z, zold, rc, pre):  # pragma: no cover
+@njit(cache=True, fastmath={"contract"})
+def _cycle(q, z, zold, part, rc, pre):  # pragma: no cover
     """``TwoGrid.apply``: z = M^-1 q (the coarse solve is Ainv rc, by BLAS as there)."""
     fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
         cid, cw, Ainv = pre
-    cycle_down(fn, nu, q, z, zold, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw, rc)
-    cycle_up(fn, nu, q, z, np.dot(Ainv, rc) if rc.shape[0] else rc, adj_ptr, adj_other, AB, AW, Dinv, cid, cw)
+    cycle_down(fn, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw, rc)
+    cycle_up(fn, nu, q, z, np.dot(Ainv, rc) if rc.shape[0] else rc, part, adj_ptr, adj_mid, adj_other, AB, AW,
+             Dinv, cid, cw)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, free_idx, prox, has_prox, pre,
                   tol, max_iter, history, load, refresh, wrapped, magbuf):  # pragma: no cover
     """The L-BFGS solve of ``EquilibriumSolver.solve`` (see there) from ``pos0``, or from
@@ -108,6 +109,7 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
     r = np.empty((n, 3))
     d = np.empty((n, 3))
     zold = np.empty((n, 3))
+    part = np.empty((n, 3))
     m = pre[-1].shape[0]  # the coarse unknowns (Ainv)
     rc = np.empty(m)
     xn = np.empty((n, 3))
@@ -122,7 +124,7 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
     res = np.sqrt(vdot(g, g)) / scale
     while res > tol and it < max_iter:
         lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q, True)
-        _cycle(q, r, zold, rc, pre)
+        _cycle(q, r, zold, part, rc, pre)
         lbfgs_second_loop(r, S, Y, rho, count, head, alpha, True)
         for i in range(n):
             for k in range(3):
@@ -130,7 +132,7 @@ def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, fr
         gd = vdot(g, d)
         if gd >= 0:  # not a descent direction: restart from the preconditioned gradient
             count = 0
-            _cycle(g, r, zold, rc, pre)
+            _cycle(g, r, zold, part, rc, pre)
             for i in range(n):
                 for k in range(3):
                     d[i, k] = -r[i, k]

@@ -14,7 +14,7 @@ from numba import njit
 from ._kernels import _blade_distance, _crosses_quad, _engagement, _to_local, _wrap_point
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B, W, wslot):  # pragma: no cover
     """The (PSD-projected) Hessian of ``_kernels.energy_grad`` at ``pos``, in parts.
 
@@ -35,6 +35,8 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
             loc[i, 0] = a
             loc[i, 1] = b
             loc[i, 2] = c
+            if abs(b) >= r0:  # as _kernels.energy_grad: dist >= |b|
+                continue
             dist, na, nb, nc = _blade_distance(blade, a, b, c)
             if dist < r0:
                 v0 = blade[0] * na + blade[1] * nb + blade[2] * nc
@@ -104,7 +106,7 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
             B[s, 5] = a * dy * dz
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes, adj_ptr, adj_spring, adj_first,
               B, W, wslot, node_extra, reg, D, Dinv, AB, AW):  # pragma: no cover
     """The smoother's operator at ``pos`` (``TwoGrid.update``, and the one-call solve's):
@@ -119,7 +121,7 @@ def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes,
     diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv, AB, AW)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath={"contract"})
 def _wrap_diag(W, s, first):  # pragma: no cover
     """The diagonal block H_ii (first end) or H_jj of wrapped spring s, as 6 floats."""
     o = 0 if first else 3
@@ -132,7 +134,7 @@ def _wrap_diag(W, s, first):  # pragma: no cover
     return (a * u0 * u0 + c, a * u1 * u1 + c, a * u2 * u2 + c, a * u0 * u1, a * u0 * u2, a * u1 * u2)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv,
                 AB, AW):  # pragma: no cover
     """Per free node: D_i = node_extra_i + its incident diagonal blocks (+ reg * trace/3 * I),
@@ -217,37 +219,50 @@ def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_ex
         Dinv[i, 8] = A22 * inv
 
 
-@njit(cache=True)
-def cycle_down(free_nodes, nu, q, z, zold, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw,
+@njit(cache=True, fastmath={"contract"})
+def cycle_down(free_nodes, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw,
                rc):  # pragma: no cover
     """The two-grid cycle's first half (``TwoGrid.apply``, and the one-call solve's): ``nu``
-    forward sweeps on H z = q from z = 0 into z (the first one half a sweep,
-    :func:`gs_forward_from_zero`), then rc = P^T (q - H z) (:func:`residual_restrict`; rc of
-    length 0: no coarse grid). ``zold`` is scratch."""
+    symmetric-alternating block Gauss-Seidel sweeps on H z = q from z = 0 into z (forward,
+    backward, forward, ...; :func:`gs_sweep_split`), then rc = P^T (q - H z)
+    (:func:`residual_restrict`; rc of length 0: no coarse grid).
+
+    Each sweep after a sweep in the other direction sums only half of every node's entries:
+    the other half's sums, over neighbours the previous sweep had already updated, are the
+    ones it left in ``part`` (the first sweep, from z = 0, needs none). So the ``nu`` sweeps
+    cost ``(nu + 1) / 2`` full sweeps (and the residual half of one). ``zold`` and ``part``
+    are (n, 3) scratch."""
     z[:] = 0.0
-    if nu > 1:
-        gs_forward_from_zero(free_nodes, q, z, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
-        if nu > 2:
-            gs_sweeps(free_nodes, True, nu - 2, q, z, adj_ptr, adj_other, AB, AW, Dinv)
-    zold[:] = z
-    gs_sweeps(free_nodes, True, 1, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    part[:] = 0.0  # z = 0: the first sweep's "other half" sums are zero
+    for k in range(nu):
+        if k == nu - 1 and rc.shape[0]:
+            zold[:] = z
+        gs_sweep_split(free_nodes, k % 2 == 0, True, q, z, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
     if rc.shape[0]:
         for i in range(z.shape[0]):
             for d in range(3):
                 zold[i, d] = z[i, d] - zold[i, d]
-        residual_restrict(free_nodes, zold, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
+        # after a forward sweep the residual is -U dz (entries after adj_mid), after a
+        # backward one -L dz (entries before it)
+        residual_restrict(free_nodes, zold, (nu - 1) % 2 == 0, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
 
 
-@njit(cache=True)
-def cycle_up(free_nodes, nu, q, z, ec, adj_ptr, adj_other, AB, AW, Dinv, cid, cw):  # pragma: no cover
+@njit(cache=True, fastmath={"contract"})
+def cycle_up(free_nodes, nu, q, z, ec, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid,
+             cw):  # pragma: no cover
     """The cycle's second half: z += P ec (the coarse correction; ec of length 0: none), then
-    ``nu`` backward sweeps."""
+    ``nu`` sweeps, the adjoints of :func:`cycle_down`'s in reverse order (its sweep k's
+    direction flipped, k = nu-1 ... 0), so that the cycle is a symmetric operator: for nu = 2,
+    forward then backward on both sides. The first sums all of every node's entries (the
+    correction changed z), the later ones half (``part``, as in :func:`cycle_down`)."""
     if ec.shape[0]:
         prolong_add(free_nodes, ec, cid, cw, z)
-    gs_sweeps(free_nodes, False, nu, q, z, adj_ptr, adj_other, AB, AW, Dinv)
+    for k in range(nu):
+        forward = (nu - 1 - k) % 2 == 1  # flip of cycle_down's sweep nu-1-k (forward when even)
+        gs_sweep_split(free_nodes, forward, k > 0, q, z, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def prolong_add(free_nodes, ec, cid, cw, z):  # pragma: no cover
     """z += P ec."""
     for k in range(free_nodes.shape[0]):
@@ -261,7 +276,7 @@ def prolong_add(free_nodes, ec, cid, cw, z):  # pragma: no cover
                 z[i, 2] += w * ec[3 * c + 2]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cover
     """Ac += sign * sum_s (b_s b_s^T) (x) B_s for springs ``sel`` (Galerkin P^T H P).
 
@@ -300,7 +315,7 @@ def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cov
                 Ac[cp + 2, cq + 1] += f * b[5]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def coarse_add_nodes(Ac, nodes, value, cid, cw, sign):  # pragma: no cover
     """Ac += sign * sum_i value_i (w_i w_i^T) (x) I for the ``nodes`` (e.g. a proximal term)."""
     m = cid.shape[1]
@@ -319,73 +334,138 @@ def coarse_add_nodes(Ac, nodes, value, cid, cw, sign):  # pragma: no cover
                     Ac[3 * cp + d, 3 * cq + d] += f
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath={"contract"})
 def _offdiag_sum_adj(p0, p1, z, adj_other, AB, AW):  # pragma: no cover
-    """sum_j H_ij z_j over the adjacency entries p0..p1-1 of one node."""
+    """sum_j H_ij z_j over the adjacency entries p0..p1-1 of one node (``z`` (n*3,) and ``AB``
+    (e*6,) flat: constant strides, 8 % faster than 2D indexing with the row length a runtime
+    value)."""
     s0 = 0.0
     s1 = 0.0
     s2 = 0.0
     for p in range(p0, p1):
-        j = adj_other[p]
-        z0 = z[j, 0]
-        z1 = z[j, 1]
-        z2 = z[j, 2]
+        j = 3 * adj_other[p]
+        z0 = z[j]
+        z1 = z[j + 1]
+        z2 = z[j + 2]
+        q = 6 * p
         if AW[p]:
-            c = AB[p, 3] * z0 + AB[p, 4] * z1 + AB[p, 5] * z2
-            s0 += c * AB[p, 0]
-            s1 += c * AB[p, 1]
-            s2 += c * AB[p, 2]
+            c = AB[q + 3] * z0 + AB[q + 4] * z1 + AB[q + 5] * z2
+            s0 += c * AB[q]
+            s1 += c * AB[q + 1]
+            s2 += c * AB[q + 2]
         else:
-            s0 -= AB[p, 0] * z0 + AB[p, 3] * z1 + AB[p, 4] * z2
-            s1 -= AB[p, 3] * z0 + AB[p, 1] * z1 + AB[p, 5] * z2
-            s2 -= AB[p, 4] * z0 + AB[p, 5] * z1 + AB[p, 2] * z2
+            s0 -= AB[q] * z0 + AB[q + 3] * z1 + AB[q + 4] * z2
+            s1 -= AB[q + 3] * z0 + AB[q + 1] * z1 + AB[q + 5] * z2
+            s2 -= AB[q + 4] * z0 + AB[q + 5] * z1 + AB[q + 2] * z2
     return s0, s1, s2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath={"contract"})
 def _gs_node(i, p0, p1, r, z, adj_other, AB, AW, Dinv):  # pragma: no cover
-    """z_i = D_i^-1 (r_i - sum_j H_ij z_j) over node i's adjacency entries p0..p1-1."""
+    """z_i = D_i^-1 (r_i - sum_j H_ij z_j) over node i's adjacency entries p0..p1-1 (all
+    arrays flat: r, z (n*3,), AB (e*6,), Dinv (n*9,))."""
     o0, o1, o2 = _offdiag_sum_adj(p0, p1, z, adj_other, AB, AW)
-    x0 = r[i, 0] - o0
-    x1 = r[i, 1] - o1
-    x2 = r[i, 2] - o2
-    z[i, 0] = Dinv[i, 0] * x0 + Dinv[i, 1] * x1 + Dinv[i, 2] * x2
-    z[i, 1] = Dinv[i, 3] * x0 + Dinv[i, 4] * x1 + Dinv[i, 5] * x2
-    z[i, 2] = Dinv[i, 6] * x0 + Dinv[i, 7] * x1 + Dinv[i, 8] * x2
+    ii = 3 * i
+    x0 = r[ii] - o0
+    x1 = r[ii + 1] - o1
+    x2 = r[ii + 2] - o2
+    d = 9 * i
+    z[ii] = Dinv[d] * x0 + Dinv[d + 1] * x1 + Dinv[d + 2] * x2
+    z[ii + 1] = Dinv[d + 3] * x0 + Dinv[d + 4] * x1 + Dinv[d + 5] * x2
+    z[ii + 2] = Dinv[d + 6] * x0 + Dinv[d + 7] * x1 + Dinv[d + 8] * x2
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Dinv):  # pragma: no cover
     """``sweeps`` block Gauss-Seidel sweeps on H z = r, in place on z (fixed rows stay 0)."""
     nf = free_nodes.shape[0]
+    rf, zf, ABf, Df = r.reshape(-1), z.reshape(-1), AB.reshape(-1), Dinv.reshape(-1)
     for _ in range(sweeps):
         for k in range(nf):
             i = free_nodes[k] if forward else free_nodes[nf - 1 - k]
-            _gs_node(i, adj_ptr[i], adj_ptr[i + 1], r, z, adj_other, AB, AW, Dinv)
+            _gs_node(i, adj_ptr[i], adj_ptr[i + 1], rf, zf, adj_other, ABf, AW, Df)
 
 
-@njit(cache=True)
-def gs_forward_from_zero(free_nodes, r, z, adj_ptr, adj_mid, adj_other, AB, AW, Dinv):  # pragma: no cover
-    """One forward block Gauss-Seidel sweep on H z = r from z = 0, into z: ``gs_sweeps(...,
-    True, 1, ...)`` on a zero z, which it equals. The neighbours after a node are still zero
-    when it is updated, so only its entries before ``adj_mid`` are summed: half the work of
-    the cycle's first sweep (issue #14)."""
-    for k in range(free_nodes.shape[0]):
-        i = free_nodes[k]
-        _gs_node(i, adj_ptr[i], adj_mid[i], r, z, adj_other, AB, AW, Dinv)
+@njit(cache=True, inline="always", fastmath={"contract"})
+def _split_node(i, own0, own1, oth0, oth1, reuse, r, z, part, adj_other, AB, AW, Dinv):  # pragma: no cover
+    """One node's update of :func:`gs_sweep_split` (flat arrays as :func:`_gs_node`): its
+    entries own0..own1-1 (the neighbours this sweep has updated) summed, and stored in
+    ``part``; the others (oth0..oth1-1) summed too, or with ``reuse`` read from ``part``."""
+    n0, n1, n2 = _offdiag_sum_adj(own0, own1, z, adj_other, AB, AW)
+    ii = 3 * i
+    if reuse:
+        o0 = part[ii]
+        o1 = part[ii + 1]
+        o2 = part[ii + 2]
+    else:
+        o0, o1, o2 = _offdiag_sum_adj(oth0, oth1, z, adj_other, AB, AW)
+    part[ii] = n0
+    part[ii + 1] = n1
+    part[ii + 2] = n2
+    x0 = r[ii] - (n0 + o0)
+    x1 = r[ii + 1] - (n1 + o1)
+    x2 = r[ii + 2] - (n2 + o2)
+    d = 9 * i
+    z[ii] = Dinv[d] * x0 + Dinv[d + 1] * x1 + Dinv[d + 2] * x2
+    z[ii + 1] = Dinv[d + 3] * x0 + Dinv[d + 4] * x1 + Dinv[d + 5] * x2
+    z[ii + 2] = Dinv[d + 6] * x0 + Dinv[d + 7] * x1 + Dinv[d + 8] * x2
 
 
-@njit(cache=True)
-def residual_restrict(free_nodes, dz, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc):  # pragma: no cover
-    """rc = P^T (r - H z) right after a forward Gauss-Seidel sweep that changed z by ``dz``.
+@njit(cache=True, fastmath={"contract"})
+def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj_other, AB, AW,
+                   Dinv):  # pragma: no cover
+    """One block Gauss-Seidel sweep on H z = r, in place on z: ``gs_sweeps(..., forward, 1,
+    ...)`` up to the order of the sums (tested; issue #14).
 
-    The sweep solved (D + L) z_new = r - U z_old, so r - H z_new = -U dz: only each node's
-    later neighbours (entries ``adj_mid[i]`` on, adjacency sorted by neighbour) are needed.
+    A node's entries are split at ``adj_mid``: its earlier neighbours (L) and its later ones
+    (U). A forward sweep updates node i from the current L z (its earlier neighbours are new)
+    and U z (still the previous values). If the previous sweep went the other way and z has
+    not changed since, that U z is the sum the backward sweep computed at node i, over the same
+    final values: with ``reuse`` it is read from ``part`` instead of summed again (half a
+    sweep's work). Either way the sweep leaves its own sums in ``part`` (forward: L z;
+    backward: U z) for a next sweep in the other direction. ``reuse`` with ``part`` = 0 on
+    z = 0 is a first sweep from zero. The four loops are written out so that each is compiled
+    without the branches (one generic loop was 2.5x slower).
+    """
+    nf = free_nodes.shape[0]
+    rf, zf, ABf, Df, pf = r.reshape(-1), z.reshape(-1), AB.reshape(-1), Dinv.reshape(-1), part.reshape(-1)
+    if forward and reuse:
+        for k in range(nf):
+            i = free_nodes[k]
+            _split_node(i, adj_ptr[i], adj_mid[i], 0, 0, True, rf, zf, pf, adj_other, ABf, AW, Df)
+    elif forward:
+        for k in range(nf):
+            i = free_nodes[k]
+            _split_node(i, adj_ptr[i], adj_mid[i], adj_mid[i], adj_ptr[i + 1], False, rf, zf, pf, adj_other, ABf,
+                        AW, Df)
+    elif reuse:
+        for k in range(nf - 1, -1, -1):
+            i = free_nodes[k]
+            _split_node(i, adj_mid[i], adj_ptr[i + 1], 0, 0, True, rf, zf, pf, adj_other, ABf, AW, Df)
+    else:
+        for k in range(nf - 1, -1, -1):
+            i = free_nodes[k]
+            _split_node(i, adj_mid[i], adj_ptr[i + 1], adj_ptr[i], adj_mid[i], False, rf, zf, pf, adj_other, ABf,
+                        AW, Df)
+
+
+@njit(cache=True, fastmath={"contract"})
+def residual_restrict(free_nodes, dz, after_forward, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw,
+                      rc):  # pragma: no cover
+    """rc = P^T (r - H z) right after a Gauss-Seidel sweep that changed z by ``dz``.
+
+    A forward sweep solved (D + L) z_new = r - U z_old, so r - H z_new = -U dz: only each
+    node's later neighbours (entries ``adj_mid[i]`` on, adjacency sorted by neighbour) are
+    needed; after a backward sweep, -L dz (the entries before ``adj_mid[i]``).
     """
     rc[:] = 0.0
+    dzf, ABf = dz.reshape(-1), AB.reshape(-1)
     for k in range(free_nodes.shape[0]):
         i = free_nodes[k]
-        o0, o1, o2 = _offdiag_sum_adj(adj_mid[i], adj_ptr[i + 1], dz, adj_other, AB, AW)
+        if after_forward:
+            o0, o1, o2 = _offdiag_sum_adj(adj_mid[i], adj_ptr[i + 1], dzf, adj_other, ABf, AW)
+        else:
+            o0, o1, o2 = _offdiag_sum_adj(adj_ptr[i], adj_mid[i], dzf, adj_other, ABf, AW)
         for a in range(cid.shape[1]):
             c = cid[i, a]
             if c >= 0:

@@ -15,9 +15,16 @@
   refactored. The coarse correction carries the long-range elastic response that a local
   smoother cannot.
 
-Cycle: ``nu`` forward sweeps, coarse correction, ``nu`` backward sweeps. With backward =
-forward transposed and an SPD coarse matrix, ``M^-1 = S + (I - S^T H) P Ac^-1 P^T (I - H S)``
-with S the symmetrised smoother, which is SPD. That is what L-BFGS needs of H0.
+Cycle: ``nu`` pre-smoothing sweeps in alternating directions (forward, backward, ...), the
+coarse correction, then the adjoint sweeps in reverse order (for the default nu = 2: forward,
+backward on both sides). The post-smoother being the pre-smoother's adjoint (a backward sweep
+is a forward one transposed) and the coarse matrix SPD, ``M^-1 = S + (I - S^T H) P Ac^-1 P^T
+(I - H S)`` with S the symmetrised smoother, which is SPD. That is what L-BFGS needs of H0
+(tested). A sweep after one in the other direction sums only half of each node's springs
+(``_mg.gs_sweep_split``): the other half's sums are the previous sweep's. So the cycle costs
+three sweeps' work and the residual's half (issue #14; the previous cycle, forward-forward and
+backward-backward, cost four: 236 -> 165 us per cycle on the default plant, with 2.6 % more
+iterations).
 
 ``ProjectiveDynamics`` is the constant isotropic matrix ``sum_s k_s (e_i - e_j)(e_i - e_j)^T``
 per coordinate (Liu, Bouaziz & Kavan, ACM TOG 2017), kept for comparison
@@ -321,8 +328,9 @@ class TwoGrid:
         r = np.ascontiguousarray(q)
         z = np.empty_like(r)
         rc = np.empty(3 * self._nc)
-        _mg.cycle_down(fn, self.nu, r, z, np.empty_like(r), self._adj_ptr, self._adj_mid, self._adj_other, self._AB,
-                       self._AW, self._Dinv, self._cid, self._cw, rc)
-        _mg.cycle_up(fn, self.nu, r, z, self._csolve(rc) if self._nc else rc, self._adj_ptr, self._adj_other,
-                     self._AB, self._AW, self._Dinv, self._cid, self._cw)
+        part = np.empty_like(r)
+        _mg.cycle_down(fn, self.nu, r, z, np.empty_like(r), part, self._adj_ptr, self._adj_mid, self._adj_other,
+                       self._AB, self._AW, self._Dinv, self._cid, self._cw, rc)
+        _mg.cycle_up(fn, self.nu, r, z, self._csolve(rc) if self._nc else rc, part, self._adj_ptr, self._adj_mid,
+                     self._adj_other, self._AB, self._AW, self._Dinv, self._cid, self._cw)
         return z
