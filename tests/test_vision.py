@@ -87,6 +87,47 @@ def test_rendering_occludes_and_is_seeded():
     assert len(detect(render(cam, v2)).points("red")) == 0
 
 
+def test_surface_pass_and_sphere_silhouettes_equal_their_numpy_forms():
+    """The renderer's object-surface pass (numba, ``_raster.surface_triangles``) gives the
+    numpy reference's front triangles, pixel vertices, shades, depths and disc lift to the
+    bit, on a deformed box seen from many camera poses, some with parts of the box behind the
+    camera; ``sphere_outlines`` gives ``sphere_outline``'s points to the bit."""
+    from viscut.vision._raster import surface_triangles
+    from viscut.vision.render import Style, _surface_ref, sphere_outline, sphere_outlines
+
+    rng = np.random.default_rng(5)
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.01)
+    st = Style()
+    fronts = []
+    for k in range(40):
+        pos = mesh.node_rest + rng.normal(0.0, 0.002, mesh.node_rest.shape)
+        # every 4th camera sits inside the box's span, so some vertices are behind it
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        cam_pos = d * (0.05 if k % 4 == 0 else rng.uniform(0.2, 0.6))
+        cam = Camera(K, look_at(cam_pos, rng.normal(0.0, 0.02, 3), (0, 0, 1) if abs(d[2]) < 0.9 else (0, 1, 0)),
+                     640, 480)
+        T = cam.T_cam_world
+        P = np.ascontiguousarray(pos @ T[:3, :3].T + T[:3, 3])
+        tri = mesh.surf_tris
+        ref_px, ref_col, ref_depth, ref_lift = _surface_ref(cam, P, tri, st)
+        nt = len(tri)
+        px, col, depth, edge = (np.empty((nt, 3, 2), np.int32), np.empty((nt, 3), np.uint8), np.empty(nt),
+                                np.empty(nt))
+        n = surface_triangles(P, tri.astype(np.int64), K[0, 0], K[1, 1], K[0, 2], K[1, 2], 1e-3, 16.0,
+                              np.asarray(st.sponge, float), st.ambient, px, col, depth, edge)
+        assert n == len(ref_px)
+        assert np.array_equal(px[:n], ref_px) and np.array_equal(col[:n], ref_col)
+        assert np.array_equal(depth[:n], ref_depth) and float(np.median(edge)) == ref_lift
+        fronts.append(n / nt)
+    assert min(fronts) < 0.45 < max(fronts)  # some poses cull more than the back half
+    C = rng.normal(0.0, 0.1, (5, 3)) + [0.0, 0.0, 0.5]
+    batch = sphere_outlines(C, 0.006, 32)
+    assert all(np.array_equal(batch[i], sphere_outline(C[i], 0.006, 32)) for i in range(len(C)))
+    with pytest.raises(ValueError, match="inside a marker sphere"):
+        sphere_outlines([[0.0, 0.0, 0.001]], 0.006)
+
+
 def test_tracker_distractor_and_occlusion():
     """A right-coloured blob of the wrong size is rejected, a nearby one is not assigned, a
     hidden marker is reported missing and found again; identities never swap."""

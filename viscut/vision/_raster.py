@@ -65,3 +65,51 @@ def fill_triangles(img, tri, colours, order, shift):  # pragma: no cover
                 img[y, x, 0] = c0
                 img[y, x, 1] = c1
                 img[y, x, 2] = c2
+
+
+@njit(cache=True)
+def surface_triangles(P, tris, fx, fy, cx, cy, near, scale, base, ambient, tri_px, tri_col, depth,
+                      edge):  # pragma: no cover
+    """The object surface's part of :func:`~viscut.vision.render.render` in one pass (issue
+    #14; its numpy form, :func:`~viscut.vision.render._surface_ref`, was 40 % of a frame's
+    rendering): for the triangles ``tris`` (f, 3) of the camera-frame points ``P`` (n, 3),
+    those facing the camera with all vertices beyond ``near``, in order, get their pixel
+    vertices (``tri_px`` (f, 3, 2) int32, units of 1/``scale`` px, rounded half to even as
+    ``np.round``), flat shade ``base * (ambient + (1 - ambient) |n . c| / (|n| |c|))``
+    truncated to uint8 (``tri_col``) and centre depth (``depth``). ``edge`` (f,) gets every
+    triangle's first edge length (the discs' depth lift is their median). Returns the number
+    of front triangles (the first rows of the outputs). The arithmetic is numpy's, operation
+    for operation (no fused multiply-adds), so the images are the same to the bit (tested)."""
+    n = 0
+    for f in range(tris.shape[0]):
+        ia, ib, ic = tris[f, 0], tris[f, 1], tris[f, 2]
+        ax, ay, az = P[ia, 0], P[ia, 1], P[ia, 2]
+        bx, by, bz = P[ib, 0], P[ib, 1], P[ib, 2]
+        qx, qy, qz = P[ic, 0], P[ic, 1], P[ic, 2]
+        ex, ey, ez = ax - bx, ay - by, az - bz
+        edge[f] = np.sqrt(ex * ex + ey * ey + ez * ez)
+        ux, uy, uz = bx - ax, by - ay, bz - az
+        vx, vy, vz = qx - ax, qy - ay, qz - az
+        nx = uy * vz - uz * vy
+        ny = uz * vx - ux * vz
+        nz = ux * vy - uy * vx
+        mx = (ax + bx + qx) / 3.0
+        my = (ay + by + qy) / 3.0
+        mz = (az + bz + qz) / 3.0
+        dot = nx * mx + ny * my + nz * mz
+        if not (dot < 0 and az > near and bz > near and qz > near):
+            continue
+        nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+        nm = np.sqrt(mx * mx + my * my + mz * mz)
+        shade = abs(dot) / (nn * nm + 1e-300)
+        for v in range(3):
+            iv = tris[f, v]
+            X, Y, Z = P[iv, 0], P[iv, 1], P[iv, 2]
+            tri_px[n, v, 0] = np.int32(np.rint(((X / Z) * fx + cx) * scale))
+            tri_px[n, v, 1] = np.int32(np.rint(((Y / Z) * fy + cy) * scale))
+        g = ambient + (1 - ambient) * shade
+        for ch in range(3):
+            tri_col[n, ch] = np.uint8(base[ch] * g)
+        depth[n] = mz
+        n += 1
+    return n

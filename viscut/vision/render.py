@@ -38,11 +38,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..camera import Camera
 from ..geometry import cross
-from ._raster import fill_triangles
+from ._raster import fill_triangles, surface_triangles
 
 Array = NDArray[np.float64]
 
-__all__ = ["SceneView", "Style", "render", "disc_outline", "disc_outlines", "sphere_outline", "add_noise", "NoiseBank"]
+__all__ = ["SceneView", "Style", "render", "disc_outline", "disc_outlines", "sphere_outline", "sphere_outlines",
+           "add_noise", "NoiseBank"]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -101,9 +102,19 @@ def disc_outlines(centres: ArrayLike, normals: ArrayLike, radius: float | ArrayL
     n = np.atleast_2d(np.asarray(normals, dtype=float))
     n = n / np.sqrt(np.sum(n * n, axis=1))[:, None]
     e1, e2 = _basis(n)
-    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    cos_a, sin_a = _rim_angles(segments)
     r = np.broadcast_to(np.asarray(radius, dtype=float), (len(c),))[:, None, None]
-    return c[:, None] + r * (np.cos(a)[None, :, None] * e1[:, None] + np.sin(a)[None, :, None] * e2[:, None])
+    return c[:, None] + r * (cos_a * e1[:, None] + sin_a * e2[:, None])
+
+
+@lru_cache(maxsize=8)
+def _rim_angles(segments: int) -> tuple[Array, Array]:
+    """cos and sin of ``segments`` angles around a rim, shaped (1, segments, 1) (read-only)."""
+    a = np.linspace(0.0, 2 * np.pi, segments, endpoint=False)
+    c, s = np.cos(a)[None, :, None], np.sin(a)[None, :, None]
+    c.setflags(write=False)
+    s.setflags(write=False)
+    return c, s
 
 
 def disc_outline(centre: ArrayLike, normal: ArrayLike, radius: float, segments: int = 32) -> Array:
@@ -120,6 +131,17 @@ def sphere_outline(centre_cam: ArrayLike, radius: float, segments: int = 32) -> 
         raise ValueError("camera is inside a marker sphere")
     k = 1.0 - radius * radius / d2
     return disc_outline(C * k, C, radius * np.sqrt(k), segments)
+
+
+def sphere_outlines(centres_cam: ArrayLike, radius: float, segments: int = 32) -> Array:
+    """(m, segments, 3): :func:`sphere_outline` of m spheres of one radius at once (issue
+    #14: one :func:`disc_outlines` call instead of m; the same points to the bit, tested)."""
+    C = np.atleast_2d(np.asarray(centres_cam, dtype=float))
+    d2 = np.array([float(c @ c) for c in C])  # as sphere_outline's (BLAS's dot)
+    if np.any(d2 <= radius * radius):
+        raise ValueError("camera is inside a marker sphere")
+    k = 1.0 - radius * radius / d2
+    return disc_outlines(C * k[:, None], C, radius * np.sqrt(k), segments)
 
 
 @lru_cache(maxsize=8)
@@ -204,6 +226,28 @@ class NoiseBank:
         return cv2.subtract(out, self._neg[oy:oy + h, ox:ox + w])
 
 
+def _surface_ref(camera: Camera, P: Array, tri: NDArray[np.int64], style: Style = Style(), near: float = 1e-3
+                 ) -> tuple[NDArray[np.int32], NDArray[np.uint8], Array, float]:
+    """Numpy reference of the renderer's object-surface pass (``_raster.surface_triangles``):
+    the front triangles' pixel vertices, colours and depths, and the discs' depth lift, for
+    camera-frame points ``P``."""
+    K = camera.K
+    a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
+    n = np.cross(b - a, c - a)
+    centre = (a + b + c) / 3.0
+    front = np.einsum("ij,ij->i", n, centre) < 0
+    front &= np.all(P[tri, 2] > near, axis=1)
+    nf, cf = n[front], centre[front]
+    shade = np.abs(np.einsum("ij,ij->i", nf, cf)) / (np.linalg.norm(nf, axis=1) * np.linalg.norm(cf, axis=1) + 1e-300)
+    with np.errstate(divide="ignore", invalid="ignore"):  # points behind the camera: never drawn
+        uv = (P[:, :2] / P[:, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
+        px = _to_px(uv)
+    tri_px = np.ascontiguousarray(px[tri[front]])
+    base = np.asarray(style.sponge, float)
+    tri_col = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(np.uint8)
+    return tri_px, tri_col, cf[:, 2], float(np.median(np.linalg.norm(a - b, axis=1)))
+
+
 def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma: float = 0.0,
            rng: np.random.Generator | None = None, blur: float = 0.0,
            noise: NoiseBank | None = None, noise_offset: tuple[int, int] | None = None) -> NDArray[np.uint8]:
@@ -231,27 +275,24 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
     tri_px = np.empty((0, 3, 2), np.int32)
     tri_col = np.empty((0, 3), np.uint8)
 
-    # object surface: cull back faces, shade by |n . view|
+    # object surface: cull back faces, shade by |n . view| (one numba pass, as _surface_ref)
     P = scene.surface_pts @ R.T + t
     tri = scene.surface_tris
     lift = 1e-4
     if len(tri):
-        a, b, c = P[tri[:, 0]], P[tri[:, 1]], P[tri[:, 2]]
-        n = np.cross(b - a, c - a)
-        centre = (a + b + c) / 3.0
-        front = np.einsum("ij,ij->i", n, centre) < 0
-        front &= np.all(P[tri, 2] > near, axis=1)
-        nf, cf = n[front], centre[front]
-        shade = np.abs(np.einsum("ij,ij->i", nf, cf)) / (np.linalg.norm(nf, axis=1) * np.linalg.norm(cf, axis=1)
-                                                          + 1e-300)
-        tri_px = np.ascontiguousarray(_to_px(proj(P))[tri[front]])
-        base = np.asarray(style.sponge, float)
-        tri_col = (base[None, :] * (style.ambient + (1 - style.ambient) * shade[:, None])).astype(np.uint8)
-        ntri = len(tri_px)
-        depths.append(cf[:, 2])
+        nt = len(tri)
+        tri_px = np.empty((nt, 3, 2), np.int32)
+        tri_col = np.empty((nt, 3), np.uint8)
+        tri_depth = np.empty(nt)
+        edge = np.empty(nt)
+        ntri = surface_triangles(np.ascontiguousarray(P), np.ascontiguousarray(tri, dtype=np.int64), float(K[0, 0]),
+                                 float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), near, _SCALE,
+                                 np.asarray(style.sponge, float), float(style.ambient), tri_px, tri_col, tri_depth, edge)
+        tri_px, tri_col = tri_px[:ntri], tri_col[:ntri]
+        depths.append(tri_depth[:ntri])
         # red discs are sorted as if nearer by the surface's edge length, so the triangles
         # they lie on (whose centres may be nearer) never cover them
-        lift = float(np.median(np.linalg.norm(a - b, axis=1)))
+        lift = float(np.median(edge))
 
     nfeat = len(scene.feature_centres)
     if nfeat:
@@ -286,17 +327,20 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
             depths.append(quads[:, :, 2].mean(axis=1))
             polys.extend((q, col) for q in qpix)
 
-    # green spheres
+    # green spheres: their silhouettes (sphere_outline's, all at once)
     if scene.knife_markers is not None:
         km = np.asarray(scene.knife_markers, float)
         kj = scene.knife_jitter if scene.knife_jitter is not None else np.zeros((len(km), 2))
-        for x, jit in zip(km, kj):
-            C = R @ x + t
-            if C[2] <= near + scene.knife_radius:
-                continue
-            rim = sphere_outline(C, scene.knife_radius, style.disc_segments)
-            depths.append(np.array([C[2] - scene.knife_radius]))
-            polys.append((_to_px(proj(rim) + jit), style.green))
+        rk = scene.knife_radius
+        Cs = [R @ x + t for x in km]
+        shown = [i for i, C in enumerate(Cs) if C[2] > near + rk]
+        if shown:
+            C = np.array([Cs[i] for i in shown])
+            seg = style.disc_segments
+            rims = sphere_outlines(C, rk, seg)
+            px = _to_px(proj(rims.reshape(-1, 3)).reshape(-1, seg, 2) + kj[shown][:, None])
+            depths.append(C[:, 2] - rk)
+            polys.extend((p, style.green) for p in px)
 
     if depths:
         order = np.argsort(-np.concatenate(depths), kind="stable")
