@@ -907,3 +907,22 @@ def test_distance_to_polyline_kernel_matches_the_numpy_reference(n, seed, on_ver
     (d, s), (d0, s0) = distance_to_polyline(p, P), _distance_to_polyline_ref(p, P)
     assert abs(d - d0) <= 1e-12 * (1 + abs(d0)) and abs(s - s0) <= 1e-12 * (1 + abs(s0))
     assert np.signbit(d) == np.signbit(d0) or d == 0.0
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_an_unloaded_model_at_rest_is_converged(fused):
+    """A massless model (a predictor's before its ratio is known) with no knife, at its rest
+    shape turned by a rigid rotation (spring lengths equal to their rest lengths up to
+    rounding), has rounding-size forces only: the solve reports it converged at once instead
+    of chasing a ratio of two rounding errors to max_iter; loaded, it still solves."""
+    mesh = box_mesh((0.08, 0.04, 0.03), 0.006)
+    mod = replace(from_mesh(mesh, 40.0, 0.2, np.random.default_rng(3)), node_mass=np.zeros(mesh.n_nodes))
+    R = rot_rpy(0.3, -0.2, 0.7)
+    turned = mesh.node_rest @ R.T
+    sol = EquilibriumSolver(tol=1e-5, max_iter=50, fused=fused)
+    r = sol.solve(mod, turned)
+    assert r.converged and r.iterations <= 1
+    # the same model with gravity and a warm start away from equilibrium still has to iterate
+    heavy = replace(mod, node_mass=np.full(mesh.n_nodes, 1e-3))
+    r2 = EquilibriumSolver(tol=1e-5, fused=fused).solve(heavy, mesh.node_rest.copy())
+    assert r2.converged and r2.iterations >= 3

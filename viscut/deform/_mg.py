@@ -4,6 +4,14 @@ Private. Node-block (3x3) storage: a symmetric block is 6 floats ``xx, yy, zz, x
 The fine operator is never assembled as a sparse matrix: Gauss-Seidel sweeps and products
 walk each node's incident springs (``adj_*``, a CSR of the spring graph) and rebuild the
 off-diagonal blocks from a few numbers per spring, which keeps the working set in cache.
+
+Fused multiply-adds (``fastmath={"contract"}``) are allowed in the cycle's kernels only
+(``cycle_down``, ``cycle_up`` and the sweeps, restriction and prolongation they call, and
+nothing else): numba applies a function's fast-math flags to the callees it compiles into it,
+so a contracted caller of ``_kernels`` helpers would change those helpers' rounding for every
+other caller too, depending on which compiled first (seen: the energy's gradient at an exact
+rest state was 1e-16 instead of 0 after a contracted solve had compiled it). The cycle's
+rounding only changes the preconditioner, never the equilibrium the solver converges to.
 """
 
 from __future__ import annotations
@@ -14,7 +22,7 @@ from numba import njit
 from ._kernels import _blade_distance, _crosses_quad, _engagement, _to_local, _wrap_point
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True)
 def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B, W, wslot):  # pragma: no cover
     """The (PSD-projected) Hessian of ``_kernels.energy_grad`` at ``pos``, in parts.
 
@@ -106,7 +114,7 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
             B[s, 5] = a * dy * dz
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True)
 def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes, adj_ptr, adj_spring, adj_first,
               B, W, wslot, node_extra, reg, D, Dinv, AB, AW):  # pragma: no cover
     """The smoother's operator at ``pos`` (``TwoGrid.update``, and the one-call solve's):
@@ -121,7 +129,7 @@ def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes,
     diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv, AB, AW)
 
 
-@njit(cache=True, inline="always", fastmath={"contract"})
+@njit(cache=True, inline="always")
 def _wrap_diag(W, s, first):  # pragma: no cover
     """The diagonal block H_ii (first end) or H_jj of wrapped spring s, as 6 floats."""
     o = 0 if first else 3
@@ -134,7 +142,7 @@ def _wrap_diag(W, s, first):  # pragma: no cover
     return (a * u0 * u0 + c, a * u1 * u1 + c, a * u2 * u2 + c, a * u0 * u1, a * u0 * u2, a * u1 * u2)
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True)
 def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv,
                 AB, AW):  # pragma: no cover
     """Per free node: D_i = node_extra_i + its incident diagonal blocks (+ reg * trace/3 * I),
@@ -276,7 +284,7 @@ def prolong_add(free_nodes, ec, cid, cw, z):  # pragma: no cover
                 z[i, 2] += w * ec[3 * c + 2]
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True)
 def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cover
     """Ac += sign * sum_s (b_s b_s^T) (x) B_s for springs ``sel`` (Galerkin P^T H P).
 
@@ -315,7 +323,7 @@ def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cov
                 Ac[cp + 2, cq + 1] += f * b[5]
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True)
 def coarse_add_nodes(Ac, nodes, value, cid, cw, sign):  # pragma: no cover
     """Ac += sign * sum_i value_i (w_i w_i^T) (x) I for the ``nodes`` (e.g. a proximal term)."""
     m = cid.shape[1]

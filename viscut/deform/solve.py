@@ -25,7 +25,9 @@ its nodes get a weak proximal term ``w/2 |x - x_start|^2`` (w = 1e-3 k_mean), so
 stays well posed and the piece stays where it was; the result reports how many such nodes.
 
 The residual is the norm of the net force on the free nodes divided by
-``max(|gravity load|, |internal force magnitudes|)``; success means it is below ``tol``.
+``max(|gravity load|, |internal force magnitudes|)`` (and at least 1e-9 of the springs' forces
+at 100 % strain, so that an unloaded model at rest converges); success means it is below
+``tol``.
 A solve that hits ``max_iter`` returns ``converged = False`` with its residual: it is never
 silently passed off as converged.
 """
@@ -128,6 +130,14 @@ class EquilibriumSolver:
         self._free_idx = idx
         self._fixed_idx = np.flatnonzero(model.node_fixed)
         self._load = float(np.linalg.norm(model.node_mass[idx, None] * model.gravity[None, :]))
+        # the residual's scale never falls below 1e-9 of the springs' forces at 100 % strain:
+        # an unloaded model at rest (no gravity, no knife: a massless predictor model) has
+        # forces and gradient of rounding size only, whose ratio is no measure of convergence
+        # (found when that ratio was O(1) and a solve at the exact rest state ran to max_iter)
+        kl = np.zeros(n)
+        if model.n_springs:
+            np.add.at(kl, model.spring_nodes.ravel(), np.repeat(k * model.spring_rest_len, 2))
+        self._load = max(self._load, 1e-9 * float(np.linalg.norm(kl[idx])))
         self._prox = prox
         self._floating = int(floating.sum())
         self._key = key
