@@ -64,13 +64,18 @@ def test_worker_frames_give_the_inline_records_with_calibration_motion_noise_and
 def test_worker_frames_without_latency_and_with_the_video_overlay():
     s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 0.0},
                                              "rates": {"vision_latency": 0.0}})
-    seen = {}
+    seen, recs = {}, {}
     for m in ("inline", "worker"):
         frames = []
         rec = loop.simulate(s, keep_frames=7, frame_path=m, duration=1.2,
                             frame_sink=lambda t, img, yd, kuv, fuv, path: frames.append((t, img.copy(), yd, path)))
         assert rec.status == "completed"
-        seen[m] = frames
+        seen[m], recs[m] = frames, rec
+    # with no latency every delivery waits for the whole of its frame's work in the worker
+    # (``frame_wait_s``, what ``viscut bench loop`` reports per simulated second); inline none
+    w = recs["worker"]
+    assert recs["inline"].frame_wait_s == 0.0
+    assert w.frame_wait_s >= 0.5 * (w.cpu["plant_render"] + w.cpu["controller_frame"]) > 0
     assert len(seen["inline"]) == len(seen["worker"]) > 3
     for (t0, i0, y0, p0), (t1, i1, y1, p1) in zip(seen["inline"], seen["worker"]):
         assert t0 == t1 and np.array_equal(i0, i1)

@@ -180,7 +180,9 @@ def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None =
     plots): realtime factor, CPU seconds per simulated second of each part of the loop
     (:data:`~viscut.sim.loop.CPU_PARTS`; with the frame-path worker, rendering and the
     controller's frame path are the worker's CPU time) and the controller step's wall time
-    (p50 / p99 / max, ms)."""
+    (p50 / p99 / max, ms); ``frame_wait_s_per_sim_s``: the wall time per simulated second the
+    loop spent waiting for the frame-path worker's results (0 inline), the part of the run the
+    frame path rather than the loop limits."""
     from .report import metrics
     from .scenario import apply_overrides, default_scenario
     from .sim import simulate
@@ -197,6 +199,9 @@ def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None =
     sim_t = max(rec.sim_time, 1e-9)
     out["cpu_s_per_sim_s"] = {k: round(v / sim_t, 4) for k, v in rec.cpu.items()}
     out["cpu_s_per_sim_s"]["total_timed"] = round(sum(rec.cpu.values()) / sim_t, 4)
+    # which side limits the run: wall time the loop spent waiting for the worker's frames (0
+    # inline); the rest of the wall time is the loop's own work
+    out["frame_wait_s_per_sim_s"] = round(rec.frame_wait_s / sim_t, 4)
     st = np.asarray(rec.control_step_s) * 1e3
     out["control_step_ms"] = ({"p50": round(float(np.percentile(st, 50)), 4),
                                "p99": round(float(np.percentile(st, 99)), 4), "max": round(float(st.max()), 4)}

@@ -70,6 +70,7 @@ class FrameResult:
     overlay: tuple | None  # (y_d (6,), path image (n, 2)) for the video, when asked for
     cpu_render: float  # CPU s of the rendering (in whichever process rendered)
     cpu_frame: float  # CPU s of the frame's processing (and, with a worker, of handing it over)
+    wait: float = 0.0  # wall s the loop waited for the worker's result at the delivery (inline: 0)
 
 
 class FramePathFailed(RuntimeError):
@@ -300,7 +301,11 @@ class WorkerFramePath:
 
     def deliver(self) -> FrameResult:
         """The oldest frame not yet delivered: waits for the worker, adopts the state it left."""
+        w0 = time.perf_counter()
         try:
+            if not self._recv.poll():  # not ready: the loop is ahead of the worker
+                self._recv.poll(None)
+            wait = time.perf_counter() - w0
             data = self._recv.recv_bytes()
         except (EOFError, OSError):
             self._died()
@@ -315,7 +320,7 @@ class WorkerFramePath:
         rep, img, overlay, new, st = _loads(inner, self._known)
         self._known.update(new)
         self.ctrl.adopt_frame_state(st)
-        return FrameResult(rep, img, overlay, c_render, c_work + cpu() - c0)
+        return FrameResult(rep, img, overlay, c_render, c_work + cpu() - c0, wait)
 
     def close(self) -> None:
         if self._proc is None:

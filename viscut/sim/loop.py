@@ -89,6 +89,7 @@ class RunRecord:
     #: CPU seconds spent in each part of the loop (process time; BLAS is one thread)
     cpu: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     control_step_s: list = field(default_factory=list)  # wall time of each controller step
+    frame_wait_s: float = 0.0  # wall s the loop waited for the frame-path worker's results
     frame_path: str = "inline"  # where the frames were rendered and processed (``simulate``)
 
 
@@ -252,6 +253,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rep_f = fr.report
                 rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
                 rec.cpu["controller_frame"] += fr.cpu_frame
+                rec.frame_wait_s += fr.wait
                 T_end = t_end()
                 rec.t_vis.append(t_c)
                 rec.theta.append(ctrl.est.theta.copy())
