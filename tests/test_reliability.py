@@ -27,6 +27,10 @@ from test_loop import SHORT, load, run_cli, sets
     ('object.mesh_file="/etc/passwd"', "object.mesh_file: /etc/passwd"),
     ("path.duration=0.6", "path.duration"),
     ("camera.position=[0.45,-0.20,0.20]", "camera: the knife markers leave"),
+    # a focal length below a pixel (found by the property test below: 3.5e-279 px underflowed
+    # in the controller's setup, exit 1 with nothing recorded)
+    ("camera.fx=3.47855381533261e-279", "camera.fx"),
+    ("camera.fy=0.5", "camera.fy"),
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()

@@ -36,7 +36,7 @@ def test_toml_round_trip_is_identical():
 @pytest.mark.parametrize(
     "text, expected",
     [
-        ("[camera]\nfx = -5.0\n", "camera.fx: must be > 0, got -5.0"),
+        ("[camera]\nfx = -5.0\n", "camera.fx: must be >= 1, got -5.0"),
         ("[camera]\nfx = '600'\n", "camera.fx: input should be a valid number"),
         ("[camera]\nzoom = 2\n", "camera.zoom: unknown key"),
         ("[noise]\ndropout = 1.5\n", "noise.dropout: must be <= 1, got 1.5"),

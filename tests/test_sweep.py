@@ -26,7 +26,7 @@ def write(tmp_path, body: str, name="s.toml"):
 
 @pytest.mark.parametrize("body, expected", [
     ("[[axis]]\nkey = 'camera.zoom'\nvalues = [1.0]\n", "axis[0].key: 'camera.zoom' is not a scenario field"),
-    ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0, -5.0]\n", "axis camera.fx: value -5: camera.fx: must be > 0"),
+    ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0, -5.0]\n", "axis camera.fx: value -5: camera.fx: must be >= 1"),
     ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0]\ncount = 3\n", "axis camera.fx: range needs"),
     ("[[axis]]\nkey = 'camera.fx'\ndistribution = 'uniform'\nlow = 1.0\nhigh = 2.0\n",
      "axis camera.fx: a distribution needs combine.mode = 'random'"),

@@ -44,6 +44,7 @@ __all__ = [
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 Pos = Annotated[float, Field(gt=0)]
+Focal = Annotated[float, Field(ge=1.0, le=1e6)]  # px: below 1 px no camera (and 1/f underflows)
 #: a loop rate (Hz): at least one event per 1000 s, so that its period is a finite number of steps
 Rate = Annotated[float, Field(ge=1e-3, le=1e7)]
 NonNeg = Annotated[float, Field(ge=0)]
@@ -178,8 +179,8 @@ class CameraSpec(_Block):
     the world direction shown upwards in the image.
     """
 
-    fx: Pos = 600.0
-    fy: Pos = 600.0
+    fx: Focal = 600.0
+    fy: Focal = 600.0
     cx: float = 319.5
     cy: float = 239.5
     width: Annotated[int, Field(gt=0, le=8192)] = 640

@@ -385,7 +385,8 @@ def _gs_node(i, p0, p1, r, z, adj_other, AB, AW, Dinv):  # pragma: no cover
 
 @njit(cache=True, fastmath={"contract"})
 def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Dinv):  # pragma: no cover
-    """``sweeps`` block Gauss-Seidel sweeps on H z = r, in place on z (fixed rows stay 0)."""
+    """``sweeps`` block Gauss-Seidel sweeps on H z = r, in place on z (fixed rows stay 0): the
+    plain sweep, the reference :func:`gs_sweep_split` is tested against (the cycle uses that)."""
     nf = free_nodes.shape[0]
     rf, zf, ABf, Df = r.reshape(-1), z.reshape(-1), AB.reshape(-1), Dinv.reshape(-1)
     for _ in range(sweeps):
