@@ -31,6 +31,7 @@ from test_loop import SHORT, load, run_cli, sets
     # in the controller's setup, exit 1 with nothing recorded)
     ("camera.fx=3.47855381533261e-279", "camera.fx"),
     ("camera.fy=0.5", "camera.fy"),
+    ("object.density=5e-324", "object.density"),  # its node masses underflowed to 0: exit 1 before
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()

@@ -107,7 +107,7 @@ class ObjectSpec(_Block):
     spacing: Pos = 0.008
     mesh_file: str = ""
     stiffness: Pos = 20.0
-    density: Pos = 600.0
+    density: Annotated[float, Field(ge=1.0)] = 600.0  # kg/m^3: lighter than air is no object (and masses underflow)
     stiffness_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
     fixed: Literal["bottom", "none"] = "bottom"
     fracture_strain: NonNeg = 0.05
