@@ -91,7 +91,7 @@ def test_surface_pass_and_sphere_silhouettes_equal_their_numpy_forms():
     """The renderer's object-surface pass (numba, ``_raster.surface_triangles``) gives the
     numpy reference's front triangles, pixel vertices, shades, depths and disc lift to the
     bit, on a deformed box seen from many camera poses, some with parts of the box behind the
-    camera; ``sphere_outlines`` gives ``sphere_outline``'s points to the bit."""
+    camera; the knife markers' silhouettes lie on their spheres, tangent to the view rays."""
     from viscut.vision._raster import surface_triangles
     from viscut.vision.render import Style, _surface_ref, sphere_outline, sphere_outlines
 
@@ -121,8 +121,13 @@ def test_surface_pass_and_sphere_silhouettes_equal_their_numpy_forms():
         assert np.array_equal(depth[:n], ref_depth) and float(np.median(edge)) == ref_lift
         fronts.append(n / nt)
     assert min(fronts) < 0.45 < max(fronts)  # some poses cull more than the back half
+    # the silhouettes: every rim point lies on its sphere, and the ray to it from the camera
+    # is tangent there ((P - C) . P = 0); one sphere alone gives the same points
     C = rng.normal(0.0, 0.1, (5, 3)) + [0.0, 0.0, 0.5]
     batch = sphere_outlines(C, 0.006, 32)
+    d = batch - C[:, None]
+    assert np.allclose(np.linalg.norm(d, axis=2), 0.006, rtol=1e-12, atol=0)
+    assert np.abs(np.einsum("msk,msk->ms", d, batch)).max() < 1e-15
     assert all(np.array_equal(batch[i], sphere_outline(C[i], 0.006, 32)) for i in range(len(C)))
     with pytest.raises(ValueError, match="inside a marker sphere"):
         sphere_outlines([[0.0, 0.0, 0.001]], 0.006)

@@ -134,9 +134,7 @@ class EquilibriumSolver:
         # an unloaded model at rest (no gravity, no knife: a massless predictor model) has
         # forces and gradient of rounding size only, whose ratio is no measure of convergence
         # (found when that ratio was O(1) and a solve at the exact rest state ran to max_iter)
-        kl = np.zeros(n)
-        if model.n_springs:
-            np.add.at(kl, model.spring_nodes.ravel(), np.repeat(k * model.spring_rest_len, 2))
+        kl = np.bincount(model.spring_nodes.ravel(), weights=np.repeat(k * model.spring_rest_len, 2), minlength=n)
         self._load = max(self._load, 1e-9 * float(np.linalg.norm(kl[idx])))
         self._prox = prox
         self._floating = int(floating.sum())

@@ -125,19 +125,16 @@ def disc_outline(centre: ArrayLike, normal: ArrayLike, radius: float, segments: 
 def sphere_outline(centre_cam: ArrayLike, radius: float, segments: int = 32) -> Array:
     """(segments, 3) points of a sphere's silhouette circle seen from the camera origin
     (everything in the camera frame)."""
-    C = np.asarray(centre_cam, dtype=float)
-    d2 = float(C @ C)
-    if d2 <= radius * radius:
-        raise ValueError("camera is inside a marker sphere")
-    k = 1.0 - radius * radius / d2
-    return disc_outline(C * k, C, radius * np.sqrt(k), segments)
+    return sphere_outlines(np.asarray(centre_cam, dtype=float)[None], radius, segments)[0]
 
 
 def sphere_outlines(centres_cam: ArrayLike, radius: float, segments: int = 32) -> Array:
-    """(m, segments, 3): :func:`sphere_outline` of m spheres of one radius at once (issue
-    #14: one :func:`disc_outlines` call instead of m; the same points to the bit, tested)."""
+    """(m, segments, 3): the silhouette circles of m spheres of one radius (camera frame), the
+    circles on the spheres where the viewing rays from the origin are tangent: centre
+    C (1 - r^2/|C|^2), radius r sqrt(1 - r^2/|C|^2), in the plane normal to C. One
+    :func:`disc_outlines` call for all (issue #14: the renderer's three knife markers)."""
     C = np.atleast_2d(np.asarray(centres_cam, dtype=float))
-    d2 = np.array([float(c @ c) for c in C])  # as sphere_outline's (BLAS's dot)
+    d2 = np.array([float(c @ c) for c in C])
     if np.any(d2 <= radius * radius):
         raise ValueError("camera is inside a marker sphere")
     k = 1.0 - radius * radius / d2
