@@ -94,6 +94,35 @@ def test_failure_mid_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
     assert "Traceback" not in err and (tmp_path / "f" / "metrics.json").is_file()
 
 
+@pytest.mark.parametrize("where, target", [
+    ("the plant's object", "viscut.sim.loop.make_plant_object"),
+    ("the controller", "viscut.sim.loop.ControllerSide"),
+])
+def test_a_setup_failure_says_so_in_its_folder_and_exits_1(where, target, tmp_path, monkeypatch, capsys):
+    """A setup that fails (nothing simulated) still leaves a metrics.json that says why, with
+    no result keys to be mistaken for a measurement; before, only scenario.toml was there."""
+    def broken(*a, **k):
+        raise FloatingPointError("injected underflow")
+
+    monkeypatch.setattr(target, broken)
+    out = tmp_path / "f"
+    code = main(["run", "--no-video", "--out", str(out), *sets()])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err, err
+    msg = f"setting up {where}: FloatingPointError: injected underflow"
+    assert [ln for ln in err.splitlines() if ln.startswith("run failed")] == [f"run failed: {msg}"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == f"failed: {msg}"
+    assert set(m) == {"status", "seed", "scenario_sha256", "timing"} and m["timing"]["sim_time_s"] == 0.0
+    assert not (out / "timeseries.csv").exists()
+    # a sweep's point reports the same status (its row says why, the sweep goes on)
+    from viscut.scenario import default_scenario, dumps_scenario
+    from viscut.sweep import _run_point
+
+    pm = _run_point(dumps_scenario(default_scenario()), str(tmp_path / "pt"), False, 0.3)
+    assert pm["status"] == f"failed: {msg}"
+    assert json.loads((tmp_path / "pt" / "metrics.json").read_text())["status"] == pm["status"]
+
 def test_blind_controller_withdraws_and_stops(tmp_path):
     r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", "--preset", "exact",
                 *sets(["noise.dropout=1.0", "calibration.mode='given'"]))

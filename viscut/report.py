@@ -25,6 +25,9 @@ metrics.json keys (stable; documented in README):
   ``object_in_camera_mm``, ``object_in_camera_deg``, ``knife_mount_mm``, ``knife_mount_deg``
 * ``timing``: ``sim_time_s``, ``wall_time_s``, ``realtime_factor`` (the only keys that may
   differ between two runs of the same scenario and seed)
+
+A run whose setup failed has only ``status`` (``"failed: ..."``), ``seed``,
+``scenario_sha256`` and ``timing`` (:func:`setup_failure_metrics`).
 """
 
 from __future__ import annotations
@@ -120,6 +123,15 @@ def metrics(rec) -> dict[str, Any]:
                    "frame_path": rec.frame_path},
     }
     return m
+
+
+def setup_failure_metrics(scen, reason: str) -> dict[str, Any]:
+    """The metrics.json of a run whose setup failed (the plant's object or the controller
+    could not be built): nothing was simulated, so it holds only ``status`` (``"failed:
+    <reason>"``), ``seed``, ``scenario_sha256`` and a zero ``timing``; no result key is
+    present to be mistaken for a measurement."""
+    return {"status": f"failed: {reason}", "seed": scen.seed, "scenario_sha256": scenario_sha256(scen),
+            "timing": {"sim_time_s": 0.0, "wall_time_s": 0.0, "realtime_factor": 0.0, "frame_path": None}}
 
 
 def write_metrics(m: dict[str, Any], path: Path) -> None:

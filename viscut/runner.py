@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from .errors import RunFailed
 from .scenario import Scenario, apply_overrides, default_scenario, dumps_scenario
 
 __all__ = ["run_to_folder"]
@@ -58,6 +59,9 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
         rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
                        frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder,
                        frame_path=frame_path)
+    except RunFailed as exc:  # the setup failed: nothing was simulated, the folder says so
+        report.write_metrics(report.setup_failure_metrics(scen, str(exc)), out / "metrics.json")
+        raise
     finally:
         if writer is not None:
             writer.close()

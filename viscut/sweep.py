@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import one_line
+from .errors import RunFailed, one_line
 from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
     load_scenario, parse_set, scenario_sha256, to_dict
 
@@ -333,6 +333,8 @@ def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | N
     except ScenarioError as e:  # refused by the checks that need the built model
         m = {"status": "refused: " + "; ".join(e.problems)}
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
+    except RunFailed:  # its setup failed: run_to_folder wrote the metrics.json that says so
+        m = _finished(out) or {"status": "failed: setup"}
     except Exception as e:  # a point never stops the sweep
         m = {"status": f"failed: {type(e).__name__}: {one_line(e)}"}
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
