@@ -32,6 +32,14 @@ from test_loop import SHORT, load, run_cli, sets
     ("camera.fx=3.47855381533261e-279", "camera.fx"),
     ("camera.fy=0.5", "camera.fy"),
     ("object.density=5e-324", "object.density"),  # its node masses underflowed to 0: exit 1 before
+    # found by fuzzing: a NaN or an infinity in a vector passed validation and the resolved
+    # scenario could not be written (a traceback); a phase of 1e12 s exhausted the memory of
+    # the motion's preflight check
+    ("camera.position=[0.45,-0.42,inf]", "camera.position[2]: input should be a finite number"),
+    ("calibration.principal_point=[3.0,nan]", "calibration.principal_point[1]"),
+    ("object.stiffness=inf", "object.stiffness: input should be a finite number"),
+    ("path.plunge=1e12", "path.plunge: must be <= 3600"),
+    ("path.approach=1e300", "path.approach"),
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()

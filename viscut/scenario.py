@@ -49,6 +49,10 @@ Focal = Annotated[float, Field(ge=1.0, le=1e6)]  # px: below 1 px no camera (and
 Rate = Annotated[float, Field(ge=1e-3, le=1e7)]
 NonNeg = Annotated[float, Field(ge=0)]
 Prob = Annotated[float, Field(ge=0, le=1)]
+#: a phase of the motion (s): up to an hour (the preflight samples the whole motion, and a run
+#: of 1e12 s cannot be checked, let alone simulated)
+Phase = Annotated[float, Field(ge=0, le=3600)]
+PhasePos = Annotated[float, Field(gt=0, le=3600)]
 
 
 class ScenarioError(ValueError):
@@ -60,7 +64,10 @@ class ScenarioError(ValueError):
 
 
 class _Block(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # no NaN or infinity anywhere: a bound like gt=0 lets inf through, and a NaN in a vector
+    # passed validation and failed later (found by fuzzing: the resolved scenario could not
+    # even be written as TOML)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Pose(_Block):
@@ -155,10 +162,10 @@ class PathSpec(_Block):
     points: list[Vec2] = [(-0.05, 0.0), (-0.017, 0.006), (0.017, -0.006), (0.05, 0.0)]
     depth: Pos = 0.01
     tension: Annotated[float, Field(ge=0, le=1)] = 0.0
-    approach: NonNeg = 1.0
-    plunge: Pos = 1.0
-    duration: Pos = 6.0
-    withdraw: NonNeg = 1.0
+    approach: Phase = 1.0
+    plunge: PhasePos = 1.0
+    duration: PhasePos = 6.0
+    withdraw: Phase = 1.0
 
     @model_validator(mode="after")
     def _enough_points(self) -> "PathSpec":
@@ -286,7 +293,7 @@ class ControllerSpec(_Block):
     #: torques saturated for longer than this (s) without a break stop the run the same way
     max_saturated: Pos = 0.25
 
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, allow_inf_nan=False)
 
 
 class RatesSpec(_Block):
