@@ -40,6 +40,10 @@ from test_loop import SHORT, load, run_cli, sets
     ("object.stiffness=inf", "object.stiffness: input should be a finite number"),
     ("path.plunge=1e12", "path.plunge: must be <= 3600"),
     ("path.approach=1e300", "path.approach"),
+    # the markers' search tree returned its "no neighbour" index for a marker at 1e300 m
+    # (an IndexError); a 5e-324 N/m stiffness printed overflow warnings before the error line
+    ("object.markers.offset=1e300", "object.markers: point 0"),
+    ("object.stiffness=5e-324", "object.stiffness"),
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()
@@ -51,6 +55,16 @@ def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_
     assert "Traceback" not in err
     assert not (tmp_path / "x" / "metrics.json").exists()
     assert time.perf_counter() - t0 < 30.0
+
+
+def test_odd_values_print_only_the_error_line(tmp_path):
+    """In a real process (pytest would swallow the warnings in-process): numpy's overflow
+    warnings from the checks of extreme values no longer precede the one-line error."""
+    r = run_cli("run", "--no-video", "--out", str(tmp_path / "x"), "--set", "object.stiffness=5e-324",
+                "--set", "knife.mount.xyz=[0.02,1e300,0.03]")
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("scenario error: "), r.stderr
 
 
 def test_a_file_that_is_not_a_urdf_names_the_file(tmp_path, capsys):

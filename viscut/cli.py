@@ -10,8 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 from typing import Any, Sequence
+
+import numpy as np
 
 from . import __version__
 from .scenario import (
@@ -414,7 +417,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        # numpy's floating-point warnings are not for a command's user: odd values (a 1e300
+        # coordinate, a 5e-324 stiffness) overflowed in the checks that refuse them and printed
+        # warnings before the one-line error; results are checked for finiteness where it matters
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return int(args.func(args) or 0)
     except ScenarioError as exc:
         for prob in exc.problems:
             print(f"scenario error: {prob}", file=sys.stderr)

@@ -203,6 +203,9 @@ def _locate(mesh: TetMesh, pos: Array, x: Array, k: int = 24) -> tuple[int, Arra
     tree = cKDTree(cent)
     _, cand = tree.query(x, k=min(k, mesh.n_tets))
     cand = np.atleast_1d(cand)
+    cand = cand[cand < mesh.n_tets]  # the tree marks neighbours it cannot rank (x at 1e300) with n
+    if len(cand) == 0:
+        return 0, np.full(4, -np.inf)
     w = barycentric(pos, mesh.tets[cand], x)
     best = int(np.argmax(w.min(axis=1)))
     return int(cand[best]), w[best]
