@@ -57,6 +57,22 @@ def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_
     assert time.perf_counter() - t0 < 30.0
 
 
+@pytest.mark.parametrize("command", ["run", "ablate"])
+@pytest.mark.parametrize("value, why", [
+    ("0", "must be at least one control period (0.001 s), got 0.0"),
+    ("-1", "must be at least one control period"),
+    ("1e-6", "must be at least one control period"),  # no step: a traceback from the plots before
+    ("nan", "must be a finite number of seconds, got nan"),
+    ("inf", "must be a finite number of seconds"),
+])
+def test_a_duration_that_simulates_nothing_is_refused(command, value, why, tmp_path, capsys):
+    code = main([command, "--out", str(tmp_path / "x"), "--duration", value])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 2 and len(lines) == 1 and lines[0].startswith(f"error: --duration: {why}"), err
+    assert not (tmp_path / "x").exists() or not any((tmp_path / "x").iterdir())
+
+
 def test_odd_values_print_only_the_error_line(tmp_path):
     """In a real process (pytest would swallow the warnings in-process): numpy's overflow
     warnings from the checks of extreme values no longer precede the one-line error."""

@@ -32,6 +32,18 @@ def write(tmp_path, body: str, name="s.toml"):
      "axis camera.fx: a distribution needs combine.mode = 'random'"),
     ("[combine]\nseeds = 0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "combine.seeds"),
     ("[run]\nvideos = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.videos: unknown key"),
+    # found by fuzzing: a string or a list here was a traceback, a negative or NaN duration
+    # failed every point, a boolean ran them for 1 s
+    ("[run]\nduration = 'abc'\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+     "run.duration: must be a number of seconds, got 'abc'"),
+    ("[run]\nduration = nan\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+     "run.duration: must be a finite number"),
+    ("[run]\nduration = 1e-9\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+     "run.duration: must be at least one control period (0.001 s)"),
+    ("[run]\nduration = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.duration"),
+    ("[run]\ntimeout = [1]\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout: must be a positive"),
+    ("[run]\ntimeout = -2.0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout"),
+    ("[run]\nvideo = 1\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.video: must be true or false"),
 ])
 def test_bad_sweep_files_name_the_axis(tmp_path, capsys, body, expected):
     code = main(["sweep", str(write(tmp_path, body)), "--out", str(tmp_path / "o")])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import warnings
 from pathlib import Path
@@ -143,6 +144,13 @@ def _prepare_out(out: Path, force: bool) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
+def _check_duration(duration: float | None, scen) -> None:
+    from .runner import duration_problem
+
+    if duration is not None and (why := duration_problem(duration, scen)) is not None:
+        raise BadInput(f"--duration: {why}")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from . import report
 
@@ -158,8 +166,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.record:
         record = Path(args.record)
         _prepare_out(record, args.force)
-    if args.duration is not None and not args.duration > 0:
-        raise BadInput(f"--duration: must be > 0, got {args.duration}")
+    _check_duration(args.duration, scen)
     from .sim.frame_path import check_mode
 
     try:  # before anything is written
@@ -316,6 +323,7 @@ def cmd_ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate
 
     scen = _resolve_scenario(args)
+    _check_duration(args.duration, scen)
     out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-ablation"
     _prepare_out(out, args.force)
     rows = ablate(scen, out, duration=args.duration)
@@ -411,6 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``viscut`` command; returns the exit code."""
+    # OpenCV's FFmpeg backend logs its decoding errors to stderr itself ("[png @ 0x...] Invalid
+    # PNG signature" before viscut's own one-line error); a user's setting is kept
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -204,8 +204,8 @@ def write_plots(rec, out: Path) -> list[Path]:
     w = rec.world
     s = w.scenario
     t = np.asarray(rec.t)
-    y = np.asarray(rec.y)
-    yd = np.asarray(rec.y_d)
+    y = np.asarray(rec.y, dtype=float).reshape(-1, 6)  # (0, 6) for a run stopped before its first step
+    yd = np.asarray(rec.y_d, dtype=float).reshape(-1, 6)
     e = y - yd
     cols = ["tab:red", "tab:green", "tab:blue"]
     paths = []

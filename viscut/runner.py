@@ -4,6 +4,7 @@ plots, video, optionally a recording and a Rerun file). ``viscut run``, ``viscut
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -11,7 +12,21 @@ from typing import Any
 from .errors import RunFailed
 from .scenario import Scenario, apply_overrides, default_scenario, dumps_scenario
 
-__all__ = ["run_to_folder"]
+__all__ = ["run_to_folder", "duration_problem"]
+
+
+def duration_problem(duration: object, scen: Scenario) -> str | None:
+    """Why ``duration`` (s, "simulate only the first S seconds") cannot be used with ``scen``,
+    or None: it must be a finite number of at least one control period (a shorter one
+    simulates nothing, and a run of no steps has nothing to measure or plot)."""
+    if isinstance(duration, bool) or not isinstance(duration, (int, float)):
+        return f"must be a number of seconds, got {duration!r}"
+    if not math.isfinite(duration):
+        return f"must be a finite number of seconds, got {duration!r}"
+    period = 1.0 / scen.rates.control_hz
+    if not duration >= period:
+        return f"must be at least one control period ({period:g} s), got {duration!r}"
+    return None
 
 
 def _recording_scenario(scen: Scenario) -> str:

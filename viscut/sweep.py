@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from .errors import RunFailed, one_line
+from .runner import duration_problem
 from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
     load_scenario, parse_set, scenario_sha256, to_dict
 
@@ -241,8 +242,23 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
     for k in run:
         if k not in ("video", "duration", "timeout"):
             problems.append(f"run.{k}: unknown key")
-    duration = float(run.get("duration", 0.0)) or None
-    timeout = float(run.get("timeout", 0.0)) or None
+    duration = run.get("duration")
+    if duration == 0 and not isinstance(duration, bool):  # 0: the whole run
+        duration = None
+    if duration is not None and (why := duration_problem(duration, scen)) is not None:
+        problems.append(f"run.duration: {why}")
+        duration = None
+    duration = float(duration) if duration is not None else None
+    timeout = run.get("timeout")
+    if timeout == 0 and not isinstance(timeout, bool):  # 0: none
+        timeout = None
+    if timeout is not None and (isinstance(timeout, bool) or not isinstance(timeout, (int, float))
+                                or not (math.isfinite(timeout) and timeout > 0)):
+        problems.append(f"run.timeout: must be a positive number of seconds, got {timeout!r}")
+        timeout = None
+    timeout = float(timeout) if timeout is not None else None
+    if not isinstance(run.get("video", False), bool):
+        problems.append(f"run.video: must be true or false, got {run['video']!r}")
     if problems:
         raise SweepError(problems)
     # the combinations
