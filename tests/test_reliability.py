@@ -44,6 +44,11 @@ from test_loop import SHORT, load, run_cli, sets
     # (an IndexError); a 5e-324 N/m stiffness printed overflow warnings before the error line
     ("object.markers.offset=1e300", "object.markers: point 0"),
     ("object.stiffness=5e-324", "object.stiffness"),
+    # exit 1 at the controller's setup or the first frame before (fuzzing)
+    ("estimator.gamma=5.0", "estimator.gamma: must be < 2"),
+    ("knife.height=1e300", "knife.height: must be <= 1"),
+    ("calibration.knife_xyz=[0.0,1e12,0.0]", "calibration.knife_xyz[1]: must be <= 0.5"),
+    ("calibration.camera_xyz=[0.0,0.0,-1.0]", "calibration.camera_xyz[2]"),
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()

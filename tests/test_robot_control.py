@@ -157,6 +157,31 @@ def test_arm_step_kernels_match_the_numpy_reference(rig):
             assert stops  # the large torques end at a limit, both ways alike
 
 
+@pytest.mark.parametrize("b", [0.5, 40.0, 1e4])
+def test_viscous_friction_only_dissipates_at_any_value(rig, b):
+    """Gravity compensated (tau = G(q)), the arm's kinetic energy obeys dT/dt = -b |qd|^2
+    (H-dot - 2C is skew). Checked against the friction's work summed over the steps at a
+    moderate b; at any b it never grows (with the friction explicit, b = 40 ran away at the
+    wrist and 1e4 at the first step)."""
+    arm, _ = rig
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    sim = ArmSim(arm, q0, dt=1e-3, friction=b)
+    sim.qd = np.full(6, 0.3)
+    T = [0.5 * sim.qd @ arm.H(sim.q) @ sim.qd]
+    work = 0.0
+    for _ in range(200):
+        sim.step(arm.G(sim.q))
+        work += b * float(sim.qd @ sim.qd) * sim.dt
+        T.append(0.5 * sim.qd @ arm.H(sim.q) @ sim.qd)
+    T = np.array(T)
+    assert np.all(np.isfinite(T)) and np.all(np.diff(T) <= 1e-12 * T[0])
+    if b == 0.5:
+        assert T[-1] < 0.95 * T[0]  # it does dissipate
+        assert abs((T[0] - T[-1]) - work) < 0.03 * work
+    else:
+        assert T[-1] < 1e-3 * T[0]
+
+
 def test_singular_DJ_is_damped_and_reported(rig):
     arm, cam = rig
     q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)

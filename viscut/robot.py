@@ -260,7 +260,8 @@ class Arm:
 
 
 class ArmSim:
-    """Forward dynamics of the arm (Pinocchio ABA), semi-implicit Euler at ``dt``.
+    """Forward dynamics of the arm (Pinocchio ABA), semi-implicit Euler at ``dt`` (the viscous
+    friction implicit, so that any ``friction`` >= 0 only dissipates; :meth:`_advance`).
 
     ``step(tau, f_knife)`` saturates the torques at the URDF limits, adds viscous joint
     friction ``-friction * qd`` and the torques of an external force ``f_knife`` (world, N)
@@ -292,7 +293,7 @@ class ArmSim:
         if not finite:
             raise ArmStopped(f"non-finite joint torque commanded at t = {self.t:.3f} s")
         self.tau_applied = tau_s
-        tau_tot = tau_s - self.friction * self.qd
+        tau_tot = tau_s
         w = None
         if f_knife is not None or m_knife is not None:
             w = np.zeros(6)
@@ -306,10 +307,7 @@ class ArmSim:
             pin.updateFramePlacements(m, d)
             Jk = pin.getFrameJacobian(m, d, arm.knife_frame, pin.LOCAL_WORLD_ALIGNED)
             tau_tot = tau_tot + Jk.T @ w
-        qdd = pin.aba(m, d, self.q, self.qd, tau_tot)
-        self.qd = self.qd + self.dt * qdd
-        self.q = pin.integrate(m, self.q, self.dt * self.qd)
-        self.t += self.dt
+        self._advance(tau_tot)
         fault, j = arm_state_fault(self.q, self.qd, arm.q_lower, arm.q_upper, arm.qd_limit)
         if fault == 1:
             raise ArmStopped(f"non-finite joint state at t = {self.t:.3f} s")
@@ -317,6 +315,25 @@ class ArmSim:
             raise ArmStopped(f"joint {j + 1} reached its position limit at t = {self.t:.3f} s")
         if fault == 3:
             raise ArmStopped(f"joint {j + 1} exceeded twice its velocity limit at t = {self.t:.3f} s")
+
+    def _advance(self, tau: Array) -> None:
+        """One semi-implicit Euler step under the joint torques ``tau`` (N m), with the viscous
+        friction ``-friction * qd`` taken at the new velocity (implicit): (I + dt b M^-1)
+        qd+ = qd + dt ABA(q, qd, tau). Explicit friction is unstable once dt b lambda_max(M^-1)
+        exceeds 2 (b = 40 N m s/rad, the UR5's light wrist: found by fuzzing, the arm ran away
+        within 0.1 s); the implicit step only dissipates. Without
+        friction it is the plain semi-implicit step."""
+        m, d = self.arm.model, self.data
+        qdd = pin.aba(m, d, self.q, self.qd, tau)
+        if self.friction > 0.0:
+            Minv = pin.computeMinverse(m, d, self.q)  # the upper triangle
+            Minv = np.triu(Minv) + np.triu(Minv, 1).T
+            self.qd = np.linalg.solve(np.eye(self.arm.nv) + (self.dt * self.friction) * Minv,
+                                      self.qd + self.dt * qdd)
+        else:
+            self.qd = self.qd + self.dt * qdd
+        self.q = pin.integrate(m, self.q, self.dt * self.qd)
+        self.t += self.dt
 
     def _step_ref(self, tau: ArrayLike, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
         """Numpy reference of :meth:`step`."""
@@ -327,7 +344,7 @@ class ArmSim:
         tau_s = np.clip(tau, -arm.tau_limit, arm.tau_limit)
         self.saturated = bool(np.any(tau_s != tau))
         self.tau_applied = tau_s
-        tau_tot = tau_s - self.friction * self.qd
+        tau_tot = tau_s
         if f_knife is not None or m_knife is not None:
             pin.computeJointJacobians(m, d, self.q)
             pin.updateFramePlacements(m, d)
@@ -339,10 +356,7 @@ class ArmSim:
             if m_knife is not None:
                 w[3:] = Rb.T @ np.asarray(m_knife, dtype=float)
             tau_tot = tau_tot + Jk.T @ w
-        qdd = pin.aba(m, d, self.q, self.qd, tau_tot)
-        self.qd = self.qd + self.dt * qdd
-        self.q = pin.integrate(m, self.q, self.dt * self.qd)
-        self.t += self.dt
+        self._advance(tau_tot)
         if not (np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.qd))):
             raise ArmStopped(f"non-finite joint state at t = {self.t:.3f} s")
         if np.any(self.q < arm.q_lower) or np.any(self.q > arm.q_upper):

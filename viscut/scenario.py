@@ -53,6 +53,16 @@ Prob = Annotated[float, Field(ge=0, le=1)]
 #: of 1e12 s cannot be checked, let alone simulated)
 Phase = Annotated[float, Field(ge=0, le=3600)]
 PhasePos = Annotated[float, Field(gt=0, le=3600)]
+#: a blade dimension or marker radius (m): a knife, not a building (a 1e300 m blade made NaN
+#: image sizes in the first frame)
+Blade = Annotated[float, Field(gt=0, le=1.0)]
+#: calibration errors (``[calibration]``): what a belief gets wrong, not another setup; a
+#: 1e12 m error put every knife marker behind the believed camera at the first frame
+_ErrM = Annotated[float, Field(ge=-0.5, le=0.5)]
+_ErrRad = Annotated[float, Field(ge=-3.141592653589793, le=3.141592653589793)]
+ErrXyz = tuple[_ErrM, _ErrM, _ErrM]
+ErrRpy = tuple[_ErrRad, _ErrRad, _ErrRad]
+ErrPx = Annotated[float, Field(ge=-1000.0, le=1000.0)]
 
 
 class ScenarioError(ValueError):
@@ -219,15 +229,15 @@ class KnifeSpec(_Block):
     frame. ``markers`` are the 3 marked points X_1..3 (eq. 17) in F_k (m).
     """
 
-    length: Pos = 0.02
-    height: Pos = 0.03
+    length: Blade = 0.02
+    height: Blade = 0.03
     mount: Pose = Pose(xyz=(0.03, 0.0, 0.16), rpy=(3.141592653589793, 0.0, 0.0))
     markers: tuple[Vec3, Vec3, Vec3] = (
         (0.02, 0.0, 0.09),
         (-0.10, 0.0, 0.09),
         (-0.04, -0.05, 0.14),
     )
-    marker_radius: Pos = 0.006
+    marker_radius: Blade = 0.006
 
     @model_validator(mode="after")
     def _non_collinear(self) -> "KnifeSpec":
@@ -249,7 +259,7 @@ class EstimatorSpec(_Block):
     """
 
     mode: Literal["gradient", "gradient_paper", "rls", "known", "none"] = "rls"
-    gamma: Pos = 0.5
+    gamma: Annotated[float, Field(gt=0, lt=2)] = 0.5  # the normalised gain's stable range
     gamma_paper: Pos = 6e-9
     B: Pos = 0.1
     theta0: tuple[NonNeg, NonNeg] = (0.0, 0.0)
@@ -351,14 +361,14 @@ class CalibrationSpec(_Block):
     """
 
     mode: Literal["given", "online"] = "online"
-    camera_xyz: Vec3 = (0.0, 0.0, 0.0)
-    camera_rpy: Vec3 = (0.0, 0.0, 0.0)
+    camera_xyz: ErrXyz = (0.0, 0.0, 0.0)
+    camera_rpy: ErrRpy = (0.0, 0.0, 0.0)
     focal: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
-    principal_point: Vec2 = (0.0, 0.0)
-    object_xyz: Vec3 = (0.0, 0.0, 0.0)
-    object_rpy: Vec3 = (0.0, 0.0, 0.0)
-    knife_xyz: Vec3 = (0.0, 0.0, 0.0)
-    knife_rpy: Vec3 = (0.0, 0.0, 0.0)
+    principal_point: tuple[ErrPx, ErrPx] = (0.0, 0.0)
+    object_xyz: ErrXyz = (0.0, 0.0, 0.0)
+    object_rpy: ErrRpy = (0.0, 0.0, 0.0)
+    knife_xyz: ErrXyz = (0.0, 0.0, 0.0)
+    knife_rpy: ErrRpy = (0.0, 0.0, 0.0)
     excitation: Annotated[float, Field(ge=0, le=30)] = 4.5
     excite_above_px: NonNeg = 1.0
     max_reprojection_px: Pos = 1.5
