@@ -326,11 +326,13 @@ class NoiseSpec(_Block):
     """Sensor noise: image grey-level noise sigma, marker centre noise (px), dropout
     probability per marker per frame, encoder noise (rad)."""
 
-    image_sigma: NonNeg = 2.0
+    image_sigma: Annotated[float, Field(ge=0, le=255)] = 2.0  # grey levels of an 8-bit image
     pixel_sigma: NonNeg = 0.0
     dropout: Prob = 0.0
     encoder_sigma: NonNeg = 0.0
-    blur: NonNeg = 0.0
+    #: Gaussian blur sigma (px), at most 20: the blur's cost grows with its kernel (20 px: 60 ms a
+    #: frame, markers long undetectable), and 1e300 exhausted the memory (found by fuzzing)
+    blur: Annotated[float, Field(ge=0, le=20)] = 0.0
 
 
 class CalibrationSpec(_Block):

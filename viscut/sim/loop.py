@@ -159,6 +159,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     nz = s.noise
     f_w = np.zeros(3)
     m_w = np.zeros(3)
+    wrench: tuple = (None, None)  # (f_w, m_w), or None for a zero wrench
     tau = np.zeros(w.arm.nv)
     path_xy = w.path_dense
     last_prog = -1.0
@@ -205,6 +206,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.springs_cut += rep.cut
                 f_w = R_wo @ rep.contact.force
                 m_w = R_wo @ rep.contact.torque
+                # no wrench (the knife away): the arm's step skips it (4 of its 10 us)
+                wrench = (f_w, m_w) if (f_w.any() or m_w.any()) else (None, None)
                 rec.t_obj.append(t)
                 rec.force.append(f_w.copy())
                 if phase == "cut":
@@ -282,7 +285,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.status = f"stopped: {ctrl.stop_reason}"
                 break
             c0 = cpu()
-            sim.step(tau, f_w, m_w)
+            sim.step(tau, *wrench)
             rec.cpu["plant_arm"] += cpu() - c0
             if tty and t - last_prog >= 0.25:
                 _progress(t, T_end, time.perf_counter() - wall0)
