@@ -254,3 +254,23 @@ def test_any_scenario_value_gets_an_answer(tmp_path_factory, values):
         assert not (out / "metrics.json").exists()
     else:
         assert (out / "metrics.json").is_file()
+
+
+def test_plots_of_a_run_that_ended_at_once(tmp_path):
+    """A record of two control steps and no frame (a run stopped at its start): every plot is
+    drawn, without warnings (a (0,) array of image errors was an IndexError, an empty legend a
+    warning on stderr)."""
+    import warnings
+
+    from viscut import report
+    from viscut.scenario import default_scenario
+    from viscut.sim import simulate
+
+    rec = simulate(default_scenario("exact"), duration=0.002, frame_path="inline")
+    assert len(rec.t) == 2 and not rec.t_vis
+    rec.y, rec.y_d = [], []  # and one of no step at all
+    rec.t = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report.write_plots(rec, tmp_path)
+    assert {p.name for p in tmp_path.glob("*.png")} >= {"image_errors.png", "deformation.png", "cut.png"}

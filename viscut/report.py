@@ -308,7 +308,8 @@ def write_plots(rec, out: Path) -> list[Path]:
             ax.plot(tv, pd[:, i, k], "--", color=col, lw=1.0)
         ax.set_ylabel(f"{'xyz'[k]} displacement (mm)")
         ax.grid(alpha=0.3)
-    axs[0].legend(fontsize=7, ncol=4, title="solid: true, dashed: predicted", title_fontsize=7)
+    if n:  # no frame delivered (a run that ended at once): nothing to label
+        axs[0].legend(fontsize=7, ncol=4, title="solid: true, dashed: predicted", title_fontsize=7)
     axs[2].set_xlabel("time (s)")
     fig.suptitle("Feature marker displacement from the rest shape: predicted vs true")
     save(fig, "deformation.png")
