@@ -90,6 +90,27 @@ def test_odd_values_print_only_the_error_line(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("scenario error: "), r.stderr
 
 
+@pytest.mark.parametrize("kind, why", [
+    ("nan", "mesh has 1 nodes with non-finite coordinates"),
+    ("lone", "mesh has no flat top face"),  # before: "path.points: attempt to get argmax of an empty sequence"
+])
+def test_mesh_files_that_cannot_hold_a_cut_are_refused(kind, why, tmp_path, capsys):
+    import meshio
+
+    pts = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, 0.0, 0.1]])
+    if kind == "nan":
+        pts[0, 0] = np.nan
+    f = tmp_path / "m.msh"
+    meshio.write(f, meshio.Mesh(pts, [("tetra", np.array([[0, 1, 2, 3]]))]), file_format="gmsh22")
+    capsys.readouterr()  # meshio's warnings on writing a file without tags
+    code = main(["run", "--no-video", "--out", str(tmp_path / "x"), "--set", f'object.mesh_file="{f}"'])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    # one line: meshio's own warnings about the file's missing tags are not printed either
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("scenario error: object.mesh_file:"), err
+    assert why in lines[0]
+
+
 def test_a_file_that_is_not_a_urdf_names_the_file(tmp_path, capsys):
     bad = tmp_path / "arm.urdf"
     bad.write_text("this is not xml\n")

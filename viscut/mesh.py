@@ -17,6 +17,8 @@ the deformed tetrahedron that contains it.
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,6 +86,9 @@ def _tet_volumes(pos: Array, tets: IArray) -> Array:
 
 
 def _finish(node_rest: Array, tets: IArray, density: float, fixed: str) -> TetMesh:
+    if not np.all(np.isfinite(node_rest)):
+        raise ValueError(f"mesh has {int(np.sum(~np.all(np.isfinite(node_rest), axis=1)))} nodes with "
+                         "non-finite coordinates")
     vol = _tet_volumes(node_rest, tets)
     neg = vol < 0
     tets = tets.copy()
@@ -105,6 +110,8 @@ def _finish(node_rest: Array, tets: IArray, density: float, fixed: str) -> TetMe
     top_z = float(z.max())
     tol = 1e-9 * max(1.0, float(np.ptp(node_rest)))
     top = np.all(np.abs(z[surf] - top_z) < tol, axis=1)
+    if not top.any():  # the path and the markers lie on it (e.g. a lone tetrahedron has none)
+        raise ValueError("mesh has no flat top face (no boundary triangle at its highest z)")
     if fixed == "bottom":
         node_fixed = np.abs(z - z.min()) < tol
     elif fixed == "none":
@@ -166,7 +173,10 @@ def load_mesh(path: str | Path, density: float = 30.0, fixed: str = "bottom") ->
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"mesh file not found: {p}")
-    m = meshio.read(p)
+    # meshio prints its own warnings on stderr ("Appending zeros to replace the missing
+    # physical tag data" for a Gmsh file without tags); the mesh's problems are ours to report
+    with contextlib.redirect_stderr(io.StringIO()):
+        m = meshio.read(p)
     tets = [c.data for c in m.cells if c.type == "tetra"]
     if not tets:
         raise ValueError(f"{p}: no tetrahedra (cell types: {sorted({c.type for c in m.cells})})")
