@@ -49,6 +49,8 @@ from test_loop import SHORT, load, run_cli, sets
     ("knife.height=1e300", "knife.height: must be <= 1"),
     ("calibration.knife_xyz=[0.0,1e12,0.0]", "calibration.knife_xyz[1]: must be <= 0.5"),
     ("calibration.camera_xyz=[0.0,0.0,-1.0]", "calibration.camera_xyz[2]"),
+    ('name="../../etc"', "name: '../../etc' is not a folder name"),  # the default folder left runs/
+    ("seed=99999999999999999999", "seed: must be <="),
     ("noise.blur=1e300", "noise.blur: must be <= 20"),  # the frame worker was killed for its memory
     ("noise.image_sigma=300", "noise.image_sigma: must be <= 255"),
 ])

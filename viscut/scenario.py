@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -63,6 +64,9 @@ _ErrRad = Annotated[float, Field(ge=-3.141592653589793, le=3.141592653589793)]
 ErrXyz = tuple[_ErrM, _ErrM, _ErrM]
 ErrRpy = tuple[_ErrRad, _ErrRad, _ErrRad]
 ErrPx = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
 
 
 class ScenarioError(ValueError):
@@ -393,8 +397,11 @@ _NO_ERRORS: dict[str, Any] = {k: (0.0,) * len(v) if isinstance(v, tuple) else 0.
 class Scenario(_Block):
     """A complete, validated run description. See the module docstring."""
 
-    name: str = "default"
-    seed: Annotated[int, Field(ge=0)] = 0
+    #: the run's default folder is runs/<name>: letters, digits and ._+- only, starting with a
+    #: letter or digit (a name like "../../etc" put the default folder outside runs/)
+    name: Annotated[str, Field(min_length=1, max_length=100)] = "default"
+    #: a seed fits in 64 bits (the sweep's results table stores it as int64)
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
     object: ObjectSpec = ObjectSpec()
     path: PathSpec = PathSpec()
     camera: CameraSpec = CameraSpec()
@@ -408,6 +415,13 @@ class Scenario(_Block):
     # every key of [calibration] defaults to 0, but a scenario without the table is a real lab:
     # the built-in default believes the calibration with the lab preset's errors (see PRESETS)
     calibration: CalibrationSpec = Field(default_factory=lambda: CalibrationSpec(**_LAB_ERRORS))
+
+    @model_validator(mode="after")
+    def _safe_name(self) -> "Scenario":
+        if not _NAME.fullmatch(self.name):
+            raise ValueError(f"name: {self.name!r} is not a folder name (letters, digits and ._+- only, "
+                             "starting with a letter or digit)")
+        return self
 
     @model_validator(mode="after")
     def _path_on_object(self) -> "Scenario":
