@@ -276,6 +276,30 @@ def test_calibrate_refuses_a_bad_recording(tmp_path):
     assert r.returncode == 2 and "frames.csv" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("edit, why", [
+    (lambda rows: rows[2].__setitem__(3, "nan"), "line 3: t and the joint values must be finite numbers"),
+    (lambda rows: rows[0].__setitem__(8, "qx"), "header must be frame,t,file,q1,...,qn"),
+    (lambda rows: rows[2].__setitem__(2, "/etc/passwd"), "a frame's file must be inside the recording folder"),
+    (lambda rows: rows[2].__setitem__(2, "../x.png"), "a frame's file must be inside the recording folder"),
+])
+def test_calibrate_refuses_a_recording_with_a_bad_row(tmp_path, edit, why):
+    """A NaN joint value was read and used, a wrong header accepted, and a frame file could be
+    any path on the machine (found by corrupting a recording)."""
+    import csv
+
+    rec = tmp_path / "rec"
+    (rec / "frames").mkdir(parents=True)
+    rows = [["frame", "t", "file", "q1", "q2", "q3", "q4", "q5", "q6"]]
+    for i in range(3):
+        rows.append([str(i), f"{0.033 * i:.3f}", f"frames/{i:06d}.png"] + ["0.1"] * 6)
+    edit(rows)
+    with open(rec / "frames.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows(rows)
+    r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "c.toml"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert why in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
 def test_excitation_motion_is_smooth_visible_and_above_the_object():
     from viscut.plan.excitation import ExcitationPlan
     from viscut.sim import build_world

@@ -422,6 +422,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     # OpenCV's FFmpeg backend logs its decoding errors to stderr itself ("[png @ 0x...] Invalid
     # PNG signature" before viscut's own one-line error); a user's setting is kept
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # and OpenCV's "[ WARN:0] ... imread_(...)"
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -97,14 +97,23 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
         with open(p, newline="", encoding="utf-8") as fh:
             rd = csv.reader(fh)
             head = next(rd, None)
-            if not head or head[:3] != ["frame", "t", "file"] or len(head) < 4:
+            if (not head or head[:3] != ["frame", "t", "file"] or len(head) < 4
+                    or head[3:] != [f"q{j + 1}" for j in range(len(head) - 3)]):
                 raise BadRecording(f"{p}: header must be frame,t,file,q1,...,qn, got {head}")
-            for i, row in enumerate(rd, start=2):
+            for row in rd:
+                i = rd.line_num
                 if len(row) != len(head):
                     raise BadRecording(f"{p}: line {i}: {len(row)} fields, expected {len(head)}")
-                ts.append(float(row[1]))
+                vals = [float(v) for v in [row[1], *row[3:]]]
+                if not np.all(np.isfinite(vals)):
+                    raise BadRecording(f"{p}: line {i}: t and the joint values must be finite numbers")
+                f = Path(row[2])
+                if f.is_absolute() or ".." in f.parts:
+                    raise BadRecording(f"{p}: line {i}: {row[2]!r}: a frame's file must be inside the recording "
+                                       "folder (a relative path without ..)")
+                ts.append(vals[0])
                 files.append(row[2])
-                qs.append([float(v) for v in row[3:]])
+                qs.append(vals[1:])
     except (ValueError, UnicodeDecodeError) as e:
         if isinstance(e, BadRecording):
             raise
