@@ -443,3 +443,15 @@ def test_backprojection_to_planes_inverts_the_projection():
     flat[:, 2] = 0.02
     assert np.abs(backproject_to_plane(M, project(M, flat)[0], 0.02) - flat).max() < 1e-12
     assert backproject_to_plane(M, np.zeros((0, 2)), 0.0).shape == (0, 3)
+
+
+def test_min_jerk_stays_in_the_unit_interval():
+    """Rounding near s = 1 gave 1 + 2e-16, which the approach's rotation interpolation refused
+    (a run with a 1e-12 s calibration motion failed at its first plan)."""
+    from viscut.plan.trajectory import min_jerk
+
+    s = np.concatenate([np.linspace(-0.5, 1.5, 20001), np.linspace(0.999, 1.0, 100001), [np.nextafter(1.0, 0.0)]])
+    v = min_jerk(s)
+    assert v.min() >= 0.0 and v.max() <= 1.0
+    assert min_jerk(0.0) == 0.0 and min_jerk(1.0) == 1.0 and min_jerk(0.5) == 0.5
+    assert np.all(np.diff(min_jerk(np.linspace(-0.5, 1.5, 20001))) >= 0.0)  # monotone

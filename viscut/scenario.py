@@ -381,7 +381,9 @@ class CalibrationSpec(_Block):
     max_position_sd: Pos = 0.003
     max_rotation_sd: Pos = 0.005
     table_prior: bool = True
-    table_sd: tuple[Pos, Pos] = (0.001, 0.005)
+    #: at least 1 um and 1 urad: the prior's weight is 1/sd^2 (5e-324 made it infinite and the
+    #: object's pose refinement failed at the first frame; found by fuzzing)
+    table_sd: tuple[Annotated[float, Field(ge=1e-6)], Annotated[float, Field(ge=1e-6)]] = (0.001, 0.005)
 
 
 #: What a careful lab still gets wrong: camera 2 mm and 0.3 deg, focal 1 %, principal point 3 px,

@@ -38,9 +38,11 @@ __all__ = ["knife_pose", "knife_poses", "PathPrediction", "Phases", "PosePlan", 
 
 
 def min_jerk(s: ArrayLike) -> Array:
-    """Minimum-jerk blend 10 s^3 - 15 s^4 + 6 s^5 of s clipped to [0, 1]."""
+    """Minimum-jerk blend 10 s^3 - 15 s^4 + 6 s^5 of s clipped to [0, 1]; the result is in
+    [0, 1] too (near s = 1 the polynomial's rounding gave 1 + 2e-16, which the approach's
+    rotation interpolation refuses: found with a 1e-12 s calibration motion)."""
     s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s * s)
+    return np.clip(s**3 * (10 - 15 * s + 6 * s * s), 0.0, 1.0)
 
 
 def knife_pose(point: ArrayLike, tangent: ArrayLike, normal: ArrayLike, depth: float) -> Array:
