@@ -48,7 +48,7 @@ def test_toml_round_trip_is_identical():
         ("[rates]\nvision_hz = 2.2e-311\n", "rates.vision_hz: must be >= 0.001"),
         ("[rates]\nobject_hz = 5000.0\n", "rates.object_hz: must be <= rates.physics_hz"),
         ("[planner]\npredictor_budget = -1\n", "planner.predictor_budget: must be >= 0"),
-        ("[calibration]\ntable_sd = [0.0, 0.005]\n", "calibration.table_sd[0]: must be > 0"),
+        ("[calibration]\ntable_sd = [0.0, 0.005]\n", "calibration.table_sd[0]: must be >= 1e-06"),
         ("[object]\nsize = [0.1, 0.1]\n", "object.size[2]: required"),
         ("[path]\npoints = [[0.5, 0.0], [0.0, 0.0]]\n", "path.points[0]"),
         ("[knife]\nmarkers = [[0,0,0],[1,0,0],[2,0,0]]\n", "knife.markers: the three knife markers must be non-collinear"),

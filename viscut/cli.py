@@ -105,9 +105,9 @@ def _toml_fragment(path: str) -> dict[str, Any]:
 
     p = Path(path)
     if not p.is_file():
-        raise ScenarioError([f"{p}: no such file"])
+        raise ScenarioError([f"{p}: " + ("a folder, not a file" if p.is_dir() else "no such file")])
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ScenarioError([f"{p}: <toml>: {exc}"]) from None
 
@@ -191,7 +191,7 @@ def _read_image(path: str):
 
     p = Path(path)
     if not p.is_file():
-        raise BadInput(f"IMAGE: {path}: no such file")
+        raise BadInput(f"IMAGE: {path}: " + ("a folder, not an image" if Path(path).is_dir() else "no such file"))
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None:
         raise BadInput(f"IMAGE: {path}: not a readable image")

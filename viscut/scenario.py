@@ -531,9 +531,9 @@ def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a scenario TOML file."""
     p = Path(path)
     if not p.is_file():
-        raise ScenarioError([f"{p}: no such file"])
+        raise ScenarioError([f"{p}: " + ("a folder, not a file" if p.is_dir() else "no such file")])
     try:
-        text = p.read_text(encoding="utf-8")
+        text = p.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError([f"{p}: cannot read ({exc})"]) from None
     try:

@@ -148,9 +148,9 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file; every point's scenario is resolved here."""
     p = Path(path)
     if not p.is_file():
-        raise SweepError([f"{p}: no such file"])
+        raise SweepError([f"{p}: " + ("a folder, not a file" if p.is_dir() else "no such file")])
     try:
-        d = tomllib.loads(p.read_text(encoding="utf-8"))
+        d = tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise SweepError([f"{p}: {e}"]) from None
     return sweep_from_dict(d, p.parent, p)

@@ -43,7 +43,7 @@ def open_video(spec: str) -> cv2.VideoCapture:
         return cap
     p = Path(spec)
     if not p.is_file():
-        raise BadSource(f"VIDEO: {spec}: no such file")
+        raise BadSource(f"VIDEO: {spec}: " + ("a folder, not a video" if Path(spec).is_dir() else "no such file"))
     cap = cv2.VideoCapture(str(p))
     if not cap.isOpened():
         raise BadSource(f"VIDEO: {spec}: not a readable video")
