@@ -117,3 +117,17 @@ def test_camera_object_world_frame_and_in_image():
         cam.project(c.M(T_w_o), P_o)[0], c.project(transform_points(T_w_o, P_o))[0], atol=1e-10
     )
     assert list(c.in_image(np.array([[0, 0], [639.4, 479.4], [-1, 5], [100, 480]]))) == [True, True, False, False]
+
+
+def test_look_at_does_not_depend_on_the_scale_of_up():
+    """up = 1e300 overflowed the cross product's norm: a zero rotation column and a division
+    by zero in the controller's setup (found by fuzzing)."""
+    from viscut.geometry import look_at
+
+    eye, target = (0.45, -0.42, 0.36), (0.45, 0.0, 0.06)
+    ref = look_at(eye, target, (0.1, 0.3, 1.0))
+    for k in (1e-300, 1e-12, 1e12, 1e300):
+        T = look_at(eye, target, (0.1 * k, 0.3 * k, 1.0 * k))
+        assert np.allclose(T, ref, atol=1e-15)
+    with pytest.raises(ValueError, match="nonzero"):
+        look_at(eye, target, (0.0, 0.0, 0.0))

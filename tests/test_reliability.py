@@ -54,6 +54,9 @@ from test_loop import SHORT, load, run_cli, sets
     ("noise.blur=1e300", "noise.blur: must be <= 20"),  # the frame worker was killed for its memory
     ("noise.image_sigma=300", "noise.image_sigma: must be <= 255"),
     ("calibration.table_sd=[0.001,5e-324]", "calibration.table_sd[1]: must be >= 1e-06"),
+    ("camera.up=[0.0,0.0,0.0]", "camera.up: camera up vector must be a finite, nonzero direction"),
+    # the arm ran into its velocity guard in the calibration motion (exit 1)
+    ("calibration.excitation=1.0", "calibration.excitation: 1 s moves the joints at 3.4"),
 ])
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()

@@ -106,6 +106,10 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) 
     eye = np.asarray(eye, dtype=float)
     target = np.asarray(target, dtype=float)
     up = np.asarray(up, dtype=float)
+    m = float(np.max(np.abs(up))) if up.size else 0.0
+    if m == 0.0 or not np.isfinite(m):
+        raise ValueError("camera up vector must be a finite, nonzero direction")
+    up = up / m  # a direction: its scale must not matter (1e300 overflowed the cross product's norm)
     z = target - eye
     nz = np.linalg.norm(z)
     if nz == 0.0:

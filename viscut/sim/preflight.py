@@ -53,7 +53,7 @@ def static_problems(s: Scenario) -> list[str]:
     try:
         truth, _ = scenario_calibration(s)
     except ValueError as e:  # look_at: up parallel to the view, or position = look_at
-        field = "camera.up" if "parallel" in str(e) else "camera.look_at"
+        field = "camera.up" if "up vector" in str(e) else "camera.look_at"
         out.append(f"{field}: {e}")
         return out
     cam, T_wo = truth.camera, truth.T_world_obj
@@ -116,4 +116,28 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
         if worst > 1.0:
             out.append(f"{field}: {b - a:g} s needs joint {j + 1} at {qd[:, j].max():.2f} rad/s, above its "
                        f"{w.arm.qd_limit[j]:.2f} rad/s limit; use {field} >= {(b - a) * worst * 1.1:.2g} s")
+    out += _excitation_problems(w)
     return out
+
+
+def _excitation_problems(w) -> list[str]:
+    """The calibration motion the controller would run from q0 (online mode; it runs when the
+    knife markers do not reproject at the first frame): within the joint speed limits? A
+    motion of 1 s needs 3.4 times the UR5's limits and ran the arm into its velocity guard
+    (found by fuzzing)."""
+    from ..plan.excitation import ExcitationPlan
+
+    c = w.scenario.calibration
+    if c.mode != "online" or c.excitation <= 0:
+        return []
+    setup = w.controller_setup
+    try:
+        ex = ExcitationPlan(setup.arm, w.q0, 0.0, c.excitation, camera=setup.camera)
+    except Exception:  # a motion that cannot be planned here is the run's to report
+        return []
+    r = ex.peak_velocity_ratio
+    if r > 1.0:
+        return [f"calibration.excitation: {c.excitation:g} s moves the joints at {r:.2f} times their speed "
+                f"limits; use calibration.excitation >= {c.excitation * r * 1.1:.2g} s (or 0: no calibration "
+                "motion)"]
+    return []
