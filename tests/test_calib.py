@@ -124,6 +124,25 @@ def test_align_predictions_undoes_a_rough_calibration():
         assert np.abs(A - D).max() < 1e-6
 
 
+def test_align_predictions_with_markers_missing():
+    """Two or one of three knife markers detected (one merged with another, or out of the
+    image), predictions a rough calibration (a shift of tens of px and a small turn) away: the
+    aligned predictions of the detected markers land on them. The shift of the centroids,
+    which compared three predictions with two detections, put them 30 px off, and the tracker
+    lost every knife marker for seconds (found with another camera pose)."""
+    rng = np.random.default_rng(4)
+    th = 0.02
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    for trial in range(30):
+        P = rng.uniform(100, 540, (3, 2))
+        if min(np.linalg.norm(P[i] - P[j]) for i in range(3) for j in range(i)) < 60:
+            continue  # markers that far apart in the image, as the knife's are
+        D = (P - P.mean(axis=0)) @ R.T + P.mean(axis=0) + rng.uniform(-35, 35, 2)
+        keep = rng.permutation(3)[: int(rng.integers(1, 3))]
+        A = align_predictions(P, D[keep][rng.permutation(len(keep))])
+        assert np.abs(A[keep] - D[keep]).max() < 6.0, (trial, A[keep] - D[keep])
+
+
 def test_similarity_closed_form_matches_umeyama_svd_and_alignment_picks_the_same_fit():
     """Issue #14: the 2D similarity's closed form equals Umeyama's SVD form (reflected and
     noisy point sets included), and the alignment's all-assignments search, now fitted at

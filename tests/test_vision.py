@@ -368,3 +368,44 @@ def test_triangle_rasteriser_tiles_like_opencv():
                    np.array([[9, 9, 9]], np.uint8), np.array([0]), 0)
     assert np.argwhere(img[..., 0] > 0).tolist() == [[19, 19], [19, 20], [19, 21], [19, 22], [20, 19],
                                                      [20, 20], [20, 21], [21, 19], [21, 20], [22, 19]]
+
+
+def test_a_marker_in_front_of_another_colour_is_measured_whole():
+    """The rule of ``overlapping`` with depths: a green knife marker passing in front of a red
+    feature marker stays measured (its centroid unbiased, rendered and detected), the red one
+    behind is flagged; two markers of one colour are both flagged (their blobs merge)."""
+    import dataclasses
+
+    from viscut.vision.markers import overlapping
+
+    cam, view = scene((0.0, -0.42, 0.36))
+    C = cam.T_world_cam[:3, 3]
+    f = view.feature_centres[3]
+    ray = f - C
+    # a knife marker at 70 % of the way to feature 3, moved sideways by half its image radius
+    side = np.cross(ray, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    km = view.knife_markers.copy()
+    km[0] = C + 0.7 * ray + side * 0.004
+    v2 = dataclasses.replace(view, knife_markers=km)
+    img = render(cam, v2)
+    uv_k = cam.project(km)[0]
+    uv_f = cam.project(view.feature_centres)[0]
+    zk = (km - C) @ cam.T_world_cam[:3, 2]
+    zf = (view.feature_centres - C) @ cam.T_world_cam[:3, 2]
+    rk = 600.0 * view.knife_radius / zk
+    rf = 600.0 * view.feature_radius / zf
+    assert np.linalg.norm(uv_k[0] - uv_f[3]) < rk[0] + rf[3]  # the discs do overlap in the image
+    green = detect(img).points("green")
+    err = np.linalg.norm(green - uv_k[0], axis=1).min()
+    assert err < 0.3, err  # the front marker is whole: its centroid is where it projects
+    centres = np.vstack([uv_k, uv_f])
+    radii = np.concatenate([rk, rf])
+    h = overlapping(centres, radii, depths=np.concatenate([zk, zf]), colours=[0, 0, 0] + [1] * len(zf))
+    assert not h[0] and h[3 + 3] and h.sum() == 1  # only the red one behind
+    assert overlapping(centres, radii)[[0, 6]].all()  # without depths: both, as before
+    # one colour: the nearer is flagged too
+    h1 = overlapping(centres[[0, 6]], radii[[0, 6]], depths=[zk[0], zf[3]], colours=[1, 1])
+    assert h1.all()
+    with pytest.raises(ValueError, match="one value per marker"):
+        overlapping(centres, radii, depths=[1.0], colours=[0])

@@ -370,7 +370,8 @@ class ControllerSide:
         f_pred = self.pred.features_now()
         f_uv = project(self.M_o, f_pred, on_behind="nan")[0]
         X_k = (T_wk[:3, :3] @ self.arm.markers_knife.T).T + T_wk[:3, 3]
-        r_px = self.f_px * np.concatenate([self.r_knife / depth(self.M, X_k), self.r_feat / depth(self.M_o, f_pred)])
+        z_k, z_f = depth(self.M, X_k), depth(self.M_o, f_pred)
+        r_px = self.f_px * np.concatenate([self.r_knife / z_k, self.r_feat / z_f])
         # before any marker was seen, or while a rough calibration is being refined, the
         # predictions are first aligned on the detections by a 2D similarity
         aligned_k = not self.obs.has_offset or (calibrating and self.camera_estimate is None)
@@ -410,7 +411,9 @@ class ControllerSide:
         fuv, fvis = self.red.update(t, fdet, f_uv)
         # markers whose predicted discs overlap in the image (the knife seen end-on, a knife
         # marker in front of a feature marker) give biased centroids: treat them as missing
-        hidden = overlapping(np.vstack([y_pred, f_uv]), r_px)
+        # a knife marker in front of a feature marker stays measured (colours keep them apart)
+        hidden = overlapping(np.vstack([y_pred, f_uv]), r_px, depths=np.concatenate([z_k, z_f]),
+                             colours=np.repeat([0, 1], [3, len(z_f)]))
         kvis = kvis & ~hidden[:3]
         fvis = fvis & ~hidden[3:]
         kuv[~kvis] = np.nan

@@ -374,14 +374,20 @@ class Tracker:
         return out, vis
 
 
-def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_px: float = 1.0) -> NDArray[np.bool_]:
+def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_px: float = 1.0,
+                depths: ArrayLike | None = None, colours: ArrayLike | None = None) -> NDArray[np.bool_]:
     """Markers whose predicted image discs touch another marker's: (n,) bool.
 
     ``centres`` (n, 2) px and ``radii`` (n,) px are predictions (NaN centres are ignored).
     Two markers overlap when their centres are closer than ``margin (r_a + r_b) + pad_px``.
-    Both are flagged: the hidden one shows only a crescent, and the front one's blob can
-    merge with it, so either centroid would be biased. Measurements of flagged markers should
-    be treated as missing (the caller falls back on its prediction).
+    Of two markers of one colour both are flagged: their blobs merge, so either centroid would
+    be biased. Of two markers of different colours (``colours`` (n,), any labels) with
+    predicted camera ``depths`` (n,) m, only the one behind is: it shows a crescent, while the
+    one in front is whole and its colour keeps it apart (a green knife marker passing in front
+    of red feature markers stayed measured; flagging it too had blinded the controller for
+    seconds from some camera poses). Without depths and colours every overlap flags both.
+    Measurements of flagged markers should be treated as missing (the caller falls back on
+    its prediction).
     """
     c = np.asarray(centres, dtype=float).reshape(-1, 2)
     r = np.asarray(radii, dtype=float).reshape(-1)
@@ -391,6 +397,15 @@ def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_p
     lim = margin * (r[:, None] + r[None]) + pad_px
     close = d < lim  # NaN compares False
     np.fill_diagonal(close, False)
+    if depths is not None and colours is not None:
+        z = np.asarray(depths, dtype=float).reshape(-1)
+        g = np.asarray(colours).reshape(-1)
+        if len(z) != len(c) or len(g) != len(c):
+            raise ValueError(f"depths ({len(z)}) and colours ({len(g)}) must have one value per marker ({len(c)})")
+        # a different colour in front of marker i does not hide marker j: keep (i, j) only if
+        # i is not nearer than j
+        in_front = (g[:, None] != g[None]) & (z[:, None] < z[None])
+        close &= ~in_front
     return close.any(axis=1)
 
 
@@ -462,7 +477,8 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
     removed. With at most 4 predictions every assignment of detections is tried (a scalene
     marker triangle has one good fit); with more, assignment and fit alternate from the
     centroid shift. Only similarities a calibration error can cause are considered (turned by
-    less than 20 deg, scaled by less than a third). With fewer than 3 usable pairs the centroid shift alone is applied.
+    less than 20 deg, scaled by less than a third). With fewer than 3 predictions or
+    detections only a shift is fitted, over the best assignment (:func:`_best_shift`).
     """
     from itertools import combinations, permutations
 
@@ -474,7 +490,8 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
         return out
     Pv = P[ok]
     if len(D) < 3 or len(Pv) < 3:
-        return out + (D.mean(axis=0) - Pv.mean(axis=0))
+        out[ok] = Pv + _best_shift(Pv, D)
+        return out
     k = min(len(Pv), len(D))
     best = None
     if len(Pv) <= 4 and len(D) <= 6:
@@ -501,6 +518,29 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
     A = best[0]
     out[ok] = Pv @ A[:, :2].T + A[:, 2]
     return out
+
+
+def _best_shift(P: Array, D: Array) -> Array:
+    """The image shift (2,) that best maps predictions ``P`` (n, 2) onto detections ``D``
+    (k, 2), fewer than 3 of one or the other (no similarity to fit): over every assignment of
+    min(n, k) pairs, the shift of least residual after it; with one pair, the nearest. (The
+    shift of the centroids compared different point sets whenever a marker was missing: two of
+    three knife markers seen put the aligned predictions 30 px off, and the tracker lost all
+    three for seconds.)"""
+    from itertools import permutations
+
+    k = min(len(P), len(D))
+    best, best_cost = D.mean(axis=0) - P.mean(axis=0), np.inf
+    for rows in permutations(range(len(P)), k):
+        for cols in permutations(range(len(D)), k):
+            d = D[list(cols)] - P[list(rows)]
+            t = d.mean(axis=0)
+            # one pair: the smallest shift (the predictions are near, only the calibration's
+            # error away); more: the shift that leaves the least residual
+            cost = float(np.sum((d - t) ** 2)) if k > 1 else float(t @ t)
+            if cost < best_cost:
+                best, best_cost = t, cost
+    return best
 
 
 def match_aligned(predicted: ArrayLike, detections: ArrayLike, gate: float) -> Array:
