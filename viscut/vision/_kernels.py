@@ -14,24 +14,54 @@ import numpy as np
 from numba import njit
 
 
+#: angular sectors of the ring around a blob, each with its own background colour (a marker
+#: on the edge between the object and the scene's background has two)
+N_SECTORS = 8
+#: a pixel whose colour lies farther than this fraction of the background-to-marker distance
+#: from the line between them is given no weight
+OFF_LINE = 0.3
+
+
+@njit(cache=True)
+def _sector(x, y, cx, cy):  # pragma: no cover
+    a = np.arctan2(y - cy, x - cx)  # (-pi, pi]
+    k = int(np.floor((a + np.pi) * (N_SECTORS / (2.0 * np.pi))))
+    return min(max(k, 0), N_SECTORS - 1)
+
+
 @njit(cache=True)
 def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
     """roi (h, w, 3) uint8; grown, ring, inner (h, w) uint8 masks. Returns (ok, u, v) in roi
     pixel coordinates; ok is False when the ring is empty, the colours are too close (squared
-    distance < 100) or the weights vanish."""
+    distance < 100) or the weights vanish.
+
+    The background colour is the median of the ring's pixels in each of ``N_SECTORS`` angular
+    sectors about the interior's centroid (the whole ring's median where a sector has fewer
+    than 3 ring pixels or lies within colour distance 10 of the marker): a single median
+    weighed the background pixels of a two-coloured surround (the object's edge behind a
+    marker) as partly marker, and moved the centroid by up to 1 px. A pixel whose colour lies
+    off the line from its background to the marker colour by more than ``OFF_LINE`` of their
+    distance gets no weight (a third colour: the object's edge within the grown ring)."""
     h, w = grown.shape
     nr = 0
     ni = 0
+    cx = 0.0
+    cy = 0.0
     for y in range(h):
         for x in range(w):
             if ring[y, x]:
                 nr += 1
             if inner[y, x]:
                 ni += 1
+                cx += x
+                cy += y
     if nr == 0 or ni == 0:
         return False, 0.0, 0.0
+    cx /= ni
+    cy /= ni
     fg = np.zeros(3)
     vals = np.empty((3, nr))
+    sec = np.empty(nr, np.int64)
     k = 0
     for y in range(h):
         for x in range(w):
@@ -41,6 +71,7 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
             if ring[y, x]:
                 for c in range(3):
                     vals[c, k] = roi[y, x, c]
+                sec[k] = _sector(x, y, cx, cy)
                 k += 1
     bg = np.empty(3)
     for c in range(3):
@@ -50,13 +81,51 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
     dd = d0 * d0 + d1 * d1 + d2 * d2
     if dd < 100.0:
         return False, 0.0, 0.0
+    # per sector: background, direction to the marker colour, its squared length
+    sb = np.empty((N_SECTORS, 3))
+    sd = np.empty((N_SECTORS, 3))
+    sdd = np.empty(N_SECTORS)
+    for j in range(N_SECTORS):
+        m = 0
+        for i in range(nr):
+            if sec[i] == j:
+                m += 1
+        use_global = m < 3
+        if not use_global:
+            tmp = np.empty(m)
+            for c in range(3):
+                q = 0
+                for i in range(nr):
+                    if sec[i] == j:
+                        tmp[q] = vals[c, i]
+                        q += 1
+                sb[j, c] = np.median(tmp)
+            e0, e1, e2 = fg[0] - sb[j, 0], fg[1] - sb[j, 1], fg[2] - sb[j, 2]
+            use_global = e0 * e0 + e1 * e1 + e2 * e2 < 100.0
+        if use_global:
+            for c in range(3):
+                sb[j, c] = bg[c]
+        for c in range(3):
+            sd[j, c] = fg[c] - sb[j, c]
+        sdd[j] = sd[j, 0] * sd[j, 0] + sd[j, 1] * sd[j, 1] + sd[j, 2] * sd[j, 2]
     s = 0.0
     su = 0.0
     sv = 0.0
     for y in range(h):
         for x in range(w):
             if grown[y, x]:
-                p = ((roi[y, x, 0] - bg[0]) * d0 + (roi[y, x, 1] - bg[1]) * d1 + (roi[y, x, 2] - bg[2]) * d2) / dd
+                j = _sector(x, y, cx, cy)
+                r0 = roi[y, x, 0] - sb[j, 0]
+                r1 = roi[y, x, 1] - sb[j, 1]
+                r2 = roi[y, x, 2] - sb[j, 2]
+                p = (r0 * sd[j, 0] + r1 * sd[j, 1] + r2 * sd[j, 2]) / sdd[j]
+                # a colour off the background-marker line is neither, nor their mix (the
+                # object's yellow beside a green marker on a dark background weighed ~1)
+                e0 = r0 - p * sd[j, 0]
+                e1 = r1 - p * sd[j, 1]
+                e2 = r2 - p * sd[j, 2]
+                if e0 * e0 + e1 * e1 + e2 * e2 > OFF_LINE * OFF_LINE * sdd[j]:
+                    continue
                 if p > 0.0:
                     if p > 1.0:
                         p = 1.0

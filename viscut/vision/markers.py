@@ -5,7 +5,8 @@ red and green), a morphological opening, connected components, rejection of blob
 shape (fill ratio of the bounding ellipse and elongation from the second moments), and a
 sub-pixel centroid. The centroid is coverage-weighted: around each accepted blob the pixel
 colours are projected onto the line from the local background colour (median of a ring
-outside the blob) to the marker colour (median of the blob's eroded interior), which for an
+outside the blob, per angular sector: a marker on the object's edge has two backgrounds) to
+the marker colour (mean of the blob's eroded interior), which for an
 anti-aliased or blurred edge is the fraction of the pixel the marker covers; the weighted mean
 of pixel centres is then the area centroid of the projected marker, not the centroid of a
 thresholded pixel set. The projected centroid of a disc or sphere is not exactly the
@@ -128,18 +129,41 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
     """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
     module docstring) in numpy: the reference of the centroid that
     ``viscut.vision._kernels.blob_features`` computes with ``coverage_centroid``."""
+    from ._kernels import N_SECTORS
+
     roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float64)
     grown, ring, inner = _refine_masks(blob)
     rb = ring.astype(bool)
-    if not rb.any():
+    ib = inner.astype(bool)
+    if not rb.any() or not ib.any():
         return None
-    fg = roi[inner.astype(bool)].mean(axis=0)
+    fg = roi[ib].mean(axis=0)
     bg = np.median(roi[rb], axis=0)
     d = fg - bg
     dd = float(d @ d)
     if dd < 100.0:  # marker colour too close to its surroundings to weigh coverage
         return None
-    wgt = np.clip(((roi - bg) @ d) * (1.0 / dd), 0.0, 1.0) * grown
+    # the background per angular sector of the ring about the interior's centroid (a marker
+    # on the object's edge has two)
+    yy, xx = np.mgrid[0:blob.shape[0], 0:blob.shape[1]]
+    cy, cx = float(yy[ib].mean()), float(xx[ib].mean())
+    sector = np.clip(np.floor((np.arctan2(yy - cy, xx - cx) + np.pi) * (N_SECTORS / (2 * np.pi))).astype(int),
+                     0, N_SECTORS - 1)
+    sb = np.tile(bg, (N_SECTORS, 1))
+    for j in range(N_SECTORS):
+        px = roi[rb & (sector == j)]
+        if len(px) >= 3:
+            b = np.median(px, axis=0)
+            if float((fg - b) @ (fg - b)) >= 100.0:
+                sb[j] = b
+    from ._kernels import OFF_LINE
+
+    B = sb[sector]  # (h, w, 3)
+    D = fg - B
+    DD = np.sum(D * D, axis=2)
+    t = np.sum((roi - B) * D, axis=2) / DD
+    off = np.sum((roi - B - t[..., None] * D) ** 2, axis=2) > OFF_LINE**2 * DD  # a third colour
+    wgt = np.where(off, 0.0, np.clip(t, 0.0, 1.0)) * grown
     s = float(wgt.sum())
     if s <= 0:
         return None
