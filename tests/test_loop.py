@@ -175,3 +175,18 @@ def test_true_knife_image_is_the_projection_at_each_recorded_joint_angle():
 
     back = replace(w, camera=replace(w.camera, T_world_cam=w.camera.T_world_cam @ make_T(rot_rpy(np.pi, 0.0, 0.0))))
     assert np.isnan(true_knife_image(back, q[:3])).all()
+
+
+def test_a_high_camera_cuts_to_the_depth(tmp_path):
+    """A camera high above the object (0.68 m, looking down steeply), calibration exact, a 6 cm
+    cut: depth error 0.21 mm RMS (max 0.43). With the detector's refinement weighing the
+    object's yellow beside a knife marker as marker (centroids up to 0.9 px off), the same run
+    cut 1.30 mm RMS off (max 2.91): the closed loop tracks whatever the centroids say."""
+    r = run_cli("run", "--no-video", "--preset", "exact", "--out", str(tmp_path / "h"),
+                "--set", "camera.position=[0.6523,-0.1770,0.6824]", "--set", "camera.look_at=[0.4402,-0.0381,0.04]",
+                "--set", "path.points=[[-0.03, 0.0], [0.0, 0.003], [0.03, 0.0]]", "--set", "path.approach=0.4",
+                "--set", "path.plunge=0.5", "--set", "path.duration=2.5", "--set", "path.withdraw=0.3")
+    assert r.returncode == 0, r.stderr
+    m = load(tmp_path / "h")
+    assert m["cut"]["depth_error_mm"]["rms"] < 0.5 and m["cut"]["depth_error_mm"]["max"] < 1.0, m["cut"]
+    assert m["cut"]["path_deviation_mm"]["rms"] < 0.5, m["cut"]
