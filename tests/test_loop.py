@@ -179,7 +179,7 @@ def test_true_knife_image_is_the_projection_at_each_recorded_joint_angle():
 
 def test_a_high_camera_cuts_to_the_depth(tmp_path):
     """A camera high above the object (0.68 m, looking down steeply), calibration exact, a 6 cm
-    cut: depth error 0.21 mm RMS (max 0.43). With the detector's refinement weighing the
+    cut: depth error 0.14 mm RMS (max 0.34). With the detector's refinement weighing the
     object's yellow beside a knife marker as marker (centroids up to 0.9 px off), the same run
     cut 1.30 mm RMS off (max 2.91): the closed loop tracks whatever the centroids say."""
     r = run_cli("run", "--no-video", "--preset", "exact", "--out", str(tmp_path / "h"),

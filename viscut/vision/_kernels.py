@@ -20,6 +20,8 @@ N_SECTORS = 8
 #: a pixel whose colour lies farther than this fraction of the background-to-marker distance
 #: from the line between them is given no weight
 OFF_LINE = 0.3
+#: a sector's background is used only if its colour is this far (grey levels) from the ring's
+SECTOR_APART = 20.0
 
 
 @njit(cache=True)
@@ -36,8 +38,9 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
     distance < 100) or the weights vanish.
 
     The background colour is the median of the ring's pixels in each of ``N_SECTORS`` angular
-    sectors about the interior's centroid (the whole ring's median where a sector has fewer
-    than 3 ring pixels or lies within colour distance 10 of the marker): a single median
+    sectors about the interior's centroid where that differs from the whole ring's median by
+    ``SECTOR_APART`` or more (the whole ring's median where a sector has fewer than 3 ring
+    pixels, lies within colour distance 10 of the marker or is the same background): a single median
     weighed the background pixels of a two-coloured surround (the object's edge behind a
     marker) as partly marker, and moved the centroid by up to 1 px. A pixel whose colour lies
     off the line from its background to the marker colour by more than ``OFF_LINE`` of their
@@ -101,7 +104,11 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
                         q += 1
                 sb[j, c] = np.median(tmp)
             e0, e1, e2 = fg[0] - sb[j, 0], fg[1] - sb[j, 1], fg[2] - sb[j, 2]
-            use_global = e0 * e0 + e1 * e1 + e2 * e2 < 100.0
+            g0, g1, g2 = sb[j, 0] - bg[0], sb[j, 1] - bg[1], sb[j, 2] - bg[2]
+            # the sector's own background only where it is another colour (a sector's median
+            # of a few pixels is noisier than the whole ring's)
+            use_global = (e0 * e0 + e1 * e1 + e2 * e2 < 100.0
+                          or g0 * g0 + g1 * g1 + g2 * g2 < SECTOR_APART * SECTOR_APART)
         if use_global:
             for c in range(3):
                 sb[j, c] = bg[c]
