@@ -151,3 +151,18 @@ def test_unsupported_object_is_refused():
     with pytest.raises(ScenarioError) as e:
         apply_overrides(default_scenario(), {"object": {"fixed": "none"}})
     assert any(p.startswith("object.fixed:") and "unsupported" in p for p in e.value.problems)
+
+
+def test_a_folder_given_as_a_file_and_a_file_with_a_bom(tmp_path, capsys):
+    """A folder where a file belongs says so (it said "no such file"); a scenario saved with a
+    UTF-8 byte-order mark (Windows editors) reads like any other."""
+    from viscut.cli import main
+
+    assert main(["run", "--scenario", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err.strip() == f"scenario error: {tmp_path}: a folder, not a file"
+    assert main(["detect", str(tmp_path)]) == 2
+    assert capsys.readouterr().err.strip() == f"error: IMAGE: {tmp_path}: a folder, not an image"
+    f = tmp_path / "bom.toml"
+    f.write_bytes("\ufeffseed = 3\n".encode("utf-8"))
+    assert main(["scenario", "show", "--scenario", str(f)]) == 0
+    assert "seed = 3" in capsys.readouterr().out

@@ -36,7 +36,7 @@ class BadInput(Exception):
     """Bad command-line input: exit code 2 with this one-line message."""
 
 
-from .errors import RunFailed
+from .errors import RunFailed, not_a_file
 from .runner import run_to_folder
 
 
@@ -105,7 +105,7 @@ def _toml_fragment(path: str) -> dict[str, Any]:
 
     p = Path(path)
     if not p.is_file():
-        raise ScenarioError([f"{p}: " + ("a folder, not a file" if p.is_dir() else "no such file")])
+        raise ScenarioError([f"{p}: " + not_a_file(p)])
     try:
         return tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
@@ -191,7 +191,7 @@ def _read_image(path: str):
 
     p = Path(path)
     if not p.is_file():
-        raise BadInput(f"IMAGE: {path}: " + ("a folder, not an image" if Path(path).is_dir() else "no such file"))
+        raise BadInput(f"IMAGE: {path}: " + not_a_file(path, "an image"))
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None:
         raise BadInput(f"IMAGE: {path}: not a readable image")

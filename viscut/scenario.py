@@ -29,6 +29,8 @@ from typing import Annotated, Any, Literal
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from .errors import not_a_file
+
 __all__ = [
     "Scenario",
     "ScenarioError",
@@ -531,7 +533,7 @@ def load_scenario(path: str | Path) -> Scenario:
     """Load and validate a scenario TOML file."""
     p = Path(path)
     if not p.is_file():
-        raise ScenarioError([f"{p}: " + ("a folder, not a file" if p.is_dir() else "no such file")])
+        raise ScenarioError([f"{p}: " + not_a_file(p)])
     try:
         text = p.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:

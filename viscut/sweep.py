@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import RunFailed, one_line
+from .errors import RunFailed, not_a_file, one_line
 from .runner import duration_problem
 from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
     load_scenario, parse_set, scenario_sha256, to_dict
@@ -148,7 +148,7 @@ def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file; every point's scenario is resolved here."""
     p = Path(path)
     if not p.is_file():
-        raise SweepError([f"{p}: " + ("a folder, not a file" if p.is_dir() else "no such file")])
+        raise SweepError([f"{p}: " + not_a_file(p)])
     try:
         d = tomllib.loads(p.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import RunFailed
+from ..errors import RunFailed, not_a_file
 from .markers import DetectorConfig, Tracker, detect
 
 __all__ = ["open_video", "frames", "track_video", "BadSource"]
@@ -43,7 +43,7 @@ def open_video(spec: str) -> cv2.VideoCapture:
         return cap
     p = Path(spec)
     if not p.is_file():
-        raise BadSource(f"VIDEO: {spec}: " + ("a folder, not a video" if Path(spec).is_dir() else "no such file"))
+        raise BadSource(f"VIDEO: {spec}: " + not_a_file(spec, "a video"))
     cap = cv2.VideoCapture(str(p))
     if not cap.isOpened():
         raise BadSource(f"VIDEO: {spec}: not a readable video")
