@@ -550,21 +550,19 @@ def _best_shift(P: Array, D: Array) -> Array:
     min(n, k) pairs, the shift of least residual after it; with one pair, the nearest. (The
     shift of the centroids compared different point sets whenever a marker was missing: two of
     three knife markers seen put the aligned predictions 30 px off, and the tracker lost all
-    three for seconds.)"""
+    three for seconds.) All assignments at once (64 markers against 2 detections are 8064)."""
     from itertools import permutations
 
     k = min(len(P), len(D))
-    best, best_cost = D.mean(axis=0) - P.mean(axis=0), np.inf
-    for rows in permutations(range(len(P)), k):
-        for cols in permutations(range(len(D)), k):
-            d = D[list(cols)] - P[list(rows)]
-            t = d.mean(axis=0)
-            # one pair: the smallest shift (the predictions are near, only the calibration's
-            # error away); more: the shift that leaves the least residual
-            cost = float(np.sum((d - t) ** 2)) if k > 1 else float(t @ t)
-            if cost < best_cost:
-                best, best_cost = t, cost
-    return best
+    rows = np.array(list(permutations(range(len(P)), k)), dtype=np.int64).reshape(-1, k)
+    cols = np.array(list(permutations(range(len(D)), k)), dtype=np.int64).reshape(-1, k)
+    d = D[cols][None, :, :, :] - P[rows][:, None, :, :]  # (r, c, k, 2)
+    t = d.mean(axis=2)  # the shift of each assignment
+    # one pair: the smallest shift (the predictions are near, only the calibration's error
+    # away); more: the shift that leaves the least residual
+    cost = np.sum((d - t[:, :, None, :]) ** 2, axis=(2, 3)) if k > 1 else np.sum(t**2, axis=2)
+    i, j = np.unravel_index(int(np.argmin(cost)), cost.shape)  # the first of the smallest
+    return t[i, j]
 
 
 def match_aligned(predicted: ArrayLike, detections: ArrayLike, gate: float) -> Array:
