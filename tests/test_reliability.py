@@ -53,6 +53,7 @@ from test_loop import SHORT, load, run_cli, sets
     ("seed=99999999999999999999", "seed: must be <="),
     ("noise.blur=1e300", "noise.blur: must be <= 20"),  # the frame worker was killed for its memory
     ("noise.image_sigma=300", "noise.image_sigma: must be <= 255"),
+    ("noise.encoder_sigma=1e12", "noise.encoder_sigma: must be <= 0.1"),
     ("calibration.table_sd=[0.001,5e-324]", "calibration.table_sd[1]: must be >= 1e-06"),
     ("camera.up=[0.0,0.0,0.0]", "camera.up: camera up vector must be a finite, nonzero direction"),
     # the arm ran into its velocity guard in the calibration motion (exit 1)

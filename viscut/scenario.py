@@ -335,7 +335,9 @@ class NoiseSpec(_Block):
     image_sigma: Annotated[float, Field(ge=0, le=255)] = 2.0  # grey levels of an 8-bit image
     pixel_sigma: NonNeg = 0.0
     dropout: Prob = 0.0
-    encoder_sigma: NonNeg = 0.0
+    #: joint encoder noise (rad), at most 0.1: an encoder's noise, not a broken encoder (1e12
+    #: put the knife's predicted markers behind the camera; found by fuzzing)
+    encoder_sigma: Annotated[float, Field(ge=0, le=0.1)] = 0.0
     #: Gaussian blur sigma (px), at most 20: the blur's cost grows with its kernel (20 px: 60 ms a
     #: frame, markers long undetectable), and 1e300 exhausted the memory (found by fuzzing)
     blur: Annotated[float, Field(ge=0, le=20)] = 0.0
