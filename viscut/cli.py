@@ -37,7 +37,7 @@ class BadInput(Exception):
 
 
 from .errors import RunFailed, not_a_file
-from .runner import run_to_folder
+from .runner import duration_problem, run_to_folder
 
 
 SCENARIO_HELP = """\
@@ -145,8 +145,6 @@ def _prepare_out(out: Path, force: bool) -> None:
 
 
 def _check_duration(duration: float | None, scen) -> None:
-    from .runner import duration_problem
-
     if duration is not None and (why := duration_problem(duration, scen)) is not None:
         raise BadInput(f"--duration: {why}")
 

@@ -156,6 +156,23 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep_from_dict(d, p.parent, p)
 
 
+def _timeout_problem(v: object) -> str | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+        return f"must be a positive number of seconds, got {v!r}"
+    return None
+
+
+def _run_seconds(run: dict[str, Any], key: str, problem, problems: list[str]) -> float | None:
+    """``run[key]`` (s) checked by ``problem`` (a reason or None): None if absent or 0."""
+    v = run.get(key)
+    if v is None or (v == 0 and not isinstance(v, bool)):
+        return None
+    if (why := problem(v)) is not None:
+        problems.append(f"run.{key}: {why}")
+        return None
+    return float(v)
+
+
 def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path | None = None) -> Sweep:
     problems: list[str] = [f"{k}: unknown table or key" for k in d if k not in _KNOWN]
     base = d.get("base", {})
@@ -242,21 +259,9 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
     for k in run:
         if k not in ("video", "duration", "timeout"):
             problems.append(f"run.{k}: unknown key")
-    duration = run.get("duration")
-    if duration == 0 and not isinstance(duration, bool):  # 0: the whole run
-        duration = None
-    if duration is not None and (why := duration_problem(duration, scen)) is not None:
-        problems.append(f"run.duration: {why}")
-        duration = None
-    duration = float(duration) if duration is not None else None
-    timeout = run.get("timeout")
-    if timeout == 0 and not isinstance(timeout, bool):  # 0: none
-        timeout = None
-    if timeout is not None and (isinstance(timeout, bool) or not isinstance(timeout, (int, float))
-                                or not (math.isfinite(timeout) and timeout > 0)):
-        problems.append(f"run.timeout: must be a positive number of seconds, got {timeout!r}")
-        timeout = None
-    timeout = float(timeout) if timeout is not None else None
+    # 0: the whole run / no timeout
+    duration = _run_seconds(run, "duration", lambda v: duration_problem(v, scen), problems)
+    timeout = _run_seconds(run, "timeout", _timeout_problem, problems)
     if not isinstance(run.get("video", False), bool):
         problems.append(f"run.video: must be true or false, got {run['video']!r}")
     if problems:

@@ -129,7 +129,7 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
     """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
     module docstring) in numpy: the reference of the centroid that
     ``viscut.vision._kernels.blob_features`` computes with ``coverage_centroid``."""
-    from ._kernels import N_SECTORS, SECTOR_APART
+    from ._kernels import N_SECTORS, OFF_LINE, SECTOR_APART
 
     roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float64)
     grown, ring, inner = _refine_masks(blob)
@@ -156,8 +156,6 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
             b = np.median(px, axis=0)
             if float((fg - b) @ (fg - b)) >= 100.0 and float((b - bg) @ (b - bg)) >= SECTOR_APART**2:
                 sb[j] = b
-    from ._kernels import OFF_LINE
-
     B = sb[sector]  # (h, w, 3)
     D = fg - B
     DD = np.sum(D * D, axis=2)
