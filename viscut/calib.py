@@ -93,6 +93,12 @@ class PoseEstimate:
     rms_px: float
     n_points: int
     cov: Array
+    #: :func:`refine_pose_with_prior` with a ``shape`` displacement: its estimated amount
+    #: (0 when not estimated), the posterior standard deviation, and the standard deviation
+    #: the image alone gives it with the object's height known (whether the image resolves it)
+    shape: float = 0.0
+    shape_sd: float = float("inf")
+    shape_sd_image: float = float("inf")
 
     @property
     def sd_position(self) -> float:
@@ -158,9 +164,16 @@ def estimate_object_pose(K: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike, T_gues
 
 
 
+#: px: the marker detector's centroid error on a plain background (``viscut bench vision``:
+#: about 0.08 px RMS at image noise sigma 5), the least image noise :func:`refine_pose_with_prior`
+#: assumes when it says how well the image resolves a shape
+SHAPE_NOISE_FLOOR_PX = 0.08
+
+
 def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike,
                            T_world_prior: ArrayLike, sd: ArrayLike, T_cam_start: ArrayLike | None = None,
-                           noise_px: float = 0.3) -> PoseEstimate:
+                           noise_px: float = 0.3, shape: ArrayLike | None = None,
+                           shape_sd: float = 10.0) -> PoseEstimate:
     """Maximum a posteriori pose of an object from its image points and a prior on its pose in
     the world (robot base) frame.
 
@@ -178,6 +191,14 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
     and tilt known far better than that; the prior says so and the image fixes the rest.
     Returns a :class:`PoseEstimate` (T_cam_obj; covariance over the camera-frame rotation
     vector and translation, from the posterior).
+
+    ``shape`` (n, 3), optional: a displacement of the points (object frame) whose amount
+    ``a`` is estimated with the pose, the points being ``pts_obj + a * shape``, with a
+    prior ``a ~ N(0, shape_sd^2)``. With the model's sag under gravity as ``shape``, ``1 + a``
+    scales the sag ratio m/k (eq. 8 at equilibrium: the sag is proportional to it): a
+    uniform sag and a lower object look alike to one camera, and the prior on the object's
+    height is what tells them apart. ``shape_sd_image`` is the amount's standard deviation
+    with the height held at the prior's (the image's own resolution of the shape).
     """
     K = np.asarray(K, dtype=float)
     T_cw = np.asarray(T_cam_world, dtype=float)
@@ -185,6 +206,7 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
     X = np.asarray(pts_obj, dtype=float).reshape(-1, 3)
     y = np.asarray(uv, dtype=float).reshape(-1, 2)
     ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(y), axis=1)
+    D = None if shape is None else np.asarray(shape, dtype=float).reshape(-1, 3)[ok]
     X, y = np.ascontiguousarray(X[ok]), y[ok]
     if len(X) < 3:
         raise CalibrationError(f"object pose: {len(X)} visible marker point(s), need at least 3")
@@ -192,37 +214,63 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
     sd = np.asarray(sd, dtype=float)
     w_prior = np.where(np.isfinite(sd) & (sd > 0), 1.0 / np.where(sd > 0, sd, 1.0), 0.0)
     w_prior = np.where(sd == 0, 1e9, w_prior)
+    n_par = 6
+    if D is not None:
+        if not shape_sd > 0:
+            raise ValueError(f"shape_sd must be > 0, got {shape_sd}")
+        w_prior = np.append(w_prior, 1.0 / shape_sd)
+        n_par = 7
 
     def T_of(delta: Array) -> Array:
-        R = cv2.Rodrigues(delta[3:].reshape(3, 1))[0] @ Tp[:3, :3]
+        R = cv2.Rodrigues(delta[3:6].reshape(3, 1))[0] @ Tp[:3, :3]
         return make_T(R, Tp[:3, 3] + delta[:3])
 
     def resid(delta: Array) -> Array:
         T = T_cw @ T_of(delta)
         r, t = _T_rvec(T)
-        proj = cv2.projectPoints(X, r, t, K, None)[0].reshape(-1, 2)
+        P = X if D is None else np.ascontiguousarray(X + delta[6] * D)
+        proj = cv2.projectPoints(P, r, t, K, None)[0].reshape(-1, 2)
         return np.concatenate([((proj - y) / noise_px).ravel(), w_prior * delta])
 
-    d0 = np.zeros(6)
+    d0 = np.zeros(n_par)
     if T_cam_start is not None:
         Ts = T_wc @ np.asarray(T_cam_start, dtype=float)
         d0[:3] = Ts[:3, 3] - Tp[:3, 3]
-        d0[3:] = cv2.Rodrigues(Ts[:3, :3] @ Tp[:3, :3].T)[0].ravel()
-    sol = least_squares(resid, d0, method="lm", x_scale=np.array([1e-3] * 3 + [1e-2] * 3))
+        d0[3:6] = cv2.Rodrigues(Ts[:3, :3] @ Tp[:3, :3].T)[0].ravel()
+    scale = np.array([1e-3] * 3 + [1e-2] * 3 + [0.1] * (n_par - 6))
+    sol = least_squares(resid, d0, method="lm", x_scale=scale)
     T_cam = T_cw @ T_of(sol.x)
     res_px = sol.fun[: 2 * len(X)] * noise_px
     # posterior covariance of delta, mapped to the camera frame's (rotation vector, translation)
+    info = sol.jac.T @ sol.jac
     try:
-        C = np.linalg.inv(sol.jac.T @ sol.jac)
+        C = np.linalg.inv(info)
     except np.linalg.LinAlgError:
-        C = np.full((6, 6), np.inf)
+        C = np.full((n_par, n_par), np.inf)
     R_cw = T_cw[:3, :3]
     A = np.zeros((6, 6))
     A[:3, 3:] = R_cw  # rotation: world rotation vector -> camera frame
     A[3:, :3] = R_cw  # translation (approximately; rotation about the prior's origin neglected)
-    cov = A @ C @ A.T
+    cov = A @ C[:6, :6] @ A.T
     distinct = np.unique(np.round(X, 5), axis=0)
-    return PoseEstimate(T_cam, float(np.sqrt(np.mean(res_px**2))), int(len(distinct)), cov)
+    rms = float(np.sqrt(np.mean(res_px**2)))
+    if D is None:
+        return PoseEstimate(T_cam, rms, int(len(distinct)), cov)
+    # the image's own resolution of the shape: its information with the height held (the
+    # height's row and column out) and without the shape's own prior, for image points as
+    # noisy as the residual says (at least ``SHAPE_NOISE_FLOOR_PX``) rather than the
+    # cost's nominal ``noise_px``
+    keep = [0, 1, 3, 4, 5, 6]
+    I_img = info[np.ix_(keep, keep)].copy()
+    I_img[-1, -1] -= w_prior[6] ** 2
+    try:
+        s_img = max(rms, SHAPE_NOISE_FLOOR_PX) / noise_px
+        # the prior rows of x, y, yaw are zero; roll and pitch keep theirs (the table's tilt)
+        sd_img = float(np.sqrt(max(np.linalg.inv(I_img)[-1, -1], 0.0))) * s_img
+    except np.linalg.LinAlgError:
+        sd_img = float("inf")
+    return PoseEstimate(T_cam, rms, int(len(distinct)), cov, float(sol.x[6]),
+                        float(np.sqrt(max(C[6, 6], 0.0))), sd_img)
 
 
 @dataclass(frozen=True)

@@ -99,6 +99,9 @@ class DeformationPredictor:
         self.ratio = r
         m = self.obj.model
         self.obj.model = replace(m, node_mass=r * self.k * self._w, version=m.version)
+        # the new ratio's equilibrium is solved from the rest shape: solved from the state of a
+        # much larger ratio (a lattice sagged flat) it can end in a folded equilibrium
+        self.obj.node_pos = self.mesh.node_rest.copy()
 
     def theta(self) -> Array:
         """theta of the explicit model for the current ratio at the stability-safe step."""
@@ -148,6 +151,14 @@ class DeformationPredictor:
             bv = blade_vector(T_obj_knife, self.obj.blade)
             self.obj.model, ev = sever(self.obj.model, pos, bv, self.obj.fracture_strain, time)
             self.obj.cuts.extend(ev)
+
+    def rest_features(self) -> Array:
+        """(l, 3) the feature markers at rest as last anchored by :meth:`start` (F_o): the
+        measured image points on the model's settled height; the model's own settled
+        positions before any start."""
+        if self._feat0_meas is not None:
+            return self._feat0_meas.copy()
+        return self.features.positions(self.mesh, self.obj.node_pos)
 
     def features_now(self) -> Array:
         """(l, 3) predicted feature positions in F_o (incremental when started)."""

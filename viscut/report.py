@@ -23,6 +23,14 @@ metrics.json keys (stable; documented in README):
   against the plant's truth: ``camera_position_mm``, ``camera_rotation_deg``, ``focal_pct``,
   ``principal_point_px``, ``object_position_mm``, ``object_rotation_deg``,
   ``object_in_camera_mm``, ``object_in_camera_deg``, ``knife_mount_mm``, ``knife_mount_deg``
+* ``material``: ``note`` (what the controller made of the material: the sag ratio measured,
+  or why the believed one was kept), ``ratio`` (the sag ratio m/k the predictor used, s^2),
+  ``ratio_sd``, ``ratio_believed`` (the believed material's), ``ratio_true`` (the plant's
+  sag as a spring ratio: the ratio at which the controller's model sags the markers as far
+  as the plant does; reporting only), ``ratio_error_pct``, ``surface_height_mm`` (the top
+  surface's height in the robot base at the feature markers, as the controller ends up
+  believing it), ``surface_height_true_mm``, ``surface_height_error_mm``,
+  ``object_height_error_mm`` (the believed object pose's height against the truth)
 * ``timing``: ``sim_time_s``, ``wall_time_s``, ``realtime_factor`` (the only keys that may
   differ between two runs of the same scenario and seed)
 
@@ -118,6 +126,7 @@ def metrics(rec) -> dict[str, Any]:
         "object": {"springs_cut": int(rec.springs_cut), "solves_unconverged": int(rec.solve_unconverged),
                    "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
         "calibration": rec.calibration,
+        "material": rec.material,
         "timing": {"sim_time_s": float(rec.sim_time), "wall_time_s": float(rec.wall_time),
                    "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0,
                    "frame_path": rec.frame_path},
@@ -383,6 +392,8 @@ def summary_table(m: dict[str, Any]) -> str:
         ("cut length (mm)", f(m["cut"]["length_mm"], 1)),
         ("feature prediction error rms (mm)", f(m["estimate"]["feature_prediction_error_mm"]["rms"])),
         ("ratio theta2/theta1 est / nominal", f"{m['estimate']['ratio_final']:.3e} / {m['estimate']['ratio_nominal']:.3e}"),
+        ("sag ratio vs the plant's (%)", f(m.get("material", {}).get("ratio_error_pct"), 1)),
+        ("top surface height error (mm)", f(m.get("material", {}).get("surface_height_error_mm"))),
         ("identity swaps", str(m["vision"]["identity_swaps"])),
         ("realtime factor", f(m["timing"]["realtime_factor"], 2)),
     ]

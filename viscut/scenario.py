@@ -368,6 +368,13 @@ class CalibrationSpec(_Block):
     the image alone. The feature markers are nearly coplanar and seen obliquely, so without
     it a marker model a fraction of a millimetre off moves the PnP pose sideways by
     millimetres. ``table_prior = false`` uses plain PnP.
+
+    ``stiffness``, ``density`` (relative, as ``focal``): the material the controller believes,
+    ``object.stiffness * (1 + stiffness)`` and ``object.density * (1 + density)``; the spring
+    plant keeps ``object.stiffness`` and ``object.density`` (the FEM plant its own
+    parameters). The controller's predictor starts from the believed sag ratio m/k and, in an
+    estimating ``estimator.mode``, measures it from the markers' sag at rest (online: jointly
+    with the object's pose on the table, :func:`viscut.calib.refine_pose_with_prior`).
     """
 
     mode: Literal["given", "online"] = "online"
@@ -388,11 +395,18 @@ class CalibrationSpec(_Block):
     #: at least 1 um and 1 urad: the prior's weight is 1/sd^2 (5e-324 made it infinite and the
     #: object's pose refinement failed at the first frame; found by fuzzing)
     table_sd: tuple[Annotated[float, Field(ge=1e-6)], Annotated[float, Field(ge=1e-6)]] = (0.001, 0.005)
+    #: relative errors of the believed material: a factor of 10 either way at most (a sponge
+    #: misjudged, not another material)
+    stiffness: Annotated[float, Field(ge=-0.9, le=9.0)] = 0.0
+    density: Annotated[float, Field(ge=-0.9, le=9.0)] = 0.0
 
 
 #: What a careful lab still gets wrong: camera 2 mm and 0.3 deg, focal 1 %, principal point 3 px,
-#: object 2 mm and 1 deg, knife mount 1 mm and 0.5 deg (directions mixed on purpose).
+#: object 2 mm and 1 deg, knife mount 1 mm and 0.5 deg (directions mixed on purpose), and the
+#: material: a sponge judged 1.6x stiffer and 0.8x as dense as it is (its sag ratio m/k half
+#: the truth's).
 _LAB_ERRORS: dict[str, Any] = {
+    "stiffness": 0.6, "density": -0.2,
     "camera_xyz": (0.0014, -0.0010, 0.0010), "camera_rpy": (0.0030, -0.0035, 0.0025),
     "focal": 0.01, "principal_point": (3.0, -2.0),
     "object_xyz": (0.0015, -0.0013, 0.0), "object_rpy": (0.0, 0.0, 0.0175),
@@ -418,8 +432,8 @@ class Scenario(_Block):
     controller: ControllerSpec = ControllerSpec()
     rates: RatesSpec = RatesSpec()
     noise: NoiseSpec = NoiseSpec()
-    # every key of [calibration] defaults to 0, but a scenario without the table is a real lab:
-    # the built-in default believes the calibration with the lab preset's errors (see PRESETS)
+    # the built-in belief is a real lab's: the lab preset's errors (see PRESETS), with or without
+    # a [calibration] table (one changes only the keys it gives, :func:`scenario_from_dict`)
     calibration: CalibrationSpec = Field(default_factory=lambda: CalibrationSpec(**_LAB_ERRORS))
 
     @model_validator(mode="after")
@@ -510,7 +524,14 @@ def _format_error(err: dict[str, Any]) -> str:
 
 
 def scenario_from_dict(data: dict[str, Any]) -> Scenario:
-    """Validate a plain dict (as from TOML) into a :class:`Scenario` or raise ScenarioError."""
+    """Validate a plain dict (as from TOML) into a :class:`Scenario` or raise ScenarioError.
+
+    A ``[calibration]`` table changes only the keys it gives: the others keep the built-in
+    belief (the lab preset's errors), as with ``--set``; explicit zeros or ``--preset exact``
+    make the belief exact."""
+    cal = data.get("calibration") if isinstance(data, dict) else None
+    if isinstance(cal, dict):
+        data = {**data, "calibration": {**PRESETS["lab"]["calibration"], **cal}}
     try:
         return Scenario.model_validate_json(json.dumps(data), strict=True)
     except ValidationError as exc:

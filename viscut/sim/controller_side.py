@@ -43,10 +43,17 @@ Calibration (``calibration_mode``):
      the camera saw, so errors of the camera-to-base transform cancel to first order; the
      camera estimate enters only the Jacobians (eq. 20-22) and the prediction between frames.
 
-  From one camera, a uniform sag of the top surface and a lower object look the same, so in
-  online mode the predictor's sag comes from the nominal material (``ratio_nominal``) and the
-  PnP pose absorbs the rest; the equilibrium-ratio estimate of given mode needs an absolute
-  object pose that only the (erroneous) calibration provides.
+  From one camera, a uniform sag of the top surface and a lower object look the same. Once
+  the camera is calibrated in the robot base, the table prior tells them apart: the object's
+  bottom lies on the table (height known to ``table_sd``), so what is left of the top
+  surface's height in the image is the sag. In an estimating ``estimator.mode`` the object
+  pose is therefore refined jointly with the amount of the model's sag
+  (:func:`~viscut.calib.refine_pose_with_prior` with ``shape``), and the sag ratio m/k that
+  the predictor uses is scaled by what was measured: the surface the knife cuts from and
+  the ratio come from the image and the table, not from the believed material. The ratio
+  is kept at the believed one, and the reason recorded (``material_note``), when the image
+  does not resolve the sag (a stiff object: less than 3 standard deviations), when there is
+  no table prior, or before the camera is calibrated.
 """
 
 from __future__ import annotations
@@ -84,6 +91,12 @@ def nominal_theta(c: ControllerSetup) -> Array:
     ratio = float(c.mesh.node_mass.mean()) / c.stiffness
     return np.array([th1, th1 * ratio])
 
+
+#: the sag measured with the object's pose (online mode) is used when it exceeds this many of
+#: the image's standard deviations of it. One camera resolves the default sponge's 0.9 mm sag
+#: to about 0.6 mm (0.08 px marker noise, 7 markers, 0.6 m away), so a stricter test would
+#: keep a misjudged material on the default rig; a sag measured at or below zero is refused
+SAG_RESOLVED_SD = 1.0
 
 #: px: how far a rough calibration's aligned knife-marker prediction may lie from the
 #: marker's track for windowed detection to stand for the whole frame (issue #14)
@@ -153,7 +166,17 @@ class ControllerSide:
         else:
             r0 = float(th0[1] / th0[0]) if th0[0] > 0 else 0.0
         self.ratio = r0
-        self.estimate_ratio = e.mode in ("rls", "gradient", "gradient_paper") and not self.online
+        estimating = e.mode in ("rls", "gradient", "gradient_paper")
+        self.estimate_ratio = estimating and not self.online
+        # online: the sag ratio measured with the object's pose on the table (see the module
+        # docstring); ``material_note`` says what became of it
+        self.estimate_sag = estimating and self.online and r0 > 0 and c.planner.compensate_deformation
+        self.material_note = ("believed material (estimator mode " + repr(e.mode) + ")" if not estimating
+                              else "believed material: no sag measured yet")
+        if self.estimate_sag and c.table_sd is None:
+            self.estimate_sag = False
+            self.material_note = ("believed material: without the table prior the sag cannot be told apart "
+                                  "from the object's height")
         self.pred = DeformationPredictor(c.mesh, c.stiffness, c.blade, c.fracture_strain,
                                          c.feat_embed, c.traj_embed, ratio=r0,
                                          iterations=c.planner.predictor_iterations, gravity=c.gravity_obj,
@@ -239,8 +262,7 @@ class ControllerSide:
             with np.errstate(all="ignore"):
                 mean_uv = np.nanmean(uv, axis=0)
             try:
-                est = refine_pose_with_prior(self.camera.K, self.camera.T_cam_world, self._pnp_points(), mean_uv,
-                                             self.c.T_world_obj, (np.inf, np.inf, h, a, a, np.inf), start)
+                est = self._refine_on_table(mean_uv, (np.inf, np.inf, h, a, a, np.inf), start)
             except CalibrationError:
                 if not fresh:
                     return
@@ -248,6 +270,34 @@ class ControllerSide:
         self.object_estimate = est
         self.T_cam_obj = est.T_cam_obj
         self._update_projections()
+
+    def _refine_on_table(self, mean_uv: Array, sd: tuple, start: Array) -> PoseEstimate:
+        """The MAP object pose on the table; with ``estimate_sag`` (and a calibrated camera),
+        jointly with the amount of the model's sag, which then scales the sag ratio."""
+        K, T_cw, P = self.camera.K, self.camera.T_cam_world, self._pnp_points()
+        calibrated = self.excitation is None or self.camera_estimate is not None
+        if not (self.estimate_sag and calibrated):
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
+        D = P - self.c.feat_rest  # the model's sag of the markers at the current ratio (F_o)
+        est = refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, shape=D)
+        sag_mm = float(np.mean(-D[:, 2])) * 1e3
+        scale = 1.0 + est.shape
+        if not scale > SAG_RESOLVED_SD * est.shape_sd_image:
+            # a stiff object (the sag below what the image resolves), or a measured sag at or
+            # below zero (the top above its rest height: the marker model does not fit)
+            self.material_note = (f"believed material: the sag is not measurable (measured {scale * sag_mm:.3f} mm "
+                                  f"against the believed material's {sag_mm:.3f} mm; the image resolves "
+                                  f"{est.shape_sd_image * sag_mm:.3f} mm)")
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
+        # at most a factor 3 per refinement: later refinements start from the new ratio's sag
+        scale = float(np.clip(scale, 1.0 / 3.0, 3.0))
+        self.ratio_sigma = est.shape_sd * self.ratio  # s^2
+        self.ratio *= scale
+        self.pred.set_ratio(self.ratio)
+        self.material_note = (f"sag ratio measured at rest: {self.ratio:.4g} s^2 "
+                              f"(sd {100 * self.ratio_sigma / self.ratio:.0f} %), {self.ratio / self.ratio_nominal:.3f}x the "
+                              f"believed material's")
+        return est
 
     def _calibrate_camera(self) -> None:
         """Camera and knife mount from the calibration motion (online mode)."""
@@ -456,7 +506,7 @@ class ControllerSide:
     #: attributes a frame changes in place or replaces and that the control path, the loop or
     #: the run's records read: sent after every frame when the frame path runs in another
     #: process (:mod:`viscut.sim.frame_path`)
-    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma",
+    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma", "material_note",
                    "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint")
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control

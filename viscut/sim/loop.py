@@ -18,13 +18,13 @@ import gc
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..camera import project
-from ..deform import DeformableObject, blade_vector, contact
+from ..deform import DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh
 from ..deform.measure import measure_cut
 from ..geometry import inv_T
 from ..calib import pose_error
@@ -86,6 +86,8 @@ class RunRecord:
     controller: ControllerSide | None = None
     phases: Phases | None = None  # the controller's schedule (after any calibration motion)
     calibration: dict = field(default_factory=dict)  # the controller's estimates against the truth
+    material: dict = field(default_factory=dict)  # the controller's material and surface against the truth
+    feat_rest_true: Array | None = None  # (l, 3) the plant's feature markers settled at rest (F_o)
     #: CPU seconds spent in each part of the loop (process time; BLAS is one thread)
     cpu: dict = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     control_step_s: list = field(default_factory=list)  # wall time of each controller step
@@ -187,6 +189,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     wall0 = time.perf_counter()
     try:
         plant_obj.settle(None, 0.0)
+        rec.feat_rest_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
         # the run's wall time (``wall_time``, the realtime factor) starts after the setup: the
         # world, the controller, the collection above and the plant's object settled under
         # gravity (issue #14: the collection and the settling were 70-100 ms of a 4.5 s run)
@@ -312,6 +315,10 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         rec.calibration = calibration_errors(w, ctrl)
     except Exception:  # a failed run may not have the estimates to compare
         rec.calibration = {"mode": ctrl.c.calibration_mode}
+    try:
+        rec.material = material_errors(w, ctrl, rec.feat_rest_true)
+    except Exception:
+        rec.material = {"note": ctrl.material_note}
     if tty:
         _progress(rec.sim_time, T_end, rec.wall_time)
         sys.stderr.write("\n")
@@ -375,6 +382,51 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
         "object_in_camera_mm": ip, "object_in_camera_deg": ir,
         "knife_mount_mm": kp, "knife_mount_deg": kr,
     }
+
+
+def equivalent_ratio(w: World, feat_rest_true: Array) -> float:
+    """The plant's sag as a spring ratio m/k (s^2, for reporting only): the ratio at which
+    the controller's homogeneous mass-spring model (eq. 1) sags the feature markers, on
+    average, as far as the plant's settled object does. For the spring plant this is close
+    to its mean node mass over ``object.stiffness``; for the FEM plant it is the spring
+    material that matches its sag."""
+    o = w.scenario.object
+    model = from_mesh(w.mesh, 1.0, 0.0, None, gravity=w.gravity_obj)
+    r_ref = float(w.mesh.node_mass.mean()) / o.stiffness
+    obj = DeformableObject(w.mesh, replace(model, node_mass=w.mesh.node_mass / w.mesh.node_mass.mean() * r_ref),
+                           w.blade, 1.0, EquilibriumSolver(tol=1e-8))
+    obj.settle(None)
+    unit = float(np.mean(w.feat_rest[:, 2] - w.feat_embed.positions(w.mesh, obj.node_pos)[:, 2])) / r_ref
+    sag = float(np.mean(w.feat_rest[:, 2] - feat_rest_true[:, 2]))
+    return sag / unit if unit > 0 else float("nan")
+
+
+def material_errors(w: World, ctrl: ControllerSide, feat_rest_true: Array | None) -> dict:
+    """The controller's material and top surface against the plant's (for metrics.json):
+    the sag ratio used and its equivalent in the plant, the top surface's height in the robot
+    base (mean over the feature markers at rest) as believed and as it is, and the height
+    error of the believed object pose."""
+    out: dict = {"note": ctrl.material_note, "ratio": float(ctrl.ratio),
+                 "ratio_sd": None if not np.isfinite(ctrl.ratio_sigma) else float(ctrl.ratio_sigma),
+                 "ratio_believed": float(ctrl.ratio_nominal)}
+    if feat_rest_true is None:
+        return out
+    r_true = equivalent_ratio(w, feat_rest_true)
+    out["ratio_true"] = _finite_or_none(r_true)
+    out["ratio_error_pct"] = _finite_or_none(100.0 * (ctrl.ratio / r_true - 1.0))
+    true_top = float(np.mean((feat_rest_true @ w.T_world_obj[:3, :3].T + w.T_world_obj[:3, 3])[:, 2]))
+    believed = ctrl.pred.rest_features()
+    T = ctrl.T_world_obj
+    est_top = float(np.mean((believed @ T[:3, :3].T + T[:3, 3])[:, 2]))
+    out["surface_height_mm"] = round(est_top * 1e3, 6)
+    out["surface_height_true_mm"] = round(true_top * 1e3, 6)
+    out["surface_height_error_mm"] = round((est_top - true_top) * 1e3, 6)
+    out["object_height_error_mm"] = round(float(T[2, 3] - w.T_world_obj[2, 3]) * 1e3, 6)
+    return out
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
 
 
 def _swaps(uv: Array, vis: NDArray[np.bool_], truth: Array) -> int:

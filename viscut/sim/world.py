@@ -69,11 +69,12 @@ def believed_calibration(truth: Calibration, c: CalibrationSpec) -> Calibration:
 class ControllerSetup:
     """What the controller side may know: the design and its belief of the calibration.
 
-    Design (exact, both sides): ``mesh`` (rest geometry and node masses from the nominal
-    density), the path and where its trajectory points and the feature markers were put, the
+    Design (exact, both sides): ``mesh`` (rest geometry; its node masses are those of the
+    believed density), the path and where its trajectory points and the feature markers were put, the
     blade, the schedule, the knife's marker design (inside ``arm``) and the marker radii.
     Belief: ``camera``, ``T_world_obj`` and the knife mount inside ``arm`` (an :class:`Arm`
-    built with the believed mount). Nominal material: ``stiffness``, ``fracture_strain``.
+    built with the believed mount); the material: ``stiffness`` (believed), the node masses
+    (believed density) and ``fracture_strain`` (nominal).
     """
 
     mesh: TetMesh
@@ -231,10 +232,12 @@ def build_world(s: Scenario) -> World:
             raise ScenarioError([f"robot.q0: cannot place the knife above the path start: {e}"]) from None
         T0 = T_start
     cal = s.calibration
+    # the believed material: the nominal stiffness and the node masses of the believed density
+    believed_mesh = replace(mesh, node_mass=mesh.node_mass * (1.0 + cal.density))
     setup = ControllerSetup(
-        mesh, blade, path, sig, traj, feat, fe, ph, s.path.depth, belief.camera, belief.T_world_obj,
+        believed_mesh, blade, path, sig, traj, feat, fe, ph, s.path.depth, belief.camera, belief.T_world_obj,
         arm.with_mount(belief.T_flange_knife),
-        o.stiffness, o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
+        o.stiffness * (1.0 + cal.stiffness), o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
         s.rates.vision_hz, cal.mode, cal.excitation, cal.excite_above_px, cal.max_reprojection_px,
         cal.max_position_sd, cal.max_rotation_sd, tuple(cal.table_sd) if cal.table_prior else None)
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
