@@ -230,7 +230,9 @@ def lab_runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("lab")
     out = {}
     for mode in ("online", "given"):
-        r = run_cli("run", "--out", str(d / mode), "--no-video", *sets([f"calibration.mode='{mode}'"]))
+        # the material believed as it is: these runs are about the calibration errors
+        r = run_cli("run", "--out", str(d / mode), "--no-video",
+                    *sets([f"calibration.mode='{mode}'", "calibration.stiffness=0.0", "calibration.density=0.0"]))
         assert r.returncode == 0, r.stderr
         out[mode] = load(d / mode)
     return out

@@ -176,7 +176,9 @@ def test_predictor_beats_zero_parameter_prediction():
     # the condition: stiffness varying +-20 % per spring; the fracture strain exact
     # (with +-20 % fracture variation too the ratio measured 0.25: the plant then breaks
     # springs the model does not)
-    s = apply_overrides(default_scenario(), {"object": {"fracture_variation": 0.0}})
+    # the controller believes the plant's material (its mean): this test is about the predictor
+    s = apply_overrides(default_scenario(), {"object": {"fracture_variation": 0.0},
+                                             "calibration": {"stiffness": 0.0, "density": 0.0}})
     w = build_world(s)
     plant = make_plant_object(w, np.random.default_rng(1))
     plant.settle(None)

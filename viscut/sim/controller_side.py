@@ -173,6 +173,8 @@ class ControllerSide:
         self.estimate_sag = estimating and self.online and r0 > 0 and c.planner.compensate_deformation
         self.material_note = ("believed material (estimator mode " + repr(e.mode) + ")" if not estimating
                               else "believed material: no sag measured yet")
+        if estimating and self.online and not c.planner.compensate_deformation:
+            self.material_note = "believed material: deformation compensation is off (the plan uses the rest shape)"
         if self.estimate_sag and c.table_sd is None:
             self.estimate_sag = False
             self.material_note = ("believed material: without the table prior the sag cannot be told apart "
@@ -187,6 +189,9 @@ class ControllerSide:
         self._calib_T: list[Array] = []  # flange poses (belief FK) during the calibration motion
         self._calib_uv: list[Array] = []
         self.ratio_sigma = np.inf
+        # (l, 3) the feature markers at rest as the controller last anchored them (F_o): its
+        # top surface, for the records
+        self.feat_rest_believed = c.feat_rest.copy()
         self.compensate = c.planner.compensate_deformation
         self.phases = c.phases
         self.planner: Planner | None = None
@@ -295,7 +300,7 @@ class ControllerSide:
         self.ratio *= scale
         self.pred.set_ratio(self.ratio)
         self.material_note = (f"sag ratio measured at rest: {self.ratio:.4g} s^2 "
-                              f"(sd {100 * self.ratio_sigma / self.ratio:.0f} %), {self.ratio / self.ratio_nominal:.3f}x the "
+                              f"(sd {100 * self.ratio_sigma / self.ratio:.0f} % with the table height's sd), {self.ratio / self.ratio_nominal:.3f}x the "
                               f"believed material's")
         return est
 
@@ -351,9 +356,12 @@ class ControllerSide:
             r, sig = equilibrium_ratio(self.M_o, uv, self.c.feat_rest, self._U, vis)
             self.ratio, self.ratio_sigma = max(r, 0.0), sig
             self.pred.set_ratio(self.ratio)
+            self.material_note = (f"sag ratio measured at rest through the given calibration: {self.ratio:.4g} s^2, "
+                                  f"{self.ratio / self.ratio_nominal:.3f}x the believed material's")
         with np.errstate(all="ignore"):
             mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
         self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
+        self.feat_rest_believed = self.pred.rest_features()
 
     def _prediction(self) -> PathPrediction:
         if not self.compensate:
@@ -506,7 +514,7 @@ class ControllerSide:
     #: attributes a frame changes in place or replaces and that the control path, the loop or
     #: the run's records read: sent after every frame when the frame path runs in another
     #: process (:mod:`viscut.sim.frame_path`)
-    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma", "material_note",
+    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma", "material_note", "feat_rest_believed",
                    "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint")
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control

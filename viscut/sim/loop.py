@@ -415,7 +415,7 @@ def material_errors(w: World, ctrl: ControllerSide, feat_rest_true: Array | None
     out["ratio_true"] = _finite_or_none(r_true)
     out["ratio_error_pct"] = _finite_or_none(100.0 * (ctrl.ratio / r_true - 1.0))
     true_top = float(np.mean((feat_rest_true @ w.T_world_obj[:3, :3].T + w.T_world_obj[:3, 3])[:, 2]))
-    believed = ctrl.pred.rest_features()
+    believed = ctrl.feat_rest_believed
     T = ctrl.T_world_obj
     est_top = float(np.mean((believed @ T[:3, :3].T + T[:3, 3])[:, 2]))
     out["surface_height_mm"] = round(est_top * 1e3, 6)
