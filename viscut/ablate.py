@@ -1,7 +1,7 @@
 """``viscut ablate``: the same scenario and seed under the method's variants.
 
-(a) the full method; (b) no deformation compensation (plan on the rest shape); (c) known
-parameters (the nominal material, no estimation); (d) the second estimator (RLS if the
+(a) the full method; (b) no deformation compensation (plan on the rest shape); (c) the
+believed material used as it is (estimator mode ``known``: no sag measured); (d) the second estimator (RLS if the
 scenario uses a gradient law, else the scaled gradient law); (e) the scenario's calibration
 errors used as believed (mode ``given``: what vision does not correct); (f) the exact
 calibration (the plant's own, mode ``given``: the best a calibration can be). One run folder per variant
@@ -25,7 +25,7 @@ def variants(s: Scenario) -> list[tuple[str, str, dict[str, Any]]]:
     return [
         ("full", f"full method ({s.estimator.mode}, compensation on)", {}),
         ("no_compensation", "no deformation compensation", {"planner": {"compensate_deformation": False}}),
-        ("known_parameters", "known (nominal) parameters", {"estimator": {"mode": "known"}}),
+        ("known_parameters", "believed material used as it is (no sag measured)", {"estimator": {"mode": "known"}}),
         ("second_estimator", f"second estimator ({second})", {"estimator": {"mode": second}}),
         ("calibration_given", "calibration used as believed (given)", {"calibration": {"mode": "given"}}),
         ("exact_calibration", "exact calibration (given)",
@@ -87,10 +87,10 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
     nominal = rows[0]["ratio_nominal"]
     text = (f"# Ablation: scenario `{s.name}`, seed {s.seed}"
             + (f", first {duration} s" if duration else "") + "\n\n" + "\n".join(lines)
-            + f"\n\nNominal ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
-              " (viscut.deform.measure). With a given calibration the predictor uses the ratio estimated"
-              " from the markers' sag at rest in every estimating mode; online it uses the nominal ratio"
-              " (the sag is not separable from the object's pose by one camera). Either way the two"
+            + f"\n\nBelieved ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
+              " (viscut.deform.measure). In every estimating mode the predictor uses the ratio measured"
+              " from the markers' sag at rest (given: through the given calibration; online: jointly with"
+              " the object's pose on the table, unless the image does not resolve the sag); the two"
               " estimators differ only in theta_hat.\n")
     (out / "ablation.md").write_text(text, encoding="utf-8")
     return rows

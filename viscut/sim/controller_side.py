@@ -98,6 +98,11 @@ def nominal_theta(c: ControllerSetup) -> Array:
 #: keep a misjudged material on the default rig; a sag measured at or below zero is refused
 SAG_RESOLVED_SD = 1.0
 
+#: the sag measured online is believed only if it puts the material within this factor of the
+#: believed one (users misjudge a sponge's stiffness or density by a factor of about 2); beyond
+#: it, a table height or tilt that is off explains the image better
+MATERIAL_FACTOR = 3.0
+
 #: px: how far a rough calibration's aligned knife-marker prediction may lie from the
 #: marker's track for windowed detection to stand for the whole frame (issue #14)
 _ALIGN_SLACK_PX = 12.0
@@ -294,8 +299,17 @@ class ControllerSide:
                                   f"against the believed material's {sag_mm:.3f} mm; the image resolves "
                                   f"{est.shape_sd_image * sag_mm:.3f} mm)")
             return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
-        # at most a factor 3 per refinement: later refinements start from the new ratio's sag
-        scale = float(np.clip(scale, 1.0 / 3.0, 3.0))
+        implied = self.ratio * scale / self.ratio_nominal
+        if not 1.0 / MATERIAL_FACTOR <= implied <= MATERIAL_FACTOR:
+            # a material misjudged by more than that is less likely than a table prior that is
+            # off (its height or tilt): the sag would absorb the table's error
+            self.material_note = (f"believed material: the sag measured implies a material {implied:.2f}x the "
+                                  f"believed one, beyond a factor {MATERIAL_FACTOR:g}; the object's height or tilt "
+                                  "on the table is more likely off")
+            self.ratio = self.ratio_nominal
+            self.ratio_sigma = np.inf
+            self.pred.set_ratio(self.ratio)
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
         self.ratio_sigma = est.shape_sd * self.ratio  # s^2
         self.ratio *= scale
         self.pred.set_ratio(self.ratio)
