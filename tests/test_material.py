@@ -1,7 +1,8 @@
 """The material the controller believes and the sag it measures: the believed material of
 ``[calibration]``, the joint estimate of the object's pose and its sag on the table
-(``refine_pose_with_prior`` with a shape) against known truth, and the closed loop with a
-misjudged material, believed and estimated."""
+(``refine_pose_with_prior`` with a shape and touches) against known truth, the probing
+touch's contact fit (``viscut.probe``), and the closed loop with a misjudged material,
+believed and estimated."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import numpy as np
 import pytest
 
 from viscut.calib import refine_pose_with_prior
+from viscut.plan.excitation import JointPath
+from viscut.probe import fit_touch
 from viscut.camera import intrinsic_matrix, project
 from viscut.geometry import look_at, make_T, rot_rpy
 from viscut.scenario import PRESETS, apply_overrides, default_scenario, loads_scenario
@@ -70,6 +73,34 @@ def test_without_a_shape_the_pose_absorbs_the_sag():
     assert plain.shape == 0.0 and plain.shape_sd == np.inf
 
 
+def test_touch_pins_the_height_and_the_slope_along_the_path():
+    """Two touches at the ends of the path (heights measured to 0.05 mm) on an object whose
+    pitch is believed 1.5 deg off (five times the table prior's sd) and whose model sags half
+    as much as it does: the joint estimate finds the sag's amount (+1) within 0.05 and the
+    pitch within 0.1 deg (measured 0.99 and 0.02 deg); without the touches most of the prior's
+    wrong pitch stays (1.0 deg of its 1.5)."""
+    rng = np.random.default_rng(5)
+    T_true = T_WO
+    T_bel = T_WO @ make_T(rot_rpy(0.0, 0.026, 0.0))
+    uv = _observe(T_true, 2.0 * SAG, rng, 0.05)
+    ends = np.array([[-0.065, 0.0, 0.04], [0.065, 0.0, 0.04]])
+    touches = [(p + SAG[0], SAG[0], float((T_true[:3, :3] @ (p + 2.0 * SAG[0]) + T_true[:3, 3])[2]), 5e-5)
+               for p in ends]
+    sd = (np.inf, np.inf, 0.001, 0.005, 0.005, np.inf)
+    with_touch = refine_pose_with_prior(K, T_CW, REST + SAG, uv, T_bel, sd, T_CW @ T_bel, shape=SAG, touch=touches)
+    plain = refine_pose_with_prior(K, T_CW, REST + SAG, uv, T_bel, sd, T_CW @ T_bel, shape=SAG)
+
+    def pitch(est):
+        R = (np.linalg.inv(T_CW) @ est.T_cam_obj)[:3, :3]
+        return float(np.degrees(np.arcsin(-R[2, 0])))
+
+    print(f"with touches: amount {with_touch.shape:.3f}, pitch {pitch(with_touch):.3f} deg; "
+          f"without: {plain.shape:.3f}, {pitch(plain):.3f} deg")
+    assert with_touch.shape == pytest.approx(1.0, abs=0.05)
+    assert abs(pitch(with_touch)) < 0.1
+    assert abs(pitch(plain)) > 0.8
+
+
 def test_calibration_table_keeps_the_built_in_belief_and_the_material_is_believed():
     """A ``[calibration]`` table changes only the keys it gives; the controller's material is
     the believed one (stiffness and node masses), the plant's the scenario's."""
@@ -100,15 +131,14 @@ def _material(d):
 
 @pytest.fixture(scope="module")
 def misjudged(tmp_path_factory):
-    """The short scenario with the default path and markers (with 4 markers along 40 mm one
-    camera does not resolve the default sponge's 0.9 mm sag) with a material believed 2x stiffer than it is (sag ratio 0.5x), used as believed (estimator mode ``known``) and estimated (``rls``)."""
+    """The short scenario with a material believed 2x stiffer than it is (sag ratio 0.5x), used
+    as believed (estimator mode ``known``: no touch, no sag measured) and estimated
+    (``rls``: the two touches and the sag)."""
     d = tmp_path_factory.mktemp("material")
     out = {}
     for mode in ("known", "rls"):
         r = run_cli("run", "--out", str(d / mode), "--no-video",
-                    *sets(["object.markers.count=7", "path.points=[[-0.05, 0.0], [-0.017, 0.006], [0.017, -0.006], "
-                           "[0.05, 0.0]]", "path.duration=3.0", "calibration.stiffness=1.0", "calibration.density=0.0",
-                           f"estimator.mode='{mode}'"]))
+                    *sets(["calibration.stiffness=1.0", "calibration.density=0.0", f"estimator.mode='{mode}'"]))
         assert r.returncode == 0, r.stderr
         out[mode] = _material(d / mode)
     return out
@@ -121,18 +151,103 @@ def test_misjudged_material_believed_fails_a_bound_the_estimated_meets(misjudged
     assert mk["status"] == me["status"] == "completed"
     assert known["ratio"] == known["ratio_believed"] and known["note"].startswith("believed material")
     assert known["ratio_error_pct"] == pytest.approx(-50.0, abs=3.0)  # 2x stiffer: half the sag
+    assert known["touch"]["status"] == "off"
+    assert est["touch"]["status"] == "2 of 2 touches measured", est["touch"]
+    for tc in est["touch"]["touches"]:
+        assert abs(tc["offset_mm"]) < 1.0 and tc["sd_mm"] < 0.1
+    # the sponge is 2x softer than believed: the face's force grows 0.61x as fast as the
+    # model's (half, stiffened by the contact's own penalty in series); the model's contact
+    # lies at its contact radius above its first node (0.03-0.11 mm measured)
+    first = est["touch"]["touches"][0]
+    assert 0.4 < first["stiffness_ratio"] < 0.8 and abs(first["model_offset_mm"]) < 0.2
     assert est["note"].startswith("sag ratio measured")
-    assert abs(est["ratio_error_pct"]) <= 25.0
-    assert abs(est["surface_height_error_mm"]) < 0.5 * abs(known["surface_height_error_mm"])
-    assert me["cut"]["depth_error_mm"]["rms"] < 0.6 * mk["cut"]["depth_error_mm"]["rms"]
+    assert abs(est["ratio_error_pct"]) <= 15.0
+    assert abs(est["surface_height_error_mm"]) < 0.1 < abs(known["surface_height_error_mm"])
+    assert me["cut"]["depth_error_mm"]["rms"] < 0.5 * mk["cut"]["depth_error_mm"]["rms"]
 
 
 def test_stiff_object_keeps_the_believed_material_and_says_so(tmp_path):
-    """A sponge 1000x stiffer sags 1 um: nothing to measure; the believed ratio is kept and
-    metrics.json says why."""
+    """A sponge 1000x stiffer sags 1 um: nothing to measure, no touch; the believed ratio is
+    kept and metrics.json says why."""
     r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--duration", "6.0",
                 *sets(["object.stiffness=20000.0"]))
     assert r.returncode == 0, r.stderr
     m, a = _material(tmp_path / "r")
     assert a["ratio"] == a["ratio_believed"]
-    assert a["note"].startswith("believed material: the sag is not measurable"), a["note"]
+    assert a["touch"]["status"].startswith("skipped: the believed material sags 0.00"), a["touch"]
+    assert a["note"] == "believed material: no touch (" + a["touch"]["status"][len("skipped: "):] + ")"
+
+
+def test_fit_touch_finds_the_contact_and_its_uncertainty():
+    """A flat face pressed into a foundation: zero force above the contact at 0.73 mm, then
+    150 N/m (the default sponge's), read at 30 Hz while the face descends 8 mm in 1.6 s with
+    5 mN of noise. Over 30 trials the fit finds the contact unbiased (mean within 3 standard
+    errors) and its stated sd (about 0.03 mm) matches the scatter within a factor of 1.5; the
+    slope within 10 %."""
+    rng = np.random.default_rng(2)
+    h = np.linspace(0.004, -0.004, 48)
+    c, k = 0.00073, 150.0
+    found, sds, slopes = [], [], []
+    for _ in range(30):
+        f = k * np.maximum(c - h, 0.0) + rng.normal(0.0, 0.005, len(h))
+        fit = fit_touch(h, f, noise=0.005)
+        found.append(fit.contact)
+        sds.append(fit.sd)
+        slopes.append(fit.slope)
+    found = np.array(found)
+    sd = float(np.median(sds))
+    print(f"contact {found.mean() * 1e3:.4f} +- {found.std() * 1e3:.4f} mm, stated {sd * 1e3:.4f} mm")
+    assert abs(found.mean() - c) < 3.0 * sd / np.sqrt(len(found))
+    assert 1 / 1.5 < found.std() / sd < 1.5
+    assert np.all(np.abs(np.array(slopes) / k - 1.0) < 0.1)
+
+
+def test_fit_touch_ignores_what_follows_a_cut_and_refuses_bad_input():
+    """Past the window below the contact the force may drop (the material gives way): the
+    contact is still found to 0.02 mm. No force above the noise: no contact (NaN). Mismatched
+    lengths are refused."""
+    h = np.linspace(0.004, -0.006, 60)
+    f = 200.0 * np.maximum(0.001 - h, 0.0)
+    f[h < -0.002] *= 0.3
+    assert fit_touch(h, f, noise=1e-4).contact == pytest.approx(0.001, abs=2e-5)
+    none = fit_touch(h, np.zeros_like(h), noise=0.005)
+    assert np.isnan(none.contact) and none.n == 0
+    with pytest.raises(ValueError, match="at least 4"):
+        fit_touch(h[:3], f[:3])
+    with pytest.raises(ValueError, match="at least 4"):
+        fit_touch(h, f[:-1])
+
+
+def test_timed_joint_path_keeps_its_durations():
+    """``JointPath.timed``: segment ends at the given times, rest to rest, and a peak speed
+    ratio that is min-jerk's 1.875 times the mean over the fastest segment."""
+    qs = np.array([[0.0, 0.0], [0.3, 0.0], [0.3, -0.2]])
+    p = JointPath.timed(qs, 1.0, [0.5, 2.0], np.array([1.0, 1.0]))
+    np.testing.assert_allclose(p.knots, [1.0, 1.5, 3.5])
+    np.testing.assert_allclose(p(1.5)[0], qs[1], atol=1e-12)
+    np.testing.assert_allclose(p(1.5)[1], 0.0, atol=1e-12)
+    assert p.peak_velocity_ratio == pytest.approx(1.875 * 0.3 / 0.5)
+    with pytest.raises(ValueError, match="segments"):
+        JointPath.timed(qs, 0.0, [1.0], np.ones(2))
+
+
+@pytest.mark.parametrize("plant,prior", [("springs", -0.5), ("fem", 1.0), ("fem", -0.5)])
+def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
+    """The short scenario with the material believed 2x stiff or 2x soft (``calibration.stiffness``
+    1.0 / -0.5, density as it is), on the spring plant and on the FEM plant (whose sag the
+    spring model matches only as a ratio: ``material.ratio_true`` is the spring ratio that
+    sags the markers as far). Both touches measured; the top surface within 0.1 mm of the
+    truth (measured 0.00-0.04 mm) and the ratio within 15 % (measured 1-7 %); the spring
+    plant's 2x-stiff case is :func:`test_misjudged_material_believed_fails_a_bound_the_estimated_meets`."""
+    extra = [f"calibration.stiffness={prior}", "calibration.density=0.0"]
+    args = ["--scenario", "examples/scenarios/fem_sponge.toml"] if plant == "fem" else []
+    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", *args, *sets(extra),
+                cwd=str(__import__("pathlib").Path(__file__).parents[1]))
+    assert r.returncode == 0, r.stderr
+    m, a = _material(tmp_path / "r")
+    print(plant, prior, a["ratio_error_pct"], a["surface_height_error_mm"], a["touch"]["status"], a["note"])
+    assert m["status"] == "completed"
+    assert a["touch"]["status"] == "2 of 2 touches measured"
+    assert a["note"].startswith("sag ratio measured")
+    assert abs(a["surface_height_error_mm"]) < 0.1
+    assert abs(a["ratio_error_pct"]) < 15.0

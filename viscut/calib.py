@@ -173,7 +173,7 @@ SHAPE_NOISE_FLOOR_PX = 0.08
 def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike,
                            T_world_prior: ArrayLike, sd: ArrayLike, T_cam_start: ArrayLike | None = None,
                            noise_px: float = 0.3, shape: ArrayLike | None = None,
-                           shape_sd: float = 10.0) -> PoseEstimate:
+                           shape_sd: float = 10.0, touch: tuple | None = None) -> PoseEstimate:
     """Maximum a posteriori pose of an object from its image points and a prior on its pose in
     the world (robot base) frame.
 
@@ -199,6 +199,12 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
     uniform sag and a lower object look alike to one camera, and the prior on the object's
     height is what tells them apart. ``shape_sd_image`` is the amount's standard deviation
     with the height held at the prior's (the image's own resolution of the shape).
+
+    ``touch = (p, d, z, sd)`` or a list of them, optional: a point of the object (``p`` (3,),
+    object frame, moving by ``d`` (3,) per unit of the shape's amount) whose height in the
+    world was measured as ``z`` (m) with standard deviation ``sd`` (a probing touch,
+    :mod:`viscut.probe`). It pins the top's height, which the image alone confuses with a
+    slide along the line of sight.
     """
     K = np.asarray(K, dtype=float)
     T_cw = np.asarray(T_cam_world, dtype=float)
@@ -225,12 +231,25 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
         R = cv2.Rodrigues(delta[3:6].reshape(3, 1))[0] @ Tp[:3, :3]
         return make_T(R, Tp[:3, 3] + delta[:3])
 
+    touches = [] if touch is None else ([touch] if len(touch) == 4 and np.ndim(touch[2]) == 0 and
+                                           np.ndim(touch[0]) == 1 else list(touch))
+    touches = [(np.asarray(p_, dtype=float), np.asarray(d_, dtype=float), float(z_), float(s_))
+               for p_, d_, z_, s_ in touches]
+    for _, _, _, s_ in touches:
+        if not s_ > 0:
+            raise ValueError(f"touch: its standard deviation must be > 0, got {s_}")
+
     def resid(delta: Array) -> Array:
-        T = T_cw @ T_of(delta)
+        Two = T_of(delta)
+        T = T_cw @ Two
         r, t = _T_rvec(T)
         P = X if D is None else np.ascontiguousarray(X + delta[6] * D)
         proj = cv2.projectPoints(P, r, t, K, None)[0].reshape(-1, 2)
-        return np.concatenate([((proj - y) / noise_px).ravel(), w_prior * delta])
+        out = [((proj - y) / noise_px).ravel(), w_prior * delta]
+        for tp, td, tz, tsd in touches:
+            pt = tp + (delta[6] * td if D is not None else 0.0)
+            out.append([(float(Two[2, :3] @ pt + Two[2, 3]) - tz) / tsd])
+        return np.concatenate(out)
 
     d0 = np.zeros(n_par)
     if T_cam_start is not None:

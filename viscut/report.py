@@ -12,7 +12,7 @@ metrics.json keys (stable; documented in README):
   update of the cut phase (``viscut.deform.measure``); length is the material polyline length
 * ``estimate``: ``mode``, ``theta_final``, ``theta_nominal``, ``ratio_final``,
   ``ratio_nominal`` (theta2/theta1 = m/k, s^2), ``excitation_final``, ``clipped``,
-  ``feature_prediction_error_mm`` {``rms``, ``final``}
+  ``feature_prediction_error_mm`` {``rms``, ``final``} (frames outside the probing touches)
 * ``planner``: ``compensate_deformation``, ``replans``
 * ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``,
   ``overlap_frames`` (frames in which predicted marker discs overlapped, so those markers
@@ -92,7 +92,9 @@ def metrics(rec) -> dict[str, Any]:
         length = float(np.sum(np.linalg.norm(np.diff(mat, axis=0), axis=1)) * 1e3)
     else:
         length = 0.0
-    fe = np.asarray(rec.feat_err) * 1e3
+    # the predictor does not follow the probing touches (the blade's face pressing the top
+    # beside the markers): their frames do not count
+    fe = np.asarray([e for e, tc in zip(rec.feat_err, rec.feat_touching) if not tc]) * 1e3
     c = rec.controller
     fv = np.asarray(rec.feat_vis)
     kv = np.asarray(rec.knife_vis)

@@ -330,7 +330,7 @@ class RatesSpec(_Block):
 
 class NoiseSpec(_Block):
     """Sensor noise: image grey-level noise sigma, marker centre noise (px), dropout
-    probability per marker per frame, encoder noise (rad)."""
+    probability per marker per frame, encoder noise (rad), wrist force sensor noise (N)."""
 
     image_sigma: Annotated[float, Field(ge=0, le=255)] = 2.0  # grey levels of an 8-bit image
     pixel_sigma: NonNeg = 0.0
@@ -341,6 +341,9 @@ class NoiseSpec(_Block):
     #: Gaussian blur sigma (px), at most 20: the blur's cost grows with its kernel (20 px: 60 ms a
     #: frame, markers long undetectable), and 1e300 exhausted the memory (found by fuzzing)
     blur: Annotated[float, Field(ge=0, le=20)] = 0.0
+    #: the wrist force sensor's noise (N, per reading at a frame's capture): a small
+    #: force-torque sensor resolves a few mN; at most 10 N
+    force_sigma: Annotated[float, Field(ge=0, le=10)] = 0.005
 
 
 class CalibrationSpec(_Block):
@@ -387,6 +390,10 @@ class CalibrationSpec(_Block):
     knife_xyz: ErrXyz = (0.0, 0.0, 0.0)
     knife_rpy: ErrRpy = (0.0, 0.0, 0.0)
     excitation: Annotated[float, Field(ge=0, le=30)] = 4.5
+    #: s: the probing touch after the calibration motion (online mode, estimating): the knife
+    #: is lowered onto the top beside a feature marker and the marker's response gives the
+    #: surface's height (:mod:`viscut.probe`); 0: no touch
+    probe: Annotated[float, Field(ge=0, le=30)] = 7.0
     excite_above_px: NonNeg = 1.0
     max_reprojection_px: Pos = 1.5
     max_position_sd: Pos = 0.003

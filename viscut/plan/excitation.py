@@ -59,6 +59,21 @@ class JointPath:
         #: peak joint speed as a fraction of the limits (min-jerk: 1.875 x the mean)
         self.peak_velocity_ratio = float(1.875 * need.sum() / self.t_motion) if len(need) else 0.0
 
+    @classmethod
+    def timed(cls, qs: ArrayLike, t0: float, durations: ArrayLike, qd_limit: ArrayLike) -> "JointPath":
+        """The same trajectory with the segment durations (s) given instead of derived from
+        the joint speeds (a slow segment where the motion is a measurement)."""
+        d = np.maximum(np.asarray(durations, dtype=float), 1e-3)
+        p = cls(qs, t0, float(d.sum()), qd_limit)
+        if len(d) != len(p.seg):
+            raise ValueError(f"JointPath.timed: {len(p.seg)} segments, {len(d)} durations")
+        p.seg = d
+        p.knots = p.t0 + np.concatenate([[0.0], np.cumsum(d)])
+        lim = np.asarray(qd_limit, dtype=float)
+        p.peak_velocity_ratio = float(max(1.875 * np.max(np.abs(b - a) / lim) / T
+                                          for a, b, T in zip(p.q[:-1], p.q[1:], d)))
+        return p
+
     @property
     def motion_end(self) -> float:
         """Time at which the motion is over (the last waypoint is held from then on)."""

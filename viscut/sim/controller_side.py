@@ -42,22 +42,25 @@ Calibration (``calibration_mode``):
   4. M_o = K T_cam_obj: the desired knife-marker images (eq. 13-15) are computed through what
      the camera saw, so errors of the camera-to-base transform cancel to first order; the
      camera estimate enters only the Jacobians (eq. 20-22) and the prediction between frames.
-
-  From one camera, a uniform sag of the top surface and a lower object look the same. Once
-  the camera is calibrated in the robot base, the table prior tells them apart: the object's
-  bottom lies on the table (height known to ``table_sd``), so what is left of the top
-  surface's height in the image is the sag. In an estimating ``estimator.mode`` the object
-  pose is therefore refined jointly with the amount of the model's sag
-  (:func:`~viscut.calib.refine_pose_with_prior` with ``shape``), and the sag ratio m/k that
-  the predictor uses is scaled by what was measured: the surface the knife cuts from and
-  the ratio come from the image and the table, not from the believed material. The ratio
-  is kept at the believed one, and the reason recorded (``material_note``), when the image
-  does not resolve the sag (a stiff object: less than 3 standard deviations), when there is
-  no table prior, or before the camera is calibrated.
+  5. The touches (estimating ``estimator.mode``, after the calibration motion, within
+     ``calibration.probe`` s before the approach): one camera cannot tell a uniform sag of the
+     top from a lower object, nor either from the object sliding along the line of sight.
+     The blade, held flat, is lowered slowly onto the top beyond each end of the path and a
+     wrist force-torque sensor's readings give the height of the top node it met first
+     (:mod:`viscut.probe`, :meth:`_plan_probe`); the two heights join the table prior in the
+     object's pose refinement. Frames during the touches are not rest frames.
+  6. The sag: in an estimating mode the refinement also estimates how much of the model's
+     vertical sag the object shows (:func:`~viscut.calib.refine_pose_with_prior` with
+     ``shape``); what the table leaves of the measured top is the sag, and the predictor's
+     sag ratio m/k is scaled by it. The believed ratio is kept, with the reason in
+     ``material_note``, when the sag is not resolved (a stiff object), when it would put the
+     material more than ``MATERIAL_FACTOR`` from the belief (a table height or tilt that is
+     off explains it better), without a table prior, or before the camera is calibrated.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,9 +72,11 @@ from ..camera import Camera, PointsBehindCamera, depth, project, projection_matr
 from ..deform import GRAVITY
 from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
 from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
-from ..geometry import inv_T
+from ..geometry import inv_T, make_T
 from ..plan import PathPrediction, Planner
+from ..plan import knife_pose
 from ..plan.excitation import ExcitationPlan, JointPath
+from ..probe import fit_touch
 from ..predict import DeformationPredictor
 from ..robot import Arm
 from ..vision.markers import (Detections, DetectorConfig, Tracker, align_predictions, detect, match_aligned,
@@ -102,6 +107,33 @@ SAG_RESOLVED_SD = 1.0
 #: believed one (users misjudge a sponge's stiffness or density by a factor of about 2); beyond
 #: it, a table height or tilt that is off explains the image better
 MATERIAL_FACTOR = 3.0
+
+#: the probing touch: the blade starts this far (m) above the believed surface and goes this
+#: far below it (the believed surface may be off by the table's and the sag's errors); the
+#: model's force is computed down to PROBE_MODEL_BELOW at PROBE_STEP
+PROBE_ABOVE = 0.004
+PROBE_BELOW = 0.004
+PROBE_MODEL_BELOW = 0.009
+PROBE_STEP = 2.5e-4
+#: shares of the touch's time: to above the point, down (the measurement), up, back
+PROBE_SHARES = (1.3, 1.6, 0.4, 1.3)
+#: a touch is believed if the largest force read is this many times the sensor's noise and
+#: the fit's sd is below PROBE_MAX_SD (m); its sd is taken as at least PROBE_SD_FLOOR (m)
+PROBE_MIN_SNR = 5.0
+PROBE_MAX_SD = 0.001
+PROBE_SD_FLOOR = 1e-4
+#: m: a believed material that sags less than this is too stiff for the sag to be measured:
+#: no touch
+PROBE_MIN_SAG = 1e-4
+#: m: the touch's footprint stays this far inside the top face and from the markers' discs
+PROBE_MARGIN = 0.003
+#: s: without a calibration motion, the touches start this long after the first frame (the
+#: object's pose from the rest frames first)
+PROBE_REST = 0.5
+#: the touches' joint path may reach this fraction of the joints' speed limits
+PROBE_MAX_SPEED = 0.8
+#: m: the readings this far past the contact locate it (the face's first contact still local)
+PROBE_COP_DEPTH = 0.0004
 
 #: px: how far a rough calibration's aligned knife-marker prediction may lie from the
 #: marker's track for windowed detection to stand for the whole frame (issue #14)
@@ -197,6 +229,16 @@ class ControllerSide:
         # (l, 3) the feature markers at rest as the controller last anchored them (F_o): its
         # top surface, for the records
         self.feat_rest_believed = c.feat_rest.copy()
+        # the probing touch (online, estimating): its joint path (the control path tracks it),
+        # what the frame path records during its descent, and the fitted surface
+        self.probe: JointPath | None = None
+        self._probe_due = False  # a touch is scheduled and not yet planned or done
+        self._probe_after = 0.0  # not planned before (s)
+        self._probes: list[dict] = []  # the planned touches and their readings
+        self._probed = False  # their fits are done
+        self._touches: list[tuple] = []  # measured: (first node, its height (world, m), sd (m))
+        self.touch_report: dict = {}
+        self._sag_measured = False  # the ratio in use was measured (online)
         self.compensate = c.planner.compensate_deformation
         self.phases = c.phases
         self.planner: Planner | None = None
@@ -286,19 +328,34 @@ class ControllerSide:
         jointly with the amount of the model's sag, which then scales the sag ratio."""
         K, T_cw, P = self.camera.K, self.camera.T_cam_world, self._pnp_points()
         calibrated = self.excitation is None or self.camera_estimate is not None
-        if not (self.estimate_sag and calibrated):
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
-        D = P - self.c.feat_rest  # the model's sag of the markers at the current ratio (F_o)
-        est = refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, shape=D)
+        touch = self._touch_constraint()
+        if not (self.estimate_sag and calibrated and touch is not None):
+            # one camera alone does not resolve the sag (it slides the object along the line
+            # of sight instead): without a touch the believed material stays
+            if self.estimate_sag and self._probed:
+                self.material_note = f"believed material: no touch measured ({self.touch_report.get('status')})"
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
+        # the model's sag of the markers at the current ratio (F_o), vertical only: the ratio
+        # scales how far the top sinks; the markers' sideways spread under their own weight
+        # depends on a Poisson effect the spring model gets only roughly (an FEM plant
+        # spreads 0.6x as much for the same sag), and the image sees it better than the sag
+        D = np.zeros_like(P)
+        D[:, 2] = P[:, 2] - self.c.feat_rest[:, 2]
+        # the sag is what the table leaves of the touched top
+        est = refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, shape=D, touch=touch)
         sag_mm = float(np.mean(-D[:, 2])) * 1e3
         scale = 1.0 + est.shape
+        # what the image (and a touch, if there was one) resolves of the sag with the table's
+        # height as believed: the table's own uncertainty is in the reported sd, not here
         if not scale > SAG_RESOLVED_SD * est.shape_sd_image:
             # a stiff object (the sag below what the image resolves), or a measured sag at or
-            # below zero (the top above its rest height: the marker model does not fit)
-            self.material_note = (f"believed material: the sag is not measurable (measured {scale * sag_mm:.3f} mm "
-                                  f"against the believed material's {sag_mm:.3f} mm; the image resolves "
-                                  f"{est.shape_sd_image * sag_mm:.3f} mm)")
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
+            # below zero (the top above its rest height: the marker model does not fit); a
+            # ratio measured before stays
+            if not self._sag_measured:
+                self.material_note = (f"believed material: the sag is not measurable (measured "
+                                      f"{scale * sag_mm:.3f} mm against the believed material's {sag_mm:.3f} mm; "
+                                      f"resolved to {est.shape_sd_image * sag_mm:.3f} mm)")
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
         implied = self.ratio * scale / self.ratio_nominal
         if not 1.0 / MATERIAL_FACTOR <= implied <= MATERIAL_FACTOR:
             # a material misjudged by more than that is less likely than a table prior that is
@@ -308,15 +365,223 @@ class ControllerSide:
                                   "on the table is more likely off")
             self.ratio = self.ratio_nominal
             self.ratio_sigma = np.inf
+            self._sag_measured = False
             self.pred.set_ratio(self.ratio)
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start)
-        self.ratio_sigma = est.shape_sd * self.ratio  # s^2
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
+        # its sd: what the touches and the image resolve, and the table height's own sd
+        self.ratio_sigma = self.ratio * float(np.hypot(est.shape_sd_image, sd[2] / max(sag_mm * 1e-3, 1e-12)))  # s^2
         self.ratio *= scale
+        self._sag_measured = True
         self.pred.set_ratio(self.ratio)
         self.material_note = (f"sag ratio measured at rest: {self.ratio:.4g} s^2 "
-                              f"(sd {100 * self.ratio_sigma / self.ratio:.0f} % with the table height's sd), {self.ratio / self.ratio_nominal:.3f}x the "
+                              f"(sd {100 * self.ratio_sigma / self.ratio:.0f} % with the table height's), {self.ratio / self.ratio_nominal:.3f}x the "
                               f"believed material's")
         return est
+
+    # -- the probing touch ------------------------------------------------------------------
+    def _touch_constraint(self) -> list[tuple] | None:
+        """The measured touches as :func:`~viscut.calib.refine_pose_with_prior` takes them:
+        for each, the top node the blade met first (the model's at the current ratio), its
+        sag displacement, its measured height and the sd."""
+        if not self._touches:
+            return None
+        pos, rest = self.pred.obj.node_pos, self.c.mesh.node_rest
+        return [(pos[i], np.array([0.0, 0.0, pos[i, 2] - rest[i, 2]]), z, sd) for i, z, sd in self._touches]
+
+    def _probe_place(self, point: Array, tan: Array, away: float) -> tuple[Array, Array] | None:
+        """Where the blade, held flat, touches the top beyond one end of the path (``point``,
+        the path's tangent ``tan`` there; ``away`` -1 at the start, +1 at the end: the side
+        the footprint lies on): (R, X_R) in F_o, the blade's face level,
+        its edge along the path, its footprint on the top face ``PROBE_MARGIN`` inside its
+        border and from every feature marker's disc; centred on the path's line if there is
+        room (a tilt then has no lever across the path), else beside it; None if no room."""
+        c = self.c
+        n = np.array([0.0, 0.0, 1.0])
+        perp = np.cross(n, tan)
+        L, H = c.blade.length, c.blade.height
+        top = c.mesh.node_rest[np.unique(c.mesh.top_tris)]
+        lo, hi = top[:, :2].min(axis=0) + PROBE_MARGIN, top[:, :2].max(axis=0) - PROBE_MARGIN
+        feat = c.feat_rest[:, :2]
+        for across in (-0.5, 0.0, -1.0):  # the edge's offset across the path, in blade heights
+            for back in (0.005, 0.010, 0.015, 0.0, 0.020):
+                for side in (-1.0, 1.0):
+                    z = side * perp
+                    # the footprint runs from X_R back along -tan by L
+                    X_R = point - back * tan if away < 0 else point + (back + L) * tan
+                    X_R = X_R + across * H * z
+                    corners = np.array([X_R[:2] + a * -L * tan[:2] + b * H * z[:2] for a in (0, 1) for b in (0, 1)])
+                    if np.any(corners < lo) or np.any(corners > hi):
+                        continue
+                    rel = feat - X_R[:2]
+                    u = np.clip(-(rel @ tan[:2]), 0.0, L)
+                    v = np.clip(rel @ z[:2], 0.0, H)
+                    nearest = X_R[:2] - u[:, None] * tan[:2] + v[:, None] * z[:2]
+                    if np.min(np.linalg.norm(feat - nearest, axis=1)) < self.r_feat + PROBE_MARGIN:
+                        continue
+                    return np.column_stack([tan, np.cross(z, tan), z]), X_R
+        return None
+
+    def _skip_probe(self, reason: str) -> None:
+        """No touch: the reason goes into the report, and the believed material stays."""
+        self.touch_report = {"status": f"skipped: {reason}"}
+        self.material_note = f"believed material: no touch ({reason})"
+
+    def _plan_probe(self, t: float, q: Array) -> None:
+        """Plan the touches (once the camera is calibrated and the object's pose measured in
+        it): the blade, held flat (its face level), is lowered slowly onto the top beyond each
+        end of the path (:meth:`_probe_place`) from ``PROBE_ABOVE`` above the believed surface
+        to ``PROBE_BELOW`` below it; its face presses the material without cutting it. Two
+        touches give the top's height and its slope along the path; the arm then goes back to
+        where it was. The model's force on the blade over the first descent is computed now,
+        on a copy of the predictor's object (its slope against the measured one says how stiff
+        the material is against the belief; :mod:`viscut.probe`)."""
+        self._probe_due = False
+        c = self.c
+        t0 = t + 1.0 / c.vision_hz
+        t_end = self.phases.start - 0.2
+        if t_end - t0 < 1.0:
+            self._skip_probe(f"{t_end - t0:.2f} s left for it before the approach")
+            return
+        pos = self.pred.obj.node_pos
+        sag = float(np.mean(self.c.feat_rest[:, 2] - self.pred.features.positions(c.mesh, pos)[:, 2]))
+        if sag < PROBE_MIN_SAG:
+            self._skip_probe(f"the believed material sags {sag * 1e3:.3f} mm: too stiff to sag measurably")
+            return
+        traj = c.traj_embed.positions(c.mesh, pos)
+        ends = [(traj[0], self._tan_rest[0], -1.0), (traj[-1], self._tan_rest[-1], 1.0)]
+        n = np.array([0.0, 0.0, 1.0])
+        T_wo = self.T_world_obj
+        top = np.unique(c.mesh.top_tris)
+        touches, qs, q_prev = [], [q], q
+        for point, tan, away in ends:
+            place = self._probe_place(point, tan, away)
+            if place is None:
+                continue
+            R, X_R = place
+            X_R = X_R.copy()
+            X_R[2] = point[2]  # on the believed surface there
+            try:
+                q_above = self.arm.ik(T_wo @ make_T(R, X_R + PROBE_ABOVE * n), q_prev, tol=1e-7)
+                q_below = self.arm.ik(T_wo @ make_T(R, X_R - PROBE_BELOW * n), q_above, tol=1e-7)
+            except Exception:  # out of reach: this touch is left out
+                continue
+            rel = c.mesh.node_rest[top, :2] - X_R[:2]
+            u, v = -(rel @ R[:2, 0]), rel @ R[:2, 2]
+            under = top[(u >= 0) & (u <= c.blade.length) & (v >= 0) & (v <= c.blade.height)]
+            if not len(under):
+                under = top[[int(np.argmin(np.linalg.norm(rel, axis=1)))]]
+            node = int(under[np.argmax(pos[under, 2])])  # the model's highest: the first met
+            surf = T_wo[:3, :3] @ pos[node] + T_wo[:3, 3]
+            touches.append({"R": R, "X_R": X_R, "node": node, "under": under, "z_surface": float(surf[2]),
+                            "h_offset": float(X_R[2] - pos[node, 2]), "h": [], "f": [], "wrench": [], "X_w": []})
+            qs += [q_above, q_below, q_above]
+            q_prev = q_above
+        if not touches:
+            self._skip_probe("no room for the blade on the top beyond the path's ends, away from the "
+                             "markers, or out of reach")
+            return
+        qs.append(q)
+        shares = [PROBE_SHARES[0]] + [PROBE_SHARES[1], PROBE_SHARES[2], PROBE_SHARES[0]] * len(touches)
+        shares = np.array(shares[:-1] + [PROBE_SHARES[3]])
+        path = JointPath.timed(qs, t0, (t_end - t0) * shares / shares.sum(), self.arm.qd_limit)
+        if path.peak_velocity_ratio > PROBE_MAX_SPEED:
+            self._skip_probe(f"{t_end - t0:.2f} s is too short for the touches (joint speed "
+                             f"{path.peak_velocity_ratio:.2f} of the limits)")
+            return
+        for i, tc in enumerate(touches):
+            tc["t_down"] = (float(path.knots[1 + 3 * i]), float(path.knots[2 + 3 * i]))
+        # the model's force over the first descent, heights above its first node
+        tc = touches[0]
+        heights = np.arange(PROBE_ABOVE, -PROBE_MODEL_BELOW - 1e-9, -PROBE_STEP)
+        obj = copy.deepcopy(self.pred.obj)
+        f_model = []
+        for h in heights:
+            rep = obj.settle(make_T(tc["R"], tc["X_R"] + h * n), 0.0)
+            f_model.append(float(T_wo[2, :3] @ rep.contact.force))
+        tc["h_model"], tc["f_model"] = heights + tc["h_offset"], np.array(f_model)
+        self._probes = touches
+        self.probe = path
+        self.touch_report = {"status": "planned", "touches": len(touches)}
+
+    def _probe_record(self, t: float, q: Array, force: Array | None) -> None:
+        """One frame of the touches: during a descent, the blade face's height above the
+        node it should meet first (encoders, calibrated mount) and the force-torque sensor's
+        reading; after the last descent, the fits (once)."""
+        if not self._probes:
+            return
+        for tc in self._probes:
+            t_a, t_b = tc["t_down"]
+            if t_a <= t <= t_b and force is not None:
+                T_wk = self.arm.knife_pose(q)
+                w = np.asarray(force, dtype=float)
+                tc["h"].append(float(T_wk[2, 3]) - tc["z_surface"])
+                tc["f"].append(float(w[2]))
+                tc["wrench"].append(w.copy())
+                tc["X_w"].append(T_wk[:3, 3].copy())
+        if t > self._probes[-1]["t_down"][1] and not self._probed:
+            self._finish_probe()
+
+    def _finish_probe(self) -> None:
+        """Fit each touch's contact (:func:`~viscut.probe.fit_touch`): the face meets the
+        first node at its contact radius above it. The touches resolved give the object's pose
+        measured heights (and the sag what the table leaves of them)."""
+        self._probed = True
+        sigma = max(self.c.force_sigma, 1e-6)
+        r0 = self.c.blade.contact_radius
+        reports = []
+        for tc in self._probes:
+            if len(tc["h"]) < 8:
+                reports.append({"status": f"no measurement ({len(tc['h'])} readings)"})
+                continue
+            fit = fit_touch(np.array(tc["h"]), np.array(tc["f"]), noise=sigma)
+            rep = {"offset_mm": round((fit.contact - r0) * 1e3, 4), "sd_mm": round(min(fit.sd, 1.0) * 1e3, 4),
+                   "peak_force_n": round(fit.peak, 5), "rms_n": round(fit.rms, 5), "readings": len(tc["h"])}
+            if "f_model" in tc:
+                model = fit_touch(tc["h_model"], tc["f_model"], noise=1e-6)
+                rep["model_offset_mm"] = round((model.contact - r0) * 1e3, 4)
+                rep["stiffness_ratio"] = round(fit.slope / model.slope, 4) if model.slope > 0 else None
+            inside = tc["h"][-1] + PROBE_STEP < fit.contact < tc["h"][0] - PROBE_STEP
+            if not (fit.peak >= PROBE_MIN_SNR * sigma and fit.sd <= PROBE_MAX_SD and inside):
+                reports.append({"status": "no contact resolved", **rep})
+                continue
+            node = self._first_node(tc, fit.contact, sigma)
+            node = tc["node"] if node is None else node
+            self._touches.append((node, tc["z_surface"] + fit.contact - r0, max(fit.sd, PROBE_SD_FLOOR)))
+            reports.append({"status": "measured", "node": node, **rep})
+        n_ok = sum(r["status"] == "measured" for r in reports)
+        self.touch_report = {"status": f"{n_ok} of {len(reports)} touches measured", "touches": reports}
+        if n_ok:
+            self._reanchor()
+
+    def _first_node(self, tc: dict, contact: float, sigma: float) -> int | None:
+        """The top node the blade's face met first, from where the sensor's torque puts the
+        force's line of action on the readings just past the contact (the face may not lie
+        quite level on the true top: a believed tilt that is off makes it meet the material at
+        an edge first); None if the force there is too weak to say."""
+        h = np.array(tc["h"])
+        wr = np.array(tc["wrench"])
+        X = np.array(tc["X_w"])
+        sel = (h <= contact) & (h >= contact - PROBE_COP_DEPTH) & (wr[:, 2] >= PROBE_MIN_SNR * sigma)
+        if not np.any(sel):
+            return None
+        f, m = wr[sel, :3], wr[sel, 3:]
+        r = np.cross(f, m) / np.sum(f * f, axis=1)[:, None]  # the line of action's point nearest X_R
+        wgt = f[:, 2] ** 2
+        p_w = np.sum((X[sel] + r) * wgt[:, None], axis=0) / wgt.sum()
+        p_o = self.T_obj_world[:3, :3] @ p_w + self.T_obj_world[:3, 3]
+        under = tc["under"]
+        d = np.linalg.norm(self.c.mesh.node_rest[under, :2] - p_o[:2], axis=1)
+        return int(under[int(np.argmin(d))])
+
+    def _reanchor(self) -> None:
+        """The object's pose and the predictor's anchor again from the rest frames so far."""
+        uv = np.array(self._rest_uv)
+        vis = np.array(self._rest_vis)
+        self._estimate_object()
+        with np.errstate(all="ignore"):
+            mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
+        self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
+        self.feat_rest_believed = self.pred.rest_features()
 
     def _calibrate_camera(self) -> None:
         """Camera and knife mount from the calibration motion (online mode)."""
@@ -390,11 +655,18 @@ class ControllerSide:
         if np.all(np.isfinite(match)):
             self.calibration_reprojection_px = float(np.sqrt(np.mean(np.sum((match - y_b) ** 2, axis=1))))
         c = self.c
-        if not self.online or c.excitation <= 0:
-            return
-        if not (self.calibration_reprojection_px <= c.excite_above_px):  # NaN (not seen) excites too
-            self.phases = c.phases.shifted(t + c.excitation)
+        probe = c.probe if self.estimate_sag else 0.0
+        self._probe_due = probe > 0
+        self.touch_report = {"status": "scheduled"} if probe > 0 else {"status": "off"}
+        excite = (self.online and c.excitation > 0
+                  and not (self.calibration_reprojection_px <= c.excite_above_px))  # NaN (not seen) excites too
+        if excite:
+            self.phases = c.phases.shifted(t + c.excitation + probe)
             self.excitation = ExcitationPlan(self.arm, q, t, c.excitation, camera=self.camera)
+        elif probe > 0:
+            # no calibration motion: the touches once a few rest frames have given the pose
+            self._probe_after = t + PROBE_REST
+            self.phases = c.phases.shifted(t + PROBE_REST + probe)
 
     def _start_visual(self, t: float, q: Array) -> None:
         """Hand over to the visual tracking controller: plan from the knife's pose now."""
@@ -424,20 +696,24 @@ class ControllerSide:
         return None if det.clipped else det
 
     def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array,
-                 t_now: float | None = None) -> FrameReport:
+                 t_now: float | None = None, force: Array | None = None) -> FrameReport:
         """A camera frame captured at time t with the encoders reading q, qd at capture.
 
         ``t_now``: when its results take effect (the frame processed late, e.g. after the
         camera's latency); the new plan is blended in from then. Everything else uses the
         capture time and the capture-time encoders, so a late frame is a correct, older
-        measurement, not a wrong current one."""
+        measurement, not a wrong current one. ``force``: the wrist force sensor's reading at
+        capture (N, robot base; the object's force on the blade), used by the probing touch."""
         calibrating = self.excitation is not None and t < self.phases.start
         T_wk = self.arm.knife_pose(q)
         T_ok = self.T_obj_world @ T_wk
         # knife markers: predicted from the encoders (plus the observer's calibration offset)
         y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
         y_pred = y_pred.reshape(3, 2)
-        if self.started and not calibrating:  # deformation predictor with the knife where the encoders say
+        # before the approach the knife calibrates or touches the top: the predictor and the
+        # estimator follow it from the approach on
+        away = t < self.phases.start and (self.excitation is not None or self._probe_due or self.probe is not None)
+        if self.started and not away:  # deformation predictor with the knife where the encoders say
             self.pred.update(T_ok, t, self.est.theta)
         f_pred = self.pred.features_now()
         f_uv = project(self.M_o, f_pred, on_behind="nan")[0]
@@ -499,10 +775,16 @@ class ControllerSide:
                 self._calib_uv.append(kuv.copy())
                 if t >= self.excitation.motion_end:
                     self._calibrate_camera()
-        if t < self.phases.t_approach:  # the knife is away: learn the sag / the object's pose
+        probing = self.probe is not None and t < self.phases.start
+        if probing:
+            self._probe_record(t, q, force)
+        elif t < self.phases.t_approach and not self._probed:  # the knife away: the sag / the object's pose
             self._rest_update(t, fuv, fvis)
+        if (self._probe_due and (self.camera_estimate is not None or self.excitation is None)
+                and t >= self._probe_after and self.stop_reason is None):
+            self._plan_probe(t, q)
         feat_now = self.pred.features_now()
-        if self.started and not calibrating:
+        if self.started and not away:
             # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
             S = self.pred.feature_delta_sums(self._prev_nodes)
             e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S,
@@ -512,7 +794,8 @@ class ControllerSide:
         self._prev_nodes = self.pred.obj.node_pos.copy()
         # the visual controller takes over once the camera is calibrated (it holds the knife
         # still until the approach) or at once when no calibration motion is run
-        if (not calibrating or self.camera_estimate is not None) and self.stop_reason is None:
+        if ((not calibrating or self.camera_estimate is not None) and self.stop_reason is None
+                and not self._probe_due and not (self.probe is not None and t < self.probe.motion_end)):
             if self.planner is None:
                 self._start_visual(t, q)
             # replanned at every frame; without compensation the prediction is the rest shape
@@ -528,12 +811,13 @@ class ControllerSide:
     #: attributes a frame changes in place or replaces and that the control path, the loop or
     #: the run's records read: sent after every frame when the frame path runs in another
     #: process (:mod:`viscut.sim.frame_path`)
-    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma", "material_note", "feat_rest_believed",
+    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma", "material_note", "feat_rest_believed", "touch_report",
                    "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint")
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control
     #: path alone) and a safe stop the frame path began
-    FRAME_STATE_NEW = ("arm", "camera", "camera_estimate", "object_estimate", "excitation", "ctl", "safe_stop")
+    FRAME_STATE_NEW = ("arm", "camera", "camera_estimate", "object_estimate", "excitation", "probe", "ctl",
+                       "safe_stop")
 
     def frame_state(self, sent: dict) -> dict:
         """The state the last frame left for the control path (see :attr:`FRAME_STATE`);
@@ -611,10 +895,13 @@ class ControllerSide:
                 self.stop_reason = self._safe_reason + "; knife withdrawn"
             return out, np.full(6, np.nan)
         if self.planner is None:
+            if self.probe is not None and t >= self.probe.t0:  # the touches
+                return self.joint.step(q, qd, *self.probe(t)), np.full(6, np.nan)
             if self.excitation is None:
-                if self.started:
+                if self.started and t >= self.phases.start:
                     raise RuntimeError("control before the first camera frame")
-                # no frame has arrived yet (capture-to-result latency): hold where the arm is
+                # no frame has arrived yet (capture-to-result latency), or the touches are not
+                # planned yet: hold where the arm is
                 if self._hold_q is None:
                     self._hold_q = np.asarray(q, dtype=float).copy()
                 z = np.zeros_like(self._hold_q)

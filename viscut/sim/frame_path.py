@@ -115,19 +115,19 @@ class InlineFramePath:
         self._queue: deque = deque()
 
     def capture(self, t: float, t_now: float, scene: tuple, bank: NoiseBank | None, offset: tuple | None,
-                q: Array, qd: Array, overlay: bool) -> NDArray[np.uint8]:
+                q: Array, qd: Array, overlay: bool, force: Array | None = None) -> NDArray[np.uint8]:
         """The frame captured at t (delivered at ``t_now``; ``scene`` as :func:`frame_view`):
-        rendered now; returns the image."""
+        rendered now; returns the image. ``force``: the wrist force sensor's reading at capture."""
         img = render(self.world.camera, frame_view(self.world, scene), blur=self.blur, noise=bank,
                      noise_offset=offset)
-        self._queue.append((t, t_now, img, q, qd, overlay))
+        self._queue.append((t, t_now, img, q, qd, overlay, force))
         return img
 
     def deliver(self) -> FrameResult:
         """The oldest frame not yet delivered, processed now."""
-        t, t_now, img, q, qd, overlay = self._queue.popleft()
+        t, t_now, img, q, qd, overlay, force = self._queue.popleft()
         c0 = cpu()
-        rep = self.ctrl.on_frame(t, img, q, qd, t_now=t_now)
+        rep = self.ctrl.on_frame(t, img, q, qd, t_now=t_now, force=force)
         c_frame = cpu() - c0
         return FrameResult(rep, img, overlay_of(self.ctrl, t) if overlay else None, 0.0, c_frame)
 
@@ -233,12 +233,12 @@ def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, bl
             outbox.put(None)
             writer.join()
             return
-        t, t_now, scene, offset, q, qd, overlay = msg  # overlay: the video wants this frame
+        t, t_now, scene, offset, q, qd, overlay, force = msg  # overlay: the video wants this frame
         try:
             c0 = cpu()
             img = render(world.camera, frame_view(world, scene), blur=blur, noise=bank, noise_offset=offset)
             c1 = cpu()
-            rep = ctrl.on_frame(t, img, q, qd, t_now=t_now)
+            rep = ctrl.on_frame(t, img, q, qd, t_now=t_now, force=force)
             st = ctrl.frame_state(sent)
             new = _new_models(st)
             out = (rep, img if overlay else None, overlay_of(ctrl, t) if overlay else None, new, st)
@@ -283,13 +283,13 @@ class WorkerFramePath:
         self._send, self._recv = req_w, res_r
 
     def capture(self, t: float, t_now: float, scene: tuple, bank: NoiseBank | None, offset: tuple | None,
-                q: Array, qd: Array, overlay: bool) -> None:
+                q: Array, qd: Array, overlay: bool, force: Array | None = None) -> None:
         """The frame captured at t (delivered at ``t_now``), sent to the worker (forked at the
         first frame, when the noise bank exists). Returns None: the image is the worker's."""
         if self._proc is None:
             self._start(bank)
         try:
-            self._send.send((t, t_now, scene, offset, q, qd, overlay))
+            self._send.send((t, t_now, scene, offset, q, qd, overlay, force))
         except OSError:  # BrokenPipeError included
             self._died()
         return None

@@ -75,6 +75,7 @@ class RunRecord:
     theta: list = field(default_factory=list)
     excitation: list = field(default_factory=list)
     feat_err: list = field(default_factory=list)  # (l,) |predicted - true| (m)
+    feat_touching: list = field(default_factory=list)  # the frame was captured during the touches
     feat_true_disp: list = field(default_factory=list)  # (l, 3) true displacement from rest
     feat_pred_disp: list = field(default_factory=list)
     feat_vis: list = field(default_factory=list)
@@ -140,6 +141,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     """
     w = build_world(s)
     rng = np.random.default_rng(s.seed)
+    # the force sensor's own stream, so that its draws leave the other noise as it was
+    rng_force = np.random.default_rng([s.seed, 1])
     try:
         plant_obj = make_plant_object(w, rng)
     except Exception as e:  # nothing recorded yet: one line, exit 1
@@ -241,7 +244,13 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 # the worker, with the frame's work
                 overlay = frame_sink is not None and keep_frames > 0 and captured % keep_frames == 0
                 scene = (plant_obj.node_pos, T_wk, hidden, khidden, fj, kj)
-                img = frames.capture(t, (k + n_lat) * dt, scene, bank, offset, q_enc.copy(), qd_enc, overlay)
+                # the wrist force-torque sensor at capture: the object's force on the blade and
+                # its torque about the cutting point X_R (world axes), noisy (the torque as if the
+                # force's noise acted 2 cm away)
+                f_enc = np.concatenate([f_w, m_w])
+                if nz.force_sigma > 0:
+                    f_enc = f_enc + rng_force.normal(0.0, nz.force_sigma, 6) * np.repeat([1.0, TORQUE_ARM], 3)
+                img = frames.capture(t, (k + n_lat) * dt, scene, bank, offset, q_enc.copy(), qd_enc, overlay, f_enc)
                 rec.cpu["plant_render"] += cpu() - c0
                 captured += 1
                 if record_sink is not None:
@@ -265,6 +274,8 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                 rec.theta.append(ctrl.est.theta.copy())
                 rec.excitation.append(ctrl.est.excitation)
                 rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
+                pb = ctrl.probe
+                rec.feat_touching.append(pb is not None and pb.t0 <= t_c <= pb.motion_end)
                 rec.feat_true_disp.append(feat_true - w.feat_rest)
                 rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
                 rec.feat_vis.append(rep_f.feat_vis.copy())
@@ -318,7 +329,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     try:
         rec.material = material_errors(w, ctrl, rec.feat_rest_true)
     except Exception:
-        rec.material = {"note": ctrl.material_note}
+        rec.material = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report)}
     if tty:
         _progress(rec.sim_time, T_end, rec.wall_time)
         sys.stderr.write("\n")
@@ -384,6 +395,10 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
     }
 
 
+#: m: the wrist sensor's torque noise is its force noise times this lever
+TORQUE_ARM = 0.02
+
+
 def equivalent_ratio(w: World, feat_rest_true: Array) -> float:
     """The plant's sag as a spring ratio m/k (s^2, for reporting only): the ratio at which
     the controller's homogeneous mass-spring model (eq. 1) sags the feature markers, on
@@ -406,7 +421,7 @@ def material_errors(w: World, ctrl: ControllerSide, feat_rest_true: Array | None
     the sag ratio used and its equivalent in the plant, the top surface's height in the robot
     base (mean over the feature markers at rest) as believed and as it is, and the height
     error of the believed object pose."""
-    out: dict = {"note": ctrl.material_note, "ratio": float(ctrl.ratio),
+    out: dict = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report), "ratio": float(ctrl.ratio),
                  "ratio_sd": None if not np.isfinite(ctrl.ratio_sigma) else float(ctrl.ratio_sigma),
                  "ratio_believed": float(ctrl.ratio_nominal)}
     if feat_rest_true is None:

@@ -99,6 +99,8 @@ class ControllerSetup:
     vision_hz: float
     calibration_mode: str
     excitation: float
+    probe: float  # s: the probing touch (online mode), 0 none
+    force_sigma: float  # N: the wrist force sensor's noise (its datasheet's)
     excite_above_px: float
     max_reprojection_px: float
     max_position_sd: float
@@ -238,7 +240,7 @@ def build_world(s: Scenario) -> World:
         believed_mesh, blade, path, sig, traj, feat, fe, ph, s.path.depth, belief.camera, belief.T_world_obj,
         arm.with_mount(belief.T_flange_knife),
         o.stiffness * (1.0 + cal.stiffness), o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
-        s.rates.vision_hz, cal.mode, cal.excitation, cal.excite_above_px, cal.max_reprojection_px,
+        s.rates.vision_hz, cal.mode, cal.excitation, cal.probe, s.noise.force_sigma, cal.excite_above_px, cal.max_reprojection_px,
         cal.max_position_sd, cal.max_rotation_sd, tuple(cal.table_sd) if cal.table_prior else None)
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
               setup)
