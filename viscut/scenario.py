@@ -393,7 +393,7 @@ class CalibrationSpec(_Block):
     #: s: the probing touch after the calibration motion (online mode, estimating): the knife
     #: is lowered onto the top beside a feature marker and the marker's response gives the
     #: surface's height (:mod:`viscut.probe`); 0: no touch
-    probe: Annotated[float, Field(ge=0, le=30)] = 7.0
+    probe: Annotated[float, Field(ge=0, le=30)] = 8.0
     excite_above_px: NonNeg = 1.0
     max_reprojection_px: Pos = 1.5
     max_position_sd: Pos = 0.003

@@ -97,10 +97,9 @@ def nominal_theta(c: ControllerSetup) -> Array:
     return np.array([th1, th1 * ratio])
 
 
-#: the sag measured with the object's pose (online mode) is used when it exceeds this many of
-#: the image's standard deviations of it. One camera resolves the default sponge's 0.9 mm sag
-#: to about 0.6 mm (0.08 px marker noise, 7 markers, 0.6 m away), so a stricter test would
-#: keep a misjudged material on the default rig; a sag measured at or below zero is refused
+#: the sag measured with the touches and the object's pose (online mode) is used when it
+#: exceeds this many standard deviations of what they resolve of it (the table's height held
+#: as believed: its own sd is reported with the ratio); a sag at or below zero is refused
 SAG_RESOLVED_SD = 1.0
 
 #: the sag measured online is believed only if it puts the material within this factor of the
@@ -111,12 +110,12 @@ MATERIAL_FACTOR = 3.0
 #: the probing touch: the blade starts this far (m) above the believed surface and goes this
 #: far below it (the believed surface may be off by the table's and the sag's errors); the
 #: model's force is computed down to PROBE_MODEL_BELOW at PROBE_STEP
-PROBE_ABOVE = 0.004
+PROBE_ABOVE = 0.008
 PROBE_BELOW = 0.004
 PROBE_MODEL_BELOW = 0.009
 PROBE_STEP = 2.5e-4
 #: shares of the touch's time: to above the point, down (the measurement), up, back
-PROBE_SHARES = (1.3, 1.6, 0.4, 1.3)
+PROBE_SHARES = (1.3, 2.0, 0.4, 1.3)
 #: a touch is believed if the largest force read is this many times the sensor's noise and
 #: the fit's sd is below PROBE_MAX_SD (m); its sd is taken as at least PROBE_SD_FLOOR (m)
 PROBE_MIN_SNR = 5.0
@@ -332,8 +331,6 @@ class ControllerSide:
         if not (self.estimate_sag and calibrated and touch is not None):
             # one camera alone does not resolve the sag (it slides the object along the line
             # of sight instead): without a touch the believed material stays
-            if self.estimate_sag and self._probed:
-                self.material_note = f"believed material: no touch measured ({self.touch_report.get('status')})"
             return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
         # the model's sag of the markers at the current ratio (F_o), vertical only: the ratio
         # scales how far the top sinks; the markers' sideways spread under their own weight
@@ -552,6 +549,8 @@ class ControllerSide:
         self.touch_report = {"status": f"{n_ok} of {len(reports)} touches measured", "touches": reports}
         if n_ok:
             self._reanchor()
+        else:
+            self.material_note = f"believed material: no touch measured ({self.touch_report['status']})"
 
     def _first_node(self, tc: dict, contact: float, sigma: float) -> int | None:
         """The top node the blade's face met first, from where the sensor's torque puts the
