@@ -74,7 +74,6 @@ from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserv
 from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from ..geometry import inv_T, make_T
 from ..plan import PathPrediction, Planner
-from ..plan import knife_pose
 from ..plan.excitation import ExcitationPlan, JointPath
 from ..probe import fit_touch
 from ..predict import DeformationPredictor
