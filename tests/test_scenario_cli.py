@@ -166,3 +166,30 @@ def test_a_folder_given_as_a_file_and_a_file_with_a_bom(tmp_path, capsys):
     f.write_bytes("\ufeffseed = 3\n".encode("utf-8"))
     assert main(["scenario", "show", "--scenario", str(f)]) == 0
     assert "seed = 3" in capsys.readouterr().out
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path):
+    """``viscut detect img.png | true``: the reader is gone before the output is written; the
+    command ends with exit 0 and nothing on stderr (before, a BrokenPipeError traceback)."""
+    img = tmp_path / "f.png"
+    assert main(["render", "--out", str(img)]) == 0
+    p = subprocess.run(f"'{sys.executable}' -m viscut.cli detect '{img}' | true; echo ${{PIPESTATUS[0]}}",
+                       shell=True, executable="/bin/bash", capture_output=True, text=True)
+    assert p.stdout.strip() == "0", p.stdout
+    assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+
+
+def test_calibrate_refuses_to_overwrite_without_force(tmp_path, capsys):
+    """``calibrate --out`` refuses an existing file before any work (exit 2, naming --out), as
+    ``run --out`` refuses a non-empty folder; a folder is refused too."""
+    out = tmp_path / "calib.toml"
+    out.write_text("# mine\n")
+    assert main(["calibrate", str(tmp_path / "no-recording"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "--out" in err and "exists (use --force" in err
+    assert out.read_text() == "# mine\n"
+    assert main(["calibrate", str(tmp_path / "no-recording"), "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    # with --force the next check speaks: the recording
+    assert main(["calibrate", str(tmp_path / "no-recording"), "--out", str(out), "--force"]) == 2
+    assert "--out" not in capsys.readouterr().err

@@ -136,6 +136,14 @@ def cmd_scenario_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_out_file(out: Path, force: bool) -> None:
+    """An output file is not overwritten without ``--force`` (checked before any work)."""
+    if out.is_dir():
+        raise BadInput(f"--out: {out} is a folder, not a file")
+    if out.exists() and not force:
+        raise BadInput(f"--out: {out} exists (use --force to overwrite)")
+
+
 def _prepare_out(out: Path, force: bool) -> None:
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out: {out} exists and is not a folder")
@@ -249,6 +257,8 @@ def cmd_render(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
+    _check_out_file(Path(args.out), args.force)
+
     from .calib import CalibrationError
     from .recording import BadRecording, calibrate_recording, calibration_toml
     from .robot import Arm
@@ -357,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="calibrate the camera and knife mount from a recording")
     p.add_argument("recording", metavar="RECORDING", help="folder written by viscut run --record (or a real rig)")
     p.add_argument("--out", required=True, metavar="calib.toml", help="TOML fragment to merge with --scenario")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
     _add_scenario_args(p)
     p.set_defaults(func=cmd_calibrate)
 
@@ -432,7 +443,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         # warnings before the one-line error; results are checked for finiteness where it matters
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+            sys.stdout.flush()  # a closed pipe shows here, not in the interpreter's exit
+            return code
+    except BrokenPipeError:
+        # the reader went away (``viscut detect img.png | head -3``): nothing more to say; the
+        # rest of the output goes nowhere, without the interpreter's traceback at exit
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
     except ScenarioError as exc:
         for prob in exc.problems:
             print(f"scenario error: {prob}", file=sys.stderr)
