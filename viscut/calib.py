@@ -27,6 +27,7 @@ the camera) raise :class:`CalibrationError` with the reason instead of returning
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -173,7 +174,7 @@ SHAPE_NOISE_FLOOR_PX = 0.08
 def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike,
                            T_world_prior: ArrayLike, sd: ArrayLike, T_cam_start: ArrayLike | None = None,
                            noise_px: float = 0.3, shape: ArrayLike | None = None,
-                           shape_sd: float = 10.0, touch: tuple | None = None) -> PoseEstimate:
+                           shape_sd: float = 10.0, touch: Sequence[tuple] | None = None) -> PoseEstimate:
     """Maximum a posteriori pose of an object from its image points and a prior on its pose in
     the world (robot base) frame.
 
@@ -200,7 +201,7 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
     height is what tells them apart. ``shape_sd_image`` is the amount's standard deviation
     with the height held at the prior's (the image's own resolution of the shape).
 
-    ``touch = (p, d, z, sd)`` or a list of them, optional: a point of the object (``p`` (3,),
+    ``touch``, optional: a list of ``(p, d, z, sd)``, each a point of the object (``p`` (3,),
     object frame, moving by ``d`` (3,) per unit of the shape's amount) whose height in the
     world was measured as ``z`` (m) with standard deviation ``sd`` (a probing touch,
     :mod:`viscut.probe`). It pins the top's height, which the image alone confuses with a
@@ -231,10 +232,8 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
         R = cv2.Rodrigues(delta[3:6].reshape(3, 1))[0] @ Tp[:3, :3]
         return make_T(R, Tp[:3, 3] + delta[:3])
 
-    touches = [] if touch is None else ([touch] if len(touch) == 4 and np.ndim(touch[2]) == 0 and
-                                           np.ndim(touch[0]) == 1 else list(touch))
     touches = [(np.asarray(p_, dtype=float), np.asarray(d_, dtype=float), float(z_), float(s_))
-               for p_, d_, z_, s_ in touches]
+               for p_, d_, z_, s_ in (touch or [])]
     for _, _, _, s_ in touches:
         if not s_ > 0:
             raise ValueError(f"touch: its standard deviation must be > 0, got {s_}")

@@ -327,10 +327,14 @@ class ControllerSide:
         K, T_cw, P = self.camera.K, self.camera.T_cam_world, self._pnp_points()
         calibrated = self.excitation is None or self.camera_estimate is not None
         touch = self._touch_constraint()
+
+        def pose_only() -> PoseEstimate:
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
+
         if not (self.estimate_sag and calibrated and touch is not None):
             # one camera alone does not resolve the sag (it slides the object along the line
             # of sight instead): without a touch the believed material stays
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
+            return pose_only()
         # the model's sag of the markers at the current ratio (F_o), vertical only: the ratio
         # scales how far the top sinks; the markers' sideways spread under their own weight
         # depends on a Poisson effect the spring model gets only roughly (an FEM plant
@@ -351,7 +355,7 @@ class ControllerSide:
                 self.material_note = (f"believed material: the sag is not measurable (measured "
                                       f"{scale * sag_mm:.3f} mm against the believed material's {sag_mm:.3f} mm; "
                                       f"resolved to {est.shape_sd_image * sag_mm:.3f} mm)")
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
+            return pose_only()
         implied = self.ratio * scale / self.ratio_nominal
         if not 1.0 / MATERIAL_FACTOR <= implied <= MATERIAL_FACTOR:
             # a material misjudged by more than that is less likely than a table prior that is
@@ -363,15 +367,15 @@ class ControllerSide:
             self.ratio_sigma = np.inf
             self._sag_measured = False
             self.pred.set_ratio(self.ratio)
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, self.c.T_world_obj, sd, start, touch=touch)
+            return pose_only()
         # its sd: what the touches and the image resolve, and the table height's own sd
         self.ratio_sigma = self.ratio * float(np.hypot(est.shape_sd_image, sd[2] / max(sag_mm * 1e-3, 1e-12)))  # s^2
         self.ratio *= scale
         self._sag_measured = True
         self.pred.set_ratio(self.ratio)
-        self.material_note = (f"sag ratio measured at rest: {self.ratio:.4g} s^2 "
-                              f"(sd {100 * self.ratio_sigma / self.ratio:.0f} % with the table height's), {self.ratio / self.ratio_nominal:.3f}x the "
-                              f"believed material's")
+        self.material_note = (f"sag ratio measured at rest: {self.ratio:.4g} s^2 (sd "
+                              f"{100 * self.ratio_sigma / self.ratio:.0f} % with the table height's), "
+                              f"{self.ratio / self.ratio_nominal:.3f}x the believed material's")
         return est
 
     # -- the probing touch ------------------------------------------------------------------
@@ -573,9 +577,12 @@ class ControllerSide:
 
     def _reanchor(self) -> None:
         """The object's pose and the predictor's anchor again from the rest frames so far."""
-        uv = np.array(self._rest_uv)
-        vis = np.array(self._rest_vis)
         self._estimate_object()
+        self._anchor_predictor(np.array(self._rest_uv), np.array(self._rest_vis))
+
+    def _anchor_predictor(self, uv: Array, vis: NDArray[np.bool_]) -> None:
+        """The incremental prediction anchored on the mean measured rest positions (f, l, 2)
+        of the frames seen (f, l) so far, in the current object pose."""
         with np.errstate(all="ignore"):
             mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
         self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
@@ -635,10 +642,7 @@ class ControllerSide:
             self.pred.set_ratio(self.ratio)
             self.material_note = (f"sag ratio measured at rest through the given calibration: {self.ratio:.4g} s^2, "
                                   f"{self.ratio / self.ratio_nominal:.3f}x the believed material's")
-        with np.errstate(all="ignore"):
-            mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
-        self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
-        self.feat_rest_believed = self.pred.rest_features()
+        self._anchor_predictor(uv, vis)
 
     def _prediction(self) -> PathPrediction:
         if not self.compensate:
@@ -700,8 +704,9 @@ class ControllerSide:
         ``t_now``: when its results take effect (the frame processed late, e.g. after the
         camera's latency); the new plan is blended in from then. Everything else uses the
         capture time and the capture-time encoders, so a late frame is a correct, older
-        measurement, not a wrong current one. ``force``: the wrist force sensor's reading at
-        capture (N, robot base; the object's force on the blade), used by the probing touch."""
+        measurement, not a wrong current one. ``force``: the wrist force-torque sensor's
+        reading at capture (6,): the object's force on the blade (N) and its torque about the
+        cutting point X_R (N m), robot base axes; used by the probing touches."""
         calibrating = self.excitation is not None and t < self.phases.start
         T_wk = self.arm.knife_pose(q)
         T_ok = self.T_obj_world @ T_wk
@@ -809,8 +814,9 @@ class ControllerSide:
     #: attributes a frame changes in place or replaces and that the control path, the loop or
     #: the run's records read: sent after every frame when the frame path runs in another
     #: process (:mod:`viscut.sim.frame_path`)
-    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma", "material_note", "feat_rest_believed", "touch_report",
-                   "hidden_frames", "longest_blind", "calibration_reprojection_px", "T_cam_obj", "joint")
+    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma",
+                   "material_note", "feat_rest_believed", "touch_report", "hidden_frames", "longest_blind",
+                   "calibration_reprojection_px", "T_cam_obj", "joint")
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control
     #: path alone) and a safe stop the frame path began

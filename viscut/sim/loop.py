@@ -18,17 +18,18 @@ import gc
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ..camera import project
-from ..deform import DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh
+from ..deform import DeformableObject, blade_vector, contact
 from ..deform.measure import measure_cut
 from ..geometry import inv_T
 from ..calib import pose_error
 from ..plan import Phases
+from ..predict import DeformationPredictor
 from ..robot import ArmSim, ArmStopped
 from ..scenario import Scenario
 from ..vision.render import NoiseBank, SceneView
@@ -406,12 +407,9 @@ def equivalent_ratio(w: World, feat_rest_true: Array) -> float:
     to its mean node mass over ``object.stiffness``; for the FEM plant it is the spring
     material that matches its sag."""
     o = w.scenario.object
-    model = from_mesh(w.mesh, 1.0, 0.0, None, gravity=w.gravity_obj)
-    r_ref = float(w.mesh.node_mass.mean()) / o.stiffness
-    obj = DeformableObject(w.mesh, replace(model, node_mass=w.mesh.node_mass / w.mesh.node_mass.mean() * r_ref),
-                           w.blade, 1.0, EquilibriumSolver(tol=1e-8))
-    obj.settle(None)
-    unit = float(np.mean(w.feat_rest[:, 2] - w.feat_embed.positions(w.mesh, obj.node_pos)[:, 2])) / r_ref
+    model = DeformationPredictor(w.mesh, o.stiffness, w.blade, o.fracture_strain, w.feat_embed, w.traj_embed,
+                                 gravity=w.gravity_obj, solver_tol=1e-8)
+    unit = float(np.mean(-model.unit_displacement(float(w.mesh.node_mass.mean()) / o.stiffness)[:, 2]))
     sag = float(np.mean(w.feat_rest[:, 2] - feat_rest_true[:, 2]))
     return sag / unit if unit > 0 else float("nan")
 
