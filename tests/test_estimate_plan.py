@@ -88,9 +88,23 @@ def test_identification_rls_and_scaled_gradient():
 
 
 def test_printed_scalar_gain_does_not_learn_alpha_k():
+    """Eq. (11) with the paper's printed gain: each step is theta - Gamma B W^T e (checked
+    against that closed form), and on data from which the scaled gradient learns theta1 to 1 %
+    the printed gain leaves theta1 under 10 % of the truth: its step is too small for the
+    regressor's scale in SI units."""
     M, samples, model, n_rest = one_step_plant(n_cut=100)
-    h, _, _ = run_estimator(EstimatorConfig("gradient_paper", gamma_paper=6e-9, B=0.1, max_degree=14), M, samples)
-    assert abs(h[-1, 0]) < 0.1 * THETA[0]  # theta1 stays near 0 (FIELD-NOTES)
+    cfg = EstimatorConfig("gradient_paper", gamma_paper=6e-9, B=0.1, max_degree=14)
+    est = Estimator(cfg)
+    g = np.array([0.0, 0.0, -9.81])
+    for p, P_prev, S in samples:
+        e0, W = regressor(M, p, P_prev, S, g)
+        expect = est.theta - 6e-9 * 0.1 * (W.T @ (e0 + W @ est.theta))
+        est.update(e0, W)
+        np.testing.assert_allclose(est.theta, np.clip(expect, 0.0, [est.theta1_max, np.inf]), rtol=1e-12,
+                                   atol=1e-300)
+    assert abs(est.theta[0]) < 0.1 * THETA[0]
+    h, _, _ = run_estimator(EstimatorConfig("gradient", scale=(0.02, 2e-6), gamma=1.0, max_degree=14), M, samples)
+    assert abs(h[-1, 0] / THETA[0] - 1) < 0.01
 
 
 def test_at_rest_nothing_moves_and_excitation_is_zero():
@@ -110,20 +124,34 @@ def test_at_rest_nothing_moves_and_excitation_is_zero():
         assert est.excitation < 1e-12, mode
 
 
-def test_noise_does_not_diverge_and_masks_drop_rows():
-    M, samples, model, n_rest = one_step_plant(n_cut=150, noise_px=0.5, seed=4)
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_noise_does_not_diverge_and_masks_drop_rows(seed):
+    """0.5 px noise, 10 % of the markers missing per sample. Rows a mask drops are left out
+    exactly: the same samples with those markers 40 px off and masked give bit for bit the
+    theta of the samples without them (NaN rows, dropped as non-finite), and using the 40 px rows
+    gives another theta. RLS's theta1 stays within 20 % of the truth (achieved 1.2-6.5 % over
+    seeds 4-6; theta2, the gravity term, is weakly excited by 150 samples and is not bounded)."""
+    M, samples, model, n_rest = one_step_plant(n_cut=150, noise_px=0.5, seed=seed)
+    g = np.array([0, 0, -9.81])
     for mode in ("rls", "gradient", "gradient_paper"):
-        est = Estimator(EstimatorConfig(mode, scale=(0.02, 2e-6), max_degree=14))
+        cfg = EstimatorConfig(mode, scale=(0.02, 2e-6), max_degree=14)
+        masked, dropped, used = Estimator(cfg), Estimator(cfg), Estimator(cfg)
         rng = np.random.default_rng(1)
         for p, P_prev, S in samples:
             mask = rng.random(len(p)) > 0.1
-            p = p.copy()
-            p[~mask] = np.nan  # missing markers: NaN rows must not reach theta
-            e0, W = regressor(M, p, P_prev, S, np.array([0, 0, -9.81]))
-            est.update(e0, W, mask)
-            assert np.all(np.isfinite(est.theta))
-            assert 0.0 <= est.theta[0] <= est.theta1_max and est.theta[1] >= 0.0
-    assert est.samples == len(samples)
+            bad = p.copy()
+            bad[~mask] += 40.0  # finite garbage where the markers are missing
+            nan = p.copy()
+            nan[~mask] = np.nan
+            masked.update(*regressor(M, bad, P_prev, S, g), mask)
+            dropped.update(*regressor(M, nan, P_prev, S, g))
+            used.update(*regressor(M, bad, P_prev, S, g))
+            assert np.all(np.isfinite(masked.theta))
+        assert np.array_equal(masked.theta, dropped.theta), mode
+        assert not np.allclose(used.theta, masked.theta, rtol=1e-3), mode
+        assert masked.samples == len(samples)
+        if mode == "rls":
+            assert abs(masked.theta[0] / THETA[0] - 1) < 0.2, masked.theta
 
 
 def test_theta_clip_is_reported():

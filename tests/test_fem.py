@@ -26,8 +26,10 @@ def _bar(nx=6, L=0.06, a=0.01):
 
 def test_small_strain_sag_matches_scikit_fem_linear_elasticity():
     """Fixed-bottom box under gravity, strain ~1e-4: the sag matches a linear-elastic solution
-    assembled by scikit-fem on the same mesh (an independent FE code) to 1 %, and so does the
-    displacement field; the rest Hessian is scikit-fem's stiffness matrix."""
+    assembled by scikit-fem on the same mesh (an independent FE code), and so does the
+    displacement field; the rest Hessian is scikit-fem's stiffness matrix. Achieved: sag
+    -0.024 %, field 0.027 % of its largest value (the nonlinear model's second-order strain at
+    1e-4); bounds 0.1 %, so node masses or a modulus 0.3 % off fail."""
     skfem = pytest.importorskip("skfem")
     from skfem.models.elasticity import lame_parameters, linear_elasticity
 
@@ -49,9 +51,25 @@ def test_small_strain_sag_matches_scikit_fem_linear_elasticity():
     top = np.abs(mesh.node_rest[:, 2] - mesh.top_z) < 1e-9
     sag, sag_ref = -u[top, 2].mean(), -U[top, 2].mean()
     assert sag_ref > 1e-6
-    assert abs(sag / sag_ref - 1.0) < 0.01
-    assert np.abs(u - U).max() < 0.01 * np.abs(U).max()
+    assert abs(sag / sag_ref - 1.0) < 1e-3
+    assert np.abs(u - U).max() < 1e-3 * np.abs(U).max()
     assert abs(linear_stiffness(mod) - K).max() < 1e-10 * abs(K).max()
+
+
+@pytest.mark.parametrize("mirrored", [True, False])
+def test_node_masses_are_the_lumped_density(mirrored):
+    """The FEM model's node masses sum to density x the box's volume (closed form), and each is
+    a quarter of the density times the volumes of the tets it belongs to (computed here from the
+    vertices' determinants)."""
+    L, W, H, rho = 0.16, 0.08, 0.04, 600.0
+    mesh = box_mesh((L, W, H), 0.01, rho, "bottom", mirrored=mirrored)
+    mod = fem_from_mesh(mesh, 2.0e5, 0.3, 1.0)
+    assert mod.node_mass.sum() == pytest.approx(rho * L * W * H, rel=1e-12)
+    X = mesh.node_rest[mesh.tets]
+    vol = np.abs(np.linalg.det(X[:, 1:] - X[:, :1])) / 6.0
+    ref = np.zeros(mesh.n_nodes)
+    np.add.at(ref, mesh.tets.ravel(), np.repeat(rho * vol / 4.0, 4))
+    np.testing.assert_allclose(mod.node_mass, ref, rtol=1e-12)
 
 
 @pytest.mark.parametrize("s", [1.3, 0.6])

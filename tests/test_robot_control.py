@@ -75,12 +75,16 @@ def test_eq20_chained_with_eq22_against_projected_markers(rig):
 
 
 def test_free_space_tracking_converges(rig):
+    """From about 20 px off, the image error falls below 0.5 px within 2 s (achieved: 0.32 s)
+    and keeps falling: 0.012 px at 2 s and 0.0007 px from 3 s on (bounds 3x those)."""
     arm, cam = rig
     r = tr.run(arm, cam, duration=6.0)
     assert 12.0 < r["init_err"] < 30.0  # starts about 20 px off
     first = np.argmax(r["err"] < 0.5)
-    assert r["err"][first] < 0.5 and first * 1e-3 < 2.0
+    assert r["err"][first] < 0.5 and first * 1e-3 < 1.0
     assert r["err"][first:].max() < 0.5, "the error must stay below 0.5 px once there"
+    assert r["err"][2000:].max() < 0.036
+    assert r["err"][3000:].max() < 0.002
     # torques are clipped at the limits; the clip engages only in the first moments
     assert r["tau_max"] <= 1.0 + 1e-12
     assert np.flatnonzero(r["sat"]).max(initial=0) * 1e-3 < 0.2
@@ -88,26 +92,32 @@ def test_free_space_tracking_converges(rig):
 
 
 def test_constant_force_on_knife(rig):
+    """10 N along the cut: the paper's law (k_i = 0) settles 1.15 px off (achieved 1.146 px, the
+    stiffness lambda K1 gives against that force); the integral removes it, to 0.038 px
+    from 2 s and 0.003 px from 5 s (bounds 3x those)."""
     arm, cam = rig
     F = np.array([10.0, 0.0, 0.0])  # along the cut direction
     r = tr.run(arm, cam, duration=6.0, force=F)  # viscut's default gains (with k_i)
-    steady = r["err"][2000:]
-    assert steady.max() < 1.0, steady.max()
-    # the paper's law (no integral term) keeps a steady error that the integral removes
+    assert r["err"][2000:].max() < 0.12
+    assert r["err"][5000:].max() < 0.01
     rp = tr.run(arm, cam, duration=6.0, force=F, ki=0.0)
-    assert rp["err"][5000:].min() > 0.3
-    assert r["err"][5000:].max() < 0.25 * rp["err"][5000:].max()
+    steady = rp["err"][5000:]
+    assert 0.9 < steady.min() and steady.max() < 1.4, (steady.min(), steady.max())
 
 
-def test_30hz_vision_with_noise(rig, capsys):
+@pytest.mark.parametrize("seed", [3, 6])
+def test_30hz_vision_with_noise(rig, seed, capsys):
+    """30 Hz vision with 0.3 px marker noise between 1 kHz steps. Achieved over seeds 3-7:
+    steady image RMS 0.086-0.094 px and knife 3D RMS 0.31-0.46 mm; bounds 0.2 px and 1.2 mm
+    (about 2.5x the worst seed)."""
     arm, cam = rig
-    r = tr.run(arm, cam, duration=6.0, vision_hz=30.0, noise_px=0.3, seed=3)
+    r = tr.run(arm, cam, duration=6.0, vision_hz=30.0, noise_px=0.3, seed=seed)
     rms = np.sqrt(np.mean(r["rms"][2000:] ** 2))
     e3 = 1e3 * np.sqrt(np.mean(r["e3"][2000:] ** 2))
     with capsys.disabled():
-        print(f"\n30 Hz vision, 0.3 px noise: steady image RMS {rms:.3f} px, knife 3D RMS {e3:.2f} mm")
+        print(f"\n30 Hz vision, 0.3 px noise, seed {seed}: steady image RMS {rms:.3f} px, knife 3D RMS {e3:.2f} mm")
     assert rms <= 0.2
-    assert e3 < 20.0
+    assert e3 < 1.2
 
 
 def test_unreachable_and_non_finite_requests_stop_cleanly(rig):
@@ -292,3 +302,41 @@ def test_numba_controller_step_matches_the_numpy_reference(rig):
         assert np.isclose(oa.cond_DJ, ob.cond_DJ, rtol=1e-9)
         assert np.array_equal(a.int_err, b.int_err)
     assert a.damped_steps == b.damped_steps == 1
+
+
+@pytest.mark.parametrize("method", ["step", "step_ref"])
+def test_eq26_qdd_r_is_the_time_derivative_of_qd_r(rig, method):
+    """qdd_r (the analytic derivative of eq. 26) against central differences of qd_r along one
+    consistent trajectory: the joints follow q(t) = q0 + v t + a t^2 / 2, y and yd are the
+    markers' true projections and image velocities there, the desired image trajectory is a
+    quadratic in t, and the integral state grows at Delta_y. Every term of the derivative
+    (Z ydd_r, Zdot yd_r, Ddot J qd_r, D Jdot qd_r, the integral's k_i Delta_y) moves qd_r;
+    dropping any one of them fails this. Achieved: 3e-10 to 9e-10 of |qdd_r| over the four
+    states; the bound, 1e-8, leaves room for the differences' round-off at h = 1e-5 s."""
+    arm, cam = rig
+    rng = np.random.default_rng(21)
+    M = cam.M()
+    for _ in range(4):
+        q0, v, acc = _q(arm, rng), rng.normal(0, 0.4, 6), rng.normal(0, 2.0, 6)
+        y0 = project(M, arm.markers(q0))[0].ravel()
+        c0, c1, c2 = rng.normal(0, 3.0, 6), rng.normal(0, 30.0, 6), rng.normal(0, 40.0, 6)
+        I0 = rng.normal(0, 0.05, 6)
+        ctl = VisualTrackingController(arm, cam, ControllerGains(ki=20.0, ki_band=1e9), q0)
+
+        def at(t, dy0=None):
+            q, qd = q0 + v * t + 0.5 * acc * t * t, v + acc * t
+            kin = arm.kinematics(q, qd)
+            y = project(M, kin.X)[0].ravel()
+            yd = image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, qd)).ravel()
+            y_d = y0 + c0 + c1 * t + c2 * t * t
+            if dy0 is not None:  # the integral as it grows through t = 0
+                ctl.int_err[:] = I0 + dy0 * t
+            out = getattr(ctl, method)(q, qd, y, yd, y_d, c1 + 2 * c2 * t, 2 * c2, 0.0)
+            return out, y - y_d
+
+        _, dy0 = at(0.0)
+        mid, _ = at(0.0, dy0)
+        h = 1e-5
+        fd = (at(h, dy0)[0].qd_r - at(-h, dy0)[0].qd_r) / (2 * h)
+        assert not mid.damped
+        np.testing.assert_allclose(mid.qdd_r, fd, rtol=0, atol=1e-8 * np.abs(fd).max())
