@@ -4,6 +4,7 @@ online mode end to end (issue #13)."""
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 
 import numpy as np
@@ -262,20 +263,32 @@ def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     m = load(tmp_path / "r")
     assert m["status"] == "completed"
     assert m["calibration"]["initial_reprojection_px"] > 10.0  # the belief misses by tens of px
-    assert m["cut"]["depth_error_mm"]["rms"] <= 0.7 and m["cut"]["path_deviation_mm"]["rms"] <= 1.0
+    # achieved 0.11 / 0.17 mm, about what the lab belief's run does (the rough start costs nothing)
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.35 and m["cut"]["path_deviation_mm"]["rms"] <= 0.5
     # the recording holds raw frames and joints; viscut calibrate finds the true camera from it
     assert (rec / "frames.csv").is_file() and (rec / "frames" / "000000.png").is_file()
     r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
     assert r.returncode == 0, r.stderr
     assert "reprojection error" in r.stdout
-    frag = tomllib.loads((tmp_path / "calib.toml").read_text())
-    truth = default_scenario().camera
-    cam = frag["camera"]
+    text = (tmp_path / "calib.toml").read_text()
+    frag = tomllib.loads(text)
+    truth = default_scenario()
+    cam, tc = frag["camera"], truth.camera
     T_est = look_at(cam["position"], cam["look_at"], cam["up"])
-    T_true = look_at(truth.position, truth.look_at, truth.up)
+    T_true = look_at(tc.position, tc.look_at, tc.up)
     dp, dr = pose_error(T_est, T_true)
-    assert dp < 2e-3 and np.degrees(dr) < 0.2, (dp, np.degrees(dr))
-    assert abs(cam["fx"] / truth.fx - 1) < 0.005
+    mount, tm = frag["knife"]["mount"], truth.knife.mount
+    mp, mr = pose_error(make_T(rot_rpy(*mount["rpy"]), mount["xyz"]), make_T(rot_rpy(*tm.rpy), tm.xyz))
+    df = abs(cam["fx"] / tc.fx - 1)
+    # achieved: camera 0.22 mm / 0.0064 deg, focal 0.033 %, mount 0.029 mm / 0.0029 deg; bounds ~3x
+    assert dp < 0.75e-3 and np.degrees(dr) < 0.03, (dp, np.degrees(dr))
+    assert df < 0.0015 and cam["fy"] == cam["fx"]
+    assert abs(cam["cx"] - tc.cx) < 1.0 and abs(cam["cy"] - tc.cy) < 1.0
+    assert mp < 0.15e-3 and np.degrees(mr) < 0.015, (mp, np.degrees(mr))
+    # and within 3 of the standard deviations the file states
+    sd = dict(re.findall(r"(position|focal|knife mount) ([0-9.]+)", text))
+    assert dp * 1e3 < 3 * float(sd["position"]) and df * 100 < 3 * float(sd["focal"])
+    assert mp * 1e3 < 3 * float(sd["knife mount"])
     # the fragment merges over a scenario
     r = run_cli("scenario", "show", "--scenario", str(rec / "scenario.toml"), "--scenario", str(tmp_path / "calib.toml"))
     assert r.returncode == 0, r.stderr

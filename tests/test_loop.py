@@ -49,11 +49,13 @@ def test_short_run_meets_the_targets(short_run):
     d, r = short_run
     m = load(d / "a")
     print(json.dumps(m, indent=1))
+    # achieved over seeds 0-3: image 0.023-0.027 px, depth 0.097-0.132 mm, path 0.16-0.20 mm
+    # RMS, 40.6-40.7 mm cut; the bounds are 3x the worst seed
     assert m["status"] == "completed"
-    assert m["image_error_px"]["rms_last_2s"] <= 1.0
-    assert m["cut"]["depth_error_mm"]["rms"] <= 1.0
-    assert m["cut"]["path_deviation_mm"]["rms"] <= 1.0
-    assert m["cut"]["length_mm"] > 30.0  # the 40 mm path was cut
+    assert m["image_error_px"]["rms_last_2s"] <= 0.08
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.4
+    assert m["cut"]["path_deviation_mm"]["rms"] <= 0.6
+    assert 39.0 < m["cut"]["length_mm"] < 42.0  # the 40 mm path was cut, no more
     assert m["vision"]["identity_swaps"] == 0
     assert "realtime factor" in r.stdout and "metrics.json" in r.stdout  # the summary
 
@@ -131,13 +133,30 @@ def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
 
 
 def test_ablate_writes_six_rows(tmp_path):
-    # exact calibration: no calibration motion, so 1.6 s reach the cut
-    r = run_cli("ablate", "--out", str(tmp_path / "abl"), "--duration", "1.6", "--preset", "exact", *sets())
+    """The six variants on the short scenario, run to the end, with every belief exact (so
+    "calibration used as believed" and "exact calibration" are the same run). Each row is
+    its variant's metrics.json; every variant cuts; without the sag compensation the depth error
+    is many times the full method's (achieved 0.78 against 0.06 mm); the two estimators give
+    the same cut (both predict with the measured sag ratio; they differ only in theta_hat)."""
+    r = run_cli("ablate", "--out", str(tmp_path / "abl"), "--preset", "exact", *sets())
     assert r.returncode == 0, r.stderr
     j = json.loads((tmp_path / "abl" / "ablation.json").read_text())
-    assert [row["variant"] for row in j["rows"]] == ["full", "no_compensation", "known_parameters",
-                                                      "second_estimator", "calibration_given", "exact_calibration"]
+    rows = {row["variant"]: row for row in j["rows"]}
+    assert list(rows) == ["full", "no_compensation", "known_parameters", "second_estimator", "calibration_given",
+                          "exact_calibration"]
     assert [row["calibration_mode"] for row in j["rows"]] == ["online"] * 4 + ["given"] * 2
+    for name, row in rows.items():
+        m = load(tmp_path / "abl" / name)
+        assert row["status"] == m["status"] == "completed", name
+        assert row["depth_error_rms_mm"] == m["cut"]["depth_error_mm"]["rms"], name
+        assert row["path_deviation_rms_mm"] == m["cut"]["path_deviation_mm"]["rms"], name
+        assert m["cut"]["length_mm"] > 39.0, name  # every variant cut the 40 mm path
+    full = rows["full"]["depth_error_rms_mm"]
+    assert rows["no_compensation"]["depth_error_rms_mm"] > 4 * full
+    assert rows["full"]["depth_error_rms_mm"] < 0.2
+    assert rows["second_estimator"]["depth_error_rms_mm"] == full
+    assert rows["second_estimator"]["theta_final"] != rows["full"]["theta_final"]
+    assert rows["calibration_given"]["depth_error_rms_mm"] == rows["exact_calibration"]["depth_error_rms_mm"]
     md = (tmp_path / "abl" / "ablation.md").read_text()
     assert md.count("\n| ") == 7  # header + 6 rows
 

@@ -110,6 +110,12 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     assert all(r["status"] == "completed" and r["wall_time_s"] > 0 for r in rows)
     assert (out / "summary.md").read_text().count("| 20 |") == 1
     assert any((out / "plots").glob("*.png"))
+    # each row's metric columns are its point's metrics.json, read here by hand
+    for row in rows:
+        m = json.loads((out / "points" / row["id"] / "metrics.json").read_text())
+        assert row["cut.depth_error_mm.rms"] == m["cut"]["depth_error_mm"]["rms"]
+        assert row["image_error_px.rms"] == m["image_error_px"]["rms"]
+        assert row["object.springs_cut"] == float(m["object"]["springs_cut"]) and row["object.springs_cut"] > 0
     # the same scenario and seed run alone by `viscut run`: identical metrics (timing aside)
     sw = load_sweep(f)
     (tmp_path / "p1.toml").write_text((out / "points" / sw.points[1].id / "scenario.toml").read_text())
@@ -140,6 +146,40 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     rows = {r["object.stiffness"]: r for r in pq.read_table(out / "results.parquet").to_pylist()}
     assert rows[30.0]["status"] == "completed"
     assert (out / "points" / sw.points[0].id / "metrics.json").stat().st_mtime_ns == kept
+
+
+def test_summary_gives_the_median_and_worst_per_axis_value(tmp_path):
+    """summarise() on hand-made rows: per value of each axis, the median and the largest of each
+    metric over the completed points, the count of points that did not complete, and the list
+    of those points with their status."""
+    from viscut.sweep import load_sweep, summarise
+
+    sw = load_sweep(write(tmp_path, """
+        [[axis]]
+        key = "object.stiffness"
+        values = [20.0, 40.0]
+        [[axis]]
+        key = "noise.pixel_sigma"
+        values = [0.0, 0.5]
+        [metrics]
+        collect = ["cut.depth_error_mm.rms"]
+    """))
+    rows = []
+    vals = {(20.0, 0.0): 0.1, (20.0, 0.5): 0.3, (40.0, 0.0): 0.2, (40.0, 0.5): None}
+    for i, ((k, n), v) in enumerate(vals.items()):
+        rows.append({"id": f"p{i}", "object.stiffness": k, "noise.pixel_sigma": n, "seed": 0,
+                     "status": "completed" if v is not None else "failed: boom", "cut.depth_error_mm.rms": v})
+    rows.append({"id": "p4", "object.stiffness": 20.0, "noise.pixel_sigma": 0.5, "seed": 1, "status": "completed",
+                 "cut.depth_error_mm.rms": 0.5})
+    md = summarise(sw, rows)
+    assert "4 completed, 1 not" in md
+    # stiffness 20: 0.1, 0.3, 0.5 -> median 0.3, worst 0.5; stiffness 40: 0.2 only (one failed)
+    assert "| 20 | 3 | 0 | 0.3 / 0.5 |" in md
+    assert "| 40 | 2 | 1 | 0.2 / 0.2 |" in md
+    # noise 0: 0.1, 0.2 -> median 0.15; noise 0.5: 0.3, 0.5 (one failed) -> 0.4 / 0.5
+    assert "| 0 | 2 | 0 | 0.15 / 0.2 |" in md
+    assert "| 0.5 | 3 | 1 | 0.4 / 0.5 |" in md
+    assert "- `p3` (object.stiffness = 40.0, noise.pixel_sigma = 0.5, seed 0): failed: boom" in md
 
 
 def test_the_shipped_example_sweep_is_valid():
