@@ -11,9 +11,9 @@ from scipy.interpolate import CubicHermiteSpline
 from viscut.camera import Camera, intrinsic_matrix, project
 from viscut.deform import delta_sum, explicit_step, from_mesh
 from viscut.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
-from viscut.geometry import look_at
+from viscut.geometry import look_at, make_T
 from viscut.mesh import box_mesh
-from viscut.plan import CardinalSpline, PathPrediction, Phases, Planner, PosePlan, knife_pose
+from viscut.plan import CardinalSpline, PathPrediction, Phases, Planner, PosePlan, knife_pose, knife_poses
 
 THETA = np.array([0.03, 3.06e-6])
 
@@ -289,6 +289,21 @@ def test_knife_pose_orthonormal_depth_and_projection():
         assert np.allclose(T[:3, 2], an, atol=1e-12)
         assert abs((R - T[:3, 3]) @ an - 0.01) < 1e-9
         assert np.linalg.norm(np.cross(R - T[:3, 3], an)) < 1e-9
+        # s: the tangent's part orthogonal to a, normalised (in the plane of t and a, along t)
+        s_ref = tg - (tg @ an) * an
+        np.testing.assert_allclose(T[:3, 0], s_ref / np.linalg.norm(s_ref), atol=1e-12)
+        np.testing.assert_allclose(T[:3, 1], np.cross(an, T[:3, 0]), atol=1e-12)
+    # the closed form: a level surface and a path along x give the identity rotation
+    np.testing.assert_allclose(knife_pose([0.1, 0.2, 0.3], [2.0, 0, 0], [0, 0, 5.0], 0.004),
+                               make_T(np.eye(3), [0.1, 0.2, 0.296]), atol=1e-15)
+    # many at once, with a depth per point, equals one at a time
+    P, Tg, N = rng.normal(size=(6, 3)), rng.normal(size=(6, 3)), rng.normal(size=(6, 3)) * 0.2 + [0, 0, 1]
+    d = rng.uniform(0, 0.01, 6)
+    many = knife_poses(P, Tg, N, d)
+    for i in range(6):
+        np.testing.assert_allclose(many[i], knife_pose(P[i], Tg[i], N[i], d[i]), atol=1e-15)
+    with pytest.raises(ValueError, match="parallel"):
+        knife_pose([0, 0, 0], [0, 0, 2.0], [0, 0, 1.0], 0.0)
     # eq. (13)-(15): the planner's projected markers equal the camera's projection
     cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
                  640, 480)
@@ -347,6 +362,51 @@ def test_tabulated_plan_matches_direct_evaluation():
         a, b = pl(t), pl.plan(t)
         for x, y in zip(a, b):
             assert np.allclose(x, y, rtol=1e-10, atol=1e-9)
+
+
+def test_collapse_drops_finished_blends_and_keeps_the_plan():
+    """ImagePlan.collapse at t: finished blends (outer and nested) are dropped, unfinished
+    ones kept, and the plan's values from t on are unchanged."""
+    from viscut.plan.trajectory import ImagePlan, _Blend
+
+    cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
+    pl = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.1)
+    rng = np.random.default_rng(4)
+    for t in (0.0, 1.2, 1.25, 1.4):
+        pl.replan(t, PathPrediction(sig, pts + rng.normal(0, 0.002, pts.shape), nrm))
+
+    def depth(p):
+        n = 0
+        while isinstance(p, _Blend):
+            n, p = n + 1, p.old
+        return n
+
+    assert depth(pl.plan) == 3
+    ts = np.linspace(1.42, 2.5, 40)
+    ref = [pl.plan(t) for t in ts]
+    pl.collapse(1.42)  # the 1.2 and 1.25 blends have ended; the 1.4 one runs to 1.5
+    assert isinstance(pl.plan, _Blend) and depth(pl.plan) == 1
+    for t, r in zip(ts, ref):
+        for x, y in zip(pl.plan(t), r):
+            np.testing.assert_array_equal(x, y)
+    pl.collapse(1.5)
+    assert isinstance(pl.plan, ImagePlan)
+    for t, r in zip(ts[ts >= 1.5], [r for t, r in zip(ts, ref) if t >= 1.5]):
+        for x, y in zip(pl.plan(t), r):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_chord_parameter_is_the_cumulative_segment_length():
+    """Closed forms: a 3-4-5 polyline, and a finely sampled circle's chord sum approaching its
+    arc length (2 n sin(pi / (2 n)) of pi for n chords of a half circle)."""
+    from viscut.plan.spline import chord_parameter
+
+    np.testing.assert_allclose(chord_parameter([[0, 0], [3, 4], [3, 10], [0, 6]]), [0, 5, 11, 16], atol=1e-15)
+    n = 200
+    a = np.linspace(0, np.pi, n + 1)
+    c = chord_parameter(np.column_stack([np.cos(a), np.sin(a), np.zeros(n + 1)]))
+    assert c[-1] == pytest.approx(2 * n * np.sin(np.pi / (2 * n)), rel=1e-12)
+    np.testing.assert_allclose(c, a * c[-1] / np.pi, rtol=1e-12)  # equal chords: linear in the angle
 
 
 def test_vectorised_pose_plan_matches_its_definition():

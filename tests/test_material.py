@@ -240,7 +240,9 @@ def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
     12 %); the top surface within 0.1 mm of the truth on the spring plant (measured 0.05 mm),
     0.35 mm on the FEM plant (0.09, 0.27 mm: the spring model's sag, scaled to the touches at
     the path's ends, is not quite the FEM's shape between them). The spring plant's 2x-stiff
-    case is :func:`test_misjudged_material_believed_fails_a_bound_the_estimated_meets`."""
+    case is :func:`test_misjudged_material_believed_fails_a_bound_the_estimated_meets`.
+    The cut closes the loop on either plant: on the FEM sponge it achieved 0.22 / 0.22 mm and
+    0.34 / 0.20 mm depth / path RMS (0.36 / 0.22 mm at seed 1); bounds 0.75 / 0.6 mm."""
     extra = [f"calibration.stiffness={prior}", "calibration.density=0.0"]
     args = ["--scenario", "examples/scenarios/fem_sponge.toml"] if plant == "fem" else []
     r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", *args, *sets(extra),
@@ -253,3 +255,6 @@ def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
     assert a["note"].startswith("sag ratio measured")
     assert abs(a["surface_height_error_mm"]) < (0.1 if plant == "springs" else 0.35)
     assert abs(a["ratio_error_pct"]) < 15.0
+    cut = m["cut"]
+    assert cut["depth_error_mm"]["rms"] < 0.75 and cut["path_deviation_mm"]["rms"] < 0.6, cut
+    assert 39.0 < cut["length_mm"] < 42.0

@@ -340,3 +340,80 @@ def test_eq26_qdd_r_is_the_time_derivative_of_qd_r(rig, method):
         fd = (at(h, dy0)[0].qd_r - at(-h, dy0)[0].qd_r) / (2 * h)
         assert not mid.damped
         np.testing.assert_allclose(mid.qdd_r, fd, rtol=0, atol=1e-8 * np.abs(fd).max())
+
+
+def test_observer_offset_filter_follows_its_closed_form(rig):
+    """MarkerObserver.measure in predict mode: the first frame sets each marker's offset to
+    measured - predicted; later frames move it by the gain 1 - exp(-dt / offset_tau), so a step
+    of the true offset is followed as 1 - (1 - g)^n; a marker missing from a frame keeps its
+    offset; offset_tau = 0 takes the latest frame; white pixel noise is cut to the EMA's
+    stationary sd sigma sqrt(g / (2 - g)) (checked against 4000 frames, within 10 %)."""
+    arm, cam = rig
+    rng = np.random.default_rng(31)
+    q = _q(arm, rng)
+    y0 = project(cam.M(), arm.markers(q))[0]
+    c, d = rng.normal(0, 4.0, (3, 2)), rng.normal(0, 2.0, (3, 2))
+    obs = MarkerObserver(arm, cam, offset_tau=0.15)
+    assert not obs.has_offset
+    obs.measure(0.0, q, y0 + c, np.ones(3, bool))
+    np.testing.assert_allclose(obs.offset, c, atol=1e-9)
+    assert obs.has_offset
+    dt = 1 / 30
+    g = 1 - np.exp(-dt / 0.15)
+    vis = np.array([True, False, True])
+    for n in range(1, 11):
+        obs.measure(n * dt, q, y0 + c + d, vis)
+        np.testing.assert_allclose(obs.offset[vis], (c + d * (1 - (1 - g) ** n))[vis], atol=1e-9)
+        np.testing.assert_allclose(obs.offset[1], c[1], atol=1e-9)  # missing: unchanged
+    # the estimate is the prediction plus the offset
+    y, yd = obs.estimate(q, np.zeros(6))
+    np.testing.assert_allclose(y, (y0 + obs.offset).ravel(), atol=1e-9)
+    np.testing.assert_allclose(yd, 0.0, atol=1e-9)
+    # a new calibration restarts the offsets from the next frame
+    obs.set_model(arm, cam)
+    assert not obs.has_offset and np.all(obs.offset == 0)
+    obs.measure(1.0, q, y0 - c, np.ones(3, bool))
+    np.testing.assert_allclose(obs.offset, -c, atol=1e-9)
+    # tau = 0: no filter
+    raw = MarkerObserver(arm, cam, offset_tau=0.0)
+    for n in range(3):
+        raw.measure(n * dt, q, y0 + n * d, np.ones(3, bool))
+    np.testing.assert_allclose(raw.offset, 2 * d, atol=1e-9)
+    # white noise: the EMA's stationary sd
+    noisy = MarkerObserver(arm, cam, offset_tau=0.15)
+    sigma = 0.5
+    off = []
+    for n in range(4000):
+        noisy.measure(n * dt, q, y0 + rng.normal(0, sigma, (3, 2)), np.ones(3, bool))
+        off.append(noisy.offset.copy())
+    sd = np.std(np.array(off[100:]))
+    assert abs(sd / (sigma * np.sqrt(g / (2 - g))) - 1) < 0.1, sd
+    with pytest.raises(ValueError, match="offset_tau"):
+        MarkerObserver(arm, cam, offset_tau=-1.0)
+    with pytest.raises(ValueError, match="mode"):
+        MarkerObserver(arm, cam, mode="kalman")
+
+
+def test_observer_hold_mode_holds_and_differences(rig):
+    """Hold mode: before any frame, the encoders' prediction; then the last measurement, a
+    missing marker keeping its last value; the velocity is the finite difference of frames,
+    halved toward each new one: a constant image velocity v is reached as v (1 - 0.5^n)."""
+    arm, cam = rig
+    rng = np.random.default_rng(32)
+    q = _q(arm, rng)
+    obs = MarkerObserver(arm, cam, mode="hold")
+    y, _ = obs.estimate(q, np.zeros(6))
+    np.testing.assert_allclose(y, project(cam.M(), arm.markers(q))[0].ravel(), atol=1e-9)
+    y0, v = rng.normal(300, 50, (3, 2)), rng.normal(0, 30.0, (3, 2))
+    dt = 1 / 30
+    obs.measure(0.0, q, y0, np.ones(3, bool))
+    for n in range(1, 8):
+        obs.measure(n * dt, q, y0 + v * n * dt, np.ones(3, bool))
+        y, yd = obs.estimate(q, np.zeros(6))
+        np.testing.assert_allclose(y, (y0 + v * n * dt).ravel(), atol=1e-9)
+        np.testing.assert_allclose(yd, (v * (1 - 0.5**n)).ravel(), atol=1e-9)
+    last = y.reshape(3, 2).copy()
+    obs.measure(8 * dt, q, np.full((3, 2), 1e4), np.array([False, True, False]))
+    y, _ = obs.estimate(q, np.zeros(6))
+    np.testing.assert_allclose(y.reshape(3, 2)[[0, 2]], last[[0, 2]], atol=1e-12)
+    assert np.all(y.reshape(3, 2)[1] == 1e4)
