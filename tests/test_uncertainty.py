@@ -1,0 +1,116 @@
+"""Standard deviations the estimators state, against the scatter of their estimates.
+
+Each test repeats an estimate over many noisy trials with the truth known, and compares the
+covariance the estimator reports with the sample covariance of its errors, two-sided: a
+stated sd more than 1.6x or less than 0.6x the scatter fails. With 30-40 trials the sample sd
+itself scatters by about 12 %, so the factor leaves room for that and no more. The image noise
+is given at the nominal 0.3 px and at twice that (the estimators scale by the residual).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from viscut.calib import _T_rvec, calibrate_camera_arm, estimate_object_pose
+from viscut.camera import Camera, intrinsic_matrix, project
+from viscut.estimate import equilibrium_ratio
+from viscut.geometry import inv_T, look_at, make_T, rot_rpy, transform_points
+
+K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
+LO, HI = 0.6, 1.6
+
+
+def _ratio(stated, scatter):
+    r = np.asarray(stated, float) / np.asarray(scatter, float)
+    print("stated / scatter", np.round(r, 2))
+    assert np.all((LO < r) & (r < HI)), r
+    return r
+
+
+@pytest.mark.parametrize("noise", [0.3, 0.6])
+def test_pnp_covariance_matches_the_scatter(noise):
+    """estimate_object_pose's covariance over (rotation vector, translation) against 40 trials of
+    the 7 feature markers seen from the default camera: each parameter's sd, and the mean
+    squared Mahalanobis distance (6 for a right covariance; 40 trials put it in 4-8)."""
+    rng = np.random.default_rng(40)
+    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
+    T = inv_T(T_wc) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
+    x = np.linspace(-0.06, 0.06, 7)
+    P = np.column_stack([x, np.where(np.arange(7) % 2 == 0, 0.02, -0.02), np.full(7, 0.04)])
+    uv = project(K @ T[:3], P)[0]
+    p_true = np.concatenate(_T_rvec(T))
+    errs, covs = [], []
+    for _ in range(40):
+        est = estimate_object_pose(K, P, uv + rng.normal(0, noise, uv.shape), T_guess=T, noise_px=0.3)
+        errs.append(np.concatenate(_T_rvec(est.T_cam_obj)) - p_true)
+        covs.append(est.cov)
+    errs, C = np.array(errs), np.mean(covs, axis=0)
+    _ratio(np.sqrt(np.diag(C)), errs.std(axis=0))
+    # against the mean covariance: each trial's own scales by its residual over 8 degrees of
+    # freedom, which alone would inflate the distance by 8 / 6
+    d2 = np.mean([e @ np.linalg.solve(C, e) for e in errs])
+    assert 4.0 < d2 < 8.0, d2
+
+
+def _flange_poses(rng, n=24):
+    """Knife poses over a 20 cm box in front of the default camera, the knife pointing down and
+    turned by up to 0.35 rad about each axis (a calibration motion's spread)."""
+    T = []
+    for _ in range(n):
+        R = rot_rpy(np.pi, 0.0, 0.0) @ rot_rpy(*rng.uniform(-0.35, 0.35, 3))
+        T.append(make_T(R, [0.45, 0.0, 0.12] + rng.uniform(-0.1, 0.1, 3) * [1.0, 0.5, 0.5]))
+    return np.array(T)
+
+
+@pytest.mark.parametrize("noise", [0.3, 0.6])
+def test_camera_and_mount_sd_match_the_scatter(noise):
+    """calibrate_camera_arm's stated sd (camera centre along its weakest direction, rotation,
+    focal length, knife mount position) against 30 trials of 24 noisy frames of the three knife
+    markers, started from a believed camera and mount a few mm and tenths of a degree off."""
+    rng = np.random.default_rng(41)
+    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
+    T_fk = make_T(rot_rpy(np.pi, 0.0, 0.0), [0.03, 0.0, 0.16])
+    Xk = np.array([[0.02, 0.0, 0.09], [-0.1, 0.0, 0.09], [-0.04, -0.05, 0.14]])
+    c_true = T_wc[:3, 3]
+    stated, dc, df, dm = [], [], [], []
+    for _ in range(30):
+        Tf = _flange_poses(rng)
+        X = np.stack([transform_points(Tf[i] @ T_fk, Xk) for i in range(len(Tf))])
+        uv = project(K @ inv_T(T_wc)[:3], X.reshape(-1, 3))[0].reshape(len(Tf), 3, 2)
+        uv = uv + rng.normal(0, noise, uv.shape)
+        K0 = intrinsic_matrix(606.0, 606.0, 322.0, 237.0)
+        T_fk0 = T_fk @ make_T(rot_rpy(0.004, -0.003, 0.002), [0.002, -0.001, 0.002])
+        est = calibrate_camera_arm(Tf, Xk, uv, K0, T_fk0, (640, 480), noise_px=0.3)
+        stated.append([est.sd["position"], est.sd["focal"], est.sd["mount_position"]])
+        dc.append(est.T_world_cam[:3, 3] - c_true)
+        df.append(est.K[0, 0] / 600.0 - 1.0)
+        dm.append(est.T_flange_knife[:3, 3] - T_fk[:3, 3])
+
+    def weakest(e):  # the scatter's sd along its largest principal direction
+        return np.sqrt(np.linalg.eigvalsh(np.cov(np.array(e).T)).max())
+
+    s = np.mean(stated, axis=0)
+    _ratio(s, [weakest(dc), np.std(df), weakest(dm)])
+
+
+@pytest.mark.parametrize("noise", [0.3, 0.6])
+def test_equilibrium_ratio_sd_matches_the_scatter(noise):
+    """equilibrium_ratio's standard error against 40 trials of 10 frames of markers that sag by
+    exactly r U (the model's own shape, so the residual is the image noise alone)."""
+    rng = np.random.default_rng(42)
+    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
+    M = K @ (inv_T(T_wc) @ make_T(np.eye(3), [0.45, 0.0, 0.0]))[:3]
+    x = np.linspace(-0.06, 0.06, 9)
+    P0 = np.column_stack([x, np.where(np.arange(9) % 2 == 0, 0.02, -0.02), np.full(9, 0.04)])
+    U = np.column_stack([0.01 * x, 0.05 * P0[:, 1], -(1.0 - (x / 0.08) ** 2)]) * 80.0  # m per s^2 of ratio
+    r_true = 1.1e-5
+    uv = project(M, P0 + r_true * U)[0]
+    est, sds = [], []
+    for _ in range(40):
+        p = uv[None] + rng.normal(0, noise, (10, *uv.shape))
+        r, sd = equilibrium_ratio(M, p, P0, U)
+        est.append(r)
+        sds.append(sd)
+    assert abs(np.mean(est) / r_true - 1) < 3 * np.std(est) / np.sqrt(40) / r_true  # unbiased
+    _ratio(np.mean(sds), np.std(est))
