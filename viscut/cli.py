@@ -467,7 +467,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         raise
     except RunFailed as exc:
-        print(f"run failed: {exc}", file=sys.stderr)
+        msg = str(exc)
+        if msg.startswith("stopped: "):  # a stop is not a failure, and the console says which
+            print(f"run stopped: {msg[len('stopped: '):]}", file=sys.stderr)
+        else:
+            print(f"run failed: {msg}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

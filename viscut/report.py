@@ -73,6 +73,47 @@ def _num(v: float) -> float | None:
     return None if not np.isfinite(v) else float(v)
 
 
+def run_extent(rec, cut_length_mm: float) -> dict[str, Any]:
+    """How far the run went: the last phase reached, when it ended against its schedule's end,
+    when the cut was due (the controller's schedule, after any calibration motion and touches),
+    and ``cut_short``: None for a whole run, else ``"duration"`` (``--duration``),
+    ``"interrupted"`` (Ctrl-C), ``"stopped"`` (a safe stop or a refused calibration) or
+    ``"failed"``."""
+    ph = rec.phases
+    ended = float(rec.sim_time)
+    planned = float(ph.t_end) if ph is not None else None
+    status = rec.status
+    if status == "completed":
+        whole = planned is None or ended >= planned - 0.5 / rec.world.scenario.rates.physics_hz
+        short = None if whole else "duration"
+    elif status == "stopped: interrupted":
+        short = "interrupted"
+    else:
+        short = "stopped" if status.startswith("stopped") else "failed"
+    return {"phase_reached": rec.phase[-1] if rec.phase else "calibrate", "ended_s": ended,
+            "planned_end_s": planned, "cut_start_s": float(ph.t_plunge) if ph is not None else None,
+            "cut_end_s": float(ph.t_cut) if ph is not None else None, "cut_short": short,
+            "duration_s": rec.duration, "cut_made": bool(cut_length_mm > 0.0)}
+
+
+def run_note(m: dict[str, Any]) -> str | None:
+    """One sentence for a run cut short (None for a whole run): where it ended, and where the
+    cut was due when the run ended before the cut was over."""
+    r = m.get("run") or {}
+    why = r.get("cut_short")
+    if why is None:
+        return None
+    how = {"duration": f"by --duration {r['duration_s']:g} s" if r.get("duration_s") is not None else "early",
+           "interrupted": "by an interrupt", "stopped": "by a stop", "failed": "by a failure"}[why]
+    text = f"cut short {how} at {r['ended_s']:.2f} s, in the {r['phase_reached']} phase"
+    if r.get("cut_start_s") is not None and r["phase_reached"] in ("calibrate", "approach", "plunge"):
+        text += f": no cut (the cut was due at {r['cut_start_s']:.2f} s"
+        text += f"; the whole run is {r['planned_end_s']:.2f} s)" if r.get("planned_end_s") else ")"
+    elif r["phase_reached"] == "cut":
+        text += f": the cut was not finished (it was due to end at {r['cut_end_s']:.2f} s)"
+    return text
+
+
 def metrics(rec) -> dict[str, Any]:
     """The metrics.json dictionary of a :class:`~viscut.sim.loop.RunRecord`."""
     s = rec.world.scenario
@@ -100,6 +141,7 @@ def metrics(rec) -> dict[str, Any]:
     kv = np.asarray(rec.knife_vis)
     m = {
         "status": rec.status,
+        "run": run_extent(rec, length),
         "seed": s.seed,
         "scenario_sha256": scenario_sha256(s),
         "image_error_px": {"rms": _num(_rms(e)), "rms_last_2s": _num(_rms(e[last])),
@@ -388,6 +430,7 @@ def summary_table(m: dict[str, Any]) -> str:
         return "n/a" if v is None else f"{v:.{nd}f}"
     rows = [
         ("status", m["status"]),
+        ("run", run_note(m) or "whole run"),
         ("image error rms, last 2 s (px)", f(m["image_error_px"]["rms_last_2s"])),
         ("cut depth error rms / max (mm)", f"{f(m['cut']['depth_error_mm']['rms'])} / {f(m['cut']['depth_error_mm']['max'])}"),
         ("path deviation rms / max (mm)", f"{f(m['cut']['path_deviation_mm']['rms'])} / {f(m['cut']['path_deviation_mm']['max'])}"),

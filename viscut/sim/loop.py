@@ -14,8 +14,11 @@ metrics need from the plant's truth is recorded by the loop, never given to the 
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import signal
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -95,6 +98,7 @@ class RunRecord:
     control_step_s: list = field(default_factory=list)  # wall time of each controller step
     frame_wait_s: float = 0.0  # wall s the loop waited for the frame-path worker's results
     frame_path: str = "inline"  # where the frames were rendered and processed (``simulate``)
+    duration: float | None = None  # the run was asked to stop after this many seconds (``--duration``)
 
 
 def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
@@ -117,11 +121,51 @@ def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidde
     return SceneView(pts, w.mesh.surf_tris, fc, fn, s.object.markers.radius, blade, km, s.knife.marker_radius)
 
 
-def _progress(t: float, T: float, wall: float) -> None:
+def _progress(t: float, T: float, wall: float, phase: str) -> None:
     n = 30
     k = int(n * min(t / T, 1.0))
-    sys.stderr.write(f"\r  [{'#' * k}{'.' * (n - k)}] {t:5.2f}/{T:.2f} s sim, {wall:5.1f} s wall")
+    sys.stderr.write(f"\r  [{'#' * k}{'.' * (n - k)}] {t:5.2f}/{T:.2f} s sim, {wall:5.1f} s wall, {phase:<9}")
     sys.stderr.flush()
+
+
+class _Interrupt:
+    """Ctrl-C during a run, taken at a step's boundary: the first SIGINT only sets
+    :attr:`requested`, which the loop checks at every physics step, so that an interrupt never
+    lands inside a numba kernel (which would turn it into a SystemError) or half-way through a
+    step. A second SIGINT raises KeyboardInterrupt at once. Outside the main thread (a sweep's
+    worker) signals cannot be caught, and the handler is not installed."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    @contextlib.contextmanager
+    def installed(self):
+        old = None
+        if threading.current_thread() is threading.main_thread():
+            old = signal.signal(signal.SIGINT, self._handle)
+        try:
+            yield self
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
+
+
+def _chain_has(e: BaseException, kind: type) -> bool:
+    """Whether ``e`` or an exception in its cause/context chain is a ``kind`` (numba re-raises
+    a KeyboardInterrupt that arrived inside a kernel as a SystemError with it as context)."""
+    seen = set()
+    x: BaseException | None = e
+    while x is not None and id(x) not in seen:
+        if isinstance(x, kind):
+            return True
+        seen.add(id(x))
+        x = x.__cause__ or x.__context__
+    return False
 
 
 def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None,
@@ -148,7 +192,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         plant_obj = make_plant_object(w, rng)
     except Exception as e:  # nothing recorded yet: one line, exit 1
         raise RunFailed(f"setting up the plant's object: {type(e).__name__}: {one_line(e)}") from e
-    rec = RunRecord(w)
+    rec = RunRecord(w, duration=duration)
     r = s.rates
     dt = 1.0 / r.physics_hz
     n_ctl = max(int(round(r.physics_hz / r.control_hz)), 1)
@@ -191,134 +235,141 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     gc.collect()
     gc.freeze()
     wall0 = time.perf_counter()
-    try:
-        plant_obj.settle(None, 0.0)
-        rec.feat_rest_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
-        # the run's wall time (``wall_time``, the realtime factor) starts after the setup: the
-        # world, the controller, the collection above and the plant's object settled under
-        # gravity (issue #14: the collection and the settling were 70-100 ms of a 4.5 s run)
-        wall0 = time.perf_counter()
-        while k < int(round(t_end() / dt)):
-            t = k * dt
-            phase = ctrl.phase(t)
-            if k % n_obj == 0:
-                T_wk = w.arm.knife_pose(sim.q)
-                T_ok = T_ow @ T_wk
-                c0 = cpu()
-                rep = plant_obj.settle(T_ok, t)
-                rec.cpu["plant_object"] += cpu() - c0
-                if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
-                    rec.solve_iters.append(rep.result.iterations)
-                    rec.solve_unconverged += int(not rep.result.converged)
-                rec.springs_cut += rep.cut
-                f_w = R_wo @ rep.contact.force
-                m_w = R_wo @ rep.contact.torque
-                # no wrench (the knife away): the arm's step skips it (4 of its 10 us)
-                wrench = (f_w, m_w) if (f_w.any() or m_w.any()) else (None, None)
-                rec.t_obj.append(t)
-                rec.force.append(f_w.copy())
-                if phase == "cut":
+    stop = _Interrupt()
+    with stop.installed():
+        try:
+            plant_obj.settle(None, 0.0)
+            rec.feat_rest_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
+            # the run's wall time (``wall_time``, the realtime factor) starts after the setup: the
+            # world, the controller, the collection above and the plant's object settled under
+            # gravity (issue #14: the collection and the settling were 70-100 ms of a 4.5 s run)
+            wall0 = time.perf_counter()
+            while k < int(round(t_end() / dt)):
+                if stop.requested:  # Ctrl-C, taken here between two steps
+                    raise KeyboardInterrupt
+                t = k * dt
+                phase = ctrl.phase(t)
+                if k % n_obj == 0:
+                    T_wk = w.arm.knife_pose(sim.q)
+                    T_ok = T_ow @ T_wk
                     c0 = cpu()
-                    cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy, plant_obj.intact_tets())
-                    rec.cpu["measure"] += cpu() - c0
-                    rec.cut_t.append(t)
-                    rec.cut_depth.append(cs.depth)
-                    rec.cut_dev.append(cs.deviation)
-                    rec.cut_s.append(cs.arclength)
-                    rec.cut_material.append(cs.material)
-            q_enc = sim.q + (rng.normal(0.0, nz.encoder_sigma, sim.q.shape) if nz.encoder_sigma > 0 else 0.0)
-            qd_enc = sim.qd.copy()
-            if k % n_vis == 0:
-                hidden = rng.random(len(w.feat_rest)) < nz.dropout if nz.dropout > 0 else None
-                khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
-                T_wk = w.arm.knife_pose(sim.q)
+                    rep = plant_obj.settle(T_ok, t)
+                    rec.cpu["plant_object"] += cpu() - c0
+                    if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
+                        rec.solve_iters.append(rep.result.iterations)
+                        rec.solve_unconverged += int(not rep.result.converged)
+                    rec.springs_cut += rep.cut
+                    f_w = R_wo @ rep.contact.force
+                    m_w = R_wo @ rep.contact.torque
+                    # no wrench (the knife away): the arm's step skips it (4 of its 10 us)
+                    wrench = (f_w, m_w) if (f_w.any() or m_w.any()) else (None, None)
+                    rec.t_obj.append(t)
+                    rec.force.append(f_w.copy())
+                    if phase == "cut":
+                        c0 = cpu()
+                        cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy, plant_obj.intact_tets())
+                        rec.cpu["measure"] += cpu() - c0
+                        rec.cut_t.append(t)
+                        rec.cut_depth.append(cs.depth)
+                        rec.cut_dev.append(cs.deviation)
+                        rec.cut_s.append(cs.arclength)
+                        rec.cut_material.append(cs.material)
+                q_enc = sim.q + (rng.normal(0.0, nz.encoder_sigma, sim.q.shape) if nz.encoder_sigma > 0 else 0.0)
+                qd_enc = sim.qd.copy()
+                if k % n_vis == 0:
+                    hidden = rng.random(len(w.feat_rest)) < nz.dropout if nz.dropout > 0 else None
+                    khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
+                    T_wk = w.arm.knife_pose(sim.q)
+                    c0 = cpu()
+                    fj = kj = None
+                    if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
+                        n_shown = len(w.feat_rest) - (int(hidden.sum()) if hidden is not None else 0)
+                        fj = rng.normal(0.0, nz.pixel_sigma, (n_shown, 2))
+                        kj = rng.normal(0.0, nz.pixel_sigma, (3, 2))
+                    if bank is None and nz.image_sigma > 0:
+                        bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
+                    offset = bank.draw_offset(rng) if bank is not None else None
+                    # the scene (``frame_view``) is built and rendered now (inline) or from now on in
+                    # the worker, with the frame's work
+                    overlay = frame_sink is not None and keep_frames > 0 and captured % keep_frames == 0
+                    scene = (plant_obj.node_pos, T_wk, hidden, khidden, fj, kj)
+                    # the wrist force-torque sensor at capture: the object's force on the blade and
+                    # its torque about the cutting point X_R (world axes), noisy (the torque as if the
+                    # force's noise acted 2 cm away)
+                    f_enc = np.concatenate([f_w, m_w])
+                    if nz.force_sigma > 0:
+                        f_enc = f_enc + rng_force.normal(0.0, nz.force_sigma, 6) * np.repeat([1.0, TORQUE_ARM], 3)
+                    img = frames.capture(t, (k + n_lat) * dt, scene, bank, offset, q_enc.copy(), qd_enc, overlay, f_enc)
+                    rec.cpu["plant_render"] += cpu() - c0
+                    captured += 1
+                    if record_sink is not None:
+                        record_sink(t, img, q_enc)
+                    # truth at capture for the records (never given to the controller)
+                    feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
+                    ytrue_k = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
+                    ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
+                    # the frame reaches the controller vision_latency after capture, with its
+                    # capture time and the encoders at capture
+                    pending.append((k + n_lat, t, feat_true, ytrue_k, ytrue_f))
+                while pending and pending[0][0] <= k:
+                    _, t_c, feat_true, ytrue_k, ytrue_f = pending.popleft()
+                    fr = frames.deliver()
+                    rep_f = fr.report
+                    rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
+                    rec.cpu["controller_frame"] += fr.cpu_frame
+                    rec.frame_wait_s += fr.wait
+                    T_end = t_end()
+                    rec.t_vis.append(t_c)
+                    rec.theta.append(ctrl.est.theta.copy())
+                    rec.excitation.append(ctrl.est.excitation)
+                    rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
+                    pb = ctrl.probe
+                    rec.feat_touching.append(pb is not None and pb.t0 <= t_c <= pb.motion_end)
+                    rec.feat_true_disp.append(feat_true - w.feat_rest)
+                    rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
+                    rec.feat_vis.append(rep_f.feat_vis.copy())
+                    rec.knife_vis.append(rep_f.knife_vis.copy())
+                    rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
+                    rec.ratio.append(ctrl.ratio)
+                    if fr.overlay is not None:
+                        frame_sink(t_c, fr.image, fr.overlay[0], rep_f.knife_uv, rep_f.feat_uv, fr.overlay[1])
+                if k % n_ctl == 0:
+                    c0, w0 = cpu(), time.perf_counter()
+                    out, y_d = ctrl.control(t, q_enc, qd_enc)
+                    rec.control_step_s.append(time.perf_counter() - w0)
+                    rec.cpu["controller_control"] += cpu() - c0
+                    tau = out.tau
+                    rec.t.append(t)
+                    rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
+                    rec.q.append(sim.q.copy())  # y from these after the run (true_knife_image)
+                    rec.y_d.append(y_d.copy())
+                    rec.tau_sat.append(out.saturated)
+                if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
+                    rec.status = f"stopped: {ctrl.stop_reason}"
+                    break
                 c0 = cpu()
-                fj = kj = None
-                if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
-                    n_shown = len(w.feat_rest) - (int(hidden.sum()) if hidden is not None else 0)
-                    fj = rng.normal(0.0, nz.pixel_sigma, (n_shown, 2))
-                    kj = rng.normal(0.0, nz.pixel_sigma, (3, 2))
-                if bank is None and nz.image_sigma > 0:
-                    bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
-                offset = bank.draw_offset(rng) if bank is not None else None
-                # the scene (``frame_view``) is built and rendered now (inline) or from now on in
-                # the worker, with the frame's work
-                overlay = frame_sink is not None and keep_frames > 0 and captured % keep_frames == 0
-                scene = (plant_obj.node_pos, T_wk, hidden, khidden, fj, kj)
-                # the wrist force-torque sensor at capture: the object's force on the blade and
-                # its torque about the cutting point X_R (world axes), noisy (the torque as if the
-                # force's noise acted 2 cm away)
-                f_enc = np.concatenate([f_w, m_w])
-                if nz.force_sigma > 0:
-                    f_enc = f_enc + rng_force.normal(0.0, nz.force_sigma, 6) * np.repeat([1.0, TORQUE_ARM], 3)
-                img = frames.capture(t, (k + n_lat) * dt, scene, bank, offset, q_enc.copy(), qd_enc, overlay, f_enc)
-                rec.cpu["plant_render"] += cpu() - c0
-                captured += 1
-                if record_sink is not None:
-                    record_sink(t, img, q_enc)
-                # truth at capture for the records (never given to the controller)
-                feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
-                ytrue_k = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
-                ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
-                # the frame reaches the controller vision_latency after capture, with its
-                # capture time and the encoders at capture
-                pending.append((k + n_lat, t, feat_true, ytrue_k, ytrue_f))
-            while pending and pending[0][0] <= k:
-                _, t_c, feat_true, ytrue_k, ytrue_f = pending.popleft()
-                fr = frames.deliver()
-                rep_f = fr.report
-                rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
-                rec.cpu["controller_frame"] += fr.cpu_frame
-                rec.frame_wait_s += fr.wait
-                T_end = t_end()
-                rec.t_vis.append(t_c)
-                rec.theta.append(ctrl.est.theta.copy())
-                rec.excitation.append(ctrl.est.excitation)
-                rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
-                pb = ctrl.probe
-                rec.feat_touching.append(pb is not None and pb.t0 <= t_c <= pb.motion_end)
-                rec.feat_true_disp.append(feat_true - w.feat_rest)
-                rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
-                rec.feat_vis.append(rep_f.feat_vis.copy())
-                rec.knife_vis.append(rep_f.knife_vis.copy())
-                rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
-                rec.ratio.append(ctrl.ratio)
-                if fr.overlay is not None:
-                    frame_sink(t_c, fr.image, fr.overlay[0], rep_f.knife_uv, rep_f.feat_uv, fr.overlay[1])
-            if k % n_ctl == 0:
-                c0, w0 = cpu(), time.perf_counter()
-                out, y_d = ctrl.control(t, q_enc, qd_enc)
-                rec.control_step_s.append(time.perf_counter() - w0)
-                rec.cpu["controller_control"] += cpu() - c0
-                tau = out.tau
-                rec.t.append(t)
-                rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
-                rec.q.append(sim.q.copy())  # y from these after the run (true_knife_image)
-                rec.y_d.append(y_d.copy())
-                rec.tau_sat.append(out.saturated)
-            if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
-                rec.status = f"stopped: {ctrl.stop_reason}"
-                break
-            c0 = cpu()
-            sim.step(tau, *wrench)
-            rec.cpu["plant_arm"] += cpu() - c0
-            if tty and t - last_prog >= 0.25:
-                _progress(t, T_end, time.perf_counter() - wall0)
-                last_prog = t
-            k += 1
-        rec.sim_time = k * dt
-    except KeyboardInterrupt:
-        rec.status = "stopped: interrupted"
-        rec.sim_time = rec.t[-1] if rec.t else 0.0
-    except ArmStopped as e:
-        rec.status = f"stopped: {e}"
-        rec.sim_time = rec.t[-1] if rec.t else 0.0
-    except Exception as e:  # anything else ends the run as failed, keeping what it recorded
-        name = e.name if isinstance(e, FramePathFailed) else type(e).__name__
-        rec.status = f"failed: {name}: {one_line(e)} at t = {k * dt:.3f} s"
-        rec.sim_time = rec.t[-1] if rec.t else 0.0
-    finally:
-        frames.close()
+                sim.step(tau, *wrench)
+                rec.cpu["plant_arm"] += cpu() - c0
+                if tty and t - last_prog >= 0.25:
+                    _progress(t, T_end, time.perf_counter() - wall0, ctrl.phase(t))
+                    last_prog = t
+                k += 1
+            rec.sim_time = k * dt
+        except KeyboardInterrupt:
+            rec.status = "stopped: interrupted"
+            rec.sim_time = rec.t[-1] if rec.t else 0.0
+        except ArmStopped as e:
+            rec.status = f"stopped: {e}"
+            rec.sim_time = rec.t[-1] if rec.t else 0.0
+        except Exception as e:  # anything else ends the run as failed, keeping what it recorded
+            if stop.requested or _chain_has(e, KeyboardInterrupt):  # a second Ctrl-C inside a kernel
+                rec.status = "stopped: interrupted"
+            else:
+                name = e.name if isinstance(e, FramePathFailed) else type(e).__name__
+                rec.status = f"failed: {name}: {one_line(e)} at t = {k * dt:.3f} s"
+            rec.sim_time = rec.t[-1] if rec.t else 0.0
+        finally:
+            frames.close()
     rec.wall_time = time.perf_counter() - wall0
     rec.y = list(true_knife_image(w, rec.q))
     gc.unfreeze()
@@ -332,7 +383,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     except Exception:
         rec.material = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report)}
     if tty:
-        _progress(rec.sim_time, T_end, rec.wall_time)
+        _progress(rec.sim_time, T_end, rec.wall_time, rec.phase[-1] if rec.phase else "calibrate")
         sys.stderr.write("\n")
     return rec
 
