@@ -56,6 +56,10 @@ def test_short_run_meets_the_targets(short_run):
     assert m["cut"]["depth_error_mm"]["rms"] <= 0.4
     assert m["cut"]["path_deviation_mm"]["rms"] <= 0.6
     assert 39.0 < m["cut"]["length_mm"] < 42.0  # the 40 mm path was cut, no more
+    assert m["run"]["cut_short"] is None and m["run"]["phase_reached"] == "withdraw" and m["run"]["cut_made"]
+    from viscut.report import METRICS, flatten
+
+    assert set(flatten(m)) <= set(METRICS), set(flatten(m)) - set(METRICS)  # every key documented
     assert m["vision"]["identity_swaps"] == 0
     assert "realtime factor" in r.stdout and "metrics.json" in r.stdout  # the summary
 

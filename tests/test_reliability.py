@@ -42,7 +42,7 @@ from test_loop import SHORT, load, run_cli, sets
     ("path.approach=1e300", "path.approach"),
     # the markers' search tree returned its "no neighbour" index for a marker at 1e300 m
     # (an IndexError); a 5e-324 N/m stiffness printed overflow warnings before the error line
-    ("object.markers.offset=1e300", "object.markers: point 0"),
+    ("object.markers.offset=1e300", "object.markers.offset: 1e+300 m is more than 1 m: lengths are in metres"),
     ("object.stiffness=5e-324", "object.stiffness"),
     # exit 1 at the controller's setup or the first frame before (fuzzing)
     ("estimator.gamma=5.0", "estimator.gamma: must be < 2"),

@@ -211,6 +211,20 @@ def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None =
     return out
 
 
+def _print_tree(r: dict, indent: str = "  ") -> None:
+    """A result dictionary as indented ``key: value`` lines (nested dictionaries as blocks)."""
+    for k, v in r.items():
+        if isinstance(v, dict):
+            print(f"{indent}{k}:")
+            _print_tree(v, indent + "  ")
+        elif isinstance(v, float):
+            print(f"{indent}{k}: {v:.4g}")
+        elif isinstance(v, (list, tuple)):
+            print(f"{indent}{k}: " + ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v))
+        else:
+            print(f"{indent}{k}: {v}")
+
+
 def _print_deform(r: dict[str, Any]) -> None:
     print(f"first call (JIT {'cache load' if r['jit_from_cache'] else 'compile'}): {r['jit_s']:.2f} s")
     print("explicit step of eq. (1):")
@@ -254,8 +268,7 @@ def register(sub) -> None:
         elif args.what == "deform":
             _print_deform(r)
         else:
-            for k, v in r.items():
-                print(f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}")
+            _print_tree(r)
         return 0
 
     p.set_defaults(func=run)

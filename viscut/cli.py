@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 import sys
+import textwrap
 import warnings
 from pathlib import Path
 from typing import Any, Sequence
@@ -27,9 +28,17 @@ from .scenario import (
     dumps_scenario,
     load_scenario,
     parse_set,
+    scenario_sha256,
 )
 
 __all__ = ["main", "BadInput", "RunFailed"]
+
+
+def _flat_items(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    out: list[tuple[str, object]] = []
+    for k, v in d.items():
+        out += _flat_items(v, f"{prefix}{k}.") if isinstance(v, dict) else [(f"{prefix}{k}", v)]
+    return out
 
 
 class BadInput(Exception):
@@ -74,11 +83,15 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
                              encoder_sigma (rad), blur (px)
   [calibration]              mode ("online"|"given"); how the controller's belief differs from
                              the truth: camera_xyz (m), camera_rpy (rad), focal (relative),
-                             principal_point (px), object_xyz, object_rpy, knife_xyz, knife_rpy
-                             (0 if the table is given, the lab errors if absent); excitation (s),
+                             principal_point (px), object_xyz, object_rpy, knife_xyz, knife_rpy,
+                             stiffness, density (relative; keys not given keep the lab's errors,
+                             --preset exact zeroes them); excitation (s), probe (s),
                              excite_above_px, max_reprojection_px, max_position_sd (m),
                              max_rotation_sd (rad), table_prior (bool), table_sd (m, rad)
-Presets: """ + ", ".join(f"{k} ({v})" for k, v in PRESETS.items())
+
+Presets (--preset NAME, applied over the scenario):
+""" + "\n".join(textwrap.fill("; ".join(f"{p} = {v}" for p, v in _flat_items(d)), 95, initial_indent=f"  {k:<8} ",
+                                subsequent_indent=" " * 11) for k, d in PRESETS.items())
 
 
 def _resolve_scenario(args: argparse.Namespace) -> Scenario:
@@ -91,7 +104,11 @@ def _resolve_scenario(args: argparse.Namespace) -> Scenario:
     over: dict[str, Any] = {}
     if getattr(args, "preset", None):
         if args.preset not in PRESETS:
-            raise ScenarioError([f"--preset: unknown preset {args.preset!r}"])
+            import difflib
+
+            near = difflib.get_close_matches(args.preset, list(PRESETS), n=1, cutoff=0.5)
+            raise ScenarioError([f"--preset: unknown preset {args.preset!r}" + (f"; did you mean {near[0]!r}?" if near
+                                 else "") + f" (known: {', '.join(PRESETS)})"])
         scen = apply_overrides(scen, PRESETS[args.preset])
     if getattr(args, "set", None):
         over = parse_set(args.set)
@@ -131,9 +148,24 @@ def cmd_scenario_show(args: argparse.Namespace) -> int:
 
 
 def cmd_scenario_validate(args: argparse.Namespace) -> int:
-    load_scenario(args.file)
+    preflight(load_scenario(args.file))
     print(f"{args.file}: ok")
     return 0
+
+
+def preflight(scen) -> None:
+    """The checks ``viscut run`` makes before it simulates (the schema's, and the preflight's
+    on the built model: mesh size, the camera's view, joint speeds, reach), raising
+    ScenarioError; ``validate``, ``ablate`` and ``sweep`` make the same ones. An error of
+    another kind while building is left for the run to report in its folder."""
+    from .sim import build_world
+
+    try:
+        build_world(scen)
+    except ScenarioError:
+        raise
+    except Exception:
+        pass
 
 
 def _check_out_file(out: Path, force: bool) -> None:
@@ -144,11 +176,34 @@ def _check_out_file(out: Path, force: bool) -> None:
         raise BadInput(f"--out: {out} exists (use --force to overwrite)")
 
 
-def _prepare_out(out: Path, force: bool) -> None:
+#: files by which a folder is known to hold viscut output (``--force`` empties only such a folder)
+_OUTPUT_MARKS = ("metrics.json", "scenario.toml", "ablation.json", "frames.csv", "results.parquet")
+
+
+def _check_out(out: Path, force: bool, name: str = "--out") -> None:
+    """An output folder: absent, empty, or (with ``--force``) one that holds viscut output.
+    Nothing is created or removed here: every check of a command runs before it writes."""
     if out.exists() and not out.is_dir():
-        raise BadInput(f"--out: {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        raise BadInput(f"--out: {out} is not empty (use --force to overwrite)")
+        raise BadInput(f"{name}: {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise BadInput(f"{name}: {out} is not empty (use --force to overwrite)")
+        if not any((out / f).exists() for f in _OUTPUT_MARKS):
+            raise BadInput(f"{name}: {out} is not empty and holds no viscut output; --force empties only a "
+                           "folder viscut wrote")
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    """Create the (checked) output folder; with ``force``, empty it first, so that it holds
+    this run's files only."""
+    import shutil
+
+    if force and out.is_dir():
+        for p in out.iterdir():
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
     out.mkdir(parents=True, exist_ok=True)
 
 
@@ -162,23 +217,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scen = _resolve_scenario(args)
     out = Path(args.out) if args.out else Path("runs") / scen.name
-    _prepare_out(out, args.force)
+    _check_out(out, args.force)
     if args.rerun:
         import importlib.util
 
         if importlib.util.find_spec("rerun") is None:
             raise BadInput("--rerun: the rerun-sdk is not installed (pip install 'viscut[rerun]')")
-    record = None
-    if args.record:
-        record = Path(args.record)
-        _prepare_out(record, args.force)
+    record = Path(args.record) if args.record else None
+    if record is not None:
+        if record.resolve() == out.resolve():
+            raise BadInput("--record: must be another folder than --out")
+        _check_out(record, args.force, "--record")
     _check_duration(args.duration, scen)
     from .sim.frame_path import check_mode
 
-    try:  # before anything is written
+    try:
         check_mode(args.frame_path)
     except ValueError as e:
         raise BadInput(f"--frame-path: {e}") from None
+    preflight(scen)
+    # every check passed: now the folders are written
+    _prepare_out(out, args.force)
+    if record is not None:
+        _prepare_out(record, args.force)
     m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun,
                       duration=args.duration, record=record, frame_path=args.frame_path)
     print(f"run folder: {out}")
@@ -312,6 +373,22 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out: {out} exists and is not a folder")
+    # every point passes run's checks before any runs (the seed changes no check: one per scenario)
+    problems, checked = [], set()
+    for pt in sw.points:
+        key = scenario_sha256(pt.scenario.model_copy(update={"seed": 0}))
+        if key in checked:
+            continue
+        checked.add(key)
+        try:
+            preflight(pt.scenario)
+        except ScenarioError as e:
+            where = ", ".join(f"{k} = {v}" for k, v in pt.labels.items())
+            problems += [f"point {where}: {m}" for m in e.problems]
+    if problems:
+        for prob in problems:
+            print(f"sweep error: {prob}", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     print(f"sweep {sw.name}: {len({p.id for p in sw.points})} points into {out}")
     try:
@@ -328,11 +405,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from .ablate import ablate
+    from .ablate import ablate, variants
+    from .scenario import apply_overrides
 
     scen = _resolve_scenario(args)
     _check_duration(args.duration, scen)
     out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-ablation"
+    _check_out(out, args.force)
+    for _, _, over in variants(scen):
+        preflight(apply_overrides(scen, over) if over else scen)
     _prepare_out(out, args.force)
     rows = ablate(scen, out, duration=args.duration)
     print((out / "ablation.md").read_text(encoding="utf-8"))

@@ -52,11 +52,108 @@ from .scenario import scenario_sha256
 
 Array = NDArray[np.float64]
 
-__all__ = ["metrics", "write_metrics", "write_timeseries", "write_plots", "VideoWriter", "PLOTS",
+__all__ = ["METRICS", "flatten", "metric_problem", "metrics", "write_metrics", "write_timeseries", "write_plots", "VideoWriter", "PLOTS",
            "summary_table", "save_figure_to"]
 
 PLOTS = ("image_errors.png", "image_trajectories.png", "parameters.png", "cut.png", "deformation.png")
 SETTLE_S = 0.5
+
+#: The keys of metrics.json (dotted paths to its leaves) and what each holds. A sweep's
+#: ``collect`` names paths from here; the tests check that a run writes no key missing here.
+METRICS: dict[str, str] = {
+    "status": '"completed", "stopped: <reason>" or "failed: <reason>"',
+    "run.phase_reached": "the last phase the run reached (calibrate, approach, plunge, cut, withdraw, done)",
+    "run.ended_s": "simulated time when the run ended (s)",
+    "run.planned_end_s": "when the controller's schedule ends (s)",
+    "run.cut_start_s": "when the cut was due to start on that schedule (s)",
+    "run.cut_end_s": "when the cut was due to end (s)",
+    "run.cut_short": "null for a whole run, else duration, interrupted, stopped or failed",
+    "run.duration_s": "the --duration asked for (s), or null",
+    "run.cut_made": "whether any cut was measured",
+    "seed": "the run's seed",
+    "scenario_sha256": "hash of the resolved scenario",
+    "image_error_px.rms": "knife markers' true image position minus y_d, RMS (px)",
+    "image_error_px.rms_last_2s": "the same over the last 2 s (px)",
+    "image_error_px.max_after_settle": "its largest value after the first 0.5 s (px)",
+    "cut.depth_error_mm.rms": "depth of X_R below the rest top minus the desired depth, RMS (mm)",
+    "cut.depth_error_mm.max": "the same, largest (mm)",
+    "cut.path_deviation_mm.rms": "lateral distance of X_R from the desired path, RMS (mm)",
+    "cut.path_deviation_mm.max": "the same, largest (mm)",
+    "cut.length_mm": "length of the cut in material coordinates (mm)",
+    "estimate.mode": "the estimator",
+    "estimate.theta_final": "final theta_hat = [alpha k, alpha m] (eq. 8)",
+    "estimate.theta_nominal": "the nominal theta",
+    "estimate.ratio_final": "theta2/theta1 = m/k used by the predictor (s^2)",
+    "estimate.ratio_nominal": "the believed material's ratio (s^2)",
+    "estimate.excitation_final": "smallest singular value of the scaled regressor over the last frames",
+    "estimate.clipped": "number of stability clips of theta_hat",
+    "estimate.feature_prediction_error_mm.rms": "predicted minus true feature marker positions, RMS (mm)",
+    "estimate.feature_prediction_error_mm.final": "the same at the last frame (mm)",
+    "planner.compensate_deformation": "the switch",
+    "planner.replans": "number of replans",
+    "vision.identity_swaps": "marker identities swapped by the tracker",
+    "vision.knife_found_fraction": "fraction of knife markers found",
+    "vision.feature_found_fraction": "fraction of feature markers found",
+    "vision.overlap_frames": "frames with overlapping predicted marker discs",
+    "vision.longest_blind_s": "longest time without a knife marker seen (s)",
+    "object.springs_cut": "springs cut (FEM: elements removed)",
+    "object.solves_unconverged": "plant solves that did not converge",
+    "object.mean_iterations": "iterations per plant solve",
+    "calibration.mode": "given or online",
+    "calibration.excitation_s": "length of the calibration motion (s)",
+    "calibration.initial_reprojection_px": "knife markers against the belief's projection at the first frame (px)",
+    "calibration.camera_reprojection_px": "residual of the camera calibration (px)",
+    "calibration.object_reprojection_px": "residual of the object's pose (px)",
+    "calibration.camera_position_mm": "final camera position against the truth (mm)",
+    "calibration.camera_rotation_deg": "final camera rotation against the truth (deg)",
+    "calibration.focal_pct": "final focal length against the truth (%)",
+    "calibration.principal_point_px": "final principal point against the truth (px)",
+    "calibration.object_position_mm": "object pose in the robot base against the truth (mm)",
+    "calibration.object_rotation_deg": "the same, rotation (deg)",
+    "calibration.object_in_camera_mm": "object pose in the camera against the truth (mm)",
+    "calibration.object_in_camera_deg": "the same, rotation (deg)",
+    "calibration.knife_mount_mm": "knife mount against the truth (mm)",
+    "calibration.knife_mount_deg": "the same, rotation (deg)",
+    "material.note": "what the controller made of the material",
+    "material.touch.status": "off, skipped: <why>, or N of M touches measured",
+    "material.touch.touches": "per touch: offset_mm, sd_mm, node, peak_force_n, rms_n, readings",
+    "material.ratio": "the sag ratio m/k the predictor used (s^2)",
+    "material.ratio_sd": "its standard deviation (s^2)",
+    "material.ratio_believed": "the believed material's ratio (s^2)",
+    "material.ratio_true": "the plant's sag as a spring ratio (s^2), reporting only",
+    "material.ratio_error_pct": "the used ratio against the plant's (%)",
+    "material.surface_height_mm": "top surface height at the feature markers, as believed at the end (mm)",
+    "material.surface_height_true_mm": "the same, true (mm)",
+    "material.surface_height_error_mm": "the difference (mm)",
+    "material.object_height_error_mm": "height error of the object pose (mm)",
+    "timing.sim_time_s": "simulated time (s)",
+    "timing.wall_time_s": "wall time of the loop (s)",
+    "timing.realtime_factor": "simulated over wall time",
+    "timing.frame_path": "where camera frames were rendered and processed (worker or inline)",
+}
+
+
+def flatten(m: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """The leaves of a nested dictionary by dotted path."""
+    out: dict[str, Any] = {}
+    for k, v in m.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def metric_problem(path: str) -> str | None:
+    """Why ``path`` names no metrics.json number (None if it does), with the nearest key."""
+    import difflib
+
+    if path in METRICS:
+        return None
+    near = difflib.get_close_matches(path, list(METRICS), n=1, cutoff=0.6)
+    tops = ", ".join(dict.fromkeys(k.split(".")[0] for k in METRICS))
+    hint = f"; did you mean {near[0]!r}?" if near else f" (its top-level keys: {tops})"
+    return f"{path!r} is not a metrics.json key{hint}"
 
 
 def _rms(x: Array) -> float:

@@ -42,6 +42,7 @@ __all__ = [
     "scenario_sha256",
     "apply_overrides",
     "PRESETS",
+    "UNITS",
 ]
 
 Vec2 = tuple[float, float]
@@ -66,6 +67,30 @@ _ErrRad = Annotated[float, Field(ge=-3.141592653589793, le=3.141592653589793)]
 ErrXyz = tuple[_ErrM, _ErrM, _ErrM]
 ErrRpy = tuple[_ErrRad, _ErrRad, _ErrRad]
 ErrPx = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+
+
+#: The unit of each scenario field that has one (SI; "1" for a relative error), for labels
+#: and messages. Fields not listed are counts, names, switches or dimensionless.
+UNITS: dict[str, str] = {
+    "object.size": "m", "object.spacing": "m", "object.stiffness": "N/m", "object.density": "kg/m^3",
+    "object.pose.xyz": "m", "object.pose.rpy": "rad", "object.markers.offset": "m", "object.markers.points": "m",
+    "object.markers.radius": "m", "object.youngs_modulus": "Pa", "object.fracture_energy": "J/m^3",
+    "path.points": "m", "path.depth": "m", "path.approach": "s", "path.plunge": "s", "path.duration": "s",
+    "path.withdraw": "s", "camera.fx": "px", "camera.fy": "px", "camera.cx": "px", "camera.cy": "px",
+    "camera.width": "px", "camera.height": "px", "camera.position": "m", "camera.look_at": "m",
+    "robot.base.xyz": "m", "robot.base.rpy": "rad", "robot.q0": "rad", "robot.friction": "N m s/rad",
+    "knife.length": "m", "knife.height": "m", "knife.mount.xyz": "m", "knife.mount.rpy": "rad",
+    "knife.markers": "m", "knife.marker_radius": "m", "controller.lambda": "1/s", "controller.ki": "1/s^2",
+    "controller.max_blind": "s", "controller.max_saturated": "s", "rates.physics_hz": "Hz",
+    "rates.control_hz": "Hz", "rates.vision_hz": "Hz", "rates.object_hz": "Hz", "rates.vision_latency": "s",
+    "noise.image_sigma": "grey levels", "noise.pixel_sigma": "px", "noise.encoder_sigma": "rad",
+    "noise.blur": "px", "noise.force_sigma": "N", "calibration.camera_xyz": "m", "calibration.camera_rpy": "rad",
+    "calibration.focal": "1", "calibration.principal_point": "px", "calibration.object_xyz": "m",
+    "calibration.object_rpy": "rad", "calibration.knife_xyz": "m", "calibration.knife_rpy": "rad",
+    "calibration.excitation": "s", "calibration.probe": "s", "calibration.excite_above_px": "px",
+    "calibration.max_reprojection_px": "px", "calibration.max_position_sd": "m",
+    "calibration.max_rotation_sd": "rad", "calibration.stiffness": "1", "calibration.density": "1",
+}
 
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
@@ -493,6 +518,26 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+def _nearest_key(loc: list[str]) -> str:
+    """For an unknown key at ``loc``: the keys known there, nearest first ("; did you mean")."""
+    import difflib
+    import typing
+
+    model: Any = Scenario
+    for part in loc[:-1]:
+        fld = model.model_fields.get(part) if isinstance(model, type) and issubclass(model, BaseModel) else None
+        if fld is None:
+            return ""
+        ann = fld.annotation
+        model = next((a for a in (ann, *typing.get_args(ann)) if isinstance(a, type) and issubclass(a, BaseModel)),
+                     None)
+        if model is None:
+            return ""
+    known = list(model.model_fields)
+    near = difflib.get_close_matches(loc[-1], known, n=1, cutoff=0.6)
+    return (f"; did you mean {near[0]!r}?" if near else "") + f" (known here: {', '.join(known)})"
+
+
 def _format_error(err: dict[str, Any]) -> str:
     loc = ""
     for part in err["loc"]:
@@ -513,7 +558,7 @@ def _format_error(err: dict[str, Any]) -> str:
         bound = next(iter(ctx.values()))
         reason = f"must be {ops[typ]} {bound:g}, got {given!r}"
     elif typ == "extra_forbidden":
-        reason = "unknown key"
+        reason = "unknown key" + _nearest_key([p for p in err["loc"] if isinstance(p, str)])
     elif typ == "missing":
         reason = "required"
     elif typ == "value_error":
@@ -588,9 +633,21 @@ def to_dict(s: Scenario) -> dict[str, Any]:
     return json.loads(s.model_dump_json(by_alias=True))
 
 
+#: a TOML array of numbers (nested or not) as tomli_w writes it, one element per line
+_NUM_ARRAY = re.compile(r"\[(?:[\s\d.eE+\-,\[\]]|inf|nan)*\]")
+
+
+def _one_line(m: re.Match) -> str:
+    text = re.sub(r"\s+", " ", m.group(0))
+    text = re.sub(r"\[\s+", "[", text)
+    text = re.sub(r",?\s*\]", "]", text)
+    return text.replace(" ,", ",")
+
+
 def dumps_scenario(s: Scenario) -> str:
-    """The fully resolved scenario as TOML; :func:`loads_scenario` gives it back identically."""
-    return tomli_w.dumps(to_dict(s))
+    """The fully resolved scenario as TOML, arrays of numbers on one line;
+    :func:`loads_scenario` gives it back identically."""
+    return _NUM_ARRAY.sub(_one_line, tomli_w.dumps(to_dict(s)))
 
 
 def scenario_sha256(s: Scenario) -> str:

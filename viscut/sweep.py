@@ -59,7 +59,7 @@ import numpy as np
 
 from .errors import RunFailed, not_a_file, one_line
 from .runner import duration_problem
-from .scenario import PRESETS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
+from .scenario import PRESETS, UNITS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
     load_scenario, parse_set, scenario_sha256, to_dict
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
@@ -255,6 +255,11 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
     if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
         problems.append("metrics.collect: a list of dotted paths into metrics.json")
         metrics = []
+    from .report import metric_problem
+
+    for i, m in enumerate(metrics):
+        if (why := metric_problem(m)) is not None:
+            problems.append(f"metrics.collect[{i}]: {why}")
     run = d.get("run", {})
     for k in run:
         if k not in ("video", "duration", "timeout"):
@@ -567,6 +572,18 @@ def summarise(sw: Sweep, rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _with_unit(name: str, unit: str | None) -> str:
+    return f"{name} ({unit})" if unit and unit != "1" else name
+
+
+def metric_unit(path: str) -> str | None:
+    """A metrics.json key's unit, from its name (``..._mm``, ``image_error_px...``)."""
+    for tag, unit in (("_mm", "mm"), ("_px", "px"), ("_pct", "%"), ("_deg", "deg"), ("_s", "s"), ("_n", "N")):
+        if any(part.endswith(tag) for part in path.split(".")):
+            return unit
+    return None
+
+
 def plot_sweep(sw: Sweep, rows: list[dict[str, Any]], folder: Path) -> list[Path]:
     """Each metric against each numeric axis: one line (median over seeds and the remaining
     axes) per value of another axis, with the spread (min to max) shaded."""
@@ -602,8 +619,8 @@ def plot_sweep(sw: Sweep, rows: list[dict[str, Any]], folder: Path) -> list[Path
                     hi.append(v.max() if v.size else np.nan)
                 line, = ax.plot(xs, med, "o-", label=f"{by.key} = {gname}" if by else "median")
                 ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
-            ax.set_xlabel(a.key)
-            ax.set_ylabel(m)
+            ax.set_xlabel(_with_unit(a.key, UNITS.get(a.key)))
+            ax.set_ylabel(_with_unit(m, metric_unit(m)))
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
             ax.set_title(f"{m} (median, band: min-max over seeds)", fontsize=9)

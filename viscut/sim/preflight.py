@@ -20,9 +20,44 @@ __all__ = ["static_problems", "motion_problems", "BYTES_PER_NODE"]
 BYTES_PER_NODE = 6_000
 
 
+#: (field, largest plausible value) of the lengths (m) in a scenario: a value past its bound
+#: by a factor near 1000 was most likely given in millimetres
+_LENGTHS = (("camera.position", 20.0), ("camera.look_at", 20.0), ("object.pose.xyz", 20.0),
+            ("robot.base.xyz", 20.0), ("object.size", 5.0), ("object.spacing", 1.0), ("knife.mount.xyz", 2.0),
+            ("path.points", 5.0), ("object.markers.points", 5.0), ("object.markers.offset", 1.0),
+            ("object.markers.radius", 0.2))
+#: angles (rad): roll-pitch-yaw beyond 2 pi were most likely given in degrees
+_ANGLES = ("object.pose.rpy", "knife.mount.rpy", "robot.base.rpy")
+
+
+def _field(s: Scenario, path: str):
+    v = s
+    for p in path.split("."):
+        v = getattr(v, p)
+    return v
+
+
+def unit_problems(s: Scenario) -> list[str]:
+    """Values off by the factor of a unit: lengths (m) far past what a bench holds, and angles
+    (rad) beyond 2 pi, each named with the unit it must be in."""
+    out: list[str] = []
+    for path, bound in _LENGTHS:
+        v = np.abs(np.asarray(_field(s, path), dtype=float)).ravel()
+        if v.size and v.max() > bound:
+            hint = "; did you give millimetres?" if v.max() / 1000.0 <= bound else ""
+            out.append(f"{path}: {v.max():g} m is more than {bound:g} m: lengths are in metres{hint}")
+    for path in _ANGLES:
+        v = np.abs(np.asarray(_field(s, path), dtype=float))
+        if v.max() > 2 * np.pi:
+            out.append(f"{path}: {v.max():g} rad is more than 2 pi: angles are in radians; did you give degrees?")
+    return out
+
+
 def static_problems(s: Scenario) -> list[str]:
     """Problems found from the scenario's values alone."""
-    out: list[str] = []
+    out: list[str] = unit_problems(s)
+    if out:  # the checks below would only repeat the unit's mistake in other words
+        return out
     o = s.object
     if not o.mesh_file:
         size = np.asarray(o.size, dtype=float)
@@ -65,6 +100,28 @@ def static_problems(s: Scenario) -> list[str]:
     if not seen.all():
         out.append(f"camera: {int((~seen).sum())} of {len(P)} path points are behind the camera or outside its "
                    f"{c.width}x{c.height} image (camera.position {list(c.position)}, look_at {list(c.look_at)})")
+        return out
+    out += _marker_size_problems(s, cam, z)
+    return out
+
+
+def _marker_size_problems(s: Scenario, cam, z) -> list[str]:
+    """Markers the detector cannot see from where the camera stands: a disc of radius r at
+    depth z images at most pi (f r / z)^2 px (face on); below the detector's minimum blob area
+    no frame can show it."""
+    from ..vision.markers import DetectorConfig
+
+    min_area = DetectorConfig().min_area
+    f = float(min(cam.K[0, 0], cam.K[1, 1]))
+    zmax = float(np.max(z))
+    out = []
+    for name, field, r in (("feature", "object.markers.radius", s.object.markers.radius),
+                           ("knife", "knife.marker_radius", s.knife.marker_radius)):
+        area = np.pi * (f * r / zmax) ** 2
+        if area < min_area:
+            out.append(f"{field}: a {name} marker of radius {r * 1e3:g} mm seen from {zmax:.3g} m images at "
+                       f"{2 * f * r / zmax:.2g} px across at most ({area:.2g} px), below the detector's minimum of "
+                       f"{min_area:g} px; move the camera closer (camera.position is in metres) or use larger markers")
     return out
 
 
