@@ -9,7 +9,7 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	touch $@
 
-.PHONY: install demo test bench
+.PHONY: install demo test bench mutation
 install: $(BIN)/.installed
 
 demo: $(BIN)/.installed
@@ -20,3 +20,11 @@ test: $(BIN)/.installed
 
 bench: $(BIN)/.installed
 	$(BIN)/viscut bench deform
+
+# Mutation testing of the core modules (pyproject.toml's [tool.mutmut]); not part of `make test`.
+# About 7000 mutants, 30-60 min on two cores; the report goes to mutants/report.md.
+mutation: $(BIN)/.installed
+	$(BIN)/python -m pip install -q -e '.[test,mutation]'
+	$(BIN)/mutmut run
+	$(BIN)/python tools/mutation_report.py --survivors > mutants/report.md
+	@head -20 mutants/report.md

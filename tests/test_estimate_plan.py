@@ -545,3 +545,58 @@ def test_min_jerk_stays_in_the_unit_interval():
     assert v.min() >= 0.0 and v.max() <= 1.0
     assert min_jerk(0.0) == 0.0 and min_jerk(1.0) == 1.0 and min_jerk(0.5) == 0.5
     assert np.all(np.diff(min_jerk(np.linspace(-0.5, 1.5, 20001))) >= 0.0)  # monotone
+
+
+def test_eq10_regressor_is_the_weighted_reprojection_of_the_eq8_step():
+    """e0 + W theta (eq. 10) equals z (p - y(P_hat)) for the one-step prediction
+    P_hat = P(t-1) - theta1 S + theta2 g of eq. (8), projected by the camera module, for
+    random theta; and P_hat is what the model's explicit step gives (eq. 1)."""
+    M, samples, model, n_rest = one_step_plant(n_cut=5, noise_px=0.3, seed=9)
+    rng = np.random.default_rng(9)
+    g = np.array([0.0, 0.0, -9.81])
+    for p, P_prev, S in samples[n_rest:]:
+        e0, W = regressor(M, p, P_prev, S, g)
+        for _ in range(3):
+            th = THETA * rng.uniform(0.2, 3.0, 2)
+            P_hat = P_prev - th[0] * S + th[1] * g
+            y, z = project(M, P_hat)
+            np.testing.assert_allclose(e0 + W @ th, (z[:, None] * (p - y)).ravel(), rtol=1e-10, atol=1e-12)
+    # eq. (1)'s explicit step on the whole model: free nodes move by -theta1 S + theta2 g
+    pos = model.node_rest + rng.normal(0, 1e-3, model.node_rest.shape)
+    S_all = delta_sum(model, pos, weight=np.ones(model.n_springs))
+    free = ~model.node_fixed
+    step = explicit_step(replace(model, spring_stiffness=np.full(model.n_springs, model.k_nominal)), pos, THETA)
+    np.testing.assert_allclose(step[free], (pos - THETA[0] * S_all + THETA[1] * g)[free], atol=1e-15)
+    np.testing.assert_array_equal(step[~free], pos[~free])
+
+
+def test_eq11_rls_equals_the_batch_least_squares():
+    """RLS without forgetting (eq. 11's least-squares form) after N samples is the batch
+    least-squares solution of all N regressions stacked, with its initial covariance as the
+    prior (solved here by numpy's lstsq): to 1e-9 relative. The samples are the cut's, noisy
+    (at rest the regression is nearly rank one, and the bounds clip theta, which no batch
+    solution does); the start is 20 % off the truth, the prior's centre."""
+    M, samples, model, n_rest = one_step_plant(n_cut=60, noise_px=0.05, seed=3)
+    samples = samples[n_rest + 16:]
+    cfg = EstimatorConfig("rls", theta0=tuple(1.2 * THETA), scale=(0.02, 2e-6), forgetting=1.0, rls_p0=1.0,
+                          max_degree=14)
+    est = Estimator(cfg)
+    g = np.array([0.0, 0.0, -9.81])
+    A, b = [], []
+    s = np.array(cfg.scale)
+    for p, P_prev, S in samples:
+        e0, W = regressor(M, p, P_prev, S, g)
+        if not est._P_init and np.sum((W * s) ** 2) > 0:
+            P0 = cfg.rls_p0 / (np.sum((W * s) ** 2) / 2.0)
+        est.update(e0, W)
+        A.append(W * s)
+        b.append(-e0)
+    A, b = np.vstack(A), np.concatenate(b)
+    # prior phi ~ N(phi0, P0 I): rows sqrt(1 / P0) I with target sqrt(1 / P0) phi0
+    A_aug = np.vstack([A, np.eye(2) / np.sqrt(P0)])
+    b_aug = np.concatenate([b, 1.2 * THETA / s / np.sqrt(P0)])
+    phi = np.linalg.lstsq(A_aug, b_aug, rcond=None)[0]
+    assert est.clipped == 0
+    np.testing.assert_allclose(est.theta, phi * s, rtol=1e-9)
+    # and near the truth (achieved 0.14 % and 6 %: gravity's term is the weakly excited one)
+    assert abs(est.theta[0] / THETA[0] - 1) < 0.01 and abs(est.theta[1] / THETA[1] - 1) < 0.2

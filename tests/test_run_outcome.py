@@ -116,3 +116,48 @@ def test_ctrl_c_keeps_the_run_and_says_stopped(tmp_path, delay):
     assert m["status"] == "stopped: interrupted" and m["run"]["cut_short"] == "interrupted"
     for f in ("metrics.json", "timeseries.csv", "scenario.toml"):
         assert (out / f).is_file(), f
+
+
+def test_an_interrupt_during_setup_or_in_code_that_swallows_it_still_stops_the_run(monkeypatch, tmp_path):
+    """Ctrl-C while the run is being set up (here: while the plant's object is built), and
+    Ctrl-C delivered inside code that catches every exception (as some library code does): in
+    both the run ends as stopped: interrupted with its folder written, instead of the signal
+    being lost (the run then went on to the end) or the folder left without metrics."""
+    import signal as sig
+
+    from viscut.cli import main
+    from viscut.sim import loop
+
+    real = loop.make_plant_object
+
+    def setup_interrupted(w, rng):
+        sig.raise_signal(sig.SIGINT)
+        return real(w, rng)
+
+    monkeypatch.setattr(loop, "make_plant_object", setup_interrupted)
+    out = tmp_path / "a"
+    assert main(["run", "--no-video", "--out", str(out), *sets()]) == 1
+    m = load(out)
+    assert m["status"] == "stopped: interrupted" and m["run"]["ended_s"] == 0.0
+
+    state = {"n": 0}
+
+    def swallowing(w, rng):
+        obj = real(w, rng)
+        settle = obj.settle
+
+        def s(T, t):
+            state["n"] += 1
+            if state["n"] == 30:
+                try:
+                    sig.raise_signal(sig.SIGINT)
+                except BaseException:  # library code that swallows everything
+                    pass
+            return settle(T, t)
+
+        obj.settle = s
+        return obj
+
+    monkeypatch.setattr(loop, "make_plant_object", swallowing)
+    rec = loop.simulate(_short(), frame_path="inline")
+    assert rec.status == "stopped: interrupted" and 0.27 < rec.sim_time < 0.30  # at the next step

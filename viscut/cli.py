@@ -213,6 +213,13 @@ def _check_duration(duration: float | None, scen) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from .errors import interrupt
+
+    with interrupt.installed():  # from here on, Ctrl-C ends the run as stopped: interrupted
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from . import report
 
     scen = _resolve_scenario(args)
@@ -405,6 +412,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
+    from .errors import interrupt
+
+    with interrupt.installed():
+        return _ablate(args)
+
+
+def _ablate(args: argparse.Namespace) -> int:
     from .ablate import ablate, variants
     from .scenario import apply_overrides
 

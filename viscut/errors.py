@@ -1,4 +1,8 @@
-"""Exceptions shared across blocks (kept import-light for the CLI)."""
+"""Exceptions shared across blocks, and Ctrl-C during a run (kept import-light for the CLI)."""
+
+import contextlib
+import signal
+import threading
 
 
 class RunFailed(RuntimeError):
@@ -19,3 +23,45 @@ def not_a_file(path, kind: str = "file") -> str:
 
     what = kind if kind.startswith(("a ", "an ")) else f"a {kind}"
     return f"a folder, not {what}" if Path(path).is_dir() else "no such file"
+
+
+class Interrupt:
+    """Ctrl-C during a run, taken where the run can stop cleanly.
+
+    While :meth:`installed`, the first SIGINT only sets :attr:`requested`; the simulation loop
+    checks it at every physics step and ends the run as ``stopped: interrupted``. No exception
+    is raised where the signal lands, so it cannot be lost inside library code that swallows
+    exceptions or turned into another error inside a numba kernel. A second SIGINT raises
+    KeyboardInterrupt at once. Outside the main thread (a sweep's worker) signals cannot be
+    caught and nothing is installed. Installing again while installed is a no-op, so a command
+    can install it before its slow imports and the loop inside it again."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._depth = 0
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    @contextlib.contextmanager
+    def installed(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        old = None
+        if self._depth == 0:
+            self.requested = False
+            old = signal.signal(signal.SIGINT, self._handle)
+        self._depth += 1
+        try:
+            yield self
+        finally:
+            self._depth -= 1
+            if self._depth == 0:
+                signal.signal(signal.SIGINT, old)
+
+
+#: the process's run interrupt (``viscut run`` installs it first, the loop again)
+interrupt = Interrupt()

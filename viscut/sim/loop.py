@@ -14,11 +14,8 @@ metrics need from the plant's truth is recorded by the loop, never given to the 
 
 from __future__ import annotations
 
-import contextlib
 import gc
-import signal
 import sys
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,7 +35,7 @@ from ..scenario import Scenario
 from ..vision.render import NoiseBank, SceneView
 from .controller_side import ControllerSide
 from .frame_path import FramePathFailed, make_frame_path
-from ..errors import RunFailed, one_line
+from ..errors import RunFailed, interrupt, one_line
 from .world import World, build_world, make_plant_object
 
 Array = NDArray[np.float64]
@@ -128,33 +125,6 @@ def _progress(t: float, T: float, wall: float, phase: str) -> None:
     sys.stderr.flush()
 
 
-class _Interrupt:
-    """Ctrl-C during a run, taken at a step's boundary: the first SIGINT only sets
-    :attr:`requested`, which the loop checks at every physics step, so that an interrupt never
-    lands inside a numba kernel (which would turn it into a SystemError) or half-way through a
-    step. A second SIGINT raises KeyboardInterrupt at once. Outside the main thread (a sweep's
-    worker) signals cannot be caught, and the handler is not installed."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def _handle(self, signum, frame) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    @contextlib.contextmanager
-    def installed(self):
-        old = None
-        if threading.current_thread() is threading.main_thread():
-            old = signal.signal(signal.SIGINT, self._handle)
-        try:
-            yield self
-        finally:
-            if old is not None:
-                signal.signal(signal.SIGINT, old)
-
-
 def _chain_has(e: BaseException, kind: type) -> bool:
     """Whether ``e`` or an exception in its cause/context chain is a ``kind`` (numba re-raises
     a KeyboardInterrupt that arrived inside a kernel as a SystemError with it as context)."""
@@ -235,7 +205,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     gc.collect()
     gc.freeze()
     wall0 = time.perf_counter()
-    stop = _Interrupt()
+    stop = interrupt
     with stop.installed():
         try:
             plant_obj.settle(None, 0.0)
