@@ -600,3 +600,42 @@ def test_eq11_rls_equals_the_batch_least_squares():
     np.testing.assert_allclose(est.theta, phi * s, rtol=1e-9)
     # and near the truth (achieved 0.14 % and 6 %: gravity's term is the weakly excited one)
     assert abs(est.theta[0] / THETA[0] - 1) < 0.01 and abs(est.theta[1] / THETA[1] - 1) < 0.2
+
+
+def test_estimator_error_excitation_and_clip_count_in_closed_form():
+    """error() is e0 + W theta (eq. 10); the excitation is the smallest singular value of the
+    last ``window`` scaled regressors stacked; a NaN row is dropped even where the mask keeps
+    it; the scaled gradient step (eq. 11 normalised) is theta - gamma s (Ws^T e) / (tr + 1e-3
+    tr_max); each clipped update counts once."""
+    M, samples, model, n_rest = one_step_plant(n_cut=20, noise_px=0.1, seed=2)
+    g = np.array([0.0, 0.0, -9.81])
+    s = np.array([0.02, 2e-6])
+    cfg = EstimatorConfig("gradient", scale=tuple(s), gamma=0.7, window=4, max_degree=14)
+    est = Estimator(cfg)
+    Ws_all, tr_max = [], 0.0
+    for p, P_prev, S in samples[n_rest:]:
+        e0, W = regressor(M, p, P_prev, S, g)
+        np.testing.assert_allclose(est.error(e0, W), e0 + W @ est.theta, rtol=1e-14)
+        Ws = W * s
+        tr = float(np.sum(Ws * Ws))
+        tr_max = max(tr_max, tr)
+        expect = est.theta - 0.7 / (cfg.B * (tr + 1e-3 * tr_max)) * cfg.B * s * (Ws.T @ (e0 + W @ est.theta))
+        est.update(e0, W)
+        np.testing.assert_allclose(est.theta, np.clip(expect, 0, [est.theta1_max, np.inf]), rtol=1e-12)
+        Ws_all.append(Ws)
+    last = np.concatenate(Ws_all[-4:])
+    assert est.excitation == pytest.approx(np.linalg.svd(last, compute_uv=False)[-1], rel=1e-12)
+    # NaN rows go whatever the mask says
+    p, P_prev, S = samples[-1]
+    e0, W = regressor(M, p, P_prev, S, g)
+    e_nan = e0.copy()
+    e_nan[:4] = np.nan
+    a, b = Estimator(cfg), Estimator(cfg)
+    a.update(e_nan, W, np.ones(len(p), bool))
+    b.update(e0[4:], W[4:])
+    np.testing.assert_array_equal(a.theta, b.theta)
+    # the clip count: one per update that had to clip
+    c = Estimator(EstimatorConfig("gradient", scale=(1.0, 1e-6), gamma=1.9, max_degree=14))
+    for k in range(5):
+        c.update(np.array([-10.0, 0.0]), np.eye(2))
+        assert c.clipped == k + 1

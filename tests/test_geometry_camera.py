@@ -164,3 +164,22 @@ def test_look_at_does_not_depend_on_the_scale_of_up():
         assert np.allclose(T, ref, atol=1e-15)
     with pytest.raises(ValueError, match="nonzero"):
         look_at(eye, target, (0.0, 0.0, 0.0))
+
+
+def test_points_behind_message_names_five_and_counts_the_rest():
+    """The error lists the first five points behind the camera with their depths and counts
+    the others; Camera.project passes on_behind through."""
+    M = cam.projection_matrix(cam.intrinsic_matrix(500, 500, 320, 240), np.eye(4))
+    X = np.column_stack([np.zeros(8), np.zeros(8), -np.arange(1.0, 9.0)])
+    with pytest.raises(cam.PointsBehindCamera) as info:
+        cam.project(M, X)
+    msg = str(info.value)
+    assert msg == ("8 point(s) behind the camera: 0 (z=-1 m), 1 (z=-2 m), 2 (z=-3 m), 3 (z=-4 m), 4 (z=-5 m) "
+                   "and 3 more")
+    np.testing.assert_array_equal(info.value.depths, -np.arange(1.0, 9.0))
+    with pytest.raises(cam.PointsBehindCamera) as info:
+        cam.project(M, X[:5])
+    assert str(info.value).endswith("4 (z=-5 m)")
+    c = cam.Camera(cam.intrinsic_matrix(500, 500, 320, 240), np.eye(4), 640, 480)
+    uv, z = c.project(X[:2], on_behind="nan")
+    assert np.isnan(uv).all() and np.allclose(z, [-1, -2])

@@ -417,3 +417,59 @@ def test_observer_hold_mode_holds_and_differences(rig):
     y, _ = obs.estimate(q, np.zeros(6))
     np.testing.assert_allclose(y.reshape(3, 2)[[0, 2]], last[[0, 2]], atol=1e-12)
     assert np.all(y.reshape(3, 2)[1] == 1e4)
+
+
+def test_damped_inverse_counts_and_its_condition_number(rig):
+    """_inv: an exact inverse with its condition number when D J is well conditioned; the
+    damped least-squares inverse (A^T (A A^T + mu^2 I)^-1, checked in closed form) below
+    sigma_min; an infinite condition number for a singular matrix; each damped step counted
+    once; a non-finite torque refused with its message."""
+    arm, cam = rig
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    ctl = VisualTrackingController(arm, cam, ControllerGains(sigma_min=1e-3, damping=1e-2), q0)
+    rng = np.random.default_rng(8)
+    A = rng.normal(size=(6, 6))
+    inv, damped, cond = ctl._inv(A)
+    assert not damped and cond == pytest.approx(np.linalg.cond(A), rel=1e-12)
+    np.testing.assert_allclose(inv @ A, np.eye(6), atol=1e-10)
+    U, s, Vt = np.linalg.svd(A)
+    s[-1] = 1e-6 * s[0]  # below sigma_min
+    B = U @ np.diag(s) @ Vt
+    inv, damped, cond = ctl._inv(B)
+    mu2 = (1e-2 * s[0]) ** 2
+    assert damped and cond == pytest.approx(1e6, rel=1e-6)
+    np.testing.assert_allclose(inv, B.T @ np.linalg.inv(B @ B.T + mu2 * np.eye(6)), rtol=1e-10, atol=1e-14)
+    s[-1] = 0.0
+    _, damped, cond = ctl._inv(U @ np.diag(s) @ Vt)
+    assert damped and cond > 1e15  # a singular matrix: its smallest singular value is round-off
+    _, damped, cond = ctl._inv(np.diag([3.0, 2.0, 1.0, 1.0, 1.0, 0.0]))  # an exact zero singular value
+    assert damped and cond == np.inf
+    q = _q(arm, rng)
+    y = project(cam.M(), arm.markers(q))[0].ravel()
+    ctl.gains = ControllerGains(sigma_min=0.99)  # every step damped
+    for k in range(3):
+        ctl.step_ref(q, np.zeros(6), y, np.zeros(6), y, np.zeros(6), np.zeros(6), 1e-3)
+        ctl.step(q, np.zeros(6), y, np.zeros(6), y, np.zeros(6), np.zeros(6), 1e-3)
+    assert ctl.damped_steps == 6
+    for fn in (ctl.step_ref, ctl.step):
+        with pytest.raises(FloatingPointError, match="non-finite torque"):
+            fn(q, np.zeros(6), y, np.full(6, np.nan), y, np.zeros(6), np.zeros(6), 1e-3)
+
+
+def test_observer_reference_without_kinematics_and_behind_the_camera(rig):
+    """_predict_ref computes the kinematics itself when not given them, and refuses markers
+    behind the camera."""
+    from viscut.camera import Camera, PointsBehindCamera
+
+    arm, cam = rig
+    obs = MarkerObserver(arm, cam)
+    rng = np.random.default_rng(14)
+    q, qd = _q(arm, rng), rng.normal(0, 0.5, 6)
+    y, yd = obs._predict_ref(q, qd)
+    y2, yd2 = obs._predict_ref(q, qd, arm.kinematics(q, qd))
+    np.testing.assert_array_equal(y, y2)
+    np.testing.assert_array_equal(yd, yd2)
+    away = MarkerObserver(arm, Camera(cam.K, cam.T_world_cam @ np.diag([1.0, -1.0, -1.0, 1.0]), cam.width,
+                                      cam.height))
+    with pytest.raises(PointsBehindCamera):
+        away._predict_ref(q, qd)
