@@ -639,3 +639,27 @@ def test_estimator_error_excitation_and_clip_count_in_closed_form():
     for k in range(5):
         c.update(np.array([-10.0, 0.0]), np.eye(2))
         assert c.clipped == k + 1
+
+
+def test_spline_clamps_or_extrapolates_outside_its_knots():
+    """Outside the knots a clamped spline holds the end value with zero derivatives; an
+    unclamped one continues the end segment's cubic (checked against scipy's Hermite cubic
+    with the same end tangents); eval3_many gives eval3's values at every time."""
+    t = np.array([0.0, 0.5, 1.5, 2.0])
+    y = np.array([[0.0, 1.0], [1.0, -1.0], [0.5, 2.0], [2.0, 0.0]])
+    cl, free = CardinalSpline(t, y, 0.3, clamp=True), CardinalSpline(t, y, 0.3, clamp=False)
+    for tt in (-0.4, 2.3):
+        v, d1, d2 = cl.eval3(tt)
+        np.testing.assert_allclose(v, y[0] if tt < 0 else y[-1], atol=1e-15)
+        assert np.all(d1 == 0) and np.all(d2 == 0)
+    m = np.array([free(tt, 1) for tt in t]).reshape(4, 2)
+    ref = CubicHermiteSpline(t, y, m, extrapolate=True)
+    for tt in (-0.4, 2.3):
+        np.testing.assert_allclose(free.eval3(tt)[0], ref(tt), rtol=1e-12)
+        assert not np.allclose(free.eval3(tt)[0], cl.eval3(tt)[0])
+    ts = np.array([-0.4, 0.0, 0.7, 2.0, 2.3])
+    for sp in (cl, free):
+        many = sp.eval3_many(ts)
+        for k, tt in enumerate(ts):
+            for j in range(3):
+                np.testing.assert_allclose(many[j][k], sp.eval3(tt)[j], rtol=1e-13, atol=1e-13)

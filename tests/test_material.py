@@ -258,3 +258,22 @@ def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
     cut = m["cut"]
     assert cut["depth_error_mm"]["rms"] < 0.75 and cut["path_deviation_mm"]["rms"] < 0.6, cut
     assert 39.0 < cut["length_mm"] < 42.0
+
+
+def test_fit_touch_bounds_and_a_touch_that_never_pressed():
+    """Exactly 4 readings are enough and 3 are refused; a zero window, step or noise is
+    refused; forces that never clearly press give no contact (NaN, infinite sd, zero slope and
+    readings used) with the peak reported."""
+    h = np.linspace(0.002, -0.002, 4)
+    f = 200.0 * np.maximum(0.0, 0.0005 - h)
+    fit = fit_touch(h, f)
+    assert fit.n == 4 and np.isfinite(fit.contact)
+    with pytest.raises(ValueError, match="at least 4 readings"):
+        fit_touch(h[:3], f[:3])
+    for kw in ({"window": 0.0}, {"step": 0.0}, {"noise": 0.0}):
+        with pytest.raises(ValueError, match="must be > 0"):
+            fit_touch(h, f, **kw)
+    weak = np.full(20, 0.01)  # under ten times the 5 mN noise everywhere
+    none = fit_touch(np.linspace(0.002, -0.002, 20), weak)
+    assert np.isnan(none.contact) and none.sd == np.inf and none.slope == 0.0 and none.n == 0
+    assert none.peak == pytest.approx(0.01) and np.isnan(none.rms)

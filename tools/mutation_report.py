@@ -107,6 +107,8 @@ EQUIVALENT = {
     "einsum": "einsum subscripts in another case (the same contraction)",
     "reshape": "reshape(-2, ...) for reshape(-1, ...): numpy takes any negative size as the one it infers",
     "slice": "a slice's end moved past the end of an axis of length 3 (2:4 for 2:3 of a 3-row matrix)",
+    "boundary": "a comparison's boundary moved (< for <=, > for >=, or back) between continuous values "
+                "(distances, forces, singular values, times): they differ only where both sides are equal",
 }
 #: classes that change only the text of a message (a test checks the message's key phrase)
 MESSAGE = "the wording of a message or label"
@@ -128,6 +130,9 @@ def classify(minus: list[str], plus: list[str]) -> str:
     if not a or len(a) != len(b):
         return "examine"
     diff = [(x, y) for x, y in zip(a, b) if x != y]
+    ops = {frozenset(("<", "<=")), frozenset((">", ">="))}
+    if len(diff) == 1 and frozenset((diff[0][0][1], diff[0][1][1])) in ops and "len(" not in minus[0]:
+        return "boundary"
     if diff and all(x[0] == y[0] == tokenize.STRING for x, y in diff):
         if all(re.fullmatch(r"[\"']?[a-zA-Z,\->]+[\"']?", x[1]) and x[1].lower() == y[1].lower() for x, y in diff) \
                 and "einsum" in minus[0]:
