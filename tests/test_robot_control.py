@@ -473,3 +473,42 @@ def test_observer_reference_without_kinematics_and_behind_the_camera(rig):
                                       cam.height))
     with pytest.raises(PointsBehindCamera):
         away._predict_ref(q, qd)
+
+
+def test_eq26_and_eq29_against_the_camera_and_rnea(rig):
+    """Eq. (26): the joint velocity qd_r moves the markers in the image at exactly yd_r
+    (eq. 24, written out here), by the camera module's eq. (20); eq. (27)-(28) are the
+    differences to the measured velocities. Eq. (29): on the reference (qd = qd_r, yd = yd_r,
+    so S_q = S_y = 0) the torque is Pinocchio's inverse dynamics RNEA(q, qd, qdd_r)."""
+    arm, cam = rig
+    M = cam.M()
+    rng = np.random.default_rng(23)
+    g = ControllerGains()
+    compared = 0
+    for _ in range(4):
+        q, qd = _q(arm, rng), rng.normal(0, 0.3, 6)
+        ctl = VisualTrackingController(arm, cam, g, q)
+        kin = arm.kinematics(q, qd)
+        y = project(M, kin.X)[0].ravel()
+        yd = image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, qd)).ravel()
+        y_d, yd_d, ydd_d = y + rng.normal(0, 1.0, 6), rng.normal(0, 20.0, 6), rng.normal(0, 50.0, 6)
+        out = ctl.step_ref(q, qd, y, yd, y_d, yd_d, ydd_d, 1e-3)
+        dy = y - y_d
+        yd_r = yd_d - g.lambda_ * dy - g.ki * (dy * 1e-3)  # the integral after its first step
+        np.testing.assert_allclose(image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, out.qd_r)).ravel(), yd_r,
+                                   rtol=1e-9, atol=1e-9 * np.abs(yd_r).max())
+        np.testing.assert_allclose(out.S_q, qd - out.qd_r, atol=1e-15)
+        np.testing.assert_allclose(out.S_y, yd - yd_r, atol=1e-9)
+        # on the reference: qd = qd_r and yd = yd_r, with no image error and no integral
+        ref = VisualTrackingController(arm, cam, g, q)
+        yd0 = image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, qd)).ravel()
+        on = ref.step_ref(q, qd, y, yd0, y, yd0, ydd_d, 0.0)
+        np.testing.assert_allclose(on.qd_r, qd, atol=1e-10)
+        assert np.abs(on.S_q).max() < 1e-10 and np.abs(on.S_y).max() < 1e-8
+        tau_id = pin.rnea(arm.model, arm.data, q, qd, on.qdd_r)
+        if np.all(np.abs(tau_id) < arm.tau_limit):  # (the torque is clipped at the limits)
+            np.testing.assert_allclose(on.tau, tau_id, rtol=1e-9, atol=1e-9 * np.abs(tau_id).max())
+            compared += 1
+        kern = VisualTrackingController(arm, cam, g, q).step(q, qd, y, yd0, y, yd0, ydd_d, 0.0)
+        np.testing.assert_allclose(kern.tau, on.tau, rtol=1e-9, atol=1e-9)
+    assert compared >= 2
