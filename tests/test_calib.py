@@ -243,11 +243,13 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
     on, given = lab_runs["online"], lab_runs["given"]
     print({k: (m["cut"]["depth_error_mm"], m["cut"]["path_deviation_mm"]) for k, m in lab_runs.items()})
     assert on["status"] == "completed" and given["status"] == "completed"
-    assert on["cut"]["depth_error_mm"]["rms"] <= 0.5 and on["cut"]["path_deviation_mm"]["rms"] <= 0.7
+    # achieved (seeds 0, 1): online 0.09-0.12 / 0.14-0.15 mm, camera 0.28 mm / 0.0067-0.0085 deg /
+    # -0.05 % focal; given 2.7 / 4.5 mm. Bounds 3x the online figures
+    assert on["cut"]["depth_error_mm"]["rms"] <= 0.35 and on["cut"]["path_deviation_mm"]["rms"] <= 0.45
     assert given["cut"]["depth_error_mm"]["rms"] > 1.0 or given["cut"]["path_deviation_mm"]["rms"] > 1.0
     c = on["calibration"]
     assert c["mode"] == "online" and c["excitation_s"] > 0  # the lab belief reprojects several px off
-    assert c["camera_position_mm"] < 1.0 and c["camera_rotation_deg"] < 0.1 and abs(c["focal_pct"]) < 0.2
+    assert c["camera_position_mm"] < 0.85 and c["camera_rotation_deg"] < 0.025 and abs(c["focal_pct"]) < 0.15
     assert given["calibration"]["camera_position_mm"] == pytest.approx(1.99, abs=0.01)  # the lab belief
     # the predictor follows the feature markers from the frame the camera is calibrated on: the
     # object's pose is re-estimated in the new camera at once (left standing for a few frames,

@@ -88,10 +88,15 @@ def test_compensation_matters(tmp_path):
     assert r.returncode == 0, r.stderr
     on, off = load(tmp_path / "e"), load(tmp_path / "c")
     print("depth rms on/off", on["cut"]["depth_error_mm"]["rms"], off["cut"]["depth_error_mm"]["rms"])
-    assert off["cut"]["depth_error_mm"]["rms"] >= 2.0 * on["cut"]["depth_error_mm"]["rms"]
+    # achieved 0.08 mm with the compensation and 0.81 mm without (10x)
+    assert on["cut"]["depth_error_mm"]["rms"] <= 0.25
+    assert off["cut"]["depth_error_mm"]["rms"] >= 5.0 * on["cut"]["depth_error_mm"]["rms"]
 
 
 def test_noise_and_dropouts(tmp_path):
+    """0.5 px marker noise and 5 % dropouts. Achieved over seeds 3-6: image 0.12-0.16 px, depth
+    0.21-0.58 mm, path 0.25-0.85 mm RMS (seed 3: 0.16 / 0.34 / 0.44); the bounds are 2-3.5x
+    seed 3's and above the worst seed's."""
     r = run_cli("run", "--out", str(tmp_path / "n"), "--no-video",
                 *sets(["noise.pixel_sigma=0.5", "noise.dropout=0.05", "seed=3"]))
     assert r.returncode == 0, r.stderr
@@ -100,7 +105,7 @@ def test_noise_and_dropouts(tmp_path):
     assert m["vision"]["identity_swaps"] == 0
     assert m["vision"]["feature_found_fraction"] < 1.0  # the dropouts happened
     assert m["image_error_px"]["rms_last_2s"] <= 0.5
-    assert m["cut"]["depth_error_mm"]["rms"] <= 2.0 and m["cut"]["path_deviation_mm"]["rms"] <= 2.0
+    assert m["cut"]["depth_error_mm"]["rms"] <= 1.2 and m["cut"]["path_deviation_mm"]["rms"] <= 1.5
 
 
 def test_run_folder_has_plots_with_data_and_video(short_run):
@@ -211,5 +216,6 @@ def test_a_high_camera_cuts_to_the_depth(tmp_path):
                 "--set", "path.plunge=0.5", "--set", "path.duration=2.5", "--set", "path.withdraw=0.3")
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "h")
+    # achieved 0.17 / 0.42 mm depth RMS / max and 0.26 mm path RMS
     assert m["cut"]["depth_error_mm"]["rms"] < 0.5 and m["cut"]["depth_error_mm"]["max"] < 1.0, m["cut"]
     assert m["cut"]["path_deviation_mm"]["rms"] < 0.5, m["cut"]
