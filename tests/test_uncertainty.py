@@ -114,3 +114,30 @@ def test_equilibrium_ratio_sd_matches_the_scatter(noise):
         sds.append(sd)
     assert abs(np.mean(est) / r_true - 1) < 3 * np.std(est) / np.sqrt(40) / r_true  # unbiased
     _ratio(np.mean(sds), np.std(est))
+
+
+def test_camera_calibration_with_fixed_intrinsics_or_mount():
+    """With the intrinsics known (estimate_intrinsics=False) K stays K0 and its sd entries are
+    0; with the mount known (estimate_mount=False) none is returned and its sd entries are 0;
+    either way the camera is found to within 3 of its stated sd, the other part started off
+    the truth (the mount by 2-3 mm and 0.3 deg, or the focal length by 1 %)."""
+    rng = np.random.default_rng(43)
+    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
+    T_fk = make_T(rot_rpy(np.pi, 0.0, 0.0), [0.03, 0.0, 0.16])
+    Xk = np.array([[0.02, 0.0, 0.09], [-0.1, 0.0, 0.09], [-0.04, -0.05, 0.14]])
+    Tf = _flange_poses(rng)
+    X = np.stack([transform_points(Tf[i] @ T_fk, Xk) for i in range(len(Tf))])
+    uv = project(K @ inv_T(T_wc)[:3], X.reshape(-1, 3))[0].reshape(len(Tf), 3, 2) + rng.normal(0, 0.3, (len(Tf), 3, 2))
+    T_fk0 = T_fk @ make_T(rot_rpy(0.004, -0.003, 0.002), [0.002, -0.001, 0.003])
+    K0 = intrinsic_matrix(606.0, 606.0, 322.0, 237.0)
+    for kw, start in (({"estimate_intrinsics": False}, (K, T_fk0)), ({"estimate_mount": False}, (K0, T_fk))):
+        est = calibrate_camera_arm(Tf, Xk, uv, *start, (640, 480), **kw)
+        dc = np.linalg.norm(est.T_world_cam[:3, 3] - T_wc[:3, 3])
+        assert dc < 3 * est.sd["position"], (kw, dc, est.sd)
+        if "estimate_intrinsics" in kw:
+            np.testing.assert_array_equal(est.K, K)
+            assert est.sd["focal"] == 0.0 and est.sd["principal"] == 0.0
+            assert np.linalg.norm(est.T_flange_knife[:3, 3] - T_fk[:3, 3]) < 3 * est.sd["mount_position"]
+        else:
+            assert est.T_flange_knife is None and est.sd["mount_position"] == 0.0
+            assert abs(est.K[0, 0] / 600.0 - 1) < 3 * est.sd["focal"]

@@ -304,7 +304,6 @@ class CameraEstimate:
         sd: standard deviations: ``position`` (m, camera centre, weakest direction),
             ``rotation`` (rad), ``focal`` (relative), ``principal`` (px), ``mount_position`` (m),
             ``mount_rotation`` (rad).
-        T_cam_static: pose of the static points' frame, if they were given.
     """
 
     K: Array
@@ -314,7 +313,6 @@ class CameraEstimate:
     n_frames: int
     n_points: int
     sd: dict[str, float]
-    T_cam_static: Array | None = None
 
     @property
     def T_world_cam(self) -> Array:
@@ -329,9 +327,7 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
                          T_flange_knife0: ArrayLike, image_size: tuple[int, int], *,
                          estimate_intrinsics: bool = True, estimate_mount: bool = True,
                          mount_prior: tuple[float, float] = (0.005, 0.05), noise_px: float = 0.3,
-                         min_frames: int = 8, static_points: ArrayLike | None = None,
-                         static_uv: ArrayLike | None = None, T_cam_static0: ArrayLike | None = None
-                         ) -> CameraEstimate:
+                         min_frames: int = 8) -> CameraEstimate:
     """Camera intrinsics and pose in the robot base (and the knife mount) from the knife markers.
 
     Args:
@@ -344,10 +340,6 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
         estimate_intrinsics: also estimate f and the principal point (else K0 is kept).
         estimate_mount: jointly estimate the mount (hand-eye), with a Gaussian prior of
             ``mount_prior`` = (sd position m, sd rotation rad) around ``T_flange_knife0``.
-        static_points, static_uv, T_cam_static0: optionally (l, 3) points fixed in a static
-            frame (the feature markers on the object at rest), their (G, l, 2) image points over
-            G frames and a guess of T_cam_static: their pose is estimated in the same fit
-            (``T_cam_static``), so the intrinsics are also constrained where the object is.
 
     The residual is the reprojection error in px, eq. (14)-(16). Raises CalibrationError with
     fewer than ``min_frames`` frames that see all markers, or points spanning too little.
@@ -392,23 +384,11 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
     n_int = 3 if estimate_intrinsics else 0
     i_cam = n_int
     i_mnt = i_cam + 6
-    i_sta = i_mnt + (6 if estimate_mount else 0)
     r_fk0, t_fk0 = _T_rvec(Tfk0)
     sd_t, sd_r = mount_prior
     Yv = Y[vis]
-    use_static = static_points is not None and static_uv is not None
-    if use_static:
-        Ps = np.asarray(static_points, dtype=float)
-        Ys = np.asarray(static_uv, dtype=float).reshape(-1, len(Ps), 2)
-        vs = np.all(np.isfinite(Ys), axis=2)
-        Ps_all = np.broadcast_to(Ps, Ys.shape[:1] + Ps.shape)[vs]
-        try:
-            T_cs0 = estimate_object_pose(Kc, Ps_all, Ys[vs],
-                                         T_guess=None if T_cam_static0 is None else T_cam_static0).T_cam_obj
-        except CalibrationError:
-            use_static = False
 
-    def unpack(p: Array) -> tuple[Array, Array, Array, Array | None]:
+    def unpack(p: Array) -> tuple[Array, Array, Array]:
         if estimate_intrinsics:
             f, cx, cy = p[:3]
             K = np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
@@ -416,19 +396,16 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
             K = K0
         T_cw = rvec_T(p[i_cam:i_cam + 3], p[i_cam + 3:i_cam + 6])
         Tfk = rvec_T(p[i_mnt:i_mnt + 3], p[i_mnt + 3:i_mnt + 6]) if estimate_mount else Tfk0
-        T_cs = rvec_T(p[i_sta:i_sta + 3], p[i_sta + 3:i_sta + 6]) if use_static else None
-        return K, T_cw, Tfk, T_cs
+        return K, T_cw, Tfk
 
     def proj(K: Array, Xc: Array) -> Array:
         h = Xc @ K.T
         return h[:, :2] / h[:, 2:3]
 
     def residual(p: Array) -> Array:
-        K, T_cw, Tfk, T_cs = unpack(p)
+        K, T_cw, Tfk = unpack(p)
         Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
         r = [(proj(K, Xc) - Yv).ravel()]
-        if use_static:
-            r.append((proj(K, Ps_all @ T_cs[:3, :3].T + T_cs[:3, 3]) - Ys[vs]).ravel())
         if estimate_mount:
             r.append(np.concatenate([(p[i_mnt:i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3:i_mnt + 6] - t_fk0) / sd_t])
                      * noise_px)
@@ -440,11 +417,9 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
     p0 += [*r_cw, *t_cw]
     if estimate_mount:
         p0 += [*r_fk0, *t_fk0]
-    if use_static:
-        p0 += [*np.concatenate(_T_rvec(T_cs0))]
     p0 = np.asarray(p0, dtype=float)
     sol = least_squares(residual, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
-    K, T_cw, Tfk, T_cs = unpack(sol.x)
+    K, T_cw, Tfk = unpack(sol.x)
     r_all = sol.fun
     n_pix = 2 * int(np.count_nonzero(vis))
     rms = float(np.sqrt(np.mean(r_all[:n_pix] ** 2)))
@@ -472,4 +447,4 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
         "mount_position": _max_sd(cov[np.ix_(im[3:], im[3:])]) if estimate_mount else 0.0,
         "mount_rotation": _max_sd(cov[np.ix_(im[:3], im[:3])]) if estimate_mount else 0.0,
     }
-    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_full, int(np.count_nonzero(vis)), sd, T_cs)
+    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_full, int(np.count_nonzero(vis)), sd)
