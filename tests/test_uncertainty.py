@@ -141,3 +141,52 @@ def test_camera_calibration_with_fixed_intrinsics_or_mount():
         else:
             assert est.T_flange_knife is None and est.sd["mount_position"] == 0.0
             assert abs(est.K[0, 0] / 600.0 - 1) < 3 * est.sd["focal"]
+
+
+def test_pose_covariance_floor_and_the_residual_scale():
+    """_cov: the residual's variance over its degrees of freedom, never below noise_px^2:
+    noise-free data give noise_px^2 (J^T J)^-1 (the default noise_px is 0.3 px), so doubling
+    noise_px quadruples the covariance; a residual above the floor sets the scale itself."""
+    from viscut.calib import _cov
+
+    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
+    T = inv_T(T_wc) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
+    x = np.linspace(-0.06, 0.06, 7)
+    P = np.column_stack([x, np.where(np.arange(7) % 2 == 0, 0.02, -0.02), np.full(7, 0.04)])
+    uv = project(K @ T[:3], P)[0]
+    a, b = estimate_object_pose(K, P, uv), estimate_object_pose(K, P, uv, noise_px=0.6)
+    c = estimate_object_pose(K, P, uv, noise_px=0.3)
+    np.testing.assert_allclose(b.cov, 4.0 * a.cov, rtol=1e-6)
+    np.testing.assert_allclose(c.cov, a.cov, rtol=1e-12)
+    assert a.n_points == 7 and a.rms_px < 1e-6
+    rng = np.random.default_rng(5)
+    J, r = rng.normal(size=(20, 3)), rng.normal(0, 2.0, 20)
+    np.testing.assert_allclose(_cov(J, r, 3, 0.3), (r @ r) / 17 * np.linalg.inv(J.T @ J), rtol=1e-12)
+    np.testing.assert_allclose(_cov(J, 0.01 * r, 3, 0.3), 0.09 * np.linalg.inv(J.T @ J), rtol=1e-12)
+    assert np.all(_cov(np.zeros((20, 3)), r, 3, 0.3) == np.inf)
+
+
+def test_prior_pins_a_direction_with_sd_zero_and_leaves_it_free_with_inf():
+    """refine_pose_with_prior: a direction with sd 0 stays at the prior (here the height, 2 mm
+    wrong in the prior); with sd inf the image alone sets it; fewer than 3 points are
+    refused, and shape_sd must be positive. The fit starts at the prior up to round-off, where
+    the least squares' first trust region must not be scaled to the round-off."""
+    from viscut.calib import CalibrationError, refine_pose_with_prior
+
+    T_cw = inv_T(look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06]))
+    T_wo = make_T(np.eye(3), [0.45, 0.0, 0.0])
+    x = np.linspace(-0.05, 0.05, 7)
+    P = np.column_stack([x, np.where(np.arange(7) % 2 == 0, 0.012, -0.012), np.full(7, 0.04)])
+    uv = project(K @ (T_cw @ T_wo)[:3], P)[0]
+    prior = T_wo @ make_T(np.eye(3), [0.0, 0.0, 0.002])
+    pinned = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf, np.inf, 0.0, np.inf, np.inf, np.inf),
+                                    T_cw @ prior)
+    free = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf,) * 6, T_cw @ prior)
+    z_pinned = (inv_T(T_cw) @ pinned.T_cam_obj)[2, 3]
+    z_free = (inv_T(T_cw) @ free.T_cam_obj)[2, 3]
+    assert abs(z_pinned - 0.002) < 1e-8 and abs(z_free) < 1e-7
+    with pytest.raises(CalibrationError, match="need at least 3"):
+        refine_pose_with_prior(K, T_cw, P[:2], uv[:2], prior, (np.inf,) * 6, T_cw @ prior)
+    with pytest.raises(ValueError, match="shape_sd must be > 0"):
+        refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf,) * 6, T_cw @ prior, shape=np.zeros((7, 3)),
+                               shape_sd=0.0)

@@ -256,6 +256,9 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
         d0[:3] = Ts[:3, 3] - Tp[:3, 3]
         d0[3:6] = cv2.Rodrigues(Ts[:3, :3] @ Tp[:3, :3].T)[0].ravel()
     scale = np.array([1e-3] * 3 + [1e-2] * 3 + [0.1] * (n_par - 6))
+    # a start at the prior up to round-off (1e-17) would make MINPACK's first trust region that
+    # small (it is proportional to |x / scale|), and the fit would end where it began
+    d0[np.abs(d0) < 1e-9 * scale] = 0.0
     sol = least_squares(resid, d0, method="lm", x_scale=scale)
     T_cam = T_cw @ T_of(sol.x)
     res_px = sol.fun[: 2 * len(X)] * noise_px
