@@ -663,3 +663,16 @@ def test_spline_clamps_or_extrapolates_outside_its_knots():
         for k, tt in enumerate(ts):
             for j in range(3):
                 np.testing.assert_allclose(many[j][k], sp.eval3(tt)[j], rtol=1e-13, atol=1e-13)
+
+
+def test_phases_in_closed_form():
+    """The phase at each time (calibrate before start, then approach, plunge, cut, withdraw,
+    done at the boundaries' sums) and shifted, which moves only the start."""
+    ph = Phases(1.0, 0.5, 2.0, 0.25, start=3.0)
+    assert (ph.t_approach, ph.t_plunge, ph.t_cut, ph.t_end) == (4.0, 4.5, 6.5, 6.75)
+    names = [ph.phase(t) for t in (2.999, 3.0, 3.999, 4.0, 4.499, 4.5, 6.499, 6.5, 6.749, 6.75, 9.0)]
+    assert names == ["calibrate", "approach", "approach", "plunge", "plunge", "cut", "cut", "withdraw", "withdraw",
+                     "done", "done"]
+    sh = ph.shifted(5.0)
+    assert (sh.start, sh.approach, sh.plunge, sh.cut, sh.withdraw, sh.clearance) == (5.0, 1.0, 0.5, 2.0, 0.25, 0.02)
+    assert sh.t_end == 8.75 and sh.phase(4.9) == "calibrate"

@@ -512,3 +512,55 @@ def test_eq26_and_eq29_against_the_camera_and_rnea(rig):
         kern = VisualTrackingController(arm, cam, g, q).step(q, qd, y, yd0, y, yd0, ydd_d, 0.0)
         np.testing.assert_allclose(kern.tau, on.tau, rtol=1e-9, atol=1e-9)
     assert compared >= 2
+
+
+def test_joint_tracker_is_computed_torque_and_converges(rig):
+    """JointTracker (the calibration motion's law): tau = H (qdd_d + Kd (qd_d - qd) + Kp (q_d -
+    q)) + C qd + G with Kp = omega^2, Kd = 2 zeta omega, checked in closed form; on the arm it
+    follows a smooth joint trajectory from 0.05 rad off to 1e-4 rad within 1 s."""
+    arm, _ = rig
+    from viscut.control import JointTracker
+
+    tracker = JointTracker(arm, omega=25.0, zeta=1.0)
+    rng = np.random.default_rng(17)
+    q, qd = _q(arm, rng), rng.normal(0, 0.2, 6)
+    q_d, qd_d, qdd_d = q + rng.normal(0, 0.01, 6), rng.normal(0, 0.1, 6), rng.normal(0, 0.5, 6)
+    out = tracker.step(q, qd, q_d, qd_d, qdd_d)
+    a = qdd_d + 50.0 * (qd_d - qd) + 625.0 * (q_d - q)
+    ref = arm.H(q) @ a + arm.C(q, qd) @ qd + arm.G(q)
+    np.testing.assert_allclose(out.tau, np.clip(ref, -arm.tau_limit, arm.tau_limit), rtol=1e-12, atol=1e-12)
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    sim = ArmSim(arm, q0 + 0.05, 1e-3)
+    errs = []
+    for k in range(1500):
+        t = k * 1e-3
+        s = 0.1 * np.sin(2 * t)
+        qr, qdr, qddr = q0 + s, np.full(6, 0.2 * np.cos(2 * t)), np.full(6, -0.4 * np.sin(2 * t))
+        sim.step(tracker.step(sim.q, sim.qd, qr, qdr, qddr).tau)
+        errs.append(np.abs(sim.q - q0 - 0.1 * np.sin(2 * (t + 1e-3))).max())
+    assert max(errs[1000:]) < 1e-4, max(errs[1000:])
+
+
+def test_controller_reset_and_a_new_calibration(rig):
+    """reset clears the integral and the damped count and takes K1 = kappa H(q) at the given
+    q; set_model makes the next step use the new camera (the same as a controller built with
+    it)."""
+    from viscut.camera import Camera
+    from viscut.geometry import look_at
+
+    arm, cam = rig
+    q0 = arm.ik(tr.T_des(0.0), tr.Q_SEED)
+    ctl = VisualTrackingController(arm, cam, ControllerGains(), q0)
+    ctl.int_err[:] = 1.0
+    ctl.damped_steps = 3
+    q1 = q0 + 0.1
+    ctl.reset(q1)
+    assert np.all(ctl.int_err == 0) and ctl.damped_steps == 0
+    np.testing.assert_allclose(ctl.K1, 300.0 * arm.H(q1), rtol=1e-12)
+    cam2 = Camera(cam.K, look_at([0.47, -0.40, 0.37], [0.45, 0.0, 0.06]), cam.width, cam.height)
+    ctl.set_model(arm, cam2)
+    fresh = VisualTrackingController(arm, cam2, ControllerGains(), q0)
+    fresh.K1 = ctl.K1.copy()
+    y = project(cam2.M(), arm.markers(q1))[0].ravel()
+    args = (q1, np.zeros(6), y + 1.0, np.zeros(6), y, np.zeros(6), np.zeros(6), 1e-3)
+    np.testing.assert_allclose(ctl.step(*args).tau, fresh.step(*args).tau, rtol=1e-12)

@@ -95,10 +95,6 @@ class SpringModel:
         """Number of springs at each node."""
         return np.bincount(self.spring_nodes.ravel(), minlength=self.n_nodes)
 
-    def theta(self, alpha: float) -> Array:
-        """The paper's theta = [alpha k, alpha m] (eq. 8) for step size alpha (mean mass)."""
-        return np.array([alpha * self.k_nominal, alpha * float(self.node_mass.mean())])
-
     def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array,
                         wrapped: NDArray[np.int8]) -> float:
         """Potential energy (J) and its gradient into ``grad`` (n, 3), knife included (the

@@ -107,10 +107,6 @@ class PosePlan:
             self._slerp_cache = Slerp([0.0, 1.0], rots)
         return self._slerp_cache
 
-    def at_sigma(self, sigma: float, depth: float) -> Array:
-        """The knife pose of eq. (12) at rest arc length sigma, ``depth`` below the surface."""
-        return self.at_sigmas(np.array([float(sigma)]), depth)[0]
-
     def at_sigmas(self, sigma: Array, depth: float | Array) -> Array:
         """(n, 4, 4) knife poses at rest arc lengths sigma (n,), ``depth`` scalar or (n,)."""
         tg = self.P(sigma, 1) if self.Tg is None else self.Tg(sigma)
