@@ -676,3 +676,29 @@ def test_phases_in_closed_form():
     sh = ph.shifted(5.0)
     assert (sh.start, sh.approach, sh.plunge, sh.cut, sh.withdraw, sh.clearance) == (5.0, 1.0, 0.5, 2.0, 0.25, 0.02)
     assert sh.t_end == 8.75 and sh.phase(4.9) == "calibrate"
+
+
+def test_image_plan_follows_the_pose_plan_over_its_horizon():
+    """After a replan at t, y_d (eq. 14-15) is the projection of the pose plan's knife markers
+    (eq. 12-13) exactly at the knots (every knot_dt from t - 2 knot_dt, and the phase
+    boundaries) and to 0.09 px between them, over [t, t + horizon]; past the horizon it holds
+    the last knot; each replan counts once."""
+    cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
+    ph = Phases(0.5, 0.5, 2.0, 0.5)
+    depth = 0.01
+    pl = Planner(cam.M(), T_wo, Xk, ph, depth, T0, knot_dt=0.04, horizon=1.0)
+    pred = PathPrediction(sig, pts, nrm)
+    pp = PosePlan(pred, ph, T0, depth)
+    for k, t in enumerate((0.3, 0.9)):
+        pl.replan(t, pred)
+        assert pl.replans == k + 1
+    t = 0.9
+    knots = np.concatenate([t - 0.08 + 0.04 * np.arange(28), [ph.t_plunge]])
+    knots = knots[(knots >= t) & (knots <= t + 1.0)]
+    direct = pl.markers_images(pp.many(knots))
+    got = np.array([pl(x)[0] for x in knots])
+    np.testing.assert_allclose(got, direct, atol=1e-9)
+    mid = np.linspace(t, t + 1.0, 101)
+    err = np.abs(np.array([pl(x)[0] for x in mid]) - pl.markers_images(pp.many(mid))).max()
+    assert err < 0.09, err  # achieved 0.030 px
+    assert pl.plan(t + 1.5)[1].tolist() == [0.0] * 6  # clamped: no velocity past the horizon
