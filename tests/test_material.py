@@ -277,3 +277,27 @@ def test_fit_touch_bounds_and_a_touch_that_never_pressed():
     none = fit_touch(np.linspace(0.002, -0.002, 20), weak)
     assert np.isnan(none.contact) and none.sd == np.inf and none.slope == 0.0 and none.n == 0
     assert none.peak == pytest.approx(0.01) and np.isnan(none.rms)
+
+
+def test_joint_path_velocity_and_acceleration_are_the_derivatives():
+    """JointPath (the calibration motion's and the touches' joint path, minimum-jerk segments):
+    qd and qdd are the time derivatives of q and qd (central differences, to 1e-6 relative)
+    across three segments, zero at the knots and the ends, and the path holds its end point
+    before its start and after its end; the peak velocity ratio is 1.875 |dq| / (T qd_limit)
+    of the fastest segment."""
+    qs = np.array([[0.0, 0.1], [0.3, -0.2], [0.1, 0.4], [0.5, 0.0]])
+    lim = np.array([1.0, 2.0])
+    p = JointPath.timed(qs, 1.0, [0.5, 1.0, 0.8], lim)
+    h = 1e-6
+    for t in np.linspace(1.01, 3.29, 57):
+        q, qd, qdd = p(t)
+        qp, qdp, _ = p(t + h)
+        qm, qdm, _ = p(t - h)
+        np.testing.assert_allclose(qd, (qp - qm) / (2 * h), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(qdd, (qdp - qdm) / (2 * h), rtol=1e-5, atol=1e-5)
+    for t, q_end in ((0.5, qs[0]), (1.0, qs[0]), (1.5, qs[1]), (2.5, qs[2]), (3.3, qs[3]), (9.0, qs[3])):
+        q, qd, qdd = p(t)
+        np.testing.assert_allclose(q, q_end, atol=1e-12)
+        np.testing.assert_allclose(qd, 0.0, atol=1e-12)
+    ratio = max(1.875 * np.max(np.abs(b - a) / lim) / T for a, b, T in zip(qs[:-1], qs[1:], [0.5, 1.0, 0.8]))
+    assert p.peak_velocity_ratio == pytest.approx(ratio, rel=1e-12)
