@@ -34,18 +34,12 @@ from .scenario import (
 __all__ = ["main", "BadInput", "RunFailed"]
 
 
-def _flat_items(d: dict, prefix: str = "") -> list[tuple[str, object]]:
-    out: list[tuple[str, object]] = []
-    for k, v in d.items():
-        out += _flat_items(v, f"{prefix}{k}.") if isinstance(v, dict) else [(f"{prefix}{k}", v)]
-    return out
-
-
 class BadInput(Exception):
     """Bad command-line input: exit code 2 with this one-line message."""
 
 
-from .errors import RunFailed, not_a_file
+from .errors import RunFailed, did_you_mean, not_a_file
+from .report import flatten
 from .runner import duration_problem, run_to_folder
 
 
@@ -90,7 +84,7 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
                              max_rotation_sd (rad), table_prior (bool), table_sd (m, rad)
 
 Presets (--preset NAME, applied over the scenario):
-""" + "\n".join(textwrap.fill("; ".join(f"{p} = {v}" for p, v in _flat_items(d)), 95, initial_indent=f"  {k:<8} ",
+""" + "\n".join(textwrap.fill("; ".join(f"{p} = {v}" for p, v in flatten(d).items()), 95, initial_indent=f"  {k:<8} ",
                                 subsequent_indent=" " * 11) for k, d in PRESETS.items())
 
 
@@ -104,11 +98,8 @@ def _resolve_scenario(args: argparse.Namespace) -> Scenario:
     over: dict[str, Any] = {}
     if getattr(args, "preset", None):
         if args.preset not in PRESETS:
-            import difflib
-
-            near = difflib.get_close_matches(args.preset, list(PRESETS), n=1, cutoff=0.5)
-            raise ScenarioError([f"--preset: unknown preset {args.preset!r}" + (f"; did you mean {near[0]!r}?" if near
-                                 else "") + f" (known: {', '.join(PRESETS)})"])
+            raise ScenarioError([f"--preset: unknown preset {args.preset!r}{did_you_mean(args.preset, PRESETS, 0.5)} "
+                                 f"(known: {', '.join(PRESETS)})"])
         scen = apply_overrides(scen, PRESETS[args.preset])
     if getattr(args, "set", None):
         over = parse_set(args.set)

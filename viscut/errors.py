@@ -16,6 +16,14 @@ def one_line(e: BaseException, limit: int = 300) -> str:
     return msg[:limit] if msg else type(e).__name__
 
 
+def did_you_mean(name: str, known, cutoff: float = 0.6) -> str:
+    """``"; did you mean 'x'?"`` for the known name nearest ``name`` (difflib), or ``""``."""
+    import difflib
+
+    near = difflib.get_close_matches(name, list(known), n=1, cutoff=cutoff)
+    return f"; did you mean {near[0]!r}?" if near else ""
+
+
 def not_a_file(path, kind: str = "file") -> str:
     """Why ``path`` (not an existing file) cannot be read: a folder, or nothing there. ``kind``
     names what was expected ("file", "an image" reads "a folder, not an image")."""

@@ -146,13 +146,12 @@ def flatten(m: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def metric_problem(path: str) -> str | None:
     """Why ``path`` names no metrics.json number (None if it does), with the nearest key."""
-    import difflib
+    from .errors import did_you_mean
 
     if path in METRICS:
         return None
-    near = difflib.get_close_matches(path, list(METRICS), n=1, cutoff=0.6)
     tops = ", ".join(dict.fromkeys(k.split(".")[0] for k in METRICS))
-    hint = f"; did you mean {near[0]!r}?" if near else f" (its top-level keys: {tops})"
+    hint = did_you_mean(path, METRICS) or f" (its top-level keys: {tops})"
     return f"{path!r} is not a metrics.json key{hint}"
 
 

@@ -519,9 +519,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def _nearest_key(loc: list[str]) -> str:
-    """For an unknown key at ``loc``: the keys known there, nearest first ("; did you mean")."""
-    import difflib
+    """For an unknown key at ``loc``: the nearest key known there, and all of them."""
     import typing
+
+    from .errors import did_you_mean
 
     model: Any = Scenario
     for part in loc[:-1]:
@@ -534,8 +535,7 @@ def _nearest_key(loc: list[str]) -> str:
         if model is None:
             return ""
     known = list(model.model_fields)
-    near = difflib.get_close_matches(loc[-1], known, n=1, cutoff=0.6)
-    return (f"; did you mean {near[0]!r}?" if near else "") + f" (known here: {', '.join(known)})"
+    return did_you_mean(loc[-1], known) + f" (known here: {', '.join(known)})"
 
 
 def _format_error(err: dict[str, Any]) -> str:
