@@ -19,6 +19,15 @@ from viscut.geometry import inv_T, look_at, make_T, rot_rpy, transform_points
 
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
 LO, HI = 0.6, 1.6
+T_WC = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])  # the default camera
+T_FK = make_T(rot_rpy(np.pi, 0.0, 0.0), [0.03, 0.0, 0.16])  # the default knife mount
+XK = np.array([[0.02, 0.0, 0.09], [-0.1, 0.0, 0.09], [-0.04, -0.05, 0.14]])  # the knife markers
+
+
+def _zigzag(n: int, half: float, y: float) -> np.ndarray:
+    """n markers on the default sponge's top, alternately y left and right of x from -half to half."""
+    x = np.linspace(-half, half, n)
+    return np.column_stack([x, np.where(np.arange(n) % 2 == 0, y, -y), np.full(n, 0.04)])
 
 
 def _ratio(stated, scatter):
@@ -34,10 +43,8 @@ def test_pnp_covariance_matches_the_scatter(noise):
     the 7 feature markers seen from the default camera: each parameter's sd, and the mean
     squared Mahalanobis distance (6 for a right covariance; 40 trials put it in 4-8)."""
     rng = np.random.default_rng(40)
-    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
-    T = inv_T(T_wc) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
-    x = np.linspace(-0.06, 0.06, 7)
-    P = np.column_stack([x, np.where(np.arange(7) % 2 == 0, 0.02, -0.02), np.full(7, 0.04)])
+    T = inv_T(T_WC) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
+    P = _zigzag(7, 0.06, 0.02)
     uv = project(K @ T[:3], P)[0]
     p_true = np.concatenate(_T_rvec(T))
     errs, covs = [], []
@@ -69,9 +76,7 @@ def test_camera_and_mount_sd_match_the_scatter(noise):
     focal length, knife mount position) against 30 trials of 24 noisy frames of the three knife
     markers, started from a believed camera and mount a few mm and tenths of a degree off."""
     rng = np.random.default_rng(41)
-    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
-    T_fk = make_T(rot_rpy(np.pi, 0.0, 0.0), [0.03, 0.0, 0.16])
-    Xk = np.array([[0.02, 0.0, 0.09], [-0.1, 0.0, 0.09], [-0.04, -0.05, 0.14]])
+    T_wc, T_fk, Xk = T_WC, T_FK, XK
     c_true = T_wc[:3, 3]
     stated, dc, df, dm = [], [], [], []
     for _ in range(30):
@@ -99,10 +104,9 @@ def test_equilibrium_ratio_sd_matches_the_scatter(noise):
     """equilibrium_ratio's standard error against 40 trials of 10 frames of markers that sag by
     exactly r U (the model's own shape, so the residual is the image noise alone)."""
     rng = np.random.default_rng(42)
-    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
-    M = K @ (inv_T(T_wc) @ make_T(np.eye(3), [0.45, 0.0, 0.0]))[:3]
-    x = np.linspace(-0.06, 0.06, 9)
-    P0 = np.column_stack([x, np.where(np.arange(9) % 2 == 0, 0.02, -0.02), np.full(9, 0.04)])
+    M = K @ (inv_T(T_WC) @ make_T(np.eye(3), [0.45, 0.0, 0.0]))[:3]
+    P0 = _zigzag(9, 0.06, 0.02)
+    x = P0[:, 0]
     U = np.column_stack([0.01 * x, 0.05 * P0[:, 1], -(1.0 - (x / 0.08) ** 2)]) * 80.0  # m per s^2 of ratio
     r_true = 1.1e-5
     uv = project(M, P0 + r_true * U)[0]
@@ -122,9 +126,7 @@ def test_camera_calibration_with_fixed_intrinsics_or_mount():
     either way the camera is found to within 3 of its stated sd, the other part started off
     the truth (the mount by 2-3 mm and 0.3 deg, or the focal length by 1 %)."""
     rng = np.random.default_rng(43)
-    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
-    T_fk = make_T(rot_rpy(np.pi, 0.0, 0.0), [0.03, 0.0, 0.16])
-    Xk = np.array([[0.02, 0.0, 0.09], [-0.1, 0.0, 0.09], [-0.04, -0.05, 0.14]])
+    T_wc, T_fk, Xk = T_WC, T_FK, XK
     Tf = _flange_poses(rng)
     X = np.stack([transform_points(Tf[i] @ T_fk, Xk) for i in range(len(Tf))])
     uv = project(K @ inv_T(T_wc)[:3], X.reshape(-1, 3))[0].reshape(len(Tf), 3, 2) + rng.normal(0, 0.3, (len(Tf), 3, 2))
@@ -149,10 +151,8 @@ def test_pose_covariance_floor_and_the_residual_scale():
     noise_px quadruples the covariance; a residual above the floor sets the scale itself."""
     from viscut.calib import _cov
 
-    T_wc = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])
-    T = inv_T(T_wc) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
-    x = np.linspace(-0.06, 0.06, 7)
-    P = np.column_stack([x, np.where(np.arange(7) % 2 == 0, 0.02, -0.02), np.full(7, 0.04)])
+    T = inv_T(T_WC) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
+    P = _zigzag(7, 0.06, 0.02)
     uv = project(K @ T[:3], P)[0]
     a, b = estimate_object_pose(K, P, uv), estimate_object_pose(K, P, uv, noise_px=0.6)
     c = estimate_object_pose(K, P, uv, noise_px=0.3)
@@ -173,10 +173,9 @@ def test_prior_pins_a_direction_with_sd_zero_and_leaves_it_free_with_inf():
     the least squares' first trust region must not be scaled to the round-off."""
     from viscut.calib import CalibrationError, refine_pose_with_prior
 
-    T_cw = inv_T(look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06]))
+    T_cw = inv_T(T_WC)
     T_wo = make_T(np.eye(3), [0.45, 0.0, 0.0])
-    x = np.linspace(-0.05, 0.05, 7)
-    P = np.column_stack([x, np.where(np.arange(7) % 2 == 0, 0.012, -0.012), np.full(7, 0.04)])
+    P = _zigzag(7, 0.05, 0.012)
     uv = project(K @ (T_cw @ T_wo)[:3], P)[0]
     prior = T_wo @ make_T(np.eye(3), [0.0, 0.0, 0.002])
     pinned = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf, np.inf, 0.0, np.inf, np.inf, np.inf),
