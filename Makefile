@@ -16,6 +16,7 @@ demo: $(BIN)/.installed
 	$(BIN)/viscut run --force --out runs/default
 
 test: $(BIN)/.installed
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 bench: $(BIN)/.installed

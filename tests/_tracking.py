@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 
 from viscut.camera import Camera, intrinsic_matrix, project
-from viscut.control import ControllerGains, MarkerObserver, VisualTrackingController
+from viscut.controller.control import ControllerGains, MarkerObserver, VisualTrackingController
 from viscut.geometry import look_at, make_T, rot_rpy
-from viscut.robot import Arm, ArmSim
+from viscut.plant.arm import ArmSim
+from viscut.robot import Arm
 from viscut.scenario import default_scenario
 
 Q_SEED = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])

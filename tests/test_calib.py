@@ -10,11 +10,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from viscut.calib import CalibrationError, calibrate_camera_arm, estimate_object_pose, pose_error, rvec_T
+from viscut.controller.calib import CalibrationError, calibrate_camera_arm, estimate_object_pose, pose_error, rvec_T
 from viscut.camera import Camera, intrinsic_matrix, project
 from viscut.geometry import inv_T, look_at, make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario
-from viscut.vision.markers import align_predictions
+from viscut.controller.vision.markers import align_predictions
 
 from test_loop import load, run_cli, sets
 
@@ -85,7 +85,7 @@ def arm_motion():
 
 @pytest.mark.parametrize("preset", ["lab", "rough"])
 def test_camera_and_mount_from_the_knife_markers(arm_motion, preset):
-    from viscut.sim.world import believed_calibration
+    from viscut.sim.belief import believed_calibration
 
     s, w, Tf, uv = arm_motion
     b = believed_calibration(w.truth, apply_overrides(s, {"calibration": default_scenario(preset).calibration
@@ -150,7 +150,7 @@ def test_similarity_closed_form_matches_umeyama_svd_and_alignment_picks_the_same
     once, picks what fitting one assignment after another with the SVD picked."""
     from itertools import permutations
 
-    from viscut.vision.markers import _plausible, _similarity, _similarity_svd
+    from viscut.controller.vision.markers import _plausible, _similarity, _similarity_svd
 
     rng = np.random.default_rng(5)
     for k in range(300):
@@ -188,10 +188,10 @@ def test_controller_side_gets_only_the_belief():
     """The plant renders with the truth; the controller's setup is the belief and holds no
     reference to the scenario or the truth."""
     from viscut.sim import build_world, make_plant_object, scene_view
-    from viscut.sim.controller_side import ControllerSide
+    from viscut.controller.side import ControllerSide
     from viscut.scenario import Scenario
-    from viscut.vision.markers import detect
-    from viscut.vision.render import render
+    from viscut.controller.vision.markers import detect
+    from viscut.plant.render import render
 
     s = apply_overrides(default_scenario("exact"), {"calibration": {"camera_xyz": [0.01, 0.0, 0.0],
                                                                     "focal": 0.03}})
@@ -337,7 +337,7 @@ def test_calibrate_refuses_a_recording_with_a_bad_row(tmp_path, edit, why):
 
 
 def test_excitation_motion_is_smooth_visible_and_above_the_object():
-    from viscut.plan.excitation import ExcitationPlan
+    from viscut.controller.plan.excitation import ExcitationPlan
     from viscut.sim import build_world
 
     w = build_world(default_scenario())
@@ -366,7 +366,7 @@ def test_excitation_motion_is_smooth_visible_and_above_the_object():
 def test_excitation_recentres_when_the_markers_start_near_the_border():
     """Camera on the other side: the markers start 16 px from the top of the image, where the
     moves (which go up) would leave the view; the motion first brings them towards the centre."""
-    from viscut.plan.excitation import ExcitationPlan
+    from viscut.controller.plan.excitation import ExcitationPlan
     from viscut.sim import build_world
 
     s = apply_overrides(default_scenario(), {"camera": {"position": [0.45, 0.42, 0.36]}})

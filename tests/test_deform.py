@@ -661,7 +661,7 @@ def test_intact_tets_exclude_every_tetrahedron_with_a_cut_spring():
 
 
 def test_cut_measurement_is_in_material_coordinates():
-    from viscut.deform.measure import distance_to_polyline, measure_cut
+    from viscut.plant.measure import distance_to_polyline, measure_cut
 
     mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
     path = np.column_stack([np.linspace(-0.05, 0.05, 50), np.zeros(50)])
@@ -898,7 +898,7 @@ def test_split_sweeps_equal_plain_gauss_seidel_sweeps():
 def test_distance_to_polyline_kernel_matches_the_numpy_reference(n, seed, on_vertex):
     """The cut measurement's lateral deviation and arc length (numba) against the numpy form,
     with zero-length segments and points on a vertex (where the sign is copysign's)."""
-    from viscut.deform.measure import _distance_to_polyline_ref, distance_to_polyline
+    from viscut.plant.measure import _distance_to_polyline_ref, distance_to_polyline
 
     rng = np.random.default_rng(seed)
     P = np.cumsum(rng.normal(size=(n, 2)), axis=0)

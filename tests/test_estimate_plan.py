@@ -10,10 +10,10 @@ from scipy.interpolate import CubicHermiteSpline
 
 from viscut.camera import Camera, intrinsic_matrix, project
 from viscut.deform import delta_sum, explicit_step, from_mesh
-from viscut.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
+from viscut.controller.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from viscut.geometry import look_at, make_T
 from viscut.mesh import box_mesh
-from viscut.plan import CardinalSpline, PathPrediction, Phases, Planner, PosePlan, knife_pose, knife_poses
+from viscut.controller.plan import CardinalSpline, PathPrediction, Phases, Planner, PosePlan, knife_pose, knife_poses
 
 THETA = np.array([0.03, 3.06e-6])
 
@@ -167,9 +167,10 @@ def test_theta_clip_is_reported():
 def test_equilibrium_ratio_within_5_percent_under_noise():
     """Default scenario's object: plant with +-20 % stiffness variation settles under gravity;
     30 frames of 0.5 px noisy marker projections give the ratio within 5 %."""
-    from viscut.predict import DeformationPredictor
+    from viscut.controller.predict import DeformationPredictor
     from viscut.scenario import default_scenario
-    from viscut.sim import build_world, make_plant_object, nominal_theta
+    from viscut.controller import nominal_theta
+    from viscut.sim import build_world, make_plant_object
 
     s = default_scenario()
     w = build_world(s)
@@ -195,11 +196,11 @@ def test_predictor_beats_zero_parameter_prediction():
     """Plant at equilibrium (+-20 % stiffness), knife along the rest plan: the default
     predictor's feature error is <= 20 % of the zero-parameter prediction's (markers assumed
     to stay where they were first seen). The paper's one step per sample is reported."""
-    from viscut.predict import DeformationPredictor
+    from viscut.controller.predict import DeformationPredictor
     from viscut.scenario import default_scenario
     from viscut.sim import build_world, make_plant_object
     from viscut.scenario import apply_overrides
-    from viscut.sim.controller_side import ControllerSide
+    from viscut.controller.side import ControllerSide
 
     # the issue's condition: stiffness varying +-20 % per spring; the fracture strain exact
     # (with +-20 % fracture variation too the ratio measured 0.25: the plant then breaks
@@ -367,7 +368,7 @@ def test_tabulated_plan_matches_direct_evaluation():
 def test_collapse_drops_finished_blends_and_keeps_the_plan():
     """ImagePlan.collapse at t: finished blends (outer and nested) are dropped, unfinished
     ones kept, and the plan's values from t on are unchanged."""
-    from viscut.plan.trajectory import ImagePlan, _Blend
+    from viscut.controller.plan.trajectory import ImagePlan, _Blend
 
     cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
     pl = Planner(cam.M(), T_wo, Xk, Phases(0.5, 0.5, 2.0, 0.5), 0.01, T0, blend=0.1)
@@ -399,7 +400,7 @@ def test_collapse_drops_finished_blends_and_keeps_the_plan():
 def test_chord_parameter_is_the_cumulative_segment_length():
     """Closed forms: a 3-4-5 polyline, and a finely sampled circle's chord sum approaching its
     arc length (2 n sin(pi / (2 n)) of pi for n chords of a half circle)."""
-    from viscut.plan.spline import chord_parameter
+    from viscut.controller.plan.spline import chord_parameter
 
     np.testing.assert_allclose(chord_parameter([[0, 0], [3, 4], [3, 10], [0, 6]]), [0, 5, 11, 16], atol=1e-15)
     n = 200
@@ -465,7 +466,7 @@ def test_predictor_budget_caps_each_update_and_catches_up():
     L-BFGS iterations, the knife-free sag converges regardless, and with the knife held still
     the capped predictor reaches the uncapped one's equilibrium within a few updates."""
     from viscut.geometry import make_T
-    from viscut.predict import DeformationPredictor
+    from viscut.controller.predict import DeformationPredictor
     from viscut.scenario import default_scenario
     from viscut.sim import build_world
 
@@ -519,7 +520,7 @@ def test_predictor_budget_caps_each_update_and_catches_up():
 def test_backprojection_to_planes_inverts_the_projection():
     """``predict.backproject_to_plane`` (eq. 6-7 with the depth fixed by a plane z = const):
     projected points come back, with one plane for all or one per point."""
-    from viscut.predict import backproject_to_plane
+    from viscut.controller.predict import backproject_to_plane
 
     rng = np.random.default_rng(0)
     K = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
@@ -538,7 +539,7 @@ def test_backprojection_to_planes_inverts_the_projection():
 def test_min_jerk_stays_in_the_unit_interval():
     """Rounding near s = 1 gave 1 + 2e-16, which the approach's rotation interpolation refused
     (a run with a 1e-12 s calibration motion failed at its first plan)."""
-    from viscut.plan.trajectory import min_jerk
+    from viscut.controller.plan.trajectory import min_jerk
 
     s = np.concatenate([np.linspace(-0.5, 1.5, 20001), np.linspace(0.999, 1.0, 100001), [np.nextafter(1.0, 0.0)]])
     v = min_jerk(s)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from viscut.deform import Blade, blade_vector
-from viscut.deform.fem import (FemObject, LinearElasticPreconditioner, energy_grad_ref, fem_contact, fem_from_mesh,
+from viscut.plant.fem import (FemObject, LinearElasticPreconditioner, energy_grad_ref, fem_contact, fem_from_mesh,
                                lame, linear_stiffness)
 from viscut.deform.solve import EquilibriumSolver
 from viscut.geometry import make_T, rot_rpy

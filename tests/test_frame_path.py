@@ -11,7 +11,7 @@ import pytest
 
 from viscut.scenario import apply_overrides, default_scenario, parse_set
 from viscut.sim import loop
-from viscut.sim.controller_side import ControllerSide
+from viscut.controller.side import ControllerSide
 
 pytestmark = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="needs the fork start method")
 

@@ -1,7 +1,7 @@
 """The material the controller believes and the sag it measures: the believed material of
 ``[calibration]``, the joint estimate of the object's pose and its sag on the table
 (``refine_pose_with_prior`` with a shape and touches) against known truth, the probing
-touch's contact fit (``viscut.probe``), and the closed loop with a misjudged material,
+touch's contact fit (``viscut.controller.probe``), and the closed loop with a misjudged material,
 believed and estimated."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viscut.calib import refine_pose_with_prior
-from viscut.plan.excitation import JointPath
-from viscut.probe import fit_touch
+from viscut.controller.calib import refine_pose_with_prior
+from viscut.controller.plan.excitation import JointPath
+from viscut.controller.probe import fit_touch
 from viscut.camera import intrinsic_matrix, project
 from viscut.geometry import look_at, make_T, rot_rpy
 from viscut.scenario import PRESETS, apply_overrides, default_scenario, loads_scenario

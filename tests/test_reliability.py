@@ -131,7 +131,7 @@ def test_a_file_that_is_not_a_urdf_names_the_file(tmp_path, capsys):
 def test_failure_mid_run_keeps_what_was_recorded(tmp_path, monkeypatch):
     from viscut.cli import run_to_folder
     from viscut.scenario import apply_overrides, default_scenario, parse_set
-    from viscut.sim import controller_side
+    from viscut.controller import side as controller_side
 
     calls = {"n": 0}
     orig = controller_side.ControllerSide.on_frame
@@ -153,7 +153,7 @@ def test_failure_mid_run_keeps_what_was_recorded(tmp_path, monkeypatch):
 
 
 def test_failure_mid_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
-    from viscut.sim import controller_side
+    from viscut.controller import side as controller_side
 
     def broken(self, *a, **k):
         raise RuntimeError("camera driver gone")
@@ -222,8 +222,8 @@ def test_a_half_second_outage_is_ridden_through(tmp_path):
 
 def test_detect_rejects_a_disc_far_larger_than_the_markers(tmp_path):
     from test_vision import scene
-    from viscut.vision.markers import detect
-    from viscut.vision.render import render
+    from viscut.controller.vision.markers import detect
+    from viscut.plant.render import render
 
     cam, view = scene((0.0, -0.42, 0.36), knife=False)
     img = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(0))

@@ -6,9 +6,10 @@ import pytest
 
 import _tracking as tr
 from viscut.camera import image_velocity, project
-from viscut.control import ControllerGains, MarkerObserver, VisualTrackingController
+from viscut.controller.control import ControllerGains, MarkerObserver, VisualTrackingController
 from viscut.geometry import make_T
-from viscut.robot import ArmSim, ArmStopped, IKError
+from viscut.plant.arm import ArmSim, ArmStopped
+from viscut.robot import IKError
 
 
 @pytest.fixture(scope="module")
@@ -213,7 +214,7 @@ def _random_6x6(rng, decades: float) -> np.ndarray:
 def test_jacobi_singular_values_match_lapack():
     """The control kernel's one-sided Jacobi singular values (issue #14) against
     numpy.linalg.svd: random, ill-conditioned (down to 1e-14) and rank-deficient 6x6."""
-    from viscut._ctl_kernels import singular_values
+    from viscut.controller._kernels import singular_values
 
     rng = np.random.default_rng(11)
     for k in range(300):
@@ -227,7 +228,7 @@ def test_jacobi_singular_values_match_lapack():
 def test_gauss_jordan_inverse_matches_lapack():
     """The control kernel's small-matrix inverse (issue #14) against numpy.linalg.inv: random,
     ill-conditioned (to 1e-10) and permuted 6x6 (pivoting needed); a singular one is refused."""
-    from viscut._ctl_kernels import inverse
+    from viscut.controller._kernels import inverse
 
     rng = np.random.default_rng(12)
     out = np.empty((6, 6))
@@ -519,7 +520,7 @@ def test_joint_tracker_is_computed_torque_and_converges(rig):
     q)) + C qd + G with Kp = omega^2, Kd = 2 zeta omega, checked in closed form; on the arm it
     follows a smooth joint trajectory from 0.05 rad off to 1e-4 rad within 1 s."""
     arm, _ = rig
-    from viscut.control import JointTracker
+    from viscut.controller.control import JointTracker
 
     tracker = JointTracker(arm, omega=25.0, zeta=1.0)
     rng = np.random.default_rng(17)

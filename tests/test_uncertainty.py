@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from viscut.calib import _T_rvec, calibrate_camera_arm, estimate_object_pose
+from viscut.controller.calib import _T_rvec, calibrate_camera_arm, estimate_object_pose
 from viscut.camera import Camera, intrinsic_matrix, project
-from viscut.estimate import equilibrium_ratio
+from viscut.controller.estimate import equilibrium_ratio
 from viscut.geometry import inv_T, look_at, make_T, rot_rpy, transform_points
 
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
@@ -149,7 +149,7 @@ def test_pose_covariance_floor_and_the_residual_scale():
     """_cov: the residual's variance over its degrees of freedom, never below noise_px^2:
     noise-free data give noise_px^2 (J^T J)^-1 (the default noise_px is 0.3 px), so doubling
     noise_px quadruples the covariance; a residual above the floor sets the scale itself."""
-    from viscut.calib import _cov
+    from viscut.controller.calib import _cov
 
     T = inv_T(T_WC) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
     P = _zigzag(7, 0.06, 0.02)
@@ -171,7 +171,7 @@ def test_prior_pins_a_direction_with_sd_zero_and_leaves_it_free_with_inf():
     wrong in the prior); with sd inf the image alone sets it; fewer than 3 points are
     refused, and shape_sd must be positive. The fit starts at the prior up to round-off, where
     the least squares' first trust region must not be scaled to the round-off."""
-    from viscut.calib import CalibrationError, refine_pose_with_prior
+    from viscut.controller.calib import CalibrationError, refine_pose_with_prior
 
     T_cw = inv_T(T_WC)
     T_wo = make_T(np.eye(3), [0.45, 0.0, 0.0])

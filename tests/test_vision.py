@@ -13,8 +13,8 @@ import pytest
 from viscut.camera import Camera, intrinsic_matrix
 from viscut.geometry import look_at
 from viscut.mesh import box_mesh, embed_top
-from viscut.vision.markers import Tracker, detect
-from viscut.vision.render import SceneView, render
+from viscut.controller.vision.markers import Tracker, detect
+from viscut.plant.render import SceneView, render
 
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
 
@@ -92,8 +92,8 @@ def test_surface_pass_and_sphere_silhouettes_equal_their_numpy_forms():
     numpy reference's front triangles, pixel vertices, shades, depths and disc lift to the
     bit, on a deformed box seen from many camera poses, some with parts of the box behind the
     camera; the knife markers' silhouettes lie on their spheres, tangent to the view rays."""
-    from viscut.vision._raster import surface_triangles
-    from viscut.vision.render import Style, _surface_ref, sphere_outline, sphere_outlines
+    from viscut.plant._raster import surface_triangles
+    from viscut.plant.render import Style, _surface_ref, sphere_outline, sphere_outlines
 
     rng = np.random.default_rng(5)
     mesh = box_mesh((0.16, 0.08, 0.04), 0.01)
@@ -236,7 +236,7 @@ def test_detection_under_dim_and_bright_light(gain):
 
 
 def test_overlapping_predicted_discs_are_flagged_both_ways():
-    from viscut.vision.markers import overlapping
+    from viscut.controller.vision.markers import overlapping
 
     c = np.array([[100.0, 100.0], [112.0, 100.0], [300.0, 300.0], [np.nan, np.nan], [300.0, 330.0]])
     r = np.array([6.0, 6.0, 5.0, 5.0, 5.0])
@@ -252,7 +252,7 @@ def test_noise_bank_is_the_per_pixel_noise_at_a_random_window():
     """NoiseBank.apply(img) == clip(img + rint(sigma z), 0, 255) for the window its offsets pick
     (the saturating uint8 arithmetic is exact), with add_noise's statistics per frame, and
     successive frames get different windows."""
-    from viscut.vision.render import NoiseBank, add_noise
+    from viscut.plant.render import NoiseBank, add_noise
 
     img = np.full((48, 64, 3), 120, np.uint8)
     img[:6] = 252
@@ -278,7 +278,7 @@ def test_windowed_detection_equals_whole_frame_and_flags_a_cut_blob():
     """Issue #14: detection in windows around predictions finds what the whole frame finds
     there (same centroids to the bit), ignores blobs outside every window, and says so when a
     window cuts a blob; the numba centroid equals its numpy reference."""
-    from viscut.vision import markers as mk
+    from viscut.controller.vision import markers as mk
 
     cam, view = scene((0.0, -0.42, 0.36))
     img = render(cam, view, noise_sigma=4.0, rng=np.random.default_rng(5))
@@ -335,7 +335,7 @@ def test_triangle_rasteriser_tiles_like_opencv():
     on a deformed triangulated grid: no pixel inside the grid left unfilled (neighbours tile),
     nothing filled outside what OpenCV fills, the two differing only within a pixel of the
     grid's outline; and later triangles over earlier ones (painter's order)."""
-    from viscut.vision._raster import fill_triangles
+    from viscut.plant._raster import fill_triangles
 
     rng = np.random.default_rng(0)
     n = 16
@@ -376,7 +376,7 @@ def test_a_marker_in_front_of_another_colour_is_measured_whole():
     behind is flagged; two markers of one colour are both flagged (their blobs merge)."""
     import dataclasses
 
-    from viscut.vision.markers import overlapping
+    from viscut.controller.vision.markers import overlapping
 
     cam, view = scene((0.0, -0.42, 0.36))
     C = cam.T_world_cam[:3, 3]

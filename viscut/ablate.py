@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .scenario import PRESETS, Scenario, apply_overrides
+from viscut.scenario import PRESETS, Scenario, apply_overrides
 
 __all__ = ["variants", "ablate"]
 
@@ -62,7 +62,7 @@ def _fmt(v: Any, nd: int = 3) -> str:
 
 def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Run the six variants into ``out``/<variant>; write ablation.md and ablation.json."""
-    from .runner import run_to_folder
+    from viscut.runner import run_to_folder
 
     out = Path(out)
     rows = []
@@ -88,7 +88,7 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
     text = (f"# Ablation: scenario `{s.name}`, seed {s.seed}"
             + (f", first {duration} s" if duration else "") + "\n\n" + "\n".join(lines)
             + f"\n\nBelieved ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
-              " (viscut.deform.measure). In every estimating mode the predictor uses the ratio measured"
+              " (viscut.plant.measure). In every estimating mode the predictor uses the ratio measured"
               " from the markers' sag at rest (given: through the given calibration; online: jointly with"
               " the object's pose on the table, unless the image does not resolve the sag); the two"
               " estimators differ only in theta_hat.\n")

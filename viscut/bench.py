@@ -26,11 +26,11 @@ def _best(fn, reps: int) -> float:
 
 def bench_deform(quick: bool = False) -> dict[str, Any]:
     """Explicit eq. (1) step at ~1k/10k/100k nodes; warm equilibrium solves at ~1k/10k nodes."""
-    from .deform import Blade, EquilibriumSolver, blade_vector, from_mesh
-    from .deform import _kernels
-    from .deform.model import explicit_step
-    from .geometry import make_T
-    from .mesh import box_mesh
+    from viscut.deform import Blade, EquilibriumSolver, blade_vector, from_mesh
+    from viscut.deform import _kernels
+    from viscut.deform.model import explicit_step
+    from viscut.geometry import make_T
+    from viscut.mesh import box_mesh
 
     t0 = time.perf_counter()
     m = box_mesh((0.02, 0.02, 0.02), 0.01)
@@ -80,7 +80,7 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
                 {"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations, "residual": res.residual,
                  "converged": res.converged, "preconditioner": pre})
     # the FEM plant (issue #16) on the same solve: the example sponge's material
-    from .deform.fem import LinearElasticPreconditioner, fem_from_mesh
+    from viscut.plant.fem import LinearElasticPreconditioner, fem_from_mesh
 
     fem = []
     for spacing in list(sizes.values())[:2]:
@@ -108,10 +108,10 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
     """Render the default scenario's first frame with sigma = 5 grey-level noise, then time
     detection + tracking per frame and measure the centroid error against the true
     projection of every marker centre."""
-    from .scenario import default_scenario
-    from .sim import build_world, make_plant_object, scene_view
-    from .vision.markers import Tracker, detect
-    from .vision.render import render
+    from viscut.scenario import default_scenario
+    from viscut.sim import build_world, make_plant_object, scene_view
+    from viscut.controller.vision.markers import Tracker, detect
+    from viscut.plant.render import render
 
     s = default_scenario()
     w = build_world(s)
@@ -129,7 +129,7 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
     for _ in range(5):
         render(w.camera, view, noise_sigma=5.0, rng=rng)
     render_noise_ms = (time.perf_counter() - t0) / 5 * 1e3
-    from .vision.render import NoiseBank
+    from viscut.plant.render import NoiseBank
 
     bank = NoiseBank((w.camera.height, w.camera.width, 3), 5.0, rng)
     t0 = time.perf_counter()
@@ -183,9 +183,9 @@ def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None =
     (p50 / p99 / max, ms); ``frame_wait_s_per_sim_s``: the wall time per simulated second the
     loop spent waiting for the frame-path worker's results (0 inline), the part of the run the
     frame path rather than the loop limits."""
-    from .report import metrics
-    from .scenario import apply_overrides, default_scenario
-    from .sim import simulate
+    from viscut.report import metrics
+    from viscut.scenario import apply_overrides, default_scenario
+    from viscut.sim import simulate
 
     import numpy as np
 
@@ -259,7 +259,7 @@ def register(sub) -> None:
         elif args.what == "vision":
             r = bench_vision()
         else:
-            from .scenario import parse_set
+            from viscut.scenario import parse_set
 
             r = bench_loop(duration=2.0 if args.quick else None, overrides=parse_set(args.set),
                            frame_path=args.frame_path)

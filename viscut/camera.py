@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .geometry import inv_T
+from viscut.geometry import inv_T
 
 Array = NDArray[np.float64]
 

@@ -18,8 +18,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from . import __version__
-from .scenario import (
+from viscut import __version__
+from viscut.scenario import (
     PRESETS,
     Scenario,
     ScenarioError,
@@ -38,9 +38,9 @@ class BadInput(Exception):
     """Bad command-line input: exit code 2 with this one-line message."""
 
 
-from .errors import RunFailed, did_you_mean, not_a_file
-from .report import flatten
-from .runner import duration_problem, run_to_folder
+from viscut.errors import RunFailed, did_you_mean, not_a_file
+from viscut.report import flatten
+from viscut.runner import duration_problem, run_to_folder
 
 
 SCENARIO_HELP = """\
@@ -149,7 +149,7 @@ def preflight(scen) -> None:
     on the built model: mesh size, the camera's view, joint speeds, reach), raising
     ScenarioError; ``validate``, ``ablate`` and ``sweep`` make the same ones. An error of
     another kind while building is left for the run to report in its folder."""
-    from .sim import build_world
+    from viscut.sim import build_world
 
     try:
         build_world(scen)
@@ -204,14 +204,14 @@ def _check_duration(duration: float | None, scen) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from .errors import interrupt
+    from viscut.errors import interrupt
 
     with interrupt.installed():  # from here on, Ctrl-C ends the run as stopped: interrupted
         return _run(args)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from . import report
+    from viscut import report
 
     scen = _resolve_scenario(args)
     out = Path(args.out) if args.out else Path("runs") / scen.name
@@ -227,7 +227,7 @@ def _run(args: argparse.Namespace) -> int:
             raise BadInput("--record: must be another folder than --out")
         _check_out(record, args.force, "--record")
     _check_duration(args.duration, scen)
-    from .sim.frame_path import check_mode
+    from viscut.sim.frame_path import check_mode
 
     try:
         check_mode(args.frame_path)
@@ -264,7 +264,7 @@ def _read_image(path: str):
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from .vision.markers import detect
+    from viscut.controller.vision.markers import detect
 
     d = detect(_read_image(args.image))
     if args.json:
@@ -281,7 +281,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from .vision.source import track_video
+    from viscut.io.video import track_video
 
     n = track_video(args.video, Path(args.out), n_red=args.red, n_green=args.green, gate=args.gate)
     print(f"{n} frames tracked, written to {args.out}")
@@ -291,8 +291,8 @@ def cmd_track(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
-    from .sim import build_world, make_plant_object, scene_view
-    from .vision.render import render
+    from viscut.sim import build_world, make_plant_object, scene_view
+    from viscut.plant.render import render
 
     scen = _resolve_scenario(args)
     out = Path(args.out)
@@ -318,11 +318,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     _check_out_file(Path(args.out), args.force)
 
-    from .calib import CalibrationError
-    from .recording import BadRecording, calibrate_recording, calibration_toml
-    from .robot import Arm
-    from .sim.world import scenario_calibration
-    from .geometry import make_T, rot_rpy
+    from viscut.controller.calib import CalibrationError
+    from viscut.recording import BadRecording, calibrate_recording, calibration_toml
+    from viscut.robot import Arm
+    from viscut.sim.belief import scenario_calibration
+    from viscut.geometry import make_T, rot_rpy
 
     rec = Path(args.recording)
     if not rec.is_dir():
@@ -356,7 +356,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import SweepError, load_sweep, run_sweep
+    from viscut.sweep import SweepError, load_sweep, run_sweep
 
     try:
         sw = load_sweep(args.file)
@@ -403,15 +403,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_ablate(args: argparse.Namespace) -> int:
-    from .errors import interrupt
+    from viscut.errors import interrupt
 
     with interrupt.installed():
         return _ablate(args)
 
 
 def _ablate(args: argparse.Namespace) -> int:
-    from .ablate import ablate, variants
-    from .scenario import apply_overrides
+    from viscut.ablate import ablate, variants
+    from viscut.scenario import apply_overrides
 
     scen = _resolve_scenario(args)
     _check_duration(args.duration, scen)
@@ -506,7 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     pv.add_argument("file", metavar="FILE")
     pv.set_defaults(func=cmd_scenario_validate)
 
-    from . import bench
+    from viscut import bench
 
     bench.register(sub)
     return ap
@@ -546,7 +546,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:  # BadSource and other input errors raised below the CLI
-        from .vision.source import BadSource
+        from viscut.io.video import BadSource
 
         if isinstance(exc, BadSource):
             print(f"error: {exc}", file=sys.stderr)

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from ._mesh_kernels import locate, tet_volumes6
+from viscut._mesh_kernels import locate, tet_volumes6
 
 Array = NDArray[np.float64]
 IArray = NDArray[np.int64]

@@ -12,7 +12,7 @@ A recording is a folder:
 
 ``viscut run --record DIR`` writes one from simulation (:class:`RecordingWriter`); a real rig
 writes the same files. :func:`calibrate_recording` runs the online mode's estimator
-(:func:`~viscut.calib.calibrate_camera_arm`) in batch over every frame that shows all knife
+(:func:`~viscut.controller.calib.calibrate_camera_arm`) in batch over every frame that shows all knife
 markers and returns a TOML fragment that ``viscut run --scenario`` merges.
 """
 
@@ -28,10 +28,10 @@ import numpy as np
 import tomli_w
 from numpy.typing import NDArray
 
-from .calib import CameraEstimate, calibrate_camera_arm
-from .robot import Arm
-from .camera import Camera, project
-from .geometry import rpy_of
+from viscut.controller.calib import CameraEstimate, calibrate_camera_arm
+from viscut.robot import Arm
+from viscut.camera import Camera, project
+from viscut.geometry import rpy_of
 
 Array = NDArray[np.float64]
 
@@ -126,7 +126,7 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
 def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCalibration:
     """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
     believed mount and marker design, ``camera`` the believed camera (the starting guess)."""
-    from .vision.markers import detect, match_aligned
+    from viscut.controller.vision.markers import detect, match_aligned
 
     folder = Path(folder)
     files, _, qs = _read_frames(folder)

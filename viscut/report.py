@@ -9,7 +9,7 @@ metrics.json keys (stable; documented in README):
   first 0.5 s
 * ``cut``: ``depth_error_mm`` {``rms``, ``max``}, ``path_deviation_mm`` {``rms``, ``max``},
   ``length_mm``: the cutting point X_R pulled back into material coordinates at every object
-  update of the cut phase (``viscut.deform.measure``); length is the material polyline length
+  update of the cut phase (``viscut.plant.measure``); length is the material polyline length
 * ``estimate``: ``mode``, ``theta_final``, ``theta_nominal``, ``ratio_final``,
   ``ratio_nominal`` (theta2/theta1 = m/k, s^2), ``excitation_final``, ``clipped``,
   ``feature_prediction_error_mm`` {``rms``, ``final``} (frames outside the probing touches)
@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .scenario import scenario_sha256
+from viscut.scenario import scenario_sha256
 
 Array = NDArray[np.float64]
 
@@ -146,7 +146,7 @@ def flatten(m: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def metric_problem(path: str) -> str | None:
     """Why ``path`` names no metrics.json number (None if it does), with the nearest key."""
-    from .errors import did_you_mean
+    from viscut.errors import did_you_mean
 
     if path in METRICS:
         return None

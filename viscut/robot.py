@@ -1,4 +1,5 @@
-"""The 6-DOF arm holding the knife: Pinocchio model, kinematics, dynamics, simulation.
+"""The 6-DOF arm holding the knife: its Pinocchio model, kinematics and dynamics (both sides
+use it: the plant simulates it, :mod:`viscut.plant.arm`; the controller inverts it).
 
 Dynamics (eq. 23): ``H(q) qdd + [1/2 Hdot + C_skew] qd + G(q) = tau``. Pinocchio's Coriolis
 matrix ``C(q, qd)`` (``computeCoriolisMatrix``) satisfies ``Hdot = C + C^T``, so
@@ -24,20 +25,16 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from ._ctl_kernels import arm_state_fault, clip_torques, marker_kinematics
-from .geometry import cross, inv_T
+from viscut._robot_kernels import marker_kinematics
+from viscut.geometry import cross, inv_T
 
 Array = NDArray[np.float64]
 
-__all__ = ["Arm", "ArmStopped", "IKError", "urdf_path", "ArmSim"]
+__all__ = ["Arm", "Kinematics", "IKError", "urdf_path"]
 
 
 class IKError(RuntimeError):
     """Inverse kinematics did not reach the requested pose."""
-
-
-class ArmStopped(RuntimeError):
-    """The arm simulation stopped: a joint limit, a velocity limit or a non-finite value."""
 
 
 def urdf_path(model: str) -> Path:
@@ -185,7 +182,7 @@ class Arm:
         """Knife pose, marker positions and Jacobians (and Jdot qd if ``qd`` is given).
 
         Pinocchio's frame Jacobians, then eq. (22) for the three markers in one numba kernel
-        (``viscut._ctl_kernels.marker_kinematics``; numpy reference :meth:`_kinematics_ref`):
+        (``viscut._robot_kernels.marker_kinematics``; numpy reference :meth:`_kinematics_ref`):
         this runs at every control step."""
         m, d = self.model, self.data
         pin.computeJointJacobians(m, d, q)
@@ -257,111 +254,3 @@ class Arm:
             q = pin.integrate(m, q, step * dq)
         raise IKError(f"inverse kinematics: pose not reached (residual {np.linalg.norm(err):.2e}); "
                       "is it out of reach?")
-
-
-class ArmSim:
-    """Forward dynamics of the arm (Pinocchio ABA), semi-implicit Euler at ``dt`` (the viscous
-    friction implicit, so that any ``friction`` >= 0 only dissipates; :meth:`_advance`).
-
-    ``step(tau, f_knife)`` saturates the torques at the URDF limits, adds viscous joint
-    friction ``-friction * qd`` and the torques of an external force ``f_knife`` (world, N)
-    applied at the cutting point X_R (and an optional torque, world, N m), and advances one
-    step. It raises :class:`ArmStopped` at a joint limit, a velocity twice the URDF limit or a
-    non-finite value, so a run stops cleanly instead of producing NaN.
-    """
-
-    def __init__(self, arm: Arm, q0: ArrayLike, dt: float = 1e-3, friction: float = 0.0):
-        self.arm = arm
-        self.data = arm.new_data()
-        self.q = np.asarray(q0, dtype=float).copy()
-        self.qd = np.zeros(arm.nv)
-        self.dt = float(dt)
-        self.friction = float(friction)
-        self.t = 0.0
-        self.tau_applied = np.zeros(arm.nv)
-        self.saturated = False
-
-    def step(self, tau: ArrayLike, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
-        """One step (see the class docstring). The torque and state checks are numba kernels
-        (``_ctl_kernels.clip_torques``, ``arm_state_fault``; issue #14: eight numpy reductions
-        were a third of a step), and a zero knife wrench adds no joint torques, so its
-        Jacobian is not computed; :meth:`_step_ref` is the numpy reference."""
-        arm, m, d = self.arm, self.arm.model, self.data
-        tau = np.ascontiguousarray(tau, dtype=float)
-        tau_s = np.empty_like(tau)
-        finite, self.saturated = clip_torques(tau, arm.tau_limit, tau_s)
-        if not finite:
-            raise ArmStopped(f"non-finite joint torque commanded at t = {self.t:.3f} s")
-        self.tau_applied = tau_s
-        tau_tot = tau_s
-        w = None
-        if f_knife is not None or m_knife is not None:
-            w = np.zeros(6)
-            Rb = arm._R_wb
-            if f_knife is not None:
-                w[:3] = Rb.T @ np.asarray(f_knife, dtype=float)
-            if m_knife is not None:
-                w[3:] = Rb.T @ np.asarray(m_knife, dtype=float)
-        if w is not None and w.any():
-            pin.computeJointJacobians(m, d, self.q)
-            pin.updateFramePlacements(m, d)
-            Jk = pin.getFrameJacobian(m, d, arm.knife_frame, pin.LOCAL_WORLD_ALIGNED)
-            tau_tot = tau_tot + Jk.T @ w
-        self._advance(tau_tot)
-        fault, j = arm_state_fault(self.q, self.qd, arm.q_lower, arm.q_upper, arm.qd_limit)
-        if fault == 1:
-            raise ArmStopped(f"non-finite joint state at t = {self.t:.3f} s")
-        if fault == 2:
-            raise ArmStopped(f"joint {j + 1} reached its position limit at t = {self.t:.3f} s")
-        if fault == 3:
-            raise ArmStopped(f"joint {j + 1} exceeded twice its velocity limit at t = {self.t:.3f} s")
-
-    def _advance(self, tau: Array) -> None:
-        """One semi-implicit Euler step under the joint torques ``tau`` (N m), with the viscous
-        friction ``-friction * qd`` taken at the new velocity (implicit): (I + dt b M^-1)
-        qd+ = qd + dt ABA(q, qd, tau). Explicit friction is unstable once dt b lambda_max(M^-1)
-        exceeds 2 (b = 40 N m s/rad, the UR5's light wrist: found by fuzzing, the arm ran away
-        within 0.1 s); the implicit step only dissipates. Without
-        friction it is the plain semi-implicit step."""
-        m, d = self.arm.model, self.data
-        qdd = pin.aba(m, d, self.q, self.qd, tau)
-        if self.friction > 0.0:
-            Minv = pin.computeMinverse(m, d, self.q)  # the upper triangle
-            Minv = np.triu(Minv) + np.triu(Minv, 1).T
-            self.qd = np.linalg.solve(np.eye(self.arm.nv) + (self.dt * self.friction) * Minv,
-                                      self.qd + self.dt * qdd)
-        else:
-            self.qd = self.qd + self.dt * qdd
-        self.q = pin.integrate(m, self.q, self.dt * self.qd)
-        self.t += self.dt
-
-    def _step_ref(self, tau: ArrayLike, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
-        """Numpy reference of :meth:`step`."""
-        arm, m, d = self.arm, self.arm.model, self.data
-        tau = np.asarray(tau, dtype=float)
-        if not np.all(np.isfinite(tau)):
-            raise ArmStopped(f"non-finite joint torque commanded at t = {self.t:.3f} s")
-        tau_s = np.clip(tau, -arm.tau_limit, arm.tau_limit)
-        self.saturated = bool(np.any(tau_s != tau))
-        self.tau_applied = tau_s
-        tau_tot = tau_s
-        if f_knife is not None or m_knife is not None:
-            pin.computeJointJacobians(m, d, self.q)
-            pin.updateFramePlacements(m, d)
-            Jk = pin.getFrameJacobian(m, d, arm.knife_frame, pin.LOCAL_WORLD_ALIGNED)
-            Rb = arm._R_wb
-            w = np.zeros(6)
-            if f_knife is not None:
-                w[:3] = Rb.T @ np.asarray(f_knife, dtype=float)
-            if m_knife is not None:
-                w[3:] = Rb.T @ np.asarray(m_knife, dtype=float)
-            tau_tot = tau_tot + Jk.T @ w
-        self._advance(tau_tot)
-        if not (np.all(np.isfinite(self.q)) and np.all(np.isfinite(self.qd))):
-            raise ArmStopped(f"non-finite joint state at t = {self.t:.3f} s")
-        if np.any(self.q < arm.q_lower) or np.any(self.q > arm.q_upper):
-            j = int(np.flatnonzero((self.q < arm.q_lower) | (self.q > arm.q_upper))[0])
-            raise ArmStopped(f"joint {j + 1} reached its position limit at t = {self.t:.3f} s")
-        if np.any(np.abs(self.qd) > 2 * arm.qd_limit):
-            j = int(np.flatnonzero(np.abs(self.qd) > 2 * arm.qd_limit)[0])
-            raise ArmStopped(f"joint {j + 1} exceeded twice its velocity limit at t = {self.t:.3f} s")

@@ -9,8 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .errors import RunFailed
-from .scenario import Scenario, apply_overrides, default_scenario, dumps_scenario
+from viscut.errors import RunFailed
+from viscut.scenario import Scenario, apply_overrides, default_scenario, dumps_scenario
 
 __all__ = ["run_to_folder", "duration_problem"]
 
@@ -31,9 +31,9 @@ def duration_problem(duration: object, scen: Scenario) -> str | None:
 
 def _recording_scenario(scen: Scenario) -> str:
     """The setup as the controller believes it (camera, knife mount; no calibration errors)."""
-    from .recording import belief_tables
-    from .scenario import PRESETS, to_dict
-    from .sim.world import scenario_calibration
+    from viscut.recording import belief_tables
+    from viscut.scenario import PRESETS, to_dict
+    from viscut.sim.belief import scenario_calibration
 
     _, belief = scenario_calibration(scen)
     d = to_dict(scen)
@@ -49,8 +49,8 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
                   record: Path | None = None, frame_path: str = "auto") -> dict[str, Any]:
     """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
     metrics. ``frame_path``: see :func:`viscut.sim.simulate`."""
-    from . import report
-    from .sim import simulate
+    from viscut import report
+    from viscut.sim import simulate
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,12 +62,12 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
         sink = writer
     logger = None
     if rerun_path:
-        from .rerun_log import RerunLogger
+        from viscut.rerun_log import RerunLogger
 
         logger = RerunLogger(rerun_path)
     recorder = None
     if record is not None:
-        from .recording import RecordingWriter
+        from viscut.recording import RecordingWriter
 
         recorder = RecordingWriter(record, _recording_scenario(scen))
     try:

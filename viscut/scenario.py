@@ -29,7 +29,7 @@ from typing import Annotated, Any, Literal
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .errors import not_a_file
+from viscut.errors import not_a_file
 
 __all__ = [
     "Scenario",
@@ -402,7 +402,7 @@ class CalibrationSpec(_Block):
     plant keeps ``object.stiffness`` and ``object.density`` (the FEM plant its own
     parameters). The controller's predictor starts from the believed sag ratio m/k and, in an
     estimating ``estimator.mode``, measures it from the markers' sag at rest (online: jointly
-    with the object's pose on the table, :func:`viscut.calib.refine_pose_with_prior`).
+    with the object's pose on the table, :func:`viscut.controller.calib.refine_pose_with_prior`).
     """
 
     mode: Literal["given", "online"] = "online"
@@ -417,7 +417,7 @@ class CalibrationSpec(_Block):
     excitation: Annotated[float, Field(ge=0, le=30)] = 4.5
     #: s: the probing touch after the calibration motion (online mode, estimating): the knife
     #: is lowered onto the top beside a feature marker and the marker's response gives the
-    #: surface's height (:mod:`viscut.probe`); 0: no touch
+    #: surface's height (:mod:`viscut.controller.probe`); 0: no touch
     probe: Annotated[float, Field(ge=0, le=30)] = 8.0
     excite_above_px: NonNeg = 1.0
     max_reprojection_px: Pos = 1.5
@@ -522,7 +522,7 @@ def _nearest_key(loc: list[str]) -> str:
     """For an unknown key at ``loc``: the nearest key known there, and all of them."""
     import typing
 
-    from .errors import did_you_mean
+    from viscut.errors import did_you_mean
 
     model: Any = Scenario
     for part in loc[:-1]:

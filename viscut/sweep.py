@@ -57,9 +57,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import RunFailed, not_a_file, one_line
-from .runner import duration_problem
-from .scenario import PRESETS, UNITS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
+from viscut.errors import RunFailed, not_a_file, one_line
+from viscut.runner import duration_problem
+from viscut.scenario import PRESETS, UNITS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
     load_scenario, parse_set, scenario_sha256, to_dict
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
@@ -255,7 +255,7 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
     if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
         problems.append("metrics.collect: a list of dotted paths into metrics.json")
         metrics = []
-    from .report import metric_problem
+    from viscut.report import metric_problem
 
     for i, m in enumerate(metrics):
         if (why := metric_problem(m)) is not None:
@@ -344,8 +344,8 @@ def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | N
     """Ray task: one point into its run folder (imports inside: runs in a worker process)."""
     import cv2
 
-    from .runner import run_to_folder
-    from .scenario import loads_scenario
+    from viscut.runner import run_to_folder
+    from viscut.scenario import loads_scenario
 
     cv2.setNumThreads(1)
     out = Path(folder)
@@ -587,7 +587,7 @@ def metric_unit(path: str) -> str | None:
 def plot_sweep(sw: Sweep, rows: list[dict[str, Any]], folder: Path) -> list[Path]:
     """Each metric against each numeric axis: one line (median over seeds and the remaining
     axes) per value of another axis, with the spread (min to max) shaded."""
-    from .report import save_figure_to
+    from viscut.report import save_figure_to
 
     folder.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []

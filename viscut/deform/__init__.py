@@ -1,10 +1,11 @@
-"""Deformable object: the mass-spring model of eq. (1), its equilibrium solver, knife
-contact and cutting, and cut-quality measurement in material coordinates."""
+"""The deformation model both sides run: the mass-spring model of eq. (1) and its equilibrium
+solver, knife contact and cutting. The plant instantiates it with the true material (or uses
+the FEM object of :mod:`viscut.plant.fem`); the controller's predictor with its belief."""
 
-from .knife import Blade, Contact, CutEvent, blade_vector, contact, sever
-from .model import GRAVITY, SpringModel, delta_sum, energy_grad, explicit_step, from_mesh
-from .object import DeformableObject, SettleReport
-from .solve import EquilibriumResult, EquilibriumSolver
+from viscut.deform.knife import Blade, Contact, CutEvent, blade_vector, contact, sever
+from viscut.deform.model import GRAVITY, SpringModel, delta_sum, energy_grad, explicit_step, from_mesh
+from viscut.deform.object import DeformableObject, SettleReport
+from viscut.deform.solve import EquilibriumResult, EquilibriumSolver
 
 __all__ = [
     "Blade", "Contact", "CutEvent", "blade_vector", "contact", "sever",

@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop, vdot
-from ._mg import cycle_down, cycle_up, linearise
+from viscut.deform._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop, vdot
+from viscut.deform._mg import cycle_down, cycle_up, linearise
 
 
 @njit(cache=True)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _blade_distance, _crosses_quad, _engagement, _to_local, _wrap_point
+from viscut.deform._kernels import _blade_distance, _crosses_quad, _engagement, _to_local, _wrap_point
 
 
 @njit(cache=True)

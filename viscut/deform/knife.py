@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from . import _kernels
-from .model import SpringModel
+from viscut.deform import _kernels
+from viscut.deform.model import SpringModel
 
 Array = NDArray[np.float64]
 

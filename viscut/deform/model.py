@@ -25,8 +25,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..mesh import TetMesh
-from . import _kernels
+from viscut.mesh import TetMesh
+from viscut.deform import _kernels
 
 Array = NDArray[np.float64]
 

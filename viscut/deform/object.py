@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..mesh import TetMesh, pull_back, tet_edge_ids
-from .knife import Blade, Contact, CutEvent, blade_clear_of, blade_vector, contact, sever
-from .model import SpringModel
-from .solve import EquilibriumResult, EquilibriumSolver
+from viscut.mesh import TetMesh, pull_back, tet_edge_ids
+from viscut.deform.knife import Blade, Contact, CutEvent, blade_clear_of, blade_vector, contact, sever
+from viscut.deform.model import SpringModel
+from viscut.deform.solve import EquilibriumResult, EquilibriumSolver
 
 Array = NDArray[np.float64]
 

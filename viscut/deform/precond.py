@@ -43,8 +43,8 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 from scipy.sparse.linalg import splu
 
-from . import _mg
-from .model import SpringModel
+from viscut.deform import _mg
+from viscut.deform.model import SpringModel
 
 Array = NDArray[np.float64]
 

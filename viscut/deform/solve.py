@@ -39,9 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _kernels, _lbfgs
-from .model import SpringModel
-from .precond import ProjectiveDynamics, TwoGrid
+from viscut.deform import _kernels, _lbfgs
+from viscut.deform.model import SpringModel
+from viscut.deform.precond import ProjectiveDynamics, TwoGrid
 
 Array = NDArray[np.float64]
 

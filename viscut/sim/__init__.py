@@ -1,8 +1,7 @@
-"""Simulation: world setup from a scenario, the controller side, the multi-rate loop."""
+"""Simulation wiring: a scenario built into plant and controller, and the loop that runs them."""
 
-from .controller_side import ControllerSide, nominal_theta
-from .loop import RunRecord, scene_view, simulate
-from .world import RunFailed, World, build_world, make_plant_object
+from viscut.sim.loop import RunRecord, simulate
+from viscut.sim.scene import scene_view
+from viscut.sim.world import World, build_world, make_plant_object
 
-__all__ = ["ControllerSide", "nominal_theta", "RunRecord", "scene_view", "simulate", "RunFailed", "World",
-           "build_world", "make_plant_object"]
+__all__ = ["RunRecord", "simulate", "scene_view", "World", "build_world", "make_plant_object"]

@@ -1,7 +1,7 @@
 """Where the loop runs each camera frame's work: inline, or in a worker process beside it.
 
 A frame's work is the plant's rendering of the image and the controller side's
-:meth:`~viscut.sim.controller_side.ControllerSide.on_frame`. Its results take effect
+:meth:`~viscut.controller.side.ControllerSide.on_frame`. Its results take effect
 ``rates.vision_latency`` after the capture (DESIGN.md section 1), and nothing the frame path
 computes depends on what the loop does in between (the arm, the object, the control steps), so
 the work can start at the capture and run in parallel with the next physics and control steps:
@@ -48,10 +48,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from ..camera import Camera, project
-from ..robot import Arm
-from ..vision.render import NoiseBank, SceneView, render
-from .controller_side import ControllerSide, FrameReport
+from viscut.camera import Camera, project
+from viscut.robot import Arm
+from viscut.plant.render import NoiseBank, render
+from viscut.sim.scene import frame_view
+from viscut.controller.side import ControllerSide, FrameReport
 
 Array = NDArray[np.float64]
 
@@ -80,23 +81,6 @@ class FramePathFailed(RuntimeError):
     def __init__(self, name: str, message: str):
         super().__init__(message)
         self.name = name
-
-
-def frame_view(w, scene: tuple) -> SceneView:
-    """The camera's view of one frame from what the loop drew at the capture: ``scene`` =
-    (node positions F_o, knife pose T_world_knife, hidden feature markers or None, hidden
-    knife markers or None, feature-marker centre jitter (px, one row per shown marker) or
-    None, knife-marker jitter (3, 2) or None)."""
-    from .loop import scene_view
-
-    node_pos, T_wk, hidden, khidden, fj, kj = scene
-    view = scene_view(w, node_pos, T_wk, hidden)
-    view.feature_jitter, view.knife_jitter = fj, kj
-    if khidden is not None and view.knife_markers is not None:
-        view.knife_markers = view.knife_markers[~khidden]
-        if view.knife_jitter is not None:
-            view.knife_jitter = view.knife_jitter[~khidden]
-    return view
 
 
 def overlay_of(ctrl: ControllerSide, t_capture: float) -> tuple[Array, Array]:

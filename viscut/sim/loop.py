@@ -8,7 +8,7 @@ held between solves), vision (camera frames, default 30 Hz; the ``paper`` preset
 paper's 0.125 s). Every rate's events fall on physics steps.
 
 The plant (arm, object, camera, encoders) and the controller side meet only through images
-and encoder readings (:class:`~viscut.sim.controller_side.ControllerSide`). Everything the
+and encoder readings (:class:`~viscut.controller.side.ControllerSide`). Everything the
 metrics need from the plant's truth is recorded by the loop, never given to the controller.
 """
 
@@ -23,24 +23,24 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ..camera import project
-from ..deform import DeformableObject, blade_vector, contact
-from ..deform.measure import measure_cut
-from ..geometry import inv_T
-from ..calib import pose_error
-from ..plan import Phases
-from ..predict import DeformationPredictor
-from ..robot import ArmSim, ArmStopped
-from ..scenario import Scenario
-from ..vision.render import NoiseBank, SceneView
-from .controller_side import ControllerSide
-from .frame_path import FramePathFailed, make_frame_path
-from ..errors import RunFailed, interrupt, one_line
-from .world import World, build_world, make_plant_object
+from viscut.camera import project
+from viscut.deform import DeformableObject, blade_vector, contact
+from viscut.plant.measure import measure_cut
+from viscut.geometry import inv_T
+from viscut.controller.calib import pose_error
+from viscut.controller.plan import Phases
+from viscut.controller.predict import DeformationPredictor
+from viscut.plant.arm import ArmSim, ArmStopped
+from viscut.scenario import Scenario
+from viscut.plant.render import NoiseBank
+from viscut.controller.side import ControllerSide
+from viscut.sim.frame_path import FramePathFailed, make_frame_path
+from viscut.errors import RunFailed, interrupt, one_line
+from viscut.sim.world import World, build_world, make_plant_object
 
 Array = NDArray[np.float64]
 
-__all__ = ["RunRecord", "simulate", "scene_view", "true_knife_image", "CPU_PARTS"]
+__all__ = ["RunRecord", "simulate", "true_knife_image", "CPU_PARTS"]
 
 #: The parts of the loop whose CPU time a run records (``viscut bench loop --json``).
 CPU_PARTS = ("controller_control", "controller_frame", "plant_object", "plant_render", "plant_arm", "measure")
@@ -96,26 +96,6 @@ class RunRecord:
     frame_wait_s: float = 0.0  # wall s the loop waited for the frame-path worker's results
     frame_path: str = "inline"  # where the frames were rendered and processed (``simulate``)
     duration: float | None = None  # the run was asked to stop after this many seconds (``--duration``)
-
-
-def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
-               ) -> SceneView:
-    """What the camera sees: object surface, feature discs (minus ``hidden`` ones), blade and
-    knife markers, in the world frame."""
-    T = w.T_world_obj
-    R, p = T[:3, :3], T[:3, 3]
-    pts = node_pos_obj @ R.T + p
-    fc = w.feat_surface.positions(w.mesh, node_pos_obj) @ R.T + p
-    fn = w.feat_surface.normals(w.mesh, node_pos_obj) @ R.T
-    if hidden is not None:
-        fc, fn = fc[~hidden], fn[~hidden]
-    s = w.scenario
-    blade = km = None
-    if T_world_knife is not None:
-        c = w.blade.corners()
-        blade = c @ T_world_knife[:3, :3].T + T_world_knife[:3, 3]
-        km = w.arm.markers_knife @ T_world_knife[:3, :3].T + T_world_knife[:3, 3]
-    return SceneView(pts, w.mesh.surf_tris, fc, fn, s.object.markers.radius, blade, km, s.knife.marker_radius)
 
 
 def _progress(t: float, T: float, wall: float, phase: str) -> None:

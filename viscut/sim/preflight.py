@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import project
-from ..scenario import Scenario
+from viscut.camera import project
+from viscut.scenario import Scenario
 
 __all__ = ["static_problems", "motion_problems", "BYTES_PER_NODE"]
 
@@ -82,7 +82,7 @@ def static_problems(s: Scenario) -> list[str]:
             out.append(f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "
                        f"{nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
                        f"use a coarser spacing or raise object.max_nodes")
-    from .world import scenario_calibration
+    from viscut.sim.belief import scenario_calibration
 
     c = s.camera
     try:
@@ -109,7 +109,7 @@ def _marker_size_problems(s: Scenario, cam, z) -> list[str]:
     """Markers the detector cannot see from where the camera stands: a disc of radius r at
     depth z images at most pi (f r / z)^2 px (face on); below the detector's minimum blob area
     no frame can show it."""
-    from ..vision.markers import DetectorConfig
+    from viscut.controller.vision.markers import DetectorConfig
 
     min_area = DetectorConfig().min_area
     f = float(min(cam.K[0, 0], cam.K[1, 1]))
@@ -129,8 +129,8 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
     """Can the arm follow the nominal motion (rest-shape plan, true calibration)? Joint speeds
     from inverse kinematics along each phase, against the URDF limits; and does the camera see
     the knife markers while the knife plunges and cuts?"""
-    from ..plan import PathPrediction, PosePlan
-    from ..robot import IKError
+    from viscut.controller.plan import PathPrediction, PosePlan
+    from viscut.robot import IKError
 
     s = w.scenario
     rest = w.traj_embed.positions(w.mesh, w.mesh.node_rest)
@@ -182,7 +182,7 @@ def _excitation_problems(w) -> list[str]:
     knife markers do not reproject at the first frame): within the joint speed limits? A
     motion of 1 s needs 3.4 times the UR5's limits and ran the arm into its velocity guard
     (found by fuzzing)."""
-    from ..plan.excitation import ExcitationPlan
+    from viscut.controller.plan.excitation import ExcitationPlan
 
     c = w.scenario.calibration
     if c.mode != "online" or c.excitation <= 0:

@@ -1,14 +1,14 @@
 """Build everything a run needs from a validated :class:`~viscut.scenario.Scenario`.
 
-One builder turns a scenario into design, truth and belief (DESIGN.md section 5):
+One builder turns a scenario into design, truth and belief:
 
 * the :class:`World` is the plant's: the design (rest mesh, path, markers, blade, arm model,
   schedule) with the *true* calibration (camera, object pose, knife mount), the scenario and
   the initial configuration; the material's hidden draw is made by
   :func:`make_plant_object`;
-* the :class:`ControllerSetup` (``World.controller_setup``) is all the controller side may
+* the :class:`~viscut.controller.setup.ControllerSetup` (``World.controller_setup``) is all the controller side may
   know: the same design, its *belief* of the calibration (the truth changed by the
-  scenario's ``[calibration]`` errors, :func:`believed_calibration`), the nominal material
+  scenario's ``[calibration]`` errors, :func:`viscut.sim.belief.believed_calibration`), the nominal material
   and its own settings. It holds no reference to the scenario or to the truth, so the
   controller cannot read them.
 """
@@ -20,97 +20,24 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from ..camera import Camera, intrinsic_matrix
-from ..deform import GRAVITY, Blade, DeformableObject, EquilibriumSolver, from_mesh
-from ..geometry import look_at, make_T, rot_rpy
-from ..mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points, embed_top, load_mesh
-from ..plan import CardinalSpline, Phases, chord_parameter, knife_pose
-from ..robot import Arm, IKError
-from ..errors import RunFailed, one_line
-from ..scenario import CalibrationSpec, ControllerSpec, EstimatorSpec, PlannerSpec, Scenario, ScenarioError
+from viscut.camera import Camera
+from viscut.controller.plan import CardinalSpline, Phases, chord_parameter, knife_pose
+from viscut.controller.setup import Calibration, ControllerSetup
+from viscut.deform import GRAVITY, Blade, DeformableObject, EquilibriumSolver, from_mesh
+from viscut.errors import one_line
+from viscut.geometry import make_T, rot_rpy
+from viscut.mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points, embed_top, load_mesh
+from viscut.robot import Arm, IKError
+from viscut.scenario import Scenario, ScenarioError
+from viscut.sim.belief import scenario_calibration
+from viscut.sim.preflight import motion_problems, static_problems
 
 Array = NDArray[np.float64]
 
-__all__ = ["World", "Calibration", "ControllerSetup", "build_world", "believed_calibration", "scenario_calibration", "make_plant_object",
-           "RunFailed"]
+__all__ = ["World", "build_world", "make_plant_object"]
 
 #: A well-conditioned UR5 configuration with the tool pointing down, used as the IK seed.
 Q_SEED = np.array([0.0, -1.57, 1.57, -1.57, -1.57, 0.0])
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """Camera (intrinsics and T_world_cam), object pose T_world_obj, knife mount T_flange_knife:
-    the plant's truth or the controller's belief of it."""
-
-    camera: Camera
-    T_world_obj: Array
-    T_flange_knife: Array
-
-
-def believed_calibration(truth: Calibration, c: CalibrationSpec) -> Calibration:
-    """The truth changed by the scenario's calibration errors (see
-    :class:`~viscut.scenario.CalibrationSpec` for the frames of each error)."""
-    cam = truth.camera
-    K = cam.K.copy()
-    K[0, 0] *= 1.0 + c.focal
-    K[1, 1] *= 1.0 + c.focal
-    K[0, 2] += c.principal_point[0]
-    K[1, 2] += c.principal_point[1]
-    T_wc = cam.T_world_cam @ make_T(rot_rpy(*c.camera_rpy))
-    T_wc[:3, 3] += np.asarray(c.camera_xyz, dtype=float)
-    T_wo = truth.T_world_obj @ make_T(rot_rpy(*c.object_rpy), c.object_xyz)
-    T_fk = truth.T_flange_knife @ make_T(rot_rpy(*c.knife_rpy))
-    T_fk[:3, 3] += np.asarray(c.knife_xyz, dtype=float)
-    return Calibration(Camera(K, T_wc, cam.width, cam.height), T_wo, T_fk)
-
-
-@dataclass(frozen=True)
-class ControllerSetup:
-    """What the controller side may know: the design and its belief of the calibration.
-
-    Design (exact, both sides): ``mesh`` (rest geometry; its node masses are those of the
-    believed density), the path and where its trajectory points and the feature markers were put, the
-    blade, the schedule, the knife's marker design (inside ``arm``) and the marker radii.
-    Belief: ``camera``, ``T_world_obj`` and the knife mount inside ``arm`` (an :class:`Arm`
-    built with the believed mount); the material: ``stiffness`` (believed), the node masses
-    (believed density) and ``fracture_strain`` (nominal).
-    """
-
-    mesh: TetMesh
-    blade: Blade
-    path: CardinalSpline
-    traj_sigma: Array
-    traj_embed: SurfaceEmbedding
-    feat_rest: Array
-    feat_embed: Embedding
-    phases: Phases
-    depth: float
-    camera: Camera
-    T_world_obj: Array
-    arm: Arm
-    stiffness: float
-    fracture_strain: float
-    feat_radius: float
-    knife_marker_radius: float
-    controller: ControllerSpec
-    estimator: EstimatorSpec
-    planner: PlannerSpec
-    vision_hz: float
-    calibration_mode: str
-    excitation: float
-    probe: float  # s: the probing touch (online mode), 0 none
-    force_sigma: float  # N: the wrist force sensor's noise (its datasheet's)
-    excite_above_px: float
-    max_reprojection_px: float
-    max_position_sd: float
-    max_rotation_sd: float
-    table_sd: tuple[float, float] | None  # prior on the object's height and tilt (online mode)
-
-    @property
-    def gravity_obj(self) -> Array:
-        """Gravity (m/s^2) in the believed object frame."""
-        return self.T_world_obj[:3, :3].T @ GRAVITY
 
 
 @dataclass
@@ -137,10 +64,6 @@ class World:
     controller_setup: ControllerSetup
 
     @property
-    def M_world(self) -> Array:
-        return self.camera.M()
-
-    @property
     def gravity_obj(self) -> Array:
         """Gravity (m/s^2) in the object frame."""
         return self.T_world_obj[:3, :3].T @ GRAVITY
@@ -163,18 +86,8 @@ def _path(s: Scenario, top_z: float) -> tuple[CardinalSpline, float]:
     return sp, float(arc[-1])
 
 
-def scenario_calibration(s: Scenario) -> tuple[Calibration, Calibration]:
-    """(truth, belief) of the calibration of scenario ``s``."""
-    c, k, o = s.camera, s.knife, s.object
-    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), look_at(c.position, c.look_at, c.up), c.width, c.height)
-    truth = Calibration(cam, make_T(rot_rpy(*o.pose.rpy), o.pose.xyz), make_T(rot_rpy(*k.mount.rpy), k.mount.xyz))
-    return truth, believed_calibration(truth, s.calibration)
-
-
 def build_world(s: Scenario) -> World:
     """Geometry, camera, arm and initial configuration for scenario ``s``."""
-    from .preflight import motion_problems, static_problems
-
     problems = static_problems(s)
     if problems:
         raise ScenarioError(problems)
@@ -276,7 +189,7 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
     with per-element Young's modulus and fracture energy drawn likewise."""
     o = w.scenario.object
     if o.model == "fem":
-        from ..deform.fem import FemObject, fem_from_mesh
+        from viscut.plant.fem import FemObject, fem_from_mesh
 
         fm = fem_from_mesh(w.mesh, o.youngs_modulus, o.poisson_ratio, 1.0, o.stiffness_variation, rng,
                            gravity=w.gravity_obj)

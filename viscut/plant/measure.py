@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from ..mesh import TetMesh, pull_back
+from viscut.mesh import TetMesh, pull_back
 
 Array = NDArray[np.float64]
 

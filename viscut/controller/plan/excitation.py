@@ -17,9 +17,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import lsq_linear
 
-from ..camera import Camera, project
-from ..geometry import make_T, rot_rpy
-from ..robot import Arm, IKError
+from viscut.camera import Camera, project
+from viscut.geometry import make_T, rot_rpy
+from viscut.robot import Arm, IKError
 
 Array = NDArray[np.float64]
 

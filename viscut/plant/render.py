@@ -5,7 +5,7 @@ discs, blade patches, knife-marker silhouettes) is projected through the calibra
 model (eq. 2, 14-15) and filled far-to-near, so nearer surfaces hide farther ones. Back-facing
 object triangles are culled. Polygons are drawn with 1/16 px vertex precision; markers and the
 blade are anti-aliased (OpenCV) so their blob centroids are sub-pixel accurate; the object's
-flat-shaded triangles are filled by a numba rasteriser (``viscut.vision._raster``), in runs
+flat-shaded triangles are filled by a numba rasteriser (``viscut.plant._raster``), in runs
 between the anti-aliased primitives of the drawing order.
 
 Markers are drawn as what they physically are, not as their projected centres:
@@ -36,9 +36,9 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..camera import Camera
-from ..geometry import cross
-from ._raster import fill_triangles, surface_triangles
+from viscut.camera import Camera
+from viscut.geometry import cross
+from viscut.plant._raster import fill_triangles, surface_triangles
 
 Array = NDArray[np.float64]
 

@@ -29,8 +29,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from ..camera import project
-from .spline import CardinalSpline
+from viscut.camera import project
+from viscut.controller.plan.spline import CardinalSpline
 
 Array = NDArray[np.float64]
 

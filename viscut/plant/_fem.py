@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ._kernels import _blade_distance, _crosses_quad, _routed_spring, _to_local
+from viscut.deform._kernels import _blade_distance, _crosses_quad, _routed_spring, _to_local
 
 
 @njit(cache=True, inline="always")

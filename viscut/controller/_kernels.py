@@ -1,16 +1,14 @@
-"""numba kernels of the 1 kHz control step (issue #14), each with a numpy reference that
+"""numba kernels of the control step, each with a numpy reference that
 ``tests/test_robot_control.py`` checks it against:
 
 * ``vtc_core``: the visual tracking controller's algebra (eq. 24-29); reference
-  :meth:`viscut.control.VisualTrackingController.step_ref` (the equations as written). The
+  :meth:`viscut.controller.control.VisualTrackingController.step_ref` (the equations as written). The
   numpy version spends about 0.3 ms per step in a few dozen small-array calls (einsum, SVD,
   inverse on 6x6 matrices); fused here it takes about 6 us. Its helpers
   ``singular_values`` (one-sided Jacobi) and ``inverse`` (Gauss-Jordan) are tested against
   LAPACK.
 * ``observe``: the marker observer's prediction (eq. 16, 20-22); reference
-  :meth:`viscut.control.MarkerObserver._predict_ref`.
-* ``marker_kinematics``: eq. (22) for the three markers; reference
-  :meth:`viscut.robot.Arm._kinematics_ref`.
+  :meth:`viscut.controller.control.MarkerObserver._predict_ref`.
 
 Private to viscut.
 """
@@ -274,47 +272,12 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
 
 
 @njit(cache=True)
-def marker_kinematics(T_wb, oMk, Jk, markers, T, X, J, Jk_w, r_base):  # pragma: no cover - jitted
-    """Eq. (22) from the knife frame's pose ``oMk`` (4, 4, base frame) and its Jacobian ``Jk``
-    (6, nv, base-aligned, at X_R): the knife pose T = T_wb oMk, the marker offsets
-    r_i = R_k X_i (base-aligned), the markers X_i = p + R_wb r_i, their Jacobians
-    J_i = R_wb (Jv - [r_i]x Jw) and the world-aligned knife Jacobian, into the outputs.
-    Reference: ``viscut.robot.Arm._kinematics_ref``."""
-    nv = Jk.shape[1]
-    for a in range(4):
-        for b in range(4):
-            s = 0.0
-            for c in range(4):
-                s += T_wb[a, c] * oMk[c, b]
-            T[a, b] = s
-    for i in range(3):
-        for a in range(3):
-            r_base[i, a] = oMk[a, 0] * markers[i, 0] + oMk[a, 1] * markers[i, 1] + oMk[a, 2] * markers[i, 2]
-    for i in range(3):
-        for a in range(3):
-            X[i, a] = T[a, 3] + T_wb[a, 0] * r_base[i, 0] + T_wb[a, 1] * r_base[i, 1] + T_wb[a, 2] * r_base[i, 2]
-    for n in range(nv):
-        v0, v1, v2 = Jk[0, n], Jk[1, n], Jk[2, n]
-        w0, w1, w2 = Jk[3, n], Jk[4, n], Jk[5, n]
-        for a in range(3):
-            Jk_w[a, n] = T_wb[a, 0] * v0 + T_wb[a, 1] * v1 + T_wb[a, 2] * v2
-            Jk_w[3 + a, n] = T_wb[a, 0] * w0 + T_wb[a, 1] * w1 + T_wb[a, 2] * w2
-        for i in range(3):
-            r0, r1, r2 = r_base[i, 0], r_base[i, 1], r_base[i, 2]
-            b0 = v0 - (r1 * w2 - r2 * w1)
-            b1 = v1 - (r2 * w0 - r0 * w2)
-            b2 = v2 - (r0 * w1 - r1 * w0)
-            for a in range(3):
-                J[i, a, n] = T_wb[a, 0] * b0 + T_wb[a, 1] * b1 + T_wb[a, 2] * b2
-
-
-@njit(cache=True)
 def observe(M, X, J, qd, offset, y, yd):  # pragma: no cover - jitted
     """The marker observer's per-step prediction (eq. 16, 20-22): y_i = m12 X_i / m3 X_i plus
     the observer's offset, yd_i = (m12 v_i - y_i m3 v_i) / z_i with v_i = J_i qd, into ``y``,
     ``yd`` (6,). Returns False (nothing written) if a marker is not in front of the camera
     (or its depth is NaN).
-    Reference: ``viscut.control.MarkerObserver._predict_ref``."""
+    Reference: ``viscut.controller.control.MarkerObserver._predict_ref``."""
     nv = qd.shape[0]
     for i in range(3):
         if not X[i, 0] * M[2, 0] + X[i, 1] * M[2, 1] + X[i, 2] * M[2, 2] + M[2, 3] > 1e-6:  # NaN too
@@ -340,41 +303,3 @@ def observe(M, X, J, qd, offset, y, yd):  # pragma: no cover - jitted
         yd[2 * i] = (m0 - u * m2) / z
         yd[2 * i + 1] = (m1 - v * m2) / z
     return True
-
-
-@njit(cache=True)
-def clip_torques(tau, lim, out):  # pragma: no cover (numba)
-    """out = tau clipped to [-lim, lim]; returns (all finite, any clipped). The arm
-    simulation's per-step torque check (``ArmSim.step``; reference ``ArmSim._step_ref``)."""
-    finite = True
-    clipped = False
-    for i in range(tau.shape[0]):
-        v = tau[i]
-        if not np.isfinite(v):
-            finite = False
-        lo, hi = -lim[i], lim[i]
-        c = min(max(v, lo), hi)
-        if c != v:
-            clipped = True
-        out[i] = c
-    return finite, clipped
-
-
-@njit(cache=True)
-def arm_state_fault(q, qd, q_lower, q_upper, qd_limit):  # pragma: no cover (numba)
-    """The first fault of the arm's state after a step: (0, -1) none, (1, -1) a non-finite
-    value, (2, j) joint j past its position limit, (3, j) joint j past twice its velocity
-    limit (checked in this order, as ``ArmSim._step_ref``)."""
-    for i in range(q.shape[0]):
-        if not np.isfinite(q[i]):
-            return 1, -1
-    for i in range(qd.shape[0]):
-        if not np.isfinite(qd[i]):
-            return 1, -1
-    for i in range(q.shape[0]):
-        if q[i] < q_lower[i] or q[i] > q_upper[i]:
-            return 2, i
-    for i in range(qd.shape[0]):
-        if abs(qd[i]) > 2 * qd_limit[i]:
-            return 3, i
-    return 0, -1

@@ -10,7 +10,7 @@ the marker colour (mean of the blob's eroded interior), which for an
 anti-aliased or blurred edge is the fraction of the pixel the marker covers; the weighted mean
 of pixel centres is then the area centroid of the projected marker, not the centroid of a
 thresholded pixel set. The projected centroid of a disc or sphere is not exactly the
-projection of its centre (see :mod:`viscut.vision.render` for the bound, ~0.03-0.1 px here);
+projection of its centre (see :mod:`viscut.plant.render` for the bound, ~0.03-0.1 px here);
 no correction is applied.
 
 Tracking (:class:`Tracker`): each marker identity keeps its last positions; a prediction for
@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
-from ._kernels import blob_features
+from viscut.controller.vision._kernels import blob_features
 
 Array = NDArray[np.float64]
 
@@ -128,8 +128,8 @@ def _refine_masks(blob: NDArray[np.uint8]) -> tuple[NDArray[np.uint8], NDArray[n
 def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: int) -> tuple[float, float] | None:
     """Coverage-weighted centroid of a blob (mask ``blob`` of the ROI at x0, y0; see the
     module docstring) in numpy: the reference of the centroid that
-    ``viscut.vision._kernels.blob_features`` computes with ``coverage_centroid``."""
-    from ._kernels import N_SECTORS, OFF_LINE, SECTOR_APART
+    ``viscut.controller.vision._kernels.blob_features`` computes with ``coverage_centroid``."""
+    from viscut.controller.vision._kernels import N_SECTORS, OFF_LINE, SECTOR_APART
 
     roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float64)
     grown, ring, inner = _refine_masks(blob)

@@ -47,13 +47,13 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ..mesh import TetMesh, pull_back
-from . import _fem
-from .knife import Blade, Contact, CutEvent, blade_vector, blade_wrench
-from .model import GRAVITY, graph_components
-from .precond import sparse_cholesky
-from .object import SettleReport, Settling, _no_contact
-from .solve import EquilibriumSolver
+from viscut.mesh import TetMesh, pull_back
+from viscut.plant import _fem
+from viscut.deform.knife import Blade, Contact, CutEvent, blade_vector, blade_wrench
+from viscut.deform.model import GRAVITY, graph_components
+from viscut.deform.precond import sparse_cholesky
+from viscut.deform.object import SettleReport, Settling, _no_contact
+from viscut.deform.solve import EquilibriumSolver
 
 Array = NDArray[np.float64]
 

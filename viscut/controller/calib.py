@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from .geometry import inv_T, make_T
+from viscut.geometry import inv_T, make_T
 
 Array = NDArray[np.float64]
 
@@ -204,7 +204,7 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
     ``touch``, optional: a list of ``(p, d, z, sd)``, each a point of the object (``p`` (3,),
     object frame, moving by ``d`` (3,) per unit of the shape's amount) whose height in the
     world was measured as ``z`` (m) with standard deviation ``sd`` (a probing touch,
-    :mod:`viscut.probe`). It pins the top's height, which the image alone confuses with a
+    :mod:`viscut.controller.probe`). It pins the top's height, which the image alone confuses with a
     slide along the line of sight.
     """
     K = np.asarray(K, dtype=float)

@@ -24,17 +24,17 @@ Calibration (``calibration_mode``):
   1. At the first frame the knife markers are compared with their projection through the
      belief. If they miss by more than ``excite_above_px`` (RMS), the approach is put off by
      ``excitation`` seconds, and the arm runs the calibration motion
-     (:class:`~viscut.plan.excitation.ExcitationPlan`) in joint space (it needs no camera).
+     (:class:`~viscut.controller.plan.excitation.ExcitationPlan`) in joint space (it needs no camera).
   2. The camera's intrinsics and pose in the robot base and the knife mount are estimated
      from the knife markers and forward kinematics over that motion
-     (:func:`~viscut.calib.calibrate_camera_arm`). A calibration that does not reproject within
+     (:func:`~viscut.controller.calib.calibrate_camera_arm`). A calibration that does not reproject within
      ``max_reprojection_px`` or whose standard deviations exceed ``max_position_sd`` /
      ``max_rotation_sd`` stops the run before the approach (``stopped: calibration did not
      converge ...``): no blind cut.
   3. While the knife is away, the object's pose in the camera T_cam_obj is estimated by PnP
-     (:func:`~viscut.calib.estimate_object_pose`) from the feature markers, all rest frames
+     (:func:`~viscut.controller.calib.estimate_object_pose`) from the feature markers, all rest frames
      stacked, against the model's positions of the markers (rest shape plus the predictor's
-     sag), then refined with the table prior (:func:`~viscut.calib.refine_pose_with_prior`;
+     sag), then refined with the table prior (:func:`~viscut.controller.calib.refine_pose_with_prior`;
      later rest frames refine from the last refined pose: on the first 5, every 5th and the
      last before the approach). It is then held: the object is fixed on its support, and
      during the cut its markers move with a deformation the model predicts only
@@ -47,10 +47,10 @@ Calibration (``calibration_mode``):
      top from a lower object, nor either from the object sliding along the line of sight.
      The blade, held flat, is lowered slowly onto the top beyond each end of the path and a
      wrist force-torque sensor's readings give the height of the top node it met first
-     (:mod:`viscut.probe`, :meth:`_plan_probe`); the two heights join the table prior in the
+     (:mod:`viscut.controller.probe`, :meth:`_plan_probe`); the two heights join the table prior in the
      object's pose refinement. Frames during the touches are not rest frames.
   6. The sag: in an estimating mode the refinement also estimates how much of the model's
-     vertical sag the object shows (:func:`~viscut.calib.refine_pose_with_prior` with
+     vertical sag the object shows (:func:`~viscut.controller.calib.refine_pose_with_prior` with
      ``shape``); what the table leaves of the measured top is the sag, and the predictor's
      sag ratio m/k is scaled by it. The believed ratio is kept, with the reason in
      ``material_note``, when the sag is not resolved (a stiff object), when it would put the
@@ -66,21 +66,21 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..calib import (CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose,
+from viscut.controller.calib import (CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose,
                      refine_pose_with_prior)
-from ..camera import Camera, PointsBehindCamera, depth, project, projection_matrix
-from ..deform import GRAVITY
-from ..control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
-from ..estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
-from ..geometry import inv_T, make_T
-from ..plan import PathPrediction, Planner
-from ..plan.excitation import ExcitationPlan, JointPath
-from ..probe import fit_touch
-from ..predict import DeformationPredictor
-from ..robot import Arm
-from ..vision.markers import (Detections, DetectorConfig, Tracker, align_predictions, detect, match_aligned,
+from viscut.camera import Camera, PointsBehindCamera, depth, project, projection_matrix
+from viscut.deform import GRAVITY
+from viscut.controller.control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
+from viscut.controller.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
+from viscut.geometry import inv_T, make_T
+from viscut.controller.plan import PathPrediction, Planner
+from viscut.controller.plan.excitation import ExcitationPlan, JointPath
+from viscut.controller.probe import fit_touch
+from viscut.controller.predict import DeformationPredictor
+from viscut.robot import Arm
+from viscut.controller.vision.markers import (Detections, DetectorConfig, Tracker, align_predictions, detect, match_aligned,
                               overlapping)
-from .world import ControllerSetup
+from viscut.controller.setup import ControllerSetup
 
 Array = NDArray[np.float64]
 
@@ -380,7 +380,7 @@ class ControllerSide:
 
     # -- the probing touch ------------------------------------------------------------------
     def _touch_constraint(self) -> list[tuple] | None:
-        """The measured touches as :func:`~viscut.calib.refine_pose_with_prior` takes them:
+        """The measured touches as :func:`~viscut.controller.calib.refine_pose_with_prior` takes them:
         for each, the top node the blade met first (the model's at the current ratio), its
         sag displacement, its measured height and the sd."""
         if not self._touches:
@@ -434,7 +434,7 @@ class ControllerSide:
         touches give the top's height and its slope along the path; the arm then goes back to
         where it was. The model's force on the blade over the first descent is computed now,
         on a copy of the predictor's object (its slope against the measured one says how stiff
-        the material is against the belief; :mod:`viscut.probe`)."""
+        the material is against the belief; :mod:`viscut.controller.probe`)."""
         self._probe_due = False
         c = self.c
         t0 = t + 1.0 / c.vision_hz
@@ -522,7 +522,7 @@ class ControllerSide:
             self._finish_probe()
 
     def _finish_probe(self) -> None:
-        """Fit each touch's contact (:func:`~viscut.probe.fit_touch`): the face meets the
+        """Fit each touch's contact (:func:`~viscut.controller.probe.fit_touch`): the face meets the
         first node at its contact radius above it. The touches resolved give the object's pose
         measured heights (and the sag what the table leaves of them)."""
         self._probed = True
@@ -620,7 +620,7 @@ class ControllerSide:
     # -- per frame -------------------------------------------------------------------------
     def _rest_update(self, t: float, fuv: Array, fvis: NDArray[np.bool_]) -> None:
         """While the knife is away: (given mode) the equilibrium ratio r = theta2/theta1 from
-        all frames so far (:func:`~viscut.estimate.equilibrium_ratio`), (online mode) the
+        all frames so far (:func:`~viscut.controller.estimate.equilibrium_ratio`), (online mode) the
         object's pose by PnP; then the incremental prediction re-anchored on the mean measured
         positions.
 

@@ -44,9 +44,9 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from .camera import Camera, interaction_matrix, project
-from ._ctl_kernels import observe, vtc_core
-from .robot import Arm, Kinematics
+from viscut.camera import Camera, interaction_matrix, project
+from viscut.controller._kernels import observe, vtc_core
+from viscut.robot import Arm, Kinematics
 
 Array = NDArray[np.float64]
 
@@ -138,7 +138,7 @@ class VisualTrackingController:
 
         ``kin``: the arm's kinematics at (q, qd) if the caller already has them (one forward
         kinematics pass per control step). The algebra runs in a numba kernel
-        (``viscut._ctl_kernels.vtc_core``); :meth:`step_ref` is the numpy reference."""
+        (``viscut.controller._kernels.vtc_core``); :meth:`step_ref` is the numpy reference."""
         g = self.gains
         if kin is None:
             kin = self.arm.kinematics(q, qd)
@@ -257,7 +257,7 @@ class MarkerObserver:
 
     def _observe(self, q: Array, qd: Array, kin: Kinematics | None, offset: Array) -> tuple[Array, Array]:
         """(6,) y + ``offset`` and (6,) yd by eq. (16), (20)-(22) in one numba kernel call
-        (``viscut._ctl_kernels.observe``; this runs at every control step, issue #14)."""
+        (``viscut.controller._kernels.observe``; this runs at every control step, issue #14)."""
         kin = self.arm.kinematics(q) if kin is None else kin
         out = np.empty((2, 6))
         if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), offset, out[0], out[1]):

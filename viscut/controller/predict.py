@@ -38,9 +38,9 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, delta_sum, explicit_step, from_mesh
-from .deform.knife import sever
-from .mesh import Embedding, SurfaceEmbedding, SurfacePatches, TetMesh
+from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, delta_sum, explicit_step, from_mesh
+from viscut.deform.knife import sever
+from viscut.mesh import Embedding, SurfaceEmbedding, SurfacePatches, TetMesh
 
 Array = NDArray[np.float64]
 

@@ -1,0 +1,78 @@
+"""What the controller may know (the design and its belief of the calibration), and the
+calibration type both sides use: the plant holds the truth, the controller a belief of it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from viscut.camera import Camera
+from viscut.controller.plan import CardinalSpline, Phases
+from viscut.deform import GRAVITY, Blade
+from viscut.mesh import Embedding, SurfaceEmbedding, TetMesh
+from viscut.robot import Arm
+from viscut.scenario import ControllerSpec, EstimatorSpec, PlannerSpec
+
+Array = NDArray[np.float64]
+
+__all__ = ["Calibration", "ControllerSetup"]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Camera (intrinsics and T_world_cam), object pose T_world_obj, knife mount T_flange_knife:
+    the plant's truth or the controller's belief of it."""
+
+    camera: Camera
+    T_world_obj: Array
+    T_flange_knife: Array
+
+
+@dataclass(frozen=True)
+class ControllerSetup:
+    """What the controller side may know: the design and its belief of the calibration.
+
+    Design (exact, both sides): ``mesh`` (rest geometry; its node masses are those of the
+    believed density), the path and where its trajectory points and the feature markers were put, the
+    blade, the schedule, the knife's marker design (inside ``arm``) and the marker radii.
+    Belief: ``camera``, ``T_world_obj`` and the knife mount inside ``arm`` (an :class:`Arm`
+    built with the believed mount); the material: ``stiffness`` (believed), the node masses
+    (believed density) and ``fracture_strain`` (nominal).
+    """
+
+    mesh: TetMesh
+    blade: Blade
+    path: CardinalSpline
+    traj_sigma: Array
+    traj_embed: SurfaceEmbedding
+    feat_rest: Array
+    feat_embed: Embedding
+    phases: Phases
+    depth: float
+    camera: Camera
+    T_world_obj: Array
+    arm: Arm
+    stiffness: float
+    fracture_strain: float
+    feat_radius: float
+    knife_marker_radius: float
+    controller: ControllerSpec
+    estimator: EstimatorSpec
+    planner: PlannerSpec
+    vision_hz: float
+    calibration_mode: str
+    excitation: float
+    probe: float  # s: the probing touch (online mode), 0 none
+    force_sigma: float  # N: the wrist force sensor's noise (its datasheet's)
+    excite_above_px: float
+    max_reprojection_px: float
+    max_position_sd: float
+    max_rotation_sd: float
+    table_sd: tuple[float, float] | None  # prior on the object's height and tilt (online mode)
+
+    @property
+    def gravity_obj(self) -> Array:
+        """Gravity (m/s^2) in the believed object frame."""
+        return self.T_world_obj[:3, :3].T @ GRAVITY

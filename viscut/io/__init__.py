@@ -1,0 +1,1 @@
+"""Hardware interfaces: a robot and a camera as typed Protocols, with backends."""

@@ -1,0 +1,103 @@
+"""The robot and the camera as the controller meets them: typed Protocols, and the records
+they exchange.
+
+A backend implements one Protocol; the controller and the real-time runner
+(:mod:`viscut.sim.realtime`) use nothing else of it, so the same code drives the simulated
+arm and camera, a UR arm through ur_rtde, a USB camera or a video file through OpenCV, and
+a recorded run.
+
+Times are seconds on one clock per run, the runner's: :func:`time.monotonic` on hardware,
+the plant's clock in simulation. A reading carries the time it was taken, a frame the time
+it was captured; the controller uses those times, never the time it received them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+__all__ = ["JointState", "Frame", "Robot", "FrameSource", "CommandKind", "COMMAND_KINDS"]
+
+#: What a robot takes each period: joint torques (N m) or joint velocities (rad/s).
+CommandKind = Literal["torque", "velocity"]
+COMMAND_KINDS: tuple[str, ...] = ("torque", "velocity")
+
+
+@dataclass(frozen=True)
+class JointState:
+    """One reading of the arm: joint angles ``q`` (rad), velocities ``qd`` (rad/s), taken at
+    ``t`` (s); ``force``: the wrist force-torque sensor (6,), force (N) and torque (N m) in
+    the robot base's axes, if the arm has one."""
+
+    t: float
+    q: Array
+    qd: Array
+    force: Array | None = None
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera image (H, W, 3) uint8 in OpenCV's BGR order, captured at ``t`` (s). A source that knows the
+    joint reading at capture (a recording, the simulation) gives it as ``joints``; a plain
+    camera leaves it None and the runner takes the reading nearest ``t``."""
+
+    t: float
+    image: NDArray[np.uint8]
+    joints: JointState | None = None
+
+
+@runtime_checkable
+class Robot(Protocol):
+    """An arm that takes one command per period."""
+
+    @property
+    def command_kind(self) -> CommandKind:
+        """``"torque"`` or ``"velocity"``: what :meth:`command` takes."""
+        ...
+
+    @property
+    def period(self) -> float:
+        """The command period (s): 0.002 for a UR e-Series at 500 Hz."""
+        ...
+
+    @property
+    def n_joints(self) -> int:
+        ...
+
+    def read(self) -> JointState:
+        """The latest joint reading, with the time it was taken."""
+        ...
+
+    def command(self, u: Array) -> None:
+        """Send this period's command: (n,) joint torques or joint velocities."""
+        ...
+
+    def wait_period(self) -> None:
+        """Block until the next period starts (the robot's clock, where it keeps one)."""
+        ...
+
+    def stop(self) -> None:
+        """Bring the arm to rest and release it; safe to call more than once."""
+        ...
+
+
+@runtime_checkable
+class FrameSource(Protocol):
+    """A camera, a video file or a recording."""
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) of its images, px."""
+        ...
+
+    def grab(self, timeout: float = 1.0) -> Frame | None:
+        """The next frame; None at the end of a file, or if none arrived within ``timeout`` s."""
+        ...
+
+    def close(self) -> None:
+        ...
