@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from viscut.errors import RunFailed
-from viscut.scenario import Scenario, apply_overrides, default_scenario, dumps_scenario
+from viscut.scenario import Scenario, apply_overrides, command_rate, default_scenario, dumps_scenario
 
 __all__ = ["run_to_folder", "duration_problem"]
 
@@ -23,7 +23,7 @@ def duration_problem(duration: object, scen: Scenario) -> str | None:
         return f"must be a number of seconds, got {duration!r}"
     if not math.isfinite(duration):
         return f"must be a finite number of seconds, got {duration!r}"
-    period = 1.0 / scen.rates.control_hz
+    period = 1.0 / command_rate(scen)
     if not duration >= period:
         return f"must be at least one control period ({period:g} s), got {duration!r}"
     return None

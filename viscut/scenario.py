@@ -78,7 +78,8 @@ UNITS: dict[str, str] = {
     "path.points": "m", "path.depth": "m", "path.approach": "s", "path.plunge": "s", "path.duration": "s",
     "path.withdraw": "s", "camera.fx": "px", "camera.fy": "px", "camera.cx": "px", "camera.cy": "px",
     "camera.width": "px", "camera.height": "px", "camera.position": "m", "camera.look_at": "m",
-    "robot.base.xyz": "m", "robot.base.rpy": "rad", "robot.q0": "rad", "robot.friction": "N m s/rad",
+    "robot.base.xyz": "m", "robot.base.rpy": "rad", "robot.q0": "rad", "robot.friction": "N m s/rad", "robot.command_hz": "Hz",
+    "robot.actuation_latency": "s", "robot.max_acceleration": "rad/s^2",
     "knife.length": "m", "knife.height": "m", "knife.mount.xyz": "m", "knife.mount.rpy": "rad",
     "knife.markers": "m", "knife.marker_radius": "m", "controller.lambda": "1/s", "controller.ki": "1/s^2",
     "controller.max_blind": "s", "controller.max_saturated": "s", "rates.physics_hz": "Hz",
@@ -241,13 +242,27 @@ class CameraSpec(_Block):
 class RobotSpec(_Block):
     """The arm: a URDF model name (``ur3``, ``ur5``, ``ur10`` from example-robot-data) or a
     path to a URDF file; its base pose in the world; the initial joint configuration (rad).
-    An empty ``q0`` means: solve inverse kinematics for the knife above the path start."""
+    An empty ``q0`` means: solve inverse kinematics for the knife above the path start.
+
+    Actuation: ``command`` is what the arm takes each period, ``"torque"`` (eq. 29, the
+    paper's law) or ``"velocity"`` (joint velocities from eq. 24-26, as UR arms take them
+    with ``speedJ``). ``command_hz`` is the arm's command rate, at which the controller runs
+    (when given it overrides ``rates.control_hz``; default: ``rates.control_hz`` for torque,
+    500 Hz for velocity). ``actuation_latency`` is
+    the time from the joint reading a command was computed from to the command acting (s;
+    default 0 for torque, 0.035 for velocity: a UR arm's command-to-motion delay); the
+    controller knows it and predicts across it. ``max_acceleration`` (rad/s^2) bounds the
+    joint velocity servo's acceleration (``speedJ``'s acceleration)."""
 
     model: str = "ur5"
     base: Pose = Pose()
     q0: list[float] = []
     flange_frame: str = "tool0"
     friction: NonNeg = 0.0
+    command: Literal["torque", "velocity"] = "torque"
+    command_hz: Rate | None = None
+    actuation_latency: Annotated[float, Field(ge=0, le=0.5)] | None = None
+    max_acceleration: Annotated[float, Field(gt=0, le=1000)] = 20.0
 
 
 class KnifeSpec(_Block):
@@ -492,12 +507,31 @@ class Scenario(_Block):
             if getattr(self.rates, name) > self.rates.physics_hz:
                 raise ValueError(f"rates.{name}: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), "
                                  f"got {getattr(self.rates, name)}")
+        if command_rate(self) > self.rates.physics_hz:
+            raise ValueError(f"robot.command_hz: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), "
+                             f"got {command_rate(self)}")
         m = self.object.markers
         n_feat = m.count if m.layout == "zigzag" else len(m.points)
         if self.calibration.mode == "online" and n_feat < 4:
             raise ValueError(f"calibration.mode: 'online' measures the object's pose from at least 4 feature "
                              f"markers, the scenario has {n_feat} (add markers or use mode 'given')")
         return self
+
+
+def command_rate(s: "Scenario") -> float:
+    """The arm's command rate (Hz), at which the controller runs: ``robot.command_hz`` when
+    given, else ``rates.control_hz`` for torque and 500 Hz (a UR e-Series) for velocity."""
+    if s.robot.command_hz is not None:
+        return float(s.robot.command_hz)
+    return 500.0 if s.robot.command == "velocity" else float(s.rates.control_hz)
+
+
+def actuation_latency(s: "Scenario") -> float:
+    """Seconds from the reading a command is computed from to the command acting:
+    ``robot.actuation_latency``, else 0 for torque and 0.035 for velocity."""
+    if s.robot.actuation_latency is not None:
+        return float(s.robot.actuation_latency)
+    return 0.035 if s.robot.command == "velocity" else 0.0
 
 
 #: Named partial scenarios merged over the default (``viscut run --preset NAME``).
@@ -630,7 +664,7 @@ def default_scenario(preset: str | None = None) -> Scenario:
 
 def to_dict(s: Scenario) -> dict[str, Any]:
     """The scenario as a plain dict of TOML-able values (aliases used, tuples as lists)."""
-    return json.loads(s.model_dump_json(by_alias=True))
+    return json.loads(s.model_dump_json(by_alias=True, exclude_none=True))
 
 
 #: a TOML array of numbers (nested or not) as tomli_w writes it, one element per line

@@ -50,11 +50,8 @@ from viscut.robot import Arm, Kinematics
 
 Array = NDArray[np.float64]
 
-__all__ = ["ControllerGains", "VisualTrackingController", "MarkerObserver", "ControlOutput", "JointTracker",
-           "PAPER_GAINS"]
-
-#: The paper's gains (section 5.2), for its own robot and units; documentation only.
-PAPER_GAINS = {"K1": 3.4e-10, "K2": 1.5e-12, "lambda": 10.0, "Gamma": 6e-9, "B": 0.1, "T_s": 0.125}
+__all__ = ["ControllerGains", "VisualTrackingController", "VisualVelocityController", "MarkerObserver",
+           "ControlOutput", "JointTracker", "JointVelocityTracker", "CommandHistory"]
 
 
 @dataclass(frozen=True)
@@ -83,6 +80,8 @@ class ControlOutput:
     damped: bool
     cond_DJ: float
     saturated: bool = False
+    #: the joint velocities to command (rad/s), for an arm that takes velocities; None for torque
+    qd_cmd: Array | None = None
 
 
 class VisualTrackingController:
@@ -337,3 +336,118 @@ class JointTracker:
         z = np.zeros(6)
         return ControlOutput(np.minimum(np.maximum(tau, -lim), lim), qd_d, qdd_d, qd - qd_d, z, z, False, 1.0,
                              bool((np.abs(tau) > lim).any()))
+
+
+class CommandHistory:
+    """The joint velocities commanded but not yet acting, for an arm that obeys a command
+    ``latency`` s after the reading it was computed from.
+
+    The reading q(t) shows the commands of up to ``latency`` ago; those sent since then will
+    move the arm by ``period * sum`` of them before the next command acts. :meth:`ahead` is
+    that predicted configuration, which the velocity controllers close their loop on (a Smith
+    predictor: the delay leaves the feedback loop, which then behaves as without it)."""
+
+    def __init__(self, nv: int, latency: float, period: float):
+        if not period > 0:
+            raise ValueError(f"command period must be > 0, got {period}")
+        #: the latency on the control grid (what the controller predicts across)
+        self.steps = max(int(round(latency / period)), 0)
+        self.period = float(period)
+        self.latency = self.steps * self.period
+        self._buf = np.zeros((max(self.steps, 1), nv))
+        self._sum = np.zeros(nv)
+        self._i = 0
+
+    def ahead(self, q: Array) -> Array:
+        """q predicted at the time the next command acts."""
+        return np.asarray(q, dtype=float) + self.period * self._sum
+
+    def push(self, qd_cmd: Array) -> None:
+        """Record the command just sent."""
+        if self.steps == 0:
+            return
+        old = self._buf[self._i]
+        self._sum += qd_cmd - old
+        self._buf[self._i] = qd_cmd
+        self._i = (self._i + 1) % self.steps
+
+    def reset(self) -> None:
+        self._buf[:] = 0.0
+        self._sum[:] = 0.0
+
+
+class VisualVelocityController:
+    """The kinematic counterpart of eq. (24)-(26), for an arm that takes joint velocities:
+    ``qd_cmd = (D J)^-1 Z yd_r`` with ``yd_r = yd_d - lambda Delta_y - k_i int Delta_y dt``
+    (eq. 24 and 26 as in :class:`VisualTrackingController`; the arm's own velocity servo then
+    plays the part of eq. 27-29). This is image-based visual servoing at velocity level, with
+    the depth-independent matrices of eq. (20) and the marker depths of eq. (21).
+
+    ``y`` and ``y_d`` are taken at the time the command acts (the caller predicts y at the
+    configuration :meth:`CommandHistory.ahead` gives, and reads the plan ``latency`` ahead).
+    The command is clipped to the joints' speed limits (``saturated`` says when)."""
+
+    def __init__(self, arm: Arm, camera: Camera, gains: ControllerGains):
+        self.arm = arm
+        self.gains = gains
+        self.set_model(arm, camera)
+        self.int_err = np.zeros(6)
+        self.damped_steps = 0
+
+    def reset(self, q: ArrayLike | None = None) -> None:
+        """Clear the integral."""
+        self.int_err[:] = 0.0
+        self.damped_steps = 0
+
+    def set_model(self, arm: Arm, camera: Camera) -> None:
+        """Use a new calibration: the arm (knife mount) and camera the Jacobians come from."""
+        self.arm, self.camera = arm, camera
+        self.M = camera.M()
+        self.m3 = self.M[2, :3]
+
+    def step(self, y: Array, y_d: Array, yd_d: Array, dt: float, kin: Kinematics) -> ControlOutput:
+        """Joint velocities for one period; ``kin`` the kinematics at the predicted
+        configuration, ``y`` (6,) px the markers there, ``y_d``, ``yd_d`` (6,) the plan then."""
+        g = self.gains
+        Y = np.asarray(y, float).reshape(3, 2)
+        D_i = interaction_matrix(self.M, Y)  # (3, 2, 3), eq. (20)
+        z = kin.X @ self.m3 + self.M[2, 3]  # eq. (21)
+        DJ = np.einsum("iak,ikn->ian", D_i, kin.J).reshape(6, self.arm.nv)
+        sv = np.linalg.svd(DJ, compute_uv=False)
+        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else np.inf
+        damped = bool(sv[-1] < g.sigma_min * sv[0])
+        dy = y - y_d
+        self.int_err += np.where(np.abs(dy) < g.ki_band, dy, 0.0) * dt
+        yd_r = yd_d - g.lambda_ * dy - g.ki * self.int_err  # eq. (24)
+        rhs = np.repeat(z, 2) * yd_r
+        if damped:
+            mu2 = (g.damping * sv[0]) ** 2
+            qd = DJ.T @ np.linalg.solve(DJ @ DJ.T + mu2 * np.eye(6), rhs)
+        else:
+            qd = np.linalg.solve(DJ, rhs)  # eq. (26), stacked
+        self.damped_steps += int(damped)
+        if not np.all(np.isfinite(qd)):
+            raise FloatingPointError("visual velocity controller produced a non-finite joint velocity")
+        lim = self.arm.qd_limit
+        saturated = bool(np.any(np.abs(qd) > lim))
+        qd_c = np.clip(qd, -lim, lim)
+        z6 = np.zeros(self.arm.nv)
+        return ControlOutput(z6, qd, z6, z6, np.zeros(6), dy, damped, cond, saturated, qd_c)
+
+
+@dataclass
+class JointVelocityTracker:
+    """Velocity tracking of a joint trajectory for an arm that takes joint velocities:
+    ``qd_cmd = qd_d + kp (q_d - q)``, with q the configuration predicted for when the command
+    acts and the trajectory read then; clipped to the speed limits."""
+
+    arm: Arm
+    kp: float = 10.0
+
+    def step(self, q: Array, q_d: Array, qd_d: Array) -> ControlOutput:
+        qd = np.asarray(qd_d, float) + self.kp * (np.asarray(q_d, float) - q)
+        lim = self.arm.qd_limit
+        z = np.zeros(6)
+        zn = np.zeros(self.arm.nv)
+        return ControlOutput(zn, qd, zn, q - q_d, z, z, False, 1.0, bool((np.abs(qd) > lim).any()),
+                             np.clip(qd, -lim, lim))

@@ -71,6 +71,10 @@ class ControllerSetup:
     max_position_sd: float
     max_rotation_sd: float
     table_sd: tuple[float, float] | None  # prior on the object's height and tilt (online mode)
+    #: what the arm takes ("torque" or "velocity") and the time from a reading to its command
+    #: acting (s): the robot's, which the controller knows and predicts across
+    command: str = "torque"
+    actuation_latency: float = 0.0
 
     @property
     def gravity_obj(self) -> Array:

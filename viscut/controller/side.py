@@ -70,7 +70,8 @@ from viscut.controller.calib import (CalibrationError, CameraEstimate, PoseEstim
                      refine_pose_with_prior)
 from viscut.camera import Camera, PointsBehindCamera, depth, project, projection_matrix
 from viscut.deform import GRAVITY
-from viscut.controller.control import ControllerGains, ControlOutput, JointTracker, MarkerObserver, VisualTrackingController
+from viscut.controller.control import (CommandHistory, ControllerGains, ControlOutput, JointTracker, JointVelocityTracker,
+                                       MarkerObserver, VisualTrackingController, VisualVelocityController)
 from viscut.controller.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from viscut.geometry import inv_T, make_T
 from viscut.controller.plan import PathPrediction, Planner
@@ -176,9 +177,15 @@ class ControllerSide:
         self._safe_reason = ""
         g = c.controller
         self.gains = ControllerGains(g.lambda_, g.kappa, g.k2, g.ki, damping=g.damping)
-        self.ctl: VisualTrackingController | None = None
+        self.ctl: VisualTrackingController | VisualVelocityController | None = None
         self.obs = MarkerObserver(self.arm, self.camera)
         self.joint = JointTracker(self.arm)
+        # an arm that takes joint velocities: the velocity forms, closed on the configuration
+        # predicted for when the command acts (the commands still in flight, ``hist``)
+        self.velocity = c.command == "velocity"
+        self.jvel = JointVelocityTracker(self.arm)
+        self.hist = CommandHistory(self.arm.nv, c.actuation_latency if self.velocity else 0.0, dt_control)
+        self.lead = self.hist.latency  # s: how far ahead the commands act
         self.excitation: ExcitationPlan | None = None
         self.detector = DetectorConfig()
         self.r_knife = float(c.knife_marker_radius)
@@ -615,6 +622,7 @@ class ControllerSide:
         self.T_cam_obj = self.camera.T_cam_world @ self.T_world_obj
         self.obs.set_model(self.arm, self.camera)
         self.joint.arm = self.arm
+        self.jvel.arm = self.arm
         self._update_projections()
 
     # -- per frame -------------------------------------------------------------------------
@@ -673,7 +681,8 @@ class ControllerSide:
     def _start_visual(self, t: float, q: Array) -> None:
         """Hand over to the visual tracking controller: plan from the knife's pose now."""
         T_ok = self.T_obj_world @ self.arm.knife_pose(q)
-        self.ctl = VisualTrackingController(self.arm, self.camera, self.gains, q)
+        self.ctl = (VisualVelocityController(self.arm, self.camera, self.gains) if self.velocity
+                    else VisualTrackingController(self.arm, self.camera, self.gains, q))
         # each frame's new plan is blended in over 0.1 s (or one frame interval, if longer): a
         # burst of predicted cuts can move the predicted path by a millimetre between two
         # frames, and blending that in over one 30 Hz frame saturated the arm's torques
@@ -806,7 +815,7 @@ class ControllerSide:
             self.planner.collapse(t)
             # the control steps until a few frames later read the plan from a table
             t_eff = t if t_now is None else max(t, t_now)
-            self.planner.precompute(t_eff, 3.0 / self.c.vision_hz, self.dt)
+            self.planner.precompute(t_eff + self.lead, 3.0 / self.c.vision_hz, self.dt)
         self.started = True
         return FrameReport(fuv, fvis, kuv, kvis, feat_now)
 
@@ -816,7 +825,7 @@ class ControllerSide:
     #: process (:mod:`viscut.sim.frame_path`)
     FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma",
                    "material_note", "feat_rest_believed", "touch_report", "hidden_frames", "longest_blind",
-                   "calibration_reprojection_px", "T_cam_obj", "joint")
+                   "calibration_reprojection_px", "T_cam_obj", "joint", "jvel")
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control
     #: path alone) and a safe stop the frame path began
@@ -880,6 +889,8 @@ class ControllerSide:
         camera may be what failed) by the cut depth plus the hover clearance, then stop."""
         if self.safe_stop is not None:
             return
+        if self.velocity:  # it starts where the arm will be when its first command acts
+            q, t = self.hist.ahead(q), t + self.lead
         T = self.arm.knife_pose(q)
         T_up = T.copy()
         T_up[:3, 3] += (self.c.depth + self.phases.clearance) * T[:3, 2]
@@ -890,17 +901,32 @@ class ControllerSide:
         self.safe_stop = JointPath([q, q_up], t, 1.0, self.arm.qd_limit)
         self._safe_reason = reason
 
+    def _track(self, t: float, q: Array, qd: Array, path) -> ControlOutput:
+        """Follow the joint trajectory ``path(t) -> (q_d, qd_d, qdd_d)``: computed torque, or
+        (velocity) the velocity tracker on the configuration predicted ``lead`` s ahead."""
+        if self.velocity:
+            return self.jvel.step(self.hist.ahead(q), *path(t + self.lead)[:2])
+        return self.joint.step(q, qd, *path(t))
+
     def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-        """Torque for this control period; also returns y_d (6,) (NaN during the calibration
-        motion, which tracks a joint trajectory)."""
+        """This control period's command (``out.tau``, or for an arm that takes velocities
+        ``out.qd_cmd``); also returns y_d (6,) (NaN while a joint trajectory is tracked: the
+        calibration motion, the touches, a hold, a safe stop)."""
+        out, y_d = self._control(t, q, qd)
+        if self.velocity:
+            self.hist.push(out.qd_cmd)
+        return out, y_d
+
+    def _control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
+        nan6 = np.full(6, np.nan)
         if self.safe_stop is not None:
-            out = self.joint.step(q, qd, *self.safe_stop(t))
-            if t >= self.safe_stop.motion_end + 0.2 and self.stop_reason is None:
+            out = self._track(t, q, qd, self.safe_stop)
+            if t >= self.safe_stop.motion_end + 0.2 + self.lead and self.stop_reason is None:
                 self.stop_reason = self._safe_reason + "; knife withdrawn"
-            return out, np.full(6, np.nan)
+            return out, nan6
         if self.planner is None:
             if self.probe is not None and t >= self.probe.t0:  # the touches
-                return self.joint.step(q, qd, *self.probe(t)), np.full(6, np.nan)
+                return self._track(t, q, qd, self.probe), nan6
             if self.excitation is None:
                 if self.started and t >= self.phases.start:
                     raise RuntimeError("control before the first camera frame")
@@ -908,20 +934,28 @@ class ControllerSide:
                 # planned yet: hold where the arm is
                 if self._hold_q is None:
                     self._hold_q = np.asarray(q, dtype=float).copy()
-                z = np.zeros_like(self._hold_q)
-                return self.joint.step(q, qd, self._hold_q, z, z), np.full(6, np.nan)
-            out = self.joint.step(q, qd, *self.excitation(t))
-            return out, np.full(6, np.nan)
+                hold, z = self._hold_q, np.zeros_like(self._hold_q)
+                return self._track(t, q, qd, lambda _t: (hold, z, z)), nan6
+            return self._track(t, q, qd, self.excitation), nan6
         if self.ctl is None:
             raise RuntimeError("control before the first camera frame")
-        kin = self.arm.kinematics(q, qd)  # one forward-kinematics pass for the whole step
-        y, yd = self.obs.estimate(q, qd, kin)
-        y_d, yd_d, ydd_d = self.planner(t)
-        out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt, kin)
+        if self.velocity:
+            q_a = self.hist.ahead(q)
+            kin = self.arm.kinematics(q_a)
+            y, _ = self.obs.estimate(q_a, np.zeros_like(q_a), kin)
+            y_a, yd_a, _ = self.planner(t + self.lead)
+            out = self.ctl.step(y, y_a, yd_a, self.dt, kin)
+            y_d = self.planner(t)[0]  # the plan now, for the records
+        else:
+            kin = self.arm.kinematics(q, qd)  # one forward-kinematics pass for the whole step
+            y, yd = self.obs.estimate(q, qd, kin)
+            y_d, yd_d, ydd_d = self.planner(t)
+            out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt, kin)
         if out.saturated:
             self._sat_since = t if self._sat_since is None else self._sat_since
             if t - self._sat_since > self.max_saturated:
-                self._begin_safe_stop(t, q, f"torques saturated for {t - self._sat_since:.2f} s at t = {t:.3f} s")
+                what = "joint speeds" if self.velocity else "torques"
+                self._begin_safe_stop(t, q, f"{what} saturated for {t - self._sat_since:.2f} s at t = {t:.3f} s")
         else:
             self._sat_since = None
         return out, y_d

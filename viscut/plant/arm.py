@@ -3,6 +3,8 @@ plant's; the controller knows the arm only through :class:`viscut.robot.Arm`).""
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
@@ -12,7 +14,7 @@ from viscut.robot import Arm
 
 Array = NDArray[np.float64]
 
-__all__ = ["ArmSim", "ArmStopped"]
+__all__ = ["ArmSim", "ArmStopped", "Actuator"]
 
 
 class ArmStopped(RuntimeError):
@@ -125,3 +127,59 @@ class ArmSim:
         if np.any(np.abs(self.qd) > 2 * arm.qd_limit):
             j = int(np.flatnonzero(np.abs(self.qd) > 2 * arm.qd_limit)[0])
             raise ArmStopped(f"joint {j + 1} exceeded twice its velocity limit at t = {self.t:.3f} s")
+
+
+class Actuator:
+    """How the simulated arm obeys its commands, as a real arm does: a command arrives every
+    ``period`` s and acts ``latency`` s after the reading it was computed from (rounded to
+    the arm's steps), and is held until the next one acts.
+
+    ``kind = "torque"``: the command is the joint torque of :meth:`ArmSim.step`.
+    ``kind = "velocity"``: the arm's own joint-velocity servo follows it at every step,
+    ``qdd = clip(kv e + ki int e, +-max_acceleration)`` with e the velocity error to the
+    command clipped to the URDF's velocity limits, by computed torque on the arm's model
+    (``H qdd + C qd + G``, plus the friction it knows of). The integral takes out what the
+    cutting force leaves; the servo sees that force only through its effect, like a real one.
+    """
+
+    def __init__(self, sim: ArmSim, kind: str = "torque", latency: float = 0.0, max_acceleration: float = 20.0,
+                 kv: float = 150.0):
+        if kind not in ("torque", "velocity"):
+            raise ValueError(f"robot.command: must be 'torque' or 'velocity', got {kind!r}")
+        self.sim = sim
+        self.kind = kind
+        self.delay_steps = max(int(round(latency / sim.dt)), 0)
+        self.max_acceleration = float(max_acceleration)
+        self.kv = float(kv)
+        self.ki = self.kv * self.kv / 4.0  # critically damped velocity loop
+        nv = sim.arm.nv
+        self._pending: deque = deque()  # (step at which it acts, command)
+        self._k = 0
+        self.u = np.zeros(nv)
+        self._int = np.zeros(nv)
+        self.saturated = False
+
+    def command(self, u: ArrayLike) -> None:
+        """A command computed from the reading of the current step."""
+        self._pending.append((self._k + self.delay_steps, np.array(u, dtype=float)))
+
+    def step(self, f_knife: ArrayLike | None = None, m_knife: ArrayLike | None = None) -> None:
+        """One arm step with the command that acts now."""
+        while self._pending and self._pending[0][0] <= self._k:
+            self.u = self._pending.popleft()[1]
+        sim = self.sim
+        if self.kind == "torque":
+            sim.step(self.u, f_knife, m_knife)
+        else:
+            arm, m, d = sim.arm, sim.arm.model, sim.data
+            target = np.clip(self.u, -arm.qd_limit, arm.qd_limit)
+            e = target - sim.qd
+            a_raw = self.kv * e + self.ki * self._int
+            a = np.clip(a_raw, -self.max_acceleration, self.max_acceleration)
+            # conditional integration: the integral charges only while the servo is not at its
+            # acceleration limit (no wind-up during a long ramp)
+            self._int += np.where(a == a_raw, e, 0.0) * sim.dt
+            tau = pin.rnea(m, d, sim.q, sim.qd, a) + sim.friction * sim.qd
+            sim.step(tau, f_knife, m_knife)
+        self.saturated = sim.saturated
+        self._k += 1

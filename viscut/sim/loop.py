@@ -30,8 +30,8 @@ from viscut.geometry import inv_T
 from viscut.controller.calib import pose_error
 from viscut.controller.plan import Phases
 from viscut.controller.predict import DeformationPredictor
-from viscut.plant.arm import ArmSim, ArmStopped
-from viscut.scenario import Scenario
+from viscut.plant.arm import Actuator, ArmSim, ArmStopped
+from viscut.scenario import Scenario, actuation_latency, command_rate
 from viscut.plant.render import NoiseBank
 from viscut.controller.side import ControllerSide
 from viscut.sim.frame_path import FramePathFailed, make_frame_path
@@ -145,10 +145,11 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     rec = RunRecord(w, duration=duration)
     r = s.rates
     dt = 1.0 / r.physics_hz
-    n_ctl = max(int(round(r.physics_hz / r.control_hz)), 1)
+    n_ctl = max(int(round(r.physics_hz / command_rate(s))), 1)
     n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
     n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
     sim = ArmSim(w.arm, w.q0, dt, s.robot.friction)
+    arm = Actuator(sim, s.robot.command, actuation_latency(s), s.robot.max_acceleration)
     try:
         ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
     except Exception as e:
@@ -160,7 +161,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     f_w = np.zeros(3)
     m_w = np.zeros(3)
     wrench: tuple = (None, None)  # (f_w, m_w), or None for a zero wrench
-    tau = np.zeros(w.arm.nv)
     path_xy = w.path_dense
     last_prog = -1.0
     tty = progress and sys.stderr.isatty()
@@ -288,7 +288,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     out, y_d = ctrl.control(t, q_enc, qd_enc)
                     rec.control_step_s.append(time.perf_counter() - w0)
                     rec.cpu["controller_control"] += cpu() - c0
-                    tau = out.tau
+                    arm.command(out.qd_cmd if arm.kind == "velocity" else out.tau)
                     rec.t.append(t)
                     rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
                     rec.q.append(sim.q.copy())  # y from these after the run (true_knife_image)
@@ -298,7 +298,7 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
                     rec.status = f"stopped: {ctrl.stop_reason}"
                     break
                 c0 = cpu()
-                sim.step(tau, *wrench)
+                arm.step(*wrench)
                 rec.cpu["plant_arm"] += cpu() - c0
                 if tty and t - last_prog >= 0.25:
                     _progress(t, T_end, time.perf_counter() - wall0, ctrl.phase(t))

@@ -28,7 +28,7 @@ from viscut.errors import one_line
 from viscut.geometry import make_T, rot_rpy
 from viscut.mesh import Embedding, SurfaceEmbedding, TetMesh, box_mesh, embed_points, embed_top, load_mesh
 from viscut.robot import Arm, IKError
-from viscut.scenario import Scenario, ScenarioError
+from viscut.scenario import Scenario, ScenarioError, actuation_latency
 from viscut.sim.belief import scenario_calibration
 from viscut.sim.preflight import motion_problems, static_problems
 
@@ -154,7 +154,8 @@ def build_world(s: Scenario) -> World:
         arm.with_mount(belief.T_flange_knife),
         o.stiffness * (1.0 + cal.stiffness), o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
         s.rates.vision_hz, cal.mode, cal.excitation, cal.probe, s.noise.force_sigma, cal.excite_above_px, cal.max_reprojection_px,
-        cal.max_position_sd, cal.max_rotation_sd, tuple(cal.table_sd) if cal.table_prior else None)
+        cal.max_position_sd, cal.max_rotation_sd, tuple(cal.table_sd) if cal.table_prior else None,
+        s.robot.command, actuation_latency(s))
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
               setup)
     problems = motion_problems(w)
