@@ -20,7 +20,7 @@ def _vol6(ax, ay, az, bx, by, bz, cx, cy, cz, dx, dy, dz):  # pragma: no cover
     return (uy * vz - uz * vy) * wx + (uz * vx - ux * vz) * wy + (ux * vy - uy * vx) * wz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def tet_volumes6(pos, tets, out):  # pragma: no cover
     """Six times the signed volume of each tetrahedron at ``pos``."""
     for e in range(tets.shape[0]):
@@ -29,7 +29,7 @@ def tet_volumes6(pos, tets, out):  # pragma: no cover
                        pos[c, 0], pos[c, 1], pos[c, 2], pos[d, 0], pos[d, 1], pos[d, 2])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def locate(pos, rest, tets, vol6, ok, pts, out, inside):  # pragma: no cover
     """For each point: the usable tetrahedron (``ok``) with the largest smallest barycentric
     weight; ``out`` its rest-configuration image, ``inside`` that weight. Returns the index

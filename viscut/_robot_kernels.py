@@ -7,7 +7,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def marker_kinematics(T_wb, oMk, Jk, markers, T, X, J, Jk_w, r_base):  # pragma: no cover - jitted
     """Eq. (22) from the knife frame's pose ``oMk`` (4, 4, base frame) and its Jacobian ``Jk``
     (6, nv, base-aligned, at X_R): the knife pose T = T_wb oMk, the marker offsets

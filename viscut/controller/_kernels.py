@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def singular_values(A):  # pragma: no cover - jitted
     """Singular values of a small square matrix, descending: one-sided Jacobi (Hestenes
     1958) on the columns of a copy, sweeps until every pair is orthogonal to 1e-15 (a few
@@ -79,7 +79,7 @@ def _matvec(A, b):  # pragma: no cover - jitted
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def inverse(A, Ainv):  # pragma: no cover - jitted
     """Ainv = A^-1 for a small square matrix: Gauss-Jordan elimination with partial pivoting
     (no LAPACK call or workspace: the control step inverts a 6x6 at 1 kHz). Returns False if
@@ -119,7 +119,7 @@ def inverse(A, Ainv):  # pragma: no cover - jitted
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H, C, G, K1, K2, qd,
              lam, ki, ki_band, dt, sigma_min, damping, tau_limit, out):  # pragma: no cover - jitted
     """Eq. (24)-(29) after forward kinematics. Updates ``int_err`` in place; writes
@@ -271,7 +271,7 @@ def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H
     return damped, cond, finite, saturated
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def observe(M, X, J, qd, offset, y, yd):  # pragma: no cover - jitted
     """The marker observer's per-step prediction (eq. 16, 20-22): y_i = m12 X_i / m3 X_i plus
     the observer's offset, yd_i = (m12 v_i - y_i m3 v_i) / z_i with v_i = J_i qd, into ``y``,

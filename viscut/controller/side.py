@@ -884,6 +884,11 @@ class ControllerSide:
         if blind > self.max_blind and self.phase(t) in ("plunge", "cut"):
             self._begin_safe_stop(t, q, f"vision lost at t = {t:.3f} s (no knife marker seen for {blind:.2f} s)")
 
+    def begin_safe_stop(self, t: float, q: Array, reason: str) -> None:
+        """Withdraw the knife and stop (see :meth:`_begin_safe_stop`): for a supervisor that
+        finds a fault the controller cannot see itself (no frames arriving at all)."""
+        self._begin_safe_stop(t, q, reason)
+
     def _begin_safe_stop(self, t: float, q: Array, reason: str) -> None:
         """Withdraw the knife along the blade's up direction (from the encoders only: the
         camera may be what failed) by the cut depth plus the hover clearance, then stop."""

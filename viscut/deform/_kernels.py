@@ -30,7 +30,7 @@ def _scatter_pair(out, i, j, c, dx, dy, dz):  # pragma: no cover
     out[j, 2] -= c * dz
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, nogil=True, fastmath=False)
 def spring_delta_sum(pos, springs, rest_len, weight, out):  # pragma: no cover - jitted
     """out[i] = sum_j weight_ij * Delta_ij, Delta_ij = (|x_i - x_j| - L_ij) (x_i - x_j)/|x_i - x_j|.
 
@@ -49,7 +49,7 @@ def spring_delta_sum(pos, springs, rest_len, weight, out):  # pragma: no cover -
             _scatter_pair(out, i, j, weight[s] * (l - rest_len[s]) / l, dx, dy, dz)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def explicit_step(pos, springs, rest_len, weight, theta1, grav_step, free, work, out):  # pragma: no cover
     """One step of eq. (1): out = pos - theta1 * sum_j w_ij Delta_ij + grav_step on free nodes.
 
@@ -69,7 +69,7 @@ def explicit_step(pos, springs, rest_len, weight, theta1, grav_step, free, work,
 # --- knife contact: springs routed around the blade's edges -------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _to_local(blade, x0, x1, x2):  # pragma: no cover
     # q = R^T (x - p)
     d0 = x0 - blade[9]
@@ -82,7 +82,7 @@ def _to_local(blade, x0, x1, x2):  # pragma: no cover
     )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _edge_path(L, H, edge, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     """Shortest path from a to b (local coords) over one blade edge: (length, ex, ez).
 
@@ -110,7 +110,7 @@ def _edge_path(L, H, edge, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     return la + lb, ex, ez
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _crosses_quad(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     """Does the segment (local coords a, b) cross the blade quad? End points with y >= 0 are
     on the + side (as ``knife.segment_crosses_blade``)."""
@@ -122,7 +122,7 @@ def _crosses_quad(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     return not (cx < -blade[12] or cx > 0.0 or cz < 0.0 or cz > blade[13])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _blade_distance(blade, a, b, c):  # pragma: no cover
     """Distance of a node (local coords) from the blade quad and the unit normal pointing
     from the quad to it (local coords): (dist, na, nb, nc). On the blade itself: + side."""
@@ -134,7 +134,7 @@ def _blade_distance(blade, a, b, c):  # pragma: no cover
     return dist, 0.0, 1.0, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _wrap_point(blade, ai, bi, ci, aj, bj, cj):  # pragma: no cover
     """If the segment (local coords a, b) crosses the blade, the wrap point e (local) on the
     blade's edge over which the path a -> e -> b is shortest; returns (hit, ex, ez, edge_id).
@@ -171,7 +171,7 @@ def _smoothstep(u):  # pragma: no cover
     return u * u * (3.0 - 2.0 * u), 6.0 * u * (1.0 - u)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _engagement(blade, ai, bi, ci, aj, bj, cj, dphi):  # pragma: no cover
     """How far a crossing spring is engaged by the blade, phi in [0, 1], and d phi / d(local
     coordinates of its two ends) into ``dphi`` (6,): [a_i, b_i, c_i, a_j, b_j, c_j].
@@ -214,7 +214,7 @@ def _engagement(blade, ai, bi, ci, aj, bj, cj, dphi):  # pragma: no cover
     return phi
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pragma: no cover
     """A spring whose segment crosses the blade plane: (hit, phi, l, f).
 
@@ -298,7 +298,7 @@ def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pra
     return True, phi, l, k * (l - rest)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade, grad, wrapped):  # pragma: no cover
     """Potential energy (J) and its gradient (n, 3) of the springs, gravity and the knife.
 
@@ -366,7 +366,7 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
     return E
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, out_force):  # pragma: no cover
     """For every spring: its routed strain (l/L - 1 with the engagement-blended length of
     ``_routed_spring``, or NaN if the blade does not engage it), the wrap point (object frame)
@@ -400,7 +400,7 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
             out_force[s, d] = f * (gi[d] + gj[d])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def node_contact(pos, blade, out_point, out_force):  # pragma: no cover
     """The nodes nearer the blade quad than the contact radius (the penalty of
     ``energy_grad``): for each, the nearest point of the quad (object frame) and the force
@@ -426,7 +426,7 @@ def node_contact(pos, blade, out_point, out_force):  # pragma: no cover
     return m
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def wrench_sum(points, forces, npts, nfrc, n_node, origin, out):  # pragma: no cover
     """out[:3] = total force, out[3:] = total torque about ``origin`` of every row of
     (points, forces) and the first ``n_node`` rows of (npts, nfrc)."""
@@ -452,7 +452,7 @@ def wrench_sum(points, forces, npts, nfrc, n_node, origin, out):  # pragma: no c
 # --- L-BFGS helpers (ring buffers of (history, m, 3) pairs) --------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def vdot(a, b):  # pragma: no cover
     """sum_ij a_ij b_ij of two C-contiguous arrays: BLAS's dot (as numpy's ``vdot``). Issue
     #14: a plain loop's sum is bound by the latency of its additions (2.4 us at 1.4k nodes,
@@ -460,7 +460,7 @@ def vdot(a, b):  # pragma: no cover
     return np.dot(a.reshape(a.size), b.reshape(b.size))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _dot(a, b, blas):  # pragma: no cover
     """sum_ij a_ij b_ij of two (n, 3) arrays: :func:`vdot`, or (``blas`` False) a plain loop."""
     if blas:
@@ -472,7 +472,7 @@ def _dot(a, b, blas):  # pragma: no cover
     return s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q, blas=False):  # pragma: no cover
     """q = g, then the first loop of the two-loop recursion (newest pair first). ``blas``:
     the dot products by BLAS (the one-call solve, ``_lbfgs``), else by a plain loop (the
@@ -491,7 +491,7 @@ def lbfgs_first_loop(g, S, Y, rho, count, head, alpha, q, blas=False):  # pragma
                 q[i, d] -= a * Yp[i, d]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lbfgs_second_loop(r, S, Y, rho, count, head, alpha, blas=False):  # pragma: no cover
     """The second loop (oldest pair first), in place on r = H0 q (``blas``: as above)."""
     h = S.shape[0]
@@ -505,7 +505,7 @@ def lbfgs_second_loop(r, S, Y, rho, count, head, alpha, blas=False):  # pragma: 
                 r[i, d] += c * Sp[i, d]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def force_magnitude_norm(pos, springs, rest_len, stiff, free_idx, mag):  # pragma: no cover
     """|(sum over each free node's springs of k |l - L|)|_2: the residual's force scale."""
     mag[:] = 0.0
@@ -525,7 +525,7 @@ def force_magnitude_norm(pos, springs, rest_len, stiff, free_idx, mag):  # pragm
     return np.sqrt(t)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def graph_labels(n, pairs, label):  # pragma: no cover (numba)
     """Connected components of the graph on n vertices with edges ``pairs`` (m, 2) by union-find;
     ``label`` (n,) int32 numbers them in the order of their smallest vertex, as

@@ -32,7 +32,7 @@ from viscut.deform._kernels import energy_grad, force_magnitude_norm, lbfgs_firs
 from viscut.deform._mg import cycle_down, cycle_up, linearise
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_prox):  # pragma: no cover
     """(E with the proximal term, E without it) at x; the gradient into g (zero at fixed nodes)."""
     springs, rest_len, stiff, node_mass, grav = model
@@ -53,7 +53,7 @@ def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_pro
     return E, phys
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
     """``TwoGrid.update`` (``_mg.linearise``) on the TwoGrid's arrays ``pre``."""
     springs, rest_len, stiff, node_mass, grav = model
@@ -63,7 +63,7 @@ def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
               extra, reg, D, Dinv, AB, AW)
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def _cycle(q, z, zold, part, rc, pre):  # pragma: no cover
     """``TwoGrid.apply``: z = M^-1 q (the coarse solve is Ainv rc, by BLAS as there)."""
     fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
@@ -73,7 +73,7 @@ def _cycle(q, z, zold, part, rc, pre):  # pragma: no cover
              Dinv, cid, cw)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, free_idx, prox, has_prox, pre,
                   tol, max_iter, history, load, refresh, wrapped, magbuf):  # pragma: no cover
     """The L-BFGS solve of ``EquilibriumSolver.solve`` (see there) from ``pos0``, or from

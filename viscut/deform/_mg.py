@@ -22,7 +22,7 @@ from numba import njit
 from viscut.deform._kernels import _blade_distance, _crosses_quad, _engagement, _to_local, _wrap_point
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B, W, wslot):  # pragma: no cover
     """The (PSD-projected) Hessian of ``_kernels.energy_grad`` at ``pos``, in parts.
 
@@ -114,7 +114,7 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
             B[s, 5] = a * dy * dz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes, adj_ptr, adj_spring, adj_first,
               B, W, wslot, node_extra, reg, D, Dinv, AB, AW):  # pragma: no cover
     """The smoother's operator at ``pos`` (``TwoGrid.update``, and the one-call solve's):
@@ -142,7 +142,7 @@ def _wrap_diag(W, s, first):  # pragma: no cover
     return (a * u0 * u0 + c, a * u1 * u1 + c, a * u2 * u2 + c, a * u0 * u1, a * u0 * u2, a * u1 * u2)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv,
                 AB, AW):  # pragma: no cover
     """Per free node: D_i = node_extra_i + its incident diagonal blocks (+ reg * trace/3 * I),
@@ -227,7 +227,7 @@ def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_ex
         Dinv[i, 8] = A22 * inv
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def cycle_down(free_nodes, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw,
                rc):  # pragma: no cover
     """The two-grid cycle's first half (``TwoGrid.apply``, and the one-call solve's): ``nu``
@@ -255,7 +255,7 @@ def cycle_down(free_nodes, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB
         residual_restrict(free_nodes, zold, (nu - 1) % 2 == 0, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc)
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def cycle_up(free_nodes, nu, q, z, ec, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid,
              cw):  # pragma: no cover
     """The cycle's second half: z += P ec (the coarse correction; ec of length 0: none), then
@@ -270,7 +270,7 @@ def cycle_up(free_nodes, nu, q, z, ec, part, adj_ptr, adj_mid, adj_other, AB, AW
         gs_sweep_split(free_nodes, forward, k > 0, q, z, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv)
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def prolong_add(free_nodes, ec, cid, cw, z):  # pragma: no cover
     """z += P ec."""
     for k in range(free_nodes.shape[0]):
@@ -284,7 +284,7 @@ def prolong_add(free_nodes, ec, cid, cw, z):  # pragma: no cover
                 z[i, 2] += w * ec[3 * c + 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cover
     """Ac += sign * sum_s (b_s b_s^T) (x) B_s for springs ``sel`` (Galerkin P^T H P).
 
@@ -323,7 +323,7 @@ def coarse_add_springs(Ac, sel, springs, Bsel, cid, cw, sign):  # pragma: no cov
                 Ac[cp + 2, cq + 1] += f * b[5]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def coarse_add_nodes(Ac, nodes, value, cid, cw, sign):  # pragma: no cover
     """Ac += sign * sum_i value_i (w_i w_i^T) (x) I for the ``nodes`` (e.g. a proximal term)."""
     m = cid.shape[1]
@@ -383,7 +383,7 @@ def _gs_node(i, p0, p1, r, z, adj_other, AB, AW, Dinv):  # pragma: no cover
     z[ii + 2] = Dinv[d + 6] * x0 + Dinv[d + 7] * x1 + Dinv[d + 8] * x2
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def gs_sweeps(free_nodes, forward, sweeps, r, z, adj_ptr, adj_other, AB, AW, Dinv):  # pragma: no cover
     """``sweeps`` block Gauss-Seidel sweeps on H z = r, in place on z (fixed rows stay 0): the
     plain sweep, the reference :func:`gs_sweep_split` is tested against (the cycle uses that)."""
@@ -420,7 +420,7 @@ def _split_node(i, own0, own1, oth0, oth1, reuse, r, z, part, adj_other, AB, AW,
     z[ii + 2] = Dinv[d + 6] * x0 + Dinv[d + 7] * x1 + Dinv[d + 8] * x2
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj_other, AB, AW,
                    Dinv):  # pragma: no cover
     """One block Gauss-Seidel sweep on H z = r, in place on z: ``gs_sweeps(..., forward, 1,
@@ -458,7 +458,7 @@ def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj
                         AW, Df)
 
 
-@njit(cache=True, fastmath={"contract"})
+@njit(cache=True, nogil=True, fastmath={"contract"})
 def residual_restrict(free_nodes, dz, after_forward, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw,
                       rc):  # pragma: no cover
     """rc = P^T (r - H z) right after a Gauss-Seidel sweep that changed z by ``dz``.

@@ -13,6 +13,7 @@ it was captured; the controller uses those times, never the time it received the
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Literal, Protocol, runtime_checkable
 
@@ -21,7 +22,20 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
-__all__ = ["JointState", "Frame", "Robot", "FrameSource", "CommandKind", "COMMAND_KINDS"]
+__all__ = ["JointState", "Frame", "Robot", "FrameSource", "CommandKind", "COMMAND_KINDS", "sleep_until"]
+
+#: s: :func:`sleep_until` sleeps until this long before the deadline, then spins
+SPIN = 0.0004
+
+
+def sleep_until(t: float) -> None:
+    """Return at monotonic time ``t``: a sleep to just before it (the scheduler's wake-up is
+    late by up to a few hundred microseconds), then a spin."""
+    d = t - time.monotonic()
+    if d > SPIN:
+        time.sleep(d - SPIN)
+    while time.monotonic() < t:
+        pass
 
 #: What a robot takes each period: joint torques (N m) or joint velocities (rad/s).
 CommandKind = Literal["torque", "velocity"]
@@ -77,8 +91,10 @@ class Robot(Protocol):
         """Send this period's command: (n,) joint torques or joint velocities."""
         ...
 
-    def wait_period(self) -> None:
-        """Block until the next period starts (the robot's clock, where it keeps one)."""
+    def wait_period(self) -> float:
+        """Block until the next period starts (on the robot's clock, where it keeps one);
+        returns the :func:`time.monotonic` time it started, from which the period's jitter and
+        deadline count."""
         ...
 
     def stop(self) -> None:

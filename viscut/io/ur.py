@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from viscut.io.base import CommandKind, JointState
+from viscut.io.base import CommandKind, JointState, sleep_until
 
 Array = NDArray[np.float64]
 
@@ -79,7 +79,7 @@ class URRobot:
         self.workspace = None if workspace is None else (np.asarray(workspace[0], float),
                                                           np.asarray(workspace[1], float))
         self.tool_position = tool_position
-        self._t_cycle: Any = None
+        self._tick: float | None = None
         self._stopped = False
 
     @property
@@ -135,8 +135,6 @@ class URRobot:
             self.stop()
             raise CommandRefused(f"command refused and the arm stopped: {why}")
         vals = [float(v) for v in u]
-        if self._t_cycle is None:
-            self._t_cycle = self._c.initPeriod()
         if self._kind == "velocity":
             ok = self._c.speedJ(vals, self.acceleration, self._period)
         else:
@@ -145,12 +143,15 @@ class URRobot:
             self.stop()
             raise CommandRefused("the arm did not take the command (is the control script running?)")
 
-    def wait_period(self) -> None:
-        """ur_rtde's ``waitPeriod`` on the cycle ``initPeriod`` began, then a new cycle."""
-        if self._t_cycle is None:
-            self._t_cycle = self._c.initPeriod()
-        self._c.waitPeriod(self._t_cycle)
-        self._t_cycle = self._c.initPeriod()
+    def wait_period(self) -> float:
+        """Sleep to the next period on this host's monotonic clock (``speedJ``'s ``time`` keeps the
+        arm moving across a late period); returns the period's start."""
+        now = time.monotonic()
+        self._tick = now if self._tick is None else self._tick + self._period
+        if self._tick < now - self._period:  # far behind (a stall): restart the schedule
+            self._tick = now
+        sleep_until(self._tick)
+        return self._tick
 
     def stop(self) -> None:
         """``speedStop`` (velocity mode) and ``stopScript``; idempotent."""

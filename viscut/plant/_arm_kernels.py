@@ -7,7 +7,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def clip_torques(tau, lim, out):  # pragma: no cover (numba)
     """out = tau clipped to [-lim, lim]; returns (all finite, any clipped). The arm
     simulation's per-step torque check (``ArmSim.step``; reference ``ArmSim._step_ref``)."""
@@ -25,7 +25,7 @@ def clip_torques(tau, lim, out):  # pragma: no cover (numba)
     return finite, clipped
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def arm_state_fault(q, qd, q_lower, q_upper, qd_limit):  # pragma: no cover (numba)
     """The first fault of the arm's state after a step: (0, -1) none, (1, -1) a non-finite
     value, (2, j) joint j past its position limit, (3, j) joint j past twice its velocity

@@ -78,7 +78,7 @@ def _scatter_tet(grad, tets, Dm_inv, t, V, P):  # pragma: no cover - jitted
         grad[tets[t, 0], r] -= s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def elastic_energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, grad):  # pragma: no cover - jitted
     """Elastic energy sum_t V_t Psi(F_t) (J); adds its gradient to ``grad`` (n, 3)."""
     F = np.empty((3, 3))
@@ -91,7 +91,7 @@ def elastic_energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, grad):  # pragma
     return E
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def energy_density(pos, tets, Dm_inv, mu, lam, alpha, which, out):  # pragma: no cover - jitted
     """Psi(F) (J/m^3) of the tets ``which`` into ``out``."""
     F = np.empty((3, 3))
@@ -102,7 +102,7 @@ def energy_density(pos, tets, Dm_inv, mu, lam, alpha, which, out):  # pragma: no
         out[k] = _snh(F, mu[t], lam[t], alpha[t], P)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, node_mass, grav, edges, edge_k, blade, use_blade,
                 grad, wrapped):  # pragma: no cover - jitted
     """Potential energy (J) and gradient (n, 3) of the FEM plant with the knife.
@@ -170,7 +170,7 @@ def energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, node_mass, grav, edges, 
     return E
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def edge_contact(pos, edges, edge_k, blade, out_detour, out_point, out_force):  # pragma: no cover - jitted
     """Per edge: the blade's detour l_routed - l_straight (NaN where the blade does not route
     it), the wrap point (F_o) and the force it puts on the blade (F_o, N): minus the penalty's
@@ -201,7 +201,7 @@ def edge_contact(pos, edges, edge_k, blade, out_detour, out_point, out_force):  
             out_force[s, d] = edge_k[s] * det * (gi[d] + gj[d])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def force_magnitude_norm(pos, tets, Dm_inv, vol, mu, lam, alpha, free_idx, mag):  # pragma: no cover
     """|(per free node, sum over its tets of |that tet's elastic force on it|)|_2: the
     residual's force scale (as ``_kernels.force_magnitude_norm`` for springs)."""

@@ -15,7 +15,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fill_triangles(img, tri, colours, order, shift):  # pragma: no cover
     """img (h, w, 3) uint8; tri (n, 3, 2) int32 vertex coordinates in units of 2^-shift px;
     colours (n, 3) uint8; order (m,) the triangles to fill, in drawing order."""
@@ -67,7 +67,7 @@ def fill_triangles(img, tri, colours, order, shift):  # pragma: no cover
                 img[y, x, 2] = c2
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def surface_triangles(P, tris, fx, fy, cx, cy, near, scale, base, ambient, tri_px, tri_col, depth,
                       edge):  # pragma: no cover
     """The object surface's part of :func:`~viscut.plant.render.render` in one pass (issue

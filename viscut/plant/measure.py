@@ -48,7 +48,7 @@ def distance_to_polyline(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
     return float(d), float(s)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _polyline_kernel(px, py, P):  # pragma: no cover
     """(signed distance, arc length) of :func:`distance_to_polyline` for the point (px, py)."""
     best = np.inf

@@ -156,7 +156,8 @@ class _Unpickler(pickle.Unpickler):
 
 
 def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
-    objs = [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera, ctrl.obs.arm, ctrl.obs.camera, ctrl.joint.arm]
+    objs = [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera, ctrl.obs.arm, ctrl.obs.camera, ctrl.joint.arm,
+            ctrl.jvel.arm]
     return {id(o): o for o in objs}
 
 

@@ -1,4 +1,4 @@
-"""The multi-rate closed loop (DESIGN.md section 1) and its records.
+"""The multi-rate closed loop in lockstep, and its records.
 
 Rates (scenario ``rates``): physics (arm forward dynamics, default 1 kHz), control (default 1
 kHz, at most the physics rate), object (the plant's sponge solved to equilibrium with the
@@ -24,19 +24,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from viscut.camera import project
-from viscut.deform import DeformableObject, blade_vector, contact
-from viscut.plant.measure import measure_cut
-from viscut.geometry import inv_T
 from viscut.controller.calib import pose_error
 from viscut.controller.plan import Phases
 from viscut.controller.predict import DeformationPredictor
-from viscut.plant.arm import Actuator, ArmSim, ArmStopped
-from viscut.scenario import Scenario, actuation_latency, command_rate
-from viscut.plant.render import NoiseBank
 from viscut.controller.side import ControllerSide
-from viscut.sim.frame_path import FramePathFailed, make_frame_path
 from viscut.errors import RunFailed, interrupt, one_line
-from viscut.sim.world import World, build_world, make_plant_object
+from viscut.plant.arm import ArmStopped
+from viscut.scenario import Scenario, command_rate
+from viscut.sim.frame_path import FramePathFailed, make_frame_path
+from viscut.sim.plant_side import Capture, SimPlant
+from viscut.sim.world import World, build_world
 
 Array = NDArray[np.float64]
 
@@ -135,52 +132,94 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     feat_uv, path_uv)`` (e.g. the video writer of :mod:`viscut.report`); 0 none.
     """
     w = build_world(s)
-    rng = np.random.default_rng(s.seed)
-    # the force sensor's own stream, so that its draws leave the other noise as it was
-    rng_force = np.random.default_rng([s.seed, 1])
-    try:
-        plant_obj = make_plant_object(w, rng)
-    except Exception as e:  # nothing recorded yet: one line, exit 1
-        raise RunFailed(f"setting up the plant's object: {type(e).__name__}: {one_line(e)}") from e
+    plant = SimPlant(w, np.random.default_rng(s.seed))
     rec = RunRecord(w, duration=duration)
     r = s.rates
-    dt = 1.0 / r.physics_hz
+    dt = plant.dt
     n_ctl = max(int(round(r.physics_hz / command_rate(s))), 1)
     n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
     n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
-    sim = ArmSim(w.arm, w.q0, dt, s.robot.friction)
-    arm = Actuator(sim, s.robot.command, actuation_latency(s), s.robot.max_acceleration)
+    n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
     try:
         ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
     except Exception as e:
         raise RunFailed(f"setting up the controller: {type(e).__name__}: {one_line(e)}") from e
     rec.controller = ctrl
-    T_ow = inv_T(w.T_world_obj)
-    R_wo = w.T_world_obj[:3, :3]
-    nz = s.noise
-    f_w = np.zeros(3)
-    m_w = np.zeros(3)
-    wrench: tuple = (None, None)  # (f_w, m_w), or None for a zero wrench
-    path_xy = w.path_dense
-    last_prog = -1.0
-    tty = progress and sys.stderr.isatty()
-    bank: NoiseBank | None = None  # image noise (drawn at the first frame)
-    n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
-    pending: deque = deque()  # frames captured, not yet delivered (the truth at capture)
-    frames = make_frame_path(frame_path, ctrl, w, nz.blur, recording=record_sink is not None,
+    frames = make_frame_path(frame_path, ctrl, w, s.noise.blur, recording=record_sink is not None,
                              video=frame_sink is not None and keep_frames > 0)
     rec.frame_path = frames.name
-    captured = 0
+    pending: deque = deque()  # frames captured, not yet delivered: (step due, capture)
+    tty = progress and sys.stderr.isatty()
+    last_prog = -1.0
+
     # the schedule is the controller's (a calibration motion may put the approach off); the
     # loop runs until it is over, or for ``duration`` s
     def t_end() -> float:
         return ctrl.phases.t_end if duration is None else min(duration, ctrl.phases.t_end)
 
-    T_end = t_end()
+    def update_object(t: float) -> None:
+        c0 = cpu()
+        rep = plant.update_object(t)
+        rec.cpu["plant_object"] += cpu() - c0
+        if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
+            rec.solve_iters.append(rep.result.iterations)
+            rec.solve_unconverged += int(not rep.result.converged)
+        rec.springs_cut += rep.cut
+        rec.t_obj.append(t)
+        rec.force.append(plant.f_w.copy())
+        if ctrl.phase(t) == "cut":
+            c0 = cpu()
+            cs = plant.measure()
+            rec.cpu["measure"] += cpu() - c0
+            rec.cut_t.append(t)
+            rec.cut_depth.append(cs.depth)
+            rec.cut_dev.append(cs.deviation)
+            rec.cut_s.append(cs.arclength)
+            rec.cut_material.append(cs.material)
+
+    def capture(k: int, q_enc: Array, qd_enc: Array) -> None:
+        t = k * dt
+        c0 = cpu()
+        cap = plant.capture(t, q_enc, qd_enc)
+        # the scene is rendered now (inline) or from now on in the worker, with the frame's work
+        overlay = frame_sink is not None and keep_frames > 0 and _n_captured[0] % keep_frames == 0
+        img = frames.capture(t, (k + n_lat) * dt, cap.scene, cap.bank, cap.offset, cap.q, cap.qd, overlay, cap.force)
+        rec.cpu["plant_render"] += cpu() - c0
+        _n_captured[0] += 1
+        if record_sink is not None:
+            record_sink(t, img, cap.q)
+        # the frame reaches the controller vision_latency after capture, with its capture time
+        # and the encoders at capture; its truth stays here, for the records
+        pending.append((k + n_lat, cap))
+
+    def deliver(k: int) -> None:
+        while pending and pending[0][0] <= k:
+            cap = pending.popleft()[1]
+            fr = frames.deliver()
+            rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
+            rec.cpu["controller_frame"] += fr.cpu_frame
+            rec.frame_wait_s += fr.wait
+            record_frame(rec, ctrl, w, cap, fr.report)
+            if fr.overlay is not None:
+                frame_sink(cap.t, fr.image, fr.overlay[0], fr.report.knife_uv, fr.report.feat_uv, fr.overlay[1])
+
+    def control(t: float, q_enc: Array, qd_enc: Array) -> None:
+        c0, w0 = cpu(), time.perf_counter()
+        out, y_d = ctrl.control(t, q_enc, qd_enc)
+        rec.control_step_s.append(time.perf_counter() - w0)
+        rec.cpu["controller_control"] += cpu() - c0
+        plant.command(out.qd_cmd if plant.arm.kind == "velocity" else out.tau)
+        rec.t.append(t)
+        rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
+        rec.q.append(plant.sim.q.copy())  # y from these after the run (true_knife_image)
+        rec.y_d.append(y_d.copy())
+        rec.tau_sat.append(out.saturated)
+
+    _n_captured = [0]
     k = 0
-    _load_plant_kernels(w, sim, plant_obj)
+    plant.load_kernels()
     # everything built so far lives for the whole run: moved out of the garbage collector's
-    # generations, a full collection no longer walks it (one took 15-30 ms, inside a control
+    # generations, a full collection no longer walks it (one takes 15-30 ms, inside a control
     # step); a real-time host does the same before it starts its control thread
     gc.collect()
     gc.freeze()
@@ -188,120 +227,29 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     stop = interrupt
     with stop.installed():
         try:
-            plant_obj.settle(None, 0.0)
-            rec.feat_rest_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
-            # the run's wall time (``wall_time``, the realtime factor) starts after the setup: the
-            # world, the controller, the collection above and the plant's object settled under
-            # gravity (issue #14: the collection and the settling were 70-100 ms of a 4.5 s run)
+            rec.feat_rest_true = plant.settle_rest()
+            # the run's wall time (``wall_time``, the realtime factor) starts after the setup
             wall0 = time.perf_counter()
             while k < int(round(t_end() / dt)):
                 if stop.requested:  # Ctrl-C, taken here between two steps
                     raise KeyboardInterrupt
                 t = k * dt
-                phase = ctrl.phase(t)
                 if k % n_obj == 0:
-                    T_wk = w.arm.knife_pose(sim.q)
-                    T_ok = T_ow @ T_wk
-                    c0 = cpu()
-                    rep = plant_obj.settle(T_ok, t)
-                    rec.cpu["plant_object"] += cpu() - c0
-                    if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
-                        rec.solve_iters.append(rep.result.iterations)
-                        rec.solve_unconverged += int(not rep.result.converged)
-                    rec.springs_cut += rep.cut
-                    f_w = R_wo @ rep.contact.force
-                    m_w = R_wo @ rep.contact.torque
-                    # no wrench (the knife away): the arm's step skips it (4 of its 10 us)
-                    wrench = (f_w, m_w) if (f_w.any() or m_w.any()) else (None, None)
-                    rec.t_obj.append(t)
-                    rec.force.append(f_w.copy())
-                    if phase == "cut":
-                        c0 = cpu()
-                        cs = measure_cut(w.mesh, plant_obj.node_pos, T_ok[:3, 3], path_xy, plant_obj.intact_tets())
-                        rec.cpu["measure"] += cpu() - c0
-                        rec.cut_t.append(t)
-                        rec.cut_depth.append(cs.depth)
-                        rec.cut_dev.append(cs.deviation)
-                        rec.cut_s.append(cs.arclength)
-                        rec.cut_material.append(cs.material)
-                q_enc = sim.q + (rng.normal(0.0, nz.encoder_sigma, sim.q.shape) if nz.encoder_sigma > 0 else 0.0)
-                qd_enc = sim.qd.copy()
+                    update_object(t)
+                q_enc, qd_enc = plant.read_encoders()
                 if k % n_vis == 0:
-                    hidden = rng.random(len(w.feat_rest)) < nz.dropout if nz.dropout > 0 else None
-                    khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
-                    T_wk = w.arm.knife_pose(sim.q)
-                    c0 = cpu()
-                    fj = kj = None
-                    if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
-                        n_shown = len(w.feat_rest) - (int(hidden.sum()) if hidden is not None else 0)
-                        fj = rng.normal(0.0, nz.pixel_sigma, (n_shown, 2))
-                        kj = rng.normal(0.0, nz.pixel_sigma, (3, 2))
-                    if bank is None and nz.image_sigma > 0:
-                        bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
-                    offset = bank.draw_offset(rng) if bank is not None else None
-                    # the scene (``frame_view``) is built and rendered now (inline) or from now on in
-                    # the worker, with the frame's work
-                    overlay = frame_sink is not None and keep_frames > 0 and captured % keep_frames == 0
-                    scene = (plant_obj.node_pos, T_wk, hidden, khidden, fj, kj)
-                    # the wrist force-torque sensor at capture: the object's force on the blade and
-                    # its torque about the cutting point X_R (world axes), noisy (the torque as if the
-                    # force's noise acted 2 cm away)
-                    f_enc = np.concatenate([f_w, m_w])
-                    if nz.force_sigma > 0:
-                        f_enc = f_enc + rng_force.normal(0.0, nz.force_sigma, 6) * np.repeat([1.0, TORQUE_ARM], 3)
-                    img = frames.capture(t, (k + n_lat) * dt, scene, bank, offset, q_enc.copy(), qd_enc, overlay, f_enc)
-                    rec.cpu["plant_render"] += cpu() - c0
-                    captured += 1
-                    if record_sink is not None:
-                        record_sink(t, img, q_enc)
-                    # truth at capture for the records (never given to the controller)
-                    feat_true = w.feat_embed.positions(w.mesh, plant_obj.node_pos)
-                    ytrue_k = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
-                    ytrue_f = w.camera.project(feat_true @ R_wo.T + w.T_world_obj[:3, 3])[0]
-                    # the frame reaches the controller vision_latency after capture, with its
-                    # capture time and the encoders at capture
-                    pending.append((k + n_lat, t, feat_true, ytrue_k, ytrue_f))
-                while pending and pending[0][0] <= k:
-                    _, t_c, feat_true, ytrue_k, ytrue_f = pending.popleft()
-                    fr = frames.deliver()
-                    rep_f = fr.report
-                    rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
-                    rec.cpu["controller_frame"] += fr.cpu_frame
-                    rec.frame_wait_s += fr.wait
-                    T_end = t_end()
-                    rec.t_vis.append(t_c)
-                    rec.theta.append(ctrl.est.theta.copy())
-                    rec.excitation.append(ctrl.est.excitation)
-                    rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
-                    pb = ctrl.probe
-                    rec.feat_touching.append(pb is not None and pb.t0 <= t_c <= pb.motion_end)
-                    rec.feat_true_disp.append(feat_true - w.feat_rest)
-                    rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
-                    rec.feat_vis.append(rep_f.feat_vis.copy())
-                    rec.knife_vis.append(rep_f.knife_vis.copy())
-                    rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, ytrue_k) + _swaps(rep_f.feat_uv, rep_f.feat_vis, ytrue_f)
-                    rec.ratio.append(ctrl.ratio)
-                    if fr.overlay is not None:
-                        frame_sink(t_c, fr.image, fr.overlay[0], rep_f.knife_uv, rep_f.feat_uv, fr.overlay[1])
+                    capture(k, q_enc, qd_enc)
+                deliver(k)
                 if k % n_ctl == 0:
-                    c0, w0 = cpu(), time.perf_counter()
-                    out, y_d = ctrl.control(t, q_enc, qd_enc)
-                    rec.control_step_s.append(time.perf_counter() - w0)
-                    rec.cpu["controller_control"] += cpu() - c0
-                    arm.command(out.qd_cmd if arm.kind == "velocity" else out.tau)
-                    rec.t.append(t)
-                    rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
-                    rec.q.append(sim.q.copy())  # y from these after the run (true_knife_image)
-                    rec.y_d.append(y_d.copy())
-                    rec.tau_sat.append(out.saturated)
+                    control(t, q_enc, qd_enc)
                 if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
                     rec.status = f"stopped: {ctrl.stop_reason}"
                     break
                 c0 = cpu()
-                arm.step(*wrench)
+                plant.step_arm()
                 rec.cpu["plant_arm"] += cpu() - c0
                 if tty and t - last_prog >= 0.25:
-                    _progress(t, T_end, time.perf_counter() - wall0, ctrl.phase(t))
+                    _progress(t, t_end(), time.perf_counter() - wall0, ctrl.phase(t))
                     last_prog = t
                 k += 1
             rec.sim_time = k * dt
@@ -321,8 +269,38 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         finally:
             frames.close()
     rec.wall_time = time.perf_counter() - wall0
-    rec.y = list(true_knife_image(w, rec.q))
     gc.unfreeze()
+    finish_record(rec, ctrl)
+    if tty:
+        _progress(rec.sim_time, t_end(), rec.wall_time, rec.phase[-1] if rec.phase else "calibrate")
+        sys.stderr.write("\n")
+    return rec
+
+
+def record_frame(rec: RunRecord, ctrl: ControllerSide, w: World, cap: Capture, rep_f) -> None:
+    """What a delivered frame adds to the records: the controller's estimates then, against
+    the truth at the frame's capture."""
+    t_c, feat_true = cap.t, cap.feat_true
+    rec.t_vis.append(t_c)
+    rec.theta.append(ctrl.est.theta.copy())
+    rec.excitation.append(ctrl.est.excitation)
+    rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
+    pb = ctrl.probe
+    rec.feat_touching.append(pb is not None and pb.t0 <= t_c <= pb.motion_end)
+    rec.feat_true_disp.append(feat_true - w.feat_rest)
+    rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
+    rec.feat_vis.append(rep_f.feat_vis.copy())
+    rec.knife_vis.append(rep_f.knife_vis.copy())
+    rec.swaps += (_swaps(rep_f.knife_uv, rep_f.knife_vis, cap.ytrue_knife)
+                  + _swaps(rep_f.feat_uv, rep_f.feat_vis, cap.ytrue_feat))
+    rec.ratio.append(ctrl.ratio)
+
+
+def finish_record(rec: RunRecord, ctrl: ControllerSide) -> None:
+    """After the run: the true knife images, the controller's schedule, and its calibration and
+    material against the truth."""
+    w = rec.world
+    rec.y = list(true_knife_image(w, rec.q))
     rec.phases = ctrl.phases
     try:
         rec.calibration = calibration_errors(w, ctrl)
@@ -332,26 +310,6 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
         rec.material = material_errors(w, ctrl, rec.feat_rest_true)
     except Exception:
         rec.material = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report)}
-    if tty:
-        _progress(rec.sim_time, T_end, rec.wall_time, rec.phase[-1] if rec.phase else "calibrate")
-        sys.stderr.write("\n")
-    return rec
-
-
-def _load_plant_kernels(w: World, sim: ArmSim, plant_obj) -> None:
-    """Call the plant's numba kernels that the run would first call inside it (the arm's
-    step, the blade's contact with a spring plant, the cut measurement) once on throwaway
-    inputs, so that they are loaded from numba's cache before the run's clock starts
-    (issue #14: about 20 ms, 10 of them inside the first physics step)."""
-    try:
-        ArmSim(w.arm, sim.q.copy(), sim.dt, sim.friction).step(np.zeros(w.arm.nv))
-    except ArmStopped:  # a start at a joint limit: the run itself will say so
-        pass
-    if isinstance(plant_obj, DeformableObject):
-        far = np.eye(4)
-        far[:3, 3] = plant_obj.node_pos.max(axis=0) + 1.0  # a blade clear of the object
-        contact(plant_obj.model, plant_obj.node_pos, blade_vector(far, w.blade))
-    measure_cut(w.mesh, plant_obj.node_pos, plant_obj.node_pos[0], w.path_dense, plant_obj.intact_tets())
 
 
 def true_knife_image(w: World, q: list | Array) -> Array:
@@ -395,10 +353,6 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
         "object_in_camera_mm": ip, "object_in_camera_deg": ir,
         "knife_mount_mm": kp, "knife_mount_deg": kr,
     }
-
-
-#: m: the wrist sensor's torque noise is its force noise times this lever
-TORQUE_ARM = 0.02
 
 
 def equivalent_ratio(w: World, feat_rest_true: Array) -> float:

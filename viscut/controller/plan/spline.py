@@ -133,7 +133,7 @@ class CardinalSpline:
         return out[0] if scalar else out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _eval3_kernel(knots, hs, coef, ts, clamp, out):  # pragma: no cover - jitted
     """out[0], out[1], out[2] (n, d): value, first and second derivative of the power-basis
     segments ``coef`` (4, k-1, d) at times ts (n,); the same operations, in the same order,

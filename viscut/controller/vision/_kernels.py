@@ -24,14 +24,14 @@ OFF_LINE = 0.3
 SECTOR_APART = 20.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sector(x, y, cx, cy):  # pragma: no cover
     a = np.arctan2(y - cy, x - cx)  # (-pi, pi]
     k = int(np.floor((a + np.pi) * (N_SECTORS / (2.0 * np.pi))))
     return min(max(k, 0), N_SECTORS - 1)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
     """roi (h, w, 3) uint8; grown, ring, inner (h, w) uint8 masks. Returns (ok, u, v) in roi
     pixel coordinates; ok is False when the ring is empty, the colours are too close (squared
@@ -144,7 +144,7 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
     return True, su / s, sv / s
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _square_dilate(mask, r):  # pragma: no cover
     """Dilation of a 0/1 mask by a (2r+1) x (2r+1) square, pixels outside ignored (OpenCV's
     ``dilate`` with its default border), separably."""
@@ -166,7 +166,7 @@ def _square_dilate(mask, r):  # pragma: no cover
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _erode3(mask):  # pragma: no cover
     """Erosion of a 0/1 mask by a 3x3 square, pixels outside ignored (OpenCV's ``erode``
     with its default border: the border never erodes)."""
@@ -185,7 +185,7 @@ def _erode3(mask):  # pragma: no cover
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def blob_features(img, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out):  # pragma: no cover
     """Per connected component l = 1..n-1 of ``lab`` (the labels of a box at ``ox, oy`` in
     the image, inside the region [rx0, rx1) x [ry0, ry1) whose class image is ``cls``), into

@@ -1,0 +1,157 @@
+"""The simulated plant's stages, one function each: the object's update under the knife, the
+sensors' readings, a camera frame's capture, the arm's step. The lockstep loop
+(:func:`viscut.sim.loop.simulate`) and the real-time plant process behind ``viscut cut``
+(:mod:`viscut.sim.realtime`) both run the plant through these.
+
+Random numbers are drawn here in a fixed order per step (encoders, then at a frame the
+dropouts, the marker jitter, the image noise's offset, then the force sensor's own stream), so
+a scenario and seed give the same run however the plant is driven.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from viscut.deform import DeformableObject, blade_vector, contact
+from viscut.errors import RunFailed, one_line
+from viscut.geometry import inv_T
+from viscut.plant.arm import Actuator, ArmSim, ArmStopped
+from viscut.plant.measure import CutSample, measure_cut
+from viscut.plant.render import NoiseBank
+from viscut.scenario import actuation_latency
+from viscut.sim.world import World, make_plant_object
+
+Array = NDArray[np.float64]
+
+__all__ = ["SimPlant", "Capture", "TORQUE_ARM"]
+
+#: m: the wrist sensor's torque noise is its force noise times this lever
+TORQUE_ARM = 0.02
+
+
+@dataclass
+class Capture:
+    """One camera frame at its capture: what the renderer needs (``scene``, ``bank``,
+    ``offset``), what the controller gets with it (encoders ``q``, ``qd`` and the wrist sensor
+    ``force`` at capture), and the truth at capture for the records only (the feature markers
+    in F_o, the knife's and the features' true image positions)."""
+
+    t: float
+    scene: tuple
+    bank: NoiseBank | None
+    offset: tuple | None
+    q: Array
+    qd: Array
+    force: Array
+    feat_true: Array
+    ytrue_knife: Array
+    ytrue_feat: Array
+
+
+class SimPlant:
+    """The plant of world ``w``: its object (the material's hidden draw from ``rng``), the arm
+    with its actuation, and the sensors with their noise."""
+
+    def __init__(self, w: World, rng: np.random.Generator):
+        s = w.scenario
+        self.w = w
+        self.rng = rng
+        # the force sensor's own stream, so that its draws leave the other noise as it was
+        self.rng_force = np.random.default_rng([s.seed, 1])
+        try:
+            self.obj = make_plant_object(w, rng)
+        except Exception as e:  # nothing recorded yet: one line, exit 1
+            raise RunFailed(f"setting up the plant's object: {type(e).__name__}: {one_line(e)}") from e
+        self.dt = 1.0 / s.rates.physics_hz
+        self.sim = ArmSim(w.arm, w.q0, self.dt, s.robot.friction)
+        self.arm = Actuator(self.sim, s.robot.command, actuation_latency(s), s.robot.max_acceleration)
+        self.noise = s.noise
+        self.T_ow = inv_T(w.T_world_obj)
+        self.R_wo = w.T_world_obj[:3, :3]
+        self.f_w = np.zeros(3)
+        self.m_w = np.zeros(3)
+        self.wrench: tuple = (None, None)  # (f_w, m_w), or (None, None) for no wrench
+        self.bank: NoiseBank | None = None  # the image noise, drawn at the first frame
+        self.feat_rest_true: Array | None = None
+
+    # -- stages ------------------------------------------------------------------------------
+    def settle_rest(self) -> Array:
+        """The object settled under gravity before the run; returns its feature markers (F_o)."""
+        self.obj.settle(None, 0.0)
+        self.feat_rest_true = self.w.feat_embed.positions(self.w.mesh, self.obj.node_pos)
+        return self.feat_rest_true
+
+    def update_object(self, t: float):
+        """The object solved to equilibrium with the knife where the arm is; the reaction on the
+        blade is held until the next update. Returns the solve's report."""
+        T_ok = self.T_ow @ self.w.arm.knife_pose(self.sim.q)
+        rep = self.obj.settle(T_ok, t)
+        self.f_w = self.R_wo @ rep.contact.force
+        self.m_w = self.R_wo @ rep.contact.torque
+        # no wrench (the knife away): the arm's step skips it
+        self.wrench = (self.f_w, self.m_w) if (self.f_w.any() or self.m_w.any()) else (None, None)
+        return rep
+
+    def measure(self) -> CutSample:
+        """The cut so far, measured in material coordinates at the knife (the records' truth)."""
+        T_ok = self.T_ow @ self.w.arm.knife_pose(self.sim.q)
+        return measure_cut(self.w.mesh, self.obj.node_pos, T_ok[:3, 3], self.w.path_dense, self.obj.intact_tets())
+
+    def read_encoders(self) -> tuple[Array, Array]:
+        """The joint encoders now (noisy angles; velocities as the arm reports them)."""
+        s = self.noise.encoder_sigma
+        q = self.sim.q + (self.rng.normal(0.0, s, self.sim.q.shape) if s > 0 else 0.0)
+        return np.array(q, dtype=float), self.sim.qd.copy()
+
+    def capture(self, t: float, q_enc: Array, qd_enc: Array) -> Capture:
+        """A camera frame captured now: the dropouts and marker jitter drawn, the scene fixed,
+        the wrist sensor read (the object's force on the blade and its torque about the cutting
+        point X_R, world axes, noisy: the torque as if the force's noise acted ``TORQUE_ARM``
+        away)."""
+        w, nz, rng = self.w, self.noise, self.rng
+        n_feat = len(w.feat_rest)
+        hidden = rng.random(n_feat) < nz.dropout if nz.dropout > 0 else None
+        khidden = rng.random(3) < nz.dropout if nz.dropout > 0 else None
+        T_wk = w.arm.knife_pose(self.sim.q)
+        fj = kj = None
+        if nz.pixel_sigma > 0:  # marker-centre noise of the camera (px)
+            n_shown = n_feat - (int(hidden.sum()) if hidden is not None else 0)
+            fj = rng.normal(0.0, nz.pixel_sigma, (n_shown, 2))
+            kj = rng.normal(0.0, nz.pixel_sigma, (3, 2))
+        if self.bank is None and nz.image_sigma > 0:
+            self.bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
+        offset = self.bank.draw_offset(rng) if self.bank is not None else None
+        scene = (self.obj.node_pos, T_wk, hidden, khidden, fj, kj)
+        f_enc = np.concatenate([self.f_w, self.m_w])
+        if nz.force_sigma > 0:
+            f_enc = f_enc + self.rng_force.normal(0.0, nz.force_sigma, 6) * np.repeat([1.0, TORQUE_ARM], 3)
+        feat_true = w.feat_embed.positions(w.mesh, self.obj.node_pos)
+        yk = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
+        yf = w.camera.project(feat_true @ self.R_wo.T + w.T_world_obj[:3, 3])[0]
+        return Capture(t, scene, self.bank, offset, q_enc.copy(), qd_enc, f_enc, feat_true, yk, yf)
+
+    def command(self, u: Array) -> None:
+        """The controller's command, computed from this step's reading."""
+        self.arm.command(u)
+
+    def step_arm(self) -> None:
+        """One physics step of the arm under its command and the object's wrench."""
+        self.arm.step(*self.wrench)
+
+    def load_kernels(self) -> None:
+        """Call the plant's numba kernels that the run would first call inside it (the arm's
+        step, the blade's contact with a spring plant, the cut measurement) once on throwaway
+        inputs, so that they are loaded from numba's cache before the run's clock starts."""
+        w, sim = self.w, self.sim
+        try:
+            ArmSim(w.arm, sim.q.copy(), sim.dt, sim.friction).step(np.zeros(w.arm.nv))
+        except ArmStopped:  # a start at a joint limit: the run itself will say so
+            pass
+        if isinstance(self.obj, DeformableObject):
+            far = np.eye(4)
+            far[:3, 3] = self.obj.node_pos.max(axis=0) + 1.0  # a blade clear of the object
+            contact(self.obj.model, self.obj.node_pos, blade_vector(far, w.blade))
+        measure_cut(w.mesh, self.obj.node_pos, self.obj.node_pos[0], w.path_dense, self.obj.intact_tets())
