@@ -251,6 +251,107 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_cut(args: argparse.Namespace) -> int:
+    from viscut.errors import interrupt
+
+    with interrupt.installed():  # from here on, Ctrl-C stops the arm and ends the cut
+        return _cut(args)
+
+
+def _cut(args: argparse.Namespace) -> int:
+    from viscut import report
+    from viscut.sim import realtime
+
+    try:
+        kind, host = realtime.parse_robot(args.robot)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    cam = args.camera
+    if kind == "sim" and cam != "sim":
+        raise BadInput(f"--camera: {cam!r}: the simulated arm is seen only by the simulated camera (--camera sim)")
+    if kind != "sim" and cam == "sim":
+        raise BadInput("--camera: a real arm needs a real camera: a device index, a stream URL, a video file "
+                       "or recording:DIR")
+    if args.calibration:
+        args.scenario = (args.scenario or []) + [args.calibration]
+    scen = _resolve_scenario(args)
+    if kind != "sim" and not args.calibration and scen.calibration.mode != "online":
+        raise BadInput("--calibration: refusing to move a real arm without a calibration: give the fragment "
+                       "viscut calibrate wrote (--calibration FILE), or set calibration.mode = \"online\"")
+    if kind != "sim" and not cam.isdigit() and "://" not in cam and not cam.startswith("recording:") \
+            and not Path(cam).is_file():
+        raise BadInput(f"--camera: {cam}: " + not_a_file(cam, "a video"))
+    _check_duration(args.duration, scen)
+    preflight(scen)
+    if args.recording:
+        scen = _calibrated_from(scen, Path(args.recording))
+    if args.dry_run:
+        q_now = _joints_now(kind, host, scen)
+        print(realtime.dry_run_report(scen, q_now))
+        print("dry run: nothing was moved")
+        return 0
+    out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-cut"
+    _check_out(out, args.force)
+    _prepare_out(out, args.force)
+    try:
+        m = realtime.cut_to_folder(scen, out, args.robot, cam, duration=args.duration)
+    except RuntimeError as e:  # no connection to the arm, a backend refusing a mode
+        if isinstance(e, RunFailed):
+            raise
+        raise RunFailed(str(e)) from None
+    print(f"run folder: {out}")
+    print(report.summary_table(m))
+    rt = m["realtime"]
+    j = rt["jitter_ms"]
+    print(f"  control: {rt['control_steps']} periods of {rt['period_s'] * 1e3:g} ms, jitter p50 / p99 / max "
+          f"{j['p50']} / {j['p99']} / {j['max']} ms, deadlines missed {rt['deadline_misses']} "
+          f"({rt['deadline_miss_pct']} %), frames {rt['frames']} ({rt['frames_dropped']} dropped)")
+    if m["status"] != "completed":
+        raise RunFailed(f"{m['status']} (what was recorded is in {out})")
+    return 0
+
+
+def _joints_now(kind: str, host: str | None, scen) -> Any:
+    """The arm's joints as read now (a real arm), or the scenario's start (the simulated one)."""
+    if kind == "sim":
+        from viscut.sim import build_world
+
+        return build_world(scen).q0
+    from viscut.io.ur import connect
+
+    import numpy as np
+
+    try:
+        _, rcv = connect(str(host))
+    except RuntimeError as e:
+        raise RunFailed(str(e)) from None
+    return np.asarray(rcv.getActualQ(), float)
+
+
+def _calibrated_from(scen, folder: Path):
+    """The scenario with the camera and knife mount calibrated from a recording."""
+    import tomllib
+
+    from viscut.controller.calib import CalibrationError
+    from viscut.recording import BadRecording, calibrate_recording, calibration_toml
+    from viscut.sim.belief import scenario_calibration
+    from viscut.sim import build_world
+
+    _, belief = scenario_calibration(scen)
+    arm = build_world(scen).controller_setup.arm
+    try:
+        cal = calibrate_recording(folder, arm, belief.camera)
+    except BadRecording as e:
+        raise BadInput(f"--recording: {e}") from None
+    except CalibrationError as e:
+        raise RunFailed(f"--recording: calibration failed: {e}") from None
+    text = calibration_toml(cal, belief.camera)
+    print(text.splitlines()[0])
+    over = tomllib.loads(text)
+    over["calibration"] = {"mode": "given"}
+    return apply_overrides(scen, over)
+
+
 def _read_image(path: str):
     import cv2
 
@@ -449,6 +550,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "writing a video); "
                         "the same results either way")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("cut", help="run the controller in real time on a robot and a camera")
+    _add_scenario_args(p)
+    p.add_argument("--robot", default="sim", metavar="sim|ur_rtde:HOST",
+                   help="the arm: the simulated plant in its own process (default), or a UR arm through ur_rtde")
+    p.add_argument("--camera", default="sim", metavar="sim|DEVICE|FILE|URL|recording:DIR",
+                   help="the camera: the simulated one (with --robot sim), an OpenCV device index, a stream URL, "
+                        "a video file, or a recording folder")
+    p.add_argument("--calibration", metavar="FILE", help="the fragment viscut calibrate wrote (a real arm needs it "
+                                                         "unless calibration.mode is online)")
+    p.add_argument("--recording", metavar="DIR", help="calibrate the camera and knife mount from this recording first")
+    p.add_argument("--dry-run", action="store_true", help="connect, read, calibrate, plan and print the motion; "
+                                                          "move nothing")
+    p.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>-cut)")
+    p.add_argument("--force", action="store_true", help="overwrite a run folder viscut wrote")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    p.set_defaults(func=cmd_cut)
 
     p = sub.add_parser("calibrate", help="calibrate the camera and knife mount from a recording")
     p.add_argument("recording", metavar="RECORDING", help="folder written by viscut run --record (or a real rig)")

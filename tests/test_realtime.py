@@ -1,0 +1,99 @@
+"""``viscut cut`` with the simulated robot and camera: the plant in its own process stepping in
+real time, the vision in another, the control loop on the robot's periods. Timings are not
+asserted (the machines are noisy: ``viscut cut`` reports them in metrics.json); the cut and
+the records are."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from viscut.sim.realtime import _Seqlock
+
+SHORT = ["path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]", "path.approach=0.4", "path.plunge=0.5",
+         "path.duration=1.5", "path.withdraw=0.3", "object.markers.count=4"]
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True)
+
+
+def sets(extra=()):
+    out = []
+    for s in [*SHORT, *extra]:
+        out += ["--set", s]
+    return out
+
+
+def test_seqlock_reads_the_newest_complete_write_even_mid_write():
+    s = _Seqlock(mp.get_context("fork"), 3)
+    assert s.read()[0] == 0
+    for k in range(1, 6):
+        s.write(np.full(3, float(k)))
+        n, v = s.read()
+        assert n == k and np.all(v == k)
+    # a writer stopped mid-write (its slot's counter odd) leaves the previous write readable
+    i = (6 % 2) * s.w
+    s.a[i] += 1.0
+    n, v = s.read()
+    assert n == 5 and np.all(v == 5.0)
+
+
+needs_fork = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="needs fork")
+
+
+@needs_fork
+def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
+    """The short path, online calibration from the lab errors, a velocity arm at 500 Hz with
+    35 ms latency, against the wall clock: it completes, and cuts as the lockstep run of the
+    same scenario does (depth / path RMS 0.109 / 0.182 mm there; 0.078-0.087 / 0.146-0.168 mm
+    measured here over five runs: the bounds are 3x the worst). The run folder is viscut
+    run's, with the real-time figures."""
+    out = tmp_path / "cut"
+    r = cli("cut", "--out", str(out), *sets(['robot.command="velocity"']))
+    assert r.returncode == 0, r.stderr + r.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed"
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.27
+    assert m["cut"]["path_deviation_mm"]["rms"] <= 0.51
+    assert 39.0 < m["cut"]["length_mm"] < 42.0
+    rt = m["realtime"]
+    assert rt["command"] == "velocity" and rt["period_s"] == 0.002
+    # every period of the run was one control step (the plant's clock: the schedule's length)
+    assert abs(rt["control_steps"] * 0.002 - m["run"]["ended_s"]) < 0.05
+    assert rt["frames"] > 0.9 * 30 * m["run"]["ended_s"]
+    for k in ("p50", "p99", "max"):
+        assert rt["jitter_ms"][k] is not None and rt["jitter_ms"][k] >= 0
+    assert {"metrics.json", "scenario.toml", "timeseries.csv", "cut.png"} <= {p.name for p in out.iterdir()}
+    assert "jitter p50 / p99 / max" in r.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--robot", "sim", "--camera", "0"], "--camera: '0': the simulated arm is seen only by the simulated camera"),
+    (["--robot", "ur_rtde:10.0.0.9", "--camera", "sim"], "--camera: a real arm needs a real camera"),
+    (["--robot", "abb:1"], "--robot: 'abb:1' is not 'sim' or 'ur_rtde:HOST'"),
+    (["--robot", "ur_rtde:10.0.0.9", "--camera", "0", "--set", 'calibration.mode="given"'],
+     "--calibration: refusing to move a real arm without a calibration"),
+    (["--robot", "ur_rtde:10.0.0.9", "--camera", "nope.mp4"], "--camera: nope.mp4:"),
+    (["--duration", "-1"], "--duration:"),
+])
+def test_cut_refuses_bad_input_before_anything_moves(args, message, tmp_path):
+    r = cli("cut", "--out", str(tmp_path / "o"), *args)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_dry_run_prints_the_motion_and_moves_nothing(tmp_path):
+    r = cli("cut", "--dry-run", "--out", str(tmp_path / "o"))
+    assert r.returncode == 0, r.stderr
+    assert "dry run: nothing was moved" in r.stdout
+    assert "joint 6:" in r.stdout and "workspace box" in r.stdout
+    assert not (tmp_path / "o").exists()
