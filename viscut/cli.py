@@ -60,7 +60,9 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
                              tension (Cardinal spline, 0 = Catmull-Rom), approach, plunge,
                              duration, withdraw (s)
   [camera]                   fx fy cx cy (px), width height (px), position look_at up (m)
-  [robot]                    model ("ur3"|"ur5"|"ur10" or a URDF path), q0 (rad), friction
+  [robot]                    model ("ur3"|"ur5"|"ur10" or a URDF path), q0 (rad), friction,
+                             command ("torque"|"velocity"), command_hz (Hz), actuation_latency (s),
+                             max_acceleration (rad/s^2)
   [robot.base]               xyz, rpy
   [knife]                    length height (m), markers (3 points in the knife frame, m),
                              marker_radius (m)

@@ -25,7 +25,7 @@ metrics need (the cut, the true joint angles) comes back from the plant process 
 controller's inputs, never through them.
 
 The arm is stopped (``Robot.stop``) on Ctrl-C, on a command outside the limits or the
-workspace, on ``MISS_STREAK`` missed deadlines in a row, and when no frame arrives for the
+workspace, on missed deadlines in a row for ``MISS_STREAK`` s, and when no frame arrives for the
 controller's ``max_blind`` during the plunge or the cut (the controller then withdraws the
 knife first).
 """
@@ -64,8 +64,8 @@ Array = NDArray[np.float64]
 
 __all__ = ["PlantProcess", "SimRobot", "SimCamera", "CutResult", "run_cut", "workspace_box", "MISS_STREAK"]
 
-#: this many missed control deadlines in a row stop the arm
-MISS_STREAK = 20
+#: s: control deadlines missed in a row for this long stop the arm
+MISS_STREAK = 0.05
 #: how much lower the plant's process runs than the control thread (the plant stands for the
 #: world: on a rig it is not on this computer) and how much lower the vision process runs
 NICE_PLANT = 19
@@ -127,13 +127,17 @@ class _Seqlock:
         self.a = ctx.RawArray("d", 2 * self.w)
         self._k = 0
 
-    def write(self, vals: Array) -> None:
+    def write(self, vals: Array, stamp: int | None = None) -> None:
+        """Publish ``vals``; ``stamp``: the index of a value to set to the monotonic time at
+        the moment the write completes (when a reader can first see it)."""
         a = self.a
         self._k += 1
         i = (self._k % 2) * self.w
         a[i] += 1.0
         a[i + 1] = float(self._k)
         a[i + 2:i + self.w] = vals.tolist()
+        if stamp is not None:
+            a[i + 2 + stamp] = time.monotonic()
         a[i] += 1.0
 
     def read(self) -> tuple[float, Array]:
@@ -220,7 +224,7 @@ def _plant_main(scen: Scenario, state: _Seqlock, cmd: _Seqlock, flags, frames_ou
                                    ("cut_s", cs.arclength), ("cut_material", cs.material)):
                         rec[key].append(v)
             q_enc, qd_enc = plant.read_encoders()
-            state.write(np.concatenate([[t, time.monotonic()], q_enc, qd_enc, plant.sim.q]))
+            state.write(np.concatenate([[t, 0.0], q_enc, qd_enc, plant.sim.q]), stamp=1)
             if k % n_vis == 0:
                 cap = plant.capture(t, q_enc, qd_enc)
                 img = render(w.camera, frame_view(w, cap.scene), blur=scen.noise.blur, noise=cap.bank,
@@ -283,12 +287,14 @@ class PlantProcess:
         self._ends = (frames_w, result_w)
         self._proc: Any = None
 
-    def start(self, lead: float = 0.5) -> float:
-        """Fork the plant; its clock starts ``lead`` s after it is ready (monotonic time)."""
+    def launch(self) -> None:
+        """Fork the plant (it builds itself and waits for :meth:`start`)."""
         import cv2
 
+        if self._proc is not None:
+            return
         frames_w, result_w = self._ends
-        t0_box = self._ctx.RawArray("d", 1)
+        t0_box = self._t0_box = self._ctx.RawArray("d", 1)
         n_cv = cv2.getNumThreads()
         cv2.setNumThreads(1)
         sys.stdout.flush()
@@ -303,13 +309,18 @@ class PlantProcess:
             cv2.setNumThreads(n_cv)
         frames_w.close()
         result_w.close()
+
+    def start(self, lead: float = 0.5) -> float:
+        """Start the plant's clock ``lead`` s after it is ready (launching it if need be);
+        returns that monotonic time."""
+        self.launch()
         deadline = time.monotonic() + 120.0
         while not self.flags[1] and not self.flags[3]:
             if time.monotonic() > deadline or not self._proc.is_alive():
                 break
             time.sleep(0.005)
         self.t0 = time.monotonic() + lead
-        t0_box[0] = self.t0
+        self._t0_box[0] = self.t0
         return self.t0
 
     def robot(self, period: float, kind: CommandKind) -> SimRobot:
@@ -489,6 +500,12 @@ class _Readings:
         self.a[i * w:(i + 1) * w] = [js.t, *js.q.tolist(), *js.qd.tolist()]
         self.count.value += 1
 
+    def latest_t(self) -> float | None:
+        n = self.count.value
+        if n == 0:
+            return None
+        return float(self.a[((n - 1) % self.SIZE) * (1 + 2 * self.nv)])
+
     def nearest(self, t: float) -> JointState | None:
         n = min(self.count.value, self.SIZE)
         if n == 0:
@@ -509,12 +526,25 @@ class _Mirror:
         self.ratio = ratio
 
 
-def _vision_main(ctrl: ControllerSide, camera, ring: _Readings, out, parent_end, t0: float) -> None:
-    """The vision process: each frame from ``camera`` (or from ``camera()``, a factory called
-    here) through the controller's copy, and the state it leaves sent to the control process."""
+def _model_list(ctrl: ControllerSide) -> list:
+    """The arm and camera objects a controller's states refer to, in a fixed order."""
+    return [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera, ctrl.obs.arm, ctrl.obs.camera, ctrl.joint.arm,
+            ctrl.jvel.arm]
+
+
+def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, parent_end) -> None:
+    """The vision process: its own copy of the controller, built from the scenario as the
+    control process builds its own; each frame from ``camera`` (or from ``camera()``, a
+    factory called here) through it, and the state it leaves sent to the control process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _lower_priority(NICE_VISION)
     parent_end.close()
+    try:
+        ctrl = ControllerSide(build_world(scen).controller_setup, period)
+    except Exception as e:
+        out.send_bytes(pickle.dumps(("error", f"{type(e).__name__}: {one_line(e)}")))
+        return
+    out.send_bytes(pickle.dumps(("ids", [id(o) for o in _model_list(ctrl)])))
     known = _known_models(ctrl)
     sent: dict = {n: getattr(ctrl, n) for n in ControllerSide.FRAME_STATE_NEW}
     try:
@@ -523,7 +553,6 @@ def _vision_main(ctrl: ControllerSide, camera, ring: _Readings, out, parent_end,
         out.send_bytes(pickle.dumps(("error", f"camera: {type(e).__name__}: {one_line(e)}")))
         return
     ema, n = 0.0, 0
-    clock = (lambda: time.monotonic() - t0)
     while True:
         try:
             fr = cam.grab(timeout=0.5)
@@ -538,9 +567,13 @@ def _vision_main(ctrl: ControllerSide, camera, ring: _Readings, out, parent_end,
         js = fr.joints if fr.joints is not None else ring.nearest(fr.t)
         if js is None:
             continue
-        t_start = clock()
+        t_start = time.monotonic()
+        # the results act about ``ema`` s (the last frames' processing time) from the latest
+        # joint reading, on the robot's clock
+        now = ring.latest_t()
         try:
-            rep = ctrl.on_frame(fr.t, fr.image, js.q, js.qd, t_now=t_start + ema, force=js.force)
+            rep = ctrl.on_frame(fr.t, fr.image, js.q, js.qd, t_now=(fr.t if now is None else now) + ema,
+                                force=js.force)
             st = ctrl.frame_state(sent)
             new = _new_models(st)
             # new models (a calibration's arm and camera) travel once, on their own, so that a
@@ -558,7 +591,7 @@ def _vision_main(ctrl: ControllerSide, camera, ring: _Readings, out, parent_end,
         except Exception as e:
             out.send_bytes(pickle.dumps(("error", f"{type(e).__name__}: {one_line(e)} at t = {fr.t:.3f} s")))
             return
-        took = clock() - t_start
+        took = time.monotonic() - t_start
         ema = took if n == 0 else 0.8 * ema + 0.2 * took
         n += 1
         try:
@@ -587,26 +620,52 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
     the backends' times count from (hardware; default now)."""
     w = build_world(scen)
     period = robot.period
+    ctx = mp.get_context("fork")
+    # the plant and the vision are forked first, while this process is small: a fork copies its
+    # pages on their next write, and pages written in the control loop after a fork late in
+    # the setup stalled it for milliseconds. Each child builds its own part from the scenario.
+    ring = _Readings(ctx, robot.n_joints)
+    res_r, res_w = ctx.Pipe(duplex=False)
+    vproc = ctx.Process(target=_vision_main, daemon=True, name="viscut-vision",
+                        args=(scen, period, camera, ring, res_w, res_r))
+    import cv2
+
+    n_cv = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # OpenCV's thread pool does not survive a fork
+    try:
+        vproc.start()
+    finally:
+        cv2.setNumThreads(n_cv)
+    res_w.close()
+    if plant is not None:
+        plant.launch()
     try:
         ctrl = ControllerSide(w.controller_setup, period)
-        # the vision thread's copy: built alike from the same setup (the same arm and camera
-        # objects), then fed every frame; the control path adopts what each frame leaves
-        vctrl = ControllerSide(w.controller_setup, period)
     except Exception as e:
+        vproc.terminate()
+        if plant is not None:
+            plant.finish(timeout=1.0)
         raise RunFailed(f"setting up the controller: {type(e).__name__}: {one_line(e)}") from e
-    if plant is not None:
-        clock_t0 = plant.start()
-        wait_until = time.monotonic() + 10.0
-        while plant.state.read()[0] == 0 and not plant.ended and time.monotonic() < wait_until:
-            time.sleep(0.0005)  # the plant's first reading
-    known = _known_models(vctrl)
-    rec = RunRecord(w, duration=duration, frame_path="thread")
+    # the vision's models (the arm and camera objects its states refer to) map onto ours
+    known: dict = {}
+    if res_r.poll(120.0):
+        msg = pickle.loads(res_r.recv_bytes())
+        if msg[0] == "ids":
+            known = {i: o for i, o in zip(msg[1], _model_list(ctrl))}
+        elif msg[0] == "error":
+            vproc.terminate()
+            if plant is not None:
+                plant.finish(timeout=1.0)
+            raise RunFailed(f"setting up the vision: {msg[1]}")
+    rec = RunRecord(w, duration=duration, frame_path="process")
     rec.controller = ctrl
     lo, hi = workspace_box(w)
     t0 = clock_t0 if clock_t0 is not None else time.monotonic()
-    clock = (lambda: time.monotonic() - t0)
+
+    def clock() -> float:
+        return time.monotonic() - t0
+
     pending: list = []  # frames' results not yet adopted: (state bytes, sticky)
-    ctx = mp.get_context("fork")
     done = threading.Event()
     status: list[str] = ["completed"]
     rt: dict[str, Any] = {"frames": 0, "frame_errors": 0}
@@ -617,12 +676,6 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
         if status[0] == "completed":
             status[0] = why
         done.set()
-
-    # the vision process: a fork of the vision copy, fed by the camera; its results come back
-    # through a pipe to a receiver thread here, which only unpickles them and swaps the
-    # snapshot's reference
-    ring = _Readings(ctx, robot.n_joints)
-    res_r, res_w = ctx.Pipe(duplex=False)
 
     n_results = [0]
 
@@ -656,9 +709,6 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
             if cap is not None:
                 record_frame(rec, _Mirror(theta, excitation, window, ratio), w, cap, rep)
 
-    vproc = ctx.Process(target=_vision_main, daemon=True, name="viscut-vision",
-                        args=(vctrl, camera, ring, res_w, res_r, clock_t0 if clock_t0 is not None else t0))
-
     starts: list[float] = []
     computes: list[float] = []
     misses = 0
@@ -670,15 +720,11 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
     gc.freeze()
     gc.disable()  # a full collection would stop both threads for 15-30 ms
     sys.setswitchinterval(SWITCH_INTERVAL)
-    import cv2
-
-    n_cv = cv2.getNumThreads()
-    cv2.setNumThreads(1)  # OpenCV's thread pool does not survive a fork
-    try:
-        vproc.start()
-    finally:
-        cv2.setNumThreads(n_cv)
-    res_w.close()
+    if plant is not None:  # the plant's clock starts now that the controller is all set up
+        t0 = plant.start()
+        wait_until = time.monotonic() + 10.0
+        while plant.state.read()[0] == 0 and not plant.ended and time.monotonic() < wait_until:
+            time.sleep(0.0005)  # the plant's first reading
     cores_before = _control_core()
     k = 0
     t_end = lambda: ctrl.phases.t_end if duration is None else min(duration, ctrl.phases.t_end)  # noqa: E731
@@ -727,9 +773,10 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
                 if t_done > t_sched + period:
                     misses += 1
                     streak += 1
-                    if streak >= MISS_STREAK:
+                    if streak * period >= MISS_STREAK:
                         robot.stop()
-                        stop_with(f"stopped: {MISS_STREAK} control deadlines missed in a row at t = {t:.3f} s")
+                        stop_with(f"stopped: {streak} control deadlines missed in a row ({streak * period:.3f} s) "
+                                  f"at t = {t:.3f} s")
                         break
                 else:
                     streak = 0
