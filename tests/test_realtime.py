@@ -21,7 +21,7 @@ SHORT = ["path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]", "path.approach
 
 
 def cli(*args):
-    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, timeout=600)
 
 
 def sets(extra=()):

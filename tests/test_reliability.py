@@ -168,7 +168,7 @@ def test_failure_mid_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("where, target", [
-    ("the plant's object", "viscut.sim.loop.make_plant_object"),
+    ("the plant's object", "viscut.sim.plant_side.make_plant_object"),
     ("the controller", "viscut.sim.loop.ControllerSide"),
 ])
 def test_a_setup_failure_says_so_in_its_folder_and_exits_1(where, target, tmp_path, monkeypatch, capsys):

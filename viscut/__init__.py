@@ -1,7 +1,7 @@
 """viscut: vision-based cutting control of deformable objects.
 
 Reproduces and extends Yang, Wang, Chen, Wang, "Vision-Based Cutting Control of Deformable
-Objects", IEEE RCAR 2016. See DESIGN.md for the blocks and the data flow.
+Objects", IEEE RCAR 2016. See docs/design.md for the blocks and the data flow.
 
 Reproducibility: a scenario and seed give the same metrics on any machine only if the linear
 algebra's reductions run in the same order. A multi-threaded OpenBLAS changes the last bits

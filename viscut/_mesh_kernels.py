@@ -1,4 +1,4 @@
-"""numba kernel for :func:`viscut.mesh.pull_back` (issue #14: the cut measurement at 100 Hz).
+"""numba kernel for :func:`viscut.mesh.pull_back` (the cut measurement at 100 Hz).
 
 ``locate`` tests every usable tetrahedron for each point by its barycentric coordinates
 (ratios of signed volumes, Cramer's rule) and keeps the one the point is least outside of:

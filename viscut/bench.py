@@ -79,7 +79,7 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             (equilibrium if pre == "twogrid" else compare).append(
                 {"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations, "residual": res.residual,
                  "converged": res.converged, "preconditioner": pre})
-    # the FEM plant (issue #16) on the same solve: the example sponge's material
+    # the FEM plant on the same solve: the example sponge's material
     from viscut.plant.fem import LinearElasticPreconditioner, fem_from_mesh
 
     fem = []

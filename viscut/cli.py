@@ -1,6 +1,6 @@
 """The ``viscut`` command.
 
-Exit codes (DESIGN.md section 4): 0 success, 2 bad input (one line per problem naming the
+Exit codes (docs/design.md): 0 success, 2 bad input (one line per problem naming the
 field and the reason, no traceback), 1 the run itself failed (whatever was recorded so far
 is kept).
 """

@@ -1,4 +1,4 @@
-"""Rigid transforms with the ``T_a_b`` convention of DESIGN.md.
+"""Rigid transforms with the ``T_a_b`` convention of docs/design.md.
 
 ``T_a_b`` is the 4x4 homogeneous pose of frame *b* expressed in frame *a*, so that
 ``p_a = T_a_b @ p_b`` for homogeneous points, or ``p_a = transform_points(T_a_b, p_b)``

@@ -1,5 +1,5 @@
 """Recordings: camera frames with their capture times and the joint readings at capture
-(DESIGN.md section 5), and offline calibration from them (``viscut calibrate``).
+(docs/design.md), and offline calibration from them (``viscut calibrate``).
 
 A recording is a folder:
 

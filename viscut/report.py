@@ -342,6 +342,24 @@ def save_figure_to(fig, path: Path) -> Path:
     return Path(path)
 
 
+def write_run_files(rec, m: dict[str, Any], out: Path, plots: bool = True) -> None:
+    """A run folder's metrics.json, timeseries.csv and (``plots``) its plots. A run that ended
+    early may not have what every plot needs: the plots that can be drawn are, and the console
+    says which could not; a completed run's plot failure is an error."""
+    write_metrics(m, out / "metrics.json")
+    write_timeseries(rec, out / "timeseries.csv")
+    if not plots:
+        return
+    try:
+        write_plots(rec, out)
+    except Exception as exc:
+        if m["status"] == "completed":
+            raise
+        import sys
+
+        print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
+
+
 def write_plots(rec, out: Path) -> list[Path]:
     """The five PNG plots (see :data:`PLOTS`); returns their paths."""
     import matplotlib

@@ -134,7 +134,7 @@ class Arm:
         self.knife_frame = self.model.addFrame(pin.Frame("knife", fr.parentJoint, fl, placement, pin.FrameType.OP_FRAME))
         self.T_world_base = np.asarray(T_world_base, dtype=float)
         # contiguous: an unpickled arm's copy is, and the kernels take one array layout only
-        # (a second one is compiled in the run, issue #14)
+        # (a second one is compiled in the run)
         self._R_wb = np.ascontiguousarray(self.T_world_base[:3, :3])
         self.markers_knife = np.asarray(markers_knife, dtype=float)
         if self.markers_knife.shape != (3, 3):

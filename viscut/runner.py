@@ -5,7 +5,6 @@ plots, video, optionally a recording and a Rerun file). ``viscut run``, ``viscut
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -83,15 +82,7 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
         if recorder is not None:
             recorder.close()
     m = report.metrics(rec)
-    report.write_metrics(m, out / "metrics.json")
-    report.write_timeseries(rec, out / "timeseries.csv")
-    if plots:
-        try:
-            report.write_plots(rec, out)
-        except Exception as exc:  # a run that ended early may not have what every plot needs
-            if m["status"] == "completed":
-                raise
-            print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
+    report.write_run_files(rec, m, out, plots)
     if logger is not None:
         logger.finish(rec)
     return m

@@ -107,7 +107,7 @@ class ScenarioError(ValueError):
 
 class _Block(BaseModel):
     # no NaN or infinity anywhere: a bound like gt=0 lets inf through, and a NaN in a vector
-    # passed validation and failed later (found by fuzzing: the resolved scenario could not
+    # passed validation and failed later (the resolved scenario could not
     # even be written as TOML)
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
@@ -319,7 +319,7 @@ class PlannerSpec(_Block):
     ``predictor_iterations``: 0 (default) solves the predictor to equilibrium at each frame;
     k > 0 applies k steps of eq. (1) instead. ``predictor_budget``: with the equilibrium solve,
     at most this many L-BFGS iterations for the first solve of each frame with the knife
-    (issue #14: a real-time budget); a solve cut short goes on from where it stopped at the
+    (a real-time budget); a solve cut short goes on from where it stopped at the
     next frame, warm-started; the re-solves after the predictor's cuts always converge. 0:
     solve to the tolerance every frame."""
 
@@ -376,10 +376,10 @@ class NoiseSpec(_Block):
     pixel_sigma: NonNeg = 0.0
     dropout: Prob = 0.0
     #: joint encoder noise (rad), at most 0.1: an encoder's noise, not a broken encoder (1e12
-    #: put the knife's predicted markers behind the camera; found by fuzzing)
+    #: put the knife's predicted markers behind the camera)
     encoder_sigma: Annotated[float, Field(ge=0, le=0.1)] = 0.0
     #: Gaussian blur sigma (px), at most 20: the blur's cost grows with its kernel (20 px: 60 ms a
-    #: frame, markers long undetectable), and 1e300 exhausted the memory (found by fuzzing)
+    #: frame, markers long undetectable), and 1e300 exhausted the memory
     blur: Annotated[float, Field(ge=0, le=20)] = 0.0
     #: the wrist force sensor's noise (N, per reading at a frame's capture): a small
     #: force-torque sensor resolves a few mN; at most 10 N
@@ -388,7 +388,7 @@ class NoiseSpec(_Block):
 
 class CalibrationSpec(_Block):
     """How the controller's *belief* of the calibration differs from the plant's truth
-    (DESIGN.md section 5), and what the controller does about it.
+    (docs/design.md), and what the controller does about it.
 
     The ``[camera]``, ``[object.pose]`` and ``[knife.mount]`` tables are the physical truth the
     plant renders and simulates with; the controller believes them changed by these errors:
@@ -440,7 +440,7 @@ class CalibrationSpec(_Block):
     max_rotation_sd: Pos = 0.005
     table_prior: bool = True
     #: at least 1 um and 1 urad: the prior's weight is 1/sd^2 (5e-324 made it infinite and the
-    #: object's pose refinement failed at the first frame; found by fuzzing)
+    #: object's pose refinement failed at the first frame)
     table_sd: tuple[Annotated[float, Field(ge=1e-6)], Annotated[float, Field(ge=1e-6)]] = (0.001, 0.005)
     #: relative errors of the believed material: a factor of 10 either way at most (a sponge
     #: misjudged, not another material)
@@ -540,9 +540,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"rates": {"vision_hz": 8.0}},
     # Typical lab calibration errors (the built-in default's belief).
     "lab": {"calibration": {k: list(v) if isinstance(v, tuple) else v for k, v in _LAB_ERRORS.items()}},
-    # The controller believes the plant's exact calibration (before issue #13, every run).
+    # The controller believes the plant's exact calibration.
     "exact": {"calibration": {k: list(v) if isinstance(v, tuple) else v for k, v in _NO_ERRORS.items()}},
-    # A rough start (issue #13 item 3): camera 2 cm and 3 deg, focal 5 %, principal point
+    # A rough start: camera 2 cm and 3 deg, focal 5 %, principal point
     # 10 px, object 1 cm and 5 deg, knife mount 2 mm and 1 deg.
     "rough": {"calibration": {
         "camera_xyz": [0.014, -0.010, 0.010], "camera_rpy": [0.030, -0.035, 0.025],

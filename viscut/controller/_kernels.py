@@ -24,8 +24,8 @@ def singular_values(A):  # pragma: no cover - jitted
     """Singular values of a small square matrix, descending: one-sided Jacobi (Hestenes
     1958) on the columns of a copy, sweeps until every pair is orthogonal to 1e-15 (a few
     sweeps for 6x6). Accurate for small singular values too (relative to the column norms),
-    and without LAPACK's workspace allocation and call: the control step needs only these
-    (issue #14). Tested against ``numpy.linalg.svd``."""
+    and without LAPACK's workspace allocation and call: the control step needs only these.
+    Tested against ``numpy.linalg.svd``."""
     n = A.shape[1]
     m = A.shape[0]
     U = A.copy()

@@ -1,4 +1,4 @@
-"""Pose and camera estimators from image correspondences (DESIGN.md section 5).
+"""Pose and camera estimators from image correspondences (docs/design.md).
 
 The block that lets vision correct what calibration gets wrong. It takes correspondences
 (3D points in some frame, their image points) and returns poses and cameras with their

@@ -27,8 +27,8 @@ feedback at all. viscut's defaults: K1 = kappa H(q0) with kappa = 300 (a uniform
 capped near k = 34 by wrist 3's 0.017 kg m^2 inertia at 1 kHz), K2 = 1e-5 I6, lambda = 10.
 The integral gain k_i (not in the paper; default 20 1/s^2, set 0 for the paper's law) removes
 the steady image error a constant external force such as the cutting force leaves: measured
-1.15 px for 10 N along the cut with k_i = 0 on the default rig (FIELD-NOTES predicted
-about 2660 / (lambda kappa) px for its own camera). The integral runs only on components
+1.15 px for 10 N along the cut with k_i = 0 on the default rig (a first-order estimate
+is about 2660 / (lambda kappa) px for a camera like the default's). The integral runs only on components
 whose error is below ``ki_band`` px (conditional integration), so the approach transient does
 not wind it up.
 
@@ -256,7 +256,7 @@ class MarkerObserver:
 
     def _observe(self, q: Array, qd: Array, kin: Kinematics | None, offset: Array) -> tuple[Array, Array]:
         """(6,) y + ``offset`` and (6,) yd by eq. (16), (20)-(22) in one numba kernel call
-        (``viscut.controller._kernels.observe``; this runs at every control step, issue #14)."""
+        (``viscut.controller._kernels.observe``; this runs at every control step)."""
         kin = self.arm.kinematics(q) if kin is None else kin
         out = np.empty((2, 6))
         if not observe(self.M, kin.X, kin.J, np.asarray(qd, float), offset, out[0], out[1]):

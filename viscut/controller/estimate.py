@@ -8,7 +8,7 @@ nodes n, or a node itself) is predicted one sample ahead by eq. (9)::
     P_hat_i(t) = P_i(t-1) - theta1 S_i(t) + theta2 g,     S_i = sum_n w_in sum_j Delta_nj(t)
 
 where Delta_nj(t) is evaluated at the t-1 positions with the knife already at t, and g is
-gravity pointing down (the paper's "- m g" assumes g points up; FIELD-NOTES). The
+gravity pointing down (the paper's "- m g" assumes g points up). The
 depth-independent estimation error of eq. (10), for the object-frame projection
 M_o = [m12; m3] (eq. 2) and the measured image point p_i = (u, v, 1), is::
 
@@ -24,13 +24,12 @@ Update laws
 -----------
 * ``gradient_paper``: the printed law read as a discrete update (eq. 11 lacks theta_hat(t-1)):
   theta_hat(t) = theta_hat(t-1) - Gamma W^T B e with scalar Gamma and B. Kept for reproduction;
-  a scalar Gamma cannot learn alpha k (its column of W is ~1e-4 times the other; FIELD-NOTES).
+  a scalar Gamma cannot learn alpha k (its column of W is ~1e-4 times the other).
 * ``gradient`` (default among the gradient laws): the same law with the per-parameter scaled,
   normalised gain Gamma = gamma S^2 / (tr(S W^T B W S) + eps), S = diag(s1, s2) the parameter
   scales (the nominal theta), 0 < gamma < 2. It is eq. (11) with Gamma chosen per
   parameter and normalised by the regressor's energy (a normalised LMS step in the scaled
-  coordinates theta/s). FIELD-NOTES wrote the normaliser as 1 + tr(...), which assumes a
-  regressor of order one; e here is in px m, so viscut uses eps = 1e-3 max_t tr(...) and the
+  coordinates theta/s). A normaliser of 1 + tr(...) would assume a regressor of order one; e here is in px m, so viscut uses eps = 1e-3 max_t tr(...) and the
   law is independent of the image and length units.
 * ``rls``: recursive least squares with exponential forgetting on the same regression, in the
   scaled coordinates; the initial covariance is ``rls_p0`` over the first informative

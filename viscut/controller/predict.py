@@ -13,7 +13,7 @@ feature markers are predicted incrementally: their measured initial positions (i
 points back-projected onto the calibrated rest top surface) plus the model's displacement
 since the start, which cancels the model's error in the initial shape. ``iterations = k > 0``
 instead applies k iterations of eq. (1) per sample with theta_hat (the paper's one step per
-sample is k = 1); these lag behind a fast knife (FIELD-NOTES: the slowest mode needs ~245
+sample is k = 1); these lag behind a fast knife (the slowest mode needs ~245
 samples).
 
 Real-time budget (``budget``, the scenario's ``planner.predictor_budget``, default 3): the

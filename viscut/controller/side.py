@@ -1,4 +1,4 @@
-"""The controller side of the loop (DESIGN.md, Fig. 2): it gets camera images and encoder
+"""The controller side of the loop (Fig. 2 of the paper): it gets camera images and encoder
 readings, and its :class:`~viscut.sim.world.ControllerSetup` (the design and its *belief* of
 the calibration), nothing else.
 
@@ -135,7 +135,7 @@ PROBE_MAX_SPEED = 0.8
 PROBE_COP_DEPTH = 0.0004
 
 #: px: how far a rough calibration's aligned knife-marker prediction may lie from the
-#: marker's track for windowed detection to stand for the whole frame (issue #14)
+#: marker's track for windowed detection to stand for the whole frame
 _ALIGN_SLACK_PX = 12.0
 
 
@@ -165,7 +165,7 @@ class ControllerSide:
         self._pose_camera: Camera | None = None  # the camera the last MAP object pose was made in
         self.calibration_reprojection_px = float("nan")  # knife markers through the belief, first frame
         self.stop_reason: str | None = None
-        # safe stop (issue #15): no knife marker seen for max_blind s in plunge or cut, or the
+        # safe stop: no knife marker seen for max_blind s in plunge or cut, or the
         # torques saturated for max_saturated s: withdraw along the blade's up direction, stop
         self.max_blind = float(c.controller.max_blind)
         self.max_saturated = float(c.controller.max_saturated)
@@ -634,7 +634,7 @@ class ControllerSide:
 
         The object pose is estimated on each of the first 5 rest frames, then on every 5th,
         at once when the camera estimate changed (the calibration motion ended), and always on
-        the last one before the approach (issue #14: one more frame in a mean over many moves
+        the last one before the approach (one more frame in a mean over many moves
         the pose by little, and the plan of the approach uses the last)."""
         self._rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
         self._rest_vis.append(fvis.copy())
@@ -692,7 +692,7 @@ class ControllerSide:
 
     def _detect_near(self, img: NDArray[np.uint8], uv: Array, r_px: Array, slack: Array | float = 0.0
                      ) -> Detections | None:
-        """Detection in windows around the predicted markers (issue #14), or None (detect on
+        """Detection in windows around the predicted markers, or None (detect on
         the whole frame) when a prediction is unknown or a blob reaches a window's edge.
 
         A window reaches the trackers' gate plus the marker's diameter (plus ``slack`` px, per

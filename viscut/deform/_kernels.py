@@ -344,7 +344,7 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
         wrapped[s] = 0
         # the sign test first, then the quad on scalars: passing rows of ``loc`` (views) to
         # ``_routed_spring`` for every spring across the blade's plane (hundreds, most outside
-        # the quad) was 40 % of this kernel (issue #14; the same springs are routed)
+        # the quad) was 40 % of this kernel (the same springs are routed)
         if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0) and _crosses_quad(
                 blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
             hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], stiff[s], rest_len[s], gi, gj, e)
@@ -530,7 +530,7 @@ def graph_labels(n, pairs, label):  # pragma: no cover (numba)
     """Connected components of the graph on n vertices with edges ``pairs`` (m, 2) by union-find;
     ``label`` (n,) int32 numbers them in the order of their smallest vertex, as
     ``scipy.sparse.csgraph.connected_components`` does (the reference, tested). Returns the
-    count. A cut's equilibrium solve prepares with it (issue #14: scipy's call, with its sparse
+    count. A cut's equilibrium solve prepares with it (scipy's call, with its sparse
     matrix, took about 0.65 ms per cut)."""
     parent = np.arange(n)
     for e in range(pairs.shape[0]):

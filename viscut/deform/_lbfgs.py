@@ -1,5 +1,5 @@
 """The whole equilibrium solve of a spring model with the two-grid preconditioner, in one
-numba call (issue #14).
+numba call.
 
 Private. ``solve.EquilibriumSolver.solve`` calls :func:`solve_twogrid` for a
 :class:`~viscut.deform.model.SpringModel` with the :class:`~viscut.deform.precond.TwoGrid`
@@ -16,9 +16,7 @@ a badly conditioned cut (``test_fem``) converge or stall depending on those sums
 so that path keeps them. On a default run's 1351 object updates the two gave the same
 iterations and equilibria within 4e-16 m (the test through a cut asks for 1e-11 m).
 
-Measured on the default run's plant (its object updates recorded and replayed): 2.3 -> 1.7
-s of CPU, with the other changes of that session (issue #14). Plain
-loops for the dot products and the coarse product were slower than BLAS by 2 us per dot
+Plain loops for the dot products and the coarse product were slower than BLAS by 2 us per dot
 product (the sum waits on each addition) and by about 100 us per solve in the coarse
 product.
 """

@@ -424,7 +424,7 @@ def _split_node(i, own0, own1, oth0, oth1, reuse, r, z, part, adj_other, AB, AW,
 def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj_other, AB, AW,
                    Dinv):  # pragma: no cover
     """One block Gauss-Seidel sweep on H z = r, in place on z: ``gs_sweeps(..., forward, 1,
-    ...)`` up to the order of the sums (tested; issue #14).
+    ...)`` up to the order of the sums (tested).
 
     A node's entries are split at ``adj_mid``: its earlier neighbours (L) and its later ones
     (U). A forward sweep updates node i from the current L z (its earlier neighbours are new)

@@ -106,7 +106,7 @@ def blade_wrench(pos: Array, blade_vec: Array, points: Array, forces: Array) -> 
     """Total force (3,) and torque about X_R (3,) on the blade (F_o) from the routed springs
     or edges (``points``, ``forces``: (c, 3)) and the nodes pressed against its faces (the
     kernels' penalty). Numba kernels (``_kernels.node_contact``, ``_kernels.wrench_sum``;
-    issue #14: this runs after every equilibrium solve of the plant and of the predictor);
+    this runs after every equilibrium solve of the plant and of the predictor);
     :func:`_blade_wrench_ref` is the numpy reference."""
     n = len(pos)
     npts = np.empty((n, 3))

@@ -6,7 +6,7 @@ the node positions, an ``(n, 3)`` array in the object frame F_o. A cut returns a
 (``version`` + 1) and the positions carry over explicitly, so no cached factorisation can go
 stale unnoticed: solvers key their caches on ``(id(model), model.version)``.
 
-Eq. (1) of the paper, with the units made consistent (FIELD-NOTES)::
+Eq. (1) of the paper, with the units made consistent::
 
     N_i(t) = N_i(t-1) - alpha * sum_j k_ij Delta_ij(t) + alpha * m_i * g_vec
 

@@ -54,7 +54,7 @@ class Settling:
     _motion: tuple | None = None  # (knife position, equilibrium) of the last two solves with the knife
 
     def _extrapolated(self, T_obj_knife: ArrayLike | None) -> Array | None:
-        """A second warm start for the next solve (issue #14): the last equilibrium moved on
+        """A second warm start for the next solve: the last equilibrium moved on
         by its last change, scaled by how far the knife moves now against how far it moved
         then (the knife moves steadily between object updates, and so does the material in
         front of it). The solver starts from it only if its energy is lower."""

@@ -22,7 +22,7 @@ is a forward one transposed) and the coarse matrix SPD, ``M^-1 = S + (I - S^T H)
 (I - H S)`` with S the symmetrised smoother, which is SPD. That is what L-BFGS needs of H0
 (tested). A sweep after one in the other direction sums only half of each node's springs
 (``_mg.gs_sweep_split``): the other half's sums are the previous sweep's. So the cycle costs
-three sweeps' work and the residual's half (issue #14; the previous cycle, forward-forward and
+three sweeps' work and the residual's half (the previous cycle, forward-forward and
 backward-backward, cost four: 236 -> 165 us per cycle on the default plant, with 2.6 % more
 iterations).
 
@@ -126,7 +126,7 @@ class TwoGrid:
             kept until the springs removed since it was made exceed this fraction of the
             springs (or a piece comes loose). A coarse operator a few springs too stiff is
             still a good preconditioner: only the convergence rate depends on it, not the
-            equilibrium the solver converges to (issue #14; 0 refactors at every cut).
+            equilibrium the solver converges to (0 refactors at every cut).
     """
 
     name = "twogrid"
@@ -267,7 +267,7 @@ class TwoGrid:
         self._adj_mid = np.searchsorted(key, np.arange(n) * (n + 1) + np.arange(n) + 0.5).astype(np.int64)
 
     def _drop_adjacency(self, keep: NDArray[np.bool_]) -> None:
-        """The adjacency after a cut, from the previous one (issue #14: the lexsort of a
+        """The adjacency after a cut, from the previous one (the lexsort of a
         rebuild took about 1 ms per cut): the entries of the springs kept (``keep``, per
         spring of the previous model), springs renumbered, pointers moved back by the entries
         dropped before them. The same arrays as a rebuild (tested)."""

@@ -86,7 +86,7 @@ class EquilibriumSolver:
             constant projective-dynamics matrix), or a preconditioner object with
             ``build``/``update``/``apply``.
         fused: solve a :class:`SpringModel` with the two-grid preconditioner in one numba
-            call (``_lbfgs.solve_twogrid``, issue #14) when its coarse matrix has an explicit
+            call (``_lbfgs.solve_twogrid``) when its coarse matrix has an explicit
             inverse. False, or any other model or preconditioner: the Python loop of
             :meth:`solve`, which is the reference (the two agree to rounding, tested).
     """

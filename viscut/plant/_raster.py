@@ -1,4 +1,4 @@
-"""numba rasteriser for the renderer's object-surface triangles (issue #14).
+"""numba rasteriser for the renderer's object-surface triangles.
 
 ``fill_triangles`` fills flat-coloured triangles with 1/16 px vertex precision, in the order
 given (later ones over earlier ones, as the painter's algorithm draws them). A pixel is

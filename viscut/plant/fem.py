@@ -1,7 +1,7 @@
 """The FEM plant: linear tetrahedra with a stable Neo-Hookean energy, knife contact, cutting.
 
 An object model independent of the controller's mass-spring model (eq. 1), so the method is
-tested against a material its model does not describe (issue #16). The controller never
+tested against a material its model does not describe. The controller never
 sees it: ``object.model = "fem"`` changes the plant only.
 
 Elasticity. Each tetrahedron t of the rest mesh has the deformation gradient

@@ -38,7 +38,7 @@ class CutSample:
 
 def distance_to_polyline(p: ArrayLike, poly: ArrayLike) -> tuple[float, float]:
     """Signed distance (left of the direction of travel > 0) and arc length of the nearest point
-    of a 2D polyline ``poly`` (k, 2) to the point ``p`` (2,). A numba kernel (issue #14: the
+    of a 2D polyline ``poly`` (k, 2) to the point ``p`` (2,). A numba kernel (the
     numpy form, :func:`_distance_to_polyline_ref`, was a third of a cut measurement at 100 Hz)."""
     p = np.asarray(p, dtype=float)
     P = np.ascontiguousarray(poly, dtype=float)

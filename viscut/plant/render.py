@@ -91,7 +91,7 @@ class SceneView:
 def _basis(n: Array) -> tuple[Array, Array]:
     """Two unit vectors (m, 3) completing the unit normals n (m, 3) to right-handed frames."""
     a = np.where((np.abs(n[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    e1 = cross(n, a)  # np.cross's products, without its per-call overhead (issue #14)
+    e1 = cross(n, a)  # np.cross's products, without its per-call overhead
     e1 /= np.sqrt(np.sum(e1 * e1, axis=1))[:, None]
     return e1, cross(n, e1)
 
@@ -132,7 +132,7 @@ def sphere_outlines(centres_cam: ArrayLike, radius: float, segments: int = 32) -
     """(m, segments, 3): the silhouette circles of m spheres of one radius (camera frame), the
     circles on the spheres where the viewing rays from the origin are tangent: centre
     C (1 - r^2/|C|^2), radius r sqrt(1 - r^2/|C|^2), in the plane normal to C. One
-    :func:`disc_outlines` call for all (issue #14: the renderer's three knife markers)."""
+    :func:`disc_outlines` call for all (the renderer's three knife markers)."""
     C = np.atleast_2d(np.asarray(centres_cam, dtype=float))
     d2 = np.array([float(c @ c) for c in C])
     if np.any(d2 <= radius * radius):

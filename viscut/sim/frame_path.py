@@ -2,7 +2,7 @@
 
 A frame's work is the plant's rendering of the image and the controller side's
 :meth:`~viscut.controller.side.ControllerSide.on_frame`. Its results take effect
-``rates.vision_latency`` after the capture (DESIGN.md section 1), and nothing the frame path
+``rates.vision_latency`` after the capture (docs/design.md), and nothing the frame path
 computes depends on what the loop does in between (the arm, the object, the control steps), so
 the work can start at the capture and run in parallel with the next physics and control steps:
 

@@ -315,7 +315,7 @@ def finish_record(rec: RunRecord, ctrl: ControllerSide) -> None:
 def true_knife_image(w: World, q: list | Array) -> Array:
     """(steps, 6) true image positions (u1, v1, u2, v2, u3, v3) of the knife markers at the
     plant's joint angles ``q`` (steps, nq), through the plant's camera; NaN where a marker is
-    behind it. The loop records q and projects them all after the run (issue #14: projecting
+    behind it. The loop records q and projects them all after the run (projecting
     at every control step was 40 us of each, 7 % of the loop's time)."""
     if not len(q):
         return np.zeros((0, 6))

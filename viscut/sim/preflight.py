@@ -1,4 +1,4 @@
-"""Checks a scenario must pass before anything runs (issue #15): values each valid on its own
+"""Checks a scenario must pass before anything runs: values each valid on its own
 that together cannot work.
 
 :func:`static_problems` needs no model (mesh size and memory, the camera's view of the path);
@@ -181,7 +181,7 @@ def _excitation_problems(w) -> list[str]:
     """The calibration motion the controller would run from q0 (online mode; it runs when the
     knife markers do not reproject at the first frame): within the joint speed limits? A
     motion of 1 s needs 3.4 times the UR5's limits and ran the arm into its velocity guard
-    (found by fuzzing)."""
+   ."""
     from viscut.controller.plan.excitation import ExcitationPlan
 
     c = w.scenario.calibration

@@ -254,16 +254,15 @@ def _plant_main(scen: Scenario, state: _Seqlock, cmd: _Seqlock, flags, frames_ou
         rec["status"] = f"failed: plant: {type(e).__name__}: {one_line(e)}"
     finally:
         flags[3] = 1.0  # ended
-        try:
-            outbox.put(_END, timeout=1.0)  # type: ignore[possibly-undefined]
-        except Exception:
-            try:
-                frames_out.send_bytes(_END)
-            except (OSError, BrokenPipeError):
-                pass
+        # the records first (the runner waits for them); the camera's end only if its queue has
+        # room: nothing here may block on a pipe nobody reads any more
         try:
             result_out.send(rec)
         except (OSError, BrokenPipeError):
+            pass
+        try:
+            outbox.put_nowait(_END)  # type: ignore[possibly-undefined]
+        except Exception:
             pass
 
 
@@ -353,9 +352,9 @@ class PlantProcess:
                     break
         except (EOFError, OSError):
             pass
-        self._proc.join(timeout=5.0)
-        if self._proc.is_alive():
-            self._proc.terminate()
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():  # its camera thread blocked on the frames' pipe, say
+            self._proc.kill()
             self._proc.join(timeout=5.0)
         return res
 
@@ -982,13 +981,5 @@ def cut_to_folder(scen: Scenario, out, robot_spec: str = "sim", camera_spec: str
     m["realtime"] = {k: v for k, v in res.realtime.items() if not k.startswith("_")}
     m["realtime"]["robot"] = robot_spec
     m["realtime"]["camera"] = camera_spec
-    report.write_metrics(m, out / "metrics.json")
-    report.write_timeseries(rec, out / "timeseries.csv")
-    if res.simulated:
-        try:
-            report.write_plots(rec, out)
-        except Exception as exc:  # a run that ended early may not have what every plot needs
-            if m["status"] == "completed":
-                raise
-            print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
+    report.write_run_files(rec, m, out, plots=res.simulated)
     return m

@@ -1,7 +1,7 @@
-"""The calibration motion: a short excitation of the knife before the approach (issue #13).
+"""The calibration motion: a short excitation of the knife before the approach.
 
 Self-calibration of the camera against the arm needs the knife markers seen in many distinct
-poses spread over centimetres and tens of degrees (FIELD-NOTES: 30 poses over +-5 cm and
+poses spread over centimetres and tens of degrees (30 poses over +-5 cm and
 +-20 deg pin the camera to about a millimetre; the approach alone, +-1 cm and +-3 deg, does
 not). The motion is planned from the encoders and the arm model only, never from the
 camera's images, so a rough calibration cannot make it go astray: knife poses offset from the initial one (translations

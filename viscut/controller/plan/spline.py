@@ -74,7 +74,7 @@ class CardinalSpline:
     def eval3_many(self, t: ArrayLike) -> tuple[Array, Array, Array]:
         """Value, first and second derivative at many times (n,) at once: (n, d) each, the
         values of :meth:`eval3` (one segment search for all three; the power-basis form). One
-        numba kernel (issue #14: the planner tabulates nested blends of these at every
+        numba kernel (the planner tabulates nested blends of these at every
         frame); :meth:`_eval3_many_ref` is the numpy reference, to the bit."""
         ts = np.ascontiguousarray(np.asarray(t, dtype=float).reshape(-1))
         d = self.values.shape[1]

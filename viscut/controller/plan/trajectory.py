@@ -116,7 +116,7 @@ class PosePlan:
         return self.many(np.array([float(t)]))[0]
 
     def many(self, ts: ArrayLike) -> Array:
-        """(n, 4, 4) desired knife poses at times ts (n,), vectorised (issue #14: the planner
+        """(n, 4, 4) desired knife poses at times ts (n,), vectorised (the planner
         evaluates the plan at every knot of every frame)."""
         ts = np.atleast_1d(np.asarray(ts, dtype=float))
         ph = self.ph
@@ -296,7 +296,7 @@ class Planner:
     def precompute(self, t0: float, duration: float, dt: float) -> None:
         """Tabulate the current plan on the control grid (multiples of ``dt``) from ``t0`` for
         ``duration`` s, so that each control step reads a row instead of evaluating nested
-        blends of splines (issue #14: the plan changes only when a frame's results arrive).
+        blends of splines (the plan changes only when a frame's results arrive).
         Times off the table are evaluated directly."""
         if self.plan is None:
             raise RuntimeError("planner has no plan yet: call replan first")

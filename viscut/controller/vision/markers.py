@@ -219,7 +219,7 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
            windows: ArrayLike | None = None) -> Detections:
     """Find the coloured markers in a BGR uint8 image.
 
-    ``windows`` (k, 4) px, [x0, y0, x1, y1): look only inside these rectangles (issue #14: a
+    ``windows`` (k, 4) px, [x0, y0, x1, y1): look only inside these rectangles (a
     tracker that knows where its markers will be need not classify the whole frame). A blob
     that lies inside a window with a few pixels to spare is found exactly as on the whole
     frame (every step is local; the opening and the sub-pixel refinement reach 3 px beyond
@@ -250,7 +250,7 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
         ox, oy = bx + rx0, by + ry0  # the labelled box in the image
         cents = cents + (ox, oy)
         # colour, shape and refined centroid of every blob of the region in one kernel call
-        # (issue #14: per blob, a dozen small OpenCV and numpy calls were half the detector)
+        # (per blob, a dozen small OpenCV and numpy calls were half the detector)
         feat = np.empty((n - 1, 6))
         blob_features(img, cls, lab_c, stats, ox, oy, rx0, ry0, rx1, ry1, len(config.colours), pad,
                       bool(config.refine), feat)
@@ -281,8 +281,8 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
 def _blob_features_ref(img: NDArray[np.uint8], cls: NDArray[np.uint8], lab_c: NDArray[np.int32],
                        stats: NDArray[np.int32], ox: int, oy: int, region: tuple[int, int, int, int],
                        ncol: int, pad: int = 3, refine: bool = True) -> Array:
-    """OpenCV/numpy reference of ``_kernels.blob_features`` (what :func:`detect` computed per
-    blob before issue #14): (n - 1, 6) rows [colour, elongation, fill, refined, u, v]."""
+    """OpenCV/numpy reference of ``_kernels.blob_features`` (the same features computed per
+    blob with OpenCV and numpy calls): (n - 1, 6) rows [colour, elongation, fill, refined, u, v]."""
     rx0, ry0, rx1, ry1 = region
     out = np.empty((len(stats) - 1, 6))
     for lab in range(1, len(stats)):

@@ -1,0 +1,34 @@
+site_name: viscut
+site_description: Vision-based cutting control of deformable objects
+repo_url: https://github.com/viscut/viscut
+docs_dir: docs
+site_dir: site
+theme:
+  name: material
+nav:
+  - Home: index.md
+  - Design: design.md
+  - What a run does: run.md
+  - Results: results.md
+  - Running on your arm: hardware.md
+  - Robustness studies: sweeps.md
+  - Command line and scenarios: cli.md
+  - How it works inside: internals.md
+  - Benchmarks: benchmarks.md
+  - Testing: testing.md
+  - API reference: api.md
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            show_source: false
+            docstring_style: sphinx
+            show_root_heading: false
+            members_order: source
+markdown_extensions:
+  - tables
+  - admonition
+  - toc:
+      permalink: true
