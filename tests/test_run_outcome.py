@@ -47,9 +47,9 @@ def test_an_interrupt_inside_a_kernel_is_a_stop(monkeypatch):
     """An interrupt that lands inside a numba kernel reaches Python as a SystemError with the
     KeyboardInterrupt as its context (numba: "returned a result with an exception set"). The
     run records it as stopped: interrupted, keeping what it recorded."""
-    from viscut.sim import loop
+    from viscut.sim import loop, plant_side  # the loop's plant makes its object in plant_side
 
-    real = loop.make_plant_object
+    real = plant_side.make_plant_object
 
     def plant(w, rng):
         obj = real(w, rng)
@@ -68,7 +68,7 @@ def test_an_interrupt_inside_a_kernel_is_a_stop(monkeypatch):
         obj.settle = interrupted_settle
         return obj
 
-    monkeypatch.setattr(loop, "make_plant_object", plant)
+    monkeypatch.setattr(plant_side, "make_plant_object", plant)
     rec = loop.simulate(_short(), frame_path="inline")
     assert rec.status == "stopped: interrupted"
     assert len(rec.t) > 400  # what came before was kept
@@ -126,15 +126,15 @@ def test_an_interrupt_during_setup_or_in_code_that_swallows_it_still_stops_the_r
     import signal as sig
 
     from viscut.cli import main
-    from viscut.sim import loop
+    from viscut.sim import loop, plant_side  # the loop's plant makes its object in plant_side
 
-    real = loop.make_plant_object
+    real = plant_side.make_plant_object
 
     def setup_interrupted(w, rng):
         sig.raise_signal(sig.SIGINT)
         return real(w, rng)
 
-    monkeypatch.setattr(loop, "make_plant_object", setup_interrupted)
+    monkeypatch.setattr(plant_side, "make_plant_object", setup_interrupted)
     out = tmp_path / "a"
     assert main(["run", "--no-video", "--out", str(out), *sets()]) == 1
     m = load(out)
@@ -158,6 +158,6 @@ def test_an_interrupt_during_setup_or_in_code_that_swallows_it_still_stops_the_r
         obj.settle = s
         return obj
 
-    monkeypatch.setattr(loop, "make_plant_object", swallowing)
+    monkeypatch.setattr(plant_side, "make_plant_object", swallowing)
     rec = loop.simulate(_short(), frame_path="inline")
     assert rec.status == "stopped: interrupted" and 0.27 < rec.sim_time < 0.30  # at the next step

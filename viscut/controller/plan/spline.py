@@ -100,10 +100,6 @@ class CardinalSpline:
             ydd[out] = 0.0
         return y, yd, ydd
 
-    @property
-    def dim(self) -> int:
-        return int(self.values.shape[1])
-
     def __call__(self, t: ArrayLike, nu: int = 0) -> Array:
         ts = np.asarray(t, dtype=float)
         scalar = ts.ndim == 0
