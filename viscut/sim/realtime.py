@@ -1,24 +1,24 @@
 """``viscut cut``: the controller against wall-clock time, on a robot and a camera behind the
 Protocols of :mod:`viscut.io.base`.
 
-Two threads share one controller:
+The controller's two paths run in two processes, each with its own copy of the controller
+built from the scenario (Python threads share one interpreter lock, and a vision thread held
+the control loop past its deadlines):
 
-* the **control thread** wakes at every robot period (sleep, then a short spin to the
-  deadline), reads the joints, adopts the newest frame snapshot if there is one, computes the
-  command (:meth:`~viscut.controller.side.ControllerSide.control`), checks it against the speed
-  limits and the workspace box, and sends it. It never waits for the vision thread: the only
-  thing they share is a reference to the latest snapshot, replaced whole.
-* the **vision thread** takes each frame (the newest, when frames queue up), runs
-  :meth:`~viscut.controller.side.ControllerSide.on_frame` on its own copy of the controller,
-  and publishes the state the frame left for the control path
-  (:meth:`~viscut.controller.side.ControllerSide.frame_state`) as a fresh copy.
+* the **control loop** (this process, pinned to the first core) wakes at every robot period
+  (:meth:`~viscut.io.base.Robot.wait_period`), reads the joints, computes the command
+  (:meth:`~viscut.controller.side.ControllerSide.control`), checks it against the speed
+  limits and the workspace box, and sends it. With half the period left it then takes the
+  vision's results that have arrived, without waiting for any, and adopts the newest
+  (:meth:`~viscut.controller.side.ControllerSide.adopt_frame_state`).
+* the **vision process** takes each frame (the newest, when frames queue up), runs
+  :meth:`~viscut.controller.side.ControllerSide.on_frame` on its copy and sends back the state
+  the frame left for the control path
+  (:meth:`~viscut.controller.side.ControllerSide.frame_state`). A state that brings an object
+  sent only once (a calibration, the calibration motion, the visual controller) is never
+  skipped.
 
-This is the structure the lockstep loop's frame-path worker has, with threads. The heavy
-kernels release Python's interpreter lock (numba ``nogil``) and the interpreter switches
-threads every 0.2 ms, so the vision thread's work does not hold the control thread past its
-deadline.
-
-With ``--robot sim --camera sim`` the plant runs in its own process (:class:`PlantProcess`),
+With ``--robot sim --camera sim`` the plant runs in a third process (:class:`PlantProcess`),
 stepping the physics against the wall clock; joint readings and commands cross in shared
 memory and frames through a pipe, ``rates.vision_latency`` after their capture. The truth the
 metrics need (the cut, the true joint angles) comes back from the plant process beside the
@@ -70,8 +70,6 @@ MISS_STREAK = 0.05
 #: world: on a rig it is not on this computer) and how much lower the vision process runs
 NICE_PLANT = 19
 NICE_VISION = 0
-#: s: the interpreter's thread switch interval during a cut
-SWITCH_INTERVAL = 0.0002
 
 
 # -- the simulated plant in its own process ----------------------------------------------------
@@ -712,13 +710,10 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
     computes: list[float] = []
     misses = 0
     streak = 0
-    adopted = 0
     sim_robot = isinstance(robot, SimRobot)
-    old_switch = sys.getswitchinterval()
     gc.collect()
     gc.freeze()
-    gc.disable()  # a full collection would stop both threads for 15-30 ms
-    sys.setswitchinterval(SWITCH_INTERVAL)
+    gc.disable()  # a full collection would stop the control loop for 15-30 ms
     if plant is not None:  # the plant's clock starts now that the controller is all set up
         t0 = plant.start()
         wait_until = time.monotonic() + 10.0
@@ -801,7 +796,6 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
     finally:
         done.set()
         robot.stop()
-        sys.setswitchinterval(old_switch)
         vproc.terminate()
         vproc.join(timeout=5.0)
         if cores_before:
