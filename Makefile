@@ -16,6 +16,8 @@ demo: $(BIN)/.installed
 	$(BIN)/viscut run --force --out runs/default
 
 test: $(BIN)/.installed
+	$(BIN)/ruff check viscut tests
+	$(BIN)/ruff format --check viscut tests
 	$(BIN)/lint-imports
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 	$(BIN)/python -m pytest -q

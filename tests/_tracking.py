@@ -18,8 +18,12 @@ def setup(markers=None, cam_position=None):
     s = default_scenario()
     k, c = s.knife, s.camera
     arm = Arm("ur5", make_T(rot_rpy(*k.mount.rpy), k.mount.xyz), k.markers if markers is None else markers)
-    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy),
-                 look_at(c.position if cam_position is None else cam_position, c.look_at, c.up), c.width, c.height)
+    cam = Camera(
+        intrinsic_matrix(c.fx, c.fy, c.cx, c.cy),
+        look_at(c.position if cam_position is None else cam_position, c.look_at, c.up),
+        c.width,
+        c.height,
+    )
     return arm, cam
 
 
@@ -74,5 +78,12 @@ def run(arm, cam, duration=6.0, force=None, ki=20.0, vision_hz=None, noise_px=0.
         err[k] = np.abs(e).max()
         rms[k] = np.sqrt(np.mean(e**2))
         e3[k] = np.linalg.norm(arm.knife_pose(sim.q)[:3, 3] - T_des(t)[:3, 3])
-    return {"err": err, "rms": rms, "e3": e3, "sat": sat, "tau_max": tau_max, "damped": ctl.damped_steps,
-            "init_err": err[0]}
+    return {
+        "err": err,
+        "rms": rms,
+        "e3": e3,
+        "sat": sat,
+        "tau_max": tau_max,
+        "damped": ctl.damped_steps,
+        "init_err": err[0],
+    }

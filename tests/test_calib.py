@@ -3,15 +3,14 @@ online mode end to end (issue #13)."""
 
 from __future__ import annotations
 
-import json
 import re
 import tomllib
 
 import numpy as np
 import pytest
 
-from viscut.controller.calib import CalibrationError, calibrate_camera_arm, estimate_object_pose, pose_error, rvec_T
-from viscut.camera import Camera, intrinsic_matrix, project
+from viscut.controller.calib import CalibrationError, calibrate_camera_arm, estimate_object_pose, pose_error
+from viscut.camera import intrinsic_matrix, project
 from viscut.geometry import inv_T, look_at, make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario
 from viscut.controller.vision.markers import align_predictions
@@ -88,8 +87,9 @@ def test_camera_and_mount_from_the_knife_markers(arm_motion, preset):
     from viscut.sim.belief import believed_calibration
 
     s, w, Tf, uv = arm_motion
-    b = believed_calibration(w.truth, apply_overrides(s, {"calibration": default_scenario(preset).calibration
-                                                          .model_dump()}).calibration)
+    b = believed_calibration(
+        w.truth, apply_overrides(s, {"calibration": default_scenario(preset).calibration.model_dump()}).calibration
+    )
     est = calibrate_camera_arm(Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480))
     dp, dr = pose_error(est.T_world_cam, w.camera.T_world_cam)
     assert dp < 1e-3 and np.degrees(dr) < 0.3, (dp, np.degrees(dr))
@@ -98,8 +98,9 @@ def test_camera_and_mount_from_the_knife_markers(arm_motion, preset):
     assert mp < 0.5e-3 and np.degrees(mr) < 0.2
     assert 0.2 < est.rms_px < 0.4
     # without the mount in the fit, the mount error is blamed on the camera
-    est2 = calibrate_camera_arm(Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480),
-                                estimate_mount=False)
+    est2 = calibrate_camera_arm(
+        Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480), estimate_mount=False
+    )
     assert pose_error(est2.T_world_cam, w.camera.T_world_cam)[0] > 2 * dp
 
 
@@ -193,8 +194,7 @@ def test_controller_side_gets_only_the_belief():
     from viscut.controller.vision.markers import detect
     from viscut.plant.render import render
 
-    s = apply_overrides(default_scenario("exact"), {"calibration": {"camera_xyz": [0.01, 0.0, 0.0],
-                                                                    "focal": 0.03}})
+    s = apply_overrides(default_scenario("exact"), {"calibration": {"camera_xyz": [0.01, 0.0, 0.0], "focal": 0.03}})
     w = build_world(s)
     setup = w.controller_setup
     assert np.allclose(setup.camera.K[0, 0], 1.03 * w.camera.K[0, 0])
@@ -220,7 +220,7 @@ def test_controller_side_gets_only_the_belief():
         seen.add(id(x))
         assert not any(x is f for f in forbidden), type(x)
         assert not isinstance(x, Scenario)
-        for v in (vars(x).values() if hasattr(x, "__dict__") else (x if isinstance(x, (list, tuple)) else ())):
+        for v in vars(x).values() if hasattr(x, "__dict__") else (x if isinstance(x, (list, tuple)) else ()):
             walk(v, depth + 1)
 
     walk(ctrl)
@@ -232,8 +232,13 @@ def lab_runs(tmp_path_factory):
     out = {}
     for mode in ("online", "given"):
         # the material believed as it is: these runs are about the calibration errors
-        r = run_cli("run", "--out", str(d / mode), "--no-video",
-                    *sets([f"calibration.mode='{mode}'", "calibration.stiffness=0.0", "calibration.density=0.0"]))
+        r = run_cli(
+            "run",
+            "--out",
+            str(d / mode),
+            "--no-video",
+            *sets([f"calibration.mode='{mode}'", "calibration.stiffness=0.0", "calibration.density=0.0"]),
+        )
         assert r.returncode == 0, r.stderr
         out[mode] = load(d / mode)
     return out
@@ -259,8 +264,7 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
 
 def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     rec = tmp_path / "rec"
-    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec),
-                *sets())
+    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec), *sets())
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "r")
     assert m["status"] == "completed"
@@ -292,14 +296,23 @@ def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     assert dp * 1e3 < 3 * float(sd["position"]) and df * 100 < 3 * float(sd["focal"])
     assert mp * 1e3 < 3 * float(sd["knife mount"])
     # the fragment merges over a scenario
-    r = run_cli("scenario", "show", "--scenario", str(rec / "scenario.toml"), "--scenario", str(tmp_path / "calib.toml"))
+    r = run_cli(
+        "scenario", "show", "--scenario", str(rec / "scenario.toml"), "--scenario", str(tmp_path / "calib.toml")
+    )
     assert r.returncode == 0, r.stderr
     assert f"fx = {cam['fx']}" in r.stdout
 
 
 def test_unconverged_calibration_stops_before_the_cut(tmp_path):
-    r = run_cli("run", "--out", str(tmp_path / "u"), "--no-video", "--duration", "5.0",
-                *sets(["calibration.max_position_sd=1e-6"]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "u"),
+        "--no-video",
+        "--duration",
+        "5.0",
+        *sets(["calibration.max_position_sd=1e-6"]),
+    )
     assert r.returncode == 1 and "Traceback" not in r.stderr
     m = load(tmp_path / "u")
     assert m["status"].startswith("stopped: calibration did not converge")
@@ -312,12 +325,15 @@ def test_calibrate_refuses_a_bad_recording(tmp_path):
     assert r.returncode == 2 and "frames.csv" in r.stderr and "Traceback" not in r.stderr
 
 
-@pytest.mark.parametrize("edit, why", [
-    (lambda rows: rows[2].__setitem__(3, "nan"), "line 3: t and the joint values must be finite numbers"),
-    (lambda rows: rows[0].__setitem__(8, "qx"), "header must be frame,t,file,q1,...,qn"),
-    (lambda rows: rows[2].__setitem__(2, "/etc/passwd"), "a frame's file must be inside the recording folder"),
-    (lambda rows: rows[2].__setitem__(2, "../x.png"), "a frame's file must be inside the recording folder"),
-])
+@pytest.mark.parametrize(
+    "edit, why",
+    [
+        (lambda rows: rows[2].__setitem__(3, "nan"), "line 3: t and the joint values must be finite numbers"),
+        (lambda rows: rows[0].__setitem__(8, "qx"), "header must be frame,t,file,q1,...,qn"),
+        (lambda rows: rows[2].__setitem__(2, "/etc/passwd"), "a frame's file must be inside the recording folder"),
+        (lambda rows: rows[2].__setitem__(2, "../x.png"), "a frame's file must be inside the recording folder"),
+    ],
+)
 def test_calibrate_refuses_a_recording_with_a_bad_row(tmp_path, edit, why):
     """A NaN joint value was read and used, a wrong header accepted, and a frame file could be
     any path on the machine (found by corrupting a recording)."""

@@ -10,7 +10,13 @@ from hypothesis import strategies as st
 from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, contact, from_mesh, sever
 from viscut.deform.knife import segment_crosses_blade
 from viscut.deform.model import (
-    SpringModel, delta_sum, delta_sum_ref, energy_grad, energy_grad_ref, explicit_step, explicit_step_ref,
+    SpringModel,
+    delta_sum,
+    delta_sum_ref,
+    energy_grad,
+    energy_grad_ref,
+    explicit_step,
+    explicit_step_ref,
 )
 from viscut.geometry import make_T, rot_rpy
 from viscut.mesh import box_mesh, embed_points, pull_back
@@ -72,8 +78,9 @@ def newton_reference(mod: SpringModel, x0: np.ndarray, iters: int = 30) -> np.nd
         g = -mod.node_mass[:, None] * mod.gravity
         np.add.at(g, i, f)
         np.add.at(g, j, -f)
-        B = k[:, None, None] * (e[:, :, None] * e[:, None, :] * (L / l)[:, None, None]
-                                + (1 - L / l)[:, None, None] * np.eye(3))
+        B = k[:, None, None] * (
+            e[:, :, None] * e[:, None, :] * (L / l)[:, None, None] + (1 - L / l)[:, None, None] * np.eye(3)
+        )
         H = np.zeros((n3, n3))
         for a_, b_, sg in ((i, i, 1), (j, j, 1), (i, j, -1), (j, i, -1)):
             for r in range(3):
@@ -120,9 +127,17 @@ def test_bar_compressed_between_fixed_ends_has_uniform_strain():
     node = np.column_stack([x, np.zeros(n + 1), np.zeros(n + 1)])
     fixed = np.zeros(n + 1, bool)
     fixed[[0, n]] = True
-    mod = SpringModel(node, np.column_stack([np.arange(n), np.arange(1, n + 1)]), np.full(n, L),
-                      np.full(n, k) * (1 + 0.5 * np.sin(np.arange(n))), np.arange(n), np.full(n + 1, 1e-3),
-                      fixed, gravity=np.zeros(3), k_nominal=k)
+    mod = SpringModel(
+        node,
+        np.column_stack([np.arange(n), np.arange(1, n + 1)]),
+        np.full(n, L),
+        np.full(n, k) * (1 + 0.5 * np.sin(np.arange(n))),
+        np.arange(n),
+        np.full(n + 1, 1e-3),
+        fixed,
+        gravity=np.zeros(3),
+        k_nominal=k,
+    )
     start = node.copy()
     start[:, 0] *= 0.8  # the end face moved in by 20 %
     start[1:n, 0] += np.random.default_rng(3).uniform(-0.002, 0.002, n - 1)
@@ -137,7 +152,9 @@ def test_bar_compressed_between_fixed_ends_has_uniform_strain():
     np.testing.assert_allclose(np.diff(res2.pos[:, 0]) / L - 1.0, -0.2, rtol=1e-9)
 
 
-@pytest.mark.parametrize("A", [np.diag([1.1, 0.95, 1.02]), np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.05], [0.02, 0.0, 0.97]])])
+@pytest.mark.parametrize(
+    "A", [np.diag([1.1, 0.95, 1.02]), np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.05], [0.02, 0.0, 0.97]])]
+)
 def test_patch_test_affine_deformation_is_equilibrium(A):
     mesh = box_mesh((0.06, 0.05, 0.04), 0.01)
     r = mesh.node_rest
@@ -174,6 +191,7 @@ def test_numba_kernels_match_reference(spacing):
 
 def test_lbfgs_kernels_match_the_numpy_two_loop_recursion():
     from viscut.deform import _kernels
+
     rng = np.random.default_rng(11)
     h, n = 5, 40
     S, Y = rng.normal(size=(h, n, 3)), rng.normal(size=(h, n, 3))
@@ -230,8 +248,10 @@ def test_blade_wrench_kernels_match_the_numpy_reference_and_the_energy():
     blade = Blade(0.04, 0.05, contact_radius=0.004)
     seen_nodes = 0
     for k in range(12):
-        T = make_T(rot_rpy(*rng.normal(0, 0.1, 3)),
-                   [rng.uniform(0.01, 0.07), rng.uniform(-0.01, 0.01), mesh.top_z - rng.uniform(0.0, 0.01)])
+        T = make_T(
+            rot_rpy(*rng.normal(0, 0.1, 3)),
+            [rng.uniform(0.01, 0.07), rng.uniform(-0.01, 0.01), mesh.top_z - rng.uniform(0.0, 0.01)],
+        )
         bv = blade_vector(T, blade)
         pos = mesh.node_rest + rng.normal(0, 5e-4, mesh.node_rest.shape)
         c = contact(mod, pos, bv)
@@ -250,7 +270,7 @@ def test_blade_wrench_kernels_match_the_numpy_reference_and_the_energy():
         loc = (pos - T[:3, 3]) @ T[:3, :3]
         da = loc[:, 0] - np.clip(loc[:, 0], -blade.length, 0.0)
         dc = loc[:, 2] - np.clip(loc[:, 2], 0.0, blade.height)
-        seen_nodes += int(np.sum(np.sqrt(da**2 + loc[:, 1]**2 + dc**2) < blade.contact_radius))
+        seen_nodes += int(np.sum(np.sqrt(da**2 + loc[:, 1] ** 2 + dc**2) < blade.contact_radius))
     assert seen_nodes > 10
 
 
@@ -300,11 +320,22 @@ def test_contact_energy_is_smooth_where_routed_springs_slip_off_an_edge():
     # minimum the slope jumps there and a compressed spring comes to rest on the kink).
     # Along both paths the energy's slope has no jump.
     bv1 = blade_vector(np.eye(4), Blade(0.04, 0.05, contact_radius=0.002))
-    for rest, start, axis, stop in ((0.01, [-0.02, -0.006, 0.004], 2, -0.012),
-                                    (0.012, [-0.034, -0.004, 0.003], 0, -0.040)):
+    for rest, start, axis, stop in (
+        (0.01, [-0.02, -0.006, 0.004], 2, -0.012),
+        (0.012, [-0.034, -0.004, 0.003], 0, -0.040),
+    ):
         node = np.array([[start[0], 0.004 if rest > 0.01 else 0.006, start[2]], start])
-        one = SpringModel(node, np.array([[0, 1]]), np.array([rest]), np.array([40.0]), np.array([0]),
-                          np.full(2, 1e-3), np.array([True, False]), gravity=np.zeros(3), k_nominal=40.0)
+        one = SpringModel(
+            node,
+            np.array([[0, 1]]),
+            np.array([rest]),
+            np.array([40.0]),
+            np.array([0]),
+            np.full(2, 1e-3),
+            np.array([True, False]),
+            gravity=np.zeros(3),
+            k_nominal=40.0,
+        )
         slope = []
         for v in np.linspace(start[axis], stop, 801):
             x = node.copy()
@@ -354,6 +385,7 @@ def test_preconditioners_reach_the_same_equilibrium_and_twogrid_needs_fewer_iter
 
 def test_twogrid_preconditioner_is_symmetric_positive_definite_with_the_knife():
     from viscut.deform.precond import TwoGrid
+
     mesh = box_mesh((0.04, 0.03, 0.02), 0.01)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(2))
     pos = mesh.node_rest + np.random.default_rng(3).normal(0, 5e-4, mesh.node_rest.shape) * mod.node_free[:, None]
@@ -380,6 +412,7 @@ def test_twogrid_fine_operator_is_the_spring_hessian():
     # numba Hessian blocks against central differences of the gradient, on a stretched mesh
     # (all springs in tension, so the PSD projection is inactive and the blocks are exact)
     from viscut.deform.precond import TwoGrid
+
     mesh = box_mesh((0.03, 0.02, 0.02), 0.01)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(6))
     rng = np.random.default_rng(7)
@@ -411,7 +444,6 @@ def test_twogrid_fine_operator_is_the_spring_hessian():
     np.testing.assert_allclose(H, Hfd, atol=1e-6 * np.abs(Hfd).max())
 
 
-
 def test_extrapolated_warm_start_reaches_the_same_equilibrium_in_fewer_iterations():
     """Issue #14: the object update starts from the last equilibrium moved on by its last
     change when that has the lower energy. A knife pressing steadily into the surface (no
@@ -422,8 +454,7 @@ def test_extrapolated_warm_start_reaches_the_same_equilibrium_in_fewer_iteration
     Ts = [make_T(np.eye(3), [0.03 + 3e-4 * k, 0.0013, mesh.top_z - 0.0005 - 1e-4 * k]) for k in range(12)]
     objs = {}
     for extrapolate in (True, False):
-        obj = DeformableObject(mesh, mod, Blade(0.06, 0.06), fracture_strain=10.0,
-                               solver=EquilibriumSolver(tol=1e-6))
+        obj = DeformableObject(mesh, mod, Blade(0.06, 0.06), fracture_strain=10.0, solver=EquilibriumSolver(tol=1e-6))
         if not extrapolate:
             obj._extrapolated = lambda T: None
         obj.settle(None)
@@ -446,8 +477,10 @@ def test_extrapolated_warm_start_reaches_the_same_equilibrium_in_fewer_iteration
     bad = solver.solve(mod, base, bv, guess=base + np.random.default_rng(0).normal(0, 0.003, base.shape))
     assert bad.iterations == plain.iterations and np.array_equal(bad.pos, plain.pos)
 
+
 def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
     from viscut.deform.precond import TwoGrid
+
     mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(5))
     solver = EquilibriumSolver()
@@ -476,7 +509,6 @@ def test_twogrid_coarse_update_after_cuts_equals_a_rebuild():
     np.testing.assert_allclose(pc.apply(r), fresh.apply(r), rtol=1e-9, atol=1e-12)
 
 
-
 def test_twogrid_keeps_its_coarse_factor_over_small_cuts():
     """Issue #14: a cut of fewer than ``refactor_fraction`` of the springs updates the coarse
     matrix but keeps its factorisation; the solve still reaches the equilibrium a freshly
@@ -494,6 +526,7 @@ def test_twogrid_keeps_its_coarse_factor_over_small_cuts():
     np.testing.assert_allclose(res.pos, ref.pos, atol=1e-9)
     more = few.without_springs(np.arange(0, int(0.01 * mod.n_springs)))  # 1.5 % in all since the factor
     assert solver.solve(more, res.pos).converged and pc.coarse_factorisations == 2
+
 
 def test_blade_pushes_surface_down_before_it_cuts():
     mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
@@ -550,15 +583,13 @@ def test_cut_through_leaves_two_pieces_halfway_one_and_matches_brute_force():
     # halfway: the blade's edge at mid height
     T, blade = _full_blade(0.0037, 0.02)
     half, ev = sever(mod, mesh.node_rest, blade_vector(T, blade), fracture_strain=-1.0)
-    brute = {s for s in range(mod.n_springs)
-             if segment_crosses_blade(*mesh.node_rest[mod.spring_nodes[s]], T, blade)}
+    brute = {s for s in range(mod.n_springs) if segment_crosses_blade(*mesh.node_rest[mod.spring_nodes[s]], T, blade)}
     assert {e.spring_id for e in ev} == brute and len(brute) > 0
     assert half.components()[0] == 1
     # all the way through
     T, blade = _full_blade(0.0037, -0.001)
     full, ev = sever(mod, mesh.node_rest, blade_vector(T, blade), fracture_strain=-1.0)
-    brute = {s for s in range(mod.n_springs)
-             if segment_crosses_blade(*mesh.node_rest[mod.spring_nodes[s]], T, blade)}
+    brute = {s for s in range(mod.n_springs) if segment_crosses_blade(*mesh.node_rest[mod.spring_nodes[s]], T, blade)}
     assert {e.spring_id for e in ev} == brute
     ncomp, label = full.components()
     assert ncomp == 2
@@ -616,11 +647,11 @@ def test_pull_back_recovers_material_coordinates():
     Xu, insu = pull_back(mesh, pos, emb.positions(mesh, pos)[10:20], usable)
     interior = np.all(emb.weights[10:20] > 1e-3, axis=1)  # not on a face shared with a neighbour
     assert interior.sum() >= 5 and np.all(insu[interior] < -1e-4)
-    np.testing.assert_allclose(pull_back(mesh, pos, emb.positions(mesh, pos)[10:20], np.ones(mesh.n_tets, bool))[0],
-                               P[10:20], atol=1e-9)
+    np.testing.assert_allclose(
+        pull_back(mesh, pos, emb.positions(mesh, pos)[10:20], np.ones(mesh.n_tets, bool))[0], P[10:20], atol=1e-9
+    )
     with pytest.raises(ValueError, match="usable"):
         pull_back(mesh, pos, P[:2], usable[:5])
-
 
 
 def test_pull_back_kernel_matches_brute_force_barycentric_search():
@@ -633,8 +664,12 @@ def test_pull_back_kernel_matches_brute_force_barycentric_search():
     mesh = box_mesh((0.06, 0.04, 0.03), 0.008)
     pos = mesh.node_rest + 0.002 * np.sin(40 * mesh.node_rest[:, [2, 0, 1]])
     usable = rng.random(mesh.n_tets) > 0.2
-    pts = np.vstack([rng.uniform([-0.03, -0.02, 0.0], [0.03, 0.02, 0.03], (25, 3)),
-                     rng.uniform([-0.05, -0.04, -0.02], [0.05, 0.04, 0.05], (15, 3))])  # many outside
+    pts = np.vstack(
+        [
+            rng.uniform([-0.03, -0.02, 0.0], [0.03, 0.02, 0.03], (25, 3)),
+            rng.uniform([-0.05, -0.04, -0.02], [0.05, 0.04, 0.05], (15, 3)),
+        ]
+    )  # many outside
     X, inside = pull_back(mesh, pos, pts, usable)
     ids = np.flatnonzero(usable)
     for x, Xk, ik in zip(pts, X, inside):
@@ -644,8 +679,10 @@ def test_pull_back_kernel_matches_brute_force_barycentric_search():
         np.testing.assert_allclose(Xk, w[best] @ mesh.node_rest[mesh.tets[ids[best]]], atol=1e-12)
     assert (inside < 0).sum() >= 10 and (inside >= 0).sum() >= 10
 
+
 def test_intact_tets_exclude_every_tetrahedron_with_a_cut_spring():
     from viscut.mesh import tet_edge_ids
+
     mesh = box_mesh((0.06, 0.04, 0.03), 0.01)
     mod = from_mesh(mesh, 40.0)
     te = tet_edge_ids(mesh)
@@ -683,6 +720,7 @@ def test_meshes_load_from_files_and_solve(tmp_path, ext):
     import meshio
 
     from viscut.mesh import load_mesh
+
     box = box_mesh((0.06, 0.04, 0.03), 0.01)
     # an unstructured variant: interior nodes jittered (the lattice regularity is not assumed),
     # orientation of the tetrahedra flipped, plus a stray triangle and an unused point
@@ -722,15 +760,23 @@ def test_mirrored_lattice_is_conforming_and_sags_straight_down():
     out = {}
     for mirrored in (False, True):
         m = box_mesh((0.16, 0.08, 0.04), 0.008, 600.0, "bottom", mirrored=mirrored)
-        f = np.sort(np.concatenate([m.tets[:, [1, 2, 3]], m.tets[:, [0, 3, 2]], m.tets[:, [0, 1, 3]],
-                                    m.tets[:, [0, 2, 1]]]), axis=1)
+        f = np.sort(
+            np.concatenate([m.tets[:, [1, 2, 3]], m.tets[:, [0, 3, 2]], m.tets[:, [0, 1, 3]], m.tets[:, [0, 2, 1]]]),
+            axis=1,
+        )
         uf, cnt = np.unique(f, axis=0, return_counts=True)
         assert cnt.max() == 2  # no face shared by three tets
         # a face seen once lies on one face of the box (a non-conforming split would leave
         # faces seen once inside)
         P = m.node_rest[uf[cnt == 1]]  # (faces, 3 vertices, 3)
-        planes = [np.isclose(P[..., 0], -0.08), np.isclose(P[..., 0], 0.08), np.isclose(P[..., 1], -0.04),
-                  np.isclose(P[..., 1], 0.04), np.isclose(P[..., 2], 0.0), np.isclose(P[..., 2], 0.04)]
+        planes = [
+            np.isclose(P[..., 0], -0.08),
+            np.isclose(P[..., 0], 0.08),
+            np.isclose(P[..., 1], -0.04),
+            np.isclose(P[..., 1], 0.04),
+            np.isclose(P[..., 2], 0.0),
+            np.isclose(P[..., 2], 0.04),
+        ]
         assert np.all(np.any([pl.all(axis=1) for pl in planes], axis=0))
         obj = DeformableObject(m, from_mesh(m, 20.0, 0.0, None, gravity=(0, 0, -9.81)), Blade(0.02, 0.03), 0.05)
         obj.settle(None)
@@ -777,8 +823,13 @@ def test_graph_components_match_scipy_on_random_graphs():
     from viscut.deform.model import _graph_components_ref, graph_components
 
     @settings(max_examples=200, deadline=None)
-    @given(st.integers(1, 60).flatmap(lambda n: st.tuples(
-        st.just(n), st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=80))))
+    @given(
+        st.integers(1, 60).flatmap(
+            lambda n: st.tuples(
+                st.just(n), st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=80)
+            )
+        )
+    )
     def check(case):
         n, edges = case
         pairs = np.array(edges, dtype=np.int64).reshape(-1, 2)
@@ -815,8 +866,10 @@ def test_fused_solve_follows_the_python_reference_through_a_cut(monkeypatch):
     mesh = box_mesh((0.08, 0.04, 0.03), 0.006)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(3))
     frac = 0.05 * (1.0 + np.random.default_rng(4).uniform(-0.2, 0.2, mod.n_springs))
-    objs = [DeformableObject(mesh, mod, Blade(0.03, 0.05), frac, solver=EquilibriumSolver(tol=1e-8, fused=f))
-            for f in (True, False)]
+    objs = [
+        DeformableObject(mesh, mod, Blade(0.03, 0.05), frac, solver=EquilibriumSolver(tol=1e-8, fused=f))
+        for f in (True, False)
+    ]
     for o in objs:
         o.settle(None)
     n_ref = len(calls)

@@ -31,8 +31,9 @@ def one_step_plant(n_rest=16, n_plunge=16, n_cut=400, noise_px=0.0, seed=0):
     fixed[knife] = True
     model = replace(from_mesh(mesh, 1.0), node_fixed=fixed)
     feats = top[(np.abs(np.abs(rest[top, 1]) - 0.01) < 1e-9) & (np.abs(rest[top, 0]) <= 0.05)]
-    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.0, -0.38, 0.35), (0, 0, 0.03), (0, 0, 1)),
-                 640, 480)
+    cam = Camera(
+        intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.0, -0.38, 0.35), (0, 0, 0.03), (0, 0, 1)), 640, 480
+    )
     M = cam.M()
     pos = rest.copy()
     samples = []
@@ -81,8 +82,10 @@ def test_identification_rls_and_scaled_gradient():
     h_gr, _, _ = run_estimator(EstimatorConfig("gradient", scale=scale, gamma=1.0, max_degree=14), M, samples)
     k_rls = first_within(h_rls)
     k_gr = first_within(h_gr)
-    print(f"within 1 % for good from sample {k_rls} (RLS) and {k_gr} (scaled gradient); the knife starts at "
-          f"{n_rest} (the model's own sag transient at rest already excites it)")
+    print(
+        f"within 1 % for good from sample {k_rls} (RLS) and {k_gr} (scaled gradient); the knife starts at "
+        f"{n_rest} (the model's own sag transient at rest already excites it)"
+    )
     assert k_rls is not None and k_rls - n_rest <= 30
     assert k_gr is not None and k_gr - n_rest <= 300
 
@@ -100,8 +103,7 @@ def test_printed_scalar_gain_does_not_learn_alpha_k():
         e0, W = regressor(M, p, P_prev, S, g)
         expect = est.theta - 6e-9 * 0.1 * (W.T @ (e0 + W @ est.theta))
         est.update(e0, W)
-        np.testing.assert_allclose(est.theta, np.clip(expect, 0.0, [est.theta1_max, np.inf]), rtol=1e-12,
-                                   atol=1e-300)
+        np.testing.assert_allclose(est.theta, np.clip(expect, 0.0, [est.theta1_max, np.inf]), rtol=1e-12, atol=1e-300)
     assert abs(est.theta[0]) < 0.1 * THETA[0]
     h, _, _ = run_estimator(EstimatorConfig("gradient", scale=(0.02, 2e-6), gamma=1.0, max_degree=14), M, samples)
     assert abs(h[-1, 0] / THETA[0] - 1) < 0.01
@@ -179,8 +181,9 @@ def test_equilibrium_ratio_within_5_percent_under_noise():
     true = w.feat_embed.positions(w.mesh, plant.node_pos)
     th = nominal_theta(w.controller_setup)
     r_nom = th[1] / th[0]
-    pred = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain, w.feat_embed,
-                                w.traj_embed, gravity=w.gravity_obj)
+    pred = DeformationPredictor(
+        w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain, w.feat_embed, w.traj_embed, gravity=w.gravity_obj
+    )
     U = pred.unit_displacement(r_nom)
     d = true - w.feat_rest
     r_true = float(np.sum(U * d) / np.sum(U * U))  # the best homogeneous ratio for this plant
@@ -206,8 +209,9 @@ def test_predictor_beats_zero_parameter_prediction():
     # (with +-20 % fracture variation too the ratio measured 0.25: the plant then breaks
     # springs the model does not)
     # the controller believes the plant's material (its mean): this test is about the predictor
-    s = apply_overrides(default_scenario(), {"object": {"fracture_variation": 0.0},
-                                             "calibration": {"stiffness": 0.0, "density": 0.0}})
+    s = apply_overrides(
+        default_scenario(), {"object": {"fracture_variation": 0.0}, "calibration": {"stiffness": 0.0, "density": 0.0}}
+    )
     w = build_world(s)
     plant = make_plant_object(w, np.random.default_rng(1))
     plant.settle(None)
@@ -215,8 +219,17 @@ def test_predictor_beats_zero_parameter_prediction():
     pp = PosePlan(c._rest_pred, w.phases, w.T0_obj_knife, s.path.depth)
     res = {}
     for iters in (0, 1):
-        pr = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, s.object.fracture_strain, w.feat_embed,
-                                  w.traj_embed, ratio=c.ratio_nominal, iterations=iters, gravity=w.gravity_obj)
+        pr = DeformationPredictor(
+            w.mesh,
+            s.object.stiffness,
+            w.blade,
+            s.object.fracture_strain,
+            w.feat_embed,
+            w.traj_embed,
+            ratio=c.ratio_nominal,
+            iterations=iters,
+            gravity=w.gravity_obj,
+        )
         res[iters] = pr
     p0 = project(w.M_obj, w.feat_embed.positions(w.mesh, plant.node_pos))[0]
     for pr in res.values():
@@ -234,8 +247,10 @@ def test_predictor_beats_zero_parameter_prediction():
     last = slice(-30, None)  # the last second, after convergence
     rms = {k: float(np.sqrt(np.mean(np.square(v[last])))) for k, v in errs.items()}
     frac = rms[0] / rms["zero"]
-    print(f"feature error rms: predictor {rms[0] * 1e3:.3f} mm, one step/sample {rms[1] * 1e3:.3f} mm, "
-          f"zero-parameter {rms['zero'] * 1e3:.3f} mm; ratio {frac:.2f} (one-step {rms[1] / rms['zero']:.2f})")
+    print(
+        f"feature error rms: predictor {rms[0] * 1e3:.3f} mm, one step/sample {rms[1] * 1e3:.3f} mm, "
+        f"zero-parameter {rms['zero'] * 1e3:.3f} mm; ratio {frac:.2f} (one-step {rms[1] / rms['zero']:.2f})"
+    )
     assert rms["zero"] > 1e-4  # the knife moved the markers
     assert frac <= 0.2
 
@@ -295,8 +310,9 @@ def test_knife_pose_orthonormal_depth_and_projection():
         np.testing.assert_allclose(T[:3, 0], s_ref / np.linalg.norm(s_ref), atol=1e-12)
         np.testing.assert_allclose(T[:3, 1], np.cross(an, T[:3, 0]), atol=1e-12)
     # the closed form: a level surface and a path along x give the identity rotation
-    np.testing.assert_allclose(knife_pose([0.1, 0.2, 0.3], [2.0, 0, 0], [0, 0, 5.0], 0.004),
-                               make_T(np.eye(3), [0.1, 0.2, 0.296]), atol=1e-15)
+    np.testing.assert_allclose(
+        knife_pose([0.1, 0.2, 0.3], [2.0, 0, 0], [0, 0, 5.0], 0.004), make_T(np.eye(3), [0.1, 0.2, 0.296]), atol=1e-15
+    )
     # many at once, with a depth per point, equals one at a time
     P, Tg, N = rng.normal(size=(6, 3)), rng.normal(size=(6, 3)), rng.normal(size=(6, 3)) * 0.2 + [0, 0, 1]
     d = rng.uniform(0, 0.01, 6)
@@ -306,8 +322,9 @@ def test_knife_pose_orthonormal_depth_and_projection():
     with pytest.raises(ValueError, match="parallel"):
         knife_pose([0, 0, 0], [0, 0, 2.0], [0, 0, 1.0], 0.0)
     # eq. (13)-(15): the planner's projected markers equal the camera's projection
-    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
-                 640, 480)
+    cam = Camera(
+        intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)), 640, 480
+    )
     T_wo = np.eye(4)
     T_wo[:3, 3] = (0.45, 0.0, 0.0)
     Xk = np.array([[0.02, 0, 0.09], [-0.1, 0, 0.09], [-0.04, -0.05, 0.14]])
@@ -320,8 +337,9 @@ def test_knife_pose_orthonormal_depth_and_projection():
 
 def _straight_rig():
     """A camera, object pose, knife markers and a straight predicted path for planner tests."""
-    cam = Camera(intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)),
-                 640, 480)
+    cam = Camera(
+        intrinsic_matrix(600, 600, 319.5, 239.5), look_at((0.45, -0.42, 0.36), (0.45, 0, 0.06), (0, 0, 1)), 640, 480
+    )
     T_wo = np.eye(4)
     T_wo[:3, 3] = (0.45, 0.0, 0.0)
     Xk = np.array([[0.02, 0, 0.09], [-0.1, 0, 0.09], [-0.04, -0.05, 0.14]])
@@ -472,8 +490,20 @@ def test_predictor_budget_caps_each_update_and_catches_up():
 
     s = default_scenario()
     w = build_world(s)
-    preds = {b: DeformationPredictor(w.mesh, s.object.stiffness, w.blade, 10.0, w.feat_embed, w.traj_embed,
-                                     ratio=1e-5, gravity=w.gravity_obj, budget=b) for b in (0, 2)}
+    preds = {
+        b: DeformationPredictor(
+            w.mesh,
+            s.object.stiffness,
+            w.blade,
+            10.0,
+            w.feat_embed,
+            w.traj_embed,
+            ratio=1e-5,
+            gravity=w.gravity_obj,
+            budget=b,
+        )
+        for b in (0, 2)
+    }
     its = {b: [] for b in preds}
     for b, pr in preds.items():
         orig = pr.obj.solver.solve
@@ -496,8 +526,17 @@ def test_predictor_budget_caps_each_update_and_catches_up():
     assert sink > 1e-3  # the knife pressed the surface down
     np.testing.assert_allclose(preds[2].obj.node_pos, preds[0].obj.node_pos, atol=1e-3 * sink)
     # with cuts: the first solve of each update is capped, the re-solves after a cut are not
-    pr = DeformationPredictor(w.mesh, s.object.stiffness, w.blade, 0.05, w.feat_embed, w.traj_embed,
-                              ratio=1e-5, gravity=w.gravity_obj, budget=2)
+    pr = DeformationPredictor(
+        w.mesh,
+        s.object.stiffness,
+        w.blade,
+        0.05,
+        w.feat_embed,
+        w.traj_embed,
+        ratio=1e-5,
+        gravity=w.gravity_obj,
+        budget=2,
+    )
     pr.obj.settle(None)
     calls = []
     orig = pr.obj.solver.solve
@@ -578,9 +617,10 @@ def test_eq11_rls_equals_the_batch_least_squares():
     (at rest the regression is nearly rank one, and the bounds clip theta, which no batch
     solution does); the start is 20 % off the truth, the prior's centre."""
     M, samples, model, n_rest = one_step_plant(n_cut=60, noise_px=0.05, seed=3)
-    samples = samples[n_rest + 16:]
-    cfg = EstimatorConfig("rls", theta0=tuple(1.2 * THETA), scale=(0.02, 2e-6), forgetting=1.0, rls_p0=1.0,
-                          max_degree=14)
+    samples = samples[n_rest + 16 :]
+    cfg = EstimatorConfig(
+        "rls", theta0=tuple(1.2 * THETA), scale=(0.02, 2e-6), forgetting=1.0, rls_p0=1.0, max_degree=14
+    )
     est = Estimator(cfg)
     g = np.array([0.0, 0.0, -9.81])
     A, b = [], []
@@ -672,8 +712,19 @@ def test_phases_in_closed_form():
     ph = Phases(1.0, 0.5, 2.0, 0.25, start=3.0)
     assert (ph.t_approach, ph.t_plunge, ph.t_cut, ph.t_end) == (4.0, 4.5, 6.5, 6.75)
     names = [ph.phase(t) for t in (2.999, 3.0, 3.999, 4.0, 4.499, 4.5, 6.499, 6.5, 6.749, 6.75, 9.0)]
-    assert names == ["calibrate", "approach", "approach", "plunge", "plunge", "cut", "cut", "withdraw", "withdraw",
-                     "done", "done"]
+    assert names == [
+        "calibrate",
+        "approach",
+        "approach",
+        "plunge",
+        "plunge",
+        "cut",
+        "cut",
+        "withdraw",
+        "withdraw",
+        "done",
+        "done",
+    ]
     sh = ph.shifted(5.0)
     assert (sh.start, sh.approach, sh.plunge, sh.cut, sh.withdraw, sh.clearance) == (5.0, 1.0, 0.5, 2.0, 0.25, 0.02)
     assert sh.t_end == 8.75 and sh.phase(4.9) == "calibrate"

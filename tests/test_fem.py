@@ -7,8 +7,15 @@ import numpy as np
 import pytest
 
 from viscut.deform import Blade, blade_vector
-from viscut.plant.fem import (FemObject, LinearElasticPreconditioner, energy_grad_ref, fem_contact, fem_from_mesh,
-                               lame, linear_stiffness)
+from viscut.plant.fem import (
+    FemObject,
+    LinearElasticPreconditioner,
+    energy_grad_ref,
+    fem_contact,
+    fem_from_mesh,
+    lame,
+    linear_stiffness,
+)
 from viscut.deform.solve import EquilibriumSolver
 from viscut.geometry import make_T, rot_rpy
 from viscut.mesh import box_mesh
@@ -246,5 +253,11 @@ def test_horizontal_slice_separates_the_top_and_every_solve_converges():
     # for elements at its far end, on which it may hang: there is no self-contact)
     z = mesh.node_rest[obj.model.tets][:, :, 2]
     spanning = (z.min(axis=1) < 0.0251) & (z.max(axis=1) > 0.0251)
-    assert spanning.sum() <= 0.1 * ((mesh.node_rest[mesh.tets][:, :, 2].min(axis=1) < 0.0251)
-                                    & (mesh.node_rest[mesh.tets][:, :, 2].max(axis=1) > 0.0251)).sum()
+    assert (
+        spanning.sum()
+        <= 0.1
+        * (
+            (mesh.node_rest[mesh.tets][:, :, 2].min(axis=1) < 0.0251)
+            & (mesh.node_rest[mesh.tets][:, :, 2].max(axis=1) > 0.0251)
+        ).sum()
+    )

@@ -15,15 +15,41 @@ from viscut.controller.side import ControllerSide
 
 pytestmark = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="needs the fork start method")
 
-SHORT = parse_set([
-    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
-    "path.approach=0.4", "path.plunge=0.5", "path.duration=1.0", "path.withdraw=0.2",
-    "object.markers.count=4",
-])
+SHORT = parse_set(
+    [
+        "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
+        "path.approach=0.4",
+        "path.plunge=0.5",
+        "path.duration=1.0",
+        "path.withdraw=0.2",
+        "object.markers.count=4",
+    ]
+)
 
-RECORDS = ("t", "phase", "y", "y_d", "tau_sat", "t_obj", "force", "cut_t", "cut_depth", "cut_dev", "cut_s",
-           "cut_material", "solve_iters", "t_vis", "theta", "excitation", "feat_err", "feat_true_disp",
-           "feat_pred_disp", "feat_vis", "knife_vis", "ratio")
+RECORDS = (
+    "t",
+    "phase",
+    "y",
+    "y_d",
+    "tau_sat",
+    "t_obj",
+    "force",
+    "cut_t",
+    "cut_depth",
+    "cut_dev",
+    "cut_s",
+    "cut_material",
+    "solve_iters",
+    "t_vis",
+    "theta",
+    "excitation",
+    "feat_err",
+    "feat_true_disp",
+    "feat_pred_disp",
+    "feat_vis",
+    "knife_vis",
+    "ratio",
+)
 
 
 def _eq(x, y) -> bool:
@@ -53,8 +79,10 @@ def _compare(s, **kw):
 def test_worker_frames_give_the_inline_records_with_calibration_motion_noise_and_latency():
     # the online calibration (a new camera and knife mount handed over mid-run), image noise,
     # dropouts and a 0.1 s latency (three to four frames in flight)
-    s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 3.0},
-                                             "noise": {"dropout": 0.05}, "rates": {"vision_latency": 0.1}})
+    s = apply_overrides(
+        default_scenario(),
+        {**SHORT, "calibration": {"excitation": 3.0}, "noise": {"dropout": 0.05}, "rates": {"vision_latency": 0.1}},
+    )
     a, b = _compare(s)
     assert a.status == "completed" and a.springs_cut > 0
     assert a.calibration["camera_reprojection_px"] is not None  # the calibration motion ran
@@ -62,13 +90,19 @@ def test_worker_frames_give_the_inline_records_with_calibration_motion_noise_and
 
 
 def test_worker_frames_without_latency_and_with_the_video_overlay():
-    s = apply_overrides(default_scenario(), {**SHORT, "calibration": {"excitation": 0.0},
-                                             "rates": {"vision_latency": 0.0}})
+    s = apply_overrides(
+        default_scenario(), {**SHORT, "calibration": {"excitation": 0.0}, "rates": {"vision_latency": 0.0}}
+    )
     seen, recs = {}, {}
     for m in ("inline", "worker"):
         frames = []
-        rec = loop.simulate(s, keep_frames=7, frame_path=m, duration=1.2,
-                            frame_sink=lambda t, img, yd, kuv, fuv, path: frames.append((t, img.copy(), yd, path)))
+        rec = loop.simulate(
+            s,
+            keep_frames=7,
+            frame_path=m,
+            duration=1.2,
+            frame_sink=lambda t, img, yd, kuv, fuv, path: frames.append((t, img.copy(), yd, path)),
+        )
         assert rec.status == "completed"
         seen[m], recs[m] = frames, rec
     # with no latency every delivery waits for the whole of its frame's work in the worker
@@ -92,6 +126,7 @@ def _failing(kind):
             if kind == "raise":
                 raise ValueError("feature marker 2 lost its colour")
         return orig(self, t, *a, **k)
+
     return on_frame
 
 

@@ -101,8 +101,9 @@ def test_eq20_against_finite_difference():
     np.testing.assert_allclose(ana, fd, rtol=1e-7, atol=1e-6)
     y, z = cam.project(M, X)
     D = cam.interaction_matrix(M, y)
-    jac = np.stack([(cam.project(M, X + h * e)[0] - cam.project(M, X - h * e)[0]) / (2 * h) for e in np.eye(3)],
-                   axis=-1)  # (N, 2, 3) dy/dX
+    jac = np.stack(
+        [(cam.project(M, X + h * e)[0] - cam.project(M, X - h * e)[0]) / (2 * h) for e in np.eye(3)], axis=-1
+    )  # (N, 2, 3) dy/dX
     np.testing.assert_allclose(D, z[:, None, None] * jac, rtol=0, atol=1e-6 * np.abs(D).max())
 
 
@@ -146,9 +147,7 @@ def test_camera_object_world_frame_and_in_image():
     T_w_o = make_T(rot_rpy(0, 0, 0.3), [0.5, 0.0, 0.0])
     # M_o (eq. 2) applied to object points equals M (eq. 16) applied to their world positions
     P_o = np.array([[0.01, 0.02, 0.03], [-0.02, 0.0, 0.01]])
-    np.testing.assert_allclose(
-        cam.project(c.M(T_w_o), P_o)[0], c.project(transform_points(T_w_o, P_o))[0], atol=1e-10
-    )
+    np.testing.assert_allclose(cam.project(c.M(T_w_o), P_o)[0], c.project(transform_points(T_w_o, P_o))[0], atol=1e-10)
     assert list(c.in_image(np.array([[0, 0], [639.4, 479.4], [-1, 5], [100, 480]]))) == [True, True, False, False]
 
 
@@ -174,8 +173,9 @@ def test_points_behind_message_names_five_and_counts_the_rest():
     with pytest.raises(cam.PointsBehindCamera) as info:
         cam.project(M, X)
     msg = str(info.value)
-    assert msg == ("8 point(s) behind the camera: 0 (z=-1 m), 1 (z=-2 m), 2 (z=-3 m), 3 (z=-4 m), 4 (z=-5 m) "
-                   "and 3 more")
+    assert msg == (
+        "8 point(s) behind the camera: 0 (z=-1 m), 1 (z=-2 m), 2 (z=-3 m), 3 (z=-4 m), 4 (z=-5 m) and 3 more"
+    )
     np.testing.assert_array_equal(info.value.depths, -np.arange(1.0, 9.0))
     with pytest.raises(cam.PointsBehindCamera) as info:
         cam.project(M, X[:5])

@@ -44,8 +44,9 @@ class FakeRTDE:
 
 
 class FakeRTDETorque(FakeRTDE):
-    def directTorque(self, torque: list[float], viscous_scale: list[float] | None = None,
-                     coulomb_scale: list[float] | None = None) -> bool:
+    def directTorque(
+        self, torque: list[float], viscous_scale: list[float] | None = None, coulomb_scale: list[float] | None = None
+    ) -> bool:
         self.calls.append(("directTorque", list(torque)))
         return True
 
@@ -80,11 +81,14 @@ def test_ur_robot_torque_mode_uses_direct_torque_and_refuses_without_it():
         URRobot(FakeRTDE(), ur, "torque")
 
 
-@pytest.mark.parametrize("u, why", [
-    (np.array([0.0, 0.0, 3.5, 0.0, 0.0, 0.0]), "joint 3: 3.5 rad/s beyond its limit 3"),
-    (np.array([np.nan, 0, 0, 0, 0, 0]), "non-finite"),
-    (np.zeros(5), "5 values for 6 joints"),
-])
+@pytest.mark.parametrize(
+    "u, why",
+    [
+        (np.array([0.0, 0.0, 3.5, 0.0, 0.0, 0.0]), "joint 3: 3.5 rad/s beyond its limit 3"),
+        (np.array([np.nan, 0, 0, 0, 0, 0]), "non-finite"),
+        (np.zeros(5), "5 values for 6 joints"),
+    ],
+)
 def test_ur_robot_refuses_a_command_beyond_the_limits_and_stops(u, why):
     ur = FakeRTDE()
     r = URRobot(ur, ur, "velocity", qd_limit=np.full(6, 3.0))
@@ -101,8 +105,15 @@ def test_ur_robot_checks_the_workspace_one_period_ahead():
     plain), a command that would carry it out of the box within one period is refused; one
     that stays inside is sent."""
     ur = FakeRTDE(q=[0.0] * 6)
-    r = URRobot(ur, ur, "velocity", period=0.01, qd_limit=np.full(6, 3.0),
-                workspace=(np.full(3, -0.05), np.full(3, 0.05)), tool_position=lambda q: q[:3])
+    r = URRobot(
+        ur,
+        ur,
+        "velocity",
+        period=0.01,
+        qd_limit=np.full(6, 3.0),
+        workspace=(np.full(3, -0.05), np.full(3, 0.05)),
+        tool_position=lambda q: q[:3],
+    )
     r.command(np.array([2.0, 0, 0, 0, 0, 0]), q=np.zeros(6))  # to 0.02 m
     assert ur.calls[-1][0] == "speedJ"
     with pytest.raises(CommandRefused, match="workspace"):

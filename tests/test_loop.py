@@ -12,7 +12,10 @@ import pytest
 
 SHORT = [
     "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
-    "path.approach=0.4", "path.plunge=0.5", "path.duration=1.5", "path.withdraw=0.3",
+    "path.approach=0.4",
+    "path.plunge=0.5",
+    "path.duration=1.5",
+    "path.withdraw=0.3",
     "object.markers.count=4",
 ]
 
@@ -83,8 +86,15 @@ def test_compensation_matters(tmp_path):
     exact = ["calibration.mode='given'"]
     r = run_cli("run", "--out", str(tmp_path / "e"), "--no-video", "--preset", "exact", *sets(exact))
     assert r.returncode == 0, r.stderr
-    r = run_cli("run", "--out", str(tmp_path / "c"), "--no-video", "--preset", "exact",
-                *sets(exact + ["planner.compensate_deformation=false"]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "c"),
+        "--no-video",
+        "--preset",
+        "exact",
+        *sets(exact + ["planner.compensate_deformation=false"]),
+    )
     assert r.returncode == 0, r.stderr
     on, off = load(tmp_path / "e"), load(tmp_path / "c")
     print("depth rms on/off", on["cut"]["depth_error_mm"]["rms"], off["cut"]["depth_error_mm"]["rms"])
@@ -97,8 +107,13 @@ def test_noise_and_dropouts(tmp_path):
     """0.5 px marker noise and 5 % dropouts. Achieved over seeds 3-6: image 0.12-0.16 px, depth
     0.21-0.58 mm, path 0.25-0.85 mm RMS (seed 3: 0.16 / 0.34 / 0.44); the bounds are 2-3.5x
     seed 3's and above the worst seed's."""
-    r = run_cli("run", "--out", str(tmp_path / "n"), "--no-video",
-                *sets(["noise.pixel_sigma=0.5", "noise.dropout=0.05", "seed=3"]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "n"),
+        "--no-video",
+        *sets(["noise.pixel_sigma=0.5", "noise.dropout=0.05", "seed=3"]),
+    )
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "n")
     assert m["status"] == "completed"
@@ -151,8 +166,14 @@ def test_ablate_writes_six_rows(tmp_path):
     assert r.returncode == 0, r.stderr
     j = json.loads((tmp_path / "abl" / "ablation.json").read_text())
     rows = {row["variant"]: row for row in j["rows"]}
-    assert list(rows) == ["full", "no_compensation", "known_parameters", "second_estimator", "calibration_given",
-                          "exact_calibration"]
+    assert list(rows) == [
+        "full",
+        "no_compensation",
+        "known_parameters",
+        "second_estimator",
+        "calibration_given",
+        "exact_calibration",
+    ]
     assert [row["calibration_mode"] for row in j["rows"]] == ["online"] * 4 + ["given"] * 2
     for name, row in rows.items():
         m = load(tmp_path / "abl" / name)
@@ -174,8 +195,15 @@ def test_rerun_recording(tmp_path):
     """Only where the optional extra is installed (``pip install 'viscut[rerun]'``)."""
     pytest.importorskip("rerun")
     rrd = tmp_path / "run.rrd"
-    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--rerun", str(rrd),
-                *sets(["path.duration=0.5", "path.withdraw=0.0"]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "r"),
+        "--no-video",
+        "--rerun",
+        str(rrd),
+        *sets(["path.duration=0.5", "path.withdraw=0.0"]),
+    )
     assert r.returncode == 0, r.stderr
     assert rrd.stat().st_size > 10_000
 
@@ -210,10 +238,28 @@ def test_a_high_camera_cuts_to_the_depth(tmp_path):
     cut: depth error 0.14 mm RMS (max 0.34). With the detector's refinement weighing the
     object's yellow beside a knife marker as marker (centroids up to 0.9 px off), the same run
     cut 1.30 mm RMS off (max 2.91): the closed loop tracks whatever the centroids say."""
-    r = run_cli("run", "--no-video", "--preset", "exact", "--out", str(tmp_path / "h"),
-                "--set", "camera.position=[0.6523,-0.1770,0.6824]", "--set", "camera.look_at=[0.4402,-0.0381,0.04]",
-                "--set", "path.points=[[-0.03, 0.0], [0.0, 0.003], [0.03, 0.0]]", "--set", "path.approach=0.4",
-                "--set", "path.plunge=0.5", "--set", "path.duration=2.5", "--set", "path.withdraw=0.3")
+    r = run_cli(
+        "run",
+        "--no-video",
+        "--preset",
+        "exact",
+        "--out",
+        str(tmp_path / "h"),
+        "--set",
+        "camera.position=[0.6523,-0.1770,0.6824]",
+        "--set",
+        "camera.look_at=[0.4402,-0.0381,0.04]",
+        "--set",
+        "path.points=[[-0.03, 0.0], [0.0, 0.003], [0.03, 0.0]]",
+        "--set",
+        "path.approach=0.4",
+        "--set",
+        "path.plunge=0.5",
+        "--set",
+        "path.duration=2.5",
+        "--set",
+        "path.withdraw=0.3",
+    )
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "h")
     # achieved 0.17 / 0.42 mm depth RMS / max and 0.26 mm path RMS

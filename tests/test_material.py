@@ -22,8 +22,7 @@ from test_loop import SHORT, load, run_cli, sets
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
 T_CW = np.linalg.inv(look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06]))
 T_WO = make_T(np.eye(3), [0.45, 0.0, 0.0])
-REST = np.column_stack([np.linspace(-0.05, 0.05, 7), np.where(np.arange(7) % 2 == 0, 0.012, -0.012),
-                        np.full(7, 0.04)])
+REST = np.column_stack([np.linspace(-0.05, 0.05, 7), np.where(np.arange(7) % 2 == 0, 0.012, -0.012), np.full(7, 0.04)])
 SAG = np.tile([0.0, 0.0, -0.001], (7, 1))  # the model's sag of the markers: 1 mm down
 TABLE_SD = (np.inf, np.inf, 0.001, 0.005, 0.005, np.inf)
 
@@ -84,8 +83,9 @@ def test_touch_pins_the_height_and_the_slope_along_the_path():
     T_bel = T_WO @ make_T(rot_rpy(0.0, 0.026, 0.0))
     uv = _observe(T_true, 2.0 * SAG, rng, 0.05)
     ends = np.array([[-0.065, 0.0, 0.04], [0.065, 0.0, 0.04]])
-    touches = [(p + SAG[0], SAG[0], float((T_true[:3, :3] @ (p + 2.0 * SAG[0]) + T_true[:3, 3])[2]), 5e-5)
-               for p in ends]
+    touches = [
+        (p + SAG[0], SAG[0], float((T_true[:3, :3] @ (p + 2.0 * SAG[0]) + T_true[:3, 3])[2]), 5e-5) for p in ends
+    ]
     sd = (np.inf, np.inf, 0.001, 0.005, 0.005, np.inf)
     with_touch = refine_pose_with_prior(K, T_CW, REST + SAG, uv, T_bel, sd, T_CW @ T_bel, shape=SAG, touch=touches)
     plain = refine_pose_with_prior(K, T_CW, REST + SAG, uv, T_bel, sd, T_CW @ T_bel, shape=SAG)
@@ -94,8 +94,10 @@ def test_touch_pins_the_height_and_the_slope_along_the_path():
         R = (np.linalg.inv(T_CW) @ est.T_cam_obj)[:3, :3]
         return float(np.degrees(np.arcsin(-R[2, 0])))
 
-    print(f"with touches: amount {with_touch.shape:.3f}, pitch {pitch(with_touch):.3f} deg; "
-          f"without: {plain.shape:.3f}, {pitch(plain):.3f} deg")
+    print(
+        f"with touches: amount {with_touch.shape:.3f}, pitch {pitch(with_touch):.3f} deg; "
+        f"without: {plain.shape:.3f}, {pitch(plain):.3f} deg"
+    )
     assert with_touch.shape == pytest.approx(1.0, abs=0.05)
     assert abs(pitch(with_touch)) < 0.1
     assert abs(pitch(plain)) > 0.8
@@ -137,8 +139,13 @@ def misjudged(tmp_path_factory):
     d = tmp_path_factory.mktemp("material")
     out = {}
     for mode in ("known", "rls"):
-        r = run_cli("run", "--out", str(d / mode), "--no-video",
-                    *sets(["calibration.stiffness=1.0", "calibration.density=0.0", f"estimator.mode='{mode}'"]))
+        r = run_cli(
+            "run",
+            "--out",
+            str(d / mode),
+            "--no-video",
+            *sets(["calibration.stiffness=1.0", "calibration.density=0.0", f"estimator.mode='{mode}'"]),
+        )
         assert r.returncode == 0, r.stderr
         out[mode] = _material(d / mode)
     return out
@@ -146,8 +153,18 @@ def misjudged(tmp_path_factory):
 
 def test_misjudged_material_believed_fails_a_bound_the_estimated_meets(misjudged):
     (mk, known), (me, est) = misjudged["known"], misjudged["rls"]
-    print({k: (m["cut"]["depth_error_mm"]["rms"], m["cut"]["path_deviation_mm"]["rms"], a.get("ratio_error_pct"),
-               a.get("surface_height_error_mm"), a["note"]) for k, (m, a) in misjudged.items()})
+    print(
+        {
+            k: (
+                m["cut"]["depth_error_mm"]["rms"],
+                m["cut"]["path_deviation_mm"]["rms"],
+                a.get("ratio_error_pct"),
+                a.get("surface_height_error_mm"),
+                a["note"],
+            )
+            for k, (m, a) in misjudged.items()
+        }
+    )
     assert mk["status"] == me["status"] == "completed"
     assert known["ratio"] == known["ratio_believed"] and known["note"].startswith("believed material")
     assert known["ratio_error_pct"] == pytest.approx(-50.0, abs=3.0)  # 2x stiffer: half the sag
@@ -169,13 +186,14 @@ def test_misjudged_material_believed_fails_a_bound_the_estimated_meets(misjudged
 def test_stiff_object_keeps_the_believed_material_and_says_so(tmp_path):
     """A sponge 1000x stiffer sags 1 um: nothing to measure, no touch; the believed ratio is
     kept and metrics.json says why."""
-    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--duration", "6.0",
-                *sets(["object.stiffness=20000.0"]))
+    r = run_cli(
+        "run", "--out", str(tmp_path / "r"), "--no-video", "--duration", "6.0", *sets(["object.stiffness=20000.0"])
+    )
     assert r.returncode == 0, r.stderr
     m, a = _material(tmp_path / "r")
     assert a["ratio"] == a["ratio_believed"]
     assert a["touch"]["status"].startswith("skipped: the believed material sags 0.00"), a["touch"]
-    assert a["note"] == "believed material: no touch (" + a["touch"]["status"][len("skipped: "):] + ")"
+    assert a["note"] == "believed material: no touch (" + a["touch"]["status"][len("skipped: ") :] + ")"
 
 
 def test_fit_touch_finds_the_contact_and_its_uncertainty():
@@ -245,8 +263,15 @@ def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
     0.34 / 0.20 mm depth / path RMS (0.36 / 0.22 mm at seed 1); bounds 0.75 / 0.6 mm."""
     extra = [f"calibration.stiffness={prior}", "calibration.density=0.0"]
     args = ["--scenario", "examples/scenarios/fem_sponge.toml"] if plant == "fem" else []
-    r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", *args, *sets(extra),
-                cwd=str(__import__("pathlib").Path(__file__).parents[1]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "r"),
+        "--no-video",
+        *args,
+        *sets(extra),
+        cwd=str(__import__("pathlib").Path(__file__).parents[1]),
+    )
     assert r.returncode == 0, r.stderr
     m, a = _material(tmp_path / "r")
     print(plant, prior, a["ratio_error_pct"], a["surface_height_error_mm"], a["touch"]["status"], a["note"])

@@ -9,15 +9,20 @@ import json
 import multiprocessing as mp
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from viscut.sim.realtime import _Seqlock
 
-SHORT = ["path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]", "path.approach=0.4", "path.plunge=0.5",
-         "path.duration=1.5", "path.withdraw=0.3", "object.markers.count=4"]
+SHORT = [
+    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
+    "path.approach=0.4",
+    "path.plunge=0.5",
+    "path.duration=1.5",
+    "path.withdraw=0.3",
+    "object.markers.count=4",
+]
 
 
 def cli(*args):
@@ -74,15 +79,20 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     assert "jitter p50 / p99 / max" in r.stdout
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--robot", "sim", "--camera", "0"], "--camera: '0': the simulated arm is seen only by the simulated camera"),
-    (["--robot", "ur_rtde:10.0.0.9", "--camera", "sim"], "--camera: a real arm needs a real camera"),
-    (["--robot", "abb:1"], "--robot: 'abb:1' is not 'sim' or 'ur_rtde:HOST'"),
-    (["--robot", "ur_rtde:10.0.0.9", "--camera", "0", "--set", 'calibration.mode="given"'],
-     "--calibration: refusing to move a real arm without a calibration"),
-    (["--robot", "ur_rtde:10.0.0.9", "--camera", "nope.mp4"], "--camera: nope.mp4:"),
-    (["--duration", "-1"], "--duration:"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--robot", "sim", "--camera", "0"], "--camera: '0': the simulated arm is seen only by the simulated camera"),
+        (["--robot", "ur_rtde:10.0.0.9", "--camera", "sim"], "--camera: a real arm needs a real camera"),
+        (["--robot", "abb:1"], "--robot: 'abb:1' is not 'sim' or 'ur_rtde:HOST'"),
+        (
+            ["--robot", "ur_rtde:10.0.0.9", "--camera", "0", "--set", 'calibration.mode="given"'],
+            "--calibration: refusing to move a real arm without a calibration",
+        ),
+        (["--robot", "ur_rtde:10.0.0.9", "--camera", "nope.mp4"], "--camera: nope.mp4:"),
+        (["--duration", "-1"], "--duration:"),
+    ],
+)
 def test_cut_refuses_bad_input_before_anything_moves(args, message, tmp_path):
     r = cli("cut", "--out", str(tmp_path / "o"), *args)
     assert r.returncode == 2, r.stderr

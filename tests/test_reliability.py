@@ -17,48 +17,51 @@ from viscut.cli import main
 from test_loop import SHORT, load, run_cli, sets
 
 
-@pytest.mark.parametrize("setting, field", [
-    ("object.spacing=0.5", "object.spacing"),
-    ("object.spacing=0.001", "object.spacing"),
-    ("path.points=[[0,0],[0,0]]", "path.points[1]"),
-    ("camera.look_at=[0,0,5]", "camera:"),
-    ("camera.position=[0.45,0,0.02]", "camera.up"),
-    ('robot.model="/nonexistent.urdf"', "robot.model"),
-    ('object.mesh_file="/etc/passwd"', "object.mesh_file: /etc/passwd"),
-    ("path.duration=0.6", "path.duration"),
-    ("camera.position=[0.45,-0.20,0.20]", "camera: the knife markers leave"),
-    # a focal length below a pixel (found by the property test below: 3.5e-279 px underflowed
-    # in the controller's setup, exit 1 with nothing recorded)
-    ("camera.fx=3.47855381533261e-279", "camera.fx"),
-    ("camera.fy=0.5", "camera.fy"),
-    ("object.density=5e-324", "object.density"),  # its node masses underflowed to 0: exit 1 before
-    # found by fuzzing: a NaN or an infinity in a vector passed validation and the resolved
-    # scenario could not be written (a traceback); a phase of 1e12 s exhausted the memory of
-    # the motion's preflight check
-    ("camera.position=[0.45,-0.42,inf]", "camera.position[2]: input should be a finite number"),
-    ("calibration.principal_point=[3.0,nan]", "calibration.principal_point[1]"),
-    ("object.stiffness=inf", "object.stiffness: input should be a finite number"),
-    ("path.plunge=1e12", "path.plunge: must be <= 3600"),
-    ("path.approach=1e300", "path.approach"),
-    # the markers' search tree returned its "no neighbour" index for a marker at 1e300 m
-    # (an IndexError); a 5e-324 N/m stiffness printed overflow warnings before the error line
-    ("object.markers.offset=1e300", "object.markers.offset: 1e+300 m is more than 1 m: lengths are in metres"),
-    ("object.stiffness=5e-324", "object.stiffness"),
-    # exit 1 at the controller's setup or the first frame before (fuzzing)
-    ("estimator.gamma=5.0", "estimator.gamma: must be < 2"),
-    ("knife.height=1e300", "knife.height: must be <= 1"),
-    ("calibration.knife_xyz=[0.0,1e12,0.0]", "calibration.knife_xyz[1]: must be <= 0.5"),
-    ("calibration.camera_xyz=[0.0,0.0,-1.0]", "calibration.camera_xyz[2]"),
-    ('name="../../etc"', "name: '../../etc' is not a folder name"),  # the default folder left runs/
-    ("seed=99999999999999999999", "seed: must be <="),
-    ("noise.blur=1e300", "noise.blur: must be <= 20"),  # the frame worker was killed for its memory
-    ("noise.image_sigma=300", "noise.image_sigma: must be <= 255"),
-    ("noise.encoder_sigma=1e12", "noise.encoder_sigma: must be <= 0.1"),
-    ("calibration.table_sd=[0.001,5e-324]", "calibration.table_sd[1]: must be >= 1e-06"),
-    ("camera.up=[0.0,0.0,0.0]", "camera.up: camera up vector must be a finite, nonzero direction"),
-    # the arm ran into its velocity guard in the calibration motion (exit 1)
-    ("calibration.excitation=1.0", "calibration.excitation: 1 s moves the joints at 3.4"),
-])
+@pytest.mark.parametrize(
+    "setting, field",
+    [
+        ("object.spacing=0.5", "object.spacing"),
+        ("object.spacing=0.001", "object.spacing"),
+        ("path.points=[[0,0],[0,0]]", "path.points[1]"),
+        ("camera.look_at=[0,0,5]", "camera:"),
+        ("camera.position=[0.45,0,0.02]", "camera.up"),
+        ('robot.model="/nonexistent.urdf"', "robot.model"),
+        ('object.mesh_file="/etc/passwd"', "object.mesh_file: /etc/passwd"),
+        ("path.duration=0.6", "path.duration"),
+        ("camera.position=[0.45,-0.20,0.20]", "camera: the knife markers leave"),
+        # a focal length below a pixel (found by the property test below: 3.5e-279 px underflowed
+        # in the controller's setup, exit 1 with nothing recorded)
+        ("camera.fx=3.47855381533261e-279", "camera.fx"),
+        ("camera.fy=0.5", "camera.fy"),
+        ("object.density=5e-324", "object.density"),  # its node masses underflowed to 0: exit 1 before
+        # found by fuzzing: a NaN or an infinity in a vector passed validation and the resolved
+        # scenario could not be written (a traceback); a phase of 1e12 s exhausted the memory of
+        # the motion's preflight check
+        ("camera.position=[0.45,-0.42,inf]", "camera.position[2]: input should be a finite number"),
+        ("calibration.principal_point=[3.0,nan]", "calibration.principal_point[1]"),
+        ("object.stiffness=inf", "object.stiffness: input should be a finite number"),
+        ("path.plunge=1e12", "path.plunge: must be <= 3600"),
+        ("path.approach=1e300", "path.approach"),
+        # the markers' search tree returned its "no neighbour" index for a marker at 1e300 m
+        # (an IndexError); a 5e-324 N/m stiffness printed overflow warnings before the error line
+        ("object.markers.offset=1e300", "object.markers.offset: 1e+300 m is more than 1 m: lengths are in metres"),
+        ("object.stiffness=5e-324", "object.stiffness"),
+        # exit 1 at the controller's setup or the first frame before (fuzzing)
+        ("estimator.gamma=5.0", "estimator.gamma: must be < 2"),
+        ("knife.height=1e300", "knife.height: must be <= 1"),
+        ("calibration.knife_xyz=[0.0,1e12,0.0]", "calibration.knife_xyz[1]: must be <= 0.5"),
+        ("calibration.camera_xyz=[0.0,0.0,-1.0]", "calibration.camera_xyz[2]"),
+        ('name="../../etc"', "name: '../../etc' is not a folder name"),  # the default folder left runs/
+        ("seed=99999999999999999999", "seed: must be <="),
+        ("noise.blur=1e300", "noise.blur: must be <= 20"),  # the frame worker was killed for its memory
+        ("noise.image_sigma=300", "noise.image_sigma: must be <= 255"),
+        ("noise.encoder_sigma=1e12", "noise.encoder_sigma: must be <= 0.1"),
+        ("calibration.table_sd=[0.001,5e-324]", "calibration.table_sd[1]: must be >= 1e-06"),
+        ("camera.up=[0.0,0.0,0.0]", "camera.up: camera up vector must be a finite, nonzero direction"),
+        # the arm ran into its velocity guard in the calibration motion (exit 1)
+        ("calibration.excitation=1.0", "calibration.excitation: 1 s moves the joints at 3.4"),
+    ],
+)
 def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_path, capsys):
     t0 = time.perf_counter()
     code = main(["run", "--no-video", "--out", str(tmp_path / "x"), "--set", setting])
@@ -72,13 +75,16 @@ def test_inputs_that_cannot_work_are_refused_before_running(setting, field, tmp_
 
 
 @pytest.mark.parametrize("command", ["run", "ablate"])
-@pytest.mark.parametrize("value, why", [
-    ("0", "must be at least one control period (0.001 s), got 0.0"),
-    ("-1", "must be at least one control period"),
-    ("1e-6", "must be at least one control period"),  # no step: a traceback from the plots before
-    ("nan", "must be a finite number of seconds, got nan"),
-    ("inf", "must be a finite number of seconds"),
-])
+@pytest.mark.parametrize(
+    "value, why",
+    [
+        ("0", "must be at least one control period (0.001 s), got 0.0"),
+        ("-1", "must be at least one control period"),
+        ("1e-6", "must be at least one control period"),  # no step: a traceback from the plots before
+        ("nan", "must be a finite number of seconds, got nan"),
+        ("inf", "must be a finite number of seconds"),
+    ],
+)
 def test_a_duration_that_simulates_nothing_is_refused(command, value, why, tmp_path, capsys):
     code = main([command, "--out", str(tmp_path / "x"), "--duration", value])
     err = capsys.readouterr().err
@@ -90,17 +96,28 @@ def test_a_duration_that_simulates_nothing_is_refused(command, value, why, tmp_p
 def test_odd_values_print_only_the_error_line(tmp_path):
     """In a real process (pytest would swallow the warnings in-process): numpy's overflow
     warnings from the checks of extreme values no longer precede the one-line error."""
-    r = run_cli("run", "--no-video", "--out", str(tmp_path / "x"), "--set", "object.stiffness=5e-324",
-                "--set", "knife.mount.xyz=[0.02,1e300,0.03]")
+    r = run_cli(
+        "run",
+        "--no-video",
+        "--out",
+        str(tmp_path / "x"),
+        "--set",
+        "object.stiffness=5e-324",
+        "--set",
+        "knife.mount.xyz=[0.02,1e300,0.03]",
+    )
     assert r.returncode == 2
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("scenario error: "), r.stderr
 
 
-@pytest.mark.parametrize("kind, why", [
-    ("nan", "mesh has 1 nodes with non-finite coordinates"),
-    ("lone", "mesh has no flat top face"),  # before: "path.points: attempt to get argmax of an empty sequence"
-])
+@pytest.mark.parametrize(
+    "kind, why",
+    [
+        ("nan", "mesh has 1 nodes with non-finite coordinates"),
+        ("lone", "mesh has no flat top face"),  # before: "path.points: attempt to get argmax of an empty sequence"
+    ],
+)
 def test_mesh_files_that_cannot_hold_a_cut_are_refused(kind, why, tmp_path, capsys):
     import meshio
 
@@ -163,17 +180,23 @@ def test_failure_mid_run_is_one_line_and_exit_1(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert code == 1
     assert [ln for ln in err.splitlines() if ln.startswith("run failed")] == [
-        f"run failed: failed: RuntimeError: camera driver gone at t = 0.000 s (what was recorded is in {tmp_path / 'f'})"]
+        "run failed: failed: RuntimeError: camera driver gone at t = 0.000 s "
+        f"(what was recorded is in {tmp_path / 'f'})"
+    ]
     assert "Traceback" not in err and (tmp_path / "f" / "metrics.json").is_file()
 
 
-@pytest.mark.parametrize("where, target", [
-    ("the plant's object", "viscut.sim.plant_side.make_plant_object"),
-    ("the controller", "viscut.sim.loop.ControllerSide"),
-])
+@pytest.mark.parametrize(
+    "where, target",
+    [
+        ("the plant's object", "viscut.sim.plant_side.make_plant_object"),
+        ("the controller", "viscut.sim.loop.ControllerSide"),
+    ],
+)
 def test_a_setup_failure_says_so_in_its_folder_and_exits_1(where, target, tmp_path, monkeypatch, capsys):
     """A setup that fails (nothing simulated) still leaves a metrics.json that says why, with
     no result keys to be mistaken for a measurement; before, only scenario.toml was there."""
+
     def broken(*a, **k):
         raise FloatingPointError("injected underflow")
 
@@ -196,9 +219,17 @@ def test_a_setup_failure_says_so_in_its_folder_and_exits_1(where, target, tmp_pa
     assert pm["status"] == f"failed: {msg}"
     assert json.loads((tmp_path / "pt" / "metrics.json").read_text())["status"] == pm["status"]
 
+
 def test_blind_controller_withdraws_and_stops(tmp_path):
-    r = run_cli("run", "--out", str(tmp_path / "b"), "--no-video", "--preset", "exact",
-                *sets(["noise.dropout=1.0", "calibration.mode='given'"]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "b"),
+        "--no-video",
+        "--preset",
+        "exact",
+        *sets(["noise.dropout=1.0", "calibration.mode='given'"]),
+    )
     assert r.returncode == 1 and "Traceback" not in r.stderr
     m = load(tmp_path / "b")
     assert m["status"].startswith("stopped: vision lost at t = ") and "knife withdrawn" in m["status"]
@@ -213,8 +244,15 @@ def test_blind_controller_withdraws_and_stops(tmp_path):
 
 def test_a_half_second_outage_is_ridden_through(tmp_path):
     """A shorter outage than max_blind does not stop the run (the encoders carry it)."""
-    r = run_cli("run", "--out", str(tmp_path / "o"), "--no-video", "--preset", "exact",
-                *sets(["controller.max_blind=2.0", "noise.dropout=0.3", "seed=2"]))
+    r = run_cli(
+        "run",
+        "--out",
+        str(tmp_path / "o"),
+        "--no-video",
+        "--preset",
+        "exact",
+        *sets(["controller.max_blind=2.0", "noise.dropout=0.3", "seed=2"]),
+    )
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "o")
     assert m["status"] == "completed" and 0.0 < m["vision"]["longest_blind_s"] < 2.0
@@ -264,8 +302,11 @@ def _toml(v) -> str:
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(st.dictionaries(st.sampled_from(sorted(FIELDS)), st.none(), min_size=1, max_size=3).flatmap(
-    lambda d: st.fixed_dictionaries({k: FIELDS[k] for k in d})))
+@given(
+    st.dictionaries(st.sampled_from(sorted(FIELDS)), st.none(), min_size=1, max_size=3).flatmap(
+        lambda d: st.fixed_dictionaries({k: FIELDS[k] for k in d})
+    )
+)
 def test_any_scenario_value_gets_an_answer(tmp_path_factory, values):
     """Values across and beyond their ranges: exit code 0, 1 or 2, never a traceback, bounded
     time (0.3 s simulated)."""

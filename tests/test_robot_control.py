@@ -53,8 +53,9 @@ def test_Hdot_equals_C_plus_CT(rig):
         assert np.allclose(arm.H(q), arm.H(q).T) and np.all(np.linalg.eigvalsh(arm.H(q)) > 0)
         # eq. (23) with Pinocchio's C reproduces RNEA
         qdd = rng.normal(0, 1, 6)
-        np.testing.assert_allclose(arm.H(q) @ qdd + arm.C(q, qd) @ qd + arm.G(q),
-                                   pin.rnea(arm.model, arm.data, q, qd, qdd), atol=1e-9)
+        np.testing.assert_allclose(
+            arm.H(q) @ qdd + arm.C(q, qd) @ qd + arm.G(q), pin.rnea(arm.model, arm.data, q, qd, qdd), atol=1e-9
+        )
 
 
 def test_eq20_chained_with_eq22_against_projected_markers(rig):
@@ -265,6 +266,7 @@ def test_observer_kernel_matches_the_numpy_reference(rig):
         np.testing.assert_allclose(yde, yd_ref.ravel(), rtol=1e-12, atol=1e-9)
     # a camera looking away: the kernel refuses and the observer names the markers
     from viscut.camera import Camera, PointsBehindCamera
+
     flip = np.diag([1.0, -1.0, -1.0, 1.0])
     away = MarkerObserver(arm, Camera(cam.K, cam.T_world_cam @ flip, cam.width, cam.height))
     with pytest.raises(PointsBehindCamera):
@@ -470,8 +472,7 @@ def test_observer_reference_without_kinematics_and_behind_the_camera(rig):
     y2, yd2 = obs._predict_ref(q, qd, arm.kinematics(q, qd))
     np.testing.assert_array_equal(y, y2)
     np.testing.assert_array_equal(yd, yd2)
-    away = MarkerObserver(arm, Camera(cam.K, cam.T_world_cam @ np.diag([1.0, -1.0, -1.0, 1.0]), cam.width,
-                                      cam.height))
+    away = MarkerObserver(arm, Camera(cam.K, cam.T_world_cam @ np.diag([1.0, -1.0, -1.0, 1.0]), cam.width, cam.height))
     with pytest.raises(PointsBehindCamera):
         away._predict_ref(q, qd)
 
@@ -496,8 +497,12 @@ def test_eq26_and_eq29_against_the_camera_and_rnea(rig):
         out = ctl.step_ref(q, qd, y, yd, y_d, yd_d, ydd_d, 1e-3)
         dy = y - y_d
         yd_r = yd_d - g.lambda_ * dy - g.ki * (dy * 1e-3)  # the integral after its first step
-        np.testing.assert_allclose(image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, out.qd_r)).ravel(), yd_r,
-                                   rtol=1e-9, atol=1e-9 * np.abs(yd_r).max())
+        np.testing.assert_allclose(
+            image_velocity(M, kin.X, np.einsum("ikn,n->ik", kin.J, out.qd_r)).ravel(),
+            yd_r,
+            rtol=1e-9,
+            atol=1e-9 * np.abs(yd_r).max(),
+        )
         np.testing.assert_allclose(out.S_q, qd - out.qd_r, atol=1e-15)
         np.testing.assert_allclose(out.S_y, yd - yd_r, atol=1e-9)
         # on the reference: qd = qd_r and yd = yd_r, with no image error and no integral

@@ -3,7 +3,6 @@ recorded as a stop wherever it lands."""
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
@@ -32,11 +31,14 @@ def test_a_duration_before_the_cut_says_so(tmp_path):
     assert run["phase_reached"] == "calibrate" and run["ended_s"] == pytest.approx(1.0)
     assert run["cut_start_s"] > 1.0 and run["planned_end_s"] > run["cut_end_s"] > run["cut_start_s"]
     assert not run["cut_made"] and m["cut"]["length_mm"] == 0.0
-    assert f"cut short by --duration 1 s at 1.00 s, in the calibrate phase: no cut (the cut was due at " \
-           f"{run['cut_start_s']:.2f} s" in r.stdout
+    assert (
+        f"cut short by --duration 1 s at 1.00 s, in the calibrate phase: no cut (the cut was due at "
+        f"{run['cut_start_s']:.2f} s" in r.stdout
+    )
     # ended during the cut: the cut was not finished
-    r = run_cli("run", "--out", str(tmp_path / "c"), "--no-video", "--duration", f"{run['cut_start_s'] + 0.5:.3f}",
-                *sets())
+    r = run_cli(
+        "run", "--out", str(tmp_path / "c"), "--no-video", "--duration", f"{run['cut_start_s'] + 0.5:.3f}", *sets()
+    )
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "c")
     assert m["run"]["phase_reached"] == "cut" and m["run"]["cut_made"] and m["run"]["cut_short"] == "duration"
@@ -103,8 +105,12 @@ def test_ctrl_c_keeps_the_run_and_says_stopped(tmp_path, delay):
     interrupted with the run cut short, and the folder keeps the metrics, time series and
     plots."""
     out = tmp_path / "r"
-    p = subprocess.Popen([sys.executable, "-m", "viscut.cli", "run", "--out", str(out), "--no-video", *sets()],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "viscut.cli", "run", "--out", str(out), "--no-video", *sets()],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     time.sleep(delay)
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=120)

@@ -51,7 +51,10 @@ def test_toml_round_trip_is_identical():
         ("[calibration]\ntable_sd = [0.0, 0.005]\n", "calibration.table_sd[0]: must be >= 1e-06"),
         ("[object]\nsize = [0.1, 0.1]\n", "object.size[2]: required"),
         ("[path]\npoints = [[0.5, 0.0], [0.0, 0.0]]\n", "path.points[0]"),
-        ("[knife]\nmarkers = [[0,0,0],[1,0,0],[2,0,0]]\n", "knife.markers: the three knife markers must be non-collinear"),
+        (
+            "[knife]\nmarkers = [[0,0,0],[1,0,0],[2,0,0]]\n",
+            "knife.markers: the three knife markers must be non-collinear",
+        ),
         ("camera = [\n", "<toml>:"),
     ],
 )
@@ -68,7 +71,9 @@ def test_several_problems_are_all_reported():
 
 
 def test_parse_set_types():
-    over = parse_set(["camera.fx=800", "planner.compensate_deformation=false", "name=abc", "path.points=[[0,0],[0.01,0]]"])
+    over = parse_set(
+        ["camera.fx=800", "planner.compensate_deformation=false", "name=abc", "path.points=[[0,0],[0.01,0]]"]
+    )
     assert over["camera"]["fx"] == 800 and over["planner"]["compensate_deformation"] is False
     assert over["name"] == "abc" and over["path"]["points"][1] == [0.01, 0]
     with pytest.raises(ScenarioError):
@@ -173,8 +178,13 @@ def test_a_closed_pipe_ends_quietly(tmp_path):
     command ends with exit 0 and nothing on stderr (before, a BrokenPipeError traceback)."""
     img = tmp_path / "f.png"
     assert main(["render", "--out", str(img)]) == 0
-    p = subprocess.run(f"'{sys.executable}' -m viscut.cli detect '{img}' | true; echo ${{PIPESTATUS[0]}}",
-                       shell=True, executable="/bin/bash", capture_output=True, text=True)
+    p = subprocess.run(
+        f"'{sys.executable}' -m viscut.cli detect '{img}' | true; echo ${{PIPESTATUS[0]}}",
+        shell=True,
+        executable="/bin/bash",
+        capture_output=True,
+        text=True,
+    )
     assert p.stdout.strip() == "0", p.stdout
     assert "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
 

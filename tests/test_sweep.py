@@ -10,12 +10,12 @@ import pytest
 
 from viscut.cli import main
 
-SHORT_BASE = textwrap.dedent('''
+SHORT_BASE = textwrap.dedent("""
     [base]
     preset = "exact"
     set = ["path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]", "path.approach=0.4", "path.plunge=0.5",
            "path.duration=1.5", "path.withdraw=0.3", "object.markers.count=4"]
-''')
+""")
 
 
 def write(tmp_path, body: str, name="s.toml"):
@@ -24,27 +24,38 @@ def write(tmp_path, body: str, name="s.toml"):
     return p
 
 
-@pytest.mark.parametrize("body, expected", [
-    ("[[axis]]\nkey = 'camera.zoom'\nvalues = [1.0]\n", "axis[0].key: 'camera.zoom' is not a scenario field"),
-    ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0, -5.0]\n", "axis camera.fx: value -5: camera.fx: must be >= 1"),
-    ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0]\ncount = 3\n", "axis camera.fx: range needs"),
-    ("[[axis]]\nkey = 'camera.fx'\ndistribution = 'uniform'\nlow = 1.0\nhigh = 2.0\n",
-     "axis camera.fx: a distribution needs combine.mode = 'random'"),
-    ("[combine]\nseeds = 0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "combine.seeds"),
-    ("[run]\nvideos = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.videos: unknown key"),
-    # found by fuzzing: a string or a list here was a traceback, a negative or NaN duration
-    # failed every point, a boolean ran them for 1 s
-    ("[run]\nduration = 'abc'\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
-     "run.duration: must be a number of seconds, got 'abc'"),
-    ("[run]\nduration = nan\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
-     "run.duration: must be a finite number"),
-    ("[run]\nduration = 1e-9\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
-     "run.duration: must be at least one control period (0.001 s)"),
-    ("[run]\nduration = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.duration"),
-    ("[run]\ntimeout = [1]\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout: must be a positive"),
-    ("[run]\ntimeout = -2.0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout"),
-    ("[run]\nvideo = 1\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.video: must be true or false"),
-])
+@pytest.mark.parametrize(
+    "body, expected",
+    [
+        ("[[axis]]\nkey = 'camera.zoom'\nvalues = [1.0]\n", "axis[0].key: 'camera.zoom' is not a scenario field"),
+        ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0, -5.0]\n", "axis camera.fx: value -5: camera.fx: must be >= 1"),
+        ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0]\ncount = 3\n", "axis camera.fx: range needs"),
+        (
+            "[[axis]]\nkey = 'camera.fx'\ndistribution = 'uniform'\nlow = 1.0\nhigh = 2.0\n",
+            "axis camera.fx: a distribution needs combine.mode = 'random'",
+        ),
+        ("[combine]\nseeds = 0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "combine.seeds"),
+        ("[run]\nvideos = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.videos: unknown key"),
+        # found by fuzzing: a string or a list here was a traceback, a negative or NaN duration
+        # failed every point, a boolean ran them for 1 s
+        (
+            "[run]\nduration = 'abc'\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+            "run.duration: must be a number of seconds, got 'abc'",
+        ),
+        (
+            "[run]\nduration = nan\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+            "run.duration: must be a finite number",
+        ),
+        (
+            "[run]\nduration = 1e-9\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+            "run.duration: must be at least one control period (0.001 s)",
+        ),
+        ("[run]\nduration = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.duration"),
+        ("[run]\ntimeout = [1]\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout: must be a positive"),
+        ("[run]\ntimeout = -2.0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout"),
+        ("[run]\nvideo = 1\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.video: must be true or false"),
+    ],
+)
 def test_bad_sweep_files_name_the_axis(tmp_path, capsys, body, expected):
     code = main(["sweep", str(write(tmp_path, body)), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
@@ -56,7 +67,10 @@ def test_bad_sweep_files_name_the_axis(tmp_path, capsys, body, expected):
 def test_grid_random_and_seeds_make_the_points(tmp_path):
     from viscut.sweep import load_sweep
 
-    sw = load_sweep(write(tmp_path, """
+    sw = load_sweep(
+        write(
+            tmp_path,
+            """
         [combine]
         seeds = [0, 4]
         [[axis]]
@@ -67,12 +81,17 @@ def test_grid_random_and_seeds_make_the_points(tmp_path):
         key = "calibration"
         values = [{mode = "given"}, {mode = "online", focal = 0.01}]
         labels = ["given", "online 1 %"]
-    """))
+    """,
+        )
+    )
     assert len(sw.points) == 3 * 2 * 2 and len({p.id for p in sw.points}) == 12
     assert {p.scenario.noise.pixel_sigma for p in sw.points} == {0.0, 0.25, 0.5}
     assert {p.scenario.seed for p in sw.points} == {0, 4}
     assert {p.labels["calibration"] for p in sw.points} == {"given", "online 1 %"}
-    sw = load_sweep(write(tmp_path, """
+    sw = load_sweep(
+        write(
+            tmp_path,
+            """
         [combine]
         mode = "random"
         count = 5
@@ -81,7 +100,9 @@ def test_grid_random_and_seeds_make_the_points(tmp_path):
         distribution = "loguniform"
         low = 10.0
         high = 40.0
-    """))
+    """,
+        )
+    )
     k = [p.scenario.object.stiffness for p in sw.points]
     assert len(k) == 5 and all(10.0 <= v <= 40.0 for v in k) and len(set(k)) == 5
 
@@ -94,7 +115,9 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     from test_loop import run_cli
     from viscut.sweep import load_sweep
 
-    f = write(tmp_path, """
+    f = write(
+        tmp_path,
+        """
         [[axis]]
         key = "object.stiffness"
         values = [20.0, 40.0]
@@ -102,7 +125,8 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
         collect = ["cut.depth_error_mm.rms", "image_error_px.rms", "object.springs_cut"]
         [run]
         duration = 1.2
-    """)
+    """,
+    )
     out = tmp_path / "sw"
     assert main(["sweep", str(f), "--out", str(out), "--workers", "2", "--no-progress"]) == 0
     rows = pq.read_table(out / "results.parquet").to_pylist()
@@ -119,15 +143,25 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     # the same scenario and seed run alone by `viscut run`: identical metrics (timing aside)
     sw = load_sweep(f)
     (tmp_path / "p1.toml").write_text((out / "points" / sw.points[1].id / "scenario.toml").read_text())
-    r = run_cli("run", "--scenario", str(tmp_path / "p1.toml"), "--duration", "1.2", "--no-video",
-                "--out", str(tmp_path / "alone"))
+    r = run_cli(
+        "run",
+        "--scenario",
+        str(tmp_path / "p1.toml"),
+        "--duration",
+        "1.2",
+        "--no-video",
+        "--out",
+        str(tmp_path / "alone"),
+    )
     assert r.returncode == 0, r.stderr
     alone = json.loads((tmp_path / "alone" / "metrics.json").read_text())
     swept = json.loads((out / "points" / sw.points[1].id / "metrics.json").read_text())
     alone.pop("timing"), swept.pop("timing"), swept.pop("_wall_time_s", None)
     assert swept == alone
     # a timeout kills a point; finished points are not run again
-    g = write(tmp_path, """
+    g = write(
+        tmp_path,
+        """
         [[axis]]
         key = "object.stiffness"
         values = [20.0, 40.0, 30.0]
@@ -135,7 +169,9 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
         collect = ["cut.depth_error_mm.rms"]
         [run]
         duration = 1.2
-    """, "g.toml")
+    """,
+        "g.toml",
+    )
     kept = (out / "points" / sw.points[0].id / "metrics.json").stat().st_mtime_ns
     code = main(["sweep", str(g), "--out", str(out), "--workers", "1", "--timeout", "0.5", "--no-progress"])
     assert code == 1
@@ -154,7 +190,10 @@ def test_summary_gives_the_median_and_worst_per_axis_value(tmp_path):
     of those points with their status."""
     from viscut.sweep import load_sweep, summarise
 
-    sw = load_sweep(write(tmp_path, """
+    sw = load_sweep(
+        write(
+            tmp_path,
+            """
         [[axis]]
         key = "object.stiffness"
         values = [20.0, 40.0]
@@ -163,14 +202,32 @@ def test_summary_gives_the_median_and_worst_per_axis_value(tmp_path):
         values = [0.0, 0.5]
         [metrics]
         collect = ["cut.depth_error_mm.rms"]
-    """))
+    """,
+        )
+    )
     rows = []
     vals = {(20.0, 0.0): 0.1, (20.0, 0.5): 0.3, (40.0, 0.0): 0.2, (40.0, 0.5): None}
     for i, ((k, n), v) in enumerate(vals.items()):
-        rows.append({"id": f"p{i}", "object.stiffness": k, "noise.pixel_sigma": n, "seed": 0,
-                     "status": "completed" if v is not None else "failed: boom", "cut.depth_error_mm.rms": v})
-    rows.append({"id": "p4", "object.stiffness": 20.0, "noise.pixel_sigma": 0.5, "seed": 1, "status": "completed",
-                 "cut.depth_error_mm.rms": 0.5})
+        rows.append(
+            {
+                "id": f"p{i}",
+                "object.stiffness": k,
+                "noise.pixel_sigma": n,
+                "seed": 0,
+                "status": "completed" if v is not None else "failed: boom",
+                "cut.depth_error_mm.rms": v,
+            }
+        )
+    rows.append(
+        {
+            "id": "p4",
+            "object.stiffness": 20.0,
+            "noise.pixel_sigma": 0.5,
+            "seed": 1,
+            "status": "completed",
+            "cut.depth_error_mm.rms": 0.5,
+        }
+    )
     md = summarise(sw, rows)
     assert "4 completed, 1 not" in md
     # stiffness 20: 0.1, 0.3, 0.5 -> median 0.3, worst 0.5; stiffness 40: 0.2 only (one failed)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from viscut.controller.calib import _T_rvec, calibrate_camera_arm, estimate_object_pose
-from viscut.camera import Camera, intrinsic_matrix, project
+from viscut.camera import intrinsic_matrix, project
 from viscut.controller.estimate import equilibrium_ratio
 from viscut.geometry import inv_T, look_at, make_T, rot_rpy, transform_points
 
@@ -178,8 +178,7 @@ def test_prior_pins_a_direction_with_sd_zero_and_leaves_it_free_with_inf():
     P = _zigzag(7, 0.05, 0.012)
     uv = project(K @ (T_cw @ T_wo)[:3], P)[0]
     prior = T_wo @ make_T(np.eye(3), [0.0, 0.0, 0.002])
-    pinned = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf, np.inf, 0.0, np.inf, np.inf, np.inf),
-                                    T_cw @ prior)
+    pinned = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf, np.inf, 0.0, np.inf, np.inf, np.inf), T_cw @ prior)
     free = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf,) * 6, T_cw @ prior)
     z_pinned = (inv_T(T_cw) @ pinned.T_cam_obj)[2, 3]
     z_free = (inv_T(T_cw) @ free.T_cam_obj)[2, 3]
@@ -187,5 +186,4 @@ def test_prior_pins_a_direction_with_sd_zero_and_leaves_it_free_with_inf():
     with pytest.raises(CalibrationError, match="need at least 3"):
         refine_pose_with_prior(K, T_cw, P[:2], uv[:2], prior, (np.inf,) * 6, T_cw @ prior)
     with pytest.raises(ValueError, match="shape_sd must be > 0"):
-        refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf,) * 6, T_cw @ prior, shape=np.zeros((7, 3)),
-                               shape_sd=0.0)
+        refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf,) * 6, T_cw @ prior, shape=np.zeros((7, 3)), shape_sd=0.0)

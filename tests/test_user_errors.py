@@ -10,15 +10,24 @@ import pytest
 from viscut.cli import main
 
 MM = [  # each value given in millimetres or degrees, with the line that says so
-    ("camera.position=[450,-420,360]", "camera.position: 450 m is more than 20 m: lengths are in metres; "
-                                       "did you give millimetres?"),
-    ("object.size=[160,80,40]", "object.size: 160 m is more than 5 m: lengths are in metres; did you give millimetres?"),
-    ("object.pose.rpy=[0,0,90]", "object.pose.rpy: 90 rad is more than 2 pi: angles are in radians; did you give "
-                                 "degrees?"),
+    (
+        "camera.position=[450,-420,360]",
+        "camera.position: 450 m is more than 20 m: lengths are in metres; did you give millimetres?",
+    ),
+    (
+        "object.size=[160,80,40]",
+        "object.size: 160 m is more than 5 m: lengths are in metres; did you give millimetres?",
+    ),
+    (
+        "object.pose.rpy=[0,0,90]",
+        "object.pose.rpy: 90 rad is more than 2 pi: angles are in radians; did you give degrees?",
+    ),
     ("knife.mount.xyz=[30,0,160]", "knife.mount.xyz: 160 m is more than 2 m"),
     # ten times too far: the markers image below the detector's smallest blob
-    ("camera.position=[4.5,-4.2,3.6]", "object.markers.radius: a feature marker of radius 3 mm seen from 6.86 m "
-                                       "images at 0.52 px across"),
+    (
+        "camera.position=[4.5,-4.2,3.6]",
+        "object.markers.radius: a feature marker of radius 3 mm seen from 6.86 m images at 0.52 px across",
+    ),
 ]
 
 
@@ -91,26 +100,33 @@ def _sweep(tmp_path, body):
 
 
 def test_a_misspelled_metric_is_refused_before_any_point_runs(tmp_path, capsys):
-    f = _sweep(tmp_path, """
+    f = _sweep(
+        tmp_path,
+        """
         [[axis]]
         key = "object.stiffness"
         values = [20.0, 40.0]
         [metrics]
         collect = ["cut.depth_error.rms"]
-    """)
+    """,
+    )
     out = tmp_path / "sw"
     assert main(["sweep", str(f), "--out", str(out), "--no-progress"]) == 2
-    assert ("metrics.collect[0]: 'cut.depth_error.rms' is not a metrics.json key; did you mean "
-            "'cut.depth_error_mm.rms'?") in capsys.readouterr().err
+    assert (
+        "metrics.collect[0]: 'cut.depth_error.rms' is not a metrics.json key; did you mean 'cut.depth_error_mm.rms'?"
+    ) in capsys.readouterr().err
     assert not out.exists()
 
 
 def test_a_sweep_point_the_preflight_refuses_stops_the_sweep_before_it_runs(tmp_path, capsys):
-    f = _sweep(tmp_path, """
+    f = _sweep(
+        tmp_path,
+        """
         [[axis]]
         key = "path.duration"
         values = [6.0, 0.6]
-    """)
+    """,
+    )
     out = tmp_path / "sw"
     assert main(["sweep", str(f), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err

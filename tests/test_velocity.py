@@ -8,8 +8,13 @@ import pytest
 
 from tests._tracking import Q_SEED, T_des, setup
 from viscut.camera import interaction_matrix, project
-from viscut.controller.control import (CommandHistory, ControllerGains, JointVelocityTracker, MarkerObserver,
-                                       VisualVelocityController)
+from viscut.controller.control import (
+    CommandHistory,
+    ControllerGains,
+    JointVelocityTracker,
+    MarkerObserver,
+    VisualVelocityController,
+)
 from viscut.geometry import make_T, rot_rpy
 from viscut.plant.arm import Actuator, ArmSim
 
@@ -23,7 +28,7 @@ def test_command_history_predicts_the_commands_in_flight():
     q = np.array([0.1, 0.2])
     for i, c in enumerate(cmds):
         h.push(c)
-        last = cmds[max(0, i - 2): i + 1]
+        last = cmds[max(0, i - 2) : i + 1]
         np.testing.assert_allclose(h.ahead(q), q + 0.002 * np.sum(last, axis=0), atol=1e-15)
     z = CommandHistory(2, latency=0.0, period=0.002)
     z.push(np.ones(2))
@@ -183,8 +188,16 @@ def test_velocity_servoing_converges_across_the_latency_it_predicts():
     assert blind[3000:].max() < 0.16, blind[3000:].max()
 
 
-SHORT = {"path": {"points": [[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]], "approach": 0.4, "plunge": 0.5,
-                  "duration": 1.5, "withdraw": 0.3}, "object": {"markers": {"count": 4}}}
+SHORT = {
+    "path": {
+        "points": [[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]],
+        "approach": 0.4,
+        "plunge": 0.5,
+        "duration": 1.5,
+        "withdraw": 0.3,
+    },
+    "object": {"markers": {"count": 4}},
+}
 
 
 @pytest.mark.parametrize("latency, depth_max, path_max", [(None, 0.34, 0.57), (0.07, 0.31, 0.56)])

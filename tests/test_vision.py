@@ -82,8 +82,9 @@ def test_rendering_occludes_and_is_seeded():
     c = render(cam, view, noise_sigma=2.0, rng=np.random.default_rng(2))
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     # a marker on the far (bottom) face is hidden by the box
-    v2 = SceneView(view.surface_pts, view.surface_tris, np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, -1.0]]),
-                   0.005)
+    v2 = SceneView(
+        view.surface_pts, view.surface_tris, np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0, -1.0]]), 0.005
+    )
     assert len(detect(render(cam, v2)).points("red")) == 0
 
 
@@ -105,17 +106,31 @@ def test_surface_pass_and_sphere_silhouettes_equal_their_numpy_forms():
         d = rng.normal(size=3)
         d /= np.linalg.norm(d)
         cam_pos = d * (0.05 if k % 4 == 0 else rng.uniform(0.2, 0.6))
-        cam = Camera(K, look_at(cam_pos, rng.normal(0.0, 0.02, 3), (0, 0, 1) if abs(d[2]) < 0.9 else (0, 1, 0)),
-                     640, 480)
+        cam = Camera(
+            K, look_at(cam_pos, rng.normal(0.0, 0.02, 3), (0, 0, 1) if abs(d[2]) < 0.9 else (0, 1, 0)), 640, 480
+        )
         T = cam.T_cam_world
         P = np.ascontiguousarray(pos @ T[:3, :3].T + T[:3, 3])
         tri = mesh.surf_tris
         ref_px, ref_col, ref_depth, ref_lift = _surface_ref(cam, P, tri, st)
         nt = len(tri)
-        px, col, depth, edge = (np.empty((nt, 3, 2), np.int32), np.empty((nt, 3), np.uint8), np.empty(nt),
-                                np.empty(nt))
-        n = surface_triangles(P, tri.astype(np.int64), K[0, 0], K[1, 1], K[0, 2], K[1, 2], 1e-3, 16.0,
-                              np.asarray(st.sponge, float), st.ambient, px, col, depth, edge)
+        px, col, depth, edge = (np.empty((nt, 3, 2), np.int32), np.empty((nt, 3), np.uint8), np.empty(nt), np.empty(nt))
+        n = surface_triangles(
+            P,
+            tri.astype(np.int64),
+            K[0, 0],
+            K[1, 1],
+            K[0, 2],
+            K[1, 2],
+            1e-3,
+            16.0,
+            np.asarray(st.sponge, float),
+            st.ambient,
+            px,
+            col,
+            depth,
+            edge,
+        )
         assert n == len(ref_px)
         assert np.array_equal(px[:n], ref_px) and np.array_equal(col[:n], ref_col)
         assert np.array_equal(depth[:n], ref_depth) and float(np.median(edge)) == ref_lift
@@ -173,8 +188,9 @@ def test_video_round_trip(tmp_path):
         wr.write(render(cam, view, noise_sigma=2.0, rng=rng))
     wr.release()
     out = tmp_path / "tracks.csv"
-    r = subprocess.run([sys.executable, "-m", "viscut.cli", "track", str(path), "--out", str(out)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "viscut.cli", "track", str(path), "--out", str(out)], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr
     rows = np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding="utf-8")
     cap = cv2.VideoCapture(str(path))
@@ -210,8 +226,10 @@ def test_detect_json_and_bad_input(tmp_path):
     truth = cam.project(view.knife_markers)[0]
     got = np.array(d["green"])
     assert np.linalg.norm(truth[:, None] - got[None], axis=2).min(axis=1).max() < 0.3
-    for args, word in (((str(tmp_path / "missing.png"),), "no such file"),
-                       ((str(tmp_path / "bad.png"),), "not a readable image")):
+    for args, word in (
+        ((str(tmp_path / "missing.png"),), "no such file"),
+        ((str(tmp_path / "bad.png"),), "not a readable image"),
+    ):
         (tmp_path / "bad.png").write_text("not an image")
         r = run_cli("detect", *args)
         assert r.returncode == 2 and word in r.stderr and "Traceback" not in r.stderr
@@ -262,7 +280,7 @@ def test_noise_bank_is_the_per_pixel_noise_at_a_random_window():
     rng = np.random.default_rng(5)
     oy, ox = np.random.default_rng(5).integers(0, (48, 64))
     a = bank.apply(img, rng)
-    assert np.array_equal(a, np.clip(img + field[oy:oy + 48, ox:ox + 64], 0, 255).astype(np.uint8))
+    assert np.array_equal(a, np.clip(img + field[oy : oy + 48, ox : ox + 64], 0, 255).astype(np.uint8))
     b = bank.apply(img, rng)
     assert not np.array_equal(a, b)
     # per-frame statistics as add_noise's (grey 120, far from the clipping bounds)
@@ -310,8 +328,9 @@ def test_windowed_detection_equals_whole_frame_and_flags_a_cut_blob():
 
     def both(im, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out):
         real(im, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out)
-        seen.append((out.copy(), mk._blob_features_ref(im, cls, lab, stats, ox, oy, (rx0, ry0, rx1, ry1),
-                                                       ncol, pad, refine)))
+        seen.append(
+            (out.copy(), mk._blob_features_ref(im, cls, lab, stats, ox, oy, (rx0, ry0, rx1, ry1), ncol, pad, refine))
+        )
 
     mk.blob_features = both
     try:
@@ -364,10 +383,21 @@ def test_triangle_rasteriser_tiles_like_opencv():
     assert tuple(img[20, 20]) == (0, 255, 0) and tuple(img[7, 7]) == (255, 0, 0)
     # one pixel: its centre (integer coordinates) inside
     img[:] = 0
-    fill_triangles(img, np.array([[[19, 19], [22, 19], [19, 22]]], np.int32),
-                   np.array([[9, 9, 9]], np.uint8), np.array([0]), 0)
-    assert np.argwhere(img[..., 0] > 0).tolist() == [[19, 19], [19, 20], [19, 21], [19, 22], [20, 19],
-                                                     [20, 20], [20, 21], [21, 19], [21, 20], [22, 19]]
+    fill_triangles(
+        img, np.array([[[19, 19], [22, 19], [19, 22]]], np.int32), np.array([[9, 9, 9]], np.uint8), np.array([0]), 0
+    )
+    assert np.argwhere(img[..., 0] > 0).tolist() == [
+        [19, 19],
+        [19, 20],
+        [19, 21],
+        [19, 22],
+        [20, 19],
+        [20, 20],
+        [20, 21],
+        [21, 19],
+        [21, 20],
+        [22, 19],
+    ]
 
 
 def test_a_marker_in_front_of_another_colour_is_measured_whole():

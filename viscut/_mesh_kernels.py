@@ -25,8 +25,20 @@ def tet_volumes6(pos, tets, out):  # pragma: no cover
     """Six times the signed volume of each tetrahedron at ``pos``."""
     for e in range(tets.shape[0]):
         a, b, c, d = tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3]
-        out[e] = _vol6(pos[a, 0], pos[a, 1], pos[a, 2], pos[b, 0], pos[b, 1], pos[b, 2],
-                       pos[c, 0], pos[c, 1], pos[c, 2], pos[d, 0], pos[d, 1], pos[d, 2])
+        out[e] = _vol6(
+            pos[a, 0],
+            pos[a, 1],
+            pos[a, 2],
+            pos[b, 0],
+            pos[b, 1],
+            pos[b, 2],
+            pos[c, 0],
+            pos[c, 1],
+            pos[c, 2],
+            pos[d, 0],
+            pos[d, 1],
+            pos[d, 2],
+        )
 
 
 @njit(cache=True, nogil=True)

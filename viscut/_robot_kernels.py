@@ -3,7 +3,6 @@ numpy reference is :meth:`viscut.robot.Arm._kinematics_ref`. Private to viscut."
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit
 
 

@@ -28,8 +28,11 @@ def variants(s: Scenario) -> list[tuple[str, str, dict[str, Any]]]:
         ("known_parameters", "believed material used as it is (no sag measured)", {"estimator": {"mode": "known"}}),
         ("second_estimator", f"second estimator ({second})", {"estimator": {"mode": second}}),
         ("calibration_given", "calibration used as believed (given)", {"calibration": {"mode": "given"}}),
-        ("exact_calibration", "exact calibration (given)",
-         {"calibration": {**PRESETS["exact"]["calibration"], "mode": "given"}}),
+        (
+            "exact_calibration",
+            "exact calibration (given)",
+            {"calibration": {**PRESETS["exact"]["calibration"], "mode": "given"}},
+        ),
     ]
 
 
@@ -74,23 +77,46 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
             print(f"variant {key}: {desc}")
         m = run_to_folder(sv, d, video=False, progress=progress, duration=duration)
         rows.append(_row(key, desc, m))
-    (out / "ablation.json").write_text(json.dumps({"scenario": s.name, "seed": s.seed, "duration_s": duration,
-                                                   "rows": rows}, indent=2) + "\n", encoding="utf-8")
-    head = ["variant", "status", "image err rms last 2 s (px)", "depth err rms (mm)", "depth err max (mm)",
-            "path dev rms (mm)", "feature pred err rms (mm)", "ratio used (s^2)", "theta_hat / nominal (eq. 11)"]
-    keys = ["description", "status", "image_error_rms_last_2s_px", "depth_error_rms_mm", "depth_error_max_mm",
-            "path_deviation_rms_mm", "feature_prediction_error_rms_mm", "ratio_final"]
+    (out / "ablation.json").write_text(
+        json.dumps({"scenario": s.name, "seed": s.seed, "duration_s": duration, "rows": rows}, indent=2) + "\n",
+        encoding="utf-8",
+    )
+    head = [
+        "variant",
+        "status",
+        "image err rms last 2 s (px)",
+        "depth err rms (mm)",
+        "depth err max (mm)",
+        "path dev rms (mm)",
+        "feature pred err rms (mm)",
+        "ratio used (s^2)",
+        "theta_hat / nominal (eq. 11)",
+    ]
+    keys = [
+        "description",
+        "status",
+        "image_error_rms_last_2s_px",
+        "depth_error_rms_mm",
+        "depth_error_max_mm",
+        "path_deviation_rms_mm",
+        "feature_prediction_error_rms_mm",
+        "ratio_final",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         th = "[" + ", ".join(f"{a / b:.2f}" for a, b in zip(r["theta_final"], r["theta_nominal"])) + "]"
         lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + f" | {th} |")
     nominal = rows[0]["ratio_nominal"]
-    text = (f"# Ablation: scenario `{s.name}`, seed {s.seed}"
-            + (f", first {duration} s" if duration else "") + "\n\n" + "\n".join(lines)
-            + f"\n\nBelieved ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
-              " (viscut.plant.measure). In every estimating mode the predictor uses the ratio measured"
-              " from the markers' sag at rest (given: through the given calibration; online: jointly with"
-              " the object's pose on the table, unless the image does not resolve the sag); the two"
-              " estimators differ only in theta_hat.\n")
+    text = (
+        f"# Ablation: scenario `{s.name}`, seed {s.seed}"
+        + (f", first {duration} s" if duration else "")
+        + "\n\n"
+        + "\n".join(lines)
+        + f"\n\nBelieved ratio theta2/theta1 = {nominal:.3e} s^2. Errors in material coordinates"
+        " (viscut.plant.measure). In every estimating mode the predictor uses the ratio measured"
+        " from the markers' sag at rest (given: through the given calibration; online: jointly with"
+        " the object's pose on the table, unless the image does not resolve the sag); the two"
+        " estimators differ only in theta_hat.\n"
+    )
     (out / "ablation.md").write_text(text, encoding="utf-8")
     return rows

@@ -38,8 +38,10 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
     explicit_step(mod, m.node_rest.copy(), (0.01, 1e-6))
     EquilibriumSolver().solve(mod, m.node_rest.copy(), blade_vector(np.eye(4), Blade(0.01, 0.01)))
     jit_s = time.perf_counter() - t0
-    cache_hit = any(getattr(k, "stats", None) and k.stats.cache_hits for k in
-                    (_kernels.spring_delta_sum, _kernels.explicit_step, _kernels.energy_grad))
+    cache_hit = any(
+        getattr(k, "stats", None) and k.stats.cache_hits
+        for k in (_kernels.spring_delta_sum, _kernels.explicit_step, _kernels.energy_grad)
+    )
 
     rng = np.random.default_rng(0)
     sizes = {"1k": 0.0085, "10k": 0.0039, "100k": 0.0018}
@@ -55,8 +57,14 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
         th = (0.02, 3e-6)
         reps = 200 if mod.n_nodes < 20000 else 30
         dt = _best(lambda: explicit_step(mod, pos, th, out, work), reps)
-        explicit.append({"nodes": mod.n_nodes, "springs": mod.n_springs, "ms_per_step": dt * 1e3,
-                         "springs_per_s": mod.n_springs / dt})
+        explicit.append(
+            {
+                "nodes": mod.n_nodes,
+                "springs": mod.n_springs,
+                "ms_per_step": dt * 1e3,
+                "springs_per_s": mod.n_springs / dt,
+            }
+        )
 
     equilibrium = []
     compare = []  # the projective-dynamics preconditioner on the same solves
@@ -77,8 +85,15 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             res = solver.solve(mod, base, bv2)
             dt = _best(lambda: solver.solve(mod, base, bv2), 5)
             (equilibrium if pre == "twogrid" else compare).append(
-                {"nodes": mod.n_nodes, "ms": dt * 1e3, "iterations": res.iterations, "residual": res.residual,
-                 "converged": res.converged, "preconditioner": pre})
+                {
+                    "nodes": mod.n_nodes,
+                    "ms": dt * 1e3,
+                    "iterations": res.iterations,
+                    "residual": res.residual,
+                    "converged": res.converged,
+                    "preconditioner": pre,
+                }
+            )
     # the FEM plant on the same solve: the example sponge's material
     from viscut.plant.fem import LinearElasticPreconditioner, fem_from_mesh
 
@@ -97,11 +112,26 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
         base = solver.solve(fm, rest, blade_vector(T, blade)).pos
         res = solver.solve(fm, base, bv2)
         dt = _best(lambda: solver.solve(fm, base, bv2), 5)
-        fem.append({"nodes": fm.n_nodes, "tets": fm.n_tets, "ms": dt * 1e3, "iterations": res.iterations,
-                    "residual": res.residual, "converged": res.converged, "preconditioner": "linear-elastic",
-                    "first_solve_with_factorisation_s": factor_s})
-    return {"explicit_step": explicit, "equilibrium": equilibrium, "equilibrium_pd": compare,
-            "equilibrium_fem": fem, "jit_s": jit_s, "jit_from_cache": bool(cache_hit)}
+        fem.append(
+            {
+                "nodes": fm.n_nodes,
+                "tets": fm.n_tets,
+                "ms": dt * 1e3,
+                "iterations": res.iterations,
+                "residual": res.residual,
+                "converged": res.converged,
+                "preconditioner": "linear-elastic",
+                "first_solve_with_factorisation_s": factor_s,
+            }
+        )
+    return {
+        "explicit_step": explicit,
+        "equilibrium": equilibrium,
+        "equilibrium_pd": compare,
+        "equilibrium_fem": fem,
+        "jit_s": jit_s,
+        "jit_from_cache": bool(cache_hit),
+    }
 
 
 def bench_vision(frames: int = 60) -> dict[str, Any]:
@@ -165,17 +195,25 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
         detect(img, windows=win)
         wtimes.append(time.perf_counter() - t0)
     e = np.asarray(errs)
-    return {"ms_per_frame": float(np.median(times) * 1e3), "ms_per_frame_best": float(np.min(times) * 1e3),
-            "windowed_detect_ms": float(np.median(wtimes) * 1e3),
-            "centroid_rms_px": float(np.sqrt(np.mean(e**2))), "centroid_max_px": float(e.max()),
-            "found_fraction": found / total, "frames": frames, "noise_sigma": 5.0,
-            "render_ms": render_ms, "render_with_noise_ms": render_noise_ms,
-            "render_with_noise_bank_ms": render_bank_ms,
-            "image": [w.camera.width, w.camera.height]}
+    return {
+        "ms_per_frame": float(np.median(times) * 1e3),
+        "ms_per_frame_best": float(np.min(times) * 1e3),
+        "windowed_detect_ms": float(np.median(wtimes) * 1e3),
+        "centroid_rms_px": float(np.sqrt(np.mean(e**2))),
+        "centroid_max_px": float(e.max()),
+        "found_fraction": found / total,
+        "frames": frames,
+        "noise_sigma": 5.0,
+        "render_ms": render_ms,
+        "render_with_noise_ms": render_noise_ms,
+        "render_with_noise_bank_ms": render_bank_ms,
+        "image": [w.camera.width, w.camera.height],
+    }
 
 
-def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None = None,
-               frame_path: str = "auto") -> dict[str, Any]:
+def bench_loop(
+    duration: float | None = None, overrides: dict[str, Any] | None = None, frame_path: str = "auto"
+) -> dict[str, Any]:
     """The default scenario (with ``overrides``, as ``--set``) in closed loop (no video, no
     plots): realtime factor, CPU seconds per simulated second of each part of the loop
     (:data:`~viscut.sim.loop.CPU_PARTS`; with the frame-path worker, rendering and the
@@ -203,11 +241,22 @@ def bench_loop(duration: float | None = None, overrides: dict[str, Any] | None =
     # inline); the rest of the wall time is the loop's own work
     out["frame_wait_s_per_sim_s"] = round(rec.frame_wait_s / sim_t, 4)
     st = np.asarray(rec.control_step_s) * 1e3
-    out["control_step_ms"] = ({"p50": round(float(np.percentile(st, 50)), 4),
-                               "p99": round(float(np.percentile(st, 99)), 4), "max": round(float(st.max()), 4)}
-                              if st.size else {})
-    out.update({"status": m["status"], "image_error_rms_last_2s_px": m["image_error_px"]["rms_last_2s"],
-                "depth_error_rms_mm": m["cut"]["depth_error_mm"]["rms"]})
+    out["control_step_ms"] = (
+        {
+            "p50": round(float(np.percentile(st, 50)), 4),
+            "p99": round(float(np.percentile(st, 99)), 4),
+            "max": round(float(st.max()), 4),
+        }
+        if st.size
+        else {}
+    )
+    out.update(
+        {
+            "status": m["status"],
+            "image_error_rms_last_2s_px": m["image_error_px"]["rms_last_2s"],
+            "depth_error_rms_mm": m["cut"]["depth_error_mm"]["rms"],
+        }
+    )
     return out
 
 
@@ -229,17 +278,23 @@ def _print_deform(r: dict[str, Any]) -> None:
     print(f"first call (JIT {'cache load' if r['jit_from_cache'] else 'compile'}): {r['jit_s']:.2f} s")
     print("explicit step of eq. (1):")
     for e in r["explicit_step"]:
-        print(f"  {e['nodes']:>7} nodes {e['springs']:>8} springs  {e['ms_per_step']:8.3f} ms  "
-              f"{e['springs_per_s'] / 1e6:6.1f} M springs/s")
+        print(
+            f"  {e['nodes']:>7} nodes {e['springs']:>8} springs  {e['ms_per_step']:8.3f} ms  "
+            f"{e['springs_per_s'] / 1e6:6.1f} M springs/s"
+        )
     print("warm-started equilibrium after a 0.1 mm down + 0.1 mm forward knife move (tol 1e-6):")
     for e in r["equilibrium"] + r["equilibrium_pd"]:
-        print(f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
-              f"residual {e['residual']:.1e}  converged {e['converged']}")
+        print(
+            f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
+            f"residual {e['residual']:.1e}  converged {e['converged']}"
+        )
     print("the same on the FEM plant (stable Neo-Hookean, E = 20 kPa, nu = 0.3):")
     for e in r["equilibrium_fem"]:
-        print(f"  {e['nodes']:>7} nodes {e['tets']:>7} tets  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
-              f"residual {e['residual']:.1e}  converged {e['converged']}  "
-              f"(first solve with the factorisation {e['first_solve_with_factorisation_s']:.2f} s)")
+        print(
+            f"  {e['nodes']:>7} nodes {e['tets']:>7} tets  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
+            f"residual {e['residual']:.1e}  converged {e['converged']}  "
+            f"(first solve with the factorisation {e['first_solve_with_factorisation_s']:.2f} s)"
+        )
 
 
 def register(sub) -> None:
@@ -248,10 +303,19 @@ def register(sub) -> None:
     p.add_argument("what", choices=["deform", "vision", "loop"], help="which benchmark")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="deform: skip the largest size; loop: first 2 s only")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="loop: override a scenario field (repeatable), e.g. noise.image_sigma=0")
-    p.add_argument("--frame-path", choices=["auto", "worker", "inline"], default="auto",
-                   help="loop: camera frames in a worker process or inline (see viscut run --help)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="loop: override a scenario field (repeatable), e.g. noise.image_sigma=0",
+    )
+    p.add_argument(
+        "--frame-path",
+        choices=["auto", "worker", "inline"],
+        default="auto",
+        help="loop: camera frames in a worker process or inline (see viscut run --help)",
+    )
 
     def run(args) -> int:
         if args.what == "deform":
@@ -261,8 +325,9 @@ def register(sub) -> None:
         else:
             from viscut.scenario import parse_set
 
-            r = bench_loop(duration=2.0 if args.quick else None, overrides=parse_set(args.set),
-                           frame_path=args.frame_path)
+            r = bench_loop(
+                duration=2.0 if args.quick else None, overrides=parse_set(args.set), frame_path=args.frame_path
+            )
         if args.json:
             print(json.dumps(r))
         elif args.what == "deform":

@@ -88,9 +88,7 @@ def depth(M: ArrayLike, X: ArrayLike) -> Array:
     return X @ M[2, :3] + M[2, 3]
 
 
-def project(
-    M: ArrayLike, X: ArrayLike, *, z_min: float = 1e-6, on_behind: str = "raise"
-) -> tuple[Array, Array]:
+def project(M: ArrayLike, X: ArrayLike, *, z_min: float = 1e-6, on_behind: str = "raise") -> tuple[Array, Array]:
     """Project ``(N, 3)`` points with M: returns image points ``(N, 2)`` px and depths ``(N,)`` m.
 
     Eq. (6)-(7) / (14)-(15): ``y = m12^T X / (m3^T X)``. Points with depth ``<= z_min`` are

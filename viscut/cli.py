@@ -31,16 +31,15 @@ from viscut.scenario import (
     scenario_sha256,
 )
 
+from viscut.errors import RunFailed, did_you_mean, not_a_file
+from viscut.report import flatten
+from viscut.runner import duration_problem, run_to_folder
+
 __all__ = ["main", "BadInput", "RunFailed"]
 
 
 class BadInput(Exception):
     """Bad command-line input: exit code 2 with this one-line message."""
-
-
-from viscut.errors import RunFailed, did_you_mean, not_a_file
-from viscut.report import flatten
-from viscut.runner import duration_problem, run_to_folder
 
 
 SCENARIO_HELP = """\
@@ -86,8 +85,15 @@ of the built-in scenario, which `viscut scenario show` prints in full). SI units
                              max_rotation_sd (rad), table_prior (bool), table_sd (m, rad)
 
 Presets (--preset NAME, applied over the scenario):
-""" + "\n".join(textwrap.fill("; ".join(f"{p} = {v}" for p, v in flatten(d).items()), 95, initial_indent=f"  {k:<8} ",
-                                subsequent_indent=" " * 11) for k, d in PRESETS.items())
+""" + "\n".join(
+    textwrap.fill(
+        "; ".join(f"{p} = {v}" for p, v in flatten(d).items()),
+        95,
+        initial_indent=f"  {k:<8} ",
+        subsequent_indent=" " * 11,
+    )
+    for k, d in PRESETS.items()
+)
 
 
 def _resolve_scenario(args: argparse.Namespace) -> Scenario:
@@ -100,8 +106,12 @@ def _resolve_scenario(args: argparse.Namespace) -> Scenario:
     over: dict[str, Any] = {}
     if getattr(args, "preset", None):
         if args.preset not in PRESETS:
-            raise ScenarioError([f"--preset: unknown preset {args.preset!r}{did_you_mean(args.preset, PRESETS, 0.5)} "
-                                 f"(known: {', '.join(PRESETS)})"])
+            raise ScenarioError(
+                [
+                    f"--preset: unknown preset {args.preset!r}{did_you_mean(args.preset, PRESETS, 0.5)} "
+                    f"(known: {', '.join(PRESETS)})"
+                ]
+            )
         scen = apply_overrides(scen, PRESETS[args.preset])
     if getattr(args, "set", None):
         over = parse_set(args.set)
@@ -123,8 +133,12 @@ def _toml_fragment(path: str) -> dict[str, Any]:
 
 
 def _add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", metavar="FILE", action="append",
-                   help="scenario TOML file (default: built-in); repeat to merge fragments over it in order")
+    p.add_argument(
+        "--scenario",
+        metavar="FILE",
+        action="append",
+        help="scenario TOML file (default: built-in); repeat to merge fragments over it in order",
+    )
     p.add_argument("--preset", metavar="NAME", help=f"preset over the scenario: {', '.join(PRESETS)}")
     p.add_argument("--seed", type=int, help="override the scenario's seed")
     p.add_argument(
@@ -182,8 +196,9 @@ def _check_out(out: Path, force: bool, name: str = "--out") -> None:
         if not force:
             raise BadInput(f"{name}: {out} is not empty (use --force to overwrite)")
         if not any((out / f).exists() for f in _OUTPUT_MARKS):
-            raise BadInput(f"{name}: {out} is not empty and holds no viscut output; --force empties only a "
-                           "folder viscut wrote")
+            raise BadInput(
+                f"{name}: {out} is not empty and holds no viscut output; --force empties only a folder viscut wrote"
+            )
 
 
 def _prepare_out(out: Path, force: bool) -> None:
@@ -240,8 +255,16 @@ def _run(args: argparse.Namespace) -> int:
     _prepare_out(out, args.force)
     if record is not None:
         _prepare_out(record, args.force)
-    m = run_to_folder(scen, out, video=not args.no_video, progress=True, rerun_path=args.rerun,
-                      duration=args.duration, record=record, frame_path=args.frame_path)
+    m = run_to_folder(
+        scen,
+        out,
+        video=not args.no_video,
+        progress=True,
+        rerun_path=args.rerun,
+        duration=args.duration,
+        record=record,
+        frame_path=args.frame_path,
+    )
     print(f"run folder: {out}")
     if record is not None:
         print(f"recording: {record}")
@@ -272,16 +295,24 @@ def _cut(args: argparse.Namespace) -> int:
     if kind == "sim" and cam != "sim":
         raise BadInput(f"--camera: {cam!r}: the simulated arm is seen only by the simulated camera (--camera sim)")
     if kind != "sim" and cam == "sim":
-        raise BadInput("--camera: a real arm needs a real camera: a device index, a stream URL, a video file "
-                       "or recording:DIR")
+        raise BadInput(
+            "--camera: a real arm needs a real camera: a device index, a stream URL, a video file or recording:DIR"
+        )
     if args.calibration:
         args.scenario = (args.scenario or []) + [args.calibration]
     scen = _resolve_scenario(args)
     if kind != "sim" and not args.calibration and scen.calibration.mode != "online":
-        raise BadInput("--calibration: refusing to move a real arm without a calibration: give the fragment "
-                       "viscut calibrate wrote (--calibration FILE), or set calibration.mode = \"online\"")
-    if kind != "sim" and not cam.isdigit() and "://" not in cam and not cam.startswith("recording:") \
-            and not Path(cam).is_file():
+        raise BadInput(
+            "--calibration: refusing to move a real arm without a calibration: give the fragment "
+            'viscut calibrate wrote (--calibration FILE), or set calibration.mode = "online"'
+        )
+    if (
+        kind != "sim"
+        and not cam.isdigit()
+        and "://" not in cam
+        and not cam.startswith("recording:")
+        and not Path(cam).is_file()
+    ):
         raise BadInput(f"--camera: {cam}: " + not_a_file(cam, "a video"))
     _check_duration(args.duration, scen)
     preflight(scen)
@@ -305,9 +336,11 @@ def _cut(args: argparse.Namespace) -> int:
     print(report.summary_table(m))
     rt = m["realtime"]
     j = rt["jitter_ms"]
-    print(f"  control: {rt['control_steps']} periods of {rt['period_s'] * 1e3:g} ms, jitter p50 / p99 / max "
-          f"{j['p50']} / {j['p99']} / {j['max']} ms, deadlines missed {rt['deadline_misses']} "
-          f"({rt['deadline_miss_pct']} %), frames {rt['frames']} ({rt['frames_dropped']} dropped)")
+    print(
+        f"  control: {rt['control_steps']} periods of {rt['period_s'] * 1e3:g} ms, jitter p50 / p99 / max "
+        f"{j['p50']} / {j['p99']} / {j['max']} ms, deadlines missed {rt['deadline_misses']} "
+        f"({rt['deadline_miss_pct']} %), frames {rt['frames']} ({rt['frames_dropped']} dropped)"
+    )
     if m["status"] != "completed":
         raise RunFailed(f"{m['status']} (what was recorded is in {out})")
     return 0
@@ -376,8 +409,10 @@ def cmd_detect(args: argparse.Namespace) -> int:
     for col in ("red", "green"):
         blobs = d.blobs.get(col, [])
         rej = d.rejected.get(col, {})
-        print(f"{col}: {len(blobs)} found (rejected: {rej.get('area', 0)} by area, {rej.get('shape', 0)} by shape, "
-              f"{rej.get('size', 0)} by size against the others)")
+        print(
+            f"{col}: {len(blobs)} found (rejected: {rej.get('area', 0)} by area, {rej.get('shape', 0)} by shape, "
+            f"{rej.get('size', 0)} by size against the others)"
+        )
         for i, b in enumerate(blobs):
             print(f"  {i}: u = {b.u:8.2f} px  v = {b.v:8.2f} px  area {b.area:5.0f} px  elongation {b.elongation:.2f}")
     return 0
@@ -407,8 +442,13 @@ def cmd_render(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(scen.seed)
     obj = make_plant_object(w, rng)
     obj.settle(None)
-    img = render(w.camera, scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0)), noise_sigma=scen.noise.image_sigma,
-                 rng=rng, blur=scen.noise.blur)
+    img = render(
+        w.camera,
+        scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0)),
+        noise_sigma=scen.noise.image_sigma,
+        rng=rng,
+        blur=scen.noise.blur,
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), img):
         raise BadInput(f"--out: {out}: could not write the image")
@@ -434,8 +474,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     scen = _resolve_scenario(args)
     _, belief = scenario_calibration(scen)
     try:
-        arm = Arm(scen.robot.model, belief.T_flange_knife, scen.knife.markers, scen.robot.flange_frame,
-                  make_T(rot_rpy(*scen.robot.base.rpy), scen.robot.base.xyz))
+        arm = Arm(
+            scen.robot.model,
+            belief.T_flange_knife,
+            scen.knife.markers,
+            scen.robot.flange_frame,
+            make_T(rot_rpy(*scen.robot.base.rpy), scen.robot.base.xyz),
+        )
     except (FileNotFoundError, ValueError) as exc:
         raise BadInput(str(exc)) from None
     try:
@@ -451,9 +496,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     out.write_text(text, encoding="utf-8")
     print(f"{cal.frames_used} of {cal.frames_total} frames show all knife markers")
     print(f"reprojection error {e.rms_px:.3f} px RMS")
-    print(f"camera: f = {e.K[0, 0]:.2f} / {e.K[1, 1]:.2f} px, principal point ({e.K[0, 2]:.2f}, {e.K[1, 2]:.2f}) px, "
-          f"position {np.array2string(e.T_world_cam[:3, 3], precision=5)} m (sd {e.sd['position'] * 1e3:.2f} mm, "
-          f"rotation sd {np.degrees(e.sd['rotation']):.3f} deg)")
+    print(
+        f"camera: f = {e.K[0, 0]:.2f} / {e.K[1, 1]:.2f} px, principal point ({e.K[0, 2]:.2f}, {e.K[1, 2]:.2f}) px, "
+        f"position {np.array2string(e.T_world_cam[:3, 3], precision=5)} m (sd {e.sd['position'] * 1e3:.2f} mm, "
+        f"rotation sd {np.degrees(e.sd['rotation']):.3f} deg)"
+    )
     print(f"written: {out}")
     return 0
 
@@ -493,8 +540,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"sweep {sw.name}: {len({p.id for p in sw.points})} points into {out}")
     try:
-        rows = run_sweep(sw, out, workers=args.workers, address=args.address, timeout=args.timeout,
-                         progress=not args.no_progress)
+        rows = run_sweep(
+            sw, out, workers=args.workers, address=args.address, timeout=args.timeout, progress=not args.no_progress
+        )
     except SweepError as exc:
         for prob in exc.problems:
             print(f"sweep error: {prob}", file=sys.stderr)
@@ -543,28 +591,45 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording (needs viscut[rerun])")
-    p.add_argument("--record", metavar="DIR", help="also write a recording (raw frames, times, joints) for "
-                                                   "viscut calibrate")
+    p.add_argument(
+        "--record", metavar="DIR", help="also write a recording (raw frames, times, joints) for viscut calibrate"
+    )
     p.add_argument("--duration", type=float, default=None, help="simulate only the first S seconds")
-    p.add_argument("--frame-path", choices=["auto", "worker", "inline"], default="auto",
-                   help="where camera frames are rendered and processed: a worker process beside the "
-                        "loop, or inline (auto: a worker on Linux with 2 or more CPUs, inline when "
-                        "writing a video); "
-                        "the same results either way")
+    p.add_argument(
+        "--frame-path",
+        choices=["auto", "worker", "inline"],
+        default="auto",
+        help="where camera frames are rendered and processed: a worker process beside the "
+        "loop, or inline (auto: a worker on Linux with 2 or more CPUs, inline when "
+        "writing a video); "
+        "the same results either way",
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("cut", help="run the controller in real time on a robot and a camera")
     _add_scenario_args(p)
-    p.add_argument("--robot", default="sim", metavar="sim|ur_rtde:HOST",
-                   help="the arm: the simulated plant in its own process (default), or a UR arm through ur_rtde")
-    p.add_argument("--camera", default="sim", metavar="sim|DEVICE|FILE|URL|recording:DIR",
-                   help="the camera: the simulated one (with --robot sim), an OpenCV device index, a stream URL, "
-                        "a video file, or a recording folder")
-    p.add_argument("--calibration", metavar="FILE", help="the fragment viscut calibrate wrote (a real arm needs it "
-                                                         "unless calibration.mode is online)")
+    p.add_argument(
+        "--robot",
+        default="sim",
+        metavar="sim|ur_rtde:HOST",
+        help="the arm: the simulated plant in its own process (default), or a UR arm through ur_rtde",
+    )
+    p.add_argument(
+        "--camera",
+        default="sim",
+        metavar="sim|DEVICE|FILE|URL|recording:DIR",
+        help="the camera: the simulated one (with --robot sim), an OpenCV device index, a stream URL, "
+        "a video file, or a recording folder",
+    )
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="the fragment viscut calibrate wrote (a real arm needs it unless calibration.mode is online)",
+    )
     p.add_argument("--recording", metavar="DIR", help="calibrate the camera and knife mount from this recording first")
-    p.add_argument("--dry-run", action="store_true", help="connect, read, calibrate, plan and print the motion; "
-                                                          "move nothing")
+    p.add_argument(
+        "--dry-run", action="store_true", help="connect, read, calibrate, plan and print the motion; move nothing"
+    )
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>-cut)")
     p.add_argument("--force", action="store_true", help="overwrite a run folder viscut wrote")
     p.add_argument("--duration", type=float, default=None, help="stop after S seconds")
@@ -597,8 +662,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sweep", help="run a robustness study (a sweep file) on Ray, resumable")
     p.add_argument("file", metavar="FILE", help="sweep TOML file (see viscut.sweep)")
-    p.add_argument("--out", required=True, metavar="DIR", help="sweep folder: points/, results.parquet/.csv, "
-                                                              "summary.md, plots/")
+    p.add_argument(
+        "--out", required=True, metavar="DIR", help="sweep folder: points/, results.parquet/.csv, summary.md, plots/"
+    )
     p.add_argument("--workers", type=int, default=None, help="local Ray workers (default: the cores)")
     p.add_argument("--address", default=None, help="join an existing Ray cluster instead (e.g. auto, host:6379)")
     p.add_argument("--timeout", type=float, default=None, help="seconds per point before it is killed")
@@ -675,7 +741,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFailed as exc:
         msg = str(exc)
         if msg.startswith("stopped: "):  # a stop is not a failure, and the console says which
-            print(f"run stopped: {msg[len('stopped: '):]}", file=sys.stderr)
+            print(f"run stopped: {msg[len('stopped: ') :]}", file=sys.stderr)
         else:
             print(f"run failed: {msg}", file=sys.stderr)
         return 1

@@ -134,8 +134,4 @@ def cross(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]
 def is_rotation(R: ArrayLike, tol: float = 1e-9) -> bool:
     """True if ``R`` is orthonormal and right-handed to ``tol``."""
     R = np.asarray(R, dtype=float)
-    return bool(
-        R.shape == (3, 3)
-        and np.allclose(R.T @ R, np.eye(3), atol=tol)
-        and abs(np.linalg.det(R) - 1.0) < tol
-    )
+    return bool(R.shape == (3, 3) and np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1.0) < tol)

@@ -87,8 +87,9 @@ def _tet_volumes(pos: Array, tets: IArray) -> Array:
 
 def _finish(node_rest: Array, tets: IArray, density: float, fixed: str) -> TetMesh:
     if not np.all(np.isfinite(node_rest)):
-        raise ValueError(f"mesh has {int(np.sum(~np.all(np.isfinite(node_rest), axis=1)))} nodes with "
-                         "non-finite coordinates")
+        raise ValueError(
+            f"mesh has {int(np.sum(~np.all(np.isfinite(node_rest), axis=1)))} nodes with non-finite coordinates"
+        )
     vol = _tet_volumes(node_rest, tets)
     neg = vol < 0
     tets = tets.copy()
@@ -118,12 +119,21 @@ def _finish(node_rest: Array, tets: IArray, density: float, fixed: str) -> TetMe
         node_fixed = np.zeros(len(z), dtype=bool)
     else:
         raise ValueError(f"fixed must be 'bottom' or 'none', got {fixed!r}")
-    return TetMesh(node_rest, tets.astype(np.int64), edges.astype(np.int64), mass, node_fixed,
-                   surf.astype(np.int64), surf[top].astype(np.int64), top_z)
+    return TetMesh(
+        node_rest,
+        tets.astype(np.int64),
+        edges.astype(np.int64),
+        mass,
+        node_fixed,
+        surf.astype(np.int64),
+        surf[top].astype(np.int64),
+        top_z,
+    )
 
 
-def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str = "bottom",
-             mirrored: bool = False) -> TetMesh:
+def box_mesh(
+    size: ArrayLike, spacing: float, density: float = 30.0, fixed: str = "bottom", mirrored: bool = False
+) -> TetMesh:
     """Tetrahedral mesh of a box of ``size`` (m) centred on the bottom face's centre.
 
     The number of cells along each axis is ``round(size / spacing)`` (at least 1), so the
@@ -139,9 +149,11 @@ def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str 
     if spacing <= 0:
         raise ValueError(f"spacing must be > 0, got {spacing}")
     nc = np.maximum(1, np.round(size / spacing).astype(int))
-    axes = [np.linspace(-size[0] / 2, size[0] / 2, nc[0] + 1),
-            np.linspace(-size[1] / 2, size[1] / 2, nc[1] + 1),
-            np.linspace(0.0, size[2], nc[2] + 1)]
+    axes = [
+        np.linspace(-size[0] / 2, size[0] / 2, nc[0] + 1),
+        np.linspace(-size[1] / 2, size[1] / 2, nc[1] + 1),
+        np.linspace(0.0, size[2], nc[2] + 1),
+    ]
     X, Y, Z = np.meshgrid(*axes, indexing="ij")
     node_rest = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
     ny, nz = nc[1] + 1, nc[2] + 1
@@ -154,7 +166,7 @@ def box_mesh(size: ArrayLike, spacing: float, density: float = 30.0, fixed: str 
     e = np.eye(3, dtype=int)
     tets = []
     # reflection of the unit cell's local corner offsets: 0 <-> 1 along each mirrored axis
-    mi, mj, mk = ((I % 2, J % 2, K % 2) if mirrored else (0 * I, 0 * J, 0 * K))
+    mi, mj, mk = (I % 2, J % 2, K % 2) if mirrored else (0 * I, 0 * J, 0 * K)
 
     def corner(off):
         return vid(I + (off[0] ^ mi), J + (off[1] ^ mj), K + (off[2] ^ mk))
@@ -249,8 +261,9 @@ def tet_edge_ids(mesh: TetMesh) -> IArray:
     return order[pos]
 
 
-def pull_back(mesh: TetMesh, node_pos: Array, points: ArrayLike,
-              usable: NDArray[np.bool_] | None = None) -> tuple[Array, Array]:
+def pull_back(
+    mesh: TetMesh, node_pos: Array, points: ArrayLike, usable: NDArray[np.bool_] | None = None
+) -> tuple[Array, Array]:
     """Map ``(m, 3)`` deformed-configuration points to material (rest) coordinates.
 
     Each point is located in the deformed tetrahedron that contains it (or, outside the mesh
@@ -354,8 +367,9 @@ class SurfacePatches:
         _, idx = tree.query(xy, k=k)
         return SurfacePatches(top[np.asarray(idx).reshape(len(xy), k)])
 
-    def frames(self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike,
-               points_rest: ArrayLike | None = None) -> tuple[Array, Array] | tuple[Array, Array, Array]:
+    def frames(
+        self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike, points_rest: ArrayLike | None = None
+    ) -> tuple[Array, Array] | tuple[Array, Array, Array]:
         """Deformed tangents and normals from a least-squares affine map of each patch.
 
         For each patch the map x = c + A (X, Y) from the nodes' rest (X, Y) on the top face to

@@ -48,12 +48,23 @@ def belief_tables(camera: Camera, T_flange_knife: Array) -> dict[str, Any]:
     pos = T[:3, 3]
     K = camera.K
     return {
-        "camera": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
-                   "width": int(camera.width), "height": int(camera.height),
-                   "position": [float(v) for v in pos], "look_at": [float(v) for v in pos + 0.5 * T[:3, 2]],
-                   "up": [float(v) for v in -T[:3, 1]]},
-        "knife": {"mount": {"xyz": [float(v) for v in T_flange_knife[:3, 3]],
-                            "rpy": [float(v) for v in rpy_of(T_flange_knife[:3, :3])]}},
+        "camera": {
+            "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]),
+            "cx": float(K[0, 2]),
+            "cy": float(K[1, 2]),
+            "width": int(camera.width),
+            "height": int(camera.height),
+            "position": [float(v) for v in pos],
+            "look_at": [float(v) for v in pos + 0.5 * T[:3, 2]],
+            "up": [float(v) for v in -T[:3, 1]],
+        },
+        "knife": {
+            "mount": {
+                "xyz": [float(v) for v in T_flange_knife[:3, 3]],
+                "rpy": [float(v) for v in rpy_of(T_flange_knife[:3, :3])],
+            }
+        },
     }
 
 
@@ -97,8 +108,12 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
         with open(p, newline="", encoding="utf-8") as fh:
             rd = csv.reader(fh)
             head = next(rd, None)
-            if (not head or head[:3] != ["frame", "t", "file"] or len(head) < 4
-                    or head[3:] != [f"q{j + 1}" for j in range(len(head) - 3)]):
+            if (
+                not head
+                or head[:3] != ["frame", "t", "file"]
+                or len(head) < 4
+                or head[3:] != [f"q{j + 1}" for j in range(len(head) - 3)]
+            ):
                 raise BadRecording(f"{p}: header must be frame,t,file,q1,...,qn, got {head}")
             for row in rd:
                 i = rd.line_num
@@ -109,8 +124,10 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
                     raise BadRecording(f"{p}: line {i}: t and the joint values must be finite numbers")
                 f = Path(row[2])
                 if f.is_absolute() or ".." in f.parts:
-                    raise BadRecording(f"{p}: line {i}: {row[2]!r}: a frame's file must be inside the recording "
-                                       "folder (a relative path without ..)")
+                    raise BadRecording(
+                        f"{p}: line {i}: {row[2]!r}: a frame's file must be inside the recording "
+                        "folder (a relative path without ..)"
+                    )
                 ts.append(vals[0])
                 files.append(row[2])
                 qs.append(vals[1:])
@@ -149,8 +166,9 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
         T_f.append(arm.flange_pose(q))
         UV.append(uv)
     UV = np.array(UV)
-    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife,
-                               (camera.width, camera.height))
+    est = calibrate_camera_arm(
+        np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife, (camera.width, camera.height)
+    )
     return RecordingCalibration(est, int(np.count_nonzero(np.all(np.isfinite(UV), axis=(1, 2)))), len(files))
 
 
@@ -162,9 +180,11 @@ def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
     if e.T_flange_knife is None:
         tables.pop("knife")
     sd = e.sd
-    head = (f"# viscut calibrate: {cal.frames_used} of {cal.frames_total} frames, reprojection {e.rms_px:.3f} px RMS\n"
-            f"# sd: camera position {sd['position'] * 1e3:.2f} mm, rotation {np.degrees(sd['rotation']):.3f} deg, "
-            f"focal {sd['focal'] * 100:.3f} %, principal point {sd['principal']:.2f} px, "
-            f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg\n"
-            "# merge with: viscut run --scenario SETUP.toml --scenario THIS.toml\n")
+    head = (
+        f"# viscut calibrate: {cal.frames_used} of {cal.frames_total} frames, reprojection {e.rms_px:.3f} px RMS\n"
+        f"# sd: camera position {sd['position'] * 1e3:.2f} mm, rotation {np.degrees(sd['rotation']):.3f} deg, "
+        f"focal {sd['focal'] * 100:.3f} %, principal point {sd['principal']:.2f} px, "
+        f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg\n"
+        "# merge with: viscut run --scenario SETUP.toml --scenario THIS.toml\n"
+    )
     return head + tomli_w.dumps(tables)

@@ -52,8 +52,19 @@ from viscut.scenario import scenario_sha256
 
 Array = NDArray[np.float64]
 
-__all__ = ["METRICS", "flatten", "metric_problem", "metrics", "write_metrics", "write_timeseries", "write_plots", "VideoWriter", "PLOTS",
-           "summary_table", "save_figure_to"]
+__all__ = [
+    "METRICS",
+    "flatten",
+    "metric_problem",
+    "metrics",
+    "write_metrics",
+    "write_timeseries",
+    "write_plots",
+    "VideoWriter",
+    "PLOTS",
+    "summary_table",
+    "save_figure_to",
+]
 
 PLOTS = ("image_errors.png", "image_trajectories.png", "parameters.png", "cut.png", "deformation.png")
 SETTLE_S = 0.5
@@ -186,10 +197,16 @@ def run_extent(rec, cut_length_mm: float) -> dict[str, Any]:
         short = "interrupted"
     else:
         short = "stopped" if status.startswith("stopped") else "failed"
-    return {"phase_reached": rec.phase[-1] if rec.phase else "calibrate", "ended_s": ended,
-            "planned_end_s": planned, "cut_start_s": float(ph.t_plunge) if ph is not None else None,
-            "cut_end_s": float(ph.t_cut) if ph is not None else None, "cut_short": short,
-            "duration_s": rec.duration, "cut_made": bool(cut_length_mm > 0.0)}
+    return {
+        "phase_reached": rec.phase[-1] if rec.phase else "calibrate",
+        "ended_s": ended,
+        "planned_end_s": planned,
+        "cut_start_s": float(ph.t_plunge) if ph is not None else None,
+        "cut_end_s": float(ph.t_cut) if ph is not None else None,
+        "cut_short": short,
+        "duration_s": rec.duration,
+        "cut_made": bool(cut_length_mm > 0.0),
+    }
 
 
 def run_note(m: dict[str, Any]) -> str | None:
@@ -199,8 +216,12 @@ def run_note(m: dict[str, Any]) -> str | None:
     why = r.get("cut_short")
     if why is None:
         return None
-    how = {"duration": f"by --duration {r['duration_s']:g} s" if r.get("duration_s") is not None else "early",
-           "interrupted": "by an interrupt", "stopped": "by a stop", "failed": "by a failure"}[why]
+    how = {
+        "duration": f"by --duration {r['duration_s']:g} s" if r.get("duration_s") is not None else "early",
+        "interrupted": "by an interrupt",
+        "stopped": "by a stop",
+        "failed": "by a failure",
+    }[why]
     text = f"cut short {how} at {r['ended_s']:.2f} s, in the {r['phase_reached']} phase"
     if r.get("cut_start_s") is not None and r["phase_reached"] in ("calibrate", "approach", "plunge"):
         text += f": no cut (the cut was due at {r['cut_start_s']:.2f} s"
@@ -240,11 +261,16 @@ def metrics(rec) -> dict[str, Any]:
         "run": run_extent(rec, length),
         "seed": s.seed,
         "scenario_sha256": scenario_sha256(s),
-        "image_error_px": {"rms": _num(_rms(e)), "rms_last_2s": _num(_rms(e[last])),
-                           "max_after_settle": _num(_max(e[settled]))},
-        "cut": {"depth_error_mm": {"rms": _num(_rms(dep)), "max": _num(_max(dep))},
-                "path_deviation_mm": {"rms": _num(_rms(dev)), "max": _num(_max(dev))},
-                "length_mm": length},
+        "image_error_px": {
+            "rms": _num(_rms(e)),
+            "rms_last_2s": _num(_rms(e[last])),
+            "max_after_settle": _num(_max(e[settled])),
+        },
+        "cut": {
+            "depth_error_mm": {"rms": _num(_rms(dep)), "max": _num(_max(dep))},
+            "path_deviation_mm": {"rms": _num(_rms(dev)), "max": _num(_max(dev))},
+            "length_mm": length,
+        },
         "estimate": {
             "mode": s.estimator.mode,
             "theta_final": [float(x) for x in (rec.theta[-1] if rec.theta else c.est.theta)],
@@ -253,23 +279,35 @@ def metrics(rec) -> dict[str, Any]:
             "ratio_nominal": float(c.ratio_nominal),
             "excitation_final": float(rec.excitation[-1]) if rec.excitation else 0.0,
             "clipped": int(c.est.clipped),
-            "feature_prediction_error_mm": {"rms": _num(_rms(fe)),
-                                            "final": _num(float(np.mean(fe[-1]))) if len(fe) else None},
+            "feature_prediction_error_mm": {
+                "rms": _num(_rms(fe)),
+                "final": _num(float(np.mean(fe[-1]))) if len(fe) else None,
+            },
         },
-        "planner": {"compensate_deformation": bool(s.planner.compensate_deformation),
-                    "replans": int(c.planner.replans) if c.planner is not None else 0},
-        "vision": {"identity_swaps": int(rec.swaps),
-                   "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
-                   "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
-                   "overlap_frames": int(c.hidden_frames),
-                   "longest_blind_s": float(c.longest_blind)},
-        "object": {"springs_cut": int(rec.springs_cut), "solves_unconverged": int(rec.solve_unconverged),
-                   "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0},
+        "planner": {
+            "compensate_deformation": bool(s.planner.compensate_deformation),
+            "replans": int(c.planner.replans) if c.planner is not None else 0,
+        },
+        "vision": {
+            "identity_swaps": int(rec.swaps),
+            "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
+            "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
+            "overlap_frames": int(c.hidden_frames),
+            "longest_blind_s": float(c.longest_blind),
+        },
+        "object": {
+            "springs_cut": int(rec.springs_cut),
+            "solves_unconverged": int(rec.solve_unconverged),
+            "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0,
+        },
         "calibration": rec.calibration,
         "material": rec.material,
-        "timing": {"sim_time_s": float(rec.sim_time), "wall_time_s": float(rec.wall_time),
-                   "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0,
-                   "frame_path": rec.frame_path},
+        "timing": {
+            "sim_time_s": float(rec.sim_time),
+            "wall_time_s": float(rec.wall_time),
+            "realtime_factor": float(rec.sim_time / rec.wall_time) if rec.wall_time > 0 else 0.0,
+            "frame_path": rec.frame_path,
+        },
     }
     return m
 
@@ -279,8 +317,12 @@ def setup_failure_metrics(scen, reason: str) -> dict[str, Any]:
     could not be built): nothing was simulated, so it holds only ``status`` (``"failed:
     <reason>"``), ``seed``, ``scenario_sha256`` and a zero ``timing``; no result key is
     present to be mistaken for a measurement."""
-    return {"status": f"failed: {reason}", "seed": scen.seed, "scenario_sha256": scenario_sha256(scen),
-            "timing": {"sim_time_s": 0.0, "wall_time_s": 0.0, "realtime_factor": 0.0, "frame_path": None}}
+    return {
+        "status": f"failed: {reason}",
+        "seed": scen.seed,
+        "scenario_sha256": scenario_sha256(scen),
+        "timing": {"sim_time_s": 0.0, "wall_time_s": 0.0, "realtime_factor": 0.0, "frame_path": None},
+    }
 
 
 def write_metrics(m: dict[str, Any], path: Path) -> None:
@@ -317,17 +359,35 @@ def write_timeseries(rec, path: Path) -> None:
     incut = np.array([p == "cut" for p in rec.phase], dtype=bool)
     dep[~incut] = np.nan
     dev[~incut] = np.nan
-    header = (["t", "phase"] + [f"y_{n}" for n in names] + [f"yd_{n}" for n in names] + [f"err_{n}" for n in names]
-              + ["theta1", "theta2", "ratio", "excitation", "feature_err_m", "force_x", "force_y", "force_z",
-                 "cut_depth_m", "cut_deviation_m", "torque_saturated"])
+    header = (
+        ["t", "phase"]
+        + [f"y_{n}" for n in names]
+        + [f"yd_{n}" for n in names]
+        + [f"err_{n}" for n in names]
+        + [
+            "theta1",
+            "theta2",
+            "ratio",
+            "excitation",
+            "feature_err_m",
+            "force_x",
+            "force_y",
+            "force_z",
+            "cut_depth_m",
+            "cut_deviation_m",
+            "torque_saturated",
+        ]
+    )
     with open(path, "w", newline="", encoding="utf-8") as fh:
         wr = csv.writer(fh)
         wr.writerow(header)
         for k in range(len(t)):
             row = [f"{t[k]:.4f}", rec.phase[k]]
             row += [f"{v:.4f}" for v in y[k]] + [f"{v:.4f}" for v in yd[k]] + [f"{v:.4f}" for v in y[k] - yd[k]]
-            row += [f"{v:.6g}" for v in (th[k, 0], th[k, 1], ra[k], ex[k], fe[k], fo[k, 0], fo[k, 1], fo[k, 2],
-                                         dep[k], dev[k])]
+            row += [
+                f"{v:.6g}"
+                for v in (th[k, 0], th[k, 1], ra[k], ex[k], fe[k], fo[k, 0], fo[k, 1], fo[k, 2], dep[k], dev[k])
+            ]
             row.append(int(rec.tau_sat[k]))
             wr.writerow(row)
 
@@ -382,8 +442,13 @@ def write_plots(rec, out: Path) -> list[Path]:
 
     def shade(ax):
         ph = rec.phases
-        for a, b, lab in ((0, ph.start, "calibrate"), (ph.start, ph.t_approach, "approach"), (ph.t_approach, ph.t_plunge, "plunge"),
-                          (ph.t_plunge, ph.t_cut, "cut"), (ph.t_cut, ph.t_end, "withdraw")):
+        for a, b, lab in (
+            (0, ph.start, "calibrate"),
+            (ph.start, ph.t_approach, "approach"),
+            (ph.t_approach, ph.t_plunge, "plunge"),
+            (ph.t_plunge, ph.t_cut, "cut"),
+            (ph.t_cut, ph.t_end, "withdraw"),
+        ):
             if lab in ("calibrate", "plunge", "withdraw") and b > a:
                 ax.axvspan(a, b, color="0.92", zorder=0)
 
@@ -496,8 +561,7 @@ class VideoWriter:
         self.fps = fps
         self._frames_gif: list | None = None
         try:
-            self._w = iio.get_writer(str(self.path), fps=fps, codec="libx264", macro_block_size=1,
-                                     quality=7)
+            self._w = iio.get_writer(str(self.path), fps=fps, codec="libx264", macro_block_size=1, quality=7)
         except Exception:  # no ffmpeg: keep frames for a GIF
             self._w = None
             self.path = self.path.with_suffix(".gif")
@@ -540,17 +604,28 @@ class VideoWriter:
 
 def summary_table(m: dict[str, Any]) -> str:
     """A short text table of the key metrics."""
+
     def f(v, nd=3):
         return "n/a" if v is None else f"{v:.{nd}f}"
+
     rows = [
         ("status", m["status"]),
         ("run", run_note(m) or "whole run"),
         ("image error rms, last 2 s (px)", f(m["image_error_px"]["rms_last_2s"])),
-        ("cut depth error rms / max (mm)", f"{f(m['cut']['depth_error_mm']['rms'])} / {f(m['cut']['depth_error_mm']['max'])}"),
-        ("path deviation rms / max (mm)", f"{f(m['cut']['path_deviation_mm']['rms'])} / {f(m['cut']['path_deviation_mm']['max'])}"),
+        (
+            "cut depth error rms / max (mm)",
+            f"{f(m['cut']['depth_error_mm']['rms'])} / {f(m['cut']['depth_error_mm']['max'])}",
+        ),
+        (
+            "path deviation rms / max (mm)",
+            f"{f(m['cut']['path_deviation_mm']['rms'])} / {f(m['cut']['path_deviation_mm']['max'])}",
+        ),
         ("cut length (mm)", f(m["cut"]["length_mm"], 1)),
         ("feature prediction error rms (mm)", f(m["estimate"]["feature_prediction_error_mm"]["rms"])),
-        ("ratio theta2/theta1 est / nominal", f"{m['estimate']['ratio_final']:.3e} / {m['estimate']['ratio_nominal']:.3e}"),
+        (
+            "ratio theta2/theta1 est / nominal",
+            f"{m['estimate']['ratio_final']:.3e} / {m['estimate']['ratio_nominal']:.3e}",
+        ),
         ("sag ratio vs the plant's (%)", f(m.get("material", {}).get("ratio_error_pct"), 1)),
         ("top surface height error (mm)", f(m.get("material", {}).get("surface_height_error_mm"))),
         ("identity swaps", str(m["vision"]["identity_swaps"])),

@@ -42,7 +42,8 @@ class RerunLogger:
         w = rec.world
         c = rec.controller
         pos = c.pred.obj.node_pos @ c.T_world_obj[:3, :3].T + c.T_world_obj[:3, 3]
-        rr.log("world/object_predicted", rr.Mesh3D(vertex_positions=pos, triangle_indices=w.mesh.surf_tris),
-               static=True)
+        rr.log(
+            "world/object_predicted", rr.Mesh3D(vertex_positions=pos, triangle_indices=w.mesh.surf_tris), static=True
+        )
         if rec.cut_material:
             rr.log("world/cut_material", rr.LineStrips3D([np.asarray(rec.cut_material)]), static=True)

@@ -117,9 +117,14 @@ class Kinematics:
 class Arm:
     """A Pinocchio arm model with a knife. One model; :meth:`new_data` gives workspaces."""
 
-    def __init__(self, model: str = "ur5", T_flange_knife: ArrayLike = np.eye(4),
-                 markers_knife: ArrayLike = ((0.0, 0.0, 0.1), (0.05, 0.0, 0.1), (0.0, 0.05, 0.1)),
-                 flange_frame: str = "tool0", T_world_base: ArrayLike = np.eye(4)):
+    def __init__(
+        self,
+        model: str = "ur5",
+        T_flange_knife: ArrayLike = np.eye(4),
+        markers_knife: ArrayLike = ((0.0, 0.0, 0.1), (0.05, 0.0, 0.1), (0.0, 0.05, 0.1)),
+        flange_frame: str = "tool0",
+        T_world_base: ArrayLike = np.eye(4),
+    ):
         self.urdf = urdf_path(model)
         self._model_name, self.flange_frame = model, flange_frame
         self.T_flange_knife = np.asarray(T_flange_knife, dtype=float).copy()
@@ -131,7 +136,9 @@ class Arm:
         fr = self.model.frames[fl]
         T_fk = np.asarray(T_flange_knife, dtype=float)
         placement = fr.placement * pin.SE3(T_fk[:3, :3], T_fk[:3, 3])
-        self.knife_frame = self.model.addFrame(pin.Frame("knife", fr.parentJoint, fl, placement, pin.FrameType.OP_FRAME))
+        self.knife_frame = self.model.addFrame(
+            pin.Frame("knife", fr.parentJoint, fl, placement, pin.FrameType.OP_FRAME)
+        )
         self.T_world_base = np.asarray(T_world_base, dtype=float)
         # contiguous: an unpickled arm's copy is, and the kernels take one array layout only
         # (a second one is compiled in the run)
@@ -227,8 +234,9 @@ class Arm:
         T = self.knife_pose(q)
         return self.markers_knife @ T[:3, :3].T + T[:3, 3]
 
-    def ik(self, T_world_knife: ArrayLike, q0: ArrayLike, tol: float = 1e-9, max_iter: int = 500,
-           damping: float = 1e-6) -> Array:
+    def ik(
+        self, T_world_knife: ArrayLike, q0: ArrayLike, tol: float = 1e-9, max_iter: int = 500, damping: float = 1e-6
+    ) -> Array:
         """Damped least squares inverse kinematics to place the knife at ``T_world_knife``.
 
         Raises :class:`IKError` if the pose is not reached within ``max_iter`` iterations or the
@@ -252,5 +260,4 @@ class Arm:
             dq = A.T @ np.linalg.solve(A @ A.T + damping * np.eye(6), err)
             step = min(1.0, 0.5 / max(np.abs(dq).max(), 1e-12))
             q = pin.integrate(m, q, step * dq)
-        raise IKError(f"inverse kinematics: pose not reached (residual {np.linalg.norm(err):.2e}); "
-                      "is it out of reach?")
+        raise IKError(f"inverse kinematics: pose not reached (residual {np.linalg.norm(err):.2e}); is it out of reach?")

@@ -43,9 +43,17 @@ def _recording_scenario(scen: Scenario) -> str:
     return dumps_scenario(apply_overrides(default_scenario(), d))
 
 
-def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool = True,
-                  rerun_path: str | None = None, plots: bool = True, duration: float | None = None,
-                  record: Path | None = None, frame_path: str = "auto") -> dict[str, Any]:
+def run_to_folder(
+    scen: Scenario,
+    out: Path,
+    video: bool = True,
+    progress: bool = True,
+    rerun_path: str | None = None,
+    plots: bool = True,
+    duration: float | None = None,
+    record: Path | None = None,
+    frame_path: str = "auto",
+) -> dict[str, Any]:
     """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
     metrics. ``frame_path``: see :func:`viscut.sim.simulate`."""
     from viscut import report
@@ -70,9 +78,15 @@ def run_to_folder(scen: Scenario, out: Path, video: bool = True, progress: bool 
 
         recorder = RecordingWriter(record, _recording_scenario(scen))
     try:
-        rec = simulate(scen, progress=progress, keep_frames=1 if video or logger else 0,
-                       frame_sink=_tee(sink, logger), duration=duration, record_sink=recorder,
-                       frame_path=frame_path)
+        rec = simulate(
+            scen,
+            progress=progress,
+            keep_frames=1 if video or logger else 0,
+            frame_sink=_tee(sink, logger),
+            duration=duration,
+            record_sink=recorder,
+            frame_path=frame_path,
+        )
     except RunFailed as exc:  # the setup failed: nothing was simulated, the folder says so
         report.write_metrics(report.setup_failure_metrics(scen, str(exc)), out / "metrics.json")
         raise

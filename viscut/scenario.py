@@ -72,25 +72,74 @@ ErrPx = Annotated[float, Field(ge=-1000.0, le=1000.0)]
 #: The unit of each scenario field that has one (SI; "1" for a relative error), for labels
 #: and messages. Fields not listed are counts, names, switches or dimensionless.
 UNITS: dict[str, str] = {
-    "object.size": "m", "object.spacing": "m", "object.stiffness": "N/m", "object.density": "kg/m^3",
-    "object.pose.xyz": "m", "object.pose.rpy": "rad", "object.markers.offset": "m", "object.markers.points": "m",
-    "object.markers.radius": "m", "object.youngs_modulus": "Pa", "object.fracture_energy": "J/m^3",
-    "path.points": "m", "path.depth": "m", "path.approach": "s", "path.plunge": "s", "path.duration": "s",
-    "path.withdraw": "s", "camera.fx": "px", "camera.fy": "px", "camera.cx": "px", "camera.cy": "px",
-    "camera.width": "px", "camera.height": "px", "camera.position": "m", "camera.look_at": "m",
-    "robot.base.xyz": "m", "robot.base.rpy": "rad", "robot.q0": "rad", "robot.friction": "N m s/rad", "robot.command_hz": "Hz",
-    "robot.actuation_latency": "s", "robot.max_acceleration": "rad/s^2",
-    "knife.length": "m", "knife.height": "m", "knife.mount.xyz": "m", "knife.mount.rpy": "rad",
-    "knife.markers": "m", "knife.marker_radius": "m", "controller.lambda": "1/s", "controller.ki": "1/s^2",
-    "controller.max_blind": "s", "controller.max_saturated": "s", "rates.physics_hz": "Hz",
-    "rates.control_hz": "Hz", "rates.vision_hz": "Hz", "rates.object_hz": "Hz", "rates.vision_latency": "s",
-    "noise.image_sigma": "grey levels", "noise.pixel_sigma": "px", "noise.encoder_sigma": "rad",
-    "noise.blur": "px", "noise.force_sigma": "N", "calibration.camera_xyz": "m", "calibration.camera_rpy": "rad",
-    "calibration.focal": "1", "calibration.principal_point": "px", "calibration.object_xyz": "m",
-    "calibration.object_rpy": "rad", "calibration.knife_xyz": "m", "calibration.knife_rpy": "rad",
-    "calibration.excitation": "s", "calibration.probe": "s", "calibration.excite_above_px": "px",
-    "calibration.max_reprojection_px": "px", "calibration.max_position_sd": "m",
-    "calibration.max_rotation_sd": "rad", "calibration.stiffness": "1", "calibration.density": "1",
+    "object.size": "m",
+    "object.spacing": "m",
+    "object.stiffness": "N/m",
+    "object.density": "kg/m^3",
+    "object.pose.xyz": "m",
+    "object.pose.rpy": "rad",
+    "object.markers.offset": "m",
+    "object.markers.points": "m",
+    "object.markers.radius": "m",
+    "object.youngs_modulus": "Pa",
+    "object.fracture_energy": "J/m^3",
+    "path.points": "m",
+    "path.depth": "m",
+    "path.approach": "s",
+    "path.plunge": "s",
+    "path.duration": "s",
+    "path.withdraw": "s",
+    "camera.fx": "px",
+    "camera.fy": "px",
+    "camera.cx": "px",
+    "camera.cy": "px",
+    "camera.width": "px",
+    "camera.height": "px",
+    "camera.position": "m",
+    "camera.look_at": "m",
+    "robot.base.xyz": "m",
+    "robot.base.rpy": "rad",
+    "robot.q0": "rad",
+    "robot.friction": "N m s/rad",
+    "robot.command_hz": "Hz",
+    "robot.actuation_latency": "s",
+    "robot.max_acceleration": "rad/s^2",
+    "knife.length": "m",
+    "knife.height": "m",
+    "knife.mount.xyz": "m",
+    "knife.mount.rpy": "rad",
+    "knife.markers": "m",
+    "knife.marker_radius": "m",
+    "controller.lambda": "1/s",
+    "controller.ki": "1/s^2",
+    "controller.max_blind": "s",
+    "controller.max_saturated": "s",
+    "rates.physics_hz": "Hz",
+    "rates.control_hz": "Hz",
+    "rates.vision_hz": "Hz",
+    "rates.object_hz": "Hz",
+    "rates.vision_latency": "s",
+    "noise.image_sigma": "grey levels",
+    "noise.pixel_sigma": "px",
+    "noise.encoder_sigma": "rad",
+    "noise.blur": "px",
+    "noise.force_sigma": "N",
+    "calibration.camera_xyz": "m",
+    "calibration.camera_rpy": "rad",
+    "calibration.focal": "1",
+    "calibration.principal_point": "px",
+    "calibration.object_xyz": "m",
+    "calibration.object_rpy": "rad",
+    "calibration.knife_xyz": "m",
+    "calibration.knife_rpy": "rad",
+    "calibration.excitation": "s",
+    "calibration.probe": "s",
+    "calibration.excite_above_px": "px",
+    "calibration.max_reprojection_px": "px",
+    "calibration.max_position_sd": "m",
+    "calibration.max_rotation_sd": "rad",
+    "calibration.stiffness": "1",
+    "calibration.density": "1",
 }
 
 
@@ -186,9 +235,11 @@ class ObjectSpec(_Block):
     @model_validator(mode="after")
     def _supported(self) -> "ObjectSpec":
         if self.fixed == "none":
-            raise ValueError("fixed: 'none' leaves the object unsupported under gravity, with no static "
-                             "equilibrium to cut against; use 'bottom' (a free mesh is available in "
-                             "viscut.mesh for other uses)")
+            raise ValueError(
+                "fixed: 'none' leaves the object unsupported under gravity, with no static "
+                "equilibrium to cut against; use 'bottom' (a free mesh is available in "
+                "viscut.mesh for other uses)"
+            )
         return self
 
 
@@ -216,8 +267,10 @@ class PathSpec(_Block):
         for i in range(1, len(self.points)):
             (x0, y0), (x1, y1) = self.points[i - 1], self.points[i]
             if (x1 - x0) ** 2 + (y1 - y0) ** 2 < 1e-10:
-                raise ValueError(f"points[{i}]: repeats points[{i - 1}] ({x1}, {y1}); consecutive control "
-                                 "points must differ (by 10 um at least)")
+                raise ValueError(
+                    f"points[{i}]: repeats points[{i - 1}] ({x1}, {y1}); consecutive control "
+                    "points must differ (by 10 um at least)"
+                )
         return self
 
 
@@ -453,11 +506,17 @@ class CalibrationSpec(_Block):
 #: material: a sponge judged 1.6x stiffer and 0.8x as dense as it is (its sag ratio m/k half
 #: the truth's).
 _LAB_ERRORS: dict[str, Any] = {
-    "stiffness": 0.6, "density": -0.2,
-    "camera_xyz": (0.0014, -0.0010, 0.0010), "camera_rpy": (0.0030, -0.0035, 0.0025),
-    "focal": 0.01, "principal_point": (3.0, -2.0),
-    "object_xyz": (0.0015, -0.0013, 0.0), "object_rpy": (0.0, 0.0, 0.0175),
-    "knife_xyz": (0.0007, 0.0, -0.0007), "knife_rpy": (0.0, 0.0087, 0.0)}
+    "stiffness": 0.6,
+    "density": -0.2,
+    "camera_xyz": (0.0014, -0.0010, 0.0010),
+    "camera_rpy": (0.0030, -0.0035, 0.0025),
+    "focal": 0.01,
+    "principal_point": (3.0, -2.0),
+    "object_xyz": (0.0015, -0.0013, 0.0),
+    "object_rpy": (0.0, 0.0, 0.0175),
+    "knife_xyz": (0.0007, 0.0, -0.0007),
+    "knife_rpy": (0.0, 0.0087, 0.0),
+}
 _NO_ERRORS: dict[str, Any] = {k: (0.0,) * len(v) if isinstance(v, tuple) else 0.0 for k, v in _LAB_ERRORS.items()}
 
 
@@ -486,8 +545,10 @@ class Scenario(_Block):
     @model_validator(mode="after")
     def _safe_name(self) -> "Scenario":
         if not _NAME.fullmatch(self.name):
-            raise ValueError(f"name: {self.name!r} is not a folder name (letters, digits and ._+- only, "
-                             "starting with a letter or digit)")
+            raise ValueError(
+                f"name: {self.name!r} is not a folder name (letters, digits and ._+- only, "
+                "starting with a letter or digit)"
+            )
         return self
 
     @model_validator(mode="after")
@@ -496,25 +557,27 @@ class Scenario(_Block):
         for i, (x, y) in enumerate(self.path.points):
             if not (-hx < x < hx and -hy < y < hy):
                 raise ValueError(
-                    f"path.points[{i}]: ({x}, {y}) lies outside the object's top face "
-                    f"(|x| < {hx}, |y| < {hy})"
+                    f"path.points[{i}]: ({x}, {y}) lies outside the object's top face (|x| < {hx}, |y| < {hy})"
                 )
         if self.path.depth >= self.object.size[2]:
-            raise ValueError(
-                f"path.depth: must be < object height {self.object.size[2]}, got {self.path.depth}"
-            )
+            raise ValueError(f"path.depth: must be < object height {self.object.size[2]}, got {self.path.depth}")
         for name in ("control_hz", "vision_hz", "object_hz"):
             if getattr(self.rates, name) > self.rates.physics_hz:
-                raise ValueError(f"rates.{name}: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), "
-                                 f"got {getattr(self.rates, name)}")
+                raise ValueError(
+                    f"rates.{name}: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), "
+                    f"got {getattr(self.rates, name)}"
+                )
         if command_rate(self) > self.rates.physics_hz:
-            raise ValueError(f"robot.command_hz: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), "
-                             f"got {command_rate(self)}")
+            raise ValueError(
+                f"robot.command_hz: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), got {command_rate(self)}"
+            )
         m = self.object.markers
         n_feat = m.count if m.layout == "zigzag" else len(m.points)
         if self.calibration.mode == "online" and n_feat < 4:
-            raise ValueError(f"calibration.mode: 'online' measures the object's pose from at least 4 feature "
-                             f"markers, the scenario has {n_feat} (add markers or use mode 'given')")
+            raise ValueError(
+                f"calibration.mode: 'online' measures the object's pose from at least 4 feature "
+                f"markers, the scenario has {n_feat} (add markers or use mode 'given')"
+            )
         return self
 
 
@@ -544,11 +607,18 @@ PRESETS: dict[str, dict[str, Any]] = {
     "exact": {"calibration": {k: list(v) if isinstance(v, tuple) else v for k, v in _NO_ERRORS.items()}},
     # A rough start: camera 2 cm and 3 deg, focal 5 %, principal point
     # 10 px, object 1 cm and 5 deg, knife mount 2 mm and 1 deg.
-    "rough": {"calibration": {
-        "camera_xyz": [0.014, -0.010, 0.010], "camera_rpy": [0.030, -0.035, 0.025],
-        "focal": 0.05, "principal_point": [10.0, -7.0],
-        "object_xyz": [0.007, -0.007, 0.0], "object_rpy": [0.0, 0.0, 0.087],
-        "knife_xyz": [0.0014, 0.0, -0.0014], "knife_rpy": [0.0, 0.0175, 0.0]}},
+    "rough": {
+        "calibration": {
+            "camera_xyz": [0.014, -0.010, 0.010],
+            "camera_rpy": [0.030, -0.035, 0.025],
+            "focal": 0.05,
+            "principal_point": [10.0, -7.0],
+            "object_xyz": [0.007, -0.007, 0.0],
+            "object_rpy": [0.0, 0.0, 0.087],
+            "knife_xyz": [0.0014, 0.0, -0.0014],
+            "knife_rpy": [0.0, 0.0175, 0.0],
+        }
+    },
 }
 
 
@@ -564,8 +634,9 @@ def _nearest_key(loc: list[str]) -> str:
         if fld is None:
             return ""
         ann = fld.annotation
-        model = next((a for a in (ann, *typing.get_args(ann)) if isinstance(a, type) and issubclass(a, BaseModel)),
-                     None)
+        model = next(
+            (a for a in (ann, *typing.get_args(ann)) if isinstance(a, type) and issubclass(a, BaseModel)), None
+        )
         if model is None:
             return ""
     known = list(model.model_fields)

@@ -59,8 +59,19 @@ import numpy as np
 
 from viscut.errors import RunFailed, not_a_file, one_line
 from viscut.runner import duration_problem
-from viscut.scenario import PRESETS, UNITS, Scenario, ScenarioError, apply_overrides, default_scenario, dumps_scenario, \
-    load_scenario, parse_set, scenario_sha256, to_dict
+from viscut.scenario import (
+    PRESETS,
+    UNITS,
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    default_scenario,
+    dumps_scenario,
+    load_scenario,
+    parse_set,
+    scenario_sha256,
+    to_dict,
+)
 
 __all__ = ["SweepError", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
 
@@ -221,8 +232,11 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
                 continue
         elif "range" in a:
             r, n = a["range"], a.get("count", 0)
-            if not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, (int, float)) for x in r)) \
-                    or not isinstance(n, int) or n < 1:
+            if (
+                not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, (int, float)) for x in r))
+                or not isinstance(n, int)
+                or n < 1
+            ):
                 problems.append(f"{where}: range needs [low, high] numbers and count >= 1")
                 continue
             vals = [float(x) for x in np.linspace(r[0], r[1], n)] if n > 1 else [float(r[0])]
@@ -246,12 +260,14 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
         if labels is not None and (not isinstance(labels, list) or len(labels) != len(vals)):
             problems.append(f"{where}.labels: one label per value")
             labels = None
-        axes.append(Axis(key, tuple(vals), tuple(str(x) for x in labels) if labels else tuple(_label(v) for v in vals),
-                         dist))
+        axes.append(
+            Axis(key, tuple(vals), tuple(str(x) for x in labels) if labels else tuple(_label(v) for v in vals), dist)
+        )
     if not axes and not problems:
         problems.append("axis: a sweep needs at least one [[axis]]")
-    metrics = d.get("metrics", {}).get("collect", ["cut.depth_error_mm.rms", "cut.path_deviation_mm.rms",
-                                                     "image_error_px.rms_last_2s"])
+    metrics = d.get("metrics", {}).get(
+        "collect", ["cut.depth_error_mm.rms", "cut.path_deviation_mm.rms", "image_error_px.rms_last_2s"]
+    )
     if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
         problems.append("metrics.collect: a list of dotted paths into metrics.json")
         metrics = []
@@ -308,8 +324,16 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
             points.append(Point({k: v for k, (v, _) in c.items()}, {k: lab for k, (_, lab) in c.items()}, sd, sc))
     if bad:
         raise SweepError([f"{k}: {m}" for k, m in bad.items()])
-    return Sweep(d.get("name", source.stem if source else "sweep"), axes, points, metrics,
-                 bool(run.get("video", False)), duration, timeout, source)
+    return Sweep(
+        d.get("name", source.stem if source else "sweep"),
+        axes,
+        points,
+        metrics,
+        bool(run.get("video", False)),
+        duration,
+        timeout,
+        source,
+    )
 
 
 def _draw(dist: dict[str, Any], rng: np.random.Generator) -> float:
@@ -354,8 +378,9 @@ def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | N
     try:
         # inline frames: the sweep's workers already fill the cores (and a Ray worker is not a
         # process to fork)
-        m = run_to_folder(loads_scenario(scenario_toml), out, video=video, progress=False, duration=duration,
-                          frame_path="inline")
+        m = run_to_folder(
+            loads_scenario(scenario_toml), out, video=video, progress=False, duration=duration, frame_path="inline"
+        )
     except ScenarioError as e:  # refused by the checks that need the built model
         m = {"status": "refused: " + "; ".join(e.problems)}
         (out / "metrics.json").write_text(json.dumps(m, indent=2) + "\n", encoding="utf-8")
@@ -368,8 +393,9 @@ def _run_point(scenario_toml: str, folder: str, video: bool, duration: float | N
     return m
 
 
-def _row(sw: Sweep, pt: Point, m: dict[str, Any] | None, status: str | None = None,
-         wall: float | None = None) -> dict[str, Any]:
+def _row(
+    sw: Sweep, pt: Point, m: dict[str, Any] | None, status: str | None = None, wall: float | None = None
+) -> dict[str, Any]:
     row: dict[str, Any] = {"id": pt.id}
     for a in sw.axes:
         v = pt.values[a.key]
@@ -413,8 +439,10 @@ class _Progress:
         if self.times and self.done < self.total:
             rate = (time.perf_counter() - self.t0) / max(self.done, 1)
             left = f", ~{rate * (self.total - self.done):.0f} s left"
-        sys.stderr.write(f"\r  [{'#' * k}{'.' * (n - k)}] {self.done}/{self.total} done, {self.failed} failed, "
-                         f"{self.running} running{left}   ")
+        sys.stderr.write(
+            f"\r  [{'#' * k}{'.' * (n - k)}] {self.done}/{self.total} done, {self.failed} failed, "
+            f"{self.running} running{left}   "
+        )
         sys.stderr.flush()
 
     def end(self) -> None:
@@ -422,8 +450,14 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def run_sweep(sw: Sweep, out: Path, workers: int | None = None, address: str | None = None,
-              timeout: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
+def run_sweep(
+    sw: Sweep,
+    out: Path,
+    workers: int | None = None,
+    address: str | None = None,
+    timeout: float | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
     """Run every point not already finished in ``out``; write the tables, summary and plots."""
     import ray
 
@@ -453,15 +487,22 @@ def run_sweep(sw: Sweep, out: Path, workers: int | None = None, address: str | N
             try:
                 ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
             except Exception as e:  # no cluster there
-                raise SweepError([f"--address: cannot join a Ray cluster at {address!r} ({one_line(e, 200)})"]) from None
+                raise SweepError(
+                    [f"--address: cannot join a Ray cluster at {address!r} ({one_line(e, 200)})"]
+                ) from None
         else:
             n = workers or os.cpu_count() or 1
             # one core per point: keep BLAS, OpenMP and numba in each worker to one thread, or two
             # points on two cores fight over four threads
-            one = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                                    "NUMBA_NUM_THREADS")}
-            ray.init(num_cpus=n, include_dashboard=False, ignore_reinit_error=True, log_to_driver=False,
-                     configure_logging=False, runtime_env={"env_vars": one})
+            one = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+            ray.init(
+                num_cpus=n,
+                include_dashboard=False,
+                ignore_reinit_error=True,
+                log_to_driver=False,
+                configure_logging=False,
+                runtime_env={"env_vars": one},
+            )
         task = ray.remote(num_cpus=1, max_retries=0)(_run_point)
         started: dict[Any, tuple[str, float]] = {}
         pending = list(todo)
@@ -567,8 +608,11 @@ def summarise(sw: Sweep, rows: list[dict[str, Any]]) -> str:
     if fails:
         lines += ["", "## Points that did not complete", ""]
         for r in fails:
-            lines.append(f"- `{r['id']}` (" + ", ".join(f"{a.key} = {r[a.key]}" for a in sw.axes)
-                         + f", seed {r['seed']}): {r['status']}")
+            lines.append(
+                f"- `{r['id']}` ("
+                + ", ".join(f"{a.key} = {r[a.key]}" for a in sw.axes)
+                + f", seed {r['seed']}): {r['status']}"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -599,8 +643,9 @@ def plot_sweep(sw: Sweep, rows: list[dict[str, Any]], folder: Path) -> list[Path
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    numeric = [a for a in sw.axes if all(isinstance(r[a.key], (int, float)) and not isinstance(r[a.key], bool)
-                                         for r in ok)]
+    numeric = [
+        a for a in sw.axes if all(isinstance(r[a.key], (int, float)) and not isinstance(r[a.key], bool) for r in ok)
+    ]
     for a in numeric:
         others = [b for b in sw.axes if b.key != a.key]
         by = others[0] if others else None
@@ -617,7 +662,7 @@ def plot_sweep(sw: Sweep, rows: list[dict[str, Any]], folder: Path) -> list[Path
                     med.append(np.median(v) if v.size else np.nan)
                     lo.append(v.min() if v.size else np.nan)
                     hi.append(v.max() if v.size else np.nan)
-                line, = ax.plot(xs, med, "o-", label=f"{by.key} = {gname}" if by else "median")
+                (line,) = ax.plot(xs, med, "o-", label=f"{by.key} = {gname}" if by else "median")
                 ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
             ax.set_xlabel(_with_unit(a.key, UNITS.get(a.key)))
             ax.set_ylabel(_with_unit(m, metric_unit(m)))

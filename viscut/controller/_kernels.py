@@ -120,8 +120,36 @@ def inverse(A, Ainv):  # pragma: no cover - jitted
 
 
 @njit(cache=True, nogil=True)
-def vtc_core(M, y, yd, y_d, yd_d, ydd_d, int_err, X, J, dJ, Jw, w, r_base, Rb, H, C, G, K1, K2, qd,
-             lam, ki, ki_band, dt, sigma_min, damping, tau_limit, out):  # pragma: no cover - jitted
+def vtc_core(
+    M,
+    y,
+    yd,
+    y_d,
+    yd_d,
+    ydd_d,
+    int_err,
+    X,
+    J,
+    dJ,
+    Jw,
+    w,
+    r_base,
+    Rb,
+    H,
+    C,
+    G,
+    K1,
+    K2,
+    qd,
+    lam,
+    ki,
+    ki_band,
+    dt,
+    sigma_min,
+    damping,
+    tau_limit,
+    out,
+):  # pragma: no cover - jitted
     """Eq. (24)-(29) after forward kinematics. Updates ``int_err`` in place; writes
     ``out`` (7, nv): rows tau, qd_r, qdd_r, S_q, S_y and dy (first 6 columns of rows 4, 5),
     and tau clipped to +-``tau_limit`` (row 6). Returns (damped, cond, finite, saturated):

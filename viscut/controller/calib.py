@@ -39,8 +39,16 @@ from viscut.geometry import inv_T, make_T
 
 Array = NDArray[np.float64]
 
-__all__ = ["CalibrationError", "PoseEstimate", "CameraEstimate", "estimate_object_pose", "calibrate_camera_arm",
-           "pose_error", "rvec_T", "refine_pose_with_prior"]
+__all__ = [
+    "CalibrationError",
+    "PoseEstimate",
+    "CameraEstimate",
+    "estimate_object_pose",
+    "calibrate_camera_arm",
+    "pose_error",
+    "rvec_T",
+    "refine_pose_with_prior",
+]
 
 
 class CalibrationError(ValueError):
@@ -71,8 +79,10 @@ def _check_spread(pts: Array, what: str, min_ratio: float = 0.05) -> Array:
     c = pts - pts.mean(axis=0)
     s = np.linalg.svd(c, compute_uv=False)
     if s[0] <= 1e-9 or s[1] < min_ratio * s[0]:
-        raise CalibrationError(f"{what}: the points are nearly collinear (spread ratio {s[1] / max(s[0], 1e-300):.3f} "
-                               f"< {min_ratio}); their pose is not determined")
+        raise CalibrationError(
+            f"{what}: the points are nearly collinear (spread ratio {s[1] / max(s[0], 1e-300):.3f} "
+            f"< {min_ratio}); their pose is not determined"
+        )
     return s
 
 
@@ -112,8 +122,14 @@ class PoseEstimate:
         return float(np.sqrt(max(np.linalg.eigvalsh(self.cov[:3, :3]).max(), 0.0)))
 
 
-def estimate_object_pose(K: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike, T_guess: ArrayLike | None = None,
-                         min_points: int = 4, noise_px: float = 0.3) -> PoseEstimate:
+def estimate_object_pose(
+    K: ArrayLike,
+    pts_obj: ArrayLike,
+    uv: ArrayLike,
+    T_guess: ArrayLike | None = None,
+    min_points: int = 4,
+    noise_px: float = 0.3,
+) -> PoseEstimate:
     """Pose of a frame in the camera, T_cam_obj, from (n, 3) points in that frame and their (n, 2)
     image points (rows with a NaN are ignored). Eq. (2): ``uv ~ K [R t] X``.
 
@@ -140,8 +156,16 @@ def estimate_object_pose(K: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike, T_gues
         cands.append((r, t))
     if T_guess is not None:
         r0, t0 = _T_rvec(np.asarray(T_guess, dtype=float))
-        ok_, r, t = cv2.solvePnP(Xc, yc, K, None, r0.reshape(3, 1).copy(), t0.reshape(3, 1).copy(),
-                                 useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        ok_, r, t = cv2.solvePnP(
+            Xc,
+            yc,
+            K,
+            None,
+            r0.reshape(3, 1).copy(),
+            t0.reshape(3, 1).copy(),
+            useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
         if ok_:
             cands.append((r, t))
     sols = []
@@ -164,17 +188,25 @@ def estimate_object_pose(K: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike, T_gues
     return PoseEstimate(T, float(np.sqrt(np.mean(res**2))), int(len(distinct)), cov)
 
 
-
 #: px: the marker detector's centroid error on a plain background (``viscut bench vision``:
 #: about 0.08 px RMS at image noise sigma 5), the least image noise :func:`refine_pose_with_prior`
 #: assumes when it says how well the image resolves a shape
 SHAPE_NOISE_FLOOR_PX = 0.08
 
 
-def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayLike, uv: ArrayLike,
-                           T_world_prior: ArrayLike, sd: ArrayLike, T_cam_start: ArrayLike | None = None,
-                           noise_px: float = 0.3, shape: ArrayLike | None = None,
-                           shape_sd: float = 10.0, touch: Sequence[tuple] | None = None) -> PoseEstimate:
+def refine_pose_with_prior(
+    K: ArrayLike,
+    T_cam_world: ArrayLike,
+    pts_obj: ArrayLike,
+    uv: ArrayLike,
+    T_world_prior: ArrayLike,
+    sd: ArrayLike,
+    T_cam_start: ArrayLike | None = None,
+    noise_px: float = 0.3,
+    shape: ArrayLike | None = None,
+    shape_sd: float = 10.0,
+    touch: Sequence[tuple] | None = None,
+) -> PoseEstimate:
     """Maximum a posteriori pose of an object from its image points and a prior on its pose in
     the world (robot base) frame.
 
@@ -232,8 +264,10 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
         R = cv2.Rodrigues(delta[3:6].reshape(3, 1))[0] @ Tp[:3, :3]
         return make_T(R, Tp[:3, 3] + delta[:3])
 
-    touches = [(np.asarray(p_, dtype=float), np.asarray(d_, dtype=float), float(z_), float(s_))
-               for p_, d_, z_, s_ in (touch or [])]
+    touches = [
+        (np.asarray(p_, dtype=float), np.asarray(d_, dtype=float), float(z_), float(s_))
+        for p_, d_, z_, s_ in (touch or [])
+    ]
     for _, _, _, s_ in touches:
         if not s_ > 0:
             raise ValueError(f"touch: its standard deviation must be > 0, got {s_}")
@@ -290,8 +324,7 @@ def refine_pose_with_prior(K: ArrayLike, T_cam_world: ArrayLike, pts_obj: ArrayL
         sd_img = float(np.sqrt(max(np.linalg.inv(I_img)[-1, -1], 0.0))) * s_img
     except np.linalg.LinAlgError:
         sd_img = float("inf")
-    return PoseEstimate(T_cam, rms, int(len(distinct)), cov, float(sol.x[6]),
-                        float(np.sqrt(max(C[6, 6], 0.0))), sd_img)
+    return PoseEstimate(T_cam, rms, int(len(distinct)), cov, float(sol.x[6]), float(np.sqrt(max(C[6, 6], 0.0))), sd_img)
 
 
 @dataclass(frozen=True)
@@ -326,11 +359,20 @@ def _max_sd(C: Array) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (C + C.T)).max(), 0.0))) if np.all(np.isfinite(C)) else np.inf
 
 
-def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv: ArrayLike, K0: ArrayLike,
-                         T_flange_knife0: ArrayLike, image_size: tuple[int, int], *,
-                         estimate_intrinsics: bool = True, estimate_mount: bool = True,
-                         mount_prior: tuple[float, float] = (0.005, 0.05), noise_px: float = 0.3,
-                         min_frames: int = 8) -> CameraEstimate:
+def calibrate_camera_arm(
+    T_world_flange: ArrayLike,
+    markers_knife: ArrayLike,
+    uv: ArrayLike,
+    K0: ArrayLike,
+    T_flange_knife0: ArrayLike,
+    image_size: tuple[int, int],
+    *,
+    estimate_intrinsics: bool = True,
+    estimate_mount: bool = True,
+    mount_prior: tuple[float, float] = (0.005, 0.05),
+    noise_px: float = 0.3,
+    min_frames: int = 8,
+) -> CameraEstimate:
     """Camera intrinsics and pose in the robot base (and the knife mount) from the knife markers.
 
     Args:
@@ -370,17 +412,26 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
     # the point cloud must not be nearly planar either: depth spread is what separates focal
     # length from distance
     if sv[2] < 0.02 * sv[0]:
-        raise CalibrationError(f"camera calibration: the knife markers span nearly a plane (ratio "
-                               f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)")
+        raise CalibrationError(
+            f"camera calibration: the knife markers span nearly a plane (ratio "
+            f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)"
+        )
     obj = np.ascontiguousarray(Xw0[vis], dtype=np.float32)
     img = np.ascontiguousarray(Y[vis], dtype=np.float32)
-    flags = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
-             | cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3)
+    flags = (
+        cv2.CALIB_USE_INTRINSIC_GUESS
+        | cv2.CALIB_FIX_ASPECT_RATIO
+        | cv2.CALIB_ZERO_TANGENT_DIST
+        | cv2.CALIB_FIX_K1
+        | cv2.CALIB_FIX_K2
+        | cv2.CALIB_FIX_K3
+    )
     if not estimate_intrinsics:
         flags |= cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    _, Kc, _, rv, tv = cv2.calibrateCamera([obj], [img], tuple(int(v) for v in image_size), K0.copy(),
-                                           np.zeros(5), flags=flags, criteria=crit)
+    _, Kc, _, rv, tv = cv2.calibrateCamera(
+        [obj], [img], tuple(int(v) for v in image_size), K0.copy(), np.zeros(5), flags=flags, criteria=crit
+    )
     Kc = np.asarray(Kc, dtype=float)
     r_cw, t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
 
@@ -397,8 +448,8 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
             K = np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
         else:
             K = K0
-        T_cw = rvec_T(p[i_cam:i_cam + 3], p[i_cam + 3:i_cam + 6])
-        Tfk = rvec_T(p[i_mnt:i_mnt + 3], p[i_mnt + 3:i_mnt + 6]) if estimate_mount else Tfk0
+        T_cw = rvec_T(p[i_cam : i_cam + 3], p[i_cam + 3 : i_cam + 6])
+        Tfk = rvec_T(p[i_mnt : i_mnt + 3], p[i_mnt + 3 : i_mnt + 6]) if estimate_mount else Tfk0
         return K, T_cw, Tfk
 
     def proj(K: Array, Xc: Array) -> Array:
@@ -410,8 +461,10 @@ def calibrate_camera_arm(T_world_flange: ArrayLike, markers_knife: ArrayLike, uv
         Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
         r = [(proj(K, Xc) - Yv).ravel()]
         if estimate_mount:
-            r.append(np.concatenate([(p[i_mnt:i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3:i_mnt + 6] - t_fk0) / sd_t])
-                     * noise_px)
+            r.append(
+                np.concatenate([(p[i_mnt : i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3 : i_mnt + 6] - t_fk0) / sd_t])
+                * noise_px
+            )
         return np.concatenate(r)
 
     p0 = []

@@ -50,8 +50,16 @@ from viscut.robot import Arm, Kinematics
 
 Array = NDArray[np.float64]
 
-__all__ = ["ControllerGains", "VisualTrackingController", "VisualVelocityController", "MarkerObserver",
-           "ControlOutput", "JointTracker", "JointVelocityTracker", "CommandHistory"]
+__all__ = [
+    "ControllerGains",
+    "VisualTrackingController",
+    "VisualVelocityController",
+    "MarkerObserver",
+    "ControlOutput",
+    "JointTracker",
+    "JointVelocityTracker",
+    "CommandHistory",
+]
 
 
 @dataclass(frozen=True)
@@ -131,8 +139,18 @@ class VisualTrackingController:
             return A.T @ np.linalg.inv(A @ A.T + mu2 * np.eye(A.shape[0])), True, cond
         return np.linalg.inv(A), False, cond
 
-    def step(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
-             dt: float, kin: Kinematics | None = None) -> ControlOutput:
+    def step(
+        self,
+        q: Array,
+        qd: Array,
+        y: Array,
+        yd: Array,
+        y_d: Array,
+        yd_d: Array,
+        ydd_d: Array,
+        dt: float,
+        kin: Kinematics | None = None,
+    ) -> ControlOutput:
         """Torque for one control period. y, yd, y_d, yd_d, ydd_d are (6,) px, px/s, px/s^2.
 
         ``kin``: the arm's kinematics at (q, qd) if the caller already has them (one forward
@@ -152,18 +170,46 @@ class VisualTrackingController:
         C = pin.computeCoriolisMatrix(m, d, q, qd)
         G = pin.computeGeneralizedGravity(m, d, q)
         damped, cond, finite, saturated = vtc_core(
-            self.M, y, yd, y_d, yd_d, ydd_d, self.int_err, kin.X, kin.J, kin.dJ_knife, kin.Jw_base, kin._Jw_qd,
-            kin.r_base, kin.R_world_base, H, C, G, self.K1, self.K2, qd, g.lambda_, g.ki, g.ki_band, dt,
-            g.sigma_min, g.damping, arm.tau_limit, out)
+            self.M,
+            y,
+            yd,
+            y_d,
+            yd_d,
+            ydd_d,
+            self.int_err,
+            kin.X,
+            kin.J,
+            kin.dJ_knife,
+            kin.Jw_base,
+            kin._Jw_qd,
+            kin.r_base,
+            kin.R_world_base,
+            H,
+            C,
+            G,
+            self.K1,
+            self.K2,
+            qd,
+            g.lambda_,
+            g.ki,
+            g.ki_band,
+            dt,
+            g.sigma_min,
+            g.damping,
+            arm.tau_limit,
+            out,
+        )
         if not finite:
             raise FloatingPointError("visual tracking controller produced a non-finite torque")
         self.damped_steps += int(damped)
         o = out.copy()  # the step's rows; the outputs are views of this copy
-        return ControlOutput(o[6, :nv], o[1, :nv], o[2, :nv], o[3, :nv], o[4, :6], o[5, :6], bool(damped),
-                             float(cond), bool(saturated))
+        return ControlOutput(
+            o[6, :nv], o[1, :nv], o[2, :nv], o[3, :nv], o[4, :6], o[5, :6], bool(damped), float(cond), bool(saturated)
+        )
 
-    def step_ref(self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array,
-                 dt: float) -> ControlOutput:
+    def step_ref(
+        self, q: Array, qd: Array, y: Array, yd: Array, y_d: Array, yd_d: Array, ydd_d: Array, dt: float
+    ) -> ControlOutput:
         """Numpy reference of :meth:`step` (the equations as written)."""
         g = self.gains
         kin = self.arm.kinematics(q, qd)
@@ -219,9 +265,10 @@ class MarkerObserver:
     0.15 s; 0 resets it to the latest frame, as a plain predictor would): the offset models
     slowly varying calibration and kinematic errors, so filtering it
     keeps the image noise out of the controller (measured on the default run with 0.5 px marker
-    noise: knife-marker image error RMS over the last 2 s 0.43 px with gain 1). ``mode = "hold"``: y is the last measurement (zero-order hold) and
-    the velocity the low-passed finite difference of measurements. A marker missing from a
-    frame keeps its previous offset (its prediction continues from the encoders).
+    noise: knife-marker image error RMS over the last 2 s 0.43 px with gain 1).
+    ``mode = "hold"``: y is the last measurement (zero-order hold) and the velocity the
+    low-passed finite difference of measurements. A marker missing from a frame keeps its
+    previous offset (its prediction continues from the encoders).
     """
 
     arm: Arm
@@ -334,8 +381,17 @@ class JointTracker:
         tau = self.arm.H(q) @ a + self.arm.C(q, qd) @ qd + self.arm.G(q)
         lim = self.arm.tau_limit
         z = np.zeros(6)
-        return ControlOutput(np.minimum(np.maximum(tau, -lim), lim), qd_d, qdd_d, qd - qd_d, z, z, False, 1.0,
-                             bool((np.abs(tau) > lim).any()))
+        return ControlOutput(
+            np.minimum(np.maximum(tau, -lim), lim),
+            qd_d,
+            qdd_d,
+            qd - qd_d,
+            z,
+            z,
+            False,
+            1.0,
+            bool((np.abs(tau) > lim).any()),
+        )
 
 
 class CommandHistory:
@@ -449,5 +505,6 @@ class JointVelocityTracker:
         lim = self.arm.qd_limit
         z = np.zeros(6)
         zn = np.zeros(self.arm.nv)
-        return ControlOutput(zn, qd, zn, q - q_d, z, z, False, 1.0, bool((np.abs(qd) > lim).any()),
-                             np.clip(qd, -lim, lim))
+        return ControlOutput(
+            zn, qd, zn, q - q_d, z, z, False, 1.0, bool((np.abs(qd) > lim).any()), np.clip(qd, -lim, lim)
+        )

@@ -29,8 +29,8 @@ Update laws
   normalised gain Gamma = gamma S^2 / (tr(S W^T B W S) + eps), S = diag(s1, s2) the parameter
   scales (the nominal theta), 0 < gamma < 2. It is eq. (11) with Gamma chosen per
   parameter and normalised by the regressor's energy (a normalised LMS step in the scaled
-  coordinates theta/s). A normaliser of 1 + tr(...) would assume a regressor of order one; e here is in px m, so viscut uses eps = 1e-3 max_t tr(...) and the
-  law is independent of the image and length units.
+  coordinates theta/s). A normaliser of 1 + tr(...) would assume a regressor of order one;
+  e here is in px m, so viscut uses eps = 1e-3 max_t tr(...) and the law is independent of the image and length units.
 * ``rls``: recursive least squares with exponential forgetting on the same regression, in the
   scaled coordinates; the initial covariance is ``rls_p0`` over the first informative
   sample's information (a prior worth 1/rls_p0 samples, whatever the units).
@@ -66,8 +66,7 @@ __all__ = ["regressor", "Estimator", "EstimatorConfig", "equilibrium_ratio", "MO
 MODES = ("gradient", "gradient_paper", "rls", "known", "none")
 
 
-def regressor(M_o: ArrayLike, p: ArrayLike, P_prev: ArrayLike, S: ArrayLike, g: ArrayLike
-              ) -> tuple[Array, Array]:
+def regressor(M_o: ArrayLike, p: ArrayLike, P_prev: ArrayLike, S: ArrayLike, g: ArrayLike) -> tuple[Array, Array]:
     """Eq. (10) for l markers: (2l,) e0 and (2l, 2) W such that e(theta) = e0 + W theta.
 
     M_o: 3x4 object-frame projection; p: (l, 2) measured px; P_prev: (l, 3) positions at t-1
@@ -203,8 +202,9 @@ class Estimator:
         return self.theta.copy()
 
 
-def equilibrium_ratio(M_o: ArrayLike, p: ArrayLike, P0: ArrayLike, U: ArrayLike,
-                      mask: ArrayLike | None = None) -> tuple[float, float]:
+def equilibrium_ratio(
+    M_o: ArrayLike, p: ArrayLike, P0: ArrayLike, U: ArrayLike, mask: ArrayLike | None = None
+) -> tuple[float, float]:
     """Least-squares ratio r = theta2 / theta1 from equilibrium observations.
 
     p: (f, l, 2) measured image points over f frames; P0: (l, 3) positions with no gravity

@@ -65,10 +65,21 @@ def backproject_to_plane(M: ArrayLike, uv: ArrayLike, z: float | ArrayLike) -> A
 class DeformationPredictor:
     """The controller-side model; see the module docstring."""
 
-    def __init__(self, mesh: TetMesh, k_nominal: float, blade: Blade, fracture_strain: float,
-                 features: Embedding, trajectory: SurfaceEmbedding, ratio: float = 0.0,
-                 iterations: int = 0, gravity: ArrayLike = (0.0, 0.0, -9.81),
-                 patch_radius: float = 0.02, solver_tol: float = 1e-5, budget: int = 0):
+    def __init__(
+        self,
+        mesh: TetMesh,
+        k_nominal: float,
+        blade: Blade,
+        fracture_strain: float,
+        features: Embedding,
+        trajectory: SurfaceEmbedding,
+        ratio: float = 0.0,
+        iterations: int = 0,
+        gravity: ArrayLike = (0.0, 0.0, -9.81),
+        patch_radius: float = 0.02,
+        solver_tol: float = 1e-5,
+        budget: int = 0,
+    ):
         self.mesh = mesh
         base = from_mesh(mesh, k_nominal, 0.0, None, gravity=gravity)
         self._w = mesh.node_mass / mesh.node_mass.mean()
@@ -77,8 +88,9 @@ class DeformationPredictor:
         # ``budget`` > 0 caps the L-BFGS iterations of the first solve of each update with the
         # knife (a real-time budget, ``DeformableObject``); knife-free solves (the sag at rest,
         # the unit displacement) and re-solves after a cut always converge
-        self.obj = DeformableObject(mesh, base, blade, fracture_strain, EquilibriumSolver(tol=solver_tol),
-                                    budget=budget)
+        self.obj = DeformableObject(
+            mesh, base, blade, fracture_strain, EquilibriumSolver(tol=solver_tol), budget=budget
+        )
         self.features = features
         self.trajectory = trajectory
         self.iterations = int(iterations)
@@ -115,8 +127,10 @@ class DeformationPredictor:
         self.set_ratio(r_ref)
         self.obj.node_pos = self.mesh.node_rest.copy()
         self.obj.settle(None)
-        U = (self.features.positions(self.mesh, self.obj.node_pos)
-             - self.features.positions(self.mesh, self.mesh.node_rest)) / r_ref
+        U = (
+            self.features.positions(self.mesh, self.obj.node_pos)
+            - self.features.positions(self.mesh, self.mesh.node_rest)
+        ) / r_ref
         self.ratio = -1.0
         self.set_ratio(keep_ratio)
         self.obj.node_pos = keep_pos

@@ -61,8 +61,7 @@ def _hinge(h: Array, f: Array, grid: Array) -> tuple[Array, Array]:
     return cost, slope
 
 
-def fit_touch(h: ArrayLike, f: ArrayLike, window: float = 0.0015, step: float = 1e-5,
-              noise: float = 0.005) -> TouchFit:
+def fit_touch(h: ArrayLike, f: ArrayLike, window: float = 0.0015, step: float = 1e-5, noise: float = 0.005) -> TouchFit:
     """The height of first contact from a probing touch: the blade lowered at heights ``h``
     (m, (n,)) read forces ``f`` (N, (n,), the material's push on the blade, positive). The
     force is zero above the contact and grows steadily below it:
@@ -95,5 +94,6 @@ def fit_touch(h: ArrayLike, f: ArrayLike, window: float = 0.0015, step: float = 
     w = max(1, int(round(1e-4 / step)))
     curv = (cost[i - w] - 2 * cost[i] + cost[i + w]) / (w * step) ** 2 if w <= i < len(grid) - w else 0.0
     sd = float(np.sqrt(2.0 * var / curv)) if curv > 0 else float("inf")
-    return TouchFit(float(grid[i]), sd, float(slope[i]), float(np.max(np.abs(f))),
-                    float(np.sqrt(cost[i] / len(hk))), int(len(hk)))
+    return TouchFit(
+        float(grid[i]), sd, float(slope[i]), float(np.max(np.abs(f))), float(np.sqrt(cost[i] / len(hk))), int(len(hk))
+    )

@@ -66,12 +66,26 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from viscut.controller.calib import (CalibrationError, CameraEstimate, PoseEstimate, calibrate_camera_arm, estimate_object_pose,
-                     refine_pose_with_prior)
+from viscut.controller.calib import (
+    CalibrationError,
+    CameraEstimate,
+    PoseEstimate,
+    calibrate_camera_arm,
+    estimate_object_pose,
+    refine_pose_with_prior,
+)
 from viscut.camera import Camera, PointsBehindCamera, depth, project, projection_matrix
 from viscut.deform import GRAVITY
-from viscut.controller.control import (CommandHistory, ControllerGains, ControlOutput, JointTracker, JointVelocityTracker,
-                                       MarkerObserver, VisualTrackingController, VisualVelocityController)
+from viscut.controller.control import (
+    CommandHistory,
+    ControllerGains,
+    ControlOutput,
+    JointTracker,
+    JointVelocityTracker,
+    MarkerObserver,
+    VisualTrackingController,
+    VisualVelocityController,
+)
 from viscut.controller.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
 from viscut.geometry import inv_T, make_T
 from viscut.controller.plan import PathPrediction, Planner
@@ -79,8 +93,15 @@ from viscut.controller.plan.excitation import ExcitationPlan, JointPath
 from viscut.controller.probe import fit_touch
 from viscut.controller.predict import DeformationPredictor
 from viscut.robot import Arm
-from viscut.controller.vision.markers import (Detections, DetectorConfig, Tracker, align_predictions, detect, match_aligned,
-                              overlapping)
+from viscut.controller.vision.markers import (
+    Detections,
+    DetectorConfig,
+    Tracker,
+    align_predictions,
+    detect,
+    match_aligned,
+    overlapping,
+)
 from viscut.controller.setup import ControllerSetup
 
 Array = NDArray[np.float64]
@@ -196,11 +217,19 @@ class ControllerSide:
         self.green = Tracker(3)
         self.theta_nominal = nominal_theta(c)
         e = c.estimator
-        self.est = Estimator(EstimatorConfig(
-            mode=e.mode, theta0=tuple(e.theta0), scale=tuple(self.theta_nominal), gamma=e.gamma,
-            gamma_paper=e.gamma_paper, B=e.B, forgetting=e.forgetting,
-            max_degree=int(np.bincount(c.mesh.edges.ravel()).max()),
-            theta_known=tuple(self.theta_nominal)))
+        self.est = Estimator(
+            EstimatorConfig(
+                mode=e.mode,
+                theta0=tuple(e.theta0),
+                scale=tuple(self.theta_nominal),
+                gamma=e.gamma,
+                gamma_paper=e.gamma_paper,
+                B=e.B,
+                forgetting=e.forgetting,
+                max_degree=int(np.bincount(c.mesh.edges.ravel()).max()),
+                theta_known=tuple(self.theta_nominal),
+            )
+        )
         self.ratio_nominal = float(self.theta_nominal[1] / self.theta_nominal[0])
         th0 = np.asarray(e.theta0, float)
         if e.mode == "known" or (self.online and e.mode != "none"):
@@ -213,18 +242,30 @@ class ControllerSide:
         # online: the sag ratio measured with the object's pose on the table (see the module
         # docstring); ``material_note`` says what became of it
         self.estimate_sag = estimating and self.online and r0 > 0 and c.planner.compensate_deformation
-        self.material_note = ("believed material (estimator mode " + repr(e.mode) + ")" if not estimating
-                              else "believed material: no sag measured yet")
+        self.material_note = (
+            "believed material (estimator mode " + repr(e.mode) + ")"
+            if not estimating
+            else "believed material: no sag measured yet"
+        )
         if estimating and self.online and not c.planner.compensate_deformation:
             self.material_note = "believed material: deformation compensation is off (the plan uses the rest shape)"
         if self.estimate_sag and c.table_sd is None:
             self.estimate_sag = False
-            self.material_note = ("believed material: without the table prior the sag cannot be told apart "
-                                  "from the object's height")
-        self.pred = DeformationPredictor(c.mesh, c.stiffness, c.blade, c.fracture_strain,
-                                         c.feat_embed, c.traj_embed, ratio=r0,
-                                         iterations=c.planner.predictor_iterations, gravity=c.gravity_obj,
-                                         budget=c.planner.predictor_budget)
+            self.material_note = (
+                "believed material: without the table prior the sag cannot be told apart from the object's height"
+            )
+        self.pred = DeformationPredictor(
+            c.mesh,
+            c.stiffness,
+            c.blade,
+            c.fracture_strain,
+            c.feat_embed,
+            c.traj_embed,
+            ratio=r0,
+            iterations=c.planner.predictor_iterations,
+            gravity=c.gravity_obj,
+            budget=c.planner.predictor_budget,
+        )
         self._U = self.pred.unit_displacement(self.ratio_nominal) if self.estimate_ratio else None
         self._rest_uv: list[Array] = []
         self._rest_vis: list[NDArray[np.bool_]] = []
@@ -255,8 +296,7 @@ class ControllerSide:
         rest = c.traj_embed.positions(c.mesh, c.mesh.node_rest)
         self._tan_rest = c.path(c.traj_sigma, 1)
         self._tan_rest /= np.linalg.norm(self._tan_rest, axis=1, keepdims=True)
-        self._rest_pred = PathPrediction(c.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)),
-                                         self._tan_rest)
+        self._rest_pred = PathPrediction(c.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)), self._tan_rest)
         if self.online:
             self.pred.obj.settle(None)
         self._update_projections()
@@ -303,8 +343,7 @@ class ControllerSide:
         if self.c.table_sd is None or self._pose_camera is not self.camera:
             P = np.broadcast_to(self._pnp_points(), (len(uv),) + self.c.feat_rest.shape)
             try:
-                est = estimate_object_pose(self.camera.K, P.reshape(-1, 3), uv.reshape(-1, 2),
-                                           T_guess=self.T_cam_obj)
+                est = estimate_object_pose(self.camera.K, P.reshape(-1, 3), uv.reshape(-1, 2), T_guess=self.T_cam_obj)
             except CalibrationError:
                 return  # too few markers seen so far: keep the current estimate
             start = est.T_cam_obj
@@ -359,17 +398,21 @@ class ControllerSide:
             # below zero (the top above its rest height: the marker model does not fit); a
             # ratio measured before stays
             if not self._sag_measured:
-                self.material_note = (f"believed material: the sag is not measurable (measured "
-                                      f"{scale * sag_mm:.3f} mm against the believed material's {sag_mm:.3f} mm; "
-                                      f"resolved to {est.shape_sd_image * sag_mm:.3f} mm)")
+                self.material_note = (
+                    f"believed material: the sag is not measurable (measured "
+                    f"{scale * sag_mm:.3f} mm against the believed material's {sag_mm:.3f} mm; "
+                    f"resolved to {est.shape_sd_image * sag_mm:.3f} mm)"
+                )
             return pose_only()
         implied = self.ratio * scale / self.ratio_nominal
         if not 1.0 / MATERIAL_FACTOR <= implied <= MATERIAL_FACTOR:
             # a material misjudged by more than that is less likely than a table prior that is
             # off (its height or tilt): the sag would absorb the table's error
-            self.material_note = (f"believed material: the sag measured implies a material {implied:.2f}x the "
-                                  f"believed one, beyond a factor {MATERIAL_FACTOR:g}; the object's height or tilt "
-                                  "on the table is more likely off")
+            self.material_note = (
+                f"believed material: the sag measured implies a material {implied:.2f}x the "
+                f"believed one, beyond a factor {MATERIAL_FACTOR:g}; the object's height or tilt "
+                "on the table is more likely off"
+            )
             self.ratio = self.ratio_nominal
             self.ratio_sigma = np.inf
             self._sag_measured = False
@@ -380,9 +423,11 @@ class ControllerSide:
         self.ratio *= scale
         self._sag_measured = True
         self.pred.set_ratio(self.ratio)
-        self.material_note = (f"sag ratio measured at rest: {self.ratio:.4g} s^2 (sd "
-                              f"{100 * self.ratio_sigma / self.ratio:.0f} % with the table height's), "
-                              f"{self.ratio / self.ratio_nominal:.3f}x the believed material's")
+        self.material_note = (
+            f"sag ratio measured at rest: {self.ratio:.4g} s^2 (sd "
+            f"{100 * self.ratio_sigma / self.ratio:.0f} % with the table height's), "
+            f"{self.ratio / self.ratio_nominal:.3f}x the believed material's"
+        )
         return est
 
     # -- the probing touch ------------------------------------------------------------------
@@ -479,21 +524,36 @@ class ControllerSide:
                 under = top[[int(np.argmin(np.linalg.norm(rel, axis=1)))]]
             node = int(under[np.argmax(pos[under, 2])])  # the model's highest: the first met
             surf = T_wo[:3, :3] @ pos[node] + T_wo[:3, 3]
-            touches.append({"R": R, "X_R": X_R, "node": node, "under": under, "z_surface": float(surf[2]),
-                            "h_offset": float(X_R[2] - pos[node, 2]), "h": [], "f": [], "wrench": [], "X_w": []})
+            touches.append(
+                {
+                    "R": R,
+                    "X_R": X_R,
+                    "node": node,
+                    "under": under,
+                    "z_surface": float(surf[2]),
+                    "h_offset": float(X_R[2] - pos[node, 2]),
+                    "h": [],
+                    "f": [],
+                    "wrench": [],
+                    "X_w": [],
+                }
+            )
             qs += [q_above, q_below, q_above]
             q_prev = q_above
         if not touches:
-            self._skip_probe("no room for the blade on the top beyond the path's ends, away from the "
-                             "markers, or out of reach")
+            self._skip_probe(
+                "no room for the blade on the top beyond the path's ends, away from the markers, or out of reach"
+            )
             return
         qs.append(q)
         shares = [PROBE_SHARES[0]] + [PROBE_SHARES[1], PROBE_SHARES[2], PROBE_SHARES[0]] * len(touches)
         shares = np.array(shares[:-1] + [PROBE_SHARES[3]])
         path = JointPath.timed(qs, t0, (t_end - t0) * shares / shares.sum(), self.arm.qd_limit)
         if path.peak_velocity_ratio > PROBE_MAX_SPEED:
-            self._skip_probe(f"{t_end - t0:.2f} s is too short for the touches (joint speed "
-                             f"{path.peak_velocity_ratio:.2f} of the limits)")
+            self._skip_probe(
+                f"{t_end - t0:.2f} s is too short for the touches (joint speed "
+                f"{path.peak_velocity_ratio:.2f} of the limits)"
+            )
             return
         for i, tc in enumerate(touches):
             tc["t_down"] = (float(path.knots[1 + 3 * i]), float(path.knots[2 + 3 * i]))
@@ -541,8 +601,13 @@ class ControllerSide:
                 reports.append({"status": f"no measurement ({len(tc['h'])} readings)"})
                 continue
             fit = fit_touch(np.array(tc["h"]), np.array(tc["f"]), noise=sigma)
-            rep = {"offset_mm": round((fit.contact - r0) * 1e3, 4), "sd_mm": round(min(fit.sd, 1.0) * 1e3, 4),
-                   "peak_force_n": round(fit.peak, 5), "rms_n": round(fit.rms, 5), "readings": len(tc["h"])}
+            rep = {
+                "offset_mm": round((fit.contact - r0) * 1e3, 4),
+                "sd_mm": round(min(fit.sd, 1.0) * 1e3, 4),
+                "peak_force_n": round(fit.peak, 5),
+                "rms_n": round(fit.rms, 5),
+                "readings": len(tc["h"]),
+            }
             if "f_model" in tc:
                 model = fit_touch(tc["h_model"], tc["f_model"], noise=1e-6)
                 rep["model_offset_mm"] = round((model.contact - r0) * 1e3, 4)
@@ -600,17 +665,28 @@ class ControllerSide:
         c = self.c
         n = len(self._calib_T)
         try:
-            est = calibrate_camera_arm(np.array(self._calib_T), c.arm.markers_knife, np.array(self._calib_uv),
-                                       self.camera.K, self.arm.T_flange_knife, (self.camera.width, self.camera.height))
+            est = calibrate_camera_arm(
+                np.array(self._calib_T),
+                c.arm.markers_knife,
+                np.array(self._calib_uv),
+                self.camera.K,
+                self.arm.T_flange_knife,
+                (self.camera.width, self.camera.height),
+            )
         except CalibrationError as e:
             self.stop_reason = f"calibration did not converge ({e}; {n} frames)"
             return
         sd = est.sd
-        figures = (f"reprojection {est.rms_px:.2f} px, camera position sd {sd['position'] * 1e3:.2f} mm, "
-                   f"rotation sd {np.degrees(sd['rotation']):.3f} deg, focal sd {sd['focal'] * 100:.2f} %, "
-                   f"{est.n_frames} frames")
-        if (not est.rms_px <= c.max_reprojection_px or not sd["position"] <= c.max_position_sd
-                or not sd["rotation"] <= c.max_rotation_sd):
+        figures = (
+            f"reprojection {est.rms_px:.2f} px, camera position sd {sd['position'] * 1e3:.2f} mm, "
+            f"rotation sd {np.degrees(sd['rotation']):.3f} deg, focal sd {sd['focal'] * 100:.2f} %, "
+            f"{est.n_frames} frames"
+        )
+        if (
+            not est.rms_px <= c.max_reprojection_px
+            or not sd["position"] <= c.max_position_sd
+            or not sd["rotation"] <= c.max_rotation_sd
+        ):
             self.stop_reason = f"calibration did not converge ({figures})"
             self.camera_estimate = est
             return
@@ -648,8 +724,10 @@ class ControllerSide:
             r, sig = equilibrium_ratio(self.M_o, uv, self.c.feat_rest, self._U, vis)
             self.ratio, self.ratio_sigma = max(r, 0.0), sig
             self.pred.set_ratio(self.ratio)
-            self.material_note = (f"sag ratio measured at rest through the given calibration: {self.ratio:.4g} s^2, "
-                                  f"{self.ratio / self.ratio_nominal:.3f}x the believed material's")
+            self.material_note = (
+                f"sag ratio measured at rest through the given calibration: {self.ratio:.4g} s^2, "
+                f"{self.ratio / self.ratio_nominal:.3f}x the believed material's"
+            )
         self._anchor_predictor(uv, vis)
 
     def _prediction(self) -> PathPrediction:
@@ -668,8 +746,9 @@ class ControllerSide:
         probe = c.probe if self.estimate_sag else 0.0
         self._probe_due = probe > 0
         self.touch_report = {"status": "scheduled"} if probe > 0 else {"status": "off"}
-        excite = (self.online and c.excitation > 0
-                  and not (self.calibration_reprojection_px <= c.excite_above_px))  # NaN (not seen) excites too
+        excite = (
+            self.online and c.excitation > 0 and not (self.calibration_reprojection_px <= c.excite_above_px)
+        )  # NaN (not seen) excites too
         if excite:
             self.phases = c.phases.shifted(t + c.excitation + probe)
             self.excitation = ExcitationPlan(self.arm, q, t, c.excitation, camera=self.camera)
@@ -681,17 +760,28 @@ class ControllerSide:
     def _start_visual(self, t: float, q: Array) -> None:
         """Hand over to the visual tracking controller: plan from the knife's pose now."""
         T_ok = self.T_obj_world @ self.arm.knife_pose(q)
-        self.ctl = (VisualVelocityController(self.arm, self.camera, self.gains) if self.velocity
-                    else VisualTrackingController(self.arm, self.camera, self.gains, q))
+        self.ctl = (
+            VisualVelocityController(self.arm, self.camera, self.gains)
+            if self.velocity
+            else VisualTrackingController(self.arm, self.camera, self.gains, q)
+        )
         # each frame's new plan is blended in over 0.1 s (or one frame interval, if longer): a
         # burst of predicted cuts can move the predicted path by a millimetre between two
         # frames, and blending that in over one 30 Hz frame saturated the arm's torques
         # (stiff sponge: depth error max 1.37 mm; over 0.1 s: 0.37 mm)
-        self.planner = Planner(self.M_o, np.eye(4), self.arm.markers_knife, self.phases, self.c.depth, T_ok,
-                               blend=max(0.1, 1.0 / self.c.vision_hz))
+        self.planner = Planner(
+            self.M_o,
+            np.eye(4),
+            self.arm.markers_knife,
+            self.phases,
+            self.c.depth,
+            T_ok,
+            blend=max(0.1, 1.0 / self.c.vision_hz),
+        )
 
-    def _detect_near(self, img: NDArray[np.uint8], uv: Array, r_px: Array, slack: Array | float = 0.0
-                     ) -> Detections | None:
+    def _detect_near(
+        self, img: NDArray[np.uint8], uv: Array, r_px: Array, slack: Array | float = 0.0
+    ) -> Detections | None:
         """Detection in windows around the predicted markers, or None (detect on
         the whole frame) when a prediction is unknown or a blob reaches a window's edge.
 
@@ -706,8 +796,15 @@ class ControllerSide:
         det = detect(img, self.detector, np.column_stack([uv - half[:, None], uv + half[:, None]]))
         return None if det.clipped else det
 
-    def on_frame(self, t: float, img: NDArray[np.uint8], q: Array, qd: Array,
-                 t_now: float | None = None, force: Array | None = None) -> FrameReport:
+    def on_frame(
+        self,
+        t: float,
+        img: NDArray[np.uint8],
+        q: Array,
+        qd: Array,
+        t_now: float | None = None,
+        force: Array | None = None,
+    ) -> FrameReport:
         """A camera frame captured at time t with the encoders reading q, qd at capture.
 
         ``t_now``: when its results take effect (the frame processed late, e.g. after the
@@ -772,8 +869,9 @@ class ControllerSide:
         # markers whose predicted discs overlap in the image (the knife seen end-on, a knife
         # marker in front of a feature marker) give biased centroids: treat them as missing
         # a knife marker in front of a feature marker stays measured (colours keep them apart)
-        hidden = overlapping(np.vstack([y_pred, f_uv]), r_px, depths=np.concatenate([z_k, z_f]),
-                             colours=np.repeat([0, 1], [3, len(z_f)]))
+        hidden = overlapping(
+            np.vstack([y_pred, f_uv]), r_px, depths=np.concatenate([z_k, z_f]), colours=np.repeat([0, 1], [3, len(z_f)])
+        )
         kvis = kvis & ~hidden[:3]
         fvis = fvis & ~hidden[3:]
         kuv[~kvis] = np.nan
@@ -792,22 +890,31 @@ class ControllerSide:
             self._probe_record(t, q, force)
         elif t < self.phases.t_approach and not self._probed:  # the knife away: the sag / the object's pose
             self._rest_update(t, fuv, fvis)
-        if (self._probe_due and (self.camera_estimate is not None or self.excitation is None)
-                and t >= self._probe_after and self.stop_reason is None):
+        if (
+            self._probe_due
+            and (self.camera_estimate is not None or self.excitation is None)
+            and t >= self._probe_after
+            and self.stop_reason is None
+        ):
             self._plan_probe(t, q)
         feat_now = self.pred.features_now()
         if self.started and not away:
             # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
             S = self.pred.feature_delta_sums(self._prev_nodes)
-            e0, W = regressor(self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S,
-                              self.T_obj_world[:3, :3] @ GRAVITY)
+            e0, W = regressor(
+                self.M_o, np.where(fvis[:, None], fuv, 0.0), self._prev_feat, S, self.T_obj_world[:3, :3] @ GRAVITY
+            )
             self.est.update(e0, W, fvis)
         self._prev_feat = feat_now
         self._prev_nodes = self.pred.obj.node_pos.copy()
         # the visual controller takes over once the camera is calibrated (it holds the knife
         # still until the approach) or at once when no calibration motion is run
-        if ((not calibrating or self.camera_estimate is not None) and self.stop_reason is None
-                and not self._probe_due and not (self.probe is not None and t < self.probe.motion_end)):
+        if (
+            (not calibrating or self.camera_estimate is not None)
+            and self.stop_reason is None
+            and not self._probe_due
+            and not (self.probe is not None and t < self.probe.motion_end)
+        ):
             if self.planner is None:
                 self._start_visual(t, q)
             # replanned at every frame; without compensation the prediction is the rest shape
@@ -823,14 +930,29 @@ class ControllerSide:
     #: attributes a frame changes in place or replaces and that the control path, the loop or
     #: the run's records read: sent after every frame when the frame path runs in another
     #: process (:mod:`viscut.sim.frame_path`)
-    FRAME_STATE = ("obs", "planner", "est", "phases", "started", "stop_reason", "ratio", "ratio_sigma",
-                   "material_note", "feat_rest_believed", "touch_report", "hidden_frames", "longest_blind",
-                   "calibration_reprojection_px", "T_cam_obj", "joint", "jvel")
+    FRAME_STATE = (
+        "obs",
+        "planner",
+        "est",
+        "phases",
+        "started",
+        "stop_reason",
+        "ratio",
+        "ratio_sigma",
+        "material_note",
+        "feat_rest_believed",
+        "touch_report",
+        "hidden_frames",
+        "longest_blind",
+        "calibration_reprojection_px",
+        "T_cam_obj",
+        "joint",
+        "jvel",
+    )
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control
     #: path alone) and a safe stop the frame path began
-    FRAME_STATE_NEW = ("arm", "camera", "camera_estimate", "object_estimate", "excitation", "probe", "ctl",
-                       "safe_stop")
+    FRAME_STATE_NEW = ("arm", "camera", "camera_estimate", "object_estimate", "excitation", "probe", "ctl", "safe_stop")
 
     def frame_state(self, sent: dict) -> dict:
         """The state the last frame left for the control path (see :attr:`FRAME_STATE`);

@@ -8,7 +8,20 @@ from viscut.deform.object import DeformableObject, SettleReport
 from viscut.deform.solve import EquilibriumResult, EquilibriumSolver
 
 __all__ = [
-    "Blade", "Contact", "CutEvent", "blade_vector", "contact", "sever",
-    "GRAVITY", "SpringModel", "delta_sum", "energy_grad", "explicit_step", "from_mesh",
-    "DeformableObject", "SettleReport", "EquilibriumResult", "EquilibriumSolver",
+    "Blade",
+    "Contact",
+    "CutEvent",
+    "blade_vector",
+    "contact",
+    "sever",
+    "GRAVITY",
+    "SpringModel",
+    "delta_sum",
+    "energy_grad",
+    "explicit_step",
+    "from_mesh",
+    "DeformableObject",
+    "SettleReport",
+    "EquilibriumResult",
+    "EquilibriumSolver",
 ]

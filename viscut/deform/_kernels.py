@@ -345,8 +345,11 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
         # the sign test first, then the quad on scalars: passing rows of ``loc`` (views) to
         # ``_routed_spring`` for every spring across the blade's plane (hundreds, most outside
         # the quad) was 40 % of this kernel (the same springs are routed)
-        if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0) and _crosses_quad(
-                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
+        if (
+            use_blade
+            and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0)
+            and _crosses_quad(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
+        ):
             hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], stiff[s], rest_len[s], gi, gj, e)
         if hit:
             wrapped[s] = 1
@@ -389,7 +392,8 @@ def blade_contact(pos, springs, rest_len, stiff, blade, out_strain, out_point, o
         j = springs[s, 1]
         hit = False
         if (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0) and _crosses_quad(  # as in energy_grad
-                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
+            blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]
+        ):
             hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], stiff[s], rest_len[s], gi, gj, e)
         if not hit:
             out_strain[s] = np.nan

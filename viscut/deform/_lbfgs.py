@@ -55,25 +55,102 @@ def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_pro
 def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
     """``TwoGrid.update`` (``_mg.linearise``) on the TwoGrid's arrays ``pre``."""
     springs, rest_len, stiff, node_mass, grav = model
-    fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
-        cid, cw, Ainv = pre
-    linearise(x, springs, rest_len, stiff, blade, use_blade, prox, fn, adj_ptr, adj_spring, adj_first, B, W, wslot,
-              extra, reg, D, Dinv, AB, AW)
+    (
+        fn,
+        nu,
+        adj_ptr,
+        adj_mid,
+        adj_other,
+        adj_spring,
+        adj_first,
+        AB,
+        AW,
+        D,
+        Dinv,
+        B,
+        W,
+        wslot,
+        extra,
+        reg,
+        cid,
+        cw,
+        Ainv,
+    ) = pre
+    linearise(
+        x,
+        springs,
+        rest_len,
+        stiff,
+        blade,
+        use_blade,
+        prox,
+        fn,
+        adj_ptr,
+        adj_spring,
+        adj_first,
+        B,
+        W,
+        wslot,
+        extra,
+        reg,
+        D,
+        Dinv,
+        AB,
+        AW,
+    )
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
 def _cycle(q, z, zold, part, rc, pre):  # pragma: no cover
     """``TwoGrid.apply``: z = M^-1 q (the coarse solve is Ainv rc, by BLAS as there)."""
-    fn, nu, adj_ptr, adj_mid, adj_other, adj_spring, adj_first, AB, AW, D, Dinv, B, W, wslot, extra, reg, \
-        cid, cw, Ainv = pre
+    (
+        fn,
+        nu,
+        adj_ptr,
+        adj_mid,
+        adj_other,
+        adj_spring,
+        adj_first,
+        AB,
+        AW,
+        D,
+        Dinv,
+        B,
+        W,
+        wslot,
+        extra,
+        reg,
+        cid,
+        cw,
+        Ainv,
+    ) = pre
     cycle_down(fn, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw, rc)
-    cycle_up(fn, nu, q, z, np.dot(Ainv, rc) if rc.shape[0] else rc, part, adj_ptr, adj_mid, adj_other, AB, AW,
-             Dinv, cid, cw)
+    cycle_up(
+        fn, nu, q, z, np.dot(Ainv, rc) if rc.shape[0] else rc, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw
+    )
 
 
 @njit(cache=True, nogil=True)
-def solve_twogrid(pos0, guess, use_guess, model, blade, use_blade, fixed_idx, free_idx, prox, has_prox, pre,
-                  tol, max_iter, history, load, refresh, wrapped, magbuf):  # pragma: no cover
+def solve_twogrid(
+    pos0,
+    guess,
+    use_guess,
+    model,
+    blade,
+    use_blade,
+    fixed_idx,
+    free_idx,
+    prox,
+    has_prox,
+    pre,
+    tol,
+    max_iter,
+    history,
+    load,
+    refresh,
+    wrapped,
+    magbuf,
+):  # pragma: no cover
     """The L-BFGS solve of ``EquilibriumSolver.solve`` (see there) from ``pos0``, or from
     ``guess`` if its energy is lower. ``model`` = (springs, rest_len, stiff, node_mass,
     gravity); ``pre`` the TwoGrid's arrays (``TwoGrid.fused_arrays``). ``wrapped`` gets the

@@ -62,12 +62,16 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
         j = springs[s, 1]
         wslot[s] = 0
         hit = False
-        if use_blade and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0) and _crosses_quad(  # as _kernels.energy_grad
-                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
+        if (
+            use_blade
+            and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0)
+            and _crosses_quad(  # as _kernels.energy_grad
+                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]
+            )
+        ):
             hit, ex, ez, edge = _wrap_point(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2])
             # a spring the blade engages less than halfway is linearised as straight
-            if hit and _engagement(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2],
-                                   dphi) < 0.5:
+            if hit and _engagement(blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2], dphi) < 0.5:
                 hit = False
         k = stiff[s]
         if hit:
@@ -115,8 +119,28 @@ def hessian_parts(pos, springs, rest_len, stiff, blade, use_blade, node_extra, B
 
 
 @njit(cache=True, nogil=True)
-def linearise(pos, springs, rest_len, stiff, blade, use_blade, prox, free_nodes, adj_ptr, adj_spring, adj_first,
-              B, W, wslot, node_extra, reg, D, Dinv, AB, AW):  # pragma: no cover
+def linearise(
+    pos,
+    springs,
+    rest_len,
+    stiff,
+    blade,
+    use_blade,
+    prox,
+    free_nodes,
+    adj_ptr,
+    adj_spring,
+    adj_first,
+    B,
+    W,
+    wslot,
+    node_extra,
+    reg,
+    D,
+    Dinv,
+    AB,
+    AW,
+):  # pragma: no cover
     """The smoother's operator at ``pos`` (``TwoGrid.update``, and the one-call solve's):
     ``node_extra`` set to the proximal term ``prox`` (n,), then :func:`hessian_parts` and
     :func:`diag_blocks`."""
@@ -143,8 +167,9 @@ def _wrap_diag(W, s, first):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv,
-                AB, AW):  # pragma: no cover
+def diag_blocks(
+    free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_extra, reg, D, Dinv, AB, AW
+):  # pragma: no cover
     """Per free node: D_i = node_extra_i + its incident diagonal blocks (+ reg * trace/3 * I),
     Dinv_i = D_i^-1 (9 floats), and its adjacency entries' couplings in adjacency order:
 
@@ -228,8 +253,9 @@ def diag_blocks(free_nodes, adj_ptr, adj_spring, adj_first, B, W, wslot, node_ex
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def cycle_down(free_nodes, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw,
-               rc):  # pragma: no cover
+def cycle_down(
+    free_nodes, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw, rc
+):  # pragma: no cover
     """The two-grid cycle's first half (``TwoGrid.apply``, and the one-call solve's): ``nu``
     symmetric-alternating block Gauss-Seidel sweeps on H z = q from z = 0 into z (forward,
     backward, forward, ...; :func:`gs_sweep_split`), then rc = P^T (q - H z)
@@ -256,8 +282,7 @@ def cycle_down(free_nodes, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def cycle_up(free_nodes, nu, q, z, ec, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid,
-             cw):  # pragma: no cover
+def cycle_up(free_nodes, nu, q, z, ec, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw):  # pragma: no cover
     """The cycle's second half: z += P ec (the coarse correction; ec of length 0: none), then
     ``nu`` sweeps, the adjoints of :func:`cycle_down`'s in reverse order (its sweep k's
     direction flipped, k = nu-1 ... 0), so that the cycle is a symmetric operator: for nu = 2,
@@ -421,8 +446,9 @@ def _split_node(i, own0, own1, oth0, oth1, reuse, r, z, part, adj_other, AB, AW,
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj_other, AB, AW,
-                   Dinv):  # pragma: no cover
+def gs_sweep_split(
+    free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv
+):  # pragma: no cover
     """One block Gauss-Seidel sweep on H z = r, in place on z: ``gs_sweeps(..., forward, 1,
     ...)`` up to the order of the sums (tested).
 
@@ -445,8 +471,9 @@ def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj
     elif forward:
         for k in range(nf):
             i = free_nodes[k]
-            _split_node(i, adj_ptr[i], adj_mid[i], adj_mid[i], adj_ptr[i + 1], False, rf, zf, pf, adj_other, ABf,
-                        AW, Df)
+            _split_node(
+                i, adj_ptr[i], adj_mid[i], adj_mid[i], adj_ptr[i + 1], False, rf, zf, pf, adj_other, ABf, AW, Df
+            )
     elif reuse:
         for k in range(nf - 1, -1, -1):
             i = free_nodes[k]
@@ -454,13 +481,15 @@ def gs_sweep_split(free_nodes, forward, reuse, r, z, part, adj_ptr, adj_mid, adj
     else:
         for k in range(nf - 1, -1, -1):
             i = free_nodes[k]
-            _split_node(i, adj_mid[i], adj_ptr[i + 1], adj_ptr[i], adj_mid[i], False, rf, zf, pf, adj_other, ABf,
-                        AW, Df)
+            _split_node(
+                i, adj_mid[i], adj_ptr[i + 1], adj_ptr[i], adj_mid[i], False, rf, zf, pf, adj_other, ABf, AW, Df
+            )
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
-def residual_restrict(free_nodes, dz, after_forward, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw,
-                      rc):  # pragma: no cover
+def residual_restrict(
+    free_nodes, dz, after_forward, adj_mid, adj_ptr, adj_other, AB, AW, cid, cw, rc
+):  # pragma: no cover
     """rc = P^T (r - H z) right after a Gauss-Seidel sweep that changed z by ``dz``.
 
     A forward sweep solved (D + L) z_new = r - U z_old, so r - H z_new = -U dz: only each

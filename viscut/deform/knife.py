@@ -26,7 +26,17 @@ from viscut.deform.model import SpringModel
 
 Array = NDArray[np.float64]
 
-__all__ = ["Blade", "blade_clear_of", "blade_vector", "blade_wrench", "Contact", "contact", "CutEvent", "sever", "segment_crosses_blade"]
+__all__ = [
+    "Blade",
+    "blade_clear_of",
+    "blade_vector",
+    "blade_wrench",
+    "Contact",
+    "contact",
+    "CutEvent",
+    "sever",
+    "segment_crosses_blade",
+]
 
 
 @dataclass(frozen=True)
@@ -66,8 +76,9 @@ def blade_clear_of(node_pos: Array, T_obj_knife: ArrayLike, blade: Blade, margin
 def blade_vector(T_obj_knife: ArrayLike, blade: Blade) -> Array:
     """Pack the blade pose (F_k in F_o), size and contact into the 16-vector the kernels take."""
     T = np.asarray(T_obj_knife, dtype=float)
-    return np.concatenate([T[:3, :3].ravel(), T[:3, 3],
-                           [blade.length, blade.height, blade.contact_radius, blade.contact_stiffness]])
+    return np.concatenate(
+        [T[:3, :3].ravel(), T[:3, 3], [blade.length, blade.height, blade.contact_radius, blade.contact_stiffness]]
+    )
 
 
 @dataclass(frozen=True)
@@ -95,8 +106,9 @@ def contact(model: SpringModel, pos: Array, blade_vec: Array) -> Contact:
     strain = np.empty(s)
     pts = np.empty((s, 3))  # the kernel writes only the engaged springs' rows
     frc = np.empty((s, 3))
-    _kernels.blade_contact(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
-                           blade_vec, strain, pts, frc)
+    _kernels.blade_contact(
+        pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness, blade_vec, strain, pts, frc
+    )
     hit = np.flatnonzero(~np.isnan(strain))
     f, tq = blade_wrench(pos, blade_vec, pts[hit], frc[hit])
     return Contact(hit, strain[hit], pts[hit], f, tq)
@@ -113,8 +125,15 @@ def blade_wrench(pos: Array, blade_vec: Array, points: Array, forces: Array) -> 
     nfrc = np.empty((n, 3))
     m = _kernels.node_contact(pos, blade_vec, npts, nfrc)
     out = np.empty(6)
-    _kernels.wrench_sum(np.ascontiguousarray(points, dtype=float), np.ascontiguousarray(forces, dtype=float),
-                        npts, nfrc, m, blade_vec[9:12], out)
+    _kernels.wrench_sum(
+        np.ascontiguousarray(points, dtype=float),
+        np.ascontiguousarray(forces, dtype=float),
+        npts,
+        nfrc,
+        m,
+        blade_vec[9:12],
+        out,
+    )
     return out[:3], out[3:]
 
 
@@ -155,8 +174,14 @@ class CutEvent:
     point_material: Array = field(repr=False)
 
 
-def sever(model: SpringModel, pos: Array, blade_vec: Array, fracture_strain: float | ArrayLike,
-          time: float = 0.0, at: Contact | None = None) -> tuple[SpringModel, list[CutEvent]]:
+def sever(
+    model: SpringModel,
+    pos: Array,
+    blade_vec: Array,
+    fracture_strain: float | ArrayLike,
+    time: float = 0.0,
+    at: Contact | None = None,
+) -> tuple[SpringModel, list[CutEvent]]:
     """Sever every spring routed over the blade whose strain exceeds ``fracture_strain``: one
     value, or one per spring of the uncut model (indexed by ``spring_id``, so it survives cuts).
 
@@ -166,8 +191,11 @@ def sever(model: SpringModel, pos: Array, blade_vec: Array, fracture_strain: flo
     this model and ``pos`` (it is computed here when not given).
     """
     c = contact(model, pos, blade_vec) if at is None else at
-    thr = (fracture_strain if np.ndim(fracture_strain) == 0
-           else np.asarray(fracture_strain, dtype=float)[model.spring_id[c.springs]])
+    thr = (
+        fracture_strain
+        if np.ndim(fracture_strain) == 0
+        else np.asarray(fracture_strain, dtype=float)[model.spring_id[c.springs]]
+    )
     brk = c.springs[c.strain > thr]
     if len(brk) == 0:
         return model, []

@@ -75,8 +75,16 @@ class SpringModel:
     version: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("node_rest", "spring_nodes", "spring_rest_len", "spring_stiffness",
-                     "spring_id", "node_mass", "node_fixed", "gravity"):
+        for name in (
+            "node_rest",
+            "spring_nodes",
+            "spring_rest_len",
+            "spring_stiffness",
+            "spring_id",
+            "node_mass",
+            "node_fixed",
+            "gravity",
+        ):
             getattr(self, name).setflags(write=False)
 
     @property
@@ -95,16 +103,18 @@ class SpringModel:
         """Number of springs at each node."""
         return np.bincount(self.spring_nodes.ravel(), minlength=self.n_nodes)
 
-    def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array,
-                        wrapped: NDArray[np.int8]) -> float:
+    def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array, wrapped: NDArray[np.int8]) -> float:
         """Potential energy (J) and its gradient into ``grad`` (n, 3), knife included (the
         interface the equilibrium solver calls; see :func:`energy_grad`)."""
         return energy_grad(self, pos, blade, grad, wrapped)[0]
 
     def force_scale(self, pos: Array, free_idx: NDArray[np.int64], buf: Array) -> float:
         """The residual's force scale: the norm over free nodes of sum_s k_s |l_s - L_s|."""
-        return float(_kernels.force_magnitude_norm(pos, self.spring_nodes, self.spring_rest_len,
-                                                   self.spring_stiffness, free_idx, buf))
+        return float(
+            _kernels.force_magnitude_norm(
+                pos, self.spring_nodes, self.spring_rest_len, self.spring_stiffness, free_idx, buf
+            )
+        )
 
     def without_springs(self, remove: ArrayLike) -> "SpringModel":
         """A new model (version + 1) with the springs at positions ``remove`` severed."""
@@ -204,8 +214,9 @@ def delta_sum_ref(model: SpringModel, pos: Array, weight: Array | None = None) -
     return out
 
 
-def explicit_step(model: SpringModel, pos: Array, theta: ArrayLike, out: Array | None = None,
-                  work: Array | None = None) -> Array:
+def explicit_step(
+    model: SpringModel, pos: Array, theta: ArrayLike, out: Array | None = None, work: Array | None = None
+) -> Array:
     """One iteration of eq. (1) with theta = [alpha k, alpha m] (eq. 8); returns new positions.
 
     Uses the relative per-spring stiffness k_ij / k_nominal, so with a homogeneous model it
@@ -216,9 +227,17 @@ def explicit_step(model: SpringModel, pos: Array, theta: ArrayLike, out: Array |
         out = np.empty_like(pos)
     if work is None:
         work = np.empty_like(pos)
-    _kernels.explicit_step(pos, model.spring_nodes, model.spring_rest_len,
-                           model.spring_stiffness / model.k_nominal, th1, th2 * model.gravity,
-                           model.node_free, work, out)
+    _kernels.explicit_step(
+        pos,
+        model.spring_nodes,
+        model.spring_rest_len,
+        model.spring_stiffness / model.k_nominal,
+        th1,
+        th2 * model.gravity,
+        model.node_free,
+        work,
+        out,
+    )
     return out
 
 
@@ -229,8 +248,13 @@ def explicit_step_ref(model: SpringModel, pos: Array, theta: ArrayLike) -> Array
     return out
 
 
-def energy_grad(model: SpringModel, pos: Array, blade: Array | None = None,
-                grad: Array | None = None, wrapped: NDArray[np.int8] | None = None) -> tuple[float, Array]:
+def energy_grad(
+    model: SpringModel,
+    pos: Array,
+    blade: Array | None = None,
+    grad: Array | None = None,
+    wrapped: NDArray[np.int8] | None = None,
+) -> tuple[float, Array]:
     """Potential energy (J) and gradient (n, 3) with optional knife contact (blade vector)."""
     if grad is None:
         grad = np.empty((model.n_nodes, 3))
@@ -238,8 +262,18 @@ def energy_grad(model: SpringModel, pos: Array, blade: Array | None = None,
         wrapped = np.empty(model.n_springs, dtype=np.int8)
     use = blade is not None
     b = blade if use else np.zeros(16)
-    E = _kernels.energy_grad(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
-                             model.node_mass, model.gravity, b, use, grad, wrapped)
+    E = _kernels.energy_grad(
+        pos,
+        model.spring_nodes,
+        model.spring_rest_len,
+        model.spring_stiffness,
+        model.node_mass,
+        model.gravity,
+        b,
+        use,
+        grad,
+        wrapped,
+    )
     return float(E), grad
 
 

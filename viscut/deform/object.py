@@ -76,7 +76,7 @@ class Settling:
             self._motion = None
             return
         entry = (np.asarray(T_obj_knife, float)[:3, 3].copy(), self.node_pos)
-        self._motion = ((self._motion[-1], entry) if self._motion else (entry,))
+        self._motion = (self._motion[-1], entry) if self._motion else (entry,)
 
     def _settle(self, T_obj_knife: ArrayLike | None, time: float) -> SettleReport:
         raise NotImplementedError
@@ -84,28 +84,48 @@ class Settling:
     def settle(self, T_obj_knife: ArrayLike | None, time: float = 0.0) -> SettleReport:
         """One object update with the knife at ``T_obj_knife`` (F_o; None: no knife)."""
         free = self._free_result
-        if (free is not None and free[0] is self.model and free[1].pos is self.node_pos
-                and (T_obj_knife is None or blade_clear_of(self.node_pos, T_obj_knife, self.blade))):
+        if (
+            free is not None
+            and free[0] is self.model
+            and free[1].pos is self.node_pos
+            and (T_obj_knife is None or blade_clear_of(self.node_pos, T_obj_knife, self.blade))
+        ):
             return SettleReport(free[1], 0, _no_contact(), 0, False)
         rep = self._settle(T_obj_knife, time)
         self._record_motion(T_obj_knife)
-        self._free_result = ((self.model, rep.result) if (rep.cut == 0 and len(rep.contact.springs) == 0
-                                                          and not np.any(rep.contact.force)
-                                                          and rep.result.converged) else None)
+        self._free_result = (
+            (self.model, rep.result)
+            if (
+                rep.cut == 0
+                and len(rep.contact.springs) == 0
+                and not np.any(rep.contact.force)
+                and rep.result.converged
+            )
+            else None
+        )
         return rep
 
 
 class DeformableObject(Settling):
     """The object: an immutable-per-version :class:`SpringModel` and its node positions."""
 
-    def __init__(self, mesh: TetMesh, model: SpringModel, blade: Blade, fracture_strain: float | ArrayLike,
-                 solver: EquilibriumSolver | None = None, max_rounds: int = 8, budget: int = 0):
+    def __init__(
+        self,
+        mesh: TetMesh,
+        model: SpringModel,
+        blade: Blade,
+        fracture_strain: float | ArrayLike,
+        solver: EquilibriumSolver | None = None,
+        max_rounds: int = 8,
+        budget: int = 0,
+    ):
         self.mesh = mesh
         self.model = model
         self.blade = blade
         # one value, or one per spring of the uncut model (see ``knife.sever``)
-        self.fracture_strain = (float(fracture_strain) if np.ndim(fracture_strain) == 0
-                                else np.asarray(fracture_strain, dtype=float))
+        self.fracture_strain = (
+            float(fracture_strain) if np.ndim(fracture_strain) == 0 else np.asarray(fracture_strain, dtype=float)
+        )
         self.solver = solver or EquilibriumSolver()
         self.max_rounds = max_rounds
         # L-BFGS iterations for the first solve of an update with the knife (0: to the

@@ -96,8 +96,9 @@ class ProjectiveDynamics:
         n = model.n_nodes
         i, j = model.spring_nodes.T
         k = model.spring_stiffness
-        L = sp.coo_matrix((np.concatenate([k, k, -k, -k]), (np.concatenate([i, j, i, j]), np.concatenate([i, j, j, i]))),
-                          shape=(n, n)).tocsr()
+        L = sp.coo_matrix(
+            (np.concatenate([k, k, -k, -k]), (np.concatenate([i, j, i, j]), np.concatenate([i, j, j, i]))), shape=(n, n)
+        ).tocsr()
         idx = np.flatnonzero(model.node_free)
         self._idx = idx
         self._solve = sparse_cholesky((L + sp.diags(prox))[idx][:, idx]) if len(idx) else None
@@ -131,11 +132,19 @@ class TwoGrid:
 
     name = "twogrid"
 
-    def __init__(self, nu: int = 2, coarse_ratio: float = 3.0, max_coarse_nodes: int = 600,
-                 eps: float = 0.02, reg: float = 1e-2, refactor_fraction: float = 0.01):
+    def __init__(
+        self,
+        nu: int = 2,
+        coarse_ratio: float = 3.0,
+        max_coarse_nodes: int = 600,
+        eps: float = 0.02,
+        reg: float = 1e-2,
+        refactor_fraction: float = 0.01,
+    ):
         if nu < 1 or coarse_ratio <= 0 or max_coarse_nodes < 8 or eps < 0 or reg < 0 or refactor_fraction < 0:
-            raise ValueError("nu >= 1, coarse_ratio > 0, max_coarse_nodes >= 8, eps >= 0, reg >= 0, "
-                             "refactor_fraction >= 0 required")
+            raise ValueError(
+                "nu >= 1, coarse_ratio > 0, max_coarse_nodes >= 8, eps >= 0, reg >= 0, refactor_fraction >= 0 required"
+            )
         self.nu = nu
         self.coarse_ratio = coarse_ratio
         self.max_coarse_nodes = max_coarse_nodes
@@ -171,8 +180,11 @@ class TwoGrid:
         for dx in (0, 1):
             for dy in (0, 1):
                 for dz in (0, 1):
-                    cw[:, a] = ((t[:, 0] if dx else 1 - t[:, 0]) * (t[:, 1] if dy else 1 - t[:, 1])
-                                * (t[:, 2] if dz else 1 - t[:, 2]))
+                    cw[:, a] = (
+                        (t[:, 0] if dx else 1 - t[:, 0])
+                        * (t[:, 1] if dy else 1 - t[:, 1])
+                        * (t[:, 2] if dz else 1 - t[:, 2])
+                    )
                     cid[:, a] = ((i0[:, 0] + dx) * nc[1] + (i0[:, 1] + dy)) * nc[2] + (i0[:, 2] + dz)
                     a += 1
         cid[model.node_fixed] = -1
@@ -194,16 +206,20 @@ class TwoGrid:
         self._free_nodes = np.flatnonzero(free).astype(np.int64)
         s = model.n_springs
         incremental = (
-            previous is not None and self._rest_key == (id(previous), previous.version)
-            and previous.n_nodes == n and np.array_equal(previous.node_fixed, model.node_fixed)
-            and previous.node_rest is not None and np.array_equal(previous.node_rest, model.node_rest)
+            previous is not None
+            and self._rest_key == (id(previous), previous.version)
+            and previous.n_nodes == n
+            and np.array_equal(previous.node_fixed, model.node_fixed)
+            and previous.node_rest is not None
+            and np.array_equal(previous.node_rest, model.node_rest)
         )
         if incremental:
             keep = np.isin(previous.spring_id, model.spring_id, assume_unique=True)
             gone = np.flatnonzero(~keep)
             # springs removed, the others in their order (``SpringModel.without_springs``)
-            incremental = (len(previous.spring_id) - len(gone) == s
-                           and np.array_equal(previous.spring_id[keep], model.spring_id))
+            incremental = len(previous.spring_id) - len(gone) == s and np.array_equal(
+                previous.spring_id[keep], model.spring_id
+            )
         if incremental:
             self._drop_adjacency(keep)
         else:
@@ -222,12 +238,13 @@ class TwoGrid:
         self._B = self._Bbuf[:s]
         self._W = self._Wbuf[:s]
         self._wslot = self._wslotbuf[:s]
-        self._AB = self._ABbuf[:2 * s]
-        self._AW = self._AWbuf[:2 * s]
+        self._AB = self._ABbuf[: 2 * s]
+        self._AW = self._AWbuf[: 2 * s]
 
         if incremental:
-            _mg.coarse_add_springs(self._Ac, gone, previous.spring_nodes, _rest_blocks(previous, gone, self.eps),
-                                   self._cid, self._cw, -1.0)
+            _mg.coarse_add_springs(
+                self._Ac, gone, previous.spring_nodes, _rest_blocks(previous, gone, self.eps), self._cid, self._cw, -1.0
+            )
             dp = prox - self._prox
             ch = np.flatnonzero(dp)
             if len(ch):
@@ -239,8 +256,9 @@ class TwoGrid:
             self._grid(model)
             self._Ac = np.zeros((3 * self._nc, 3 * self._nc))
             allsp = np.arange(s, dtype=np.int64)
-            _mg.coarse_add_springs(self._Ac, allsp, model.spring_nodes, _rest_blocks(model, allsp, self.eps),
-                                   self._cid, self._cw, 1.0)
+            _mg.coarse_add_springs(
+                self._Ac, allsp, model.spring_nodes, _rest_blocks(model, allsp, self.eps), self._cid, self._cw, 1.0
+            )
             nz = np.flatnonzero(prox)
             _mg.coarse_add_nodes(self._Ac, nz, prox[nz], self._cid, self._cw, 1.0)
             self.coarse_rebuilds += 1
@@ -309,18 +327,54 @@ class TwoGrid:
         (more than 900 coarse unknowns), which that solve cannot call."""
         if self._Ainv is None:
             return None
-        return (self._free_nodes, self.nu, self._adj_ptr, self._adj_mid, self._adj_other, self._adj_spring,
-                self._adj_first, self._AB, self._AW, self._D, self._Dinv, self._B, self._W, self._wslot,
-                self._extra, float(self.reg), self._cid, self._cw, self._Ainv)
+        return (
+            self._free_nodes,
+            self.nu,
+            self._adj_ptr,
+            self._adj_mid,
+            self._adj_other,
+            self._adj_spring,
+            self._adj_first,
+            self._AB,
+            self._AW,
+            self._D,
+            self._Dinv,
+            self._B,
+            self._W,
+            self._wslot,
+            self._extra,
+            float(self.reg),
+            self._cid,
+            self._cw,
+            self._Ainv,
+        )
 
     # -- per solve ----------------------------------------------------------------------------
     def update(self, model: SpringModel, pos: Array, blade: Array | None, prox: Array) -> None:
         """Linearise at ``pos`` with the knife at ``blade`` (the smoother's operator)."""
         use = blade is not None
-        _mg.linearise(pos, model.spring_nodes, model.spring_rest_len, model.spring_stiffness,
-                      blade if use else np.zeros(16), use, prox, self._free_nodes, self._adj_ptr, self._adj_spring,
-                      self._adj_first, self._B, self._W, self._wslot, self._extra, self.reg, self._D, self._Dinv,
-                      self._AB, self._AW)
+        _mg.linearise(
+            pos,
+            model.spring_nodes,
+            model.spring_rest_len,
+            model.spring_stiffness,
+            blade if use else np.zeros(16),
+            use,
+            prox,
+            self._free_nodes,
+            self._adj_ptr,
+            self._adj_spring,
+            self._adj_first,
+            self._B,
+            self._W,
+            self._wslot,
+            self._extra,
+            self.reg,
+            self._D,
+            self._Dinv,
+            self._AB,
+            self._AW,
+        )
 
     def apply(self, q: Array) -> Array:
         """z = M^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
@@ -329,8 +383,37 @@ class TwoGrid:
         z = np.empty_like(r)
         rc = np.empty(3 * self._nc)
         part = np.empty_like(r)
-        _mg.cycle_down(fn, self.nu, r, z, np.empty_like(r), part, self._adj_ptr, self._adj_mid, self._adj_other,
-                       self._AB, self._AW, self._Dinv, self._cid, self._cw, rc)
-        _mg.cycle_up(fn, self.nu, r, z, self._csolve(rc) if self._nc else rc, part, self._adj_ptr, self._adj_mid,
-                     self._adj_other, self._AB, self._AW, self._Dinv, self._cid, self._cw)
+        _mg.cycle_down(
+            fn,
+            self.nu,
+            r,
+            z,
+            np.empty_like(r),
+            part,
+            self._adj_ptr,
+            self._adj_mid,
+            self._adj_other,
+            self._AB,
+            self._AW,
+            self._Dinv,
+            self._cid,
+            self._cw,
+            rc,
+        )
+        _mg.cycle_up(
+            fn,
+            self.nu,
+            r,
+            z,
+            self._csolve(rc) if self._nc else rc,
+            part,
+            self._adj_ptr,
+            self._adj_mid,
+            self._adj_other,
+            self._AB,
+            self._AW,
+            self._Dinv,
+            self._cid,
+            self._cw,
+        )
         return z

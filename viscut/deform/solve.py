@@ -91,8 +91,14 @@ class EquilibriumSolver:
             :meth:`solve`, which is the reference (the two agree to rounding, tested).
     """
 
-    def __init__(self, tol: float = 1e-6, max_iter: int = 500, history: int = 8,
-                 preconditioner: str | object = "twogrid", fused: bool = True):
+    def __init__(
+        self,
+        tol: float = 1e-6,
+        max_iter: int = 500,
+        history: int = 8,
+        preconditioner: str | object = "twogrid",
+        fused: bool = True,
+    ):
         if tol <= 0 or max_iter < 1 or history < 1:
             raise ValueError("tol must be > 0, max_iter and history >= 1")
         if isinstance(preconditioner, str):
@@ -152,8 +158,9 @@ class EquilibriumSolver:
         return self._key
 
     # -- the solve ---------------------------------------------------------------------------
-    def solve(self, model: SpringModel, pos0: Array, blade: Array | None = None,
-              guess: Array | None = None) -> EquilibriumResult:
+    def solve(
+        self, model: SpringModel, pos0: Array, blade: Array | None = None, guess: Array | None = None
+    ) -> EquilibriumResult:
         """Settle ``model`` from the warm start ``pos0`` (n, 3) with the blade (or none) fixed.
 
         ``blade`` is the 16-vector of ``knife.blade_vector``. ``guess`` (n, 3): another
@@ -199,18 +206,30 @@ class EquilibriumSolver:
             E, _ = fg(xf)
             return EquilibriumResult(x.copy(), True, 0, 0.0, E, wrapped.astype(bool), 0)
         use_guess = guess is not None and guess.shape == xf.shape and bool(np.all(np.isfinite(guess)))
-        arrays = (pre.fused_arrays() if self.fused and type(pre) is TwoGrid and type(model) is SpringModel
-                  else None)
+        arrays = pre.fused_arrays() if self.fused and type(pre) is TwoGrid and type(model) is SpringModel else None
         if arrays is not None:
             use_blade = blade is not None
             xf, ok, it, res, E = _lbfgs.solve_twogrid(
-                pos0, guess if use_guess else pos0, use_guess,
+                pos0,
+                guess if use_guess else pos0,
+                use_guess,
                 (model.spring_nodes, model.spring_rest_len, model.spring_stiffness, model.node_mass, model.gravity),
-                np.asarray(blade, dtype=float) if use_blade else np.zeros(16), use_blade, fixed_idx, idx,
-                self._prox, has_prox, arrays, float(self.tol), int(self.max_iter), int(self.history), float(load),
-                REFRESH, wrapped, np.empty(model.n_nodes))
-            return EquilibriumResult(xf, bool(ok), int(it), float(res), float(E), wrapped.astype(bool),
-                                     self._floating)
+                np.asarray(blade, dtype=float) if use_blade else np.zeros(16),
+                use_blade,
+                fixed_idx,
+                idx,
+                self._prox,
+                has_prox,
+                arrays,
+                float(self.tol),
+                int(self.max_iter),
+                int(self.history),
+                float(load),
+                REFRESH,
+                wrapped,
+                np.empty(model.n_nodes),
+            )
+            return EquilibriumResult(xf, bool(ok), int(it), float(res), float(E), wrapped.astype(bool), self._floating)
         pre.update(model, x, blade, self._prox)
         E, g = fg(xf)
         if use_guess:
@@ -272,5 +291,4 @@ class EquilibriumSolver:
                 scale = scale_of(xf)
                 res = float(np.linalg.norm(g)) / scale
         # wrapped and physical[0] are from the evaluation at xf (the last accepted point)
-        return EquilibriumResult(xf, bool(res <= self.tol), it, res, physical[0], wrapped.astype(bool),
-                                 self._floating)
+        return EquilibriumResult(xf, bool(res <= self.tol), it, res, physical[0], wrapped.astype(bool), self._floating)

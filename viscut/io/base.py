@@ -37,6 +37,7 @@ def sleep_until(t: float) -> None:
     while time.monotonic() < t:
         pass
 
+
 #: What a robot takes each period: joint torques (N m) or joint velocities (rad/s).
 CommandKind = Literal["torque", "velocity"]
 COMMAND_KINDS: tuple[str, ...] = ("torque", "velocity")
@@ -80,8 +81,7 @@ class Robot(Protocol):
         ...
 
     @property
-    def n_joints(self) -> int:
-        ...
+    def n_joints(self) -> int: ...
 
     def read(self) -> JointState:
         """The latest joint reading, with the time it was taken."""
@@ -115,5 +115,4 @@ class FrameSource(Protocol):
         """The next frame; None at the end of a file, or if none arrived within ``timeout`` s."""
         ...
 
-    def close(self) -> None:
-        ...
+    def close(self) -> None: ...

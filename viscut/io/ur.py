@@ -58,15 +58,25 @@ class URRobot:
     ``tool_position(q)`` giving it from joint angles; None skips the check.
     """
 
-    def __init__(self, control: Any, receive: Any, command: CommandKind = "velocity", period: float = 0.002,
-                 qd_limit: Array | None = None, tau_limit: Array | None = None, acceleration: float = 4.0,
-                 workspace: tuple[Array, Array] | None = None,
-                 tool_position: Callable[[Array], Array] | None = None):
+    def __init__(
+        self,
+        control: Any,
+        receive: Any,
+        command: CommandKind = "velocity",
+        period: float = 0.002,
+        qd_limit: Array | None = None,
+        tau_limit: Array | None = None,
+        acceleration: float = 4.0,
+        workspace: tuple[Array, Array] | None = None,
+        tool_position: Callable[[Array], Array] | None = None,
+    ):
         if command not in ("torque", "velocity"):
             raise ValueError(f"robot.command: must be 'torque' or 'velocity', got {command!r}")
         if command == "torque" and not hasattr(control, "directTorque"):
-            raise RuntimeError("robot.command: 'torque' needs ur_rtde's directTorque (ur_rtde 1.6 and PolyScope "
-                               "5.23 or later); use 'velocity'")
+            raise RuntimeError(
+                "robot.command: 'torque' needs ur_rtde's directTorque (ur_rtde 1.6 and PolyScope "
+                "5.23 or later); use 'velocity'"
+            )
         if not period > 0:
             raise ValueError(f"robot.command_hz: the period must be > 0, got {period}")
         self._c, self._r = control, receive
@@ -76,8 +86,9 @@ class URRobot:
         self.qd_limit = np.full(self.n, np.pi) if qd_limit is None else np.asarray(qd_limit, float)
         self.tau_limit = np.full(self.n, 28.0) if tau_limit is None else np.asarray(tau_limit, float)
         self.acceleration = float(acceleration)
-        self.workspace = None if workspace is None else (np.asarray(workspace[0], float),
-                                                          np.asarray(workspace[1], float))
+        self.workspace = (
+            None if workspace is None else (np.asarray(workspace[0], float), np.asarray(workspace[1], float))
+        )
         self.tool_position = tool_position
         self._tick: float | None = None
         self._stopped = False

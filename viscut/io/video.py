@@ -66,8 +66,14 @@ def frames(cap: cv2.VideoCapture) -> Iterator[tuple[float, NDArray[np.uint8]]]:
         k += 1
 
 
-def track_video(spec: str, out_csv: Path, n_red: int | None = None, n_green: int | None = None,
-                gate: float = 15.0, config: DetectorConfig = DetectorConfig()) -> int:
+def track_video(
+    spec: str,
+    out_csv: Path,
+    n_red: int | None = None,
+    n_green: int | None = None,
+    gate: float = 15.0,
+    config: DetectorConfig = DetectorConfig(),
+) -> int:
     """Detect and track the red and green markers through a video; write
     ``frame,t,colour,id,u,v,visible`` rows (NaN u, v when missing). Returns the frame count.
 
@@ -117,8 +123,14 @@ class VideoCamera:
     camera would deliver them.
     """
 
-    def __init__(self, spec: str, latency: float = 0.0, realtime: bool = False, t0: float = 0.0,
-                 clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        spec: str,
+        latency: float = 0.0,
+        realtime: bool = False,
+        t0: float = 0.0,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         if not latency >= 0:
             raise BadSource(f"--camera: latency must be >= 0 s, got {latency}")
         self.spec = spec

@@ -103,8 +103,9 @@ def energy_density(pos, tets, Dm_inv, mu, lam, alpha, which, out):  # pragma: no
 
 
 @njit(cache=True, nogil=True)
-def energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, node_mass, grav, edges, edge_k, blade, use_blade,
-                grad, wrapped):  # pragma: no cover - jitted
+def energy_grad(
+    pos, tets, Dm_inv, vol, mu, lam, alpha, node_mass, grav, edges, edge_k, blade, use_blade, grad, wrapped
+):  # pragma: no cover - jitted
     """Potential energy (J) and gradient (n, 3) of the FEM plant with the knife.
 
     E = sum_t V_t Psi(F_t) - sum_i m_i g.x_i + knife terms. The knife (as in the spring plant's
@@ -147,7 +148,8 @@ def energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, node_mass, grav, edges, 
         i = edges[s, 0]
         j = edges[s, 1]
         if (loc[i, 1] >= 0.0) == (loc[j, 1] >= 0.0) or not _crosses_quad(  # as _kernels.energy_grad
-                blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]):
+            blade, loc[i, 0], loc[i, 1], loc[i, 2], loc[j, 0], loc[j, 1], loc[j, 2]
+        ):
             continue
         hit, phi, l, f = _routed_spring(blade, pos, i, j, loc[i], loc[j], 1.0, 0.0, gi, gj, e)
         if not hit:

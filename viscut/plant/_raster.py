@@ -68,8 +68,9 @@ def fill_triangles(img, tri, colours, order, shift):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def surface_triangles(P, tris, fx, fy, cx, cy, near, scale, base, ambient, tri_px, tri_col, depth,
-                      edge):  # pragma: no cover
+def surface_triangles(
+    P, tris, fx, fy, cx, cy, near, scale, base, ambient, tri_px, tri_col, depth, edge
+):  # pragma: no cover
     """The object surface's part of :func:`~viscut.plant.render.render` in one pass (issue
     #14; its numpy form, :func:`~viscut.plant.render._surface_ref`, was 40 % of a frame's
     rendering): for the triangles ``tris`` (f, 3) of the camera-frame points ``P`` (n, 3),

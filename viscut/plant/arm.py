@@ -90,8 +90,7 @@ class ArmSim:
         if self.friction > 0.0:
             Minv = pin.computeMinverse(m, d, self.q)  # the upper triangle
             Minv = np.triu(Minv) + np.triu(Minv, 1).T
-            self.qd = np.linalg.solve(np.eye(self.arm.nv) + (self.dt * self.friction) * Minv,
-                                      self.qd + self.dt * qdd)
+            self.qd = np.linalg.solve(np.eye(self.arm.nv) + (self.dt * self.friction) * Minv, self.qd + self.dt * qdd)
         else:
             self.qd = self.qd + self.dt * qdd
         self.q = pin.integrate(m, self.q, self.dt * self.qd)
@@ -142,8 +141,9 @@ class Actuator:
     cutting force leaves; the servo sees that force only through its effect, like a real one.
     """
 
-    def __init__(self, sim: ArmSim, kind: str = "torque", latency: float = 0.0, max_acceleration: float = 20.0,
-                 kv: float = 150.0):
+    def __init__(
+        self, sim: ArmSim, kind: str = "torque", latency: float = 0.0, max_acceleration: float = 20.0, kv: float = 150.0
+    ):
         if kind not in ("torque", "velocity"):
             raise ValueError(f"robot.command: must be 'torque' or 'velocity', got {kind!r}")
         self.sim = sim

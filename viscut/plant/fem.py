@@ -57,8 +57,16 @@ from viscut.deform.solve import EquilibriumSolver
 
 Array = NDArray[np.float64]
 
-__all__ = ["FemModel", "fem_from_mesh", "lame", "energy_grad_ref", "linear_stiffness",
-           "LinearElasticPreconditioner", "FemObject", "fem_contact"]
+__all__ = [
+    "FemModel",
+    "fem_from_mesh",
+    "lame",
+    "energy_grad_ref",
+    "linear_stiffness",
+    "LinearElasticPreconditioner",
+    "FemObject",
+    "fem_contact",
+]
 
 
 def lame(E: float, nu: float) -> tuple[float, float]:
@@ -143,18 +151,36 @@ class FemModel:
         return graph_components(self.n_nodes, self.spring_nodes)
 
     # -- what the equilibrium solver calls ------------------------------------------------
-    def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array,
-                        wrapped: NDArray[np.int8]) -> float:
+    def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array, wrapped: NDArray[np.int8]) -> float:
         """Potential energy (J) and its gradient into ``grad`` (n, 3), knife included."""
         use = blade is not None
-        return float(_fem.energy_grad(pos, self.tets, self.Dm_inv, self.vol, self.mu, self.lam, self.alpha,
-                                      self.node_mass, self.gravity, self.spring_nodes, self.spring_stiffness,
-                                      blade if use else np.zeros(16), use, grad, wrapped))
+        return float(
+            _fem.energy_grad(
+                pos,
+                self.tets,
+                self.Dm_inv,
+                self.vol,
+                self.mu,
+                self.lam,
+                self.alpha,
+                self.node_mass,
+                self.gravity,
+                self.spring_nodes,
+                self.spring_stiffness,
+                blade if use else np.zeros(16),
+                use,
+                grad,
+                wrapped,
+            )
+        )
 
     def force_scale(self, pos: Array, free_idx: NDArray[np.int64], buf: Array) -> float:
         """The residual's force scale: the norm over free nodes of their elastic force magnitudes."""
-        return float(_fem.force_magnitude_norm(pos, self.tets, self.Dm_inv, self.vol, self.mu, self.lam,
-                                               self.alpha, free_idx, buf))
+        return float(
+            _fem.force_magnitude_norm(
+                pos, self.tets, self.Dm_inv, self.vol, self.mu, self.lam, self.alpha, free_idx, buf
+            )
+        )
 
     def energy_density(self, pos: Array, which: ArrayLike | None = None) -> Array:
         """Psi(F) (J/m^3) of the live tetrahedra ``which`` (positions into ``tets``; all)."""
@@ -175,14 +201,28 @@ class FemModel:
         # a node left in no element is debris with no stiffness: it is held where it is
         # (under the solver's proximal term alone it would creep down at every solve)
         orphan = np.bincount(tets.ravel(), minlength=self.n_nodes) == 0
-        return replace(self, tets=tets, node_fixed=self.node_fixed | orphan, tet_id=self.tet_id[keep],
-                       Dm_inv=self.Dm_inv[keep], vol=self.vol[keep], mu=self.mu[keep], lam=self.lam[keep],
-                       alpha=self.alpha[keep], youngs=self.youngs[keep], fracture_energy=self.fracture_energy[keep], spring_nodes=edges, spring_rest_len=L,
-                       spring_stiffness=k, version=self.version + 1)
+        return replace(
+            self,
+            tets=tets,
+            node_fixed=self.node_fixed | orphan,
+            tet_id=self.tet_id[keep],
+            Dm_inv=self.Dm_inv[keep],
+            vol=self.vol[keep],
+            mu=self.mu[keep],
+            lam=self.lam[keep],
+            alpha=self.alpha[keep],
+            youngs=self.youngs[keep],
+            fracture_energy=self.fracture_energy[keep],
+            spring_nodes=edges,
+            spring_rest_len=L,
+            spring_stiffness=k,
+            version=self.version + 1,
+        )
 
 
-def _edge_stiffness(edges: NDArray[np.int64], L: Array, tets: NDArray[np.int64], youngs: Array,
-                    scale: float, n: int) -> Array:
+def _edge_stiffness(
+    edges: NDArray[np.int64], L: Array, tets: NDArray[np.int64], youngs: Array, scale: float, n: int
+) -> Array:
     """k_e = scale * max(E of the elements containing the edge) * L_e (N/m)."""
     if len(edges) == 0:
         return np.zeros(0)
@@ -193,9 +233,16 @@ def _edge_stiffness(edges: NDArray[np.int64], L: Array, tets: NDArray[np.int64],
     return scale * Emax * L
 
 
-def fem_from_mesh(mesh: TetMesh, youngs_modulus: float, poisson_ratio: float, fracture_energy: float | ArrayLike,
-                  variation: float = 0.0, rng: np.random.Generator | None = None,
-                  gravity: ArrayLike = GRAVITY, contact_scale: float = 1.0) -> FemModel:
+def fem_from_mesh(
+    mesh: TetMesh,
+    youngs_modulus: float,
+    poisson_ratio: float,
+    fracture_energy: float | ArrayLike,
+    variation: float = 0.0,
+    rng: np.random.Generator | None = None,
+    gravity: ArrayLike = GRAVITY,
+    contact_scale: float = 1.0,
+) -> FemModel:
     """FEM model on ``mesh`` (its masses are the density's lumped masses).
 
     Young's modulus per element is ``E (1 + U(-variation, variation))`` (``rng`` required when
@@ -223,12 +270,24 @@ def fem_from_mesh(mesh: TetMesh, youngs_modulus: float, poisson_ratio: float, fr
     L = np.linalg.norm(X[edges[:, 0]] - X[edges[:, 1]], axis=1)
     youngs = youngs_modulus * scale
     return FemModel(
-        node_rest=X.copy(), tets=mesh.tets.astype(np.int64).copy(), tet_id=np.arange(t, dtype=np.int64),
-        Dm_inv=np.ascontiguousarray(np.linalg.inv(Dm)), vol=vol, mu=mu, lam=lam, alpha=alpha, youngs=youngs,
-        node_mass=mesh.node_mass.copy(), node_fixed=mesh.node_fixed.copy(), spring_nodes=edges,
-        spring_rest_len=L, spring_stiffness=_edge_stiffness(edges, L, mesh.tets.astype(np.int64), youngs,
-                                                            contact_scale, mesh.n_nodes),
-        fracture_energy=Wc, gravity=np.asarray(gravity, dtype=float).copy(), contact_scale=float(contact_scale))
+        node_rest=X.copy(),
+        tets=mesh.tets.astype(np.int64).copy(),
+        tet_id=np.arange(t, dtype=np.int64),
+        Dm_inv=np.ascontiguousarray(np.linalg.inv(Dm)),
+        vol=vol,
+        mu=mu,
+        lam=lam,
+        alpha=alpha,
+        youngs=youngs,
+        node_mass=mesh.node_mass.copy(),
+        node_fixed=mesh.node_fixed.copy(),
+        spring_nodes=edges,
+        spring_rest_len=L,
+        spring_stiffness=_edge_stiffness(edges, L, mesh.tets.astype(np.int64), youngs, contact_scale, mesh.n_nodes),
+        fracture_energy=Wc,
+        gravity=np.asarray(gravity, dtype=float).copy(),
+        contact_scale=float(contact_scale),
+    )
 
 
 # --- numpy references -----------------------------------------------------------------------
@@ -264,9 +323,11 @@ def element_stiffness(model: FemModel) -> Array:
     mu = model.mu
     V = model.vol
     # K_ab[i, j] = V (lam g_a,i g_b,j + mu g_a,j g_b,i + mu delta_ij g_a . g_b)
-    K = (lam[:, None, None, None, None] * np.einsum("tai,tbj->taibj", g, g)
-         + mu[:, None, None, None, None] * np.einsum("taj,tbi->taibj", g, g)
-         + mu[:, None, None, None, None] * np.einsum("tak,tbk,ij->taibj", g, g, np.eye(3)))
+    K = (
+        lam[:, None, None, None, None] * np.einsum("tai,tbj->taibj", g, g)
+        + mu[:, None, None, None, None] * np.einsum("taj,tbi->taibj", g, g)
+        + mu[:, None, None, None, None] * np.einsum("tak,tbk,ij->taibj", g, g, np.eye(3))
+    )
     K *= V[:, None, None, None, None]
     return K.reshape(len(T), 12, 12)
 
@@ -313,8 +374,12 @@ class LinearElasticPreconditioner:
 
     def build(self, model: FemModel, prox: Array, previous: FemModel | None = None) -> None:
         lineage = (model.n_nodes, int(model.node_fixed.sum()))
-        if (self._lineage == lineage and previous is not None and np.array_equal(prox > 0, self._prox_on)
-                and model.n_tets >= (1.0 - self.refactor_fraction) * self._n_tets):
+        if (
+            self._lineage == lineage
+            and previous is not None
+            and np.array_equal(prox > 0, self._prox_on)
+            and model.n_tets >= (1.0 - self.refactor_fraction) * self._n_tets
+        ):
             self.stale = model.n_tets != self._n_tets
             return
         self._lineage, self._n_tets, self._prox_on = lineage, model.n_tets, prox > 0
@@ -322,8 +387,11 @@ class LinearElasticPreconditioner:
         self.factorisations += 1
         if model.version == 0:  # the uncut mesh's element stiffness, indexed by tet_id after cuts
             self._blocks = element_stiffness(model)
-        blocks = (self._blocks[model.tet_id] if self._blocks is not None
-                  and len(self._blocks) > int(model.tet_id.max(initial=-1)) else None)
+        blocks = (
+            self._blocks[model.tet_id]
+            if self._blocks is not None and len(self._blocks) > int(model.tet_id.max(initial=-1))
+            else None
+        )
         K = linear_stiffness(model, prox, blocks)
         idx = np.flatnonzero(model.node_free)
         dof = (3 * idx[:, None] + np.arange(3)).ravel()
@@ -361,8 +429,9 @@ class FemObject(Settling):
     """The FEM plant's object, with the interface of :class:`~viscut.deform.object.DeformableObject`
     (``settle``, ``node_pos``, ``intact_tets``, ``material_of``, ``cuts``, ``mesh``)."""
 
-    def __init__(self, mesh: TetMesh, model: FemModel, blade: Blade, solver: EquilibriumSolver | None = None,
-                 max_rounds: int = 8):
+    def __init__(
+        self, mesh: TetMesh, model: FemModel, blade: Blade, solver: EquilibriumSolver | None = None, max_rounds: int = 8
+    ):
         self.mesh = mesh
         self.model = model
         self.blade = blade

@@ -92,8 +92,9 @@ def _distance_to_polyline_ref(p: ArrayLike, poly: ArrayLike) -> tuple[float, flo
     return float(np.copysign(d[k], cross) if d[k] > 0 else 0.0), s
 
 
-def measure_cut(mesh: TetMesh, node_pos: Array, x_r_obj: ArrayLike, path_xy: ArrayLike,
-                usable: NDArray[np.bool_] | None = None) -> CutSample:
+def measure_cut(
+    mesh: TetMesh, node_pos: Array, x_r_obj: ArrayLike, path_xy: ArrayLike, usable: NDArray[np.bool_] | None = None
+) -> CutSample:
     """Measure the cut at one instant: X_R (3,) in F_o of the deformed object, the desired path
     as a dense polyline (k, 2) on the rest top surface (material x, y). ``usable``: the
     tetrahedra to pull X_R back through (the intact ones, ``DeformableObject.intact_tets``)."""

@@ -42,8 +42,17 @@ from viscut.plant._raster import fill_triangles, surface_triangles
 
 Array = NDArray[np.float64]
 
-__all__ = ["SceneView", "Style", "render", "disc_outline", "disc_outlines", "sphere_outline", "sphere_outlines",
-           "add_noise", "NoiseBank"]
+__all__ = [
+    "SceneView",
+    "Style",
+    "render",
+    "disc_outline",
+    "disc_outlines",
+    "sphere_outline",
+    "sphere_outlines",
+    "add_noise",
+    "NoiseBank",
+]
 
 _SHIFT = 4
 _SCALE = float(1 << _SHIFT)
@@ -155,8 +164,9 @@ def _to_px(uv: Array) -> NDArray[np.int32]:
     return np.round(uv * _SCALE).astype(np.int32)
 
 
-def add_noise(img: NDArray[np.uint8], sigma: float, rng: np.random.Generator | None,
-              blur: float = 0.0) -> NDArray[np.uint8]:
+def add_noise(
+    img: NDArray[np.uint8], sigma: float, rng: np.random.Generator | None, blur: float = 0.0
+) -> NDArray[np.uint8]:
     """Optional Gaussian blur (sigma in px), then additive Gaussian grey-level noise (seeded)."""
     out = img
     if blur > 0:
@@ -205,8 +215,9 @@ class NoiseBank:
         oy, ox = (int(v) for v in rng.integers(0, (h, w)))
         return oy, ox
 
-    def apply(self, img: NDArray[np.uint8], rng: np.random.Generator | None = None,
-              offset: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+    def apply(
+        self, img: NDArray[np.uint8], rng: np.random.Generator | None = None, offset: tuple[int, int] | None = None
+    ) -> NDArray[np.uint8]:
         """``img`` plus the bank's noise at a random window (drawn from ``rng``, or the
         ``offset`` of :meth:`draw_offset`); a new array."""
         h, w, _ = self.shape
@@ -219,12 +230,13 @@ class NoiseBank:
         oy, ox = offset
         if not (0 <= oy < h and 0 <= ox < w):
             raise ValueError(f"noise offset {offset} outside the bank's {h} x {w} windows")
-        out = cv2.add(img, self._pos[oy:oy + h, ox:ox + w])
-        return cv2.subtract(out, self._neg[oy:oy + h, ox:ox + w])
+        out = cv2.add(img, self._pos[oy : oy + h, ox : ox + w])
+        return cv2.subtract(out, self._neg[oy : oy + h, ox : ox + w])
 
 
-def _surface_ref(camera: Camera, P: Array, tri: NDArray[np.int64], style: Style = Style(), near: float = 1e-3
-                 ) -> tuple[NDArray[np.int32], NDArray[np.uint8], Array, float]:
+def _surface_ref(
+    camera: Camera, P: Array, tri: NDArray[np.int64], style: Style = Style(), near: float = 1e-3
+) -> tuple[NDArray[np.int32], NDArray[np.uint8], Array, float]:
     """Numpy reference of the renderer's object-surface pass (``_raster.surface_triangles``):
     the front triangles' pixel vertices, colours and depths, and the discs' depth lift, for
     camera-frame points ``P``."""
@@ -245,9 +257,16 @@ def _surface_ref(camera: Camera, P: Array, tri: NDArray[np.int64], style: Style 
     return tri_px, tri_col, cf[:, 2], float(np.median(np.linalg.norm(a - b, axis=1)))
 
 
-def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma: float = 0.0,
-           rng: np.random.Generator | None = None, blur: float = 0.0,
-           noise: NoiseBank | None = None, noise_offset: tuple[int, int] | None = None) -> NDArray[np.uint8]:
+def render(
+    camera: Camera,
+    scene: SceneView,
+    style: Style = Style(),
+    noise_sigma: float = 0.0,
+    rng: np.random.Generator | None = None,
+    blur: float = 0.0,
+    noise: NoiseBank | None = None,
+    noise_offset: tuple[int, int] | None = None,
+) -> NDArray[np.uint8]:
     """Render one BGR image (height, width, 3) of ``scene`` through ``camera``.
 
     Noise: ``noise_sigma`` > 0 draws fresh per-pixel noise from ``rng`` (:func:`add_noise`);
@@ -282,9 +301,22 @@ def render(camera: Camera, scene: SceneView, style: Style = Style(), noise_sigma
         tri_col = np.empty((nt, 3), np.uint8)
         tri_depth = np.empty(nt)
         edge = np.empty(nt)
-        ntri = surface_triangles(np.ascontiguousarray(P), np.ascontiguousarray(tri, dtype=np.int64), float(K[0, 0]),
-                                 float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), near, _SCALE,
-                                 np.asarray(style.sponge, float), float(style.ambient), tri_px, tri_col, tri_depth, edge)
+        ntri = surface_triangles(
+            np.ascontiguousarray(P),
+            np.ascontiguousarray(tri, dtype=np.int64),
+            float(K[0, 0]),
+            float(K[1, 1]),
+            float(K[0, 2]),
+            float(K[1, 2]),
+            near,
+            _SCALE,
+            np.asarray(style.sponge, float),
+            float(style.ambient),
+            tri_px,
+            tri_col,
+            tri_depth,
+            edge,
+        )
         tri_px, tri_col = tri_px[:ntri], tri_col[:ntri]
         depths.append(tri_depth[:ntri])
         # red discs are sorted as if nearer by the surface's edge length, so the triangles

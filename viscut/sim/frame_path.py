@@ -56,8 +56,15 @@ from viscut.controller.side import ControllerSide, FrameReport
 
 Array = NDArray[np.float64]
 
-__all__ = ["FrameResult", "InlineFramePath", "WorkerFramePath", "FramePathFailed", "worker_available",
-           "check_mode", "make_frame_path"]
+__all__ = [
+    "FrameResult",
+    "InlineFramePath",
+    "WorkerFramePath",
+    "FramePathFailed",
+    "worker_available",
+    "check_mode",
+    "make_frame_path",
+]
 
 cpu = time.process_time
 
@@ -98,12 +105,21 @@ class InlineFramePath:
         self.ctrl, self.world, self.blur = ctrl, world, blur
         self._queue: deque = deque()
 
-    def capture(self, t: float, t_now: float, scene: tuple, bank: NoiseBank | None, offset: tuple | None,
-                q: Array, qd: Array, overlay: bool, force: Array | None = None) -> NDArray[np.uint8]:
+    def capture(
+        self,
+        t: float,
+        t_now: float,
+        scene: tuple,
+        bank: NoiseBank | None,
+        offset: tuple | None,
+        q: Array,
+        qd: Array,
+        overlay: bool,
+        force: Array | None = None,
+    ) -> NDArray[np.uint8]:
         """The frame captured at t (delivered at ``t_now``; ``scene`` as :func:`frame_view`):
         rendered now; returns the image. ``force``: the wrist force sensor's reading at capture."""
-        img = render(self.world.camera, frame_view(self.world, scene), blur=self.blur, noise=bank,
-                     noise_offset=offset)
+        img = render(self.world.camera, frame_view(self.world, scene), blur=self.blur, noise=bank, noise_offset=offset)
         self._queue.append((t, t_now, img, q, qd, overlay, force))
         return img
 
@@ -156,8 +172,16 @@ class _Unpickler(pickle.Unpickler):
 
 
 def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
-    objs = [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera, ctrl.obs.arm, ctrl.obs.camera, ctrl.joint.arm,
-            ctrl.jvel.arm]
+    objs = [
+        ctrl.arm,
+        ctrl.camera,
+        ctrl.c.arm,
+        ctrl.c.camera,
+        ctrl.obs.arm,
+        ctrl.obs.camera,
+        ctrl.joint.arm,
+        ctrl.jvel.arm,
+    ]
     return {id(o): o for o in objs}
 
 
@@ -175,8 +199,9 @@ def _new_models(st: dict) -> dict[int, Any]:
     return {id(st[n]): st[n] for n in ("arm", "camera") if n in st}
 
 
-def _worker_main(conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, blur: float,
-                 bank: NoiseBank | None) -> None:
+def _worker_main(
+    conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, blur: float, bank: NoiseBank | None
+) -> None:
     """The worker's loop: frames in, the state they leave out, until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
     for c in parent_ends:  # the fork's copies of the loop's ends: with them open, no EOF
@@ -252,8 +277,12 @@ class WorkerFramePath:
         res_r, res_w = ctx.Pipe(duplex=False)
         sys.stdout.flush()
         sys.stderr.flush()
-        self._proc = ctx.Process(target=_worker_main, daemon=True, name="viscut-frame-path",
-                                 args=(req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank))
+        self._proc = ctx.Process(
+            target=_worker_main,
+            daemon=True,
+            name="viscut-frame-path",
+            args=(req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank),
+        )
         # OpenCV's thread pool does not survive a fork (the child hangs on the pool's locks the
         # first time it resizes or uses it): the pool is shut down for the fork, and the
         # worker runs OpenCV on one thread (the other core is the loop's)
@@ -267,8 +296,18 @@ class WorkerFramePath:
         res_w.close()
         self._send, self._recv = req_w, res_r
 
-    def capture(self, t: float, t_now: float, scene: tuple, bank: NoiseBank | None, offset: tuple | None,
-                q: Array, qd: Array, overlay: bool, force: Array | None = None) -> None:
+    def capture(
+        self,
+        t: float,
+        t_now: float,
+        scene: tuple,
+        bank: NoiseBank | None,
+        offset: tuple | None,
+        q: Array,
+        qd: Array,
+        overlay: bool,
+        force: Array | None = None,
+    ) -> None:
         """The frame captured at t (delivered at ``t_now``), sent to the worker (forked at the
         first frame, when the noise bank exists). Returns None: the image is the worker's."""
         if self._proc is None:
@@ -281,8 +320,9 @@ class WorkerFramePath:
 
     def _died(self):
         self._proc.join(timeout=2.0)
-        raise FramePathFailed("FramePathFailed", f"the frame-path worker died (exit code {self._proc.exitcode})"
-                              ) from None
+        raise FramePathFailed(
+            "FramePathFailed", f"the frame-path worker died (exit code {self._proc.exitcode})"
+        ) from None
 
     def deliver(self) -> FrameResult:
         """The oldest frame not yet delivered: waits for the worker, adopts the state it left."""
@@ -329,12 +369,14 @@ def check_mode(mode: str) -> None:
     if mode not in ("auto", "inline", "worker"):
         raise ValueError(f"frame_path must be 'auto', 'inline' or 'worker', got {mode!r}")
     if mode == "worker" and "fork" not in mp.get_all_start_methods():
-        raise ValueError("frame_path = 'worker' needs the 'fork' start method, which this platform lacks "
-                         "(use auto or inline)")
+        raise ValueError(
+            "frame_path = 'worker' needs the 'fork' start method, which this platform lacks (use auto or inline)"
+        )
 
 
-def make_frame_path(mode: str, ctrl: ControllerSide, world, blur: float, recording: bool = False,
-                    video: bool = False) -> InlineFramePath | WorkerFramePath:
+def make_frame_path(
+    mode: str, ctrl: ControllerSide, world, blur: float, recording: bool = False, video: bool = False
+) -> InlineFramePath | WorkerFramePath:
     """``mode``: ``"inline"``, ``"worker"`` or ``"auto"`` (checked by :func:`check_mode`).
 
     ``auto`` is a worker where one helps (:func:`worker_available`), but inline when the images

@@ -115,8 +115,15 @@ def _chain_has(e: BaseException, kind: type) -> bool:
     return False
 
 
-def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration: float | None = None,
-             frame_sink=None, record_sink=None, frame_path: str = "auto") -> RunRecord:
+def simulate(
+    s: Scenario,
+    progress: bool = False,
+    keep_frames: int = 0,
+    duration: float | None = None,
+    frame_sink=None,
+    record_sink=None,
+    frame_path: str = "auto",
+) -> RunRecord:
     """Run scenario ``s`` to the end (or ``duration`` s); Ctrl-C stops cleanly.
 
     ``frame_path``: where each camera frame is rendered and processed
@@ -145,8 +152,14 @@ def simulate(s: Scenario, progress: bool = False, keep_frames: int = 0, duration
     except Exception as e:
         raise RunFailed(f"setting up the controller: {type(e).__name__}: {one_line(e)}") from e
     rec.controller = ctrl
-    frames = make_frame_path(frame_path, ctrl, w, s.noise.blur, recording=record_sink is not None,
-                             video=frame_sink is not None and keep_frames > 0)
+    frames = make_frame_path(
+        frame_path,
+        ctrl,
+        w,
+        s.noise.blur,
+        recording=record_sink is not None,
+        video=frame_sink is not None and keep_frames > 0,
+    )
     rec.frame_path = frames.name
     pending: deque = deque()  # frames captured, not yet delivered: (step due, capture)
     tty = progress and sys.stderr.isatty()
@@ -291,8 +304,9 @@ def record_frame(rec: RunRecord, ctrl: ControllerSide, w: World, cap: Capture, r
     rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
     rec.feat_vis.append(rep_f.feat_vis.copy())
     rec.knife_vis.append(rep_f.knife_vis.copy())
-    rec.swaps += (_swaps(rep_f.knife_uv, rep_f.knife_vis, cap.ytrue_knife)
-                  + _swaps(rep_f.feat_uv, rep_f.feat_vis, cap.ytrue_feat))
+    rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, cap.ytrue_knife) + _swaps(
+        rep_f.feat_uv, rep_f.feat_vis, cap.ytrue_feat
+    )
     rec.ratio.append(ctrl.ratio)
 
 
@@ -327,6 +341,7 @@ def true_knife_image(w: World, q: list | Array) -> Array:
 
 def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
     """The controller's final calibration against the plant's truth (for metrics.json)."""
+
     def mm_deg(T_est, T_true) -> tuple[float, float]:
         dp, dr = pose_error(T_est, T_true)
         return round(dp * 1e3, 6), round(float(np.degrees(dr)), 6)
@@ -346,12 +361,16 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
         "initial_reprojection_px": None if not np.isfinite(r0) else round(float(r0), 6),
         "camera_reprojection_px": None if ce is None else round(float(ce.rms_px), 6),
         "object_reprojection_px": None if oe is None else round(float(oe.rms_px), 6),
-        "camera_position_mm": cp, "camera_rotation_deg": cr,
+        "camera_position_mm": cp,
+        "camera_rotation_deg": cr,
         "focal_pct": round(float((f_est / f_true - 1.0) * 100.0), 6),
         "principal_point_px": round(float(np.linalg.norm(cam.K[:2, 2] - tr.camera.K[:2, 2])), 6),
-        "object_position_mm": op, "object_rotation_deg": orot,
-        "object_in_camera_mm": ip, "object_in_camera_deg": ir,
-        "knife_mount_mm": kp, "knife_mount_deg": kr,
+        "object_position_mm": op,
+        "object_rotation_deg": orot,
+        "object_in_camera_mm": ip,
+        "object_in_camera_deg": ir,
+        "knife_mount_mm": kp,
+        "knife_mount_deg": kr,
     }
 
 
@@ -362,8 +381,16 @@ def equivalent_ratio(w: World, feat_rest_true: Array) -> float:
     to its mean node mass over ``object.stiffness``; for the FEM plant it is the spring
     material that matches its sag."""
     o = w.scenario.object
-    model = DeformationPredictor(w.mesh, o.stiffness, w.blade, o.fracture_strain, w.feat_embed, w.traj_embed,
-                                 gravity=w.gravity_obj, solver_tol=1e-8)
+    model = DeformationPredictor(
+        w.mesh,
+        o.stiffness,
+        w.blade,
+        o.fracture_strain,
+        w.feat_embed,
+        w.traj_embed,
+        gravity=w.gravity_obj,
+        solver_tol=1e-8,
+    )
     unit = float(np.mean(-model.unit_displacement(float(w.mesh.node_mass.mean()) / o.stiffness)[:, 2]))
     sag = float(np.mean(w.feat_rest[:, 2] - feat_rest_true[:, 2]))
     return sag / unit if unit > 0 else float("nan")
@@ -374,9 +401,13 @@ def material_errors(w: World, ctrl: ControllerSide, feat_rest_true: Array | None
     the sag ratio used and its equivalent in the plant, the top surface's height in the robot
     base (mean over the feature markers at rest) as believed and as it is, and the height
     error of the believed object pose."""
-    out: dict = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report), "ratio": float(ctrl.ratio),
-                 "ratio_sd": None if not np.isfinite(ctrl.ratio_sigma) else float(ctrl.ratio_sigma),
-                 "ratio_believed": float(ctrl.ratio_nominal)}
+    out: dict = {
+        "note": ctrl.material_note,
+        "touch": dict(ctrl.touch_report),
+        "ratio": float(ctrl.ratio),
+        "ratio_sd": None if not np.isfinite(ctrl.ratio_sigma) else float(ctrl.ratio_sigma),
+        "ratio_believed": float(ctrl.ratio_nominal),
+    }
     if feat_rest_true is None:
         return out
     r_true = equivalent_ratio(w, feat_rest_true)

@@ -22,10 +22,19 @@ BYTES_PER_NODE = 6_000
 
 #: (field, largest plausible value) of the lengths (m) in a scenario: a value past its bound
 #: by a factor near 1000 was most likely given in millimetres
-_LENGTHS = (("camera.position", 20.0), ("camera.look_at", 20.0), ("object.pose.xyz", 20.0),
-            ("robot.base.xyz", 20.0), ("object.size", 5.0), ("object.spacing", 1.0), ("knife.mount.xyz", 2.0),
-            ("path.points", 5.0), ("object.markers.points", 5.0), ("object.markers.offset", 1.0),
-            ("object.markers.radius", 0.2))
+_LENGTHS = (
+    ("camera.position", 20.0),
+    ("camera.look_at", 20.0),
+    ("object.pose.xyz", 20.0),
+    ("robot.base.xyz", 20.0),
+    ("object.size", 5.0),
+    ("object.spacing", 1.0),
+    ("knife.mount.xyz", 2.0),
+    ("path.points", 5.0),
+    ("object.markers.points", 5.0),
+    ("object.markers.offset", 1.0),
+    ("object.markers.radius", 0.2),
+)
 #: angles (rad): roll-pitch-yaw beyond 2 pi were most likely given in degrees
 _ANGLES = ("object.pose.rpy", "knife.mount.rpy", "robot.base.rpy")
 
@@ -65,8 +74,10 @@ def static_problems(s: Scenario) -> list[str]:
         coarse = False
         for ax, name in enumerate(("length", "width", "height")):
             if nc[ax] < 2:
-                out.append(f"object.spacing: {o.spacing:g} m leaves fewer than 2 cells across the object's {name} "
-                           f"({size[ax]:g} m): the path and markers cannot be embedded; use <= {size[ax] / 2:g} m")
+                out.append(
+                    f"object.spacing: {o.spacing:g} m leaves fewer than 2 cells across the object's {name} "
+                    f"({size[ax]:g} m): the path and markers cannot be embedded; use <= {size[ax] / 2:g} m"
+                )
                 coarse = True
                 break
         # static sag of the top under the object's weight, with the lattice's Young's modulus
@@ -74,14 +85,18 @@ def static_problems(s: Scenario) -> list[str]:
         E = o.stiffness / float(np.mean(size / nc))
         sag = o.density * 9.81 * size[2] ** 2 / (2.0 * E)
         if not coarse and not sag < 0.5 * size[2]:
-            out.append(f"object.stiffness: {o.stiffness:g} N/m is too soft for density {o.density:g} kg/m^3: the "
-                       f"object would collapse under its own weight (estimated sag {sag:.3g} m of its "
-                       f"{size[2]:g} m height)")
+            out.append(
+                f"object.stiffness: {o.stiffness:g} N/m is too soft for density {o.density:g} kg/m^3: the "
+                f"object would collapse under its own weight (estimated sag {sag:.3g} m of its "
+                f"{size[2]:g} m height)"
+            )
         nodes = int(np.prod(nc + 1))
         if nodes > o.max_nodes:
-            out.append(f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "
-                       f"{nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
-                       f"use a coarser spacing or raise object.max_nodes")
+            out.append(
+                f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "
+                f"{nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
+                f"use a coarser spacing or raise object.max_nodes"
+            )
     from viscut.sim.belief import scenario_calibration
 
     c = s.camera
@@ -98,8 +113,10 @@ def static_problems(s: Scenario) -> list[str]:
     uv, z = project(cam.M(), P, on_behind="nan")
     seen = np.all(np.isfinite(uv), axis=1) & cam.in_image(uv)
     if not seen.all():
-        out.append(f"camera: {int((~seen).sum())} of {len(P)} path points are behind the camera or outside its "
-                   f"{c.width}x{c.height} image (camera.position {list(c.position)}, look_at {list(c.look_at)})")
+        out.append(
+            f"camera: {int((~seen).sum())} of {len(P)} path points are behind the camera or outside its "
+            f"{c.width}x{c.height} image (camera.position {list(c.position)}, look_at {list(c.look_at)})"
+        )
         return out
     out += _marker_size_problems(s, cam, z)
     return out
@@ -115,13 +132,17 @@ def _marker_size_problems(s: Scenario, cam, z) -> list[str]:
     f = float(min(cam.K[0, 0], cam.K[1, 1]))
     zmax = float(np.max(z))
     out = []
-    for name, field, r in (("feature", "object.markers.radius", s.object.markers.radius),
-                           ("knife", "knife.marker_radius", s.knife.marker_radius)):
+    for name, field, r in (
+        ("feature", "object.markers.radius", s.object.markers.radius),
+        ("knife", "knife.marker_radius", s.knife.marker_radius),
+    ):
         area = np.pi * (f * r / zmax) ** 2
         if area < min_area:
-            out.append(f"{field}: a {name} marker of radius {r * 1e3:g} mm seen from {zmax:.3g} m images at "
-                       f"{2 * f * r / zmax:.2g} px across at most ({area:.2g} px), below the detector's minimum of "
-                       f"{min_area:g} px; move the camera closer (camera.position is in metres) or use larger markers")
+            out.append(
+                f"{field}: a {name} marker of radius {r * 1e3:g} mm seen from {zmax:.3g} m images at "
+                f"{2 * f * r / zmax:.2g} px across at most ({area:.2g} px), below the detector's minimum of "
+                f"{min_area:g} px; move the camera closer (camera.position is in metres) or use larger markers"
+            )
     return out
 
 
@@ -139,8 +160,12 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
     pred = PathPrediction(w.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)), tan)
     ph = w.phases
     plan = PosePlan(pred, ph, w.T0_obj_knife, s.path.depth)
-    fields = {"approach": ("path.approach", 0.0, ph.t_approach), "plunge": ("path.plunge", ph.t_approach, ph.t_plunge),
-              "cut": ("path.duration", ph.t_plunge, ph.t_cut), "withdraw": ("path.withdraw", ph.t_cut, ph.t_end)}
+    fields = {
+        "approach": ("path.approach", 0.0, ph.t_approach),
+        "plunge": ("path.plunge", ph.t_approach, ph.t_plunge),
+        "cut": ("path.duration", ph.t_plunge, ph.t_cut),
+        "withdraw": ("path.withdraw", ph.t_cut, ph.t_end),
+    }
     q = w.q0.copy()
     out: list[str] = []
     lost = False
@@ -161,9 +186,11 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
             for t, qq in zip(ts, qs):
                 uv, _ = project(w.camera.M(), w.arm.markers(qq), on_behind="nan")
                 if not (np.all(np.isfinite(uv)) and np.all(w.camera.in_image(uv))):
-                    out.append(f"camera: the knife markers leave the {w.camera.width}x{w.camera.height} image "
-                               f"during the {name} phase (at t = {t:.2f} s of the nominal motion); move or turn "
-                               "the camera (camera.position, camera.look_at)")
+                    out.append(
+                        f"camera: the knife markers leave the {w.camera.width}x{w.camera.height} image "
+                        f"during the {name} phase (at t = {t:.2f} s of the nominal motion); move or turn "
+                        "the camera (camera.position, camera.look_at)"
+                    )
                     lost = True
                     break
         qd = np.abs(np.diff(np.array(qs), axis=0)) / np.diff(ts)[:, None]
@@ -171,17 +198,19 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
         j = int(np.argmax(ratio.max(axis=0)))
         worst = float(ratio.max())
         if worst > 1.0:
-            out.append(f"{field}: {b - a:g} s needs joint {j + 1} at {qd[:, j].max():.2f} rad/s, above its "
-                       f"{w.arm.qd_limit[j]:.2f} rad/s limit; use {field} >= {(b - a) * worst * 1.1:.2g} s")
+            out.append(
+                f"{field}: {b - a:g} s needs joint {j + 1} at {qd[:, j].max():.2f} rad/s, above its "
+                f"{w.arm.qd_limit[j]:.2f} rad/s limit; use {field} >= {(b - a) * worst * 1.1:.2g} s"
+            )
     out += _excitation_problems(w)
     return out
 
 
 def _excitation_problems(w) -> list[str]:
     """The calibration motion the controller would run from q0 (online mode; it runs when the
-    knife markers do not reproject at the first frame): within the joint speed limits? A
-    motion of 1 s needs 3.4 times the UR5's limits and ran the arm into its velocity guard
-   ."""
+     knife markers do not reproject at the first frame): within the joint speed limits? A
+     motion of 1 s needs 3.4 times the UR5's limits and ran the arm into its velocity guard
+    ."""
     from viscut.controller.plan.excitation import ExcitationPlan
 
     c = w.scenario.calibration
@@ -194,7 +223,9 @@ def _excitation_problems(w) -> list[str]:
         return []
     r = ex.peak_velocity_ratio
     if r > 1.0:
-        return [f"calibration.excitation: {c.excitation:g} s moves the joints at {r:.2f} times their speed "
-                f"limits; use calibration.excitation >= {c.excitation * r * 1.1:.2g} s (or 0: no calibration "
-                "motion)"]
+        return [
+            f"calibration.excitation: {c.excitation:g} s moves the joints at {r:.2f} times their speed "
+            f"limits; use calibration.excitation >= {c.excitation * r * 1.1:.2g} s (or 0: no calibration "
+            "motion)"
+        ]
     return []

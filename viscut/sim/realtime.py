@@ -133,7 +133,7 @@ class _Seqlock:
         i = (self._k % 2) * self.w
         a[i] += 1.0
         a[i + 1] = float(self._k)
-        a[i + 2:i + self.w] = vals.tolist()
+        a[i + 2 : i + self.w] = vals.tolist()
         if stamp is not None:
             a[i + 2 + stamp] = time.monotonic()
         a[i] += 1.0
@@ -147,7 +147,7 @@ class _Seqlock:
                 c = a[i]
                 if c % 2 == 0:
                     k = a[i + 1]
-                    v = np.array(a[i + 2:i + w])
+                    v = np.array(a[i + 2 : i + w])
                     if a[i] == c and (best is None or k > best[0]):
                         best = (k, v)
             if best is not None:
@@ -163,9 +163,21 @@ def _plant_main(scen: Scenario, state: _Seqlock, cmd: _Seqlock, flags, frames_ou
     ``flags[0]`` is set, and sends its records."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the runner's to handle
     _lower_priority(NICE_PLANT)
-    rec: dict[str, Any] = {"t_obj": [], "force": [], "cut_t": [], "cut_depth": [], "cut_dev": [], "cut_s": [],
-                           "cut_material": [], "solve_iters": [], "solve_unconverged": 0, "springs_cut": 0,
-                           "status": None, "lag_max": 0.0, "steps": 0}
+    rec: dict[str, Any] = {
+        "t_obj": [],
+        "force": [],
+        "cut_t": [],
+        "cut_depth": [],
+        "cut_dev": [],
+        "cut_s": [],
+        "cut_material": [],
+        "solve_iters": [],
+        "solve_unconverged": 0,
+        "springs_cut": 0,
+        "status": None,
+        "lag_max": 0.0,
+        "steps": 0,
+    }
     try:
         w = build_world(scen)
         plant = SimPlant(w, np.random.default_rng(scen.seed))
@@ -218,15 +230,21 @@ def _plant_main(scen: Scenario, state: _Seqlock, cmd: _Seqlock, flags, frames_ou
                 rec["force"].append(plant.f_w.copy())
                 if flags[2]:  # the controller's phase is the cut: the cut measured
                     cs = plant.measure()
-                    for key, v in (("cut_t", t), ("cut_depth", cs.depth), ("cut_dev", cs.deviation),
-                                   ("cut_s", cs.arclength), ("cut_material", cs.material)):
+                    for key, v in (
+                        ("cut_t", t),
+                        ("cut_depth", cs.depth),
+                        ("cut_dev", cs.deviation),
+                        ("cut_s", cs.arclength),
+                        ("cut_material", cs.material),
+                    ):
                         rec[key].append(v)
             q_enc, qd_enc = plant.read_encoders()
             state.write(np.concatenate([[t, 0.0], q_enc, qd_enc, plant.sim.q]), stamp=1)
             if k % n_vis == 0:
                 cap = plant.capture(t, q_enc, qd_enc)
-                img = render(w.camera, frame_view(w, cap.scene), blur=scen.noise.blur, noise=cap.bank,
-                             noise_offset=cap.offset)
+                img = render(
+                    w.camera, frame_view(w, cap.scene), blur=scen.noise.blur, noise=cap.bank, noise_offset=cap.offset
+                )
                 cap.scene = ()  # the node positions are the plant's, not sent
                 cap.bank = None
                 pending.append((t + r.vision_latency, cap, img))
@@ -239,7 +257,7 @@ def _plant_main(scen: Scenario, state: _Seqlock, cmd: _Seqlock, flags, frames_ou
             seq, c = cmd.read()
             if seq != last_seq and seq > 0:
                 last_seq = seq
-                plant.command(c[1:1 + nv])
+                plant.command(c[1 : 1 + nv])
             try:
                 if last_seq > 0:  # before its first command the arm is held where it is
                     plant.step_arm()
@@ -298,8 +316,12 @@ class PlantProcess:
         sys.stderr.flush()
         # the plant's clock starts once the plant is ready (its setup takes about a second), so
         # that its first steps are not run late
-        self._proc = self._ctx.Process(target=_plant_main, daemon=True, name="viscut-plant",
-                                       args=(self.scen, self.state, self.cmd, self.flags, frames_w, result_w, t0_box))
+        self._proc = self._ctx.Process(
+            target=_plant_main,
+            daemon=True,
+            name="viscut-plant",
+            args=(self.scen, self.state, self.cmd, self.flags, frames_w, result_w, t0_box),
+        )
         try:
             self._proc.start()
         finally:
@@ -382,13 +404,13 @@ class SimRobot:
     def read(self) -> JointState:
         _, v = self.plant.state.read()
         n = self.plant.nv
-        return JointState(float(v[0]), v[2:2 + n].copy(), v[2 + n:2 + 2 * n].copy())
+        return JointState(float(v[0]), v[2 : 2 + n].copy(), v[2 + n : 2 + 2 * n].copy())
 
     def read_truth(self) -> Array:
         """The plant's true joint angles now (for the run's records, never the controller's)."""
         _, v = self.plant.state.read()
         n = self.plant.nv
-        return v[2 + 2 * n:2 + 3 * n].copy()
+        return v[2 + 2 * n : 2 + 3 * n].copy()
 
     def command(self, u: Array) -> None:
         if self._stopped:
@@ -494,7 +516,7 @@ class _Readings:
     def write(self, js: JointState) -> None:
         i = self.count.value % self.SIZE
         w = 1 + 2 * self.nv
-        self.a[i * w:(i + 1) * w] = [js.t, *js.q.tolist(), *js.qd.tolist()]
+        self.a[i * w : (i + 1) * w] = [js.t, *js.q.tolist(), *js.qd.tolist()]
         self.count.value += 1
 
     def latest_t(self) -> float | None:
@@ -510,7 +532,7 @@ class _Readings:
         w = 1 + 2 * self.nv
         A = np.frombuffer(self.a, dtype=float).reshape(self.SIZE, w)[:n].copy()
         i = int(np.argmin(np.abs(A[:, 0] - t)))
-        return JointState(float(A[i, 0]), A[i, 1:1 + self.nv], A[i, 1 + self.nv:])
+        return JointState(float(A[i, 0]), A[i, 1 : 1 + self.nv], A[i, 1 + self.nv :])
 
 
 class _Mirror:
@@ -525,8 +547,16 @@ class _Mirror:
 
 def _model_list(ctrl: ControllerSide) -> list:
     """The arm and camera objects a controller's states refer to, in a fixed order."""
-    return [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera, ctrl.obs.arm, ctrl.obs.camera, ctrl.joint.arm,
-            ctrl.jvel.arm]
+    return [
+        ctrl.arm,
+        ctrl.camera,
+        ctrl.c.arm,
+        ctrl.c.camera,
+        ctrl.obs.arm,
+        ctrl.obs.camera,
+        ctrl.joint.arm,
+        ctrl.jvel.arm,
+    ]
 
 
 def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, parent_end) -> None:
@@ -569,8 +599,7 @@ def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, pa
         # joint reading, on the robot's clock
         now = ring.latest_t()
         try:
-            rep = ctrl.on_frame(fr.t, fr.image, js.q, js.qd, t_now=(fr.t if now is None else now) + ema,
-                                force=js.force)
+            rep = ctrl.on_frame(fr.t, fr.image, js.q, js.qd, t_now=(fr.t if now is None else now) + ema, force=js.force)
             st = ctrl.frame_state(sent)
             new = _new_models(st)
             # new models (a calibration's arm and camera) travel once, on their own, so that a
@@ -583,8 +612,15 @@ def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, pa
             inner = (new_b, _dumps(st, known), sticky)
             cap = getattr(cam, "truth", {}).pop(fr.t, None)
             pb = ctrl.probe
-            note = (rep, cap, ctrl.est.theta.copy(), ctrl.est.excitation,
-                    None if pb is None else (pb.t0, pb.motion_end), ctrl.ratio, getattr(cam, "dropped", 0))
+            note = (
+                rep,
+                cap,
+                ctrl.est.theta.copy(),
+                ctrl.est.excitation,
+                None if pb is None else (pb.t0, pb.motion_end),
+                ctrl.ratio,
+                getattr(cam, "dropped", 0),
+            )
         except Exception as e:
             out.send_bytes(pickle.dumps(("error", f"{type(e).__name__}: {one_line(e)} at t = {fr.t:.3f} s")))
             return
@@ -607,8 +643,16 @@ class CutResult:
     simulated: bool = True
 
 
-def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantProcess | None = None,
-            duration: float | None = None, progress: bool = False, clock_t0: float | None = None) -> CutResult:
+def run_cut(
+    scen: Scenario,
+    robot: Robot,
+    camera: FrameSource,
+    *,
+    plant: PlantProcess | None = None,
+    duration: float | None = None,
+    progress: bool = False,
+    clock_t0: float | None = None,
+) -> CutResult:
     """Run the controller of ``scen`` on ``robot`` and ``camera`` against the wall clock until
     its schedule ends (or ``duration`` s), a stop, or Ctrl-C.
 
@@ -623,8 +667,9 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
     # the setup stalled it for milliseconds. Each child builds its own part from the scenario.
     ring = _Readings(ctx, robot.n_joints)
     res_r, res_w = ctx.Pipe(duplex=False)
-    vproc = ctx.Process(target=_vision_main, daemon=True, name="viscut-vision",
-                        args=(scen, period, camera, ring, res_w, res_r))
+    vproc = ctx.Process(
+        target=_vision_main, daemon=True, name="viscut-vision", args=(scen, period, camera, ring, res_w, res_r)
+    )
     import cv2
 
     n_cv = cv2.getNumThreads()
@@ -741,10 +786,12 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
                 t = js.t
                 # no frame at all for max_blind during the plunge or the cut: withdraw and stop
                 seen = last_frame[0]
-                if (ctrl.phase(t) in ("plunge", "cut") and ctrl.safe_stop is None
-                        and (seen is None or t - seen > ctrl.max_blind)):
-                    ctrl.begin_safe_stop(t, js.q, f"vision lost at t = {t:.3f} s (no frame for "
-                                                  f"{ctrl.max_blind:g} s)")
+                if (
+                    ctrl.phase(t) in ("plunge", "cut")
+                    and ctrl.safe_stop is None
+                    and (seen is None or t - seen > ctrl.max_blind)
+                ):
+                    ctrl.begin_safe_stop(t, js.q, f"vision lost at t = {t:.3f} s (no frame for {ctrl.max_blind:g} s)")
                 out, y_d = ctrl.control(t, js.q, js.qd)
                 u = out.qd_cmd if robot.command_kind == "velocity" else out.tau
                 why = _command_problem(ctrl, robot.command_kind, u, js.q, period, lo, hi)
@@ -769,8 +816,10 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
                     streak += 1
                     if streak * period >= MISS_STREAK:
                         robot.stop()
-                        stop_with(f"stopped: {streak} control deadlines missed in a row ({streak * period:.3f} s) "
-                                  f"at t = {t:.3f} s")
+                        stop_with(
+                            f"stopped: {streak} control deadlines missed in a row ({streak * period:.3f} s) "
+                            f"at t = {t:.3f} s"
+                        )
                         break
                 else:
                     streak = 0
@@ -827,18 +876,20 @@ def run_cut(scen: Scenario, robot: Robot, camera: FrameSource, *, plant: PlantPr
     st = np.asarray(starts) * 1e3
     cp = np.asarray(computes) * 1e3
     n = len(st)
-    rt.update({
-        "period_s": period,
-        "command": robot.command_kind,
-        "control_steps": n,
-        "deadline_misses": int(misses),
-        "deadline_miss_pct": round(100.0 * misses / n, 4) if n else None,
-        "jitter_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99), "max": _pct(st, 100)},
-        "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
-        "frames_dropped": int(rt.get("frames_dropped", 0)),
-        "plant_lag_max_ms": round(float(res.get("lag_max", 0.0)) * 1e3, 3) if res else None,
-        "vision_errors": vision_err[:5],
-    })
+    rt.update(
+        {
+            "period_s": period,
+            "command": robot.command_kind,
+            "control_steps": n,
+            "deadline_misses": int(misses),
+            "deadline_miss_pct": round(100.0 * misses / n, 4) if n else None,
+            "jitter_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99), "max": _pct(st, 100)},
+            "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
+            "frames_dropped": int(rt.get("frames_dropped", 0)),
+            "plant_lag_max_ms": round(float(res.get("lag_max", 0.0)) * 1e3, 3) if res else None,
+            "vision_errors": vision_err[:5],
+        }
+    )
     return CutResult(rec, rt, plant is not None)
 
 
@@ -846,8 +897,9 @@ def _pct(x: Array, q: float) -> float | None:
     return round(float(np.percentile(x, q)), 4) if len(x) else None
 
 
-def _command_problem(ctrl: ControllerSide, kind: str, u: Array, q: Array, period: float, lo: Array,
-                     hi: Array) -> str | None:
+def _command_problem(
+    ctrl: ControllerSide, kind: str, u: Array, q: Array, period: float, lo: Array, hi: Array
+) -> str | None:
     """Why command ``u`` may not go to the arm, or None: finite, within the joints' speed (or
     torque) limits, and (velocity) the cutting point inside the workspace box one period on."""
     arm = ctrl.arm
@@ -885,13 +937,19 @@ def dry_run_report(scen: Scenario, q_now: Array) -> str:
     c = w.controller_setup
     ph = c.phases
     arm = c.arm
-    lines = [f"robot: {robot_line(scen)}",
-             f"joints now (rad): {np.round(q_now, 4).tolist()}",
-             f"schedule (s, before any calibration motion and touches): approach {ph.start:.2f}-{ph.t_approach:.2f}, "
-             f"plunge to {ph.t_plunge:.2f}, cut to {ph.t_cut:.2f}, withdraw to {ph.t_end:.2f}",
-             f"calibration: {c.calibration_mode}" + (f", excitation motion {c.excitation:g} s if the knife markers "
-                                                    f"miss their belief by more than {c.excite_above_px:g} px"
-                                                    if c.calibration_mode == "online" else "")]
+    lines = [
+        f"robot: {robot_line(scen)}",
+        f"joints now (rad): {np.round(q_now, 4).tolist()}",
+        f"schedule (s, before any calibration motion and touches): approach {ph.start:.2f}-{ph.t_approach:.2f}, "
+        f"plunge to {ph.t_plunge:.2f}, cut to {ph.t_cut:.2f}, withdraw to {ph.t_end:.2f}",
+        f"calibration: {c.calibration_mode}"
+        + (
+            f", excitation motion {c.excitation:g} s if the knife markers "
+            f"miss their belief by more than {c.excite_above_px:g} px"
+            if c.calibration_mode == "online"
+            else ""
+        ),
+    ]
     T0 = arm.knife_pose(q_now)
     lines.append(f"knife now (base, m): {np.round(T0[:3, 3], 4).tolist()}")
     rest = c.traj_embed.positions(c.mesh, c.mesh.node_rest)
@@ -908,8 +966,10 @@ def dry_run_report(scen: Scenario, q_now: Array) -> str:
         qs.append(q)
     Q = np.array(qs)
     P = np.array([c.T_world_obj @ plan(t) for t in ts])[:, :3, 3]
-    lines.append(f"cutting point along the plan (base, m): from {np.round(P[0], 4).tolist()} "
-                 f"to {np.round(P[-1], 4).tolist()}, lowest z {P[:, 2].min():.4f}")
+    lines.append(
+        f"cutting point along the plan (base, m): from {np.round(P[0], 4).tolist()} "
+        f"to {np.round(P[-1], 4).tolist()}, lowest z {P[:, 2].min():.4f}"
+    )
     lo, hi = workspace_box(w)
     lines.append(f"workspace box (base, m): {np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()}")
     for j in range(Q.shape[1]):
@@ -922,8 +982,14 @@ def robot_line(scen: Scenario) -> str:
     return f"{r.model}, {r.command} commands at {command_rate(scen):g} Hz"
 
 
-def cut_to_folder(scen: Scenario, out, robot_spec: str = "sim", camera_spec: str = "sim",
-                  duration: float | None = None, progress: bool = True) -> dict[str, Any]:
+def cut_to_folder(
+    scen: Scenario,
+    out,
+    robot_spec: str = "sim",
+    camera_spec: str = "sim",
+    duration: float | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     """``viscut cut``: run the controller in real time on the robot and camera named, and write
     the run folder (as ``viscut run``'s, with a ``realtime`` block in metrics.json; the cut's
     errors only when the plant is simulated). Returns the metrics."""
@@ -949,20 +1015,38 @@ def cut_to_folder(scen: Scenario, out, robot_spec: str = "sim", camera_spec: str
 
         w = build_world(scen)
         ctl, rcv = connect(str(host))
-        robot = URRobot(ctl, rcv, scen.robot.command, period, qd_limit=w.controller_setup.arm.qd_limit,
-                        tau_limit=w.controller_setup.arm.tau_limit, acceleration=scen.robot.max_acceleration,
-                        workspace=workspace_box(w),
-                        tool_position=lambda q: w.controller_setup.arm.knife_pose(q)[:3, 3])
+        robot = URRobot(
+            ctl,
+            rcv,
+            scen.robot.command,
+            period,
+            qd_limit=w.controller_setup.arm.qd_limit,
+            tau_limit=w.controller_setup.arm.tau_limit,
+            acceleration=scen.robot.max_acceleration,
+            workspace=workspace_box(w),
+            tool_position=lambda q: w.controller_setup.arm.knife_pose(q)[:3, 3],
+        )
         spec = camera_spec
-        clock = (lambda: time.monotonic() - t0)
-        if spec.startswith("recording:"):
-            folder = spec.split(":", 1)[1]
-            camera = (lambda: RecordingPlayer(folder, realtime=True, clock=clock))
-        else:
-            camera = (lambda: VideoCamera(spec, latency=scen.rates.vision_latency, clock=clock))
+
+        def clock() -> float:
+            return time.monotonic() - t0
+
+        # the camera is opened in the vision process (a device opened before a fork is shared)
+        def camera() -> FrameSource:
+            if spec.startswith("recording:"):
+                return RecordingPlayer(spec.split(":", 1)[1], realtime=True, clock=clock)
+            return VideoCamera(spec, latency=scen.rates.vision_latency, clock=clock)
+
     try:
-        res = run_cut(scen, robot, camera, plant=plant, duration=duration, progress=progress,
-                      clock_t0=None if plant is not None else t0)
+        res = run_cut(
+            scen,
+            robot,
+            camera,
+            plant=plant,
+            duration=duration,
+            progress=progress,
+            clock_t0=None if plant is not None else t0,
+        )
     except RunFailed as exc:
         report.write_metrics(report.setup_failure_metrics(scen, str(exc)), out / "metrics.json")
         raise

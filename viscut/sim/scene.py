@@ -14,8 +14,9 @@ Array = NDArray[np.float64]
 __all__ = ["scene_view", "frame_view"]
 
 
-def scene_view(w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
-               ) -> SceneView:
+def scene_view(
+    w: World, node_pos_obj: Array, T_world_knife: Array | None, hidden: NDArray[np.bool_] | None = None
+) -> SceneView:
     """What the camera sees: object surface, feature discs (minus ``hidden`` ones), blade and
     knife markers, in the world frame."""
     T = w.T_world_obj

@@ -93,13 +93,17 @@ def build_world(s: Scenario) -> World:
         raise ScenarioError(problems)
     o = s.object
     try:
-        mesh = (load_mesh(o.mesh_file, o.density, o.fixed) if o.mesh_file
-                else box_mesh(o.size, o.spacing, o.density, o.fixed, mirrored=o.lattice == "mirrored"))
+        mesh = (
+            load_mesh(o.mesh_file, o.density, o.fixed)
+            if o.mesh_file
+            else box_mesh(o.size, o.spacing, o.density, o.fixed, mirrored=o.lattice == "mirrored")
+        )
     except FileNotFoundError:
         raise ScenarioError([f"object.mesh_file: {o.mesh_file}: no such file"]) from None
     except Exception as e:  # meshio raises its own ReadError, or anything a foreign file provokes
-        raise ScenarioError([f"object.mesh_file: {o.mesh_file}: not a tetrahedral mesh viscut can read "
-                             f"({one_line(e, 200)})"]) from None
+        raise ScenarioError(
+            [f"object.mesh_file: {o.mesh_file}: not a tetrahedral mesh viscut can read ({one_line(e, 200)})"]
+        ) from None
     truth, belief = scenario_calibration(s)
     cam, T_wo, T_fk = truth.camera, truth.T_world_obj, truth.T_flange_knife
     k = s.knife
@@ -150,14 +154,39 @@ def build_world(s: Scenario) -> World:
     # the believed material: the nominal stiffness and the node masses of the believed density
     believed_mesh = replace(mesh, node_mass=mesh.node_mass * (1.0 + cal.density))
     setup = ControllerSetup(
-        believed_mesh, blade, path, sig, traj, feat, fe, ph, s.path.depth, belief.camera, belief.T_world_obj,
+        believed_mesh,
+        blade,
+        path,
+        sig,
+        traj,
+        feat,
+        fe,
+        ph,
+        s.path.depth,
+        belief.camera,
+        belief.T_world_obj,
         arm.with_mount(belief.T_flange_knife),
-        o.stiffness * (1.0 + cal.stiffness), o.fracture_strain, m.radius, k.marker_radius, s.controller, s.estimator, s.planner,
-        s.rates.vision_hz, cal.mode, cal.excitation, cal.probe, s.noise.force_sigma, cal.excite_above_px, cal.max_reprojection_px,
-        cal.max_position_sd, cal.max_rotation_sd, tuple(cal.table_sd) if cal.table_prior else None,
-        s.robot.command, actuation_latency(s))
-    w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief,
-              setup)
+        o.stiffness * (1.0 + cal.stiffness),
+        o.fracture_strain,
+        m.radius,
+        k.marker_radius,
+        s.controller,
+        s.estimator,
+        s.planner,
+        s.rates.vision_hz,
+        cal.mode,
+        cal.excitation,
+        cal.probe,
+        s.noise.force_sigma,
+        cal.excite_above_px,
+        cal.max_reprojection_px,
+        cal.max_position_sd,
+        cal.max_rotation_sd,
+        tuple(cal.table_sd) if cal.table_prior else None,
+        s.robot.command,
+        actuation_latency(s),
+    )
+    w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief, setup)
     problems = motion_problems(w)
     if problems:
         raise ScenarioError(problems)
@@ -172,8 +201,13 @@ def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
         raise ScenarioError([str(e)]) from None
     except Exception as e:  # Pinocchio's parser raises ValueError or RuntimeError on a file that is not URDF
         msg = one_line(e, 200)
-        raise ScenarioError([msg if msg.startswith("robot.") else
-                             f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg})"]) from None
+        raise ScenarioError(
+            [
+                msg
+                if msg.startswith("robot.")
+                else f"robot.model: {s.robot.model}: not a URDF Pinocchio can read ({msg})"
+            ]
+        ) from None
 
 
 #: relative force residual of the plant's equilibrium solves (``EquilibriumSolver.tol``).
@@ -192,8 +226,9 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
     if o.model == "fem":
         from viscut.plant.fem import FemObject, fem_from_mesh
 
-        fm = fem_from_mesh(w.mesh, o.youngs_modulus, o.poisson_ratio, 1.0, o.stiffness_variation, rng,
-                           gravity=w.gravity_obj)
+        fm = fem_from_mesh(
+            w.mesh, o.youngs_modulus, o.poisson_ratio, 1.0, o.stiffness_variation, rng, gravity=w.gravity_obj
+        )
         v = o.fracture_variation
         Wc = o.fracture_energy * (1.0 + (rng.uniform(-v, v, fm.n_tets) if v > 0 else 0.0))
         return FemObject(w.mesh, replace(fm, fracture_energy=Wc), w.blade)
@@ -202,5 +237,6 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
     # controller's nominal value is never exactly the plant's
     v = o.fracture_variation
     frac = o.fracture_strain * (1.0 + (rng.uniform(-v, v, model.n_springs) if v > 0 else 0.0))
-    return DeformableObject(w.mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy(),
-                            EquilibriumSolver(tol=PLANT_TOL))
+    return DeformableObject(
+        w.mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy(), EquilibriumSolver(tol=PLANT_TOL)
+    )

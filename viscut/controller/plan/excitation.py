@@ -31,14 +31,16 @@ __all__ = ["ExcitationPlan", "JointPath", "EXCITATION_OFFSETS"]
 #: camera spreads the markers in depth, which is what separates the focal length from the
 #: camera's distance (with 0.5 px marker noise, 6 seeds, default rig: camera 0.5 mm / 0.13 deg
 #: and focal 0.07 % against 2-2.8 mm / 0.3 deg and 0.3-0.5 % for moves in a horizontal plane).
-EXCITATION_OFFSETS = np.array([
-    [0.07, 0.12, 0.00, 0.00, 0.00, 0.42],
-    [-0.02, 0.03, 0.03, 0.36, 0.00, 0.00],
-    [0.10, 0.07, 0.01, 0.00, 0.36, -0.30],
-    [0.02, 0.14, 0.04, -0.30, -0.30, 0.00],
-    [0.10, -0.02, 0.00, 0.00, 0.36, 0.36],
-    [0.05, 0.09, 0.02, 0.30, -0.24, -0.36],
-])
+EXCITATION_OFFSETS = np.array(
+    [
+        [0.07, 0.12, 0.00, 0.00, 0.00, 0.42],
+        [-0.02, 0.03, 0.03, 0.36, 0.00, 0.00],
+        [0.10, 0.07, 0.01, 0.00, 0.36, -0.30],
+        [0.02, 0.14, 0.04, -0.30, -0.30, 0.00],
+        [0.10, -0.02, 0.00, 0.00, 0.36, 0.36],
+        [0.05, 0.09, 0.02, 0.30, -0.24, -0.36],
+    ]
+)
 
 
 class JointPath:
@@ -70,8 +72,9 @@ class JointPath:
         p.seg = d
         p.knots = p.t0 + np.concatenate([[0.0], np.cumsum(d)])
         lim = np.asarray(qd_limit, dtype=float)
-        p.peak_velocity_ratio = float(max(1.875 * np.max(np.abs(b - a) / lim) / T
-                                          for a, b, T in zip(p.q[:-1], p.q[1:], d)))
+        p.peak_velocity_ratio = float(
+            max(1.875 * np.max(np.abs(b - a) / lim) / T for a, b, T in zip(p.q[:-1], p.q[1:], d))
+        )
         return p
 
     @property
@@ -110,8 +113,17 @@ class ExcitationPlan(JointPath):
     the others require.
     """
 
-    def __init__(self, arm: Arm, q0: ArrayLike, t0: float, duration: float, hold: float = 0.3,
-                 offsets: ArrayLike = EXCITATION_OFFSETS, camera: Camera | None = None, margin_px: float = 40.0):
+    def __init__(
+        self,
+        arm: Arm,
+        q0: ArrayLike,
+        t0: float,
+        duration: float,
+        hold: float = 0.3,
+        offsets: ArrayLike = EXCITATION_OFFSETS,
+        camera: Camera | None = None,
+        margin_px: float = 40.0,
+    ):
         q0 = np.asarray(q0, dtype=float)
         T0 = arm.knife_pose(q0)
         X0 = arm.markers(q0)
@@ -180,8 +192,15 @@ class ExcitationPlan(JointPath):
         self.t_end = self.t0 + float(duration)
 
     @staticmethod
-    def _recentre(arm: Arm, camera: Camera, X0: Array, right: Array, toward: Array, up: Array,
-                  bounds: tuple[float, float, float, float] = (0.08, 0.10, -0.005, 0.04)) -> Array | None:
+    def _recentre(
+        arm: Arm,
+        camera: Camera,
+        X0: Array,
+        right: Array,
+        toward: Array,
+        up: Array,
+        bounds: tuple[float, float, float, float] = (0.08, 0.10, -0.005, 0.04),
+    ) -> Array | None:
         """A translation (world, m) that brings the markers' image centroid halfway to the image
         centre: bounded least squares on the believed camera's image Jacobian of the centroid
         along (right, toward, up), within +-bounds[0], +-bounds[1] and [bounds[2], bounds[3]]."""
@@ -195,6 +214,8 @@ class ExcitationPlan(JointPath):
         for j, e in enumerate((right, toward, up)):
             uv, _ = project(M, X0 + 0.01 * e, on_behind="nan")
             J[:, j] = (uv.mean(axis=0) - m0) / 0.01
-        sol = lsq_linear(J, target - m0, bounds=([-bounds[0], -bounds[1], bounds[2]], [bounds[0], bounds[1], bounds[3]]))
+        sol = lsq_linear(
+            J, target - m0, bounds=([-bounds[0], -bounds[1], bounds[2]], [bounds[0], bounds[1], bounds[3]])
+        )
         a = sol.x
         return a[0] * right + a[1] * toward + a[2] * up

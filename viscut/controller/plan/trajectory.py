@@ -48,8 +48,9 @@ def min_jerk(s: ArrayLike) -> Array:
 def knife_pose(point: ArrayLike, tangent: ArrayLike, normal: ArrayLike, depth: float) -> Array:
     """Eq. (12): the 4x4 desired knife pose for a trajectory point, its path tangent and the
     surface normal; X_R lies ``depth`` below the point along the normal."""
-    return knife_poses(np.asarray(point, float)[None], np.asarray(tangent, float)[None],
-                       np.asarray(normal, float)[None], depth)[0]
+    return knife_poses(
+        np.asarray(point, float)[None], np.asarray(tangent, float)[None], np.asarray(normal, float)[None], depth
+    )[0]
 
 
 def knife_poses(points: Array, tangents: Array, normals: Array, depth: float | Array) -> Array:
@@ -84,8 +85,7 @@ class PathPrediction:
 class PosePlan:
     """The desired knife pose in F_o over time for one path prediction."""
 
-    def __init__(self, pred: PathPrediction, phases: "Phases", T0: ArrayLike, depth: float,
-                 tension: float = 0.0):
+    def __init__(self, pred: PathPrediction, phases: "Phases", T0: ArrayLike, depth: float, tension: float = 0.0):
         self.P = CardinalSpline(pred.sigma, pred.points, tension)
         self.N = CardinalSpline(pred.sigma, pred.normals, tension)
         self.Tg = None if pred.tangents is None else CardinalSpline(pred.sigma, pred.tangents, tension)
@@ -94,8 +94,9 @@ class PosePlan:
         self.depth = depth
         self.T0 = np.asarray(T0, dtype=float)
         # the hover pose above the start, the start at depth and the end, in one evaluation
-        self._hover, self._start, self._end = self.at_sigmas(np.array([0.0, 0.0, self.length]),
-                                                             np.array([-phases.clearance, depth, depth]))
+        self._hover, self._start, self._end = self.at_sigmas(
+            np.array([0.0, 0.0, self.length]), np.array([-phases.clearance, depth, depth])
+        )
         self._slerp_cache: Slerp | None = None
 
     @property
@@ -249,9 +250,19 @@ class Planner:
     F_k (eq. 13).
     """
 
-    def __init__(self, M: ArrayLike, T_world_obj: ArrayLike, markers_knife: ArrayLike, phases: Phases,
-                 depth: float, T0_obj_knife: ArrayLike, knot_dt: float = 0.04, horizon: float = 1.0,
-                 blend: float = 0.05, tension: float = 0.0):
+    def __init__(
+        self,
+        M: ArrayLike,
+        T_world_obj: ArrayLike,
+        markers_knife: ArrayLike,
+        phases: Phases,
+        depth: float,
+        T0_obj_knife: ArrayLike,
+        knot_dt: float = 0.04,
+        horizon: float = 1.0,
+        blend: float = 0.05,
+        tension: float = 0.0,
+    ):
         self.M = np.asarray(M, dtype=float)
         self.T_world_obj = np.asarray(T_world_obj, dtype=float)
         self.Xk = np.asarray(markers_knife, dtype=float)
@@ -282,8 +293,17 @@ class Planner:
         n = max(int(np.ceil((t_hi - t_lo) / self.knot_dt)), 1)
         times = np.linspace(t_lo, t_lo + n * self.knot_dt, n + 1)
         # knots at the phase boundaries keep the plan exact where the phases meet
-        bounds = [b for b in (self.phases.start, self.phases.t_approach, self.phases.t_plunge, self.phases.t_cut, self.phases.t_end)
-                  if times[0] < b < times[-1]]
+        bounds = [
+            b
+            for b in (
+                self.phases.start,
+                self.phases.t_approach,
+                self.phases.t_plunge,
+                self.phases.t_cut,
+                self.phases.t_end,
+            )
+            if times[0] < b < times[-1]
+        ]
         times = np.unique(np.concatenate([times, bounds]))
         times = times[np.concatenate([[True], np.diff(times) > 1e-6])]
         y = self.markers_images(pp.many(times))

@@ -107,8 +107,9 @@ def coverage_centroid(roi, grown, ring, inner):  # pragma: no cover
             g0, g1, g2 = sb[j, 0] - bg[0], sb[j, 1] - bg[1], sb[j, 2] - bg[2]
             # the sector's own background only where it is another colour (a sector's median
             # of a few pixels is noisier than the whole ring's)
-            use_global = (e0 * e0 + e1 * e1 + e2 * e2 < 100.0
-                          or g0 * g0 + g1 * g1 + g2 * g2 < SECTOR_APART * SECTOR_APART)
+            use_global = (
+                e0 * e0 + e1 * e1 + e2 * e2 < 100.0 or g0 * g0 + g1 * g1 + g2 * g2 < SECTOR_APART * SECTOR_APART
+            )
         if use_global:
             for c in range(3):
                 sb[j, c] = bg[c]

@@ -36,8 +36,7 @@ from viscut.controller.vision._kernels import blob_features
 
 Array = NDArray[np.float64]
 
-__all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN",
-           "overlapping"]
+__all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN", "overlapping"]
 
 
 @dataclass(frozen=True)
@@ -131,7 +130,7 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
     ``viscut.controller.vision._kernels.blob_features`` computes with ``coverage_centroid``."""
     from viscut.controller.vision._kernels import N_SECTORS, OFF_LINE, SECTOR_APART
 
-    roi = img[y0:y0 + blob.shape[0], x0:x0 + blob.shape[1]].astype(np.float64)
+    roi = img[y0 : y0 + blob.shape[0], x0 : x0 + blob.shape[1]].astype(np.float64)
     grown, ring, inner = _refine_masks(blob)
     rb = ring.astype(bool)
     ib = inner.astype(bool)
@@ -145,10 +144,11 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
         return None
     # the background per angular sector of the ring about the interior's centroid (a marker
     # on the object's edge has two)
-    yy, xx = np.mgrid[0:blob.shape[0], 0:blob.shape[1]]
+    yy, xx = np.mgrid[0 : blob.shape[0], 0 : blob.shape[1]]
     cy, cx = float(yy[ib].mean()), float(xx[ib].mean())
-    sector = np.clip(np.floor((np.arctan2(yy - cy, xx - cx) + np.pi) * (N_SECTORS / (2 * np.pi))).astype(int),
-                     0, N_SECTORS - 1)
+    sector = np.clip(
+        np.floor((np.arctan2(yy - cy, xx - cx) + np.pi) * (N_SECTORS / (2 * np.pi))).astype(int), 0, N_SECTORS - 1
+    )
     sb = np.tile(bg, (N_SECTORS, 1))
     for j in range(N_SECTORS):
         px = roi[rb & (sector == j)]
@@ -165,8 +165,10 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
     s = float(wgt.sum())
     if s <= 0:
         return None
-    return (x0 + float(wgt.sum(axis=0) @ np.arange(wgt.shape[1])) / s,
-            y0 + float(wgt.sum(axis=1) @ np.arange(wgt.shape[0])) / s)
+    return (
+        x0 + float(wgt.sum(axis=0) @ np.arange(wgt.shape[1])) / s,
+        y0 + float(wgt.sum(axis=1) @ np.arange(wgt.shape[0])) / s,
+    )
 
 
 def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> NDArray[np.uint8]:
@@ -176,11 +178,11 @@ def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> ND
     for k, col in enumerate(colours):
         lut = np.zeros(256, np.uint8)
         for lo, hi in col.hues:
-            lut[lo:hi + 1] = k + 1
+            lut[lo : hi + 1] = k + 1
         sl = np.zeros(256, np.uint8)
-        sl[col.sat[0]:col.sat[1] + 1] = 255
+        sl[col.sat[0] : col.sat[1] + 1] = 255
         vl = np.zeros(256, np.uint8)
-        vl[col.val[0]:col.val[1] + 1] = 255
+        vl[col.val[0] : col.val[1] + 1] = 255
         m = cv2.bitwise_and(cv2.LUT(H, lut), cv2.bitwise_and(cv2.LUT(S, sl), cv2.LUT(V, vl)))
         out = m if out is None else cv2.max(out, m)  # hue intervals of different colours are disjoint
     return out
@@ -215,8 +217,9 @@ def _windows(windows: ArrayLike, shape: tuple[int, int]) -> NDArray[np.int64]:
     return np.array(boxes, dtype=np.int64).reshape(-1, 4)
 
 
-def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
-           windows: ArrayLike | None = None) -> Detections:
+def detect(
+    img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(), windows: ArrayLike | None = None
+) -> Detections:
     """Find the coloured markers in a BGR uint8 image.
 
     ``windows`` (k, 4) px, [x0, y0, x1, y1): look only inside these rectangles (a
@@ -246,19 +249,22 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
         if bw == 0 or bh == 0:
             continue
         n, lab_c, stats, cents = cv2.connectedComponentsWithStatsWithAlgorithm(
-            mask[by:by + bh, bx:bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI)
+            mask[by : by + bh, bx : bx + bw], 8, cv2.CV_32S, cv2.CCL_SPAGHETTI
+        )
         ox, oy = bx + rx0, by + ry0  # the labelled box in the image
         cents = cents + (ox, oy)
         # colour, shape and refined centroid of every blob of the region in one kernel call
         # (per blob, a dozen small OpenCV and numpy calls were half the detector)
         feat = np.empty((n - 1, 6))
-        blob_features(img, cls, lab_c, stats, ox, oy, rx0, ry0, rx1, ry1, len(config.colours), pad,
-                      bool(config.refine), feat)
+        blob_features(
+            img, cls, lab_c, stats, ox, oy, rx0, ry0, rx1, ry1, len(config.colours), pad, bool(config.refine), feat
+        )
         for lab in range(1, n):
             x, y, w, h, area = (int(v) for v in stats[lab])  # in the labelled box
             if win is not None and not clipped:
-                clipped = _reaches_edge(x + ox, y + oy, x + ox + w, y + oy + h, (rx0, ry0, rx1, ry1),
-                                        Wimg, Himg, pad + 1)
+                clipped = _reaches_edge(
+                    x + ox, y + oy, x + ox + w, y + oy + h, (rx0, ry0, rx1, ry1), Wimg, Himg, pad + 1
+                )
             k, elong, fill, refined, ur, vr = feat[lab - 1]
             name = config.colours[int(k)].name
             if not (config.min_area <= area <= max_area):
@@ -278,9 +284,18 @@ def detect(img: NDArray[np.uint8], config: DetectorConfig = DetectorConfig(),
     return Detections(blobs, rejected, clipped)
 
 
-def _blob_features_ref(img: NDArray[np.uint8], cls: NDArray[np.uint8], lab_c: NDArray[np.int32],
-                       stats: NDArray[np.int32], ox: int, oy: int, region: tuple[int, int, int, int],
-                       ncol: int, pad: int = 3, refine: bool = True) -> Array:
+def _blob_features_ref(
+    img: NDArray[np.uint8],
+    cls: NDArray[np.uint8],
+    lab_c: NDArray[np.int32],
+    stats: NDArray[np.int32],
+    ox: int,
+    oy: int,
+    region: tuple[int, int, int, int],
+    ncol: int,
+    pad: int = 3,
+    refine: bool = True,
+) -> Array:
     """OpenCV/numpy reference of ``_kernels.blob_features`` (the same features computed per
     blob with OpenCV and numpy calls): (n - 1, 6) rows [colour, elongation, fill, refined, u, v]."""
     rx0, ry0, rx1, ry1 = region
@@ -290,28 +305,41 @@ def _blob_features_ref(img: NDArray[np.uint8], cls: NDArray[np.uint8], lab_c: ND
         x0, y0 = max(x + ox - pad, rx0), max(y + oy - pad, ry0)
         x1, y1 = min(x + ox + w + pad, rx1), min(y + oy + h + pad, ry1)
         sub = np.zeros((y1 - y0, x1 - x0), np.uint8)
-        sub[y + oy - y0:y + oy - y0 + h, x + ox - x0:x + ox - x0 + w] = lab_c[y:y + h, x:x + w] == lab
-        k = int(np.bincount(cls[y0 - ry0:y1 - ry0, x0 - rx0:x1 - rx0][sub.astype(bool)],
-                            minlength=ncol + 1)[1:].argmax())
+        sub[y + oy - y0 : y + oy - y0 + h, x + ox - x0 : x + ox - x0 + w] = lab_c[y : y + h, x : x + w] == lab
+        k = int(
+            np.bincount(cls[y0 - ry0 : y1 - ry0, x0 - rx0 : x1 - rx0][sub.astype(bool)], minlength=ncol + 1)[
+                1:
+            ].argmax()
+        )
         mo = cv2.moments(sub, binaryImage=True)
         mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
         tr, det = mu20 + mu02, mu20 * mu02 - mu11**2
         disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
         l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-12)
         r = _refine_ref(img, sub, x0, y0) if refine else None
-        out[lab - 1] = (k, np.sqrt(l1 / l2), area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12),
-                        r is not None, *(r if r is not None else (np.nan, np.nan)))
+        out[lab - 1] = (
+            k,
+            np.sqrt(l1 / l2),
+            area / (4 * np.pi * np.sqrt(l1 * l2) + 1e-12),
+            r is not None,
+            *(r if r is not None else (np.nan, np.nan)),
+        )
     return out
 
 
-def _reaches_edge(x0: int, y0: int, x1: int, y1: int, region: tuple[int, int, int, int], W: int, H: int,
-                  margin: int) -> bool:
+def _reaches_edge(
+    x0: int, y0: int, x1: int, y1: int, region: tuple[int, int, int, int], W: int, H: int, margin: int
+) -> bool:
     """Whether the box [x0, x1) x [y0, y1), labelled inside ``region`` (one of the disjoint
     merged windows), comes within ``margin`` px of the region's edge (an image border is not
     an edge: nothing lies beyond it)."""
     wx0, wy0, wx1, wy1 = region
-    return not ((wx0 == 0 or x0 - wx0 >= margin) and (wy0 == 0 or y0 - wy0 >= margin)
-                and (wx1 == W or wx1 - x1 >= margin) and (wy1 == H or wy1 - y1 >= margin))
+    return not (
+        (wx0 == 0 or x0 - wx0 >= margin)
+        and (wy0 == 0 or y0 - wy0 >= margin)
+        and (wx1 == W or wx1 - x1 >= margin)
+        and (wy1 == H or wy1 - y1 >= margin)
+    )
 
 
 @dataclass
@@ -345,15 +373,20 @@ class Tracker:
         if self._last is None:
             raise RuntimeError("tracker not initialised")
         p = self._last.copy()
-        if self._prev is not None and self._last_t is not None and self._prev_t is not None \
-                and self._last_t > self._prev_t:
+        if (
+            self._prev is not None
+            and self._last_t is not None
+            and self._prev_t is not None
+            and self._last_t > self._prev_t
+        ):
             v = (self._last - self._prev) / (self._last_t - self._prev_t)
             ok = np.all(np.isfinite(v), axis=1)
             p[ok] += v[ok] * (t - self._last_t)
         return p
 
-    def update(self, t: float, detections: ArrayLike, predicted: ArrayLike | None = None
-               ) -> tuple[Array, NDArray[np.bool_]]:
+    def update(
+        self, t: float, detections: ArrayLike, predicted: ArrayLike | None = None
+    ) -> tuple[Array, NDArray[np.bool_]]:
         """Assign this frame's detections (k, 2) to identities. Returns (n, 2) positions (NaN
         where missing) and the (n,) visibility mask."""
         det = np.asarray(detections, dtype=float).reshape(-1, 2)
@@ -396,8 +429,14 @@ class Tracker:
         return out, vis
 
 
-def overlapping(centres: ArrayLike, radii: ArrayLike, margin: float = 1.2, pad_px: float = 1.0,
-                depths: ArrayLike | None = None, colours: ArrayLike | None = None) -> NDArray[np.bool_]:
+def overlapping(
+    centres: ArrayLike,
+    radii: ArrayLike,
+    margin: float = 1.2,
+    pad_px: float = 1.0,
+    depths: ArrayLike | None = None,
+    colours: ArrayLike | None = None,
+) -> NDArray[np.bool_]:
     """Markers whose predicted image discs touch another marker's: (n,) bool.
 
     ``centres`` (n, 2) px and ``radii`` (n,) px are predictions (NaN centres are ignored).
