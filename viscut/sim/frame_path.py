@@ -171,8 +171,10 @@ class _Unpickler(pickle.Unpickler):
         return self.known[pid]
 
 
-def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
-    objs = [
+def _model_list(ctrl: ControllerSide) -> list:
+    """The arm and camera objects a controller's states refer to, in a fixed order (a state
+    sent to another process refers to them by reference, :class:`_Pickler`)."""
+    return [
         ctrl.arm,
         ctrl.camera,
         ctrl.c.arm,
@@ -182,7 +184,10 @@ def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
         ctrl.joint.arm,
         ctrl.jvel.arm,
     ]
-    return {id(o): o for o in objs}
+
+
+def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
+    return {id(o): o for o in _model_list(ctrl)}
 
 
 def _dumps(obj, known: dict[int, Any]) -> bytes:

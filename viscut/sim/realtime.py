@@ -54,7 +54,7 @@ from viscut.io.base import CommandKind, Frame, FrameSource, JointState, Robot
 from viscut.plant.arm import ArmStopped
 from viscut.plant.render import render
 from viscut.scenario import Scenario, command_rate
-from viscut.sim.frame_path import _dumps, _known_models, _loads, _new_models
+from viscut.sim.frame_path import _dumps, _known_models, _loads, _model_list, _new_models
 from viscut.sim.loop import RunRecord, finish_record, record_frame
 from viscut.sim.plant_side import Capture, SimPlant
 from viscut.sim.scene import frame_view
@@ -543,20 +543,6 @@ class _Mirror:
         self.est = type("Est", (), {"theta": theta, "excitation": excitation})()
         self.probe = None if window is None else type("Window", (), {"t0": window[0], "motion_end": window[1]})()
         self.ratio = ratio
-
-
-def _model_list(ctrl: ControllerSide) -> list:
-    """The arm and camera objects a controller's states refer to, in a fixed order."""
-    return [
-        ctrl.arm,
-        ctrl.camera,
-        ctrl.c.arm,
-        ctrl.c.camera,
-        ctrl.obs.arm,
-        ctrl.obs.camera,
-        ctrl.joint.arm,
-        ctrl.jvel.arm,
-    ]
 
 
 def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, parent_end) -> None:
