@@ -760,6 +760,22 @@ def scenario_sha256(s: Scenario) -> str:
     return hashlib.sha256(json.dumps(to_dict(s), sort_keys=True).encode()).hexdigest()
 
 
+def get_dotted(obj: Any, path: str) -> Any:
+    """The value at a dotted path (``"cut.depth_error_mm.rms"``, ``"object.size"``) in nested
+    dictionaries or models; None where a part of the path is missing."""
+    node = obj
+    for part in path.split("."):
+        if isinstance(node, dict):
+            if part not in node:
+                return None
+            node = node[part]
+        elif isinstance(node, BaseModel) and part in type(node).model_fields:
+            node = getattr(node, part)
+        else:
+            return None
+    return node
+
+
 def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(base)
     for k, v in over.items():

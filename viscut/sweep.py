@@ -67,6 +67,7 @@ from viscut.scenario import (
     apply_overrides,
     default_scenario,
     dumps_scenario,
+    get_dotted,
     load_scenario,
     parse_set,
     scenario_sha256,
@@ -345,15 +346,6 @@ def _draw(dist: dict[str, Any], rng: np.random.Generator) -> float:
     return float(rng.normal(dist["mean"], dist["sd"]))
 
 
-def _get(m: dict[str, Any], path: str) -> Any:
-    node: Any = m
-    for p in path.split("."):
-        if not isinstance(node, dict) or p not in node:
-            return None
-        node = node[p]
-    return node
-
-
 def _finished(folder: Path) -> dict[str, Any] | None:
     p = folder / "metrics.json"
     if not p.is_file():
@@ -403,9 +395,9 @@ def _row(
     row["seed"] = pt.seed
     row["status"] = status if status is not None else (m or {}).get("status", "missing")
     for k in sw.metrics:
-        v = _get(m or {}, k)
+        v = get_dotted(m or {}, k)
         row[k] = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
-    row["wall_time_s"] = wall if wall is not None else _get(m or {}, "timing.wall_time_s")
+    row["wall_time_s"] = wall if wall is not None else get_dotted(m or {}, "timing.wall_time_s")
     return row
 
 
@@ -473,7 +465,7 @@ def run_sweep(
         seen.add(pt.id)
         m = _finished(out / "points" / pt.id)
         if m is not None and not str(m.get("status", "")).startswith("timeout"):
-            rows[pt.id] = _row(sw, pt, m, wall=m.get("_wall_time_s", _get(m, "timing.wall_time_s")))
+            rows[pt.id] = _row(sw, pt, m, wall=m.get("_wall_time_s", get_dotted(m, "timing.wall_time_s")))
         else:
             todo.append(pt)
     pts = {pt.id: pt for pt in sw.points}

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from viscut.camera import project
-from viscut.scenario import Scenario
+from viscut.scenario import Scenario, get_dotted
 
 __all__ = ["static_problems", "motion_problems", "BYTES_PER_NODE"]
 
@@ -39,24 +39,17 @@ _LENGTHS = (
 _ANGLES = ("object.pose.rpy", "knife.mount.rpy", "robot.base.rpy")
 
 
-def _field(s: Scenario, path: str):
-    v = s
-    for p in path.split("."):
-        v = getattr(v, p)
-    return v
-
-
 def unit_problems(s: Scenario) -> list[str]:
     """Values off by the factor of a unit: lengths (m) far past what a bench holds, and angles
     (rad) beyond 2 pi, each named with the unit it must be in."""
     out: list[str] = []
     for path, bound in _LENGTHS:
-        v = np.abs(np.asarray(_field(s, path), dtype=float)).ravel()
+        v = np.abs(np.asarray(get_dotted(s, path), dtype=float)).ravel()
         if v.size and v.max() > bound:
             hint = "; did you give millimetres?" if v.max() / 1000.0 <= bound else ""
             out.append(f"{path}: {v.max():g} m is more than {bound:g} m: lengths are in metres{hint}")
     for path in _ANGLES:
-        v = np.abs(np.asarray(_field(s, path), dtype=float))
+        v = np.abs(np.asarray(get_dotted(s, path), dtype=float))
         if v.max() > 2 * np.pi:
             out.append(f"{path}: {v.max():g} rad is more than 2 pi: angles are in radians; did you give degrees?")
     return out
