@@ -304,10 +304,10 @@ class ControllerSide:
 
     def _load_control_kernels(self) -> None:
         """Run the visual control step's kernels once on throwaway objects, so that they are
-        compiled or loaded from numba's cache now and not inside a control period. Issue #14:
-        with the frames in a worker process the visual controller is built there, and the
-        loop's process loaded three kernels (``marker_kinematics``, ``observe``, ``vtc_core``)
-        in its first visual control step, which took 14-25 ms."""
+        compiled or loaded from numba's cache now and not inside a control period. With the
+        frames in a worker process the visual controller is built there, and the loop's
+        process would otherwise load three kernels (``marker_kinematics``, ``observe``,
+        ``vtc_core``) in its first visual control step, which takes 14-25 ms."""
         q = self.arm.neutral()
         qd = np.zeros(self.arm.nv)
         try:

@@ -214,7 +214,7 @@ def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
 #: On 30 states of the default cut (t = 8-11 s, each solved from the previous equilibrium)
 #: 1e-5 leaves the nodes at most 0.18 um (median 0.09 um) from the equilibrium solved to
 #: 1e-10, for updates of 80 um (median) between solves, in 5.0 L-BFGS iterations against
-#: 6.7 at 1e-6 (0.03 um): a pixel here is about 0.7 mm. Issue #14 (the plant's time per solve)
+#: 6.7 at 1e-6 (0.03 um): a pixel here is about 0.7 mm.
 PLANT_TOL = 1e-5
 
 

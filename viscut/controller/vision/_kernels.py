@@ -4,8 +4,8 @@
 numpy reference, kept and tested against it): the pixel colours around a blob projected onto
 the line from the local background colour (median over a ring outside the blob) to the marker
 colour (mean over its eroded interior), clipped to [0, 1] and used as weights of the pixel
-centres. Issue #14: the numpy form spent most of the detector's time in a dozen small array
-operations per blob.
+centres. In numpy the same is a dozen small array operations per blob, most of the
+detector's time.
 """
 
 from __future__ import annotations

@@ -483,9 +483,9 @@ def _similarities(src: Array, dsts: Array) -> tuple[Array, Array]:
 
     In 2D Umeyama's SVD has a closed form: with the centred points S, D, a = sum S.D and
     b = sum S x D, the rotation is atan2(b, a) and s = sqrt(a^2 + b^2) / sum |S|^2 (the SVD's
-    sv1 + d sv2 is twice the norm of the covariance's rotation part). Issue #14: an
-    alignment fitted every assignment by an SVD, 0.8 ms per frame while calibrating; the same
-    fits to rounding (tested against the SVD form, :func:`_similarity_svd`)."""
+    sv1 + d sv2 is twice the norm of the covariance's rotation part). Fitting every
+    assignment by an SVD costs 0.8 ms per frame while calibrating; this gives the same fits to
+    rounding (tested against the SVD form, :func:`_similarity_svd`)."""
     mu_s = src.mean(axis=0)
     mu_d = dsts.mean(axis=1)  # (m, 2)
     S = src - mu_s
