@@ -21,7 +21,9 @@ SHORT = [
 
 
 def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=900
+    )
 
 
 def sets(extra=()):

@@ -7,33 +7,11 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
+from tests.test_loop import run_cli, sets
 from viscut.sim.realtime import _Seqlock
-
-SHORT = [
-    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
-    "path.approach=0.4",
-    "path.plunge=0.5",
-    "path.duration=1.5",
-    "path.withdraw=0.3",
-    "object.markers.count=4",
-]
-
-
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, timeout=600)
-
-
-def sets(extra=()):
-    out = []
-    for s in [*SHORT, *extra]:
-        out += ["--set", s]
-    return out
 
 
 def test_seqlock_reads_the_newest_complete_write_even_mid_write():
@@ -61,7 +39,7 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     measured here over five runs: the bounds are 3x the worst). The run folder is viscut
     run's, with the real-time figures."""
     out = tmp_path / "cut"
-    r = cli("cut", "--out", str(out), *sets(['robot.command="velocity"']))
+    r = run_cli("cut", "--out", str(out), *sets(['robot.command="velocity"']))
     assert r.returncode == 0, r.stderr + r.stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"
@@ -94,7 +72,7 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     ],
 )
 def test_cut_refuses_bad_input_before_anything_moves(args, message, tmp_path):
-    r = cli("cut", "--out", str(tmp_path / "o"), *args)
+    r = run_cli("cut", "--out", str(tmp_path / "o"), *args)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr
     assert "Traceback" not in r.stderr
@@ -102,7 +80,7 @@ def test_cut_refuses_bad_input_before_anything_moves(args, message, tmp_path):
 
 
 def test_dry_run_prints_the_motion_and_moves_nothing(tmp_path):
-    r = cli("cut", "--dry-run", "--out", str(tmp_path / "o"))
+    r = run_cli("cut", "--dry-run", "--out", str(tmp_path / "o"))
     assert r.returncode == 0, r.stderr
     assert "dry run: nothing was moved" in r.stdout
     assert "joint 6:" in r.stdout and "workspace box" in r.stdout

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,7 +23,16 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
-__all__ = ["JointState", "Frame", "Robot", "FrameSource", "CommandKind", "COMMAND_KINDS", "sleep_until"]
+__all__ = [
+    "JointState",
+    "Frame",
+    "Robot",
+    "FrameSource",
+    "CommandKind",
+    "COMMAND_KINDS",
+    "sleep_until",
+    "command_problem",
+]
 
 #: s: :func:`sleep_until` sleeps until this long before the deadline, then spins
 SPIN = 0.0004
@@ -116,3 +126,38 @@ class FrameSource(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+def command_problem(
+    kind: str,
+    u: Array,
+    period: float,
+    qd_limit: Array,
+    tau_limit: Array,
+    q: Array | None = None,
+    workspace: tuple[Array, Array] | None = None,
+    tool_position: Callable[[Array], Array] | None = None,
+) -> str | None:
+    """Why command ``u`` (joint velocities or torques, as ``kind`` says) may not go to an arm,
+    or None: one value per joint, finite, within the joints' speed (or torque) limits, and, given
+    the joint angles ``q``, the tool point (``tool_position(q)``) inside the ``workspace`` box
+    (min, max) one period on (velocity: q + u period; torque: where it is)."""
+    u = np.asarray(u, float)
+    n = len(qd_limit)
+    if u.shape != (n,):
+        return f"{u.shape[0] if u.ndim == 1 else u.shape} values for {n} joints"
+    if not np.all(np.isfinite(u)):
+        return "a non-finite value"
+    lim = qd_limit if kind == "velocity" else tau_limit
+    over = np.flatnonzero(np.abs(u) > lim)
+    if len(over):
+        j = int(over[0])
+        unit = "rad/s" if kind == "velocity" else "N m"
+        return f"joint {j + 1}: {u[j]:.4g} {unit} beyond its limit {lim[j]:.4g}"
+    if workspace is not None and tool_position is not None and q is not None:
+        ahead = np.asarray(q, float) + (u * period if kind == "velocity" else 0.0)
+        p = np.asarray(tool_position(ahead), float)
+        lo, hi = workspace
+        if np.any(p < lo) or np.any(p > hi):
+            return f"the tool point {np.round(p, 4).tolist()} m would leave the workspace box"
+    return None

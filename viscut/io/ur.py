@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from viscut.io.base import CommandKind, JointState, sleep_until
+from viscut.io.base import CommandKind, JointState, command_problem, sleep_until
 
 Array = NDArray[np.float64]
 
@@ -116,25 +116,11 @@ class URRobot:
         return JointState(t, q, qd, f)
 
     def check(self, u: Array, q: Array | None = None) -> str | None:
-        """Why command ``u`` may not be sent (at joint angles ``q``, for the workspace), or None."""
-        u = np.asarray(u, float)
-        if u.shape != (self.n,):
-            return f"{u.shape[0] if u.ndim == 1 else u.shape} values for {self.n} joints"
-        if not np.all(np.isfinite(u)):
-            return "a non-finite value"
-        lim = self.qd_limit if self._kind == "velocity" else self.tau_limit
-        over = np.flatnonzero(np.abs(u) > lim)
-        if len(over):
-            j = int(over[0])
-            unit = "rad/s" if self._kind == "velocity" else "N m"
-            return f"joint {j + 1}: {u[j]:.4g} {unit} beyond its limit {lim[j]:.4g}"
-        if self.workspace is not None and self.tool_position is not None and q is not None:
-            ahead = np.asarray(q, float) + (u * self._period if self._kind == "velocity" else 0.0)
-            p = np.asarray(self.tool_position(ahead), float)
-            lo, hi = self.workspace
-            if np.any(p < lo) or np.any(p > hi):
-                return f"the tool centre {np.round(p, 4).tolist()} m would leave the workspace box"
-        return None
+        """Why command ``u`` may not be sent (at joint angles ``q``, for the workspace), or None
+        (:func:`~viscut.io.base.command_problem`)."""
+        return command_problem(
+            self._kind, u, self._period, self.qd_limit, self.tau_limit, q, self.workspace, self.tool_position
+        )
 
     def command(self, u: Array, q: Array | None = None) -> None:
         """Send ``u`` (rad/s with ``speedJ``, or N m with ``directTorque``) after :meth:`check`;

@@ -50,7 +50,7 @@ from numpy.typing import NDArray
 
 from viscut.controller.side import ControllerSide
 from viscut.errors import RunFailed, interrupt, one_line
-from viscut.io.base import CommandKind, Frame, FrameSource, JointState, Robot
+from viscut.io.base import CommandKind, Frame, FrameSource, JointState, Robot, command_problem
 from viscut.plant.arm import ArmStopped
 from viscut.plant.render import render
 from viscut.scenario import Scenario, command_rate
@@ -688,6 +688,10 @@ def run_cut(
     rec = RunRecord(w, duration=duration, frame_path="process")
     rec.controller = ctrl
     lo, hi = workspace_box(w)
+
+    def cutting_point(q: Array) -> Array:
+        return ctrl.arm.knife_pose(q)[:3, 3]
+
     t0 = clock_t0 if clock_t0 is not None else time.monotonic()
 
     def clock() -> float:
@@ -780,7 +784,10 @@ def run_cut(
                     ctrl.begin_safe_stop(t, js.q, f"vision lost at t = {t:.3f} s (no frame for {ctrl.max_blind:g} s)")
                 out, y_d = ctrl.control(t, js.q, js.qd)
                 u = out.qd_cmd if robot.command_kind == "velocity" else out.tau
-                why = _command_problem(ctrl, robot.command_kind, u, js.q, period, lo, hi)
+                arm = ctrl.arm  # the current calibration's (the knife mount)
+                why = command_problem(
+                    robot.command_kind, u, period, arm.qd_limit, arm.tau_limit, js.q, (lo, hi), cutting_point
+                )
                 if why is not None:
                     robot.stop()
                     stop_with(f"stopped: command refused: {why} at t = {t:.3f} s")
@@ -881,26 +888,6 @@ def run_cut(
 
 def _pct(x: Array, q: float) -> float | None:
     return round(float(np.percentile(x, q)), 4) if len(x) else None
-
-
-def _command_problem(
-    ctrl: ControllerSide, kind: str, u: Array, q: Array, period: float, lo: Array, hi: Array
-) -> str | None:
-    """Why command ``u`` may not go to the arm, or None: finite, within the joints' speed (or
-    torque) limits, and (velocity) the cutting point inside the workspace box one period on."""
-    arm = ctrl.arm
-    if u is None or not np.all(np.isfinite(u)):
-        return "a non-finite command"
-    lim = arm.qd_limit if kind == "velocity" else arm.tau_limit
-    over = np.flatnonzero(np.abs(u) > lim * (1 + 1e-9))
-    if len(over):
-        j = int(over[0])
-        return f"joint {j + 1} {'speed' if kind == 'velocity' else 'torque'} {u[j]:.4g} beyond its limit {lim[j]:.4g}"
-    q_next = np.asarray(q, float) + (np.asarray(u, float) * period if kind == "velocity" else 0.0)
-    p = arm.knife_pose(q_next)[:3, 3]
-    if np.any(p < lo) or np.any(p > hi):
-        return f"the cutting point {np.round(p, 4).tolist()} m would leave the workspace box"
-    return None
 
 
 # -- the command -------------------------------------------------------------------------------
