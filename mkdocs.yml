@@ -13,10 +13,13 @@ nav:
   - Running on your arm: hardware.md
   - Robustness studies: sweeps.md
   - Command line and scenarios: cli.md
+  - Scenario reference: scenario.md
   - How it works inside: internals.md
   - Benchmarks: benchmarks.md
   - Testing: testing.md
   - API reference: api.md
+hooks:
+  - tools/mkdocs_hooks.py
 plugins:
   - search
   - mkdocstrings:

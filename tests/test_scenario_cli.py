@@ -203,3 +203,49 @@ def test_calibrate_refuses_to_overwrite_without_force(tmp_path, capsys):
     # with --force the next check speaks: the recording
     assert main(["calibrate", str(tmp_path / "no-recording"), "--out", str(out), "--force"]) == 2
     assert "--out" not in capsys.readouterr().err
+
+
+def test_every_scenario_field_is_described_once_for_the_help_and_the_docs(capsys):
+    """The schema's descriptions are the one source: every field has one, and the help text
+    and the reference page show each key with it."""
+    from viscut.scenario import UNITS, schema_fields, scenario_reference
+
+    fields = schema_fields()
+    leaves = [(k, f) for k, f, table in fields if not table]
+    assert len(leaves) > 90
+    missing = [k for k, f, _ in fields if not (f.description or "").strip()]
+    assert missing == []
+    with pytest.raises(SystemExit) as exc:
+        main(["scenario", "--help"])
+    assert exc.value.code == 0
+    help_text = capsys.readouterr().out
+    md = scenario_reference(markdown=True)
+    for key, f in leaves:
+        table, _, name = key.rpartition(".")
+        first_words = " ".join(f.description.split()[:4])
+        assert f"  {name} = " in help_text, key
+        assert first_words in " ".join(help_text.split()), key
+        row = next((ln for ln in md.splitlines() if ln.startswith(f"| `{name}` |") and first_words in ln), None)
+        assert row is not None, key
+        if key in UNITS:
+            assert f"| {UNITS[key]} |" in row, key
+    # a table's keys sit under its own header in the help
+    block = help_text.split("[controller]")[1].split("\n[")[0]
+    assert "  lambda = 10.0" in block and "unit 1/s" in block and "accepts > 0" in block
+    assert "'rls'" in help_text.split("[estimator]")[1].split("\n[")[0]
+    assert UNITS["controller.lambda"] == "1/s" and UNITS["camera.fx"] == "px" and "object.lattice" not in UNITS
+
+
+def test_the_docs_page_is_generated_from_the_schema():
+    from pathlib import Path
+
+    import importlib.util
+
+    root = Path(__file__).parent.parent
+    spec = importlib.util.spec_from_file_location("hooks", root / "tools" / "mkdocs_hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    page = (root / "docs" / "scenario.md").read_text()
+    assert hooks.MARKER in page
+    out = hooks.on_page_markdown(page, None, None, None)
+    assert hooks.MARKER not in out and "## `[calibration]`" in out and "| `table_sd` |" in out

@@ -29,7 +29,7 @@ def write(tmp_path, body: str, name="s.toml"):
     [
         ("[[axis]]\nkey = 'camera.zoom'\nvalues = [1.0]\n", "axis[0].key: 'camera.zoom' is not a scenario field"),
         ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0, -5.0]\n", "axis camera.fx: value -5: camera.fx: must be >= 1"),
-        ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0]\ncount = 3\n", "axis camera.fx: range needs"),
+        ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0]\ncount = 3\n", "axis camera.fx.range[1]: required"),
         (
             "[[axis]]\nkey = 'camera.fx'\ndistribution = 'uniform'\nlow = 1.0\nhigh = 2.0\n",
             "axis camera.fx: a distribution needs combine.mode = 'random'",
@@ -40,20 +40,42 @@ def write(tmp_path, body: str, name="s.toml"):
         # failed every point, a boolean ran them for 1 s
         (
             "[run]\nduration = 'abc'\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
-            "run.duration: must be a number of seconds, got 'abc'",
+            "run.duration: input should be a valid number, got 'abc'",
         ),
         (
             "[run]\nduration = nan\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
-            "run.duration: must be a finite number",
+            "run.duration: input should be a finite number",
         ),
         (
             "[run]\nduration = 1e-9\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
             "run.duration: must be at least one control period (0.001 s)",
         ),
         ("[run]\nduration = true\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.duration"),
-        ("[run]\ntimeout = [1]\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout: must be a positive"),
+        (
+            "[run]\ntimeout = [1]\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+            "run.timeout: input should be a valid number",
+        ),
         ("[run]\ntimeout = -2.0\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.timeout"),
-        ("[run]\nvideo = 1\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "run.video: must be true or false"),
+        (
+            "[run]\nvideo = 1\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+            "run.video: input should be a valid boolean",
+        ),
+        ("[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\nrange = [1.0, 2.0]\n", "axis camera.fx: give exactly one"),
+        (
+            "[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\nlabels = ['a', 'b']\n",
+            "axis camera.fx.labels: one label per value",
+        ),
+        ("[[axis]]\nkey = 'camera.fx'\nrange = [500.0, 600.0]\n", "axis camera.fx: range needs count"),
+        ("[combine]\nmode = 'random'\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n", "combine.count: random mode"),
+        (
+            "[combine]\nmode = 'random'\ncount = 2\n[[axis]]\nkey = 'camera.fx'\ndistribution = 'loguniform'\n"
+            "low = 0.0\nhigh = 1.0\n",
+            "axis camera.fx: loguniform needs 0 < low < high",
+        ),
+        (
+            "[combin]\nmode = 'grid'\n[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n",
+            "combin: unknown key; did you mean 'combine'?",
+        ),
     ],
 )
 def test_bad_sweep_files_name_the_axis(tmp_path, capsys, body, expected):

@@ -24,14 +24,15 @@ from viscut.scenario import (
     Scenario,
     ScenarioError,
     apply_overrides,
+    apply_preset,
     default_scenario,
     dumps_scenario,
     load_scenario,
     parse_set,
+    scenario_reference,
     scenario_sha256,
 )
-
-from viscut.errors import RunFailed, did_you_mean, not_a_file
+from viscut.errors import RunFailed, not_a_file
 from viscut.report import flatten
 from viscut.runner import duration_problem, run_to_folder
 
@@ -42,57 +43,20 @@ class BadInput(Exception):
     """Bad command-line input: exit code 2 with this one-line message."""
 
 
-SCENARIO_HELP = """\
-A scenario is a TOML file with these tables (all optional; missing keys take the defaults
-of the built-in scenario, which `viscut scenario show` prints in full). SI units.
-
-  name, seed                 run name, seed of every random generator
-  [object]                   size (m, x y z), spacing (m), stiffness (N/m per spring),
-                             density (kg/m^3), stiffness_variation, fixed ("bottom"), fracture_variation,
-                             fracture_strain, mesh_file (.msh/.vtu, optional), max_nodes,
-                             lattice ("mirrored"|"kuhn"), model ("springs"|"fem"; the plant's
-                             material), youngs_modulus (Pa), poisson_ratio, fracture_energy
-                             (J/m^3; the FEM plant's)
-  [object.pose]              xyz (m), rpy (rad): pose of the object frame in the world
-  [object.markers]           layout ("zigzag"|"points"), count, offset (m), points, radius
-  [path]                     points [[x, y], ...] on the top face (object frame, m), depth (m),
-                             tension (Cardinal spline, 0 = Catmull-Rom), approach, plunge,
-                             duration, withdraw (s)
-  [camera]                   fx fy cx cy (px), width height (px), position look_at up (m)
-  [robot]                    model ("ur3"|"ur5"|"ur10" or a URDF path), q0 (rad), friction,
-                             command ("torque"|"velocity"), command_hz (Hz), actuation_latency (s),
-                             max_acceleration (rad/s^2)
-  [robot.base]               xyz, rpy
-  [knife]                    length height (m), markers (3 points in the knife frame, m),
-                             marker_radius (m)
-  [knife.mount]              xyz, rpy: knife frame in the flange frame
-  [estimator]                mode ("gradient"|"gradient_paper"|"rls"|"known"|"none"), gamma,
-                             gamma_paper, B, theta0, forgetting
-  [planner]                  compensate_deformation (bool), predictor_iterations,
-                             predictor_budget (L-BFGS iterations per frame, 0: no cap)
-  [controller]               lambda (1/s), kappa, k2, ki, damping, max_blind (s),
-                             max_saturated (s)
-  [rates]                    physics_hz, control_hz, vision_hz, object_hz (Hz, >= 0.001),
-                             vision_latency (s)
-  [noise]                    image_sigma (grey levels), pixel_sigma (px), dropout (0-1),
-                             encoder_sigma (rad), blur (px)
-  [calibration]              mode ("online"|"given"); how the controller's belief differs from
-                             the truth: camera_xyz (m), camera_rpy (rad), focal (relative),
-                             principal_point (px), object_xyz, object_rpy, knife_xyz, knife_rpy,
-                             stiffness, density (relative; keys not given keep the lab's errors,
-                             --preset exact zeroes them); excitation (s), probe (s),
-                             excite_above_px, max_reprojection_px, max_position_sd (m),
-                             max_rotation_sd (rad), table_prior (bool), table_sd (m, rad)
-
-Presets (--preset NAME, applied over the scenario):
-""" + "\n".join(
-    textwrap.fill(
-        "; ".join(f"{p} = {v}" for p, v in flatten(d).items()),
-        95,
-        initial_indent=f"  {k:<8} ",
-        subsequent_indent=" " * 11,
+SCENARIO_HELP = (
+    "A scenario is a TOML file with these tables (all optional; missing keys take the defaults\n"
+    "of the built-in scenario, which `viscut scenario show` prints in full). SI units.\n\n"
+    + scenario_reference()
+    + "\nPresets (--preset NAME, applied over the scenario):\n"
+    + "\n".join(
+        textwrap.fill(
+            "; ".join(f"{p} = {v}" for p, v in flatten(d).items()),
+            95,
+            initial_indent=f"  {k:<8} ",
+            subsequent_indent=" " * 11,
+        )
+        for k, d in PRESETS.items()
     )
-    for k, d in PRESETS.items()
 )
 
 
@@ -105,14 +69,7 @@ def _resolve_scenario(args: argparse.Namespace) -> Scenario:
         scen = apply_overrides(scen, _toml_fragment(f))
     over: dict[str, Any] = {}
     if getattr(args, "preset", None):
-        if args.preset not in PRESETS:
-            raise ScenarioError(
-                [
-                    f"--preset: unknown preset {args.preset!r}{did_you_mean(args.preset, PRESETS, 0.5)} "
-                    f"(known: {', '.join(PRESETS)})"
-                ]
-            )
-        scen = apply_overrides(scen, PRESETS[args.preset])
+        scen = apply_preset(scen, args.preset)
     if getattr(args, "set", None):
         over = parse_set(args.set)
     if getattr(args, "seed", None) is not None:

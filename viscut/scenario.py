@@ -43,25 +43,28 @@ __all__ = [
     "apply_overrides",
     "PRESETS",
     "UNITS",
+    "apply_preset",
+    "schema_fields",
+    "scenario_reference",
 ]
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
 Pos = Annotated[float, Field(gt=0)]
-Focal = Annotated[float, Field(ge=1.0, le=1e6)]  # px: below 1 px no camera (and 1/f underflows)
+#: a focal length (px): below 1 px there is no camera, and 1/f would underflow
+Focal = Annotated[float, Field(ge=1.0, le=1e6)]
 #: a loop rate (Hz): at least one event per 1000 s, so that its period is a finite number of steps
 Rate = Annotated[float, Field(ge=1e-3, le=1e7)]
 NonNeg = Annotated[float, Field(ge=0)]
 Prob = Annotated[float, Field(ge=0, le=1)]
-#: a phase of the motion (s): up to an hour (the preflight samples the whole motion, and a run
-#: of 1e12 s cannot be checked, let alone simulated)
+#: a phase of the motion (s): up to an hour, because the preflight samples the whole motion
 Phase = Annotated[float, Field(ge=0, le=3600)]
 PhasePos = Annotated[float, Field(gt=0, le=3600)]
-#: a blade dimension or marker radius (m): a knife, not a building (a 1e300 m blade made NaN
-#: image sizes in the first frame)
+#: a blade dimension or marker radius (m): a knife's, at most a metre
 Blade = Annotated[float, Field(gt=0, le=1.0)]
-#: calibration errors (``[calibration]``): what a belief gets wrong, not another setup; a
-#: 1e12 m error put every knife marker behind the believed camera at the first frame
+#: calibration errors (``[calibration]``): what a belief gets wrong about this setup, not
+#: another setup; half a metre or a half turn at most keeps the believed markers in front
+#: of the believed camera
 _ErrM = Annotated[float, Field(ge=-0.5, le=0.5)]
 _ErrRad = Annotated[float, Field(ge=-3.141592653589793, le=3.141592653589793)]
 ErrXyz = tuple[_ErrM, _ErrM, _ErrM]
@@ -69,78 +72,12 @@ ErrRpy = tuple[_ErrRad, _ErrRad, _ErrRad]
 ErrPx = Annotated[float, Field(ge=-1000.0, le=1000.0)]
 
 
-#: The unit of each scenario field that has one (SI; "1" for a relative error), for labels
-#: and messages. Fields not listed are counts, names, switches or dimensionless.
-UNITS: dict[str, str] = {
-    "object.size": "m",
-    "object.spacing": "m",
-    "object.stiffness": "N/m",
-    "object.density": "kg/m^3",
-    "object.pose.xyz": "m",
-    "object.pose.rpy": "rad",
-    "object.markers.offset": "m",
-    "object.markers.points": "m",
-    "object.markers.radius": "m",
-    "object.youngs_modulus": "Pa",
-    "object.fracture_energy": "J/m^3",
-    "path.points": "m",
-    "path.depth": "m",
-    "path.approach": "s",
-    "path.plunge": "s",
-    "path.duration": "s",
-    "path.withdraw": "s",
-    "camera.fx": "px",
-    "camera.fy": "px",
-    "camera.cx": "px",
-    "camera.cy": "px",
-    "camera.width": "px",
-    "camera.height": "px",
-    "camera.position": "m",
-    "camera.look_at": "m",
-    "robot.base.xyz": "m",
-    "robot.base.rpy": "rad",
-    "robot.q0": "rad",
-    "robot.friction": "N m s/rad",
-    "robot.command_hz": "Hz",
-    "robot.actuation_latency": "s",
-    "robot.max_acceleration": "rad/s^2",
-    "knife.length": "m",
-    "knife.height": "m",
-    "knife.mount.xyz": "m",
-    "knife.mount.rpy": "rad",
-    "knife.markers": "m",
-    "knife.marker_radius": "m",
-    "controller.lambda": "1/s",
-    "controller.ki": "1/s^2",
-    "controller.max_blind": "s",
-    "controller.max_saturated": "s",
-    "rates.physics_hz": "Hz",
-    "rates.control_hz": "Hz",
-    "rates.vision_hz": "Hz",
-    "rates.object_hz": "Hz",
-    "rates.vision_latency": "s",
-    "noise.image_sigma": "grey levels",
-    "noise.pixel_sigma": "px",
-    "noise.encoder_sigma": "rad",
-    "noise.blur": "px",
-    "noise.force_sigma": "N",
-    "calibration.camera_xyz": "m",
-    "calibration.camera_rpy": "rad",
-    "calibration.focal": "1",
-    "calibration.principal_point": "px",
-    "calibration.object_xyz": "m",
-    "calibration.object_rpy": "rad",
-    "calibration.knife_xyz": "m",
-    "calibration.knife_rpy": "rad",
-    "calibration.excitation": "s",
-    "calibration.probe": "s",
-    "calibration.excite_above_px": "px",
-    "calibration.max_reprojection_px": "px",
-    "calibration.max_position_sd": "m",
-    "calibration.max_rotation_sd": "rad",
-    "calibration.stiffness": "1",
-    "calibration.density": "1",
-}
+def _f(default: Any, description: str, unit: str | None = None, **kw: Any) -> Any:
+    """A scenario field: its default, its description and its unit. The descriptions are the
+    one source of the scenario reference (``docs/scenario.md``) and of ``viscut scenario
+    --help``; the units label plots and messages (:data:`UNITS`)."""
+    extra = {"unit": unit} if unit else None
+    return Field(default, description=description, json_schema_extra=extra, **kw)
 
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._+-]*")
@@ -156,31 +93,29 @@ class ScenarioError(ValueError):
 
 class _Block(BaseModel):
     # no NaN or infinity anywhere: a bound like gt=0 lets inf through, and a NaN in a vector
-    # passed validation and failed later (the resolved scenario could not
-    # even be written as TOML)
+    # would pass validation, fail later and make the resolved scenario unwritable as TOML
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class Pose(_Block):
     """A rigid pose: position (m) and roll-pitch-yaw (rad, URDF convention Rz Ry Rx)."""
 
-    xyz: Vec3 = (0.0, 0.0, 0.0)
-    rpy: Vec3 = (0.0, 0.0, 0.0)
+    xyz: Vec3 = _f((0.0, 0.0, 0.0), "position", "m")
+    rpy: Vec3 = _f((0.0, 0.0, 0.0), "roll, pitch, yaw (URDF convention: R = Rz Ry Rx)", "rad")
 
 
 class Markers(_Block):
-    """Red feature markers on the object's top surface (the paper's P, eq. 5).
+    """Red feature markers on the object's top surface (the paper's P, eq. 5)."""
 
-    ``layout = "zigzag"`` places ``count`` markers evenly along the desired path, alternately
-    ``offset`` metres to its left and right. ``layout = "points"`` uses ``points``: (x, y) on
-    the rest top surface in object coordinates.
-    """
-
-    layout: Literal["zigzag", "points"] = "zigzag"
-    count: Annotated[int, Field(ge=1, le=64)] = 7
-    offset: Annotated[float, Field(ge=0)] = 0.012
-    points: list[Vec2] = []
-    radius: Pos = 0.003
+    layout: Literal["zigzag", "points"] = _f(
+        "zigzag",
+        "'zigzag': `count` markers evenly along the desired path, alternately `offset` to its "
+        "left and right; 'points': at `points`",
+    )
+    count: Annotated[int, Field(ge=1, le=64)] = _f(7, "number of markers in the zigzag layout")
+    offset: Annotated[float, Field(ge=0)] = _f(0.012, "zigzag layout: distance of each marker from the path", "m")
+    points: list[Vec2] = _f([], "points layout: (x, y) of each marker on the rest top surface, object frame", "m")
+    radius: Pos = _f(0.003, "marker radius", "m")
 
     @model_validator(mode="after")
     def _points_given(self) -> "Markers":
@@ -190,47 +125,59 @@ class Markers(_Block):
 
 
 class ObjectSpec(_Block):
-    """The deformable object: a box ``size`` (m) meshed at ``spacing`` (m).
+    """The deformable object: a box ``size`` meshed at ``spacing``, or a mesh file.
 
     The object frame F_o has its origin at the centre of the bottom face, x along the
-    length, z up; the top surface is at z = size[2]. ``stiffness`` is the nominal spring
-    stiffness k (N/m), ``density`` (kg/m^3) gives the node masses. The plant draws every
-    spring's stiffness as ``k * (1 + U(-v, v))`` with v = ``stiffness_variation``, so the
-    controller's homogeneous model is never exactly right. A spring breaks when the blade
-    has crossed it and its strain exceeds its fracture strain, drawn per spring as
-    ``fracture_strain * (1 + U(-w, w))`` with w = ``fracture_variation``.
+    length, z up; the top surface is at z = size[2]. The plant varies the material per
+    spring (or element), so the controller's homogeneous model is never exactly right.
     """
 
-    size: tuple[Pos, Pos, Pos] = (0.16, 0.08, 0.04)
-    spacing: Pos = 0.008
-    mesh_file: str = ""
-    stiffness: Pos = 20.0
-    density: Annotated[float, Field(ge=1.0)] = 600.0  # kg/m^3: lighter than air is no object (and masses underflow)
-    stiffness_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
-    fixed: Literal["bottom", "none"] = "bottom"
-    fracture_strain: NonNeg = 0.05
-    fracture_variation: Annotated[float, Field(ge=0, lt=1)] = 0.2
-    pose: Pose = Pose(xyz=(0.45, 0.0, 0.0))
-    markers: Markers = Markers()
-    #: box tiling: "mirrored" (cells reflected across shared faces: the lattice has the box's
-    #: symmetries and sags straight down) or "kuhn" (every cell split along the same diagonal:
-    #: the lattice shears sideways under gravity, by more than it sags); ignored with mesh_file
-    lattice: Literal["kuhn", "mirrored"] = "mirrored"
-    #: the plant's material model: "springs" (the paper's mass-spring model, eq. 1, with
-    #: ``stiffness`` per spring) or "fem" (linear tetrahedra, stable Neo-Hookean, with
-    #: ``youngs_modulus``, ``poisson_ratio`` and element removal past ``fracture_energy``).
-    #: The controller keeps the mass-spring model with the nominal ``stiffness`` either way.
-    model: Literal["springs", "fem"] = "springs"
-    #: FEM plant only: Young's modulus (Pa; varied per element by ``stiffness_variation``)
-    youngs_modulus: Pos = 20000.0
-    #: FEM plant only: Poisson's ratio
-    poisson_ratio: Annotated[float, Field(gt=-1, lt=0.5)] = 0.3
-    #: FEM plant only: critical strain-energy density (J/m^3) past which an element the blade
-    #: bears on is removed (varied per element by ``fracture_variation``)
-    fracture_energy: Pos = 100.0
-    #: refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has
-    #: half a million nodes and would not finish); raise it to run a finer mesh anyway
-    max_nodes: Annotated[int, Field(ge=8)] = 60000
+    size: tuple[Pos, Pos, Pos] = _f((0.16, 0.08, 0.04), "box dimensions along x, y, z of the object frame", "m")
+    spacing: Pos = _f(0.008, "lattice spacing of the box mesh", "m")
+    mesh_file: str = _f("", "a tetrahedral mesh (.msh, .vtu) used instead of the box; empty: the box")
+    stiffness: Pos = _f(20.0, "nominal spring stiffness k of the mass-spring model (eq. 1)", "N/m")
+    density: Annotated[float, Field(ge=1.0)] = _f(
+        600.0, "density, which gives the node masses; at least 1 (lighter than air is no object)", "kg/m^3"
+    )
+    stiffness_variation: Annotated[float, Field(ge=0, lt=1)] = _f(
+        0.2, "the plant draws each spring's stiffness (each element's modulus) as k (1 + U(-v, v)) with v this"
+    )
+    fixed: Literal["bottom", "none"] = _f(
+        "bottom", "which nodes are held: 'bottom' (the bottom face lies fixed on the table)"
+    )
+    fracture_strain: NonNeg = _f(
+        0.05, "a spring the blade has crossed breaks when its strain exceeds this (varied by `fracture_variation`)"
+    )
+    fracture_variation: Annotated[float, Field(ge=0, lt=1)] = _f(
+        0.2, "each spring's fracture strain is drawn as e (1 + U(-w, w)) with w this"
+    )
+    pose: Pose = _f(Pose(xyz=(0.45, 0.0, 0.0)), "pose of the object frame in the world (the robot base frame)")
+    markers: Markers = _f(Markers(), "the feature markers on the top surface")
+    lattice: Literal["kuhn", "mirrored"] = _f(
+        "mirrored",
+        "box tiling: 'mirrored' (cells reflected across shared faces: the lattice has the box's "
+        "symmetries and sags straight down) or 'kuhn' (every cell split along the same diagonal: "
+        "the lattice shears sideways under gravity); ignored with `mesh_file`",
+    )
+    model: Literal["springs", "fem"] = _f(
+        "springs",
+        "the plant's material: 'springs' (the paper's mass-spring model, eq. 1, with `stiffness`) "
+        "or 'fem' (linear tetrahedra, stable Neo-Hookean, with `youngs_modulus`, `poisson_ratio` "
+        "and element removal past `fracture_energy`); the controller keeps the mass-spring model",
+    )
+    youngs_modulus: Pos = _f(20000.0, "FEM plant: Young's modulus, varied per element by `stiffness_variation`", "Pa")
+    poisson_ratio: Annotated[float, Field(gt=-1, lt=0.5)] = _f(0.3, "FEM plant: Poisson's ratio")
+    fracture_energy: Pos = _f(
+        100.0,
+        "FEM plant: strain-energy density past which an element the blade bears on is removed "
+        "(varied by `fracture_variation`)",
+        "J/m^3",
+    )
+    max_nodes: Annotated[int, Field(ge=8)] = _f(
+        60000,
+        "refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has "
+        "half a million nodes and would not finish); raise it to run a finer mesh anyway",
+    )
 
     @model_validator(mode="after")
     def _supported(self) -> "ObjectSpec":
@@ -244,21 +191,20 @@ class ObjectSpec(_Block):
 
 
 class PathSpec(_Block):
-    """Desired cut: control points (x, y) on the rest top surface, object frame (m).
+    """Desired cut: a Cardinal spline through control points on the rest top surface
+    (object frame), cut at a depth below the deformed surface, and the motion's phases."""
 
-    The path is a Cardinal spline through the points with ``tension`` (0 = Catmull-Rom).
-    ``depth`` is the desired cutting depth below the (deformed) top surface; the cut phase
-    lasts ``duration`` seconds, after ``approach`` and ``plunge`` phases and before
-    ``withdraw``.
-    """
-
-    points: list[Vec2] = [(-0.05, 0.0), (-0.017, 0.006), (0.017, -0.006), (0.05, 0.0)]
-    depth: Pos = 0.01
-    tension: Annotated[float, Field(ge=0, le=1)] = 0.0
-    approach: Phase = 1.0
-    plunge: PhasePos = 1.0
-    duration: PhasePos = 6.0
-    withdraw: Phase = 1.0
+    points: list[Vec2] = _f(
+        [(-0.05, 0.0), (-0.017, 0.006), (0.017, -0.006), (0.05, 0.0)],
+        "control points (x, y) on the rest top surface, object frame; at least 2",
+        "m",
+    )
+    depth: Pos = _f(0.01, "desired cutting depth below the deformed top surface", "m")
+    tension: Annotated[float, Field(ge=0, le=1)] = _f(0.0, "the Cardinal spline's tension (0: Catmull-Rom)")
+    approach: Phase = _f(1.0, "duration of the move to above the path's start", "s")
+    plunge: PhasePos = _f(1.0, "duration of the descent to the cutting depth", "s")
+    duration: PhasePos = _f(6.0, "duration of the cut along the path", "s")
+    withdraw: Phase = _f(1.0, "duration of the lift out of the object", "s")
 
     @model_validator(mode="after")
     def _enough_points(self) -> "PathSpec":
@@ -275,47 +221,48 @@ class PathSpec(_Block):
 
 
 class CameraSpec(_Block):
-    """Fixed pinhole camera: intrinsics (px) and pose (world = robot base frame).
+    """The fixed pinhole camera: intrinsics and pose in the world (the robot base frame),
+    given by its position and the point it looks at."""
 
-    The pose is given by the camera ``position`` and a ``look_at`` point (m), with ``up``
-    the world direction shown upwards in the image.
-    """
-
-    fx: Focal = 600.0
-    fy: Focal = 600.0
-    cx: float = 319.5
-    cy: float = 239.5
-    width: Annotated[int, Field(gt=0, le=8192)] = 640
-    height: Annotated[int, Field(gt=0, le=8192)] = 480
-    position: Vec3 = (0.45, -0.42, 0.36)
-    look_at: Vec3 = (0.45, 0.0, 0.06)
-    up: Vec3 = (0.0, 0.0, 1.0)
+    fx: Focal = _f(600.0, "horizontal focal length (along u, the image columns)", "px")
+    fy: Focal = _f(600.0, "vertical focal length (along v, the image rows)", "px")
+    cx: float = _f(319.5, "principal point, u", "px")
+    cy: float = _f(239.5, "principal point, v", "px")
+    width: Annotated[int, Field(gt=0, le=8192)] = _f(640, "image width", "px")
+    height: Annotated[int, Field(gt=0, le=8192)] = _f(480, "image height", "px")
+    position: Vec3 = _f((0.45, -0.42, 0.36), "the camera centre in the world", "m")
+    look_at: Vec3 = _f((0.45, 0.0, 0.06), "the world point on the optical axis", "m")
+    up: Vec3 = _f((0.0, 0.0, 1.0), "the world direction shown upwards in the image")
 
 
 class RobotSpec(_Block):
-    """The arm: a URDF model name (``ur3``, ``ur5``, ``ur10`` from example-robot-data) or a
-    path to a URDF file; its base pose in the world; the initial joint configuration (rad).
-    An empty ``q0`` means: solve inverse kinematics for the knife above the path start.
+    """The arm: its model, base pose and start, and how it is commanded. Torque is the
+    paper's law (eq. 29); velocity is eq. 24-26 at joint-velocity level, as UR arms take
+    commands with ``speedJ``."""
 
-    Actuation: ``command`` is what the arm takes each period, ``"torque"`` (eq. 29, the
-    paper's law) or ``"velocity"`` (joint velocities from eq. 24-26, as UR arms take them
-    with ``speedJ``). ``command_hz`` is the arm's command rate, at which the controller runs
-    (when given it overrides ``rates.control_hz``; default: ``rates.control_hz`` for torque,
-    500 Hz for velocity). ``actuation_latency`` is
-    the time from the joint reading a command was computed from to the command acting (s;
-    default 0 for torque, 0.035 for velocity: a UR arm's command-to-motion delay); the
-    controller knows it and predicts across it. ``max_acceleration`` (rad/s^2) bounds the
-    joint velocity servo's acceleration (``speedJ``'s acceleration)."""
-
-    model: str = "ur5"
-    base: Pose = Pose()
-    q0: list[float] = []
-    flange_frame: str = "tool0"
-    friction: NonNeg = 0.0
-    command: Literal["torque", "velocity"] = "torque"
-    command_hz: Rate | None = None
-    actuation_latency: Annotated[float, Field(ge=0, le=0.5)] | None = None
-    max_acceleration: Annotated[float, Field(gt=0, le=1000)] = 20.0
+    model: str = _f("ur5", "a URDF model name from example-robot-data ('ur3', 'ur5', 'ur10') or a URDF file's path")
+    base: Pose = _f(Pose(), "pose of the robot base in the world")
+    q0: list[float] = _f(
+        [], "initial joint configuration; empty: inverse kinematics for the knife above the path's start", "rad"
+    )
+    flange_frame: str = _f("tool0", "the URDF frame the knife is mounted on")
+    friction: NonNeg = _f(0.0, "viscous joint friction of the plant's arm", "N m s/rad")
+    command: Literal["torque", "velocity"] = _f("torque", "what the arm takes each period: 'torque' or 'velocity'")
+    command_hz: Rate | None = _f(
+        None,
+        "the arm's command rate, at which the controller runs; overrides `rates.control_hz` "
+        "when given (default: `rates.control_hz` for torque, 500 for velocity)",
+        "Hz",
+    )
+    actuation_latency: Annotated[float, Field(ge=0, le=0.5)] | None = _f(
+        None,
+        "time from the joint reading a command is computed from to the command acting; the "
+        "controller predicts across it (default: 0 for torque, 0.035 for velocity, a UR arm's delay)",
+        "s",
+    )
+    max_acceleration: Annotated[float, Field(gt=0, le=1000)] = _f(
+        20.0, "bound on the joint velocity servo's acceleration (speedJ's acceleration)", "rad/s^2"
+    )
 
 
 class KnifeSpec(_Block):
@@ -324,19 +271,20 @@ class KnifeSpec(_Block):
     Knife frame F_k: origin at the cutting point X_R (the front-most point of the blade's
     edge), x forward along the cut, z up the blade (the surface normal when cutting), y
     completing a right-handed frame. The blade is the quadrilateral from (0,0,0) back to
-    (-length,0,0) and up to height ``height``. ``mount`` is the pose of F_k in the flange
-    frame. ``markers`` are the 3 marked points X_1..3 (eq. 17) in F_k (m).
+    (-length,0,0) and up to ``height``.
     """
 
-    length: Blade = 0.02
-    height: Blade = 0.03
-    mount: Pose = Pose(xyz=(0.03, 0.0, 0.16), rpy=(3.141592653589793, 0.0, 0.0))
-    markers: tuple[Vec3, Vec3, Vec3] = (
-        (0.02, 0.0, 0.09),
-        (-0.10, 0.0, 0.09),
-        (-0.04, -0.05, 0.14),
+    length: Blade = _f(0.02, "blade length along -x of the knife frame", "m")
+    height: Blade = _f(0.03, "blade height along z of the knife frame", "m")
+    mount: Pose = _f(
+        Pose(xyz=(0.03, 0.0, 0.16), rpy=(3.141592653589793, 0.0, 0.0)), "pose of the knife frame in the flange frame"
     )
-    marker_radius: Blade = 0.006
+    markers: tuple[Vec3, Vec3, Vec3] = _f(
+        ((0.02, 0.0, 0.09), (-0.10, 0.0, 0.09), (-0.04, -0.05, 0.14)),
+        "the three marked points X_1..3 (eq. 17) in the knife frame; non-collinear",
+        "m",
+    )
+    marker_radius: Blade = _f(0.006, "radius of the knife's markers", "m")
 
     @model_validator(mode="after")
     def _non_collinear(self) -> "KnifeSpec":
@@ -350,155 +298,160 @@ class KnifeSpec(_Block):
 
 
 class EstimatorSpec(_Block):
-    """Online estimation of theta = [alpha*k, alpha*m] (eq. 8-11).
+    """Online estimation of theta = [alpha*k, alpha*m] (eq. 8-11)."""
 
-    ``mode``: ``gradient`` (eq. 11 with the per-parameter scaled, normalised gain),
-    ``gradient_paper`` (eq. 11 with the printed scalar Gamma), ``rls`` (recursive least
-    squares with ``forgetting``), ``known`` (true nominal parameters, an oracle), ``none``.
-    """
-
-    mode: Literal["gradient", "gradient_paper", "rls", "known", "none"] = "rls"
-    gamma: Annotated[float, Field(gt=0, lt=2)] = 0.5  # the normalised gain's stable range
-    gamma_paper: Pos = 6e-9
-    B: Pos = 0.1
-    theta0: tuple[NonNeg, NonNeg] = (0.0, 0.0)
-    forgetting: Annotated[float, Field(gt=0, le=1)] = 0.99
+    mode: Literal["gradient", "gradient_paper", "rls", "known", "none"] = _f(
+        "rls",
+        "'gradient' (eq. 11 with a per-parameter scaled, normalised gain), 'gradient_paper' "
+        "(eq. 11 with the printed scalar Gamma), 'rls' (recursive least squares), 'known' "
+        "(the true nominal parameters, an oracle) or 'none'",
+    )
+    gamma: Annotated[float, Field(gt=0, lt=2)] = _f(0.5, "the normalised gradient gain, in its stable range (0, 2)")
+    gamma_paper: Pos = _f(6e-9, "the scalar Gamma of eq. 11 for 'gradient_paper'")
+    B: Pos = _f(0.1, "the constant B of eq. 11's normalisation")
+    theta0: tuple[NonNeg, NonNeg] = _f((0.0, 0.0), "initial theta; zeros: the believed material's")
+    forgetting: Annotated[float, Field(gt=0, le=1)] = _f(0.99, "RLS forgetting factor per update (1: none)")
 
 
 class PlannerSpec(_Block):
-    """Desired trajectories (eq. 12-15). ``compensate_deformation = false`` plans on the
-    rest-shape path (the ablation that shows what the prediction is worth).
+    """Desired trajectories (eq. 12-15) and the deformation predictor that shapes them."""
 
-    ``predictor_iterations``: 0 (default) solves the predictor to equilibrium at each frame;
-    k > 0 applies k steps of eq. (1) instead. ``predictor_budget``: with the equilibrium solve,
-    at most this many L-BFGS iterations for the first solve of each frame with the knife
-    (a real-time budget); a solve cut short goes on from where it stopped at the
-    next frame, warm-started; the re-solves after the predictor's cuts always converge. 0:
-    solve to the tolerance every frame."""
-
-    compensate_deformation: bool = True
-    predictor_iterations: Annotated[int, Field(ge=0)] = 0
-    predictor_budget: Annotated[int, Field(ge=0)] = 3
+    compensate_deformation: bool = _f(
+        True, "plan on the predicted deformed path; false plans on the rest path (the ablation)"
+    )
+    predictor_iterations: Annotated[int, Field(ge=0)] = _f(
+        0, "0: solve the predictor to equilibrium at each frame; k > 0: apply k steps of eq. 1 instead"
+    )
+    predictor_budget: Annotated[int, Field(ge=0)] = _f(
+        3,
+        "with the equilibrium solve: at most this many L-BFGS iterations for a frame's first "
+        "solve with the knife (a real-time budget), warm-started at the next frame; 0: solve "
+        "to the tolerance every frame",
+    )
 
 
 class ControllerSpec(_Block):
-    """Visual tracking controller (eq. 24-29) with SI units.
+    """Visual tracking controller (eq. 24-29) in SI units. The paper's gains (K1 = 3.4e-10
+    I6, K2 = 1.5e-12 I6, lambda = 10) are for its own robot and units and give no feedback
+    in SI units on a UR5; K1 here is scaled by the inertia because a uniform K1 cannot suit
+    both the shoulder and wrist 3."""
 
-    ``lambda_`` is the paper's lambda (1/s). K1 = ``kappa`` * H(q0) (1/s), scaled by the
-    inertia because a uniform K1 cannot suit both the shoulder and wrist 3; K2 = ``k2`` I6.
-    ``ki`` is an integral gain on the image error (not in the paper; 0 gives the paper's law). The
-    paper's gains (K1 = 3.4e-10 I6, K2 = 1.5e-12 I6, lambda = 10) are for its own robot and
-    units and give no feedback at all in SI units on a UR5.
-    """
-
-    lambda_: Pos = Field(10.0, alias="lambda")
-    kappa: Pos = 300.0
-    k2: NonNeg = 1e-5
-    ki: NonNeg = 20.0
-    damping: NonNeg = 1e-4
-    #: with no knife marker seen for longer than this (s) during plunge or cut, the knife is
-    #: withdrawn along the blade's up direction and the run stops ("vision lost")
-    max_blind: Pos = 0.5
-    #: torques saturated for longer than this (s) without a break stop the run the same way
-    max_saturated: Pos = 0.25
+    lambda_: Pos = Field(
+        10.0, alias="lambda", description="the paper's lambda (eq. 24)", json_schema_extra={"unit": "1/s"}
+    )
+    kappa: Pos = _f(300.0, "K1 = kappa H(q0) (eq. 29)", "1/s")
+    k2: NonNeg = _f(1e-5, "K2 = k2 I6 (eq. 29)")
+    ki: NonNeg = _f(20.0, "integral gain on the image error (not in the paper; 0 gives the paper's law)", "1/s^2")
+    damping: NonNeg = _f(1e-4, "damping of the pseudo-inverse in the velocity law")
+    max_blind: Pos = _f(
+        0.5,
+        "with no knife marker seen for longer than this during plunge or cut, the knife is "
+        "withdrawn along the blade and the run stops ('vision lost')",
+        "s",
+    )
+    max_saturated: Pos = _f(0.25, "torques saturated this long without a break stop the run the same way", "s")
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, allow_inf_nan=False)
 
 
 class RatesSpec(_Block):
-    """Loop rates (Hz). ``object_hz`` is how often the plant's sponge is re-solved.
+    """Loop rates. Every period is rounded to physics steps."""
 
-    ``vision_latency`` (s): from a frame's capture to its results (marker estimate, plan,
-    predictor state) taking effect in the controller; the frame carries its capture time and
-    the encoder reading at capture, which the controller uses (a USB camera delivers frames
-    30-60 ms late). Rounded to physics steps.
-    """
-
-    physics_hz: Rate = 1000.0
-    control_hz: Rate = 1000.0
-    vision_hz: Rate = 30.0
-    object_hz: Rate = 100.0
-    vision_latency: Annotated[float, Field(ge=0, le=1.0)] = 0.04
+    physics_hz: Rate = _f(1000.0, "the plant's arm integration rate; every other rate is at most this", "Hz")
+    control_hz: Rate = _f(1000.0, "the controller's rate in torque mode (see `robot.command_hz`)", "Hz")
+    vision_hz: Rate = _f(30.0, "camera frame rate (and the estimator's and planner's)", "Hz")
+    object_hz: Rate = _f(100.0, "how often the plant's object is re-solved", "Hz")
+    vision_latency: Annotated[float, Field(ge=0, le=1.0)] = _f(
+        0.04,
+        "from a frame's capture to its results acting in the controller; a frame carries its "
+        "capture time and the encoders at capture (a USB camera delivers frames 30-60 ms late)",
+        "s",
+    )
 
 
 class NoiseSpec(_Block):
-    """Sensor noise: image grey-level noise sigma, marker centre noise (px), dropout
-    probability per marker per frame, encoder noise (rad), wrist force sensor noise (N)."""
+    """Sensor noise of the plant's camera, encoders and wrist force sensor."""
 
-    image_sigma: Annotated[float, Field(ge=0, le=255)] = 2.0  # grey levels of an 8-bit image
-    pixel_sigma: NonNeg = 0.0
-    dropout: Prob = 0.0
-    #: joint encoder noise (rad), at most 0.1: an encoder's noise, not a broken encoder (1e12
-    #: put the knife's predicted markers behind the camera)
-    encoder_sigma: Annotated[float, Field(ge=0, le=0.1)] = 0.0
-    #: Gaussian blur sigma (px), at most 20: the blur's cost grows with its kernel (20 px: 60 ms a
-    #: frame, markers long undetectable), and 1e300 exhausted the memory
-    blur: Annotated[float, Field(ge=0, le=20)] = 0.0
-    #: the wrist force sensor's noise (N, per reading at a frame's capture): a small
-    #: force-torque sensor resolves a few mN; at most 10 N
-    force_sigma: Annotated[float, Field(ge=0, le=10)] = 0.005
+    image_sigma: Annotated[float, Field(ge=0, le=255)] = _f(2.0, "grey-level noise of the 8-bit image", "grey levels")
+    pixel_sigma: NonNeg = _f(0.0, "noise added to each detected marker centre", "px")
+    dropout: Prob = _f(0.0, "probability that a marker is missed in a frame")
+    encoder_sigma: Annotated[float, Field(ge=0, le=0.1)] = _f(
+        0.0, "joint encoder noise; at most 0.1 (an encoder's noise, not a broken encoder)", "rad"
+    )
+    blur: Annotated[float, Field(ge=0, le=20)] = _f(
+        0.0, "Gaussian blur sigma of the image; at most 20 (the blur's cost grows with its kernel)", "px"
+    )
+    force_sigma: Annotated[float, Field(ge=0, le=10)] = _f(
+        0.005, "wrist force sensor noise per reading (a small force-torque sensor resolves a few mN)", "N"
+    )
 
 
 class CalibrationSpec(_Block):
-    """How the controller's *belief* of the calibration differs from the plant's truth
-    (docs/design.md), and what the controller does about it.
+    """How the controller's *belief* of the calibration and material differs from the
+    plant's truth, and what the controller does about it.
 
     The ``[camera]``, ``[object.pose]`` and ``[knife.mount]`` tables are the physical truth the
-    plant renders and simulates with; the controller believes them changed by these errors:
-    ``camera_xyz`` (m, world frame), ``camera_rpy`` (rad, a rotation of the camera about its
-    own axes), ``focal`` (relative: 0.01 = believed fx and fy 1 % longer), ``principal_point``
-    ([du, dv] px), ``object_xyz`` (m, object frame), ``object_rpy`` (rad, object frame),
-    ``knife_xyz`` (m, flange frame), ``knife_rpy`` (rad, knife frame).
+    plant renders and simulates with; the controller believes them changed by the errors
+    below. In ``online`` mode the plan is anchored on what the camera sees (the object's pose
+    by PnP from the feature markers, the desired knife-marker images through that estimate);
+    when the knife markers do not reproject within ``excite_above_px`` at the start, an
+    excitation motion first calibrates the camera (intrinsics and pose in the robot base) and
+    the knife mount from the knife markers and the encoders. The cut does not start unless
+    that calibration meets ``max_reprojection_px``, ``max_position_sd`` and ``max_rotation_sd``.
 
-    ``mode``: ``"given"`` uses the belief as it is; ``"online"`` anchors the plan on what the
-    camera sees (object pose by PnP from the feature markers, desired knife-marker images
-    through that estimate) and, when the knife markers do not reproject within
-    ``excite_above_px`` at the start, first runs an ``excitation`` (s) motion in joint space
-    and calibrates the camera (intrinsics and pose in the robot base) and the knife mount
-    from the knife markers and the encoders. The cut does not start unless that calibration
-    reprojects within ``max_reprojection_px`` with standard deviations below
-    ``max_position_sd`` (m) and ``max_rotation_sd`` (rad).
-
-    ``table_sd`` (m, rad): online mode's prior on the object lying on the robot's table, the
-    standard deviation of its believed height and tilt (roll, pitch); x, y and yaw come from
-    the image alone. The feature markers are nearly coplanar and seen obliquely, so without
-    it a marker model a fraction of a millimetre off moves the PnP pose sideways by
-    millimetres. ``table_prior = false`` uses plain PnP.
-
-    ``stiffness``, ``density`` (relative, as ``focal``): the material the controller believes,
-    ``object.stiffness * (1 + stiffness)`` and ``object.density * (1 + density)``; the spring
-    plant keeps ``object.stiffness`` and ``object.density`` (the FEM plant its own
-    parameters). The controller's predictor starts from the believed sag ratio m/k and, in an
-    estimating ``estimator.mode``, measures it from the markers' sag at rest (online: jointly
-    with the object's pose on the table, :func:`viscut.controller.calib.refine_pose_with_prior`).
+    A ``[calibration]`` table in a file changes only the keys it gives; the others keep the
+    built-in belief (the lab preset's errors).
     """
 
-    mode: Literal["given", "online"] = "online"
-    camera_xyz: ErrXyz = (0.0, 0.0, 0.0)
-    camera_rpy: ErrRpy = (0.0, 0.0, 0.0)
-    focal: Annotated[float, Field(gt=-0.5, lt=0.5)] = 0.0
-    principal_point: tuple[ErrPx, ErrPx] = (0.0, 0.0)
-    object_xyz: ErrXyz = (0.0, 0.0, 0.0)
-    object_rpy: ErrRpy = (0.0, 0.0, 0.0)
-    knife_xyz: ErrXyz = (0.0, 0.0, 0.0)
-    knife_rpy: ErrRpy = (0.0, 0.0, 0.0)
-    excitation: Annotated[float, Field(ge=0, le=30)] = 4.5
-    #: s: the probing touch after the calibration motion (online mode, estimating): the knife
-    #: is lowered onto the top beside a feature marker and the marker's response gives the
-    #: surface's height (:mod:`viscut.controller.probe`); 0: no touch
-    probe: Annotated[float, Field(ge=0, le=30)] = 8.0
-    excite_above_px: NonNeg = 1.0
-    max_reprojection_px: Pos = 1.5
-    max_position_sd: Pos = 0.003
-    max_rotation_sd: Pos = 0.005
-    table_prior: bool = True
-    #: at least 1 um and 1 urad: the prior's weight is 1/sd^2 (5e-324 made it infinite and the
-    #: object's pose refinement failed at the first frame)
-    table_sd: tuple[Annotated[float, Field(ge=1e-6)], Annotated[float, Field(ge=1e-6)]] = (0.001, 0.005)
-    #: relative errors of the believed material: a factor of 10 either way at most (a sponge
-    #: misjudged, not another material)
-    stiffness: Annotated[float, Field(ge=-0.9, le=9.0)] = 0.0
-    density: Annotated[float, Field(ge=-0.9, le=9.0)] = 0.0
+    mode: Literal["given", "online"] = _f(
+        "online", "'given': use the belief as it is; 'online': anchor on the camera and calibrate (above)"
+    )
+    camera_xyz: ErrXyz = _f((0.0, 0.0, 0.0), "error of the believed camera position, world frame", "m")
+    camera_rpy: ErrRpy = _f((0.0, 0.0, 0.0), "error of the believed camera rotation, about its own axes", "rad")
+    focal: Annotated[float, Field(gt=-0.5, lt=0.5)] = _f(
+        0.0, "relative error of the believed fx and fy (0.01: 1 % longer)", "1"
+    )
+    principal_point: tuple[ErrPx, ErrPx] = _f((0.0, 0.0), "error of the believed principal point [du, dv]", "px")
+    object_xyz: ErrXyz = _f((0.0, 0.0, 0.0), "error of the believed object position, object frame", "m")
+    object_rpy: ErrRpy = _f((0.0, 0.0, 0.0), "error of the believed object rotation, object frame", "rad")
+    knife_xyz: ErrXyz = _f((0.0, 0.0, 0.0), "error of the believed knife mount position, flange frame", "m")
+    knife_rpy: ErrRpy = _f((0.0, 0.0, 0.0), "error of the believed knife mount rotation, knife frame", "rad")
+    excitation: Annotated[float, Field(ge=0, le=30)] = _f(
+        4.5, "online: duration of the joint-space calibration motion (0: none)", "s"
+    )
+    probe: Annotated[float, Field(ge=0, le=30)] = _f(
+        8.0,
+        "online, estimating: duration of the probing touch after the calibration motion; the "
+        "knife is lowered onto the top beside a feature marker, and the marker's response "
+        "gives the surface's height and the sag ratio (0: no touch)",
+        "s",
+    )
+    excite_above_px: NonNeg = _f(
+        1.0, "online: run the calibration motion when the knife markers reproject worse than this", "px"
+    )
+    max_reprojection_px: Pos = _f(1.5, "the calibration's largest accepted RMS reprojection error", "px")
+    max_position_sd: Pos = _f(0.003, "the calibration's largest accepted position standard deviation", "m")
+    max_rotation_sd: Pos = _f(0.005, "the calibration's largest accepted rotation standard deviation", "rad")
+    table_prior: bool = _f(
+        True,
+        "online: weigh the object's PnP pose with a prior that it lies on the robot's table (the "
+        "feature markers are nearly coplanar and seen obliquely, so without it a marker model a "
+        "fraction of a millimetre off moves the pose sideways by millimetres); false: plain PnP",
+    )
+    table_sd: tuple[Annotated[float, Field(ge=1e-6)], Annotated[float, Field(ge=1e-6)]] = _f(
+        (0.001, 0.005),
+        "standard deviations of the table prior's height (m) and tilt (rad, roll and pitch); at "
+        "least 1e-6, so that the prior's weight 1/sd^2 stays finite",
+    )
+    stiffness: Annotated[float, Field(ge=-0.9, le=9.0)] = _f(
+        0.0,
+        "relative error of the believed stiffness, object.stiffness (1 + this); a factor of 10 "
+        "either way at most (a sponge misjudged, not another material)",
+        "1",
+    )
+    density: Annotated[float, Field(ge=-0.9, le=9.0)] = _f(
+        0.0, "relative error of the believed density, object.density (1 + this)", "1"
+    )
 
 
 #: What a careful lab still gets wrong: camera 2 mm and 0.3 deg, focal 1 %, principal point 3 px,
@@ -523,24 +476,30 @@ _NO_ERRORS: dict[str, Any] = {k: (0.0,) * len(v) if isinstance(v, tuple) else 0.
 class Scenario(_Block):
     """A complete, validated run description. See the module docstring."""
 
-    #: the run's default folder is runs/<name>: letters, digits and ._+- only, starting with a
-    #: letter or digit (a name like "../../etc" put the default folder outside runs/)
-    name: Annotated[str, Field(min_length=1, max_length=100)] = "default"
-    #: a seed fits in 64 bits (the sweep's results table stores it as int64)
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
-    object: ObjectSpec = ObjectSpec()
-    path: PathSpec = PathSpec()
-    camera: CameraSpec = CameraSpec()
-    robot: RobotSpec = RobotSpec()
-    knife: KnifeSpec = KnifeSpec()
-    estimator: EstimatorSpec = EstimatorSpec()
-    planner: PlannerSpec = PlannerSpec()
-    controller: ControllerSpec = ControllerSpec()
-    rates: RatesSpec = RatesSpec()
-    noise: NoiseSpec = NoiseSpec()
+    name: Annotated[str, Field(min_length=1, max_length=100)] = _f(
+        "default",
+        "the run's name, and its default folder runs/<name>: letters, digits and ._+- only, "
+        "starting with a letter or digit (so that the folder stays inside runs/)",
+    )
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = _f(
+        0, "seed of every random generator; fits in 64 bits (the sweep's table stores it as int64)"
+    )
+    object: ObjectSpec = _f(ObjectSpec(), "the deformable object")
+    path: PathSpec = _f(PathSpec(), "the desired cut")
+    camera: CameraSpec = _f(CameraSpec(), "the camera")
+    robot: RobotSpec = _f(RobotSpec(), "the arm")
+    knife: KnifeSpec = _f(KnifeSpec(), "the knife")
+    estimator: EstimatorSpec = _f(EstimatorSpec(), "the material estimator")
+    planner: PlannerSpec = _f(PlannerSpec(), "the planner")
+    controller: ControllerSpec = _f(ControllerSpec(), "the tracking controller")
+    rates: RatesSpec = _f(RatesSpec(), "loop rates")
+    noise: NoiseSpec = _f(NoiseSpec(), "sensor noise")
     # the built-in belief is a real lab's: the lab preset's errors (see PRESETS), with or without
     # a [calibration] table (one changes only the keys it gives, :func:`scenario_from_dict`)
-    calibration: CalibrationSpec = Field(default_factory=lambda: CalibrationSpec(**_LAB_ERRORS))
+    calibration: CalibrationSpec = Field(
+        default_factory=lambda: CalibrationSpec(**_LAB_ERRORS),
+        description="the controller's belief and what it does about its errors",
+    )
 
     @model_validator(mode="after")
     def _safe_name(self) -> "Scenario":
@@ -622,13 +581,142 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _nearest_key(loc: list[str]) -> str:
-    """For an unknown key at ``loc``: the nearest key known there, and all of them."""
+def apply_preset(s: Scenario, name: str, field: str = "--preset") -> Scenario:
+    """``s`` with the preset ``name`` merged over it; an unknown name is refused naming
+    ``field`` (the CLI's ``--preset``, the sweep file's ``base.preset``)."""
+    if name not in PRESETS:
+        from viscut.errors import did_you_mean
+
+        raise ScenarioError(
+            [f"{field}: unknown preset {name!r}{did_you_mean(name, PRESETS, 0.5)} (known: {', '.join(PRESETS)})"]
+        )
+    return apply_overrides(s, PRESETS[name])
+
+
+def _sub_model(annotation: Any) -> type[BaseModel] | None:
+    import typing
+
+    for a in (annotation, *typing.get_args(annotation)):
+        if isinstance(a, type) and issubclass(a, BaseModel):
+            return a
+    return None
+
+
+def schema_fields(model: type[BaseModel] = Scenario, prefix: str = "") -> list[tuple[str, Any, bool]]:
+    """Every scenario field as ``(dotted key, FieldInfo, is_table)``, depth first: a table
+    before its keys. Keys use the TOML names (``controller.lambda``)."""
+    out: list[tuple[str, Any, bool]] = []
+    for name, f in model.model_fields.items():
+        key = prefix + (f.alias or name)
+        sub = _sub_model(f.annotation)
+        out.append((key, f, sub is not None))
+        if sub is not None:
+            out.extend(schema_fields(sub, key + "."))
+    return out
+
+
+#: The unit of each scenario field that has one (SI; "1" for a relative error), for labels
+#: and messages, from the schema's fields. Fields not listed are counts, names, switches or
+#: dimensionless.
+UNITS: dict[str, str] = {
+    k: f.json_schema_extra["unit"]
+    for k, f, table in schema_fields()
+    if not table and isinstance(f.json_schema_extra, dict) and "unit" in f.json_schema_extra
+}
+
+
+def _allowed(f: Any) -> str:
+    """The field's accepted values as text: choices, bounds or nothing."""
+    import typing
+
+    import annotated_types as at
+
+    ann = f.annotation
+    args = typing.get_args(ann)
+    if typing.get_origin(ann) is Literal:
+        return " | ".join(repr(a) for a in args)
+    meta = list(f.metadata)
+    for a in args:  # an optional field: Annotated[...] | None
+        meta += list(getattr(a, "__metadata__", ()))
+    ops = [("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")]
+    parts = [
+        f"{sym} {_num(getattr(m, attr))}"
+        for m in meta
+        for attr, sym in ops
+        if isinstance(m, getattr(at, attr.title()))
+    ]
+    if ann is bool:
+        return "true | false"
+    return ", ".join(parts)
+
+
+def _num(v: Any) -> str:
+    return str(v) if isinstance(v, int) else f"{v:g}"
+
+
+def _default_text(value: Any) -> str:
+    if value is None:
+        return "(unset)"
+    return json.dumps(value)
+
+
+def scenario_reference(markdown: bool = False) -> str:
+    """The scenario reference from the schema: every table with its description, every key
+    with its default (the built-in scenario's), unit, accepted values and description. Plain
+    text for ``viscut scenario --help``, or Markdown for the documentation."""
+    import inspect
+    import textwrap
+
+    defaults = to_dict(Scenario())
+    rows = schema_fields()
+    tables = [("", "top-level keys", Scenario)] + [
+        (k, f.description or "", _sub_model(f.annotation)) for k, f, table in rows if table
+    ]
+    out: list[str] = []
+    for tkey, tdesc, model in tables:
+        keys = [(k, f) for k, f, table in rows if not table and k.rpartition(".")[0] == tkey]
+        if not keys:
+            continue
+        doc = inspect.cleandoc(model.__doc__ or "") if tkey else ""
+        if markdown:
+            out.append(f"## `[{tkey}]`" if tkey else "## Top-level keys")
+            out.append("")
+            if doc:
+                out += [doc, ""]
+            out.append("| key | default | unit | accepted | description |")
+            out.append("|---|---|---|---|---|")
+            for k, f in keys:
+                unit = UNITS.get(k, "")
+                cells = [
+                    f"`{k.rpartition('.')[2]}`",
+                    f"`{_default_text(get_dotted(defaults, k))}`",
+                    unit,
+                    _allowed(f),
+                    f.description or "",
+                ]
+                out.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+            out.append("")
+        else:
+            head = f"[{tkey}]" if tkey else "(top level)"
+            out.append(f"{head}  {tdesc}" if tkey else head)
+            for k, f in keys:
+                unit = UNITS.get(k)
+                allowed = _allowed(f)
+                tail = "; ".join(x for x in (unit and f"unit {unit}", allowed and f"accepts {allowed}") if x)
+                out.append(f"  {k.rpartition('.')[2]} = {_default_text(get_dotted(defaults, k))}")
+                text = (f.description or "") + (f" ({tail})" if tail else "")
+                out.append(textwrap.fill(text, 95, initial_indent=" " * 6, subsequent_indent=" " * 6))
+            out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _nearest_key(loc: list[str], root: type[BaseModel]) -> str:
+    """For an unknown key at ``loc`` under ``root``: the nearest key known there, and all of them."""
     import typing
 
     from viscut.errors import did_you_mean
 
-    model: Any = Scenario
+    model: Any = root
     for part in loc[:-1]:
         fld = model.model_fields.get(part) if isinstance(model, type) and issubclass(model, BaseModel) else None
         if fld is None:
@@ -643,7 +731,10 @@ def _nearest_key(loc: list[str]) -> str:
     return did_you_mean(loc[-1], known) + f" (known here: {', '.join(known)})"
 
 
-def _format_error(err: dict[str, Any]) -> str:
+def format_validation_error(err: Any, root: type[BaseModel] | None = None) -> str:
+    """One pydantic error (an item of ``ValidationError.errors()``) as ``"dotted.field: reason"``;
+    an unknown key is given the nearest key known under ``root`` (default: the scenario)."""
+    root = root or Scenario
     loc = ""
     for part in err["loc"]:
         if isinstance(part, int):
@@ -663,7 +754,7 @@ def _format_error(err: dict[str, Any]) -> str:
         bound = next(iter(ctx.values()))
         reason = f"must be {ops[typ]} {bound:g}, got {given!r}"
     elif typ == "extra_forbidden":
-        reason = "unknown key" + _nearest_key([p for p in err["loc"] if isinstance(p, str)])
+        reason = "unknown key" + _nearest_key([p for p in err["loc"] if isinstance(p, str)], root)
     elif typ == "missing":
         reason = "required"
     elif typ == "value_error":
@@ -692,7 +783,7 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     try:
         return Scenario.model_validate_json(json.dumps(data), strict=True)
     except ValidationError as exc:
-        raise ScenarioError([_format_error(e) for e in exc.errors()]) from None
+        raise ScenarioError([format_validation_error(e) for e in exc.errors()]) from None
 
 
 def loads_scenario(text: str) -> Scenario:
@@ -728,9 +819,7 @@ def default_scenario(preset: str | None = None) -> Scenario:
     """The built-in default scenario (the paper's experiment), optionally with a preset."""
     if preset is None:
         return Scenario()
-    if preset not in PRESETS:
-        raise ScenarioError([f"preset: unknown preset {preset!r} (known: {', '.join(PRESETS)})"])
-    return apply_overrides(Scenario(), PRESETS[preset])
+    return apply_preset(Scenario(), preset, "preset")
 
 
 def to_dict(s: Scenario) -> dict[str, Any]:

@@ -53,20 +53,23 @@ import time
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
 from viscut.errors import RunFailed, not_a_file, one_line
 from viscut.runner import duration_problem
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
 from viscut.scenario import (
-    PRESETS,
     UNITS,
     Scenario,
     ScenarioError,
     apply_overrides,
+    apply_preset,
     default_scenario,
     dumps_scenario,
+    format_validation_error,
     get_dotted,
     load_scenario,
     parse_set,
@@ -74,7 +77,7 @@ from viscut.scenario import (
     to_dict,
 )
 
-__all__ = ["SweepError", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
+__all__ = ["SweepError", "SweepFile", "Sweep", "Point", "load_sweep", "run_sweep", "summarise"]
 
 
 class SweepError(ValueError):
@@ -119,6 +122,125 @@ class Sweep:
     source: Path | None = None
 
 
+class _SweepBlock(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class SweepBase(_SweepBlock):
+    """``[base]``: the scenario every point starts from."""
+
+    scenario: str | None = Field(None, description="a scenario file, relative to the sweep file")
+    preset: str | None = Field(None, description="a preset merged over it")
+    set: list[str] = Field([], description="overrides in --set syntax (KEY=VALUE)")
+
+
+class SweepCombine(_SweepBlock):
+    """``[combine]``: how the axes' values combine into points."""
+
+    mode: Literal["grid", "random"] = Field("grid", description="'grid': every combination; 'random': `count` draws")
+    count: Annotated[int, Field(ge=1)] | None = Field(None, description="random mode: the number of draws")
+    seed: Annotated[int, Field(ge=0)] = Field(0, description="random mode: the sampling seed")
+    seeds: Any = Field(
+        1, validate_default=True, description="scenario seeds per point: a count n (seeds 0..n-1) or a list of seeds"
+    )
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, v: Any) -> list[int]:
+        if isinstance(v, int) and not isinstance(v, bool) and v >= 1:
+            return list(range(v))
+        if isinstance(v, list) and v and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v):
+            return list(v)
+        raise ValueError(f"a count >= 1 or a list of seeds >= 0, got {v!r}")
+
+    @model_validator(mode="after")
+    def _count(self) -> "SweepCombine":
+        if self.mode == "random" and self.count is None:
+            raise ValueError("count: random mode needs count >= 1")
+        return self
+
+
+class SweepAxis(_SweepBlock):
+    """``[[axis]]``: one scenario field and the values it takes: a list, a range with a
+    count, or (random mode) a distribution."""
+
+    key: str = Field(description="the scenario field, as a dotted path")
+    values: list[Any] | None = Field(None, min_length=1, description="the values (any TOML value valid for the field)")
+    range: tuple[float, float] | None = Field(None, description="[low, high], with `count` values evenly spaced")
+    count: Annotated[int, Field(ge=1)] | None = Field(None, description="the number of values in `range`")
+    labels: list[str] | None = Field(None, description="names for the values, one per value")
+    distribution: Literal["uniform", "loguniform", "normal"] | None = Field(
+        None, description="random mode: draw the value from this distribution"
+    )
+    low: float | None = Field(None, description="uniform and loguniform: the lower bound")
+    high: float | None = Field(None, description="uniform and loguniform: the upper bound")
+    mean: float | None = Field(None, description="normal: the mean")
+    sd: float | None = Field(None, description="normal: the standard deviation")
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> "SweepAxis":
+        kinds = [k for k in ("values", "range", "distribution") if getattr(self, k) is not None]
+        if len(kinds) != 1:
+            raise ValueError("give exactly one of values, range (with count) or distribution")
+        if self.range is not None and self.count is None:
+            raise ValueError("range needs count >= 1")
+        if self.distribution is not None:
+            need = ("mean", "sd") if self.distribution == "normal" else ("low", "high")
+            if any(getattr(self, k) is None for k in need):
+                raise ValueError(f"{self.distribution} needs {' and '.join(need)}")
+            if self.distribution == "loguniform" and not 0 < self.low < self.high:  # type: ignore[operator]
+                raise ValueError("loguniform needs 0 < low < high")
+        n = len(self.values) if self.values is not None else (self.count if self.range is not None else 0)
+        if self.labels is not None and len(self.labels) != n:
+            raise ValueError("labels: one label per value")
+        return self
+
+
+class SweepMetrics(_SweepBlock):
+    """``[metrics]``: what each point's row collects."""
+
+    collect: list[str] = Field(
+        ["cut.depth_error_mm.rms", "cut.path_deviation_mm.rms", "image_error_px.rms_last_2s"],
+        description="dotted paths into metrics.json",
+    )
+
+
+class SweepRun(_SweepBlock):
+    """``[run]``: how each point runs."""
+
+    video: bool = Field(False, description="write each point's video")
+    duration: Annotated[float, Field(ge=0)] = Field(
+        0.0, description="simulated seconds per point (s); 0: the whole run"
+    )
+    timeout: Annotated[float, Field(ge=0)] = Field(0.0, description="wall seconds per point (s); 0: none")
+
+
+class SweepFile(_SweepBlock):
+    """A sweep file, as TOML: what to vary and what to collect (the module docstring)."""
+
+    name: str | None = Field(None, description="the sweep's name (default: the file's stem)")
+    base: SweepBase = SweepBase()
+    combine: SweepCombine = SweepCombine()
+    axis: list[SweepAxis] = Field([], description="the axes")
+    metrics: SweepMetrics = SweepMetrics()
+    run: SweepRun = SweepRun()
+
+
+def _sweep_problems(exc: ValidationError, d: dict[str, Any]) -> list[str]:
+    """The sweep file's validation errors, an axis named by its key where it has one."""
+    axes = d.get("axis") if isinstance(d.get("axis"), list) else []
+    out = []
+    for e in exc.errors():
+        line = format_validation_error(e, SweepFile)
+        loc = e["loc"]
+        if len(loc) >= 2 and loc[0] == "axis" and isinstance(loc[1], int) and loc[1] < len(axes):
+            key = axes[loc[1]].get("key") if isinstance(axes[loc[1]], dict) else None
+            if isinstance(key, str):
+                line = line.replace(f"axis[{loc[1]}]", f"axis {key}", 1)
+        out.append(line)
+    return out
+
+
 def _nested(key: str, value: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     node = out
@@ -153,9 +275,6 @@ def _label(v: Any) -> str:
     return str(v)
 
 
-_KNOWN = {"name", "base", "combine", "axis", "metrics", "run"}
-
-
 def load_sweep(path: str | Path) -> Sweep:
     """Read and validate a sweep file; every point's scenario is resolved here."""
     p = Path(path)
@@ -168,124 +287,61 @@ def load_sweep(path: str | Path) -> Sweep:
     return sweep_from_dict(d, p.parent, p)
 
 
-def _timeout_problem(v: object) -> str | None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-        return f"must be a positive number of seconds, got {v!r}"
-    return None
-
-
-def _run_seconds(run: dict[str, Any], key: str, problem, problems: list[str]) -> float | None:
-    """``run[key]`` (s) checked by ``problem`` (a reason or None): None if absent or 0."""
-    v = run.get(key)
-    if v is None or (v == 0 and not isinstance(v, bool)):
-        return None
-    if (why := problem(v)) is not None:
-        problems.append(f"run.{key}: {why}")
-        return None
-    return float(v)
-
-
 def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path | None = None) -> Sweep:
-    problems: list[str] = [f"{k}: unknown table or key" for k in d if k not in _KNOWN]
-    base = d.get("base", {})
+    """Validate a sweep file's contents (:class:`SweepFile`, then each axis key against the
+    scenario, the metrics against metrics.json's keys) and resolve every point."""
     try:
-        scen = load_scenario(base_dir / base["scenario"]) if base.get("scenario") else default_scenario()
-        if base.get("preset"):
-            if base["preset"] not in PRESETS:
-                raise ScenarioError([f"base.preset: unknown preset {base['preset']!r} (known: {', '.join(PRESETS)})"])
-            scen = apply_overrides(scen, PRESETS[base["preset"]])
-        if base.get("set"):
-            scen = apply_overrides(scen, parse_set(list(base["set"])))
+        f = SweepFile.model_validate_json(json.dumps(d), strict=True)
+    except ValidationError as exc:
+        raise SweepError(_sweep_problems(exc, d)) from None
+    problems: list[str] = []
+    try:
+        scen = load_scenario(base_dir / f.base.scenario) if f.base.scenario else default_scenario()
+        if f.base.preset:
+            scen = apply_preset(scen, f.base.preset, "preset")
+        if f.base.set:
+            scen = apply_overrides(scen, parse_set(list(f.base.set)))
     except ScenarioError as e:
         raise SweepError([f"base: {m}" for m in e.problems]) from None
-    comb = d.get("combine", {})
-    mode = comb.get("mode", "grid")
-    if mode not in ("grid", "random"):
-        problems.append(f"combine.mode: must be 'grid' or 'random', got {mode!r}")
-    seeds_v = comb.get("seeds", 1)
-    if isinstance(seeds_v, int) and not isinstance(seeds_v, bool) and seeds_v >= 1:
-        seeds = list(range(seeds_v))
-    elif isinstance(seeds_v, list) and seeds_v and all(isinstance(x, int) and x >= 0 for x in seeds_v):
-        seeds = list(seeds_v)
-    else:
-        problems.append(f"combine.seeds: a count >= 1 or a list of seeds >= 0, got {seeds_v!r}")
-        seeds = [0]
+    mode = f.combine.mode
+    seeds: list[int] = f.combine.seeds
     axes: list[Axis] = []
-    for i, a in enumerate(d.get("axis", [])):
-        where = f"axis[{i}]"
-        key = a.get("key")
-        if not isinstance(key, str) or not _is_field(scen, key):
-            problems.append(f"{where}.key: {key!r} is not a scenario field")
+    for i, a in enumerate(f.axis):
+        if not _is_field(scen, a.key):
+            problems.append(f"axis[{i}].key: {a.key!r} is not a scenario field")
             continue
-        where = f"axis {key}"
-        if "seed" == key:
+        where = f"axis {a.key}"
+        if a.key == "seed":
             problems.append(f"{where}: vary seeds with combine.seeds")
             continue
-        kinds = [k for k in ("values", "range", "distribution") if k in a]
-        if len(kinds) != 1:
-            problems.append(f"{where}: give exactly one of values, range (with count) or distribution")
-            continue
         dist = None
-        if "values" in a:
-            vals = list(a["values"])
-            if not vals:
-                problems.append(f"{where}.values: empty")
-                continue
-        elif "range" in a:
-            r, n = a["range"], a.get("count", 0)
-            if (
-                not (isinstance(r, list) and len(r) == 2 and all(isinstance(x, (int, float)) for x in r))
-                or not isinstance(n, int)
-                or n < 1
-            ):
-                problems.append(f"{where}: range needs [low, high] numbers and count >= 1")
-                continue
-            vals = [float(x) for x in np.linspace(r[0], r[1], n)] if n > 1 else [float(r[0])]
+        if a.values is not None:
+            vals = list(a.values)
+        elif a.range is not None:
+            n = a.count or 1
+            vals = [float(x) for x in np.linspace(a.range[0], a.range[1], n)] if n > 1 else [float(a.range[0])]
         else:
-            dist = {k: a[k] for k in ("distribution", "low", "high", "mean", "sd") if k in a}
             if mode != "random":
                 problems.append(f"{where}: a distribution needs combine.mode = 'random'")
                 continue
-            if dist["distribution"] not in ("uniform", "loguniform", "normal"):
-                problems.append(f"{where}.distribution: uniform, loguniform or normal, got {dist['distribution']!r}")
-                continue
-            need = ("mean", "sd") if dist["distribution"] == "normal" else ("low", "high")
-            if not all(isinstance(dist.get(k), (int, float)) for k in need):
-                problems.append(f"{where}: {dist['distribution']} needs {' and '.join(need)}")
-                continue
-            if dist["distribution"] == "loguniform" and not 0 < dist["low"] < dist["high"]:
-                problems.append(f"{where}: loguniform needs 0 < low < high")
-                continue
+            dist = {
+                k: getattr(a, k) for k in ("distribution", "low", "high", "mean", "sd") if getattr(a, k) is not None
+            }
             vals = []
-        labels = a.get("labels")
-        if labels is not None and (not isinstance(labels, list) or len(labels) != len(vals)):
-            problems.append(f"{where}.labels: one label per value")
-            labels = None
-        axes.append(
-            Axis(key, tuple(vals), tuple(str(x) for x in labels) if labels else tuple(_label(v) for v in vals), dist)
-        )
-    if not axes and not problems:
+        labels = tuple(a.labels) if a.labels else tuple(_label(v) for v in vals)
+        axes.append(Axis(a.key, tuple(vals), labels, dist))
+    if not f.axis and not problems:
         problems.append("axis: a sweep needs at least one [[axis]]")
-    metrics = d.get("metrics", {}).get(
-        "collect", ["cut.depth_error_mm.rms", "cut.path_deviation_mm.rms", "image_error_px.rms_last_2s"]
-    )
-    if not isinstance(metrics, list) or not all(isinstance(m, str) for m in metrics):
-        problems.append("metrics.collect: a list of dotted paths into metrics.json")
-        metrics = []
+    metrics = list(f.metrics.collect)
     from viscut.report import metric_problem
 
     for i, m in enumerate(metrics):
         if (why := metric_problem(m)) is not None:
             problems.append(f"metrics.collect[{i}]: {why}")
-    run = d.get("run", {})
-    for k in run:
-        if k not in ("video", "duration", "timeout"):
-            problems.append(f"run.{k}: unknown key")
-    # 0: the whole run / no timeout
-    duration = _run_seconds(run, "duration", lambda v: duration_problem(v, scen), problems)
-    timeout = _run_seconds(run, "timeout", _timeout_problem, problems)
-    if not isinstance(run.get("video", False), bool):
-        problems.append(f"run.video: must be true or false, got {run['video']!r}")
+    duration = f.run.duration or None  # 0: the whole run
+    if duration is not None and (why := duration_problem(duration, scen)) is not None:
+        problems.append(f"run.duration: {why}")
+    timeout = f.run.timeout or None  # 0: no timeout
     if problems:
         raise SweepError(problems)
     # the combinations
@@ -294,11 +350,8 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
         for vs in itertools.product(*[list(zip(a.values, a.labels)) for a in axes]):
             combos.append({a.key: v for a, v in zip(axes, vs)})
     else:
-        n = comb.get("count", 0)
-        if not isinstance(n, int) or n < 1:
-            raise SweepError(["combine.count: random mode needs count >= 1"])
-        rng = np.random.default_rng(int(comb.get("seed", 0)))
-        for _ in range(n):
+        rng = np.random.default_rng(f.combine.seed)
+        for _ in range(f.combine.count or 1):
             c = {}
             for a in axes:
                 if a.distribution is None:
@@ -326,11 +379,11 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
     if bad:
         raise SweepError([f"{k}: {m}" for k, m in bad.items()])
     return Sweep(
-        d.get("name", source.stem if source else "sweep"),
+        f.name or (source.stem if source else "sweep"),
         axes,
         points,
         metrics,
-        bool(run.get("video", False)),
+        f.run.video,
         duration,
         timeout,
         source,
