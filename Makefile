@@ -19,6 +19,7 @@ test: $(BIN)/.installed
 	$(BIN)/ruff check viscut tests
 	$(BIN)/ruff format --check viscut tests
 	$(BIN)/lint-imports
+	$(BIN)/mypy viscut
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
 	$(BIN)/python -m pytest -q
 

@@ -13,7 +13,9 @@ the matrices here are small, and one thread is not slower.
 
 import os as _os
 
-for _k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+from viscut.console import THREAD_VARS as _THREAD_VARS
+
+for _k in _THREAD_VARS:
     _os.environ.setdefault(_k, "1")
 
 __version__ = "0.1.0"

@@ -66,8 +66,8 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             }
         )
 
-    equilibrium = []
-    compare = []  # the projective-dynamics preconditioner on the same solves
+    equilibrium: list[dict[str, Any]] = []
+    compare: list[dict[str, Any]] = []  # the projective-dynamics preconditioner on the same solves
     blade = Blade(0.06, 0.06)
     for spacing in list(sizes.values())[:2]:
         mesh = box_mesh((0.16, 0.08, 0.04), spacing)
@@ -150,6 +150,7 @@ def bench_vision(frames: int = 60) -> dict[str, Any]:
     obj.settle(None)
     T_wk = w.arm.knife_pose(w.q0)
     view = scene_view(w, obj.node_pos, T_wk)
+    assert view.feature_centres is not None and view.knife_markers is not None
     truth = {"red": w.camera.project(view.feature_centres)[0], "green": w.camera.project(view.knife_markers)[0]}
     imgs = [render(w.camera, view, noise_sigma=5.0, rng=rng) for _ in range(frames)]
     t0 = time.perf_counter()

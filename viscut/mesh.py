@@ -21,6 +21,7 @@ import contextlib
 import io
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -161,8 +162,7 @@ def box_mesh(
     def vid(i, j, k):
         return (i * ny + j) * nz + k
 
-    I, J, K = np.meshgrid(np.arange(nc[0]), np.arange(nc[1]), np.arange(nc[2]), indexing="ij")
-    I, J, K = I.ravel(), J.ravel(), K.ravel()
+    I, J, K = (g.ravel() for g in np.meshgrid(np.arange(nc[0]), np.arange(nc[1]), np.arange(nc[2]), indexing="ij"))
     e = np.eye(3, dtype=int)
     tets = []
     # reflection of the unit cell's local corner offsets: 0 <-> 1 along each mirrored axis
@@ -189,10 +189,10 @@ def load_mesh(path: str | Path, density: float = 30.0, fixed: str = "bottom") ->
     # physical tag data" for a Gmsh file without tags); the mesh's problems are ours to report
     with contextlib.redirect_stderr(io.StringIO()):
         m = meshio.read(p)
-    tets = [c.data for c in m.cells if c.type == "tetra"]
-    if not tets:
+    blocks = [c.data for c in m.cells if c.type == "tetra"]
+    if not blocks:
         raise ValueError(f"{p}: no tetrahedra (cell types: {sorted({c.type for c in m.cells})})")
-    tets = np.concatenate(tets).astype(np.int64)
+    tets = np.concatenate(blocks).astype(np.int64)
     used = np.unique(tets)
     remap = -np.ones(len(m.points), dtype=np.int64)
     remap[used] = np.arange(len(used))
@@ -366,6 +366,16 @@ class SurfacePatches:
         k = int(min(len(top), max(6, np.max([len(i) for i in tree.query_ball_point(xy, radius)]))))
         _, idx = tree.query(xy, k=k)
         return SurfacePatches(top[np.asarray(idx).reshape(len(xy), k)])
+
+    @overload
+    def frames(
+        self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike, points_rest: None = None
+    ) -> tuple[Array, Array]: ...
+
+    @overload
+    def frames(
+        self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike, points_rest: ArrayLike
+    ) -> tuple[Array, Array, Array]: ...
 
     def frames(
         self, node_rest: Array, node_pos: Array, tangents_rest: ArrayLike, points_rest: ArrayLike | None = None

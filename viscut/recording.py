@@ -165,9 +165,8 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
             uv = np.full((3, 2), np.nan)
         T_f.append(arm.flange_pose(q))
         UV.append(uv)
-    UV = np.array(UV)
     est = calibrate_camera_arm(
-        np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife, (camera.width, camera.height)
+        np.array(T_f), arm.markers_knife, np.array(UV), camera.K, arm.T_flange_knife, (camera.width, camera.height)
     )
     return RecordingCalibration(est, int(np.count_nonzero(np.all(np.isfinite(UV), axis=(1, 2)))), len(files))
 

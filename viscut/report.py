@@ -559,7 +559,8 @@ class VideoWriter:
 
         self.path = Path(path)
         self.fps = fps
-        self._frames_gif: list | None = None
+        self._frames_gif: list = []
+        self._w: Any = None
         try:
             self._w = iio.get_writer(str(self.path), fps=fps, codec="libx264", macro_block_size=1, quality=7)
         except Exception:  # no ffmpeg: keep frames for a GIF

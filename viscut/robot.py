@@ -100,16 +100,20 @@ class Kinematics:
     @property
     def Jdot_qd(self) -> Array | None:
         """(3, 3) Jdot qd of each marker (m/s^2), when velocities were given (computed on use)."""
-        return None if self.dJ_knife is None else self.jdot_times(self._qd)
+        return None if self.dJ_knife is None or self._qd is None else self.jdot_times(self._qd)
 
     @property
     def Jw_base(self) -> Array:
         """(3, nv) the knife frame's angular Jacobian, base-aligned."""
-        return self.R_world_base.T @ self.J_knife[3:] if self._Jw is None else self._Jw
+        if self._Jw is not None:
+            return self._Jw
+        if self.R_world_base is None:
+            raise ValueError("kinematics was computed without the base orientation")
+        return self.R_world_base.T @ self.J_knife[3:]
 
     def jdot_times(self, v: Array) -> Array:
         """Jdot_i(q, qd) v for the three markers (3, 3), world frame; needs ``qd`` given."""
-        if self.dJ_knife is None:
+        if self.dJ_knife is None or self._Jw_qd is None or self.r_base is None or self.R_world_base is None:
             raise ValueError("kinematics was computed without joint velocities")
         return marker_jdot_times(self.dJ_knife, self._Jw_qd, self.Jw_base @ v, self.r_base, v) @ self.R_world_base.T
 

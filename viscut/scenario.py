@@ -76,7 +76,7 @@ def _f(default: Any, description: str, unit: str | None = None, **kw: Any) -> An
     """A scenario field: its default, its description and its unit. The descriptions are the
     one source of the scenario reference (``docs/scenario.md``) and of ``viscut scenario
     --help``; the units label plots and messages (:data:`UNITS`)."""
-    extra = {"unit": unit} if unit else None
+    extra: dict[str, Any] | None = {"unit": unit} if unit else None
     return Field(default, description=description, json_schema_extra=extra, **kw)
 
 
@@ -640,10 +640,7 @@ def _allowed(f: Any) -> str:
         meta += list(getattr(a, "__metadata__", ()))
     ops = [("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")]
     parts = [
-        f"{sym} {_num(getattr(m, attr))}"
-        for m in meta
-        for attr, sym in ops
-        if isinstance(m, getattr(at, attr.title()))
+        f"{sym} {_num(getattr(m, attr))}" for m in meta for attr, sym in ops if isinstance(m, getattr(at, attr.title()))
     ]
     if ann is bool:
         return "true | false"
@@ -700,7 +697,7 @@ def scenario_reference(markdown: bool = False) -> str:
             head = f"[{tkey}]" if tkey else "(top level)"
             out.append(f"{head}  {tdesc}" if tkey else head)
             for k, f in keys:
-                unit = UNITS.get(k)
+                unit = UNITS.get(k, "")
                 allowed = _allowed(f)
                 tail = "; ".join(x for x in (unit and f"unit {unit}", allowed and f"accepts {allowed}") if x)
                 out.append(f"  {k.rpartition('.')[2]} = {_default_text(get_dotted(defaults, k))}")

@@ -57,6 +57,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 
+from viscut.console import one_thread_env, progress_bar
 from viscut.errors import RunFailed, not_a_file, one_line
 from viscut.runner import duration_problem
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -228,7 +229,8 @@ class SweepFile(_SweepBlock):
 
 def _sweep_problems(exc: ValidationError, d: dict[str, Any]) -> list[str]:
     """The sweep file's validation errors, an axis named by its key where it has one."""
-    axes = d.get("axis") if isinstance(d.get("axis"), list) else []
+    raw = d.get("axis")
+    axes: list[Any] = raw if isinstance(raw, list) else []
     out = []
     for e in exc.errors():
         line = format_validation_error(e, SweepFile)
@@ -353,13 +355,13 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
         rng = np.random.default_rng(f.combine.seed)
         for _ in range(f.combine.count or 1):
             c = {}
-            for a in axes:
-                if a.distribution is None:
-                    j = int(rng.integers(len(a.values)))
-                    c[a.key] = (a.values[j], a.labels[j])
+            for ax in axes:
+                if ax.distribution is None:
+                    j = int(rng.integers(len(ax.values)))
+                    c[ax.key] = (ax.values[j], ax.labels[j])
                 else:
-                    v = _draw(a.distribution, rng)
-                    c[a.key] = (v, f"{v:.4g}")
+                    v = _draw(ax.distribution, rng)
+                    c[ax.key] = (v, f"{v:.4g}")
             combos.append(c)
     points: list[Point] = []
     bad: dict[str, str] = {}
@@ -478,17 +480,14 @@ class _Progress:
     def show(self) -> None:
         if not self.enabled:
             return
-        n = 30
-        k = int(n * self.done / max(self.total, 1))
         left = ""
         if self.times and self.done < self.total:
             rate = (time.perf_counter() - self.t0) / max(self.done, 1)
             left = f", ~{rate * (self.total - self.done):.0f} s left"
-        sys.stderr.write(
-            f"\r  [{'#' * k}{'.' * (n - k)}] {self.done}/{self.total} done, {self.failed} failed, "
-            f"{self.running} running{left}   "
+        progress_bar(
+            self.done / max(self.total, 1),
+            f"{self.done}/{self.total} done, {self.failed} failed, {self.running} running{left}   ",
         )
-        sys.stderr.flush()
 
     def end(self) -> None:
         if self.enabled:
@@ -539,7 +538,7 @@ def run_sweep(
             n = workers or os.cpu_count() or 1
             # one core per point: keep BLAS, OpenMP and numba in each worker to one thread, or two
             # points on two cores fight over four threads
-            one = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")}
+            one = one_thread_env()
             ray.init(
                 num_cpus=n,
                 include_dashboard=False,

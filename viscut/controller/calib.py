@@ -63,7 +63,7 @@ def rvec_T(rvec: ArrayLike, tvec: ArrayLike) -> Array:
 
 def _T_rvec(T: Array) -> tuple[Array, Array]:
     r, _ = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))
-    return r.ravel(), T[:3, 3].copy()
+    return np.asarray(r, dtype=float).ravel(), T[:3, 3].copy()
 
 
 def pose_error(T_est: ArrayLike, T_true: ArrayLike) -> tuple[float, float]:
@@ -467,13 +467,13 @@ def calibrate_camera_arm(
             )
         return np.concatenate(r)
 
-    p0 = []
+    start: list[float] = []
     if estimate_intrinsics:
-        p0 += [Kc[0, 0], Kc[0, 2], Kc[1, 2]]
-    p0 += [*r_cw, *t_cw]
+        start += [Kc[0, 0], Kc[0, 2], Kc[1, 2]]
+    start += [*r_cw, *t_cw]
     if estimate_mount:
-        p0 += [*r_fk0, *t_fk0]
-    p0 = np.asarray(p0, dtype=float)
+        start += [*r_fk0, *t_fk0]
+    p0 = np.asarray(start, dtype=float)
     sol = least_squares(residual, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
     K, T_cw, Tfk = unpack(sol.x)
     r_all = sol.fun

@@ -91,6 +91,14 @@ class ControlOutput:
     #: the joint velocities to command (rad/s), for an arm that takes velocities; None for torque
     qd_cmd: Array | None = None
 
+    def command(self, kind: str) -> Array:
+        """What an arm that takes ``kind`` ("torque" or "velocity") is sent: ``tau`` or ``qd_cmd``."""
+        if kind == "torque":
+            return self.tau
+        if self.qd_cmd is None:
+            raise ValueError("a velocity command from a torque controller")
+        return self.qd_cmd
+
 
 class VisualTrackingController:
     """Eq. (24)-(29). State: the integral of the image error (if k_i > 0)."""
@@ -136,8 +144,8 @@ class VisualTrackingController:
         cond = float(s[0] / s[-1]) if s[-1] > 0 else np.inf
         if s[-1] < self.gains.sigma_min * s[0]:
             mu2 = (self.gains.damping * s[0]) ** 2
-            return A.T @ np.linalg.inv(A @ A.T + mu2 * np.eye(A.shape[0])), True, cond
-        return np.linalg.inv(A), False, cond
+            return np.asarray(A.T @ np.linalg.inv(A @ A.T + mu2 * np.eye(A.shape[0])), float), True, cond
+        return np.asarray(np.linalg.inv(A), float), False, cond
 
     def step(
         self,

@@ -215,15 +215,14 @@ def equilibrium_ratio(
     p = np.asarray(p, dtype=float).reshape(-1, np.asarray(P0).shape[0], 2)
     P0 = np.asarray(P0, dtype=float)
     U = np.asarray(U, dtype=float)
-    if mask is None:
-        mask = np.ones(p.shape[:2], bool)
+    seen = np.ones(p.shape[:2], bool) if mask is None else np.asarray(mask, bool)
     m12, m3 = M[:2], M[2]
     rows_a, rows_b = [], []
     for f in range(p.shape[0]):
         A = p[f][:, :, None] * m3[None, None, :] - m12[None]
         a = np.einsum("iak,ik->ia", A[:, :, :3], U)
         b = np.einsum("iak,ik->ia", A[:, :, :3], P0) + A[:, :, 3]
-        ok = np.asarray(mask[f], bool) & np.all(np.isfinite(p[f]), axis=1)
+        ok = seen[f] & np.all(np.isfinite(p[f]), axis=1)
         rows_a.append(a[ok].ravel())
         rows_b.append(b[ok].ravel())
     a = np.concatenate(rows_a)

@@ -177,7 +177,7 @@ class DeformationPredictor:
     def features_now(self) -> Array:
         """(l, 3) predicted feature positions in F_o (incremental when started)."""
         cur = self.features.positions(self.mesh, self.obj.node_pos)
-        if self._feat0_model is None:
+        if self._feat0_model is None or self._feat0_meas is None:
             return cur
         return self._feat0_meas + (cur - self._feat0_model)
 

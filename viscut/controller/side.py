@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -220,7 +221,7 @@ class ControllerSide:
         self.est = Estimator(
             EstimatorConfig(
                 mode=e.mode,
-                theta0=tuple(e.theta0),
+                theta0=(float(e.theta0[0]), float(e.theta0[1])),
                 scale=tuple(self.theta_nominal),
                 gamma=e.gamma,
                 gamma_paper=e.gamma_paper,
@@ -504,7 +505,8 @@ class ControllerSide:
         n = np.array([0.0, 0.0, 1.0])
         T_wo = self.T_world_obj
         top = np.unique(c.mesh.top_tris)
-        touches, qs, q_prev = [], [q], q
+        touches: list[dict[str, Any]] = []
+        qs, q_prev = [q], q
         for point, tan, away in ends:
             place = self._probe_place(point, tan, away)
             if place is None:
@@ -546,8 +548,8 @@ class ControllerSide:
             )
             return
         qs.append(q)
-        shares = [PROBE_SHARES[0]] + [PROBE_SHARES[1], PROBE_SHARES[2], PROBE_SHARES[0]] * len(touches)
-        shares = np.array(shares[:-1] + [PROBE_SHARES[3]])
+        seq = [PROBE_SHARES[0]] + [PROBE_SHARES[1], PROBE_SHARES[2], PROBE_SHARES[0]] * len(touches)
+        shares = np.array(seq[:-1] + [PROBE_SHARES[3]])
         path = JointPath.timed(qs, t0, (t_end - t0) * shares / shares.sum(), self.arm.qd_limit)
         if path.peak_velocity_ratio > PROBE_MAX_SPEED:
             self._skip_probe(
@@ -595,13 +597,13 @@ class ControllerSide:
         self._probed = True
         sigma = max(self.c.force_sigma, 1e-6)
         r0 = self.c.blade.contact_radius
-        reports = []
+        reports: list[dict[str, Any]] = []
         for tc in self._probes:
             if len(tc["h"]) < 8:
                 reports.append({"status": f"no measurement ({len(tc['h'])} readings)"})
                 continue
             fit = fit_touch(np.array(tc["h"]), np.array(tc["f"]), noise=sigma)
-            rep = {
+            rep: dict[str, Any] = {
                 "offset_mm": round((fit.contact - r0) * 1e3, 4),
                 "sd_mm": round(min(fit.sd, 1.0) * 1e3, 4),
                 "peak_force_n": round(fit.peak, 5),
@@ -883,7 +885,7 @@ class ControllerSide:
             if self.camera_estimate is None and self.stop_reason is None:
                 self._calib_T.append(self.arm.flange_pose(q))
                 self._calib_uv.append(kuv.copy())
-                if t >= self.excitation.motion_end:
+                if self.excitation is not None and t >= self.excitation.motion_end:
                     self._calibrate_camera()
         probing = self.probe is not None and t < self.phases.start
         if probing:
@@ -898,7 +900,7 @@ class ControllerSide:
         ):
             self._plan_probe(t, q)
         feat_now = self.pred.features_now()
-        if self.started and not away:
+        if self.started and not away and self._prev_nodes is not None and self._prev_feat is not None:
             # estimator, eq. (9)-(11): P(t-1) the previous prediction, S at the t-1 nodes
             S = self.pred.feature_delta_sums(self._prev_nodes)
             e0, W = regressor(
@@ -917,6 +919,7 @@ class ControllerSide:
         ):
             if self.planner is None:
                 self._start_visual(t, q)
+            assert self.planner is not None
             # replanned at every frame; without compensation the prediction is the rest shape
             self.planner.replan(t, self._prediction(), t_now)
             self.planner.collapse(t)
@@ -1040,7 +1043,7 @@ class ControllerSide:
         ``out.qd_cmd``); also returns y_d (6,) (NaN while a joint trajectory is tracked: the
         calibration motion, the touches, a hold, a safe stop)."""
         out, y_d = self._control(t, q, qd)
-        if self.velocity:
+        if self.velocity and out.qd_cmd is not None:
             self.hist.push(out.qd_cmd)
         return out, y_d
 
@@ -1066,7 +1069,7 @@ class ControllerSide:
             return self._track(t, q, qd, self.excitation), nan6
         if self.ctl is None:
             raise RuntimeError("control before the first camera frame")
-        if self.velocity:
+        if isinstance(self.ctl, VisualVelocityController):
             q_a = self.hist.ahead(q)
             kin = self.arm.kinematics(q_a)
             y, _ = self.obs.estimate(q_a, np.zeros_like(q_a), kin)
@@ -1077,7 +1080,7 @@ class ControllerSide:
             kin = self.arm.kinematics(q, qd)  # one forward-kinematics pass for the whole step
             y, yd = self.obs.estimate(q, qd, kin)
             y_d, yd_d, ydd_d = self.planner(t)
-            out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt, kin)
+            out = self.ctl.step(q, qd, y, yd, y_d, yd_d, ydd_d, self.dt, kin)  # eq. (29)
         if out.saturated:
             self._sat_since = t if self._sat_since is None else self._sat_since
             if t - self._sat_since > self.max_saturated:

@@ -192,7 +192,7 @@ def sever(
     """
     c = contact(model, pos, blade_vec) if at is None else at
     thr = (
-        fracture_strain
+        float(np.asarray(fracture_strain))
         if np.ndim(fracture_strain) == 0
         else np.asarray(fracture_strain, dtype=float)[model.spring_id[c.springs]]
     )

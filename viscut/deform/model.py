@@ -133,7 +133,7 @@ class SpringModel:
             version=self.version + 1,
         )
 
-    def components(self) -> tuple[int, NDArray[np.int64]]:
+    def components(self) -> tuple[int, NDArray[np.int32]]:
         """Connected components of the spring graph: (count, label per node)."""
         return graph_components(self.n_nodes, self.spring_nodes)
 
@@ -222,7 +222,7 @@ def explicit_step(
     Uses the relative per-spring stiffness k_ij / k_nominal, so with a homogeneous model it
     is exactly the paper's update. Fixed nodes do not move.
     """
-    th1, th2 = float(theta[0]), float(theta[1])
+    th1, th2 = (float(v) for v in np.asarray(theta, dtype=float)[:2])
     if out is None:
         out = np.empty_like(pos)
     if work is None:
@@ -243,7 +243,8 @@ def explicit_step(
 
 def explicit_step_ref(model: SpringModel, pos: Array, theta: ArrayLike) -> Array:
     """Plain numpy reference of :func:`explicit_step`."""
-    out = pos - theta[0] * delta_sum_ref(model, pos) + theta[1] * model.gravity
+    th = np.asarray(theta, dtype=float)
+    out = pos - th[0] * delta_sum_ref(model, pos) + th[1] * model.gravity
     out[model.node_fixed] = pos[model.node_fixed]
     return out
 

@@ -9,6 +9,7 @@ cap was hit).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,6 +51,9 @@ class Settling:
     outside make it stale.
     """
 
+    model: Any  # the plant's model (SpringModel, or the FEM plant's FemModel)
+    node_pos: Array
+    blade: Any  # the knife.Blade the object is cut with
     _free_result: tuple | None = None  # (model, last result) of a solve without contact
     _motion: tuple | None = None  # (knife position, equilibrium) of the last two solves with the knife
 
@@ -123,9 +127,8 @@ class DeformableObject(Settling):
         self.model = model
         self.blade = blade
         # one value, or one per spring of the uncut model (see ``knife.sever``)
-        self.fracture_strain = (
-            float(fracture_strain) if np.ndim(fracture_strain) == 0 else np.asarray(fracture_strain, dtype=float)
-        )
+        fs = np.asarray(fracture_strain, dtype=float)
+        self.fracture_strain: float | Array = float(fs) if fs.ndim == 0 else fs
         self.solver = solver or EquilibriumSolver()
         self.max_rounds = max_rounds
         # L-BFGS iterations for the first solve of an update with the knife (0: to the
@@ -180,7 +183,7 @@ class DeformableObject(Settling):
         if self._intact_key != key:
             alive = np.zeros(len(self.mesh.edges), dtype=bool)
             alive[self.model.spring_id] = True
-            self._intact = alive[self._tet_edges].all(axis=1)
+            self._intact = np.asarray(alive[self._tet_edges].all(axis=1))
             self._intact_key = key
         return self._intact
 

@@ -87,6 +87,10 @@ def _rest_blocks(model: SpringModel, springs: NDArray[np.int64], eps: float) -> 
     return B
 
 
+def _identity(b: Array) -> Array:
+    return b
+
+
 class ProjectiveDynamics:
     """Constant isotropic preconditioner (per coordinate), refactored per model version."""
 
@@ -109,7 +113,8 @@ class ProjectiveDynamics:
     def apply(self, q: Array) -> Array:
         """z = P^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
         z = np.zeros_like(q)
-        z[self._idx] = self._solve(q[self._idx])
+        if self._solve is not None:
+            z[self._idx] = self._solve(q[self._idx])
         return z
 
 
@@ -156,6 +161,11 @@ class TwoGrid:
         self.coarse_factorisations = 0
         self._stale = 0  # springs removed since the coarse factorisation
         self._rest_key: tuple[int, int] | None = None
+        self._Bbuf: Array = np.empty((0, 6))
+        self._Ac: Array = np.zeros((0, 0))  # the coarse matrix
+        self._prox: Array = np.zeros(0)
+        self._Ainv: Array | None = None
+        self._csolve: Callable[[Array], Array] = _identity
 
     # -- per model version ------------------------------------------------------------------
     def _grid(self, model: SpringModel) -> None:
@@ -214,6 +224,7 @@ class TwoGrid:
             and np.array_equal(previous.node_rest, model.node_rest)
         )
         if incremental:
+            assert previous is not None
             keep = np.isin(previous.spring_id, model.spring_id, assume_unique=True)
             gone = np.flatnonzero(~keep)
             # springs removed, the others in their order (``SpringModel.without_springs``)
@@ -242,6 +253,7 @@ class TwoGrid:
         self._AW = self._AWbuf[: 2 * s]
 
         if incremental:
+            assert previous is not None
             _mg.coarse_add_springs(
                 self._Ac, gone, previous.spring_nodes, _rest_blocks(previous, gone, self.eps), self._cid, self._cw, -1.0
             )
@@ -305,7 +317,7 @@ class TwoGrid:
         m = A.shape[0]
         self._Ainv = np.zeros((0, 0))  # the explicit coarse inverse (None: a sparse factor)
         if m == 0:
-            self._csolve = lambda b: b
+            self._csolve = _identity
             return
         d = np.diag(A)
         A = A + np.diag(np.full(m, 1e-10 * float(d.max())))
@@ -314,11 +326,11 @@ class TwoGrid:
             # per cycle is several times faster than two triangular solves through LAPACK)
             cf = sla.cho_factor(A, lower=True, check_finite=False)
             Ainv = sla.cho_solve(cf, np.eye(m), check_finite=False)
-            self._csolve = lambda b, Ainv=Ainv: Ainv @ b
+            self._csolve = Ainv.__matmul__
             self._Ainv = Ainv
         else:
             f = sparse_cholesky(sp.csc_matrix(A))
-            self._csolve = lambda b, f=f: f(b[:, None])[:, 0]
+            self._csolve = lambda b: f(b[:, None])[:, 0]
             self._Ainv = None
 
     def fused_arrays(self) -> tuple | None:

@@ -35,6 +35,7 @@ silently passed off as converged.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +46,62 @@ from viscut.deform.precond import ProjectiveDynamics, TwoGrid
 
 Array = NDArray[np.float64]
 
-__all__ = ["EquilibriumResult", "EquilibriumSolver"]
+__all__ = ["EquilibriumResult", "EquilibriumSolver", "ElasticModel", "Preconditioner"]
+
+
+class ElasticModel(Protocol):
+    """What the solver needs of a model: the mass-spring :class:`SpringModel` and the FEM
+    plant's model both provide it (the springs are the FEM mesh's edges, for the contact)."""
+
+    @property
+    def version(self) -> int: ...
+
+    @property
+    def n_nodes(self) -> int: ...
+
+    @property
+    def n_springs(self) -> int: ...
+
+    @property
+    def node_free(self) -> NDArray[np.bool_]: ...
+
+    @property
+    def node_fixed(self) -> NDArray[np.bool_]: ...
+
+    @property
+    def node_mass(self) -> Array: ...
+
+    @property
+    def gravity(self) -> Array: ...
+
+    @property
+    def spring_nodes(self) -> NDArray[np.int64]: ...
+
+    @property
+    def spring_rest_len(self) -> Array: ...
+
+    @property
+    def spring_stiffness(self) -> Array: ...
+
+    def components(self) -> tuple[int, NDArray[np.int32]]: ...
+
+    def energy_and_grad(self, pos: Array, blade: Array | None, grad: Array, wrapped: NDArray[np.int8]) -> float: ...
+
+    def force_scale(self, pos: Array, free_idx: NDArray[np.int64], buf: Array) -> float: ...
+
+
+class Preconditioner(Protocol):
+    """H0 of the L-BFGS solve: built per model version, updated at a state, applied to a
+    gradient (:class:`~viscut.deform.precond.TwoGrid`, the FEM plant's linear-elastic one)."""
+
+    name: str
+
+    def build(self, model: Any, prox: Array, previous: Any = None) -> None: ...
+
+    def update(self, model: Any, pos: Array, blade: Array | None, prox: Array) -> None: ...
+
+    def apply(self, q: Array) -> Array: ...
+
 
 # iterations after which the preconditioner is re-linearised at the current state (it is also
 # re-linearised after any step the line search had to shorten)
@@ -96,7 +152,7 @@ class EquilibriumSolver:
         tol: float = 1e-6,
         max_iter: int = 500,
         history: int = 8,
-        preconditioner: str | object = "twogrid",
+        preconditioner: str | Preconditioner = "twogrid",
         fused: bool = True,
     ):
         if tol <= 0 or max_iter < 1 or history < 1:
@@ -108,13 +164,13 @@ class EquilibriumSolver:
         self.tol = tol
         self.max_iter = max_iter
         self.history = history
-        self.precond = preconditioner
+        self.precond: Preconditioner = preconditioner
         self.fused = bool(fused)
         self._key: tuple[int, int] | None = None
-        self._model_ref: SpringModel | None = None
+        self._model_ref: ElasticModel | None = None
 
     # -- per-model-version cache -------------------------------------------------------------
-    def _prepare(self, model: SpringModel) -> None:
+    def _prepare(self, model: ElasticModel) -> None:
         key = (id(model), model.version)
         if self._key == key and self._model_ref is model:
             return
@@ -159,7 +215,7 @@ class EquilibriumSolver:
 
     # -- the solve ---------------------------------------------------------------------------
     def solve(
-        self, model: SpringModel, pos0: Array, blade: Array | None = None, guess: Array | None = None
+        self, model: ElasticModel, pos0: Array, blade: Array | None = None, guess: Array | None = None
     ) -> EquilibriumResult:
         """Settle ``model`` from the warm start ``pos0`` (n, 3) with the blade (or none) fixed.
 
@@ -232,7 +288,7 @@ class EquilibriumSolver:
             return EquilibriumResult(xf, bool(ok), int(it), float(res), float(E), wrapped.astype(bool), self._floating)
         pre.update(model, x, blade, self._prox)
         E, g = fg(xf)
-        if use_guess:
+        if guess is not None and use_guess:
             xg = guess.copy()
             xg[fixed_idx] = pos0[fixed_idx]
             kept = (wrapped.copy(), physical[0])  # what fg leaves of the evaluation at pos0

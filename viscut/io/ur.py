@@ -36,8 +36,8 @@ def connect(host: str) -> tuple[Any, Any]:
     """ur_rtde's control and receive interfaces for the arm at ``host``. Raises RuntimeError with
     the reason when ur_rtde is not installed or the arm does not answer."""
     try:
-        import rtde_control  # type: ignore[import-not-found]
-        import rtde_receive  # type: ignore[import-not-found]
+        import rtde_control
+        import rtde_receive
     except ImportError:
         raise RuntimeError("--robot ur_rtde: the ur-rtde package is not installed (pip install ur-rtde)") from None
     try:

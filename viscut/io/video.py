@@ -91,7 +91,8 @@ def track_video(
         for col in ("red", "green"):
             pts = det.points(col)
             if col not in trackers:
-                cnt = want[col] if want[col] is not None else len(pts)
+                n_want = want[col]
+                cnt = len(pts) if n_want is None else n_want
                 if cnt == 0:
                     continue
                 trackers[col] = Tracker(cnt, gate=gate)

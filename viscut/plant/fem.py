@@ -146,7 +146,7 @@ class FemModel:
     def node_free(self) -> NDArray[np.bool_]:
         return ~self.node_fixed
 
-    def components(self) -> tuple[int, NDArray[np.int64]]:
+    def components(self) -> tuple[int, NDArray[np.int32]]:
         """Connected components of the live elements' edge graph: (count, label per node)."""
         return graph_components(self.n_nodes, self.spring_nodes)
 
@@ -367,6 +367,8 @@ class LinearElasticPreconditioner:
         self.stale = False
         self._lineage: tuple[int, int] | None = None
         self._blocks: Array | None = None  # element stiffness of the uncut mesh, by tet_id
+        self._n_tets = 0
+        self._prox_on = np.zeros(0, dtype=bool)
 
     def invalidate(self) -> None:
         """Refactor at the next :meth:`build`."""
@@ -408,6 +410,8 @@ class LinearElasticPreconditioner:
     def apply(self, q: Array) -> Array:
         """z = K^-1 q for q (n, 3) with zero rows at fixed nodes (zero there too)."""
         z = np.zeros_like(q)
+        if self._solve is None:
+            return z
         z[self._idx] = self._solve(np.ascontiguousarray(q[self._idx]).reshape(-1, 1)).reshape(-1, 3)
         return z
 
@@ -536,7 +540,7 @@ class FemObject(Settling):
     def _solve(self, bv: Array | None, guess: Array | None = None):
         res = self.solver.solve(self.model, self.node_pos, bv, guess)
         pre = self.solver.precond
-        if not res.converged and getattr(pre, "stale", False):  # refactor and try again
+        if not res.converged and isinstance(pre, LinearElasticPreconditioner) and pre.stale:  # refactor, try again
             pre.invalidate()
             self.solver.reset()
             res = self.solver.solve(self.model, self.node_pos, bv)

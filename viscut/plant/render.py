@@ -376,7 +376,7 @@ def render(
         # runs of consecutive triangles in the drawing order go to the rasteriser at once
         aa_at = np.flatnonzero(order >= ntri)
         start = 0
-        for k in list(aa_at) + [len(order)]:
+        for k in [int(i) for i in aa_at] + [len(order)]:
             if k > start:
                 fill_triangles(img, tri_px, tri_col, order[start:k], _SHIFT)
             if k < len(order):

@@ -273,7 +273,7 @@ class WorkerFramePath:
 
     def __init__(self, ctrl: ControllerSide, world, blur: float):
         self.ctrl, self.world, self.blur = ctrl, world, blur
-        self._proc = None
+        self._proc: Any = None  # the worker process, once started
         self._known = _known_models(ctrl)
 
     def _start(self, bank: NoiseBank | None) -> None:

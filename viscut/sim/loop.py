@@ -20,6 +20,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -28,6 +30,7 @@ from viscut.controller.calib import pose_error
 from viscut.controller.plan import Phases
 from viscut.controller.predict import DeformationPredictor
 from viscut.controller.side import ControllerSide
+from viscut.console import progress_bar
 from viscut.errors import RunFailed, interrupt, one_line
 from viscut.plant.arm import ArmStopped
 from viscut.scenario import Scenario, command_rate
@@ -96,10 +99,7 @@ class RunRecord:
 
 
 def _progress(t: float, T: float, wall: float, phase: str) -> None:
-    n = 30
-    k = int(n * min(t / T, 1.0))
-    sys.stderr.write(f"\r  [{'#' * k}{'.' * (n - k)}] {t:5.2f}/{T:.2f} s sim, {wall:5.1f} s wall, {phase:<9}")
-    sys.stderr.flush()
+    progress_bar(t / T, f"{t:5.2f}/{T:.2f} s sim, {wall:5.1f} s wall, {phase:<9}")
 
 
 def _chain_has(e: BaseException, kind: type) -> bool:
@@ -221,7 +221,7 @@ def simulate(
         out, y_d = ctrl.control(t, q_enc, qd_enc)
         rec.control_step_s.append(time.perf_counter() - w0)
         rec.cpu["controller_control"] += cpu() - c0
-        plant.command(out.qd_cmd if plant.arm.kind == "velocity" else out.tau)
+        plant.command(out.command(plant.arm.kind))
         rec.t.append(t)
         rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
         rec.q.append(plant.sim.q.copy())  # y from these after the run (true_knife_image)
@@ -290,9 +290,11 @@ def simulate(
     return rec
 
 
-def record_frame(rec: RunRecord, ctrl: ControllerSide, w: World, cap: Capture, rep_f) -> None:
+def record_frame(rec: RunRecord, ctrl: Any, w: World, cap: Capture, rep_f) -> None:
     """What a delivered frame adds to the records: the controller's estimates then, against
-    the truth at the frame's capture."""
+    the truth at the frame's capture. ``ctrl`` is the :class:`ControllerSide`, or what the
+    real-time runner's vision process sent of it (``est.theta``, ``est.excitation``,
+    ``probe``, ``ratio``)."""
     t_c, feat_true = cap.t, cap.feat_true
     rec.t_vis.append(t_c)
     rec.theta.append(ctrl.est.theta.copy())

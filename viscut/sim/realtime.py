@@ -277,7 +277,7 @@ def _plant_main(scen: Scenario, state: _Seqlock, cmd: _Seqlock, flags, frames_ou
         except (OSError, BrokenPipeError):
             pass
         try:
-            outbox.put_nowait(_END)  # type: ignore[possibly-undefined]
+            outbox.put_nowait(_END)
         except Exception:
             pass
 
@@ -783,7 +783,7 @@ def run_cut(
                 ):
                     ctrl.begin_safe_stop(t, js.q, f"vision lost at t = {t:.3f} s (no frame for {ctrl.max_blind:g} s)")
                 out, y_d = ctrl.control(t, js.q, js.qd)
-                u = out.qd_cmd if robot.command_kind == "velocity" else out.tau
+                u = out.command(robot.command_kind)
                 arm = ctrl.arm  # the current calibration's (the knife mount)
                 why = command_problem(
                     robot.command_kind, u, period, arm.qd_limit, arm.tau_limit, js.q, (lo, hi), cutting_point

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -31,6 +33,9 @@ from viscut.robot import Arm, IKError
 from viscut.scenario import Scenario, ScenarioError, actuation_latency
 from viscut.sim.belief import scenario_calibration
 from viscut.sim.preflight import motion_problems, static_problems
+
+if TYPE_CHECKING:
+    from viscut.plant.fem import FemObject
 
 Array = NDArray[np.float64]
 
@@ -182,7 +187,7 @@ def build_world(s: Scenario) -> World:
         cal.max_reprojection_px,
         cal.max_position_sd,
         cal.max_rotation_sd,
-        tuple(cal.table_sd) if cal.table_prior else None,
+        (float(cal.table_sd[0]), float(cal.table_sd[1])) if cal.table_prior else None,
         s.robot.command,
         actuation_latency(s),
     )
@@ -218,7 +223,7 @@ def _arm(s: Scenario, T_fk: Array, T_wb: Array) -> Arm:
 PLANT_TOL = 1e-5
 
 
-def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
+def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject | FemObject:
     """The plant's object (hidden truth): the mass-spring model with per-spring stiffness and
     fracture strain drawn about the nominal values, or (``object.model = "fem"``) the FEM plant
     with per-element Young's modulus and fracture energy drawn likewise."""
@@ -231,7 +236,7 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject:
         )
         v = o.fracture_variation
         Wc = o.fracture_energy * (1.0 + (rng.uniform(-v, v, fm.n_tets) if v > 0 else 0.0))
-        return FemObject(w.mesh, replace(fm, fracture_energy=Wc), w.blade)
+        return FemObject(w.mesh, replace(fm, fracture_energy=np.asarray(Wc, dtype=float)), w.blade)
     model = from_mesh(w.mesh, o.stiffness, o.stiffness_variation, rng, gravity=w.gravity_obj)
     # the fracture strain varies per spring too (drawn after the stiffness), so the
     # controller's nominal value is never exactly the plant's

@@ -170,7 +170,7 @@ class ExcitationPlan(JointPath):
             return qs, full
 
         qs, full = visit(np.zeros(3), q0)
-        if camera is not None and full < len(offsets):
+        if camera is not None and full < len(np.asarray(offsets)):
             # the markers start near the image's border (a camera on the other side, a high
             # knife): first move the knife so that they come towards the image centre, and
             # excite around there

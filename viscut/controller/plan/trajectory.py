@@ -25,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation, Slerp
@@ -270,7 +272,7 @@ class Planner:
         self.depth = float(depth)
         self.T0 = np.asarray(T0_obj_knife, dtype=float)
         self.knot_dt, self.horizon, self.blend, self.tension = knot_dt, horizon, blend, tension
-        self.plan = None
+        self.plan: Any = None  # the ImagePlan in use, or a blend of two
         self.replans = 0
         self._table: tuple | None = None  # the plan on the control grid (``precompute``)
 
@@ -322,7 +324,7 @@ class Planner:
             raise RuntimeError("planner has no plan yet: call replan first")
         k0 = int(np.ceil(t0 / dt - 1e-9))
         n = max(int(np.ceil(duration / dt)), 1)
-        ts = (k0 + np.arange(n)) * dt
+        ts = ((k0 + np.arange(n)) * dt).astype(np.float64)
         self._table = (k0, dt, _eval_many(self.plan, ts))
 
     def __call__(self, t: float) -> tuple[Array, Array, Array]:

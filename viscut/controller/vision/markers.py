@@ -174,7 +174,7 @@ def _refine_ref(img: NDArray[np.uint8], blob: NDArray[np.uint8], x0: int, y0: in
 def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> NDArray[np.uint8]:
     """uint8 image: 1 + index of the colour each pixel belongs to, 0 for none."""
     H, S, V = cv2.split(hsv)
-    out = None
+    out = np.zeros(hsv.shape[:2], np.uint8)
     for k, col in enumerate(colours):
         lut = np.zeros(256, np.uint8)
         for lo, hi in col.hues:
@@ -184,7 +184,7 @@ def _class_image(hsv: NDArray[np.uint8], colours: tuple[ColourRange, ...]) -> ND
         vl = np.zeros(256, np.uint8)
         vl[col.val[0] : col.val[1] + 1] = 255
         m = cv2.bitwise_and(cv2.LUT(H, lut), cv2.bitwise_and(cv2.LUT(S, sl), cv2.LUT(V, vl)))
-        out = m if out is None else cv2.max(out, m)  # hue intervals of different colours are disjoint
+        out = cv2.max(out, m)  # hue intervals of different colours are disjoint
     return out
 
 
@@ -395,7 +395,7 @@ class Tracker:
                 return np.full((self.n, 2), np.nan), np.zeros(self.n, bool)
             order = np.lexsort((det[:, 1], det[:, 0]))
             self.init(det[order], t)
-            return self._last.copy(), np.ones(self.n, bool)
+            return det[order].copy(), np.ones(self.n, bool)
         pred = np.asarray(predicted, dtype=float).reshape(self.n, 2) if predicted is not None else self.predict(t)
         out = np.full((self.n, 2), np.nan)
         vis = np.zeros(self.n, bool)
@@ -569,7 +569,7 @@ def align_predictions(predicted: ArrayLike, detections: ArrayLike, iterations: i
         for _ in range(iterations):
             Q = Pv @ A[:, :2].T + A[:, 2]
             r, c = linear_sum_assignment(np.linalg.norm(Q[:, None] - D[None], axis=2))
-            A_new, rms = _similarity(Pv[r], D[c])
+            A_new, _ = _similarity(Pv[r], D[c])
             if not _plausible(A_new) or np.allclose(A_new, A, atol=1e-6):
                 break
             A = A_new
