@@ -247,5 +247,19 @@ def test_the_docs_page_is_generated_from_the_schema():
     spec.loader.exec_module(hooks)
     page = (root / "docs" / "scenario.md").read_text()
     assert hooks.MARKER in page
-    out = hooks.on_page_markdown(page, None, None, None)
+    out = hooks.on_page_markdown(page, None, {"repo_url": ""}, None)
     assert hooks.MARKER not in out and "## `[calibration]`" in out and "| `table_sd` |" in out
+
+
+def test_the_docs_home_page_is_the_readme():
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).parent.parent
+    spec = importlib.util.spec_from_file_location("hooks", root / "tools" / "mkdocs_hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    out = hooks.on_page_markdown((root / "docs" / "index.md").read_text(), None, {"repo_url": "https://x/y"}, None)
+    readme = (root / "README.md").read_text()
+    assert out.splitlines()[0] == readme.splitlines()[0] and len(out.splitlines()) == len(readme.splitlines())
+    assert "](docs/" not in out and "](design.md)" in out and "https://x/y/blob/main/CHANGELOG.md" in out

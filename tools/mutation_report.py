@@ -77,7 +77,7 @@ def mutant_sources(mutants: Path, module: str) -> dict[str, str]:
     out: dict[str, str] = {}
     for node in ast.walk(ast.parse(text)):
         if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and "__mutmut_" in node.name:
-            out[node.name] = "\n".join(lines[node.lineno - 1:node.end_lineno])
+            out[node.name] = "\n".join(lines[node.lineno - 1 : node.end_lineno])
     return out
 
 
@@ -94,9 +94,19 @@ def diff_lines(orig: str, mutant: str) -> tuple[list[str], list[str]]:
 
 def _tokens(line: str) -> list[tuple[int, str]]:
     try:
-        return [(t.type, t.string) for t in tokenize.generate_tokens(io.StringIO(line).readline)
-                if t.type not in (tokenize.NEWLINE, tokenize.NL, tokenize.ENDMARKER, tokenize.INDENT,
-                                  tokenize.DEDENT, tokenize.COMMENT)]
+        return [
+            (t.type, t.string)
+            for t in tokenize.generate_tokens(io.StringIO(line).readline)
+            if t.type
+            not in (
+                tokenize.NEWLINE,
+                tokenize.NL,
+                tokenize.ENDMARKER,
+                tokenize.INDENT,
+                tokenize.DEDENT,
+                tokenize.COMMENT,
+            )
+        ]
     except (tokenize.TokenError, IndentationError, SyntaxError):
         return []
 
@@ -108,7 +118,7 @@ EQUIVALENT = {
     "reshape": "reshape(-2, ...) for reshape(-1, ...): numpy takes any negative size as the one it infers",
     "slice": "a slice's end moved past the end of an axis of length 3 (2:4 for 2:3 of a 3-row matrix)",
     "boundary": "a comparison's boundary moved (< for <=, > for >=, or back) between continuous values "
-                "(distances, forces, singular values, times): they differ only where both sides are equal",
+    "(distances, forces, singular values, times): they differ only where both sides are equal",
 }
 #: classes that change only the text of a message (a test checks the message's key phrase)
 MESSAGE = "the wording of a message or label"
@@ -134,8 +144,10 @@ def classify(minus: list[str], plus: list[str]) -> str:
     if len(diff) == 1 and frozenset((diff[0][0][1], diff[0][1][1])) in ops and "len(" not in minus[0]:
         return "boundary"
     if diff and all(x[0] == y[0] == tokenize.STRING for x, y in diff):
-        if all(re.fullmatch(r"[\"']?[a-zA-Z,\->]+[\"']?", x[1]) and x[1].lower() == y[1].lower() for x, y in diff) \
-                and "einsum" in minus[0]:
+        if (
+            all(re.fullmatch(r"[\"']?[a-zA-Z,\->]+[\"']?", x[1]) and x[1].lower() == y[1].lower() for x, y in diff)
+            and "einsum" in minus[0]
+        ):
             return "einsum"
         return "message"
     fmid = getattr(tokenize, "FSTRING_MIDDLE", None)  # Python 3.12+: an f-string's text is its own token
