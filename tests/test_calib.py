@@ -244,6 +244,7 @@ def lab_runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
     on, given = lab_runs["online"], lab_runs["given"]
     print({k: (m["cut"]["depth_error_mm"], m["cut"]["path_deviation_mm"]) for k, m in lab_runs.items()})
@@ -262,6 +263,7 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
     assert on["estimate"]["feature_prediction_error_mm"]["rms"] <= 0.2
 
 
+@pytest.mark.slow
 def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     rec = tmp_path / "rec"
     r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec), *sets())

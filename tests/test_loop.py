@@ -50,6 +50,7 @@ def load(d):
     return json.loads((Path(d) / "metrics.json").read_text())
 
 
+@pytest.mark.slow
 def test_short_run_meets_the_targets(short_run):
     d, r = short_run
     m = load(d / "a")
@@ -69,6 +70,7 @@ def test_short_run_meets_the_targets(short_run):
     assert "realtime factor" in r.stdout and "metrics.json" in r.stdout  # the summary
 
 
+@pytest.mark.slow
 def test_same_seed_same_metrics(short_run, tmp_path):
     # the fixture's run had its frames in the worker process (where fork exists), this one
     # inline, without video: the same metrics
@@ -82,6 +84,7 @@ def test_same_seed_same_metrics(short_run, tmp_path):
     assert a == b
 
 
+@pytest.mark.slow
 def test_compensation_matters(tmp_path):
     # the sag compensation of the predictor, on the calibration the controller is given (in
     # online mode the PnP pose of the object absorbs a uniform sag as well: see test_calib.py)
@@ -105,6 +108,7 @@ def test_compensation_matters(tmp_path):
     assert off["cut"]["depth_error_mm"]["rms"] >= 5.0 * on["cut"]["depth_error_mm"]["rms"]
 
 
+@pytest.mark.slow
 def test_noise_and_dropouts(tmp_path):
     """0.5 px marker noise and 5 % dropouts. Achieved over seeds 3-6: image 0.12-0.16 px, depth
     0.21-0.58 mm, path 0.25-0.85 mm RMS (seed 3: 0.16 / 0.34 / 0.44); the bounds are 2-3.5x
@@ -158,6 +162,7 @@ def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
     assert not (tmp_path / "x" / "metrics.json").exists()
 
 
+@pytest.mark.slow
 def test_ablate_writes_six_rows(tmp_path):
     """The six variants on the short scenario, run to the end, with every belief exact (so
     "calibration used as believed" and "exact calibration" are the same run). Each row is
@@ -235,6 +240,7 @@ def test_true_knife_image_is_the_projection_at_each_recorded_joint_angle():
     assert np.isnan(true_knife_image(back, q[:3])).all()
 
 
+@pytest.mark.slow
 def test_a_high_camera_cuts_to_the_depth(tmp_path):
     """A camera high above the object (0.68 m, looking down steeply), calibration exact, a 6 cm
     cut: depth error 0.14 mm RMS (max 0.34). With the detector's refinement weighing the

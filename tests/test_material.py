@@ -151,6 +151,7 @@ def misjudged(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_misjudged_material_believed_fails_a_bound_the_estimated_meets(misjudged):
     (mk, known), (me, est) = misjudged["known"], misjudged["rls"]
     print(
@@ -250,6 +251,7 @@ def test_timed_joint_path_keeps_its_durations():
 
 
 @pytest.mark.parametrize("plant,prior", [("springs", -0.5), ("fem", 1.0), ("fem", -0.5)])
+@pytest.mark.slow
 def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
     """The short scenario with the material believed 2x stiff or 2x soft (``calibration.stiffness``
     1.0 / -0.5, density as it is), on the spring plant and on the FEM plant (whose sag the

@@ -242,6 +242,7 @@ def test_blind_controller_withdraws_and_stops(tmp_path):
     assert (tmp_path / "b" / "image_errors.png").is_file()
 
 
+@pytest.mark.slow
 def test_a_half_second_outage_is_ridden_through(tmp_path):
     """A shorter outage than max_blind does not stop the run (the encoders carry it)."""
     r = run_cli(
@@ -307,6 +308,7 @@ def _toml(v) -> str:
         lambda d: st.fixed_dictionaries({k: FIELDS[k] for k in d})
     )
 )
+@pytest.mark.slow
 def test_any_scenario_value_gets_an_answer(tmp_path_factory, values):
     """Values across and beyond their ranges: exit code 0, 1 or 2, never a traceback, bounded
     time (0.3 s simulated)."""

@@ -93,6 +93,7 @@ def test_free_space_tracking_converges(rig):
     assert r["damped"] == 0
 
 
+@pytest.mark.slow
 def test_constant_force_on_knife(rig):
     """10 N along the cut: the paper's law (k_i = 0) settles 1.15 px off (achieved 1.146 px, the
     stiffness lambda K1 gives against that force); the integral removes it, to 0.038 px

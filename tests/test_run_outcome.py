@@ -19,6 +19,7 @@ def _short():
     return apply_overrides(default_scenario(), parse_set(list(SHORT)))
 
 
+@pytest.mark.slow
 def test_a_duration_before_the_cut_says_so(tmp_path):
     """--duration ending before the cut: status completed (the run did what was asked), but
     metrics.json's run block says it was cut short, in which phase, and when the cut was due;
@@ -99,6 +100,7 @@ def test_sigint_at_a_chosen_step_stops_at_the_next(monkeypatch):
 
 
 @pytest.mark.parametrize("delay", [2.5, 4.0, 5.5])
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_run_and_says_stopped(tmp_path, delay):
     """viscut run interrupted (SIGINT, as Ctrl-C sends it) at three times of the short run:
     exit 1, the console says the run stopped (never "failed"), metrics.json says stopped:

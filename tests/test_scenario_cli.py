@@ -134,6 +134,7 @@ def test_cli_bad_frame_path_exit_2(tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 def test_bench_deform_json_shape():
     import json
 

@@ -129,6 +129,7 @@ def test_grid_random_and_seeds_make_the_points(tmp_path):
     assert len(k) == 5 and all(10.0 <= v <= 40.0 for v in k) and len(set(k)) == 5
 
 
+@pytest.mark.slow
 def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     """Two points on a local Ray instance; the same scenario run alone gives the same metrics;
     a point killed by the timeout is recorded, and the resumed sweep runs only that one."""

@@ -201,6 +201,7 @@ SHORT = {
 
 
 @pytest.mark.parametrize("latency, depth_max, path_max", [(None, 0.34, 0.57), (0.07, 0.31, 0.56)])
+@pytest.mark.slow
 def test_a_velocity_arm_cuts_the_short_path(latency, depth_max, path_max):
     """The whole method (lab calibration errors, online mode) on an arm that takes joint
     velocities at 500 Hz and obeys them 35 ms (the default) or 70 ms late.

@@ -220,9 +220,30 @@ class PathSpec(_Block):
         return self
 
 
+class Orbit(_Block):
+    """A camera placement around its ``look_at`` point: the front of the object is the -y
+    side of the world (the default camera's), azimuth turns towards +x."""
+
+    distance: Annotated[float, Field(gt=0, le=10)] = _f(0.42, "horizontal distance from the look-at point", "m")
+    azimuth: Annotated[float, Field(ge=-3.141592653589793, le=3.141592653589793)] = _f(
+        0.0, "angle from the front (-y) about the vertical, positive towards +x", "rad"
+    )
+    height: Annotated[float, Field(ge=-10, le=10)] = _f(0.36, "the camera's height in the world", "m")
+
+    def position(self, look_at: Vec3) -> Vec3:
+        """The camera centre this placement gives for ``look_at`` (world, m)."""
+        import math
+
+        return (
+            look_at[0] + self.distance * math.sin(self.azimuth),
+            look_at[1] - self.distance * math.cos(self.azimuth),
+            self.height,
+        )
+
+
 class CameraSpec(_Block):
     """The fixed pinhole camera: intrinsics and pose in the world (the robot base frame),
-    given by its position and the point it looks at."""
+    given by its position (or an ``orbit`` placement) and the point it looks at."""
 
     fx: Focal = _f(600.0, "horizontal focal length (along u, the image columns)", "px")
     fy: Focal = _f(600.0, "vertical focal length (along v, the image rows)", "px")
@@ -233,6 +254,16 @@ class CameraSpec(_Block):
     position: Vec3 = _f((0.45, -0.42, 0.36), "the camera centre in the world", "m")
     look_at: Vec3 = _f((0.45, 0.0, 0.06), "the world point on the optical axis", "m")
     up: Vec3 = _f((0.0, 0.0, 1.0), "the world direction shown upwards in the image")
+    orbit: Orbit | None = _f(
+        None, "a placement by distance, azimuth and height around `look_at`; when given it sets `position`"
+    )
+
+    @model_validator(mode="after")
+    def _place(self) -> "CameraSpec":
+        if self.orbit is not None:
+            # the model is frozen: the derived position is set once, here, as validation
+            object.__setattr__(self, "position", self.orbit.position(self.look_at))
+        return self
 
 
 class RobotSpec(_Block):

@@ -173,8 +173,12 @@ class SweepAxis(_SweepBlock):
     distribution: Literal["uniform", "loguniform", "normal"] | None = Field(
         None, description="random mode: draw the value from this distribution"
     )
-    low: float | None = Field(None, description="uniform and loguniform: the lower bound")
-    high: float | None = Field(None, description="uniform and loguniform: the upper bound")
+    low: float | list[float] | None = Field(
+        None, description="uniform and loguniform: the lower bound (uniform: a list for a vector field)"
+    )
+    high: float | list[float] | None = Field(
+        None, description="uniform and loguniform: the upper bound (uniform: a list for a vector field)"
+    )
     mean: float | None = Field(None, description="normal: the mean")
     sd: float | None = Field(None, description="normal: the standard deviation")
 
@@ -189,7 +193,15 @@ class SweepAxis(_SweepBlock):
             need = ("mean", "sd") if self.distribution == "normal" else ("low", "high")
             if any(getattr(self, k) is None for k in need):
                 raise ValueError(f"{self.distribution} needs {' and '.join(need)}")
-            if self.distribution == "loguniform" and not 0 < self.low < self.high:  # type: ignore[operator]
+            lo, hi = self.low, self.high
+            if isinstance(lo, list) or isinstance(hi, list):
+                if self.distribution != "uniform" or not (
+                    isinstance(lo, list) and isinstance(hi, list) and len(lo) == len(hi) > 0
+                ):
+                    raise ValueError("low, high: lists only for a uniform distribution, both of one length")
+                if not all(a <= b for a, b in zip(lo, hi)):
+                    raise ValueError("low, high: each low must be <= its high")
+            elif self.distribution == "loguniform" and not 0 < lo < hi:  # type: ignore[operator]
                 raise ValueError("loguniform needs 0 < low < high")
         n = len(self.values) if self.values is not None else (self.count if self.range is not None else 0)
         if self.labels is not None and len(self.labels) != n:
@@ -274,6 +286,8 @@ def _label(v: Any) -> str:
         return f"{v:g}"
     if isinstance(v, dict):
         return json.dumps(v, sort_keys=True)
+    if isinstance(v, list) and all(isinstance(x, float) for x in v):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
     return str(v)
 
 
@@ -361,7 +375,7 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
                     c[ax.key] = (ax.values[j], ax.labels[j])
                 else:
                     v = _draw(ax.distribution, rng)
-                    c[ax.key] = (v, f"{v:.4g}")
+                    c[ax.key] = (v, _label(v) if isinstance(v, list) else f"{v:.4g}")
             combos.append(c)
     points: list[Point] = []
     bad: dict[str, str] = {}
@@ -392,9 +406,11 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
     )
 
 
-def _draw(dist: dict[str, Any], rng: np.random.Generator) -> float:
+def _draw(dist: dict[str, Any], rng: np.random.Generator) -> float | list[float]:
     kind = dist["distribution"]
     if kind == "uniform":
+        if isinstance(dist["low"], list):  # a vector field: each component in its own range
+            return [float(v) for v in rng.uniform(dist["low"], dist["high"])]
         return float(rng.uniform(dist["low"], dist["high"]))
     if kind == "loguniform":
         return float(np.exp(rng.uniform(np.log(dist["low"]), np.log(dist["high"]))))
