@@ -338,8 +338,8 @@ class ControllerSide:
         """The object's pose from the rest frames so far (online mode): PnP of the stacked
         frames, then (with the table prior) the MAP refinement on the mean image positions.
         With the prior, once a MAP pose exists for the current camera, the next refinement
-        starts from it instead of a new PnP: the stacked PnP grows with every frame (issue
-        #14) and is only the MAP's starting point."""
+        starts from it instead of a new PnP: the stacked PnP grows with every frame and is
+        only the MAP's starting point."""
         uv = np.array(self._rest_uv)
         if self.c.table_sd is None or self._pose_camera is not self.camera:
             P = np.broadcast_to(self._pnp_points(), (len(uv),) + self.c.feat_rest.shape)

@@ -344,7 +344,7 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
         wrapped[s] = 0
         # the sign test first, then the quad on scalars: passing rows of ``loc`` (views) to
         # ``_routed_spring`` for every spring across the blade's plane (hundreds, most outside
-        # the quad) was 40 % of this kernel (the same springs are routed)
+        # the quad) would cost a large share of this kernel for the same result
         if (
             use_blade
             and (loc[i, 1] >= 0.0) != (loc[j, 1] >= 0.0)
@@ -458,9 +458,8 @@ def wrench_sum(points, forces, npts, nfrc, n_node, origin, out):  # pragma: no c
 
 @njit(cache=True, nogil=True)
 def vdot(a, b):  # pragma: no cover
-    """sum_ij a_ij b_ij of two C-contiguous arrays: BLAS's dot (as numpy's ``vdot``). Issue
-    #14: a plain loop's sum is bound by the latency of its additions (2.4 us at 1.4k nodes,
-    0.5 us here)."""
+    """sum_ij a_ij b_ij of two C-contiguous arrays: BLAS's dot (as numpy's ``vdot``); a plain
+    loop's sum is bound by the latency of its additions, BLAS's is not."""
     return np.dot(a.reshape(a.size), b.reshape(b.size))
 
 

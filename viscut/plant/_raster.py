@@ -71,9 +71,8 @@ def fill_triangles(img, tri, colours, order, shift):  # pragma: no cover
 def surface_triangles(
     P, tris, fx, fy, cx, cy, near, scale, base, ambient, tri_px, tri_col, depth, edge
 ):  # pragma: no cover
-    """The object surface's part of :func:`~viscut.plant.render.render` in one pass (issue
-    #14; its numpy form, :func:`~viscut.plant.render._surface_ref`, was 40 % of a frame's
-    rendering): for the triangles ``tris`` (f, 3) of the camera-frame points ``P`` (n, 3),
+    """The object surface's part of :func:`~viscut.plant.render.render` in one pass (its numpy
+    form, :func:`~viscut.plant.render._surface_ref`, is the reference): for the triangles ``tris`` (f, 3) of the camera-frame points ``P`` (n, 3),
     those facing the camera with all vertices beyond ``near``, in order, get their pixel
     vertices (``tri_px`` (f, 3, 2) int32, units of 1/``scale`` px, rounded half to even as
     ``np.round``), flat shade ``base * (ambient + (1 - ambient) |n . c| / (|n| |c|))``
