@@ -357,7 +357,7 @@ def test_observer_offset_filter_follows_its_closed_form(rig):
     q = _q(arm, rng)
     y0 = project(cam.M(), arm.markers(q))[0]
     c, d = rng.normal(0, 4.0, (3, 2)), rng.normal(0, 2.0, (3, 2))
-    obs = MarkerObserver(arm, cam, offset_tau=0.15)
+    obs = MarkerObserver(arm, cam, mode="predict", offset_tau=0.15)
     assert not obs.has_offset
     obs.measure(0.0, q, y0 + c, np.ones(3, bool))
     np.testing.assert_allclose(obs.offset, c, atol=1e-9)
@@ -379,12 +379,12 @@ def test_observer_offset_filter_follows_its_closed_form(rig):
     obs.measure(1.0, q, y0 - c, np.ones(3, bool))
     np.testing.assert_allclose(obs.offset, -c, atol=1e-9)
     # tau = 0: no filter
-    raw = MarkerObserver(arm, cam, offset_tau=0.0)
+    raw = MarkerObserver(arm, cam, mode="predict", offset_tau=0.0)
     for n in range(3):
         raw.measure(n * dt, q, y0 + n * d, np.ones(3, bool))
     np.testing.assert_allclose(raw.offset, 2 * d, atol=1e-9)
     # white noise: the EMA's stationary sd
-    noisy = MarkerObserver(arm, cam, offset_tau=0.15)
+    noisy = MarkerObserver(arm, cam, mode="predict", offset_tau=0.15)
     sigma = 0.5
     off = []
     for n in range(4000):
@@ -396,6 +396,82 @@ def test_observer_offset_filter_follows_its_closed_form(rig):
         MarkerObserver(arm, cam, offset_tau=-1.0)
     with pytest.raises(ValueError, match="mode"):
         MarkerObserver(arm, cam, mode="kalman")
+    with pytest.raises(ValueError, match="drift"):
+        MarkerObserver(arm, cam, drift=-0.1)
+
+
+def test_fused_observer_measures_the_noise_and_weighs_it(rig):
+    """The fused observer (the default): a bias that random-walks at the observer's drift rate,
+    under white pixel noise, is estimated with the Kalman filter's own variance (checked over
+    40 runs, within 25 %), the pixel noise
+    is measured from the innovations (within 10 % of the truth, 0.5 px and 0.05 px), and the
+    offset's error is smaller than the fixed-gain filter's (0.40x of it here). With sharp
+    markers the gain stays high: a 2 px bias step is followed to 0.1 px within 8 frames."""
+    arm, cam = rig
+    rng = np.random.default_rng(7)
+    q = _q(arm, rng)
+    y0 = project(cam.M(), arm.markers(q))[0]
+    c = rng.normal(0, 3.0, (3, 2))
+    dt, sigma, n = 1 / 30, 0.5, 600
+    err_fused, err_ema, var, sig = [], [], [], []
+    for trial in range(40):
+        fused = MarkerObserver(arm, cam)
+        ema = MarkerObserver(arm, cam, mode="predict")
+        b = c.copy()
+        for k in range(n):
+            b = b + rng.normal(0, fused.drift * np.sqrt(dt), (3, 2))
+            y = y0 + b + rng.normal(0, sigma, (3, 2))
+            fused.measure(k * dt, q, y, np.ones(3, bool))
+            ema.measure(k * dt, q, y, np.ones(3, bool))
+        err_fused.append(fused.offset - b)
+        err_ema.append(ema.offset - b)
+        var.append(fused.var.copy())
+        sig.append(fused.pixel_sigma)
+    e2 = float(np.mean(np.square(err_fused)))
+    assert abs(e2 / float(np.mean(var)) - 1) < 0.25, (e2, np.mean(var))
+    assert abs(np.mean(sig) / sigma - 1) < 0.1, np.mean(sig)
+    assert np.sqrt(e2) < 0.55 * np.sqrt(float(np.mean(np.square(err_ema))))
+    # sharp markers: the noise is measured small and a bias step is followed within frames
+    sharp = MarkerObserver(arm, cam)
+    for k in range(200):
+        c = c + rng.normal(0, sharp.drift * np.sqrt(dt), (3, 2))
+        sharp.measure(k * dt, q, y0 + c + rng.normal(0, 0.05, (3, 2)), np.ones(3, bool))
+    assert abs(sharp.pixel_sigma / 0.05 - 1) < 0.1, sharp.pixel_sigma
+    v0 = sharp.var.copy()
+    stray = np.zeros((3, 2))
+    stray[0] = 3.0  # one stray detection does not reopen the variance
+    sharp.measure(200 * dt, q, y0 + c + stray, np.ones(3, bool))
+    assert sharp.var[0] < 2 * v0[0]
+    step = np.full((3, 2), 2.0)
+    for k in range(201, 209):
+        sharp.measure(k * dt, q, y0 + c + step + rng.normal(0, 0.05, (3, 2)), np.ones(3, bool))
+    assert np.all(np.abs(sharp.offset - c - step) < 0.1), sharp.offset - c - step
+
+
+def test_fused_observer_trusts_detection_more_when_the_calibration_is_rough(rig):
+    """The offset's variance grows with the image motion in proportion to the calibration's
+    uncertainty (a focal error scales the motion): the same moving marker with a 5 %
+    focal sd gets a larger gain than with 0.05 %, and a marker at rest gets the drift alone."""
+    arm, cam = rig
+    rng = np.random.default_rng(8)
+    q = _q(arm, rng)
+    gains = {}
+    for name, sd in (("rough", 0.05), ("good", 0.0005)):
+        obs = MarkerObserver(arm, cam, drift=0.0)
+        obs.set_model(
+            arm, cam, {"focal": sd, "position": 0.0, "rotation": 0.0, "mount_position": 0.0, "mount_rotation": 0.0}
+        )
+        qk = q.copy()
+        for k in range(60):
+            qk = qk + 0.01  # every joint moves: the markers sweep the image
+            y = project(cam.M(), arm.markers(qk))[0] + rng.normal(0, 0.3, (3, 2))
+            obs.measure(k / 30, qk, y, np.ones(3, bool))
+        grow = obs._bias_change_var(project(cam.M(), arm.markers(qk + 0.01))[0], np.full(3, 0.5), np.eye(3))
+        gains[name] = float(np.mean(obs.var / (obs.var + obs.R)))
+        assert np.all(grow > 0)
+    assert gains["rough"] > 3 * gains["good"], gains
+    still = MarkerObserver(arm, cam, drift=0.0)
+    assert np.all(still._bias_change_var(np.zeros((3, 2)), np.full(3, 0.5), np.eye(3)) == 0)
 
 
 def test_observer_hold_mode_holds_and_differences(rig):

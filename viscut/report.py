@@ -16,7 +16,8 @@ metrics.json keys (stable; documented in README):
 * ``planner``: ``compensate_deformation``, ``replans``
 * ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``,
   ``overlap_frames`` (frames in which predicted marker discs overlapped, so those markers
-  were treated as missing), ``longest_blind_s`` (longest time without any knife marker seen)
+  were treated as missing), ``longest_blind_s`` (longest time without any knife marker seen),
+  ``pixel_sigma_px`` (the knife markers' detection noise as the observer measured it)
 * ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
 * ``calibration``: ``mode``, ``excitation_s``, ``initial_reprojection_px``,
   ``camera_reprojection_px``, ``object_reprojection_px`` and the controller's final estimates
@@ -107,6 +108,7 @@ METRICS: dict[str, str] = {
     "vision.feature_found_fraction": "fraction of feature markers found",
     "vision.overlap_frames": "frames with overlapping predicted marker discs",
     "vision.longest_blind_s": "longest time without a knife marker seen (s)",
+    "vision.pixel_sigma_px": "the knife markers' detection noise the observer measured (px)",
     "object.springs_cut": "springs cut (FEM: elements removed)",
     "object.solves_unconverged": "plant solves that did not converge",
     "object.mean_iterations": "iterations per plant solve",
@@ -294,6 +296,7 @@ def metrics(rec) -> dict[str, Any]:
             "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
             "overlap_frames": int(c.hidden_frames),
             "longest_blind_s": float(c.longest_blind),
+            "pixel_sigma_px": _num(float(c.obs.pixel_sigma)) if hasattr(c, "obs") else None,
         },
         "object": {
             "springs_cut": int(rec.springs_cut),

@@ -260,20 +260,49 @@ class VisualTrackingController:
 _NO_OFFSET = np.zeros((3, 2))  # the observer kernel's offset for a bare prediction
 
 
+#: The calibration's uncertainty the observer assumes until a calibration reports its own
+#: (:meth:`MarkerObserver.set_model`): a careful lab's, as standard deviations: ``focal``
+#: (relative), ``position`` (m, camera centre), ``rotation`` (rad), ``mount_position`` (m),
+#: ``mount_rotation`` (rad).
+PRIOR_CALIBRATION_SD: dict[str, float] = {
+    "focal": 0.01,
+    "position": 0.002,
+    "rotation": 0.005,
+    "mount_position": 0.001,
+    "mount_rotation": 0.01,
+}
+
+#: px: the observer's first guess of the detector's noise, before it has measured it
+PIXEL_SIGMA0 = 0.3
+#: px: the smallest pixel noise the observer assumes (the detector's quantisation and blur)
+PIXEL_SIGMA_FLOOR = 0.01
+#: innovations kept per coordinate for the online estimate of the pixel noise
+NOISE_WINDOW = 90
+
+
 @dataclass
 class MarkerObserver:
     """The controller's estimate of the marker image positions and velocities between frames.
 
-    ``mode = "predict"`` (default): between camera frames, y is predicted from the encoders
-    (forward kinematics and the calibrated camera, eq. 16) plus a per-marker offset that is
-    reset at each camera frame to (measured - predicted); the velocity is D J qd / z (eq. 20,
-    22). This absorbs calibration and kinematic errors at the camera rate while using the
-    encoders' bandwidth. The offset is low-passed across frames with time constant
-    ``offset_tau`` (s; the gain per frame is 1 - exp(-dt/tau), 0.2 at 30 Hz with the default
-    0.15 s; 0 resets it to the latest frame, as a plain predictor would): the offset models
-    slowly varying calibration and kinematic errors, so filtering it
-    keeps the image noise out of the controller (measured on the default run with 0.5 px marker
-    noise: knife-marker image error RMS over the last 2 s 0.43 px with gain 1).
+    The knife markers' image positions come from two sources: forward kinematics through the
+    current calibration (eq. 16; smooth, at the encoders' rate, but biased by the
+    calibration's error) and detection (unbiased, with the pixel noise). The observer keeps
+    y = FK projection + a per-marker offset (the bias), with velocity D J qd / z (eq. 20, 22),
+    and updates the offset at each camera frame with the measured - predicted position.
+
+    ``mode = "fuse"`` (default): the offset is a Kalman filter's state, one per marker. Between
+    two frames its variance grows by what the calibration's covariance says the bias can
+    change as the marker moves (``calib_sd``: a focal-length or camera-position error changes
+    the bias in proportion to the image motion, a mount error with the knife's rotation), plus
+    a random walk of ``drift`` px/sqrt(s) for what no calibration models (the arm's
+    flex, the encoders' offsets). The detection's noise is measured online from the
+    innovations (the detections against the fused estimate) over the last
+    ``NOISE_WINDOW`` frames, as :attr:`pixel_sigma`. So the gain is high for a rough
+    calibration and sharp markers, and small for a good calibration and noisy ones. A marker
+    whose detection is 3 sd off its prediction in two frames in a row has its variance
+    reopened, so a bias that jumps is followed within a few frames.
+    ``mode = "predict"``: a fixed gain 1 - exp(-dt/``offset_tau``) per frame (an
+    exponential moving average; ``offset_tau = 0`` takes the latest frame).
     ``mode = "hold"``: y is the last measurement (zero-order hold) and the velocity the
     low-passed finite difference of measurements. A marker missing from a frame keeps its
     previous offset (its prediction continues from the encoders).
@@ -281,8 +310,9 @@ class MarkerObserver:
 
     arm: Arm
     camera: Camera
-    mode: str = "predict"
+    mode: str = "fuse"
     offset_tau: float = 0.15
+    drift: float = 0.05
     offset: Array = field(default_factory=lambda: np.zeros((3, 2)))
     _seen: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(3, bool))
     _last_y: Array | None = None
@@ -292,22 +322,45 @@ class MarkerObserver:
     def __post_init__(self) -> None:
         if self.offset_tau < 0.0:
             raise ValueError(f"observer offset_tau must be >= 0, got {self.offset_tau}")
+        if not self.drift >= 0.0:
+            raise ValueError(f"observer drift must be >= 0 px/sqrt(s), got {self.drift}")
         self._t_offset: float | None = None
-        if self.mode not in ("predict", "hold"):
-            raise ValueError(f"observer mode must be 'predict' or 'hold', got {self.mode!r}")
+        if self.mode not in ("fuse", "predict", "hold"):
+            raise ValueError(f"observer mode must be 'fuse', 'predict' or 'hold', got {self.mode!r}")
         self.M = self.camera.M()
+        self.calib_sd = dict(PRIOR_CALIBRATION_SD)
+        self.var = np.zeros(3)  # px^2: the offset's variance per marker (per coordinate)
+        self.R = PIXEL_SIGMA0**2  # px^2: the detection noise's variance per coordinate
+        self._innov: list[tuple[float, float]] = []  # (innovation^2, its predicted variance - R)
+        self._t_mk = np.full(3, np.nan)  # each marker's last update time
+        self._y_mk = np.full((3, 2), np.nan)  # its FK image position then
+        self._R_knife: Array | None = None  # the knife's rotation at the last frame
+        self._surprise = np.zeros(3, int)  # frames in a row each marker was far off its prediction
+        Tfk = self.arm.T_flange_knife
+        # the markers' largest distance from the flange: the lever arm of a mount rotation error
+        self._lever = float(np.max(np.linalg.norm(self.arm.markers_knife @ Tfk[:3, :3].T + Tfk[:3, 3], axis=1)))
+
+    @property
+    def pixel_sigma(self) -> float:
+        """The detection noise (px, per coordinate) as measured from the innovations."""
+        return float(np.sqrt(self.R))
 
     @property
     def has_offset(self) -> bool:
         """Whether any marker has been measured since the start (or the last :meth:`set_model`)."""
         return bool(self._seen.any())
 
-    def set_model(self, arm: Arm, camera: Camera) -> None:
-        """Use a new calibration; the offsets restart from the next frame's measurement."""
+    def set_model(self, arm: Arm, camera: Camera, sd: dict[str, float] | None = None) -> None:
+        """Use a new calibration, with its standard deviations ``sd`` (the keys of
+        :data:`PRIOR_CALIBRATION_SD`; missing ones keep theirs); the offsets restart from the
+        next frame's measurement. The measured pixel noise is kept."""
         self.arm, self.camera = arm, camera
         self.M = camera.M()
         self._seen[:] = False
         self.offset[:] = 0.0
+        if sd is not None:
+            self.calib_sd.update({k: float(v) for k, v in sd.items() if k in PRIOR_CALIBRATION_SD})
+        self._innov.clear()
 
     def _observe(self, q: Array, qd: Array, kin: Kinematics | None, offset: Array) -> tuple[Array, Array]:
         """(6,) y + ``offset`` and (6,) yd by eq. (16), (20)-(22) in one numba kernel call
@@ -341,7 +394,9 @@ class MarkerObserver:
 
     def measure(self, t: float, q: Array, y_meas: Array, visible: NDArray[np.bool_]) -> None:
         """A camera frame at time t: (3, 2) measured positions and a visibility mask."""
-        if self.mode == "predict":
+        if self.mode == "fuse":
+            self._fuse(t, q, y_meas, np.asarray(visible, bool))
+        elif self.mode == "predict":
             y_pred, _ = self._predict(q, np.zeros_like(q))
             vis = np.asarray(visible, bool)
             new = y_meas - y_pred
@@ -362,9 +417,67 @@ class MarkerObserver:
             self._last_y[visible] = y_meas[visible]
             self._last_t = t
 
+    def _bias_change_var(self, y_fk: Array, z: Array, R_knife: Array) -> Array:
+        """(3,) px^2: how much each marker's bias can have changed since its last update, by the
+        calibration's covariance: a focal error (relative) scales the image motion, a camera
+        position error makes a parallax of the motion over the depth, and a mount error
+        (position, and rotation at the markers' lever arm) turns with the knife."""
+        sd = self.calib_sd
+        f = float(self.camera.K[0, 0])
+        dy = np.linalg.norm(y_fk - self._y_mk, axis=1)
+        g2 = sd["focal"] ** 2 + (sd["position"] / z) ** 2 + sd["rotation"] ** 2
+        if self._R_knife is None:
+            dth = 0.0
+        else:
+            c = (np.trace(self._R_knife.T @ R_knife) - 1.0) / 2.0
+            dth = float(np.arccos(np.clip(c, -1.0, 1.0)))
+        h = f / z * (sd["mount_position"] + self._lever * sd["mount_rotation"])
+        return np.where(np.isfinite(dy), g2 * dy**2, 0.0) + (h * dth) ** 2
+
+    def _fuse(self, t: float, q: Array, y_meas: Array, vis: NDArray[np.bool_]) -> None:
+        """The Kalman update of each visible marker's offset (see the class docstring)."""
+        kin = self.arm.kinematics(q)
+        y_fk, _ = self._predict(q, np.zeros_like(q), kin)
+        z = kin.X @ self.M[2, :3] + self.M[2, 3]
+        grow = self._bias_change_var(y_fk, z, kin.T_world_knife[:3, :3])
+        new = y_meas - y_fk
+        for i in np.flatnonzero(vis):
+            if not self._seen[i]:
+                self.offset[i] = new[i]
+                self.var[i] = self.R
+                self._surprise[i] = 0
+            else:
+                dt = max(t - self._t_mk[i], 0.0) if np.isfinite(self._t_mk[i]) else 0.0
+                P = self.var[i] + grow[i] + self.drift**2 * dt
+                nu = new[i] - self.offset[i]
+                nu2 = float(nu @ nu) / 2.0
+                # a bias that jumped (a marker re-identified, the arm knocked): two frames in a
+                # row 3 sd off the prediction reopen the variance, so the filter follows it; a
+                # single stray detection does not
+                self._surprise[i] = self._surprise[i] + 1 if nu2 > 9.0 * (P + self.R) else 0
+                if self._surprise[i] >= 2:
+                    P = max(P, nu2)
+                else:
+                    for c in range(2):
+                        self._innov.append((float(nu[c] ** 2), P))
+                K = P / (P + self.R)
+                self.offset[i] += K * nu
+                self.var[i] = (1.0 - K) * P
+            self._t_mk[i], self._y_mk[i] = t, y_fk[i]
+        self._seen |= vis
+        self._R_knife = kin.T_world_knife[:3, :3].copy()
+        if len(self._innov) > 2 * 3 * NOISE_WINDOW:
+            del self._innov[: len(self._innov) - 2 * 3 * NOISE_WINDOW]
+        if len(self._innov) >= 20:
+            # E[nu^2] = P + R per coordinate; the median of a chi-square(1) is 0.455 of its mean,
+            # which keeps an occasional mismatched detection from inflating the estimate
+            nu2 = np.array([a for a, _ in self._innov])
+            P_mean = float(np.mean([b for _, b in self._innov]))
+            self.R = max(float(np.median(nu2)) / 0.4549 - P_mean, PIXEL_SIGMA_FLOOR**2)
+
     def estimate(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
         """(6,) y and (6,) yd for the controller now (``kin``: the kinematics at q if known)."""
-        if self.mode == "predict":  # eq. (16), (20)-(22) plus the offset, one kernel call
+        if self.mode in ("fuse", "predict"):  # eq. (16), (20)-(22) plus the offset, one kernel call
             return self._observe(q, qd, kin, self.offset)
         if self._last_y is None:
             y, yd = self._predict(q, qd)

@@ -698,7 +698,7 @@ class ControllerSide:
         # the object pose the controller believes in the world stays where the belief put it
         # until PnP (below) measures it in the new camera
         self.T_cam_obj = self.camera.T_cam_world @ self.T_world_obj
-        self.obs.set_model(self.arm, self.camera)
+        self.obs.set_model(self.arm, self.camera, est.sd)
         self.joint.arm = self.arm
         self.jvel.arm = self.arm
         self._update_projections()

@@ -72,14 +72,15 @@ def surface_triangles(
     P, tris, fx, fy, cx, cy, near, scale, base, ambient, tri_px, tri_col, depth, edge
 ):  # pragma: no cover
     """The object surface's part of :func:`~viscut.plant.render.render` in one pass (its numpy
-    form, :func:`~viscut.plant.render._surface_ref`, is the reference): for the triangles ``tris`` (f, 3) of the camera-frame points ``P`` (n, 3),
-    those facing the camera with all vertices beyond ``near``, in order, get their pixel
-    vertices (``tri_px`` (f, 3, 2) int32, units of 1/``scale`` px, rounded half to even as
-    ``np.round``), flat shade ``base * (ambient + (1 - ambient) |n . c| / (|n| |c|))``
-    truncated to uint8 (``tri_col``) and centre depth (``depth``). ``edge`` (f,) gets every
-    triangle's first edge length (the discs' depth lift is their median). Returns the number
-    of front triangles (the first rows of the outputs). The arithmetic is numpy's, operation
-    for operation (no fused multiply-adds), so the images are the same to the bit (tested)."""
+    form, :func:`~viscut.plant.render._surface_ref`, is the reference): for the triangles
+    ``tris`` (f, 3) of the camera-frame points ``P`` (n, 3), those facing the camera with all
+    vertices beyond ``near``, in order, get their pixel vertices (``tri_px`` (f, 3, 2) int32,
+    units of 1/``scale`` px, rounded half to even as ``np.round``), flat shade ``base *
+    (ambient + (1 - ambient) |n . c| / (|n| |c|))`` truncated to uint8 (``tri_col``) and centre
+    depth (``depth``). ``edge`` (f,) gets every triangle's first edge length (the discs' depth
+    lift is their median). Returns the number of front triangles (the first rows of the
+    outputs). The arithmetic is numpy's, operation for operation (no fused multiply-adds), so
+    the images are the same to the bit (tested)."""
     n = 0
     for f in range(tris.shape[0]):
         ia, ib, ic = tris[f, 0], tris[f, 1], tris[f, 2]
