@@ -471,9 +471,9 @@ class MarkerObserver:
         if len(self._innov) >= 20:
             # E[nu^2] = P + R per coordinate; the median of a chi-square(1) is 0.455 of its mean,
             # which keeps an occasional mismatched detection from inflating the estimate
-            nu2 = np.array([a for a, _ in self._innov])
+            sq = np.array([a for a, _ in self._innov])
             P_mean = float(np.mean([b for _, b in self._innov]))
-            self.R = max(float(np.median(nu2)) / 0.4549 - P_mean, PIXEL_SIGMA_FLOOR**2)
+            self.R = max(float(np.median(sq)) / 0.4549 - P_mean, PIXEL_SIGMA_FLOOR**2)
 
     def estimate(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
         """(6,) y and (6,) yd for the controller now (``kin``: the kinematics at q if known)."""
