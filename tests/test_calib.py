@@ -110,8 +110,42 @@ def test_camera_calibration_refuses_a_knife_that_does_not_move(arm_motion):
     uv_still = np.repeat(uv[:1], 30, axis=0)
     with pytest.raises(CalibrationError, match="plane"):
         calibrate_camera_arm(still, w.arm.markers_knife, uv_still, K, w.truth.T_flange_knife, (640, 480))
-    with pytest.raises(CalibrationError, match="need 8"):
-        calibrate_camera_arm(Tf[:5], w.arm.markers_knife, uv[:5], K, w.truth.T_flange_knife, (640, 480))
+    with pytest.raises(CalibrationError, match="need at least 9 in 3 frames"):
+        calibrate_camera_arm(Tf[:2], w.arm.markers_knife, uv[:2], K, w.truth.T_flange_knife, (640, 480))
+    one = uv.copy()
+    one[:, 1:] = np.nan  # only marker 0 ever seen
+    with pytest.raises(CalibrationError, match=r"knife marker\(s\) 1, 2 never seen"):
+        calibrate_camera_arm(Tf, w.arm.markers_knife, one, K, w.truth.T_flange_knife, (640, 480))
+
+
+def test_camera_calibration_uses_partial_frames(arm_motion):
+    """Every marker seen enters the least squares: with one knife marker hidden in every frame
+    the camera still calibrates from the other two and the encoders (0.3-0.95 mm and
+    0.05-0.33 deg over the three choices; all three markers give 0.22 mm / 0.20 deg on this
+    motion), within 3.5 of its own standard deviations, which say it knows less (the position
+    sd 1.2-1.4x the full data's). With a third of the frames missing one marker each, the
+    partial frames add to the full ones (a smaller position sd than the full frames alone)."""
+    _, w, Tf, uv = arm_motion
+    b = w.belief
+    full = calibrate_camera_arm(Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480))
+    for hide in range(3):
+        two = uv.copy()
+        two[:, hide] = np.nan
+        est = calibrate_camera_arm(Tf, w.arm.markers_knife, two, b.camera.K, b.T_flange_knife, (640, 480))
+        dp, dr = pose_error(est.T_world_cam, w.camera.T_world_cam)
+        assert dp < 2e-3 and np.degrees(dr) < 0.6, (hide, dp, np.degrees(dr))
+        assert dp < 3.5 * est.sd["position"] and dr < 3.5 * est.sd["rotation"], (hide, dp, dr, est.sd)
+        assert est.sd["position"] > full.sd["position"]
+        assert est.n_points == 2 * len(Tf) and est.n_frames == len(Tf)
+    mixed = uv.copy()
+    rng = np.random.default_rng(5)
+    drop = rng.random(len(Tf)) < 1 / 3
+    mixed[drop, rng.integers(0, 3, int(drop.sum()))] = np.nan
+    part = calibrate_camera_arm(Tf, w.arm.markers_knife, mixed, b.camera.K, b.T_flange_knife, (640, 480))
+    only_full = calibrate_camera_arm(
+        Tf[~drop], w.arm.markers_knife, uv[~drop], b.camera.K, b.T_flange_knife, (640, 480)
+    )
+    assert part.sd["position"] < only_full.sd["position"]
 
 
 def test_align_predictions_undoes_a_rough_calibration():

@@ -336,7 +336,8 @@ class CameraEstimate:
         T_cam_world: 4x4 extrinsics (world = robot base).
         T_flange_knife: 4x4 knife mount, or None if it was not estimated.
         rms_px: reprojection RMS over all points (px).
-        n_frames, n_points: data used.
+        n_frames, n_points: data used: frames with at least one knife marker seen, and the
+            marker observations in them.
         sd: standard deviations: ``position`` (m, camera centre, weakest direction),
             ``rotation`` (rad), ``focal`` (relative), ``principal`` (px), ``mount_position`` (m),
             ``mount_rotation`` (rad).
@@ -371,7 +372,6 @@ def calibrate_camera_arm(
     estimate_mount: bool = True,
     mount_prior: tuple[float, float] = (0.005, 0.05),
     noise_px: float = 0.3,
-    min_frames: int = 8,
 ) -> CameraEstimate:
     """Camera intrinsics and pose in the robot base (and the knife mount) from the knife markers.
 
@@ -386,8 +386,12 @@ def calibrate_camera_arm(
         estimate_mount: jointly estimate the mount (hand-eye), with a Gaussian prior of
             ``mount_prior`` = (sd position m, sd rotation rad) around ``T_flange_knife0``.
 
-    The residual is the reprojection error in px, eq. (14)-(16). Raises CalibrationError with
-    fewer than ``min_frames`` frames that see all markers, or points spanning too little.
+    The residual is the reprojection error in px, eq. (14)-(16). Every marker seen in every
+    frame enters it with its own residual: a frame that shows two of the three markers still
+    constrains the camera through the encoders. Whether the data are enough is the caller's
+    test on the estimate's covariance (:attr:`CameraEstimate.sd`); this raises
+    CalibrationError only for data that determine nothing: fewer observations than unknowns,
+    or points spanning too little (nearly collinear, or nearly a plane).
     """
     Tf = np.asarray(T_world_flange, dtype=float)
     Xk = np.asarray(markers_knife, dtype=float)
@@ -396,9 +400,20 @@ def calibrate_camera_arm(
     if Tf.shape != (F, 4, 4) or Xk.shape != (m, 3):
         raise ValueError(f"shapes: T_world_flange {Tf.shape}, markers_knife {Xk.shape}, uv {Y.shape}")
     vis = np.all(np.isfinite(Y), axis=2)
-    n_full = int(np.count_nonzero(vis.all(axis=1)))
-    if n_full < min_frames:
-        raise CalibrationError(f"camera calibration: {n_full} frame(s) see every knife marker, need {min_frames}")
+    n_seen = int(np.count_nonzero(vis))
+    n_frames = int(np.count_nonzero(vis.any(axis=1)))
+    # each observation gives two residuals; the unknowns are the intrinsics, the camera's pose
+    # and the mount (whose prior rows are not data)
+    need = (3 if estimate_intrinsics else 0) + 6 + (6 if estimate_mount else 0)
+    if 2 * n_seen < need + 2 or n_frames < 3:
+        raise CalibrationError(
+            f"camera calibration: {n_seen} knife-marker observation(s) in {n_frames} frame(s), need at "
+            f"least {(need + 3) // 2} in 3 frames"
+        )
+    seen_ever = vis.any(axis=0)
+    if int(np.count_nonzero(seen_ever)) < 2:
+        never = ", ".join(str(i) for i in np.flatnonzero(~seen_ever))
+        raise CalibrationError(f"camera calibration: knife marker(s) {never} never seen; a pose needs two at least")
     Tfk0 = np.asarray(T_flange_knife0, dtype=float)
     K0 = np.asarray(K0, dtype=float)
     aspect = K0[1, 1] / K0[0, 0]
@@ -503,4 +518,4 @@ def calibrate_camera_arm(
         "mount_position": _max_sd(cov[np.ix_(im[3:], im[3:])]) if estimate_mount else 0.0,
         "mount_rotation": _max_sd(cov[np.ix_(im[:3], im[:3])]) if estimate_mount else 0.0,
     }
-    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_full, int(np.count_nonzero(vis)), sd)
+    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_frames, n_seen, sd)
