@@ -430,3 +430,60 @@ def test_excitation_recentres_when_the_markers_start_near_the_border():
     assert ex.peak_velocity_ratio < 0.8
     for t in np.arange(0.0, 4.5, 0.05):
         assert np.all(w.camera.in_image(w.camera.project(w.arm.markers(ex(t)[0]))[0], 5.0))
+
+
+def test_predicted_covariance_matches_the_calibrations(arm_motion):
+    """The planner's predicted sd (the Fisher information of the poses at the believed
+    calibration) agrees with what the calibration reports on those poses: position and
+    rotation within 30 % (0.84 vs 0.71 mm, 0.0019 vs 0.0016 rad here; the planner also keeps
+    weak priors and drops points at the image border)."""
+    from viscut.controller.plan.excitation import calibration_information, calibration_prior, predicted_sd
+
+    s, w, Tf, uv = arm_motion
+    rng = np.random.default_rng(0)  # the fixture's poses, drawn in its order
+    qs = []
+    for _ in range(90):
+        qs.append(w.q0 + rng.normal(0, 1, 6) * np.array([0.06, 0.06, 0.06, 0.2, 0.2, 0.2]))
+        rng.normal(0, 0.3, (3, 2))
+    b = w.belief
+    est = calibrate_camera_arm(Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480))
+    info, n = calibration_information(w.controller_setup.arm, w.controller_setup.camera, qs, 0.3)
+    pos, rot = predicted_sd(info + calibration_prior(), w.camera)
+    assert n > 200
+    assert abs(pos / est.sd["position"] - 1) < 0.3 and abs(rot / est.sd["rotation"] - 1) < 0.3, (pos, rot, est.sd)
+
+
+def test_excitation_is_planned_for_a_camera_that_sees_two_markers():
+    """A low camera in front (0.48 m away, 0.23 m high) that shows only two of the knife's
+    markers at the start: the designed poses (all three markers in view) do not fit, so poses
+    are added by their information until the predicted covariance is within the limits; the
+    motion stays within 8 s and the joints' speed limits, every segment keeps the markers its
+    ends show inside the image (true camera) and the knife 2 cm above the object's top."""
+    from viscut.controller.plan.excitation import ExcitationPlan
+    from viscut.sim import build_world
+
+    s = apply_overrides(
+        default_scenario(),
+        {
+            "camera": {
+                "look_at": [0.468, -0.016, 0.033],
+                "orbit": {"distance": 0.484, "azimuth": -0.122, "height": 0.225},
+            }
+        },
+    )
+    w = build_world(s)
+    c = w.controller_setup
+    uv0 = w.camera.project(w.arm.markers(w.q0))[0]
+    assert (~w.camera.in_image(uv0)).sum() == 1  # one marker outside the view at the start
+    ex = ExcitationPlan(c.arm, w.q0, 0.0, 4.5, camera=c.camera, sd_limit=(0.003, 0.005), floor_z=0.06)
+    assert ex.added_poses >= 3 and ex.full_offsets == 0
+    assert ex.predicted_sd[0] < 0.003 and ex.predicted_sd[1] < 0.005
+    assert ex.t_end <= 8.0 and ex.peak_velocity_ratio < 0.8
+    for a, b in zip(ex.q[:-1], ex.q[1:]):
+        ends = w.camera.in_image(w.camera.project(w.arm.markers(a))[0]) & w.camera.in_image(
+            w.camera.project(w.arm.markers(b))[0]
+        )
+        for u in np.linspace(0, 1, 21):
+            qq = a + u * (b - a)
+            assert np.all(w.camera.in_image(w.camera.project(w.arm.markers(qq))[0])[ends])
+            assert w.arm.knife_pose(qq)[2, 3] > 0.06 - 1e-9

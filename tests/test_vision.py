@@ -464,3 +464,15 @@ def test_knife_markers_beside_the_objects_edge_are_measured_without_bias():
     errs = np.concatenate(errs)
     assert len(errs) >= 90
     assert np.percentile(errs, 95) < 0.2 and errs.max() < 0.3, (np.percentile(errs, 95), errs.max())
+
+
+def test_a_marker_cut_by_the_image_border_is_not_a_detection():
+    """A disc the border cuts in half has its centroid 2.5 px inside the true centre; it is
+    rejected (``rejected["border"]``), and the same disc inside the image is found at its centre."""
+    img = np.full((120, 160, 3), 90, np.uint8)
+    cv2.circle(img, (0, 60), 6, (30, 20, 210), -1)  # half outside the left border
+    cv2.circle(img, (80, 60), 6, (30, 20, 210), -1)
+    d = detect(img)
+    pts = d.points("red")
+    assert len(pts) == 1 and np.allclose(pts[0], (80, 60), atol=0.3), pts
+    assert d.rejected["red"]["border"] == 1

@@ -151,6 +151,8 @@ PROBE_MARGIN = 0.003
 #: s: without a calibration motion, the touches start this long after the first frame (the
 #: object's pose from the rest frames first)
 PROBE_REST = 0.5
+#: s: the longest calibration motion planned for a camera that needs more than the designed poses
+EXCITATION_MAX = 8.0
 #: the touches' joint path may reach this fraction of the joints' speed limits
 PROBE_MAX_SPEED = 0.8
 #: m: the readings this far past the contact locate it (the face's first contact still local)
@@ -209,6 +211,7 @@ class ControllerSide:
         self.hist = CommandHistory(self.arm.nv, c.actuation_latency if self.velocity else 0.0, dt_control)
         self.lead = self.hist.latency  # s: how far ahead the commands act
         self.excitation: ExcitationPlan | None = None
+        self._excitations: list[ExcitationPlan] = []  # the calibration motions planned so far
         self.detector = DetectorConfig()
         self.r_knife = float(c.knife_marker_radius)
         self.r_feat = float(c.feat_radius)
@@ -662,8 +665,11 @@ class ControllerSide:
         self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
         self.feat_rest_believed = self.pred.rest_features()
 
-    def _calibrate_camera(self) -> None:
-        """Camera and knife mount from the calibration motion (online mode)."""
+    def _calibrate_camera(self, t: float, q: Array) -> None:
+        """Camera and knife mount from the calibration motion (online mode). An estimate
+        whose covariance is above the limits, with time left of ``EXCITATION_MAX``, gets one
+        more motion planned through it (for its own residual's noise), and all the frames
+        are calibrated again at its end."""
         c = self.c
         n = len(self._calib_T)
         try:
@@ -689,6 +695,11 @@ class ControllerSide:
             or not sd["position"] <= c.max_position_sd
             or not sd["rotation"] <= c.max_rotation_sd
         ):
+            used = sum(p.t_end - p.t0 for p in self._excitations)
+            left = EXCITATION_MAX - used
+            if est.rms_px <= c.max_reprojection_px and left >= 1.5 and len(self._excitations) == 1:
+                self._excite_again(t, q, est, left)
+                return
             self.stop_reason = f"calibration did not converge ({figures})"
             self.camera_estimate = est
             return
@@ -752,12 +763,54 @@ class ControllerSide:
             self.online and c.excitation > 0 and not (self.calibration_reprojection_px <= c.excite_above_px)
         )  # NaN (not seen) excites too
         if excite:
-            self.phases = c.phases.shifted(t + c.excitation + probe)
-            self.excitation = ExcitationPlan(self.arm, q, t, c.excitation, camera=self.camera)
+            self.excitation = self._plan_excitation(t, q, c.excitation)
+            self.phases = c.phases.shifted(self.excitation.t_end + probe)
         elif probe > 0:
             # no calibration motion: the touches once a few rest frames have given the pose
             self._probe_after = t + PROBE_REST
             self.phases = c.phases.shifted(t + PROBE_REST + probe)
+
+    def _excite_again(self, t: float, q: Array, est: CameraEstimate, left: float) -> None:
+        """A second calibration motion, planned through the first estimate for its noise."""
+        c = self.c
+        camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height)
+        arm = c.arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else self.arm
+        plan = self._plan_excitation(
+            t, q, min(c.excitation, left), camera=camera, arm=arm, sigma_px=max(est.rms_px, 0.3), max_duration=left
+        )
+        self.excitation = plan
+        probe = c.probe if self.estimate_sag else 0.0
+        self.phases = c.phases.shifted(plan.t_end + probe)
+
+    def _plan_excitation(
+        self,
+        t: float,
+        q: Array,
+        duration: float,
+        camera: Camera | None = None,
+        arm: Arm | None = None,
+        sigma_px: float | None = None,
+        max_duration: float | None = None,
+    ) -> ExcitationPlan:
+        """The calibration motion from ``q`` at ``t`` for the believed camera: the designed
+        poses, and as many more as the camera's view needs for the covariance limits
+        (up to ``EXCITATION_MAX`` s in all), the blade kept 2 cm above the object's top."""
+        c = self.c
+        top = float((self.T_world_obj[:3, :3] @ c.feat_rest.T).T[:, 2].max() + self.T_world_obj[2, 3])
+        plan = ExcitationPlan(
+            arm or self.arm,
+            q,
+            t,
+            duration,
+            camera=camera or self.camera,
+            sd_limit=(c.max_position_sd, c.max_rotation_sd),
+            floor_z=top + 0.02,
+            max_duration=max(EXCITATION_MAX, duration) if max_duration is None else max_duration,
+            vision_hz=c.vision_hz,
+            **({} if sigma_px is None else {"sigma_px": sigma_px}),
+        )
+        self._excitations.append(plan)
+        return plan
 
     def _start_visual(self, t: float, q: Array) -> None:
         """Hand over to the visual tracking controller: plan from the knife's pose now."""
@@ -886,7 +939,7 @@ class ControllerSide:
                 self._calib_T.append(self.arm.flange_pose(q))
                 self._calib_uv.append(kuv.copy())
                 if self.excitation is not None and t >= self.excitation.motion_end:
-                    self._calibrate_camera()
+                    self._calibrate_camera(t, q)
         probing = self.probe is not None and t < self.phases.start
         if probing:
             self._probe_record(t, q, force)

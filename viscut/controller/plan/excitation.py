@@ -23,7 +23,14 @@ from viscut.robot import Arm, IKError
 
 Array = NDArray[np.float64]
 
-__all__ = ["ExcitationPlan", "JointPath", "EXCITATION_OFFSETS"]
+__all__ = [
+    "ExcitationPlan",
+    "JointPath",
+    "EXCITATION_OFFSETS",
+    "calibration_information",
+    "calibration_prior",
+    "predicted_sd",
+]
 
 #: The knife poses visited, relative to the initial one: (a, b, c) m along the image's
 #: horizontal towards the image centre, horizontally towards the camera, and up; then
@@ -41,6 +48,99 @@ EXCITATION_OFFSETS = np.array(
         [0.05, 0.09, 0.02, 0.30, -0.24, -0.36],
     ]
 )
+
+
+#: px: the marker noise the planner assumes when it predicts a motion's covariance: the
+#: calibration's own floor (``calibrate_camera_arm``'s ``noise_px``); noisier markers show in
+#: the first estimate, and the controller then plans more (``ControllerSide``)
+PLAN_PIXEL_SIGMA = 0.3
+#: the calibration's parameters, in the order of :func:`calibration_information`
+N_CALIB = 15
+
+
+def _rodrigues(r: Array) -> Array:
+    th = float(np.linalg.norm(r))
+    if th < 1e-12:
+        return np.eye(3)
+    k = r / th
+    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(th) * Kx + (1.0 - np.cos(th)) * (Kx @ Kx)
+
+
+def calibration_information(
+    arm: Arm, camera: Camera, qs: ArrayLike, sigma_px: float = PLAN_PIXEL_SIGMA, margin_px: float = 0.0
+) -> tuple[Array, int]:
+    """The Fisher information (15, 15) that knife-marker images at the joint configurations
+    ``qs`` (k, nq) carry about the calibration ``viscut calibrate`` and the online mode estimate
+    (focal length, principal point; the camera's pose as a rotation vector and translation;
+    the knife mount likewise), at the believed ``camera`` and mount in ``arm``: the sum of
+    J^T J / sigma^2 over the markers each configuration shows ``margin_px`` inside the image,
+    with J the reprojection's Jacobian (central differences). Also returns how many marker
+    observations that is."""
+    K = camera.K
+    T_cw = camera.T_cam_world
+    Tfk = arm.T_flange_knife
+    Xk = arm.markers_knife
+    aspect = K[1, 1] / K[0, 0]
+    info = np.zeros((N_CALIB, N_CALIB))
+    n_obs = 0
+    eps = np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 12)
+    for q in np.atleast_2d(np.asarray(qs, dtype=float)):
+        Twf = arm.flange_pose(q)
+
+        def proj(d: Array) -> Array:
+            f, cx, cy = K[0, 0] + d[0], K[0, 2] + d[1], K[1, 2] + d[2]
+            R_c = _rodrigues(d[3:6]) @ T_cw[:3, :3]
+            t_c = T_cw[:3, 3] + d[6:9]
+            R_m = Tfk[:3, :3] @ _rodrigues(d[9:12])
+            t_m = Tfk[:3, 3] + d[12:15]
+            Xw = (Xk @ R_m.T + t_m) @ Twf[:3, :3].T + Twf[:3, 3]
+            Xc = Xw @ R_c.T + t_c
+            return np.column_stack([f * Xc[:, 0] / Xc[:, 2] + cx, aspect * f * Xc[:, 1] / Xc[:, 2] + cy])
+
+        y0 = proj(np.zeros(N_CALIB))
+        Xc0 = (arm.markers(q) @ T_cw[:3, :3].T) + T_cw[:3, 3]
+        vis = (Xc0[:, 2] > 1e-3) & camera.in_image(y0, margin_px)
+        if not vis.any():
+            continue
+        J = np.empty((len(Xk), 2, N_CALIB))
+        for j in range(N_CALIB):
+            d = np.zeros(N_CALIB)
+            d[j] = eps[j]
+            J[:, :, j] = (proj(d) - proj(-d)) / (2 * eps[j])
+        Jv = J[vis].reshape(-1, N_CALIB)
+        info += Jv.T @ Jv / sigma_px**2
+        n_obs += int(vis.sum())
+    return info, n_obs
+
+
+def calibration_prior(mount_prior: tuple[float, float] = (0.005, 0.05), f: float = 600.0) -> Array:
+    """(15, 15) the prior information of the calibration: the mount's Gaussian prior (as the
+    calibration's own), and weak priors on the rest that only keep the sum invertible."""
+    sd = np.array([0.2 * f, 100.0, 100.0] + [1.0] * 3 + [1.0] * 3 + [mount_prior[1]] * 3 + [mount_prior[0]] * 3)
+    return np.diag(1.0 / sd**2)
+
+
+def predicted_sd(info: Array, camera: Camera) -> tuple[float, float]:
+    """The camera's position sd (m, its centre, weakest direction) and rotation sd (rad) that
+    the information ``info`` (prior included) gives, as the calibration reports them."""
+    try:
+        C = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return np.inf, np.inf
+    # the centre c = -R^T t; with R -> Rod(dr) R and t -> t + dt it moves by
+    # dc = -R^T [t]x dr - R^T dt
+    R = camera.T_cam_world[:3, :3]
+    t = camera.T_cam_world[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    Jc = np.hstack([-R.T @ tx, -R.T])
+    Cp = C[3:9, 3:9]
+    pos = Jc @ Cp @ Jc.T
+    rot = Cp[:3, :3]
+    return (
+        float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (pos + pos.T)).max(), 0.0))),
+        float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (rot + rot.T)).max(), 0.0))),
+    )
 
 
 class JointPath:
@@ -123,6 +223,12 @@ class ExcitationPlan(JointPath):
         offsets: ArrayLike = EXCITATION_OFFSETS,
         camera: Camera | None = None,
         margin_px: float = 40.0,
+        *,
+        sd_limit: tuple[float, float] | None = None,
+        floor_z: float | None = None,
+        max_duration: float = 8.0,
+        vision_hz: float = 30.0,
+        sigma_px: float = PLAN_PIXEL_SIGMA,
     ):
         q0 = np.asarray(q0, dtype=float)
         T0 = arm.knife_pose(q0)
@@ -186,10 +292,137 @@ class ExcitationPlan(JointPath):
                     qs2, full2 = visit(base, q_base)
                     if full2 > full:
                         qs, full = [q0] + qs2, full2
-        qs.append(q0)
         self.full_offsets = full
+        self.added_poses = 0
+        self.predicted_sd: tuple[float, float] | None = None
+        if camera is not None and sd_limit is not None:
+            qs, duration = self._augment(
+                arm, camera, qs, q0, float(duration), hold, sd_limit, floor_z, max_duration, vision_hz, sigma_px
+            )
+        qs.append(q0)
         super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
         self.t_end = self.t0 + float(duration)
+
+    #: the predicted sd may use this fraction of the limits before poses are added
+    TARGET = 0.5
+    #: random candidate poses drawn around the start for the added part of the motion
+    CANDIDATES = 120
+    #: s: the longest segment an added pose takes
+    SEGMENT = 0.6
+
+    def _augment(
+        self,
+        arm: Arm,
+        camera: Camera,
+        qs: list[Array],
+        q0: Array,
+        duration: float,
+        hold: float,
+        sd_limit: tuple[float, float],
+        floor_z: float | None,
+        max_duration: float,
+        vision_hz: float,
+        sigma_px: float,
+    ) -> tuple[list[Array], float]:
+        """Add poses chosen by the information they carry about the camera and mount until the
+        motion's predicted covariance (at the believed calibration, :func:`predicted_sd`) is
+        within ``TARGET`` of ``sd_limit`` (position m, rotation rad), or the motion reaches
+        ``max_duration``. A candidate is reachable, shows two knife markers at least inside
+        the image by the margin, keeps the blade above ``floor_z``, and its segment from the
+        last pose keeps the markers both ends show in the image and the blade above the floor
+        all along."""
+        prior = calibration_prior(f=float(camera.K[0, 0]))
+        n_seg = max(len(qs), 1)  # the segments of the motion as planned, back to q0 included
+
+        def path_info(qs_: list[Array], dur: float) -> Array:
+            p = JointPath(qs_ + [q0], 0.0, dur - hold, arm.qd_limit)
+            ts = np.arange(0.0, dur - hold, 1.0 / vision_hz)
+            return calibration_information(arm, camera, [p(t)[0] for t in ts], sigma_px, margin_px=5.0)[0]
+
+        def score(info: Array) -> float:
+            pos, rot = predicted_sd(prior + info, camera)
+            return max(pos / sd_limit[0], rot / sd_limit[1])
+
+        info = path_info(qs, duration)
+        s0 = score(info)
+        self.predicted_sd = predicted_sd(prior + info, camera)
+        if s0 <= self.TARGET:
+            return qs, duration
+        # an added pose takes a segment as long as the designed ones (0.6 s of the default's 4.5)
+        seg_t = min((duration - hold) / n_seg, self.SEGMENT)
+        frames = max(seg_t * vision_hz, 1.0)
+        margin = 20.0
+        T0 = arm.knife_pose(q0)
+        c = arm.markers(q0).mean(axis=0)
+        rng = np.random.default_rng(0)
+        lo = np.array([-0.10, -0.10, 0.0, -0.45, -0.45, -0.45])
+        hi = np.array([0.10, 0.10, 0.06, 0.45, 0.45, 0.45])
+
+        def blade_clear(q: Array) -> bool:
+            if floor_z is None:
+                return True
+            T = arm.knife_pose(q)
+            return bool(T[2, 3] > floor_z)
+
+        cands: list[tuple[Array, Array]] = []
+        why = self.rejected = {"unreachable": 0, "blade low": 0, "out of view": 0, "segment": 0}
+        for off in rng.uniform(lo, hi, (self.CANDIDATES, 6)):
+            R = rot_rpy(*off[3:])
+            T = make_T(R @ T0[:3, :3], R @ (T0[:3, 3] - c) + c + off[:3])
+            try:
+                q = arm.ik(T, q0, tol=1e-6, max_iter=200)
+            except IKError:
+                why["unreachable"] += 1
+                continue
+            if not blade_clear(q):
+                why["blade low"] += 1
+                continue
+            I_q, n = calibration_information(arm, camera, [q], sigma_px, margin_px=margin)
+            if n >= 2:
+                cands.append((q, I_q))
+            else:
+                why["out of view"] += 1
+
+        def segment_ok(qa: Array, qb: Array) -> bool:
+            M = camera.M()
+            va = camera.in_image(project(M, arm.markers(qa), on_behind="nan")[0], margin)
+            vb = camera.in_image(project(M, arm.markers(qb), on_behind="nan")[0], margin)
+            both = va & vb
+            for s in np.linspace(0.0, 1.0, 9)[1:-1]:
+                q = qa + s * (qb - qa)
+                uv, _ = project(M, arm.markers(q), on_behind="nan")
+                if not np.all(camera.in_image(uv, 0.5 * margin)[both]) or not blade_clear(q):
+                    return False
+            return True
+
+        added: list[Array] = []
+        best = s0
+        max_added = int(np.floor((max_duration - duration) / seg_t))
+        while cands and len(added) < max_added and best > self.TARGET:
+            scores = [score(info + frames * I_q) for _, I_q in cands]
+            order = np.argsort(scores)
+            last = qs[-1] if not added else added[-1]
+            picked = None
+            for j in order[:10]:
+                if scores[j] >= best:
+                    break
+                if segment_ok(last, cands[j][0]) and segment_ok(cands[j][0], q0):
+                    picked = int(j)
+                    break
+                why["segment"] += 1
+            if picked is None:
+                break
+            q, I_q = cands.pop(picked)
+            added.append(q)
+            info = info + frames * I_q
+            best = score(info)
+        if not added:
+            return qs, duration
+        self.added_poses = len(added)
+        new_duration = min(duration + seg_t * len(added), max_duration)
+        qs = qs + added
+        self.predicted_sd = predicted_sd(prior + path_info(qs, new_duration), camera)
+        return qs, new_duration
 
     @staticmethod
     def _recentre(

@@ -231,7 +231,9 @@ def detect(
     if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         raise ValueError("image must be a BGR uint8 array of shape (height, width, 3)")
     blobs: dict[str, list[Blob]] = {c.name: [] for c in config.colours}
-    rejected: dict[str, dict[str, int]] = {c.name: {"area": 0, "shape": 0, "size": 0} for c in config.colours}
+    rejected: dict[str, dict[str, int]] = {
+        c.name: {"area": 0, "shape": 0, "size": 0, "border": 0} for c in config.colours
+    }
     Himg, Wimg = img.shape[:2]
     win = None if windows is None else _windows(windows, (Himg, Wimg))
     regions = [(0, 0, Wimg, Himg)] if win is None else win.tolist()
@@ -272,6 +274,10 @@ def detect(
                 continue
             if elong > config.max_elongation or fill < config.min_fill:
                 rejected[name]["shape"] += 1
+                continue
+            if x + ox == 0 or y + oy == 0 or x + ox + w == Wimg or y + oy + h == Himg:
+                # cut by the image's border: the centroid of what is left is not the marker's
+                rejected[name]["border"] += 1
                 continue
             u, v = (float(ur), float(vr)) if refined else (float(cents[lab][0]), float(cents[lab][1]))
             blobs[name].append(Blob(u, v, float(area), float(elong)))
