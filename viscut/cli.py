@@ -478,8 +478,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out: {out} exists and is not a folder")
-    # every point passes run's checks before any runs (the seed changes no check: one per scenario)
-    problems, checked = [], set()
+    # every point passes run's checks before any runs (the seed changes no check: one per
+    # scenario); of points drawn at random, those the checks refuse (a camera that cannot see
+    # the cut) are results, recorded as refused with the reason
+    problems, checked, refused = [], set(), 0
     for pt in sw.points:
         key = scenario_sha256(pt.scenario.model_copy(update={"seed": 0}))
         if key in checked:
@@ -488,6 +490,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         try:
             preflight(pt.scenario)
         except ScenarioError as e:
+            if sw.mode == "random":
+                refused += 1
+                continue
             where = ", ".join(f"{k} = {v}" for k, v in pt.labels.items())
             problems += [f"point {where}: {m}" for m in e.problems]
     if problems:
@@ -496,6 +501,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         return 2
     out.mkdir(parents=True, exist_ok=True)
     print(f"sweep {sw.name}: {len({p.id for p in sw.points})} points into {out}")
+    if refused:
+        print(f"  {refused} drawn point(s) refused by the run's checks: recorded as refused, with the reason")
     try:
         rows = run_sweep(
             sw, out, workers=args.workers, address=args.address, timeout=args.timeout, progress=not args.no_progress

@@ -121,6 +121,7 @@ class Sweep:
     duration: float | None = None
     timeout: float | None = None
     source: Path | None = None
+    mode: str = "grid"  # how the points were combined (``combine.mode``)
 
 
 class _SweepBlock(BaseModel):
@@ -403,6 +404,7 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
         duration,
         timeout,
         source,
+        mode,
     )
 
 
