@@ -28,7 +28,7 @@ from test_loop import SHORT, load, run_cli, sets
         ('robot.model="/nonexistent.urdf"', "robot.model"),
         ('object.mesh_file="/etc/passwd"', "object.mesh_file: /etc/passwd"),
         ("path.duration=0.6", "path.duration"),
-        ("camera.position=[0.45,-0.20,0.20]", "camera: the knife markers leave"),
+        ("camera.position=[0.45,-0.20,0.20]", "camera: 1 of the 3 knife markers in the 640x480 image"),
         # a focal length below a pixel (found by the property test below: 3.5e-279 px underflowed
         # in the controller's setup, exit 1 with nothing recorded)
         ("camera.fx=3.47855381533261e-279", "camera.fx"),

@@ -451,7 +451,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
-    print(f"{cal.frames_used} of {cal.frames_total} frames show all knife markers")
+    print(f"{cal.frames_used} of {cal.frames_total} frames show two knife markers or more")
     print(f"reprojection error {e.rms_px:.3f} px RMS")
     print(
         f"camera: f = {e.K[0, 0]:.2f} / {e.K[1, 1]:.2f} px, principal point ({e.K[0, 2]:.2f}, {e.K[1, 2]:.2f}) px, "

@@ -158,17 +158,19 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
         det = detect(img).points("green")
         y_b = project(M, arm.markers(q), on_behind="nan")[0]
         # identities from the believed projection (aligned on the detections), within 0.3 of the
-        # markers' smallest image spacing; a frame that does not show all three is not used
+        # markers' smallest image spacing; a frame enters with the markers it shows, two at least
+        # (one detection alone gives the alignment nothing to check its identity against)
         spacing = np.linalg.norm(y_b[:, None] - y_b[None], axis=2)[np.triu_indices(3, 1)].min()
-        uv = match_aligned(y_b, det, 0.3 * spacing) if len(det) >= 3 else np.full((3, 2), np.nan)
-        if not np.all(np.isfinite(uv)):
+        uv = match_aligned(y_b, det, 0.3 * spacing) if len(det) >= 2 else np.full((3, 2), np.nan)
+        if int(np.count_nonzero(np.isfinite(uv).all(axis=1))) < 2:
             uv = np.full((3, 2), np.nan)
         T_f.append(arm.flange_pose(q))
         UV.append(uv)
     est = calibrate_camera_arm(
         np.array(T_f), arm.markers_knife, np.array(UV), camera.K, arm.T_flange_knife, (camera.width, camera.height)
     )
-    return RecordingCalibration(est, int(np.count_nonzero(np.all(np.isfinite(UV), axis=(1, 2)))), len(files))
+    seen = np.isfinite(np.array(UV)).all(axis=2)
+    return RecordingCalibration(est, int(np.count_nonzero(seen.any(axis=1))), len(files))
 
 
 def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:

@@ -731,6 +731,26 @@ class ControllerSide:
         last = t + 1.0 / self.c.vision_hz >= self.phases.t_approach
         if self.online and (n <= 5 or n % 5 == 0 or last or self._pose_camera is not self.camera):
             self._estimate_object()
+        if self.online and last and self.stop_reason is None:
+            # no cut on the believed object pose: the plan is anchored on the measured one
+            vis = np.array(self._rest_vis)
+            seen = int(np.floor(np.median(vis.sum(axis=1))))
+            est = self.object_estimate
+            if self._pose_camera is not self.camera:
+                self.stop_reason = (
+                    f"object pose not measured: {seen} of {vis.shape[1]} feature markers seen apart in "
+                    "the image at rest (from this camera their discs overlap or leave the image); place "
+                    "the camera higher or nearer (camera.position)"
+                )
+                return
+            if est is not None and not est.rms_px <= self.c.max_reprojection_px:
+                self.stop_reason = (
+                    f"object pose not measured: its {est.n_points} feature markers reproject at "
+                    f"{est.rms_px:.2f} px RMS, above {self.c.max_reprojection_px:g} (from this camera "
+                    f"{seen} of {vis.shape[1]} are seen apart); place the camera higher or nearer "
+                    "(camera.position)"
+                )
+                return
         uv = np.array(self._rest_uv)
         vis = np.array(self._rest_vis)
         if self.estimate_ratio and self._U is not None:

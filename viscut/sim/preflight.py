@@ -175,14 +175,17 @@ def motion_problems(w, samples_per_s: float = 25.0) -> list[str]:
         except IKError as e:
             out.append(f"{field}: the arm cannot follow the {name} phase ({e})")
             continue
-        if name in ("plunge", "cut") and not lost:  # the camera must see the knife's markers where it cuts
+        if name in ("plunge", "cut") and not lost:
+            # the camera must see the knife where it cuts: two of its markers at least (the
+            # observer carries a third one out of view on the encoders and the calibration)
             for t, qq in zip(ts, qs):
                 uv, _ = project(w.camera.M(), w.arm.markers(qq), on_behind="nan")
-                if not (np.all(np.isfinite(uv)) and np.all(w.camera.in_image(uv))):
+                inside = np.isfinite(uv).all(axis=1) & w.camera.in_image(np.nan_to_num(uv, nan=-1e9))
+                if int(inside.sum()) < 2:
                     out.append(
-                        f"camera: the knife markers leave the {w.camera.width}x{w.camera.height} image "
-                        f"during the {name} phase (at t = {t:.2f} s of the nominal motion); move or turn "
-                        "the camera (camera.position, camera.look_at)"
+                        f"camera: {int(inside.sum())} of the 3 knife markers in the {w.camera.width}x"
+                        f"{w.camera.height} image during the {name} phase (at t = {t:.2f} s of the nominal "
+                        "motion), two are needed; move or turn the camera (camera.position, camera.look_at)"
                     )
                     lost = True
                     break
