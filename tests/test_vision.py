@@ -476,3 +476,41 @@ def test_a_marker_cut_by_the_image_border_is_not_a_detection():
     pts = d.points("red")
     assert len(pts) == 1 and np.allclose(pts[0], (80, 60), atol=0.3), pts
     assert d.rejected["red"]["border"] == 1
+
+
+def test_disc_shapes_are_the_projected_discs_and_thin_discs_side_by_side_do_not_overlap():
+    """disc_shapes gives each flat disc's image ellipse: its extent along any image direction
+    matches the projected circle's (sampled, within 2 %). Two markers 24 mm apart on a table,
+    one behind the other, seen from 10 deg above it are 4.2 px apart in the image with 3 px
+    radii: as discs they would touch, as the thin ellipses they are (0.5 px across) they do
+    not."""
+    from viscut.camera import intrinsic_matrix, project
+    from viscut.controller.vision.markers import disc_shapes, overlapping
+
+    K = intrinsic_matrix(600.0, 600.0, 320.0, 240.0)
+    el = np.radians(10.0)
+    # camera frame: the table's normal tilted 80 deg from the optical axis
+    n = np.array([0.0, -np.cos(el), -np.sin(el)])
+    t = np.array([0.0, np.sin(el), -np.cos(el)])  # along the table, away from the camera
+    X = np.array([[0.0, 0.0, 0.6], [0.0, 0.0, 0.6] + 0.024 * t])
+    r = 0.003
+    S = disc_shapes(K, X, np.tile(n, (2, 1)), r)
+    a = np.cross(n, [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    phi = np.linspace(0, 2 * np.pi, 721)
+    for i in range(2):
+        ring = X[i] + r * (np.cos(phi)[:, None] * a + np.sin(phi)[:, None] * b)
+        uv = project(K @ np.hstack([np.eye(3), np.zeros((3, 1))]), ring)[0]
+        c = project(K @ np.hstack([np.eye(3), np.zeros((3, 1))]), X[i : i + 1])[0][0]
+        for ang in np.linspace(0, np.pi, 7):
+            u = np.array([np.cos(ang), np.sin(ang)])
+            ext = np.max((uv - c) @ u)
+            assert abs(np.sqrt(u @ S[i] @ u) / ext - 1) < 0.02, (i, ang)
+    cen = project(K @ np.hstack([np.eye(3), np.zeros((3, 1))]), X)[0]
+    rad = np.full(2, 600.0 * r / 0.6)
+    assert np.linalg.norm(cen[1] - cen[0]) < 1.2 * rad.sum() + 1.0  # as discs: touching
+    assert overlapping(cen, rad).all()
+    assert not overlapping(cen, rad, shapes=S).any()
+    round_ = np.full((2, 2, 2), np.nan)  # NaN shapes: the radii, as without shapes
+    assert overlapping(cen, rad, shapes=round_).all()

@@ -169,8 +169,8 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
     est = calibrate_camera_arm(
         np.array(T_f), arm.markers_knife, np.array(UV), camera.K, arm.T_flange_knife, (camera.width, camera.height)
     )
-    seen = np.isfinite(np.array(UV)).all(axis=2)
-    return RecordingCalibration(est, int(np.count_nonzero(seen.any(axis=1))), len(files))
+    seen = np.asarray(np.isfinite(np.array(UV)).all(axis=2))
+    return RecordingCalibration(est, int(np.count_nonzero(np.any(seen, axis=1))), len(files))
 
 
 def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:

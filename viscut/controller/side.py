@@ -100,6 +100,7 @@ from viscut.controller.vision.markers import (
     Tracker,
     align_predictions,
     detect,
+    disc_shapes,
     match_aligned,
     overlapping,
 )
@@ -212,6 +213,7 @@ class ControllerSide:
         self.lead = self.hist.latency  # s: how far ahead the commands act
         self.excitation: ExcitationPlan | None = None
         self._excitations: list[ExcitationPlan] = []  # the calibration motions planned so far
+        self._object_checked = False  # whether the object pose was checked at the approach
         self.detector = DetectorConfig()
         self.r_knife = float(c.knife_marker_radius)
         self.r_feat = float(c.feat_radius)
@@ -731,26 +733,6 @@ class ControllerSide:
         last = t + 1.0 / self.c.vision_hz >= self.phases.t_approach
         if self.online and (n <= 5 or n % 5 == 0 or last or self._pose_camera is not self.camera):
             self._estimate_object()
-        if self.online and last and self.stop_reason is None:
-            # no cut on the believed object pose: the plan is anchored on the measured one
-            vis = np.array(self._rest_vis)
-            seen = int(np.floor(np.median(vis.sum(axis=1))))
-            est = self.object_estimate
-            if self._pose_camera is not self.camera:
-                self.stop_reason = (
-                    f"object pose not measured: {seen} of {vis.shape[1]} feature markers seen apart in "
-                    "the image at rest (from this camera their discs overlap or leave the image); place "
-                    "the camera higher or nearer (camera.position)"
-                )
-                return
-            if est is not None and not est.rms_px <= self.c.max_reprojection_px:
-                self.stop_reason = (
-                    f"object pose not measured: its {est.n_points} feature markers reproject at "
-                    f"{est.rms_px:.2f} px RMS, above {self.c.max_reprojection_px:g} (from this camera "
-                    f"{seen} of {vis.shape[1]} are seen apart); place the camera higher or nearer "
-                    "(camera.position)"
-                )
-                return
         uv = np.array(self._rest_uv)
         vis = np.array(self._rest_vis)
         if self.estimate_ratio and self._U is not None:
@@ -762,6 +744,29 @@ class ControllerSide:
                 f"{self.ratio / self.ratio_nominal:.3f}x the believed material's"
             )
         self._anchor_predictor(uv, vis)
+
+    def _check_object_measured(self) -> None:
+        """At the approach (online mode): no cut on the believed object pose, since the plan
+        is anchored on the measured one; stop, saying why, if it was not measured or its
+        markers do not reproject within ``max_reprojection_px``."""
+        if self.stop_reason is not None:
+            return
+        vis = np.array(self._rest_vis) if self._rest_vis else np.zeros((1, len(self.c.feat_rest)), bool)
+        seen = int(np.floor(np.median(vis.sum(axis=1))))
+        est = self.object_estimate
+        if self._pose_camera is not self.camera or est is None:
+            self.stop_reason = (
+                f"object pose not measured: {seen} of {vis.shape[1]} feature markers found apart in "
+                "the image at rest (from this camera they are too small or oblique to detect, overlap, "
+                "or leave the image); place the camera higher or nearer (camera.position)"
+            )
+        elif not est.rms_px <= self.c.max_reprojection_px:
+            self.stop_reason = (
+                f"object pose not measured: its feature markers reproject at {est.rms_px:.2f} px RMS, "
+                f"above {self.c.max_reprojection_px:g} (from this camera {seen} of {vis.shape[1]} are found "
+                "apart: too small or oblique to detect, overlapping, or out of the image); place the "
+                "camera higher or nearer (camera.position)"
+            )
 
     def _prediction(self) -> PathPrediction:
         if not self.compensate:
@@ -944,8 +949,17 @@ class ControllerSide:
         # markers whose predicted discs overlap in the image (the knife seen end-on, a knife
         # marker in front of a feature marker) give biased centroids: treat them as missing
         # a knife marker in front of a feature marker stays measured (colours keep them apart)
+        # the feature markers are discs on the top: seen at an angle, ellipses
+        T_co = self.T_cam_obj
+        f_cam = f_pred @ T_co[:3, :3].T + T_co[:3, 3]
+        shapes = np.full((3 + len(f_pred), 2, 2), np.nan)
+        shapes[3:] = disc_shapes(self.camera.K, f_cam, np.tile(T_co[:3, 2], (len(f_pred), 1)), self.r_feat)
         hidden = overlapping(
-            np.vstack([y_pred, f_uv]), r_px, depths=np.concatenate([z_k, z_f]), colours=np.repeat([0, 1], [3, len(z_f)])
+            np.vstack([y_pred, f_uv]),
+            r_px,
+            depths=np.concatenate([z_k, z_f]),
+            colours=np.repeat([0, 1], [3, len(z_f)]),
+            shapes=shapes,
         )
         kvis = kvis & ~hidden[:3]
         fvis = fvis & ~hidden[3:]
@@ -960,6 +974,10 @@ class ControllerSide:
                 self._calib_uv.append(kuv.copy())
                 if self.excitation is not None and t >= self.excitation.motion_end:
                     self._calibrate_camera(t, q)
+        if self.online and not self._object_checked and t + 1.0 / self.c.vision_hz >= self.phases.start:
+            if not calibrating or self.camera_estimate is not None:
+                self._object_checked = True
+                self._check_object_measured()
         probing = self.probe is not None and t < self.phases.start
         if probing:
             self._probe_record(t, q, force)

@@ -435,6 +435,25 @@ class Tracker:
         return out, vis
 
 
+def disc_shapes(K: ArrayLike, X_cam: ArrayLike, normals_cam: ArrayLike, radius: float | ArrayLike) -> Array:
+    """(n, 2, 2) px^2: the image ellipses of flat discs of ``radius`` (m) at camera-frame
+    centres ``X_cam`` (n, 3) with unit normals ``normals_cam`` (n, 3), for :func:`overlapping`:
+    S = r^2 J (I - n n^T) J^T with J the projection's Jacobian at the centre (the extent
+    along an image direction u is sqrt(u^T S u))."""
+    Kf = np.asarray(K, dtype=float)
+    X = np.asarray(X_cam, dtype=float).reshape(-1, 3)
+    N = np.asarray(normals_cam, dtype=float).reshape(-1, 3)
+    r = np.broadcast_to(np.asarray(radius, dtype=float), (len(X),))
+    z = X[:, 2]
+    J = np.zeros((len(X), 2, 3))
+    J[:, 0, 0] = Kf[0, 0] / z
+    J[:, 1, 1] = Kf[1, 1] / z
+    J[:, 0, 2] = -Kf[0, 0] * X[:, 0] / z**2
+    J[:, 1, 2] = -Kf[1, 1] * X[:, 1] / z**2
+    P = np.eye(3)[None] - N[:, :, None] * N[:, None, :]
+    return (r**2)[:, None, None] * np.einsum("nak,nkl,nbl->nab", J, P, J)
+
+
 def overlapping(
     centres: ArrayLike,
     radii: ArrayLike,
@@ -442,11 +461,17 @@ def overlapping(
     pad_px: float = 1.0,
     depths: ArrayLike | None = None,
     colours: ArrayLike | None = None,
+    shapes: ArrayLike | None = None,
 ) -> NDArray[np.bool_]:
     """Markers whose predicted image discs touch another marker's: (n,) bool.
 
     ``centres`` (n, 2) px and ``radii`` (n,) px are predictions (NaN centres are ignored).
-    Two markers overlap when their centres are closer than ``margin (r_a + r_b) + pad_px``.
+    Two markers overlap when their centres are closer than ``margin (r_a + r_b) + pad_px``,
+    with r the marker's extent towards the other. That is its radius, or with ``shapes``
+    (n, 2, 2) (px^2; :func:`disc_shapes`: the image ellipse of a flat disc seen at an angle,
+    NaN rows for round markers) sqrt(u^T S u) along the unit direction u between the two
+    centres: discs on a surface seen at a grazing angle are thin ellipses, and side by side
+    along their short axes they do not touch.
     Of two markers of one colour both are flagged: their blobs merge, so either centroid would
     be biased. Of two markers of different colours (``colours`` (n,), any labels) with
     predicted camera ``depths`` (n,) m, only the one behind is: it shows a crescent, while the
@@ -460,8 +485,17 @@ def overlapping(
     r = np.asarray(radii, dtype=float).reshape(-1)
     if len(c) != len(r):
         raise ValueError(f"centres ({len(c)}) and radii ({len(r)}) must have the same length")
-    d = np.linalg.norm(c[:, None] - c[None], axis=2)
-    lim = margin * (r[:, None] + r[None]) + pad_px
+    diff = c[None] - c[:, None]  # (i, j): from i to j
+    d = np.linalg.norm(diff, axis=2)
+    ext = np.broadcast_to(r[:, None], d.shape).copy()  # ext[i, j]: marker i's extent towards j
+    if shapes is not None:
+        S = np.asarray(shapes, dtype=float).reshape(len(c), 2, 2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = diff / d[:, :, None]
+            e = np.sqrt(np.maximum(np.einsum("ija,iab,ijb->ij", u, S, u), 0.0))
+        flat = np.isfinite(S).all(axis=(1, 2))
+        ext = np.where(flat[:, None] & np.isfinite(e), e, ext)
+    lim = margin * (ext + ext.T) + pad_px
     close = d < lim  # NaN compares False
     np.fill_diagonal(close, False)
     if depths is not None and colours is not None:
