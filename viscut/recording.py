@@ -25,6 +25,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 import tomli_w
 from numpy.typing import NDArray
 
@@ -142,7 +143,14 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
 
 def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCalibration:
     """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
-    believed mount and marker design, ``camera`` the believed camera (the starting guess)."""
+    believed mount and marker design, ``camera`` the believed camera (the starting guess).
+
+    Identities first come from the believed projection aligned on the detections, in the
+    frames that show all three markers (two detections fit any assignment, so they cannot
+    tell a rough belief's identities). The camera calibrated from those then predicts every
+    marker to a pixel or so, and the frames are matched again without alignment, the ones
+    showing two markers included, for the final fit. A camera that never shows all three
+    starts from the frames with two, aligned."""
     from viscut.controller.vision.markers import detect, match_aligned
 
     folder = Path(folder)
@@ -150,26 +158,43 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
     if qs.shape[1] != arm.nq:
         raise BadRecording(f"{folder / 'frames.csv'}: {qs.shape[1]} joint columns, the arm has {arm.nq}")
     M = camera.M()
-    T_f, UV = [], []
-    for i, (f, q) in enumerate(zip(files, qs)):
+    T_f, dets = [], []
+    for f, q in zip(files, qs):
         img = cv2.imread(str(folder / f), cv2.IMREAD_COLOR)
         if img is None:
             raise BadRecording(f"{folder / f}: missing or not an image")
-        det = detect(img).points("green")
-        y_b = project(M, arm.markers(q), on_behind="nan")[0]
-        # identities from the believed projection (aligned on the detections), within 0.3 of the
-        # markers' smallest image spacing; a frame enters with the markers it shows, two at least
-        # (one detection alone gives the alignment nothing to check its identity against)
-        spacing = np.linalg.norm(y_b[:, None] - y_b[None], axis=2)[np.triu_indices(3, 1)].min()
-        uv = match_aligned(y_b, det, 0.3 * spacing) if len(det) >= 2 else np.full((3, 2), np.nan)
-        if int(np.count_nonzero(np.isfinite(uv).all(axis=1))) < 2:
-            uv = np.full((3, 2), np.nan)
+        dets.append(detect(img).points("green"))
         T_f.append(arm.flange_pose(q))
-        UV.append(uv)
-    est = calibrate_camera_arm(
-        np.array(T_f), arm.markers_knife, np.array(UV), camera.K, arm.T_flange_knife, (camera.width, camera.height)
-    )
-    seen = np.asarray(np.isfinite(np.array(UV)).all(axis=2))
+    size = (camera.width, camera.height)
+
+    def matched(M_: Array, arm_: Arm, least: int, aligned: bool) -> Array:
+        UV = np.full((len(qs), 3, 2), np.nan)
+        for i, (q, det) in enumerate(zip(qs, dets)):
+            y = project(M_, arm_.markers(q), on_behind="nan")[0]
+            if len(det) < least or not np.all(np.isfinite(y)):
+                continue
+            # within 0.3 of the markers' smallest image spacing
+            gate = 0.3 * np.linalg.norm(y[:, None] - y[None], axis=2)[np.triu_indices(3, 1)].min()
+            if aligned:
+                uv = match_aligned(y, det, gate)
+            else:
+                d = np.linalg.norm(y[:, None] - det[None], axis=2)
+                r, c = linear_sum_assignment(d)
+                uv = np.full((3, 2), np.nan)
+                ok = d[r, c] < gate
+                uv[r[ok]] = det[c[ok]]
+            if int(np.count_nonzero(np.isfinite(uv).all(axis=1))) >= least:
+                UV[i] = uv
+        return UV
+
+    UV = matched(M, arm, 3, True)
+    if int(np.count_nonzero(np.isfinite(UV).all(axis=(1, 2)))) < 8:
+        UV = matched(M, arm, 2, True)
+    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife, size)
+    arm1 = arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else arm
+    UV = matched(est.K @ est.T_cam_world[:3], arm1, 2, False)
+    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, est.K, arm.T_flange_knife, size)
+    seen = np.asarray(np.isfinite(UV).all(axis=2))
     return RecordingCalibration(est, int(np.count_nonzero(np.any(seen, axis=1))), len(files))
 
 
