@@ -346,13 +346,15 @@ def test_unconverged_calibration_stops_before_the_cut(tmp_path):
         str(tmp_path / "u"),
         "--no-video",
         "--duration",
-        "5.0",
+        "12.0",
         *sets(["calibration.max_position_sd=1e-6"]),
     )
     assert r.returncode == 1 and "Traceback" not in r.stderr
     m = load(tmp_path / "u")
     assert m["status"].startswith("stopped: calibration did not converge")
     assert "reprojection" in m["status"] and "mm" in m["status"]
+    # the limit cannot be met: the motion was planned as long as allowed (8 s) before giving up
+    assert 7.0 <= m["calibration"]["excitation_s"] <= 8.0 and m["calibration"]["motions"] == 1
     assert m["cut"]["length_mm"] == 0.0  # it did not cut blind
 
 

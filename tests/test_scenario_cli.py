@@ -262,5 +262,6 @@ def test_the_docs_home_page_is_the_readme():
     spec.loader.exec_module(hooks)
     out = hooks.on_page_markdown((root / "docs" / "index.md").read_text(), None, {"repo_url": "https://x/y"}, None)
     readme = (root / "README.md").read_text()
-    assert out.splitlines()[0] == readme.splitlines()[0] and len(out.splitlines()) == len(readme.splitlines())
+    assert out.rstrip().splitlines()[0] == readme.splitlines()[0]
+    assert len(out.rstrip().splitlines()) == len(readme.rstrip().splitlines())
     assert "](docs/" not in out and "](design.md)" in out and "https://x/y/blob/main/CHANGELOG.md" in out

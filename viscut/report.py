@@ -19,7 +19,7 @@ metrics.json keys (stable; documented in README):
   were treated as missing), ``longest_blind_s`` (longest time without any knife marker seen),
   ``pixel_sigma_px`` (the knife markers' detection noise as the observer measured it)
 * ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
-* ``calibration``: ``mode``, ``excitation_s``, ``initial_reprojection_px``,
+* ``calibration``: ``mode``, ``excitation_s``, ``motions``, ``initial_reprojection_px``,
   ``camera_reprojection_px``, ``object_reprojection_px`` and the controller's final estimates
   against the plant's truth: ``camera_position_mm``, ``camera_rotation_deg``, ``focal_pct``,
   ``principal_point_px``, ``object_position_mm``, ``object_rotation_deg``,
@@ -113,7 +113,8 @@ METRICS: dict[str, str] = {
     "object.solves_unconverged": "plant solves that did not converge",
     "object.mean_iterations": "iterations per plant solve",
     "calibration.mode": "given or online",
-    "calibration.excitation_s": "length of the calibration motion (s)",
+    "calibration.excitation_s": "length of the calibration motions (s)",
+    "calibration.motions": "calibration motions run (0, 1, or 2 when the first estimate asked for more)",
     "calibration.initial_reprojection_px": "knife markers against the belief's projection at the first frame (px)",
     "calibration.camera_reprojection_px": "residual of the camera calibration (px)",
     "calibration.object_reprojection_px": "residual of the object's pose (px)",

@@ -212,7 +212,7 @@ class ControllerSide:
         self.hist = CommandHistory(self.arm.nv, c.actuation_latency if self.velocity else 0.0, dt_control)
         self.lead = self.hist.latency  # s: how far ahead the commands act
         self.excitation: ExcitationPlan | None = None
-        self._excitations: list[ExcitationPlan] = []  # the calibration motions planned so far
+        self._excitations: tuple[ExcitationPlan, ...] = ()  # the calibration motions planned so far
         self._object_checked = False  # whether the object pose was checked at the approach
         self.detector = DetectorConfig()
         self.r_knife = float(c.knife_marker_radius)
@@ -669,9 +669,9 @@ class ControllerSide:
 
     def _calibrate_camera(self, t: float, q: Array) -> None:
         """Camera and knife mount from the calibration motion (online mode). An estimate
-        whose covariance is above the limits, with time left of ``EXCITATION_MAX``, gets one
-        more motion planned through it (for its own residual's noise), and all the frames
-        are calibrated again at its end."""
+        whose covariance is above half the limits (what the motion was planned for), with
+        time left of ``EXCITATION_MAX``, gets one more motion planned through it (for its own
+        residual's noise), and all the frames are calibrated again at its end."""
         c = self.c
         n = len(self._calib_T)
         try:
@@ -692,16 +692,24 @@ class ControllerSide:
             f"rotation sd {np.degrees(sd['rotation']):.3f} deg, focal sd {sd['focal'] * 100:.2f} %, "
             f"{est.n_frames} frames"
         )
+        # the motion was planned for half the limits: an estimate above that (noisier markers
+        # than planned for) gets one more motion, if time is left, before the limits decide
+        target = ExcitationPlan.TARGET
+        used = sum(p.t_end - p.t0 for p in self._excitations)
+        left = EXCITATION_MAX - used
+        if (
+            (not sd["position"] <= target * c.max_position_sd or not sd["rotation"] <= target * c.max_rotation_sd)
+            and est.rms_px <= c.max_reprojection_px
+            and left >= 1.5
+            and len(self._excitations) == 1
+        ):
+            self._excite_again(t, q, est, left)
+            return
         if (
             not est.rms_px <= c.max_reprojection_px
             or not sd["position"] <= c.max_position_sd
             or not sd["rotation"] <= c.max_rotation_sd
         ):
-            used = sum(p.t_end - p.t0 for p in self._excitations)
-            left = EXCITATION_MAX - used
-            if est.rms_px <= c.max_reprojection_px and left >= 1.5 and len(self._excitations) == 1:
-                self._excite_again(t, q, est, left)
-                return
             self.stop_reason = f"calibration did not converge ({figures})"
             self.camera_estimate = est
             return
@@ -746,7 +754,7 @@ class ControllerSide:
         self._anchor_predictor(uv, vis)
 
     def _check_object_measured(self) -> None:
-        """At the approach (online mode): no cut on the believed object pose, since the plan
+        """Before the plunge (online mode): no cut on the believed object pose, since the plan
         is anchored on the measured one; stop, saying why, if it was not measured or its
         markers do not reproject within ``max_reprojection_px``."""
         if self.stop_reason is not None:
@@ -795,6 +803,16 @@ class ControllerSide:
             self._probe_after = t + PROBE_REST
             self.phases = c.phases.shifted(t + PROBE_REST + probe)
 
+    @property
+    def calibration_motions(self) -> tuple[ExcitationPlan, ...]:
+        """The calibration motions planned so far (online mode): none, one, or two when the
+        first estimate's covariance asked for more. (A controller that adopted its state from
+        another, as the real-time runner's control process does, knows the last one.)"""
+        known = list(self._excitations)
+        if self.excitation is not None and all(p is not self.excitation for p in known):
+            known.append(self.excitation)
+        return tuple(known)
+
     def _excite_again(self, t: float, q: Array, est: CameraEstimate, left: float) -> None:
         """A second calibration motion, planned through the first estimate for its noise."""
         c = self.c
@@ -834,7 +852,7 @@ class ControllerSide:
             vision_hz=c.vision_hz,
             **({} if sigma_px is None else {"sigma_px": sigma_px}),
         )
-        self._excitations.append(plan)
+        self._excitations = self._excitations + (plan,)  # replaced, not changed: sent as new state
         return plan
 
     def _start_visual(self, t: float, q: Array) -> None:
@@ -974,10 +992,11 @@ class ControllerSide:
                 self._calib_uv.append(kuv.copy())
                 if self.excitation is not None and t >= self.excitation.motion_end:
                     self._calibrate_camera(t, q)
-        if self.online and not self._object_checked and t + 1.0 / self.c.vision_hz >= self.phases.start:
-            if not calibrating or self.camera_estimate is not None:
-                self._object_checked = True
-                self._check_object_measured()
+        # the object's pose is measured at rest until the approach ends (or the touches begin):
+        # checked before the plunge, the knife still above the object
+        if self.online and not self._object_checked and t + 1.0 / self.c.vision_hz >= self.phases.t_approach:
+            self._object_checked = True
+            self._check_object_measured()
         probing = self.probe is not None and t < self.phases.start
         if probing:
             self._probe_record(t, q, force)
@@ -1046,7 +1065,17 @@ class ControllerSide:
     #: attributes a frame only ever replaces (sent when replaced): the calibration, the
     #: calibration motion, the visual controller (created once, then stepped by the control
     #: path alone) and a safe stop the frame path began
-    FRAME_STATE_NEW = ("arm", "camera", "camera_estimate", "object_estimate", "excitation", "probe", "ctl", "safe_stop")
+    FRAME_STATE_NEW = (
+        "arm",
+        "camera",
+        "camera_estimate",
+        "object_estimate",
+        "excitation",
+        "_excitations",
+        "probe",
+        "ctl",
+        "safe_stop",
+    )
 
     def frame_state(self, sent: dict) -> dict:
         """The state the last frame left for the control path (see :attr:`FRAME_STATE`);

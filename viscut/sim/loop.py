@@ -359,7 +359,8 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
     r0 = ctrl.calibration_reprojection_px
     return {
         "mode": ctrl.c.calibration_mode,
-        "excitation_s": float(ctrl.phases.start),
+        "excitation_s": float(sum(p.t_end - p.t0 for p in ctrl.calibration_motions)),
+        "motions": len(ctrl.calibration_motions),
         "initial_reprojection_px": None if not np.isfinite(r0) else round(float(r0), 6),
         "camera_reprojection_px": None if ce is None else round(float(ce.rms_px), 6),
         "object_reprojection_px": None if oe is None else round(float(oe.rms_px), 6),
