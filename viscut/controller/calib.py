@@ -423,7 +423,8 @@ def calibrate_camera_arm(
         return np.einsum("fij,mj->fmi", Tf[:, :3, :3], Xf) + Tf[:, None, :3, 3]
 
     Xw0 = world_points(Tfk0)
-    sv = _check_spread(Xw0[vis], "camera calibration", 0.05)
+    seen_txt = ", ".join(str(i) for i in np.flatnonzero(seen_ever))
+    sv = _check_spread(Xw0[vis], f"camera calibration: knife marker(s) {seen_txt} seen in {n_frames} frame(s)", 0.05)
     # the point cloud must not be nearly planar either: depth spread is what separates focal
     # length from distance
     if sv[2] < 0.02 * sv[0]:
