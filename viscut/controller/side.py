@@ -669,9 +669,9 @@ class ControllerSide:
 
     def _calibrate_camera(self, t: float, q: Array) -> None:
         """Camera and knife mount from the calibration motion (online mode). An estimate
-        whose covariance is above half the limits (what the motion was planned for), with
-        time left of ``EXCITATION_MAX``, gets one more motion planned through it (for its own
-        residual's noise), and all the frames are calibrated again at its end."""
+        whose covariance is above the limits, with time left of ``EXCITATION_MAX``, gets one
+        more motion planned through it (for its own residual's noise), and all the frames are
+        calibrated again at its end."""
         c = self.c
         n = len(self._calib_T)
         try:
@@ -692,13 +692,13 @@ class ControllerSide:
             f"rotation sd {np.degrees(sd['rotation']):.3f} deg, focal sd {sd['focal'] * 100:.2f} %, "
             f"{est.n_frames} frames"
         )
-        # the motion was planned for half the limits: an estimate above that (noisier markers
-        # than planned for) gets one more motion, if time is left, before the limits decide
-        target = ExcitationPlan.TARGET
+        # an estimate above the limits (noisier markers than the motion was planned for) gets
+        # one more motion, if time is left, before the limits decide; a second motion for an
+        # estimate already within them was measured to cost the cut more than it gave
         used = sum(p.t_end - p.t0 for p in self._excitations)
         left = EXCITATION_MAX - used
         if (
-            (not sd["position"] <= target * c.max_position_sd or not sd["rotation"] <= target * c.max_rotation_sd)
+            (not sd["position"] <= c.max_position_sd or not sd["rotation"] <= c.max_rotation_sd)
             and est.rms_px <= c.max_reprojection_px
             and left >= 1.5
             and len(self._excitations) == 1
