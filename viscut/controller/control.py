@@ -331,7 +331,10 @@ class MarkerObserver:
         self.calib_sd = dict(PRIOR_CALIBRATION_SD)
         self.var = np.zeros(3)  # px^2: the offset's variance per marker (per coordinate)
         self.R = PIXEL_SIGMA0**2  # px^2: the detection noise's variance per coordinate
-        self._innov: list[tuple[float, float]] = []  # (innovation^2, its predicted variance - R)
+        # the last innovations, a ring of (innovation^2, its prior variance) rows: one array, so
+        # that handing the observer to another process each frame stays cheap
+        self._innov = np.zeros((2 * 3 * NOISE_WINDOW, 2))
+        self._n_innov = 0
         self._t_mk = np.full(3, np.nan)  # each marker's last update time
         self._y_mk = np.full((3, 2), np.nan)  # its FK image position then
         self._R_knife: Array | None = None  # the knife's rotation at the last frame
@@ -360,7 +363,7 @@ class MarkerObserver:
         self.offset[:] = 0.0
         if sd is not None:
             self.calib_sd.update({k: float(v) for k, v in sd.items() if k in PRIOR_CALIBRATION_SD})
-        self._innov.clear()
+        self._n_innov = 0
 
     def _observe(self, q: Array, qd: Array, kin: Kinematics | None, offset: Array) -> tuple[Array, Array]:
         """(6,) y + ``offset`` and (6,) yd by eq. (16), (20)-(22) in one numba kernel call
@@ -459,20 +462,20 @@ class MarkerObserver:
                     P = max(P, nu2)
                 else:
                     for c in range(2):
-                        self._innov.append((float(nu[c] ** 2), P))
+                        self._innov[self._n_innov % len(self._innov)] = (nu[c] ** 2, P)
+                        self._n_innov += 1
                 K = P / (P + self.R)
                 self.offset[i] += K * nu
                 self.var[i] = (1.0 - K) * P
             self._t_mk[i], self._y_mk[i] = t, y_fk[i]
         self._seen |= vis
         self._R_knife = kin.T_world_knife[:3, :3].copy()
-        if len(self._innov) > 2 * 3 * NOISE_WINDOW:
-            del self._innov[: len(self._innov) - 2 * 3 * NOISE_WINDOW]
-        if len(self._innov) >= 20:
+        n = min(self._n_innov, len(self._innov))
+        if n >= 20:
             # E[nu^2] = P + R per coordinate; the median of a chi-square(1) is 0.455 of its mean,
             # which keeps an occasional mismatched detection from inflating the estimate
-            sq = np.array([a for a, _ in self._innov])
-            P_mean = float(np.mean([b for _, b in self._innov]))
+            sq = self._innov[:n, 0]
+            P_mean = float(np.mean(self._innov[:n, 1]))
             self.R = max(float(np.median(sq)) / 0.4549 - P_mean, PIXEL_SIGMA_FLOOR**2)
 
     def estimate(self, q: Array, qd: Array, kin: Kinematics | None = None) -> tuple[Array, Array]:
