@@ -25,7 +25,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 import tomli_w
 from numpy.typing import NDArray
 
@@ -175,14 +174,7 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
                 continue
             # within 0.3 of the markers' smallest image spacing
             gate = 0.3 * np.linalg.norm(y[:, None] - y[None], axis=2)[np.triu_indices(3, 1)].min()
-            if aligned:
-                uv = match_aligned(y, det, gate)
-            else:
-                d = np.linalg.norm(y[:, None] - det[None], axis=2)
-                r, c = linear_sum_assignment(d)
-                uv = np.full((3, 2), np.nan)
-                ok = d[r, c] < gate
-                uv[r[ok]] = det[c[ok]]
+            uv = match_aligned(y, det, gate, align=aligned)
             if int(np.count_nonzero(np.isfinite(uv).all(axis=1))) >= least:
                 UV[i] = uv
         return UV

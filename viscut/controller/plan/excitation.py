@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import lsq_linear
+from scipy.spatial.transform import Rotation
 
 from viscut.camera import Camera, project
 from viscut.geometry import make_T, rot_rpy
@@ -58,15 +59,6 @@ PLAN_PIXEL_SIGMA = 0.3
 N_CALIB = 15
 
 
-def _rodrigues(r: Array) -> Array:
-    th = float(np.linalg.norm(r))
-    if th < 1e-12:
-        return np.eye(3)
-    k = r / th
-    Kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * Kx + (1.0 - np.cos(th)) * (Kx @ Kx)
-
-
 def calibration_information(
     arm: Arm, camera: Camera, qs: ArrayLike, sigma_px: float = PLAN_PIXEL_SIGMA, margin_px: float = 0.0
 ) -> tuple[Array, int]:
@@ -90,9 +82,9 @@ def calibration_information(
 
         def proj(d: Array) -> Array:
             f, cx, cy = K[0, 0] + d[0], K[0, 2] + d[1], K[1, 2] + d[2]
-            R_c = _rodrigues(d[3:6]) @ T_cw[:3, :3]
+            R_c = Rotation.from_rotvec(d[3:6]).as_matrix() @ T_cw[:3, :3]
             t_c = T_cw[:3, 3] + d[6:9]
-            R_m = Tfk[:3, :3] @ _rodrigues(d[9:12])
+            R_m = Tfk[:3, :3] @ Rotation.from_rotvec(d[9:12]).as_matrix()
             t_m = Tfk[:3, 3] + d[12:15]
             Xw = (Xk @ R_m.T + t_m) @ Twf[:3, :3].T + Twf[:3, 3]
             Xc = Xw @ R_c.T + t_c

@@ -642,16 +642,17 @@ def _best_shift(P: Array, D: Array) -> Array:
     return t[i, j]
 
 
-def match_aligned(predicted: ArrayLike, detections: ArrayLike, gate: float) -> Array:
+def match_aligned(predicted: ArrayLike, detections: ArrayLike, gate: float, align: bool = True) -> Array:
     """Detections (k, 2) assigned to predictions (n, 2) after :func:`align_predictions`: (n, 2),
     NaN for a prediction with no detection within ``gate`` px of its aligned position (each
-    detection used once, by ``linear_sum_assignment``)."""
+    detection used once, by ``linear_sum_assignment``). ``align = False`` matches against the
+    predictions as they are (predictions already good to a fraction of the gate)."""
     P = np.asarray(predicted, dtype=float).reshape(-1, 2)
     D = np.asarray(detections, dtype=float).reshape(-1, 2)
     out = np.full(P.shape, np.nan)
     if len(D) == 0 or not np.all(np.isfinite(P)):
         return out
-    a = align_predictions(P, D)
+    a = align_predictions(P, D) if align else P
     d = np.linalg.norm(a[:, None] - D[None], axis=2)
     r, c = linear_sum_assignment(d)
     ok = d[r, c] < gate
