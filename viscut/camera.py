@@ -3,8 +3,12 @@ interaction matrix of the paper (eq. 2, 6-7, 14-16, 20-21).
 
 Image coordinates are pixels with u to the right and v down, origin at the centre of the
 top-left pixel (OpenCV's convention). Camera axes follow OpenCV: x right, y down, z forward.
-No lens distortion is modelled; a real camera's images should be undistorted first
-(``cv2.undistortPoints``) before their points are handed to viscut.
+A lens bends the pinhole's rays: :class:`Camera` carries OpenCV's distortion model
+``(k1, k2, p1, p2, k3)`` (radial and tangential), which maps a pinhole ("ideal") image point
+to where the lens puts it ("raw"). Everything the paper's equations use is in ideal
+coordinates: the projection, ``D`` of eq. (20), the controller's images. The plant's images
+are raw (the renderer distorts), and the controller undistorts its detections with its belief
+of the lens (:meth:`Camera.undistort`) before anything else sees them.
 
 The paper writes the projection as ``M = Omega @ T_cam_frame`` with ``Omega = [K | 0]`` (3x4)
 and splits ``M`` into its first two rows ``m12^T`` (2x4) and its last row ``m3^T`` (1x4).
@@ -20,8 +24,10 @@ controller of eq. (24-29) and the estimation error of eq. (10) depth-independent
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -40,6 +46,9 @@ __all__ = [
     "depth",
     "interaction_matrix",
     "image_velocity",
+    "distort_normalized",
+    "lens_folds",
+    "lens_limit",
 ]
 
 
@@ -133,20 +142,95 @@ def image_velocity(M: ArrayLike, X: ArrayLike, X_dot: ArrayLike) -> Array:
     return np.einsum("nij,nj->ni", D, np.atleast_2d(X_dot)) / z[:, None]
 
 
+def distort_normalized(xy: ArrayLike, dist: ArrayLike) -> Array:
+    """OpenCV's lens model on normalized image points ``(N, 2)`` (x/z, y/z): with
+    ``r^2 = x^2 + y^2`` and ``dist = (k1, k2, p1, p2, k3)``::
+
+        x' = x (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x y + p2 (r^2 + 2 x^2)
+        y' = y (1 + k1 r^2 + k2 r^4 + k3 r^6) + p1 (r^2 + 2 y^2) + 2 p2 x y
+    """
+    xy = np.atleast_2d(np.asarray(xy, dtype=float))
+    k1, k2, p1, p2, k3 = (float(v) for v in np.asarray(dist, dtype=float).ravel()[:5])
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return np.column_stack(
+        [x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y]
+    )
+
+
+def lens_limit(dist: ArrayLike) -> float:
+    """The normalized radius at which the radial model stops growing (inf if it grows to
+    r = 10): beyond it, ``r (1 + k1 r^2 + k2 r^4 + k3 r^6)`` would fold the scene back onto
+    itself, and no real lens images such rays (they are outside its field of view)."""
+    k1, k2, _, _, k3 = (float(v) for v in np.asarray(dist, dtype=float).ravel()[:5])
+    return _lens_limit(k1, k2, k3)
+
+
+@lru_cache(maxsize=64)
+def _lens_limit(k1: float, k2: float, k3: float) -> float:
+    r2 = np.linspace(0.0, 10.0, 20001) ** 2
+    slope = 1.0 + r2 * (3 * k1 + r2 * (5 * k2 + r2 * 7 * k3))
+    bad = np.flatnonzero(slope <= 0.0)
+    return float(np.sqrt(r2[bad[0]])) if len(bad) else float("inf")
+
+
+def lens_folds(dist: ArrayLike, r: ArrayLike) -> NDArray[np.bool_]:
+    """Whether normalized radii ``r`` lie at or beyond :func:`lens_limit`."""
+    return np.asarray(r, dtype=float) >= lens_limit(dist)
+
+
+def _no_distortion() -> Array:
+    return np.zeros(5)
+
+
 @dataclass(frozen=True)
 class Camera:
-    """A calibrated pinhole camera fixed in the world.
+    """A calibrated camera fixed in the world: a pinhole and, optionally, a lens.
 
     Attributes:
         K: 3x3 intrinsic matrix (px).
         T_world_cam: 4x4 pose of the camera frame in the world (robot base) frame.
         width, height: image size (px).
+        dist: the lens's distortion ``(k1, k2, p1, p2, k3)`` (OpenCV's model,
+            :func:`distort_normalized`); zeros: none.
     """
 
     K: Array
     T_world_cam: Array
     width: int
     height: int
+    dist: Array = field(default_factory=_no_distortion)
+
+    @property
+    def has_distortion(self) -> bool:
+        """Whether the lens bends the image at all."""
+        return bool(np.any(np.asarray(self.dist, dtype=float) != 0.0))
+
+    def distort(self, uv: ArrayLike) -> Array:
+        """Ideal (pinhole) image points ``(N, 2)`` px to where the lens puts them (raw px)."""
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        if not self.has_distortion:
+            return uv.copy()
+        K = self.K
+        xn = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
+        xd = distort_normalized(xn, self.dist)
+        return np.column_stack([xd[:, 0] * K[0, 0] + K[0, 2], xd[:, 1] * K[1, 1] + K[1, 2]])
+
+    def undistort(self, uv: ArrayLike) -> Array:
+        """Raw image points ``(N, 2)`` px (as detected) to ideal pinhole points (px), by
+        ``cv2.undistortPoints`` iterated to 1e-10 in normalized units; NaN rows stay NaN."""
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        if not self.has_distortion or len(uv) == 0:
+            return uv.copy()
+        out = np.full_like(uv, np.nan)
+        ok = np.all(np.isfinite(uv), axis=1)
+        if ok.any():
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+            src = np.ascontiguousarray(uv[ok].reshape(-1, 1, 2))
+            dst = cv2.undistortPoints(src, self.K, np.asarray(self.dist, float), R=None, P=self.K, criteria=crit)
+            out[ok] = np.asarray(dst, dtype=float).reshape(-1, 2)
+        return out
 
     @property
     def T_cam_world(self) -> Array:
@@ -173,10 +257,19 @@ class Camera:
         return project(self.M(), X_world, **kw)
 
     def in_image(self, uv: ArrayLike, margin: float = 0.0) -> NDArray[np.bool_]:
-        """Which ``(N, 2)`` image points fall inside the image, ``margin`` px from the border."""
+        """Which ``(N, 2)`` ideal (pinhole) image points fall inside the image, ``margin`` px
+        from the border, once the lens has moved them; rays beyond where the lens folds
+        (:func:`lens_folds`) are outside."""
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        fold = np.zeros(len(uv), dtype=bool)
+        if self.has_distortion:
+            K = self.K
+            rn = np.hypot((uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1])
+            fold = lens_folds(self.dist, rn)
+            uv = self.distort(uv)
         return (
-            (uv[:, 0] >= -0.5 + margin)
+            ~fold
+            & (uv[:, 0] >= -0.5 + margin)
             & (uv[:, 0] <= self.width - 0.5 - margin)
             & (uv[:, 1] >= -0.5 + margin)
             & (uv[:, 1] <= self.height - 0.5 - margin)

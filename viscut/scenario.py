@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -70,6 +71,11 @@ _ErrRad = Annotated[float, Field(ge=-3.141592653589793, le=3.141592653589793)]
 ErrXyz = tuple[_ErrM, _ErrM, _ErrM]
 ErrRpy = tuple[_ErrRad, _ErrRad, _ErrRad]
 ErrPx = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+#: lens coefficients (OpenCV's model): radial k1, k2, k3 and tangential p1, p2; a webcam's k1
+#: is -0.1 to -0.3, a fisheye's model is another one
+_Radial = Annotated[float, Field(ge=-2.0, le=2.0)]
+_Tangential = Annotated[float, Field(ge=-0.2, le=0.2)]
+Lens = tuple[_Radial, _Radial, _Tangential, _Tangential, _Radial]
 
 
 def _f(default: Any, description: str, unit: str | None = None, **kw: Any) -> Any:
@@ -257,12 +263,37 @@ class CameraSpec(_Block):
     orbit: Orbit | None = _f(
         None, "a placement by distance, azimuth and height around `look_at`; when given it sets `position`"
     )
+    distortion: Lens = _f(
+        (0.0, 0.0, 0.0, 0.0, 0.0),
+        "the lens's distortion [k1, k2, p1, p2, k3] (OpenCV's model, on normalized image points); "
+        "the images are rendered through it; zeros: a pinhole",
+    )
 
     @model_validator(mode="after")
     def _place(self) -> "CameraSpec":
         if self.orbit is not None:
             # the model is frozen: the derived position is set once, here, as validation
             object.__setattr__(self, "position", self.orbit.position(self.look_at))
+        return self
+
+    @model_validator(mode="after")
+    def _lens_images_the_corners(self) -> "CameraSpec":
+        from viscut.camera import lens_limit
+
+        k1, k2, _, _, k3 = self.distortion
+        r = lens_limit(self.distortion)
+        corner = max(
+            math.hypot((u - self.cx) / self.fx, (v - self.cy) / self.fy)
+            for u in (-0.5, self.width - 0.5)
+            for v in (-0.5, self.height - 0.5)
+        )
+        reach = r * (1.0 + r * r * (k1 + r * r * (k2 + r * r * k3))) if math.isfinite(r) else math.inf
+        if reach < 1.02 * corner:
+            raise ValueError(
+                f"distortion: this lens folds back at normalized radius {r:.3g} and reaches only "
+                f"{reach:.3g} of the image's corners' {corner:.3g}; a real lens's k1, k2, k3 keep "
+                "the radial map growing out to the corners"
+            )
         return self
 
 
@@ -443,6 +474,16 @@ class CalibrationSpec(_Block):
         0.0, "relative error of the believed fx and fy (0.01: 1 % longer)", "1"
     )
     principal_point: tuple[ErrPx, ErrPx] = _f((0.0, 0.0), "error of the believed principal point [du, dv]", "px")
+    distortion: tuple[float, float, float, float, float] = _f(
+        (0.0, 0.0, 0.0, 0.0, 0.0),
+        "error of the believed lens distortion [k1, k2, p1, p2, k3] (belief = camera.distortion + "
+        "this; the negated camera.distortion: a lens the belief does not know)",
+    )
+    lens_sd: tuple[NonNeg, NonNeg] = _f(
+        (0.3, 0.3),
+        "online: standard deviations of the calibration's prior on k1 and k2 around the belief "
+        "(the motion estimates them where its markers spread over the image; 0: keep the belief's)",
+    )
     object_xyz: ErrXyz = _f((0.0, 0.0, 0.0), "error of the believed object position, object frame", "m")
     object_rpy: ErrRpy = _f((0.0, 0.0, 0.0), "error of the believed object rotation, object frame", "rad")
     knife_xyz: ErrXyz = _f((0.0, 0.0, 0.0), "error of the believed knife mount position, flange frame", "m")

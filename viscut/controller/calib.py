@@ -3,8 +3,9 @@
 The block that lets vision correct what calibration gets wrong. It takes correspondences
 (3D points in some frame, their image points) and returns poses and cameras with their
 uncertainty; it imports nothing from ``sim``. Frames and units as everywhere in viscut:
-``T_a_b`` is the pose of b in a, metres, radians, pixels (OpenCV's convention, no lens
-distortion: undistort a real camera's points first).
+``T_a_b`` is the pose of b in a, metres, radians, pixels (OpenCV's convention). The pose
+estimators take ideal (undistorted) image points; the camera calibration takes raw ones and
+can estimate the lens's radial distortion with the rest.
 
 * :func:`estimate_object_pose`: T_cam_obj from the feature markers, whose positions in F_o
   are known from the design plus the predictor's deformation (the paper's M_o of eq. 2, now
@@ -28,13 +29,14 @@ the camera) raise :class:`CalibrationError` with the reason instead of returning
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
+from viscut.camera import distort_normalized
 from viscut.geometry import inv_T, make_T
 
 Array = NDArray[np.float64]
@@ -340,7 +342,9 @@ class CameraEstimate:
             marker observations in them.
         sd: standard deviations: ``position`` (m, camera centre, weakest direction),
             ``rotation`` (rad), ``focal`` (relative), ``principal`` (px), ``mount_position`` (m),
-            ``mount_rotation`` (rad).
+            ``mount_rotation`` (rad), ``k1`` and ``k2`` (1; 0 when not estimated).
+        dist: the lens's distortion (k1, k2, p1, p2, k3): k1 and k2 estimated (when asked),
+            the others as given.
     """
 
     K: Array
@@ -350,6 +354,7 @@ class CameraEstimate:
     n_frames: int
     n_points: int
     sd: dict[str, float]
+    dist: Array = field(default_factory=lambda: np.zeros(5))
 
     @property
     def T_world_cam(self) -> Array:
@@ -372,19 +377,25 @@ def calibrate_camera_arm(
     estimate_mount: bool = True,
     mount_prior: tuple[float, float] = (0.005, 0.05),
     noise_px: float = 0.3,
+    dist0: ArrayLike | None = None,
+    lens_sd: tuple[float, float] = (0.0, 0.0),
 ) -> CameraEstimate:
     """Camera intrinsics and pose in the robot base (and the knife mount) from the knife markers.
 
     Args:
         T_world_flange: (F, 4, 4) flange poses from forward kinematics at each frame's capture.
         markers_knife: (m, 3) marker positions in the knife frame (design).
-        uv: (F, m, 2) their detected image points (NaN where missing).
-        K0: believed intrinsics (start; fx/fy ratio kept, no distortion).
+        uv: (F, m, 2) their detected (raw) image points (NaN where missing).
+        K0: believed intrinsics (start; fx/fy ratio kept).
         T_flange_knife0: believed mount (start, and the centre of the prior).
         image_size: (width, height) px.
         estimate_intrinsics: also estimate f and the principal point (else K0 is kept).
         estimate_mount: jointly estimate the mount (hand-eye), with a Gaussian prior of
             ``mount_prior`` = (sd position m, sd rotation rad) around ``T_flange_knife0``.
+        dist0: believed lens distortion (k1, k2, p1, p2, k3) (default none).
+        lens_sd: prior standard deviations of k1 and k2 around ``dist0``'s; a positive one
+            estimates that coefficient (observable where the markers spread over the image:
+            the radial term grows with the square of the distance from the centre), 0 keeps it.
 
     The residual is the reprojection error in px, eq. (14)-(16). Every marker seen in every
     frame enters it with its own residual: a frame that shows two of the three markers still
@@ -403,7 +414,7 @@ def calibrate_camera_arm(
     n_seen = int(np.count_nonzero(vis))
     n_frames = int(np.count_nonzero(vis.any(axis=1)))
     # each observation gives two residuals; the unknowns are the intrinsics, the camera's pose
-    # and the mount (whose prior rows are not data)
+    # and the mount and lens (whose prior rows are not data)
     need = (3 if estimate_intrinsics else 0) + 6 + (6 if estimate_mount else 0)
     if 2 * n_seen < need + 2 or n_frames < 3:
         raise CalibrationError(
@@ -432,12 +443,16 @@ def calibrate_camera_arm(
             f"camera calibration: the knife markers span nearly a plane (ratio "
             f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)"
         )
+    d0 = np.zeros(5) if dist0 is None else np.asarray(dist0, dtype=float).ravel()[:5].copy()
+    if d0.shape != (5,) or not np.all(np.isfinite(d0)):
+        raise ValueError(f"dist0: five finite coefficients (k1, k2, p1, p2, k3), got {dist0!r}")
+    lens = [i for i, sd_k in enumerate(lens_sd) if sd_k > 0]  # 0: k1, 1: k2
     obj = np.ascontiguousarray(Xw0[vis], dtype=np.float32)
     img = np.ascontiguousarray(Y[vis], dtype=np.float32)
     flags = (
         cv2.CALIB_USE_INTRINSIC_GUESS
         | cv2.CALIB_FIX_ASPECT_RATIO
-        | cv2.CALIB_ZERO_TANGENT_DIST
+        | cv2.CALIB_FIX_TANGENT_DIST
         | cv2.CALIB_FIX_K1
         | cv2.CALIB_FIX_K2
         | cv2.CALIB_FIX_K3
@@ -446,7 +461,7 @@ def calibrate_camera_arm(
         flags |= cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     _, Kc, _, rv, tv = cv2.calibrateCamera(
-        [obj], [img], tuple(int(v) for v in image_size), K0.copy(), np.zeros(5), flags=flags, criteria=crit
+        [obj], [img], tuple(int(v) for v in image_size), K0.copy(), d0.copy(), flags=flags, criteria=crit
     )
     Kc = np.asarray(Kc, dtype=float)
     r_cw, t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
@@ -454,9 +469,16 @@ def calibrate_camera_arm(
     n_int = 3 if estimate_intrinsics else 0
     i_cam = n_int
     i_mnt = i_cam + 6
+    i_lens = i_mnt + (6 if estimate_mount else 0)
     r_fk0, t_fk0 = _T_rvec(Tfk0)
     sd_t, sd_r = mount_prior
     Yv = Y[vis]
+
+    def lens_of(p: Array) -> Array:
+        d = d0.copy()
+        for j, i in enumerate(lens):
+            d[i] = p[i_lens + j]
+        return d
 
     def unpack(p: Array) -> tuple[Array, Array, Array]:
         if estimate_intrinsics:
@@ -468,19 +490,21 @@ def calibrate_camera_arm(
         Tfk = rvec_T(p[i_mnt : i_mnt + 3], p[i_mnt + 3 : i_mnt + 6]) if estimate_mount else Tfk0
         return K, T_cw, Tfk
 
-    def proj(K: Array, Xc: Array) -> Array:
-        h = Xc @ K.T
-        return h[:, :2] / h[:, 2:3]
+    def proj(K: Array, Xc: Array, d: Array) -> Array:
+        xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], d) if np.any(d != 0.0) else Xc[:, :2] / Xc[:, 2:3]
+        return xn * K[[0, 1], [0, 1]] + K[:2, 2]
 
     def residual(p: Array) -> Array:
         K, T_cw, Tfk = unpack(p)
         Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
-        r = [(proj(K, Xc) - Yv).ravel()]
+        r = [(proj(K, Xc, lens_of(p)) - Yv).ravel()]
         if estimate_mount:
             r.append(
                 np.concatenate([(p[i_mnt : i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3 : i_mnt + 6] - t_fk0) / sd_t])
                 * noise_px
             )
+        if lens:
+            r.append(np.array([(p[i_lens + j] - d0[i]) / lens_sd[i] for j, i in enumerate(lens)]) * noise_px)
         return np.concatenate(r)
 
     start: list[float] = []
@@ -489,6 +513,7 @@ def calibrate_camera_arm(
     start += [*r_cw, *t_cw]
     if estimate_mount:
         start += [*r_fk0, *t_fk0]
+    start += [float(d0[i]) for i in lens]
     p0 = np.asarray(start, dtype=float)
     sol = least_squares(residual, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
     K, T_cw, Tfk = unpack(sol.x)
@@ -518,5 +543,9 @@ def calibrate_camera_arm(
         "principal": _max_sd(cov[1:3, 1:3]) if estimate_intrinsics else 0.0,
         "mount_position": _max_sd(cov[np.ix_(im[3:], im[3:])]) if estimate_mount else 0.0,
         "mount_rotation": _max_sd(cov[np.ix_(im[:3], im[:3])]) if estimate_mount else 0.0,
+        "k1": 0.0,
+        "k2": 0.0,
     }
-    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_frames, n_seen, sd)
+    for j, i in enumerate(lens):
+        sd[f"k{i + 1}"] = float(np.sqrt(max(cov[i_lens + j, i_lens + j], 0.0)))
+    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_frames, n_seen, sd, lens_of(sol.x))

@@ -75,6 +75,8 @@ class ControllerSetup:
     #: acting (s): the robot's, which the controller knows and predicts across
     command: str = "torque"
     actuation_latency: float = 0.0
+    #: prior standard deviations of the lens's k1 and k2 in the online calibration (0: kept)
+    lens_sd: tuple[float, float] = (0.0, 0.0)
 
     @property
     def gravity_obj(self) -> Array:

@@ -682,6 +682,8 @@ class ControllerSide:
                 self.camera.K,
                 self.arm.T_flange_knife,
                 (self.camera.width, self.camera.height),
+                dist0=self.camera.dist,
+                lens_sd=c.lens_sd,
             )
         except CalibrationError as e:
             self.stop_reason = f"calibration did not converge ({e}; {n} frames)"
@@ -714,7 +716,7 @@ class ControllerSide:
             self.camera_estimate = est
             return
         self.camera_estimate = est
-        self.camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height)
+        self.camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height, est.dist)
         self.arm = c.arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else self.arm
         # the object pose the controller believes in the world stays where the belief put it
         # until PnP (below) measures it in the new camera
@@ -816,7 +818,7 @@ class ControllerSide:
     def _excite_again(self, t: float, q: Array, est: CameraEstimate, left: float) -> None:
         """A second calibration motion, planned through the first estimate for its noise."""
         c = self.c
-        camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height)
+        camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height, est.dist)
         arm = c.arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else self.arm
         plan = self._plan_excitation(
             t, q, min(c.excitation, left), camera=camera, arm=arm, sigma_px=max(est.rms_px, 0.3), max_duration=left
@@ -891,8 +893,14 @@ class ControllerSide:
         if not np.all(np.isfinite(uv)) or not np.all(np.isfinite(r_px)):
             return None
         half = max(self.green.gate, self.red.gate) + 2.0 * r_px + 8.0 + slack
+        uv = self.camera.distort(uv)  # the windows are in the raw image
         det = detect(img, self.detector, np.column_stack([uv - half[:, None], uv + half[:, None]]))
         return None if det.clipped else det
+
+    def _points(self, det: Detections) -> tuple[Array, Array]:
+        """The knife (green) and feature (red) markers' detected centres, undistorted with
+        the believed lens: ideal pinhole points, as every equation downstream takes them."""
+        return self.camera.undistort(det.points("green")), self.camera.undistort(det.points("red"))
 
     def on_frame(
         self,
@@ -946,8 +954,7 @@ class ControllerSide:
         if det is None:
             k_guess = None
             det = detect(img, self.detector)
-        kdet = det.points("green")
-        fdet = det.points("red")
+        kdet, fdet = self._points(det)
         if not self.started:
             self._first_frame(t, q, kdet)
             calibrating = self.excitation is not None and t < self.phases.start
@@ -956,7 +963,7 @@ class ControllerSide:
             y_al = align_predictions(y_pred, kdet)
             if k_guess is not None and not np.all(np.linalg.norm(y_al - k_guess, axis=1) <= _ALIGN_SLACK_PX):
                 det = detect(img, self.detector)  # the windows may not hold what the alignment needs
-                kdet, fdet = det.points("green"), det.points("red")
+                kdet, fdet = self._points(det)
                 y_al = align_predictions(y_pred, kdet)
             y_pred = y_al
         kuv, kvis = self.green.update(t, kdet, y_pred)
@@ -989,7 +996,7 @@ class ControllerSide:
         if calibrating:
             if self.camera_estimate is None and self.stop_reason is None:
                 self._calib_T.append(self.arm.flange_pose(q))
-                self._calib_uv.append(kuv.copy())
+                self._calib_uv.append(self.camera.distort(kuv))  # raw: the lens is estimated too
                 if self.excitation is not None and t >= self.excitation.motion_end:
                     self._calibrate_camera(t, q)
         # the object's pose is measured at rest until the approach ends (or the touches begin):

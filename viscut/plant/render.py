@@ -23,6 +23,11 @@ tangent of the viewing angle, i.e. about 0.03 px for a 3 mm disc and 0.1 px for 
 at 0.45 m with f = 600 px (measured by ``tests/test_vision.py``); detection does not correct
 it, the bound is documented and tested.
 
+A lens (``Camera.dist``) is rendered as a real one images: the scene is drawn through a
+pinhole onto a canvas large enough to hold every ray the lens brings into the image, and the
+canvas is resampled (``cv2.remap``, bilinear) at the ideal point of each raw pixel, so straight
+lines bend and markers near the border shrink and shear as the lens makes them.
+
 Pixel convention (as OpenCV): u to the right, v down, the origin at the top-left pixel's
 centre. Images are BGR uint8.
 """
@@ -257,6 +262,45 @@ def _surface_ref(
     return tri_px, tri_col, cf[:, 2], float(np.median(np.linalg.norm(a - b, axis=1)))
 
 
+@lru_cache(maxsize=8)
+def _lens_maps(
+    K_bytes: bytes, dist_bytes: bytes, width: int, height: int
+) -> tuple[Array, NDArray[np.float32], NDArray[np.float32], int, int]:
+    """For a lens: the canvas's principal point shift, the remap tables (raw pixel -> canvas
+    pixel) and the canvas size."""
+    K = np.frombuffer(K_bytes).reshape(3, 3)
+    dist = np.frombuffer(dist_bytes)
+    cam = Camera(K, np.eye(4), width, height, dist)
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    ideal = cam.undistort(np.column_stack([u.ravel(), v.ravel()]))
+    lo = np.floor(np.nanmin(ideal, axis=0)) - 2.0
+    hi = np.ceil(np.nanmax(ideal, axis=0)) + 2.0
+    # a lens that spreads the border rays very far (a fisheye) would need a huge canvas: the
+    # canvas is capped at 3x the image each way, and pixels beyond it show the background
+    lo = np.maximum(lo, [-width, -height])
+    hi = np.minimum(hi, [2 * width, 2 * height])
+    shift = -lo
+    size = (hi - lo + 1).astype(int)
+    mx = (ideal[:, 0] + shift[0]).reshape(height, width).astype(np.float32)
+    my = (ideal[:, 1] + shift[1]).reshape(height, width).astype(np.float32)
+    return shift, np.nan_to_num(mx, nan=-1.0), np.nan_to_num(my, nan=-1.0), int(size[0]), int(size[1])
+
+
+def _render_lens(camera: Camera, scene: "SceneView", style: Style) -> NDArray[np.uint8]:
+    """The raw image through ``camera``'s lens: a pinhole canvas, resampled."""
+    K = np.ascontiguousarray(camera.K, dtype=float)
+    shift, mx, my, cw, ch = _lens_maps(
+        K.tobytes(), np.ascontiguousarray(camera.dist, dtype=float).tobytes(), camera.width, camera.height
+    )
+    Kc = K.copy()
+    Kc[0, 2] += shift[0]
+    Kc[1, 2] += shift[1]
+    canvas = render(Camera(Kc, camera.T_world_cam, cw, ch), scene, style)
+    return cv2.remap(
+        canvas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(int(c) for c in style.background)
+    )
+
+
 def render(
     camera: Camera,
     scene: SceneView,
@@ -272,7 +316,13 @@ def render(
     Noise: ``noise_sigma`` > 0 draws fresh per-pixel noise from ``rng`` (:func:`add_noise`);
     a :class:`NoiseBank` in ``noise`` (with ``rng`` for its offsets, or the frame's
     ``noise_offset`` drawn beforehand by :meth:`NoiseBank.draw_offset`) is the fast
-    equivalent the closed loop uses."""
+    equivalent the closed loop uses. A camera with a lens gives its raw (distorted) image."""
+    if camera.has_distortion:
+        img = _render_lens(camera, scene, style)
+        if noise is not None:
+            img = add_noise(img, 0.0, None, blur)
+            return noise.apply(img, rng, noise_offset) if noise.sigma > 0 else img
+        return add_noise(img, noise_sigma, rng, blur)
     T = camera.T_cam_world
     R, t = T[:3, :3], T[:3, 3]
     K = camera.K

@@ -27,12 +27,19 @@ def believed_calibration(truth: Calibration, c: CalibrationSpec) -> Calibration:
     T_wo = truth.T_world_obj @ make_T(rot_rpy(*c.object_rpy), c.object_xyz)
     T_fk = truth.T_flange_knife @ make_T(rot_rpy(*c.knife_rpy))
     T_fk[:3, 3] += np.asarray(c.knife_xyz, dtype=float)
-    return Calibration(Camera(K, T_wc, cam.width, cam.height), T_wo, T_fk)
+    dist = np.asarray(cam.dist, dtype=float) + np.asarray(c.distortion, dtype=float)
+    return Calibration(Camera(K, T_wc, cam.width, cam.height, dist), T_wo, T_fk)
 
 
 def scenario_calibration(s: Scenario) -> tuple[Calibration, Calibration]:
     """(truth, belief) of the calibration of scenario ``s``."""
     c, k, o = s.camera, s.knife, s.object
-    cam = Camera(intrinsic_matrix(c.fx, c.fy, c.cx, c.cy), look_at(c.position, c.look_at, c.up), c.width, c.height)
+    cam = Camera(
+        intrinsic_matrix(c.fx, c.fy, c.cx, c.cy),
+        look_at(c.position, c.look_at, c.up),
+        c.width,
+        c.height,
+        np.asarray(c.distortion, dtype=float),
+    )
     truth = Calibration(cam, make_T(rot_rpy(*o.pose.rpy), o.pose.xyz), make_T(rot_rpy(*k.mount.rpy), k.mount.xyz))
     return truth, believed_calibration(truth, s.calibration)

@@ -357,6 +357,11 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
     f_true = 0.5 * (tr.camera.K[0, 0] + tr.camera.K[1, 1])
     ce, oe = ctrl.camera_estimate, ctrl.object_estimate
     r0 = ctrl.calibration_reprojection_px
+    # the believed lens against the true one: how far apart they put the ideal point of a
+    # raw pixel, at worst over a grid across the image
+    gu, gv = np.meshgrid(np.linspace(0, cam.width - 1, 9), np.linspace(0, cam.height - 1, 7))
+    grid = np.column_stack([gu.ravel(), gv.ravel()])
+    lens_px = float(np.max(np.linalg.norm(cam.undistort(grid) - tr.camera.undistort(grid), axis=1)))
     return {
         "mode": ctrl.c.calibration_mode,
         "excitation_s": float(sum(p.t_end - p.t0 for p in ctrl.calibration_motions)),
@@ -368,6 +373,9 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
         "camera_rotation_deg": cr,
         "focal_pct": round(float((f_est / f_true - 1.0) * 100.0), 6),
         "principal_point_px": round(float(np.linalg.norm(cam.K[:2, 2] - tr.camera.K[:2, 2])), 6),
+        "lens_k1_error": round(float(cam.dist[0] - tr.camera.dist[0]), 6),
+        "lens_k2_error": round(float(cam.dist[1] - tr.camera.dist[1]), 6),
+        "lens_px": round(lens_px, 6),
         "object_position_mm": op,
         "object_rotation_deg": orot,
         "object_in_camera_mm": ip,
