@@ -104,6 +104,47 @@ def test_camera_and_mount_from_the_knife_markers(arm_motion, preset):
     assert pose_error(est2.T_world_cam, w.camera.T_world_cam)[0] > 2 * dp
 
 
+def test_camera_calibration_estimates_a_lens_the_belief_does_not_know(arm_motion):
+    """The fixture's poses seen through a lens (k1 -0.2, k2 0.05) that the belief takes for a
+    pinhole: with the lens in the fit, k1 and k2 come out within 3 of their reported standard
+    deviations and the camera within 3 of its own (1 mm and 0.3 deg); without it the residual is
+    above the noise and the camera 3x farther off. The planner's predicted information
+    gives the same k1 sd within 30 %."""
+    from viscut.camera import Camera
+    from viscut.controller.plan.excitation import calibration_information, calibration_prior
+    from viscut.sim.belief import believed_calibration
+
+    s, w, Tf, _ = arm_motion
+    dist = np.array([-0.2, 0.05, 0.0, 0.0, 0.0])
+    lens = Camera(w.camera.K, w.camera.T_world_cam, 640, 480, dist)
+    rng = np.random.default_rng(0)  # the fixture's poses, drawn in its order
+    qs = []
+    for _ in range(90):
+        qs.append(w.q0 + rng.normal(0, 1, 6) * np.array([0.06, 0.06, 0.06, 0.2, 0.2, 0.2]))
+        rng.normal(0, 0.3, (3, 2))
+    assert np.allclose([w.arm.flange_pose(q) for q in qs], Tf)
+    uv = np.array([lens.distort(lens.project(w.arm.markers(q))[0]) + rng.normal(0, 0.3, (3, 2)) for q in qs])
+    inside = np.array([lens.in_image(lens.project(w.arm.markers(q))[0]) for q in qs])
+    uv[~inside] = np.nan  # the lens's information is largest at the border: only what the image shows
+    b = believed_calibration(w.truth, s.calibration.model_copy(update=default_scenario("lab").calibration.__dict__))
+    assert not b.camera.has_distortion
+    args = (Tf, w.arm.markers_knife, uv, b.camera.K, b.T_flange_knife, (640, 480))
+    est = calibrate_camera_arm(*args, lens_sd=(0.3, 0.3))
+    dk = est.dist[:2] - dist[:2]
+    assert abs(dk[0]) < 3 * est.sd["k1"] and abs(dk[1]) < 3 * est.sd["k2"], (dk, est.sd)
+    assert est.sd["k1"] < 0.02 and np.all(est.dist[2:] == 0.0)
+    dp, dr = pose_error(est.T_world_cam, w.camera.T_world_cam)
+    assert dp < 3 * est.sd["position"] and dr < 3 * est.sd["rotation"], (dp, dr, est.sd)
+    assert dp < 1e-3 and np.degrees(dr) < 0.3, (dp, np.degrees(dr))
+    assert est.rms_px < 0.35
+    pin = calibrate_camera_arm(*args)
+    pp, pr = pose_error(pin.T_world_cam, w.camera.T_world_cam)
+    assert pin.rms_px > 0.5 and pp > 3 * dp and pr > 3 * dr, (pin.rms_px, pp, pr)
+    info, _ = calibration_information(w.controller_setup.arm, lens, qs, 0.3)
+    C = np.linalg.inv(info + calibration_prior(lens_sd=(0.3, 0.3)))
+    assert abs(np.sqrt(C[15, 15]) / est.sd["k1"] - 1) < 0.3, (np.sqrt(C[15, 15]), est.sd["k1"])
+
+
 def test_camera_calibration_refuses_a_knife_that_does_not_move(arm_motion):
     _, w, Tf, uv = arm_motion
     still = np.repeat(Tf[:1], 30, axis=0)
@@ -298,6 +339,35 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
 
 
 @pytest.mark.slow
+def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tmp_path):
+    """A webcam's lens (k1 -0.2, k2 0.05) the belief takes for a pinhole: the online mode
+    estimates it during the calibration motion and cuts as without a lens (achieved on this
+    short path: k1 off by 0.002, the lens's worst undistortion error 0.3 px, 0.09 / 0.17 mm);
+    with the lens kept at the belief the same run is millimetres off. ``viscut calibrate`` on
+    the run's recording writes the lens into the fragment."""
+    lens = ["camera.distortion=[-0.2, 0.05, 0.0, 0.0, 0.0]", "calibration.distortion=[0.2, -0.05, 0.0, 0.0, 0.0]"]
+    rec = tmp_path / "rec"
+    r = run_cli("run", "--out", str(tmp_path / "on"), "--no-video", "--record", str(rec), *sets(lens))
+    assert r.returncode == 0, r.stderr
+    m = load(tmp_path / "on")
+    c = m["calibration"]
+    print(m["cut"]["depth_error_mm"], m["cut"]["path_deviation_mm"], c)
+    assert m["status"] == "completed" and c["motions"] >= 1
+    assert abs(c["lens_k1_error"]) < 0.01 and abs(c["lens_k2_error"]) < 0.03 and c["lens_px"] < 1.0
+    assert c["camera_position_mm"] < 0.5 and c["camera_rotation_deg"] < 0.06
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.3 and m["cut"]["path_deviation_mm"]["rms"] <= 0.45
+    r = run_cli("run", "--out", str(tmp_path / "off"), "--no-video", *sets(lens + ["calibration.lens_sd=[0, 0]"]))
+    off = load(tmp_path / "off")
+    assert off["calibration"]["lens_px"] > 20.0
+    assert off["cut"]["path_deviation_mm"]["rms"] > 3 * m["cut"]["path_deviation_mm"]["rms"]
+    r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
+    assert r.returncode == 0, r.stderr
+    assert "lens: k1 = " in r.stdout
+    k1, k2 = tomllib.loads((tmp_path / "calib.toml").read_text())["camera"]["distortion"][:2]
+    assert abs(k1 + 0.2) < 0.01 and abs(k2 - 0.05) < 0.03, (k1, k2)
+
+
+@pytest.mark.slow
 def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     rec = tmp_path / "rec"
     r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec), *sets())
@@ -326,6 +396,7 @@ def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     assert dp < 0.75e-3 and np.degrees(dr) < 0.03, (dp, np.degrees(dr))
     assert df < 0.0015 and cam["fy"] == cam["fx"]
     assert abs(cam["cx"] - tc.cx) < 1.0 and abs(cam["cy"] - tc.cy) < 1.0
+    assert np.all(np.abs(cam["distortion"][:2]) < 0.02) and cam["distortion"][2:] == [0.0, 0.0, 0.0]  # no lens
     assert mp < 0.15e-3 and np.degrees(mr) < 0.015, (mp, np.degrees(mr))
     # and within 3 of the standard deviations the file states
     sd = dict(re.findall(r"(position|focal|knife mount) ([0-9.]+)", text))

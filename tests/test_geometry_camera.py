@@ -183,3 +183,45 @@ def test_points_behind_message_names_five_and_counts_the_rest():
     c = cam.Camera(cam.intrinsic_matrix(500, 500, 320, 240), np.eye(4), 640, 480)
     uv, z = c.project(X[:2], on_behind="nan")
     assert np.isnan(uv).all() and np.allclose(z, [-1, -2])
+
+
+def test_lens_model_is_opencvs_and_undistortion_inverts_it():
+    """Camera.distort against cv2.projectPoints (radial and tangential terms), undistort as its
+    inverse to 1e-6 px out to the image corners, and the fold of a lens that stops growing."""
+    from viscut.camera import Camera, lens_limit
+
+    K = cam.intrinsic_matrix(600.0, 610.0, 322.0, 236.0)
+    dist = np.array([-0.25, 0.07, 0.001, -0.002, 0.01])
+    lens = Camera(K, np.eye(4), 640, 480, dist)
+    X = np.random.default_rng(0).uniform([-0.35, -0.28, 1.0], [0.35, 0.28, 1.0], (200, 3))
+    ideal = lens.project(X)[0]
+    ref = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    assert np.abs(lens.distort(ideal) - ref).max() < 1e-9
+    assert np.abs(lens.undistort(ref) - ideal).max() < 1e-6
+    # NaN rows (markers not seen) stay NaN; a pinhole camera changes nothing
+    raw = ref.copy()
+    raw[3] = np.nan
+    und = lens.undistort(raw)
+    assert np.all(np.isnan(und[3])) and np.all(np.isfinite(np.delete(und, 3, axis=0)))
+    pin = Camera(K, np.eye(4), 640, 480)
+    assert np.array_equal(pin.distort(ideal), ideal) and np.array_equal(pin.undistort(ideal), ideal)
+    # r (1 + k1 r^2) stops growing at r = 1/sqrt(-3 k1)
+    assert abs(lens_limit([-0.2, 0, 0, 0, 0]) - 1 / np.sqrt(0.6)) < 1e-3
+    assert lens_limit([-0.2, 0.05, 0, 0, 0]) == np.inf
+    # in_image decides on the raw point: barrel distortion brings in points the pinhole puts
+    # outside, and a ray beyond the fold is never in the image
+    barrel = Camera(K, np.eye(4), 640, 480, np.array([-0.3, 0.0, 0.0, 0.0, 0.0]))
+    just_out = np.array([[322.0 + 335.0, 236.0]])
+    assert not pin.in_image(just_out)[0] and barrel.in_image(just_out)[0]
+    far = np.array([[322.0 + 600.0 * 1.2, 236.0]])  # r = 1.2 > 1/sqrt(0.9): folded back to r = 0.68
+    assert abs(barrel.distort(far)[0, 0] - 322.0 - 600.0 * 1.2 * (1 - 0.3 * 1.44)) < 1e-9
+    assert not barrel.in_image(far)[0]
+
+
+def test_a_lens_that_folds_inside_the_image_is_refused():
+    from viscut.scenario import ScenarioError, apply_overrides, default_scenario
+
+    s = apply_overrides(default_scenario(), {"camera": {"distortion": [-0.2, 0.05, 0.0, 0.0, 0.0]}})
+    assert s.camera.distortion[0] == -0.2
+    with pytest.raises(ScenarioError, match="camera.distortion: this lens folds back"):
+        apply_overrides(default_scenario(), {"camera": {"distortion": [-0.9, 0.0, 0.0, 0.0, 0.0]}})

@@ -514,3 +514,30 @@ def test_disc_shapes_are_the_projected_discs_and_thin_discs_side_by_side_do_not_
     assert not overlapping(cen, rad, shapes=S).any()
     round_ = np.full((2, 2, 2), np.nan)  # NaN shapes: the radii, as without shapes
     assert overlapping(cen, rad, shapes=round_).all()
+
+
+def test_a_lens_moves_the_detected_centres_where_opencv_projects_them():
+    """Rendered through a lens (k1 -0.2, k2 0.05, small tangential terms) with the markers
+    150-300 px from the image centre: the detected centroids are OpenCV's projectPoints of
+    the marker centres (an independent lens model) within 0.2 px, though the lens moves them
+    by 2 px and more from the pinhole's; undistorted, they are the pinhole's points."""
+    dist = np.array([-0.2, 0.05, 0.0008, -0.0005, 0.0])
+    cam0, view = scene((0.12, -0.42, 0.30))
+    T = look_at((0.12, -0.42, 0.30), (0.16, 0.0, 0.13), (0, 0, 1))  # the markers low left in the image
+    cam = Camera(K, T, 640, 480, dist)
+    pin = Camera(K, T, 640, 480)
+    d = detect(render(cam, view))
+    T_cw = cam.T_cam_world
+    rvec = cv2.Rodrigues(T_cw[:3, :3])[0]
+    for col, X in (("red", view.feature_centres), ("green", view.knife_markers)):
+        ref = cv2.projectPoints(np.asarray(X, float), rvec, T_cw[:3, 3], K, dist)[0].reshape(-1, 2)
+        ideal = pin.project(X)[0]
+        r = np.linalg.norm(ideal - K[:2, 2], axis=1)
+        assert r.min() > 150 and r.max() < 320, r
+        found = d.points(col)
+        assert len(found) == len(X), (col, len(found))
+        near = np.linalg.norm(ref[:, None] - found[None], axis=2).min(axis=1)
+        assert near.max() < 0.2, (col, near)
+        assert np.linalg.norm(ideal - ref, axis=1).min() > 2.0
+        und = cam.undistort(found)
+        assert np.linalg.norm(ideal[:, None] - und[None], axis=2).min(axis=1).max() < 0.25

@@ -332,7 +332,7 @@ def _calibrated_from(scen, folder: Path):
     _, belief = scenario_calibration(scen)
     arm = build_world(scen).controller_setup.arm
     try:
-        cal = calibrate_recording(folder, arm, belief.camera)
+        cal = calibrate_recording(folder, arm, belief.camera, scen.calibration.lens_sd)
     except BadRecording as e:
         raise BadInput(f"--recording: {e}") from None
     except CalibrationError as e:
@@ -441,7 +441,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         raise BadInput(str(exc)) from None
     try:
-        cal = calibrate_recording(rec, arm, belief.camera)
+        cal = calibrate_recording(rec, arm, belief.camera, scen.calibration.lens_sd)
     except BadRecording as exc:
         raise BadInput(str(exc)) from None
     except CalibrationError as exc:
@@ -458,6 +458,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"position {np.array2string(e.T_world_cam[:3, 3], precision=5)} m (sd {e.sd['position'] * 1e3:.2f} mm, "
         f"rotation sd {np.degrees(e.sd['rotation']):.3f} deg)"
     )
+    print(f"lens: k1 = {e.dist[0]:.4f} (sd {e.sd['k1']:.4f}), k2 = {e.dist[1]:.4f} (sd {e.sd['k2']:.4f})")
     print(f"written: {out}")
     return 0
 

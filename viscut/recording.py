@@ -58,6 +58,7 @@ def belief_tables(camera: Camera, T_flange_knife: Array) -> dict[str, Any]:
             "position": [float(v) for v in pos],
             "look_at": [float(v) for v in pos + 0.5 * T[:3, 2]],
             "up": [float(v) for v in -T[:3, 1]],
+            "distortion": [float(v) for v in np.asarray(camera.dist, dtype=float)],
         },
         "knife": {
             "mount": {
@@ -140,9 +141,13 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
     return files, np.asarray(ts), np.asarray(qs)
 
 
-def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCalibration:
+def calibrate_recording(
+    folder: Path, arm: Arm, camera: Camera, lens_sd: tuple[float, float] = (0.3, 0.3)
+) -> RecordingCalibration:
     """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
     believed mount and marker design, ``camera`` the believed camera (the starting guess).
+    The lens's k1 and k2 are estimated with priors of ``lens_sd`` around the belief's (0:
+    kept), from the raw detections.
 
     Identities first come from the believed projection aligned on the detections, in the
     frames that show all three markers (two detections fit any assignment, so they cannot
@@ -156,7 +161,6 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
     files, _, qs = _read_frames(folder)
     if qs.shape[1] != arm.nq:
         raise BadRecording(f"{folder / 'frames.csv'}: {qs.shape[1]} joint columns, the arm has {arm.nq}")
-    M = camera.M()
     T_f, dets = [], []
     for f, q in zip(files, qs):
         img = cv2.imread(str(folder / f), cv2.IMREAD_COLOR)
@@ -166,10 +170,12 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
         T_f.append(arm.flange_pose(q))
     size = (camera.width, camera.height)
 
-    def matched(M_: Array, arm_: Arm, least: int, aligned: bool) -> Array:
+    def matched(cam: Camera, arm_: Arm, least: int, aligned: bool) -> Array:
+        """(frames, 3, 2) raw detections assigned to the knife markers."""
+        M_ = cam.M()
         UV = np.full((len(qs), 3, 2), np.nan)
         for i, (q, det) in enumerate(zip(qs, dets)):
-            y = project(M_, arm_.markers(q), on_behind="nan")[0]
+            y = cam.distort(project(M_, arm_.markers(q), on_behind="nan")[0])
             if len(det) < least or not np.all(np.isfinite(y)):
                 continue
             # within 0.3 of the markers' smallest image spacing
@@ -179,13 +185,14 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
                 UV[i] = uv
         return UV
 
-    UV = matched(M, arm, 3, True)
+    UV = matched(camera, arm, 3, True)
     if int(np.count_nonzero(np.isfinite(UV).all(axis=(1, 2)))) < 8:
-        UV = matched(M, arm, 2, True)
-    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife, size)
+        UV = matched(camera, arm, 2, True)
+    lens = {"dist0": camera.dist, "lens_sd": lens_sd}
+    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife, size, **lens)
     arm1 = arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else arm
-    UV = matched(est.K @ est.T_cam_world[:3], arm1, 2, False)
-    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, est.K, arm.T_flange_knife, size)
+    UV = matched(Camera(est.K, est.T_world_cam, camera.width, camera.height, est.dist), arm1, 2, False)
+    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, est.K, arm.T_flange_knife, size, **lens)
     seen = np.asarray(np.isfinite(UV).all(axis=2))
     return RecordingCalibration(est, int(np.count_nonzero(np.any(seen, axis=1))), len(files))
 
@@ -193,7 +200,7 @@ def calibrate_recording(folder: Path, arm: Arm, camera: Camera) -> RecordingCali
 def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
     """The TOML fragment (``[camera]``, ``[knife.mount]``) with the figures as comments."""
     e = cal.estimate
-    cam = Camera(e.K, e.T_world_cam, camera.width, camera.height)
+    cam = Camera(e.K, e.T_world_cam, camera.width, camera.height, e.dist)
     tables = belief_tables(cam, e.T_flange_knife if e.T_flange_knife is not None else np.eye(4))
     if e.T_flange_knife is None:
         tables.pop("knife")
@@ -202,7 +209,8 @@ def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
         f"# viscut calibrate: {cal.frames_used} of {cal.frames_total} frames, reprojection {e.rms_px:.3f} px RMS\n"
         f"# sd: camera position {sd['position'] * 1e3:.2f} mm, rotation {np.degrees(sd['rotation']):.3f} deg, "
         f"focal {sd['focal'] * 100:.3f} %, principal point {sd['principal']:.2f} px, "
-        f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg\n"
+        f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg, "
+        f"lens k1 {e.dist[0]:.4f} (sd {sd['k1']:.4f}), k2 {e.dist[1]:.4f} (sd {sd['k2']:.4f})\n"
         "# merge with: viscut run --scenario SETUP.toml --scenario THIS.toml\n"
     )
     return head + tomli_w.dumps(tables)

@@ -852,6 +852,7 @@ class ControllerSide:
             floor_z=top + 0.02,
             max_duration=max(EXCITATION_MAX, duration) if max_duration is None else max_duration,
             vision_hz=c.vision_hz,
+            lens_sd=c.lens_sd,
             **({} if sigma_px is None else {"sigma_px": sigma_px}),
         )
         self._excitations = self._excitations + (plan,)  # replaced, not changed: sent as new state

@@ -297,7 +297,12 @@ def _render_lens(camera: Camera, scene: "SceneView", style: Style) -> NDArray[np
     Kc[1, 2] += shift[1]
     canvas = render(Camera(Kc, camera.T_world_cam, cw, ch), scene, style)
     return cv2.remap(
-        canvas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(int(c) for c in style.background)
+        canvas,
+        mx,
+        my,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=tuple(int(c) for c in style.background),
     )
 
 

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import lsq_linear
 from scipy.spatial.transform import Rotation
 
-from viscut.camera import Camera, project
+from viscut.camera import Camera, distort_normalized, project
 from viscut.geometry import make_T, rot_rpy
 from viscut.robot import Arm, IKError
 
@@ -56,16 +56,17 @@ EXCITATION_OFFSETS = np.array(
 #: the first estimate, and the controller then plans more (``ControllerSide``)
 PLAN_PIXEL_SIGMA = 0.3
 #: the calibration's parameters, in the order of :func:`calibration_information`
-N_CALIB = 15
+N_CALIB = 17
 
 
 def calibration_information(
     arm: Arm, camera: Camera, qs: ArrayLike, sigma_px: float = PLAN_PIXEL_SIGMA, margin_px: float = 0.0
 ) -> tuple[Array, int]:
-    """The Fisher information (15, 15) that knife-marker images at the joint configurations
+    """The Fisher information (17, 17) that knife-marker images at the joint configurations
     ``qs`` (k, nq) carry about the calibration ``viscut calibrate`` and the online mode estimate
     (focal length, principal point; the camera's pose as a rotation vector and translation;
-    the knife mount likewise), at the believed ``camera`` and mount in ``arm``: the sum of
+    the knife mount likewise; the lens's k1 and k2), at the believed ``camera`` and mount in
+    ``arm``: the sum of
     J^T J / sigma^2 over the markers each configuration shows ``margin_px`` inside the image,
     with J the reprojection's Jacobian (central differences). Also returns how many marker
     observations that is."""
@@ -76,7 +77,8 @@ def calibration_information(
     aspect = K[1, 1] / K[0, 0]
     info = np.zeros((N_CALIB, N_CALIB))
     n_obs = 0
-    eps = np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 12)
+    eps = np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 12 + [1e-5] * 2)
+    dist0 = np.asarray(camera.dist, dtype=float)
     for q in np.atleast_2d(np.asarray(qs, dtype=float)):
         Twf = arm.flange_pose(q)
 
@@ -88,7 +90,8 @@ def calibration_information(
             t_m = Tfk[:3, 3] + d[12:15]
             Xw = (Xk @ R_m.T + t_m) @ Twf[:3, :3].T + Twf[:3, 3]
             Xc = Xw @ R_c.T + t_c
-            return np.column_stack([f * Xc[:, 0] / Xc[:, 2] + cx, aspect * f * Xc[:, 1] / Xc[:, 2] + cy])
+            xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], dist0 + np.array([d[15], d[16], 0.0, 0.0, 0.0]))
+            return np.column_stack([f * xn[:, 0] + cx, aspect * f * xn[:, 1] + cy])
 
         y0 = proj(np.zeros(N_CALIB))
         Xc0 = (arm.markers(q) @ T_cw[:3, :3].T) + T_cw[:3, 3]
@@ -106,10 +109,15 @@ def calibration_information(
     return info, n_obs
 
 
-def calibration_prior(mount_prior: tuple[float, float] = (0.005, 0.05), f: float = 600.0) -> Array:
-    """(15, 15) the prior information of the calibration: the mount's Gaussian prior (as the
-    calibration's own), and weak priors on the rest that only keep the sum invertible."""
-    sd = np.array([0.2 * f, 100.0, 100.0] + [1.0] * 3 + [1.0] * 3 + [mount_prior[1]] * 3 + [mount_prior[0]] * 3)
+def calibration_prior(
+    mount_prior: tuple[float, float] = (0.005, 0.05), f: float = 600.0, lens_sd: tuple[float, float] = (0.0, 0.0)
+) -> Array:
+    """(17, 17) the prior information of the calibration: the mount's and the lens's Gaussian
+    priors (as the calibration's own; a lens coefficient with sd 0 is not estimated, and gets
+    an information that pins it), and weak priors on the rest that only keep the sum
+    invertible."""
+    lens = [v if v > 0 else 1e-6 for v in lens_sd]
+    sd = np.array([0.2 * f, 100.0, 100.0] + [1.0] * 3 + [1.0] * 3 + [mount_prior[1]] * 3 + [mount_prior[0]] * 3 + lens)
     return np.diag(1.0 / sd**2)
 
 
@@ -221,6 +229,7 @@ class ExcitationPlan(JointPath):
         max_duration: float = 8.0,
         vision_hz: float = 30.0,
         sigma_px: float = PLAN_PIXEL_SIGMA,
+        lens_sd: tuple[float, float] = (0.0, 0.0),
     ):
         q0 = np.asarray(q0, dtype=float)
         T0 = arm.knife_pose(q0)
@@ -289,7 +298,18 @@ class ExcitationPlan(JointPath):
         self.predicted_sd: tuple[float, float] | None = None
         if camera is not None and sd_limit is not None:
             qs, duration = self._augment(
-                arm, camera, qs, q0, float(duration), hold, sd_limit, floor_z, max_duration, vision_hz, sigma_px
+                arm,
+                camera,
+                qs,
+                q0,
+                float(duration),
+                hold,
+                sd_limit,
+                floor_z,
+                max_duration,
+                vision_hz,
+                sigma_px,
+                lens_sd,
             )
         qs.append(q0)
         super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
@@ -315,6 +335,7 @@ class ExcitationPlan(JointPath):
         max_duration: float,
         vision_hz: float,
         sigma_px: float,
+        lens_sd: tuple[float, float] = (0.0, 0.0),
     ) -> tuple[list[Array], float]:
         """Add poses chosen by the information they carry about the camera and mount until the
         motion's predicted covariance (at the believed calibration, :func:`predicted_sd`) is
@@ -323,7 +344,7 @@ class ExcitationPlan(JointPath):
         the image by the margin, keeps the blade above ``floor_z``, and its segment from the
         last pose keeps the markers both ends show in the image and the blade above the floor
         all along."""
-        prior = calibration_prior(f=float(camera.K[0, 0]))
+        prior = calibration_prior(f=float(camera.K[0, 0]), lens_sd=lens_sd)
         n_seg = max(len(qs), 1)  # the segments of the motion as planned, back to q0 included
 
         def path_info(qs_: list[Array], dur: float) -> Array:
