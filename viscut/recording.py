@@ -188,11 +188,15 @@ def calibrate_recording(
     UV = matched(camera, arm, 3, True)
     if int(np.count_nonzero(np.isfinite(UV).all(axis=(1, 2)))) < 8:
         UV = matched(camera, arm, 2, True)
-    lens = {"dist0": camera.dist, "lens_sd": lens_sd}
-    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, camera.K, arm.T_flange_knife, size, **lens)
+    Tf = np.array(T_f)
+    est = calibrate_camera_arm(
+        Tf, arm.markers_knife, UV, camera.K, arm.T_flange_knife, size, dist0=camera.dist, lens_sd=lens_sd
+    )
     arm1 = arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else arm
     UV = matched(Camera(est.K, est.T_world_cam, camera.width, camera.height, est.dist), arm1, 2, False)
-    est = calibrate_camera_arm(np.array(T_f), arm.markers_knife, UV, est.K, arm.T_flange_knife, size, **lens)
+    est = calibrate_camera_arm(
+        Tf, arm.markers_knife, UV, est.K, arm.T_flange_knife, size, dist0=est.dist, lens_sd=lens_sd
+    )
     seen = np.asarray(np.isfinite(UV).all(axis=2))
     return RecordingCalibration(est, int(np.count_nonzero(np.any(seen, axis=1))), len(files))
 
