@@ -194,8 +194,9 @@ def calibrate_recording(
     )
     arm1 = arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else arm
     UV = matched(Camera(est.K, est.T_world_cam, camera.width, camera.height, est.dist), arm1, 2, False)
+    # the priors stay centred on the belief (the mount's and the lens's), not on the first pass
     est = calibrate_camera_arm(
-        Tf, arm.markers_knife, UV, est.K, arm.T_flange_knife, size, dist0=est.dist, lens_sd=lens_sd
+        Tf, arm.markers_knife, UV, est.K, arm.T_flange_knife, size, dist0=camera.dist, lens_sd=lens_sd
     )
     seen = np.asarray(np.isfinite(UV).all(axis=2))
     return RecordingCalibration(est, int(np.count_nonzero(np.any(seen, axis=1))), len(files))
