@@ -22,7 +22,8 @@ metrics.json keys (stable; documented in README):
 * ``calibration``: ``mode``, ``excitation_s``, ``motions``, ``initial_reprojection_px``,
   ``camera_reprojection_px``, ``object_reprojection_px`` and the controller's final estimates
   against the plant's truth: ``camera_position_mm``, ``camera_rotation_deg``, ``focal_pct``,
-  ``principal_point_px``, ``object_position_mm``, ``object_rotation_deg``,
+  ``principal_point_px``, ``lens_k1_error``, ``lens_k2_error``, ``lens_px`` (the believed
+  lens's worst undistortion error across the image), ``object_position_mm``, ``object_rotation_deg``,
   ``object_in_camera_mm``, ``object_in_camera_deg``, ``knife_mount_mm``, ``knife_mount_deg``
 * ``material``: ``note`` (what the controller made of the material: the sag ratio measured,
   or why the believed one was kept), ``ratio`` (the sag ratio m/k the predictor used, s^2),
@@ -122,6 +123,9 @@ METRICS: dict[str, str] = {
     "calibration.camera_rotation_deg": "final camera rotation against the truth (deg)",
     "calibration.focal_pct": "final focal length against the truth (%)",
     "calibration.principal_point_px": "final principal point against the truth (px)",
+    "calibration.lens_k1_error": "final lens k1 minus the truth's",
+    "calibration.lens_k2_error": "final lens k2 minus the truth's",
+    "calibration.lens_px": "worst distance between the final and the true lens's undistortion of a pixel (px)",
     "calibration.object_position_mm": "object pose in the robot base against the truth (mm)",
     "calibration.object_rotation_deg": "the same, rotation (deg)",
     "calibration.object_in_camera_mm": "object pose in the camera against the truth (mm)",
