@@ -109,7 +109,8 @@ def test_camera_calibration_estimates_a_lens_the_belief_does_not_know(arm_motion
     pinhole: with the lens in the fit, k1 and k2 come out within 3 of their reported standard
     deviations and the camera within 3 of its own (1 mm and 0.3 deg); without it the residual is
     above the noise and the camera 3x farther off. The planner's predicted information
-    gives the same k1 sd within 30 %."""
+    gives the same k1 sd within 30 %. A pinhole's images keep the belief's lens (the
+    likelihood-ratio test finds no lens)."""
     from viscut.camera import Camera
     from viscut.controller.plan.excitation import calibration_information, calibration_prior
     from viscut.sim.belief import believed_calibration
@@ -140,6 +141,12 @@ def test_camera_calibration_estimates_a_lens_the_belief_does_not_know(arm_motion
     pin = calibrate_camera_arm(*args)
     pp, pr = pose_error(pin.T_world_cam, w.camera.T_world_cam)
     assert pin.rms_px > 0.5 and pp > 3 * dp and pr > 3 * dr, (pin.rms_px, pp, pr)
+    # a pinhole's images (the fixture's): the lens does not fit them significantly better, so
+    # the belief's is kept and the camera is as good as without the lens in the fit
+    none = calibrate_camera_arm(
+        Tf, w.arm.markers_knife, arm_motion[3], b.camera.K, b.T_flange_knife, (640, 480), lens_sd=(0.3, 0.3)
+    )
+    assert np.all(none.dist == 0.0) and none.sd["k1"] == 0.0 and none.sd["k2"] == 0.0
     info, _ = calibration_information(w.controller_setup.arm, lens, qs, 0.3)
     C = np.linalg.inv(info + calibration_prior(lens_sd=(0.3, 0.3)))
     assert abs(np.sqrt(C[15, 15]) / est.sd["k1"] - 1) < 0.3, (np.sqrt(C[15, 15]), est.sd["k1"])

@@ -361,6 +361,11 @@ class CameraEstimate:
         return inv_T(self.T_cam_world)
 
 
+#: the likelihood-ratio statistic above which the data ask for the lens's coefficients (by
+#: their count, 1 or 2): chi^2's 0.999 quantile
+LENS_CHI2 = {1: 10.83, 2: 13.82}
+
+
 def _max_sd(C: Array) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (C + C.T)).max(), 0.0))) if np.all(np.isfinite(C)) else np.inf
 
@@ -396,6 +401,9 @@ def calibrate_camera_arm(
         lens_sd: prior standard deviations of k1 and k2 around ``dist0``'s; a positive one
             estimates that coefficient (observable where the markers spread over the image:
             the radial term grows with the square of the distance from the centre), 0 keeps it.
+            The estimated lens is kept only if it fits the data significantly better than
+            ``dist0`` (a likelihood-ratio test at :data:`LENS_CHI2`); ``sd["k1"]`` and
+            ``sd["k2"]`` are 0 when it was not.
 
     The residual is the reprojection error in px, eq. (14)-(16). Every marker seen in every
     frame enters it with its own residual: a frame that shows two of the three markers still
@@ -474,9 +482,9 @@ def calibrate_camera_arm(
     sd_t, sd_r = mount_prior
     Yv = Y[vis]
 
-    def lens_of(p: Array) -> Array:
+    def lens_of(p: Array, which: list[int]) -> Array:
         d = d0.copy()
-        for j, i in enumerate(lens):
+        for j, i in enumerate(which):
             d[i] = p[i_lens + j]
         return d
 
@@ -494,33 +502,49 @@ def calibrate_camera_arm(
         xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], d) if np.any(d != 0.0) else Xc[:, :2] / Xc[:, 2:3]
         return xn * K[[0, 1], [0, 1]] + K[:2, 2]
 
-    def residual(p: Array) -> Array:
-        K, T_cw, Tfk = unpack(p)
-        Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
-        r = [(proj(K, Xc, lens_of(p)) - Yv).ravel()]
-        if estimate_mount:
-            r.append(
-                np.concatenate([(p[i_mnt : i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3 : i_mnt + 6] - t_fk0) / sd_t])
-                * noise_px
-            )
-        if lens:
-            r.append(np.array([(p[i_lens + j] - d0[i]) / lens_sd[i] for j, i in enumerate(lens)]) * noise_px)
-        return np.concatenate(r)
+    def fit(which: list[int]):
+        """The least squares with the lens coefficients ``which`` (0: k1, 1: k2) free."""
 
-    start: list[float] = []
-    if estimate_intrinsics:
-        start += [Kc[0, 0], Kc[0, 2], Kc[1, 2]]
-    start += [*r_cw, *t_cw]
-    if estimate_mount:
-        start += [*r_fk0, *t_fk0]
-    start += [float(d0[i]) for i in lens]
-    p0 = np.asarray(start, dtype=float)
-    sol = least_squares(residual, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
+        def residual(p: Array) -> Array:
+            K, T_cw, Tfk = unpack(p)
+            Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
+            r = [(proj(K, Xc, lens_of(p, which)) - Yv).ravel()]
+            if estimate_mount:
+                r.append(
+                    np.concatenate([(p[i_mnt : i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3 : i_mnt + 6] - t_fk0) / sd_t])
+                    * noise_px
+                )
+            if which:
+                r.append(np.array([(p[i_lens + j] - d0[i]) / lens_sd[i] for j, i in enumerate(which)]) * noise_px)
+            return np.concatenate(r)
+
+        start: list[float] = []
+        if estimate_intrinsics:
+            start += [Kc[0, 0], Kc[0, 2], Kc[1, 2]]
+        start += [*r_cw, *t_cw]
+        if estimate_mount:
+            start += [*r_fk0, *t_fk0]
+        start += [float(d0[i]) for i in which]
+        return least_squares(
+            residual, np.asarray(start, dtype=float), method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12
+        )
+
+    n_pix = 2 * int(np.count_nonzero(vis))
+    sol = fit(lens)
+    if lens:
+        # the lens is estimated only where the data ask for it: a likelihood-ratio test of the
+        # fit with the lens against the fit with the belief's, at LENS_CHI2 (chi^2 of the
+        # coefficients' count, p = 0.001); a lens the motion hardly sees otherwise takes up
+        # the markers' noise and weakens the camera's pose through their correlation
+        plain = fit([])
+        dof = max(n_pix - len(sol.x), 1)
+        s2 = max(float(np.sum(sol.fun[:n_pix] ** 2)) / dof, noise_px**2)
+        if 2.0 * (plain.cost - sol.cost) / s2 < LENS_CHI2[len(lens)]:
+            lens, sol = [], plain
     K, T_cw, Tfk = unpack(sol.x)
     r_all = sol.fun
-    n_pix = 2 * int(np.count_nonzero(vis))
     rms = float(np.sqrt(np.mean(r_all[:n_pix] ** 2)))
-    cov = _cov(sol.jac, r_all, len(p0), noise_px)
+    cov = _cov(sol.jac, r_all, len(sol.x), noise_px)
     # camera centre c = -R^T t: its covariance from the pose block by the chain rule (numerically)
     idx = np.arange(i_cam, i_cam + 6)
 
@@ -548,4 +572,4 @@ def calibrate_camera_arm(
     }
     for j, i in enumerate(lens):
         sd[f"k{i + 1}"] = float(np.sqrt(max(cov[i_lens + j, i_lens + j], 0.0)))
-    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_frames, n_seen, sd, lens_of(sol.x))
+    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_frames, n_seen, sd, lens_of(sol.x, lens))
