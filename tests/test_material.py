@@ -328,3 +328,28 @@ def test_joint_path_velocity_and_acceleration_are_the_derivatives():
         np.testing.assert_allclose(qd, 0.0, atol=1e-12)
     ratio = max(1.875 * np.max(np.abs(b - a) / lim) / T for a, b, T in zip(qs[:-1], qs[1:], [0.5, 1.0, 0.8]))
     assert p.peak_velocity_ratio == pytest.approx(ratio, rel=1e-12)
+
+
+def test_the_placement_belief_and_the_image_are_fused_by_their_variances():
+    """The object lies 2 mm off in x where it was believed, and the image (noise-free, weighed
+    as 0.5 px) finds the truth alone. A prior of sd s on x pulls the estimate to
+    x = 2 mm s^2 / (s^2 + v), the Gaussian fusion of the two, with v the image's own
+    variance of x: the same v (within 3 %) explains the estimates under priors of 0.2, 0.5
+    and 1 mm. The default's weak prior (5 mm) leaves the image's estimate within 1 % of it."""
+    T_true = T_WO @ make_T(np.eye(3), [0.002, 0.0, 0.0])
+    uv = _observe(T_true, np.zeros_like(SAG), np.random.default_rng(0), 0.0)
+
+    def x_of(sd_x, sd_y=np.inf):
+        sd = (sd_x, sd_y, 0.001, 0.005, 0.005, np.inf)
+        e = refine_pose_with_prior(K, T_CW, REST, uv, T_WO, sd, T_CW @ T_true, noise_px=0.5)
+        return float((np.linalg.inv(T_CW) @ e.T_cam_obj)[0, 3] - T_WO[0, 3])
+
+    assert abs(x_of(np.inf) - 0.002) < 1e-7
+    v = []
+    for s_ in (0.0002, 0.0005, 0.001):
+        x = x_of(s_)
+        assert 0.0 < x < 0.002
+        v.append(s_**2 * (0.002 / x - 1.0))
+    assert max(v) / min(v) < 1.03, np.sqrt(v)
+    assert 1e-5 < np.sqrt(v[0]) < 1e-3  # the image pins x to tens or hundreds of microns
+    assert abs(x_of(0.005, 0.005) / 0.002 - 1) < 0.01

@@ -515,6 +515,12 @@ class CalibrationSpec(_Block):
         "standard deviations of the table prior's height (m) and tilt (rad, roll and pitch); at "
         "least 1e-6, so that the prior's weight 1/sd^2 stays finite",
     )
+    placement_sd: tuple[Annotated[float, Field(ge=1e-6, le=1.0)], Annotated[float, Field(ge=1e-6, le=3.2)]] = _f(
+        (0.005, 0.05),
+        "with the table prior: standard deviations of the believed object placement on the table "
+        "(m, along x and y; rad, about the vertical), by which the PnP pose and the belief are "
+        "fused; a careful lab's hand and ruler",
+    )
     stiffness: Annotated[float, Field(ge=-0.9, le=9.0)] = _f(
         0.0,
         "relative error of the believed stiffness, object.stiffness (1 + this); a factor of 10 "

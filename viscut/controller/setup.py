@@ -77,6 +77,8 @@ class ControllerSetup:
     actuation_latency: float = 0.0
     #: prior standard deviations of the lens's k1 and k2 in the online calibration (0: kept)
     lens_sd: tuple[float, float] = (0.0, 0.0)
+    #: with the table prior: the believed placement's sd on the table (m along x, y; rad yaw)
+    placement_sd: tuple[float, float] = (np.inf, np.inf)
 
     @property
     def gravity_obj(self) -> Array:

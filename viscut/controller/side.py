@@ -359,12 +359,15 @@ class ControllerSide:
         if self.c.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
             # the markers' mean image positions over the rest frames, weighted as one frame: the
             # marker model's errors are systematic and do not average out over frames, so N
-            # stacked frames must not outweigh the prior N times
+            # stacked frames must not outweigh the prior N times; the believed placement on the
+            # table (x, y, yaw) enters by its own sd, so the image and the belief are fused by
+            # what each knows
             h, a = self.c.table_sd
+            sp, sy = self.c.placement_sd
             with np.errstate(all="ignore"):
                 mean_uv = np.nanmean(uv, axis=0)
             try:
-                est = self._refine_on_table(mean_uv, (np.inf, np.inf, h, a, a, np.inf), start)
+                est = self._refine_on_table(mean_uv, (sp, sp, h, a, a, sy), start)
             except CalibrationError:
                 if not fresh:
                     return

@@ -191,6 +191,7 @@ def build_world(s: Scenario) -> World:
         s.robot.command,
         actuation_latency(s),
         (float(cal.lens_sd[0]), float(cal.lens_sd[1])),
+        (float(cal.placement_sd[0]), float(cal.placement_sd[1])),
     )
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief, setup)
     problems = motion_problems(w)
