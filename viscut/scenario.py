@@ -516,10 +516,11 @@ class CalibrationSpec(_Block):
         "least 1e-6, so that the prior's weight 1/sd^2 stays finite",
     )
     placement_sd: tuple[Annotated[float, Field(ge=1e-6, le=1.0)], Annotated[float, Field(ge=1e-6, le=3.2)]] = _f(
-        (0.005, 0.05),
+        (0.02, 0.2),
         "with the table prior: standard deviations of the believed object placement on the table "
         "(m, along x and y; rad, about the vertical), by which the PnP pose and the belief are "
-        "fused; a careful lab's hand and ruler",
+        "fused; the default is an object placed by hand; a fixture that places it to a "
+        "millimetre says 0.001",
     )
     stiffness: Annotated[float, Field(ge=-0.9, le=9.0)] = _f(
         0.0,
