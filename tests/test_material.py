@@ -335,7 +335,7 @@ def test_the_placement_belief_and_the_image_are_fused_by_their_variances():
     as 0.5 px) finds the truth alone. A prior of sd s on x pulls the estimate to
     x = 2 mm s^2 / (s^2 + v), the Gaussian fusion of the two, with v the image's own
     variance of x: the same v (within 3 %) explains the estimates under priors of 0.2, 0.5
-    and 1 mm. The default's weak prior (5 mm) leaves the image's estimate within 1 % of it."""
+    and 1 mm. A weak prior (5 mm on x and y) leaves the image's estimate within 1 % of it."""
     T_true = T_WO @ make_T(np.eye(3), [0.002, 0.0, 0.0])
     uv = _observe(T_true, np.zeros_like(SAG), np.random.default_rng(0), 0.0)
 
