@@ -15,7 +15,7 @@ from viscut.geometry import inv_T, look_at, make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario
 from viscut.controller.vision.markers import align_predictions
 
-from test_loop import load, run_cli, sets
+from test_loop import SHORT, load, run_cli, sets
 
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
 
@@ -372,6 +372,36 @@ def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tm
     assert "lens: k1 = " in r.stdout
     k1, k2 = tomllib.loads((tmp_path / "calib.toml").read_text())["camera"]["distortion"][:2]
     assert abs(k1 + 0.2) < 0.01 and abs(k2 - 0.05) < 0.03, (k1, k2)
+
+
+@pytest.mark.slow
+def test_a_camera_that_never_sees_one_knife_marker_calibrates_and_cuts():
+    """The low camera above (0.48 m away, 0.23 m high), 0.3 px of marker noise, lab errors: one
+    knife marker stays out of its view for the whole calibration motion, which calibrates from
+    the other two with the encoders, and the cut stays within 0.3 mm in depth and 0.5 mm off
+    the path (achieved on this short path: see the print)."""
+    from viscut.report import metrics
+    from viscut.scenario import parse_set
+    from viscut.sim import simulate
+
+    s = apply_overrides(
+        default_scenario(),
+        {
+            "camera": {
+                "look_at": [0.468, -0.016, 0.033],
+                "orbit": {"distance": 0.484, "azimuth": -0.122, "height": 0.225},
+            },
+            "noise": {"pixel_sigma": 0.3},
+            **parse_set(SHORT),
+        },
+    )
+    rec = simulate(s, frame_path="inline")
+    m = metrics(rec)
+    print(m["status"], m["cut"], m["calibration"])
+    assert m["status"] == "completed"
+    seen = np.isfinite(np.array(rec.controller._calib_uv)).all(axis=2)  # (frames, 3)
+    assert seen.shape[0] > 100 and int(np.count_nonzero(seen.any(axis=0))) == 2
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.3 and m["cut"]["path_deviation_mm"]["rms"] <= 0.5
 
 
 @pytest.mark.slow
