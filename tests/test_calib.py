@@ -379,7 +379,8 @@ def test_a_camera_that_never_sees_one_knife_marker_calibrates_and_cuts():
     """The low camera above (0.48 m away, 0.23 m high), 0.3 px of marker noise, lab errors: one
     knife marker stays out of its view for the whole calibration motion, which calibrates from
     the other two with the encoders, and the cut stays within 0.3 mm in depth and 0.5 mm off
-    the path (achieved on this short path: see the print)."""
+    the path (achieved on this short path: 0.20 / 0.44 mm, camera 1.7 mm / 0.12 deg after a 7.5 s
+    motion)."""
     from viscut.report import metrics
     from viscut.scenario import parse_set
     from viscut.sim import simulate
