@@ -193,7 +193,7 @@ def calibrate_recording(
         Tf, arm.markers_knife, UV, camera.K, arm.T_flange_knife, size, dist0=camera.dist, lens_sd=lens_sd
     )
     arm1 = arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else arm
-    UV = matched(Camera(est.K, est.T_world_cam, camera.width, camera.height, est.dist), arm1, 2, False)
+    UV = matched(est.camera(camera.width, camera.height), arm1, 2, False)
     # the priors stay centred on the belief (the mount's and the lens's), not on the first pass
     est = calibrate_camera_arm(
         Tf, arm.markers_knife, UV, est.K, arm.T_flange_knife, size, dist0=camera.dist, lens_sd=lens_sd
@@ -205,7 +205,7 @@ def calibrate_recording(
 def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
     """The TOML fragment (``[camera]``, ``[knife.mount]``) with the figures as comments."""
     e = cal.estimate
-    cam = Camera(e.K, e.T_world_cam, camera.width, camera.height, e.dist)
+    cam = e.camera(camera.width, camera.height)
     tables = belief_tables(cam, e.T_flange_knife if e.T_flange_knife is not None else np.eye(4))
     if e.T_flange_knife is None:
         tables.pop("knife")

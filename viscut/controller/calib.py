@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
-from viscut.camera import distort_normalized
+from viscut.camera import Camera, distort_normalized
 from viscut.geometry import inv_T, make_T
 
 Array = NDArray[np.float64]
@@ -359,6 +359,10 @@ class CameraEstimate:
     @property
     def T_world_cam(self) -> Array:
         return inv_T(self.T_cam_world)
+
+    def camera(self, width: int, height: int) -> Camera:
+        """The calibrated camera, lens included, for images of ``width`` x ``height`` px."""
+        return Camera(self.K, self.T_world_cam, width, height, self.dist)
 
 
 #: the likelihood-ratio statistic above which the data ask for the lens's coefficients (by

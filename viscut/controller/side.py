@@ -719,7 +719,7 @@ class ControllerSide:
             self.camera_estimate = est
             return
         self.camera_estimate = est
-        self.camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height, est.dist)
+        self.camera = est.camera(self.camera.width, self.camera.height)
         self.arm = c.arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else self.arm
         # the object pose the controller believes in the world stays where the belief put it
         # until PnP (below) measures it in the new camera
@@ -821,7 +821,7 @@ class ControllerSide:
     def _excite_again(self, t: float, q: Array, est: CameraEstimate, left: float) -> None:
         """A second calibration motion, planned through the first estimate for its noise."""
         c = self.c
-        camera = Camera(est.K, est.T_world_cam, self.camera.width, self.camera.height, est.dist)
+        camera = est.camera(self.camera.width, self.camera.height)
         arm = c.arm.with_mount(est.T_flange_knife) if est.T_flange_knife is not None else self.arm
         plan = self._plan_excitation(
             t, q, min(c.excitation, left), camera=camera, arm=arm, sigma_px=max(est.rms_px, 0.3), max_duration=left
