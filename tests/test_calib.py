@@ -349,7 +349,7 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
 def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tmp_path):
     """A webcam's lens (k1 -0.2, k2 0.05) the belief takes for a pinhole: the online mode
     estimates it during the calibration motion and cuts as without a lens (achieved on this
-    short path: k1 off by 0.0002, the lens's worst undistortion error 0.5 px, 0.09 / 0.15 mm);
+    short path: k1 off by 0.0002, the lens's worst undistortion error 0.5 px, 0.09 / 0.16 mm);
     with the lens kept at the belief the same run is millimetres off. ``viscut calibrate`` on
     the run's recording writes the lens into the fragment."""
     lens = ["camera.distortion=[-0.2, 0.05, 0.0, 0.0, 0.0]", "calibration.distortion=[0.2, -0.05, 0.0, 0.0, 0.0]"]
