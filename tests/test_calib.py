@@ -462,6 +462,9 @@ def test_unconverged_calibration_stops_before_the_cut(tmp_path):
     m = load(tmp_path / "u")
     assert m["status"].startswith("stopped: calibration did not converge")
     assert "reprojection" in m["status"] and "mm" in m["status"]
+    # the limit that was not met is named by its field, with its value
+    assert "position sd" in m["status"] and "above calibration.max_position_sd (1e-06)" in m["status"]
+    assert "max_rotation_sd" not in m["status"] and "max_reprojection_px" not in m["status"]
     # the limit cannot be met: the motion was planned as long as allowed (8 s) before giving up
     assert 7.0 <= m["calibration"]["excitation_s"] <= 8.0 and m["calibration"]["motions"] == 1
     assert m["cut"]["length_mm"] == 0.0  # it did not cut blind

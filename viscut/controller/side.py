@@ -710,12 +710,28 @@ class ControllerSide:
         ):
             self._excite_again(t, q, est, left)
             return
-        if (
-            not est.rms_px <= c.max_reprojection_px
-            or not sd["position"] <= c.max_position_sd
-            or not sd["rotation"] <= c.max_rotation_sd
-        ):
-            self.stop_reason = f"calibration did not converge ({figures})"
+        checks = (
+            (
+                est.rms_px <= c.max_reprojection_px,
+                f"reprojection {est.rms_px:.3g} px above calibration.max_reprojection_px ({c.max_reprojection_px:g})",
+            ),
+            (
+                sd["position"] <= c.max_position_sd,
+                f"position sd {sd['position']:.3g} m above calibration.max_position_sd ({c.max_position_sd:g})",
+            ),
+            (
+                sd["rotation"] <= c.max_rotation_sd,
+                f"rotation sd {sd['rotation']:.3g} rad above calibration.max_rotation_sd ({c.max_rotation_sd:g})",
+            ),
+        )
+        over = [why for ok, why in checks if not ok]
+        if over:
+            lens = (
+                f", the lens estimated (k1 sd {sd['k1']:.3f}), which widens the pose's sd"
+                if sd.get("k1", 0.0) > 0
+                else ""
+            )
+            self.stop_reason = f"calibration did not converge ({figures}{lens}; {'; '.join(over)})"
             self.camera_estimate = est
             return
         self.camera_estimate = est
