@@ -207,14 +207,19 @@ class Camera:
         """Whether the lens bends the image at all."""
         return bool(np.any(np.asarray(self.dist, dtype=float) != 0.0))
 
+    def normalized(self, uv: ArrayLike) -> Array:
+        """Image points ``(N, 2)`` px in normalized coordinates (x/z, y/z) through K."""
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        K = self.K
+        return np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
+
     def distort(self, uv: ArrayLike) -> Array:
         """Ideal (pinhole) image points ``(N, 2)`` px to where the lens puts them (raw px)."""
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
         if not self.has_distortion:
             return uv.copy()
         K = self.K
-        xn = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
-        xd = distort_normalized(xn, self.dist)
+        xd = distort_normalized(self.normalized(uv), self.dist)
         return np.column_stack([xd[:, 0] * K[0, 0] + K[0, 2], xd[:, 1] * K[1, 1] + K[1, 2]])
 
     def undistort(self, uv: ArrayLike) -> Array:
@@ -263,9 +268,7 @@ class Camera:
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
         fold = np.zeros(len(uv), dtype=bool)
         if self.has_distortion:
-            K = self.K
-            rn = np.hypot((uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1])
-            fold = lens_folds(self.dist, rn)
+            fold = lens_folds(self.dist, np.linalg.norm(self.normalized(uv), axis=1))
             uv = self.distort(uv)
         return (
             ~fold

@@ -430,8 +430,7 @@ class MarkerObserver:
         dy = np.linalg.norm(y_fk - self._y_mk, axis=1)
         # a lens error moves a point radially by f (dk1 r^3 + dk2 r^5): over an image motion
         # its change is the motion times the derivative, 3 dk1 r^2 + 5 dk2 r^4 (relative)
-        K = self.camera.K
-        r2 = ((y_fk[:, 0] - K[0, 2]) / K[0, 0]) ** 2 + ((y_fk[:, 1] - K[1, 2]) / K[1, 1]) ** 2
+        r2 = np.sum(self.camera.normalized(y_fk) ** 2, axis=1)
         lens = 3.0 * sd.get("k1", 0.0) * r2 + 5.0 * sd.get("k2", 0.0) * r2**2
         g2 = sd["focal"] ** 2 + (sd["position"] / z) ** 2 + sd["rotation"] ** 2 + lens**2
         if self._R_knife is None:

@@ -700,29 +700,20 @@ class ControllerSide:
         # an estimate above the limits (noisier markers than the motion was planned for) gets
         # one more motion, if time is left, before the limits decide; a second motion for an
         # estimate already within them was measured to cost the cut more than it gave
-        used = sum(p.t_end - p.t0 for p in self._excitations)
-        left = EXCITATION_MAX - used
-        if (
-            (not sd["position"] <= c.max_position_sd or not sd["rotation"] <= c.max_rotation_sd)
-            and est.rms_px <= c.max_reprojection_px
-            and left >= 1.5
-            and len(self._excitations) == 1
-        ):
+        rms_ok = est.rms_px <= c.max_reprojection_px
+        pos_ok = sd["position"] <= c.max_position_sd
+        rot_ok = sd["rotation"] <= c.max_rotation_sd
+        left = EXCITATION_MAX - sum(p.t_end - p.t0 for p in self._excitations)
+        if not (pos_ok and rot_ok) and rms_ok and left >= 1.5 and len(self._excitations) == 1:
             self._excite_again(t, q, est, left)
             return
         checks = (
             (
-                est.rms_px <= c.max_reprojection_px,
+                rms_ok,
                 f"reprojection {est.rms_px:.3g} px above calibration.max_reprojection_px ({c.max_reprojection_px:g})",
             ),
-            (
-                sd["position"] <= c.max_position_sd,
-                f"position sd {sd['position']:.3g} m above calibration.max_position_sd ({c.max_position_sd:g})",
-            ),
-            (
-                sd["rotation"] <= c.max_rotation_sd,
-                f"rotation sd {sd['rotation']:.3g} rad above calibration.max_rotation_sd ({c.max_rotation_sd:g})",
-            ),
+            (pos_ok, f"position sd {sd['position']:.3g} m above calibration.max_position_sd ({c.max_position_sd:g})"),
+            (rot_ok, f"rotation sd {sd['rotation']:.3g} rad above calibration.max_rotation_sd ({c.max_rotation_sd:g})"),
         )
         over = [why for ok, why in checks if not ok]
         if over:
