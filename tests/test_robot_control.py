@@ -5,7 +5,7 @@ import pinocchio as pin
 import pytest
 
 import _tracking as tr
-from viscut.camera import image_velocity, project
+from viscut.camera import Camera, image_velocity, project
 from viscut.controller.control import ControllerGains, MarkerObserver, VisualTrackingController
 from viscut.geometry import make_T
 from viscut.plant.arm import ArmSim, ArmStopped
@@ -413,13 +413,16 @@ def test_fused_observer_measures_the_noise_and_weighs_it(rig):
     y0 = project(cam.M(), arm.markers(q))[0]
     c = rng.normal(0, 3.0, (3, 2))
     dt, sigma, n = 1 / 30, 0.5, 600
+    z = arm.markers(q) @ cam.M()[2, :3] + cam.M()[2, 3]
     err_fused, err_ema, var, sig = [], [], [], []
     for trial in range(40):
-        fused = MarkerObserver(arm, cam)
+        fused = MarkerObserver(arm, cam, drift=4e-5)  # m/sqrt(s): about 0.05 px/sqrt(s) here
         ema = MarkerObserver(arm, cam, mode="predict")
+        rate = fused.drift_px(z)[:, None]
+        assert np.all((rate > 0.03) & (rate < 0.08)), rate
         b = c.copy()
         for k in range(n):
-            b = b + rng.normal(0, fused.drift * np.sqrt(dt), (3, 2))
+            b = b + rng.normal(0, 1.0, (3, 2)) * rate * np.sqrt(dt)
             y = y0 + b + rng.normal(0, sigma, (3, 2))
             fused.measure(k * dt, q, y, np.ones(3, bool))
             ema.measure(k * dt, q, y, np.ones(3, bool))
@@ -434,7 +437,7 @@ def test_fused_observer_measures_the_noise_and_weighs_it(rig):
     # sharp markers: the noise is measured small and a bias step is followed within frames
     sharp = MarkerObserver(arm, cam)
     for k in range(200):
-        c = c + rng.normal(0, sharp.drift * np.sqrt(dt), (3, 2))
+        c = c + rng.normal(0, 1.0, (3, 2)) * sharp.drift_px(z)[:, None] * np.sqrt(dt)
         sharp.measure(k * dt, q, y0 + c + rng.normal(0, 0.05, (3, 2)), np.ones(3, bool))
     assert abs(sharp.pixel_sigma / 0.05 - 1) < 0.1, sharp.pixel_sigma
     v0 = sharp.var.copy()
@@ -446,6 +449,73 @@ def test_fused_observer_measures_the_noise_and_weighs_it(rig):
     for k in range(201, 209):
         sharp.measure(k * dt, q, y0 + c + step + rng.normal(0, 0.05, (3, 2)), np.ones(3, bool))
     assert np.all(np.abs(sharp.offset - c - step) < 0.1), sharp.offset - c - step
+
+
+def test_bias_var_is_the_calibrations_spread_of_the_image(rig):
+    """The bias variance a calibration's covariance allows, per coordinate, against sampling
+    the calibration: a focal sd of 1 % and a principal-point sd of 2 px, each alone and
+    both, within 10 % of the sampled variance of (perturbed - believed) projections."""
+    arm, cam = rig
+    rng = np.random.default_rng(21)
+    q = _q(arm, rng)
+    X = arm.markers(q)
+    y0 = project(cam.M(), X)[0]
+    z = X @ cam.M()[2, :3] + cam.M()[2, 3]
+    zero = {k: 0.0 for k in ("focal", "position", "rotation", "mount_position", "mount_rotation")}
+    for sd in ({"focal": 0.01}, {"principal": 2.0}, {"focal": 0.01, "principal": 2.0}):
+        obs = MarkerObserver(arm, cam)
+        obs.set_model(arm, cam, {**zero, "principal": 0.0, **sd})
+        d = []
+        for _ in range(4000):
+            K = cam.K.copy()
+            K[:2, :2] *= 1.0 + rng.normal(0, sd.get("focal", 0.0))
+            K[:2, 2] += rng.normal(0, sd.get("principal", 0.0), 2)
+            d.append(project(Camera(K, cam.T_world_cam, cam.width, cam.height).M(), X)[0] - y0)
+        sampled = np.mean(np.square(d), axis=(0, 2))  # per marker, per coordinate
+        np.testing.assert_allclose(obs.bias_var(y0, z), sampled, rtol=0.1)
+
+
+def test_held_calibration_gives_the_encoders_prediction_until_the_image_refutes_it(rig):
+    """After a calibration held (``set_model(..., hold=True)``), the control gets the
+    encoders' prediction through it, however the detections scatter: a bias within what the
+    calibration's covariance allows (0.5 px) under 0.5 px noise keeps the hold for 900 frames
+    while the tracked offset (the detection windows' prediction) finds the bias to 0.15 px. A
+    6 px jump (a camera knocked) is beyond it: the hold is released within 6 frames, saying
+    why, and the estimate then follows the detections to 0.3 px. Without the hold the
+    estimate has the offset from the start."""
+    arm, cam = rig
+    rng = np.random.default_rng(22)
+    q = _q(arm, rng)
+    y0 = project(cam.M(), arm.markers(q))[0]
+    sd = {
+        "focal": 0.001,
+        "position": 0.0005,
+        "rotation": 0.0005,
+        "mount_position": 0.0002,
+        "mount_rotation": 0.002,
+        "principal": 0.3,
+    }
+    obs = MarkerObserver(arm, cam)
+    obs.set_model(arm, cam, sd, hold=True)
+    bias = np.full((3, 2), 0.5 / np.sqrt(2))
+    for k in range(900):
+        obs.measure(k / 30, q, y0 + bias + rng.normal(0, 0.5, (3, 2)), np.ones(3, bool))
+        assert obs.held, (k, obs.released)
+    np.testing.assert_allclose(obs.estimate(q, np.zeros(6))[0], y0.ravel(), atol=1e-9)
+    assert np.all(np.abs(obs.predict_image(q) - y0 - bias) < 0.15)
+    jump = bias + np.array([6.0, 0.0])
+    for k in range(900, 906):
+        obs.measure(k / 30, q, y0 + jump + rng.normal(0, 0.5, (3, 2)), np.ones(3, bool))
+    assert not obs.held and "px" in (obs.released or "")
+    for k in range(906, 960):
+        obs.measure(k / 30, q, y0 + jump + rng.normal(0, 0.5, (3, 2)), np.ones(3, bool))
+    assert np.all(np.abs(obs.estimate(q, np.zeros(6))[0] - (y0 + jump).ravel()) < 0.3)
+    free = MarkerObserver(arm, cam)
+    free.set_model(arm, cam, sd)
+    for k in range(60):
+        free.measure(k / 30, q, y0 + bias + rng.normal(0, 0.5, (3, 2)), np.ones(3, bool))
+    assert not free.held
+    assert np.all(np.abs(free.estimate(q, np.zeros(6))[0] - (y0 + bias).ravel()) < 0.3)
 
 
 def test_fused_observer_trusts_detection_more_when_the_calibration_is_rough(rig):

@@ -731,7 +731,7 @@ class ControllerSide:
         # the object pose the controller believes in the world stays where the belief put it
         # until PnP (below) measures it in the new camera
         self.T_cam_obj = self.camera.T_cam_world @ self.T_world_obj
-        self.obs.set_model(self.arm, self.camera, est.sd)
+        self.obs.set_model(self.arm, self.camera, est.sd, hold=True)
         self.joint.arm = self.arm
         self.jvel.arm = self.arm
         self._update_projections()
@@ -933,9 +933,8 @@ class ControllerSide:
         calibrating = self.excitation is not None and t < self.phases.start
         T_wk = self.arm.knife_pose(q)
         T_ok = self.T_obj_world @ T_wk
-        # knife markers: predicted from the encoders (plus the observer's calibration offset)
-        y_pred, _ = self.obs.estimate(q, np.zeros_like(q))
-        y_pred = y_pred.reshape(3, 2)
+        # knife markers: predicted from the encoders (plus the observer's tracked offset)
+        y_pred = self.obs.predict_image(q)
         # before the approach the knife calibrates or touches the top: the predictor and the
         # estimator follow it from the approach on
         away = t < self.phases.start and (self.excitation is not None or self._probe_due or self.probe is not None)
