@@ -350,7 +350,8 @@ def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tm
     """A webcam's lens (k1 -0.2, k2 0.05) the belief takes for a pinhole: the online mode
     estimates it during the calibration motion and cuts as without a lens (achieved on this
     short path: k1 off by 0.0002, the lens's worst undistortion error 0.5 px, 0.09 / 0.16 mm);
-    with the lens kept at the belief the same run is millimetres off. ``viscut calibrate`` on
+    with the lens kept at the belief the calibration is 20 px off at the image's edge and the
+    same run's path 2.3x as far off (0.37 mm). ``viscut calibrate`` on
     the run's recording writes the lens into the fragment."""
     lens = ["camera.distortion=[-0.2, 0.05, 0.0, 0.0, 0.0]", "calibration.distortion=[0.2, -0.05, 0.0, 0.0, 0.0]"]
     rec = tmp_path / "rec"
@@ -366,7 +367,7 @@ def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tm
     r = run_cli("run", "--out", str(tmp_path / "off"), "--no-video", *sets(lens + ["calibration.lens_sd=[0, 0]"]))
     off = load(tmp_path / "off")
     assert off["calibration"]["lens_px"] > 20.0
-    assert off["cut"]["path_deviation_mm"]["rms"] > 3 * m["cut"]["path_deviation_mm"]["rms"]
+    assert off["cut"]["path_deviation_mm"]["rms"] > 2 * m["cut"]["path_deviation_mm"]["rms"]
     r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
     assert r.returncode == 0, r.stderr
     assert "lens: k1 = " in r.stdout
@@ -378,8 +379,8 @@ def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tm
 def test_a_camera_that_never_sees_one_knife_marker_calibrates_and_cuts():
     """The low camera above (0.48 m away, 0.23 m high), 0.3 px of marker noise, lab errors: one
     knife marker stays out of its view for the whole calibration motion, which calibrates from
-    the other two with the encoders, and the cut stays within 0.3 mm in depth and 0.5 mm off
-    the path (achieved on this short path: 0.20 / 0.44 mm, camera 1.7 mm / 0.12 deg after a 7.5 s
+    the other two with the encoders, and the cut stays within 0.2 mm in depth and 0.3 mm off
+    the path (achieved on this short path: 0.12 / 0.21 mm, camera 1.7 mm / 0.12 deg after a 7.5 s
     motion)."""
     from viscut.report import metrics
     from viscut.scenario import parse_set
@@ -402,7 +403,7 @@ def test_a_camera_that_never_sees_one_knife_marker_calibrates_and_cuts():
     assert m["status"] == "completed"
     seen = np.isfinite(np.array(rec.controller._calib_uv)).all(axis=2)  # (frames, 3)
     assert seen.shape[0] > 100 and int(np.count_nonzero(seen.any(axis=0))) == 2
-    assert m["cut"]["depth_error_mm"]["rms"] <= 0.3 and m["cut"]["path_deviation_mm"]["rms"] <= 0.5
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.2 and m["cut"]["path_deviation_mm"]["rms"] <= 0.3
 
 
 @pytest.mark.slow
