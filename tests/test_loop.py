@@ -110,9 +110,9 @@ def test_compensation_matters(tmp_path):
 
 @pytest.mark.slow
 def test_noise_and_dropouts(tmp_path):
-    """0.5 px marker noise and 5 % dropouts. Achieved over seeds 3-6: image 0.12-0.16 px, depth
-    0.21-0.58 mm, path 0.25-0.85 mm RMS (seed 3: 0.16 / 0.34 / 0.44); the bounds are 2-3.5x
-    seed 3's and above the worst seed's."""
+    """0.5 px marker noise and 5 % dropouts. Achieved over seeds 3-6: depth 0.06-0.25 mm, path
+    0.14-0.23 mm RMS (seed 3: 0.25 / 0.17); the bounds are 2x seed 3's and above the worst
+    seed's."""
     r = run_cli(
         "run",
         "--out",
@@ -126,7 +126,7 @@ def test_noise_and_dropouts(tmp_path):
     assert m["vision"]["identity_swaps"] == 0
     assert m["vision"]["feature_found_fraction"] < 1.0  # the dropouts happened
     assert m["image_error_px"]["rms_last_2s"] <= 0.5
-    assert m["cut"]["depth_error_mm"]["rms"] <= 1.2 and m["cut"]["path_deviation_mm"]["rms"] <= 1.5
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.5 and m["cut"]["path_deviation_mm"]["rms"] <= 0.4
 
 
 def test_run_folder_has_plots_with_data_and_video(short_run):

@@ -459,7 +459,9 @@ class CalibrationSpec(_Block):
     when the knife markers do not reproject within ``excite_above_px`` at the start, an
     excitation motion first calibrates the camera (intrinsics and pose in the robot base) and
     the knife mount from the knife markers and the encoders. The cut does not start unless
-    that calibration meets ``max_reprojection_px``, ``max_position_sd`` and ``max_rotation_sd``.
+    that calibration meets ``max_reprojection_px``, ``max_position_sd`` and ``max_rotation_sd``;
+    the knife is then placed through it by the encoders, in the frame the object's pose was
+    measured in, until its markers' detections refute it.
 
     A ``[calibration]`` table in a file changes only the keys it gives; the others keep the
     built-in belief (the lab preset's errors).

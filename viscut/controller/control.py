@@ -386,9 +386,9 @@ class MarkerObserver:
     def set_model(self, arm: Arm, camera: Camera, sd: dict[str, float] | None = None, hold: bool = False) -> None:
         """Use a new calibration, with its standard deviations ``sd`` (the keys of
         :data:`PRIOR_CALIBRATION_SD`; missing ones keep theirs); the offsets restart from the
-        next frame's measurement. The measured pixel noise is kept. ``hold``: give the
-        control the calibration's prediction until the detections refute it (the class
-        docstring)."""
+        next frame's measurement. The measured pixel noise is kept. ``hold`` (mode
+        ``"fuse"``): give the control the calibration's prediction until the detections
+        refute it (the class docstring)."""
         self.arm, self.camera = arm, camera
         self.M = camera.M()
         self._seen[:] = False
@@ -396,7 +396,7 @@ class MarkerObserver:
         if sd is not None:
             self.calib_sd.update({k: float(v) for k, v in sd.items() if k in PRIOR_CALIBRATION_SD})
         self._n_innov = 0
-        self.held, self.released, self._doubt = bool(hold), None, 0
+        self.held, self.released, self._doubt = bool(hold) and self.mode == "fuse", None, 0
 
     def _observe(self, q: Array, qd: Array, kin: Kinematics | None, offset: Array) -> tuple[Array, Array]:
         """(6,) y + ``offset`` and (6,) yd by eq. (16), (20)-(22) in one numba kernel call
