@@ -407,6 +407,37 @@ def test_a_camera_that_never_sees_one_knife_marker_calibrates_and_cuts():
 
 
 @pytest.mark.slow
+def test_a_far_low_camera_turns_to_the_small_marker_detector_and_cuts():
+    """A camera 0.56 m away and 0.19 m high, 67 deg to the side, 0.3 px of marker noise, lab
+    errors: the feature discs image about 1 px across, which the default detector's opening
+    erases, so it cannot measure the object's pose at rest; the run turns to the detector made
+    for small markers, measures the pose within 0.3 px and cuts within 0.2 mm in depth and
+    0.45 mm off the path (achieved 0.14 px and 0.12 / 0.34 mm on this path; with the default
+    detector alone the run stops before the approach with "object pose not measured")."""
+    from viscut.report import metrics
+    from viscut.scenario import parse_set
+    from viscut.sim import simulate
+
+    s = apply_overrides(
+        default_scenario(),
+        {
+            "camera": {
+                "look_at": [0.454, -0.030, 0.076],
+                "orbit": {"distance": 0.559, "azimuth": 1.178, "height": 0.194},
+            },
+            "noise": {"pixel_sigma": 0.3},
+            **parse_set(SHORT),
+        },
+    )
+    m = metrics(simulate(s, frame_path="inline"))
+    print(m["status"], m["cut"], m["vision"], m["calibration"])
+    assert m["status"] == "completed"
+    assert m["vision"]["small_marker_detector"] is True
+    assert m["calibration"]["object_reprojection_px"] <= 0.3
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.2 and m["cut"]["path_deviation_mm"]["rms"] <= 0.45
+
+
+@pytest.mark.slow
 def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     rec = tmp_path / "rec"
     r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec), *sets())

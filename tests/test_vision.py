@@ -541,3 +541,36 @@ def test_a_lens_moves_the_detected_centres_where_opencv_projects_them():
         assert np.linalg.norm(ideal - ref, axis=1).min() > 2.0
         und = cam.undistort(found)
         assert np.linalg.norm(ideal[:, None] - und[None], axis=2).min(axis=1).max() < 0.25
+
+
+def test_markers_too_thin_for_the_opening_are_found_by_the_small_marker_detector():
+    """From 0.70 m away and 0.20 m high the 3 mm feature discs image as ellipses about 1 px
+    across (semi-minor axis 0.54 px, 4.2 px of area): the default detector's 3x3 opening
+    erases every one of them, the detector made for that size (no opening, half the expected
+    area) finds all seven within 0.35 px of their projected centres (achieved 0.28-0.30 px,
+    with and without 5 grey levels of noise) and still the three knife markers. From the
+    default camera the default detector is the one made for the markers."""
+    from viscut.controller.vision.markers import DetectorConfig, detector_for, disc_shapes
+
+    def made_for(cam, view):
+        T = cam.T_cam_world
+        Xc = view.feature_centres @ T[:3, :3].T + T[:3, 3]
+        S = disc_shapes(cam.K, Xc, np.tile(T[:3, 2], (len(Xc), 1)), 0.003)
+        lam = np.linalg.eigvalsh(S)
+        minor = np.sqrt(lam[:, 0])
+        return detector_for(float(minor.min()), float((np.pi * minor * np.sqrt(lam[:, 1])).min()), "red")
+
+    cam, view = scene((0.0, -0.42, 0.36))
+    assert made_for(cam, view) == DetectorConfig()
+    cam, view = scene((0.0, -0.70, 0.20))
+    small = made_for(cam, view)
+    assert small.small_colours == ("red",) and 2.0 <= small.small_min_area <= 4.0
+    truth = cam.project(view.feature_centres)[0]
+    rng = np.random.default_rng(1)
+    for noise in (0.0, 5.0):
+        img = render(cam, view, noise_sigma=noise, rng=rng)
+        assert len(detect(img).points("red")) == 0
+        d = detect(img, small)
+        found = d.points("red")
+        assert len(found) == 7 and len(d.points("green")) == 3
+        assert np.linalg.norm(truth[:, None] - found[None], axis=2).min(axis=1).max() < 0.35

@@ -300,6 +300,7 @@ def metrics(rec) -> dict[str, Any]:
             "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
             "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
             "overlap_frames": int(c.hidden_frames),
+            "small_marker_detector": bool(c.small_markers),
             "longest_blind_s": float(c.longest_blind),
             "pixel_sigma_px": _num(float(c.obs.pixel_sigma)) if hasattr(c, "obs") else None,
         },

@@ -100,6 +100,7 @@ from viscut.controller.vision.markers import (
     Tracker,
     align_predictions,
     detect,
+    detector_for,
     disc_shapes,
     match_aligned,
     overlapping,
@@ -162,6 +163,9 @@ PROBE_COP_DEPTH = 0.0004
 #: px: how far a rough calibration's aligned knife-marker prediction may lie from the
 #: marker's track for windowed detection to stand for the whole frame
 _ALIGN_SLACK_PX = 12.0
+#: rest frames after which an object pose the default detector could not measure (none, or
+#: above ``max_reprojection_px``) turns the run to the small-marker detector
+SMALL_MARKER_FRAMES = 5
 
 
 @dataclass
@@ -214,9 +218,14 @@ class ControllerSide:
         self.excitation: ExcitationPlan | None = None
         self._excitations: tuple[ExcitationPlan, ...] = ()  # the calibration motions planned so far
         self._object_checked = False  # whether the object pose was checked at the approach
-        self.detector = DetectorConfig()
         self.r_knife = float(c.knife_marker_radius)
         self.r_feat = float(c.feat_radius)
+        self.detector = DetectorConfig()
+        #: the detector made for the smallest feature-marker image the believed geometry
+        #: expects, where the default's opening would erase it (None otherwise); taken for the
+        #: run by :meth:`_use_small_markers` when the default cannot measure the object's pose
+        self.small_detector: DetectorConfig | None = None
+        self.small_markers = False  # whether the run detects with the small-marker detector
         self.hidden_frames = 0
         nl = len(c.feat_rest)
         self.red = Tracker(nl)
@@ -331,6 +340,25 @@ class ControllerSide:
         self.f_px = float(max(self.camera.K[0, 0], self.camera.K[1, 1]))
         if self.planner is not None:
             self.planner.M = self.M_o
+        small = self._small_detector()
+        if self.small_markers:
+            self.detector = small
+        else:
+            self.small_detector = None if small == DetectorConfig() else small
+
+    def _small_detector(self) -> DetectorConfig:
+        """The detector for the smallest feature-marker image the believed geometry expects:
+        the discs on the top seen at their angle
+        (:func:`~viscut.controller.vision.markers.detector_for`)."""
+        T_co = self.T_cam_obj
+        f_cam = self.c.feat_rest @ T_co[:3, :3].T + T_co[:3, 3]
+        if not np.all(f_cam[:, 2] > 1e-6):
+            return DetectorConfig()
+        S = disc_shapes(self.camera.K, f_cam, np.tile(T_co[:3, 2], (len(f_cam), 1)), self.r_feat)
+        lam = np.linalg.eigvalsh(S)  # the squared semi-axes, ascending
+        minor = np.sqrt(np.maximum(lam[:, 0], 0.0))
+        area = np.pi * minor * np.sqrt(lam[:, 1])
+        return detector_for(float(minor.min()), float(area.min()), "red")
 
     def _pnp_points(self) -> Array:
         """(l, 3) the feature markers where the plan puts them (F_o): the model's settled
@@ -747,6 +775,9 @@ class ControllerSide:
         at once when the camera estimate changed (the calibration motion ended), and always on
         the last one before the approach (one more frame in a mean over many moves
         the pose by little, and the plan of the approach uses the last)."""
+        if self.online and len(self._rest_uv) == SMALL_MARKER_FRAMES and not self._object_measured():
+            if self._use_small_markers():
+                return
         self._rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
         self._rest_vis.append(fvis.copy())
         n = len(self._rest_uv)
@@ -764,6 +795,32 @@ class ControllerSide:
                 f"{self.ratio / self.ratio_nominal:.3f}x the believed material's"
             )
         self._anchor_predictor(uv, vis)
+
+    def _object_measured(self) -> bool:
+        """Whether the object's pose is measured in the current camera within
+        ``max_reprojection_px``."""
+        est = self.object_estimate
+        return self._pose_camera is self.camera and est is not None and bool(est.rms_px <= self.c.max_reprojection_px)
+
+    def _use_small_markers(self) -> bool:
+        """Turn the run to the small-marker detector (:attr:`small_detector`), if the believed
+        geometry has one: the feature markers image too thin for the default detector's opening,
+        which then finds too few of them, or fragments, for the object's pose. The rest frames
+        so far are dropped and the pose is measured afresh from the frames that follow. The
+        switch is for the whole run, and only then: where the default detector measures the
+        pose, its opening, which removes stray pixels and the slivers of a marker the blade
+        half hides, is kept."""
+        if self.small_detector is None:
+            return False
+        self.small_markers = True
+        self.detector, self.small_detector = self.small_detector, None
+        self._rest_uv.clear()
+        self._rest_vis.clear()
+        self._pose_camera = None
+        self.object_estimate = None
+        self.T_cam_obj = self.camera.T_cam_world @ self.c.T_world_obj  # the believed pose again
+        self._update_projections()
+        return True
 
     def _check_object_measured(self) -> None:
         """Before the plunge (online mode): no cut on the believed object pose, since the plan
@@ -1073,6 +1130,7 @@ class ControllerSide:
         "feat_rest_believed",
         "touch_report",
         "hidden_frames",
+        "small_markers",
         "longest_blind",
         "calibration_reprojection_px",
         "T_cam_obj",

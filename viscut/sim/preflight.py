@@ -117,17 +117,16 @@ def static_problems(s: Scenario) -> list[str]:
 
 def _marker_size_problems(s: Scenario, cam, z) -> list[str]:
     """Markers the detector cannot see from where the camera stands: a disc of radius r at
-    depth z images at most pi (f r / z)^2 px (face on); below the detector's minimum blob area
-    no frame can show it."""
-    from viscut.controller.vision.markers import DetectorConfig
+    depth z images at most pi (f r / z)^2 px (face on); below the smallest blob the detector
+    takes (for the feature markers, the one made for small markers), no frame can show it."""
+    from viscut.controller.vision.markers import MIN_BLOB_AREA, DetectorConfig
 
-    min_area = DetectorConfig().min_area
     f = float(min(cam.K[0, 0], cam.K[1, 1]))
     zmax = float(np.max(z))
     out = []
-    for name, field, r in (
-        ("feature", "object.markers.radius", s.object.markers.radius),
-        ("knife", "knife.marker_radius", s.knife.marker_radius),
+    for name, field, r, min_area in (
+        ("feature", "object.markers.radius", s.object.markers.radius, MIN_BLOB_AREA),
+        ("knife", "knife.marker_radius", s.knife.marker_radius, DetectorConfig().min_area),
     ):
         area = np.pi * (f * r / zmax) ** 2
         if area < min_area:

@@ -25,7 +25,7 @@ never a stale or made-up position.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -36,7 +36,19 @@ from viscut.controller.vision._kernels import blob_features
 
 Array = NDArray[np.float64]
 
-__all__ = ["ColourRange", "DetectorConfig", "Blob", "Detections", "detect", "Tracker", "RED", "GREEN", "overlapping"]
+__all__ = [
+    "ColourRange",
+    "DetectorConfig",
+    "detector_for",
+    "MIN_BLOB_AREA",
+    "Blob",
+    "Detections",
+    "detect",
+    "Tracker",
+    "RED",
+    "GREEN",
+    "overlapping",
+]
 
 
 @dataclass(frozen=True)
@@ -64,10 +76,21 @@ RED = ColourRange("red", ((0, 10), (168, 179)), (120, 255), (35, 255))
 GREEN = ColourRange("green", ((40, 88),), (120, 255), (35, 255))
 
 
+#: px: the smallest blob a detector for small markers accepts (a marker under two pixels
+#: across); below it, a blob's centroid is mostly the pixel grid's
+MIN_BLOB_AREA = 2.0
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Blob acceptance: area (px) range, minimum fill of the moment ellipse, maximum
-    elongation (ratio of the ellipse axes), size consistency within a colour."""
+    elongation (ratio of the ellipse axes), size consistency within a colour.
+
+    A minimum area above 4 px comes with a 3x3 opening of the colour mask, which removes
+    single stray pixels and thin slivers (the part of a marker the blade leaves) but also
+    every marker image under about 2 px across. The colours named in ``small_colours`` are
+    kept out of the opening and accepted down to ``small_min_area`` px
+    (:func:`detector_for`)."""
 
     colours: tuple[ColourRange, ...] = (RED, GREEN)
     min_area: float = 6.0
@@ -78,6 +101,30 @@ class DetectorConfig:
     #: with 3 or more blobs of a colour, blobs whose area is more than this factor above or
     #: below the colour's median area are not markers (a red object in view, a merged blob)
     size_ratio: float = 4.0
+    #: colours detected without the opening, with blobs down to ``small_min_area`` px
+    small_colours: tuple[str, ...] = ()
+    small_min_area: float = MIN_BLOB_AREA
+
+
+def detector_for(
+    minor_px: float, area_px: float, colour: str = "red", base: DetectorConfig = DetectorConfig()
+) -> DetectorConfig:
+    """The detector for markers of ``colour`` whose smallest expected image has semi-minor
+    axis ``minor_px`` and area ``area_px`` (px; a disc seen obliquely from far away).
+
+    ``base`` when its 3x3 opening keeps such a marker (a semi-minor axis of 1 px or more:
+    the opening erases an ellipse under about 2 px across) and its minimum area is under the
+    marker's. Otherwise ``colour`` is detected without the opening, down to half the
+    expected area (at least :data:`MIN_BLOB_AREA`, at most 4 px): the colour test alone then
+    separates the markers from the scene, which holds for saturated markers under a few grey
+    levels of noise, and the trackers' gates keep a stray pixel from being taken for one. The
+    other colours keep ``base``'s opening."""
+    if not (np.isfinite(minor_px) and np.isfinite(area_px)):
+        return base
+    if minor_px >= 1.0 and area_px >= base.min_area:
+        return base
+    small = float(np.clip(0.5 * area_px, MIN_BLOB_AREA, min(4.0, base.min_area)))
+    return replace(base, small_colours=tuple(sorted({*base.small_colours, colour})), small_min_area=small)
 
 
 @dataclass(frozen=True)
@@ -240,12 +287,18 @@ def detect(
     max_area = config.max_area_fraction * Himg * Wimg
     pad = 3
     clipped = False
+    small_k = [k + 1 for k, c in enumerate(config.colours) if c.name in config.small_colours]
+    min_areas = [config.small_min_area if c.name in config.small_colours else config.min_area for c in config.colours]
     for rx0, ry0, rx1, ry1 in regions:
         crop = img[ry0:ry1, rx0:rx1]
         cls = _class_image(cv2.cvtColor(crop, cv2.COLOR_BGR2HSV), config.colours)
         mask = cv2.threshold(cls, 0, 255, cv2.THRESH_BINARY)[1]
         if config.min_area > 4:
-            mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+            opened = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+            if small_k:  # the small markers' pixels as they are
+                mask = np.where(np.isin(cls, small_k), mask, opened)
+            else:
+                mask = opened
         # label only the bounding box of the candidate pixels (markers cover a small part of a frame)
         bx, by, bw, bh = cv2.boundingRect(mask)
         if bw == 0 or bh == 0:
@@ -269,7 +322,7 @@ def detect(
                 )
             k, elong, fill, refined, ur, vr = feat[lab - 1]
             name = config.colours[int(k)].name
-            if not (config.min_area <= area <= max_area):
+            if not (min_areas[int(k)] <= area <= max_area):
                 rejected[name]["area"] += 1
                 continue
             if elong > config.max_elongation or fill < config.min_fill:
