@@ -16,7 +16,9 @@ metrics.json keys (stable; documented in README):
 * ``planner``: ``compensate_deformation``, ``replans``
 * ``vision``: ``identity_swaps``, ``knife_found_fraction``, ``feature_found_fraction``,
   ``overlap_frames`` (frames in which predicted marker discs overlapped, so those markers
-  were treated as missing), ``longest_blind_s`` (longest time without any knife marker seen),
+  were treated as missing), ``small_marker_detector`` (whether the feature markers imaged
+  too small for the default detector and were detected without its opening),
+  ``longest_blind_s`` (longest time without any knife marker seen),
   ``pixel_sigma_px`` (the knife markers' detection noise as the observer measured it)
 * ``object``: ``springs_cut``, ``solves_unconverged``, ``mean_iterations``
 * ``calibration``: ``mode``, ``excitation_s``, ``motions``, ``initial_reprojection_px``,
@@ -108,6 +110,7 @@ METRICS: dict[str, str] = {
     "vision.knife_found_fraction": "fraction of knife markers found",
     "vision.feature_found_fraction": "fraction of feature markers found",
     "vision.overlap_frames": "frames with overlapping predicted marker discs",
+    "vision.small_marker_detector": "whether the feature markers were detected without the opening (too small for it)",
     "vision.longest_blind_s": "longest time without a knife marker seen (s)",
     "vision.pixel_sigma_px": "the knife markers' detection noise the observer measured (px)",
     "object.springs_cut": "springs cut (FEM: elements removed)",
