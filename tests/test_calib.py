@@ -633,3 +633,94 @@ def test_excitation_is_planned_for_a_camera_that_sees_two_markers():
             qq = a + u * (b - a)
             assert np.all(w.camera.in_image(w.camera.project(w.arm.markers(qq))[0])[ends])
             assert w.arm.knife_pose(qq)[2, 3] > 0.06 - 1e-9
+
+
+def test_predicted_table_sd_matches_cameras_drawn_from_the_covariance(arm_motion):
+    """The planner's sd of the object's place on the table (a camera error slides a point
+    whose image and height are measured along the table) against 800 cameras drawn from the
+    same covariance, each point found again through OpenCV's undistortion and the ray's
+    intersection with its horizontal plane: within 10 % (0.368 vs 0.373 mm here)."""
+    import cv2
+    from scipy.spatial.transform import Rotation
+
+    from viscut.controller.plan.excitation import (
+        _CAMERA_PARAMS,
+        calibration_information,
+        calibration_prior,
+        predicted_table_sd,
+        table_sensitivity,
+    )
+    from viscut.sim import build_world
+
+    s = apply_overrides(default_scenario(), {"camera": {"distortion": [-0.1, 0.02, 0.0, 0.0, 0.0]}})
+    w = build_world(s)
+    cam = w.controller_setup.camera
+    rng = np.random.default_rng(0)
+    qs = [w.q0 + rng.normal(0, 1, 6) * np.array([0.06, 0.06, 0.06, 0.2, 0.2, 0.2]) for _ in range(60)]
+    info = calibration_information(w.controller_setup.arm, cam, qs, 0.3)[0] + calibration_prior(lens_sd=(0.3, 0.3))
+    cs = w.controller_setup
+    X = cs.feat_rest @ cs.T_world_obj[:3, :3].T + cs.T_world_obj[:3, 3]
+    predicted = predicted_table_sd(info, table_sensitivity(cam, X))
+    u0 = cam.project(X)[0]
+    C = np.linalg.inv(info)[np.ix_(_CAMERA_PARAMS, _CAMERA_PARAMS)]
+    K, T = cam.K, cam.T_cam_world
+    moved = []
+    for d in rng.multivariate_normal(np.zeros(len(_CAMERA_PARAMS)), C, 800):
+        f = K[0, 0] + d[0]
+        K2 = np.array([[f, 0, K[0, 2] + d[1]], [0, f * K[1, 1] / K[0, 0], K[1, 2] + d[2]], [0, 0, 1]])
+        R = Rotation.from_rotvec(d[3:6]).as_matrix() @ T[:3, :3]
+        t = T[:3, 3] + d[6:9]
+        dist = np.asarray(cam.dist, float) + np.array([d[9], d[10], 0, 0, 0])
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        xn = cv2.undistortPoints(u0.reshape(-1, 1, 2), K2, dist, criteria=crit).reshape(-1, 2)
+        rays = np.column_stack([xn, np.ones(len(xn))]) @ R  # world directions
+        centre = -R.T @ t
+        lam = (X[:, 2] - centre[2]) / rays[:, 2]
+        moved.append(centre + lam[:, None] * rays - X)
+    moved = np.array(moved)[:, :, :2]  # (draws, points, xy); z is on the plane
+    drawn = max(np.sqrt(np.linalg.eigvalsh(np.cov(moved[:, k].T)).max()) for k in range(len(X)))
+    assert np.abs(moved).max() < 0.01  # millimetres, not a diverged undistortion
+    assert abs(predicted / drawn - 1) < 0.1, (predicted, drawn)
+
+
+def test_excitation_adds_poses_for_the_objects_place_on_a_low_camera():
+    """A camera 0.58 m away and 0.22 m high, 43 deg to the side: the designed poses meet the
+    camera's covariance limits, but a rotation of the camera within them slides the object
+    0.5 mm along the table (the knife markers ride 9-14 cm above the blade). Given the
+    object's feature markers the planner adds poses until that sd is within ``TABLE_SD``
+    (0.58 -> 0.17 mm here, 1 -> 5 poses added), still within 8 s, the joints' limits and the camera's view."""
+    from viscut.controller.plan.excitation import ExcitationPlan, calibration_prior, predicted_table_sd
+    from viscut.controller.plan.excitation import calibration_information, table_sensitivity
+    from viscut.sim import build_world
+
+    s = apply_overrides(
+        default_scenario(),
+        {
+            "camera": {
+                "look_at": [0.4757, 0.00314, 0.04083],
+                "orbit": {"distance": 0.577, "azimuth": -0.751, "height": 0.222},
+            }
+        },
+    )
+    w = build_world(s)
+    cs = w.controller_setup
+    X = cs.feat_rest @ cs.T_world_obj[:3, :3].T + cs.T_world_obj[:3, 3]
+    kw = dict(camera=cs.camera, sd_limit=(0.003, 0.005), floor_z=float(X[:, 2].max()) + 0.02)
+    sens = table_sensitivity(cs.camera, X)
+    prior = calibration_prior(f=float(cs.camera.K[0, 0]))
+
+    def table_sd(ex):
+        ts = np.arange(0.0, ex.t_end - 0.3, 1 / 30)
+        info = calibration_information(cs.arm, cs.camera, [ex(t)[0] for t in ts], 0.3, margin_px=5.0)[0]
+        return predicted_table_sd(prior + info, sens)
+
+    plain = ExcitationPlan(cs.arm, w.q0, 0.0, 4.5, **kw)
+    placed = ExcitationPlan(cs.arm, w.q0, 0.0, 4.5, table_points=X, **kw)
+    before, after = table_sd(plain), table_sd(placed)
+    assert before > 2 * ExcitationPlan.TABLE_SD
+    assert placed.added_poses > plain.added_poses and after <= 1.05 * ExcitationPlan.TABLE_SD, (before, after)
+    assert placed.t_end <= 8.0 and placed.peak_velocity_ratio < 0.8
+    for t in np.arange(0.0, placed.t_end, 0.05):
+        q = placed(t)[0]
+        assert (w.camera.in_image(w.camera.project(w.arm.markers(q))[0])).sum() >= 2
+        assert w.arm.knife_pose(q)[2, 3] > kw["floor_z"] - 1e-9

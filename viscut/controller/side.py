@@ -920,6 +920,7 @@ class ControllerSide:
             max_duration=max(EXCITATION_MAX, duration) if max_duration is None else max_duration,
             vision_hz=c.vision_hz,
             lens_sd=c.lens_sd,
+            table_points=c.feat_rest @ self.T_world_obj[:3, :3].T + self.T_world_obj[:3, 3],
             **({} if sigma_px is None else {"sigma_px": sigma_px}),
         )
         self._excitations = self._excitations + (plan,)  # replaced, not changed: sent as new state

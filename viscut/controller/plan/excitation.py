@@ -31,6 +31,8 @@ __all__ = [
     "calibration_information",
     "calibration_prior",
     "predicted_sd",
+    "predicted_table_sd",
+    "table_sensitivity",
 ]
 
 #: The knife poses visited, relative to the initial one: (a, b, c) m along the image's
@@ -143,6 +145,61 @@ def predicted_sd(info: Array, camera: Camera) -> tuple[float, float]:
     )
 
 
+#: the camera's parameters in the order of :func:`calibration_information` (intrinsics,
+#: pose, lens) that move a point measured on the table; the mount does not
+_CAMERA_PARAMS = np.r_[0:9, 15:17]
+
+
+def table_sensitivity(camera: Camera, points: ArrayLike) -> Array:
+    """(k, 2, 11) how a camera error moves ``points`` (k, 3; world) measured through it
+    along the horizontal plane through each: a point's image stays where it is measured and
+    its height is known (the table, the touches), so a change dp of the camera's intrinsics,
+    pose and lens (the order of :func:`calibration_information`, the mount left out) moves
+    it by -(du/dX_xy)^-1 du/dp dp. Central differences at the believed ``camera``."""
+    K = camera.K
+    T_cw = camera.T_cam_world
+    aspect = K[1, 1] / K[0, 0]
+    dist0 = np.asarray(camera.dist, dtype=float)
+    n = len(_CAMERA_PARAMS)
+    eps = np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 6 + [1e-5] * 2)
+
+    def proj(d: Array, X: Array) -> Array:
+        f, cx, cy = K[0, 0] + d[0], K[0, 2] + d[1], K[1, 2] + d[2]
+        R_c = Rotation.from_rotvec(d[3:6]).as_matrix() @ T_cw[:3, :3]
+        Xc = X @ R_c.T + T_cw[:3, 3] + d[6:9]
+        xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], dist0 + np.array([d[9], d[10], 0.0, 0.0, 0.0]))
+        return np.column_stack([f * xn[:, 0] + cx, aspect * f * xn[:, 1] + cy])
+
+    X = np.atleast_2d(np.asarray(points, dtype=float))
+    Jp = np.empty((len(X), 2, n))
+    for j in range(n):
+        d = np.zeros(n)
+        d[j] = eps[j]
+        Jp[:, :, j] = (proj(d, X) - proj(-d, X)) / (2 * eps[j])
+    Jx = np.empty((len(X), 2, 2))
+    for j in range(2):
+        dX = np.zeros(3)
+        dX[j] = 1e-6
+        Jx[:, :, j] = (proj(np.zeros(n), X + dX) - proj(np.zeros(n), X - dX)) / 2e-6
+    return np.asarray(-np.linalg.solve(Jx, Jp), dtype=float)
+
+
+def predicted_table_sd(info: Array, sensitivity: Array) -> float:
+    """The sd (m; the worst point, its weakest horizontal direction) of where the calibrated
+    camera puts the points of ``sensitivity`` (:func:`table_sensitivity`) that the information
+    ``info`` (prior included) gives. It is the error a knife placed through the calibration
+    (by the encoders) makes against an object whose pose is measured through the same camera:
+    for a low camera, a small error of the camera's rotation slides the object far along the
+    table, where the knife markers, centimetres above it, do not see it."""
+    try:
+        C = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return np.inf
+    Cs = C[np.ix_(_CAMERA_PARAMS, _CAMERA_PARAMS)]
+    S = np.einsum("kij,jl,kml->kim", sensitivity, Cs, sensitivity)
+    return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (S + S.transpose(0, 2, 1))).max(), 0.0)))
+
+
 class JointPath:
     """Joint trajectory q_d(t), qd_d(t), qdd_d(t) through joint waypoints ``qs`` (k, nq) by
     minimum-jerk segments starting at ``t0`` and lasting ``t_motion`` in all, then holding the
@@ -230,6 +287,7 @@ class ExcitationPlan(JointPath):
         vision_hz: float = 30.0,
         sigma_px: float = PLAN_PIXEL_SIGMA,
         lens_sd: tuple[float, float] = (0.0, 0.0),
+        table_points: ArrayLike | None = None,
     ):
         q0 = np.asarray(q0, dtype=float)
         T0 = arm.knife_pose(q0)
@@ -310,6 +368,7 @@ class ExcitationPlan(JointPath):
                 vision_hz,
                 sigma_px,
                 lens_sd,
+                None if table_points is None else table_sensitivity(camera, table_points),
             )
         qs.append(q0)
         super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
@@ -317,6 +376,10 @@ class ExcitationPlan(JointPath):
 
     #: the predicted sd may use this fraction of the limits before poses are added
     TARGET = 0.5
+    #: m: the predicted sd of the object's place on the table (:func:`predicted_table_sd`)
+    #: poses are added for: the calibration's share of the cut's error, a fraction of the
+    #: 0.3-0.5 mm the cut takes from the object's deformation model
+    TABLE_SD = 2e-4
     #: random candidate poses drawn around the start for the added part of the motion
     CANDIDATES = 120
     #: s: the longest segment an added pose takes
@@ -336,14 +399,16 @@ class ExcitationPlan(JointPath):
         vision_hz: float,
         sigma_px: float,
         lens_sd: tuple[float, float] = (0.0, 0.0),
+        table: Array | None = None,
     ) -> tuple[list[Array], float]:
         """Add poses chosen by the information they carry about the camera and mount until the
         motion's predicted covariance (at the believed calibration, :func:`predicted_sd`) is
-        within ``TARGET`` of ``sd_limit`` (position m, rotation rad), or the motion reaches
-        ``max_duration``. A candidate is reachable, shows two knife markers at least inside
-        the image by the margin, keeps the blade above ``floor_z``, and its segment from the
-        last pose keeps the markers both ends show in the image and the blade above the floor
-        all along."""
+        within ``TARGET`` of ``sd_limit`` (position m, rotation rad) and, with ``table`` (the
+        object's feature markers' :func:`table_sensitivity`), the sd of the object's place on
+        the table within ``TABLE_SD``, or the motion reaches ``max_duration``. A candidate is
+        reachable, shows two knife markers at least inside the image by the margin, keeps the
+        blade above ``floor_z``, and its segment from the last pose keeps the markers both ends
+        show in the image and the blade above the floor all along."""
         prior = calibration_prior(f=float(camera.K[0, 0]), lens_sd=lens_sd)
         n_seg = max(len(qs), 1)  # the segments of the motion as planned, back to q0 included
 
@@ -354,7 +419,10 @@ class ExcitationPlan(JointPath):
 
         def score(info: Array) -> float:
             pos, rot = predicted_sd(prior + info, camera)
-            return max(pos / sd_limit[0], rot / sd_limit[1])
+            s = max(pos / sd_limit[0], rot / sd_limit[1])
+            if table is not None:
+                s = max(s, self.TARGET * predicted_table_sd(prior + info, table) / self.TABLE_SD)
+            return s
 
         info = path_info(qs, duration)
         s0 = score(info)
