@@ -221,11 +221,9 @@ class ControllerSide:
         self.r_knife = float(c.knife_marker_radius)
         self.r_feat = float(c.feat_radius)
         self.detector = DetectorConfig()
-        #: the detector made for the smallest feature-marker image the believed geometry
-        #: expects, where the default's opening would erase it (None otherwise); taken for the
-        #: run by :meth:`_use_small_markers` when the default cannot measure the object's pose
-        self.small_detector: DetectorConfig | None = None
-        self.small_markers = False  # whether the run detects with the small-marker detector
+        #: whether the run detects with the detector made for small feature markers
+        #: (:meth:`_small_detector`, taken by :meth:`_use_small_markers`)
+        self.small_markers = False
         self.hidden_frames = 0
         nl = len(c.feat_rest)
         self.red = Tracker(nl)
@@ -340,16 +338,13 @@ class ControllerSide:
         self.f_px = float(max(self.camera.K[0, 0], self.camera.K[1, 1]))
         if self.planner is not None:
             self.planner.M = self.M_o
-        small = self._small_detector()
-        if self.small_markers:
-            self.detector = small
-        else:
-            self.small_detector = None if small == DetectorConfig() else small
+        self.detector = self._small_detector() if self.small_markers else DetectorConfig()
 
     def _small_detector(self) -> DetectorConfig:
         """The detector for the smallest feature-marker image the believed geometry expects:
         the discs on the top seen at their angle
-        (:func:`~viscut.controller.vision.markers.detector_for`)."""
+        (:func:`~viscut.controller.vision.markers.detector_for`); the default where its
+        opening keeps them."""
         T_co = self.T_cam_obj
         f_cam = self.c.feat_rest @ T_co[:3, :3].T + T_co[:3, 3]
         if not np.all(f_cam[:, 2] > 1e-6):
@@ -803,17 +798,16 @@ class ControllerSide:
         return self._pose_camera is self.camera and est is not None and bool(est.rms_px <= self.c.max_reprojection_px)
 
     def _use_small_markers(self) -> bool:
-        """Turn the run to the small-marker detector (:attr:`small_detector`), if the believed
-        geometry has one: the feature markers image too thin for the default detector's opening,
+        """Turn the run to the small-marker detector (:meth:`_small_detector`), if the believed
+        geometry asks for one: the feature markers image too thin for the default detector's opening,
         which then finds too few of them, or fragments, for the object's pose. The rest frames
         so far are dropped and the pose is measured afresh from the frames that follow. The
         switch is for the whole run, and only then: where the default detector measures the
         pose, its opening, which removes stray pixels and the slivers of a marker the blade
         half hides, is kept."""
-        if self.small_detector is None:
+        if self._small_detector() == DetectorConfig():
             return False
         self.small_markers = True
-        self.detector, self.small_detector = self.small_detector, None
         self._rest_uv.clear()
         self._rest_vis.clear()
         self._pose_camera = None

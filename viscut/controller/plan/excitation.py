@@ -61,6 +61,29 @@ PLAN_PIXEL_SIGMA = 0.3
 N_CALIB = 17
 
 
+#: the camera's parameters in the order of :func:`calibration_information` (intrinsics,
+#: pose, lens) that move a point measured on the table; the mount does not
+_CAMERA_PARAMS = np.r_[0:9, 15:17]
+
+
+def _steps(K: Array) -> Array:
+    """(17,) the central-difference steps of the calibration's parameters, in the order of
+    :func:`calibration_information`."""
+    return np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 12 + [1e-5] * 2)
+
+
+def _project_changed(K: Array, T_cw: Array, dist0: Array, d: Array, Xw: Array) -> Array:
+    """(k, 2) the images of the world points ``Xw`` (k, 3) through the camera (``K``,
+    ``T_cw``, lens ``dist0``) changed by ``d`` (11,: the focal length and principal point in
+    px, a rotation vector and a translation of the camera frame, k1 and k2; the order of
+    ``_CAMERA_PARAMS``)."""
+    f, cx, cy = K[0, 0] + d[0], K[0, 2] + d[1], K[1, 2] + d[2]
+    R_c = Rotation.from_rotvec(d[3:6]).as_matrix() @ T_cw[:3, :3]
+    Xc = Xw @ R_c.T + (T_cw[:3, 3] + d[6:9])
+    xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], dist0 + np.array([d[9], d[10], 0.0, 0.0, 0.0]))
+    return np.column_stack([f * xn[:, 0] + cx, K[1, 1] / K[0, 0] * f * xn[:, 1] + cy])
+
+
 def calibration_information(
     arm: Arm, camera: Camera, qs: ArrayLike, sigma_px: float = PLAN_PIXEL_SIGMA, margin_px: float = 0.0
 ) -> tuple[Array, int]:
@@ -76,24 +99,18 @@ def calibration_information(
     T_cw = camera.T_cam_world
     Tfk = arm.T_flange_knife
     Xk = arm.markers_knife
-    aspect = K[1, 1] / K[0, 0]
     info = np.zeros((N_CALIB, N_CALIB))
     n_obs = 0
-    eps = np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 12 + [1e-5] * 2)
+    eps = _steps(K)
     dist0 = np.asarray(camera.dist, dtype=float)
     for q in np.atleast_2d(np.asarray(qs, dtype=float)):
         Twf = arm.flange_pose(q)
 
         def proj(d: Array) -> Array:
-            f, cx, cy = K[0, 0] + d[0], K[0, 2] + d[1], K[1, 2] + d[2]
-            R_c = Rotation.from_rotvec(d[3:6]).as_matrix() @ T_cw[:3, :3]
-            t_c = T_cw[:3, 3] + d[6:9]
             R_m = Tfk[:3, :3] @ Rotation.from_rotvec(d[9:12]).as_matrix()
             t_m = Tfk[:3, 3] + d[12:15]
             Xw = (Xk @ R_m.T + t_m) @ Twf[:3, :3].T + Twf[:3, 3]
-            Xc = Xw @ R_c.T + t_c
-            xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], dist0 + np.array([d[15], d[16], 0.0, 0.0, 0.0]))
-            return np.column_stack([f * xn[:, 0] + cx, aspect * f * xn[:, 1] + cy])
+            return _project_changed(K, T_cw, dist0, d[_CAMERA_PARAMS], Xw)
 
         y0 = proj(np.zeros(N_CALIB))
         Xc0 = (arm.markers(q) @ T_cw[:3, :3].T) + T_cw[:3, 3]
@@ -145,11 +162,6 @@ def predicted_sd(info: Array, camera: Camera) -> tuple[float, float]:
     )
 
 
-#: the camera's parameters in the order of :func:`calibration_information` (intrinsics,
-#: pose, lens) that move a point measured on the table; the mount does not
-_CAMERA_PARAMS = np.r_[0:9, 15:17]
-
-
 def table_sensitivity(camera: Camera, points: ArrayLike) -> Array:
     """(k, 2, 11) how a camera error moves ``points`` (k, 3; world) measured through it
     along the horizontal plane through each: a point's image stays where it is measured and
@@ -158,17 +170,12 @@ def table_sensitivity(camera: Camera, points: ArrayLike) -> Array:
     it by -(du/dX_xy)^-1 du/dp dp. Central differences at the believed ``camera``."""
     K = camera.K
     T_cw = camera.T_cam_world
-    aspect = K[1, 1] / K[0, 0]
     dist0 = np.asarray(camera.dist, dtype=float)
     n = len(_CAMERA_PARAMS)
-    eps = np.array([1e-3 * K[0, 0], 1e-2, 1e-2] + [1e-6] * 6 + [1e-5] * 2)
+    eps = _steps(K)[_CAMERA_PARAMS]
 
     def proj(d: Array, X: Array) -> Array:
-        f, cx, cy = K[0, 0] + d[0], K[0, 2] + d[1], K[1, 2] + d[2]
-        R_c = Rotation.from_rotvec(d[3:6]).as_matrix() @ T_cw[:3, :3]
-        Xc = X @ R_c.T + T_cw[:3, 3] + d[6:9]
-        xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], dist0 + np.array([d[9], d[10], 0.0, 0.0, 0.0]))
-        return np.column_stack([f * xn[:, 0] + cx, aspect * f * xn[:, 1] + cy])
+        return _project_changed(K, T_cw, dist0, d, X)
 
     X = np.atleast_2d(np.asarray(points, dtype=float))
     Jp = np.empty((len(X), 2, n))
