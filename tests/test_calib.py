@@ -15,15 +15,9 @@ from viscut.geometry import inv_T, look_at, make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario
 from viscut.controller.vision.markers import align_predictions
 
-from test_loop import SHORT, load, run_cli, sets
+from conftest import SHORT, load, run_cli, sets, zigzag
 
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
-
-
-def _zigzag(n=7):
-    x = np.linspace(-0.05, 0.05, n)
-    y = np.where(np.arange(n) % 2 == 0, 0.012, -0.012)
-    return np.column_stack([x, y, np.full(n, 0.04)])
 
 
 def _T_cam_obj():
@@ -35,7 +29,7 @@ def _T_cam_obj():
 def test_object_pose_recovers_the_truth_with_noise():
     rng = np.random.default_rng(0)
     T = _T_cam_obj()
-    P = _zigzag()
+    P = zigzag()
     uv = project(K @ T[:3], P)[0]
     est = estimate_object_pose(K, P, uv)
     dp, dr = pose_error(est.T_cam_obj, T)
@@ -52,7 +46,7 @@ def test_object_pose_recovers_the_truth_with_noise():
 
 def test_object_pose_refuses_degenerate_input():
     T = _T_cam_obj()
-    P = _zigzag()
+    P = zigzag()
     uv = project(K @ T[:3], P)[0]
     with pytest.raises(CalibrationError, match="need at least 4"):
         estimate_object_pose(K, P[:3], uv[:3])
@@ -201,7 +195,7 @@ def test_align_predictions_undoes_a_rough_calibration():
     th = 0.06
     R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
     for n in (3, 7):
-        P = rng.uniform(150, 450, (n, 2)) if n == 3 else project(K @ _T_cam_obj()[:3], _zigzag())[0]
+        P = rng.uniform(150, 450, (n, 2)) if n == 3 else project(K @ _T_cam_obj()[:3], zigzag())[0]
         D = P @ R.T * 1.05 + [35.0, -28.0]
         perm = rng.permutation(n)
         A = align_predictions(P, D[perm])
@@ -401,7 +395,7 @@ def test_a_camera_that_never_sees_one_knife_marker_calibrates_and_cuts():
     m = metrics(rec)
     print(m["status"], m["cut"], m["calibration"])
     assert m["status"] == "completed"
-    seen = np.isfinite(np.array(rec.controller._calib_uv)).all(axis=2)  # (frames, 3)
+    seen = np.isfinite(np.array(rec.controller.calib.frames_uv)).all(axis=2)  # (frames, 3)
     assert seen.shape[0] > 100 and int(np.count_nonzero(seen.any(axis=0))) == 2
     assert m["cut"]["depth_error_mm"]["rms"] <= 0.2 and m["cut"]["path_deviation_mm"]["rms"] <= 0.3
 

@@ -9,22 +9,15 @@ import os
 import numpy as np
 import pytest
 
-from viscut.scenario import apply_overrides, default_scenario, parse_set
+from conftest import short_overrides
+from viscut.scenario import apply_overrides, default_scenario
 from viscut.sim import loop
+from viscut.controller.phases import Phase
 from viscut.controller.side import ControllerSide
 
 pytestmark = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason="needs the fork start method")
 
-SHORT = parse_set(
-    [
-        "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
-        "path.approach=0.4",
-        "path.plunge=0.5",
-        "path.duration=1.0",
-        "path.withdraw=0.2",
-        "object.markers.count=4",
-    ]
-)
+SHORT = short_overrides("path.duration=1.0", "path.withdraw=0.2")
 
 RECORDS = (
     "t",
@@ -163,26 +156,28 @@ def test_adopting_a_frame_keeps_what_the_control_path_decided():
 
     w = build_world(apply_overrides(default_scenario(), SHORT))
     main, worker = ControllerSide(w.controller_setup, 1e-3), ControllerSide(w.controller_setup, 1e-3)
-    sent = {n: getattr(worker, n) for n in ControllerSide.FRAME_STATE_NEW}
+    sent = worker.shared.first_sent()
     q = w.q0
-    worker._begin_safe_stop(2.0, q, "vision lost (frame path)")
-    worker.stop_reason = "calibration did not converge (frame path)"
-    worker.phases = worker.phases.shifted(1.25)
+    worker.begin_safe_stop(2.0, q, "vision lost (frame path)")
+    worker.shared.stop_reason = "calibration did not converge (frame path)"
+    worker.shared.schedule = worker.phases.shifted(1.25)
     st = worker.frame_state(sent)
-    assert "safe_stop" in st and "arm" not in st  # only what the frame replaced is sent whole
+    assert "withdrawal" in st and "ctl" not in st  # only what the frame replaced is sent whole
 
-    main._begin_safe_stop(1.5, q, "torques saturated (control path)")
-    own = main.safe_stop
-    main.stop_reason = "knife withdrawn (control path)"
+    main.begin_safe_stop(1.5, q, "torques saturated (control path)")
+    own = main.shared.withdrawal
+    main.shared.stop_reason = "knife withdrawn (control path)"
     main.adopt_frame_state(st)
-    assert main.safe_stop is own and main._safe_reason == "torques saturated (control path)"
+    assert main.shared.withdrawal is own and own.reason == "torques saturated (control path)"
     assert main.stop_reason == "knife withdrawn (control path)"
     assert main.phases.start == 1.25 and main.obs is worker.obs
+    assert main.current_phase is Phase.WITHDRAWING
 
     fresh = ControllerSide(w.controller_setup, 1e-3)
+    assert fresh.current_phase is Phase.HOLD
     fresh.adopt_frame_state(st)
-    assert fresh.safe_stop is worker.safe_stop and fresh._safe_reason == "vision lost (frame path)"
+    assert fresh.safe_stop is worker.safe_stop and fresh.shared.withdrawal.reason == "vision lost (frame path)"
     assert fresh.stop_reason == "calibration did not converge (frame path)"
-    assert fresh.phase(2.5) == "withdraw"
+    assert fresh.phase(2.5) == "withdraw" and fresh.current_phase is Phase.WITHDRAWING
     # nothing new since: the next state sends no safe stop again
-    assert "safe_stop" not in worker.frame_state(sent)
+    assert "withdrawal" not in worker.frame_state(sent)

@@ -3,35 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-SHORT = [
-    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
-    "path.approach=0.4",
-    "path.plunge=0.5",
-    "path.duration=1.5",
-    "path.withdraw=0.3",
-    "object.markers.count=4",
-]
-
-
-def run_cli(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=900
-    )
-
-
-def sets(extra=()):
-    out = []
-    for s in list(SHORT) + list(extra):
-        out += ["--set", s]
-    return out
-
+from conftest import load, run_cli, sets
 
 # the fixture's run writes a video, for which ``auto`` keeps the frames inline: its frames go
 # through the worker here where that can run, so that the same-seed test compares the two
@@ -44,10 +20,6 @@ def short_run(tmp_path_factory):
     r = run_cli("run", "--out", str(d / "a"), *WORKER, *sets())
     assert r.returncode == 0, r.stderr
     return d, r
-
-
-def load(d):
-    return json.loads((Path(d) / "metrics.json").read_text())
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from viscut.geometry import look_at, make_T, rot_rpy
 from viscut.scenario import PRESETS, apply_overrides, default_scenario, loads_scenario
 from viscut.sim.world import build_world
 
-from test_loop import SHORT, load, run_cli, sets
+from conftest import SHORT, load, run_cli, sets
 
 K = intrinsic_matrix(600.0, 600.0, 319.5, 239.5)
 T_CW = np.linalg.inv(look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06]))

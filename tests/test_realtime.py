@@ -10,7 +10,7 @@ import multiprocessing as mp
 import numpy as np
 import pytest
 
-from tests.test_loop import run_cli, sets
+from conftest import run_cli, sets
 from viscut.sim.realtime import _Seqlock
 
 

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from viscut.cli import main
 
-from test_loop import SHORT, load, run_cli, sets
+from conftest import SHORT, load, run_cli, sets
 
 
 @pytest.mark.parametrize(

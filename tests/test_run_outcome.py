@@ -12,7 +12,7 @@ import pytest
 
 from viscut.scenario import apply_overrides, default_scenario, parse_set
 
-from test_loop import SHORT, load, run_cli, sets
+from conftest import SHORT, load, run_cli, sets
 
 
 def _short():

@@ -5,6 +5,7 @@ import sys
 
 import pytest
 
+from conftest import run_cli
 from viscut.cli import main
 from viscut.scenario import (
     ScenarioError,
@@ -80,16 +81,12 @@ def test_parse_set_types():
         parse_set(["novalue"])
 
 
-def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd)
-
-
 def test_cli_show_validate_round_trip(tmp_path):
-    r = _cli("scenario", "show")
+    r = run_cli("scenario", "show")
     assert r.returncode == 0
     f = tmp_path / "s.toml"
     f.write_text(r.stdout)
-    r2 = _cli("scenario", "validate", str(f))
+    r2 = run_cli("scenario", "validate", str(f))
     assert r2.returncode == 0, r2.stderr
     assert loads_scenario(r.stdout) == default_scenario()
 
@@ -101,7 +98,7 @@ def test_cli_show_validate_round_trip(tmp_path):
 def test_cli_bad_file_exit_2_one_line_no_traceback(tmp_path, body, field):
     f = tmp_path / "bad.toml"
     f.write_text(body)
-    r = _cli("scenario", "validate", str(f))
+    r = run_cli("scenario", "validate", str(f))
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"scenario error: {field}:")
@@ -109,11 +106,11 @@ def test_cli_bad_file_exit_2_one_line_no_traceback(tmp_path, body, field):
 
 
 def test_cli_missing_and_invalid_toml(tmp_path):
-    r = _cli("scenario", "validate", str(tmp_path / "nope.toml"))
+    r = run_cli("scenario", "validate", str(tmp_path / "nope.toml"))
     assert r.returncode == 2 and "no such file" in r.stderr and "Traceback" not in r.stderr
     f = tmp_path / "broken.toml"
     f.write_text("a = 1\nb = [\n")
-    r = _cli("scenario", "validate", str(f))
+    r = run_cli("scenario", "validate", str(f))
     assert r.returncode == 2 and "line" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -129,7 +126,7 @@ def test_cli_run_refuses_non_empty_folder_and_bad_set(tmp_path, capsys):
 
 def test_cli_bad_frame_path_exit_2(tmp_path):
     for cmd in (["run", "--out", str(tmp_path / "r")], ["bench", "loop", "--quick"]):
-        r = _cli(*cmd, "--frame-path", "threads")
+        r = run_cli(*cmd, "--frame-path", "threads")
         assert r.returncode == 2 and "--frame-path" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "r").exists()
 
@@ -138,7 +135,7 @@ def test_cli_bad_frame_path_exit_2(tmp_path):
 def test_bench_deform_json_shape():
     import json
 
-    r = _cli("bench", "deform", "--json", "--quick")
+    r = run_cli("bench", "deform", "--json", "--quick")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert {"explicit_step", "equilibrium", "jit_s"} <= set(out)

@@ -135,7 +135,7 @@ def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     a point killed by the timeout is recorded, and the resumed sweep runs only that one."""
     import pyarrow.parquet as pq
 
-    from test_loop import run_cli
+    from conftest import run_cli
     from viscut.sweep import load_sweep
 
     f = write(

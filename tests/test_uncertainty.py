@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import zigzag
 from viscut.controller.calib import _T_rvec, calibrate_camera_arm, estimate_object_pose
 from viscut.camera import intrinsic_matrix, project
 from viscut.controller.estimate import equilibrium_ratio
@@ -22,12 +23,6 @@ LO, HI = 0.6, 1.6
 T_WC = look_at([0.45, -0.42, 0.36], [0.45, 0.0, 0.06])  # the default camera
 T_FK = make_T(rot_rpy(np.pi, 0.0, 0.0), [0.03, 0.0, 0.16])  # the default knife mount
 XK = np.array([[0.02, 0.0, 0.09], [-0.1, 0.0, 0.09], [-0.04, -0.05, 0.14]])  # the knife markers
-
-
-def _zigzag(n: int, half: float, y: float) -> np.ndarray:
-    """n markers on the default sponge's top, alternately y left and right of x from -half to half."""
-    x = np.linspace(-half, half, n)
-    return np.column_stack([x, np.where(np.arange(n) % 2 == 0, y, -y), np.full(n, 0.04)])
 
 
 def _ratio(stated, scatter):
@@ -44,7 +39,7 @@ def test_pnp_covariance_matches_the_scatter(noise):
     squared Mahalanobis distance (6 for a right covariance; 40 trials put it in 4-8)."""
     rng = np.random.default_rng(40)
     T = inv_T(T_WC) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
-    P = _zigzag(7, 0.06, 0.02)
+    P = zigzag(7, 0.06, 0.02)
     uv = project(K @ T[:3], P)[0]
     p_true = np.concatenate(_T_rvec(T))
     errs, covs = [], []
@@ -105,7 +100,7 @@ def test_equilibrium_ratio_sd_matches_the_scatter(noise):
     exactly r U (the model's own shape, so the residual is the image noise alone)."""
     rng = np.random.default_rng(42)
     M = K @ (inv_T(T_WC) @ make_T(np.eye(3), [0.45, 0.0, 0.0]))[:3]
-    P0 = _zigzag(9, 0.06, 0.02)
+    P0 = zigzag(9, 0.06, 0.02)
     x = P0[:, 0]
     U = np.column_stack([0.01 * x, 0.05 * P0[:, 1], -(1.0 - (x / 0.08) ** 2)]) * 80.0  # m per s^2 of ratio
     r_true = 1.1e-5
@@ -152,7 +147,7 @@ def test_pose_covariance_floor_and_the_residual_scale():
     from viscut.controller.calib import _cov
 
     T = inv_T(T_WC) @ make_T(rot_rpy(0.0, 0.0, 0.1), [0.45, 0.0, 0.0])
-    P = _zigzag(7, 0.06, 0.02)
+    P = zigzag(7, 0.06, 0.02)
     uv = project(K @ T[:3], P)[0]
     a, b = estimate_object_pose(K, P, uv), estimate_object_pose(K, P, uv, noise_px=0.6)
     c = estimate_object_pose(K, P, uv, noise_px=0.3)
@@ -175,7 +170,7 @@ def test_prior_pins_a_direction_with_sd_zero_and_leaves_it_free_with_inf():
 
     T_cw = inv_T(T_WC)
     T_wo = make_T(np.eye(3), [0.45, 0.0, 0.0])
-    P = _zigzag(7, 0.05, 0.012)
+    P = zigzag(7, 0.05, 0.012)
     uv = project(K @ (T_cw @ T_wo)[:3], P)[0]
     prior = T_wo @ make_T(np.eye(3), [0.0, 0.0, 0.002])
     pinned = refine_pose_with_prior(K, T_cw, P, uv, prior, (np.inf, np.inf, 0.0, np.inf, np.inf, np.inf), T_cw @ prior)

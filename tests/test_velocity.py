@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import short_overrides
 from tests._tracking import Q_SEED, T_des, setup
 from viscut.camera import interaction_matrix, project
 from viscut.controller.control import (
@@ -188,16 +189,7 @@ def test_velocity_servoing_converges_across_the_latency_it_predicts():
     assert blind[3000:].max() < 0.16, blind[3000:].max()
 
 
-SHORT = {
-    "path": {
-        "points": [[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]],
-        "approach": 0.4,
-        "plunge": 0.5,
-        "duration": 1.5,
-        "withdraw": 0.3,
-    },
-    "object": {"markers": {"count": 4}},
-}
+SHORT = short_overrides()
 
 
 @pytest.mark.parametrize("latency, depth_max, path_max", [(None, 0.34, 0.57), (0.07, 0.31, 0.56)])

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import run_cli
 from viscut.camera import Camera, intrinsic_matrix
 from viscut.geometry import look_at
 from viscut.mesh import box_mesh, embed_top
@@ -209,10 +210,6 @@ def test_video_round_trip(tmp_path):
             assert dist.max() < 1e-3
         k += 1
     assert k == 8
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True)
 
 
 def test_detect_json_and_bad_input(tmp_path):

@@ -93,7 +93,7 @@ class FramePathFailed(RuntimeError):
 def overlay_of(ctrl: ControllerSide, t_capture: float) -> tuple[Array, Array]:
     """The video overlay's plan and predicted path after a frame, as the controller sees them."""
     y_d = ctrl.planner(t_capture)[0] if ctrl.planner is not None else np.full(6, np.nan)
-    return y_d, project(ctrl.M_o, ctrl._prediction().points, on_behind="nan")[0]
+    return y_d, project(ctrl.M_o, ctrl.predicted_path().points, on_behind="nan")[0]
 
 
 class InlineFramePath:
@@ -173,17 +173,9 @@ class _Unpickler(pickle.Unpickler):
 
 def _model_list(ctrl: ControllerSide) -> list:
     """The arm and camera objects a controller's states refer to, in a fixed order (a state
-    sent to another process refers to them by reference, :class:`_Pickler`)."""
-    return [
-        ctrl.arm,
-        ctrl.camera,
-        ctrl.c.arm,
-        ctrl.c.camera,
-        ctrl.obs.arm,
-        ctrl.obs.camera,
-        ctrl.joint.arm,
-        ctrl.jvel.arm,
-    ]
+    sent to another process refers to them by reference, :class:`_Pickler`): the running
+    calibration's and the setup's."""
+    return [ctrl.arm, ctrl.camera, ctrl.c.arm, ctrl.c.camera]
 
 
 def _known_models(ctrl: ControllerSide) -> dict[int, Any]:
@@ -200,8 +192,10 @@ def _loads(data: bytes, known: dict[int, Any]):
     return _Unpickler(io.BytesIO(data), known).load()
 
 
-def _new_models(st: dict) -> dict[int, Any]:
-    return {id(st[n]): st[n] for n in ("arm", "camera") if n in st}
+def _new_models(st: dict, known: dict[int, Any]) -> dict[int, Any]:
+    """The arm and camera of the state's belief that the other process does not hold yet."""
+    b = st["belief"]
+    return {id(o): o for o in (b.arm, b.camera) if known.get(id(o)) is not o}
 
 
 def _worker_main(
@@ -212,7 +206,7 @@ def _worker_main(
     for c in parent_ends:  # the fork's copies of the loop's ends: with them open, no EOF
         c.close()
     known = _known_models(ctrl)
-    sent: dict = {n: getattr(ctrl, n) for n in ControllerSide.FRAME_STATE_NEW}
+    sent: dict = ctrl.shared.first_sent()
     # the pipes are drained and filled by two threads, so neither side ever waits for the
     # other's reading (with a long latency many frames are in flight, and a result with an
     # image is larger than a pipe's buffer)
@@ -255,7 +249,7 @@ def _worker_main(
             c1 = cpu()
             rep = ctrl.on_frame(t, img, q, qd, t_now=t_now, force=force)
             st = ctrl.frame_state(sent)
-            new = _new_models(st)
+            new = _new_models(st, known)
             out = (rep, img if overlay else None, overlay_of(ctrl, t) if overlay else None, new, st)
             inner = _dumps(out, known)
             known.update(new)

@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from viscut.controller.side import ControllerSide
+from viscut.controller.state import Shared
 from viscut.errors import RunFailed, interrupt, one_line
 from viscut.io.base import CommandKind, Frame, FrameSource, JointState, Robot, command_problem
 from viscut.plant.arm import ArmStopped
@@ -559,7 +560,7 @@ def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, pa
         return
     out.send_bytes(pickle.dumps(("ids", [id(o) for o in _model_list(ctrl)])))
     known = _known_models(ctrl)
-    sent: dict = {n: getattr(ctrl, n) for n in ControllerSide.FRAME_STATE_NEW}
+    sent: dict = ctrl.shared.first_sent()
     try:
         cam = camera() if callable(camera) and not hasattr(camera, "grab") else camera
     except Exception as e:
@@ -587,14 +588,14 @@ def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, pa
         try:
             rep = ctrl.on_frame(fr.t, fr.image, js.q, js.qd, t_now=(fr.t if now is None else now) + ema, force=js.force)
             st = ctrl.frame_state(sent)
-            new = _new_models(st)
+            new = _new_models(st, known)
             # new models (a calibration's arm and camera) travel once, on their own, so that a
             # state the control thread skips does not take them with it
             new_b = _dumps(new, known) if new else b""
             known.update(new)
-            # a state that replaces one of FRAME_STATE_NEW's objects (sent once) must not be
+            # a state that replaces one of the objects sent once (Shared.ONCE) must not be
             # skipped by the control thread: it says so
-            sticky = any(n in st for n in ControllerSide.FRAME_STATE_NEW)
+            sticky = any(n in st for n in Shared.ONCE)
             inner = (new_b, _dumps(st, known), sticky)
             cap = getattr(cam, "truth", {}).pop(fr.t, None)
             pb = ctrl.probe

@@ -1,0 +1,55 @@
+"""What several test files share: the short scenario, the command line in a subprocess, a run
+folder's metrics, and marker layouts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from viscut.scenario import parse_set
+
+#: a 4 cm S cut in 2.7 s of schedule, 4 feature markers: the end-to-end tests' scenario
+SHORT = [
+    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
+    "path.approach=0.4",
+    "path.plunge=0.5",
+    "path.duration=1.5",
+    "path.withdraw=0.3",
+    "object.markers.count=4",
+]
+
+
+def short_overrides(*extra: str) -> dict:
+    """The short scenario (and ``extra`` ``--set`` strings, which win) as overrides."""
+    return parse_set(list(SHORT) + list(extra))
+
+
+def run_cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    """``viscut ARGS`` in a subprocess, its output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=900
+    )
+
+
+def sets(extra=()) -> list[str]:
+    """``--set`` arguments for the short scenario and ``extra``."""
+    out: list[str] = []
+    for s in list(SHORT) + list(extra):
+        out += ["--set", s]
+    return out
+
+
+def load(d) -> dict:
+    """A run folder's metrics.json."""
+    return json.loads((Path(d) / "metrics.json").read_text())
+
+
+def zigzag(n: int = 7, half: float = 0.05, y: float = 0.012) -> np.ndarray:
+    """n markers on the default sponge's top (z = 4 cm), alternately y left and right of x from
+    -half to half."""
+    x = np.linspace(-half, half, n)
+    return np.column_stack([x, np.where(np.arange(n) % 2 == 0, y, -y), np.full(n, 0.04)])

@@ -1,0 +1,130 @@
+"""The object's pose in the camera, measured at rest (online mode).
+
+While the knife is away, T_cam_obj is estimated by PnP
+(:func:`~viscut.controller.calib.estimate_object_pose`) from the feature markers, all rest
+frames stacked, against the model's positions of the markers (rest shape plus the predictor's
+sag), then refined with the table prior (:func:`~viscut.controller.calib.refine_pose_with_prior`);
+once a refined pose exists for the current camera, later refinements start from it. It is then
+held: the object is fixed on its support, and during the cut its markers move with a
+deformation the model predicts only approximately.
+
+With the pose, M_o = K T_cam_obj: the desired knife-marker images (eq. 13-15) are computed
+through what the camera saw, so errors of the camera-to-base transform cancel to first order.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from viscut.camera import Camera
+from viscut.controller.belief import Belief
+from viscut.controller.calib import CalibrationError, PoseEstimate, estimate_object_pose
+from viscut.controller.setup import ControllerSetup
+
+Array = NDArray[np.float64]
+
+__all__ = ["ObjectPose", "Refine"]
+
+#: the MAP refinement on the table: (mean image points (l, 2), prior sds (x, y, z, roll, pitch,
+#: yaw), the starting pose) -> the pose
+Refine = Callable[[Array, tuple, Array], PoseEstimate]
+
+
+class ObjectPose:
+    """The rest frames seen so far and the object's pose estimated from them."""
+
+    def __init__(self, c: ControllerSetup):
+        self.c = c
+        self.rest_uv: list[Array] = []  # (l, 2) per rest frame, NaN where not seen
+        self.rest_vis: list[NDArray[np.bool_]] = []
+        self.estimate: PoseEstimate | None = None
+        self.camera: Camera | None = None  # the camera the last refined pose was made in
+        self.checked = False  # whether the pose was checked before the plunge
+
+    def add(self, fuv: Array, fvis: NDArray[np.bool_]) -> int:
+        """A rest frame's feature markers; returns how many rest frames there are."""
+        self.rest_uv.append(np.where(fvis[:, None], fuv, np.nan))
+        self.rest_vis.append(fvis.copy())
+        return len(self.rest_uv)
+
+    def clear(self) -> None:
+        """Forget the rest frames and the pose (the detector changed)."""
+        self.rest_uv.clear()
+        self.rest_vis.clear()
+        self.camera = None
+        self.estimate = None
+
+    def measure(self, belief: Belief, P: Array, refine: Refine) -> Belief | None:
+        """The object's pose from the rest frames so far, against the model's marker positions
+        ``P`` (l, 3): PnP of the stacked frames, then (with the table prior) the MAP refinement
+        on the mean image positions. With the prior, once a MAP pose exists for the current
+        camera, the refinement starts from it instead of a new PnP: the stacked PnP grows with
+        every frame and is only the MAP's starting point. Returns the new belief, or None
+        (too few markers seen so far: the current one stays)."""
+        c = self.c
+        uv = np.array(self.rest_uv)
+        if c.table_sd is None or self.camera is not belief.camera:
+            Ps = np.broadcast_to(P, (len(uv),) + c.feat_rest.shape)
+            try:
+                est = estimate_object_pose(
+                    belief.camera.K, Ps.reshape(-1, 3), uv.reshape(-1, 2), T_guess=belief.T_cam_obj
+                )
+            except CalibrationError:
+                return None
+            start = est.T_cam_obj
+            fresh = True
+        else:
+            start, fresh = belief.T_cam_obj, False
+        if c.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
+            # the markers' mean image positions over the rest frames, weighted as one frame: the
+            # marker model's errors are systematic and do not average out over frames, so N
+            # stacked frames must not outweigh the prior N times; the believed placement on the
+            # table (x, y, yaw) enters by its own sd, so the image and the belief are fused by
+            # what each knows
+            h, a = c.table_sd
+            sp, sy = c.placement_sd
+            with np.errstate(all="ignore"):
+                mean_uv = np.nanmean(uv, axis=0)
+            try:
+                est = refine(mean_uv, (sp, sp, h, a, a, sy), start)
+            except CalibrationError:
+                if not fresh:
+                    return None
+        self.camera = belief.camera
+        self.estimate = est
+        return belief.with_object(est.T_cam_obj)
+
+    def measured(self, belief: Belief) -> bool:
+        """Whether the pose is measured in the current camera within ``max_reprojection_px``."""
+        est = self.estimate
+        return self.camera is belief.camera and est is not None and bool(est.rms_px <= self.c.max_reprojection_px)
+
+    def mean_uv(self) -> tuple[Array, NDArray[np.bool_]]:
+        """The rest frames as arrays: (f, l, 2) and (f, l)."""
+        return np.array(self.rest_uv), np.array(self.rest_vis)
+
+    def check(self, belief: Belief) -> str | None:
+        """Before the plunge: the reason to stop if the pose was not measured in this camera or
+        its markers do not reproject within ``max_reprojection_px`` (no cut on the believed
+        pose: the plan is anchored on the measured one); None if it was."""
+        c = self.c
+        vis = np.array(self.rest_vis) if self.rest_vis else np.zeros((1, len(c.feat_rest)), bool)
+        seen = int(np.floor(np.median(vis.sum(axis=1))))
+        est = self.estimate
+        if self.camera is not belief.camera or est is None:
+            return (
+                f"object pose not measured: {seen} of {vis.shape[1]} feature markers found apart in "
+                "the image at rest (from this camera they are too small or oblique to detect, overlap, "
+                "or leave the image); place the camera higher or nearer (camera.position)"
+            )
+        if not est.rms_px <= c.max_reprojection_px:
+            return (
+                f"object pose not measured: its feature markers reproject at {est.rms_px:.2f} px RMS, "
+                f"above {c.max_reprojection_px:g} (from this camera {seen} of {vis.shape[1]} are found "
+                "apart: too small or oblique to detect, overlapping, or out of the image); place the "
+                "camera higher or nearer (camera.position)"
+            )
+        return None
