@@ -31,6 +31,11 @@ plugins:
             show_root_heading: false
             members_order: source
 markdown_extensions:
+  - pymdownx.superfences:
+      custom_fences:
+        - name: mermaid
+          class: mermaid
+          format: !!python/name:pymdownx.superfences.fence_code_format
   - tables
   - admonition
   - toc:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from viscut.camera import Camera, intrinsic_matrix, project
-from viscut.controller.control import ControllerGains, MarkerObserver, VisualTrackingController
+from viscut.controller.control import ControllerGains, VisualTrackingController
+from viscut.controller.observer import MarkerObserver
 from viscut.geometry import look_at, make_T, rot_rpy
 from viscut.plant.arm import ArmSim
 from viscut.robot import Arm

@@ -62,7 +62,7 @@ def _compare(s, **kw):
     assert not differ, f"records differ between inline and worker frames: {differ}"
     assert a.status == b.status and a.springs_cut == b.springs_cut and a.swaps == b.swaps
     ca, cb = a.controller, b.controller
-    assert ca.hidden_frames == cb.hidden_frames and ca.longest_blind == cb.longest_blind
+    assert ca.shared.vision == cb.shared.vision
     assert ca.planner.replans == cb.planner.replans and ca.est.clipped == cb.est.clipped
     assert np.array_equal(ca.pred.obj.node_pos, cb.pred.obj.node_pos)
     assert a.calibration == b.calibration

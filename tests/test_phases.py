@@ -12,7 +12,8 @@ import pytest
 from viscut.camera import projection_matrix
 from viscut.controller.belief import Belief
 from viscut.controller.material import MATERIAL_FACTOR, MaterialBelief, SagVerdict
-from viscut.controller.phases import COMMANDS, TRANSITIONS, Event, Phase, PhaseError, next_phase
+from viscut.controller.commands import COMMANDS
+from viscut.controller.phases import TRANSITIONS, Event, Phase, PhaseError, next_phase
 from viscut.controller.safety import SafeStop
 from viscut.controller.side import ControllerSide
 from viscut.controller.state import Shared
@@ -210,7 +211,7 @@ def _first_frame(scen):
 def test_a_camera_off_its_belief_calibrates_first():
     w, ctrl = _first_frame(default_scenario())
     assert ctrl.current_phase is Phase.CALIBRATING
-    assert ctrl.calibration_reprojection_px > w.controller_setup.excite_above_px
+    assert ctrl.shared.vision.reprojection_px > w.controller_setup.excite_above_px
     assert ctrl.phases.start == pytest.approx(ctrl.calibration_motions[0].t_end + w.controller_setup.probe)
     out, y_d = ctrl.control(0.05, w.q0, np.zeros_like(w.q0))
     assert np.all(np.isnan(y_d)) and np.all(np.isfinite(out.tau))
@@ -221,7 +222,7 @@ def test_an_exact_given_calibration_hands_over_at_once():
     w, ctrl = _first_frame(s)
     assert ctrl.current_phase is Phase.VISUAL and ctrl.planner is not None
     assert ctrl.calibration_motions == () and ctrl.phases.start == w.controller_setup.phases.start
-    assert ctrl.calibration_reprojection_px < 1.0
+    assert ctrl.shared.vision.reprojection_px < 1.0
     out, y_d = ctrl.control(0.05, w.q0, np.zeros_like(w.q0))
     assert np.all(np.isfinite(y_d))
 
@@ -230,4 +231,4 @@ def test_an_exact_online_calibration_measures_the_object_before_touching():
     w, ctrl = _first_frame(default_scenario("exact"))
     assert ctrl.current_phase is Phase.AT_REST  # no calibration motion: the pose, then the touches
     assert ctrl.touch.due and ctrl.calibration_motions == ()
-    assert ctrl.object_estimate is not None and ctrl.object_estimate.rms_px < 1.0
+    assert ctrl.shared.object_estimate is not None and ctrl.shared.object_estimate.rms_px < 1.0

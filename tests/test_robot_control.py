@@ -6,7 +6,8 @@ import pytest
 
 import _tracking as tr
 from viscut.camera import Camera, image_velocity, project
-from viscut.controller.control import ControllerGains, MarkerObserver, VisualTrackingController
+from viscut.controller.control import ControllerGains, VisualTrackingController
+from viscut.controller.observer import MarkerObserver
 from viscut.geometry import make_T
 from viscut.plant.arm import ArmSim, ArmStopped
 from viscut.robot import IKError

@@ -13,9 +13,9 @@ from viscut.controller.control import (
     CommandHistory,
     ControllerGains,
     JointVelocityTracker,
-    MarkerObserver,
     VisualVelocityController,
 )
+from viscut.controller.observer import MarkerObserver
 from viscut.geometry import make_T, rot_rpy
 from viscut.plant.arm import Actuator, ArmSim
 

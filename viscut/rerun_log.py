@@ -41,7 +41,8 @@ class RerunLogger:
             rr.log("estimate/theta", rr.Scalars(np.asarray(th)))
         w = rec.world
         c = rec.controller
-        pos = c.pred.obj.node_pos @ c.T_world_obj[:3, :3].T + c.T_world_obj[:3, 3]
+        T_wo = c.belief.T_world_obj
+        pos = c.pred.obj.node_pos @ T_wo[:3, :3].T + T_wo[:3, 3]
         rr.log(
             "world/object_predicted", rr.Mesh3D(vertex_positions=pos, triangle_indices=w.mesh.surf_tris), static=True
         )

@@ -13,21 +13,23 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from viscut.camera import Camera, PointsBehindCamera
 from viscut.controller.control import (
     CommandHistory,
+    ControllerGains,
     ControlOutput,
     JointTracker,
     JointVelocityTracker,
-    MarkerObserver,
     VisualTrackingController,
     VisualVelocityController,
 )
+from viscut.controller.observer import MarkerObserver
 from viscut.controller.plan import Planner
 from viscut.robot import Arm
 
 Array = NDArray[np.float64]
 
-__all__ = ["Commander"]
+__all__ = ["Commander", "warm_up"]
 
 JointPathLike = Callable[[float], tuple[Array, ...]]
 
@@ -91,3 +93,17 @@ class Commander:
         """A velocity command sent: it acts ``lead`` s from now."""
         if self.velocity and out.qd_cmd is not None:
             self.hist.push(out.qd_cmd)
+
+
+def warm_up(arm: Arm, camera: Camera, gains: ControllerGains) -> None:
+    """Run the visual control step's kernels once on throwaway objects, so that they are
+    compiled or loaded from numba's cache now and not inside a control period (with the frames
+    in a worker process the visual controller is built there, and the loop's process would
+    otherwise load them in its first visual control step)."""
+    q = arm.neutral()
+    qd = np.zeros(arm.nv)
+    try:
+        MarkerObserver(arm, camera).estimate(q, qd, arm.kinematics(q, qd))
+        VisualTrackingController(arm, camera, gains, q)  # it takes one step itself
+    except (PointsBehindCamera, FloatingPointError, np.linalg.LinAlgError):
+        pass  # a warm-up only (markers behind the camera at this pose): the kernels ran

@@ -59,6 +59,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from viscut.controller.setup import ControllerSetup
+
 Array = NDArray[np.float64]
 
 __all__ = ["regressor", "Estimator", "EstimatorConfig", "equilibrium_ratio", "MODES"]
@@ -234,3 +236,31 @@ def equilibrium_ratio(
     res = b + a * r
     dof = max(len(a) - 1, 1)
     return r, float(np.sqrt((res @ res) / dof / aa))
+
+
+def nominal_theta(c: ControllerSetup) -> Array:
+    """theta = [alpha k, alpha m] (eq. 8) of the nominal material at the step size alpha that
+    puts theta1 at half the stability bound (theta1 max_degree = 1/2)."""
+    deg = int(np.bincount(c.mesh.edges.ravel()).max())
+    th1 = 0.5 / deg
+    ratio = float(c.mesh.node_mass.mean()) / c.stiffness
+    return np.array([th1, th1 * ratio])
+
+
+def estimator_for(c: ControllerSetup, theta_nominal: Array) -> Estimator:
+    """The estimator of eq. (8-11) for a setup's ``[estimator]``, scaled by the nominal
+    material's theta."""
+    e = c.estimator
+    return Estimator(
+        EstimatorConfig(
+            mode=e.mode,
+            theta0=(float(e.theta0[0]), float(e.theta0[1])),
+            scale=tuple(theta_nominal),
+            gamma=e.gamma,
+            gamma_paper=e.gamma_paper,
+            B=e.B,
+            forgetting=e.forgetting,
+            max_degree=int(np.bincount(c.mesh.edges.ravel()).max()),
+            theta_known=tuple(theta_nominal),
+        )
+    )

@@ -14,23 +14,18 @@ through what the camera saw, so errors of the camera-to-base transform cancel to
 
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 from numpy.typing import NDArray
 
 from viscut.camera import Camera
 from viscut.controller.belief import Belief
-from viscut.controller.calib import CalibrationError, PoseEstimate, estimate_object_pose
+from viscut.controller.calib import CalibrationError, PoseEstimate, estimate_object_pose, refine_pose_with_prior
+from viscut.controller.material import MaterialBelief, SagVerdict
 from viscut.controller.setup import ControllerSetup
 
 Array = NDArray[np.float64]
 
-__all__ = ["ObjectPose", "Refine"]
-
-#: the MAP refinement on the table: (mean image points (l, 2), prior sds (x, y, z, roll, pitch,
-#: yaw), the starting pose) -> the pose
-Refine = Callable[[Array, tuple, Array], PoseEstimate]
+__all__ = ["ObjectPose"]
 
 
 class ObjectPose:
@@ -57,13 +52,16 @@ class ObjectPose:
         self.camera = None
         self.estimate = None
 
-    def measure(self, belief: Belief, P: Array, refine: Refine) -> Belief | None:
+    def measure(
+        self, belief: Belief, P: Array, touch: list[tuple] | None, material: MaterialBelief, sag: bool
+    ) -> Belief | None:
         """The object's pose from the rest frames so far, against the model's marker positions
         ``P`` (l, 3): PnP of the stacked frames, then (with the table prior) the MAP refinement
-        on the mean image positions. With the prior, once a MAP pose exists for the current
+        on the mean image positions (:meth:`refine`, with the touches ``touch`` and, if ``sag``,
+        the sag for ``material``). With the prior, once a MAP pose exists for the current
         camera, the refinement starts from it instead of a new PnP: the stacked PnP grows with
-        every frame and is only the MAP's starting point. Returns the new belief, or None
-        (too few markers seen so far: the current one stays)."""
+        every frame and is only the MAP's starting point. Returns the new belief, or None (too
+        few markers seen so far: the current one stays)."""
         c = self.c
         uv = np.array(self.rest_uv)
         if c.table_sd is None or self.camera is not belief.camera:
@@ -89,13 +87,51 @@ class ObjectPose:
             with np.errstate(all="ignore"):
                 mean_uv = np.nanmean(uv, axis=0)
             try:
-                est = refine(mean_uv, (sp, sp, h, a, a, sy), start)
+                est = self.refine(belief, P, mean_uv, (sp, sp, h, a, a, sy), start, touch, material, sag)
             except CalibrationError:
                 if not fresh:
                     return None
         self.camera = belief.camera
         self.estimate = est
         return belief.with_object(est.T_cam_obj)
+
+    def refine(
+        self,
+        belief: Belief,
+        P: Array,
+        mean_uv: Array,
+        sd: tuple,
+        start: Array,
+        touch: list[tuple] | None,
+        material: MaterialBelief,
+        sag: bool,
+    ) -> PoseEstimate:
+        """The MAP object pose on the table; with ``sag`` and a touch, jointly with the amount
+        of the model's sag, which then scales the sag ratio
+        (:meth:`~viscut.controller.material.MaterialBelief.judge_sag`)."""
+        c = self.c
+        K, T_cw = belief.camera.K, belief.camera.T_cam_world
+
+        def pose_only() -> PoseEstimate:
+            return refine_pose_with_prior(K, T_cw, P, mean_uv, c.T_world_obj, sd, start, touch=touch)
+
+        if not (sag and touch is not None):
+            # one camera alone does not resolve the sag (it slides the object along the line
+            # of sight instead): without a touch the believed material stays
+            return pose_only()
+        # the model's sag of the markers at the current ratio (F_o), vertical only: the ratio
+        # scales how far the top sinks; the markers' sideways spread under their own weight
+        # depends on a Poisson effect the spring model gets only roughly, and the image sees
+        # it better than the sag
+        D = np.zeros_like(P)
+        D[:, 2] = P[:, 2] - c.feat_rest[:, 2]
+        # the sag is what the table leaves of the touched top
+        est = refine_pose_with_prior(K, T_cw, P, mean_uv, c.T_world_obj, sd, start, shape=D, touch=touch)
+        sag_mm = float(np.mean(-D[:, 2])) * 1e3
+        # what the image (and the touches) resolve of the sag with the table's height as
+        # believed: the table's own uncertainty is in the reported sd, not here
+        verdict = material.judge_sag(1.0 + est.shape, est.shape_sd_image, sag_mm, sd[2])
+        return est if verdict is SagVerdict.MEASURED else pose_only()
 
     def measured(self, belief: Belief) -> bool:
         """Whether the pose is measured in the current camera within ``max_reprojection_px``."""

@@ -14,25 +14,15 @@ A run goes through these, each commanding the arm in its own way:
 * **withdrawing**: the safe stop's path up (:mod:`viscut.controller.safety`), from any phase.
 
 The frame path decides every transition (:data:`TRANSITIONS`, with the event that takes it);
-the control path only commands in the phase it is given, and may begin the safe stop.
+the control path only commands in the phase it is given
+(:data:`viscut.controller.commands.COMMANDS`), and may begin the safe stop.
 """
 
 from __future__ import annotations
 
 from enum import Enum
-from typing import TYPE_CHECKING, Callable
 
-import numpy as np
-from numpy.typing import NDArray
-
-from viscut.controller.control import ControlOutput
-
-if TYPE_CHECKING:  # pragma: no cover
-    from viscut.controller.side import ControllerSide
-
-Array = NDArray[np.float64]
-
-__all__ = ["Phase", "Event", "TRANSITIONS", "next_phase", "PhaseError", "COMMANDS"]
+__all__ = ["Phase", "Event", "TRANSITIONS", "next_phase", "PhaseError"]
 
 
 class Phase(str, Enum):
@@ -86,64 +76,3 @@ def next_phase(phase: Phase, event: Event) -> Phase:
         return TRANSITIONS[(phase, event)]
     except KeyError:
         raise PhaseError(f"no transition from {phase.value!r} on {event.name}") from None
-
-
-Command = Callable[["ControllerSide", float, Array, Array], tuple[ControlOutput, Array]]
-
-_NAN6 = np.full(6, np.nan)
-
-
-def _hold(side: "ControllerSide", t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-    """The arm held: at the calibration motion's end if there was one, else where it was when
-    the hold began."""
-    s = side.shared
-    if s.excitation is not None:
-        return side.commander.track(t, q, qd, s.excitation), _NAN6
-    if s.started and t >= s.schedule.start:
-        raise RuntimeError("control before the first camera frame")
-    return side.commander.hold(t, q, qd), _NAN6
-
-
-def _calibrating(side: "ControllerSide", t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-    s = side.shared
-    assert s.excitation is not None
-    return side.commander.track(t, q, qd, s.excitation), _NAN6
-
-
-def _touching(side: "ControllerSide", t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-    s = side.shared
-    if s.probe is not None and t >= s.probe.t0:
-        return side.commander.track(t, q, qd, s.probe), _NAN6
-    return _hold(side, t, q, qd)  # the touches' path starts at the next frame
-
-
-def _visual(side: "ControllerSide", t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-    s = side.shared
-    if s.ctl is None or s.planner is None:
-        raise RuntimeError("control before the first camera frame")
-    out, y_d = side.commander.visual(t, q, qd, s.ctl, s.planner, s.obs, side.arm)
-    d = side.safety.saturated_for(t, out.saturated)
-    if out.saturated and d > side.safety.max_saturated:
-        what = "joint speeds" if side.commander.velocity else "torques"
-        side.begin_safe_stop(t, q, f"{what} saturated for {d:.2f} s at t = {t:.3f} s")
-    return out, y_d
-
-
-def _withdrawing(side: "ControllerSide", t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
-    s = side.shared
-    assert s.withdrawal is not None
-    out = side.commander.track(t, q, qd, s.withdrawal.path)
-    if t >= s.withdrawal.path.motion_end + 0.2 + side.commander.lead and s.stop_reason is None:
-        s.stop_reason = s.withdrawal.reason + "; knife withdrawn"
-    return out, _NAN6
-
-
-#: each phase's command for one control period: (out, y_d), y_d NaN while a joint path is tracked
-COMMANDS: dict[Phase, Command] = {
-    Phase.HOLD: _hold,
-    Phase.CALIBRATING: _calibrating,
-    Phase.AT_REST: _hold,
-    Phase.TOUCHING: _touching,
-    Phase.VISUAL: _visual,
-    Phase.WITHDRAWING: _withdrawing,
-}

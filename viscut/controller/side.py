@@ -34,28 +34,27 @@ Calibration (``calibration_mode``):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from viscut.camera import Camera, PointsBehindCamera, depth, project
+from viscut.camera import Camera, depth, project
 from viscut.controller.belief import Belief
-from viscut.controller.calib import CameraEstimate, PoseEstimate, refine_pose_with_prior
 from viscut.controller.camera_calibration import CameraCalibration
-from viscut.controller.commander import Commander
+from viscut.controller.commander import Commander, warm_up
 from viscut.controller.control import (
     ControllerGains,
     ControlOutput,
-    MarkerObserver,
     VisualTrackingController,
     VisualVelocityController,
 )
-from viscut.controller.estimate import Estimator, EstimatorConfig, equilibrium_ratio, regressor
+from viscut.controller.observer import MarkerObserver
+from viscut.controller.estimate import Estimator, equilibrium_ratio, estimator_for, nominal_theta, regressor
 from viscut.controller.frontend import MarkerFrontEnd, small_detector
-from viscut.controller.material import MaterialBelief, SagVerdict
+from viscut.controller.material import MaterialBelief
 from viscut.controller.object_pose import ObjectPose
-from viscut.controller.phases import COMMANDS, Event, Phase, next_phase
+from viscut.controller.commands import COMMANDS
+from viscut.controller.phases import Event, Phase, next_phase
 from viscut.controller.plan import PathPrediction, Phases, Planner
 from viscut.controller.plan.excitation import ExcitationPlan, JointPath
 from viscut.controller.predict import DeformationPredictor
@@ -76,15 +75,6 @@ __all__ = ["ControllerSide", "FrameReport", "nominal_theta"]
 SMALL_MARKER_FRAMES = 5
 
 
-def nominal_theta(c: ControllerSetup) -> Array:
-    """theta = [alpha k, alpha m] (eq. 8) of the nominal material at the step size alpha that
-    puts theta1 at half the stability bound (theta1 max_degree = 1/2)."""
-    deg = int(np.bincount(c.mesh.edges.ravel()).max())
-    th1 = 0.5 / deg
-    ratio = float(c.mesh.node_mass.mean()) / c.stiffness
-    return np.array([th1, th1 * ratio])
-
-
 @dataclass
 class FrameReport:
     """What the controller side made of one camera frame (for the records)."""
@@ -94,24 +84,10 @@ class FrameReport:
     knife_uv: Array  # (3, 2)
     knife_vis: NDArray[np.bool_]
     feat_pred: Array  # (l, 3) predicted feature positions, F_o
-
-
-def _estimator(c: ControllerSetup, theta_nominal: Array) -> Estimator:
-    """The estimator of eq. (8-11), scaled by the nominal material's theta."""
-    e = c.estimator
-    return Estimator(
-        EstimatorConfig(
-            mode=e.mode,
-            theta0=(float(e.theta0[0]), float(e.theta0[1])),
-            scale=tuple(theta_nominal),
-            gamma=e.gamma,
-            gamma_paper=e.gamma_paper,
-            B=e.B,
-            forgetting=e.forgetting,
-            max_degree=int(np.bincount(c.mesh.edges.ravel()).max()),
-            theta_known=tuple(theta_nominal),
-        )
-    )
+    theta: Array  # (2,) the estimator's theta after the frame (eq. 11)
+    excitation: float  # the estimator's excitation (the smallest singular value of its data)
+    touch_window: tuple[float, float] | None  # the touches' joint path (t0, motion end), s
+    ratio: float  # the sag ratio the predictor uses (s^2)
 
 
 class ControllerSide:
@@ -127,7 +103,7 @@ class ControllerSide:
         material = MaterialBelief.from_setup(c, self.ratio_nominal)
         self.shared = Shared(
             obs=MarkerObserver(c.arm, c.camera),
-            est=_estimator(c, self.theta_nominal),
+            est=estimator_for(c, self.theta_nominal),
             schedule=c.phases,
             material=material,
             feat_rest_believed=c.feat_rest.copy(),
@@ -161,21 +137,7 @@ class ControllerSide:
         if self.online:
             self.pred.obj.settle(None)
         self._set_belief(self.belief)
-        self._load_control_kernels()
-
-    def _load_control_kernels(self) -> None:
-        """Run the visual control step's kernels once on throwaway objects, so that they are
-        compiled or loaded from numba's cache now and not inside a control period (with the
-        frames in a worker process the visual controller is built there, and the loop's
-        process would otherwise load them in its first visual control step)."""
-        arm, camera = self.arm, self.camera
-        q = arm.neutral()
-        qd = np.zeros(arm.nv)
-        try:
-            MarkerObserver(arm, camera).estimate(q, qd, arm.kinematics(q, qd))
-            VisualTrackingController(arm, camera, self.gains, q)  # it takes one step itself
-        except (PointsBehindCamera, FloatingPointError, np.linalg.LinAlgError):
-            pass  # a warm-up only (markers behind the camera at this pose): the kernels ran
+        warm_up(self.arm, self.camera, self.gains)
 
     # -- what the rest of the program reads --------------------------------------------------
     @property
@@ -192,18 +154,6 @@ class ControllerSide:
     @property
     def arm(self) -> Arm:
         return self.belief.arm
-
-    @property
-    def T_cam_obj(self) -> Array:
-        return self.belief.T_cam_obj
-
-    @property
-    def T_world_obj(self) -> Array:
-        return self.belief.T_world_obj
-
-    @property
-    def M_o(self) -> Array:
-        return self.belief.M_o
 
     @property
     def phases(self) -> Phases:
@@ -232,39 +182,6 @@ class ControllerSide:
         return self.shared.obs
 
     @property
-    def ratio(self) -> float:
-        """The sag ratio in use (s^2)."""
-        return self.shared.material.ratio
-
-    @property
-    def ratio_sigma(self) -> float:
-        return self.shared.material.sigma
-
-    @property
-    def material_note(self) -> str:
-        return self.shared.material.note
-
-    @property
-    def touch_report(self) -> dict[str, Any]:
-        return self.shared.touch_report
-
-    @property
-    def feat_rest_believed(self) -> Array:
-        return self.shared.feat_rest_believed
-
-    @property
-    def camera_estimate(self) -> CameraEstimate | None:
-        return self.shared.camera_estimate
-
-    @property
-    def object_estimate(self) -> PoseEstimate | None:
-        return self.shared.object_estimate
-
-    @property
-    def calibration_reprojection_px(self) -> float:
-        return self.shared.vision.reprojection_px
-
-    @property
     def calibration_motions(self) -> tuple[ExcitationPlan, ...]:
         """The calibration motions planned so far (online mode): none, one, or two when the
         first estimate's covariance asked for more."""
@@ -275,22 +192,6 @@ class ControllerSide:
         """The safe stop's withdrawal path, once begun."""
         w = self.shared.withdrawal
         return None if w is None else w.path
-
-    @property
-    def max_blind(self) -> float:
-        return self.safety.max_blind
-
-    @property
-    def hidden_frames(self) -> int:
-        return self.shared.vision.hidden_frames
-
-    @property
-    def small_markers(self) -> bool:
-        return self.shared.vision.small_markers
-
-    @property
-    def longest_blind(self) -> float:
-        return self.shared.vision.longest_blind
 
     def phase(self, t: float) -> str:
         """The schedule's phase at time t (``"calibrate"`` until the first frame's results
@@ -356,7 +257,11 @@ class ControllerSide:
             self._replan(t, q, t_now)
         s.started = True
         self._publish()
-        return FrameReport(fuv, fvis, kuv, kvis, feat_now)
+        pb = s.probe
+        window = None if pb is None else (pb.t0, pb.motion_end)
+        return FrameReport(
+            fuv, fvis, kuv, kvis, feat_now, s.est.theta.copy(), s.est.excitation, window, s.material.ratio
+        )
 
     def _calibrating(self, t: float) -> bool:
         return self.calib.motion is not None and t < self.shared.schedule.start
@@ -471,7 +376,7 @@ class ControllerSide:
             self._measure_object()
         uv, vis = self.pose.mean_uv()
         if s.material.estimate_ratio and self._U is not None:
-            r, sig = equilibrium_ratio(self.M_o, uv, c.feat_rest, self._U, vis)
+            r, sig = equilibrium_ratio(self.belief.M_o, uv, c.feat_rest, self._U, vis)
             s.material.measured_at_rest(r, sig)
             self.pred.set_ratio(s.material.ratio)
         self._anchor_predictor(uv, vis)
@@ -501,55 +406,28 @@ class ControllerSide:
         return self.pred.features.positions(self.c.mesh, self.pred.obj.node_pos)
 
     def _measure_object(self) -> None:
-        """The object's pose from the rest frames so far (:class:`ObjectPose`)."""
-        new = self.pose.measure(self.belief, self._pnp_points(), self._refine_on_table)
-        if new is not None:
-            self._set_belief(new)
-
-    def _refine_on_table(self, mean_uv: Array, sd: tuple, start: Array) -> PoseEstimate:
-        """The MAP object pose on the table; with ``estimate_sag`` (and a calibrated camera)
-        and a touch, jointly with the amount of the model's sag, which then scales the sag
-        ratio (:meth:`MaterialBelief.judge_sag`)."""
-        c, material = self.c, self.shared.material
-        K, T_cw, P = self.camera.K, self.camera.T_cam_world, self._pnp_points()
+        """The object's pose from the rest frames so far (:class:`ObjectPose`); with the
+        touches (and a calibrated camera), the sag with it."""
+        s, c = self.shared, self.c
         calibrated = self.calib.motion is None or self.calib.estimate is not None
         touch = self.touch.constraint(self.pred.obj.node_pos, c.mesh.node_rest)
-
-        def pose_only() -> PoseEstimate:
-            return refine_pose_with_prior(K, T_cw, P, mean_uv, c.T_world_obj, sd, start, touch=touch)
-
-        if not (material.estimate_sag and calibrated and touch is not None):
-            # one camera alone does not resolve the sag (it slides the object along the line
-            # of sight instead): without a touch the believed material stays
-            return pose_only()
-        # the model's sag of the markers at the current ratio (F_o), vertical only: the ratio
-        # scales how far the top sinks; the markers' sideways spread under their own weight
-        # depends on a Poisson effect the spring model gets only roughly, and the image sees
-        # it better than the sag
-        D = np.zeros_like(P)
-        D[:, 2] = P[:, 2] - c.feat_rest[:, 2]
-        # the sag is what the table leaves of the touched top
-        est = refine_pose_with_prior(K, T_cw, P, mean_uv, c.T_world_obj, sd, start, shape=D, touch=touch)
-        sag_mm = float(np.mean(-D[:, 2])) * 1e3
-        # what the image (and the touches) resolve of the sag with the table's height as
-        # believed: the table's own uncertainty is in the reported sd, not here
-        verdict = material.judge_sag(1.0 + est.shape, est.shape_sd_image, sag_mm, sd[2])
-        if verdict is SagVerdict.UNRESOLVED:
-            return pose_only()
-        self.pred.set_ratio(material.ratio)
-        return pose_only() if verdict is SagVerdict.REFUSED else est
+        sag = s.material.estimate_sag and calibrated
+        new = self.pose.measure(self.belief, self._pnp_points(), touch, s.material, sag)
+        self.pred.set_ratio(s.material.ratio)  # a no-op unless the sag changed it
+        if new is not None:
+            self._set_belief(new)
 
     def _anchor_predictor(self, uv: Array, vis: NDArray[np.bool_]) -> None:
         """The incremental prediction anchored on the mean measured rest positions (f, l, 2)
         of the frames seen (f, l) so far, in the current object pose."""
         with np.errstate(all="ignore"):
             mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
-        self.pred.start(mean_uv, self.M_o, np.any(vis, axis=0))
+        self.pred.start(mean_uv, self.belief.M_o, np.any(vis, axis=0))
         self.shared.feat_rest_believed = self.pred.rest_features()
 
     def _plan_touches_when_due(self, t: float, q: Array) -> None:
         """The touches, once the camera is calibrated and the object's pose measured in it."""
-        s, c = self.shared, self.c
+        s = self.shared
         if not (
             self.touch.due
             and (self.calib.estimate is not None or self.calib.motion is None)
@@ -557,17 +435,8 @@ class ControllerSide:
             and s.stop_reason is None
         ):
             return
-        pos = self.pred.obj.node_pos
         path = self.touch.plan(
-            t,
-            q,
-            s.schedule.start - 0.2,
-            self.pred.obj,
-            self.pred.features,
-            c.traj_embed.positions(c.mesh, pos),
-            (self._tan_rest[0], self._tan_rest[-1]),
-            self.T_world_obj,
-            self.arm,
+            t, q, s.schedule.start - 0.2, self.pred, (self._tan_rest[0], self._tan_rest[-1]), self.belief
         )
         if isinstance(path, str):
             s.material.keep(f"no touch ({path})")
@@ -621,7 +490,7 @@ class ControllerSide:
         if s.planner is None:
             self._start_visual(t, q)
         assert s.planner is not None
-        s.planner.replan(t, self._prediction(), t_now)
+        s.planner.replan(t, self.predicted_path(), t_now)
         s.planner.collapse(t)
         t_eff = t if t_now is None else max(t, t_now)
         s.planner.precompute(t_eff + self.commander.lead, 3.0 / self.c.vision_hz, self.commander.dt)
@@ -649,16 +518,13 @@ class ControllerSide:
         )
         self._enter(Event.READY)
 
-    def _prediction(self) -> PathPrediction:
-        """The path's predicted points, normals and tangents now (F_o)."""
+    def predicted_path(self) -> PathPrediction:
+        """The path the plan follows now, as the controller predicts it: its points, normals
+        and tangents (F_o)."""
         if not self.c.planner.compensate_deformation:
             return self._rest_pred
         R, tg, N = self.pred.trajectory_now(self._tan_rest)
         return PathPrediction(self.c.traj_sigma, R, N, tg)
-
-    def predicted_path(self) -> PathPrediction:
-        """The path the plan follows now, as the controller predicts it (F_o)."""
-        return self._prediction()
 
     def _publish(self) -> None:
         """What the units measured, into the state the control path and the records read."""
@@ -719,7 +585,7 @@ class ControllerSide:
     # -- per control period ------------------------------------------------------------------
     def control(self, t: float, q: Array, qd: Array) -> tuple[ControlOutput, Array]:
         """This control period's command (``out.tau``, or for an arm that takes velocities
-        ``out.qd_cmd``): the current phase's (:data:`~viscut.controller.phases.COMMANDS`);
+        ``out.qd_cmd``): the current phase's (:data:`~viscut.controller.commands.COMMANDS`);
         also returns y_d (6,) (NaN while a joint path is tracked: the calibration motion, the
         touches, a hold, a safe stop)."""
         out, y_d = COMMANDS[self.shared.phase](self, t, q, qd)

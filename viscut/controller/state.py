@@ -19,7 +19,8 @@ from numpy.typing import NDArray
 
 from viscut.controller.belief import Belief
 from viscut.controller.calib import CameraEstimate, PoseEstimate
-from viscut.controller.control import MarkerObserver, VisualTrackingController, VisualVelocityController
+from viscut.controller.control import VisualTrackingController, VisualVelocityController
+from viscut.controller.observer import MarkerObserver
 from viscut.controller.estimate import Estimator
 from viscut.controller.material import MaterialBelief
 from viscut.controller.phases import Phase

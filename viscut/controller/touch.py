@@ -21,11 +21,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from viscut.controller.belief import Belief
 from viscut.controller.plan.excitation import JointPath
+from viscut.controller.predict import DeformationPredictor
 from viscut.controller.probe import fit_touch
 from viscut.controller.setup import ControllerSetup
 from viscut.geometry import make_T
-from viscut.robot import Arm
 
 Array = NDArray[np.float64]
 
@@ -149,29 +150,35 @@ class TouchProbe:
         return reason
 
     def plan(
-        self, t: float, q: Array, t_end: float, obj, features, traj: Array, tan_ends, T_wo: Array, arm: Arm
+        self,
+        t: float,
+        q: Array,
+        t_end: float,
+        pred: DeformationPredictor,
+        tan_ends: tuple[Array, Array],
+        belief: Belief,
     ) -> JointPath | str:
         """Plan the touches from ``q`` at ``t``, to end by ``t_end``: the blade, held flat (its
         face level), is lowered slowly onto the top beyond each end of the path
         (:func:`probe_place`) from ``PROBE_ABOVE`` above the believed surface to
         ``PROBE_BELOW`` below it; its face presses the material without cutting it. The arm
         then goes back to where it was. The model's force on the blade over the first descent
-        is computed now, on a copy of the predictor's object ``obj`` (its slope against the
-        measured one says how stiff the material is against the belief;
-        :mod:`viscut.controller.probe`).
+        is computed now, on a copy of the predictor's object (its slope against the measured one
+        says how stiff the material is against the belief; :mod:`viscut.controller.probe`).
 
-        ``features``: the predictor's feature embedding; ``traj`` the path's points in the model
-        now; ``tan_ends`` the path's rest tangents at its two ends; ``T_wo`` the believed object
-        pose. Returns the joint path, or the reason there is none (then also in the report)."""
+        ``tan_ends``: the path's rest tangents at its two ends. Returns the joint path, or the
+        reason there is none (then also in the report)."""
         self.due = False
         c = self.c
+        obj, arm, T_wo = pred.obj, belief.arm, belief.T_world_obj
         t0 = t + 1.0 / c.vision_hz
         if t_end - t0 < 1.0:
             return self.skip(f"{t_end - t0:.2f} s left for it before the approach")
         pos = obj.node_pos
-        sag = float(np.mean(c.feat_rest[:, 2] - features.positions(c.mesh, pos)[:, 2]))
+        sag = float(np.mean(c.feat_rest[:, 2] - pred.features.positions(c.mesh, pos)[:, 2]))
         if sag < PROBE_MIN_SAG:
             return self.skip(f"the believed material sags {sag * 1e3:.3f} mm: too stiff to sag measurably")
+        traj = c.traj_embed.positions(c.mesh, pos)
         ends = [(traj[0], tan_ends[0], -1.0), (traj[-1], tan_ends[1], 1.0)]
         n = np.array([0.0, 0.0, 1.0])
         top = np.unique(c.mesh.top_tris)

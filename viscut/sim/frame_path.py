@@ -93,7 +93,7 @@ class FramePathFailed(RuntimeError):
 def overlay_of(ctrl: ControllerSide, t_capture: float) -> tuple[Array, Array]:
     """The video overlay's plan and predicted path after a frame, as the controller sees them."""
     y_d = ctrl.planner(t_capture)[0] if ctrl.planner is not None else np.full(6, np.nan)
-    return y_d, project(ctrl.M_o, ctrl.predicted_path().points, on_behind="nan")[0]
+    return y_d, project(ctrl.belief.M_o, ctrl.predicted_path().points, on_behind="nan")[0]
 
 
 class InlineFramePath:

@@ -20,7 +20,6 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +28,7 @@ from viscut.camera import project
 from viscut.controller.calib import pose_error
 from viscut.controller.plan import Phases
 from viscut.controller.predict import DeformationPredictor
-from viscut.controller.side import ControllerSide
+from viscut.controller.side import ControllerSide, FrameReport
 from viscut.console import progress_bar
 from viscut.errors import RunFailed, interrupt, one_line
 from viscut.plant.arm import ArmStopped
@@ -212,7 +211,7 @@ def simulate(
             rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
             rec.cpu["controller_frame"] += fr.cpu_frame
             rec.frame_wait_s += fr.wait
-            record_frame(rec, ctrl, w, cap, fr.report)
+            record_frame(rec, w, cap, fr.report)
             if fr.overlay is not None:
                 frame_sink(cap.t, fr.image, fr.overlay[0], fr.report.knife_uv, fr.report.feat_uv, fr.overlay[1])
 
@@ -290,18 +289,16 @@ def simulate(
     return rec
 
 
-def record_frame(rec: RunRecord, ctrl: Any, w: World, cap: Capture, rep_f) -> None:
-    """What a delivered frame adds to the records: the controller's estimates then, against
-    the truth at the frame's capture. ``ctrl`` is the :class:`ControllerSide`, or what the
-    real-time runner's vision process sent of it (``est.theta``, ``est.excitation``,
-    ``probe``, ``ratio``)."""
+def record_frame(rec: RunRecord, w: World, cap: Capture, rep_f: FrameReport) -> None:
+    """What a delivered frame adds to the records: the controller's estimates after it
+    (``rep_f``), against the truth at the frame's capture (``cap``)."""
     t_c, feat_true = cap.t, cap.feat_true
     rec.t_vis.append(t_c)
-    rec.theta.append(ctrl.est.theta.copy())
-    rec.excitation.append(ctrl.est.excitation)
+    rec.theta.append(rep_f.theta)
+    rec.excitation.append(rep_f.excitation)
     rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
-    pb = ctrl.probe
-    rec.feat_touching.append(pb is not None and pb.t0 <= t_c <= pb.motion_end)
+    win = rep_f.touch_window
+    rec.feat_touching.append(win is not None and win[0] <= t_c <= win[1])
     rec.feat_true_disp.append(feat_true - w.feat_rest)
     rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
     rec.feat_vis.append(rep_f.feat_vis.copy())
@@ -309,7 +306,7 @@ def record_frame(rec: RunRecord, ctrl: Any, w: World, cap: Capture, rep_f) -> No
     rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, cap.ytrue_knife) + _swaps(
         rep_f.feat_uv, rep_f.feat_vis, cap.ytrue_feat
     )
-    rec.ratio.append(ctrl.ratio)
+    rec.ratio.append(rep_f.ratio)
 
 
 def finish_record(rec: RunRecord, ctrl: ControllerSide) -> None:
@@ -325,7 +322,7 @@ def finish_record(rec: RunRecord, ctrl: ControllerSide) -> None:
     try:
         rec.material = material_errors(w, ctrl, rec.feat_rest_true)
     except Exception:
-        rec.material = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report)}
+        rec.material = {"note": ctrl.shared.material.note, "touch": dict(ctrl.shared.touch_report)}
 
 
 def true_knife_image(w: World, q: list | Array) -> Array:
@@ -350,13 +347,13 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
 
     tr, cam = w.truth, ctrl.camera
     cp, cr = mm_deg(cam.T_world_cam, tr.camera.T_world_cam)
-    op, orot = mm_deg(ctrl.T_world_obj, tr.T_world_obj)
-    ip, ir = mm_deg(ctrl.T_cam_obj, tr.camera.T_cam_world @ tr.T_world_obj)
+    op, orot = mm_deg(ctrl.belief.T_world_obj, tr.T_world_obj)
+    ip, ir = mm_deg(ctrl.belief.T_cam_obj, tr.camera.T_cam_world @ tr.T_world_obj)
     kp, kr = mm_deg(ctrl.arm.T_flange_knife, tr.T_flange_knife)
     f_est = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
     f_true = 0.5 * (tr.camera.K[0, 0] + tr.camera.K[1, 1])
-    ce, oe = ctrl.camera_estimate, ctrl.object_estimate
-    r0 = ctrl.calibration_reprojection_px
+    ce, oe = ctrl.shared.camera_estimate, ctrl.shared.object_estimate
+    r0 = ctrl.shared.vision.reprojection_px
     # the believed lens against the true one: how far apart they put the ideal point of a
     # raw pixel, at worst over a grid across the image
     gu, gv = np.meshgrid(np.linspace(0, cam.width - 1, 9), np.linspace(0, cam.height - 1, 7))
@@ -413,20 +410,20 @@ def material_errors(w: World, ctrl: ControllerSide, feat_rest_true: Array | None
     base (mean over the feature markers at rest) as believed and as it is, and the height
     error of the believed object pose."""
     out: dict = {
-        "note": ctrl.material_note,
-        "touch": dict(ctrl.touch_report),
-        "ratio": float(ctrl.ratio),
-        "ratio_sd": None if not np.isfinite(ctrl.ratio_sigma) else float(ctrl.ratio_sigma),
+        "note": ctrl.shared.material.note,
+        "touch": dict(ctrl.shared.touch_report),
+        "ratio": float(ctrl.shared.material.ratio),
+        "ratio_sd": None if not np.isfinite(ctrl.shared.material.sigma) else float(ctrl.shared.material.sigma),
         "ratio_believed": float(ctrl.ratio_nominal),
     }
     if feat_rest_true is None:
         return out
     r_true = equivalent_ratio(w, feat_rest_true)
     out["ratio_true"] = _finite_or_none(r_true)
-    out["ratio_error_pct"] = _finite_or_none(100.0 * (ctrl.ratio / r_true - 1.0))
+    out["ratio_error_pct"] = _finite_or_none(100.0 * (ctrl.shared.material.ratio / r_true - 1.0))
     true_top = float(np.mean((feat_rest_true @ w.T_world_obj[:3, :3].T + w.T_world_obj[:3, 3])[:, 2]))
-    believed = ctrl.feat_rest_believed
-    T = ctrl.T_world_obj
+    believed = ctrl.shared.feat_rest_believed
+    T = ctrl.belief.T_world_obj
     est_top = float(np.mean((believed @ T[:3, :3].T + T[:3, 3])[:, 2]))
     out["surface_height_mm"] = round(est_top * 1e3, 6)
     out["surface_height_true_mm"] = round(true_top * 1e3, 6)

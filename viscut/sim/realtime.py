@@ -536,16 +536,6 @@ class _Readings:
         return JointState(float(A[i, 0]), A[i, 1 : 1 + self.nv], A[i, 1 + self.nv :])
 
 
-class _Mirror:
-    """What :func:`~viscut.sim.loop.record_frame` reads of the controller after a frame: the
-    estimate, the touches' window and the sag ratio, as the vision process sent them."""
-
-    def __init__(self, theta: Array, excitation: float, window: tuple[float, float] | None, ratio: float):
-        self.est = type("Est", (), {"theta": theta, "excitation": excitation})()
-        self.probe = None if window is None else type("Window", (), {"t0": window[0], "motion_end": window[1]})()
-        self.ratio = ratio
-
-
 def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, parent_end) -> None:
     """The vision process: its own copy of the controller, built from the scenario as the
     control process builds its own; each frame from ``camera`` (or from ``camera()``, a
@@ -598,16 +588,7 @@ def _vision_main(scen: Scenario, period: float, camera, ring: _Readings, out, pa
             sticky = any(n in st for n in Shared.ONCE)
             inner = (new_b, _dumps(st, known), sticky)
             cap = getattr(cam, "truth", {}).pop(fr.t, None)
-            pb = ctrl.probe
-            note = (
-                rep,
-                cap,
-                ctrl.est.theta.copy(),
-                ctrl.est.excitation,
-                None if pb is None else (pb.t0, pb.motion_end),
-                ctrl.ratio,
-                getattr(cam, "dropped", 0),
-            )
+            note = (rep, cap, getattr(cam, "dropped", 0))
         except Exception as e:
             out.send_bytes(pickle.dumps(("error", f"{type(e).__name__}: {one_line(e)} at t = {fr.t:.3f} s")))
             return
@@ -728,7 +709,7 @@ def run_cut(
                 rt["frame_errors"] += 1
                 stop_with(f"failed: {msg[1]}")
                 return
-            _, t_c, inner, (rep, cap, theta, excitation, window, ratio, dropped) = msg
+            _, t_c, inner, (rep, cap, dropped) = msg
             n_results[0] += 1
             rt["frames"] = n_results[0]
             rt["frames_dropped"] = int(dropped)
@@ -740,7 +721,7 @@ def run_cut(
             pending[:] = [x for x in pending if x[1]] + [(st_b, sticky)]
             last_frame[0] = t_c
             if cap is not None:
-                record_frame(rec, _Mirror(theta, excitation, window, ratio), w, cap, rep)
+                record_frame(rec, w, cap, rep)
 
     starts: list[float] = []
     computes: list[float] = []
@@ -780,9 +761,11 @@ def run_cut(
                 if (
                     ctrl.phase(t) in ("plunge", "cut")
                     and ctrl.safe_stop is None
-                    and (seen is None or t - seen > ctrl.max_blind)
+                    and (seen is None or t - seen > ctrl.safety.max_blind)
                 ):
-                    ctrl.begin_safe_stop(t, js.q, f"vision lost at t = {t:.3f} s (no frame for {ctrl.max_blind:g} s)")
+                    ctrl.begin_safe_stop(
+                        t, js.q, f"vision lost at t = {t:.3f} s (no frame for {ctrl.safety.max_blind:g} s)"
+                    )
                 out, y_d = ctrl.control(t, js.q, js.qd)
                 u = out.command(robot.command_kind)
                 arm = ctrl.arm  # the current calibration's (the knife mount)
@@ -866,7 +849,7 @@ def run_cut(
         rec.y = [np.full(6, np.nan) for _ in rec.t]
         rec.phases = ctrl.phases
         rec.calibration = {"mode": ctrl.c.calibration_mode}
-        rec.material = {"note": ctrl.material_note, "touch": dict(ctrl.touch_report)}
+        rec.material = {"note": ctrl.shared.material.note, "touch": dict(ctrl.shared.touch_report)}
     st = np.asarray(starts) * 1e3
     cp = np.asarray(computes) * 1e3
     n = len(st)
