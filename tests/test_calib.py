@@ -227,7 +227,8 @@ def test_similarity_closed_form_matches_umeyama_svd_and_alignment_picks_the_same
     once, picks what fitting one assignment after another with the SVD picked."""
     from itertools import permutations
 
-    from viscut.controller.vision.markers import _plausible, _similarity, _similarity_svd
+    from tests._references import _similarity_svd
+    from viscut.controller.vision.markers import _plausible, _similarity
 
     rng = np.random.default_rng(5)
     for k in range(300):

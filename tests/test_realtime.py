@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, sets
-from viscut.sim.realtime import _Seqlock
+from viscut.sim.realtime.shm import Seqlock as _Seqlock
 
 
 def test_seqlock_reads_the_newest_complete_write_even_mid_write():

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
+from tests._references import _blob_features_ref
 from viscut.camera import Camera, intrinsic_matrix
 from viscut.geometry import look_at
 from viscut.mesh import box_mesh, embed_top
@@ -326,7 +327,7 @@ def test_windowed_detection_equals_whole_frame_and_flags_a_cut_blob():
     def both(im, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out):
         real(im, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, refine, out)
         seen.append(
-            (out.copy(), mk._blob_features_ref(im, cls, lab, stats, ox, oy, (rx0, ry0, rx1, ry1), ncol, pad, refine))
+            (out.copy(), _blob_features_ref(im, cls, lab, stats, ox, oy, (rx0, ry0, rx1, ry1), ncol, pad, refine))
         )
 
     mk.blob_features = both

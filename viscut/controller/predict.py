@@ -22,13 +22,8 @@ cut short goes on from where it stopped at the next frame; it is warm-started fr
 state (and its extrapolation), so a few iterations per frame keep it close to the
 equilibrium. The re-solves after the predictor's own cuts, and the knife-free solves (the sag
 at rest), always converge: a cut changes the model, and with those re-solves capped too the
-predictor fell behind after every cut (FEM sponge, seed 2: depth error 0.29 mm RMS against
-0.24 mm). Measured (feature prediction error / depth / path RMS, mm; no budget -> budget
-3): default run 0.142 / 0.064 / 0.280 -> 0.143 / 0.065 / 0.278; FEM sponge, seeds 0, 1, 2,
-depth 0.235, 0.184, 0.237 -> 0.235, 0.186, 0.229, path 0.474, 0.331, 0.466 -> 0.474, 0.332,
-0.460; 0.5 px marker noise with 5 % dropouts 0.128 / 0.450 / 0.601 -> 0.128 / 0.449 / 0.606;
-a sponge 10x stiffer and 5x denser 0.149 / 0.072 / 0.194 -> 0.148 / 0.071 / 0.193. The
-predictor's time per frame fell by about 30 % (8.6-8.9 -> 5.8-6.9 ms in one slow hour).
+predictor fell behind after every cut. The budget keeps the cut's figures and takes about a
+third off the predictor's time per frame (docs/benchmarks.md, "Figures behind the design").
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ from viscut.controller.predict import DeformationPredictor
 from viscut.controller.probe import fit_touch
 from viscut.controller.setup import ControllerSetup
 from viscut.geometry import make_T
+from viscut.robot import Arm
 
 Array = NDArray[np.float64]
 
@@ -178,6 +179,43 @@ class TouchProbe:
         sag = float(np.mean(c.feat_rest[:, 2] - pred.features.positions(c.mesh, pos)[:, 2]))
         if sag < PROBE_MIN_SAG:
             return self.skip(f"the believed material sags {sag * 1e3:.3f} mm: too stiff to sag measurably")
+        touches, qs = self._at_ends(q, pos, tan_ends, T_wo, arm)
+        if not touches:
+            return self.skip(
+                "no room for the blade on the top beyond the path's ends, away from the markers, or out of reach"
+            )
+        qs.append(q)
+        seq = [PROBE_SHARES[0]] + [PROBE_SHARES[1], PROBE_SHARES[2], PROBE_SHARES[0]] * len(touches)
+        shares = np.array(seq[:-1] + [PROBE_SHARES[3]])
+        path = JointPath.timed(qs, t0, (t_end - t0) * shares / shares.sum(), arm.qd_limit)
+        if path.peak_velocity_ratio > PROBE_MAX_SPEED:
+            return self.skip(
+                f"{t_end - t0:.2f} s is too short for the touches (joint speed "
+                f"{path.peak_velocity_ratio:.2f} of the limits)"
+            )
+        for i, tc in enumerate(touches):
+            tc.t_down = (float(path.knots[1 + 3 * i]), float(path.knots[2 + 3 * i]))
+        # the model's force over the first descent, heights above its first node
+        tc = touches[0]
+        heights = np.arange(PROBE_ABOVE, -PROBE_MODEL_BELOW - 1e-9, -PROBE_STEP)
+        n = np.array([0.0, 0.0, 1.0])
+        model = copy.deepcopy(obj)
+        f_model = []
+        for h in heights:
+            rep = model.settle(make_T(tc.R, tc.X_R + h * n), 0.0)
+            f_model.append(float(T_wo[2, :3] @ rep.contact.force))
+        tc.h_model, tc.f_model = heights + tc.h_offset, np.array(f_model)
+        self.touches = touches
+        self.report = {"status": "planned", "touches": len(touches)}
+        return path
+
+    def _at_ends(
+        self, q: Array, pos: Array, tan_ends: tuple[Array, Array], T_wo: Array, arm: Arm
+    ) -> tuple[list[Touch], list[Array]]:
+        """A touch beyond each end of the path where the blade has room and the arm reaches
+        (the model's node positions ``pos``), and the joint configurations of the path through
+        them: from ``q`` to above, down, up for each."""
+        c = self.c
         traj = c.traj_embed.positions(c.mesh, pos)
         ends = [(traj[0], tan_ends[0], -1.0), (traj[-1], tan_ends[1], 1.0)]
         n = np.array([0.0, 0.0, 1.0])
@@ -206,33 +244,7 @@ class TouchProbe:
             touches.append(Touch(R, X_R, node, under, float(surf[2]), float(X_R[2] - pos[node, 2])))
             qs += [q_above, q_below, q_above]
             q_prev = q_above
-        if not touches:
-            return self.skip(
-                "no room for the blade on the top beyond the path's ends, away from the markers, or out of reach"
-            )
-        qs.append(q)
-        seq = [PROBE_SHARES[0]] + [PROBE_SHARES[1], PROBE_SHARES[2], PROBE_SHARES[0]] * len(touches)
-        shares = np.array(seq[:-1] + [PROBE_SHARES[3]])
-        path = JointPath.timed(qs, t0, (t_end - t0) * shares / shares.sum(), arm.qd_limit)
-        if path.peak_velocity_ratio > PROBE_MAX_SPEED:
-            return self.skip(
-                f"{t_end - t0:.2f} s is too short for the touches (joint speed "
-                f"{path.peak_velocity_ratio:.2f} of the limits)"
-            )
-        for i, tc in enumerate(touches):
-            tc.t_down = (float(path.knots[1 + 3 * i]), float(path.knots[2 + 3 * i]))
-        # the model's force over the first descent, heights above its first node
-        tc = touches[0]
-        heights = np.arange(PROBE_ABOVE, -PROBE_MODEL_BELOW - 1e-9, -PROBE_STEP)
-        model = copy.deepcopy(obj)
-        f_model = []
-        for h in heights:
-            rep = model.settle(make_T(tc.R, tc.X_R + h * n), 0.0)
-            f_model.append(float(T_wo[2, :3] @ rep.contact.force))
-        tc.h_model, tc.f_model = heights + tc.h_offset, np.array(f_model)
-        self.touches = touches
-        self.report = {"status": "planned", "touches": len(touches)}
-        return path
+        return touches, qs
 
     def record(self, t: float, T_wk: Array, force: Array | None) -> bool:
         """One frame of the touches (``T_wk`` the knife's pose from the encoders and the

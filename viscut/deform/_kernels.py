@@ -299,6 +299,33 @@ def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pra
 
 
 @njit(cache=True, nogil=True)
+def blade_penalty(pos, blade, loc, grad, E):  # pragma: no cover
+    """The blade's contact penalty, shared by the spring model and the FEM plant: nodes are
+    kept out of the blade (a slab of half-thickness r0 = ``blade[14]`` around the quad) by
+    kc/2 (r0 - dist)^2, kc = ``blade[15]``. Writes every node's blade-local coordinates into
+    ``loc`` (n, 3) (the routed springs reuse them), adds the penalty's gradient to ``grad`` and
+    returns ``E`` plus its energy (added node by node, so that the sum is the same whichever
+    model calls it)."""
+    r0 = blade[14]
+    kc = blade[15]
+    for i in range(pos.shape[0]):
+        a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
+        loc[i, 0] = a
+        loc[i, 1] = b
+        loc[i, 2] = c
+        if abs(b) >= r0:  # dist >= |b|: no penalty (skips the distance's root and divisions)
+            continue
+        dist, na, nb, nc = _blade_distance(blade, a, b, c)
+        if dist < r0:
+            pen = r0 - dist
+            E += 0.5 * kc * pen * pen
+            # dE/dx = -kc pen n (n in local coords, rotated back: R n)
+            for d in range(3):
+                grad[i, d] -= kc * pen * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)
+    return E
+
+
+@njit(cache=True, nogil=True)
 def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade, grad, wrapped):  # pragma: no cover
     """Potential energy (J) and its gradient (n, 3) of the springs, gravity and the knife.
 
@@ -317,23 +344,7 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
             grad[i, d] = -m * grav[d]
             E -= m * grav[d] * pos[i, d]
     if use_blade:
-        # nodes are kept out of the blade (a slab of half-thickness r0 around the quad)
-        r0 = blade[14]
-        kc = blade[15]
-        for i in range(pos.shape[0]):
-            a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
-            loc[i, 0] = a
-            loc[i, 1] = b
-            loc[i, 2] = c
-            if abs(b) >= r0:  # dist >= |b|: no penalty (skips the distance's root and divisions)
-                continue
-            dist, na, nb, nc = _blade_distance(blade, a, b, c)
-            if dist < r0:
-                pen = r0 - dist
-                E += 0.5 * kc * pen * pen
-                # dE/dx = -kc pen n (n in local coords, rotated back: R n)
-                for d in range(3):
-                    grad[i, d] -= kc * pen * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)
+        E = blade_penalty(pos, blade, loc, grad, E)
     gi = np.empty(3)
     gj = np.empty(3)
     e = np.empty(3)

@@ -26,15 +26,29 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from collections import namedtuple
+
 from viscut.deform._kernels import energy_grad, force_magnitude_norm, lbfgs_first_loop, lbfgs_second_loop, vdot
 from viscut.deform._mg import cycle_down, cycle_up, linearise
+
+#: the spring model's arrays, as the kernels take them: spring node pairs (s, 2), rest lengths
+#: and stiffnesses (s,), node masses (n,) and gravity (3,)
+SpringArrays = namedtuple("SpringArrays", "springs rest_len stiff node_mass grav")
+
+#: the two-grid preconditioner's arrays (:meth:`~viscut.deform.precond.TwoGrid.fused_arrays`):
+#: the free nodes and their count, the node-spring adjacency, the smoother's operator blocks,
+#: the linearisation's workspaces, the regularisation, the coarse map and its inverse matrix
+TwoGridArrays = namedtuple(
+    "TwoGridArrays",
+    "free_nodes nu adj_ptr adj_mid adj_other adj_spring adj_first AB AW D Dinv B W wslot extra reg cid cw Ainv",
+)
 
 
 @njit(cache=True, nogil=True)
 def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_prox):  # pragma: no cover
     """(E with the proximal term, E without it) at x; the gradient into g (zero at fixed nodes)."""
-    springs, rest_len, stiff, node_mass, grav = model
-    E = energy_grad(x, springs, rest_len, stiff, node_mass, grav, blade, use_blade, g, wrapped)
+    m = model
+    E = energy_grad(x, m.springs, m.rest_len, m.stiff, m.node_mass, m.grav, blade, use_blade, g, wrapped)
     phys = E
     for k in range(fixed_idx.shape[0]):
         for d in range(3):
@@ -53,81 +67,40 @@ def _fg(x, model, blade, use_blade, g, wrapped, fixed_idx, prox, anchor, has_pro
 
 @njit(cache=True, nogil=True)
 def _linearise(x, model, blade, use_blade, prox, pre):  # pragma: no cover
-    """``TwoGrid.update`` (``_mg.linearise``) on the TwoGrid's arrays ``pre``."""
-    springs, rest_len, stiff, node_mass, grav = model
-    (
-        fn,
-        nu,
-        adj_ptr,
-        adj_mid,
-        adj_other,
-        adj_spring,
-        adj_first,
-        AB,
-        AW,
-        D,
-        Dinv,
-        B,
-        W,
-        wslot,
-        extra,
-        reg,
-        cid,
-        cw,
-        Ainv,
-    ) = pre
+    """``TwoGrid.update`` (``_mg.linearise``) on the TwoGrid's arrays ``pre``
+    (:class:`TwoGridArrays`)."""
     linearise(
         x,
-        springs,
-        rest_len,
-        stiff,
+        model.springs,
+        model.rest_len,
+        model.stiff,
         blade,
         use_blade,
         prox,
-        fn,
-        adj_ptr,
-        adj_spring,
-        adj_first,
-        B,
-        W,
-        wslot,
-        extra,
-        reg,
-        D,
-        Dinv,
-        AB,
-        AW,
+        pre.free_nodes,
+        pre.adj_ptr,
+        pre.adj_spring,
+        pre.adj_first,
+        pre.B,
+        pre.W,
+        pre.wslot,
+        pre.extra,
+        pre.reg,
+        pre.D,
+        pre.Dinv,
+        pre.AB,
+        pre.AW,
     )
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
 def _cycle(q, z, zold, part, rc, pre):  # pragma: no cover
     """``TwoGrid.apply``: z = M^-1 q (the coarse solve is Ainv rc, by BLAS as there)."""
-    (
-        fn,
-        nu,
-        adj_ptr,
-        adj_mid,
-        adj_other,
-        adj_spring,
-        adj_first,
-        AB,
-        AW,
-        D,
-        Dinv,
-        B,
-        W,
-        wslot,
-        extra,
-        reg,
-        cid,
-        cw,
-        Ainv,
-    ) = pre
-    cycle_down(fn, nu, q, z, zold, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw, rc)
-    cycle_up(
-        fn, nu, q, z, np.dot(Ainv, rc) if rc.shape[0] else rc, part, adj_ptr, adj_mid, adj_other, AB, AW, Dinv, cid, cw
-    )
+    p = pre
+    fn, nu = p.free_nodes, p.nu
+    cycle_down(fn, nu, q, z, zold, part, p.adj_ptr, p.adj_mid, p.adj_other, p.AB, p.AW, p.Dinv, p.cid, p.cw, rc)
+    zc = np.dot(p.Ainv, rc) if rc.shape[0] else rc
+    cycle_up(fn, nu, q, z, zc, part, p.adj_ptr, p.adj_mid, p.adj_other, p.AB, p.AW, p.Dinv, p.cid, p.cw)
 
 
 @njit(cache=True, nogil=True)
@@ -152,8 +125,8 @@ def solve_twogrid(
     magbuf,
 ):  # pragma: no cover
     """The L-BFGS solve of ``EquilibriumSolver.solve`` (see there) from ``pos0``, or from
-    ``guess`` if its energy is lower. ``model`` = (springs, rest_len, stiff, node_mass,
-    gravity); ``pre`` the TwoGrid's arrays (``TwoGrid.fused_arrays``). ``wrapped`` gets the
+    ``guess`` if its energy is lower. ``model``: the :data:`SpringArrays`; ``pre`` the
+    TwoGrid's :data:`TwoGridArrays` (``TwoGrid.fused_arrays``). ``wrapped`` gets the
     springs routed over the blade at the result. Returns (pos, converged, iterations,
     residual, energy without the proximal term)."""
     n = pos0.shape[0]
@@ -174,7 +147,7 @@ def solve_twogrid(
             xf, E, g, phys = xg, Eg, gg, physg
         else:
             wrapped[:] = kept
-    springs, rest_len, stiff, node_mass, grav = model
+    springs, rest_len, stiff = model.springs, model.rest_len, model.stiff
     h = history
     S = np.empty((h, n, 3))
     Y = np.empty((h, n, 3))
@@ -185,7 +158,7 @@ def solve_twogrid(
     d = np.empty((n, 3))
     zold = np.empty((n, 3))
     part = np.empty((n, 3))
-    m = pre[-1].shape[0]  # the coarse unknowns (Ainv)
+    m = pre.Ainv.shape[0]  # the coarse unknowns
     rc = np.empty(m)
     xn = np.empty((n, 3))
     gn = np.empty((n, 3))

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 from scipy.sparse.linalg import splu
 
 from viscut.deform import _mg
+from viscut.deform._lbfgs import TwoGridArrays
 from viscut.deform.model import SpringModel
 
 Array = NDArray[np.float64]
@@ -333,32 +334,32 @@ class TwoGrid:
             self._csolve = lambda b: f(b[:, None])[:, 0]
             self._Ainv = None
 
-    def fused_arrays(self) -> tuple | None:
+    def fused_arrays(self) -> TwoGridArrays | None:
         """The arrays of :meth:`update` and :meth:`apply` for the one-call solve
         (``_lbfgs.solve_twogrid``), or None when the coarse solve is a sparse factorisation
         (more than 900 coarse unknowns), which that solve cannot call."""
         if self._Ainv is None:
             return None
-        return (
-            self._free_nodes,
-            self.nu,
-            self._adj_ptr,
-            self._adj_mid,
-            self._adj_other,
-            self._adj_spring,
-            self._adj_first,
-            self._AB,
-            self._AW,
-            self._D,
-            self._Dinv,
-            self._B,
-            self._W,
-            self._wslot,
-            self._extra,
-            float(self.reg),
-            self._cid,
-            self._cw,
-            self._Ainv,
+        return TwoGridArrays(
+            free_nodes=self._free_nodes,
+            nu=self.nu,
+            adj_ptr=self._adj_ptr,
+            adj_mid=self._adj_mid,
+            adj_other=self._adj_other,
+            adj_spring=self._adj_spring,
+            adj_first=self._adj_first,
+            AB=self._AB,
+            AW=self._AW,
+            D=self._D,
+            Dinv=self._Dinv,
+            B=self._B,
+            W=self._W,
+            wslot=self._wslot,
+            extra=self._extra,
+            reg=float(self.reg),
+            cid=self._cid,
+            cw=self._cw,
+            Ainv=self._Ainv,
         )
 
     # -- per solve ----------------------------------------------------------------------------

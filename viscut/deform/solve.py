@@ -269,7 +269,9 @@ class EquilibriumSolver:
                 pos0,
                 guess if use_guess else pos0,
                 use_guess,
-                (model.spring_nodes, model.spring_rest_len, model.spring_stiffness, model.node_mass, model.gravity),
+                _lbfgs.SpringArrays(
+                    model.spring_nodes, model.spring_rest_len, model.spring_stiffness, model.node_mass, model.gravity
+                ),
                 np.asarray(blade, dtype=float) if use_blade else np.zeros(16),
                 use_blade,
                 fixed_idx,

@@ -125,6 +125,18 @@ class FrameSource(Protocol):
         """The next frame; None at the end of a file, or if none arrived within ``timeout`` s."""
         ...
 
+    @property
+    def ended(self) -> bool:
+        """Whether no frame will come any more (a file or recording played to its end, a
+        closed stream); a live camera that is only slow has not ended."""
+        ...
+
+    @property
+    def dropped(self) -> int:
+        """Frames this source skipped so far because a newer one had arrived (0 for a source
+        that delivers every frame)."""
+        ...
+
     def close(self) -> None: ...
 
 

@@ -150,6 +150,7 @@ class VideoCamera:
         self._start: float | None = None
         self._k = 0
         self._fps = self.cap.get(cv2.CAP_PROP_FPS) or 30.0
+        self._ended = False
         w = int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH))
         h = int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self._size = (w, h)
@@ -158,11 +159,23 @@ class VideoCamera:
     def size(self) -> tuple[int, int]:
         return self._size
 
+    @property
+    def ended(self) -> bool:
+        """A file read to its end, or the capture released."""
+        return self._ended
+
+    @property
+    def dropped(self) -> int:
+        return 0
+
     def grab(self, timeout: float = 1.0) -> Frame | None:
         """The next frame (BGR, as OpenCV and the detector use), or None at the end of a file or
         when ``read`` fails."""
+        if self._ended:
+            return None
         ok, img = self.cap.read()
         if not ok or img is None:
+            self._ended = not self.live
             return None
         if self.live:
             return Frame(self.clock() - self.latency, img)
@@ -182,6 +195,7 @@ class VideoCamera:
         return Frame(self.t0 + t_file, img)
 
     def close(self) -> None:
+        self._ended = True
         self.cap.release()
 
 
@@ -210,6 +224,14 @@ class RecordingPlayer:
 
     def __len__(self) -> int:
         return len(self.files)
+
+    @property
+    def ended(self) -> bool:
+        return self._k >= len(self.files)
+
+    @property
+    def dropped(self) -> int:
+        return 0
 
     def grab(self, timeout: float = 1.0) -> Frame | None:
         if self._k >= len(self.files):

@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from viscut.deform._kernels import _blade_distance, _crosses_quad, _routed_spring, _to_local
+from viscut.deform._kernels import _crosses_quad, _routed_spring, _to_local, blade_penalty
 
 
 @njit(cache=True, inline="always")
@@ -128,19 +128,7 @@ def energy_grad(
     if not use_blade:
         return E
     loc = np.empty((pos.shape[0], 3))
-    r0 = blade[14]
-    kc = blade[15]
-    for i in range(pos.shape[0]):
-        a, b, c = _to_local(blade, pos[i, 0], pos[i, 1], pos[i, 2])
-        loc[i, 0] = a
-        loc[i, 1] = b
-        loc[i, 2] = c
-        dist, na, nb, nc = _blade_distance(blade, a, b, c)
-        if dist < r0:
-            pen = r0 - dist
-            E += 0.5 * kc * pen * pen
-            for d in range(3):
-                grad[i, d] -= kc * pen * (blade[3 * d] * na + blade[3 * d + 1] * nb + blade[3 * d + 2] * nc)
+    E = blade_penalty(pos, blade, loc, grad, E)
     gi = np.empty(3)
     gj = np.empty(3)
     e = np.empty(3)

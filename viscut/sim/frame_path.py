@@ -44,7 +44,6 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -52,12 +51,15 @@ from viscut.camera import Camera, project
 from viscut.robot import Arm
 from viscut.plant.render import NoiseBank, render
 from viscut.sim.scene import frame_view
+from viscut.sim.sched import fork
 from viscut.controller.side import ControllerSide, FrameReport
 
 Array = NDArray[np.float64]
 
 __all__ = [
     "FrameResult",
+    "FrameWorker",
+    "FrameAdopter",
     "InlineFramePath",
     "WorkerFramePath",
     "FramePathFailed",
@@ -198,6 +200,49 @@ def _new_models(st: dict, known: dict[int, Any]) -> dict[int, Any]:
     return {id(o): o for o in (b.arm, b.camera) if known.get(id(o)) is not o}
 
 
+class FrameWorker:
+    """A controller's frames processed where they arrive (a worker process, the real-time
+    vision process), and what each leaves for the control path, packed for the process that
+    adopts it (:class:`FrameAdopter`): arm and camera models both hold go by reference."""
+
+    def __init__(self, ctrl: ControllerSide):
+        self.ctrl = ctrl
+        self.known = _known_models(ctrl)
+        self.sent = ctrl.shared.first_sent()
+
+    def process(
+        self, t: float, img: NDArray[np.uint8], q: Array, qd: Array, t_now: float | None, force: Array | None
+    ) -> tuple[FrameReport, dict, dict]:
+        """:meth:`ControllerSide.on_frame`, then the state it left
+        (:meth:`ControllerSide.frame_state`) and the models in it the other side lacks."""
+        rep = self.ctrl.on_frame(t, img, q, qd, t_now=t_now, force=force)
+        st = self.ctrl.frame_state(self.sent)
+        return rep, st, _new_models(st, self.known)
+
+    def pack(self, obj: Any, new: dict | None = None) -> bytes:
+        """``obj`` pickled with the known models by reference; ``new`` models known after."""
+        data = _dumps(obj, self.known)
+        if new:
+            self.known.update(new)
+        return data
+
+
+class FrameAdopter:
+    """The other end of a :class:`FrameWorker`: its packed states unpacked onto this process's
+    models, and adopted by this process's controller."""
+
+    def __init__(self, ctrl: ControllerSide, known: dict[int, Any] | None = None):
+        self.ctrl = ctrl
+        self.known = _known_models(ctrl) if known is None else known
+
+    def unpack(self, data: bytes) -> Any:
+        return _loads(data, self.known)
+
+    def learn(self, new: dict) -> None:
+        """Models the worker sent, under its ids."""
+        self.known.update(new)
+
+
 def _worker_main(
     conn_in, conn_out, parent_ends, ctrl: ControllerSide, world, blur: float, bank: NoiseBank | None
 ) -> None:
@@ -205,8 +250,7 @@ def _worker_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
     for c in parent_ends:  # the fork's copies of the loop's ends: with them open, no EOF
         c.close()
-    known = _known_models(ctrl)
-    sent: dict = ctrl.shared.first_sent()
+    worker = FrameWorker(ctrl)
     # the pipes are drained and filled by two threads, so neither side ever waits for the
     # other's reading (with a long latency many frames are in flight, and a result with an
     # image is larger than a pipe's buffer)
@@ -247,12 +291,9 @@ def _worker_main(
             c0 = cpu()
             img = render(world.camera, frame_view(world, scene), blur=blur, noise=bank, noise_offset=offset)
             c1 = cpu()
-            rep = ctrl.on_frame(t, img, q, qd, t_now=t_now, force=force)
-            st = ctrl.frame_state(sent)
-            new = _new_models(st, known)
+            rep, st, new = worker.process(t, img, q, qd, t_now, force)
             out = (rep, img if overlay else None, overlay_of(ctrl, t) if overlay else None, new, st)
-            inner = _dumps(out, known)
-            known.update(new)
+            inner = worker.pack(out, new)
             data = pickle.dumps(("ok", c1 - c0, cpu() - c1, inner), protocol=pickle.HIGHEST_PROTOCOL)
         except BaseException as e:  # sent to the loop, which fails the run at this frame's delivery
             data = pickle.dumps(("error", type(e).__name__, str(e), traceback.format_exc()))
@@ -268,29 +309,16 @@ class WorkerFramePath:
     def __init__(self, ctrl: ControllerSide, world, blur: float):
         self.ctrl, self.world, self.blur = ctrl, world, blur
         self._proc: Any = None  # the worker process, once started
-        self._known = _known_models(ctrl)
+        self._adopter = FrameAdopter(ctrl)
 
     def _start(self, bank: NoiseBank | None) -> None:
         ctx = mp.get_context("fork")
         req_r, req_w = ctx.Pipe(duplex=False)
         res_r, res_w = ctx.Pipe(duplex=False)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        self._proc = ctx.Process(
-            target=_worker_main,
-            daemon=True,
-            name="viscut-frame-path",
-            args=(req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank),
-        )
-        # OpenCV's thread pool does not survive a fork (the child hangs on the pool's locks the
-        # first time it resizes or uses it): the pool is shut down for the fork, and the
-        # worker runs OpenCV on one thread (the other core is the loop's)
-        n_cv = cv2.getNumThreads()
-        cv2.setNumThreads(1)
-        try:
-            self._proc.start()
-        finally:
-            cv2.setNumThreads(n_cv)
+        # the worker runs OpenCV on one thread (:func:`~viscut.sim.sched.fork`): the other core
+        # is the loop's
+        args = (req_r, res_w, (req_w, res_r), self.ctrl, self.world, self.blur, bank)
+        self._proc = fork(ctx, _worker_main, args, "viscut-frame-path")
         req_r.close()
         res_w.close()
         self._send, self._recv = req_w, res_r
@@ -341,8 +369,8 @@ class WorkerFramePath:
                 sys.stderr.write(tb)
             raise FramePathFailed(name, text)
         _, c_render, c_work, inner = msg
-        rep, img, overlay, new, st = _loads(inner, self._known)
-        self._known.update(new)
+        rep, img, overlay, new, st = self._adopter.unpack(inner)
+        self._adopter.learn(new)
         self.ctrl.adopt_frame_state(st)
         return FrameResult(rep, img, overlay, c_render, c_work + cpu() - c0, wait)
 
@@ -379,8 +407,8 @@ def make_frame_path(
     """``mode``: ``"inline"``, ``"worker"`` or ``"auto"`` (checked by :func:`check_mode`).
 
     ``auto`` is a worker where one helps (:func:`worker_available`), but inline when the images
-    go to a ``video`` (or Rerun): its encoder already takes the second core (default run with
-    video: 1.14-1.16x inline, 0.97-1.05x with the worker, every image sent back). A
+    go to a ``video`` (or Rerun): its encoder already takes the second core, and a worker that
+    sends every image back gains nothing then (docs/benchmarks.md). A
     ``recording`` needs every image at its capture: its frames are always inline."""
     check_mode(mode)
     if recording:

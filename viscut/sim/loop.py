@@ -34,7 +34,7 @@ from viscut.errors import RunFailed, interrupt, one_line
 from viscut.plant.arm import ArmStopped
 from viscut.scenario import Scenario, command_rate
 from viscut.sim.frame_path import FramePathFailed, make_frame_path
-from viscut.sim.plant_side import Capture, SimPlant
+from viscut.sim.plant_side import Capture, ObjectRecord, SimPlant
 from viscut.sim.world import World, build_world
 
 Array = NDArray[np.float64]
@@ -47,8 +47,9 @@ cpu = time.process_time
 
 
 @dataclass
-class RunRecord:
-    """Everything a run recorded. Arrays are per control step unless named otherwise."""
+class RunRecord(ObjectRecord):
+    """Everything a run recorded. Arrays are per control step unless named otherwise; the
+    object's, per object update (:class:`~viscut.sim.plant_side.ObjectRecord`)."""
 
     world: World
     status: str = "completed"
@@ -59,17 +60,6 @@ class RunRecord:
     q: list = field(default_factory=list)  # the plant's joint angles at each control step (truth)
     y_d: list = field(default_factory=list)
     tau_sat: list = field(default_factory=list)
-    # per object update
-    t_obj: list = field(default_factory=list)
-    force: list = field(default_factory=list)
-    cut_t: list = field(default_factory=list)  # times of the cut measurements
-    cut_depth: list = field(default_factory=list)
-    cut_dev: list = field(default_factory=list)
-    cut_s: list = field(default_factory=list)
-    cut_material: list = field(default_factory=list)
-    solve_iters: list = field(default_factory=list)
-    solve_unconverged: int = 0
-    springs_cut: int = 0
     # per vision frame
     t_vis: list = field(default_factory=list)
     theta: list = field(default_factory=list)
@@ -137,156 +127,167 @@ def simulate(
     ``keep_frames``: pass every n-th camera frame to ``frame_sink(t, image, y_d, knife_uv,
     feat_uv, path_uv)`` (e.g. the video writer of :mod:`viscut.report`); 0 none.
     """
-    w = build_world(s)
-    plant = SimPlant(w, np.random.default_rng(s.seed))
-    rec = RunRecord(w, duration=duration)
-    r = s.rates
-    dt = plant.dt
-    n_ctl = max(int(round(r.physics_hz / command_rate(s))), 1)
-    n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
-    n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
-    n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
-    try:
-        ctrl = ControllerSide(w.controller_setup, dt * n_ctl)
-    except Exception as e:
-        raise RunFailed(f"setting up the controller: {type(e).__name__}: {one_line(e)}") from e
-    rec.controller = ctrl
-    frames = make_frame_path(
-        frame_path,
-        ctrl,
-        w,
-        s.noise.blur,
-        recording=record_sink is not None,
-        video=frame_sink is not None and keep_frames > 0,
-    )
-    rec.frame_path = frames.name
-    pending: deque = deque()  # frames captured, not yet delivered: (step due, capture)
-    tty = progress and sys.stderr.isatty()
-    last_prog = -1.0
+    return _Lockstep(s, keep_frames, duration, frame_sink, record_sink, frame_path).run(progress)
 
-    # the schedule is the controller's (a calibration motion may put the approach off); the
-    # loop runs until it is over, or for ``duration`` s
-    def t_end() -> float:
-        return ctrl.phases.t_end if duration is None else min(duration, ctrl.phases.t_end)
 
-    def update_object(t: float) -> None:
-        c0 = cpu()
-        rep = plant.update_object(t)
-        rec.cpu["plant_object"] += cpu() - c0
-        if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
-            rec.solve_iters.append(rep.result.iterations)
-            rec.solve_unconverged += int(not rep.result.converged)
-        rec.springs_cut += rep.cut
-        rec.t_obj.append(t)
-        rec.force.append(plant.f_w.copy())
-        if ctrl.phase(t) == "cut":
-            c0 = cpu()
-            cs = plant.measure()
-            rec.cpu["measure"] += cpu() - c0
-            rec.cut_t.append(t)
-            rec.cut_depth.append(cs.depth)
-            rec.cut_dev.append(cs.deviation)
-            rec.cut_s.append(cs.arclength)
-            rec.cut_material.append(cs.material)
+class _Lockstep:
+    """One lockstep run: the plant, the controller and the frame path, stepped together."""
 
-    def capture(k: int, q_enc: Array, qd_enc: Array) -> None:
+    def __init__(self, s: Scenario, keep_frames: int, duration: float | None, frame_sink, record_sink, frame_path: str):
+        self.w = w = build_world(s)
+        self.plant = SimPlant(w, np.random.default_rng(s.seed))
+        self.rec = RunRecord(w, duration=duration)
+        self.duration = duration
+        self.frame_sink, self.record_sink = frame_sink, record_sink
+        self.keep_frames = keep_frames if frame_sink is not None else 0
+        r = s.rates
+        self.dt = dt = self.plant.dt
+        self.n_ctl = max(int(round(r.physics_hz / command_rate(s))), 1)
+        self.n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
+        self.n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
+        self.n_lat = int(round(r.vision_latency / dt))  # capture to results, in physics steps
+        try:
+            self.ctrl = ControllerSide(w.controller_setup, dt * self.n_ctl)
+        except Exception as e:
+            raise RunFailed(f"setting up the controller: {type(e).__name__}: {one_line(e)}") from e
+        self.rec.controller = self.ctrl
+        self.frames = make_frame_path(
+            frame_path, self.ctrl, w, s.noise.blur, recording=record_sink is not None, video=self.keep_frames > 0
+        )
+        self.rec.frame_path = self.frames.name
+        self.pending: deque = deque()  # frames captured, not yet delivered: (step due, capture)
+        self.n_captured = 0
+
+    def t_end(self) -> float:
+        """The schedule is the controller's (a calibration motion may put the approach off); the
+        loop runs until it is over, or for ``duration`` s."""
+        t_end = self.ctrl.phases.t_end
+        return t_end if self.duration is None else min(self.duration, t_end)
+
+    def capture(self, k: int, q_enc: Array, qd_enc: Array) -> None:
+        """A camera frame at step k: rendered now (inline) or from now on in the worker, with
+        the frame's work; it reaches the controller ``vision_latency`` after its capture, with
+        its capture time and the encoders at capture, and its truth stays here, for the
+        records."""
+        rec, dt = self.rec, self.dt
         t = k * dt
         c0 = cpu()
-        cap = plant.capture(t, q_enc, qd_enc)
-        # the scene is rendered now (inline) or from now on in the worker, with the frame's work
-        overlay = frame_sink is not None and keep_frames > 0 and _n_captured[0] % keep_frames == 0
-        img = frames.capture(t, (k + n_lat) * dt, cap.scene, cap.bank, cap.offset, cap.q, cap.qd, overlay, cap.force)
+        cap = self.plant.capture(t, q_enc, qd_enc)
+        overlay = self.keep_frames > 0 and self.n_captured % self.keep_frames == 0
+        img = self.frames.capture(
+            t, (k + self.n_lat) * dt, cap.scene, cap.bank, cap.offset, cap.q, cap.qd, overlay, cap.force
+        )
         rec.cpu["plant_render"] += cpu() - c0
-        _n_captured[0] += 1
-        if record_sink is not None:
-            record_sink(t, img, cap.q)
-        # the frame reaches the controller vision_latency after capture, with its capture time
-        # and the encoders at capture; its truth stays here, for the records
-        pending.append((k + n_lat, cap))
+        self.n_captured += 1
+        if self.record_sink is not None:
+            self.record_sink(t, img, cap.q)
+        self.pending.append((k + self.n_lat, cap))
 
-    def deliver(k: int) -> None:
-        while pending and pending[0][0] <= k:
-            cap = pending.popleft()[1]
-            fr = frames.deliver()
+    def deliver(self, k: int) -> None:
+        """The frames due at step k, processed (or taken from the worker) and recorded."""
+        rec = self.rec
+        while self.pending and self.pending[0][0] <= k:
+            cap = self.pending.popleft()[1]
+            fr = self.frames.deliver()
             rec.cpu["plant_render"] += fr.cpu_render  # the worker's (inline: counted at the capture)
             rec.cpu["controller_frame"] += fr.cpu_frame
             rec.frame_wait_s += fr.wait
-            record_frame(rec, w, cap, fr.report)
+            record_frame(rec, self.w, cap, fr.report)
             if fr.overlay is not None:
-                frame_sink(cap.t, fr.image, fr.overlay[0], fr.report.knife_uv, fr.report.feat_uv, fr.overlay[1])
+                r = fr.report
+                self.frame_sink(cap.t, fr.image, fr.overlay[0], r.knife_uv, r.feat_uv, fr.overlay[1])
 
-    def control(t: float, q_enc: Array, qd_enc: Array) -> None:
+    def control(self, t: float, q_enc: Array, qd_enc: Array) -> None:
+        """One control period: the controller's command to the arm, and the records."""
+        rec, ctrl = self.rec, self.ctrl
         c0, w0 = cpu(), time.perf_counter()
         out, y_d = ctrl.control(t, q_enc, qd_enc)
         rec.control_step_s.append(time.perf_counter() - w0)
         rec.cpu["controller_control"] += cpu() - c0
-        plant.command(out.command(plant.arm.kind))
+        self.plant.command(out.command(self.plant.arm.kind))
         rec.t.append(t)
         rec.phase.append(ctrl.phase(t))  # after this step's frame (the first frame sets the schedule)
-        rec.q.append(plant.sim.q.copy())  # y from these after the run (true_knife_image)
+        rec.q.append(self.plant.sim.q.copy())  # y from these after the run (true_knife_image)
         rec.y_d.append(y_d.copy())
         rec.tau_sat.append(out.saturated)
 
-    _n_captured = [0]
-    k = 0
-    plant.load_kernels()
-    # everything built so far lives for the whole run: moved out of the garbage collector's
-    # generations, a full collection no longer walks it (one takes 15-30 ms, inside a control
-    # step); a real-time host does the same before it starts its control thread
-    gc.collect()
-    gc.freeze()
-    wall0 = time.perf_counter()
-    stop = interrupt
-    with stop.installed():
-        try:
-            rec.feat_rest_true = plant.settle_rest()
-            # the run's wall time (``wall_time``, the realtime factor) starts after the setup
-            wall0 = time.perf_counter()
-            while k < int(round(t_end() / dt)):
-                if stop.requested:  # Ctrl-C, taken here between two steps
-                    raise KeyboardInterrupt
-                t = k * dt
-                if k % n_obj == 0:
-                    update_object(t)
-                q_enc, qd_enc = plant.read_encoders()
-                if k % n_vis == 0:
-                    capture(k, q_enc, qd_enc)
-                deliver(k)
-                if k % n_ctl == 0:
-                    control(t, q_enc, qd_enc)
-                if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
-                    rec.status = f"stopped: {ctrl.stop_reason}"
-                    break
-                c0 = cpu()
-                plant.step_arm()
-                rec.cpu["plant_arm"] += cpu() - c0
-                if tty and t - last_prog >= 0.25:
-                    _progress(t, t_end(), time.perf_counter() - wall0, ctrl.phase(t))
-                    last_prog = t
-                k += 1
-            rec.sim_time = k * dt
-        except KeyboardInterrupt:
-            rec.status = "stopped: interrupted"
-            rec.sim_time = rec.t[-1] if rec.t else 0.0
-        except ArmStopped as e:
-            rec.status = f"stopped: {e}"
-            rec.sim_time = rec.t[-1] if rec.t else 0.0
-        except Exception as e:  # anything else ends the run as failed, keeping what it recorded
-            if stop.requested or _chain_has(e, KeyboardInterrupt):  # a second Ctrl-C inside a kernel
+    def step(self, k: int) -> bool:
+        """Physics step k with the rates' events on it; False once the controller stopped."""
+        plant, ctrl, rec = self.plant, self.ctrl, self.rec
+        t = k * self.dt
+        if k % self.n_obj == 0:
+            plant.update_and_record(t, rec, ctrl.phase(t) == "cut")
+        q_enc, qd_enc = plant.read_encoders()
+        if k % self.n_vis == 0:
+            self.capture(k, q_enc, qd_enc)
+        self.deliver(k)
+        if k % self.n_ctl == 0:
+            self.control(t, q_enc, qd_enc)
+        if ctrl.stop_reason is not None:  # calibration did not converge, or a safe stop is done
+            rec.status = f"stopped: {ctrl.stop_reason}"
+            return False
+        c0 = cpu()
+        plant.step_arm()
+        rec.cpu["plant_arm"] += cpu() - c0
+        return True
+
+    def run(self, progress: bool) -> RunRecord:
+        """To the end of the schedule (or ``duration``), a stop, a failure or Ctrl-C; what was
+        recorded is kept in every case."""
+        rec, ctrl, dt = self.rec, self.ctrl, self.dt
+        tty = progress and sys.stderr.isatty()
+        last_prog = -1.0
+        k = 0
+        self.plant.load_kernels()
+        # everything built so far lives for the whole run: moved out of the garbage collector's
+        # generations, a full collection no longer walks it (one takes 15-30 ms, inside a control
+        # step); a real-time host does the same before it starts its control thread
+        gc.collect()
+        gc.freeze()
+        wall0 = time.perf_counter()
+        stop = interrupt
+        with stop.installed():
+            try:
+                rec.feat_rest_true = self.plant.settle_rest()
+                # the run's wall time (``wall_time``, the realtime factor) starts after the setup
+                wall0 = time.perf_counter()
+                while k < int(round(self.t_end() / dt)):
+                    if stop.requested:  # Ctrl-C, taken here between two steps
+                        raise KeyboardInterrupt
+                    if not self.step(k):
+                        break
+                    t = k * dt
+                    if tty and t - last_prog >= 0.25:
+                        _progress(t, self.t_end(), time.perf_counter() - wall0, ctrl.phase(t))
+                        last_prog = t
+                    k += 1
+                rec.sim_time = k * dt
+            except Exception as e:  # the run ends, keeping what it recorded
+                rec.status = self._failure(e, stop.requested, k * dt)
+                rec.sim_time = rec.t[-1] if rec.t else 0.0
+            except KeyboardInterrupt:
                 rec.status = "stopped: interrupted"
-            else:
-                name = e.name if isinstance(e, FramePathFailed) else type(e).__name__
-                rec.status = f"failed: {name}: {one_line(e)} at t = {k * dt:.3f} s"
-            rec.sim_time = rec.t[-1] if rec.t else 0.0
-        finally:
-            frames.close()
-    rec.wall_time = time.perf_counter() - wall0
-    gc.unfreeze()
-    finish_record(rec, ctrl)
-    if tty:
-        _progress(rec.sim_time, t_end(), rec.wall_time, rec.phase[-1] if rec.phase else "calibrate")
-        sys.stderr.write("\n")
-    return rec
+                rec.sim_time = rec.t[-1] if rec.t else 0.0
+            finally:
+                self.frames.close()
+        rec.wall_time = time.perf_counter() - wall0
+        rec.cpu["plant_object"], rec.cpu["measure"] = rec.cpu_object, rec.cpu_measure
+        gc.unfreeze()
+        finish_record(rec, ctrl)
+        if tty:
+            _progress(rec.sim_time, self.t_end(), rec.wall_time, rec.phase[-1] if rec.phase else "calibrate")
+            sys.stderr.write("\n")
+        return rec
+
+    @staticmethod
+    def _failure(e: Exception, interrupted: bool, t: float) -> str:
+        """The status of a run that an exception ended."""
+        if isinstance(e, ArmStopped):
+            return f"stopped: {e}"
+        if interrupted or _chain_has(e, KeyboardInterrupt):  # a second Ctrl-C inside a kernel
+            return "stopped: interrupted"
+        name = e.name if isinstance(e, FramePathFailed) else type(e).__name__
+        return f"failed: {name}: {one_line(e)} at t = {t:.3f} s"
 
 
 def record_frame(rec: RunRecord, w: World, cap: Capture, rep_f: FrameReport) -> None:

@@ -10,7 +10,8 @@ a scenario and seed give the same run however the plant is driven.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,7 +27,7 @@ from viscut.sim.world import World, make_plant_object
 
 Array = NDArray[np.float64]
 
-__all__ = ["SimPlant", "Capture", "TORQUE_ARM"]
+__all__ = ["SimPlant", "Capture", "ObjectRecord", "TORQUE_ARM"]
 
 #: m: the wrist sensor's torque noise is its force noise times this lever
 TORQUE_ARM = 0.02
@@ -49,6 +50,31 @@ class Capture:
     feat_true: Array
     ytrue_knife: Array
     ytrue_feat: Array
+
+
+@dataclass(kw_only=True)
+class ObjectRecord:
+    """What the plant records at each object update: the solve, the knife's reaction (robot
+    base, N) and, while the controller cuts, the cut measured in material coordinates."""
+
+    t_obj: list = field(default_factory=list)
+    force: list = field(default_factory=list)
+    cut_t: list = field(default_factory=list)  # times of the cut measurements
+    cut_depth: list = field(default_factory=list)
+    cut_dev: list = field(default_factory=list)
+    cut_s: list = field(default_factory=list)
+    cut_material: list = field(default_factory=list)
+    solve_iters: list = field(default_factory=list)
+    solve_unconverged: int = 0
+    springs_cut: int = 0
+    #: CPU seconds of the object's solves and of the cut's measurement
+    cpu_object: float = 0.0
+    cpu_measure: float = 0.0
+
+    def take(self, other: "ObjectRecord") -> None:
+        """This record's object fields set to ``other``'s (the plant's, from its process)."""
+        for f in ObjectRecord.__dataclass_fields__:
+            setattr(self, f, getattr(other, f))
 
 
 class SimPlant:
@@ -94,6 +120,28 @@ class SimPlant:
         # no wrench (the knife away): the arm's step skips it
         self.wrench = (self.f_w, self.m_w) if (self.f_w.any() or self.m_w.any()) else (None, None)
         return rep
+
+    def update_and_record(self, t: float, rec: ObjectRecord, cutting: bool) -> None:
+        """One object update (:meth:`update_object`) into ``rec``; while ``cutting``, the cut
+        measured too (:meth:`measure`)."""
+        c0 = time.process_time()
+        rep = self.update_object(t)
+        rec.cpu_object += time.process_time() - c0
+        if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
+            rec.solve_iters.append(rep.result.iterations)
+            rec.solve_unconverged += int(not rep.result.converged)
+        rec.springs_cut += rep.cut
+        rec.t_obj.append(t)
+        rec.force.append(self.f_w.copy())
+        if cutting:
+            c0 = time.process_time()
+            cs = self.measure()
+            rec.cpu_measure += time.process_time() - c0
+            rec.cut_t.append(t)
+            rec.cut_depth.append(cs.depth)
+            rec.cut_dev.append(cs.deviation)
+            rec.cut_s.append(cs.arclength)
+            rec.cut_material.append(cs.material)
 
     def measure(self) -> CutSample:
         """The cut so far, measured in material coordinates at the knife (the records' truth)."""

@@ -1,6 +1,6 @@
 """numba kernel of the detector's sub-pixel centroid (:func:`viscut.controller.vision.markers.detect`).
 
-``coverage_centroid`` is the numba form of :func:`viscut.controller.vision.markers._refine_ref` (the
+``coverage_centroid`` is the numba form of ``tests/_references._refine_ref`` (the
 numpy reference, kept and tested against it): the pixel colours around a blob projected onto
 the line from the local background colour (median over a ring outside the blob) to the marker
 colour (mean over its eroded interior), clipped to [0, 1] and used as weights of the pixel
@@ -195,7 +195,7 @@ def blob_features(img, cls, lab, stats, ox, oy, rx0, ry0, rx1, ry1, ncol, pad, r
     the coverage-weighted centroid (:func:`coverage_centroid` on the blob's 5x5-grown mask,
     the ring of the 7x7 growth and its 3x3-eroded interior, or the blob itself when that is
     empty) in image pixels. The blob's mask spans its bounding box plus ``pad`` px, within
-    the region. Reference: ``viscut.controller.vision.markers._blob_features_ref``."""
+    the region. Reference: ``tests/_references._blob_features_ref``."""
     counts = np.zeros(ncol + 1, np.int64)
     for l in range(1, stats.shape[0]):
         x, y, w, h, area = stats[l, 0], stats[l, 1], stats[l, 2], stats[l, 3], stats[l, 4]

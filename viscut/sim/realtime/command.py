@@ -1,0 +1,168 @@
+"""The ``viscut cut`` command's side: the robot named on the command line, the dry run's
+report, and the run folder written from a real-time run."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from viscut.errors import RunFailed
+from viscut.io.base import FrameSource, Robot
+from viscut.scenario import Scenario, command_rate
+from viscut.sim.realtime.plant_process import PlantProcess
+from viscut.sim.realtime.runner import run_cut, workspace_box
+from viscut.sim.world import build_world
+
+Array = NDArray[np.float64]
+
+__all__ = ["parse_robot", "dry_run_report", "robot_line", "cut_to_folder"]
+
+
+def parse_robot(spec: str) -> tuple[str, str | None]:
+    """``sim`` or ``ur_rtde:HOST`` -> (kind, host); ValueError naming the problem."""
+    if spec == "sim":
+        return "sim", None
+    if spec.startswith("ur_rtde:") and len(spec) > len("ur_rtde:"):
+        return "ur_rtde", spec.split(":", 1)[1]
+    raise ValueError(f"--robot: {spec!r} is not 'sim' or 'ur_rtde:HOST'")
+
+
+def dry_run_report(scen: Scenario, q_now: Array) -> str:
+    """What the cut would do, without moving: the schedule, the knife's start and path in the
+    robot base, and the joints' range along the planned motion (inverse kinematics of the
+    desired knife poses through the controller's belief)."""
+    from viscut.controller.plan import PathPrediction, PosePlan
+
+    w = build_world(scen)
+    c = w.controller_setup
+    ph = c.phases
+    arm = c.arm
+    lines = [
+        f"robot: {robot_line(scen)}",
+        f"joints now (rad): {np.round(q_now, 4).tolist()}",
+        f"schedule (s, before any calibration motion and touches): approach {ph.start:.2f}-{ph.t_approach:.2f}, "
+        f"plunge to {ph.t_plunge:.2f}, cut to {ph.t_cut:.2f}, withdraw to {ph.t_end:.2f}",
+        f"calibration: {c.calibration_mode}"
+        + (
+            f", excitation motion {c.excitation:g} s if the knife markers "
+            f"miss their belief by more than {c.excite_above_px:g} px"
+            if c.calibration_mode == "online"
+            else ""
+        ),
+    ]
+    T0 = arm.knife_pose(q_now)
+    lines.append(f"knife now (base, m): {np.round(T0[:3, 3], 4).tolist()}")
+    rest = c.traj_embed.positions(c.mesh, c.mesh.node_rest)
+    tan = c.path(c.traj_sigma, 1)
+    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+    pred = PathPrediction(c.traj_sigma, rest, np.tile([0.0, 0.0, 1.0], (len(rest), 1)), tan)
+    plan = PosePlan(pred, ph, np.linalg.inv(c.T_world_obj) @ T0, c.depth)
+    ts = np.linspace(ph.start, ph.t_end, 60)
+    q = np.asarray(q_now, float)
+    qs = []
+    for t in ts:
+        T = c.T_world_obj @ plan(t)
+        q = arm.ik(T, q, tol=1e-7)
+        qs.append(q)
+    Q = np.array(qs)
+    P = np.array([c.T_world_obj @ plan(t) for t in ts])[:, :3, 3]
+    lines.append(
+        f"cutting point along the plan (base, m): from {np.round(P[0], 4).tolist()} "
+        f"to {np.round(P[-1], 4).tolist()}, lowest z {P[:, 2].min():.4f}"
+    )
+    lo, hi = workspace_box(w)
+    lines.append(f"workspace box (base, m): {np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()}")
+    for j in range(Q.shape[1]):
+        lines.append(f"  joint {j + 1}: {Q[:, j].min():+.4f} to {Q[:, j].max():+.4f} rad")
+    return "\n".join(lines)
+
+
+def robot_line(scen: Scenario) -> str:
+    r = scen.robot
+    return f"{r.model}, {r.command} commands at {command_rate(scen):g} Hz"
+
+
+def cut_to_folder(
+    scen: Scenario,
+    out,
+    robot_spec: str = "sim",
+    camera_spec: str = "sim",
+    duration: float | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """``viscut cut``: run the controller in real time on the robot and camera named, and write
+    the run folder (as ``viscut run``'s, with a ``realtime`` block in metrics.json; the cut's
+    errors only when the plant is simulated). Returns the metrics."""
+    from pathlib import Path
+
+    from viscut import report
+    from viscut.scenario import dumps_scenario
+
+    out = Path(out)
+    kind, host = parse_robot(robot_spec)
+    period = 1.0 / command_rate(scen)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
+    plant = None
+    t0 = time.monotonic()
+    if kind == "sim":
+        plant = PlantProcess(scen, build_world(scen).arm.nv)
+        robot: Robot = plant.robot(period, scen.robot.command)
+        camera: Any = plant.camera((scen.camera.width, scen.camera.height))
+    else:
+        from viscut.io.ur import URRobot, connect
+        from viscut.io.video import RecordingPlayer, VideoCamera
+
+        w = build_world(scen)
+        ctl, rcv = connect(str(host))
+        robot = URRobot(
+            ctl,
+            rcv,
+            scen.robot.command,
+            period,
+            qd_limit=w.controller_setup.arm.qd_limit,
+            tau_limit=w.controller_setup.arm.tau_limit,
+            acceleration=scen.robot.max_acceleration,
+            workspace=workspace_box(w),
+            tool_position=lambda q: w.controller_setup.arm.knife_pose(q)[:3, 3],
+        )
+        spec = camera_spec
+
+        def clock() -> float:
+            return time.monotonic() - t0
+
+        # the camera is opened in the vision process (a device opened before a fork is shared)
+        def camera() -> FrameSource:
+            if spec.startswith("recording:"):
+                return RecordingPlayer(spec.split(":", 1)[1], realtime=True, clock=clock)
+            return VideoCamera(spec, latency=scen.rates.vision_latency, clock=clock)
+
+    try:
+        res = run_cut(
+            scen,
+            robot,
+            camera,
+            plant=plant,
+            duration=duration,
+            progress=progress,
+            clock_t0=None if plant is not None else t0,
+            truth=camera.truth_at if plant is not None else None,
+            truth_q=plant.read_truth if plant is not None else None,
+        )
+    except RunFailed as exc:
+        report.write_metrics(report.setup_failure_metrics(scen, str(exc)), out / "metrics.json")
+        raise
+    rec = res.rec
+    m = report.metrics(rec)
+    if not res.simulated:  # no truth on a rig: the cut is measured by the user, not here
+        m["cut"] = {k: None for k in m["cut"]}
+        m["image_error_px"] = {k: None for k in m["image_error_px"]}
+    m["timing"]["frame_path"] = "process"
+    m["realtime"] = {k: v for k, v in res.realtime.items() if not k.startswith("_")}
+    m["realtime"]["robot"] = robot_spec
+    m["realtime"]["camera"] = camera_spec
+    report.write_run_files(rec, m, out, plots=res.simulated)
+    return m

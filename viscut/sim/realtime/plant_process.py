@@ -1,0 +1,381 @@
+"""The simulated plant in its own process, stepping against the wall clock, and the
+:class:`~viscut.io.base.Robot` and :class:`~viscut.io.base.FrameSource` on it.
+
+Joint readings and commands cross in shared memory (:class:`~viscut.sim.realtime.shm.Seqlock`),
+frames through a pipe, ``rates.vision_latency`` after their capture. The plant runs the same
+stages as the lockstep loop (:class:`~viscut.sim.plant_side.SimPlant`: the object's update and
+its records, the encoders, a frame's capture, the arm's step). The truth the metrics need (the
+cut, the true joint angles, each frame's truth at capture) stays beside the controller's
+inputs, never in them.
+"""
+
+from __future__ import annotations
+
+import gc
+import multiprocessing as mp
+import pickle
+import queue
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from viscut.errors import one_line
+from viscut.io.base import CommandKind, Frame, JointState
+from viscut.plant.arm import ArmStopped
+from viscut.plant.render import render
+from viscut.scenario import Scenario
+from viscut.sim.plant_side import Capture, ObjectRecord, SimPlant
+from viscut.sim.sched import fork, lower_priority
+from viscut.sim.realtime.shm import Seqlock
+from viscut.sim.scene import frame_view
+from viscut.sim.world import build_world
+
+Array = NDArray[np.float64]
+
+__all__ = ["PlantProcess", "PlantRecord", "SimRobot", "SimCamera", "NICE_PLANT"]
+
+#: how much lower the plant's process runs than the control thread (the plant stands for the
+#: world: on a rig it is not on this computer)
+NICE_PLANT = 19
+
+_END = pickle.dumps(None)
+
+
+@dataclass(kw_only=True)
+class PlantRecord(ObjectRecord):
+    """What the plant process records: the object's updates, and how it ran."""
+
+    status: str | None = None  # why it ended early ("stopped: ...", "failed: plant: ...")
+    lag_max: float = 0.0  # s: how far the physics fell behind the wall clock at most
+    steps: int = 0
+    frames_dropped: int = 0  # frames the camera's queue had no room for
+    feat_rest_true: Array | None = None
+
+
+class _Camera:
+    """The plant's camera driver: frames leave through a sender thread, as a camera's driver
+    buffers them, so the physics never waits for the reader."""
+
+    def __init__(self, out: Any):
+        self.out = out
+        self.box: queue.Queue = queue.Queue(maxsize=8)
+        threading.Thread(target=self._send, daemon=True, name="viscut-plant-camera").start()
+
+    def _send(self) -> None:
+        while True:
+            m = self.box.get()
+            try:
+                self.out.send_bytes(m)
+            except (OSError, BrokenPipeError):
+                return
+            if m == _END:
+                return
+
+    def put(self, cap: Capture, img: NDArray[np.uint8], rec: PlantRecord) -> None:
+        try:
+            self.box.put_nowait(pickle.dumps((cap, img), protocol=pickle.HIGHEST_PROTOCOL))
+        except queue.Full:  # the reader is far behind: the camera drops the frame
+            rec.frames_dropped += 1
+
+    def end(self) -> None:
+        try:
+            self.box.put_nowait(_END)
+        except Exception:
+            pass
+
+
+def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out, result_out, t0_box) -> None:
+    """The plant process: after its setup it says it is ready (``flags[1]``) and waits for
+    the clock's start ``t0_box[0]`` (monotonic); then the physics is stepped against the wall
+    clock, readings published at every step, frames rendered and sent
+    ``rates.vision_latency`` after their capture, commands taken as they arrive. Ends when
+    ``flags[0]`` is set, and sends its records."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the runner's to handle
+    lower_priority(NICE_PLANT)
+    rec = PlantRecord()
+    camera: _Camera | None = None
+    try:
+        w = build_world(scen)
+        plant = SimPlant(w, np.random.default_rng(scen.seed))
+        plant.load_kernels()
+        rec.feat_rest_true = plant.settle_rest()
+        r = scen.rates
+        dt = plant.dt
+        n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
+        n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
+        nv = w.arm.nv
+        pending: deque = deque()
+        last_seq = 0.0
+        camera = _Camera(frames_out)
+        gc.collect()
+        gc.freeze()
+        flags[1] = 1.0  # ready
+        while t0_box[0] == 0.0 and not flags[0]:
+            time.sleep(0.001)
+        t0 = float(t0_box[0])
+        k = 0
+        while not flags[0]:
+            t = k * dt
+            lag = time.monotonic() - (t0 + t)
+            if lag < 0:
+                time.sleep(-lag)
+            else:
+                rec.lag_max = max(rec.lag_max, lag)
+            if k % n_obj == 0:
+                plant.update_and_record(t, rec, bool(flags[2]))  # flags[2]: the controller cuts
+            q_enc, qd_enc = plant.read_encoders()
+            state.write(np.concatenate([[t, 0.0], q_enc, qd_enc, plant.sim.q]), stamp=1)
+            if k % n_vis == 0:
+                cap = plant.capture(t, q_enc, qd_enc)
+                img = render(
+                    w.camera, frame_view(w, cap.scene), blur=scen.noise.blur, noise=cap.bank, noise_offset=cap.offset
+                )
+                cap.scene = ()  # the node positions are the plant's, not sent
+                cap.bank = None
+                pending.append((t + r.vision_latency, cap, img))
+            while pending and pending[0][0] <= t + 1e-12:
+                _, cap, img = pending.popleft()
+                camera.put(cap, img, rec)
+            seq, c = cmd.read()
+            if seq != last_seq and seq > 0:
+                last_seq = seq
+                plant.command(c[1 : 1 + nv])
+            try:
+                if last_seq > 0:  # before its first command the arm is held where it is
+                    plant.step_arm()
+            except ArmStopped as e:
+                rec.status = f"stopped: {e}"
+                break
+            k += 1
+        rec.steps = k
+    except BaseException as e:  # the runner reports it and stops the controller
+        rec.status = f"failed: plant: {type(e).__name__}: {one_line(e)}"
+    finally:
+        flags[3] = 1.0  # ended
+        # the records first (the runner waits for them); the camera's end only if its queue has
+        # room: nothing here may block on a pipe nobody reads any more
+        try:
+            result_out.send(rec)
+        except (OSError, BrokenPipeError):
+            pass
+        if camera is not None:
+            camera.end()
+
+
+class PlantProcess:
+    """The plant of scenario ``scen`` stepping in real time in a forked process; its robot and
+    camera are :meth:`robot` and :meth:`camera`."""
+
+    def __init__(self, scen: Scenario, nv: int):
+        self.scen = scen
+        ctx = mp.get_context("fork")
+        self.nv = nv
+        # t (the plant's clock), the monotonic time it was published, q_enc, qd_enc, q (the
+        # truth, for the records)
+        self.state = Seqlock(ctx, 2 + 3 * nv)
+        self.cmd = Seqlock(ctx, 1 + nv)  # t_sent, u
+        self.flags = ctx.RawArray("d", 4)  # stop, ready, cutting, ended
+        self._frames_r, frames_w = ctx.Pipe(duplex=False)
+        self._result_r, result_w = ctx.Pipe(duplex=False)
+        self.t0 = time.monotonic() + 3600.0  # set at start
+        self._ctx = ctx
+        self._ends = (frames_w, result_w)
+        self._proc: Any = None
+
+    def launch(self) -> None:
+        """Fork the plant (it builds itself and waits for :meth:`start`)."""
+        if self._proc is not None:
+            return
+        frames_w, result_w = self._ends
+        t0_box = self._t0_box = self._ctx.RawArray("d", 1)
+        # the plant's clock starts once the plant is ready (its setup takes about a second), so
+        # that its first steps are not run late
+        args = (self.scen, self.state, self.cmd, self.flags, frames_w, result_w, t0_box)
+        self._proc = fork(self._ctx, _plant_main, args, "viscut-plant")
+        frames_w.close()
+        result_w.close()
+
+    def start(self, lead: float = 0.5) -> float:
+        """Start the plant's clock ``lead`` s after it is ready (launching it if need be);
+        returns that monotonic time."""
+        self.launch()
+        deadline = time.monotonic() + 120.0
+        while not self.flags[1] and not self.flags[3]:
+            if time.monotonic() > deadline or not self._proc.is_alive():
+                break
+            time.sleep(0.005)
+        self.t0 = time.monotonic() + lead
+        self._t0_box[0] = self.t0
+        return self.t0
+
+    def wait_first_reading(self, timeout: float = 10.0) -> None:
+        """Until the plant's first reading is published (or it ended)."""
+        end = time.monotonic() + timeout
+        while self.state.read()[0] == 0 and not self.ended and time.monotonic() < end:
+            time.sleep(0.0005)
+
+    def robot(self, period: float, kind: CommandKind) -> SimRobot:
+        return SimRobot(self, period, kind)
+
+    def camera(self, size: tuple[int, int]) -> SimCamera:
+        return SimCamera(self, size)
+
+    @property
+    def ended(self) -> bool:
+        return bool(self.flags[3])
+
+    def set_cutting(self, on: bool) -> None:
+        self.flags[2] = 1.0 if on else 0.0
+
+    def read_truth(self) -> Array:
+        """The plant's true joint angles now (for the run's records, never the controller's)."""
+        _, v = self.state.read()
+        n = self.nv
+        return v[2 + 2 * n : 2 + 3 * n].copy()
+
+    def finish(self, timeout: float = 10.0) -> PlantRecord | None:
+        """Stop the plant and return its records (None if it never sent them)."""
+        self.flags[0] = 1.0
+        res: PlantRecord | None = None
+        if self._proc is None:
+            return res
+        end = time.monotonic() + timeout
+        try:
+            while time.monotonic() < end:
+                # frames still in flight are drained, so the plant never blocks on a full pipe
+                while self._frames_r.poll(0):
+                    self._frames_r.recv_bytes()
+                if self._result_r.poll(0.01):
+                    res = self._result_r.recv()
+                    break
+        except (EOFError, OSError):
+            pass
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():  # its camera thread blocked on the frames' pipe, say
+            self._proc.kill()
+            self._proc.join(timeout=5.0)
+        return res
+
+
+class SimRobot:
+    """The :class:`~viscut.io.base.Robot` Protocol on the plant process's arm."""
+
+    def __init__(self, plant: PlantProcess, period: float, kind: CommandKind):
+        self.plant = plant
+        self._period = float(period)
+        self._kind: CommandKind = kind
+        self._next: float | None = None
+        self._stopped = False
+
+    @property
+    def command_kind(self) -> CommandKind:
+        return self._kind
+
+    @property
+    def period(self) -> float:
+        return self._period
+
+    @property
+    def n_joints(self) -> int:
+        return self.plant.nv
+
+    def read(self) -> JointState:
+        _, v = self.plant.state.read()
+        n = self.plant.nv
+        return JointState(float(v[0]), v[2 : 2 + n].copy(), v[2 + n : 2 + 2 * n].copy())
+
+    def command(self, u: Array) -> None:
+        if self._stopped:
+            return
+        self.plant.cmd.write(np.concatenate([[time.monotonic() - self.plant.t0], np.asarray(u, float)]))
+
+    def wait_period(self) -> float:
+        """Block until the plant's clock reaches the next period; returns the monotonic time the
+        plant published that step (the tick the period's jitter counts from). The controller
+        keeps the plant's time, as it keeps a real arm's: a plant that falls behind the wall
+        clock (its object's solves during the cut on a busy machine) slows the run down, it
+        does not squeeze the periods."""
+        st = self.plant.state
+        if self._next is None:
+            _, v = st.read()
+            self._next = float(v[0])
+        else:
+            self._next += self._period
+        while True:
+            _, v = st.read()
+            if v[0] >= self._next - 1e-9 or self.plant.ended:
+                return float(v[1])
+            time.sleep(0.0001)
+
+    def stop(self) -> None:
+        """Hold the arm: a zero velocity (velocity mode), or the last torque replaced by none
+        (the plant then ends)."""
+        if self._stopped:
+            return
+        if self._kind == "velocity":
+            self.command(np.zeros(self.plant.nv))
+        self._stopped = True
+
+
+class SimCamera:
+    """The :class:`~viscut.io.base.FrameSource` Protocol on the plant process's camera. Each
+    frame comes with the encoders and the wrist sensor at capture; the truth at capture is
+    kept aside for the records (:meth:`truth_at`)."""
+
+    def __init__(self, plant: PlantProcess, size: tuple[int, int]):
+        self.plant = plant
+        self._size = size
+        self._truth: dict[float, Capture] = {}
+        self._dropped = 0
+        self._ended = False
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self._size
+
+    @property
+    def ended(self) -> bool:
+        return self._ended
+
+    @property
+    def dropped(self) -> int:
+        """Frames skipped because a newer one had arrived."""
+        return self._dropped
+
+    def truth_at(self, t: float) -> Capture | None:
+        """The plant's truth at the capture of the frame captured at ``t`` (once)."""
+        return self._truth.pop(t, None)
+
+    def grab(self, timeout: float = 1.0) -> Frame | None:
+        """The newest frame that has arrived (older ones are counted in :attr:`dropped`), or None."""
+        r = self.plant._frames_r
+        if self._ended:
+            return None
+        try:
+            if not r.poll(timeout):
+                return None
+            msg = pickle.loads(r.recv_bytes())
+            while msg is not None and r.poll(0):
+                nxt = pickle.loads(r.recv_bytes())
+                if nxt is None:
+                    break
+                self._dropped += 1
+                msg = nxt
+        except (EOFError, OSError):
+            self._ended = True
+            return None
+        if msg is None:
+            self._ended = True
+            return None
+        cap, img = msg
+        self._truth[cap.t] = cap
+        return Frame(cap.t, img, JointState(cap.t, cap.q, cap.qd, cap.force))
+
+    def close(self) -> None:
+        self._ended = True
