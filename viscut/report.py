@@ -432,57 +432,55 @@ def write_run_files(rec, m: dict[str, Any], out: Path, plots: bool = True) -> No
         print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
 
 
-def write_plots(rec, out: Path) -> list[Path]:
-    """The five PNG plots (see :data:`PLOTS`); returns their paths."""
-    import matplotlib
+def _shade(ax, ph) -> None:
+    """The calibration motion, the plunge and the withdrawal shaded grey."""
+    for a, b, lab in (
+        (0, ph.start, "calibrate"),
+        (ph.start, ph.t_approach, "approach"),
+        (ph.t_approach, ph.t_plunge, "plunge"),
+        (ph.t_plunge, ph.t_cut, "cut"),
+        (ph.t_cut, ph.t_end, "withdraw"),
+    ):
+        if lab in ("calibrate", "plunge", "withdraw") and b > a:
+            ax.axvspan(a, b, color="0.92", zorder=0)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    out = Path(out)
-    w = rec.world
-    s = w.scenario
+_COLS = ["tab:red", "tab:green", "tab:blue"]
+
+
+def _knife_images(rec) -> tuple[Array, Array]:
+    """The knife markers' true and desired image positions (k, 6); (0, 6) for a run stopped
+    before its first step."""
+    return np.asarray(rec.y, dtype=float).reshape(-1, 6), np.asarray(rec.y_d, dtype=float).reshape(-1, 6)
+
+
+def _plot_image_errors(plt, rec):
+    """Fig. 7 of the paper: the image errors over time."""
     t = np.asarray(rec.t)
-    y = np.asarray(rec.y, dtype=float).reshape(-1, 6)  # (0, 6) for a run stopped before its first step
-    yd = np.asarray(rec.y_d, dtype=float).reshape(-1, 6)
+    y, yd = _knife_images(rec)
     e = y - yd
-    cols = ["tab:red", "tab:green", "tab:blue"]
-    paths = []
-
-    def save(fig, name: str) -> None:
-        paths.append(save_figure_to(fig, out / name))
-
-    def shade(ax):
-        ph = rec.phases
-        for a, b, lab in (
-            (0, ph.start, "calibrate"),
-            (ph.start, ph.t_approach, "approach"),
-            (ph.t_approach, ph.t_plunge, "plunge"),
-            (ph.t_plunge, ph.t_cut, "cut"),
-            (ph.t_cut, ph.t_end, "withdraw"),
-        ):
-            if lab in ("calibrate", "plunge", "withdraw") and b > a:
-                ax.axvspan(a, b, color="0.92", zorder=0)
-
-    # Fig. 7: image errors
     fig, axs = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     for i in range(3):
-        axs[0].plot(t, e[:, 2 * i], color=cols[i], lw=0.8, label=f"marker {i + 1}")
-        axs[1].plot(t, e[:, 2 * i + 1], color=cols[i], lw=0.8, label=f"marker {i + 1}")
+        axs[0].plot(t, e[:, 2 * i], color=_COLS[i], lw=0.8, label=f"marker {i + 1}")
+        axs[1].plot(t, e[:, 2 * i + 1], color=_COLS[i], lw=0.8, label=f"marker {i + 1}")
     for ax, lab in zip(axs, ("u", "v")):
-        shade(ax)
+        _shade(ax, rec.phases)
         ax.set_ylabel(f"error in {lab} (px)")
         ax.grid(alpha=0.3)
     axs[0].legend(loc="upper right", fontsize=8)
     axs[1].set_xlabel("time (s)")
     fig.suptitle("Image tracking errors of the knife markers (y - y_d; grey: calibration motion, plunge, withdraw)")
-    save(fig, "image_errors.png")
+    return fig
 
-    # Fig. 8: image trajectories
+
+def _plot_image_trajectories(plt, rec):
+    """Fig. 8 of the paper: desired and actual image trajectories."""
+    w = rec.world
+    y, yd = _knife_images(rec)
     fig, ax = plt.subplots(figsize=(7, 5.5))
     for i in range(3):
-        ax.plot(yd[:, 2 * i], yd[:, 2 * i + 1], "--", color=cols[i], lw=1.5, label=f"desired {i + 1}")
-        ax.plot(y[:, 2 * i], y[:, 2 * i + 1], "-", color=cols[i], lw=0.8, alpha=0.8, label=f"actual {i + 1}")
+        ax.plot(yd[:, 2 * i], yd[:, 2 * i + 1], "--", color=_COLS[i], lw=1.5, label=f"desired {i + 1}")
+        ax.plot(y[:, 2 * i], y[:, 2 * i + 1], "-", color=_COLS[i], lw=0.8, alpha=0.8, label=f"actual {i + 1}")
     ax.set_xlim(0, w.camera.width)
     ax.set_ylim(w.camera.height, 0)
     ax.set_aspect("equal")
@@ -491,9 +489,11 @@ def write_plots(rec, out: Path) -> list[Path]:
     ax.legend(fontsize=7, ncol=3, loc="lower center")
     ax.set_title("Desired and actual image trajectories of the knife markers")
     ax.grid(alpha=0.3)
-    save(fig, "image_trajectories.png")
+    return fig
 
-    # parameters
+
+def _plot_parameters(plt, rec):
+    """The estimator's theta (eq. 11) and the ratio the predictor used."""
     c = rec.controller
     tv = np.asarray(rec.t_vis)
     th = np.asarray(rec.theta).reshape(-1, 2)
@@ -510,10 +510,14 @@ def write_plots(rec, out: Path) -> list[Path]:
     axs[2].set_xlabel("time (s)")
     axs[2].grid(alpha=0.3)
     axs[2].legend(fontsize=8)
-    fig.suptitle(f"Parameter estimates (mode {s.estimator.mode})")
-    save(fig, "parameters.png")
+    fig.suptitle(f"Parameter estimates (mode {rec.world.scenario.estimator.mode})")
+    return fig
 
-    # cut
+
+def _plot_cut(plt, rec):
+    """The cut in material coordinates: its path from above, its depth along the path."""
+    w = rec.world
+    s = w.scenario
     fig, axs = plt.subplots(2, 1, figsize=(8, 6.5))
     P = w.path_dense * 1e3
     axs[0].plot(P[:, 0], P[:, 1], "k--", lw=1.2, label="desired path")
@@ -537,9 +541,12 @@ def write_plots(rec, out: Path) -> list[Path]:
     axs[1].invert_yaxis()
     axs[1].grid(alpha=0.3)
     axs[1].legend(fontsize=8)
-    save(fig, "cut.png")
+    return fig
 
-    # deformation
+
+def _plot_deformation(plt, rec):
+    """The feature markers' displacement from rest: predicted against true."""
+    tv = np.asarray(rec.t_vis)
     td = np.asarray(rec.feat_true_disp) * 1e3
     pd = np.asarray(rec.feat_pred_disp) * 1e3
     fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
@@ -556,8 +563,28 @@ def write_plots(rec, out: Path) -> list[Path]:
         axs[0].legend(fontsize=7, ncol=4, title="solid: true, dashed: predicted", title_fontsize=7)
     axs[2].set_xlabel("time (s)")
     fig.suptitle("Feature marker displacement from the rest shape: predicted vs true")
-    save(fig, "deformation.png")
-    return paths
+    return fig
+
+
+#: each plot's file and the function that draws it
+_PLOTTERS = (
+    ("image_errors.png", _plot_image_errors),
+    ("image_trajectories.png", _plot_image_trajectories),
+    ("parameters.png", _plot_parameters),
+    ("cut.png", _plot_cut),
+    ("deformation.png", _plot_deformation),
+)
+
+
+def write_plots(rec, out: Path) -> list[Path]:
+    """The five PNG plots (see :data:`PLOTS`); returns their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    return [save_figure_to(plot(plt, rec), out / name) for name, plot in _PLOTTERS]
 
 
 class VideoWriter:

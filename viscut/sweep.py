@@ -58,7 +58,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 
 from viscut.console import one_thread_env, progress_bar
-from viscut.errors import RunFailed, not_a_file, one_line
+from viscut.errors import RunFailed, did_you_mean, not_a_file, one_line
 from viscut.runner import duration_problem
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -311,7 +311,29 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
         f = SweepFile.model_validate_json(json.dumps(d), strict=True)
     except ValidationError as exc:
         raise SweepError(_sweep_problems(exc, d)) from None
+    scen = _base_scenario(f, base_dir)
     problems: list[str] = []
+    axes = _axes(f, scen, problems)
+    metrics = list(f.metrics.collect)
+    from viscut.report import metric_problem
+
+    for i, m in enumerate(metrics):
+        if (why := metric_problem(m)) is not None:
+            problems.append(f"metrics.collect[{i}]: {why}")
+    duration = f.run.duration or None  # 0: the whole run
+    if duration is not None and (why := duration_problem(duration, scen)) is not None:
+        problems.append(f"run.duration: {why}")
+    timeout = f.run.timeout or None  # 0: no timeout
+    if problems:
+        raise SweepError(problems)
+    points = _points(scen, _combinations(f, axes), f.combine.seeds)
+    name = f.name or (source.stem if source else "sweep")
+    return Sweep(name, axes, points, metrics, f.run.video, duration, timeout, source, f.combine.mode)
+
+
+def _base_scenario(f: SweepFile, base_dir: Path) -> Scenario:
+    """The scenario every point starts from: the base file (or the default), its preset and
+    its ``set`` overrides."""
     try:
         scen = load_scenario(base_dir / f.base.scenario) if f.base.scenario else default_scenario()
         if f.base.preset:
@@ -320,12 +342,29 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
             scen = apply_overrides(scen, parse_set(list(f.base.set)))
     except ScenarioError as e:
         raise SweepError([f"base: {m}" for m in e.problems]) from None
-    mode = f.combine.mode
-    seeds: list[int] = f.combine.seeds
+    return scen
+
+
+def _scenario_keys(node: Any, prefix: str = "") -> list[str]:
+    """Every dotted key of a scenario's dict, tables and leaves."""
+    out: list[str] = []
+    if isinstance(node, dict):
+        for k, v in node.items():
+            key = f"{prefix}{k}"
+            out.append(key)
+            out += _scenario_keys(v, key + ".")
+    return out
+
+
+def _axes(f: SweepFile, scen: Scenario, problems: list[str]) -> list[Axis]:
+    """The sweep's axes, each checked against the scenario; what is wrong goes to
+    ``problems``."""
     axes: list[Axis] = []
+    mode = f.combine.mode
     for i, a in enumerate(f.axis):
         if not _is_field(scen, a.key):
-            problems.append(f"axis[{i}].key: {a.key!r} is not a scenario field")
+            hint = did_you_mean(a.key, _scenario_keys(to_dict(scen)))
+            problems.append(f"axis[{i}].key: {a.key!r} is not a scenario field{hint}")
             continue
         where = f"axis {a.key}"
         if a.key == "seed":
@@ -349,35 +388,34 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
         axes.append(Axis(a.key, tuple(vals), labels, dist))
     if not f.axis and not problems:
         problems.append("axis: a sweep needs at least one [[axis]]")
-    metrics = list(f.metrics.collect)
-    from viscut.report import metric_problem
+    return axes
 
-    for i, m in enumerate(metrics):
-        if (why := metric_problem(m)) is not None:
-            problems.append(f"metrics.collect[{i}]: {why}")
-    duration = f.run.duration or None  # 0: the whole run
-    if duration is not None and (why := duration_problem(duration, scen)) is not None:
-        problems.append(f"run.duration: {why}")
-    timeout = f.run.timeout or None  # 0: no timeout
-    if problems:
-        raise SweepError(problems)
-    # the combinations
+
+def _combinations(f: SweepFile, axes: list[Axis]) -> list[dict[str, tuple[Any, str]]]:
+    """Every point's (value, label) per axis: the grid's product, or ``combine.count`` random
+    draws (``combine.seed``)."""
     combos: list[dict[str, tuple[Any, str]]] = []
-    if mode == "grid":
+    if f.combine.mode == "grid":
         for vs in itertools.product(*[list(zip(a.values, a.labels)) for a in axes]):
             combos.append({a.key: v for a, v in zip(axes, vs)})
-    else:
-        rng = np.random.default_rng(f.combine.seed)
-        for _ in range(f.combine.count or 1):
-            c = {}
-            for ax in axes:
-                if ax.distribution is None:
-                    j = int(rng.integers(len(ax.values)))
-                    c[ax.key] = (ax.values[j], ax.labels[j])
-                else:
-                    v = _draw(ax.distribution, rng)
-                    c[ax.key] = (v, _label(v) if isinstance(v, list) else f"{v:.4g}")
-            combos.append(c)
+        return combos
+    rng = np.random.default_rng(f.combine.seed)
+    for _ in range(f.combine.count or 1):
+        c = {}
+        for ax in axes:
+            if ax.distribution is None:
+                j = int(rng.integers(len(ax.values)))
+                c[ax.key] = (ax.values[j], ax.labels[j])
+            else:
+                v = _draw(ax.distribution, rng)
+                c[ax.key] = (v, _label(v) if isinstance(v, list) else f"{v:.4g}")
+        combos.append(c)
+    return combos
+
+
+def _points(scen: Scenario, combos: list[dict[str, tuple[Any, str]]], seeds: list[int]) -> list[Point]:
+    """Each combination at each seed, its scenario resolved (a value the scenario refuses is
+    named by its axis)."""
     points: list[Point] = []
     bad: dict[str, str] = {}
     for c in combos:
@@ -395,17 +433,7 @@ def sweep_from_dict(d: dict[str, Any], base_dir: Path = Path("."), source: Path 
             points.append(Point({k: v for k, (v, _) in c.items()}, {k: lab for k, (_, lab) in c.items()}, sd, sc))
     if bad:
         raise SweepError([f"{k}: {m}" for k, m in bad.items()])
-    return Sweep(
-        f.name or (source.stem if source else "sweep"),
-        axes,
-        points,
-        metrics,
-        f.run.video,
-        duration,
-        timeout,
-        source,
-        mode,
-    )
+    return points
 
 
 def _draw(dist: dict[str, Any], rng: np.random.Generator) -> float | list[float]:

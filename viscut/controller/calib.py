@@ -241,9 +241,7 @@ def refine_pose_with_prior(
     :mod:`viscut.controller.probe`). It pins the top's height, which the image alone confuses with a
     slide along the line of sight.
     """
-    K = np.asarray(K, dtype=float)
     T_cw = np.asarray(T_cam_world, dtype=float)
-    T_wc = inv_T(T_cw)
     X = np.asarray(pts_obj, dtype=float).reshape(-1, 3)
     y = np.asarray(uv, dtype=float).reshape(-1, 2)
     ok = np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(y), axis=1)
@@ -251,82 +249,106 @@ def refine_pose_with_prior(
     X, y = np.ascontiguousarray(X[ok]), y[ok]
     if len(X) < 3:
         raise CalibrationError(f"object pose: {len(X)} visible marker point(s), need at least 3")
-    Tp = np.asarray(T_world_prior, dtype=float)
-    sd = np.asarray(sd, dtype=float)
-    w_prior = np.where(np.isfinite(sd) & (sd > 0), 1.0 / np.where(sd > 0, sd, 1.0), 0.0)
-    w_prior = np.where(sd == 0, 1e9, w_prior)
-    n_par = 6
-    if D is not None:
-        if not shape_sd > 0:
-            raise ValueError(f"shape_sd must be > 0, got {shape_sd}")
-        w_prior = np.append(w_prior, 1.0 / shape_sd)
-        n_par = 7
+    if D is not None and not shape_sd > 0:
+        raise ValueError(f"shape_sd must be > 0, got {shape_sd}")
+    pb = _PosePrior(np.asarray(K, dtype=float), T_cw, X, y, D, np.asarray(T_world_prior, dtype=float), sd, shape_sd)
+    pb.add_touches(touch or [])
+    d0 = pb.start(T_cam_start)
+    sol = least_squares(pb.residual, d0, method="lm", x_scale=pb.scale, args=(noise_px,))
+    return pb.estimate(sol, noise_px)
 
-    def T_of(delta: Array) -> Array:
+
+class _PosePrior:
+    """The MAP least squares of :func:`refine_pose_with_prior`: the pose as ``delta`` about the
+    prior (and the shape's amount), its residual, start and posterior."""
+
+    def __init__(self, K: Array, T_cw: Array, X: Array, y: Array, D: Array | None, Tp: Array, sd, shape_sd: float):
+        self.K, self.T_cw, self.X, self.y, self.D, self.Tp = K, T_cw, X, y, D, Tp
+        sd = np.asarray(sd, dtype=float)
+        w_prior = np.where(np.isfinite(sd) & (sd > 0), 1.0 / np.where(sd > 0, sd, 1.0), 0.0)
+        w_prior = np.where(sd == 0, 1e9, w_prior)
+        self.n_par = 6
+        if D is not None:
+            w_prior = np.append(w_prior, 1.0 / shape_sd)
+            self.n_par = 7
+        self.w_prior = w_prior
+        self.scale = np.array([1e-3] * 3 + [1e-2] * 3 + [0.1] * (self.n_par - 6))
+        self.touches: list[tuple[Array, Array, float, float]] = []
+
+    def add_touches(self, touch: Sequence[tuple]) -> None:
+        for p_, d_, z_, s_ in touch:
+            self.touches.append((np.asarray(p_, dtype=float), np.asarray(d_, dtype=float), float(z_), float(s_)))
+        for _, _, _, s_ in self.touches:
+            if not s_ > 0:
+                raise ValueError(f"touch: its standard deviation must be > 0, got {s_}")
+
+    def T_of(self, delta: Array) -> Array:
+        Tp = self.Tp
         R = cv2.Rodrigues(delta[3:6].reshape(3, 1))[0] @ Tp[:3, :3]
         return make_T(R, Tp[:3, 3] + delta[:3])
 
-    touches = [
-        (np.asarray(p_, dtype=float), np.asarray(d_, dtype=float), float(z_), float(s_))
-        for p_, d_, z_, s_ in (touch or [])
-    ]
-    for _, _, _, s_ in touches:
-        if not s_ > 0:
-            raise ValueError(f"touch: its standard deviation must be > 0, got {s_}")
-
-    def resid(delta: Array) -> Array:
-        Two = T_of(delta)
-        T = T_cw @ Two
+    def residual(self, delta: Array, noise_px: float) -> Array:
+        """Reprojection errors over ``noise_px``, the prior's rows, the touches' heights."""
+        D = self.D
+        Two = self.T_of(delta)
+        T = self.T_cw @ Two
         r, t = _T_rvec(T)
-        P = X if D is None else np.ascontiguousarray(X + delta[6] * D)
-        proj = cv2.projectPoints(P, r, t, K, None)[0].reshape(-1, 2)
-        out = [((proj - y) / noise_px).ravel(), w_prior * delta]
-        for tp, td, tz, tsd in touches:
+        P = self.X if D is None else np.ascontiguousarray(self.X + delta[6] * D)
+        proj = cv2.projectPoints(P, r, t, self.K, None)[0].reshape(-1, 2)
+        out = [((proj - self.y) / noise_px).ravel(), self.w_prior * delta]
+        for tp, td, tz, tsd in self.touches:
             pt = tp + (delta[6] * td if D is not None else 0.0)
             out.append([(float(Two[2, :3] @ pt + Two[2, 3]) - tz) / tsd])
         return np.concatenate(out)
 
-    d0 = np.zeros(n_par)
-    if T_cam_start is not None:
-        Ts = T_wc @ np.asarray(T_cam_start, dtype=float)
-        d0[:3] = Ts[:3, 3] - Tp[:3, 3]
-        d0[3:6] = cv2.Rodrigues(Ts[:3, :3] @ Tp[:3, :3].T)[0].ravel()
-    scale = np.array([1e-3] * 3 + [1e-2] * 3 + [0.1] * (n_par - 6))
-    # a start at the prior up to round-off (1e-17) would make MINPACK's first trust region that
-    # small (it is proportional to |x / scale|), and the fit would end where it began
-    d0[np.abs(d0) < 1e-9 * scale] = 0.0
-    sol = least_squares(resid, d0, method="lm", x_scale=scale)
-    T_cam = T_cw @ T_of(sol.x)
-    res_px = sol.fun[: 2 * len(X)] * noise_px
-    # posterior covariance of delta, mapped to the camera frame's (rotation vector, translation)
-    info = sol.jac.T @ sol.jac
-    try:
-        C = np.linalg.inv(info)
-    except np.linalg.LinAlgError:
-        C = np.full((n_par, n_par), np.inf)
-    R_cw = T_cw[:3, :3]
-    A = np.zeros((6, 6))
-    A[:3, 3:] = R_cw  # rotation: world rotation vector -> camera frame
-    A[3:, :3] = R_cw  # translation (approximately; rotation about the prior's origin neglected)
-    cov = A @ C[:6, :6] @ A.T
-    distinct = np.unique(np.round(X, 5), axis=0)
-    rms = float(np.sqrt(np.mean(res_px**2)))
-    if D is None:
-        return PoseEstimate(T_cam, rms, int(len(distinct)), cov)
-    # the image's own resolution of the shape: its information with the height held (the
-    # height's row and column out) and without the shape's own prior, for image points as
-    # noisy as the residual says (at least ``SHAPE_NOISE_FLOOR_PX``) rather than the
-    # cost's nominal ``noise_px``
-    keep = [0, 1, 3, 4, 5, 6]
-    I_img = info[np.ix_(keep, keep)].copy()
-    I_img[-1, -1] -= w_prior[6] ** 2
-    try:
-        s_img = max(rms, SHAPE_NOISE_FLOOR_PX) / noise_px
-        # the prior rows of x, y, yaw are zero; roll and pitch keep theirs (the table's tilt)
-        sd_img = float(np.sqrt(max(np.linalg.inv(I_img)[-1, -1], 0.0))) * s_img
-    except np.linalg.LinAlgError:
-        sd_img = float("inf")
-    return PoseEstimate(T_cam, rms, int(len(distinct)), cov, float(sol.x[6]), float(np.sqrt(max(C[6, 6], 0.0))), sd_img)
+    def start(self, T_cam_start: ArrayLike | None) -> Array:
+        d0 = np.zeros(self.n_par)
+        Tp = self.Tp
+        if T_cam_start is not None:
+            Ts = inv_T(self.T_cw) @ np.asarray(T_cam_start, dtype=float)
+            d0[:3] = Ts[:3, 3] - Tp[:3, 3]
+            d0[3:6] = cv2.Rodrigues(Ts[:3, :3] @ Tp[:3, :3].T)[0].ravel()
+        # a start at the prior up to round-off (1e-17) would make MINPACK's first trust region
+        # that small (it is proportional to |x / scale|), and the fit would end where it began
+        d0[np.abs(d0) < 1e-9 * self.scale] = 0.0
+        return d0
+
+    def estimate(self, sol, noise_px: float) -> PoseEstimate:
+        """The pose and its posterior covariance, mapped to the camera frame's (rotation
+        vector, translation); with a shape, its amount, sd, and the image's own resolution of
+        it."""
+        T_cw, X, n_par = self.T_cw, self.X, self.n_par
+        T_cam = T_cw @ self.T_of(sol.x)
+        res_px = sol.fun[: 2 * len(X)] * noise_px
+        info = sol.jac.T @ sol.jac
+        try:
+            C = np.linalg.inv(info)
+        except np.linalg.LinAlgError:
+            C = np.full((n_par, n_par), np.inf)
+        R_cw = T_cw[:3, :3]
+        A = np.zeros((6, 6))
+        A[:3, 3:] = R_cw  # rotation: world rotation vector -> camera frame
+        A[3:, :3] = R_cw  # translation (approximately; rotation about the prior's origin neglected)
+        cov = A @ C[:6, :6] @ A.T
+        distinct = np.unique(np.round(X, 5), axis=0)
+        rms = float(np.sqrt(np.mean(res_px**2)))
+        if self.D is None:
+            return PoseEstimate(T_cam, rms, int(len(distinct)), cov)
+        # the image's own resolution of the shape: its information with the height held (the
+        # height's row and column out) and without the shape's own prior, for image points as
+        # noisy as the residual says (at least ``SHAPE_NOISE_FLOOR_PX``) rather than the
+        # cost's nominal ``noise_px``
+        keep = [0, 1, 3, 4, 5, 6]
+        I_img = info[np.ix_(keep, keep)].copy()
+        I_img[-1, -1] -= self.w_prior[6] ** 2
+        try:
+            s_img = max(rms, SHAPE_NOISE_FLOOR_PX) / noise_px
+            # the prior rows of x, y, yaw are zero; roll and pitch keep theirs (the table's tilt)
+            sd_img = float(np.sqrt(max(np.linalg.inv(I_img)[-1, -1], 0.0))) * s_img
+        except np.linalg.LinAlgError:
+            sd_img = float("inf")
+        shape_sd = float(np.sqrt(max(C[6, 6], 0.0)))
+        return PoseEstimate(T_cam, rms, int(len(distinct)), cov, float(sol.x[6]), shape_sd, sd_img)
 
 
 @dataclass(frozen=True)
@@ -422,158 +444,209 @@ def calibrate_camera_arm(
     F, m = Y.shape[0], Y.shape[1]
     if Tf.shape != (F, 4, 4) or Xk.shape != (m, 3):
         raise ValueError(f"shapes: T_world_flange {Tf.shape}, markers_knife {Xk.shape}, uv {Y.shape}")
-    vis = np.all(np.isfinite(Y), axis=2)
-    n_seen = int(np.count_nonzero(vis))
-    n_frames = int(np.count_nonzero(vis.any(axis=1)))
-    # each observation gives two residuals; the unknowns are the intrinsics, the camera's pose
-    # and the mount and lens (whose prior rows are not data)
-    need = (3 if estimate_intrinsics else 0) + 6 + (6 if estimate_mount else 0)
-    if 2 * n_seen < need + 2 or n_frames < 3:
-        raise CalibrationError(
-            f"camera calibration: {n_seen} knife-marker observation(s) in {n_frames} frame(s), need at "
-            f"least {(need + 3) // 2} in 3 frames"
-        )
-    seen_ever = vis.any(axis=0)
-    if int(np.count_nonzero(seen_ever)) < 2:
-        never = ", ".join(str(i) for i in np.flatnonzero(~seen_ever))
-        raise CalibrationError(f"camera calibration: knife marker(s) {never} never seen; a pose needs two at least")
-    Tfk0 = np.asarray(T_flange_knife0, dtype=float)
-    K0 = np.asarray(K0, dtype=float)
-    aspect = K0[1, 1] / K0[0, 0]
-
-    def world_points(Tfk: Array) -> Array:
-        Xf = Xk @ Tfk[:3, :3].T + Tfk[:3, 3]
-        return np.einsum("fij,mj->fmi", Tf[:, :3, :3], Xf) + Tf[:, None, :3, 3]
-
-    Xw0 = world_points(Tfk0)
-    seen_txt = ", ".join(str(i) for i in np.flatnonzero(seen_ever))
-    sv = _check_spread(Xw0[vis], f"camera calibration: knife marker(s) {seen_txt} seen in {n_frames} frame(s)", 0.05)
-    # the point cloud must not be nearly planar either: depth spread is what separates focal
-    # length from distance
-    if sv[2] < 0.02 * sv[0]:
-        raise CalibrationError(
-            f"camera calibration: the knife markers span nearly a plane (ratio "
-            f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)"
-        )
     d0 = np.zeros(5) if dist0 is None else np.asarray(dist0, dtype=float).ravel()[:5].copy()
+    pb = _CameraArm(
+        Tf, Xk, Y, np.asarray(K0, dtype=float), np.asarray(T_flange_knife0, dtype=float), d0, lens_sd,
+        estimate_intrinsics, estimate_mount, mount_prior, noise_px,
+    )  # fmt: skip
+    pb.check_data()
     if d0.shape != (5,) or not np.all(np.isfinite(d0)):
         raise ValueError(f"dist0: five finite coefficients (k1, k2, p1, p2, k3), got {dist0!r}")
     lens = [i for i, sd_k in enumerate(lens_sd) if sd_k > 0]  # 0: k1, 1: k2
-    obj = np.ascontiguousarray(Xw0[vis], dtype=np.float32)
-    img = np.ascontiguousarray(Y[vis], dtype=np.float32)
-    flags = (
-        cv2.CALIB_USE_INTRINSIC_GUESS
-        | cv2.CALIB_FIX_ASPECT_RATIO
-        | cv2.CALIB_FIX_TANGENT_DIST
-        | cv2.CALIB_FIX_K1
-        | cv2.CALIB_FIX_K2
-        | cv2.CALIB_FIX_K3
-    )
-    if not estimate_intrinsics:
-        flags |= cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    _, Kc, _, rv, tv = cv2.calibrateCamera(
-        [obj], [img], tuple(int(v) for v in image_size), K0.copy(), d0.copy(), flags=flags, criteria=crit
-    )
-    Kc = np.asarray(Kc, dtype=float)
-    r_cw, t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
-
-    n_int = 3 if estimate_intrinsics else 0
-    i_cam = n_int
-    i_mnt = i_cam + 6
-    i_lens = i_mnt + (6 if estimate_mount else 0)
-    r_fk0, t_fk0 = _T_rvec(Tfk0)
-    sd_t, sd_r = mount_prior
-    Yv = Y[vis]
-
-    def lens_of(p: Array, which: list[int]) -> Array:
-        d = d0.copy()
-        for j, i in enumerate(which):
-            d[i] = p[i_lens + j]
-        return d
-
-    def unpack(p: Array) -> tuple[Array, Array, Array]:
-        if estimate_intrinsics:
-            f, cx, cy = p[:3]
-            K = np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
-        else:
-            K = K0
-        T_cw = rvec_T(p[i_cam : i_cam + 3], p[i_cam + 3 : i_cam + 6])
-        Tfk = rvec_T(p[i_mnt : i_mnt + 3], p[i_mnt + 3 : i_mnt + 6]) if estimate_mount else Tfk0
-        return K, T_cw, Tfk
-
-    def proj(K: Array, Xc: Array, d: Array) -> Array:
-        xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], d) if np.any(d != 0.0) else Xc[:, :2] / Xc[:, 2:3]
-        return xn * K[[0, 1], [0, 1]] + K[:2, 2]
-
-    def fit(which: list[int]):
-        """The least squares with the lens coefficients ``which`` (0: k1, 1: k2) free."""
-
-        def residual(p: Array) -> Array:
-            K, T_cw, Tfk = unpack(p)
-            Xc = world_points(Tfk)[vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
-            r = [(proj(K, Xc, lens_of(p, which)) - Yv).ravel()]
-            if estimate_mount:
-                r.append(
-                    np.concatenate([(p[i_mnt : i_mnt + 3] - r_fk0) / sd_r, (p[i_mnt + 3 : i_mnt + 6] - t_fk0) / sd_t])
-                    * noise_px
-                )
-            if which:
-                r.append(np.array([(p[i_lens + j] - d0[i]) / lens_sd[i] for j, i in enumerate(which)]) * noise_px)
-            return np.concatenate(r)
-
-        start: list[float] = []
-        if estimate_intrinsics:
-            start += [Kc[0, 0], Kc[0, 2], Kc[1, 2]]
-        start += [*r_cw, *t_cw]
-        if estimate_mount:
-            start += [*r_fk0, *t_fk0]
-        start += [float(d0[i]) for i in which]
-        return least_squares(
-            residual, np.asarray(start, dtype=float), method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12
-        )
-
-    n_pix = 2 * int(np.count_nonzero(vis))
-    sol = fit(lens)
+    pb.initial_camera(image_size)
+    n_pix = 2 * pb.n_seen
+    sol = pb.fit(lens)
     if lens:
         # the lens is estimated only where the data ask for it: a likelihood-ratio test of the
         # fit with the lens against the fit with the belief's, at LENS_CHI2 (chi^2 of the
         # coefficients' count, p = 0.001); a lens the motion hardly sees otherwise takes up
         # the markers' noise and weakens the camera's pose through their correlation
-        plain = fit([])
+        plain = pb.fit([])
         dof = max(n_pix - len(sol.x), 1)
         s2 = max(float(np.sum(sol.fun[:n_pix] ** 2)) / dof, noise_px**2)
         if 2.0 * (plain.cost - sol.cost) / s2 < LENS_CHI2[len(lens)]:
             lens, sol = [], plain
-    K, T_cw, Tfk = unpack(sol.x)
-    r_all = sol.fun
-    rms = float(np.sqrt(np.mean(r_all[:n_pix] ** 2)))
-    cov = _cov(sol.jac, r_all, len(sol.x), noise_px)
-    # camera centre c = -R^T t: its covariance from the pose block by the chain rule (numerically)
-    idx = np.arange(i_cam, i_cam + 6)
+    K, T_cw, Tfk = pb.unpack(sol.x)
+    rms = float(np.sqrt(np.mean(sol.fun[:n_pix] ** 2)))
+    sd = pb.sd(sol, K, lens)
+    mount = Tfk if estimate_mount else None
+    return CameraEstimate(K, T_cw, mount, rms, pb.n_frames, pb.n_seen, sd, pb.lens_of(sol.x, lens))
 
-    def centre(q: Array) -> Array:
-        T = rvec_T(q[:3], q[3:])
-        return -T[:3, :3].T @ T[:3, 3]
 
-    q0 = sol.x[idx]
-    Jc = np.empty((3, 6))
-    for j in range(6):
-        d = np.zeros(6)
-        d[j] = 1e-7
-        Jc[:, j] = (centre(q0 + d) - centre(q0 - d)) / 2e-7
-    C_pose = cov[np.ix_(idx, idx)]
-    im = np.arange(i_mnt, i_mnt + 6)
-    sd = {
-        "position": _max_sd(Jc @ C_pose @ Jc.T),
-        "rotation": _max_sd(C_pose[:3, :3]),
-        "focal": float(np.sqrt(max(cov[0, 0], 0.0)) / K[0, 0]) if estimate_intrinsics else 0.0,
-        "principal": _max_sd(cov[1:3, 1:3]) if estimate_intrinsics else 0.0,
-        "mount_position": _max_sd(cov[np.ix_(im[3:], im[3:])]) if estimate_mount else 0.0,
-        "mount_rotation": _max_sd(cov[np.ix_(im[:3], im[:3])]) if estimate_mount else 0.0,
-        "k1": 0.0,
-        "k2": 0.0,
-    }
-    for j, i in enumerate(lens):
-        sd[f"k{i + 1}"] = float(np.sqrt(max(cov[i_lens + j, i_lens + j], 0.0)))
-    return CameraEstimate(K, T_cw, Tfk if estimate_mount else None, rms, n_frames, n_seen, sd, lens_of(sol.x, lens))
+class _CameraArm:
+    """The camera + hand-eye least squares of :func:`calibrate_camera_arm`: its data, the
+    parameter vector's layout ([f, cx, cy], camera rvec, tvec, [mount rvec, tvec], [lens]),
+    the residual (eq. 14-16, and the priors' rows) and the estimate's standard deviations."""
+
+    def __init__(
+        self,
+        Tf: Array,
+        Xk: Array,
+        Y: Array,
+        K0: Array,
+        Tfk0: Array,
+        d0: Array,
+        lens_sd: tuple[float, float],
+        estimate_intrinsics: bool,
+        estimate_mount: bool,
+        mount_prior: tuple[float, float],
+        noise_px: float,
+    ):
+        self.Tf, self.Xk, self.Y, self.K0, self.Tfk0, self.d0 = Tf, Xk, Y, K0, Tfk0, d0
+        self.lens_sd, self.noise_px = lens_sd, noise_px
+        self.intrinsics, self.mount = estimate_intrinsics, estimate_mount
+        self.sd_t, self.sd_r = mount_prior
+        self.aspect = K0[1, 1] / K0[0, 0]
+        self.vis = np.all(np.isfinite(Y), axis=2)
+        self.n_seen = int(np.count_nonzero(self.vis))
+        self.n_frames = int(np.count_nonzero(self.vis.any(axis=1)))
+        self.Yv = Y[self.vis]
+        self.i_cam = 3 if estimate_intrinsics else 0
+        self.i_mnt = self.i_cam + 6
+        self.i_lens = self.i_mnt + (6 if estimate_mount else 0)
+        self.r_fk0, self.t_fk0 = _T_rvec(Tfk0)
+
+    def world_points(self, Tfk: Array) -> Array:
+        Xf = self.Xk @ Tfk[:3, :3].T + Tfk[:3, 3]
+        return np.einsum("fij,mj->fmi", self.Tf[:, :3, :3], Xf) + self.Tf[:, None, :3, 3]
+
+    def check_data(self) -> None:
+        """CalibrationError for data that determine nothing: fewer observations than
+        unknowns, a marker seen alone, or points spanning too little."""
+        vis, n_seen, n_frames = self.vis, self.n_seen, self.n_frames
+        # each observation gives two residuals; the unknowns are the intrinsics, the camera's
+        # pose and the mount and lens (whose prior rows are not data)
+        need = (3 if self.intrinsics else 0) + 6 + (6 if self.mount else 0)
+        if 2 * n_seen < need + 2 or n_frames < 3:
+            raise CalibrationError(
+                f"camera calibration: {n_seen} knife-marker observation(s) in {n_frames} frame(s), need at "
+                f"least {(need + 3) // 2} in 3 frames"
+            )
+        seen_ever = vis.any(axis=0)
+        if int(np.count_nonzero(seen_ever)) < 2:
+            never = ", ".join(str(i) for i in np.flatnonzero(~seen_ever))
+            raise CalibrationError(f"camera calibration: knife marker(s) {never} never seen; a pose needs two at least")
+        self.Xw0 = self.world_points(self.Tfk0)
+        seen_txt = ", ".join(str(i) for i in np.flatnonzero(seen_ever))
+        what = f"camera calibration: knife marker(s) {seen_txt} seen in {n_frames} frame(s)"
+        sv = _check_spread(self.Xw0[vis], what, 0.05)
+        # the point cloud must not be nearly planar either: depth spread is what separates
+        # focal length from distance
+        if sv[2] < 0.02 * sv[0]:
+            raise CalibrationError(
+                f"camera calibration: the knife markers span nearly a plane (ratio "
+                f"{sv[2] / sv[0]:.3f}); move the knife more (an excitation motion)"
+            )
+
+    def initial_camera(self, image_size: tuple[int, int]) -> None:
+        """The start: OpenCV's calibration of the points through the believed mount (the lens
+        held at the belief's)."""
+        obj = np.ascontiguousarray(self.Xw0[self.vis], dtype=np.float32)
+        img = np.ascontiguousarray(self.Y[self.vis], dtype=np.float32)
+        flags = (
+            cv2.CALIB_USE_INTRINSIC_GUESS
+            | cv2.CALIB_FIX_ASPECT_RATIO
+            | cv2.CALIB_FIX_TANGENT_DIST
+            | cv2.CALIB_FIX_K1
+            | cv2.CALIB_FIX_K2
+            | cv2.CALIB_FIX_K3
+        )
+        if not self.intrinsics:
+            flags |= cv2.CALIB_FIX_FOCAL_LENGTH | cv2.CALIB_FIX_PRINCIPAL_POINT
+        crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+        size = tuple(int(v) for v in image_size)
+        _, Kc, _, rv, tv = cv2.calibrateCamera(
+            [obj], [img], size, self.K0.copy(), self.d0.copy(), flags=flags, criteria=crit
+        )
+        self.Kc = np.asarray(Kc, dtype=float)
+        self.r_cw, self.t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
+
+    def lens_of(self, p: Array, which: list[int]) -> Array:
+        d = self.d0.copy()
+        for j, i in enumerate(which):
+            d[i] = p[self.i_lens + j]
+        return d
+
+    def unpack(self, p: Array) -> tuple[Array, Array, Array]:
+        if self.intrinsics:
+            f, cx, cy = p[:3]
+            K = np.array([[f, 0.0, cx], [0.0, f * self.aspect, cy], [0.0, 0.0, 1.0]])
+        else:
+            K = self.K0
+        i_cam, i_mnt = self.i_cam, self.i_mnt
+        T_cw = rvec_T(p[i_cam : i_cam + 3], p[i_cam + 3 : i_cam + 6])
+        Tfk = rvec_T(p[i_mnt : i_mnt + 3], p[i_mnt + 3 : i_mnt + 6]) if self.mount else self.Tfk0
+        return K, T_cw, Tfk
+
+    @staticmethod
+    def proj(K: Array, Xc: Array, d: Array) -> Array:
+        xn = distort_normalized(Xc[:, :2] / Xc[:, 2:3], d) if np.any(d != 0.0) else Xc[:, :2] / Xc[:, 2:3]
+        return xn * K[[0, 1], [0, 1]] + K[:2, 2]
+
+    def residual(self, p: Array, which: list[int]) -> Array:
+        """The reprojection errors (px) of every marker seen, then the mount's and the lens's
+        prior rows (scaled to px by the noise)."""
+        K, T_cw, Tfk = self.unpack(p)
+        Xc = self.world_points(Tfk)[self.vis] @ T_cw[:3, :3].T + T_cw[:3, 3]
+        r = [(self.proj(K, Xc, self.lens_of(p, which)) - self.Yv).ravel()]
+        i_mnt = self.i_mnt
+        if self.mount:
+            dr = (p[i_mnt : i_mnt + 3] - self.r_fk0) / self.sd_r
+            dt = (p[i_mnt + 3 : i_mnt + 6] - self.t_fk0) / self.sd_t
+            r.append(np.concatenate([dr, dt]) * self.noise_px)
+        if which:
+            d0, lens_sd = self.d0, self.lens_sd
+            r.append(np.array([(p[self.i_lens + j] - d0[i]) / lens_sd[i] for j, i in enumerate(which)]) * self.noise_px)
+        return np.concatenate(r)
+
+    def fit(self, which: list[int]):
+        """The least squares with the lens coefficients ``which`` (0: k1, 1: k2) free."""
+        start: list[float] = []
+        if self.intrinsics:
+            start += [self.Kc[0, 0], self.Kc[0, 2], self.Kc[1, 2]]
+        start += [*self.r_cw, *self.t_cw]
+        if self.mount:
+            start += [*self.r_fk0, *self.t_fk0]
+        start += [float(self.d0[i]) for i in which]
+        return least_squares(
+            self.residual,
+            np.asarray(start, dtype=float),
+            method="lm",
+            x_scale="jac",
+            xtol=1e-12,
+            ftol=1e-12,
+            args=(which,),
+        )
+
+    def sd(self, sol, K: Array, lens: list[int]) -> dict[str, float]:
+        """The estimate's standard deviations from the fit's covariance; the camera centre's
+        c = -R^T t by the chain rule (numerically) from the pose block."""
+        cov = _cov(sol.jac, sol.fun, len(sol.x), self.noise_px)
+        idx = np.arange(self.i_cam, self.i_cam + 6)
+
+        def centre(q: Array) -> Array:
+            T = rvec_T(q[:3], q[3:])
+            return -T[:3, :3].T @ T[:3, 3]
+
+        q0 = sol.x[idx]
+        Jc = np.empty((3, 6))
+        for j in range(6):
+            d = np.zeros(6)
+            d[j] = 1e-7
+            Jc[:, j] = (centre(q0 + d) - centre(q0 - d)) / 2e-7
+        C_pose = cov[np.ix_(idx, idx)]
+        im = np.arange(self.i_mnt, self.i_mnt + 6)
+        intr, mount = self.intrinsics, self.mount
+        sd = {
+            "position": _max_sd(Jc @ C_pose @ Jc.T),
+            "rotation": _max_sd(C_pose[:3, :3]),
+            "focal": float(np.sqrt(max(cov[0, 0], 0.0)) / K[0, 0]) if intr else 0.0,
+            "principal": _max_sd(cov[1:3, 1:3]) if intr else 0.0,
+            "mount_position": _max_sd(cov[np.ix_(im[3:], im[3:])]) if mount else 0.0,
+            "mount_rotation": _max_sd(cov[np.ix_(im[:3], im[:3])]) if mount else 0.0,
+            "k1": 0.0,
+            "k2": 0.0,
+        }
+        for j, i in enumerate(lens):
+            sd[f"k{i + 1}"] = float(np.sqrt(max(cov[self.i_lens + j, self.i_lens + j], 0.0)))
+        return sd

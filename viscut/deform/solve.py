@@ -229,76 +229,66 @@ class EquilibriumSolver:
         if not np.all(np.isfinite(pos0)):
             raise ValueError("pos0 contains NaN or inf")
         self._prepare(model)
-        idx = self._free_idx
-        # L-BFGS works on full (n, 3) arrays whose fixed-node rows are kept at zero
-        fixed_idx = self._fixed_idx
-        x = pos0.copy()
-        prox = self._prox[:, None]
-        has_prox = self._floating > 0
-        anchor = pos0.copy() if has_prox else pos0
-        wrapped = np.empty(model.n_springs, dtype=np.int8)
-        load = self._load
-        physical = [0.0]  # the last evaluation's energy without the proximal term
-
-        def fg(xf: Array) -> tuple[float, Array]:
-            g = np.empty_like(xf)
-            E = model.energy_and_grad(xf, blade, g, wrapped)
-            physical[0] = E
-            g[fixed_idx] = 0.0
-            if has_prox:
-                d = xf - anchor
-                E += 0.5 * float(np.sum(prox * d * d))
-                g += prox * d
-            return E, g
-
-        magbuf = np.empty(model.n_nodes)
-
-        def scale_of(xf: Array) -> float:
-            return max(load, model.force_scale(xf, idx, magbuf), 1e-300)
-
-        xf = x
+        ob = _Objective(model, blade, pos0, self._fixed_idx, self._free_idx, self._prox, self._floating > 0, self._load)
+        if len(self._free_idx) == 0:
+            E, _ = ob.fg(pos0)
+            return EquilibriumResult(pos0.copy(), True, 0, 0.0, E, ob.wrapped.astype(bool), 0)
+        use_guess = guess is not None and guess.shape == pos0.shape and bool(np.all(np.isfinite(guess)))
         pre = self.precond
-        if len(idx) == 0:
-            E, _ = fg(xf)
-            return EquilibriumResult(x.copy(), True, 0, 0.0, E, wrapped.astype(bool), 0)
-        use_guess = guess is not None and guess.shape == xf.shape and bool(np.all(np.isfinite(guess)))
         arrays = pre.fused_arrays() if self.fused and type(pre) is TwoGrid and type(model) is SpringModel else None
         if arrays is not None:
-            use_blade = blade is not None
-            xf, ok, it, res, E = _lbfgs.solve_twogrid(
-                pos0,
-                guess if use_guess else pos0,
-                use_guess,
-                _lbfgs.SpringArrays(
-                    model.spring_nodes, model.spring_rest_len, model.spring_stiffness, model.node_mass, model.gravity
-                ),
-                np.asarray(blade, dtype=float) if use_blade else np.zeros(16),
-                use_blade,
-                fixed_idx,
-                idx,
-                self._prox,
-                has_prox,
-                arrays,
-                float(self.tol),
-                int(self.max_iter),
-                int(self.history),
-                float(load),
-                REFRESH,
-                wrapped,
-                np.empty(model.n_nodes),
-            )
-            return EquilibriumResult(xf, bool(ok), int(it), float(res), float(E), wrapped.astype(bool), self._floating)
-        pre.update(model, x, blade, self._prox)
-        E, g = fg(xf)
+            assert isinstance(model, SpringModel)
+            return self._solve_fused(model, ob, pos0, guess if use_guess else None, blade, arrays)
+        pre.update(model, pos0, blade, self._prox)
+        xf = pos0.copy()
+        E, g = ob.fg(xf)
         if guess is not None and use_guess:
             xg = guess.copy()
-            xg[fixed_idx] = pos0[fixed_idx]
-            kept = (wrapped.copy(), physical[0])  # what fg leaves of the evaluation at pos0
-            Eg, gg = fg(xg)
+            xg[ob.fixed_idx] = pos0[ob.fixed_idx]
+            kept = (ob.wrapped.copy(), ob.physical)  # what fg leaves of the evaluation at pos0
+            Eg, gg = ob.fg(xg)
             if Eg < E:
                 xf, E, g = xg, Eg, gg
             else:
-                wrapped[:], physical[0] = kept
+                ob.wrapped[:], ob.physical = kept
+        return self._lbfgs(model, ob, xf, E, g, blade)
+
+    def _solve_fused(
+        self, model: SpringModel, ob: "_Objective", pos0: Array, guess: Array | None, blade: Array | None, arrays
+    ) -> EquilibriumResult:
+        """The whole solve in one compiled call (``_lbfgs.solve_twogrid``)."""
+        use_blade = blade is not None
+        xf, ok, it, res, E = _lbfgs.solve_twogrid(
+            pos0,
+            guess if guess is not None else pos0,
+            guess is not None,
+            _lbfgs.SpringArrays(
+                model.spring_nodes, model.spring_rest_len, model.spring_stiffness, model.node_mass, model.gravity
+            ),
+            np.asarray(blade, dtype=float) if use_blade else np.zeros(16),
+            use_blade,
+            ob.fixed_idx,
+            ob.idx,
+            self._prox,
+            ob.has_prox,
+            arrays,
+            float(self.tol),
+            int(self.max_iter),
+            int(self.history),
+            float(ob.load),
+            REFRESH,
+            ob.wrapped,
+            np.empty(model.n_nodes),
+        )
+        return EquilibriumResult(xf, bool(ok), int(it), float(res), float(E), ob.wrapped.astype(bool), self._floating)
+
+    def _lbfgs(
+        self, model: ElasticModel, ob: "_Objective", xf: Array, E: float, g: Array, blade: Array | None
+    ) -> EquilibriumResult:
+        """L-BFGS with H0 = the preconditioner and a backtracking line search, from ``xf``
+        (energy ``E``, gradient ``g``); the linearisation renewed after a shortened step or
+        ``REFRESH`` iterations."""
+        pre = self.precond
         h = self.history
         S = np.empty((h,) + xf.shape)
         Y = np.empty((h,) + xf.shape)
@@ -308,7 +298,7 @@ class EquilibriumSolver:
         count = head = 0
         it = since = 0
         # the scale is refreshed only when the residual test passes (it changes slowly)
-        scale = scale_of(xf)
+        scale = ob.scale(xf)
         res = float(np.linalg.norm(g)) / scale
         while res > self.tol and it < self.max_iter:
             # L-BFGS two-loop recursion with H0 = the preconditioner
@@ -324,7 +314,7 @@ class EquilibriumSolver:
             step = 1.0
             for _ in range(40):
                 xn = xf + step * d
-                En, gn = fg(xn)
+                En, gn = ob.fg(xn)
                 if En <= E + 1e-4 * step * gd or abs(En - E) <= 1e-14 * max(1.0, abs(E)):
                     break
                 step *= 0.5
@@ -346,7 +336,50 @@ class EquilibriumSolver:
             it += 1
             res = float(np.linalg.norm(g)) / scale
             if res <= self.tol:
-                scale = scale_of(xf)
+                scale = ob.scale(xf)
                 res = float(np.linalg.norm(g)) / scale
-        # wrapped and physical[0] are from the evaluation at xf (the last accepted point)
-        return EquilibriumResult(xf, bool(res <= self.tol), it, res, physical[0], wrapped.astype(bool), self._floating)
+        # wrapped and physical are from the evaluation at xf (the last accepted point)
+        return EquilibriumResult(
+            xf, bool(res <= self.tol), it, res, ob.physical, ob.wrapped.astype(bool), self._floating
+        )
+
+
+class _Objective:
+    """The solve's objective on full (n, 3) arrays whose fixed-node rows of the gradient are
+    kept at zero: the model's energy with the blade, plus the proximal term that anchors
+    floating pieces at ``pos0``; and the residual's scale."""
+
+    def __init__(
+        self,
+        model: ElasticModel,
+        blade: Array | None,
+        pos0: Array,
+        fixed_idx: NDArray[np.int64],
+        idx: NDArray[np.int64],
+        prox: Array,
+        has_prox: bool,
+        load: float,
+    ):
+        self.model, self.blade = model, blade
+        self.fixed_idx, self.idx = fixed_idx, idx
+        self.prox = prox[:, None]
+        self.has_prox = has_prox
+        self.anchor = pos0.copy() if has_prox else pos0
+        self.load = load
+        self.wrapped = np.empty(model.n_springs, dtype=np.int8)
+        self.physical = 0.0  # the last evaluation's energy without the proximal term
+        self._magbuf = np.empty(model.n_nodes)
+
+    def fg(self, xf: Array) -> tuple[float, Array]:
+        g = np.empty_like(xf)
+        E = self.model.energy_and_grad(xf, self.blade, g, self.wrapped)
+        self.physical = E
+        g[self.fixed_idx] = 0.0
+        if self.has_prox:
+            d = xf - self.anchor
+            E += 0.5 * float(np.sum(self.prox * d * d))
+            g += self.prox * d
+        return E, g
+
+    def scale(self, xf: Array) -> float:
+        return max(self.load, self.model.force_scale(xf, self.idx, self._magbuf), 1e-300)

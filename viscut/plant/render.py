@@ -306,6 +306,143 @@ def _render_lens(camera: Camera, scene: "SceneView", style: Style) -> NDArray[np
     )
 
 
+@dataclass
+class _Layers:
+    """Every primitive of a frame with a depth for the sort, drawn far to near: the object's
+    triangles first in ``depths`` (indices 0..ntri-1, drawn by the numba rasteriser in runs),
+    the anti-aliased primitives after them (``polys``: (int32 polygon, colour), drawn by
+    OpenCV)."""
+
+    R: Array
+    t: Array
+    K: Array
+    near: float = 1e-3
+    depths: list = field(default_factory=list)
+    polys: list = field(default_factory=list)
+    ntri: int = 0
+    tri_px: NDArray[np.int32] = field(default_factory=lambda: np.empty((0, 3, 2), np.int32))
+    tri_col: NDArray[np.uint8] = field(default_factory=lambda: np.empty((0, 3), np.uint8))
+    #: red discs are sorted as if nearer by the surface's edge length, so the triangles they
+    #: lie on (whose centres may be nearer) never cover them
+    lift: float = 1e-4
+
+    def proj(self, Xc: Array) -> Array:
+        K = self.K
+        return (Xc[:, :2] / Xc[:, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
+
+
+def _surface(L: _Layers, scene: SceneView, style: Style) -> None:
+    """The object's surface: back faces culled, shaded by |n . view| (one numba pass, as
+    ``_surface_ref``)."""
+    tri = scene.surface_tris
+    if not len(tri):
+        return
+    P = scene.surface_pts @ L.R.T + L.t
+    K = L.K
+    nt = len(tri)
+    tri_px = np.empty((nt, 3, 2), np.int32)
+    tri_col = np.empty((nt, 3), np.uint8)
+    tri_depth = np.empty(nt)
+    edge = np.empty(nt)
+    L.ntri = surface_triangles(
+        np.ascontiguousarray(P),
+        np.ascontiguousarray(tri, dtype=np.int64),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        L.near,
+        _SCALE,
+        np.asarray(style.sponge, float),
+        float(style.ambient),
+        tri_px,
+        tri_col,
+        tri_depth,
+        edge,
+    )
+    L.tri_px, L.tri_col = tri_px[: L.ntri], tri_col[: L.ntri]
+    L.depths.append(tri_depth[: L.ntri])
+    L.lift = float(np.median(edge))
+
+
+def _discs(L: _Layers, scene: SceneView, style: Style) -> None:
+    """The red feature discs facing the camera, in front of it."""
+    nfeat = len(scene.feature_centres)
+    if not nfeat:
+        return
+    R, t = L.R, L.t
+    fj = scene.feature_jitter if scene.feature_jitter is not None else np.zeros((nfeat, 2))
+    cen = np.asarray(scene.feature_centres, float)
+    rims = disc_outlines(cen, scene.feature_normals, scene.feature_radius, style.disc_segments) @ R.T + t
+    cc = cen @ R.T + t
+    facing = np.einsum("ij,ij->i", np.asarray(scene.feature_normals, float) @ R.T, cc) < 0
+    show = facing & np.all(rims[:, :, 2] > L.near, axis=1)  # not behind the camera / seen from behind
+    if show.any():
+        seg = style.disc_segments
+        px = _to_px(L.proj(rims[show].reshape(-1, 3)).reshape(-1, seg, 2) + fj[show][:, None])
+        L.depths.append(cc[show, 2] - L.lift)
+        L.polys.extend((p, style.red) for p in px)
+
+
+def _blade(L: _Layers, scene: SceneView, style: Style) -> None:
+    """The blade, split into patches so that the part inside the object is hidden by it."""
+    if scene.blade_corners is None:
+        return
+    R, t = L.R, L.t
+    c0, c1, c2, c3 = (R @ x + t for x in np.asarray(scene.blade_corners, float))
+    nu = 8  # patches per side
+    normal = cross(c1 - c0, c3 - c0)
+    mid = (c0 + c2) * 0.5
+    shade = abs(normal @ mid) / (np.linalg.norm(normal) * np.linalg.norm(mid) + 1e-300)
+    col = tuple(int(x * (0.55 + 0.45 * shade)) for x in style.blade)
+    g = np.linspace(0.0, 1.0, nu + 1)
+    S, Rr = np.meshgrid(g, g, indexing="ij")
+    grid = c0 + S[..., None] * (c1 - c0) + Rr[..., None] * (c3 - c0)  # (nu+1, nv+1, 3)
+    quads = np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], axis=2).reshape(-1, 4, 3)
+    ok = np.all(quads[:, :, 2] > L.near, axis=1)
+    quads = quads[ok]
+    if len(quads):
+        qpix = _to_px(L.proj(quads.reshape(-1, 3))).reshape(-1, 4, 2)
+        L.depths.append(quads[:, :, 2].mean(axis=1))
+        L.polys.extend((q, col) for q in qpix)
+
+
+def _spheres(L: _Layers, scene: SceneView, style: Style) -> None:
+    """The green knife markers: their silhouettes (``sphere_outlines``, all at once)."""
+    if scene.knife_markers is None:
+        return
+    R, t = L.R, L.t
+    km = np.asarray(scene.knife_markers, float)
+    kj = scene.knife_jitter if scene.knife_jitter is not None else np.zeros((len(km), 2))
+    rk = scene.knife_radius
+    Cs = [R @ x + t for x in km]
+    shown = [i for i, C in enumerate(Cs) if C[2] > L.near + rk]
+    if shown:
+        C = np.array([Cs[i] for i in shown])
+        seg = style.disc_segments
+        rims = sphere_outlines(C, rk, seg)
+        px = _to_px(L.proj(rims.reshape(-1, 3)).reshape(-1, seg, 2) + kj[shown][:, None])
+        L.depths.append(C[:, 2] - rk)
+        L.polys.extend((p, style.green) for p in px)
+
+
+def _draw(img: NDArray[np.uint8], L: _Layers) -> None:
+    """Every primitive far to near; runs of consecutive triangles in the drawing order go to
+    the rasteriser at once."""
+    if not L.depths:
+        return
+    order = np.argsort(-np.concatenate(L.depths), kind="stable")
+    aa_at = np.flatnonzero(order >= L.ntri)
+    start = 0
+    for k in [int(i) for i in aa_at] + [len(order)]:
+        if k > start:
+            fill_triangles(img, L.tri_px, L.tri_col, order[start:k], _SHIFT)
+        if k < len(order):
+            poly, col = L.polys[int(order[k]) - L.ntri]
+            cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
+        start = k + 1
+
+
 def render(
     camera: Camera,
     scene: SceneView,
@@ -324,120 +461,13 @@ def render(
     equivalent the closed loop uses. A camera with a lens gives its raw (distorted) image."""
     if camera.has_distortion:
         img = _render_lens(camera, scene, style)
-        if noise is not None:
-            img = add_noise(img, 0.0, None, blur)
-            return noise.apply(img, rng, noise_offset) if noise.sigma > 0 else img
-        return add_noise(img, noise_sigma, rng, blur)
-    T = camera.T_cam_world
-    R, t = T[:3, :3], T[:3, 3]
-    K = camera.K
-    img = _background(camera.height, camera.width, style.background).copy()
-    near = 1e-3
-
-    def proj(Xc: Array) -> Array:
-        return (Xc[:, :2] / Xc[:, 2:3]) * K[[0, 1], [0, 1]] + K[:2, 2]
-
-    # every primitive: a depth for the sort, then drawn far to near; the object's triangles
-    # come first in ``depths`` (indices 0..ntri-1, drawn by the numba rasteriser in runs), the
-    # anti-aliased primitives after them (``polys``, drawn by OpenCV)
-    depths: list[Array] = []
-    polys: list = []  # per anti-aliased primitive: (int32 polygon, colour)
-    ntri = 0
-    tri_px = np.empty((0, 3, 2), np.int32)
-    tri_col = np.empty((0, 3), np.uint8)
-
-    # object surface: cull back faces, shade by |n . view| (one numba pass, as _surface_ref)
-    P = scene.surface_pts @ R.T + t
-    tri = scene.surface_tris
-    lift = 1e-4
-    if len(tri):
-        nt = len(tri)
-        tri_px = np.empty((nt, 3, 2), np.int32)
-        tri_col = np.empty((nt, 3), np.uint8)
-        tri_depth = np.empty(nt)
-        edge = np.empty(nt)
-        ntri = surface_triangles(
-            np.ascontiguousarray(P),
-            np.ascontiguousarray(tri, dtype=np.int64),
-            float(K[0, 0]),
-            float(K[1, 1]),
-            float(K[0, 2]),
-            float(K[1, 2]),
-            near,
-            _SCALE,
-            np.asarray(style.sponge, float),
-            float(style.ambient),
-            tri_px,
-            tri_col,
-            tri_depth,
-            edge,
-        )
-        tri_px, tri_col = tri_px[:ntri], tri_col[:ntri]
-        depths.append(tri_depth[:ntri])
-        # red discs are sorted as if nearer by the surface's edge length, so the triangles
-        # they lie on (whose centres may be nearer) never cover them
-        lift = float(np.median(edge))
-
-    nfeat = len(scene.feature_centres)
-    if nfeat:
-        fj = scene.feature_jitter if scene.feature_jitter is not None else np.zeros((nfeat, 2))
-        cen = np.asarray(scene.feature_centres, float)
-        rims = disc_outlines(cen, scene.feature_normals, scene.feature_radius, style.disc_segments) @ R.T + t
-        cc = cen @ R.T + t
-        facing = np.einsum("ij,ij->i", np.asarray(scene.feature_normals, float) @ R.T, cc) < 0
-        show = facing & np.all(rims[:, :, 2] > near, axis=1)  # not behind the camera / seen from behind
-        if show.any():
-            seg = style.disc_segments
-            px = _to_px(proj(rims[show].reshape(-1, 3)).reshape(-1, seg, 2) + fj[show][:, None])
-            depths.append(cc[show, 2] - lift)
-            polys.extend((p, style.red) for p in px)
-
-    # blade: split into patches so the part inside the object is hidden by it
-    if scene.blade_corners is not None:
-        c0, c1, c2, c3 = (R @ x + t for x in np.asarray(scene.blade_corners, float))
-        nu = 8  # patches per side
-        normal = cross(c1 - c0, c3 - c0)
-        mid = (c0 + c2) * 0.5
-        shade = abs(normal @ mid) / (np.linalg.norm(normal) * np.linalg.norm(mid) + 1e-300)
-        col = tuple(int(x * (0.55 + 0.45 * shade)) for x in style.blade)
-        g = np.linspace(0.0, 1.0, nu + 1)
-        S, Rr = np.meshgrid(g, g, indexing="ij")
-        grid = c0 + S[..., None] * (c1 - c0) + Rr[..., None] * (c3 - c0)  # (nu+1, nv+1, 3)
-        quads = np.stack([grid[:-1, :-1], grid[1:, :-1], grid[1:, 1:], grid[:-1, 1:]], axis=2).reshape(-1, 4, 3)
-        ok = np.all(quads[:, :, 2] > near, axis=1)
-        quads = quads[ok]
-        if len(quads):
-            qpix = _to_px(proj(quads.reshape(-1, 3))).reshape(-1, 4, 2)
-            depths.append(quads[:, :, 2].mean(axis=1))
-            polys.extend((q, col) for q in qpix)
-
-    # green spheres: their silhouettes (sphere_outline's, all at once)
-    if scene.knife_markers is not None:
-        km = np.asarray(scene.knife_markers, float)
-        kj = scene.knife_jitter if scene.knife_jitter is not None else np.zeros((len(km), 2))
-        rk = scene.knife_radius
-        Cs = [R @ x + t for x in km]
-        shown = [i for i, C in enumerate(Cs) if C[2] > near + rk]
-        if shown:
-            C = np.array([Cs[i] for i in shown])
-            seg = style.disc_segments
-            rims = sphere_outlines(C, rk, seg)
-            px = _to_px(proj(rims.reshape(-1, 3)).reshape(-1, seg, 2) + kj[shown][:, None])
-            depths.append(C[:, 2] - rk)
-            polys.extend((p, style.green) for p in px)
-
-    if depths:
-        order = np.argsort(-np.concatenate(depths), kind="stable")
-        # runs of consecutive triangles in the drawing order go to the rasteriser at once
-        aa_at = np.flatnonzero(order >= ntri)
-        start = 0
-        for k in [int(i) for i in aa_at] + [len(order)]:
-            if k > start:
-                fill_triangles(img, tri_px, tri_col, order[start:k], _SHIFT)
-            if k < len(order):
-                poly, col = polys[int(order[k]) - ntri]
-                cv2.fillPoly(img, [poly], col, cv2.LINE_AA, _SHIFT)
-            start = k + 1
+    else:
+        T = camera.T_cam_world
+        img = _background(camera.height, camera.width, style.background).copy()
+        L = _Layers(T[:3, :3], T[:3, 3], camera.K)
+        for layer in (_surface, _discs, _blade, _spheres):
+            layer(L, scene, style)
+        _draw(img, L)
     if noise is not None:  # NoiseBank.apply refuses a missing generator and offset
         img = add_noise(img, 0.0, None, blur)
         return noise.apply(img, rng, noise_offset) if noise.sigma > 0 else img
