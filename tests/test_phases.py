@@ -126,10 +126,10 @@ def test_the_material_belief_from_the_setup(world):
     c = world.controller_setup
     m = MaterialBelief.from_setup(c, 1e-3)
     assert m.estimate_sag and not m.estimate_ratio and m.ratio == 1e-3
-    off = dataclasses.replace(c, table_sd=None)
+    off = dataclasses.replace(c, calibration=dataclasses.replace(c.calibration, table_sd=None))
     m = MaterialBelief.from_setup(off, 1e-3)
     assert not m.estimate_sag and "without the table prior" in m.note
-    given = dataclasses.replace(c, calibration_mode="given")
+    given = dataclasses.replace(c, calibration=dataclasses.replace(c.calibration, mode="given"))
     m = MaterialBelief.from_setup(given, 1e-3)
     assert m.estimate_ratio and not m.estimate_sag
 
@@ -211,8 +211,8 @@ def _first_frame(scen):
 def test_a_camera_off_its_belief_calibrates_first():
     w, ctrl = _first_frame(default_scenario())
     assert ctrl.current_phase is Phase.CALIBRATING
-    assert ctrl.shared.vision.reprojection_px > w.controller_setup.excite_above_px
-    assert ctrl.phases.start == pytest.approx(ctrl.calibration_motions[0].t_end + w.controller_setup.probe)
+    assert ctrl.shared.vision.reprojection_px > w.controller_setup.calibration.excite_above_px
+    assert ctrl.phases.start == pytest.approx(ctrl.calibration_motions[0].t_end + w.controller_setup.calibration.probe)
     out, y_d = ctrl.control(0.05, w.q0, np.zeros_like(w.q0))
     assert np.all(np.isnan(y_d)) and np.all(np.isfinite(out.tau))
 

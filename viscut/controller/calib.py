@@ -495,8 +495,7 @@ class _CameraArm:
         self.Tf, self.Xk, self.Y, self.K0, self.Tfk0, self.d0 = Tf, Xk, Y, K0, Tfk0, d0
         self.lens_sd, self.noise_px = lens_sd, noise_px
         self.intrinsics, self.mount = estimate_intrinsics, estimate_mount
-        self.sd_t, self.sd_r = mount_prior
-        self.aspect = K0[1, 1] / K0[0, 0]
+        self.mount_prior = mount_prior  # (sd position m, sd rotation rad)
         self.vis = np.all(np.isfinite(Y), axis=2)
         self.n_seen = int(np.count_nonzero(self.vis))
         self.n_frames = int(np.count_nonzero(self.vis.any(axis=1)))
@@ -558,8 +557,10 @@ class _CameraArm:
         _, Kc, _, rv, tv = cv2.calibrateCamera(
             [obj], [img], size, self.K0.copy(), self.d0.copy(), flags=flags, criteria=crit
         )
-        self.Kc = np.asarray(Kc, dtype=float)
-        self.r_cw, self.t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
+        Kc = np.asarray(Kc, dtype=float)
+        r_cw, t_cw = np.asarray(rv[0], float).ravel(), np.asarray(tv[0], float).ravel()
+        #: the least squares' start: f, cx, cy and the camera's pose as OpenCV found them
+        self.start = ([Kc[0, 0], Kc[0, 2], Kc[1, 2]], [*r_cw, *t_cw])
 
     def lens_of(self, p: Array, which: list[int]) -> Array:
         d = self.d0.copy()
@@ -570,7 +571,8 @@ class _CameraArm:
     def unpack(self, p: Array) -> tuple[Array, Array, Array]:
         if self.intrinsics:
             f, cx, cy = p[:3]
-            K = np.array([[f, 0.0, cx], [0.0, f * self.aspect, cy], [0.0, 0.0, 1.0]])
+            aspect = self.K0[1, 1] / self.K0[0, 0]
+            K = np.array([[f, 0.0, cx], [0.0, f * aspect, cy], [0.0, 0.0, 1.0]])
         else:
             K = self.K0
         i_cam, i_mnt = self.i_cam, self.i_mnt
@@ -591,8 +593,9 @@ class _CameraArm:
         r = [(self.proj(K, Xc, self.lens_of(p, which)) - self.Yv).ravel()]
         i_mnt = self.i_mnt
         if self.mount:
-            dr = (p[i_mnt : i_mnt + 3] - self.r_fk0) / self.sd_r
-            dt = (p[i_mnt + 3 : i_mnt + 6] - self.t_fk0) / self.sd_t
+            sd_t, sd_r = self.mount_prior
+            dr = (p[i_mnt : i_mnt + 3] - self.r_fk0) / sd_r
+            dt = (p[i_mnt + 3 : i_mnt + 6] - self.t_fk0) / sd_t
             r.append(np.concatenate([dr, dt]) * self.noise_px)
         if which:
             d0, lens_sd = self.d0, self.lens_sd
@@ -603,8 +606,8 @@ class _CameraArm:
         """The least squares with the lens coefficients ``which`` (0: k1, 1: k2) free."""
         start: list[float] = []
         if self.intrinsics:
-            start += [self.Kc[0, 0], self.Kc[0, 2], self.Kc[1, 2]]
-        start += [*self.r_cw, *self.t_cw]
+            start += self.start[0]
+        start += self.start[1]
         if self.mount:
             start += [*self.r_fk0, *self.t_fk0]
         start += [float(self.d0[i]) for i in which]

@@ -67,7 +67,8 @@ class CameraCalibration:
         if np.all(np.isfinite(match)):
             self.reprojection_px = float(np.sqrt(np.mean(np.sum((match - y_b) ** 2, axis=1))))
         c = self.c
-        return c.calibration_mode == "online" and c.excitation > 0 and not (self.reprojection_px <= c.excite_above_px)
+        k = c.calibration
+        return k.mode == "online" and k.excitation > 0 and not (self.reprojection_px <= k.excite_above_px)
 
     def plan(
         self,
@@ -85,6 +86,7 @@ class CameraCalibration:
         limits (up to ``EXCITATION_MAX`` s in all), the blade kept 2 cm above the object's
         top."""
         c = self.c
+        k = c.calibration
         T_wo = belief.T_world_obj
         top = float((T_wo[:3, :3] @ c.feat_rest.T).T[:, 2].max() + T_wo[2, 3])
         plan = ExcitationPlan(
@@ -93,11 +95,11 @@ class CameraCalibration:
             t,
             duration,
             camera=camera or belief.camera,
-            sd_limit=(c.max_position_sd, c.max_rotation_sd),
+            sd_limit=(k.max_position_sd, k.max_rotation_sd),
             floor_z=top + 0.02,
             max_duration=max(EXCITATION_MAX, duration) if max_duration is None else max_duration,
             vision_hz=c.vision_hz,
-            lens_sd=c.lens_sd,
+            lens_sd=k.lens_sd,
             table_points=c.feat_rest @ T_wo[:3, :3].T + T_wo[:3, 3],
             **({} if sigma_px is None else {"sigma_px": sigma_px}),
         )
@@ -119,6 +121,7 @@ class CameraCalibration:
     def calibrate(self, belief: Belief, t: float, q: Array) -> CalibrationOutcome:
         """Camera and knife mount from the frames of the motions so far."""
         c = self.c
+        k = c.calibration
         n = len(self._T)
         cam = belief.camera
         try:
@@ -130,7 +133,7 @@ class CameraCalibration:
                 belief.arm.T_flange_knife,
                 (cam.width, cam.height),
                 dist0=cam.dist,
-                lens_sd=c.lens_sd,
+                lens_sd=k.lens_sd,
             )
         except CalibrationError as e:
             return CalibrationOutcome(stop=f"calibration did not converge ({e}; {n} frames)")
@@ -138,9 +141,9 @@ class CameraCalibration:
         # an estimate above the limits (noisier markers than the motion was planned for) gets
         # one more motion, if time is left, before the limits decide; a second motion for an
         # estimate already within them was measured to cost the cut more than it gave
-        rms_ok = est.rms_px <= c.max_reprojection_px
-        pos_ok = sd["position"] <= c.max_position_sd
-        rot_ok = sd["rotation"] <= c.max_rotation_sd
+        rms_ok = est.rms_px <= k.max_reprojection_px
+        pos_ok = sd["position"] <= k.max_position_sd
+        rot_ok = sd["rotation"] <= k.max_rotation_sd
         left = EXCITATION_MAX - sum(p.t_end - p.t0 for p in self.motions)
         if not (pos_ok and rot_ok) and rms_ok and left >= 1.5 and len(self.motions) == 1:
             camera = est.camera(cam.width, cam.height)
@@ -149,7 +152,7 @@ class CameraCalibration:
                 belief,
                 t,
                 q,
-                min(c.excitation, left),
+                min(k.excitation, left),
                 camera=camera,
                 arm=arm,
                 sigma_px=max(est.rms_px, 0.3),
@@ -178,12 +181,18 @@ class CameraCalibration:
         return CalibrationOutcome(estimate=est, belief=belief.with_camera(camera, arm))
 
     def _checks(self, est: CameraEstimate, rms_ok: bool, pos_ok: bool, rot_ok: bool) -> tuple:
-        c, sd = self.c, est.sd
+        k, sd = self.c.calibration, est.sd
         return (
             (
                 rms_ok,
-                f"reprojection {est.rms_px:.3g} px above calibration.max_reprojection_px ({c.max_reprojection_px:g})",
+                f"reprojection {est.rms_px:.3g} px above calibration.max_reprojection_px ({k.max_reprojection_px:g})",
             ),
-            (pos_ok, f"position sd {sd['position']:.3g} m above calibration.max_position_sd ({c.max_position_sd:g})"),
-            (rot_ok, f"rotation sd {sd['rotation']:.3g} rad above calibration.max_rotation_sd ({c.max_rotation_sd:g})"),
+            (
+                pos_ok,
+                f"position sd {sd['position']:.3g} m above calibration.max_position_sd ({k.max_position_sd:g})",
+            ),
+            (
+                rot_ok,
+                f"rotation sd {sd['rotation']:.3g} rad above calibration.max_rotation_sd ({k.max_rotation_sd:g})",
+            ),
         )

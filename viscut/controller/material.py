@@ -59,7 +59,7 @@ class MaterialBelief:
     def from_setup(cls, c: ControllerSetup, ratio_nominal: float) -> "MaterialBelief":
         """The belief a run starts with, and which measurement (if any) may change it."""
         e = c.estimator
-        online = c.calibration_mode == "online"
+        online = c.calibration.mode == "online"
         th0 = np.asarray(e.theta0, float)
         if e.mode == "known" or (online and e.mode != "none"):
             r0 = ratio_nominal
@@ -74,7 +74,7 @@ class MaterialBelief:
         sag = estimating and online and r0 > 0 and c.planner.compensate_deformation
         if estimating and online and not c.planner.compensate_deformation:
             note = "believed material: deformation compensation is off (the plan uses the rest shape)"
-        if sag and c.table_sd is None:
+        if sag and c.calibration.table_sd is None:
             sag = False
             note = "believed material: without the table prior the sag cannot be told apart from the object's height"
         return cls(r0, ratio_nominal, note, estimate_ratio=estimating and not online, estimate_sag=sag)

@@ -64,7 +64,7 @@ class ObjectPose:
         few markers seen so far: the current one stays)."""
         c = self.c
         uv = np.array(self.rest_uv)
-        if c.table_sd is None or self.camera is not belief.camera:
+        if c.calibration.table_sd is None or self.camera is not belief.camera:
             Ps = np.broadcast_to(P, (len(uv),) + c.feat_rest.shape)
             try:
                 est = estimate_object_pose(
@@ -76,14 +76,14 @@ class ObjectPose:
             fresh = True
         else:
             start, fresh = belief.T_cam_obj, False
-        if c.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
+        if c.calibration.table_sd is not None:  # the object lies on the table: MAP with its height/tilt prior
             # the markers' mean image positions over the rest frames, weighted as one frame: the
             # marker model's errors are systematic and do not average out over frames, so N
             # stacked frames must not outweigh the prior N times; the believed placement on the
             # table (x, y, yaw) enters by its own sd, so the image and the belief are fused by
             # what each knows
-            h, a = c.table_sd
-            sp, sy = c.placement_sd
+            h, a = c.calibration.table_sd
+            sp, sy = c.calibration.placement_sd
             with np.errstate(all="ignore"):
                 mean_uv = np.nanmean(uv, axis=0)
             try:
@@ -136,7 +136,11 @@ class ObjectPose:
     def measured(self, belief: Belief) -> bool:
         """Whether the pose is measured in the current camera within ``max_reprojection_px``."""
         est = self.estimate
-        return self.camera is belief.camera and est is not None and bool(est.rms_px <= self.c.max_reprojection_px)
+        return (
+            self.camera is belief.camera
+            and est is not None
+            and bool(est.rms_px <= self.c.calibration.max_reprojection_px)
+        )
 
     def mean_uv(self) -> tuple[Array, NDArray[np.bool_]]:
         """The rest frames as arrays: (f, l, 2) and (f, l)."""
@@ -156,10 +160,10 @@ class ObjectPose:
                 "the image at rest (from this camera they are too small or oblique to detect, overlap, "
                 "or leave the image); place the camera higher or nearer (camera.position)"
             )
-        if not est.rms_px <= c.max_reprojection_px:
+        if not est.rms_px <= c.calibration.max_reprojection_px:
             return (
                 f"object pose not measured: its feature markers reproject at {est.rms_px:.2f} px RMS, "
-                f"above {c.max_reprojection_px:g} (from this camera {seen} of {vis.shape[1]} are found "
+                f"above {c.calibration.max_reprojection_px:g} (from this camera {seen} of {vis.shape[1]} are found "
                 "apart: too small or oblique to detect, overlapping, or out of the image); place the "
                 "camera higher or nearer (camera.position)"
             )

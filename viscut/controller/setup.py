@@ -17,7 +17,7 @@ from viscut.scenario import ControllerSpec, EstimatorSpec, PlannerSpec
 
 Array = NDArray[np.float64]
 
-__all__ = ["Calibration", "ControllerSetup"]
+__all__ = ["Calibration", "ControllerSetup", "OnlineCalibration"]
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,28 @@ class Calibration:
     camera: Camera
     T_world_obj: Array
     T_flange_knife: Array
+
+
+@dataclass(frozen=True)
+class OnlineCalibration:
+    """How the controller measures what it believes (the scenario's ``[calibration]``):
+    ``mode`` ``"online"`` (measured) or ``"given"`` (believed as it is); the calibration motion
+    (``excitation`` s, run when the knife markers miss the belief by more than
+    ``excite_above_px``) and the limits its estimate must meet; the touches (``probe`` s, 0
+    none); the priors on the object's height and tilt on the table (``table_sd``, m and rad,
+    None: no table prior) and on its placement (``placement_sd``: m along x, y; rad yaw); the
+    prior sds of the lens's k1 and k2 (0: kept)."""
+
+    mode: str
+    excitation: float
+    probe: float
+    excite_above_px: float
+    max_reprojection_px: float
+    max_position_sd: float
+    max_rotation_sd: float
+    table_sd: tuple[float, float] | None
+    lens_sd: tuple[float, float] = (0.0, 0.0)
+    placement_sd: tuple[float, float] = (np.inf, np.inf)
 
 
 @dataclass(frozen=True)
@@ -62,23 +84,12 @@ class ControllerSetup:
     estimator: EstimatorSpec
     planner: PlannerSpec
     vision_hz: float
-    calibration_mode: str
-    excitation: float
-    probe: float  # s: the probing touch (online mode), 0 none
+    calibration: OnlineCalibration
     force_sigma: float  # N: the wrist force sensor's noise (its datasheet's)
-    excite_above_px: float
-    max_reprojection_px: float
-    max_position_sd: float
-    max_rotation_sd: float
-    table_sd: tuple[float, float] | None  # prior on the object's height and tilt (online mode)
     #: what the arm takes ("torque" or "velocity") and the time from a reading to its command
     #: acting (s): the robot's, which the controller knows and predicts across
     command: str = "torque"
     actuation_latency: float = 0.0
-    #: prior standard deviations of the lens's k1 and k2 in the online calibration (0: kept)
-    lens_sd: tuple[float, float] = (0.0, 0.0)
-    #: with the table prior: the believed placement's sd on the table (m along x, y; rad yaw)
-    placement_sd: tuple[float, float] = (np.inf, np.inf)
 
     @property
     def gravity_obj(self) -> Array:

@@ -21,7 +21,7 @@ plan made again. Per control period (:meth:`ControllerSide.control`, the control
 current phase's command (:mod:`viscut.controller.phases`). What the frame path leaves for the
 control path is one object, :class:`~viscut.controller.state.Shared`.
 
-Calibration (``calibration_mode``):
+Calibration (``calibration.mode``):
 
 * ``"given"``: the believed camera, object pose and knife mount are used as they are. The
   desired knife-marker images are the desired pose relative to the object projected through
@@ -95,7 +95,7 @@ class ControllerSide:
 
     def __init__(self, c: ControllerSetup, dt_control: float):
         self.c = c
-        self.online = c.calibration_mode == "online"
+        self.online = c.calibration.mode == "online"
         g = c.controller
         self.gains = ControllerGains(g.lambda_, g.kappa, g.k2, g.ki, damping=g.damping)
         self.theta_nominal = nominal_theta(c)
@@ -310,10 +310,10 @@ class ControllerSide:
         schedule they need."""
         c = self.c
         excite = self.calib.first_look(self.belief, q, kdet)
-        probe = c.probe if self.shared.material.estimate_sag else 0.0
+        probe = c.calibration.probe if self.shared.material.estimate_sag else 0.0
         self.touch.schedule(probe)
         if excite:
-            plan = self.calib.plan(self.belief, t, q, c.excitation)
+            plan = self.calib.plan(self.belief, t, q, c.calibration.excitation)
             self._enter(Event.NEEDS_CALIBRATION)
             self._reschedule(plan.t_end + probe)
         elif probe > 0:
@@ -333,7 +333,7 @@ class ControllerSide:
             return
         out = self.calib.calibrate(self.belief, t, q)
         if out.again is not None:
-            probe = self.c.probe if s.material.estimate_sag else 0.0
+            probe = self.c.calibration.probe if s.material.estimate_sag else 0.0
             self._enter(Event.MOTION_AGAIN)
             self._reschedule(out.again.t_end + probe)
         elif out.stop is not None:

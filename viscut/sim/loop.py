@@ -319,7 +319,7 @@ def finish_record(rec: RunRecord, ctrl: ControllerSide) -> None:
     try:
         rec.calibration = calibration_errors(w, ctrl)
     except Exception:  # a failed run may not have the estimates to compare
-        rec.calibration = {"mode": ctrl.c.calibration_mode}
+        rec.calibration = {"mode": ctrl.c.calibration.mode}
     try:
         rec.material = material_errors(w, ctrl, rec.feat_rest_true)
     except Exception:
@@ -361,7 +361,7 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
     grid = np.column_stack([gu.ravel(), gv.ravel()])
     lens_px = float(np.max(np.linalg.norm(cam.undistort(grid) - tr.camera.undistort(grid), axis=1)))
     return {
-        "mode": ctrl.c.calibration_mode,
+        "mode": ctrl.c.calibration.mode,
         "excitation_s": float(sum(p.t_end - p.t0 for p in ctrl.calibration_motions)),
         "motions": len(ctrl.calibration_motions),
         "initial_reprojection_px": None if not np.isfinite(r0) else round(float(r0), 6),

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from viscut.camera import Camera
 from viscut.controller.plan import CardinalSpline, Phases, chord_parameter, knife_pose
-from viscut.controller.setup import Calibration, ControllerSetup
+from viscut.controller.setup import Calibration, ControllerSetup, OnlineCalibration
 from viscut.deform import GRAVITY, Blade, DeformableObject, EquilibriumSolver, from_mesh
 from viscut.errors import one_line
 from viscut.geometry import make_T, rot_rpy
@@ -179,19 +179,21 @@ def build_world(s: Scenario) -> World:
         s.estimator,
         s.planner,
         s.rates.vision_hz,
-        cal.mode,
-        cal.excitation,
-        cal.probe,
+        OnlineCalibration(
+            cal.mode,
+            cal.excitation,
+            cal.probe,
+            cal.excite_above_px,
+            cal.max_reprojection_px,
+            cal.max_position_sd,
+            cal.max_rotation_sd,
+            (float(cal.table_sd[0]), float(cal.table_sd[1])) if cal.table_prior else None,
+            (float(cal.lens_sd[0]), float(cal.lens_sd[1])),
+            (float(cal.placement_sd[0]), float(cal.placement_sd[1])),
+        ),
         s.noise.force_sigma,
-        cal.excite_above_px,
-        cal.max_reprojection_px,
-        cal.max_position_sd,
-        cal.max_rotation_sd,
-        (float(cal.table_sd[0]), float(cal.table_sd[1])) if cal.table_prior else None,
         s.robot.command,
         actuation_latency(s),
-        (float(cal.lens_sd[0]), float(cal.lens_sd[1])),
-        (float(cal.placement_sd[0]), float(cal.placement_sd[1])),
     )
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief, setup)
     problems = motion_problems(w)

@@ -45,11 +45,11 @@ def dry_run_report(scen: Scenario, q_now: Array) -> str:
         f"joints now (rad): {np.round(q_now, 4).tolist()}",
         f"schedule (s, before any calibration motion and touches): approach {ph.start:.2f}-{ph.t_approach:.2f}, "
         f"plunge to {ph.t_plunge:.2f}, cut to {ph.t_cut:.2f}, withdraw to {ph.t_end:.2f}",
-        f"calibration: {c.calibration_mode}"
+        f"calibration: {c.calibration.mode}"
         + (
-            f", excitation motion {c.excitation:g} s if the knife markers "
-            f"miss their belief by more than {c.excite_above_px:g} px"
-            if c.calibration_mode == "online"
+            f", excitation motion {c.calibration.excitation:g} s if the knife markers "
+            f"miss their belief by more than {c.calibration.excite_above_px:g} px"
+            if c.calibration.mode == "online"
             else ""
         ),
     ]

@@ -328,7 +328,7 @@ class _Cut:
         else:  # on a rig the scenario's calibration is no truth: nothing to compare against
             rec.y = [np.full(6, np.nan) for _ in rec.t]
             rec.phases = ctrl.phases
-            rec.calibration = {"mode": ctrl.c.calibration_mode}
+            rec.calibration = {"mode": ctrl.c.calibration.mode}
             rec.material = {"note": ctrl.shared.material.note, "touch": dict(ctrl.shared.touch_report)}
         return CutResult(rec, self._figures(res), self.plant is not None)
 
