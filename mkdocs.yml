@@ -1,6 +1,5 @@
 site_name: viscut
 site_description: Vision-based cutting control of deformable objects
-repo_url: https://github.com/viscut/viscut
 docs_dir: docs
 site_dir: site
 theme:
@@ -18,6 +17,7 @@ nav:
   - Benchmarks: benchmarks.md
   - Testing: testing.md
   - API reference: api.md
+  - Changelog: changelog.md
 hooks:
   - tools/mkdocs_hooks.py
 plugins:

@@ -261,4 +261,4 @@ def test_the_docs_home_page_is_the_readme():
     readme = (root / "README.md").read_text()
     assert out.rstrip().splitlines()[0] == readme.splitlines()[0]
     assert len(out.rstrip().splitlines()) == len(readme.rstrip().splitlines())
-    assert "](docs/" not in out and "](design.md)" in out and "https://x/y/blob/main/CHANGELOG.md" in out
+    assert "](docs/" not in out and "](design.md)" in out and "](changelog.md)" in out

@@ -44,6 +44,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("b", type=Path)
     ap.add_argument("--ignore", nargs="*", default=[], help="more key parts to leave out")
     args = ap.parse_args(argv)
+    for d in (args.a, args.b):
+        if not (d / "metrics.json").is_file():
+            print(f"{d}: no metrics.json", file=sys.stderr)
+            return 2
     fa, fb = (flatten(json.loads((d / "metrics.json").read_text())) for d in (args.a, args.b))
     extra = tuple(args.ignore)
     keys = sorted(k for k in set(fa) | set(fb) if not timing_key(k, extra))

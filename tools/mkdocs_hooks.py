@@ -1,6 +1,7 @@
 """MkDocs hooks: pages with one source elsewhere are filled in at build time.
 
 - The home page is the README (its links into ``docs/`` made relative to the site).
+- The changelog page is CHANGELOG.md.
 - The scenario reference page is generated from the pydantic schema, so the page,
   ``viscut scenario --help`` and the code agree.
 """
@@ -11,19 +12,22 @@ from pathlib import Path
 
 MARKER = "<!-- scenario-reference -->"
 README_MARKER = "<!-- readme -->"
+CHANGELOG_MARKER = "<!-- changelog -->"
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def readme_for_site(repo_url: str = "") -> str:
+def readme_for_site() -> str:
     """The README with its ``docs/...`` links and images relative to the docs folder, and its
-    links to other files of the repository pointing into the repository."""
+    link to the changelog pointing at the site's changelog page."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
-    return text.replace("](CHANGELOG.md)", f"]({repo_url.rstrip('/')}/blob/main/CHANGELOG.md)").replace("](docs/", "](")
+    return text.replace("](CHANGELOG.md)", "](changelog.md)").replace("](docs/", "](")
 
 
 def on_page_markdown(markdown: str, page, config, files) -> str:  # noqa: ARG001 (MkDocs' signature)
     if README_MARKER in markdown:
-        markdown = markdown.replace(README_MARKER, readme_for_site(config["repo_url"] or ""))
+        markdown = markdown.replace(README_MARKER, readme_for_site())
+    if CHANGELOG_MARKER in markdown:
+        markdown = markdown.replace(CHANGELOG_MARKER, (ROOT / "CHANGELOG.md").read_text(encoding="utf-8"))
     if MARKER in markdown:
         from viscut.scenario import scenario_reference
 

@@ -112,8 +112,51 @@ def cmd_scenario_show(args: argparse.Namespace) -> int:
 
 
 def cmd_scenario_validate(args: argparse.Namespace) -> int:
-    preflight(load_scenario(args.file))
-    print(f"{args.file}: ok")
+    files = list(args.file or []) + list(args.scenario or [])
+    args.scenario = files or None
+    preflight(_resolve_scenario(args))
+    what = " + ".join(files) if files else "the built-in scenario"
+    extra = (["--preset " + args.preset] if args.preset else []) + [f"--set {x}" for x in args.set or []]
+    print(f"{' '.join([what] + extra)}: ok")
+    return 0
+
+
+#: the header of ``viscut scenario rig``'s template
+RIG_HEADER = """\
+# A rig's scenario. On a real arm the simulated truth means nothing: the controller takes
+# what it believes from [belief] (the camera as placed and measured, the knife's mount as
+# built), refined by the calibration motion (calibration.mode = "online") or replaced by
+# what `viscut calibrate` writes (--calibration FILE; mode "given" then).
+# Fill in: [belief.camera] (intrinsics from the datasheet or a checkerboard, the camera's
+# position and the point it looks at, in the robot base frame, m), [belief.knife.mount]
+# (the knife frame on the flange), [object] and [path] (what you cut), [robot].
+# Then: viscut camera --camera 0 --scenario rig.toml      (the markers seen?)
+#       viscut cut --robot ur_rtde:HOST --camera 0 --scenario rig.toml --dry-run
+"""
+
+
+def rig_template(scen: Scenario) -> str:
+    """A rig's scenario from ``scen``: its design, ``[belief]`` tables holding what it believes
+    (for the built-in scenario, the lab's camera and mount), no simulated calibration errors."""
+    from viscut.geometry import rpy_of
+    from viscut.recording import belief_tables
+    from viscut.sim.belief import scenario_calibration
+    from viscut.scenario import to_dict
+
+    d = to_dict(scen)
+    d["calibration"] = {**PRESETS["exact"]["calibration"], "mode": "online"}
+    # without simulated errors the belief is the scenario's own camera and mount (or its [belief])
+    _, belief = scenario_calibration(apply_overrides(scen, {"calibration": d["calibration"]}))
+    d["belief"] = belief_tables(belief.camera, belief.T_flange_knife)
+    d["belief"]["object"] = {"pose": {"xyz": [float(v) for v in belief.T_world_obj[:3, 3]],
+                                      "rpy": [float(v) for v in rpy_of(belief.T_world_obj[:3, :3])]}}  # fmt: skip
+    if d.get("name") == "default":
+        d["name"] = "rig"
+    return RIG_HEADER + dumps_scenario(apply_overrides(default_scenario(), d))
+
+
+def cmd_scenario_rig(args: argparse.Namespace) -> int:
+    sys.stdout.write(rig_template(_resolve_scenario(args)))
     return 0
 
 
@@ -132,12 +175,46 @@ def preflight(scen) -> None:
         pass
 
 
+def _check_creatable(out: Path, name: str) -> None:
+    """``out`` can be created and written: its nearest existing ancestor is a folder this
+    process may write in (checked before any work, so that nothing is computed for an output
+    that cannot be written)."""
+    parent = out.parent if not out.exists() else out
+    while not parent.exists():
+        if parent.parent == parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise BadInput(f"{name}: {out}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise BadInput(f"{name}: {out}: {parent} is not writable")
+
+
 def _check_out_file(out: Path, force: bool) -> None:
     """An output file is not overwritten without ``--force`` (checked before any work)."""
     if out.is_dir():
         raise BadInput(f"--out: {out} is a folder, not a file")
     if out.exists() and not force:
         raise BadInput(f"--out: {out} exists (use --force to overwrite)")
+    _check_creatable(out, "--out")
+    if not out.exists():  # created and removed again: the one test a file system answers surely
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.open("a").close()
+            out.unlink()
+        except OSError as e:
+            raise BadInput(f"--out: {out}: {e.strerror or e}") from None
+    elif not os.access(out, os.W_OK):
+        raise BadInput(f"--out: {out} is not writable")
+
+
+def _write_text(out: Path, text: str) -> None:
+    """Write an output file checked by :func:`_check_out_file`; one line if it fails still."""
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+    except OSError as e:
+        raise BadInput(f"--out: {out}: {e.strerror or e}") from None
 
 
 #: files by which a folder is known to hold viscut output (``--force`` empties only such a folder)
@@ -149,6 +226,7 @@ def _check_out(out: Path, force: bool, name: str = "--out") -> None:
     Nothing is created or removed here: every check of a command runs before it writes."""
     if out.exists() and not out.is_dir():
         raise BadInput(f"{name}: {out} exists and is not a folder")
+    _check_creatable(out, name)
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise BadInput(f"{name}: {out} is not empty (use --force to overwrite)")
@@ -163,13 +241,16 @@ def _prepare_out(out: Path, force: bool) -> None:
     this run's files only."""
     import shutil
 
-    if force and out.is_dir():
-        for p in out.iterdir():
-            if p.is_dir() and not p.is_symlink():
-                shutil.rmtree(p)
-            else:
-                p.unlink()
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if force and out.is_dir():
+            for p in out.iterdir():
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p)
+                else:
+                    p.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise BadInput(f"--out: {out}: {e.strerror or e}") from None
 
 
 def _check_duration(duration: float | None, scen) -> None:
@@ -255,14 +336,9 @@ def _cut(args: argparse.Namespace) -> int:
         raise BadInput(
             "--camera: a real arm needs a real camera: a device index, a stream URL, a video file or recording:DIR"
         )
-    if args.calibration:
-        args.scenario = (args.scenario or []) + [args.calibration]
-    scen = _resolve_scenario(args)
-    if kind != "sim" and not args.calibration and scen.calibration.mode != "online":
-        raise BadInput(
-            "--calibration: refusing to move a real arm without a calibration: give the fragment "
-            'viscut calibrate wrote (--calibration FILE), or set calibration.mode = "online"'
-        )
+    scen = _cut_scenario(args)
+    if kind != "sim":
+        _check_rig_belief(scen, args)
     if (
         kind != "sim"
         and not cam.isdigit()
@@ -277,19 +353,32 @@ def _cut(args: argparse.Namespace) -> int:
         scen = _calibrated_from(scen, Path(args.recording))
     if args.dry_run:
         q_now = _joints_now(kind, host, scen)
+        print(_calibration_line(scen, args))
         print(realtime.dry_run_report(scen, q_now))
         print("dry run: nothing was moved")
         return 0
     out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-cut"
     _check_out(out, args.force)
+    record = Path(args.record) if args.record else None
+    if record is not None:
+        if record.resolve() == out.resolve():
+            raise BadInput("--record: must be another folder than --out")
+        _check_out(record, args.force, "--record")
     _prepare_out(out, args.force)
+    if record is not None:
+        _prepare_out(record, args.force)
     try:
-        m = realtime.cut_to_folder(scen, out, args.robot, cam, duration=args.duration)
+        from viscut.runner import _recording_scenario
+
+        rec_spec = None if record is None else (record, _recording_scenario(scen))
+        m = realtime.cut_to_folder(scen, out, args.robot, cam, duration=args.duration, record=rec_spec)
     except RuntimeError as e:  # no connection to the arm, a backend refusing a mode
         if isinstance(e, RunFailed):
             raise
         raise RunFailed(str(e)) from None
     print(f"run folder: {out}")
+    if record is not None:
+        print(f"recording: {record}")
     print(report.summary_table(m))
     rt = m["realtime"]
     j = rt["jitter_ms"]
@@ -301,6 +390,59 @@ def _cut(args: argparse.Namespace) -> int:
     if m["status"] != "completed":
         raise RunFailed(f"{m['status']} (what was recorded is in {out})")
     return 0
+
+
+def _mentions_mode(args: argparse.Namespace) -> bool:
+    """Whether the scenario files or ``--set`` say which calibration mode to use."""
+    if any(x.split("=", 1)[0].strip() in ("calibration.mode", "calibration") for x in args.set or []):
+        return True
+    for f in args.scenario or []:
+        if "mode" in _toml_fragment(f).get("calibration", {}):
+            return True
+    return False
+
+
+def _cut_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario ``viscut cut`` runs: a ``--calibration`` fragment merged last, believed as
+    it is (mode ``given``) unless the files or ``--set`` name the mode."""
+    if not args.calibration:
+        return _resolve_scenario(args)
+    frag = _toml_fragment(args.calibration)
+    if "belief" not in frag:
+        raise BadInput(
+            f"--calibration: {args.calibration} has no [belief] table: give the fragment viscut calibrate wrote"
+        )
+    told = _mentions_mode(args)
+    args.scenario = (args.scenario or []) + [args.calibration]
+    scen = _resolve_scenario(args)
+    return scen if told else apply_overrides(scen, {"calibration": {"mode": "given"}})
+
+
+def _check_rig_belief(scen: Scenario, args: argparse.Namespace) -> None:
+    """On a real arm the simulated truth and its errors mean nothing: the camera and the knife
+    mount must be believed as measured ([belief], from viscut scenario rig or viscut
+    calibrate)."""
+    b = scen.belief
+    missing = [n for n, v in (("camera", b and b.camera), ("knife.mount", b and b.knife)) if not v]
+    if missing:
+        raise BadInput(
+            f"--scenario: a real arm needs belief.{' and belief.'.join(missing)}: the scenario's "
+            "camera and mount are a simulation's truth with its calibration errors; start the rig's "
+            "file from `viscut scenario rig`, or give --calibration FILE (viscut calibrate)"
+        )
+
+
+def _calibration_line(scen: Scenario, args: argparse.Namespace) -> str:
+    """What the dry run says of the calibration the controller will use."""
+    mode = scen.calibration.mode
+    src = f" from {args.calibration}" if args.calibration else (" from [belief]" if scen.belief else "")
+    if mode == "given":
+        return f"calibration: given{src} (believed as it is; no calibration motion)"
+    k = scen.calibration
+    return (
+        f"calibration: online{src} (a calibration motion of {k.excitation:g} s when the knife markers "
+        f"miss their belief by more than {k.excite_above_px:g} px)"
+    )
 
 
 def _joints_now(kind: str, host: str | None, scen) -> Any:
@@ -447,10 +589,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except CalibrationError as exc:
         raise RunFailed(str(exc)) from None
     e = cal.estimate
-    text = calibration_toml(cal, belief.camera)
+    obj = None
+    if not args.no_object:
+        import tomllib
+
+        from viscut.calibrate import measure_object
+
+        # the object's pose through the calibrated camera and mount
+        obj = measure_object(apply_overrides(scen, tomllib.loads(calibration_toml(cal, belief.camera))), rec)
+    text = calibration_toml(cal, belief.camera, obj)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text, encoding="utf-8")
+    _write_text(out, text)
     print(f"{cal.frames_used} of {cal.frames_total} frames show two knife markers or more")
     print(f"reprojection error {e.rms_px:.3f} px RMS")
     print(
@@ -459,11 +608,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"rotation sd {np.degrees(e.sd['rotation']):.3f} deg)"
     )
     print(f"lens: k1 = {e.dist[0]:.4f} (sd {e.sd['k1']:.4f}), k2 = {e.dist[1]:.4f} (sd {e.sd['k2']:.4f})")
+    if obj is not None:
+        print(f"object: at {np.array2string(obj[0][:3, 3], precision=5)} m in the base ({obj[1]:.2f} px RMS)")
+    elif not args.no_object:
+        print("object: its pose could not be measured from the first frames (the scenario's belief stays)")
     print(f"written: {out}")
     return 0
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    missing = [m for m in ("ray", "pyarrow") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise BadInput(f"sweep: {' and '.join(missing)} not installed: pip install 'viscut[sweep]'")
     from viscut.sweep import SweepError, load_sweep, run_sweep
 
     try:
@@ -589,9 +747,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--calibration",
         metavar="FILE",
-        help="the fragment viscut calibrate wrote (a real arm needs it unless calibration.mode is online)",
+        help="the fragment viscut calibrate wrote: believed as it is (calibration.mode 'given' unless the "
+        "scenario or --set says otherwise)",
     )
-    p.add_argument("--recording", metavar="DIR", help="calibrate the camera and knife mount from this recording first")
+    p.add_argument(
+        "--from-recording",
+        "--recording",
+        dest="recording",
+        metavar="DIR",
+        help="calibrate the camera and knife mount from this recording first (what --record wrote)",
+    )
+    p.add_argument(
+        "--record", metavar="DIR", help="write a recording (frames, capture times, joints), as viscut run --record"
+    )
     p.add_argument(
         "--dry-run", action="store_true", help="connect, read, calibrate, plan and print the motion; move nothing"
     )
@@ -604,6 +772,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", metavar="RECORDING", help="folder written by viscut run --record (or a real rig)")
     p.add_argument("--out", required=True, metavar="calib.toml", help="TOML fragment to merge with --scenario")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    p.add_argument(
+        "--no-object", action="store_true", help="leave the object's pose out (it was moved after the recording)"
+    )
     _add_scenario_args(p)
     p.set_defaults(func=cmd_calibrate)
 
@@ -653,9 +824,13 @@ def build_parser() -> argparse.ArgumentParser:
     ps = ssub.add_parser("show", help="print the resolved scenario as TOML")
     _add_scenario_args(ps)
     ps.set_defaults(func=cmd_scenario_show)
-    pv = ssub.add_parser("validate", help="check a scenario file")
-    pv.add_argument("file", metavar="FILE")
+    pv = ssub.add_parser("validate", help="check scenario files merged in order, as run takes them")
+    pv.add_argument("file", metavar="FILE", nargs="*", help="scenario files (and fragments) merged in order")
+    _add_scenario_args(pv)
     pv.set_defaults(func=cmd_scenario_validate)
+    pr = ssub.add_parser("rig", help="print a template scenario for a real arm and camera")
+    _add_scenario_args(pr)
+    pr.set_defaults(func=cmd_scenario_rig)
 
     from viscut import bench
 
@@ -697,9 +872,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:  # BadSource and other input errors raised below the CLI
+        from viscut.errors import MissingExtra
         from viscut.io.video import BadSource
 
-        if isinstance(exc, BadSource):
+        if isinstance(exc, (BadSource, MissingExtra)):
             print(f"error: {exc}", file=sys.stderr)
             return 2
         raise

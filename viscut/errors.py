@@ -73,3 +73,9 @@ class Interrupt:
 
 #: the process's run interrupt (``viscut run`` installs it first, the loop again)
 interrupt = Interrupt()
+
+
+class MissingExtra(ValueError):
+    """An optional dependency a command needs is not installed; the message names the extra to
+    install. The command line reports it as bad input (exit 2): nothing ran."""
+

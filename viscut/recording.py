@@ -25,7 +25,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-import tomli_w
+from viscut.scenario import dumps_toml
 from numpy.typing import NDArray
 
 from viscut.controller.calib import CameraEstimate, calibrate_camera_arm
@@ -202,13 +202,25 @@ def calibrate_recording(
     return RecordingCalibration(est, int(np.count_nonzero(np.any(seen, axis=1))), len(files))
 
 
-def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
-    """The TOML fragment (``[camera]``, ``[knife.mount]``) with the figures as comments."""
+def calibration_toml(cal: RecordingCalibration, camera: Camera, object_pose: tuple[Array, float] | None = None) -> str:
+    """The TOML fragment ``[belief.camera]``, ``[belief.knife.mount]`` and, when measured
+    (``object_pose``: T_world_obj and its markers' RMS reprojection, px),
+    ``[belief.object.pose]``: what the controller then believes, whatever the scenario it is
+    merged over, with the figures as comments."""
     e = cal.estimate
     cam = e.camera(camera.width, camera.height)
     tables = belief_tables(cam, e.T_flange_knife if e.T_flange_knife is not None else np.eye(4))
     if e.T_flange_knife is None:
         tables.pop("knife")
+    obj_line = "# object pose: not measured (the scenario's belief stays)\n"
+    if object_pose is not None:
+        T, rms = object_pose
+        tables["object"] = {"pose": {"xyz": [float(v) for v in T[:3, 3]], "rpy": [float(v) for v in rpy_of(T[:3, :3])]}}
+        obj_line = (
+            f"# object pose: from the first frames, the object at rest ({rms:.2f} px RMS); "
+            "remove [belief.object] if the object was moved since\n"
+        )
+    tables = {"belief": tables}
     sd = e.sd
     head = (
         f"# viscut calibrate: {cal.frames_used} of {cal.frames_total} frames, reprojection {e.rms_px:.3f} px RMS\n"
@@ -216,6 +228,8 @@ def calibration_toml(cal: RecordingCalibration, camera: Camera) -> str:
         f"focal {sd['focal'] * 100:.3f} %, principal point {sd['principal']:.2f} px, "
         f"knife mount {sd['mount_position'] * 1e3:.2f} mm / {np.degrees(sd['mount_rotation']):.3f} deg, "
         f"lens k1 {e.dist[0]:.4f} (sd {sd['k1']:.4f}), k2 {e.dist[1]:.4f} (sd {sd['k2']:.4f})\n"
-        "# merge with: viscut run --scenario SETUP.toml --scenario THIS.toml\n"
+        + obj_line
+        + "# the controller believes these values over any scenario: viscut run --scenario SETUP.toml "
+        "--scenario THIS.toml --set calibration.mode='\"given\"' (or online, starting from them)\n"
     )
-    return head + tomli_w.dumps(tables)
+    return head + dumps_toml(tables)

@@ -663,7 +663,7 @@ def summary_table(m: dict[str, Any]) -> str:
         ("cut length (mm)", f(m["cut"]["length_mm"], 1)),
         ("feature prediction error rms (mm)", f(m["estimate"]["feature_prediction_error_mm"]["rms"])),
         (
-            "ratio theta2/theta1 est / nominal",
+            "ratio theta2/theta1 used / believed",
             f"{m['estimate']['ratio_final']:.3e} / {m['estimate']['ratio_nominal']:.3e}",
         ),
         ("sag ratio vs the plant's (%)", f(m.get("material", {}).get("ratio_error_pct"), 1)),

@@ -554,6 +554,30 @@ _LAB_ERRORS: dict[str, Any] = {
 _NO_ERRORS: dict[str, Any] = {k: (0.0,) * len(v) if isinstance(v, tuple) else 0.0 for k, v in _LAB_ERRORS.items()}
 
 
+class BeliefKnife(_Block):
+    """The believed knife."""
+
+    mount: Pose = _f(Pose(), "the believed pose of the knife frame in the flange frame")
+
+
+class BeliefObject(_Block):
+    """The believed object."""
+
+    pose: Pose = _f(Pose(), "the believed pose of the object frame in the world (the robot base frame)")
+
+
+class BeliefSpec(_Block):
+    """What the controller believes, as absolute values: a calibration (``viscut calibrate``
+    writes ``[belief.camera]`` and ``[belief.knife.mount]``) or a rig's measured setup. Each
+    part given is believed exactly as written, whatever the simulated truth and the
+    ``[calibration]`` errors; a part left out is the truth changed by those errors. On a real
+    arm only the belief means anything."""
+
+    camera: CameraSpec | None = _f(None, "the believed camera (its image size must be the camera's)")
+    knife: BeliefKnife | None = _f(None, "the believed knife mount")
+    object: BeliefObject | None = _f(None, "the believed object pose")
+
+
 class Scenario(_Block):
     """A complete, validated run description. See the module docstring."""
 
@@ -580,6 +604,9 @@ class Scenario(_Block):
     calibration: CalibrationSpec = Field(
         default_factory=lambda: CalibrationSpec(**_LAB_ERRORS),
         description="the controller's belief and what it does about its errors",
+    )
+    belief: BeliefSpec | None = _f(
+        None, "absolute believed values (a calibration's result) that replace the truth plus `calibration`'s errors"
     )
 
     @model_validator(mode="after")
@@ -610,6 +637,12 @@ class Scenario(_Block):
         if command_rate(self) > self.rates.physics_hz:
             raise ValueError(
                 f"robot.command_hz: must be <= rates.physics_hz ({self.rates.physics_hz} Hz), got {command_rate(self)}"
+            )
+        b = self.belief.camera if self.belief is not None else None
+        if b is not None and (b.width, b.height) != (self.camera.width, self.camera.height):
+            raise ValueError(
+                f"belief.camera: its image is {b.width}x{b.height} px, the camera's "
+                f"{self.camera.width}x{self.camera.height} (camera.width, camera.height)"
             )
         m = self.object.markers
         n_feat = m.count if m.layout == "zigzag" else len(m.points)
@@ -916,10 +949,15 @@ def _one_line(m: re.Match) -> str:
     return text.replace(" ,", ",")
 
 
+def dumps_toml(d: dict[str, Any]) -> str:
+    """A dict as TOML, arrays of numbers on one line (as scenario files are written)."""
+    return _NUM_ARRAY.sub(_one_line, tomli_w.dumps(d))
+
+
 def dumps_scenario(s: Scenario) -> str:
     """The fully resolved scenario as TOML, arrays of numbers on one line;
     :func:`loads_scenario` gives it back identically."""
-    return _NUM_ARRAY.sub(_one_line, tomli_w.dumps(to_dict(s)))
+    return dumps_toml(to_dict(s))
 
 
 def scenario_sha256(s: Scenario) -> str:

@@ -14,6 +14,8 @@ raises :class:`CommandRefused`.
 
 from __future__ import annotations
 
+from viscut.errors import MissingExtra
+
 import time
 from collections.abc import Callable
 from typing import Any
@@ -33,13 +35,13 @@ class CommandRefused(RuntimeError):
 
 
 def connect(host: str) -> tuple[Any, Any]:
-    """ur_rtde's control and receive interfaces for the arm at ``host``. Raises RuntimeError with
-    the reason when ur_rtde is not installed or the arm does not answer."""
+    """ur_rtde's control and receive interfaces for the arm at ``host``. Raises MissingExtra when
+    ur_rtde is not installed, RuntimeError with the reason when the arm does not answer."""
     try:
         import rtde_control
         import rtde_receive
     except ImportError:
-        raise RuntimeError("--robot ur_rtde: the ur-rtde package is not installed (pip install ur-rtde)") from None
+        raise MissingExtra("--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')") from None
     try:
         rcv = rtde_receive.RTDEReceiveInterface(host)
         ctl = rtde_control.RTDEControlInterface(host)

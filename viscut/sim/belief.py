@@ -1,5 +1,6 @@
 """A scenario's calibration: the truth the plant is built with, and the belief the
-controller starts from (the truth changed by the scenario's ``[calibration]`` errors)."""
+controller starts from (the truth changed by the scenario's ``[calibration]`` errors, or
+the absolute values of its ``[belief]``)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ import numpy as np
 from viscut.camera import Camera, intrinsic_matrix
 from viscut.controller.setup import Calibration
 from viscut.geometry import look_at, make_T, rot_rpy
-from viscut.scenario import CalibrationSpec, Scenario
+from viscut.scenario import CalibrationSpec, CameraSpec, Pose, Scenario
 
-__all__ = ["believed_calibration", "scenario_calibration"]
+__all__ = ["believed_calibration", "scenario_calibration", "camera_of"]
 
 
 def believed_calibration(truth: Calibration, c: CalibrationSpec) -> Calibration:
@@ -31,15 +32,32 @@ def believed_calibration(truth: Calibration, c: CalibrationSpec) -> Calibration:
     return Calibration(Camera(K, T_wc, cam.width, cam.height, dist), T_wo, T_fk)
 
 
-def scenario_calibration(s: Scenario) -> tuple[Calibration, Calibration]:
-    """(truth, belief) of the calibration of scenario ``s``."""
-    c, k, o = s.camera, s.knife, s.object
-    cam = Camera(
+def camera_of(c: CameraSpec) -> Camera:
+    """The pinhole camera (with its lens) a ``[camera]`` table describes."""
+    return Camera(
         intrinsic_matrix(c.fx, c.fy, c.cx, c.cy),
         look_at(c.position, c.look_at, c.up),
         c.width,
         c.height,
         np.asarray(c.distortion, dtype=float),
     )
-    truth = Calibration(cam, make_T(rot_rpy(*o.pose.rpy), o.pose.xyz), make_T(rot_rpy(*k.mount.rpy), k.mount.xyz))
-    return truth, believed_calibration(truth, s.calibration)
+
+
+def _T(p: Pose) -> np.ndarray:
+    return make_T(rot_rpy(*p.rpy), p.xyz)
+
+
+def scenario_calibration(s: Scenario) -> tuple[Calibration, Calibration]:
+    """(truth, belief) of the calibration of scenario ``s``: the belief is the truth changed
+    by ``[calibration]``'s errors, except for what ``[belief]`` gives, which is believed as
+    written."""
+    truth = Calibration(camera_of(s.camera), _T(s.object.pose), _T(s.knife.mount))
+    belief = believed_calibration(truth, s.calibration)
+    b = s.belief
+    if b is None:
+        return truth, belief
+    return truth, Calibration(
+        camera_of(b.camera) if b.camera is not None else belief.camera,
+        _T(b.object.pose) if b.object is not None else belief.T_world_obj,
+        _T(b.knife.mount) if b.knife is not None else belief.T_flange_knife,
+    )

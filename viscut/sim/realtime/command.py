@@ -4,6 +4,7 @@ report, and the run folder written from a real-time run."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -45,13 +46,6 @@ def dry_run_report(scen: Scenario, q_now: Array) -> str:
         f"joints now (rad): {np.round(q_now, 4).tolist()}",
         f"schedule (s, before any calibration motion and touches): approach {ph.start:.2f}-{ph.t_approach:.2f}, "
         f"plunge to {ph.t_plunge:.2f}, cut to {ph.t_cut:.2f}, withdraw to {ph.t_end:.2f}",
-        f"calibration: {c.calibration.mode}"
-        + (
-            f", excitation motion {c.calibration.excitation:g} s if the knife markers "
-            f"miss their belief by more than {c.calibration.excite_above_px:g} px"
-            if c.calibration.mode == "online"
-            else ""
-        ),
     ]
     T0 = arm.knife_pose(q_now)
     lines.append(f"knife now (base, m): {np.round(T0[:3, 3], 4).tolist()}")
@@ -92,12 +86,13 @@ def cut_to_folder(
     camera_spec: str = "sim",
     duration: float | None = None,
     progress: bool = True,
+    record: tuple[Path, str] | None = None,
 ) -> dict[str, Any]:
     """``viscut cut``: run the controller in real time on the robot and camera named, and write
     the run folder (as ``viscut run``'s, with a ``realtime`` block in metrics.json; the cut's
-    errors only when the plant is simulated). Returns the metrics."""
-    from pathlib import Path
-
+    errors only when the plant is simulated). ``record``: (folder, its scenario.toml) for the
+    frames the vision process took, with their capture times and joint readings, as ``viscut
+    run --record`` writes them. Returns the metrics."""
     from viscut import report
     from viscut.scenario import dumps_scenario
 
@@ -151,6 +146,7 @@ def cut_to_folder(
             clock_t0=None if plant is not None else t0,
             truth=camera.truth_at if plant is not None else None,
             truth_q=plant.read_truth if plant is not None else None,
+            record=record,
         )
     except RunFailed as exc:
         report.write_metrics(report.setup_failure_metrics(scen, str(exc)), out / "metrics.json")

@@ -22,6 +22,7 @@ import pickle
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -99,6 +100,7 @@ class _Cut:
         duration: float | None,
         truth: Callable[[float], Capture | None] | None,
         truth_q: Callable[[], Array] | None,
+        record: tuple[Path, str] | None = None,
     ):
         self.scen, self.robot, self.plant, self.duration = scen, robot, plant, duration
         self.truth_q = truth_q
@@ -108,14 +110,14 @@ class _Cut:
         self.status = "completed"
         self.pending: list[tuple[bytes, bool]] = []  # states not yet adopted: (bytes, sticky)
         self.last_frame: float | None = None  # the capture time of the last frame processed
-        self._fork_children(camera, truth)
+        self._fork_children(camera, truth, record)
         self.ctrl = self._build_controller()
         self.rec = RunRecord(self.w, duration=duration, frame_path="process")
         self.rec.controller = self.ctrl
         self.box = workspace_box(self.w)
 
     # -- setup ---------------------------------------------------------------------------------
-    def _fork_children(self, camera: Any, truth: Any) -> None:
+    def _fork_children(self, camera: Any, truth: Any, record: tuple[Path, str] | None) -> None:
         """The vision and the plant are forked first, while this process is small: a fork
         copies its pages on their next write, and pages written in the control loop after a fork
         late in the setup stalled it for milliseconds. Each child builds its own part from the
@@ -123,7 +125,7 @@ class _Cut:
         ctx = mp.get_context("fork")
         self.ring = Readings(ctx, self.robot.n_joints)
         self.res_r, res_w = ctx.Pipe(duplex=False)
-        args = (self.scen, self.period, camera, truth, self.ring, res_w, self.res_r)
+        args = (self.scen, self.period, camera, truth, self.ring, res_w, self.res_r, record)
         self.vproc = fork(ctx, vision_main, args, "viscut-vision")
         res_w.close()
         if self.plant is not None:
@@ -368,6 +370,7 @@ def run_cut(
     clock_t0: float | None = None,
     truth: Callable[[float], Capture | None] | None = None,
     truth_q: Callable[[], Array] | None = None,
+    record: tuple[Path, str] | None = None,
 ) -> CutResult:
     """Run the controller of ``scen`` on ``robot`` and ``camera`` against the wall clock until
     its schedule ends (or ``duration`` s), a stop, or Ctrl-C.
@@ -376,5 +379,6 @@ def run_cut(
     controller is built), whose truth goes into the records: ``truth(t)`` the truth at the
     capture of the frame captured at t (called in the vision process), ``truth_q()`` the true
     joint angles now. ``clock_t0``: the monotonic time the backends' times count from
-    (hardware; default now)."""
-    return _Cut(scen, robot, camera, plant, duration, truth, truth_q).run(progress, clock_t0)
+    (hardware; default now). ``record``: (folder, its scenario.toml) to record every frame the
+    vision process takes in (:class:`~viscut.recording.RecordingWriter`)."""
+    return _Cut(scen, robot, camera, plant, duration, truth, truth_q, record).run(progress, clock_t0)

@@ -6,9 +6,12 @@ state it leaves sent to the control process."""
 from __future__ import annotations
 
 import pickle
+import queue
 import signal
+import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 from viscut.controller.side import ControllerSide, FrameReport
@@ -52,6 +55,36 @@ def _send(out: Any, *msg: Any) -> bool:
         return False
 
 
+class _Recorder:
+    """Frames written to a recording folder by a thread of their own, so that the PNG encoding
+    does not hold the frames' processing up."""
+
+    def __init__(self, folder: Path, scenario_toml: str):
+        from viscut.recording import RecordingWriter
+
+        self.writer = RecordingWriter(folder, scenario_toml)
+        self.box: queue.Queue = queue.Queue()
+        self.error: str | None = None
+        self.thread = threading.Thread(target=self._write, daemon=True, name="viscut-recorder")
+        self.thread.start()
+
+    def _write(self) -> None:
+        while (item := self.box.get()) is not None:
+            if self.error is None:
+                try:
+                    self.writer(*item)
+                except OSError as e:
+                    self.error = str(e)
+        self.writer.close()
+
+    def __call__(self, t: float, img: Any, q: Any) -> None:
+        self.box.put((t, img, q))
+
+    def close(self) -> None:
+        self.box.put(None)
+        self.thread.join(timeout=30.0)
+
+
 def vision_main(
     scen: Scenario,
     period: float,
@@ -60,11 +93,13 @@ def vision_main(
     ring: Readings,
     out: Any,
     parent_end: Any,
+    record: tuple[Path, str] | None = None,
 ) -> None:
     """The vision process's loop: frames from ``camera`` (or from ``camera()``, a factory called
     here: a device is opened in the process that reads it), the joint reading at capture from
     the frame or the ``ring``, the results to ``out``. ``truth(t)``: the plant's truth at the
-    capture of the frame captured at t, for the records (simulated plant only)."""
+    capture of the frame captured at t, for the records (simulated plant only). ``record``:
+    (folder, scenario.toml) of a recording of the frames taken."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     lower_priority(NICE_VISION)
     parent_end.close()
@@ -81,6 +116,17 @@ def vision_main(
         _send(out, "error", f"camera: {type(e).__name__}: {one_line(e)}")
         return
     assert isinstance(cam, FrameSource)
+    recorder = _Recorder(*record) if record is not None else None
+    try:
+        _frames(cam, worker, ring, out, truth, recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
+
+
+def _frames(cam: FrameSource, worker: FrameWorker, ring: Readings, out: Any, truth, recorder) -> None:
+    """Each frame through the controller, its result to ``out``, until the camera ends or a
+    failure (sent as an error)."""
     ema, n = 0.0, 0
     while True:
         try:
@@ -96,6 +142,11 @@ def vision_main(
         js = fr.joints if fr.joints is not None else ring.nearest(fr.t)
         if js is None:
             continue
+        if recorder is not None:
+            if recorder.error is not None:
+                _send(out, "error", f"--record: {recorder.error}")
+                return
+            recorder(fr.t, fr.image, js.q)
         t_start = time.monotonic()
         # the results act about ``ema`` s (the last frames' processing time) from the latest
         # joint reading, on the robot's clock
