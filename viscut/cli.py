@@ -307,11 +307,18 @@ def _run(args: argparse.Namespace) -> int:
     if record is not None:
         print(f"recording: {record}")
     print(report.summary_table(m))
+    _print_warnings(m)
     files = sorted(p.name for p in out.iterdir())
     print("files: " + ", ".join(files) + (f", {args.rerun}" if args.rerun else ""))
     if m["status"] != "completed":
         raise RunFailed(f"{m['status']} (what was recorded is in {out})")
     return 0
+
+
+def _print_warnings(m: dict[str, Any]) -> None:
+    """A run's warnings (metrics.json's ``warnings``), one line each on stderr."""
+    for w in m.get("warnings") or []:
+        print(f"warning: {w}", file=sys.stderr)
 
 
 def cmd_cut(args: argparse.Namespace) -> int:
@@ -380,6 +387,7 @@ def _cut(args: argparse.Namespace) -> int:
     if record is not None:
         print(f"recording: {record}")
     print(report.summary_table(m))
+    _print_warnings(m)
     rt = m["realtime"]
     j = rt["jitter_ms"]
     print(
@@ -520,8 +528,16 @@ def cmd_detect(args: argparse.Namespace) -> int:
 def cmd_track(args: argparse.Namespace) -> int:
     from viscut.io.video import track_video
 
-    n = track_video(args.video, Path(args.out), n_red=args.red, n_green=args.green, gate=args.gate)
-    print(f"{n} frames tracked, written to {args.out}")
+    res = track_video(args.video, Path(args.out), n_red=args.red, n_green=args.green, gate=args.gate)
+    print(f"{res.frames} frames tracked, written to {args.out}")
+    for col in ("red", "green"):
+        sh = res.seen.get(col, [])
+        print(f"  {col}: {len(sh)} marker(s), seen in " + (", ".join(f"{100 * x:.0f} %" for x in sh) or "no frame"))
+    short = res.short_of({"red": args.red, "green": args.green})
+    for why in short:
+        print(f"warning: {why}", file=sys.stderr)
+    if short:
+        return 1
     return 0
 
 
@@ -784,7 +800,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser("track", help="track markers through a video (file or camera index)")
-    p.add_argument("video", metavar="VIDEO")
+    p.add_argument("video", metavar="VIDEO", help="a video file, a camera index, or recording:DIR")
     p.add_argument("--out", required=True, metavar="tracks.csv")
     p.add_argument("--red", type=int, default=None, help="number of red markers (default: as in the first frame)")
     p.add_argument("--green", type=int, default=None, help="number of green markers (default: as in the first frame)")

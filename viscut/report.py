@@ -78,6 +78,8 @@ SETTLE_S = 0.5
 METRICS: dict[str, str] = {
     "status": '"completed", "stopped: <reason>" or "failed: <reason>"',
     "run.phase_reached": "the last phase the run reached (calibrate, approach, plunge, cut, withdraw, done)",
+    "warnings": "what made the run degraded though it completed (touches that resolved nothing, a material "
+    "left at its belief, errors above 0.5 mm RMS); empty for a sound run",
     "run.ended_s": "simulated time when the run ended (s)",
     "run.planned_end_s": "when the controller's schedule ends (s)",
     "run.cut_start_s": "when the cut was due to start on that schedule (s)",
@@ -314,6 +316,7 @@ def metrics(rec) -> dict[str, Any]:
         },
         "calibration": rec.calibration,
         "material": rec.material,
+        "warnings": [],
         "timing": {
             "sim_time_s": float(rec.sim_time),
             "wall_time_s": float(rec.wall_time),
@@ -321,7 +324,42 @@ def metrics(rec) -> dict[str, Any]:
             "frame_path": rec.frame_path,
         },
     }
+    m["warnings"] = run_warnings(m, s)
     return m
+
+
+#: mm: a completed run whose cut, or whose model's markers against the camera's, are off by
+#: more than this (RMS) is reported as degraded (the default cuts at 0.1-0.3 mm)
+DEGRADED_MM = 0.5
+
+
+def run_warnings(m: dict[str, Any], s) -> list[str]:
+    """What made a run degraded though it completed: touches that resolved nothing, a material
+    left at its belief when it was to be measured, errors far above the method's."""
+    out: list[str] = []
+    mat = m.get("material") or {}
+    touch = mat.get("touch") or {}
+    status = str(touch.get("status", ""))
+    reports = touch.get("touches") if isinstance(touch.get("touches"), list) else []
+    if reports and "touches measured" in status and not status.startswith(f"{len(reports)} of"):
+        why = sorted({str(r.get("status")) for r in reports if r.get("status") != "measured"})
+        out.append(f"touches: {status} ({'; '.join(why)}): the surface's height and the sag were not all measured")
+    note = str(mat.get("note", ""))
+    online = s.calibration.mode == "online"
+    if online and s.estimator.mode in ("rls", "gradient", "gradient_paper") and note.startswith("believed material"):
+        out.append(f"material: {note}")
+    cut = m.get("cut") or {}
+    for key, what in (("depth_error_mm", "depth"), ("path_deviation_mm", "path")):
+        rms = (cut.get(key) or {}).get("rms")
+        if rms is not None and rms > DEGRADED_MM:
+            out.append(f"cut: {what} error {rms:.2f} mm RMS, above {DEGRADED_MM:g} mm")
+    fe = ((m.get("estimate") or {}).get("feature_prediction_error_mm") or {}).get("rms")
+    if fe is not None and fe > DEGRADED_MM:
+        out.append(
+            f"model: the predictor's feature markers are {fe:.2f} mm RMS off where they are (its material or "
+            "its surface is off)"
+        )
+    return out
 
 
 def setup_failure_metrics(scen, reason: str) -> dict[str, Any]:

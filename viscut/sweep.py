@@ -517,14 +517,22 @@ def _write_tables(rows: list[dict[str, Any]], out: Path) -> None:
 
 
 class _Progress:
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled = total, enabled
+    def __init__(self, total: int, enabled: bool, tty: bool = True):
+        self.total, self.enabled, self.tty = total, enabled, tty
         self.t0 = time.perf_counter()
         self.done = self.failed = self.running = 0
         self.times: list[float] = []
+        self._said = -1  # points done at the last line written (no terminal)
 
     def show(self) -> None:
         if not self.enabled:
+            return
+        if not self.tty:  # a log: one line per point done, no redraws
+            if self.done != self._said:
+                self._said = self.done
+                took = time.perf_counter() - self.t0
+                sys.stderr.write(f"  {self.done}/{self.total} done, {self.failed} failed ({took:.0f} s)\n")
+                sys.stderr.flush()
             return
         left = ""
         if self.times and self.done < self.total:
@@ -536,7 +544,7 @@ class _Progress:
         )
 
     def end(self) -> None:
-        if self.enabled:
+        if self.enabled and self.tty:
             sys.stderr.write("\n")
 
 
@@ -567,7 +575,7 @@ def run_sweep(
         else:
             todo.append(pt)
     pts = {pt.id: pt for pt in sw.points}
-    prog = _Progress(len(seen), progress and sys.stderr.isatty())
+    prog = _Progress(len(seen), progress, sys.stderr.isatty())
     prog.done = len(rows)
     if todo:
         import os

@@ -146,25 +146,39 @@ class ObjectPose:
         """The rest frames as arrays: (f, l, 2) and (f, l)."""
         return np.array(self.rest_uv), np.array(self.rest_vis)
 
-    def check(self, belief: Belief) -> str | None:
+    def check(self, belief: Belief, sag: float = 0.0) -> str | None:
         """Before the plunge: the reason to stop if the pose was not measured in this camera or
         its markers do not reproject within ``max_reprojection_px`` (no cut on the believed
-        pose: the plan is anchored on the measured one); None if it was."""
+        pose: the plan is anchored on the measured one); None if it was. ``sag`` (m): how far
+        the object's model sags at rest under its own weight, which names the cause when every
+        marker is found and the model still does not fit them."""
         c = self.c
         vis = np.array(self.rest_vis) if self.rest_vis else np.zeros((1, len(c.feat_rest)), bool)
         seen = int(np.floor(np.median(vis.sum(axis=1))))
+        n = vis.shape[1]
         est = self.estimate
+        limit = c.calibration.max_reprojection_px
+        if est is not None and self.camera is belief.camera and est.rms_px <= limit:
+            return None
+        if seen >= n and n >= 4:  # every marker found apart: the camera sees them, the model does not fit
+            height = float(np.ptp(c.mesh.node_rest[:, 2]))
+            fit = f"{est.rms_px:.2f} px RMS" if est is not None else "no pose"
+            return (
+                f"object pose not measured: all {n} feature markers are found, but the object's model at rest "
+                f"fits them to {fit} (above {limit:g}): the object is not the shape its model says. The "
+                f"model sags {sag * 1e3:.1f} mm of the object's {height * 1e3:.0f} mm under its own weight; a "
+                "sponge that soft does not keep its shape (object.stiffness, or the believed material: "
+                "calibration.stiffness / calibration.density)"
+            )
         if self.camera is not belief.camera or est is None:
             return (
-                f"object pose not measured: {seen} of {vis.shape[1]} feature markers found apart in "
+                f"object pose not measured: {seen} of {n} feature markers found apart in "
                 "the image at rest (from this camera they are too small or oblique to detect, overlap, "
                 "or leave the image); place the camera higher or nearer (camera.position)"
             )
-        if not est.rms_px <= c.calibration.max_reprojection_px:
-            return (
-                f"object pose not measured: its feature markers reproject at {est.rms_px:.2f} px RMS, "
-                f"above {c.calibration.max_reprojection_px:g} (from this camera {seen} of {vis.shape[1]} are found "
-                "apart: too small or oblique to detect, overlapping, or out of the image); place the "
-                "camera higher or nearer (camera.position)"
-            )
-        return None
+        return (
+            f"object pose not measured: its feature markers reproject at {est.rms_px:.2f} px RMS, "
+            f"above {limit:g} (from this camera {seen} of {n} are found "
+            "apart: too small or oblique to detect, overlapping, or out of the image); place the "
+            "camera higher or nearer (camera.position)"
+        )

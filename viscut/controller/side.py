@@ -354,7 +354,8 @@ class ControllerSide:
             return
         self.pose.checked = True
         if s.stop_reason is None:
-            s.stop_reason = self.pose.check(self.belief)
+            model = self.pred.features.positions(self.c.mesh, self.pred.obj.node_pos)
+            s.stop_reason = self.pose.check(self.belief, float(np.mean(self.c.feat_rest[:, 2] - model[:, 2])))
 
     def _rest_frame(self, t: float, fuv: Array, fvis: NDArray[np.bool_]) -> None:
         """While the knife is away: (online mode) the object's pose; (given mode, estimating)

@@ -41,7 +41,9 @@ def connect(host: str) -> tuple[Any, Any]:
         import rtde_control
         import rtde_receive
     except ImportError:
-        raise MissingExtra("--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')") from None
+        raise MissingExtra(
+            "--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')"
+        ) from None
     try:
         rcv = rtde_receive.RTDEReceiveInterface(host)
         ctl = rtde_control.RTDEControlInterface(host)

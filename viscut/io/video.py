@@ -7,6 +7,8 @@ uint8 as OpenCV delivers them and the detector takes them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import csv
 import time
 from collections.abc import Callable, Iterator
@@ -66,6 +68,43 @@ def frames(cap: cv2.VideoCapture) -> Iterator[tuple[float, NDArray[np.uint8]]]:
         k += 1
 
 
+@dataclass(frozen=True)
+class TrackSummary:
+    """What :func:`track_video` found: the frames read, and per colour the share of the frames
+    in which each tracked marker was seen (a colour never found has no entry)."""
+
+    frames: int
+    seen: dict[str, list[float]]
+
+    def short_of(self, want: dict[str, int | None]) -> list[str]:
+        """The colours asked for (``want[colour]`` markers) whose markers were not all seen in
+        half the frames or more, each with the reason."""
+        out = []
+        for col, n in want.items():
+            if n is None:
+                continue
+            sh = self.seen.get(col, [])
+            ok = sum(1 for x in sh if x >= 0.5)
+            if ok < n:
+                best = ", ".join(f"{100 * x:.0f} %" for x in sh) or "none"
+                out.append(f"{col}: {ok} of {n} markers seen in half the frames or more (seen: {best})")
+        return out
+
+
+def _source_frames(spec: str) -> Iterator[tuple[float, NDArray[np.uint8]]]:
+    """(t, image) of a video file, a camera index or ``recording:DIR``."""
+    if spec.startswith("recording:"):
+        player = RecordingPlayer(spec.split(":", 1)[1])
+        while (fr := player.grab()) is not None:
+            yield fr.t, fr.image
+        return
+    cap = open_video(spec)
+    try:
+        yield from frames(cap)
+    finally:
+        cap.release()
+
+
 def track_video(
     spec: str,
     out_csv: Path,
@@ -73,20 +112,20 @@ def track_video(
     n_green: int | None = None,
     gate: float = 15.0,
     config: DetectorConfig = DetectorConfig(),
-) -> int:
-    """Detect and track the red and green markers through a video; write
-    ``frame,t,colour,id,u,v,visible`` rows (NaN u, v when missing). Returns the frame count.
+) -> TrackSummary:
+    """Detect and track the red and green markers through a video, a camera or a recording
+    (``recording:DIR``); write ``frame,t,colour,id,u,v,visible`` rows (NaN u, v when missing).
 
     Identities are fixed on the first frame in which the expected number of markers of a
     colour is seen (the count defaults to the number found in the first frame), in order of
     increasing u (then v); see :class:`~viscut.controller.vision.markers.Tracker`.
     """
-    cap = open_video(spec)
     trackers: dict[str, Tracker] = {}
     want = {"red": n_red, "green": n_green}
     n = 0
     rows = []
-    for k, (t, img) in enumerate(frames(cap)):
+    seen: dict[str, NDArray[np.float64]] = {}
+    for k, (t, img) in enumerate(_source_frames(spec)):
         det = detect(img, config)
         for col in ("red", "green"):
             pts = det.points(col)
@@ -96,11 +135,12 @@ def track_video(
                 if cnt == 0:
                     continue
                 trackers[col] = Tracker(cnt, gate=gate)
+                seen[col] = np.zeros(cnt)
             uv, vis = trackers[col].update(t, pts)
+            seen[col] += vis
             for i in range(trackers[col].n):
                 rows.append((k, f"{t:.6f}", col, i, f"{uv[i, 0]:.4f}", f"{uv[i, 1]:.4f}", int(vis[i])))
         n += 1
-    cap.release()
     if n == 0:
         raise BadSource(f"VIDEO: {spec}: no frames could be read")
     try:
@@ -110,7 +150,7 @@ def track_video(
             w.writerows(rows)
     except OSError as e:
         raise RunFailed(f"--out: {out_csv}: {e.strerror}") from e
-    return n
+    return TrackSummary(n, {c: [float(x) / n for x in v] for c, v in seen.items()})
 
 
 class VideoCamera:

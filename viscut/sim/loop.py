@@ -236,7 +236,9 @@ class _Lockstep:
         recorded is kept in every case."""
         rec, ctrl, dt = self.rec, self.ctrl, self.dt
         tty = progress and sys.stderr.isatty()
+        log = progress and not tty  # no terminal: a line per phase, not a redrawn bar
         last_prog = -1.0
+        last_phase = ""
         k = 0
         self.plant.load_kernels()
         # everything built so far lives for the whole run: moved out of the garbage collector's
@@ -260,6 +262,9 @@ class _Lockstep:
                     if tty and t - last_prog >= 0.25:
                         _progress(t, self.t_end(), time.perf_counter() - wall0, ctrl.phase(t))
                         last_prog = t
+                    elif log and k % self.n_ctl == 0 and rec.phase and rec.phase[-1] != last_phase:
+                        last_phase = rec.phase[-1]
+                        sys.stderr.write(f"  t = {t:6.2f} s: {last_phase}\n")
                     k += 1
                 rec.sim_time = k * dt
             except Exception as e:  # the run ends, keeping what it recorded
