@@ -366,7 +366,7 @@ def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tm
     r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
     assert r.returncode == 0, r.stderr
     assert "lens: k1 = " in r.stdout
-    k1, k2 = tomllib.loads((tmp_path / "calib.toml").read_text())["camera"]["distortion"][:2]
+    k1, k2 = tomllib.loads((tmp_path / "calib.toml").read_text())["belief"]["camera"]["distortion"][:2]
     assert abs(k1 + 0.2) < 0.01 and abs(k2 - 0.05) < 0.03, (k1, k2)
 
 
@@ -450,11 +450,11 @@ def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     text = (tmp_path / "calib.toml").read_text()
     frag = tomllib.loads(text)
     truth = default_scenario()
-    cam, tc = frag["camera"], truth.camera
+    cam, tc = frag["belief"]["camera"], truth.camera
     T_est = look_at(cam["position"], cam["look_at"], cam["up"])
     T_true = look_at(tc.position, tc.look_at, tc.up)
     dp, dr = pose_error(T_est, T_true)
-    mount, tm = frag["knife"]["mount"], truth.knife.mount
+    mount, tm = frag["belief"]["knife"]["mount"], truth.knife.mount
     mp, mr = pose_error(make_T(rot_rpy(*mount["rpy"]), mount["xyz"]), make_T(rot_rpy(*tm.rpy), tm.xyz))
     df = abs(cam["fx"] / tc.fx - 1)
     # achieved: camera 0.22 mm / 0.0064 deg, focal 0.033 %, mount 0.029 mm / 0.0029 deg; bounds ~3x

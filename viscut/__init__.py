@@ -19,3 +19,14 @@ for _k in _THREAD_VARS:
     _os.environ.setdefault(_k, "1")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """``viscut.run`` and ``viscut.make_scenario`` (:mod:`viscut.api`), imported when first used so
+    that ``import viscut`` stays light."""
+    if name in ("run", "make_scenario"):
+        from viscut import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'viscut' has no attribute {name!r}")
+
