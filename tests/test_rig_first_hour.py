@@ -338,3 +338,43 @@ def test_the_readme_tour_runs_as_written(tmp_path):
     assert (tmp_path / "runs" / "given" / "metrics.json").is_file()
     assert load(tmp_path / "runs" / "given")["calibration"]["mode"] == "given"
     assert (tmp_path / "runs" / "sweep" / "summary.md").is_file()
+
+
+# -- the camera check --------------------------------------------------------------------------
+def test_the_camera_check_counts_the_markers_and_writes_the_frame(tmp_path):
+    r = run_cli("camera", "--out", str(tmp_path / "check.png"))
+    assert r.returncode == 0, r.stderr
+    assert "red: 7 found of 7" in r.stdout and "green: 3 found of 3" in r.stdout
+    assert (tmp_path / "check.png").is_file() and "[vision.red]" in r.stdout
+    # a colour range the markers' pixels miss: too few found, a warning and exit 1
+    r = run_cli("camera", "--out", str(tmp_path / "c2.png"), "--set", "vision.red.sat=[250, 255]")
+    assert r.returncode == 1 and "warning: red: 0 of 7 markers found" in r.stderr, r.stderr + r.stdout
+
+
+def test_the_suggested_colour_range_keeps_every_marker_pixel_and_never_narrows():
+    from viscut.camera_check import SV_SLACK, _suggest
+    from viscut.controller.vision.markers import GREEN, RED
+
+    h = np.array([176, 178, 2, 12])  # red's hues across 0, one beyond the range's 10
+    h = np.where(h > 90, h - 180, h)
+    s, v = np.array([100, 200, 210, 220]), np.array([30, 150, 160, 170])
+    sug = _suggest(h, s, v, RED)
+    assert sug["hues"][0][1] >= 12 and sug["hues"][1][0] <= 176
+    assert sug["sat"][0] == 100 - SV_SLACK and sug["val"][0] == 0
+    sug = _suggest(np.array([60, 62]), np.array([200, 210]), np.array([150, 160]), GREEN)
+    assert sug["hues"] == [[40, 88]] and sug["sat"][0] == GREEN.sat[0] and sug["val"][0] == GREEN.val[0]
+
+
+def test_vision_colours_reach_the_controllers_detector():
+    from viscut.controller.vision.markers import DetectorConfig
+    from viscut.scenario import apply_overrides, default_scenario
+    from viscut.sim.world import build_world
+
+    s = apply_overrides(default_scenario(), {"vision": {"red": {"sat": [90, 255]}}})
+    c = build_world(s).controller_setup
+    assert c.colours[0].sat == (90, 255) and c.colours[1].hues == ((40, 88),)
+    from viscut.controller.side import ControllerSide
+
+    assert ControllerSide(c, 1e-3).front.base == DetectorConfig(colours=c.colours)
+    with pytest.raises(Exception, match="vision.red.sat"):
+        apply_overrides(default_scenario(), {"vision": {"red": {"sat": [200, 100]}}})

@@ -29,4 +29,3 @@ def __getattr__(name: str):
 
         return getattr(api, name)
     raise AttributeError(f"module 'viscut' has no attribute {name!r}")
-

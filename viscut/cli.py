@@ -179,7 +179,11 @@ def _check_creatable(out: Path, name: str) -> None:
     """``out`` can be created and written: its nearest existing ancestor is a folder this
     process may write in (checked before any work, so that nothing is computed for an output
     that cannot be written)."""
-    parent = out.parent if not out.exists() else out
+    if out.exists():
+        if not os.access(out, os.W_OK):
+            raise BadInput(f"{name}: {out} is not writable")
+        return
+    parent = out.parent
     while not parent.exists():
         if parent.parent == parent:
             break
@@ -302,6 +306,7 @@ def _run(args: argparse.Namespace) -> int:
         duration=args.duration,
         record=record,
         frame_path=args.frame_path,
+        raw_video=args.raw_video,
     )
     print(f"run folder: {out}")
     if record is not None:
@@ -482,7 +487,7 @@ def _calibrated_from(scen, folder: Path):
     _, belief = scenario_calibration(scen)
     arm = build_world(scen).controller_setup.arm
     try:
-        cal = calibrate_recording(folder, arm, belief.camera, scen.calibration.lens_sd)
+        cal = calibrate_recording(folder, arm, belief.camera, scen.calibration.lens_sd, _detector(scen))
     except BadRecording as e:
         raise BadInput(f"--recording: {e}") from None
     except CalibrationError as e:
@@ -492,6 +497,14 @@ def _calibrated_from(scen, folder: Path):
     over = tomllib.loads(text)
     over["calibration"] = {"mode": "given"}
     return apply_overrides(scen, over)
+
+
+def _detector(scen: Scenario):
+    """The marker detector with the scenario's ``[vision]`` colours."""
+    from viscut.controller.vision.markers import DetectorConfig
+    from viscut.sim.world import marker_colours
+
+    return DetectorConfig(colours=marker_colours(scen))
 
 
 def _read_image(path: str):
@@ -539,6 +552,58 @@ def cmd_track(args: argparse.Namespace) -> int:
     if short:
         return 1
     return 0
+
+
+def cmd_camera(args: argparse.Namespace) -> int:
+    from viscut.camera_check import annotate, check_frames, frames_of
+
+    scen = _resolve_scenario(args)
+    out = Path(args.out)
+    _check_out_file(out, True)
+    if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp"):
+        raise BadInput(f"--out: {out}: use an image extension (.png, .jpg, ...)")
+    if args.frames < 1:
+        raise BadInput(f"--frames: must be >= 1, got {args.frames}")
+    config = _detector(scen)
+    m = scen.object.markers
+    expected = {"red": m.count if m.layout == "zigzag" else len(m.points), "green": 3}
+    if args.camera == "sim":
+        images: Any = [_first_frame_image(scen)]
+    else:
+        images = frames_of(args.camera, args.frames)
+    checks, last, det, n = check_frames(images, config, expected)
+    if n == 0 or last is None or det is None:
+        raise RunFailed(f"--camera: {args.camera}: no frame could be read")
+    print(f"{args.camera}: {n} frame(s), {last.shape[1]}x{last.shape[0]} px")
+    for c, rng in zip(checks, config.colours):
+        print("  " + c.line(rng))
+    annotate(last, det, out)
+    print(f"annotated frame: {out}")
+    sug = {c.name: c.suggested for c in checks if c.suggested}
+    if sug:
+        from viscut.scenario import dumps_toml
+
+        print("a [vision] table for this light (merge it with --scenario):")
+        print("\n".join("  " + x for x in dumps_toml({"vision": sug}).splitlines() if x.strip()))
+    short = [c for c in checks if not c.ok]
+    for c in short:
+        print(f"warning: {c.name}: {c.found} of {c.expected} markers found", file=sys.stderr)
+    return 1 if short else 0
+
+
+def _first_frame_image(scen: Scenario):
+    """The simulated camera's first frame of ``scen`` (with its noise)."""
+    import numpy as np
+
+    from viscut.plant.render import render
+    from viscut.sim import build_world, make_plant_object, scene_view
+
+    w = build_world(scen)
+    rng = np.random.default_rng(scen.seed)
+    obj = make_plant_object(w, rng)
+    obj.settle(None)
+    view = scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0))
+    return render(w.camera, view, noise_sigma=scen.noise.image_sigma, rng=rng, blur=scen.noise.blur)
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -599,7 +664,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError) as exc:
         raise BadInput(str(exc)) from None
     try:
-        cal = calibrate_recording(rec, arm, belief.camera, scen.calibration.lens_sd)
+        cal = calibrate_recording(rec, arm, belief.camera, scen.calibration.lens_sd, _detector(scen))
     except BadRecording as exc:
         raise BadInput(str(exc)) from None
     except CalibrationError as exc:
@@ -729,6 +794,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
+    p.add_argument(
+        "--raw-video", action="store_true", help="camera.mp4 as the camera sees it, without the plan drawn on it"
+    )
     p.add_argument("--rerun", metavar="FILE.rrd", help="also write a Rerun recording (needs viscut[rerun])")
     p.add_argument(
         "--record", metavar="DIR", help="also write a recording (raw frames, times, joints) for viscut calibrate"
@@ -793,6 +861,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_scenario_args(p)
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("camera", help="check that the camera sees the markers, and fit their colours to the light")
+    p.add_argument(
+        "--camera",
+        default="sim",
+        metavar="sim|DEVICE|FILE|URL|recording:DIR",
+        help="the camera: an OpenCV device index, a stream URL, a video file, a recording, or the simulated one",
+    )
+    p.add_argument("--frames", type=int, default=30, help="frames to check (default 30)")
+    p.add_argument("--out", default="camera-check.png", metavar="IMAGE", help="the annotated frame")
+    _add_scenario_args(p)
+    p.set_defaults(func=cmd_camera)
 
     p = sub.add_parser("detect", help="find the red and green markers in an image")
     p.add_argument("image", metavar="IMAGE")

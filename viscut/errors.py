@@ -78,4 +78,3 @@ interrupt = Interrupt()
 class MissingExtra(ValueError):
     """An optional dependency a command needs is not installed; the message names the extra to
     install. The command line reports it as bad input (exit 2): nothing ran."""
-

@@ -29,6 +29,7 @@ from viscut.scenario import dumps_toml
 from numpy.typing import NDArray
 
 from viscut.controller.calib import CameraEstimate, calibrate_camera_arm
+from viscut.controller.vision.markers import DetectorConfig
 from viscut.robot import Arm
 from viscut.camera import Camera, project
 from viscut.geometry import rpy_of
@@ -142,12 +143,16 @@ def _read_frames(folder: Path) -> tuple[list[str], Array, Array]:
 
 
 def calibrate_recording(
-    folder: Path, arm: Arm, camera: Camera, lens_sd: tuple[float, float] = (0.3, 0.3)
+    folder: Path,
+    arm: Arm,
+    camera: Camera,
+    lens_sd: tuple[float, float] = (0.3, 0.3),
+    config: DetectorConfig = DetectorConfig(),
 ) -> RecordingCalibration:
     """Calibrate the camera (and knife mount) from a recording: ``arm`` is the arm with the
     believed mount and marker design, ``camera`` the believed camera (the starting guess).
     The lens's k1 and k2 are estimated with priors of ``lens_sd`` around the belief's (0:
-    kept), from the raw detections.
+    kept), from the raw detections (``config``: the detector, with the scenario's colours).
 
     Identities first come from the believed projection aligned on the detections, in the
     frames that show all three markers (two detections fit any assignment, so they cannot
@@ -166,7 +171,7 @@ def calibrate_recording(
         img = cv2.imread(str(folder / f), cv2.IMREAD_COLOR)
         if img is None:
             raise BadRecording(f"{folder / f}: missing or not an image")
-        dets.append(detect(img).points("green"))
+        dets.append(detect(img, config).points("green"))
         T_f.append(arm.flange_pose(q))
     size = (camera.width, camera.height)
 

@@ -631,11 +631,12 @@ class VideoWriter:
     Overlays: desired knife-marker positions (blue circles, as in the paper's video), detected
     markers (small crosses), the controller's predicted path (thin cyan polyline)."""
 
-    def __init__(self, path: Path, fps: float):
+    def __init__(self, path: Path, fps: float, raw: bool = False):
         import imageio.v2 as iio
 
         self.path = Path(path)
         self.fps = fps
+        self.raw = raw  # the camera's view as it is, without the overlays (for viscut track)
         self._frames_gif: list = []
         self._w: Any = None
         try:
@@ -650,6 +651,9 @@ class VideoWriter:
         import cv2
 
         f = img.copy()
+        if self.raw:
+            self._append(f)
+            return
         pts = np.asarray(path_uv)
         ok = np.all(np.isfinite(pts), axis=1)
         if ok.sum() >= 2:
@@ -663,7 +667,10 @@ class VideoWriter:
                 c = (int(round(uv[0])), int(round(uv[1])))
                 cv2.drawMarker(f, c, (255, 255, 255), cv2.MARKER_CROSS, 7, 1)
         cv2.putText(f, f"t = {t:5.2f} s", (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
-        rgb = f[:, :, ::-1]
+        self._append(f)
+
+    def _append(self, bgr) -> None:
+        rgb = bgr[:, :, ::-1]
         if self._w is not None:
             self._w.append_data(rgb)
         else:

@@ -53,6 +53,7 @@ def run_to_folder(
     duration: float | None = None,
     record: Path | None = None,
     frame_path: str = "auto",
+    raw_video: bool = False,
 ) -> dict[str, Any]:
     """Simulate ``scen`` and write the run folder (and a recording in ``record``); returns the
     metrics. ``frame_path``: see :func:`viscut.sim.simulate`."""
@@ -65,7 +66,7 @@ def run_to_folder(
     sink = None
     writer = None
     if video:
-        writer = report.VideoWriter(out / "camera.mp4", fps=min(scen.rates.vision_hz, 30.0))
+        writer = report.VideoWriter(out / "camera.mp4", fps=min(scen.rates.vision_hz, 30.0), raw=raw_video)
         sink = writer
     logger = None
     if rerun_path:

@@ -431,6 +431,40 @@ class RatesSpec(_Block):
     )
 
 
+_Hue = Annotated[int, Field(ge=0, le=179)]
+_Byte = Annotated[int, Field(ge=0, le=255)]
+
+
+class ColourSpec(_Block):
+    """A marker colour in OpenCV's HSV (H 0-179, S and V 0-255): the hue intervals (two to
+    wrap around red), the saturation and value ranges a pixel must fall in."""
+
+    hues: list[tuple[_Hue, _Hue]] = _f([(0, 10), (168, 179)], "hue intervals [low, high], inclusive")
+    sat: tuple[_Byte, _Byte] = _f((120, 255), "saturation range [low, high]")
+    val: tuple[_Byte, _Byte] = _f((35, 255), "value (brightness) range [low, high]")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "ColourSpec":
+        for i, (lo, hi) in enumerate(self.hues):
+            if lo > hi:
+                raise ValueError(f"hues[{i}]: low {lo} above high {hi}")
+        if not self.hues:
+            raise ValueError("hues: at least one interval")
+        for name in ("sat", "val"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"{name}: low {lo} above high {hi}")
+        return self
+
+
+class VisionSpec(_Block):
+    """The marker colours the detector takes, for the camera and lighting at hand
+    (``viscut camera`` measures them and suggests ranges)."""
+
+    red: ColourSpec = _f(ColourSpec(), "the feature markers' colour")
+    green: ColourSpec = _f(ColourSpec(hues=[(40, 88)]), "the knife markers' colour")
+
+
 class NoiseSpec(_Block):
     """Sensor noise of the plant's camera, encoders and wrist force sensor."""
 
@@ -608,6 +642,7 @@ class Scenario(_Block):
     belief: BeliefSpec | None = _f(
         None, "absolute believed values (a calibration's result) that replace the truth plus `calibration`'s errors"
     )
+    vision: VisionSpec | None = _f(None, "the marker colours the detector takes (default: saturated red and green)")
 
     @model_validator(mode="after")
     def _safe_name(self) -> "Scenario":

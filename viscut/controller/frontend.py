@@ -37,27 +37,30 @@ __all__ = ["MarkerFrontEnd", "small_detector"]
 ALIGN_SLACK_PX = 12.0
 
 
-def small_detector(belief: Belief, feat_rest: Array, r_feat: float) -> DetectorConfig:
+def small_detector(
+    belief: Belief, feat_rest: Array, r_feat: float, base: DetectorConfig = DetectorConfig()
+) -> DetectorConfig:
     """The detector for the smallest feature-marker image the believed geometry expects: the
     discs on the top seen at their angle (:func:`~viscut.controller.vision.markers.detector_for`);
-    the default where its opening keeps them."""
+    ``base`` where its opening keeps them."""
     T_co = belief.T_cam_obj
     f_cam = feat_rest @ T_co[:3, :3].T + T_co[:3, 3]
     if not np.all(f_cam[:, 2] > 1e-6):
-        return DetectorConfig()
+        return base
     S = disc_shapes(belief.camera.K, f_cam, np.tile(T_co[:3, 2], (len(f_cam), 1)), r_feat)
     lam = np.linalg.eigvalsh(S)  # the squared semi-axes, ascending
     minor = np.sqrt(np.maximum(lam[:, 0], 0.0))
     area = np.pi * minor * np.sqrt(lam[:, 1])
-    return detector_for(float(minor.min()), float(area.min()), "red")
+    return detector_for(float(minor.min()), float(area.min()), "red", base)
 
 
 class MarkerFrontEnd:
     """Detection and identity tracking of the 3 knife (green) and ``n_feat`` feature (red)
     markers; ``hidden_frames`` counts the frames in which some marker was dropped as hidden."""
 
-    def __init__(self, n_feat: int):
-        self.detector = DetectorConfig()
+    def __init__(self, n_feat: int, base: DetectorConfig = DetectorConfig()):
+        self.base = base  # the detector for the scenario's colours
+        self.detector = base
         #: whether the run detects with the detector made for small feature markers
         self.small_markers = False
         self.hidden_frames = 0
@@ -66,7 +69,7 @@ class MarkerFrontEnd:
 
     def set_detector(self, belief: Belief, feat_rest: Array, r_feat: float) -> None:
         """The detector for the current belief (the small-marker one once the run took it)."""
-        self.detector = small_detector(belief, feat_rest, r_feat) if self.small_markers else DetectorConfig()
+        self.detector = small_detector(belief, feat_rest, r_feat, self.base) if self.small_markers else self.base
 
     def _detect_near(
         self, img: NDArray[np.uint8], camera: Camera, uv: Array, r_px: Array, slack: Array | float = 0.0

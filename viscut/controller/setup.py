@@ -10,6 +10,7 @@ from numpy.typing import NDArray
 
 from viscut.camera import Camera
 from viscut.controller.plan import CardinalSpline, Phases
+from viscut.controller.vision.markers import GREEN, RED, ColourRange
 from viscut.deform import GRAVITY, Blade
 from viscut.mesh import Embedding, SurfaceEmbedding, TetMesh
 from viscut.robot import Arm
@@ -90,6 +91,8 @@ class ControllerSetup:
     #: acting (s): the robot's, which the controller knows and predicts across
     command: str = "torque"
     actuation_latency: float = 0.0
+    #: the detector's colours (red: feature markers, green: knife markers)
+    colours: tuple[ColourRange, ColourRange] = (RED, GREEN)
 
     @property
     def gravity_obj(self) -> Array:

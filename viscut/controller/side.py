@@ -111,7 +111,7 @@ class ControllerSide:
         )
         self.commander = Commander(c.arm, c.command == "velocity", c.actuation_latency, dt_control)
         self.safety = SafeStop(g.max_blind, g.max_saturated)
-        self.front = MarkerFrontEnd(len(c.feat_rest))
+        self.front = MarkerFrontEnd(len(c.feat_rest), DetectorConfig(colours=c.colours))
         self.calib = CameraCalibration(c)
         self.pose = ObjectPose(c)
         self.touch = TouchProbe(c)
@@ -392,7 +392,7 @@ class ControllerSide:
         opening, which removes stray pixels and the slivers of a marker the blade half hides,
         is kept."""
         b = self.belief
-        if small_detector(b, self.c.feat_rest, self.c.feat_radius) == DetectorConfig():
+        if small_detector(b, self.c.feat_rest, self.c.feat_radius, self.front.base) == self.front.base:
             return False
         self.front.small_markers = True
         self.pose.clear()

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from viscut.camera import Camera
 from viscut.controller.plan import CardinalSpline, Phases, chord_parameter, knife_pose
 from viscut.controller.setup import Calibration, ControllerSetup, OnlineCalibration
+from viscut.controller.vision.markers import GREEN, RED, ColourRange
 from viscut.deform import GRAVITY, Blade, DeformableObject, EquilibriumSolver, from_mesh
 from viscut.errors import one_line
 from viscut.geometry import make_T, rot_rpy
@@ -89,6 +90,18 @@ def _path(s: Scenario, top_z: float) -> tuple[CardinalSpline, float]:
     idx = np.linspace(0, len(u) - 1, 4 * len(P) + 17).round().astype(int)
     sp = CardinalSpline(arc[idx], Q[idx], 0.0)
     return sp, float(arc[-1])
+
+
+def marker_colours(s: Scenario) -> tuple[ColourRange, ColourRange]:
+    """The detector's (red, green) colours: the scenario's ``[vision]``, else the defaults."""
+    if s.vision is None:
+        return RED, GREEN
+    v = s.vision
+
+    def colour(name: str, c) -> ColourRange:
+        return ColourRange(name, tuple((int(a), int(b)) for a, b in c.hues), (c.sat[0], c.sat[1]), (c.val[0], c.val[1]))
+
+    return colour("red", v.red), colour("green", v.green)
 
 
 def build_world(s: Scenario) -> World:
@@ -194,6 +207,7 @@ def build_world(s: Scenario) -> World:
         s.noise.force_sigma,
         s.robot.command,
         actuation_latency(s),
+        marker_colours(s),
     )
     w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief, setup)
     problems = motion_problems(w)
