@@ -315,7 +315,8 @@ def test_the_tour_is_what_the_test_runs():
 def test_the_readme_tour_runs_as_written(tmp_path):
     """Each command of the README's tour, in a fresh folder, shortened by --duration where a
     step takes it (the recording long enough for the calibration motion); the arm's dry run
-    stops where this machine has no ur-rtde or no arm."""
+    stops where this machine has no ur-rtde or no arm. (The calibrate chain's accuracy is
+    test_the_calibrate_chain_cuts_over_other_calibration_errors's.)"""
     (tmp_path / "examples").symlink_to(ROOT / "examples")
     for cmd in _tour_commands():
         argv = shlex.split(cmd)
@@ -325,7 +326,8 @@ def test_the_readme_tour_runs_as_written(tmp_path):
             argv = argv[: argv.index(">")]
         assert argv[0] == "viscut"
         if argv[1] in ("run", "cut") and "--dry-run" not in argv:
-            argv += ["--duration", "9" if "--record" in argv else "2.5"]
+            # the recording long enough for the calibration motion, the rest a moment each
+            argv += ["--duration", "6" if "--record" in argv else "0.5"]
         r = subprocess.run(
             [sys.executable, "-m", "viscut", *argv[1:]], capture_output=True, text=True, cwd=tmp_path, timeout=900
         )

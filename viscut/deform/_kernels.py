@@ -299,6 +299,19 @@ def _routed_spring(blade, pos, i, j, li_loc, lj_loc, k, rest, gi, gj, e):  # pra
 
 
 @njit(cache=True, nogil=True)
+def gravity_energy(pos, node_mass, grav, grad):  # pragma: no cover
+    """-sum_i m_i g.x_i, shared by the spring model and the FEM plant; sets ``grad`` to its
+    gradient (the other terms add theirs)."""
+    E = 0.0
+    for i in range(pos.shape[0]):
+        m = node_mass[i]
+        for d in range(3):
+            grad[i, d] = -m * grav[d]
+            E -= m * grav[d] * pos[i, d]
+    return E
+
+
+@njit(cache=True, nogil=True)
 def blade_penalty(pos, blade, loc, grad, E):  # pragma: no cover
     """The blade's contact penalty, shared by the spring model and the FEM plant: nodes are
     kept out of the blade (a slab of half-thickness r0 = ``blade[14]`` around the quad) by
@@ -334,15 +347,9 @@ def energy_grad(pos, springs, rest_len, stiff, node_mass, grav, blade, use_blade
     (the blade pushes it); ``wrapped[s]`` is set to 1 for such springs. Nodes nearer the
     blade than the contact radius are pushed out by the penalty.
     """
-    grad[:] = 0.0
-    E = 0.0
     # blade-local coordinates of every node, computed once (each spring reuses two)
     loc = np.empty((pos.shape[0] if use_blade else 0, 3))
-    for i in range(pos.shape[0]):
-        m = node_mass[i]
-        for d in range(3):
-            grad[i, d] = -m * grav[d]
-            E -= m * grav[d] * pos[i, d]
+    E = gravity_energy(pos, node_mass, grav, grad)  # sets every row of grad
     if use_blade:
         E = blade_penalty(pos, blade, loc, grad, E)
     gi = np.empty(3)

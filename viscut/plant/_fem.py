@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from viscut.deform._kernels import _crosses_quad, _routed_spring, _to_local, blade_penalty
+from viscut.deform._kernels import _crosses_quad, _routed_spring, _to_local, blade_penalty, gravity_energy
 
 
 @njit(cache=True, inline="always")
@@ -115,13 +115,7 @@ def energy_grad(
     detour: the blade bears on the material between nodes that it has not cut. ``wrapped[e]``
     is 1 for such edges.
     """
-    grad[:] = 0.0
-    E = 0.0
-    for i in range(pos.shape[0]):
-        m = node_mass[i]
-        for d in range(3):
-            grad[i, d] = -m * grav[d]
-            E -= m * grav[d] * pos[i, d]
+    E = gravity_energy(pos, node_mass, grav, grad)
     E += elastic_energy_grad(pos, tets, Dm_inv, vol, mu, lam, alpha, grad)
     for s in range(edges.shape[0]):
         wrapped[s] = 0
