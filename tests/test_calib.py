@@ -473,6 +473,17 @@ def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     assert f"fx = {cam['fx']}" in r.stdout
+    # and the controller believes it: merged over the rough scenario (camera 2 cm and 3 deg
+    # off, focal 5 %, object 1 cm and 5 deg off), a run given the calibration cuts as a
+    # calibrated one (the rough belief given as it is cuts centimetres off)
+    assert "object: at" in r.stdout or frag["belief"].get("object") is not None
+    args = ["--preset", "rough", "--scenario", str(tmp_path / "calib.toml"), *sets(['calibration.mode="given"'])]
+    r = run_cli("run", "--out", str(tmp_path / "given"), "--no-video", *args)
+    assert r.returncode == 0, r.stderr
+    g = load(tmp_path / "given")
+    print(g["cut"], g["calibration"])
+    assert g["calibration"]["mode"] == "given"
+    assert g["cut"]["depth_error_mm"]["rms"] <= 0.2 and g["cut"]["path_deviation_mm"]["rms"] <= 0.35
 
 
 def test_unconverged_calibration_stops_before_the_cut(tmp_path):

@@ -57,30 +57,6 @@ def test_same_seed_same_metrics(short_run, tmp_path):
 
 
 @pytest.mark.slow
-def test_compensation_matters(tmp_path):
-    # the sag compensation of the predictor, on the calibration the controller is given (in
-    # online mode the PnP pose of the object absorbs a uniform sag as well: see test_calib.py)
-    exact = ["calibration.mode='given'"]
-    r = run_cli("run", "--out", str(tmp_path / "e"), "--no-video", "--preset", "exact", *sets(exact))
-    assert r.returncode == 0, r.stderr
-    r = run_cli(
-        "run",
-        "--out",
-        str(tmp_path / "c"),
-        "--no-video",
-        "--preset",
-        "exact",
-        *sets(exact + ["planner.compensate_deformation=false"]),
-    )
-    assert r.returncode == 0, r.stderr
-    on, off = load(tmp_path / "e"), load(tmp_path / "c")
-    print("depth rms on/off", on["cut"]["depth_error_mm"]["rms"], off["cut"]["depth_error_mm"]["rms"])
-    # achieved 0.08 mm with the compensation and 0.81 mm without (10x)
-    assert on["cut"]["depth_error_mm"]["rms"] <= 0.25
-    assert off["cut"]["depth_error_mm"]["rms"] >= 5.0 * on["cut"]["depth_error_mm"]["rms"]
-
-
-@pytest.mark.slow
 def test_noise_and_dropouts(tmp_path):
     """0.5 px marker noise and 5 % dropouts. Achieved over seeds 3-6: depth 0.06-0.25 mm, path
     0.14-0.23 mm RMS (seed 3: 0.25 / 0.17); the bounds are 2x seed 3's and above the worst

@@ -66,7 +66,7 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
         (["--robot", "abb:1"], "--robot: 'abb:1' is not 'sim' or 'ur_rtde:HOST'"),
         (
             ["--robot", "ur_rtde:10.0.0.9", "--camera", "0", "--set", 'calibration.mode="given"'],
-            "--calibration: refusing to move a real arm without a calibration",
+            "--scenario: a real arm needs belief.camera and belief.knife.mount",
         ),
         (["--robot", "ur_rtde:10.0.0.9", "--camera", "nope.mp4"], "--camera: nope.mp4:"),
         (["--duration", "-1"], "--duration:"),

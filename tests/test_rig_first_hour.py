@@ -176,33 +176,6 @@ def test_the_calibration_fragment_selects_given_and_the_dry_run_says_so(tmp_path
 
 # -- recording, calibrating, cutting -------------------------------------------------------------
 @pytest.mark.slow
-def test_the_calibrate_chain_cuts_over_other_calibration_errors(tmp_path):
-    """Record, calibrate, run given, over a lab whose errors are not the default's (the camera
-    3 mm and 0.5 deg off, the focal 2 %, the object 2 mm off): the belief is the calibration's,
-    so the cut is the default's (achieved 0.09 / 0.19 mm on this short path)."""
-    errs = [
-        "calibration.camera_xyz=[-0.002, 0.002, 0.0015]",
-        "calibration.camera_rpy=[-0.004, 0.006, -0.003]",
-        "calibration.focal=-0.02",
-        "calibration.object_xyz=[-0.002, 0.0015, 0.0]",
-        "calibration.knife_xyz=[-0.001, 0.0005, 0.0]",
-    ]
-    rec = tmp_path / "rec"
-    r = run_cli("run", "--record", str(rec), "--out", str(tmp_path / "r"), "--no-video", *sets(errs))
-    assert r.returncode == 0, r.stderr
-    r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
-    assert r.returncode == 0, r.stderr
-    assert "object: at" in r.stdout
-    args = ["--scenario", str(tmp_path / "calib.toml"), *sets(errs + ['calibration.mode="given"'])]
-    r = run_cli("run", "--out", str(tmp_path / "given"), "--no-video", *args)
-    assert r.returncode == 0, r.stderr
-    m = load(tmp_path / "given")
-    print(m["cut"], m["calibration"])
-    assert m["calibration"]["mode"] == "given"
-    assert m["cut"]["depth_error_mm"]["rms"] <= 0.2 and m["cut"]["path_deviation_mm"]["rms"] <= 0.35
-
-
-@pytest.mark.slow
 def test_a_cut_on_the_simulated_rig_records_and_calibrates(tmp_path):
     """viscut cut --record writes a recording that viscut calibrate takes; the camera comes out
     within 0.5 mm and 0.05 deg of the simulated truth."""
@@ -316,7 +289,7 @@ def test_the_readme_tour_runs_as_written(tmp_path):
     """Each command of the README's tour, in a fresh folder, shortened by --duration where a
     step takes it (the recording long enough for the calibration motion); the arm's dry run
     stops where this machine has no ur-rtde or no arm. (The calibrate chain's accuracy is
-    test_the_calibrate_chain_cuts_over_other_calibration_errors's.)"""
+    test_calib's test_rough_start_calibrates_then_cuts_and_calibrate_round_trip's.)"""
     (tmp_path / "examples").symlink_to(ROOT / "examples")
     for cmd in _tour_commands():
         argv = shlex.split(cmd)

@@ -348,9 +348,6 @@ def _cut(args: argparse.Namespace) -> int:
         raise BadInput(
             "--camera: a real arm needs a real camera: a device index, a stream URL, a video file or recording:DIR"
         )
-    scen = _cut_scenario(args)
-    if kind != "sim":
-        _check_rig_belief(scen, args)
     if (
         kind != "sim"
         and not cam.isdigit()
@@ -359,6 +356,9 @@ def _cut(args: argparse.Namespace) -> int:
         and not Path(cam).is_file()
     ):
         raise BadInput(f"--camera: {cam}: " + not_a_file(cam, "a video"))
+    scen = _cut_scenario(args)
+    if kind != "sim":
+        _check_rig_belief(scen, args)
     _check_duration(args.duration, scen)
     preflight(scen)
     if args.recording:
