@@ -9,7 +9,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from viscut.controller.calib import CalibrationError, calibrate_camera_arm, estimate_object_pose, pose_error
+from viscut.controller.calib import CalibrationError, estimate_object_pose, pose_error
+from viscut.controller.camera_arm import calibrate_camera_arm
 from viscut.camera import intrinsic_matrix, project
 from viscut.geometry import inv_T, look_at, make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario

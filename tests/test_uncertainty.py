@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from conftest import zigzag
-from viscut.controller.calib import _T_rvec, calibrate_camera_arm, estimate_object_pose
+from viscut.controller.calib import _T_rvec, estimate_object_pose
+from viscut.controller.camera_arm import calibrate_camera_arm
 from viscut.camera import intrinsic_matrix, project
 from viscut.controller.estimate import equilibrium_ratio
 from viscut.geometry import inv_T, look_at, make_T, rot_rpy, transform_points

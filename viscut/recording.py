@@ -12,7 +12,7 @@ A recording is a folder:
 
 ``viscut run --record DIR`` writes one from simulation (:class:`RecordingWriter`); a real rig
 writes the same files. :func:`calibrate_recording` runs the online mode's estimator
-(:func:`~viscut.controller.calib.calibrate_camera_arm`) in batch over every frame that shows all knife
+(:func:`~viscut.controller.camera_arm.calibrate_camera_arm`) in batch over every frame that shows all knife
 markers and returns a TOML fragment that ``viscut run --scenario`` merges.
 """
 
@@ -28,7 +28,7 @@ import numpy as np
 from viscut.scenario import dumps_toml
 from numpy.typing import NDArray
 
-from viscut.controller.calib import CameraEstimate, calibrate_camera_arm
+from viscut.controller.camera_arm import CameraEstimate, calibrate_camera_arm
 from viscut.controller.vision.markers import DetectorConfig
 from viscut.robot import Arm
 from viscut.camera import Camera, project

@@ -6,7 +6,7 @@ At the first frame the knife markers are compared with their projection through 
 (:class:`~viscut.controller.plan.excitation.ExcitationPlan`) in joint space, which needs no
 camera. Over it the camera's intrinsics and pose in the robot base and the knife mount are
 estimated from the knife markers and forward kinematics
-(:func:`~viscut.controller.calib.calibrate_camera_arm`). An estimate whose covariance is above
+(:func:`~viscut.controller.camera_arm.calibrate_camera_arm`). An estimate whose covariance is above
 the limits, with time left of ``EXCITATION_MAX``, gets one more motion planned through it; an
 estimate that does not reproject within ``max_reprojection_px`` or whose standard deviations
 exceed ``max_position_sd`` / ``max_rotation_sd`` stops the run before the approach: no blind
@@ -22,7 +22,8 @@ from numpy.typing import NDArray
 
 from viscut.camera import Camera, project
 from viscut.controller.belief import Belief
-from viscut.controller.calib import CalibrationError, CameraEstimate, calibrate_camera_arm
+from viscut.controller.calib import CalibrationError
+from viscut.controller.camera_arm import CameraEstimate, calibrate_camera_arm
 from viscut.controller.plan.excitation import ExcitationPlan
 from viscut.controller.setup import ControllerSetup
 from viscut.controller.vision.markers import match_aligned

@@ -18,7 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from viscut.controller.belief import Belief
-from viscut.controller.calib import CameraEstimate, PoseEstimate
+from viscut.controller.calib import PoseEstimate
+from viscut.controller.camera_arm import CameraEstimate
 from viscut.controller.control import VisualTrackingController, VisualVelocityController
 from viscut.controller.observer import MarkerObserver
 from viscut.controller.estimate import Estimator

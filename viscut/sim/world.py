@@ -104,14 +104,11 @@ def marker_colours(s: Scenario) -> tuple[ColourRange, ColourRange]:
     return colour("red", v.red), colour("green", v.green)
 
 
-def build_world(s: Scenario) -> World:
-    """Geometry, camera, arm and initial configuration for scenario ``s``."""
-    problems = static_problems(s)
-    if problems:
-        raise ScenarioError(problems)
+def _mesh(s: Scenario):
+    """The object's rest mesh: a file's, or the box lattice."""
     o = s.object
     try:
-        mesh = (
+        return (
             load_mesh(o.mesh_file, o.density, o.fixed)
             if o.mesh_file
             else box_mesh(o.size, o.spacing, o.density, o.fixed, mirrored=o.lattice == "mirrored")
@@ -122,6 +119,47 @@ def build_world(s: Scenario) -> World:
         raise ScenarioError(
             [f"object.mesh_file: {o.mesh_file}: not a tetrahedral mesh viscut can read ({one_line(e, 200)})"]
         ) from None
+
+
+def _marker_xy(s: Scenario, path, L: float) -> Array:
+    """(l, 2) the feature markers on the top (F_o): alternately left and right of the path at
+    ``offset``, or the points given."""
+    m = s.object.markers
+    if m.layout != "zigzag":
+        return np.asarray(m.points, dtype=float)
+    ss = L * (np.arange(m.count) + 0.5) / m.count
+    P = path(ss)
+    tng = path(ss, 1)
+    left = np.column_stack([-tng[:, 1], tng[:, 0]])
+    left /= np.linalg.norm(left, axis=1, keepdims=True)
+    sign = np.where(np.arange(m.count) % 2 == 0, 1.0, -1.0)
+    return P[:, :2] + (sign * m.offset)[:, None] * left
+
+
+def _start(s: Scenario, arm: Arm, path, ph: Phases, T_wo: Array) -> tuple[Array, Array]:
+    """The arm's start (q0) and the knife's start pose in F_o: ``robot.q0``, or the knife above
+    the path's start by the hover clearance plus 3 cm."""
+    T_start = knife_pose(path(0.0), path(0.0, 1), [0.0, 0.0, 1.0], -(ph.clearance + 0.03))
+    if s.robot.q0:
+        q0 = np.asarray(s.robot.q0, dtype=float)
+        if q0.shape != (arm.nq,):
+            raise ScenarioError([f"robot.q0: needs {arm.nq} joint values, got {len(q0)}"])
+        return q0, np.linalg.inv(T_wo) @ arm.knife_pose(q0)
+    seed = Q_SEED if arm.nq == 6 else np.zeros(arm.nq)
+    try:
+        q0 = arm.ik(T_wo @ T_start, seed)
+    except IKError as e:
+        raise ScenarioError([f"robot.q0: cannot place the knife above the path start: {e}"]) from None
+    return q0, T_start
+
+
+def build_world(s: Scenario) -> World:
+    """Geometry, camera, arm and initial configuration for scenario ``s``."""
+    problems = static_problems(s)
+    if problems:
+        raise ScenarioError(problems)
+    o = s.object
+    mesh = _mesh(s)
     truth, belief = scenario_calibration(s)
     cam, T_wo, T_fk = truth.camera, truth.T_world_obj, truth.T_flange_knife
     k = s.knife
@@ -136,17 +174,7 @@ def build_world(s: Scenario) -> World:
         traj = embed_top(mesh, path(sig)[:, :2])
     except ValueError as e:
         raise ScenarioError([f"path.points: {e}"]) from None
-    m = o.markers
-    if m.layout == "zigzag":
-        ss = L * (np.arange(m.count) + 0.5) / m.count
-        P = path(ss)
-        tng = path(ss, 1)
-        left = np.column_stack([-tng[:, 1], tng[:, 0]])
-        left /= np.linalg.norm(left, axis=1, keepdims=True)
-        sign = np.where(np.arange(m.count) % 2 == 0, 1.0, -1.0)
-        xy = P[:, :2] + (sign * m.offset)[:, None] * left
-    else:
-        xy = np.asarray(m.points, dtype=float)
+    xy = _marker_xy(s, path, L)
     feat = np.column_stack([xy, np.full(len(xy), mesh.top_z)])
     try:
         fe = embed_points(mesh, feat)
@@ -154,20 +182,7 @@ def build_world(s: Scenario) -> World:
     except ValueError as e:
         raise ScenarioError([f"object.markers: {e}"]) from None
     ph = Phases(s.path.approach, s.path.plunge, s.path.duration, s.path.withdraw)
-    # initial knife pose: above the path start, hover clearance plus 3 cm
-    T_start = knife_pose(path(0.0), path(0.0, 1), [0.0, 0.0, 1.0], -(ph.clearance + 0.03))
-    if s.robot.q0:
-        q0 = np.asarray(s.robot.q0, dtype=float)
-        if q0.shape != (arm.nq,):
-            raise ScenarioError([f"robot.q0: needs {arm.nq} joint values, got {len(q0)}"])
-        T0 = np.linalg.inv(T_wo) @ arm.knife_pose(q0)
-    else:
-        seed = Q_SEED if arm.nq == 6 else np.zeros(arm.nq)
-        try:
-            q0 = arm.ik(T_wo @ T_start, seed)
-        except IKError as e:
-            raise ScenarioError([f"robot.q0: cannot place the knife above the path start: {e}"]) from None
-        T0 = T_start
+    q0, T0 = _start(s, arm, path, ph, T_wo)
     cal = s.calibration
     # the believed material: the nominal stiffness and the node masses of the believed density
     believed_mesh = replace(mesh, node_mass=mesh.node_mass * (1.0 + cal.density))
@@ -186,7 +201,7 @@ def build_world(s: Scenario) -> World:
         arm.with_mount(belief.T_flange_knife),
         o.stiffness * (1.0 + cal.stiffness),
         o.fracture_strain,
-        m.radius,
+        o.markers.radius,
         k.marker_radius,
         s.controller,
         s.estimator,

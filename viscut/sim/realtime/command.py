@@ -79,6 +79,43 @@ def robot_line(scen: Scenario) -> str:
     return f"{r.model}, {r.command} commands at {command_rate(scen):g} Hz"
 
 
+def _backends(
+    scen: Scenario, kind: str, host: str | None, camera_spec: str, period: float, t0: float
+) -> tuple[PlantProcess | None, Robot, Any]:
+    """The simulated plant with its robot and camera, or a UR arm and a camera factory (the
+    camera is opened in the vision process: a device opened before a fork is shared)."""
+    if kind == "sim":
+        plant = PlantProcess(scen, build_world(scen).arm.nv)
+        return plant, plant.robot(period, scen.robot.command), plant.camera((scen.camera.width, scen.camera.height))
+    from viscut.io.ur import URRobot, connect
+    from viscut.io.video import RecordingPlayer, VideoCamera
+
+    w = build_world(scen)
+    ctl, rcv = connect(str(host))
+    arm = w.controller_setup.arm
+    robot = URRobot(
+        ctl,
+        rcv,
+        scen.robot.command,
+        period,
+        qd_limit=arm.qd_limit,
+        tau_limit=arm.tau_limit,
+        acceleration=scen.robot.max_acceleration,
+        workspace=workspace_box(w),
+        tool_position=lambda q: arm.knife_pose(q)[:3, 3],
+    )
+
+    def clock() -> float:
+        return time.monotonic() - t0
+
+    def camera() -> FrameSource:
+        if camera_spec.startswith("recording:"):
+            return RecordingPlayer(camera_spec.split(":", 1)[1], realtime=True, clock=clock)
+        return VideoCamera(camera_spec, latency=scen.rates.vision_latency, clock=clock)
+
+    return None, robot, camera
+
+
 def cut_to_folder(
     scen: Scenario,
     out,
@@ -101,40 +138,8 @@ def cut_to_folder(
     period = 1.0 / command_rate(scen)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
-    plant = None
     t0 = time.monotonic()
-    if kind == "sim":
-        plant = PlantProcess(scen, build_world(scen).arm.nv)
-        robot: Robot = plant.robot(period, scen.robot.command)
-        camera: Any = plant.camera((scen.camera.width, scen.camera.height))
-    else:
-        from viscut.io.ur import URRobot, connect
-        from viscut.io.video import RecordingPlayer, VideoCamera
-
-        w = build_world(scen)
-        ctl, rcv = connect(str(host))
-        robot = URRobot(
-            ctl,
-            rcv,
-            scen.robot.command,
-            period,
-            qd_limit=w.controller_setup.arm.qd_limit,
-            tau_limit=w.controller_setup.arm.tau_limit,
-            acceleration=scen.robot.max_acceleration,
-            workspace=workspace_box(w),
-            tool_position=lambda q: w.controller_setup.arm.knife_pose(q)[:3, 3],
-        )
-        spec = camera_spec
-
-        def clock() -> float:
-            return time.monotonic() - t0
-
-        # the camera is opened in the vision process (a device opened before a fork is shared)
-        def camera() -> FrameSource:
-            if spec.startswith("recording:"):
-                return RecordingPlayer(spec.split(":", 1)[1], realtime=True, clock=clock)
-            return VideoCamera(spec, latency=scen.rates.vision_latency, clock=clock)
-
+    plant, robot, camera = _backends(scen, kind, host, camera_spec, period, t0)
     try:
         res = run_cut(
             scen,
