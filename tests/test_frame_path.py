@@ -25,24 +25,30 @@ RECORDS = (
     "y",
     "y_d",
     "tau_sat",
-    "t_obj",
-    "force",
-    "cut_t",
-    "cut_depth",
-    "cut_dev",
-    "cut_s",
-    "cut_material",
-    "solve_iters",
-    "t_vis",
-    "theta",
-    "excitation",
-    "feat_err",
-    "feat_true_disp",
-    "feat_pred_disp",
-    "feat_vis",
-    "knife_vis",
-    "ratio",
+    "obj.t_obj",
+    "obj.force",
+    "obj.cut_t",
+    "obj.cut_depth",
+    "obj.cut_dev",
+    "obj.cut_s",
+    "obj.cut_material",
+    "obj.solve_iters",
+    "frames.t_vis",
+    "frames.theta",
+    "frames.excitation",
+    "frames.feat_err",
+    "frames.feat_true_disp",
+    "frames.feat_pred_disp",
+    "frames.feat_vis",
+    "frames.knife_vis",
+    "frames.ratio",
 )
+
+
+def _get(rec, path: str):
+    for part in path.split("."):
+        rec = getattr(rec, part)
+    return rec
 
 
 def _eq(x, y) -> bool:
@@ -58,9 +64,9 @@ def _compare(s, **kw):
     recs = {m: loop.simulate(s, frame_path=m, **kw) for m in ("inline", "worker")}
     a, b = recs["inline"], recs["worker"]
     assert (a.frame_path, b.frame_path) == ("inline", "worker")
-    differ = [f for f in RECORDS if not _same(getattr(a, f), getattr(b, f))]
+    differ = [f for f in RECORDS if not _same(_get(a, f), _get(b, f))]
     assert not differ, f"records differ between inline and worker frames: {differ}"
-    assert a.status == b.status and a.springs_cut == b.springs_cut and a.swaps == b.swaps
+    assert a.status == b.status and a.obj.springs_cut == b.obj.springs_cut and a.frames.swaps == b.frames.swaps
     ca, cb = a.controller, b.controller
     assert ca.shared.vision == cb.shared.vision
     assert ca.planner.replans == cb.planner.replans and ca.est.clipped == cb.est.clipped
@@ -78,7 +84,7 @@ def test_worker_frames_give_the_inline_records_with_calibration_motion_noise_and
         {**SHORT, "calibration": {"excitation": 3.0}, "noise": {"dropout": 0.05}, "rates": {"vision_latency": 0.1}},
     )
     a, b = _compare(s)
-    assert a.status == "completed" and a.springs_cut > 0
+    assert a.status == "completed" and a.obj.springs_cut > 0
     assert a.calibration["camera_reprojection_px"] is not None  # the calibration motion ran
     assert b.cpu["controller_frame"] > 0 and b.cpu["plant_render"] > 0  # the worker's CPU time came back
 

@@ -338,7 +338,7 @@ def test_plots_of_a_run_that_ended_at_once(tmp_path):
     from viscut.sim import simulate
 
     rec = simulate(default_scenario("exact"), duration=0.002, frame_path="inline")
-    assert len(rec.t) == 2 and not rec.t_vis
+    assert len(rec.t) == 2 and not rec.frames.t_vis
     rec.y, rec.y_d = [], []  # and one of no step at all
     rec.t = []
     with warnings.catch_warnings():

@@ -24,12 +24,86 @@ def _best(fn, reps: int) -> float:
     return best
 
 
+def _blade_moves(top: float) -> tuple[Any, Any, Any]:
+    """The blade, its pose 2 mm deep, and the blade vector 0.1 mm down and 0.1 mm along the
+    cut from there (one object update at 10 mm/s and 100 Hz)."""
+    from viscut.deform import Blade, blade_vector
+    from viscut.geometry import make_T
+
+    blade = Blade(0.06, 0.06)
+    T = make_T(np.eye(3), [0.03, 0.0013, top - 0.002])
+    T2 = make_T(np.eye(3), [0.0301, 0.0013, top - 0.0021])
+    return blade, T, blade_vector(T2, blade)
+
+
+def _bench_springs(spacings: list[float], rng: np.random.Generator) -> tuple[list[dict], list[dict]]:
+    """The warm spring solve after the blade's move, with the two-grid preconditioner and,
+    for comparison, the projective-dynamics one."""
+    from viscut.deform import EquilibriumSolver, blade_vector, from_mesh
+    from viscut.mesh import box_mesh
+
+    equilibrium: list[dict[str, Any]] = []
+    compare: list[dict[str, Any]] = []
+    for spacing in spacings:
+        mesh = box_mesh((0.16, 0.08, 0.04), spacing)
+        mod = from_mesh(mesh, 40.0, 0.2, rng)
+        blade, T, bv2 = _blade_moves(mesh.top_z)
+        for pre in ("twogrid", "pd"):
+            solver = EquilibriumSolver(tol=1e-6, preconditioner=pre)
+            base = solver.solve(mod, solver.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
+            res = solver.solve(mod, base, bv2)
+            dt = _best(lambda: solver.solve(mod, base, bv2), 5)
+            (equilibrium if pre == "twogrid" else compare).append(
+                {
+                    "nodes": mod.n_nodes,
+                    "ms": dt * 1e3,
+                    "iterations": res.iterations,
+                    "residual": res.residual,
+                    "converged": res.converged,
+                    "preconditioner": pre,
+                }
+            )
+    return equilibrium, compare
+
+
+def _bench_fem(spacings: list[float], rng: np.random.Generator) -> list[dict]:
+    """The FEM plant on the same solve: the example sponge's material."""
+    from viscut.deform import EquilibriumSolver, blade_vector
+    from viscut.mesh import box_mesh
+    from viscut.plant.fem import LinearElasticPreconditioner, fem_from_mesh
+
+    fem = []
+    for spacing in spacings:
+        mesh = box_mesh((0.16, 0.08, 0.04), spacing, density=6000.0)
+        fm = fem_from_mesh(mesh, 2.0e4, 0.3, 100.0, 0.2, rng)
+        blade, T, bv2 = _blade_moves(mesh.top_z)
+        solver = EquilibriumSolver(tol=1e-6, preconditioner=LinearElasticPreconditioner())
+        t_f = time.perf_counter()
+        rest = solver.solve(fm, mesh.node_rest.copy()).pos
+        factor_s = time.perf_counter() - t_f
+        base = solver.solve(fm, rest, blade_vector(T, blade)).pos
+        res = solver.solve(fm, base, bv2)
+        dt = _best(lambda: solver.solve(fm, base, bv2), 5)
+        fem.append(
+            {
+                "nodes": fm.n_nodes,
+                "tets": fm.n_tets,
+                "ms": dt * 1e3,
+                "iterations": res.iterations,
+                "residual": res.residual,
+                "converged": res.converged,
+                "preconditioner": "linear-elastic",
+                "first_solve_with_factorisation_s": factor_s,
+            }
+        )
+    return fem
+
+
 def bench_deform(quick: bool = False) -> dict[str, Any]:
     """Explicit eq. (1) step at ~1k/10k/100k nodes; warm equilibrium solves at ~1k/10k nodes."""
     from viscut.deform import Blade, EquilibriumSolver, blade_vector, from_mesh
     from viscut.deform import _kernels
     from viscut.deform.model import explicit_step
-    from viscut.geometry import make_T
     from viscut.mesh import box_mesh
 
     t0 = time.perf_counter()
@@ -66,64 +140,8 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
             }
         )
 
-    equilibrium: list[dict[str, Any]] = []
-    compare: list[dict[str, Any]] = []  # the projective-dynamics preconditioner on the same solves
-    blade = Blade(0.06, 0.06)
-    for spacing in list(sizes.values())[:2]:
-        mesh = box_mesh((0.16, 0.08, 0.04), spacing)
-        mod = from_mesh(mesh, 40.0, 0.2, rng)
-        top = mesh.top_z
-        # settle with the blade 2 mm deep, then time the solve after it moves 0.1 mm down
-        # and 0.1 mm along the cut (one object update at 10 mm/s and 100 Hz); the default
-        # preconditioner first, then the projective-dynamics one for comparison
-        T = make_T(np.eye(3), [0.03, 0.0013, top - 0.002])
-        T2 = make_T(np.eye(3), [0.0301, 0.0013, top - 0.0021])
-        bv2 = blade_vector(T2, blade)
-        for pre in ("twogrid", "pd"):
-            solver = EquilibriumSolver(tol=1e-6, preconditioner=pre)
-            base = solver.solve(mod, solver.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
-            res = solver.solve(mod, base, bv2)
-            dt = _best(lambda: solver.solve(mod, base, bv2), 5)
-            (equilibrium if pre == "twogrid" else compare).append(
-                {
-                    "nodes": mod.n_nodes,
-                    "ms": dt * 1e3,
-                    "iterations": res.iterations,
-                    "residual": res.residual,
-                    "converged": res.converged,
-                    "preconditioner": pre,
-                }
-            )
-    # the FEM plant on the same solve: the example sponge's material
-    from viscut.plant.fem import LinearElasticPreconditioner, fem_from_mesh
-
-    fem = []
-    for spacing in list(sizes.values())[:2]:
-        mesh = box_mesh((0.16, 0.08, 0.04), spacing, density=6000.0)
-        fm = fem_from_mesh(mesh, 2.0e4, 0.3, 100.0, 0.2, rng)
-        top = mesh.top_z
-        T = make_T(np.eye(3), [0.03, 0.0013, top - 0.002])
-        T2 = make_T(np.eye(3), [0.0301, 0.0013, top - 0.0021])
-        bv2 = blade_vector(T2, blade)
-        solver = EquilibriumSolver(tol=1e-6, preconditioner=LinearElasticPreconditioner())
-        t_f = time.perf_counter()
-        rest = solver.solve(fm, mesh.node_rest.copy()).pos
-        factor_s = time.perf_counter() - t_f
-        base = solver.solve(fm, rest, blade_vector(T, blade)).pos
-        res = solver.solve(fm, base, bv2)
-        dt = _best(lambda: solver.solve(fm, base, bv2), 5)
-        fem.append(
-            {
-                "nodes": fm.n_nodes,
-                "tets": fm.n_tets,
-                "ms": dt * 1e3,
-                "iterations": res.iterations,
-                "residual": res.residual,
-                "converged": res.converged,
-                "preconditioner": "linear-elastic",
-                "first_solve_with_factorisation_s": factor_s,
-            }
-        )
+    equilibrium, compare = _bench_springs(list(sizes.values())[:2], rng)
+    fem = _bench_fem(list(sizes.values())[:2], rng)
     return {
         "explicit_step": explicit,
         "equilibrium": equilibrium,

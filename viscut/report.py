@@ -243,41 +243,55 @@ def run_note(m: dict[str, Any]) -> str | None:
     return text
 
 
-def metrics(rec) -> dict[str, Any]:
-    """The metrics.json dictionary of a :class:`~viscut.sim.loop.RunRecord`."""
-    s = rec.world.scenario
+def _image_errors(rec) -> dict[str, Any]:
+    """The knife markers' image errors while the visual controller runs (not during a
+    calibration motion, which tracks joints and has no y_d)."""
     t = np.asarray(rec.t)
     e = np.asarray(rec.y) - np.asarray(rec.y_d) if rec.t else np.zeros((0, 6))
-    # image errors count while the visual controller runs (not during a calibration motion,
-    # which tracks joints and has no y_d)
     servo = np.all(np.isfinite(e), axis=1) if len(e) else np.zeros(0, bool)
     t, e = t[servo], e[servo]
     t_end = float(t[-1]) if len(t) else 0.0
     last = t >= t_end - 2.0
     settled = t >= (t[0] if len(t) else 0.0) + SETTLE_S
-    dep = (np.asarray(rec.cut_depth) - s.path.depth) * 1e3
-    dev = np.asarray(rec.cut_dev) * 1e3
-    if rec.cut_material:
-        mat = np.asarray(rec.cut_material)[:, :2]
+    return {"rms": _num(_rms(e)), "rms_last_2s": _num(_rms(e[last])), "max_after_settle": _num(_max(e[settled]))}
+
+
+def _vision(rec) -> dict[str, Any]:
+    """How the markers were seen."""
+    c = rec.controller
+    fv = np.asarray(rec.frames.feat_vis)
+    kv = np.asarray(rec.frames.knife_vis)
+    return {
+        "identity_swaps": int(rec.frames.swaps),
+        "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
+        "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
+        "overlap_frames": int(c.shared.vision.hidden_frames),
+        "small_marker_detector": bool(c.shared.vision.small_markers),
+        "longest_blind_s": float(c.shared.vision.longest_blind),
+        "pixel_sigma_px": _num(float(c.obs.pixel_sigma)) if hasattr(c, "obs") else None,
+    }
+
+
+def metrics(rec) -> dict[str, Any]:
+    """The metrics.json dictionary of a :class:`~viscut.sim.loop.RunRecord`."""
+    s = rec.world.scenario
+    dep = (np.asarray(rec.obj.cut_depth) - s.path.depth) * 1e3
+    dev = np.asarray(rec.obj.cut_dev) * 1e3
+    if rec.obj.cut_material:
+        mat = np.asarray(rec.obj.cut_material)[:, :2]
         length = float(np.sum(np.linalg.norm(np.diff(mat, axis=0), axis=1)) * 1e3)
     else:
         length = 0.0
     # the predictor does not follow the probing touches (the blade's face pressing the top
     # beside the markers): their frames do not count
-    fe = np.asarray([e for e, tc in zip(rec.feat_err, rec.feat_touching) if not tc]) * 1e3
+    fe = np.asarray([e for e, tc in zip(rec.frames.feat_err, rec.frames.feat_touching) if not tc]) * 1e3
     c = rec.controller
-    fv = np.asarray(rec.feat_vis)
-    kv = np.asarray(rec.knife_vis)
     m = {
         "status": rec.status,
         "run": run_extent(rec, length),
         "seed": s.seed,
         "scenario_sha256": scenario_sha256(s),
-        "image_error_px": {
-            "rms": _num(_rms(e)),
-            "rms_last_2s": _num(_rms(e[last])),
-            "max_after_settle": _num(_max(e[settled])),
-        },
+        "image_error_px": _image_errors(rec),
         "cut": {
             "depth_error_mm": {"rms": _num(_rms(dep)), "max": _num(_max(dep))},
             "path_deviation_mm": {"rms": _num(_rms(dev)), "max": _num(_max(dev))},
@@ -285,11 +299,11 @@ def metrics(rec) -> dict[str, Any]:
         },
         "estimate": {
             "mode": s.estimator.mode,
-            "theta_final": [float(x) for x in (rec.theta[-1] if rec.theta else c.est.theta)],
+            "theta_final": [float(x) for x in (rec.frames.theta[-1] if rec.frames.theta else c.est.theta)],
             "theta_nominal": [float(x) for x in c.theta_nominal],
             "ratio_final": float(c.shared.material.ratio),
             "ratio_nominal": float(c.ratio_nominal),
-            "excitation_final": float(rec.excitation[-1]) if rec.excitation else 0.0,
+            "excitation_final": float(rec.frames.excitation[-1]) if rec.frames.excitation else 0.0,
             "clipped": int(c.est.clipped),
             "feature_prediction_error_mm": {
                 "rms": _num(_rms(fe)),
@@ -300,19 +314,11 @@ def metrics(rec) -> dict[str, Any]:
             "compensate_deformation": bool(s.planner.compensate_deformation),
             "replans": int(c.planner.replans) if c.planner is not None else 0,
         },
-        "vision": {
-            "identity_swaps": int(rec.swaps),
-            "knife_found_fraction": float(kv.mean()) if kv.size else 0.0,
-            "feature_found_fraction": float(fv.mean()) if fv.size else 0.0,
-            "overlap_frames": int(c.shared.vision.hidden_frames),
-            "small_marker_detector": bool(c.shared.vision.small_markers),
-            "longest_blind_s": float(c.shared.vision.longest_blind),
-            "pixel_sigma_px": _num(float(c.obs.pixel_sigma)) if hasattr(c, "obs") else None,
-        },
+        "vision": _vision(rec),
         "object": {
-            "springs_cut": int(rec.springs_cut),
-            "solves_unconverged": int(rec.solve_unconverged),
-            "mean_iterations": float(np.mean(rec.solve_iters)) if rec.solve_iters else 0.0,
+            "springs_cut": int(rec.obj.springs_cut),
+            "solves_unconverged": int(rec.obj.solve_unconverged),
+            "mean_iterations": float(np.mean(rec.obj.solve_iters)) if rec.obj.solve_iters else 0.0,
         },
         "calibration": rec.calibration,
         "material": rec.material,
@@ -399,13 +405,13 @@ def write_timeseries(rec, path: Path) -> None:
     y = np.asarray(rec.y)
     yd = np.asarray(rec.y_d)
     names = [f"{a}{i}" for i in range(1, 4) for a in ("u", "v")]
-    th = _ffill(rec.t_vis, np.asarray(rec.theta).reshape(-1, 2), t)
-    ra = _ffill(rec.t_vis, np.asarray(rec.ratio), t)
-    ex = _ffill(rec.t_vis, np.asarray(rec.excitation), t)
-    fe = _ffill(rec.t_vis, np.asarray([np.mean(f) for f in rec.feat_err]), t)
-    fo = _ffill(rec.t_obj, np.asarray(rec.force).reshape(-1, 3), t)
-    dep = _ffill(rec.cut_t, np.asarray(rec.cut_depth), t)
-    dev = _ffill(rec.cut_t, np.asarray(rec.cut_dev), t)
+    th = _ffill(rec.frames.t_vis, np.asarray(rec.frames.theta).reshape(-1, 2), t)
+    ra = _ffill(rec.frames.t_vis, np.asarray(rec.frames.ratio), t)
+    ex = _ffill(rec.frames.t_vis, np.asarray(rec.frames.excitation), t)
+    fe = _ffill(rec.frames.t_vis, np.asarray([np.mean(f) for f in rec.frames.feat_err]), t)
+    fo = _ffill(rec.obj.t_obj, np.asarray(rec.obj.force).reshape(-1, 3), t)
+    dep = _ffill(rec.obj.cut_t, np.asarray(rec.obj.cut_depth), t)
+    dev = _ffill(rec.obj.cut_t, np.asarray(rec.obj.cut_dev), t)
     incut = np.array([p == "cut" for p in rec.phase], dtype=bool)
     dep[~incut] = np.nan
     dev[~incut] = np.nan
@@ -533,8 +539,8 @@ def _plot_image_trajectories(plt, rec):
 def _plot_parameters(plt, rec):
     """The estimator's theta (eq. 11) and the ratio the predictor used."""
     c = rec.controller
-    tv = np.asarray(rec.t_vis)
-    th = np.asarray(rec.theta).reshape(-1, 2)
+    tv = np.asarray(rec.frames.t_vis)
+    th = np.asarray(rec.frames.theta).reshape(-1, 2)
     fig, axs = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
     for k, name in enumerate(("theta1 = alpha k (-)", "theta2 = alpha m (s^2)")):
         axs[k].plot(tv, th[:, k], color="tab:blue", label="estimate (eq. 11)")
@@ -542,7 +548,7 @@ def _plot_parameters(plt, rec):
         axs[k].set_ylabel(name)
         axs[k].grid(alpha=0.3)
         axs[k].legend(fontsize=8)
-    axs[2].plot(tv, np.asarray(rec.ratio), color="tab:orange", label="ratio used by the predictor")
+    axs[2].plot(tv, np.asarray(rec.frames.ratio), color="tab:orange", label="ratio used by the predictor")
     axs[2].axhline(c.ratio_nominal, color="k", ls="--", lw=1, label="nominal")
     axs[2].set_ylabel("theta2/theta1 (s^2)")
     axs[2].set_xlabel("time (s)")
@@ -559,8 +565,8 @@ def _plot_cut(plt, rec):
     fig, axs = plt.subplots(2, 1, figsize=(8, 6.5))
     P = w.path_dense * 1e3
     axs[0].plot(P[:, 0], P[:, 1], "k--", lw=1.2, label="desired path")
-    if rec.cut_material:
-        mat = np.asarray(rec.cut_material) * 1e3
+    if rec.obj.cut_material:
+        mat = np.asarray(rec.obj.cut_material) * 1e3
         axs[0].plot(mat[:, 0], mat[:, 1], color="tab:red", lw=1.5, label="achieved cut (X_R in material)")
     fr = w.feat_rest * 1e3
     axs[0].plot(fr[:, 0], fr[:, 1], "o", color="tab:red", mfc="none", label="feature markers")
@@ -571,8 +577,10 @@ def _plot_cut(plt, rec):
     axs[0].set_ylabel("y (mm)")
     axs[0].legend(fontsize=8, loc="upper right")
     axs[0].set_title("Top view in material coordinates")
-    if rec.cut_s:
-        axs[1].plot(np.asarray(rec.cut_s) * 1e3, np.asarray(rec.cut_depth) * 1e3, color="tab:red", label="achieved")
+    if rec.obj.cut_s:
+        axs[1].plot(
+            np.asarray(rec.obj.cut_s) * 1e3, np.asarray(rec.obj.cut_depth) * 1e3, color="tab:red", label="achieved"
+        )
     axs[1].axhline(s.path.depth * 1e3, color="k", ls="--", label="desired")
     axs[1].set_xlabel("arc length along the path (mm)")
     axs[1].set_ylabel("cutting depth (mm)")
@@ -584,9 +592,9 @@ def _plot_cut(plt, rec):
 
 def _plot_deformation(plt, rec):
     """The feature markers' displacement from rest: predicted against true."""
-    tv = np.asarray(rec.t_vis)
-    td = np.asarray(rec.feat_true_disp) * 1e3
-    pd = np.asarray(rec.feat_pred_disp) * 1e3
+    tv = np.asarray(rec.frames.t_vis)
+    td = np.asarray(rec.frames.feat_true_disp) * 1e3
+    pd = np.asarray(rec.frames.feat_pred_disp) * 1e3
     fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     n = td.shape[1] if td.ndim == 3 else 0
     cmap = plt.get_cmap("viridis")

@@ -36,7 +36,7 @@ class RerunLogger:
         for k in range(0, len(t), step):
             rr.set_time("sim_time", duration=float(t[k]))
             rr.log("errors/image_px", rr.Scalars(e[k]))
-        for tv, th in zip(rec.t_vis, rec.theta):
+        for tv, th in zip(rec.frames.t_vis, rec.frames.theta):
             rr.set_time("sim_time", duration=float(tv))
             rr.log("estimate/theta", rr.Scalars(np.asarray(th)))
         w = rec.world
@@ -46,5 +46,5 @@ class RerunLogger:
         rr.log(
             "world/object_predicted", rr.Mesh3D(vertex_positions=pos, triangle_indices=w.mesh.surf_tris), static=True
         )
-        if rec.cut_material:
-            rr.log("world/cut_material", rr.LineStrips3D([np.asarray(rec.cut_material)]), static=True)
+        if rec.obj.cut_material:
+            rr.log("world/cut_material", rr.LineStrips3D([np.asarray(rec.obj.cut_material)]), static=True)

@@ -578,66 +578,9 @@ def run_sweep(
     prog = _Progress(len(seen), progress, sys.stderr.isatty())
     prog.done = len(rows)
     if todo:
-        import os
-
-        if address:
-            _reachable(address)
-            try:
-                ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-            except Exception as e:  # no cluster there
-                raise SweepError(
-                    [f"--address: cannot join a Ray cluster at {address!r} ({one_line(e, 200)})"]
-                ) from None
-        else:
-            n = workers or os.cpu_count() or 1
-            # one core per point: keep BLAS, OpenMP and numba in each worker to one thread, or two
-            # points on two cores fight over four threads
-            one = one_thread_env()
-            ray.init(
-                num_cpus=n,
-                include_dashboard=False,
-                ignore_reinit_error=True,
-                log_to_driver=False,
-                configure_logging=False,
-                runtime_env={"env_vars": one},
-            )
-        task = ray.remote(num_cpus=1, max_retries=0)(_run_point)
-        started: dict[Any, tuple[str, float]] = {}
-        pending = list(todo)
-        cap = int(ray.available_resources().get("CPU", 1)) or 1
+        _start_ray(address, workers)
         try:
-            while pending or started:
-                while pending and len(started) < cap:
-                    pt = pending.pop(0)
-                    ref = task.remote(dumps_scenario(pt.scenario), str(out / "points" / pt.id), sw.video, sw.duration)
-                    started[ref] = (pt.id, time.perf_counter())
-                prog.running = len(started)
-                prog.show()
-                ready, _ = ray.wait(list(started), num_returns=1, timeout=0.5)
-                now = time.perf_counter()
-                for ref in ready:
-                    pid, t0 = started.pop(ref)
-                    try:
-                        m = ray.get(ref)
-                        rows[pid] = _row(sw, pts[pid], m, wall=m.get("_wall_time_s"))
-                    except Exception as e:  # the worker died
-                        rows[pid] = _row(sw, pts[pid], None, status=f"failed: {type(e).__name__}", wall=now - t0)
-                    prog.done += 1
-                    prog.failed += int(rows[pid]["status"] != "completed")
-                    prog.times.append(now - t0)
-                    _write_tables(_ordered(sw, rows), out)
-                if timeout:
-                    for ref, (pid, t0) in list(started.items()):
-                        if now - t0 > timeout:
-                            ray.cancel(ref, force=True)
-                            started.pop(ref)
-                            m = {"status": f"timeout: killed after {timeout:g} s"}
-                            (out / "points" / pid).mkdir(parents=True, exist_ok=True)
-                            (out / "points" / pid / "metrics.json").write_text(json.dumps(m) + "\n", encoding="utf-8")
-                            rows[pid] = _row(sw, pts[pid], m, wall=now - t0)
-                            prog.done += 1
-                            prog.failed += 1
-                            _write_tables(_ordered(sw, rows), out)
+            _run_on_ray(sw, out, todo, pts, rows, prog, timeout)
         finally:
             prog.end()
             ray.shutdown()
@@ -646,6 +589,84 @@ def run_sweep(
     (out / "summary.md").write_text(summarise(sw, table), encoding="utf-8")
     plot_sweep(sw, table, out / "plots")
     return table
+
+
+def _start_ray(address: str | None, workers: int | None) -> None:
+    """Join the Ray cluster at ``address``, or start a local one of ``workers`` CPUs (default
+    the cores), each worker's BLAS, OpenMP and numba on one thread."""
+    import os
+
+    import ray
+
+    if address:
+        _reachable(address)
+        try:
+            ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        except Exception as e:  # no cluster there
+            raise SweepError([f"--address: cannot join a Ray cluster at {address!r} ({one_line(e, 200)})"]) from None
+        return
+    n = workers or os.cpu_count() or 1
+    # one core per point: keep BLAS, OpenMP and numba in each worker to one thread, or two
+    # points on two cores fight over four threads
+    ray.init(
+        num_cpus=n,
+        include_dashboard=False,
+        ignore_reinit_error=True,
+        log_to_driver=False,
+        configure_logging=False,
+        runtime_env={"env_vars": one_thread_env()},
+    )
+
+
+def _run_on_ray(
+    sw: Sweep,
+    out: Path,
+    todo: list[Point],
+    pts: dict[str, Point],
+    rows: dict[str, dict[str, Any]],
+    prog: "_Progress",
+    timeout: float | None,
+) -> None:
+    """The points ``todo`` on Ray, as many at a time as it has CPUs; each row into ``rows``
+    and the tables written as it ends; a point past ``timeout`` s is killed and says so."""
+    import ray
+
+    task = ray.remote(num_cpus=1, max_retries=0)(_run_point)
+    started: dict[Any, tuple[str, float]] = {}
+    pending = list(todo)
+    cap = int(ray.available_resources().get("CPU", 1)) or 1
+    while pending or started:
+        while pending and len(started) < cap:
+            pt = pending.pop(0)
+            ref = task.remote(dumps_scenario(pt.scenario), str(out / "points" / pt.id), sw.video, sw.duration)
+            started[ref] = (pt.id, time.perf_counter())
+        prog.running = len(started)
+        prog.show()
+        ready, _ = ray.wait(list(started), num_returns=1, timeout=0.5)
+        now = time.perf_counter()
+        for ref in ready:
+            pid, t0 = started.pop(ref)
+            try:
+                m = ray.get(ref)
+                rows[pid] = _row(sw, pts[pid], m, wall=m.get("_wall_time_s"))
+            except Exception as e:  # the worker died
+                rows[pid] = _row(sw, pts[pid], None, status=f"failed: {type(e).__name__}", wall=now - t0)
+            prog.done += 1
+            prog.failed += int(rows[pid]["status"] != "completed")
+            prog.times.append(now - t0)
+            _write_tables(_ordered(sw, rows), out)
+        if timeout:
+            for ref, (pid, t0) in list(started.items()):
+                if now - t0 > timeout:
+                    ray.cancel(ref, force=True)
+                    started.pop(ref)
+                    m = {"status": f"timeout: killed after {timeout:g} s"}
+                    (out / "points" / pid).mkdir(parents=True, exist_ok=True)
+                    (out / "points" / pid / "metrics.json").write_text(json.dumps(m) + "\n", encoding="utf-8")
+                    rows[pid] = _row(sw, pts[pid], m, wall=now - t0)
+                    prog.done += 1
+                    prog.failed += 1
+                    _write_tables(_ordered(sw, rows), out)
 
 
 def _reachable(address: str, timeout: float = 3.0) -> None:

@@ -47,9 +47,28 @@ cpu = time.process_time
 
 
 @dataclass
-class RunRecord(ObjectRecord):
+class FrameRecord:
+    """What the runs record per delivered camera frame: the controller's estimates after it
+    against the truth at its capture."""
+
+    t_vis: list = field(default_factory=list)  # capture times (s)
+    theta: list = field(default_factory=list)  # (2,) the estimator's theta (eq. 11)
+    excitation: list = field(default_factory=list)
+    feat_err: list = field(default_factory=list)  # (l,) |predicted - true| (m)
+    feat_touching: list = field(default_factory=list)  # the frame was captured during the touches
+    feat_true_disp: list = field(default_factory=list)  # (l, 3) true displacement from rest
+    feat_pred_disp: list = field(default_factory=list)
+    feat_vis: list = field(default_factory=list)
+    knife_vis: list = field(default_factory=list)
+    ratio: list = field(default_factory=list)  # the sag ratio the predictor used (s^2)
+    swaps: int = 0  # identity swaps against the true image positions
+
+
+@dataclass
+class RunRecord:
     """Everything a run recorded. Arrays are per control step unless named otherwise; the
-    object's, per object update (:class:`~viscut.sim.plant_side.ObjectRecord`)."""
+    object's per object update (``obj``, :class:`~viscut.sim.plant_side.ObjectRecord`), the
+    frames' per delivered frame (``frames``, :class:`FrameRecord`)."""
 
     world: World
     status: str = "completed"
@@ -60,18 +79,8 @@ class RunRecord(ObjectRecord):
     q: list = field(default_factory=list)  # the plant's joint angles at each control step (truth)
     y_d: list = field(default_factory=list)
     tau_sat: list = field(default_factory=list)
-    # per vision frame
-    t_vis: list = field(default_factory=list)
-    theta: list = field(default_factory=list)
-    excitation: list = field(default_factory=list)
-    feat_err: list = field(default_factory=list)  # (l,) |predicted - true| (m)
-    feat_touching: list = field(default_factory=list)  # the frame was captured during the touches
-    feat_true_disp: list = field(default_factory=list)  # (l, 3) true displacement from rest
-    feat_pred_disp: list = field(default_factory=list)
-    feat_vis: list = field(default_factory=list)
-    knife_vis: list = field(default_factory=list)
-    ratio: list = field(default_factory=list)
-    swaps: int = 0
+    obj: ObjectRecord = field(default_factory=ObjectRecord)
+    frames: FrameRecord = field(default_factory=FrameRecord)
     wall_time: float = 0.0
     sim_time: float = 0.0
     controller: ControllerSide | None = None
@@ -216,7 +225,7 @@ class _Lockstep:
         plant, ctrl, rec = self.plant, self.ctrl, self.rec
         t = k * self.dt
         if k % self.n_obj == 0:
-            plant.update_and_record(t, rec, ctrl.phase(t) == "cut")
+            plant.update_and_record(t, rec.obj, ctrl.phase(t) == "cut")
         q_enc, qd_enc = plant.read_encoders()
         if k % self.n_vis == 0:
             self.capture(k, q_enc, qd_enc)
@@ -276,7 +285,7 @@ class _Lockstep:
             finally:
                 self.frames.close()
         rec.wall_time = time.perf_counter() - wall0
-        rec.cpu["plant_object"], rec.cpu["measure"] = rec.cpu_object, rec.cpu_measure
+        rec.cpu["plant_object"], rec.cpu["measure"] = rec.obj.cpu_object, rec.obj.cpu_measure
         gc.unfreeze()
         finish_record(rec, ctrl)
         if tty:
@@ -299,20 +308,21 @@ def record_frame(rec: RunRecord, w: World, cap: Capture, rep_f: FrameReport) -> 
     """What a delivered frame adds to the records: the controller's estimates after it
     (``rep_f``), against the truth at the frame's capture (``cap``)."""
     t_c, feat_true = cap.t, cap.feat_true
-    rec.t_vis.append(t_c)
-    rec.theta.append(rep_f.theta)
-    rec.excitation.append(rep_f.excitation)
-    rec.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
+    fr = rec.frames
+    fr.t_vis.append(t_c)
+    fr.theta.append(rep_f.theta)
+    fr.excitation.append(rep_f.excitation)
+    fr.feat_err.append(np.linalg.norm(rep_f.feat_pred - feat_true, axis=1))
     win = rep_f.touch_window
-    rec.feat_touching.append(win is not None and win[0] <= t_c <= win[1])
-    rec.feat_true_disp.append(feat_true - w.feat_rest)
-    rec.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
-    rec.feat_vis.append(rep_f.feat_vis.copy())
-    rec.knife_vis.append(rep_f.knife_vis.copy())
-    rec.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, cap.ytrue_knife) + _swaps(
+    fr.feat_touching.append(win is not None and win[0] <= t_c <= win[1])
+    fr.feat_true_disp.append(feat_true - w.feat_rest)
+    fr.feat_pred_disp.append(rep_f.feat_pred - w.feat_rest)
+    fr.feat_vis.append(rep_f.feat_vis.copy())
+    fr.knife_vis.append(rep_f.knife_vis.copy())
+    fr.swaps += _swaps(rep_f.knife_uv, rep_f.knife_vis, cap.ytrue_knife) + _swaps(
         rep_f.feat_uv, rep_f.feat_vis, cap.ytrue_feat
     )
-    rec.ratio.append(rep_f.ratio)
+    fr.ratio.append(rep_f.ratio)
 
 
 def finish_record(rec: RunRecord, ctrl: ControllerSide) -> None:

@@ -297,67 +297,7 @@ class ExcitationPlan(JointPath):
         table_points: ArrayLike | None = None,
     ):
         q0 = np.asarray(q0, dtype=float)
-        T0 = arm.knife_pose(q0)
-        X0 = arm.markers(q0)
-        c = X0.mean(axis=0)
-        right, toward = np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
-        if camera is not None:
-            Rwc = camera.T_world_cam[:3, :3]
-            h = np.array([Rwc[0, 0], Rwc[1, 0], 0.0])
-            if np.linalg.norm(h) > 1e-6:
-                right = h / np.linalg.norm(h)
-            tw = -np.array([Rwc[0, 2], Rwc[1, 2], 0.0])
-            if np.linalg.norm(tw) > 1e-6:
-                toward = tw / np.linalg.norm(tw)
-            uv, _ = project(camera.M(), X0, on_behind="nan")
-            if np.all(np.isfinite(uv)) and uv[:, 0].mean() > camera.K[0, 2]:
-                right = -right  # the knife is right of the centre: move it left
-
-        def sees(q: Array) -> bool:
-            if camera is None:
-                return True
-            uv, _ = project(camera.M(), arm.markers(q), on_behind="nan")
-            return bool(np.all(np.isfinite(uv)) and np.all(camera.in_image(uv, margin_px)))
-
-        up = np.array([0.0, 0.0, 1.0])
-
-        def visit(base: Array, q_start: Array) -> tuple[list[Array], int]:
-            """Waypoints around the knife pose T0 moved by ``base``; how many at full offset."""
-            qs, full = [q_start], 0
-            for off in np.asarray(offsets, dtype=float):
-                for scale in (1.0, 0.5, 0.25):
-                    o = scale * off
-                    R = rot_rpy(*o[3:])
-                    d = base + o[0] * right + o[1] * toward + o[2] * up
-                    T = make_T(R, R @ (T0[:3, 3] - c) + c + d)
-                    T[:3, :3] = R @ T0[:3, :3]
-                    try:
-                        q = arm.ik(T, qs[-1], tol=1e-7)
-                    except IKError:
-                        continue
-                    if sees(q):
-                        qs.append(q)
-                        full += int(scale == 1.0)
-                        break
-            return qs, full
-
-        qs, full = visit(np.zeros(3), q0)
-        if camera is not None and full < len(np.asarray(offsets)):
-            # the markers start near the image's border (a camera on the other side, a high
-            # knife): first move the knife so that they come towards the image centre, and
-            # excite around there
-            base = self._recentre(arm, camera, X0, right, toward, up)
-            if base is not None:
-                T = T0.copy()
-                T[:3, 3] += base
-                try:
-                    q_base = arm.ik(T, q0, tol=1e-7)
-                except IKError:
-                    q_base = None
-                if q_base is not None and sees(q_base):
-                    qs2, full2 = visit(base, q_base)
-                    if full2 > full:
-                        qs, full = [q0] + qs2, full2
+        qs, full = self._designed(arm, q0, np.asarray(offsets, dtype=float), camera, margin_px)
         self.full_offsets = full
         self.added_poses = 0
         self.predicted_sd: tuple[float, float] | None = None
@@ -380,6 +320,95 @@ class ExcitationPlan(JointPath):
         qs.append(q0)
         super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
         self.t_end = self.t0 + float(duration)
+
+    @staticmethod
+    def _sees(arm: Arm, camera: Camera | None, q: Array, margin_px: float) -> bool:
+        """Whether the camera sees every knife marker ``margin_px`` inside its image at ``q``."""
+        if camera is None:
+            return True
+        uv, _ = project(camera.M(), arm.markers(q), on_behind="nan")
+        return bool(np.all(np.isfinite(uv)) and np.all(camera.in_image(uv, margin_px)))
+
+    @staticmethod
+    def _axes(camera: Camera | None, X0: Array) -> tuple[Array, Array]:
+        """The offsets' horizontal axes: the camera's image right (towards the image centre
+        from where the knife starts) and towards the camera; the world's x and -y without one."""
+        right, toward = np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
+        if camera is None:
+            return right, toward
+        Rwc = camera.T_world_cam[:3, :3]
+        h = np.array([Rwc[0, 0], Rwc[1, 0], 0.0])
+        if np.linalg.norm(h) > 1e-6:
+            right = h / np.linalg.norm(h)
+        tw = -np.array([Rwc[0, 2], Rwc[1, 2], 0.0])
+        if np.linalg.norm(tw) > 1e-6:
+            toward = tw / np.linalg.norm(tw)
+        uv, _ = project(camera.M(), X0, on_behind="nan")
+        if np.all(np.isfinite(uv)) and uv[:, 0].mean() > camera.K[0, 2]:
+            right = -right  # the knife is right of the centre: move it left
+        return right, toward
+
+    def _visit(
+        self,
+        arm: Arm,
+        camera: Camera | None,
+        q0: Array,
+        base: Array,
+        q_start: Array,
+        offsets: Array,
+        margin_px: float,
+    ) -> tuple[list[Array], int]:
+        """Waypoints around the knife's start pose moved by ``base``, each offset tried at full,
+        half and a quarter of its size where the full one is out of reach or view; how many at
+        full offset."""
+        T0 = arm.knife_pose(q0)
+        X0 = arm.markers(q0)
+        c = X0.mean(axis=0)
+        right, toward = self._axes(camera, X0)
+        up = np.array([0.0, 0.0, 1.0])
+        qs, full = [q_start], 0
+        for off in offsets:
+            for scale in (1.0, 0.5, 0.25):
+                o = scale * off
+                R = rot_rpy(*o[3:])
+                d = base + o[0] * right + o[1] * toward + o[2] * up
+                T = make_T(R, R @ (T0[:3, 3] - c) + c + d)
+                T[:3, :3] = R @ T0[:3, :3]
+                try:
+                    q = arm.ik(T, qs[-1], tol=1e-7)
+                except IKError:
+                    continue
+                if self._sees(arm, camera, q, margin_px):
+                    qs.append(q)
+                    full += int(scale == 1.0)
+                    break
+        return qs, full
+
+    def _designed(
+        self, arm: Arm, q0: Array, offsets: Array, camera: Camera | None, margin_px: float
+    ) -> tuple[list[Array], int]:
+        """The designed poses around the start; where the markers start near the image's border
+        (a camera on the other side, a high knife), around a start moved so that they come
+        towards the image centre, if that keeps more of the offsets at full size."""
+        qs, full = self._visit(arm, camera, q0, np.zeros(3), q0, offsets, margin_px)
+        if camera is None or full >= len(offsets):
+            return qs, full
+        X0 = arm.markers(q0)
+        right, toward = self._axes(camera, X0)
+        base = self._recentre(arm, camera, X0, right, toward, np.array([0.0, 0.0, 1.0]))
+        if base is None:
+            return qs, full
+        T = arm.knife_pose(q0).copy()
+        T[:3, 3] += base
+        try:
+            q_base = arm.ik(T, q0, tol=1e-7)
+        except IKError:
+            return qs, full
+        if self._sees(arm, camera, q_base, margin_px):
+            qs2, full2 = self._visit(arm, camera, q0, base, q_base, offsets, margin_px)
+            if full2 > full:
+                return [q0] + qs2, full2
+        return qs, full
 
     #: the predicted sd may use this fraction of the limits before poses are added
     TARGET = 0.5
@@ -412,10 +441,8 @@ class ExcitationPlan(JointPath):
         motion's predicted covariance (at the believed calibration, :func:`predicted_sd`) is
         within ``TARGET`` of ``sd_limit`` (position m, rotation rad) and, with ``table`` (the
         object's feature markers' :func:`table_sensitivity`), the sd of the object's place on
-        the table within ``TABLE_SD``, or the motion reaches ``max_duration``. A candidate is
-        reachable, shows two knife markers at least inside the image by the margin, keeps the
-        blade above ``floor_z``, and its segment from the last pose keeps the markers both ends
-        show in the image and the blade above the floor all along."""
+        the table within ``TABLE_SD``, or the motion reaches ``max_duration``
+        (:meth:`_candidates`, :meth:`_segment_ok`: what a pose and its segment must keep)."""
         prior = calibration_prior(f=float(camera.K[0, 0]), lens_sd=lens_sd)
         n_seg = max(len(qs), 1)  # the segments of the motion as planned, back to q0 included
 
@@ -440,48 +467,11 @@ class ExcitationPlan(JointPath):
         seg_t = min((duration - hold) / n_seg, self.SEGMENT)
         frames = max(seg_t * vision_hz, 1.0)
         margin = 20.0
-        T0 = arm.knife_pose(q0)
-        c = arm.markers(q0).mean(axis=0)
-        rng = np.random.default_rng(0)
-        lo = np.array([-0.10, -0.10, 0.0, -0.45, -0.45, -0.45])
-        hi = np.array([0.10, 0.10, 0.06, 0.45, 0.45, 0.45])
-
-        def blade_clear(q: Array) -> bool:
-            if floor_z is None:
-                return True
-            T = arm.knife_pose(q)
-            return bool(T[2, 3] > floor_z)
-
-        cands: list[tuple[Array, Array]] = []
-        why = self.rejected = {"unreachable": 0, "blade low": 0, "out of view": 0, "segment": 0}
-        for off in rng.uniform(lo, hi, (self.CANDIDATES, 6)):
-            R = rot_rpy(*off[3:])
-            T = make_T(R @ T0[:3, :3], R @ (T0[:3, 3] - c) + c + off[:3])
-            try:
-                q = arm.ik(T, q0, tol=1e-6, max_iter=200)
-            except IKError:
-                why["unreachable"] += 1
-                continue
-            if not blade_clear(q):
-                why["blade low"] += 1
-                continue
-            I_q, n = calibration_information(arm, camera, [q], sigma_px, margin_px=margin)
-            if n >= 2:
-                cands.append((q, I_q))
-            else:
-                why["out of view"] += 1
+        cands = self._candidates(arm, camera, q0, sigma_px, margin, floor_z)
+        why = self.rejected
 
         def segment_ok(qa: Array, qb: Array) -> bool:
-            M = camera.M()
-            va = camera.in_image(project(M, arm.markers(qa), on_behind="nan")[0], margin)
-            vb = camera.in_image(project(M, arm.markers(qb), on_behind="nan")[0], margin)
-            both = va & vb
-            for s in np.linspace(0.0, 1.0, 9)[1:-1]:
-                q = qa + s * (qb - qa)
-                uv, _ = project(M, arm.markers(q), on_behind="nan")
-                if not np.all(camera.in_image(uv, 0.5 * margin)[both]) or not blade_clear(q):
-                    return False
-            return True
+            return self._segment_ok(arm, camera, qa, qb, margin, floor_z)
 
         added: list[Array] = []
         best = s0
@@ -511,6 +501,57 @@ class ExcitationPlan(JointPath):
         qs = qs + added
         self.predicted_sd = predicted_sd(prior + path_info(qs, new_duration), camera)
         return qs, new_duration
+
+    @staticmethod
+    def _blade_clear(arm: Arm, q: Array, floor_z: float | None) -> bool:
+        return floor_z is None or bool(arm.knife_pose(q)[2, 3] > floor_z)
+
+    def _candidates(
+        self, arm: Arm, camera: Camera, q0: Array, sigma_px: float, margin: float, floor_z: float | None
+    ) -> list[tuple[Array, Array]]:
+        """``CANDIDATES`` poses drawn (seeded) around the start within 10 cm and 0.45 rad, kept
+        where reachable, the blade above ``floor_z`` and two markers in view, each with the
+        information it carries about the calibration; what was refused is counted in
+        ``rejected``."""
+        T0 = arm.knife_pose(q0)
+        c = arm.markers(q0).mean(axis=0)
+        rng = np.random.default_rng(0)
+        lo = np.array([-0.10, -0.10, 0.0, -0.45, -0.45, -0.45])
+        hi = np.array([0.10, 0.10, 0.06, 0.45, 0.45, 0.45])
+        cands: list[tuple[Array, Array]] = []
+        why = self.rejected = {"unreachable": 0, "blade low": 0, "out of view": 0, "segment": 0}
+        for off in rng.uniform(lo, hi, (self.CANDIDATES, 6)):
+            R = rot_rpy(*off[3:])
+            T = make_T(R @ T0[:3, :3], R @ (T0[:3, 3] - c) + c + off[:3])
+            try:
+                q = arm.ik(T, q0, tol=1e-6, max_iter=200)
+            except IKError:
+                why["unreachable"] += 1
+                continue
+            if not self._blade_clear(arm, q, floor_z):
+                why["blade low"] += 1
+                continue
+            I_q, n = calibration_information(arm, camera, [q], sigma_px, margin_px=margin)
+            if n >= 2:
+                cands.append((q, I_q))
+            else:
+                why["out of view"] += 1
+        return cands
+
+    @classmethod
+    def _segment_ok(cls, arm: Arm, camera: Camera, qa: Array, qb: Array, margin: float, floor_z: float | None) -> bool:
+        """Whether the straight joint segment from ``qa`` to ``qb`` keeps the markers both ends
+        show in the image (by half the margin) and the blade above the floor all along."""
+        M = camera.M()
+        va = camera.in_image(project(M, arm.markers(qa), on_behind="nan")[0], margin)
+        vb = camera.in_image(project(M, arm.markers(qb), on_behind="nan")[0], margin)
+        both = va & vb
+        for s in np.linspace(0.0, 1.0, 9)[1:-1]:
+            q = qa + s * (qb - qa)
+            uv, _ = project(M, arm.markers(q), on_behind="nan")
+            if not np.all(camera.in_image(uv, 0.5 * margin)[both]) or not cls._blade_clear(arm, q, floor_z):
+                return False
+        return True
 
     @staticmethod
     def _recentre(

@@ -323,7 +323,7 @@ class _Cut:
         rec.status = self.status
         rec.sim_time = rec.t[-1] if rec.t else 0.0
         if res is not None:
-            rec.take(res)
+            rec.obj.take(res)
             rec.feat_rest_true = res.feat_rest_true
         if self.plant is not None:
             finish_record(rec, ctrl)
