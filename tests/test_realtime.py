@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import sys
+
 import numpy as np
 import pytest
 
@@ -86,3 +88,38 @@ def test_dry_run_prints_the_motion_and_moves_nothing(tmp_path):
     assert "dry run: nothing was moved" in r.stdout
     assert "joint 6:" in r.stdout and "workspace box" in r.stdout
     assert not (tmp_path / "o").exists()
+    # the largest motions of a first run, as the controller plans them, and the camera's view
+    assert "calibration: online" in r.stdout
+    assert "calibration motion (if the knife markers miss their belief):" in r.stdout and "of the limits" in r.stdout
+    assert "touches (2):" in r.stdout and "from the camera at the nearest" in r.stdout
+    assert "camera sim: 1 frame(s) 640x480 px, markers found: red 7 of 7, green 3 of 3" in r.stdout
+
+
+def test_a_dry_run_on_an_arm_only_reads_it(tmp_path, monkeypatch, capsys):
+    """The dry run opens ur_rtde's receive interface only: it takes no control of the arm."""
+    import types
+
+    from viscut.cli import main
+
+    class Receive:
+        def __init__(self, host):
+            self.host = host
+
+        def getActualQ(self):
+            from viscut.sim import build_world
+            from viscut.scenario import default_scenario
+
+            return list(build_world(default_scenario()).q0)
+
+    def no_control(host):
+        raise AssertionError("the dry run took control of the arm")
+
+    monkeypatch.setitem(sys.modules, "rtde_receive", types.SimpleNamespace(RTDEReceiveInterface=Receive))
+    monkeypatch.setitem(sys.modules, "rtde_control", types.SimpleNamespace(RTDEControlInterface=no_control))
+    assert main(["scenario", "rig"]) == 0
+    rig = tmp_path / "rig.toml"
+    rig.write_text(capsys.readouterr().out)
+    code = main(["cut", "--robot", "ur_rtde:10.0.0.9", "--camera", "0", "--scenario", str(rig), "--dry-run"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    assert "dry run: nothing was moved" in out.out and "joint 6:" in out.out

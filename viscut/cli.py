@@ -367,6 +367,7 @@ def _cut(args: argparse.Namespace) -> int:
         q_now = _joints_now(kind, host, scen)
         print(_calibration_line(scen, args))
         print(realtime.dry_run_report(scen, q_now))
+        _dry_run_camera(scen, cam)
         print("dry run: nothing was moved")
         return 0
     out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-cut"
@@ -458,18 +459,37 @@ def _calibration_line(scen: Scenario, args: argparse.Namespace) -> str:
     )
 
 
+def _dry_run_camera(scen: Scenario, cam: str) -> None:
+    """The dry run opens the camera and says what the detector finds in a few frames."""
+    from viscut.camera_check import check_frames, frames_of
+
+    m = scen.object.markers
+    expected = {"red": m.count if m.layout == "zigzag" else len(m.points), "green": 3}
+    images = [_first_frame_image(scen)] if cam == "sim" else frames_of(cam, 5)
+    try:
+        checks, last, _, n = check_frames(images, _detector(scen), expected)
+    except ValueError as e:  # the camera cannot be opened: BadSource
+        print(f"camera: {e}")
+        return
+    if n == 0 or last is None:
+        print(f"camera {cam}: no frame")
+        return
+    found = ", ".join(f"{c.name} {c.found} of {c.expected}" for c in checks)
+    print(f"camera {cam}: {n} frame(s) {last.shape[1]}x{last.shape[0]} px, markers found: {found}")
+
+
 def _joints_now(kind: str, host: str | None, scen) -> Any:
     """The arm's joints as read now (a real arm), or the scenario's start (the simulated one)."""
     if kind == "sim":
         from viscut.sim import build_world
 
         return build_world(scen).q0
-    from viscut.io.ur import connect
+    from viscut.io.ur import connect_receive
 
     import numpy as np
 
     try:
-        _, rcv = connect(str(host))
+        rcv = connect_receive(str(host))  # read only: a dry run takes no control of the arm
     except RuntimeError as e:
         raise RunFailed(str(e)) from None
     return np.asarray(rcv.getActualQ(), float)

@@ -27,7 +27,7 @@ from viscut.io.base import CommandKind, JointState, command_problem, sleep_until
 
 Array = NDArray[np.float64]
 
-__all__ = ["URRobot", "CommandRefused", "connect"]
+__all__ = ["URRobot", "CommandRefused", "connect", "connect_receive"]
 
 
 class CommandRefused(RuntimeError):
@@ -50,6 +50,21 @@ def connect(host: str) -> tuple[Any, Any]:
     except RuntimeError as e:
         raise RuntimeError(f"--robot ur_rtde:{host}: no connection ({e})") from None
     return ctl, rcv
+
+
+def connect_receive(host: str) -> Any:
+    """ur_rtde's receive interface only, for the arm at ``host``: it reads the arm and takes no
+    control of it (a dry run). Raises as :func:`connect`."""
+    try:
+        import rtde_receive
+    except ImportError:
+        raise MissingExtra(
+            "--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')"
+        ) from None
+    try:
+        return rtde_receive.RTDEReceiveInterface(host)
+    except RuntimeError as e:
+        raise RuntimeError(f"--robot ur_rtde:{host}: no connection ({e})") from None
 
 
 class URRobot:

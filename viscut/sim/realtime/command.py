@@ -71,7 +71,66 @@ def dry_run_report(scen: Scenario, q_now: Array) -> str:
     lines.append(f"workspace box (base, m): {np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()}")
     for j in range(Q.shape[1]):
         lines.append(f"  joint {j + 1}: {Q[:, j].min():+.4f} to {Q[:, j].max():+.4f} rad")
-    return "\n".join(lines)
+    return "\n".join(lines + motion_lines(scen, q_now))
+
+
+def _motion_line(name: str, path, arm, camera, table_z: float, blade_corners) -> str:
+    """A joint path's reach: its length, peak joint speed against the limits, how near the
+    knife's markers come to the camera and how low the blade goes above the table."""
+    ts = np.linspace(path.t0, path.t0 + path.t_motion, 200)
+    C = camera.T_world_cam[:3, 3]
+    near, low, pts = np.inf, np.inf, []
+    for t in ts:
+        q = path(t)[0]
+        near = min(near, float(np.min(np.linalg.norm(arm.markers(q) - C, axis=1))))
+        T = arm.knife_pose(q)
+        low = min(low, float(np.min((blade_corners @ T[:3, :3].T + T[:3, 3])[:, 2])) - table_z)
+        pts.append(T[:3, 3])
+    P = np.array(pts)
+    reach = float(np.max(np.linalg.norm(P - P[0], axis=1)))
+    return (
+        f"{name}: {path.t_motion:.2f} s, the cutting point up to {reach * 100:.1f} cm from its start, joint "
+        f"speeds up to {path.peak_velocity_ratio:.2f} of the limits, the knife's markers {near * 100:.1f} cm "
+        f"from the camera at the nearest, the blade {low * 100:.1f} cm above the table at the lowest"
+    )
+
+
+def motion_lines(scen: Scenario, q_now: Array) -> list[str]:
+    """The largest motions of a first run, planned from ``q_now`` as the controller plans them:
+    the calibration motion (online mode, when the knife markers miss their belief) and the
+    touches (online mode, estimating the sag)."""
+    from viscut.controller.side import ControllerSide
+
+    w = build_world(scen)
+    c = w.controller_setup
+    k = c.calibration
+    if k.mode != "online":
+        return ["calibration motion, touches: none (calibration given)"]
+    ctrl = ControllerSide(c, 1.0 / command_rate(scen))
+    T_wo = ctrl.belief.T_world_obj
+    table_z = float(np.min((c.mesh.node_rest @ T_wo[:3, :3].T + T_wo[:3, 3])[:, 2]))
+    L, H = c.blade.length, c.blade.height
+    corners = np.array([[0.0, 0.0, 0.0], [-L, 0.0, 0.0], [-L, 0.0, H], [0.0, 0.0, H]])
+    lines = []
+    if k.excitation > 0:
+        plan = ctrl.calib.plan(ctrl.belief, 0.0, np.asarray(q_now, float), k.excitation)
+        lines.append(
+            _motion_line(
+                "calibration motion (if the knife markers miss their belief)", plan, c.arm, c.camera, table_z, corners
+            )
+        )
+    else:
+        lines.append("calibration motion: none (calibration.excitation = 0)")
+    if k.probe > 0 and ctrl.shared.material.estimate_sag:
+        ends = (ctrl._tan_rest[0], ctrl._tan_rest[-1])
+        path = ctrl.touch.plan(0.0, np.asarray(q_now, float), k.probe - 0.2, ctrl.pred, ends, ctrl.belief)
+        if isinstance(path, str):
+            lines.append(f"touches: none ({path})")
+        else:
+            lines.append(_motion_line(f"touches ({len(ctrl.touch.touches)})", path, c.arm, c.camera, table_z, corners))
+    else:
+        lines.append("touches: none")
+    return lines
 
 
 def robot_line(scen: Scenario) -> str:
