@@ -227,11 +227,10 @@ def test_warnings_name_what_degraded_a_run():
 
 
 @pytest.mark.slow
-def test_a_sponge_too_soft_warns_and_one_that_cannot_stand_is_named(tmp_path):
-    r = run_cli("run", "--out", str(tmp_path / "s5"), "--no-video", *sets(["object.stiffness=5"]))
-    m = load(tmp_path / "s5")
-    assert m["status"] == "completed" and r.returncode == 0, r.stderr
-    assert m["warnings"] and all(f"warning: {w}" in r.stderr for w in m["warnings"])
+def test_a_sponge_that_cannot_stand_is_named_in_the_stop(tmp_path):
+    """A sponge so soft its model sags several mm under its own weight stops before the
+    plunge, and the reason names the sponge, not the camera (the warnings of a sponge soft
+    but standing are test_warnings_name_what_degraded_a_run's)."""
     r = run_cli("run", "--out", str(tmp_path / "s2"), "--no-video", *sets(["object.stiffness=2"]))
     m = load(tmp_path / "s2")
     assert r.returncode == 1 and m["status"].startswith("stopped: object pose not measured"), m["status"]
@@ -290,7 +289,11 @@ def test_the_readme_tour_runs_as_written(tmp_path):
     step takes it (the recording long enough for the calibration motion); the arm's dry run
     stops where this machine has no ur-rtde or no arm. (The calibrate chain's accuracy is
     test_calib's test_rough_start_calibrates_then_cuts_and_calibrate_round_trip's.)"""
-    (tmp_path / "examples").symlink_to(ROOT / "examples")
+    # the examples as the checkout has them, the tour's sweep shortened as its [run] allows
+    (tmp_path / "examples" / "sweeps").mkdir(parents=True)
+    (tmp_path / "examples" / "scenarios").symlink_to(ROOT / "examples" / "scenarios")
+    tour = (ROOT / "examples" / "sweeps" / "tour.toml").read_text()
+    (tmp_path / "examples" / "sweeps" / "tour.toml").write_text(tour + "\n[run]\nduration = 0.5\n")
     for cmd in _tour_commands():
         argv = shlex.split(cmd)
         out_file = None

@@ -93,10 +93,11 @@ def test_sigint_at_a_chosen_step_stops_at_the_next(monkeypatch):
         return real(self, *a, **kw)
 
     monkeypatch.setattr(loop.ControllerSide, "on_frame", on_frame)
+    before = signal.getsignal(signal.SIGINT)
     rec = loop.simulate(_short(), frame_path="inline")
     assert rec.status == "stopped: interrupted", rec.status
     assert state["n"] == 20  # no frame after the one that was interrupted
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler is put back
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
 
 
 @pytest.mark.parametrize("delay", [2.5, 4.0, 5.5])
