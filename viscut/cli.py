@@ -20,6 +20,7 @@ import numpy as np
 
 from viscut import __version__
 from viscut.scenario import (
+    feature_marker_count,
     PRESETS,
     Scenario,
     ScenarioError,
@@ -138,8 +139,7 @@ RIG_HEADER = """\
 def rig_template(scen: Scenario) -> str:
     """A rig's scenario from ``scen``: its design, ``[belief]`` tables holding what it believes
     (for the built-in scenario, the lab's camera and mount), no simulated calibration errors."""
-    from viscut.geometry import rpy_of
-    from viscut.recording import belief_tables
+    from viscut.recording import belief_tables, pose_table
     from viscut.sim.belief import scenario_calibration
     from viscut.scenario import to_dict
 
@@ -148,8 +148,7 @@ def rig_template(scen: Scenario) -> str:
     # without simulated errors the belief is the scenario's own camera and mount (or its [belief])
     _, belief = scenario_calibration(apply_overrides(scen, {"calibration": d["calibration"]}))
     d["belief"] = belief_tables(belief.camera, belief.T_flange_knife)
-    d["belief"]["object"] = {"pose": {"xyz": [float(v) for v in belief.T_world_obj[:3, 3]],
-                                      "rpy": [float(v) for v in rpy_of(belief.T_world_obj[:3, :3])]}}  # fmt: skip
+    d["belief"]["object"] = {"pose": pose_table(belief.T_world_obj)}
     if d.get("name") == "default":
         d["name"] = "rig"
     return RIG_HEADER + dumps_scenario(apply_overrides(default_scenario(), d))
@@ -463,8 +462,7 @@ def _dry_run_camera(scen: Scenario, cam: str) -> None:
     """The dry run opens the camera and says what the detector finds in a few frames."""
     from viscut.camera_check import check_frames, frames_of
 
-    m = scen.object.markers
-    expected = {"red": m.count if m.layout == "zigzag" else len(m.points), "green": 3}
+    expected = {"red": feature_marker_count(scen), "green": 3}
     images = [_first_frame_image(scen)] if cam == "sim" else frames_of(cam, 5)
     try:
         checks, last, _, n = check_frames(images, _detector(scen), expected)
@@ -585,8 +583,7 @@ def cmd_camera(args: argparse.Namespace) -> int:
     if args.frames < 1:
         raise BadInput(f"--frames: must be >= 1, got {args.frames}")
     config = _detector(scen)
-    m = scen.object.markers
-    expected = {"red": m.count if m.layout == "zigzag" else len(m.points), "green": 3}
+    expected = {"red": feature_marker_count(scen), "green": 3}
     if args.camera == "sim":
         images: Any = [_first_frame_image(scen)]
     else:
@@ -629,26 +626,11 @@ def _first_frame_image(scen: Scenario):
 def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
-    from viscut.sim import build_world, make_plant_object, scene_view
-    from viscut.plant.render import render
-
     scen = _resolve_scenario(args)
     out = Path(args.out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
         raise BadInput(f"--out: {out}: use an image extension (.png, .jpg, ...)")
-    w = build_world(scen)
-    import numpy as np
-
-    rng = np.random.default_rng(scen.seed)
-    obj = make_plant_object(w, rng)
-    obj.settle(None)
-    img = render(
-        w.camera,
-        scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0)),
-        noise_sigma=scen.noise.image_sigma,
-        rng=rng,
-        blur=scen.noise.blur,
-    )
+    img = _first_frame_image(scen)
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), img):
         raise BadInput(f"--out: {out}: could not write the image")

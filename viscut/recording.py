@@ -43,6 +43,11 @@ class BadRecording(ValueError):
     """A recording folder that cannot be read; the message names the file and the reason."""
 
 
+def pose_table(T: Array) -> dict[str, list[float]]:
+    """A scenario's pose table (``xyz``, ``rpy``) for the rigid transform ``T``."""
+    return {"xyz": [float(v) for v in T[:3, 3]], "rpy": [float(v) for v in rpy_of(T[:3, :3])]}
+
+
 def belief_tables(camera: Camera, T_flange_knife: Array) -> dict[str, Any]:
     """``[camera]`` and ``[knife.mount]`` tables for a camera and a knife mount."""
     T = camera.T_world_cam
@@ -61,12 +66,7 @@ def belief_tables(camera: Camera, T_flange_knife: Array) -> dict[str, Any]:
             "up": [float(v) for v in -T[:3, 1]],
             "distortion": [float(v) for v in np.asarray(camera.dist, dtype=float)],
         },
-        "knife": {
-            "mount": {
-                "xyz": [float(v) for v in T_flange_knife[:3, 3]],
-                "rpy": [float(v) for v in rpy_of(T_flange_knife[:3, :3])],
-            }
-        },
+        "knife": {"mount": pose_table(T_flange_knife)},
     }
 
 
@@ -220,7 +220,7 @@ def calibration_toml(cal: RecordingCalibration, camera: Camera, object_pose: tup
     obj_line = "# object pose: not measured (the scenario's belief stays)\n"
     if object_pose is not None:
         T, rms = object_pose
-        tables["object"] = {"pose": {"xyz": [float(v) for v in T[:3, 3]], "rpy": [float(v) for v in rpy_of(T[:3, :3])]}}
+        tables["object"] = {"pose": pose_table(T)}
         obj_line = (
             f"# object pose: from the first frames, the object at rest ({rms:.2f} px RMS); "
             "remove [belief.object] if the object was moved since\n"

@@ -31,11 +31,9 @@ def duration_problem(duration: object, scen: Scenario) -> str | None:
 def _recording_scenario(scen: Scenario) -> str:
     """The setup as the controller believes it (camera, knife mount, object pose; no
     calibration errors): what a rig's recording knows, and nothing of the simulated truth."""
-    from viscut.recording import belief_tables
+    from viscut.recording import belief_tables, pose_table
     from viscut.scenario import PRESETS, to_dict
     from viscut.sim.belief import scenario_calibration
-
-    from viscut.geometry import rpy_of
 
     _, belief = scenario_calibration(scen)
     d = to_dict(scen)
@@ -44,7 +42,7 @@ def _recording_scenario(scen: Scenario) -> str:
     d["camera"] = t["camera"]
     d["knife"]["mount"] = t["knife"]["mount"]
     T = belief.T_world_obj  # where the object was believed, not where the plant put it
-    d["object"]["pose"] = {"xyz": [float(v) for v in T[:3, 3]], "rpy": [float(v) for v in rpy_of(T[:3, :3])]}
+    d["object"]["pose"] = pose_table(T)
     d["calibration"] = {**PRESETS["exact"]["calibration"], "mode": "given"}
     return dumps_scenario(apply_overrides(default_scenario(), d))
 

@@ -679,14 +679,19 @@ class Scenario(_Block):
                 f"belief.camera: its image is {b.width}x{b.height} px, the camera's "
                 f"{self.camera.width}x{self.camera.height} (camera.width, camera.height)"
             )
-        m = self.object.markers
-        n_feat = m.count if m.layout == "zigzag" else len(m.points)
+        n_feat = feature_marker_count(self)
         if self.calibration.mode == "online" and n_feat < 4:
             raise ValueError(
                 f"calibration.mode: 'online' measures the object's pose from at least 4 feature "
                 f"markers, the scenario has {n_feat} (add markers or use mode 'given')"
             )
         return self
+
+
+def feature_marker_count(s: "Scenario") -> int:
+    """How many feature markers the object carries: the zigzag's count, or the points given."""
+    m = s.object.markers
+    return m.count if m.layout == "zigzag" else len(m.points)
 
 
 def command_rate(s: "Scenario") -> float:

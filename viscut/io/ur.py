@@ -34,22 +34,8 @@ class CommandRefused(RuntimeError):
     """A command outside the limits: the arm was stopped instead."""
 
 
-def connect(host: str) -> tuple[Any, Any]:
-    """ur_rtde's control and receive interfaces for the arm at ``host``. Raises MissingExtra when
-    ur_rtde is not installed, RuntimeError with the reason when the arm does not answer."""
-    try:
-        import rtde_control
-        import rtde_receive
-    except ImportError:
-        raise MissingExtra(
-            "--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')"
-        ) from None
-    try:
-        rcv = rtde_receive.RTDEReceiveInterface(host)
-        ctl = rtde_control.RTDEControlInterface(host)
-    except RuntimeError as e:
-        raise RuntimeError(f"--robot ur_rtde:{host}: no connection ({e})") from None
-    return ctl, rcv
+#: why a UR arm cannot be driven here
+_NO_RTDE = "--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')"
 
 
 def connect_receive(host: str) -> Any:
@@ -58,13 +44,26 @@ def connect_receive(host: str) -> Any:
     try:
         import rtde_receive
     except ImportError:
-        raise MissingExtra(
-            "--robot ur_rtde: the ur-rtde package is not installed (pip install 'viscut[hardware]')"
-        ) from None
+        raise MissingExtra(_NO_RTDE) from None
     try:
         return rtde_receive.RTDEReceiveInterface(host)
     except RuntimeError as e:
         raise RuntimeError(f"--robot ur_rtde:{host}: no connection ({e})") from None
+
+
+def connect(host: str) -> tuple[Any, Any]:
+    """ur_rtde's control and receive interfaces for the arm at ``host``. Raises MissingExtra when
+    ur_rtde is not installed, RuntimeError with the reason when the arm does not answer."""
+    rcv = connect_receive(host)
+    try:
+        import rtde_control
+    except ImportError:
+        raise MissingExtra(_NO_RTDE) from None
+    try:
+        ctl = rtde_control.RTDEControlInterface(host)
+    except RuntimeError as e:
+        raise RuntimeError(f"--robot ur_rtde:{host}: no connection ({e})") from None
+    return ctl, rcv
 
 
 class URRobot:

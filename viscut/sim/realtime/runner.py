@@ -37,7 +37,7 @@ from viscut.sim.loop import RunRecord, finish_record, record_frame
 from viscut.sim.plant_side import Capture
 from viscut.sim.realtime.plant_process import PlantProcess
 from viscut.sim.realtime.shm import Readings
-from viscut.sim.realtime.vision_process import FrameResult, vision_main
+from viscut.sim.realtime.vision_process import VisionResult, vision_main
 from viscut.sim.sched import control_core, fork, restore_cores
 from viscut.sim.world import World, build_world
 
@@ -300,7 +300,7 @@ class _Cut:
                 tm.vision_errors.append(msg[1])
                 tm.frame_errors += 1
                 raise _Stop(f"failed: {msg[1]}")
-            res: FrameResult = msg[1]
+            res: VisionResult = msg[1]
             tm.frames += 1
             tm.frames_dropped = int(res.dropped)
             if res.models:

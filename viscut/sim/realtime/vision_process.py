@@ -25,14 +25,14 @@ from viscut.sim.realtime.shm import Readings
 from viscut.sim.sched import lower_priority
 from viscut.sim.world import build_world
 
-__all__ = ["FrameResult", "vision_main", "NICE_VISION"]
+__all__ = ["VisionResult", "vision_main", "NICE_VISION"]
 
 #: how much lower the vision process runs than the control thread
 NICE_VISION = 0
 
 
 @dataclass(frozen=True)
-class FrameResult:
+class VisionResult:
     """One processed frame as the control process gets it: the packed state (``models``, the
     models it brings, first), whether it may not be skipped (``sticky``: it replaces an object
     sent once), the report, the truth at capture (simulated plant only) and the frames the
@@ -157,7 +157,7 @@ def _frames(cam: FrameSource, worker: FrameWorker, ring: Readings, out: Any, tru
             # new models (a calibration's arm and camera) travel once, on their own, so that a
             # state the control thread skips does not take them with it
             models = worker.pack(new, new) if new else b""
-            res = FrameResult(
+            res = VisionResult(
                 fr.t,
                 models,
                 worker.pack(st),
