@@ -21,7 +21,8 @@ test: $(BIN)/.installed
 	$(BIN)/lint-imports
 	$(BIN)/mypy viscut
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 -m "not realtime"
+	$(BIN)/python -m pytest -q -m realtime
 
 # The documentation site (docs/, mkdocs.yml) into site/; `make test` builds it too, strictly.
 docs: $(BIN)/.installed

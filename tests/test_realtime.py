@@ -35,6 +35,7 @@ needs_fork = pytest.mark.skipif("fork" not in mp.get_all_start_methods(), reason
 
 @needs_fork
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     """The short path, online calibration from the lab errors, a velocity arm at 500 Hz with
     35 ms latency, against the wall clock: it completes, and cuts as the lockstep run of the

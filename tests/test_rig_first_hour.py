@@ -176,6 +176,7 @@ def test_the_calibration_fragment_selects_given_and_the_dry_run_says_so(tmp_path
 
 # -- recording, calibrating, cutting -------------------------------------------------------------
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_a_cut_on_the_simulated_rig_records_and_calibrates(tmp_path):
     """viscut cut --record writes a recording that viscut calibrate takes; the camera comes out
     within 0.5 mm and 0.05 deg of the simulated truth."""
@@ -284,6 +285,7 @@ def test_the_tour_is_what_the_test_runs():
 
 
 @pytest.mark.slow
+@pytest.mark.realtime  # its `viscut cut` steps
 def test_the_readme_tour_runs_as_written(tmp_path):
     """Each command of the README's tour, in a fresh folder, shortened by --duration where a
     step takes it (the recording long enough for the calibration motion); the arm's dry run

@@ -179,6 +179,18 @@ class ObjectSpec(_Block):
         "(varied by `fracture_variation`)",
         "J/m^3",
     )
+    plant_refine: Annotated[int, Field(ge=1, le=4)] | None = _f(
+        None,
+        "the plant's box lattice is this many times finer than the controller's (`spacing` / this), "
+        "with the spring stiffness scaled by its inverse so that the material is the same; unset "
+        "or 1: the plant on the model's own lattice; a mesh file's plant runs on the file's mesh",
+    )
+
+    @property
+    def refine(self) -> int:
+        """``plant_refine``, 1 when unset."""
+        return self.plant_refine or 1
+
     max_nodes: Annotated[int, Field(ge=8)] = _f(
         60000,
         "refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has "

@@ -107,7 +107,7 @@ class SimPlant:
     def settle_rest(self) -> Array:
         """The object settled under gravity before the run; returns its feature markers (F_o)."""
         self.obj.settle(None, 0.0)
-        self.feat_rest_true = self.w.feat_embed.positions(self.w.mesh, self.obj.node_pos)
+        self.feat_rest_true = self.w.plant_feat_embed.positions(self.w.plant_mesh, self.obj.node_pos)
         return self.feat_rest_true
 
     def update_object(self, t: float):
@@ -146,7 +146,7 @@ class SimPlant:
     def measure(self) -> CutSample:
         """The cut so far, measured in material coordinates at the knife (the records' truth)."""
         T_ok = self.T_ow @ self.w.arm.knife_pose(self.sim.q)
-        return measure_cut(self.w.mesh, self.obj.node_pos, T_ok[:3, 3], self.w.path_dense, self.obj.intact_tets())
+        return measure_cut(self.w.plant_mesh, self.obj.node_pos, T_ok[:3, 3], self.w.path_dense, self.obj.intact_tets())
 
     def read_encoders(self) -> tuple[Array, Array]:
         """The joint encoders now (noisy angles; velocities as the arm reports them)."""
@@ -176,7 +176,7 @@ class SimPlant:
         f_enc = np.concatenate([self.f_w, self.m_w])
         if nz.force_sigma > 0:
             f_enc = f_enc + self.rng_force.normal(0.0, nz.force_sigma, 6) * np.repeat([1.0, TORQUE_ARM], 3)
-        feat_true = w.feat_embed.positions(w.mesh, self.obj.node_pos)
+        feat_true = w.plant_feat_embed.positions(w.plant_mesh, self.obj.node_pos)
         yk = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
         yf = w.camera.project(feat_true @ self.R_wo.T + w.T_world_obj[:3, 3])[0]
         return Capture(t, scene, self.bank, offset, q_enc.copy(), qd_enc, f_enc, feat_true, yk, yf)
@@ -202,4 +202,4 @@ class SimPlant:
             far = np.eye(4)
             far[:3, 3] = self.obj.node_pos.max(axis=0) + 1.0  # a blade clear of the object
             contact(self.obj.model, self.obj.node_pos, blade_vector(far, w.blade))
-        measure_cut(w.mesh, self.obj.node_pos, self.obj.node_pos[0], w.path_dense, self.obj.intact_tets())
+        measure_cut(w.plant_mesh, self.obj.node_pos, self.obj.node_pos[0], w.path_dense, self.obj.intact_tets())

@@ -84,12 +84,24 @@ def static_problems(s: Scenario) -> list[str]:
                 f"{size[2]:g} m height)"
             )
         nodes = int(np.prod(nc + 1))
+        plant_nodes = int(np.prod(np.maximum(1, np.round(size * o.refine / o.spacing).astype(int)) + 1))
         if nodes > o.max_nodes:
             out.append(
                 f"object.spacing: {o.spacing:g} m gives {nodes} nodes (about "
                 f"{nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
                 f"use a coarser spacing or raise object.max_nodes"
             )
+        elif plant_nodes > o.max_nodes:
+            out.append(
+                f"object.plant_refine: {o.refine} gives the plant {plant_nodes} nodes (about "
+                f"{plant_nodes * BYTES_PER_NODE / 1e9:.1f} GB), above object.max_nodes = {o.max_nodes}; "
+                f"use a smaller refinement or raise object.max_nodes"
+            )
+    elif o.refine != 1:
+        out.append(
+            f"object.plant_refine: {o.refine} needs the box lattice; with object.mesh_file the plant "
+            f"runs on the file's own mesh (refine the file, or set plant_refine = 1)"
+        )
     from viscut.sim.belief import scenario_calibration
 
     c = s.camera

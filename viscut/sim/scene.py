@@ -22,8 +22,8 @@ def scene_view(
     T = w.T_world_obj
     R, p = T[:3, :3], T[:3, 3]
     pts = node_pos_obj @ R.T + p
-    fc = w.feat_surface.positions(w.mesh, node_pos_obj) @ R.T + p
-    fn = w.feat_surface.normals(w.mesh, node_pos_obj) @ R.T
+    fc = w.plant_feat_surface.positions(w.plant_mesh, node_pos_obj) @ R.T + p
+    fn = w.plant_feat_surface.normals(w.plant_mesh, node_pos_obj) @ R.T
     if hidden is not None:
         fc, fn = fc[~hidden], fn[~hidden]
     s = w.scenario
@@ -32,7 +32,7 @@ def scene_view(
         c = w.blade.corners()
         blade = c @ T_world_knife[:3, :3].T + T_world_knife[:3, 3]
         km = w.arm.markers_knife @ T_world_knife[:3, :3].T + T_world_knife[:3, 3]
-    return SceneView(pts, w.mesh.surf_tris, fc, fn, s.object.markers.radius, blade, km, s.knife.marker_radius)
+    return SceneView(pts, w.plant_mesh.surf_tris, fc, fn, s.object.markers.radius, blade, km, s.knife.marker_radius)
 
 
 def frame_view(w, scene: tuple) -> SceneView:

@@ -68,6 +68,11 @@ class World:
     truth: Calibration
     belief: Calibration
     controller_setup: ControllerSetup
+    #: the plant's own rest mesh (``object.plant_refine`` times finer than ``mesh``, the
+    #: controller's; the same object when 1) and the feature markers embedded in it
+    plant_mesh: TetMesh
+    plant_feat_embed: Embedding
+    plant_feat_surface: SurfaceEmbedding
 
     @property
     def gravity_obj(self) -> Array:
@@ -104,14 +109,14 @@ def marker_colours(s: Scenario) -> tuple[ColourRange, ColourRange]:
     return colour("red", v.red), colour("green", v.green)
 
 
-def _mesh(s: Scenario):
-    """The object's rest mesh: a file's, or the box lattice."""
+def _mesh(s: Scenario, refine: int = 1):
+    """The object's rest mesh: a file's, or the box lattice (``refine`` times finer)."""
     o = s.object
     try:
         return (
             load_mesh(o.mesh_file, o.density, o.fixed)
             if o.mesh_file
-            else box_mesh(o.size, o.spacing, o.density, o.fixed, mirrored=o.lattice == "mirrored")
+            else box_mesh(o.size, o.spacing / refine, o.density, o.fixed, mirrored=o.lattice == "mirrored")
         )
     except FileNotFoundError:
         raise ScenarioError([f"object.mesh_file: {o.mesh_file}: no such file"]) from None
@@ -224,7 +229,38 @@ def build_world(s: Scenario) -> World:
         actuation_latency(s),
         marker_colours(s),
     )
-    w = World(s, mesh, cam, arm, blade, T_wo, path, L, dense, sig, traj, feat, fe, fs, ph, q0, T0, truth, belief, setup)
+    plant_mesh, pfe, pfs = mesh, fe, fs
+    if o.refine > 1 and not o.mesh_file:
+        plant_mesh = _mesh(s, o.refine)
+        try:
+            pfe, pfs = embed_points(plant_mesh, feat), embed_top(plant_mesh, xy)
+        except ValueError as e:
+            raise ScenarioError([f"object.markers: {e}"]) from None
+    w = World(
+        s,
+        mesh,
+        cam,
+        arm,
+        blade,
+        T_wo,
+        path,
+        L,
+        dense,
+        sig,
+        traj,
+        feat,
+        fe,
+        fs,
+        ph,
+        q0,
+        T0,
+        truth,
+        belief,
+        setup,
+        plant_mesh,
+        pfe,
+        pfs,
+    )
     problems = motion_problems(w)
     if problems:
         raise ScenarioError(problems)
@@ -261,20 +297,24 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject | 
     fracture strain drawn about the nominal values, or (``object.model = "fem"``) the FEM plant
     with per-element Young's modulus and fracture energy drawn likewise."""
     o = w.scenario.object
+    mesh = w.plant_mesh
     if o.model == "fem":
         from viscut.plant.fem import FemObject, fem_from_mesh
 
         fm = fem_from_mesh(
-            w.mesh, o.youngs_modulus, o.poisson_ratio, 1.0, o.stiffness_variation, rng, gravity=w.gravity_obj
+            mesh, o.youngs_modulus, o.poisson_ratio, 1.0, o.stiffness_variation, rng, gravity=w.gravity_obj
         )
         v = o.fracture_variation
         Wc = o.fracture_energy * (1.0 + (rng.uniform(-v, v, fm.n_tets) if v > 0 else 0.0))
-        return FemObject(w.mesh, replace(fm, fracture_energy=np.asarray(Wc, dtype=float)), w.blade)
-    model = from_mesh(w.mesh, o.stiffness, o.stiffness_variation, rng, gravity=w.gravity_obj)
+        return FemObject(mesh, replace(fm, fracture_energy=np.asarray(Wc, dtype=float)), w.blade)
+    # a lattice's Young's modulus is about k / spacing: a finer plant's springs are softer by
+    # the refinement, so that it is the same material resolved finer
+    k = o.stiffness / (o.refine if mesh is not w.mesh else 1)
+    model = from_mesh(mesh, k, o.stiffness_variation, rng, gravity=w.gravity_obj)
     # the fracture strain varies per spring too (drawn after the stiffness), so the
     # controller's nominal value is never exactly the plant's
     v = o.fracture_variation
     frac = o.fracture_strain * (1.0 + (rng.uniform(-v, v, model.n_springs) if v > 0 else 0.0))
     return DeformableObject(
-        w.mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy(), EquilibriumSolver(tol=PLANT_TOL)
+        mesh, model, w.blade, np.broadcast_to(frac, (model.n_springs,)).copy(), EquilibriumSolver(tol=PLANT_TOL)
     )
