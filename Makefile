@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test,docs,sweep]'
+	$(BIN)/python -m pip install -q --no-compile -e '.[test,docs,sweep]'
 	touch $@
 
 .PHONY: install demo test docs bench mutation
@@ -21,7 +21,7 @@ test: $(BIN)/.installed
 	$(BIN)/lint-imports
 	$(BIN)/mypy viscut
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
-	$(BIN)/python -m pytest -q -n 2 -m "not realtime"
+	$(BIN)/python -m pytest -q -n 2 -m "not realtime" --durations=15
 	$(BIN)/python -m pytest -q -m realtime
 
 # The documentation site (docs/, mkdocs.yml) into site/; `make test` builds it too, strictly.

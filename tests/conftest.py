@@ -29,7 +29,14 @@ def short_overrides(*extra: str) -> dict:
 
 
 def run_cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
-    """``viscut ARGS`` in a subprocess, its output captured."""
+    """``viscut ARGS`` in a subprocess, its output captured. A ``run`` processes its frames
+    inline unless told otherwise: the tests run in two workers, which a run's frame worker
+    would only contend with (the frame paths give the same metrics; test_loop tests the
+    worker's); one without video draws no plots either."""
+    if args and args[0] == "run" and "--frame-path" not in args:
+        args = (*args, "--frame-path", "inline")
+    if args and args[0] == "run" and "--no-video" in args:  # the tests that look at pictures write the video
+        args = (*args, "--no-plots")
     return subprocess.run(
         [sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=900
     )

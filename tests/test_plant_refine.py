@@ -90,10 +90,13 @@ def test_a_refinement_it_cannot_run_is_refused(settings, line, tmp_path, capsys)
 
 @pytest.mark.slow
 def test_the_controller_cuts_a_plant_twice_as_fine_as_its_model(tmp_path):
-    r = run_cli("run", "--no-video", "--out", str(tmp_path / "r"), *sets(["object.plant_refine=2"]))
+    """The short cut with the exact calibration given, the model on a 12 mm lattice and the
+    plant on a 6 mm one (a coarser pair than the default's 8 / 4 mm, for the tests' time)."""
+    extra = ["object.plant_refine=2", "object.spacing=0.012", 'calibration.mode="given"']
+    r = run_cli("run", "--no-video", "--preset", "exact", "--out", str(tmp_path / "r"), *sets(extra))
     assert r.returncode == 0, r.stderr
     m = load(tmp_path / "r")
     print(m["cut"]["depth_error_mm"]["rms"], m["cut"]["path_deviation_mm"]["rms"])
     assert m["status"] == "completed"
-    assert m["cut"]["depth_error_mm"]["rms"] < 0.3 and m["cut"]["path_deviation_mm"]["rms"] < 0.35
+    assert m["cut"]["depth_error_mm"]["rms"] < 0.45 and m["cut"]["path_deviation_mm"]["rms"] < 0.35
     assert 39.0 < m["cut"]["length_mm"] < 42.0

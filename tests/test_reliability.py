@@ -345,3 +345,27 @@ def test_plots_of_a_run_that_ended_at_once(tmp_path):
         warnings.simplefilter("error")
         report.write_plots(rec, tmp_path)
     assert {p.name for p in tmp_path.glob("*.png")} >= {"image_errors.png", "deformation.png", "cut.png"}
+
+
+def test_a_plot_that_fails_in_the_plotting_process_is_reported(tmp_path, monkeypatch, capsys):
+    """The plots drawn aside in their own process fail as those drawn here do: a completed
+    run's failure is an error that names it; a stopped run keeps its other plots and its
+    metrics, and says which could not be drawn."""
+    from viscut import report
+    from viscut.scenario import default_scenario
+    from viscut.sim import simulate
+
+    def broken(plt, rec):
+        raise ValueError("no axes for this")
+
+    rec = simulate(default_scenario("exact"), duration=0.002, frame_path="inline")
+    monkeypatch.setattr(report, "_PLOTTERS", (("broken.png", broken),) + report._PLOTTERS[1:])
+    m = {"status": "completed"}
+    with pytest.raises(RuntimeError, match="broken.png: ValueError: no axes for this"):
+        report.write_run_files(rec, m, tmp_path)
+    m = {"status": "stopped: interrupted"}
+    report.write_run_files(rec, m, tmp_path / ".." / tmp_path.name)
+    assert "plots not all drawn: broken.png: ValueError: no axes for this" in capsys.readouterr().err
+    names = {p.name for p in tmp_path.glob("*.png")}
+    assert "broken.png" not in names and {"cut.png", "deformation.png", "parameters.png"} <= names
+    assert (tmp_path / "metrics.json").is_file()

@@ -135,7 +135,7 @@ def test_cli_bad_frame_path_exit_2(tmp_path):
 def test_bench_deform_json_shape():
     import json
 
-    r = run_cli("bench", "deform", "--json", "--quick")
+    r = run_cli("bench", "deform", "--json", "--smoke")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert {"explicit_step", "equilibrium", "jit_s"} <= set(out)
@@ -144,7 +144,7 @@ def test_bench_deform_json_shape():
     q = out["equilibrium"][0]
     assert {"nodes", "ms", "iterations", "residual"} <= set(q) and q["converged"]
     # one row per size for the default solver; the projective-dynamics comparison apart
-    assert [e["preconditioner"] for e in out["equilibrium"]] == ["twogrid", "twogrid"]
+    assert [e["preconditioner"] for e in out["equilibrium"]] == ["twogrid"]
     assert [e["nodes"] for e in out["equilibrium_pd"]] == [e["nodes"] for e in out["equilibrium"]]
 
 

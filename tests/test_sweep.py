@@ -273,6 +273,21 @@ def test_the_shipped_example_sweep_is_valid():
     assert focal == [0.0, 0.005, 0.01, 0.02]
 
 
+def test_the_convergence_sweeps_vary_a_field_the_default_leaves_unset():
+    """object.plant_refine and belief.* are unset in the default scenario (so that its hash
+    stays what it was): an axis may still vary them."""
+    from pathlib import Path
+
+    from viscut.sweep import load_sweep
+
+    ex = Path(__file__).parent.parent / "examples" / "sweeps"
+    sw = load_sweep(ex / "plant_convergence.toml")
+    assert [p.scenario.object.refine for p in sw.points] == [1, 2, 3]
+    sw = load_sweep(ex / "plant_convergence_fem.toml")
+    assert [p.scenario.object.refine for p in sw.points] == [1, 2]
+    assert {p.scenario.object.model for p in sw.points} == {"fem"}
+
+
 def test_an_address_where_no_cluster_listens_is_refused(tmp_path, capsys):
     f = write(tmp_path, "[[axis]]\nkey = 'camera.fx'\nvalues = [600.0]\n")
     code = main(["sweep", str(f), "--out", str(tmp_path / "o"), "--address", "127.0.0.1:1"])

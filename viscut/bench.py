@@ -99,8 +99,10 @@ def _bench_fem(spacings: list[float], rng: np.random.Generator) -> list[dict]:
     return fem
 
 
-def bench_deform(quick: bool = False) -> dict[str, Any]:
-    """Explicit eq. (1) step at ~1k/10k/100k nodes; warm equilibrium solves at ~1k/10k nodes."""
+def bench_deform(quick: bool = False, smoke: bool = False) -> dict[str, Any]:
+    """Explicit eq. (1) step at ~1k/10k/100k nodes; warm equilibrium solves at ~1k/10k nodes.
+    ``quick``: without the 100k size; ``smoke``: the 1k size only (that the benchmark runs, no
+    figure to quote)."""
     from viscut.deform import Blade, EquilibriumSolver, blade_vector, from_mesh
     from viscut.deform import _kernels
     from viscut.deform.model import explicit_step
@@ -121,6 +123,8 @@ def bench_deform(quick: bool = False) -> dict[str, Any]:
     sizes = {"1k": 0.0085, "10k": 0.0039, "100k": 0.0018}
     if quick:
         sizes = {"1k": 0.0085, "10k": 0.0039}
+    if smoke:
+        sizes = {"1k": 0.0085}
     explicit = []
     for spacing in sizes.values():
         mesh = box_mesh((0.16, 0.08, 0.04), spacing)
@@ -322,6 +326,7 @@ def register(sub) -> None:
     p.add_argument("what", choices=["deform", "vision", "loop"], help="which benchmark")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--quick", action="store_true", help="deform: skip the largest size; loop: first 2 s only")
+    p.add_argument("--smoke", action="store_true", help="deform: the smallest size only (that it runs; no figure)")
     p.add_argument(
         "--set",
         action="append",
@@ -338,7 +343,7 @@ def register(sub) -> None:
 
     def run(args) -> int:
         if args.what == "deform":
-            r = bench_deform(quick=args.quick)
+            r = bench_deform(quick=args.quick, smoke=args.smoke)
         elif args.what == "vision":
             r = bench_vision()
         else:

@@ -306,6 +306,7 @@ def _run(args: argparse.Namespace) -> int:
         record=record,
         frame_path=args.frame_path,
         raw_video=args.raw_video,
+        plots=not args.no_plots,
     )
     print(f"run folder: {out}")
     if record is not None:
@@ -796,6 +797,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", help="run folder (default runs/<scenario name>)")
     p.add_argument("--force", action="store_true", help="overwrite a non-empty run folder")
     p.add_argument("--no-video", action="store_true", help="do not write camera.mp4")
+    p.add_argument(
+        "--no-plots", action="store_true", help="do not draw the plots (metrics.json and timeseries.csv only)"
+    )
     p.add_argument(
         "--raw-video", action="store_true", help="camera.mp4 as the camera sees it, without the plan drawn on it"
     )

@@ -458,22 +458,69 @@ def save_figure_to(fig, path: Path) -> Path:
     return Path(path)
 
 
+class _PlotsAside:
+    """The first plots of :data:`_PLOTTERS` drawn in a forked process while this one goes on
+    (the time series written, the other plots drawn): the run's files take the longer of the
+    two, not their sum. Where fork is not available, nothing is forked and :meth:`wait` draws
+    them here."""
+
+    def __init__(self, rec, out: Path, n: int):
+        import multiprocessing as mp
+        import sys
+
+        self.rec, self.out, self.n = rec, Path(out), n
+        self.proc: Any = None
+        if sys.platform != "linux" or "fork" not in mp.get_all_start_methods():
+            return
+        ctx = mp.get_context("fork")
+        self.conn, child = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(target=self._draw, args=(child,), daemon=True, name="viscut-plots")
+        self.proc.start()
+        child.close()
+
+    def _draw(self, conn) -> None:
+        try:
+            write_plots(self.rec, self.out, _PLOTTERS[: self.n])
+            conn.send(None)
+        except BaseException as e:
+            conn.send(str(e) if isinstance(e, RuntimeError) else f"{type(e).__name__}: {e}")
+
+    def wait(self) -> None:
+        """Until the forked plots are drawn; raises RuntimeError with the child's error."""
+        if self.proc is None:
+            write_plots(self.rec, self.out, _PLOTTERS[: self.n])
+            return
+        try:
+            err = self.conn.recv()
+        except EOFError:
+            err = f"the plotting process ended with exit code {self.proc.exitcode}"
+        self.proc.join()
+        if err is not None:
+            raise RuntimeError(err)
+
+
 def write_run_files(rec, m: dict[str, Any], out: Path, plots: bool = True) -> None:
     """A run folder's metrics.json, timeseries.csv and (``plots``) its plots. A run that ended
     early may not have what every plot needs: the plots that can be drawn are, and the console
-    says which could not; a completed run's plot failure is an error."""
+    says which could not; a completed run's plot failure is an error. The first three plots
+    are drawn in a process of their own meanwhile (:class:`_PlotsAside`)."""
+    aside = _PlotsAside(rec, out, 3) if plots else None
     write_metrics(m, out / "metrics.json")
     write_timeseries(rec, out / "timeseries.csv")
-    if not plots:
+    if aside is None:
         return
-    try:
-        write_plots(rec, out)
-    except Exception as exc:
+    failed = []
+    for draw in (lambda: write_plots(rec, out, _PLOTTERS[aside.n :]), aside.wait):
+        try:
+            draw()
+        except RuntimeError as exc:
+            failed.append(str(exc))
+    if failed:
         if m["status"] == "completed":
-            raise
+            raise RuntimeError("; ".join(failed))
         import sys
 
-        print(f"  (plots not all drawn: {type(exc).__name__}: {exc})", file=sys.stderr)
+        print(f"  (plots not all drawn: {'; '.join(failed)})", file=sys.stderr)
 
 
 def _shade(ax, ph) -> None:
@@ -622,15 +669,25 @@ _PLOTTERS = (
 )
 
 
-def write_plots(rec, out: Path) -> list[Path]:
-    """The five PNG plots (see :data:`PLOTS`); returns their paths."""
+def write_plots(rec, out: Path, which: tuple | None = None) -> list[Path]:
+    """The five PNG plots (see :data:`PLOTS`; ``which``: some of :data:`_PLOTTERS`); returns
+    their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     out = Path(out)
-    return [save_figure_to(plot(plt, rec), out / name) for name, plot in _PLOTTERS]
+    done, failed = [], []
+    for name, plot in _PLOTTERS if which is None else which:
+        try:  # each plot drawn if it can be, whatever the others do
+            done.append(save_figure_to(plot(plt, rec), out / name))
+        except Exception as e:
+            plt.close("all")
+            failed.append(f"{name}: {type(e).__name__}: {e}")
+    if failed:
+        raise RuntimeError("; ".join(failed))
+    return done
 
 
 class VideoWriter:

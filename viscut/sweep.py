@@ -75,6 +75,7 @@ from viscut.scenario import (
     load_scenario,
     parse_set,
     scenario_sha256,
+    schema_fields,
     to_dict,
 )
 
@@ -274,6 +275,9 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 
 
 def _is_field(s: Scenario, key: str) -> bool:
+    """A key of the scenario's values, or of its schema (an optional field unset in ``s``)."""
+    if key in _schema_keys():
+        return True
     node: Any = to_dict(s)
     for p in key.split("."):
         if not isinstance(node, dict) or p not in node:
@@ -345,6 +349,10 @@ def _base_scenario(f: SweepFile, base_dir: Path) -> Scenario:
     return scen
 
 
+def _schema_keys() -> set[str]:
+    return {k for k, _, _ in schema_fields()}
+
+
 def _scenario_keys(node: Any, prefix: str = "") -> list[str]:
     """Every dotted key of a scenario's dict, tables and leaves."""
     out: list[str] = []
@@ -363,7 +371,7 @@ def _axes(f: SweepFile, scen: Scenario, problems: list[str]) -> list[Axis]:
     mode = f.combine.mode
     for i, a in enumerate(f.axis):
         if not _is_field(scen, a.key):
-            hint = did_you_mean(a.key, _scenario_keys(to_dict(scen)))
+            hint = did_you_mean(a.key, sorted(set(_scenario_keys(to_dict(scen))) | _schema_keys()))
             problems.append(f"axis[{i}].key: {a.key!r} is not a scenario field{hint}")
             continue
         where = f"axis {a.key}"

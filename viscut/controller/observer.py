@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
+from scipy.special import chdtri
 
 from viscut.camera import Camera, project
 from viscut.controller._kernels import observe
@@ -49,7 +49,7 @@ HOLD_FALSE_ALARM = 1e-4
 #: ... in this many frames in a row
 HOLD_RELEASE_FRAMES = 3
 #: the held calibration's test thresholds by the degrees of freedom (2 per marker seen)
-_HOLD_CHI2 = {n: float(chi2.isf(HOLD_FALSE_ALARM, n)) for n in (2, 4, 6)}
+_HOLD_CHI2 = {n: float(chdtri(n, HOLD_FALSE_ALARM)) for n in (2, 4, 6)}  # chi2.isf
 
 
 @dataclass

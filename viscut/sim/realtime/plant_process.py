@@ -46,13 +46,20 @@ NICE_PLANT = 19
 
 _END = pickle.dumps(None)
 
+#: s: a plant step later than this behind the wall clock sets the plant's clock back by its
+#: lag instead of catching up. A world does not run fast to make up for a slow simulation:
+#: catching up would run the plant's time faster than the wall clock's for a while, and the
+#: frames' processing, which takes wall time, would be late by more plant time than a rig's.
+SLIP = 0.005
+
 
 @dataclass(kw_only=True)
 class PlantRecord(ObjectRecord):
     """What the plant process records: the object's updates, and how it ran."""
 
     status: str | None = None  # why it ended early ("stopped: ...", "failed: plant: ...")
-    lag_max: float = 0.0  # s: how far the physics fell behind the wall clock at most
+    lag_max: float = 0.0  # s: how far a step fell behind the wall clock at most
+    slip: float = 0.0  # s: how far the plant's clock was set back in all (see SLIP)
     steps: int = 0
     frames_dropped: int = 0  # frames the camera's queue had no room for
     feat_rest_true: Array | None = None
@@ -127,6 +134,9 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
                 time.sleep(-lag)
             else:
                 rec.lag_max = max(rec.lag_max, lag)
+                if lag > SLIP:
+                    t0 += lag
+                    rec.slip += lag
             if k % n_obj == 0:
                 plant.update_and_record(t, rec, bool(flags[2]))  # flags[2]: the controller cuts
             q_enc, qd_enc = plant.read_encoders()

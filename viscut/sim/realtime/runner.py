@@ -351,6 +351,7 @@ class _Cut:
             "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
             "frames_dropped": int(tm.frames_dropped),
             "plant_lag_max_ms": round(float(res.lag_max) * 1e3, 3) if res is not None else None,
+            "plant_slip_ms": round(float(res.slip) * 1e3, 3) if res is not None else None,
             "vision_errors": tm.vision_errors[:5],
         }
 
