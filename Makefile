@@ -6,10 +6,10 @@ BIN := $(VENV)/bin
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q --no-compile -e '.[test,docs,sweep]'
+	$(BIN)/python -m pip install -q -e '.[test,docs,sweep]'
 	touch $@
 
-.PHONY: install demo test docs bench mutation
+.PHONY: install demo test test-long docs bench mutation
 install: $(BIN)/.installed
 
 demo: $(BIN)/.installed
@@ -21,8 +21,14 @@ test: $(BIN)/.installed
 	$(BIN)/lint-imports
 	$(BIN)/mypy viscut
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
-	$(BIN)/python -m pytest -q -n 2 -m "not realtime" --durations=15
-	$(BIN)/python -m pytest -q -m realtime
+	$(BIN)/python tools/warm_numba.py
+	$(BIN)/python -m pytest -q -n 2 -m "not realtime and not long" --durations=15
+	$(BIN)/python -m pytest -q -m "realtime and not long"
+
+# The costliest end-to-end tests, which `make test` leaves out (about 15 min on two cores).
+test-long: $(BIN)/.installed
+	$(BIN)/python tools/warm_numba.py
+	$(BIN)/python -m pytest -q -n 2 -m long
 
 # The documentation site (docs/, mkdocs.yml) into site/; `make test` builds it too, strictly.
 docs: $(BIN)/.installed

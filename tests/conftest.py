@@ -28,14 +28,14 @@ def short_overrides(*extra: str) -> dict:
     return parse_set(list(SHORT) + list(extra))
 
 
-def run_cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
+def run_cli(*args: str, cwd=None, plots: bool = False) -> subprocess.CompletedProcess:
     """``viscut ARGS`` in a subprocess, its output captured. A ``run`` processes its frames
     inline unless told otherwise: the tests run in two workers, which a run's frame worker
     would only contend with (the frame paths give the same metrics; test_loop tests the
-    worker's); one without video draws no plots either."""
+    worker's); one without video draws no plots either, unless ``plots``."""
     if args and args[0] == "run" and "--frame-path" not in args:
         args = (*args, "--frame-path", "inline")
-    if args and args[0] == "run" and "--no-video" in args:  # the tests that look at pictures write the video
+    if args and args[0] == "run" and "--no-video" in args and not plots:
         args = (*args, "--no-plots")
     return subprocess.run(
         [sys.executable, "-m", "viscut.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=900

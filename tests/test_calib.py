@@ -342,6 +342,7 @@ def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_a_lens_the_belief_does_not_know_is_estimated_online_and_by_calibrate(tmp_path):
     """A webcam's lens (k1 -0.2, k2 0.05) the belief takes for a pinhole: the online mode
     estimates it during the calibration motion and cuts as without a lens (achieved on this
@@ -434,6 +435,7 @@ def test_a_far_low_camera_turns_to_the_small_marker_detector_and_cuts():
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_rough_start_calibrates_then_cuts_and_calibrate_round_trip(tmp_path):
     rec = tmp_path / "rec"
     r = run_cli("run", "--out", str(tmp_path / "r"), "--no-video", "--preset", "rough", "--record", str(rec), *sets())

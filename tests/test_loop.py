@@ -111,6 +111,7 @@ def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_ablate_writes_six_rows(tmp_path):
     """The six variants on the short scenario, run to the end, with every belief exact (so
     "calibration used as believed" and "exact calibration" are the same run). Each row is

@@ -250,9 +250,9 @@ def test_timed_joint_path_keeps_its_durations():
         JointPath.timed(qs, 0.0, [1.0], np.ones(2))
 
 
-# the FEM plant with the softer belief is left out for the CI's time: its belief's direction is
-# the spring plant's case, its plant the stiffer belief's
-@pytest.mark.parametrize("plant,prior", [("springs", -0.5), ("fem", 1.0)])
+# the FEM plant with the softer belief is left out: its belief's direction is the spring plant's
+# case, its plant the stiffer belief's
+@pytest.mark.parametrize("plant,prior", [("springs", -0.5), pytest.param("fem", 1.0, marks=pytest.mark.long)])
 @pytest.mark.slow
 def test_surface_and_ratio_against_the_plants_truth(tmp_path, plant, prior):
     """The short scenario with the material believed 2x stiff or 2x soft (``calibration.stiffness``

@@ -229,6 +229,7 @@ def test_blind_controller_withdraws_and_stops(tmp_path):
         "--preset",
         "exact",
         *sets(["noise.dropout=1.0", "calibration.mode='given'"]),
+        plots=True,
     )
     assert r.returncode == 1 and "Traceback" not in r.stderr
     m = load(tmp_path / "b")

@@ -285,6 +285,7 @@ def test_the_tour_is_what_the_test_runs():
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_the_readme_tour_runs_as_written(tmp_path):
     """Each command of the README's tour, in a fresh folder, shortened by --duration where a
     step takes it (the recording long enough for the calibration motion); the arm's dry run

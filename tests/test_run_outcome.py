@@ -114,9 +114,14 @@ def test_ctrl_c_keeps_the_run_and_says_stopped(tmp_path, delay):
         stderr=subprocess.PIPE,
         text=True,
     )
+    # the delay counts from the run's first phase (imports and setup take a machine-dependent time)
+    head = ""
+    while "t = " not in head and p.poll() is None:
+        head += p.stderr.readline()
     time.sleep(delay)
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=120)
+    stderr = head + stderr
     if p.returncode == 0:
         pytest.skip("the run ended before the interrupt")
     assert p.returncode == 1, stderr

@@ -130,6 +130,7 @@ def test_grid_random_and_seeds_make_the_points(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_sweep_on_ray_resumes_and_matches_single_runs(tmp_path):
     """Two points on a local Ray instance; the same scenario run alone gives the same metrics;
     a point killed by the timeout is recorded, and the resumed sweep runs only that one."""
