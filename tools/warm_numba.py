@@ -12,21 +12,18 @@ controller, the vision, the plant, the cut's measurement).
 
 from __future__ import annotations
 
+import sys
 import time
+from pathlib import Path
 
 from viscut.bench import bench_deform
 from viscut.scenario import apply_overrides, default_scenario, parse_set
 from viscut.sim import simulate
 
-SHORT = [
-    "path.points=[[-0.02, 0.0], [0.0, 0.003], [0.02, 0.0]]",
-    "path.approach=0.4",
-    "path.plunge=0.5",
-    "path.duration=1.5",
-    "path.withdraw=0.3",
-    "object.markers.count=4",
-    'calibration.mode="given"',
-]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from conftest import SHORT as TESTS_SHORT  # noqa: E402  (the tests' short scenario)
+
+SHORT = [*TESTS_SHORT, 'calibration.mode="given"']
 
 
 def main() -> None:
