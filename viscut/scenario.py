@@ -185,17 +185,16 @@ class ObjectSpec(_Block):
         "with the spring stiffness scaled by its inverse so that the material is the same; unset "
         "or 1: the plant on the model's own lattice; a mesh file's plant runs on the file's mesh",
     )
-
-    @property
-    def refine(self) -> int:
-        """``plant_refine``, 1 when unset."""
-        return self.plant_refine or 1
-
     max_nodes: Annotated[int, Field(ge=8)] = _f(
         60000,
         "refuse box meshes with more nodes than this (a 1 mm lattice of the default sponge has "
         "half a million nodes and would not finish); raise it to run a finer mesh anyway",
     )
+
+    @property
+    def refine(self) -> int:
+        """``plant_refine``, 1 when unset."""
+        return self.plant_refine or 1
 
     @model_validator(mode="after")
     def _supported(self) -> "ObjectSpec":

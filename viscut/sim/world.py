@@ -230,7 +230,7 @@ def build_world(s: Scenario) -> World:
         marker_colours(s),
     )
     plant_mesh, pfe, pfs = mesh, fe, fs
-    if o.refine > 1 and not o.mesh_file:
+    if o.refine > 1:  # a box lattice: the preflight refuses a refined mesh file
         plant_mesh = _mesh(s, o.refine)
         try:
             pfe, pfs = embed_points(plant_mesh, feat), embed_top(plant_mesh, xy)
@@ -309,7 +309,7 @@ def make_plant_object(w: World, rng: np.random.Generator) -> DeformableObject | 
         return FemObject(mesh, replace(fm, fracture_energy=np.asarray(Wc, dtype=float)), w.blade)
     # a lattice's Young's modulus is about k / spacing: a finer plant's springs are softer by
     # the refinement, so that it is the same material resolved finer
-    k = o.stiffness / (o.refine if mesh is not w.mesh else 1)
+    k = o.stiffness / o.refine
     model = from_mesh(mesh, k, o.stiffness_variation, rng, gravity=w.gravity_obj)
     # the fracture strain varies per spring too (drawn after the stiffness), so the
     # controller's nominal value is never exactly the plant's
