@@ -19,16 +19,18 @@ test: $(BIN)/.installed
 	$(BIN)/ruff check viscut tests
 	$(BIN)/ruff format --check viscut tests
 	$(BIN)/lint-imports
-	$(BIN)/mypy viscut
-	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
-	$(BIN)/python tools/warm_numba.py
-	$(BIN)/python -m pytest -q -n 2 -m "not realtime and not long" --durations=15
+	@# numba's cache is written (two processes) while mypy and the docs build run
+	$(BIN)/python tools/warm_numba.py solvers > $(VENV)/warm-solvers.log 2>&1 & a=$$!; \
+	$(BIN)/python tools/warm_numba.py runs > $(VENV)/warm-runs.log 2>&1 & b=$$!; \
+	$(BIN)/mypy viscut && NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet; s=$$?; \
+	wait $$a || s=1; wait $$b || s=1; cat $(VENV)/warm-solvers.log $(VENV)/warm-runs.log; exit $$s
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not realtime and not long" --durations=15
 	$(BIN)/python -m pytest -q -m "realtime and not long"
 
 # The costliest end-to-end tests, which `make test` leaves out (about 15 min on two cores).
 test-long: $(BIN)/.installed
 	$(BIN)/python tools/warm_numba.py
-	$(BIN)/python -m pytest -q -n 2 -m long
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m long
 
 # The documentation site (docs/, mkdocs.yml) into site/; `make test` builds it too, strictly.
 docs: $(BIN)/.installed

@@ -345,7 +345,7 @@ def test_contact_energy_is_smooth_where_routed_springs_slip_off_an_edge():
         assert jumps.max() < 5 * np.median(jumps) + 1e-12, rest
 
 
-@pytest.mark.parametrize("pre", ["twogrid", "pd"])
+@pytest.mark.parametrize("pre", ["twogrid", "pd", "factor"])
 def test_solver_reports_true_residual(pre):
     mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
     mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(0))
@@ -602,7 +602,7 @@ def test_cut_through_leaves_two_pieces_halfway_one_and_matches_brute_force():
     assert r1.converged and r2.converged and np.isfinite(r2.pos).all()
 
 
-@pytest.mark.parametrize("pre", ["twogrid", "pd"])
+@pytest.mark.parametrize("pre", ["twogrid", "pd", "factor"])
 def test_solver_survives_many_cuts_and_floating_pieces(pre):
     rng = np.random.default_rng(9)
     mesh = box_mesh((0.08, 0.06, 0.04), 0.01)
@@ -626,6 +626,61 @@ def test_solver_survives_many_cuts_and_floating_pieces(pre):
     assert res.converged and np.isfinite(res.pos).all()
     assert res.floating_nodes > 0  # the top slab was cut free and is held, not lost
     assert np.isfinite(res.energy)
+
+
+def test_assembled_hessian_is_the_energys_when_stretched_and_psd_under_the_blade():
+    from viscut.deform.precond import hessian_matrix
+
+    mesh = box_mesh((0.04, 0.03, 0.02), 0.01)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    # every spring stretched (5 % plus a jitter): the projected Hessian is the exact one
+    x = 1.05 * mesh.node_rest + rng.normal(0, 2e-5, mesh.node_rest.shape)
+    H = hessian_matrix(mod, x, None).toarray()
+    h = 1e-7
+    fd = np.empty_like(H)
+    for c in range(H.shape[0]):
+        xp, xm = x.copy(), x.copy()
+        xp.reshape(-1)[c] += h
+        xm.reshape(-1)[c] -= h
+        fd[:, c] = (energy_grad(mod, xp)[1] - energy_grad(mod, xm)[1]).ravel() / (2 * h)
+    assert np.abs(H - fd).max() <= 1e-6 * np.abs(H).max()
+    # the blade 3 mm into the top, with nodes on its penalty band and springs routed over it:
+    # symmetric and positive semi-definite, with the penalty in it
+    bv = blade_vector(make_T(np.eye(3), [0.02, 0.0, mesh.top_z - 0.003]), Blade(0.04, 0.04, contact_radius=0.004))
+    Hb = hessian_matrix(mod, mesh.node_rest, bv).toarray()
+    assert np.abs(Hb - Hb.T).max() <= 1e-12 * np.abs(Hb).max()
+    ev = np.linalg.eigvalsh(Hb)
+    assert ev.min() >= -1e-9 * ev.max()
+    assert np.abs(Hb - hessian_matrix(mod, mesh.node_rest, None).toarray()).max() > 0
+
+
+def test_a_kept_factor_meets_the_two_grids_equilibrium_through_a_cut():
+    mesh = box_mesh((0.16, 0.08, 0.04), 0.008)
+    mod = from_mesh(mesh, 40.0, 0.2, np.random.default_rng(3))
+    blade = Blade(0.06, 0.06)
+    from viscut.deform.precond import DirectFactor
+
+    # at tol 1e-11 a solve takes 10-30 iterations: refactor only past 40
+    pres = {"twogrid": "twogrid", "factor": DirectFactor(refactor_iterations=40)}
+    solvers = {p: EquilibriumSolver(tol=1e-11, max_iter=2000, preconditioner=pre) for p, pre in pres.items()}
+    pos = {p: mesh.node_rest.copy() for p in solvers}
+    models = {p: mod for p in solvers}
+    for k in range(12):
+        T = make_T(np.eye(3), [0.03 + 0.002 * k, 0.0013, mesh.top_z - 0.0005 * min(k, 6)])
+        bv = blade_vector(T, blade)
+        for p, solver in solvers.items():
+            if k >= 6:  # the springs over the blade break from the 7th update on
+                models[p], _ = sever(models[p], pos[p], bv, fracture_strain=0.1)
+            r = solver.solve(models[p], pos[p], bv)
+            assert r.converged, (p, k)
+            pos[p] = r.pos
+        assert models["factor"].n_springs == models["twogrid"].n_springs
+        disp = np.abs(pos["twogrid"] - mesh.node_rest).max()
+        assert np.abs(pos["factor"] - pos["twogrid"]).max() <= 1e-8 * disp, k
+    assert models["factor"].n_springs < mod.n_springs  # it did cut
+    f = solvers["factor"].precond
+    assert 1 < f.factorisations < 12  # a factor is kept across solves, and remade after a cut
 
 
 def test_pull_back_recovers_material_coordinates():

@@ -14,6 +14,11 @@ from conftest import load, run_cli, sets
 WORKER = ["--frame-path", "worker"] if "fork" in __import__("multiprocessing").get_all_start_methods() else []
 
 
+# the tests of the fixture's run go to one pytest-xdist worker (``--dist loadgroup``), which
+# then makes the run once
+SHARES_RUN = pytest.mark.xdist_group("short_run")
+
+
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("run")
@@ -23,6 +28,7 @@ def short_run(tmp_path_factory):
 
 
 @pytest.mark.slow
+@SHARES_RUN
 def test_short_run_meets_the_targets(short_run):
     d, r = short_run
     m = load(d / "a")
@@ -43,6 +49,7 @@ def test_short_run_meets_the_targets(short_run):
 
 
 @pytest.mark.slow
+@SHARES_RUN
 def test_same_seed_same_metrics(short_run, tmp_path):
     # the fixture's run had its frames in the worker process (where fork exists), this one
     # inline, without video: the same metrics
@@ -77,6 +84,7 @@ def test_noise_and_dropouts(tmp_path):
     assert m["cut"]["depth_error_mm"]["rms"] <= 0.5 and m["cut"]["path_deviation_mm"]["rms"] <= 0.4
 
 
+@SHARES_RUN
 def test_run_folder_has_plots_with_data_and_video(short_run):
     import imageio.v2 as iio
 
@@ -101,6 +109,7 @@ def test_run_folder_has_plots_with_data_and_video(short_run):
     assert np.isfinite(ts["err_u1"][servo]).all() and np.isnan(ts["err_u1"][~servo]).sum() > 2000
 
 
+@SHARES_RUN
 def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
     d, _ = short_run
     r = run_cli("run", "--out", str(d / "a"))

@@ -146,6 +146,10 @@ def test_bench_deform_json_shape():
     # one row per size for the default solver; the projective-dynamics comparison apart
     assert [e["preconditioner"] for e in out["equilibrium"]] == ["twogrid"]
     assert [e["nodes"] for e in out["equilibrium_pd"]] == [e["nodes"] for e in out["equilibrium"]]
+    # the sequence of a cut's updates, with the two-grid and with the kept factor
+    seq = {e["preconditioner"]: e for e in out["equilibrium_sequence"]}
+    assert set(seq) == {"twogrid", "factor"} and seq["factor"]["factorisations"] >= 1
+    assert all(e["ms_per_step"] > 0 and e["iterations_mean"] > 0 for e in seq.values())
 
 
 def test_unsupported_object_is_refused():

@@ -66,6 +66,50 @@ def _bench_springs(spacings: list[float], rng: np.random.Generator) -> tuple[lis
     return equilibrium, compare
 
 
+def _bench_sequence(spacings: list[float], rng: np.random.Generator, factor_upto: int, steps: int = 20) -> list[dict]:
+    """A cut's sequence of object updates: the blade 0.1 mm further along and (for the first
+    10) 0.1 mm deeper at each, each solve warm-started from the last, with the two-grid and
+    with a sparse Cholesky factor of the Hessian kept across the steps (``"factor"``; its
+    factorisations are inside the time), the latter on meshes up to ``factor_upto`` nodes."""
+    from viscut.deform import EquilibriumSolver, blade_vector, from_mesh
+    from viscut.geometry import make_T
+    from viscut.mesh import box_mesh
+
+    rows: list[dict[str, Any]] = []
+    for spacing in spacings:
+        mesh = box_mesh((0.16, 0.08, 0.04), spacing)
+        mod = from_mesh(mesh, 40.0, 0.2, rng)
+        blade, T, _ = _blade_moves(mesh.top_z)
+        start = EquilibriumSolver(tol=1e-6)
+        base = start.solve(mod, start.solve(mod, mesh.node_rest.copy()).pos, blade_vector(T, blade)).pos
+        moves = [
+            blade_vector(make_T(np.eye(3), [0.0301 + 1e-4 * k, 0.0013, mesh.top_z - 0.0021 - 1e-4 * min(k, 10)]), blade)
+            for k in range(steps)
+        ]
+        for pre in ("twogrid", "factor") if mod.n_nodes <= factor_upto else ("twogrid",):
+            solver = EquilibriumSolver(tol=1e-6, preconditioner=pre)
+            solver.solve(mod, base, blade_vector(T, blade))  # the state before the first move
+            pos, iters = base, []
+            t0 = time.perf_counter()
+            for bv in moves:
+                r = solver.solve(mod, pos, bv)
+                pos = r.pos
+                iters.append(r.iterations)
+            dt = (time.perf_counter() - t0) / steps
+            p = solver.precond
+            rows.append(
+                {
+                    "nodes": mod.n_nodes,
+                    "preconditioner": pre,
+                    "ms_per_step": dt * 1e3,
+                    "iterations_mean": float(np.mean(iters)),
+                    "factorisations": int(getattr(p, "factorisations", getattr(p, "coarse_factorisations", 0))),
+                    "factor_s": float(getattr(p, "factor_s", 0.0)),
+                }
+            )
+    return rows
+
+
 def _bench_fem(spacings: list[float], rng: np.random.Generator) -> list[dict]:
     """The FEM plant on the same solve: the example sponge's material."""
     from viscut.deform import EquilibriumSolver, blade_vector
@@ -145,11 +189,14 @@ def bench_deform(quick: bool = False, smoke: bool = False) -> dict[str, Any]:
         )
 
     equilibrium, compare = _bench_springs(list(sizes.values())[:2], rng)
+    # the factor at 10k nodes costs about 20 s a factorisation, 70 s in all: not in --quick
+    sequence = _bench_sequence(list(sizes.values())[:2], rng, factor_upto=2000 if quick or smoke else 20000)
     fem = _bench_fem(list(sizes.values())[:2], rng)
     return {
         "explicit_step": explicit,
         "equilibrium": equilibrium,
         "equilibrium_pd": compare,
+        "equilibrium_sequence": sequence,
         "equilibrium_fem": fem,
         "jit_s": jit_s,
         "jit_from_cache": bool(cache_hit),
@@ -310,6 +357,17 @@ def _print_deform(r: dict[str, Any]) -> None:
         print(
             f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms']:8.1f} ms  {e['iterations']:4d} iterations  "
             f"residual {e['residual']:.1e}  converged {e['converged']}"
+        )
+    print("a cut's 20 object updates in sequence (0.1 mm along, the first 10 also 0.1 mm down), warm-started:")
+    for e in r["equilibrium_sequence"]:
+        made = (
+            f"  {e['factorisations']} factorisations, the last {e['factor_s']:.2f} s"
+            if e["preconditioner"] == "factor"
+            else ""
+        )
+        print(
+            f"  {e['nodes']:>7} nodes  {e['preconditioner']:>8}  {e['ms_per_step']:8.1f} ms per update  "
+            f"{e['iterations_mean']:4.1f} iterations{made}"
         )
     print("the same on the FEM plant (stable Neo-Hookean, E = 20 kPa, nu = 0.3):")
     for e in r["equilibrium_fem"]:

@@ -26,6 +26,15 @@ three sweeps' work and the residual's half (the previous cycle, forward-forward 
 backward-backward, cost four: 236 -> 165 us per cycle on the default plant, with 2.6 % more
 iterations).
 
+``DirectFactor`` is L-BFGS with an exact sparse Cholesky factor of the projected Hessian
+(:func:`hessian_matrix`) as H0, kept across solves and refactored when a solve needs more
+than ``refactor_iterations`` iterations or the topology changes (the factor reuse of
+real-time cutting simulators). It is kept for comparison
+(``EquilibriumSolver(preconditioner="factor")``): on the spring lattice a factor fills in
+heavily (about 10 M entries at 10k nodes), so one back-solve costs more than a two-grid
+cycle, and the knife's contact, which changes its active set at every step, still takes 4-6
+iterations with a factor one step old. ``viscut bench deform`` measures the three.
+
 ``ProjectiveDynamics`` is the constant isotropic matrix ``sum_s k_s (e_i - e_j)(e_i - e_j)^T``
 per coordinate (Liu, Bouaziz & Kavan, ACM TOG 2017), kept for comparison
 (``EquilibriumSolver(preconditioner="pd")``). It ignores the springs' directions and the
@@ -35,6 +44,7 @@ per iteration (about 5.5 ms; see ``viscut bench deform``).
 
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import numpy as np
@@ -49,7 +59,7 @@ from viscut.deform.model import SpringModel
 
 Array = NDArray[np.float64]
 
-__all__ = ["TwoGrid", "ProjectiveDynamics", "sparse_cholesky"]
+__all__ = ["TwoGrid", "ProjectiveDynamics", "DirectFactor", "hessian_matrix", "sparse_cholesky"]
 
 
 def sparse_cholesky(P: sp.spmatrix) -> Callable[[Array], Array]:
@@ -92,6 +102,66 @@ def _identity(b: Array) -> Array:
     return b
 
 
+def _sym33(b6: Array) -> Array:
+    """(m, 6) symmetric blocks ``xx, yy, zz, xy, xz, yz`` as (m, 3, 3)."""
+    M = np.empty((len(b6), 3, 3))
+    M[:, 0, 0], M[:, 1, 1], M[:, 2, 2] = b6[:, 0], b6[:, 1], b6[:, 2]
+    M[:, 0, 1] = M[:, 1, 0] = b6[:, 3]
+    M[:, 0, 2] = M[:, 2, 0] = b6[:, 4]
+    M[:, 1, 2] = M[:, 2, 1] = b6[:, 5]
+    return M
+
+
+def hessian_matrix(model: SpringModel, pos: Array, blade: Array | None, prox: Array | None = None) -> sp.csr_matrix:
+    """The PSD-projected Hessian of the spring energy with the knife at ``pos``, assembled as
+    a sparse (3n, 3n) matrix (node-major: rows 3i..3i+2 are node i's x, y, z).
+
+    The blocks are those of ``_mg.hessian_parts``, which the two-grid smoother applies without
+    assembling: a straight spring's ``k ((1 - t) e e^T + t I)`` with t = max(0, 1 - L/l) (the
+    exact Hessian of ``k/2 (l - L)^2`` when the spring is stretched, its compressive part
+    dropped otherwise), a spring routed over the blade's edge as two segments, the blade's
+    node penalty ``k_c n n^T``, and ``prox`` (n,) on the diagonal.
+    """
+    n, s = model.n_nodes, model.n_springs
+    B = np.zeros((s, 6))
+    W = np.zeros((s, 9))
+    wslot = np.zeros(s, np.int8)
+    extra = np.zeros((n, 6))
+    if prox is not None:
+        extra[:, :3] = np.asarray(prox, dtype=float)[:, None]
+    use = blade is not None
+    _mg.hessian_parts(
+        pos,
+        model.spring_nodes,
+        model.spring_rest_len,
+        model.spring_stiffness,
+        np.asarray(blade, dtype=float) if use else np.zeros(16),
+        use,
+        extra,
+        B,
+        W,
+        wslot,
+    )
+    i, j = model.spring_nodes.T
+    Bf = _sym33(B)
+    Hii, Hjj, Hij = Bf.copy(), Bf.copy(), -Bf
+    w = wslot == 1
+    if w.any():
+        ui, uj, k, fi, fj = W[w, :3], W[w, 3:6], W[w, 6], W[w, 7], W[w, 8]
+        uu_i = ui[:, :, None] * ui[:, None, :]
+        uu_j = uj[:, :, None] * uj[:, None, :]
+        eye = np.eye(3)
+        Hii[w] = k[:, None, None] * uu_i + fi[:, None, None] * (eye - uu_i)
+        Hjj[w] = k[:, None, None] * uu_j + fj[:, None, None] * (eye - uu_j)
+        Hij[w] = k[:, None, None] * ui[:, :, None] * uj[:, None, :]
+    blocks = np.concatenate([Hii, Hjj, Hij, Hij.transpose(0, 2, 1), _sym33(extra)])
+    bi = np.concatenate([i, j, i, j, np.arange(n)])
+    bj = np.concatenate([i, j, j, i, np.arange(n)])
+    r = np.broadcast_to((3 * bi)[:, None, None] + np.arange(3)[None, :, None], blocks.shape).ravel()
+    c = np.broadcast_to((3 * bj)[:, None, None] + np.arange(3)[None, None, :], blocks.shape).ravel()
+    return sp.csr_matrix((blocks.ravel(), (r, c)), shape=(3 * n, 3 * n))
+
+
 class ProjectiveDynamics:
     """Constant isotropic preconditioner (per coordinate), refactored per model version."""
 
@@ -116,6 +186,72 @@ class ProjectiveDynamics:
         z = np.zeros_like(q)
         if self._solve is not None:
             z[self._idx] = self._solve(q[self._idx])
+        return z
+
+
+class DirectFactor:
+    """A sparse Cholesky factor of the projected Hessian (:func:`hessian_matrix`), kept
+    across solves.
+
+    It is made at the first solve of a model version, and made again at the start of the
+    solve after one that needed more than ``refactor_iterations`` iterations with it (the
+    state has moved far from the factor's), or within a solve that has needed as many.
+    Between refactors it is one solve old or older, which only changes the convergence rate,
+    never the equilibrium.
+
+    Attributes:
+        factorisations: how many factors were made.
+        factor_s: wall time of the last factorisation (s).
+    """
+
+    name = "factor"
+
+    def __init__(self, refactor_iterations: int = 8):
+        if refactor_iterations < 1:
+            raise ValueError(f"refactor_iterations must be >= 1, got {refactor_iterations}")
+        self.refactor_iterations = refactor_iterations
+        self.factorisations = 0
+        self.factor_s = 0.0
+        self._solve: Callable[[Array], Array] | None = None
+        self._applies = 0
+
+    def build(self, model: SpringModel, prox: Array, previous: SpringModel | None = None) -> None:
+        """A new model version: the factor is made again at the next :meth:`update`."""
+        self._dof = np.flatnonzero(np.repeat(model.node_free, 3))
+        self._solve = None
+
+    def begin_solve(self) -> None:
+        """A solve starts: the factor is made again if the last solve needed more than
+        ``refactor_iterations`` iterations with it."""
+        if self._applies > self.refactor_iterations:
+            self._solve = None
+        self._applies = 0
+
+    def update(self, model: SpringModel, pos: Array, blade: Array | None, prox: Array) -> None:
+        """Factor at ``pos`` with the knife at ``blade`` if there is no factor, or if this
+        solve has already taken more than ``refactor_iterations`` iterations with it (the
+        solver asks after a shortened step: a large motion, such as a sliver swinging free).
+        Otherwise the factor is kept."""
+        if self._solve is not None and self._applies <= self.refactor_iterations:
+            return
+        self._applies = 0
+        d = self._dof
+        Hf = hessian_matrix(model, pos, blade, prox)[d][:, d]
+        # a cut can leave a mechanism the proximal term does not hold (a node on a hinge)
+        Hf = Hf + sp.diags(np.full(len(d), 1e-12 * float(Hf.diagonal().max(initial=1.0))))
+        t0 = time.perf_counter()
+        self._solve = sparse_cholesky(Hf)
+        self.factor_s = time.perf_counter() - t0
+        self.factorisations += 1
+
+    def apply(self, q: Array) -> Array:
+        """z = H_factor^-1 q for q (n, 3) with zero rows at fixed nodes (z is zero there too)."""
+        if self._solve is None:
+            raise RuntimeError("DirectFactor.apply before update")
+        self._applies += 1
+        z = np.zeros_like(q)
+        zf = z.reshape(-1)
+        zf[self._dof] = self._solve(np.ascontiguousarray(q.reshape(-1)[self._dof])[:, None])[:, 0]
         return z
 
 

@@ -11,6 +11,8 @@ Hessian H0, warm-started from the last state:
   line search had to shorten (large motions, such as a sliver swinging free after a cut).
   Measured with ``viscut bench deform``: 6 / 8 iterations at 1.2k / 10k nodes after a small
   knife move.
+* ``"factor"``: a sparse Cholesky factor of the projected Hessian with the knife, kept across
+  solves (``precond.DirectFactor``); measured slower than the two-grid at 1.2k and 10k nodes.
 * ``"pd"``: the constant "projective dynamics" matrix ``sum_s k_s (e_i - e_j)(e_i - e_j)^T``
   per coordinate (Liu, Bouaziz & Kavan, "Quasi-Newton methods for real-time simulation of
   hyperelastic materials", ACM TOG 36(3), 2017). It is refactored per model version.
@@ -42,7 +44,7 @@ from numpy.typing import NDArray
 
 from viscut.deform import _kernels, _lbfgs
 from viscut.deform.model import SpringModel
-from viscut.deform.precond import ProjectiveDynamics, TwoGrid
+from viscut.deform.precond import DirectFactor, ProjectiveDynamics, TwoGrid
 
 Array = NDArray[np.float64]
 
@@ -138,9 +140,11 @@ class EquilibriumSolver:
         tol: relative force residual for success.
         max_iter: iteration cap (a solve that hits it reports ``converged = False``).
         history: L-BFGS memory.
-        preconditioner: ``"twogrid"`` (default; see ``precond.TwoGrid``) or ``"pd"`` (the
-            constant projective-dynamics matrix), or a preconditioner object with
-            ``build``/``update``/``apply``.
+        preconditioner: ``"twogrid"`` (default; see ``precond.TwoGrid``), ``"pd"`` (the
+            constant projective-dynamics matrix), ``"factor"`` (a sparse Cholesky factor of the
+            projected Hessian kept across solves, ``precond.DirectFactor``), or a
+            preconditioner object with ``build``/``update``/``apply`` (and optionally
+            ``begin_solve``, called as each solve starts).
         fused: solve a :class:`SpringModel` with the two-grid preconditioner in one numba
             call (``_lbfgs.solve_twogrid``) when its coarse matrix has an explicit
             inverse. False, or any other model or preconditioner: the Python loop of
@@ -158,9 +162,9 @@ class EquilibriumSolver:
         if tol <= 0 or max_iter < 1 or history < 1:
             raise ValueError("tol must be > 0, max_iter and history >= 1")
         if isinstance(preconditioner, str):
-            if preconditioner not in ("twogrid", "pd"):
-                raise ValueError(f"preconditioner must be 'twogrid' or 'pd', got {preconditioner!r}")
-            preconditioner = TwoGrid() if preconditioner == "twogrid" else ProjectiveDynamics()
+            if preconditioner not in ("twogrid", "pd", "factor"):
+                raise ValueError(f"preconditioner must be 'twogrid', 'pd' or 'factor', got {preconditioner!r}")
+            preconditioner = {"twogrid": TwoGrid, "pd": ProjectiveDynamics, "factor": DirectFactor}[preconditioner]()
         self.tol = tol
         self.max_iter = max_iter
         self.history = history
@@ -239,6 +243,9 @@ class EquilibriumSolver:
         if arrays is not None:
             assert isinstance(model, SpringModel)
             return self._solve_fused(model, ob, pos0, guess if use_guess else None, blade, arrays)
+        begin = getattr(pre, "begin_solve", None)
+        if begin is not None:
+            begin()
         pre.update(model, pos0, blade, self._prox)
         xf = pos0.copy()
         E, g = ob.fg(xf)
