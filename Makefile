@@ -19,11 +19,10 @@ test: $(BIN)/.installed
 	$(BIN)/ruff check viscut tests
 	$(BIN)/ruff format --check viscut tests
 	$(BIN)/lint-imports
-	@# numba's cache is written (two processes) while mypy and the docs build run
-	$(BIN)/python tools/warm_numba.py solvers > $(VENV)/warm-solvers.log 2>&1 & a=$$!; \
-	$(BIN)/python tools/warm_numba.py runs > $(VENV)/warm-runs.log 2>&1 & b=$$!; \
+	@# numba's cache is written while mypy and the docs build run, on the other core
+	$(BIN)/python tools/warm_numba.py > $(VENV)/warm.log 2>&1 & w=$$!; \
 	$(BIN)/mypy viscut && NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet; s=$$?; \
-	wait $$a || s=1; wait $$b || s=1; cat $(VENV)/warm-solvers.log $(VENV)/warm-runs.log; exit $$s
+	wait $$w || s=1; cat $(VENV)/warm.log; exit $$s
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not realtime and not long" --durations=15
 	$(BIN)/python -m pytest -q -m "realtime and not long"
 

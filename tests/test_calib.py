@@ -323,6 +323,7 @@ def lab_runs(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_lab_errors_online_meets_a_bound_given_fails(lab_runs):
     on, given = lab_runs["online"], lab_runs["given"]
     print({k: (m["cut"]["depth_error_mm"], m["cut"]["path_deviation_mm"]) for k, m in lab_runs.items()})

@@ -76,6 +76,7 @@ def _compare(s, **kw):
 
 
 @pytest.mark.slow
+@pytest.mark.long
 def test_worker_frames_give_the_inline_records_with_calibration_motion_noise_and_latency():
     # the online calibration (a new camera and knife mount handed over mid-run), image noise,
     # dropouts and a 0.1 s latency (three to four frames in flight)

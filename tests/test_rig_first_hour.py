@@ -185,7 +185,11 @@ def test_a_cut_on_the_simulated_rig_records_and_calibrates(tmp_path):
     from viscut.scenario import default_scenario
 
     rec = tmp_path / "rec"
-    r = run_cli("cut", "--out", str(tmp_path / "rt"), "--record", str(rec), "--duration", "9", *sets())
+    # a velocity arm: the torque law can trip a joint's velocity guard when deadlines are missed
+    # on a loaded machine (at 8 % missed, once, in the calibration motion); what this tests is
+    # the recording and the calibration from it
+    velocity = ['robot.command="velocity"']
+    r = run_cli("cut", "--out", str(tmp_path / "rt"), "--record", str(rec), "--duration", "9", *sets(velocity))
     assert r.returncode == 0, r.stderr + r.stdout
     assert (rec / "frames.csv").is_file() and (rec / "scenario.toml").is_file()
     r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))

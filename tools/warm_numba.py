@@ -1,15 +1,13 @@
 """Compile viscut's numba kernels into numba's cache, once, before the tests.
 
-    python tools/warm_numba.py [solvers|runs]
+    python tools/warm_numba.py
 
 The kernels are compiled on their first call and cached beside their source (``cache=True``).
 On a fresh checkout every process that calls one before the cache is written compiles it
 itself, about 90 s on two cores for a run's kernels; the tests start many such processes at
 once. This calls them in one process first: the deform benchmark's smallest size (the spring
 and FEM solvers and their contact), a short cut with torques and one with velocities (the
-controller, the vision, the plant, the cut's measurement). ``solvers`` or ``runs`` does one
-part, so that two processes can share the work (a kernel both parts call is compiled by
-both; numba replaces a cache file whole, so the last one written wins).
+controller, the vision, the plant, the cut's measurement).
 """
 
 from __future__ import annotations
@@ -28,20 +26,14 @@ from conftest import SHORT as TESTS_SHORT  # noqa: E402  (the tests' short scena
 SHORT = [*TESTS_SHORT, 'calibration.mode="given"']
 
 
-def main(part: str = "all") -> None:
-    if part not in ("all", "solvers", "runs"):
-        raise SystemExit(f"warm_numba.py: part must be solvers or runs, got {part!r}")
+def main() -> None:
     t0 = time.perf_counter()
-    if part in ("all", "solvers"):
-        bench_deform(smoke=True)
-    if part in ("all", "runs"):
-        base = default_scenario("exact")
-        simulate(apply_overrides(base, parse_set(SHORT)), frame_path="inline")
-        simulate(
-            apply_overrides(base, parse_set(SHORT + ['robot.command="velocity"'])), duration=1.0, frame_path="inline"
-        )
-    print(f"numba's cache warm: {part} ({time.perf_counter() - t0:.0f} s)")
+    bench_deform(smoke=True)
+    base = default_scenario("exact")
+    simulate(apply_overrides(base, parse_set(SHORT)), frame_path="inline")
+    simulate(apply_overrides(base, parse_set(SHORT + ['robot.command="velocity"'])), duration=1.0, frame_path="inline")
+    print(f"numba's cache warm ({time.perf_counter() - t0:.0f} s)")
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:2])
+    main()

@@ -94,8 +94,27 @@ METRICS: dict[str, str] = {
     "image_error_px.max_after_settle": "its largest value after the first 0.5 s (px)",
     "cut.depth_error_mm.rms": "depth of X_R below the rest top minus the desired depth, RMS (mm)",
     "cut.depth_error_mm.max": "the same, largest (mm)",
+    "cut.depth_error_mm.mean": "the same, mean (mm; positive: too deep)",
     "cut.path_deviation_mm.rms": "lateral distance of X_R from the desired path, RMS (mm)",
     "cut.path_deviation_mm.max": "the same, largest (mm)",
+    "cut.path_deviation_mm.mean": "the same, signed mean (mm; positive: left of the path)",
+    "error_budget.samples": "cut measurements with a known plan pose (the lockstep loop; 0 in viscut cut)",
+    "error_budget.plan.depth_mm.mean": "the plan's cutting point X_R* (the knife pose the true camera shows at "
+    "y_d), its depth error in the material, mean (mm)",
+    "error_budget.plan.depth_mm.rms": "the same, RMS (mm)",
+    "error_budget.plan.path_mm.mean": "X_R*'s signed distance from the path in the material, mean (mm)",
+    "error_budget.plan.path_mm.rms": "the same, RMS (mm)",
+    "error_budget.plan.path_mm.max": "the same, largest (mm)",
+    "error_budget.tracking.depth_mm.mean": "the cut's depth error minus the plan's, mean (mm)",
+    "error_budget.tracking.depth_mm.rms": "the same, RMS (mm)",
+    "error_budget.tracking.path_mm.mean": "the cut's deviation minus the plan's, mean (mm)",
+    "error_budget.tracking.path_mm.rms": "the same, RMS (mm)",
+    "error_budget.tracking.path_mm.max": "the same, largest (mm)",
+    "error_budget.tracking.knife_to_plan_mm.rms": "|X_R - X_R*| in 3D, RMS (mm)",
+    "error_budget.tracking.knife_to_plan_mm.max": "the same, largest (mm)",
+    "error_budget.blade_offset_mm.mean": "depth at which the material parts near X_R (its deepest severed "
+    "crossing within a mesh spacing) minus X_R's depth, mean (mm)",
+    "error_budget.blade_offset_mm.rms": "the same, RMS (mm)",
     "cut.length_mm": "length of the cut in material coordinates (mm)",
     "estimate.mode": "the estimator",
     "estimate.theta_final": "final theta_hat = [alpha k, alpha m] (eq. 8)",
@@ -186,6 +205,67 @@ def _rms(x: Array) -> float:
 def _max(x: Array) -> float:
     x = np.asarray(x, dtype=float)
     return float(np.max(np.abs(x))) if x.size else float("nan")
+
+
+def _mean(x: Array) -> float:
+    return float(np.mean(x)) if len(x) else float("nan")
+
+
+def budget_series(rec) -> dict[str, Array]:
+    """The error budget per cut measurement (mm; :mod:`viscut.sim.budget`): the cut's depth
+    error and deviation, the plan's, the tracking's (their differences), |X_R - X_R*|, and
+    the blade's offset; NaN where the plan's pose is not known."""
+    from viscut.sim.budget import kerf_offset
+
+    o, s = rec.obj, rec.world.scenario
+    n = len(o.cut_depth)
+    dep = (np.asarray(o.cut_depth, dtype=float) - s.path.depth) * 1e3
+    dev = np.asarray(o.cut_dev, dtype=float) * 1e3
+    known = len(o.plan_depth) == n
+    p_dep = (np.asarray(o.plan_depth, dtype=float) - s.path.depth) * 1e3 if known else np.full(n, np.nan)
+    p_dev = np.asarray(o.plan_dev, dtype=float) * 1e3 if known else np.full(n, np.nan)
+    k3 = np.asarray(o.track_3d, dtype=float) * 1e3 if known else np.full(n, np.nan)
+    w = rec.world
+    # the plant's spacing: the median of its tetrahedra's first edges
+    X, tets = w.plant_mesh.node_rest, w.plant_mesh.tets
+    spacing = float(np.median(np.linalg.norm(X[tets[:, 0]] - X[tets[:, 1]], axis=1))) if n and len(tets) else 0.0
+    blade = kerf_offset(o.cut_material, o.cut_points, w.plant_mesh.top_z, spacing) * 1e3 if n else np.zeros(0)
+    return {
+        "s": np.asarray(o.cut_s, dtype=float) * 1e3,
+        "depth": dep,
+        "dev": dev,
+        "plan_depth": p_dep,
+        "plan_dev": p_dev,
+        "track_depth": dep - p_dep,
+        "track_dev": dev - p_dev,
+        "knife_to_plan": k3,
+        "blade": blade,
+    }
+
+
+def error_budget(rec) -> dict[str, Any]:
+    """metrics.json's ``error_budget`` (see :data:`METRICS`)."""
+    b = budget_series(rec)
+    ok = np.isfinite(b["plan_depth"])
+
+    def stats(x: Array, peak: bool = False) -> dict[str, float | None]:
+        x = x[ok]
+        out = {"mean": _num(_mean(x)), "rms": _num(_rms(x))}
+        if peak:
+            out["max"] = _num(_max(x))
+        return out
+
+    bl = b["blade"][np.isfinite(b["blade"])]
+    return {
+        "samples": int(ok.sum()),
+        "plan": {"depth_mm": stats(b["plan_depth"]), "path_mm": stats(b["plan_dev"], True)},
+        "tracking": {
+            "depth_mm": stats(b["track_depth"]),
+            "path_mm": stats(b["track_dev"], True),
+            "knife_to_plan_mm": {"rms": _num(_rms(b["knife_to_plan"][ok])), "max": _num(_max(b["knife_to_plan"][ok]))},
+        },
+        "blade_offset_mm": {"mean": _num(_mean(bl)), "rms": _num(_rms(bl))},
+    }
 
 
 def _num(v: float) -> float | None:
@@ -293,10 +373,11 @@ def metrics(rec) -> dict[str, Any]:
         "scenario_sha256": scenario_sha256(s),
         "image_error_px": _image_errors(rec),
         "cut": {
-            "depth_error_mm": {"rms": _num(_rms(dep)), "max": _num(_max(dep))},
-            "path_deviation_mm": {"rms": _num(_rms(dev)), "max": _num(_max(dev))},
+            "depth_error_mm": {"rms": _num(_rms(dep)), "max": _num(_max(dep)), "mean": _num(_mean(dep))},
+            "path_deviation_mm": {"rms": _num(_rms(dev)), "max": _num(_max(dev)), "mean": _num(_mean(dev))},
             "length_mm": length,
         },
+        "error_budget": error_budget(rec),
         "estimate": {
             "mode": s.estimator.mode,
             "theta_final": [float(x) for x in (rec.frames.theta[-1] if rec.frames.theta else c.est.theta)],
@@ -606,10 +687,11 @@ def _plot_parameters(plt, rec):
 
 
 def _plot_cut(plt, rec):
-    """The cut in material coordinates: its path from above, its depth along the path."""
+    """The cut in material coordinates: its path from above; its depth and its deviation from
+    the path along the path, each beside the plan's (the error budget, :mod:`viscut.sim.budget`)."""
     w = rec.world
     s = w.scenario
-    fig, axs = plt.subplots(2, 1, figsize=(8, 6.5))
+    fig, axs = plt.subplots(3, 1, figsize=(8, 9))
     P = w.path_dense * 1e3
     axs[0].plot(P[:, 0], P[:, 1], "k--", lw=1.2, label="desired path")
     if rec.obj.cut_material:
@@ -624,16 +706,24 @@ def _plot_cut(plt, rec):
     axs[0].set_ylabel("y (mm)")
     axs[0].legend(fontsize=8, loc="upper right")
     axs[0].set_title("Top view in material coordinates")
-    if rec.obj.cut_s:
-        axs[1].plot(
-            np.asarray(rec.obj.cut_s) * 1e3, np.asarray(rec.obj.cut_depth) * 1e3, color="tab:red", label="achieved"
-        )
+    b = budget_series(rec)
+    if len(b["s"]):
+        d0 = s.path.depth * 1e3
+        axs[1].plot(b["s"], b["depth"] + d0, color="tab:red", label="achieved (X_R)")
+        axs[1].plot(b["s"], b["plan_depth"] + d0, color="tab:blue", lw=1.0, label="the plan (X_R*)")
+        axs[2].plot(b["s"], b["dev"], color="tab:red", label="achieved: plan + tracking")
+        axs[2].plot(b["s"], b["plan_dev"], color="tab:blue", lw=1.0, label="the plan's")
+        axs[2].plot(b["s"], b["track_dev"], color="tab:green", lw=1.0, label="the tracking's")
     axs[1].axhline(s.path.depth * 1e3, color="k", ls="--", label="desired")
-    axs[1].set_xlabel("arc length along the path (mm)")
     axs[1].set_ylabel("cutting depth (mm)")
     axs[1].invert_yaxis()
-    axs[1].grid(alpha=0.3)
-    axs[1].legend(fontsize=8)
+    axs[2].axhline(0.0, color="k", ls="--", lw=0.8)
+    axs[2].set_ylabel("deviation from the path (mm, left +)")
+    axs[2].set_xlabel("arc length along the path (mm)")
+    for ax in axs[1:]:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig
 
 

@@ -225,7 +225,7 @@ class _Lockstep:
         plant, ctrl, rec = self.plant, self.ctrl, self.rec
         t = k * self.dt
         if k % self.n_obj == 0:
-            plant.update_and_record(t, rec.obj, ctrl.phase(t) == "cut")
+            plant.update_and_record(t, rec.obj, ctrl.phase(t) == "cut", rec.y_d[-1] if rec.y_d else None)
         q_enc, qd_enc = plant.read_encoders()
         if k % self.n_vis == 0:
             self.capture(k, q_enc, qd_enc)

@@ -23,6 +23,7 @@ from viscut.plant.arm import Actuator, ArmSim, ArmStopped
 from viscut.plant.measure import CutSample, measure_cut
 from viscut.plant.render import NoiseBank
 from viscut.scenario import actuation_latency
+from viscut.sim.budget import plan_pose
 from viscut.sim.world import World, make_plant_object
 
 Array = NDArray[np.float64]
@@ -64,6 +65,15 @@ class ObjectRecord:
     cut_dev: list = field(default_factory=list)
     cut_s: list = field(default_factory=list)
     cut_material: list = field(default_factory=list)
+    #: the error budget per cut measurement (:mod:`viscut.sim.budget`; NaN where the plan's
+    #: pose is not known): the plan's cutting point X_R* in material coordinates, its depth
+    #: and deviation, and |X_R - X_R*| (m)
+    plan_material: list = field(default_factory=list)
+    plan_depth: list = field(default_factory=list)
+    plan_dev: list = field(default_factory=list)
+    track_3d: list = field(default_factory=list)
+    #: the material crossing points of every severed spring or removed element (m, F_o rest)
+    cut_points: list = field(default_factory=list)
     solve_iters: list = field(default_factory=list)
     solve_unconverged: int = 0
     springs_cut: int = 0
@@ -121,12 +131,16 @@ class SimPlant:
         self.wrench = (self.f_w, self.m_w) if (self.f_w.any() or self.m_w.any()) else (None, None)
         return rep
 
-    def update_and_record(self, t: float, rec: ObjectRecord, cutting: bool) -> None:
+    def update_and_record(self, t: float, rec: ObjectRecord, cutting: bool, plan_y: Array | None = None) -> None:
         """One object update (:meth:`update_object`) into ``rec``; while ``cutting``, the cut
-        measured too (:meth:`measure`)."""
+        measured too (:meth:`measure`), and, given the controller's image plan ``plan_y``
+        (6,) of the last control step, the error budget (:mod:`viscut.sim.budget`)."""
         c0 = time.process_time()
+        n_cuts = len(self.obj.cuts)
         rep = self.update_object(t)
         rec.cpu_object += time.process_time() - c0
+        for ev in self.obj.cuts[n_cuts:]:
+            rec.cut_points.append(ev.point_material)
         if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
             rec.solve_iters.append(rep.result.iterations)
             rec.solve_unconverged += int(not rep.result.converged)
@@ -136,12 +150,31 @@ class SimPlant:
         if cutting:
             c0 = time.process_time()
             cs = self.measure()
-            rec.cpu_measure += time.process_time() - c0
             rec.cut_t.append(t)
             rec.cut_depth.append(cs.depth)
             rec.cut_dev.append(cs.deviation)
             rec.cut_s.append(cs.arclength)
             rec.cut_material.append(cs.material)
+            self._budget(rec, plan_y)
+            rec.cpu_measure += time.process_time() - c0
+
+    def _budget(self, rec: ObjectRecord, plan_y: Array | None) -> None:
+        """The plan's share of the cut measured just now (:mod:`viscut.sim.budget`)."""
+        w = self.w
+        T_wk = w.arm.knife_pose(self.sim.q)
+        T_star = None if plan_y is None else plan_pose(w.camera.M(), w.arm.markers_knife, plan_y, T_wk)
+        if T_star is None:
+            rec.plan_material.append(np.full(3, np.nan))
+            rec.plan_depth.append(np.nan)
+            rec.plan_dev.append(np.nan)
+            rec.track_3d.append(np.nan)
+            return
+        x_star = (self.T_ow @ T_star)[:3, 3]
+        ps = measure_cut(w.plant_mesh, self.obj.node_pos, x_star, w.path_dense, self.obj.intact_tets())
+        rec.plan_material.append(ps.material)
+        rec.plan_depth.append(ps.depth)
+        rec.plan_dev.append(ps.deviation)
+        rec.track_3d.append(float(np.linalg.norm(T_wk[:3, 3] - T_star[:3, 3])))
 
     def measure(self) -> CutSample:
         """The cut so far, measured in material coordinates at the knife (the records' truth)."""
