@@ -428,11 +428,13 @@ def test_chord_parameter_is_the_cumulative_segment_length():
     np.testing.assert_allclose(c, a * c[-1] / np.pi, rtol=1e-12)  # equal chords: linear in the angle
 
 
-def test_vectorised_pose_plan_matches_its_definition():
-    """PosePlan.many (issue #14: every knot of every frame at once) against eq. (12) written
-    point by point: approach from T0 to the hover pose (slerp), plunge straight down to the
-    cut depth, the cut along the spline, the withdraw up the blade's axis; and
-    Planner.markers_images against projecting each pose's markers."""
+@pytest.mark.parametrize("scaled", [False, True])
+def test_vectorised_pose_plan_matches_its_definition(scaled):
+    """PosePlan.many (every knot of every frame at once) against eq. (12) written point by
+    point: approach from T0 to the hover pose (slerp), plunge straight down to the cut depth,
+    the cut along the spline, the withdraw up the blade's axis; and Planner.markers_images
+    against projecting each pose's markers. ``scaled``: the depth below the deformed surface
+    varies along the path (the material's compression), linearly between the knots."""
     from scipy.spatial.transform import Rotation, Slerp
 
     cam, T_wo, Xk, sig, pts, nrm, T0 = _straight_rig()
@@ -441,10 +443,13 @@ def test_vectorised_pose_plan_matches_its_definition():
     nrm = nrm + rng.normal(0, 0.05, nrm.shape)
     ph = Phases(0.5, 0.5, 2.0, 0.5, clearance=0.02, start=0.3)
     depth = 0.01
-    pp = PosePlan(PathPrediction(sig, pts, nrm), ph, T0, depth)
+    scale = rng.uniform(0.97, 1.0, len(sig)) if scaled else None
+    pp = PosePlan(PathPrediction(sig, pts, nrm, None, scale), ph, T0, depth)
     P, N = CardinalSpline(sig, pts), CardinalSpline(sig, nrm)
 
     def pose(sg: float, d: float) -> np.ndarray:
+        if scale is not None and d == depth:
+            d = depth * float(np.interp(sg, sig, scale))
         return knife_pose(P(sg), P(sg, 1), N(sg), d)
 
     def mj(s: float) -> float:
@@ -469,7 +474,8 @@ def test_vectorised_pose_plan_matches_its_definition():
             ref = pose(mj((t - ph.t_plunge) / ph.cut) * sig[-1], depth)
         else:
             ref = end.copy()
-            ref[:3, 3] += mj((t - ph.t_cut) / ph.withdraw) * (depth + ph.clearance) * end[:3, 2]
+            d_end = depth * (scale[-1] if scale is not None else 1.0)
+            ref[:3, 3] += mj((t - ph.t_cut) / ph.withdraw) * (d_end + ph.clearance) * end[:3, 2]
         assert np.allclose(G, ref, atol=1e-12), t
         assert np.allclose(pp(t), G, atol=1e-15)
     pl = Planner(cam.M(), T_wo, Xk, ph, depth, T0)
@@ -477,6 +483,47 @@ def test_vectorised_pose_plan_matches_its_definition():
     for T, y in zip(got, Y):
         Tw = T_wo @ T
         assert np.allclose(y, cam.project(Xk @ Tw[:3, :3].T + Tw[:3, 3])[0].ravel(), atol=1e-9)
+
+
+def test_the_plans_depth_scale_is_the_plants_compression_under_gravity():
+    """The predictor with the plant's own sag ratio puts the material 10 mm under the top at
+    the depth under the deformed top that the plant's settled sponge has it (within 1 % of the
+    compression); a massless model is not compressed."""
+    from viscut.controller.predict import DeformationPredictor
+    from viscut.controller.side import ControllerSide
+    from viscut.mesh import embed_points
+    from viscut.scenario import apply_overrides, default_scenario
+    from viscut.sim import build_world, make_plant_object
+
+    s = apply_overrides(default_scenario("exact"), {"object": {"stiffness_variation": 0.0}})
+    w = build_world(s)
+    plant = make_plant_object(w, np.random.default_rng(0))
+    plant.settle(None)
+    c = ControllerSide(w.controller_setup, 1e-3)
+
+    def predictor(ratio: float) -> DeformationPredictor:
+        return DeformationPredictor(
+            w.mesh,
+            s.object.stiffness,
+            w.blade,
+            s.object.fracture_strain,
+            w.feat_embed,
+            w.traj_embed,
+            ratio=ratio,
+            gravity=w.gravity_obj,
+        )
+
+    d = s.path.depth
+    top = w.traj_embed.positions(w.mesh, w.mesh.node_rest)
+    deep = embed_points(w.mesh, top - [0.0, 0.0, d])
+    gap = np.linalg.norm(
+        w.traj_embed.positions(w.mesh, plant.node_pos) - deep.positions(w.mesh, plant.node_pos), axis=1
+    )
+    truth = gap / d
+    got = predictor(c.ratio_nominal).depth_scale(d)
+    assert truth.max() < 0.995  # the sponge's top is compressed by its weight
+    assert np.abs(got - truth).max() <= 0.01 * np.abs(1.0 - truth).max(), (got, truth)
+    assert np.allclose(predictor(0.0).depth_scale(d), 1.0)
 
 
 def test_predictor_budget_caps_each_update_and_catches_up():

@@ -209,14 +209,19 @@ class ObjectSpec(_Block):
 
 class PathSpec(_Block):
     """Desired cut: a Cardinal spline through control points on the rest top surface
-    (object frame), cut at a depth below the deformed surface, and the motion's phases."""
+    (object frame), cut to a depth into the material, and the motion's phases."""
 
     points: list[Vec2] = _f(
         [(-0.05, 0.0), (-0.017, 0.006), (0.017, -0.006), (0.05, 0.0)],
         "control points (x, y) on the rest top surface, object frame; at least 2",
         "m",
     )
-    depth: Pos = _f(0.01, "desired cutting depth below the deformed top surface", "m")
+    depth: Pos = _f(
+        0.01,
+        "desired cutting depth into the material: below the top surface at rest, in material "
+        "coordinates (see planner.material_depth)",
+        "m",
+    )
     tension: Annotated[float, Field(ge=0, le=1)] = _f(0.0, "the Cardinal spline's tension (0: Catmull-Rom)")
     approach: Phase = _f(1.0, "duration of the move to above the path's start", "s")
     plunge: PhasePos = _f(1.0, "duration of the descent to the cutting depth", "s")
@@ -391,6 +396,12 @@ class PlannerSpec(_Block):
 
     compensate_deformation: bool = _f(
         True, "plan on the predicted deformed path; false plans on the rest path (the ablation)"
+    )
+    material_depth: bool = _f(
+        True,
+        "scale the plan's depth under the deformed surface by the model's compression under "
+        "gravity, so that path.depth is cut into the material; false holds the knife "
+        "path.depth under the deformed surface",
     )
     predictor_iterations: Annotated[int, Field(ge=0)] = _f(
         0, "0: solve the predictor to equilibrium at each frame; k > 0: apply k steps of eq. 1 instead"

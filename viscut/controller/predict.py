@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from viscut.deform import Blade, DeformableObject, EquilibriumSolver, blade_vector, delta_sum, explicit_step, from_mesh
 from viscut.deform.knife import sever
-from viscut.mesh import Embedding, SurfaceEmbedding, SurfacePatches, TetMesh
+from viscut.mesh import Embedding, SurfaceEmbedding, SurfacePatches, TetMesh, embed_points
 
 Array = NDArray[np.float64]
 
@@ -97,6 +97,7 @@ class DeformationPredictor:
         self._feat0_model: Array | None = None
         self._feat0_meas: Array | None = None
         self.prev_pos = self.obj.node_pos.copy()
+        self._depth_scale: tuple[tuple[float, float], Array] | None = None
 
     def set_ratio(self, ratio: float) -> None:
         """Use r = theta2/theta1 = m_mean / k (s^2) for gravity; refactors only on a change > 1 %."""
@@ -181,6 +182,31 @@ class DeformationPredictor:
         S = delta_sum(self.obj.model, pos, weight=np.ones(self.obj.model.n_springs))
         idx = self.mesh.tets[self.features.tet]
         return np.einsum("mk,mkd->md", self.features.weights, S[idx])
+
+    def depth_scale(self, depth: float) -> Array:
+        """(k,) per trajectory point: how far below the deformed surface the material point
+        ``depth`` below it at rest lies, over ``depth``, at the model's equilibrium under
+        gravity without the knife.
+
+        The cut's depth is a depth into the material. Gravity compresses a soft sponge's top
+        layers: on the default sponge the top 10 mm of material are 9.93 mm thick once it has
+        sagged, so a knife held 10 mm under the deformed surface cuts 10.07 mm of material.
+        The plan scales its depth by this ratio. It is taken without the knife: the material
+        the blade itself presses down moves with the blade, and a plan that followed it would
+        push the blade deeper the more it pressed. Solved once per ratio, on the model as it is
+        then (before the cut: the model's own cuts would change it at every frame)."""
+        m = self.obj.model
+        key = (self.ratio, float(depth))
+        if self._depth_scale is not None and self._depth_scale[0] == key:
+            return self._depth_scale[1]
+        mesh = self.mesh
+        top = self.trajectory.positions(mesh, mesh.node_rest)
+        deep = embed_points(mesh, top - np.array([0.0, 0.0, depth]))
+        pos = self.obj.solver.solve(m, mesh.node_rest.copy()).pos
+        gap = np.linalg.norm(self.trajectory.positions(mesh, pos) - deep.positions(mesh, pos), axis=1)
+        scale = gap / depth if depth > 0 else np.ones(len(top))
+        self._depth_scale = (key, scale)
+        return scale
 
     def trajectory_now(self, tangents_rest: ArrayLike) -> tuple[Array, Array, Array]:
         """Predicted trajectory points R (k, 3), path tangents (k, 3) and surface normals

@@ -525,7 +525,8 @@ class ControllerSide:
         if not self.c.planner.compensate_deformation:
             return self._rest_pred
         R, tg, N = self.pred.trajectory_now(self._tan_rest)
-        return PathPrediction(self.c.traj_sigma, R, N, tg)
+        scale = self.pred.depth_scale(self.c.depth) if self.c.planner.material_depth else None
+        return PathPrediction(self.c.traj_sigma, R, N, tg, scale)
 
     def _publish(self) -> None:
         """What the units measured, into the state the control path and the records read."""

@@ -5,9 +5,11 @@ parameterised by the rest arc length sigma of the path (so a point of the plan a
 to the same material point however the object deforms). At each sigma the desired knife pose
 of eq. (12) is ``[s n a p]``: s the path tangent (made orthogonal to a), a the deformed
 surface normal (interpolated along the path with the same spline, then normalised), n = a x s
-(right-handed), and p = R(sigma) - depth a: the cutting point X_R at the desired depth below
-the deformed surface. The three knife markers follow by eq. (13) and are projected by eq.
-(14-15).
+(right-handed), and p = R(sigma) - depth lambda(sigma) a: the cutting point X_R that far below
+the deformed surface, where lambda is the material's compression under gravity
+(``PathPrediction.depth_scale``: the desired depth is a depth into the material, and a soft
+top layer is thinner once sagged). The three knife markers follow by eq. (13) and are
+projected by eq. (14-15).
 
 Phases (times from the start of the run): approach (from the initial knife pose to
 ``clearance`` above the path start, translation and rotation by a minimum-jerk law), plunge
@@ -76,12 +78,15 @@ def knife_poses(points: Array, tangents: Array, normals: Array, depth: float | A
 class PathPrediction:
     """Predicted trajectory points (k, 3), path tangents (k, 3) and surface normals (k, 3)
     in F_o, at rest arc lengths ``sigma`` (k,) along the path. ``tangents`` None: use the
-    derivative of the spline through the points."""
+    derivative of the spline through the points. ``depth_scale`` (k,): the cutting depth
+    below the deformed surface is the desired depth times this (the material's compression,
+    :meth:`~viscut.controller.predict.DeformationPredictor.depth_scale`); None: 1."""
 
     sigma: Array
     points: Array
     normals: Array
     tangents: Array | None = None
+    depth_scale: Array | None = None
 
 
 class PosePlan:
@@ -94,10 +99,13 @@ class PosePlan:
         self.length = float(pred.sigma[-1])
         self.ph = phases
         self.depth = depth
+        self._scale = None if pred.depth_scale is None else (np.asarray(pred.sigma), np.asarray(pred.depth_scale))
         self.T0 = np.asarray(T0, dtype=float)
         # the hover pose above the start, the start at depth and the end, in one evaluation
+        ends = np.array([0.0, self.length])
+        d0, d1 = self.depth_at(ends)
         self._hover, self._start, self._end = self.at_sigmas(
-            np.array([0.0, 0.0, self.length]), np.array([-phases.clearance, depth, depth])
+            np.array([0.0, 0.0, self.length]), np.array([-phases.clearance, d0, d1])
         )
         self._slerp_cache: Slerp | None = None
 
@@ -109,6 +117,12 @@ class PosePlan:
             rots = Rotation.from_matrix(np.stack([self.T0[:3, :3], self._hover[:3, :3]]))
             self._slerp_cache = Slerp([0.0, 1.0], rots)
         return self._slerp_cache
+
+    def depth_at(self, sigma: Array) -> Array:
+        """(n,) the cutting depth below the deformed surface at rest arc lengths sigma."""
+        if self._scale is None:
+            return np.full(len(sigma), self.depth)
+        return self.depth * np.interp(sigma, *self._scale)
 
     def at_sigmas(self, sigma: Array, depth: float | Array) -> Array:
         """(n, 4, 4) knife poses at rest arc lengths sigma (n,), ``depth`` scalar or (n,)."""
@@ -142,11 +156,12 @@ class PosePlan:
             out[plu] = T
         if cut.any():
             s = min_jerk((ts[cut] - ph.t_plunge) / ph.cut)
-            out[cut] = self.at_sigmas(s * self.length, self.depth)
+            sig = s * self.length
+            out[cut] = self.at_sigmas(sig, self.depth_at(sig))
         if wd.any():
             s = min_jerk((ts[wd] - ph.t_cut) / ph.withdraw) if ph.withdraw > 0 else np.ones(int(wd.sum()))
             T = np.broadcast_to(self._end, (len(s), 4, 4)).copy()
-            T[:, :3, 3] += (s * (self.depth + ph.clearance))[:, None] * self._end[:3, 2]
+            T[:, :3, 3] += (s * (self.depth_at(np.array([self.length]))[0] + ph.clearance))[:, None] * self._end[:3, 2]
             out[wd] = T
         return out
 
