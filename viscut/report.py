@@ -722,7 +722,8 @@ def _plot_cut(plt, rec):
     axs[2].set_xlabel("arc length along the path (mm)")
     for ax in axs[1:]:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # nothing labelled when no cut was measured
+            ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
 
