@@ -8,7 +8,8 @@ import numpy as np
 from viscut.geometry import make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario
 from viscut.sim import build_world
-from viscut.sim.budget import kerf_offset, plan_pose
+from viscut.plant.measure import kerf_offset
+from viscut.sim.budget import plan_pose
 
 
 def test_the_plan_pose_is_the_pose_the_camera_shows_at_the_plan():

@@ -215,7 +215,7 @@ def budget_series(rec) -> dict[str, Array]:
     """The error budget per cut measurement (mm; :mod:`viscut.sim.budget`): the cut's depth
     error and deviation, the plan's, the tracking's (their differences), |X_R - X_R*|, and
     the blade's offset; NaN where the plan's pose is not known."""
-    from viscut.sim.budget import kerf_offset
+    from viscut.plant.measure import kerf_offset
 
     o, s = rec.obj, rec.world.scenario
     n = len(o.cut_depth)

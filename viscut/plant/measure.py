@@ -19,7 +19,7 @@ from viscut.mesh import TetMesh, pull_back
 
 Array = NDArray[np.float64]
 
-__all__ = ["CutSample", "measure_cut", "distance_to_polyline"]
+__all__ = ["CutSample", "measure_cut", "distance_to_polyline", "kerf_offset"]
 
 
 @dataclass(frozen=True)
@@ -102,3 +102,20 @@ def measure_cut(
     X = X[0]
     dev, s = distance_to_polyline(X[:2], path_xy)
     return CutSample(X, float(mesh.top_z - X[2]), dev, s, float(inside[0]))
+
+
+def kerf_offset(cut_material: ArrayLike, cut_points: ArrayLike, top_z: float, radius: float) -> Array:
+    """Per cut measurement (material X_R, (n, 3)), the depth at which the material parts
+    near it minus X_R's own depth (m; positive: it parts below X_R): the deepest of the
+    crossing points ``cut_points`` (m, 3) within ``radius`` of X_R in the top view, NaN
+    where none is."""
+    Xr = np.asarray(cut_material, dtype=float).reshape(-1, 3)
+    P = np.asarray(cut_points, dtype=float).reshape(-1, 3)
+    out = np.full(len(Xr), np.nan)
+    if not len(P):
+        return out
+    for k, x in enumerate(Xr):
+        near = np.sum((P[:, :2] - x[:2]) ** 2, axis=1) <= radius * radius
+        if near.any():
+            out[k] = (top_z - P[near, 2].min()) - (top_z - x[2])
+    return out

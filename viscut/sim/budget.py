@@ -13,8 +13,9 @@ point X_R* falls in the material. So at each cut measurement, in material coordi
 * **tracking error**: the cut's measured error minus the plan's: what the knife added by not
   being at its plan (image tracking, the arm's dynamics, the object's push on the blade),
   with ``|X_R - X_R*|`` in 3D beside it.
-* **blade offset**: the depth at which the material parts, from the severed springs' (or
-  removed elements') crossing points near the knife, minus X_R's own depth. The measured cut
+* **blade offset** (:func:`viscut.plant.measure.kerf_offset`): the depth at which the
+  material parts, from the severed springs' (or removed elements') crossing points near the
+  knife, minus X_R's own depth. The measured cut
   follows X_R; the material may part above or below it (the blade's contact radius, the
   mesh's spacing).
 """
@@ -28,7 +29,7 @@ from viscut.camera import project
 
 Array = NDArray[np.float64]
 
-__all__ = ["plan_pose", "kerf_offset"]
+__all__ = ["plan_pose"]
 
 
 def _rotvec(w: Array) -> Array:
@@ -87,20 +88,3 @@ def plan_pose(
         if np.abs(d).max() <= tol:
             return T
     return None
-
-
-def kerf_offset(cut_material: ArrayLike, cut_points: ArrayLike, top_z: float, radius: float) -> Array:
-    """Per cut measurement (material X_R, (n, 3)), the depth at which the material parts
-    near it minus X_R's own depth (m; positive: it parts below X_R): the deepest of the
-    crossing points ``cut_points`` (m, 3) within ``radius`` of X_R in the top view, NaN
-    where none is."""
-    Xr = np.asarray(cut_material, dtype=float).reshape(-1, 3)
-    P = np.asarray(cut_points, dtype=float).reshape(-1, 3)
-    out = np.full(len(Xr), np.nan)
-    if not len(P):
-        return out
-    for k, x in enumerate(Xr):
-        near = np.sum((P[:, :2] - x[:2]) ** 2, axis=1) <= radius * radius
-        if near.any():
-            out[k] = (top_z - P[near, 2].min()) - (top_z - x[2])
-    return out
