@@ -121,12 +121,13 @@ def test_refuses_to_overwrite_and_bad_set(short_run, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_ablate_writes_six_rows(tmp_path):
-    """The six variants on the short scenario, run to the end, with every belief exact (so
+def test_ablate_writes_seven_rows(tmp_path):
+    """The seven variants on the short scenario, run to the end, with every belief exact (so
     "calibration used as believed" and "exact calibration" are the same run). Each row is
     its variant's metrics.json; every variant cuts; without the sag compensation the depth error
-    is many times the full method's (achieved 0.78 against 0.06 mm); the two estimators give
-    the same cut (both predict with the measured sag ratio; they differ only in theta_hat)."""
+    is many times the full method's (achieved 0.78 against 0.06 mm); with the depth held under
+    the deformed surface the cut is deeper on average; the two estimators give the same cut
+    (both predict with the measured sag ratio; they differ only in theta_hat)."""
     r = run_cli("ablate", "--out", str(tmp_path / "abl"), "--preset", "exact", *sets())
     assert r.returncode == 0, r.stderr
     j = json.loads((tmp_path / "abl" / "ablation.json").read_text())
@@ -134,12 +135,13 @@ def test_ablate_writes_six_rows(tmp_path):
     assert list(rows) == [
         "full",
         "no_compensation",
+        "surface_depth",
         "known_parameters",
         "second_estimator",
         "calibration_given",
         "exact_calibration",
     ]
-    assert [row["calibration_mode"] for row in j["rows"]] == ["online"] * 4 + ["given"] * 2
+    assert [row["calibration_mode"] for row in j["rows"]] == ["online"] * 5 + ["given"] * 2
     for name, row in rows.items():
         m = load(tmp_path / "abl" / name)
         assert row["status"] == m["status"] == "completed", name
@@ -149,11 +151,13 @@ def test_ablate_writes_six_rows(tmp_path):
     full = rows["full"]["depth_error_rms_mm"]
     assert rows["no_compensation"]["depth_error_rms_mm"] > 4 * full
     assert rows["full"]["depth_error_rms_mm"] < 0.2
+    # the top's compression: 10 mm under the deformed surface is deeper in the material
+    assert rows["surface_depth"]["depth_error_mean_mm"] > rows["full"]["depth_error_mean_mm"] + 0.02
     assert rows["second_estimator"]["depth_error_rms_mm"] == full
     assert rows["second_estimator"]["theta_final"] != rows["full"]["theta_final"]
     assert rows["calibration_given"]["depth_error_rms_mm"] == rows["exact_calibration"]["depth_error_rms_mm"]
     md = (tmp_path / "abl" / "ablation.md").read_text()
-    assert md.count("\n| ") == 7  # header + 6 rows
+    assert md.count("\n| ") == 8  # header + 7 rows
 
 
 def test_rerun_recording(tmp_path):

@@ -20,11 +20,16 @@ __all__ = ["variants", "ablate"]
 
 
 def variants(s: Scenario) -> list[tuple[str, str, dict[str, Any]]]:
-    """(key, description, overrides) of the six variants."""
+    """(key, description, overrides) of the seven variants."""
     second = "gradient" if s.estimator.mode == "rls" else "rls"
     return [
         ("full", f"full method ({s.estimator.mode}, compensation on)", {}),
         ("no_compensation", "no deformation compensation", {"planner": {"compensate_deformation": False}}),
+        (
+            "surface_depth",
+            "depth held under the deformed surface (no compression)",
+            {"planner": {"material_depth": False}},
+        ),
         ("known_parameters", "believed material used as it is (no sag measured)", {"estimator": {"mode": "known"}}),
         ("second_estimator", f"second estimator ({second})", {"estimator": {"mode": second}}),
         ("calibration_given", "calibration used as believed (given)", {"calibration": {"mode": "given"}}),
@@ -44,6 +49,7 @@ def _row(key: str, desc: str, m: dict[str, Any]) -> dict[str, Any]:
         "image_error_rms_last_2s_px": m["image_error_px"]["rms_last_2s"],
         "depth_error_rms_mm": m["cut"]["depth_error_mm"]["rms"],
         "depth_error_max_mm": m["cut"]["depth_error_mm"]["max"],
+        "depth_error_mean_mm": m["cut"]["depth_error_mm"]["mean"],
         "path_deviation_rms_mm": m["cut"]["path_deviation_mm"]["rms"],
         "feature_prediction_error_rms_mm": m["estimate"]["feature_prediction_error_mm"]["rms"],
         "ratio_final": m["estimate"]["ratio_final"],
@@ -64,7 +70,7 @@ def _fmt(v: Any, nd: int = 3) -> str:
 
 
 def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool = True) -> list[dict[str, Any]]:
-    """Run the six variants into ``out``/<variant>; write ablation.md and ablation.json."""
+    """Run the seven variants into ``out``/<variant>; write ablation.md and ablation.json."""
     from viscut.runner import run_to_folder
 
     out = Path(out)
@@ -87,6 +93,7 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
         "image err rms last 2 s (px)",
         "depth err rms (mm)",
         "depth err max (mm)",
+        "depth err mean (mm)",
         "path dev rms (mm)",
         "feature pred err rms (mm)",
         "ratio used (s^2)",
@@ -98,6 +105,7 @@ def ablate(s: Scenario, out: Path, duration: float | None = None, progress: bool
         "image_error_rms_last_2s_px",
         "depth_error_rms_mm",
         "depth_error_max_mm",
+        "depth_error_mean_mm",
         "path_deviation_rms_mm",
         "feature_prediction_error_rms_mm",
         "ratio_final",
