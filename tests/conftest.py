@@ -42,6 +42,21 @@ def run_cli(*args: str, cwd=None, plots: bool = False) -> subprocess.CompletedPr
     )
 
 
+#: how a ``viscut cut`` run says the host starved its control loop (its safe stop)
+HOST_STARVED = "control deadlines missed in a row"
+
+
+def run_cut_on_a_shared_host(*args: str) -> subprocess.CompletedProcess:
+    """``viscut cut ARGS`` against the wall clock, run once more if the first run's control
+    loop was starved by this 2-core host (a miss streak: its safe stop did what it is for,
+    and the run said so). A second failure of any kind is returned as it is."""
+    r = run_cli("cut", *args)
+    if r.returncode != 0 and HOST_STARVED in r.stdout + r.stderr:
+        print("first run starved by the host, run again:", (r.stdout + r.stderr).strip().splitlines()[-1])
+        r = run_cli("cut", *args)
+    return r
+
+
 def sets(extra=()) -> list[str]:
     """``--set`` arguments for the short scenario and ``extra``."""
     out: list[str] = []

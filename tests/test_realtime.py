@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import run_cli, sets
+from conftest import run_cli, run_cut_on_a_shared_host, sets
 from viscut.sim.realtime.shm import Seqlock as _Seqlock
 
 
@@ -43,7 +43,7 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     measured here over five runs: the bounds are 3x the worst). The run folder is viscut
     run's, with the real-time figures."""
     out = tmp_path / "cut"
-    r = run_cli("cut", "--out", str(out), *sets(['robot.command="velocity"']))
+    r = run_cut_on_a_shared_host("--out", str(out), "--force", *sets(['robot.command="velocity"']))
     assert r.returncode == 0, r.stderr + r.stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import load, run_cli, sets
+from conftest import load, run_cli, run_cut_on_a_shared_host, sets
 from viscut.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -189,7 +189,9 @@ def test_a_cut_on_the_simulated_rig_records_and_calibrates(tmp_path):
     # on a loaded machine (at 8 % missed, once, in the calibration motion); what this tests is
     # the recording and the calibration from it
     velocity = ['robot.command="velocity"']
-    r = run_cli("cut", "--out", str(tmp_path / "rt"), "--record", str(rec), "--duration", "9", *sets(velocity))
+    r = run_cut_on_a_shared_host(
+        "--out", str(tmp_path / "rt"), "--record", str(rec), "--force", "--duration", "9", *sets(velocity)
+    )
     assert r.returncode == 0, r.stderr + r.stdout
     assert (rec / "frames.csv").is_file() and (rec / "scenario.toml").is_file()
     r = run_cli("calibrate", str(rec), "--out", str(tmp_path / "calib.toml"))
