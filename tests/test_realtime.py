@@ -43,7 +43,12 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     measured here over five runs: the bounds are 3x the worst). The run folder is viscut
     run's, with the real-time figures."""
     out = tmp_path / "cut"
-    r = run_cut_on_a_shared_host("--out", str(out), "--force", *sets(['robot.command="velocity"']))
+    # the simulated rig's plant shares the two cores with the controller and the vision: its
+    # frames can pause while it solves the first cuts (0.5 s once, in CI), which a rig's camera
+    # does not; the blind limit is raised for the simulated rig, the cut's bounds are not
+    r = run_cut_on_a_shared_host(
+        "--out", str(out), "--force", *sets(['robot.command="velocity"', "controller.max_blind=2.0"])
+    )
     assert r.returncode == 0, r.stderr + r.stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"
