@@ -149,19 +149,22 @@ class SimPlant:
         rec.force.append(self.f_w.copy())
         if cutting:
             c0 = time.process_time()
-            cs = self.measure()
+            # the knife's pose and the intact tetrahedra, once for the cut and its budget
+            T_wk = self.w.arm.knife_pose(self.sim.q)
+            usable = self.obj.intact_tets()
+            cs = self.measure(T_wk, usable)
             rec.cut_t.append(t)
             rec.cut_depth.append(cs.depth)
             rec.cut_dev.append(cs.deviation)
             rec.cut_s.append(cs.arclength)
             rec.cut_material.append(cs.material)
-            self._budget(rec, plan_y)
+            self._budget(rec, plan_y, T_wk, usable)
             rec.cpu_measure += time.process_time() - c0
 
-    def _budget(self, rec: ObjectRecord, plan_y: Array | None) -> None:
-        """The plan's share of the cut measured just now (:mod:`viscut.sim.budget`)."""
+    def _budget(self, rec: ObjectRecord, plan_y: Array | None, T_wk: Array, usable) -> None:
+        """The plan's share of the cut measured just now with the knife at ``T_wk`` (world)
+        through the intact tetrahedra ``usable`` (:mod:`viscut.sim.budget`)."""
         w = self.w
-        T_wk = w.arm.knife_pose(self.sim.q)
         T_star = None if plan_y is None else plan_pose(w.camera.M(), w.arm.markers_knife, plan_y, T_wk)
         if T_star is None:
             rec.plan_material.append(np.full(3, np.nan))
@@ -170,16 +173,19 @@ class SimPlant:
             rec.track_3d.append(np.nan)
             return
         x_star = (self.T_ow @ T_star)[:3, 3]
-        ps = measure_cut(w.plant_mesh, self.obj.node_pos, x_star, w.path_dense, self.obj.intact_tets())
+        ps = measure_cut(w.plant_mesh, self.obj.node_pos, x_star, w.path_dense, usable)
         rec.plan_material.append(ps.material)
         rec.plan_depth.append(ps.depth)
         rec.plan_dev.append(ps.deviation)
         rec.track_3d.append(float(np.linalg.norm(T_wk[:3, 3] - T_star[:3, 3])))
 
-    def measure(self) -> CutSample:
-        """The cut so far, measured in material coordinates at the knife (the records' truth)."""
-        T_ok = self.T_ow @ self.w.arm.knife_pose(self.sim.q)
-        return measure_cut(self.w.plant_mesh, self.obj.node_pos, T_ok[:3, 3], self.w.path_dense, self.obj.intact_tets())
+    def measure(self, T_wk: Array | None = None, usable=None) -> CutSample:
+        """The cut so far, measured in material coordinates at the knife (the records' truth);
+        ``T_wk`` the knife's pose and ``usable`` the intact tetrahedra, if already known."""
+        T_wk = self.w.arm.knife_pose(self.sim.q) if T_wk is None else T_wk
+        usable = self.obj.intact_tets() if usable is None else usable
+        T_ok = self.T_ow @ T_wk
+        return measure_cut(self.w.plant_mesh, self.obj.node_pos, T_ok[:3, 3], self.w.path_dense, usable)
 
     def read_encoders(self) -> tuple[Array, Array]:
         """The joint encoders now (noisy angles; velocities as the arm reports them)."""
