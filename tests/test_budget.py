@@ -9,7 +9,7 @@ from viscut.geometry import make_T, rot_rpy
 from viscut.scenario import apply_overrides, default_scenario
 from viscut.sim import build_world
 from viscut.plant.measure import kerf_offset
-from viscut.sim.budget import plan_pose
+from viscut.sim.budget import _image_and_jacobian, _rotvec, plan_pose
 
 
 def test_the_plan_pose_is_the_pose_the_camera_shows_at_the_plan():
@@ -27,6 +27,31 @@ def test_the_plan_pose_is_the_pose_the_camera_shows_at_the_plan():
         assert Ts is not None
         assert np.abs(Ts[:3, 3] - Tt[:3, 3]).max() < 1e-9 and np.abs(Ts[:3, :3] - Tt[:3, :3]).max() < 1e-9
     assert plan_pose(M, Xk, np.full(6, np.nan), T) is None  # no plan (a joint path is tracked)
+
+
+def test_the_plan_pose_jacobian_is_the_image_derivative():
+    """The analytic Jacobian against central differences of the projection, in translation
+    and in a rotation vector applied on the left."""
+    w = build_world(default_scenario("exact"))
+    M, Xk = w.camera.M(), w.arm.markers_knife
+    T = w.arm.knife_pose(w.q0) @ make_T(rot_rpy(0.1, -0.2, 0.3), [0.01, 0.0, -0.01])
+    y0, J = _image_and_jacobian(M, Xk, T)
+    h = 1e-6
+    for c in range(6):
+        e = np.zeros(6)
+        e[c] = h
+        ys = []
+        for s in (1.0, -1.0):
+            T1 = T.copy()
+            T1[:3, :3] = _rotvec(s * e[3:]) @ T[:3, :3]
+            T1[:3, 3] = T[:3, 3] + s * e[:3]
+            ys.append(_image_and_jacobian(M, Xk, T1)[0])
+        fd = (ys[0] - ys[1]) / (2 * h)
+        assert np.allclose(J[:, c], fd, rtol=1e-6, atol=1e-6 * np.abs(J).max())
+    # a knife behind the camera has no plan pose
+    Tb = T.copy()
+    Tb[:3, 3] = w.camera.T_world_cam[:3, 3] - 0.5 * w.camera.T_world_cam[:3, 2]
+    assert plan_pose(M, Xk, y0, Tb, iters=1) is None
 
 
 def test_the_blade_offset_is_the_deepest_parting_near_the_knife():

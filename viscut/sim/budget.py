@@ -25,7 +25,6 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from viscut.camera import project
 
 Array = NDArray[np.float64]
 
@@ -41,8 +40,26 @@ def _rotvec(w: Array) -> Array:
     return np.eye(3) + (np.sin(a) / a) * K + ((1.0 - np.cos(a)) / (a * a)) * (K @ K)
 
 
-def _markers_image(M: Array, markers_knife: Array, T: Array) -> Array:
-    return project(M, markers_knife @ T[:3, :3].T + T[:3, 3])[0].ravel()
+def _image_and_jacobian(M: Array, markers_knife: Array, T: Array) -> tuple[Array, Array]:
+    """The markers' image (6,) at the knife pose ``T`` and its Jacobian (6, 6) in the pose's
+    increment ``(dt, dw)``: translation ``dt`` and a rotation vector ``dw`` applied on the
+    left (``R <- exp(dw) R``, ``t <- t + dt``), so that ``dp/dt = I`` and ``dp/dw = -[R X]_x``
+    for each marker ``p = R X + t``; through eq. (6)-(7), ``dy/dp = (m12 - y m3) / z``."""
+    RX = markers_knife @ T[:3, :3].T
+    p = RX + T[:3, 3]
+    z = p @ M[2, :3] + M[2, 3]
+    y = (p @ M[:2, :3].T + M[:2, 3]) / z[:, None]
+    J = np.empty((6, 6))
+    if np.any(z <= 1e-6):  # a marker on or behind the camera's plane: no pose to plan
+        J.fill(np.nan)
+        return y.ravel(), J
+    for i in range(3):
+        D = (M[:2, :3] - np.outer(y[i], M[2, :3])) / z[i]  # dy_i/dp_i (2, 3), eq. (20) over z
+        a = RX[i]
+        skew = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+        J[2 * i : 2 * i + 2, :3] = D
+        J[2 * i : 2 * i + 2, 3:] = -D @ skew
+    return y.ravel(), J
 
 
 def plan_pose(
@@ -53,9 +70,9 @@ def plan_pose(
 
     Gauss-Newton on the pose (translation, and a rotation vector applied on the left) from
     ``T_guess`` (the knife's actual pose: the plan is near it while the knife tracks it),
-    with a central-difference Jacobian. Six image coordinates fix the six pose parameters.
-    Returns None when ``y_d`` is not finite or the iteration does not converge to ``tol``
-    (m, rad) in ``iters`` steps.
+    with the analytic Jacobian of eq. (6)-(7). Six image coordinates fix the six pose
+    parameters. Returns None when ``y_d`` is not finite, a marker is not in front of the
+    camera, or the iteration does not converge to ``tol`` (m, rad) in ``iters`` steps.
     """
     M = np.asarray(M, dtype=float)
     X = np.asarray(markers_knife, dtype=float)
@@ -63,28 +80,18 @@ def plan_pose(
     if y.shape != (6,) or not np.all(np.isfinite(y)):
         return None
     T = np.array(T_guess, dtype=float)
-    h = 1e-7
-
-    def moved(T0: Array, d: Array) -> Array:
-        T1 = T0.copy()
-        T1[:3, :3] = _rotvec(d[3:]) @ T0[:3, :3]
-        T1[:3, 3] = T0[:3, 3] + d[:3]
-        return T1
-
     for _ in range(iters):
-        r = _markers_image(M, X, T) - y
-        J = np.empty((6, 6))
-        for c in range(6):
-            e = np.zeros(6)
-            e[c] = h
-            J[:, c] = (_markers_image(M, X, moved(T, e)) - _markers_image(M, X, moved(T, -e))) / (2 * h)
+        y_T, J = _image_and_jacobian(M, X, T)
+        if not np.all(np.isfinite(J)):
+            return None
         try:
-            d = -np.linalg.solve(J, r)
+            d = -np.linalg.solve(J, y_T - y)
         except np.linalg.LinAlgError:
             return None
         if not np.all(np.isfinite(d)):
             return None
-        T = moved(T, d)
+        T[:3, :3] = _rotvec(d[3:]) @ T[:3, :3]
+        T[:3, 3] += d[:3]
         if np.abs(d).max() <= tol:
             return T
     return None
