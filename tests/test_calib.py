@@ -610,6 +610,22 @@ def test_predicted_covariance_matches_the_calibrations(arm_motion):
     assert abs(pos / est.sd["position"] - 1) < 0.3 and abs(rot / est.sd["rotation"] - 1) < 0.3, (pos, rot, est.sd)
 
 
+def test_calibration_information_adds_over_configurations(arm_motion):
+    """Fisher information is additive: the information of a motion is the sum of its
+    configurations' (each with the markers it shows), with the observation counts likewise."""
+    from viscut.controller.plan.excitation import calibration_information
+
+    s, w, Tf, uv = arm_motion
+    rng = np.random.default_rng(3)
+    qs = w.q0 + rng.normal(0, 1, (12, 6)) * np.array([0.1, 0.1, 0.1, 0.4, 0.4, 0.4])
+    cs = w.controller_setup
+    info, n = calibration_information(cs.arm, cs.camera, qs, 0.3, margin_px=5.0)
+    parts = [calibration_information(cs.arm, cs.camera, [q], 0.3, margin_px=5.0) for q in qs]
+    assert 0 < sum(p[1] for p in parts) == n < 3 * len(qs)  # some markers left the image
+    assert np.allclose(info, sum(p[0] for p in parts), rtol=1e-12, atol=1e-9 * np.abs(info).max())
+    assert calibration_information(cs.arm, cs.camera, np.empty((0, 6)), 0.3)[1] == 0
+
+
 def test_excitation_is_planned_for_a_camera_that_sees_two_markers():
     """A low camera in front (0.48 m away, 0.23 m high) that shows only two of the knife's
     markers at the start: the designed poses (all three markers in view) do not fit, so poses

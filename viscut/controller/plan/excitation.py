@@ -100,31 +100,32 @@ def calibration_information(
     Tfk = arm.T_flange_knife
     Xk = arm.markers_knife
     info = np.zeros((N_CALIB, N_CALIB))
-    n_obs = 0
+    qs = np.atleast_2d(np.asarray(qs, dtype=float))
+    if len(qs) == 0:
+        return info, 0
     eps = _steps(K)
     dist0 = np.asarray(camera.dist, dtype=float)
-    for q in np.atleast_2d(np.asarray(qs, dtype=float)):
-        Twf = arm.flange_pose(q)
+    Twf = np.stack([arm.flange_pose(q) for q in qs])  # (k, 4, 4)
+    nm = len(Xk)
 
-        def proj(d: Array) -> Array:
-            R_m = Tfk[:3, :3] @ Rotation.from_rotvec(d[9:12]).as_matrix()
-            t_m = Tfk[:3, 3] + d[12:15]
-            Xw = (Xk @ R_m.T + t_m) @ Twf[:3, :3].T + Twf[:3, 3]
-            return _project_changed(K, T_cw, dist0, d[_CAMERA_PARAMS], Xw)
+    def proj(d: Array) -> Array:
+        """(k, nm, 2) every configuration's marker images with the calibration changed by d."""
+        R_m = Tfk[:3, :3] @ Rotation.from_rotvec(d[9:12]).as_matrix()
+        Xf = Xk @ R_m.T + (Tfk[:3, 3] + d[12:15])  # the markers in the flange frame
+        Xw = np.einsum("kij,mj->kmi", Twf[:, :3, :3], Xf) + Twf[:, None, :3, 3]
+        return _project_changed(K, T_cw, dist0, d[_CAMERA_PARAMS], Xw.reshape(-1, 3)).reshape(len(qs), nm, 2)
 
-        y0 = proj(np.zeros(N_CALIB))
-        Xc0 = (arm.markers(q) @ T_cw[:3, :3].T) + T_cw[:3, 3]
-        vis = (Xc0[:, 2] > 1e-3) & camera.in_image(y0, margin_px)
-        if not vis.any():
-            continue
-        J = np.empty((len(Xk), 2, N_CALIB))
-        for j in range(N_CALIB):
-            d = np.zeros(N_CALIB)
-            d[j] = eps[j]
-            J[:, :, j] = (proj(d) - proj(-d)) / (2 * eps[j])
-        Jv = J[vis].reshape(-1, N_CALIB)
-        info += Jv.T @ Jv / sigma_px**2
-        n_obs += int(vis.sum())
+    y0 = proj(np.zeros(N_CALIB))
+    Xc0 = np.stack([arm.markers(q) for q in qs]) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    vis = (Xc0[..., 2] > 1e-3) & camera.in_image(y0.reshape(-1, 2), margin_px).reshape(len(qs), nm)
+    J = np.empty((len(qs), nm, 2, N_CALIB))
+    for j in range(N_CALIB):
+        d = np.zeros(N_CALIB)
+        d[j] = eps[j]
+        J[..., j] = (proj(d) - proj(-d)) / (2 * eps[j])
+    Jv = J[vis].reshape(-1, N_CALIB)
+    info = Jv.T @ Jv / sigma_px**2
+    n_obs = int(vis.sum())
     return info, n_obs
 
 
