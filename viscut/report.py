@@ -125,7 +125,9 @@ METRICS: dict[str, str] = {
     "estimate.clipped": "number of stability clips of theta_hat",
     "estimate.feature_prediction_error_mm.rms": "predicted minus true feature marker positions, RMS (mm)",
     "estimate.feature_prediction_error_mm.final": "the same at the last frame (mm)",
+    "estimate.feature_prediction_error_mm.cut_rms": "the same over the frames captured during the cut (mm)",
     "planner.compensate_deformation": "the switch",
+    "planner.correction": "the in-cut model correction: 'none' or 'features'",
     "planner.replans": "number of replans",
     "vision.identity_swaps": "marker identities swapped by the tracker",
     "vision.knife_found_fraction": "fraction of knife markers found",
@@ -365,6 +367,11 @@ def metrics(rec) -> dict[str, Any]:
     # the predictor does not follow the probing touches (the blade's face pressing the top
     # beside the markers): their frames do not count
     fe = np.asarray([e for e, tc in zip(rec.frames.feat_err, rec.frames.feat_touching) if not tc]) * 1e3
+    # the frames captured while the knife cuts (the cut measurements' span)
+    ct = rec.obj.cut_t
+    fe_cut = (
+        np.asarray([e for e, tv in zip(rec.frames.feat_err, rec.frames.t_vis) if ct and ct[0] <= tv <= ct[-1]]) * 1e3
+    )
     c = rec.controller
     m = {
         "status": rec.status,
@@ -388,11 +395,13 @@ def metrics(rec) -> dict[str, Any]:
             "clipped": int(c.est.clipped),
             "feature_prediction_error_mm": {
                 "rms": _num(_rms(fe)),
+                "cut_rms": _num(_rms(fe_cut)),
                 "final": _num(float(np.mean(fe[-1]))) if len(fe) else None,
             },
         },
         "planner": {
             "compensate_deformation": bool(s.planner.compensate_deformation),
+            "correction": s.planner.correction,
             "replans": int(c.planner.replans) if c.planner is not None else 0,
         },
         "vision": _vision(rec),

@@ -403,6 +403,14 @@ class PlannerSpec(_Block):
         "gravity, so that path.depth is cut into the material; false holds the knife "
         "path.depth under the deformed surface",
     )
+    correction: Literal["none", "features"] = _f(
+        "none",
+        "'features': correct the predicted path during the cut by the feature markers' image "
+        "residuals against the model (a Gaussian-process estimate of the model's error field); "
+        "'none': the model's prediction as it is",
+    )
+    correction_sd: Pos = _f(5e-4, "the prior sd of the model's error field for 'features'", "m")
+    correction_length: Pos = _f(0.015, "the error field's correlation length over the object for 'features'", "m")
     predictor_iterations: Annotated[int, Field(ge=0)] = _f(
         0, "0: solve the predictor to equilibrium at each frame; k > 0: apply k steps of eq. 1 instead"
     )

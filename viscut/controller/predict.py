@@ -162,6 +162,11 @@ class DeformationPredictor:
             self.obj.model, ev = sever(self.obj.model, pos, bv, self.obj.fracture_strain, time)
             self.obj.cuts.extend(ev)
 
+    @property
+    def anchored(self) -> bool:
+        """Whether :meth:`start` has anchored the prediction on measured rest features."""
+        return self._feat0_meas is not None
+
     def rest_features(self) -> Array:
         """(l, 3) the feature markers at rest as last anchored by :meth:`start` (F_o): the
         measured image points on the model's settled height; the model's own settled

@@ -42,6 +42,7 @@ from viscut.camera import Camera, depth, project
 from viscut.controller.belief import Belief
 from viscut.controller.camera_calibration import CameraCalibration
 from viscut.controller.commander import Commander, warm_up
+from viscut.controller.correction import FeatureCorrection
 from viscut.controller.control import (
     ControllerGains,
     ControlOutput,
@@ -128,6 +129,7 @@ class ControllerSide:
             budget=c.planner.predictor_budget,
         )
         self._U = self.pred.unit_displacement(self.ratio_nominal) if material.estimate_ratio else None
+        self.correction = FeatureCorrection.for_setup(c)
         self._prev_feat: Array | None = None
         self._prev_nodes: Array | None = None
         rest = c.traj_embed.positions(c.mesh, c.mesh.node_rest)
@@ -253,6 +255,10 @@ class ControllerSide:
             self._rest_frame(t, fuv, fvis)
         self._plan_touches_when_due(t, q)
         feat_now = self._estimator_step(away, fuv, fvis)
+        if self.correction is not None:  # this frame's prediction as made before its image
+            feat_now = feat_now + self.correction.at_features
+            if s.started and not away and self.pred.anchored:
+                self.correction.update(self.belief.M_o, self.pred.features_now(), fuv, fvis, s.obs.pixel_sigma)
         if self._ready_for_visual(t, calibrating):
             self._replan(t, q, t_now)
         s.started = True
@@ -284,6 +290,8 @@ class ControllerSide:
         T_wk = b.arm.knife_pose(q)
         y_pred = s.obs.predict_image(q)
         f_pred = self.pred.features_now()
+        if self.correction is not None:
+            f_pred = f_pred + self.correction.at_features
         f_uv = project(b.M_o, f_pred, on_behind="nan")[0]
         X_k = (T_wk[:3, :3] @ b.arm.markers_knife.T).T + T_wk[:3, 3]
         z_k, z_f = depth(b.M, X_k), depth(b.M_o, f_pred)
@@ -424,6 +432,8 @@ class ControllerSide:
         with np.errstate(all="ignore"):
             mean_uv = np.nanmean(np.where(vis[:, :, None], uv, np.nan), axis=0)
         self.pred.start(mean_uv, self.belief.M_o, np.any(vis, axis=0))
+        if self.correction is not None:
+            self.correction.reset()
         self.shared.feat_rest_believed = self.pred.rest_features()
 
     def _plan_touches_when_due(self, t: float, q: Array) -> None:
@@ -525,6 +535,8 @@ class ControllerSide:
         if not self.c.planner.compensate_deformation:
             return self._rest_pred
         R, tg, N = self.pred.trajectory_now(self._tan_rest)
+        if self.correction is not None:
+            R = R + self.correction.across_path(N, tg)
         scale = self.pred.depth_scale(self.c.depth) if self.c.planner.material_depth else None
         return PathPrediction(self.c.traj_sigma, R, N, tg, scale)
 
