@@ -158,6 +158,19 @@ METRICS: dict[str, str] = {
     "calibration.object_in_camera_deg": "the same, rotation (deg)",
     "calibration.knife_mount_mm": "knife mount against the truth (mm)",
     "calibration.knife_mount_deg": "the same, rotation (deg)",
+    "calibration.camera_position_sd_mm": (
+        "the sd the controller believed of the camera's centre, weakest direction (mm; None: not estimated)"
+    ),
+    "calibration.camera_rotation_sd_deg": "the same, of its rotation (deg)",
+    "calibration.focal_sd_pct": "the same, of the focal length (%)",
+    "calibration.principal_point_sd_px": "the same, of the principal point, weakest direction (px)",
+    "calibration.knife_mount_sd_mm": "the same, of the knife mount's position (mm)",
+    "calibration.knife_mount_sd_deg": "the same, of its rotation (deg)",
+    "calibration.object_in_camera_sd_mm": "the same, of the object's position in the camera, weakest direction (mm)",
+    "calibration.object_in_camera_sd_deg": "the same, of its rotation (deg)",
+    "material.surface_height_sd_mm": (
+        "the sd the object pose's covariance gives the top's height in the robot base (mm)"
+    ),
     "material.note": "what the controller made of the material",
     "material.touch.status": "off, skipped: <why>, or N of M touches measured",
     "material.touch.touches": "per touch: offset_mm, sd_mm, node, peak_force_n, rms_n, readings",

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from viscut.camera import project
-from viscut.controller.calib import pose_error
+from viscut.controller.calib import _T_rvec, pose_error, rvec_T
 from viscut.controller.plan import Phases
 from viscut.controller.predict import DeformationPredictor
 from viscut.controller.side import ControllerSide, FrameReport
@@ -395,6 +395,30 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
         "object_in_camera_deg": ir,
         "knife_mount_mm": kp,
         "knife_mount_deg": kr,
+        **believed_sds(ce, oe),
+    }
+
+
+def believed_sds(ce, oe) -> dict:
+    """The standard deviations the controller believed of its calibration (for metrics.json,
+    beside the errors): the camera estimate ``ce``'s (position of the centre and rotation
+    along their weakest directions, focal, principal point, mount) and the object pose
+    ``oe``'s in the camera; None for what was not estimated (a calibration given)."""
+
+    def r(v: float | None, scale: float) -> float | None:
+        return None if v is None or not np.isfinite(v) else round(float(v) * scale, 6)
+
+    sd = {} if ce is None else ce.sd
+    mm, deg = 1e3, float(np.degrees(1.0))
+    return {
+        "camera_position_sd_mm": r(sd.get("position"), mm),
+        "camera_rotation_sd_deg": r(sd.get("rotation"), deg),
+        "focal_sd_pct": r(sd.get("focal"), 100.0),
+        "principal_point_sd_px": r(sd.get("principal"), 1.0),
+        "knife_mount_sd_mm": r(sd.get("mount_position"), mm),
+        "knife_mount_sd_deg": r(sd.get("mount_rotation"), deg),
+        "object_in_camera_sd_mm": None if oe is None else r(oe.sd_position, mm),
+        "object_in_camera_sd_deg": None if oe is None else r(oe.sd_rotation, deg),
     }
 
 
@@ -444,8 +468,32 @@ def material_errors(w: World, ctrl: ControllerSide, feat_rest_true: Array | None
     out["surface_height_mm"] = round(est_top * 1e3, 6)
     out["surface_height_true_mm"] = round(true_top * 1e3, 6)
     out["surface_height_error_mm"] = round((est_top - true_top) * 1e3, 6)
+    oe = ctrl.shared.object_estimate
+    sd_top = None if oe is None else _height_sd(oe, ctrl.camera.T_world_cam, believed)
+    out["surface_height_sd_mm"] = None if sd_top is None else round(sd_top * 1e3, 6)
     out["object_height_error_mm"] = round(float(T[2, 3] - w.T_world_obj[2, 3]) * 1e3, 6)
     return out
+
+
+def _height_sd(oe, T_world_cam: Array, feat: Array) -> float | None:
+    """The sd (m) of the top's height in the robot base (the mean of the feature markers
+    ``feat`` (l, 3, F_o)) that the object pose ``oe``'s covariance gives, by central
+    differences over its rotation vector and translation in the camera frame."""
+    rv, tv = _T_rvec(oe.T_cam_obj)
+    p = np.r_[rv, tv]
+    c = feat.mean(axis=0)
+
+    def z(x: Array) -> float:
+        T = T_world_cam @ rvec_T(x[:3], x[3:])
+        return float(T[2, :3] @ c + T[2, 3])
+
+    J = np.empty(6)
+    for j in range(6):
+        d = np.zeros(6)
+        d[j] = 1e-7
+        J[j] = (z(p + d) - z(p - d)) / 2e-7
+    v = float(J @ oe.cov @ J)
+    return float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else None
 
 
 def _finite_or_none(v: float) -> float | None:
