@@ -168,6 +168,9 @@ METRICS: dict[str, str] = {
     "calibration.knife_mount_sd_deg": "the same, of its rotation (deg)",
     "calibration.object_in_camera_sd_mm": "the same, of the object's position in the camera, weakest direction (mm)",
     "calibration.object_in_camera_sd_deg": "the same, of its rotation (deg)",
+    "calibration.camera_pose_nees": (
+        "the camera pose's error against the truth normalised by its believed covariance (chi-square 6 dof)"
+    ),
     "material.surface_height_sd_mm": (
         "the sd the object pose's covariance gives the top's height in the robot base (mm)"
     ),

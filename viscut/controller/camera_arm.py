@@ -44,6 +44,8 @@ class CameraEstimate:
             ``mount_rotation`` (rad), ``k1`` and ``k2`` (1; 0 when not estimated).
         dist: the lens's distortion (k1, k2, p1, p2, k3): k1 and k2 estimated (when asked),
             the others as given.
+        cov_pose: (6, 6) the covariance of ``T_cam_world``'s rotation vector and translation
+            as fitted (the other parameters marginalised), for consistency checks (NEES).
     """
 
     K: Array
@@ -54,6 +56,7 @@ class CameraEstimate:
     n_points: int
     sd: dict[str, float]
     dist: Array = field(default_factory=lambda: np.zeros(5))
+    cov_pose: Array = field(default_factory=lambda: np.full((6, 6), np.inf))
 
     @property
     def T_world_cam(self) -> Array:
@@ -145,9 +148,9 @@ def calibrate_camera_arm(
             lens, sol = [], plain
     K, T_cw, Tfk = pb.unpack(sol.x)
     rms = float(np.sqrt(np.mean(sol.fun[:n_pix] ** 2)))
-    sd = pb.sd(sol, K, lens)
+    sd, cov_pose = pb.sd(sol, K, lens)
     mount = Tfk if estimate_mount else None
-    return CameraEstimate(K, T_cw, mount, rms, pb.n_frames, pb.n_seen, sd, pb.lens_of(sol.x, lens))
+    return CameraEstimate(K, T_cw, mount, rms, pb.n_frames, pb.n_seen, sd, pb.lens_of(sol.x, lens), cov_pose)
 
 
 class _CameraArm:
@@ -298,9 +301,10 @@ class _CameraArm:
             args=(which,),
         )
 
-    def sd(self, sol, K: Array, lens: list[int]) -> dict[str, float]:
-        """The estimate's standard deviations from the fit's covariance; the camera centre's
-        c = -R^T t by the chain rule (numerically) from the pose block."""
+    def sd(self, sol, K: Array, lens: list[int]) -> tuple[dict[str, float], Array]:
+        """The estimate's standard deviations from the fit's covariance (the camera centre's
+        c = -R^T t by the chain rule, numerically, from the pose block), and the pose block
+        itself (6, 6: the rotation vector and translation of ``T_cam_world``)."""
         cov = _cov(sol.jac, sol.fun, len(sol.x), self.noise_px)
         idx = np.arange(self.i_cam, self.i_cam + 6)
 
@@ -329,4 +333,4 @@ class _CameraArm:
         }
         for j, i in enumerate(lens):
             sd[f"k{i + 1}"] = float(np.sqrt(max(cov[self.i_lens + j, self.i_lens + j], 0.0)))
-        return sd
+        return sd, C_pose

@@ -396,7 +396,29 @@ def calibration_errors(w: World, ctrl: ControllerSide) -> dict:
         "knife_mount_mm": kp,
         "knife_mount_deg": kr,
         **believed_sds(ce, oe),
+        "camera_pose_nees": None if ce is None else _round_or_none(pose_nees(ce, tr.camera.T_cam_world), 6),
     }
+
+
+def pose_nees(ce, T_cam_world_true: Array) -> float:
+    """The normalised estimation error squared of a camera estimate ``ce``'s pose against the
+    truth: ``e^T C^-1 e`` with ``e`` the difference of ``T_cam_world``'s rotation vector and
+    translation (the fit's own parameters) and ``C`` their covariance (``ce.cov_pose``).
+    For a consistent estimator it is chi-square with 6 degrees of freedom (mean 6)."""
+    rv, tv = _T_rvec(ce.T_cam_world)
+    rv0, tv0 = _T_rvec(T_cam_world_true)
+    a = float(np.linalg.norm(rv0))
+    if a > 0:  # the truth's rotation vector nearest the estimate's (the same rotation)
+        rv0 = min((rv0, rv0 * (1.0 - 2.0 * np.pi / a)), key=lambda r: float(np.linalg.norm(r - rv)))
+    e = np.r_[rv - rv0, tv - tv0]
+    try:
+        return float(e @ np.linalg.solve(ce.cov_pose, e))
+    except np.linalg.LinAlgError:
+        return float("nan")
+
+
+def _round_or_none(v: float, digits: int) -> float | None:
+    return round(float(v), digits) if np.isfinite(v) else None
 
 
 def believed_sds(ce, oe) -> dict:
