@@ -285,6 +285,8 @@ def _run(args: argparse.Namespace) -> int:
             raise BadInput("--record: must be another folder than --out")
         _check_out(record, args.force, "--record")
     _check_duration(args.duration, scen)
+    if scen.fault is not None:
+        raise BadInput("fault: faults are injected on viscut cut's real-time runner; viscut run injects none")
     from viscut.sim.frame_path import check_mode
 
     try:
@@ -359,6 +361,8 @@ def _cut(args: argparse.Namespace) -> int:
     scen = _cut_scenario(args)
     if kind != "sim":
         _check_rig_belief(scen, args)
+        if scen.fault is not None:
+            raise BadInput("fault: faults are injected on the simulated rig only (--robot sim), never on an arm")
     _check_duration(args.duration, scen)
     preflight(scen)
     if args.recording:

@@ -512,6 +512,18 @@ class NoiseSpec(_Block):
     )
 
 
+class FaultSpec(_Block):
+    """A fault injected on ``viscut cut``'s simulated robot or camera (:mod:`viscut.io.faults`):
+    for tests and fault studies of the safe stop."""
+
+    kind: Literal[
+        "robot_drop", "encoder_nan", "encoder_jump", "camera_stall", "camera_stale", "camera_reorder", "force_spike"
+    ] = _f("camera_stall", "which fault (docs/hardware.md lists what each does)")
+    at: NonNeg = _f(5.0, "when it begins, on the run's clock", "s")
+    duration: Pos = _f(0.05, "how long it lasts (robot_drop: for good)", "s")
+    size: Pos = _f(0.05, "encoder_jump: the first joint's jump (rad); force_spike: the spike along z (N)")
+
+
 class CalibrationSpec(_Block):
     """How the controller's *belief* of the calibration and material differs from the
     plant's truth, and what the controller does about it.
@@ -673,6 +685,7 @@ class Scenario(_Block):
         None, "absolute believed values (a calibration's result) that replace the truth plus `calibration`'s errors"
     )
     vision: VisionSpec | None = _f(None, "the marker colours the detector takes (default: saturated red and green)")
+    fault: FaultSpec | None = _f(None, "a fault injected on viscut cut's simulated robot or camera (none by default)")
 
     @model_validator(mode="after")
     def _safe_name(self) -> "Scenario":

@@ -79,7 +79,7 @@ def _withdrawing(side: Context, t: float, q: Array, qd: Array) -> tuple[ControlO
     s = side.shared
     assert s.withdrawal is not None
     out = side.commander.track(t, q, qd, s.withdrawal.path)
-    if t >= s.withdrawal.path.motion_end + 0.2 + side.commander.lead and s.stop_reason is None:
+    if t >= s.withdrawal.done_at(side.commander.lead) and s.stop_reason is None:
         s.stop_reason = s.withdrawal.reason + "; knife withdrawn"
     return out, _NAN6
 

@@ -29,6 +29,15 @@ class Withdrawal:
     path: JointPath
     reason: str
 
+    def done_at(self, lead: float) -> float:
+        """When the knife is withdrawn and the run stops: the path's end, ``SETTLE`` s for the
+        arm to come to rest on it, and the commands' ``lead`` (s) across the actuation."""
+        return self.path.motion_end + SETTLE + lead
+
+
+#: s: after the withdrawal's path ends, the arm comes to rest on it for this long
+SETTLE = 0.2
+
 
 def withdrawal(arm: Arm, q: Array, t: float, lift: float, reason: str) -> Withdrawal:
     """The path that lifts the knife by ``lift`` m along the blade's up direction from ``q`` at

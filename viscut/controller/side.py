@@ -163,6 +163,15 @@ class ControllerSide:
         return self.shared.schedule
 
     @property
+    def t_end(self) -> float:
+        """When the run is over: the schedule's end or, with a safe stop begun, a period after
+        the knife is withdrawn, whichever is later."""
+        s, end = self.shared, self.shared.schedule.t_end
+        if s.withdrawal is None:
+            return end
+        return max(end, s.withdrawal.done_at(self.commander.lead) + self.commander.dt)
+
+    @property
     def stop_reason(self) -> str | None:
         return self.shared.stop_reason
 

@@ -275,13 +275,15 @@ class TouchProbe:
             if len(tc.h) < 8:
                 reports.append({"status": f"no measurement ({len(tc.h)} readings)"})
                 continue
-            fit = fit_touch(np.array(tc.h), np.array(tc.f), noise=sigma)
+            f, spikes = despike(np.array(tc.f), sigma)
+            fit = fit_touch(np.array(tc.h), f, noise=sigma)
             rep: dict[str, Any] = {
                 "offset_mm": round((fit.contact - r0) * 1e3, 4),
                 "sd_mm": round(min(fit.sd, 1.0) * 1e3, 4),
                 "peak_force_n": round(fit.peak, 5),
                 "rms_n": round(fit.rms, 5),
                 "readings": len(tc.h),
+                "spikes": spikes,
             }
             if tc.h_model is not None and tc.f_model is not None:
                 model = fit_touch(tc.h_model, tc.f_model, noise=1e-6)
@@ -327,3 +329,24 @@ def first_node(c: ControllerSetup, tc: Touch, contact: float, sigma: float, T_ob
     under = tc.under
     d = np.linalg.norm(c.mesh.node_rest[under, :2] - p_o[:2], axis=1)
     return int(under[int(np.argmin(d))])
+
+
+#: a force reading this many sensor sds off the median of its neighbourhood is a spike
+SPIKE_SDS = 5.0
+
+
+def despike(f: Array, sigma: float, half: int = 2) -> tuple[Array, int]:
+    """The touch's force readings ``f`` (n,) with spikes replaced by the median of the
+    readings within ``half`` of each, and how many there were: a reading more than
+    ``SPIKE_SDS`` sds (``sigma``, N) off that median. A touch's force rises steadily
+    with the depth, so a smooth curve is its own running median and stays as it is; a spike
+    of up to ``half`` readings in a row (an electrical glitch, a knock on the sensor) is
+    removed."""
+    f = np.asarray(f, dtype=float)
+    n = len(f)
+    if n < 2 * half + 1:
+        return f.copy(), 0
+    pad = np.pad(f, half, mode="edge")
+    med = np.median(np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1), axis=1)
+    bad = np.abs(f - med) > SPIKE_SDS * sigma
+    return np.where(bad, med, f), int(bad.sum())

@@ -32,6 +32,7 @@ __all__ = [
     "COMMAND_KINDS",
     "sleep_until",
     "command_problem",
+    "RobotConnectionLost",
 ]
 
 #: s: :func:`sleep_until` sleeps until this long before the deadline, then spins
@@ -51,6 +52,10 @@ def sleep_until(t: float) -> None:
 #: What a robot takes each period: joint torques (N m) or joint velocities (rad/s).
 CommandKind = Literal["torque", "velocity"]
 COMMAND_KINDS: tuple[str, ...] = ("torque", "velocity")
+
+
+class RobotConnectionLost(ConnectionError):
+    """The robot stopped answering: its readings and the commands no longer reach it."""
 
 
 @dataclass(frozen=True)

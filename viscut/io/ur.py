@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from viscut.io.base import CommandKind, JointState, command_problem, sleep_until
+from viscut.io.base import CommandKind, JointState, RobotConnectionLost, command_problem, sleep_until
 
 Array = NDArray[np.float64]
 
@@ -128,6 +128,9 @@ class URRobot:
         on this host's monotonic clock at the read (the arm's own ``getTimestamp`` runs on
         another clock)."""
         t = time.monotonic()
+        connected = getattr(self._r, "isConnected", None)
+        if connected is not None and not connected():
+            raise RobotConnectionLost("the RTDE receive interface lost its connection to the arm")
         q = np.asarray(self._r.getActualQ(), float)
         qd = np.asarray(self._r.getActualQd(), float)
         f = np.asarray(self._r.getActualTCPForce(), float)

@@ -170,7 +170,7 @@ class _Lockstep:
     def t_end(self) -> float:
         """The schedule is the controller's (a calibration motion may put the approach off); the
         loop runs until it is over, or for ``duration`` s."""
-        t_end = self.ctrl.phases.t_end
+        t_end = self.ctrl.t_end
         return t_end if self.duration is None else min(self.duration, t_end)
 
     def capture(self, k: int, q_enc: Array, qd_enc: Array) -> None:

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from viscut.errors import RunFailed
+from viscut.io.faults import Fault, wrap_backends
 from viscut.io.base import FrameSource, Robot
 from viscut.scenario import Scenario, command_rate
 from viscut.sim.realtime.plant_process import PlantProcess
@@ -199,6 +200,11 @@ def cut_to_folder(
     (out / "scenario.toml").write_text(dumps_scenario(scen), encoding="utf-8")
     t0 = time.monotonic()
     plant, robot, camera = _backends(scen, kind, host, camera_spec, period, t0)
+    fault = None
+    if scen.fault is not None:
+        f = scen.fault
+        fault = Fault(f.kind, f.at, f.duration, f.size)
+        robot, camera = wrap_backends(robot, camera, fault)
     try:
         res = run_cut(
             scen,
@@ -224,5 +230,7 @@ def cut_to_folder(
     m["realtime"] = {k: v for k, v in res.realtime.items() if not k.startswith("_")}
     m["realtime"]["robot"] = robot_spec
     m["realtime"]["camera"] = camera_spec
+    if fault is not None:  # what was injected, and what the run made of it
+        m["fault"] = {**fault.describe(), "outcome": rec.status}
     report.write_run_files(rec, m, out, plots=res.simulated)
     return m

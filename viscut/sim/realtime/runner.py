@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from viscut.controller.side import ControllerSide
 from viscut.errors import RunFailed, interrupt, one_line
-from viscut.io.base import FrameSource, Robot, command_problem
+from viscut.io.base import FrameSource, JointState, Robot, RobotConnectionLost, command_problem
 from viscut.scenario import Scenario
 from viscut.sim.frame_path import FrameAdopter, _model_list
 from viscut.sim.loop import RunRecord, finish_record, record_frame
@@ -47,6 +47,11 @@ __all__ = ["CutResult", "run_cut", "workspace_box", "MISS_STREAK"]
 
 #: s: control deadlines missed in a row for this long stop the arm
 MISS_STREAK = 0.05
+#: s: encoder readings that are not finite or jump for longer than this stop the arm where it
+#: is; shorter, the last good reading carries the safe stop's withdrawal through them
+ENCODER_BLIND = 0.1
+#: s: no camera frame by this time on the run's clock stops the run
+FIRST_FRAME_WAIT = 10.0
 
 
 def workspace_box(w: World) -> tuple[Array, Array]:
@@ -81,7 +86,9 @@ class _Timing:
     frames: int = 0
     frame_errors: int = 0
     frames_dropped: int = 0
+    frames_out_of_order: int = 0
     vision_errors: list[str] = field(default_factory=list)
+    encoder_faults: list[str] = field(default_factory=list)  # the first bad reading of each run of them
 
 
 class _Stop(Exception):
@@ -110,6 +117,8 @@ class _Cut:
         self.status = "completed"
         self.pending: list[tuple[bytes, bool]] = []  # states not yet adopted: (bytes, sticky)
         self.last_frame: float | None = None  # the capture time of the last frame processed
+        self._good: JointState | None = None  # the last encoder reading that passed the checks
+        self._bad_since: float | None = None  # when the readings went bad, if they are
         self._fork_children(camera, truth, record)
         self.ctrl = self._build_controller()
         self.rec = RunRecord(self.w, duration=duration, frame_path="process")
@@ -157,7 +166,7 @@ class _Cut:
 
     # -- the loop ------------------------------------------------------------------------------
     def t_end(self) -> float:
-        t_end = self.ctrl.phases.t_end
+        t_end = self.ctrl.t_end
         return t_end if self.duration is None else min(self.duration, t_end)
 
     def run(self, progress: bool, clock_t0: float | None) -> CutResult:
@@ -184,6 +193,9 @@ class _Cut:
                         last_prog = t
         except _Stop as s:
             self._stop_with(str(s))
+        except RobotConnectionLost as e:  # the arm's own controller holds it (a protective stop)
+            t_last = self.rec.t[-1] if self.rec.t else 0.0
+            self._stop_with(f"stopped: robot connection lost after t = {t_last:.3f} s: {one_line(e)}")
         except Exception as e:
             self._stop_with(f"failed: {type(e).__name__}: {one_line(e)}")
         finally:
@@ -213,7 +225,7 @@ class _Cut:
             raise _Stop("stopped: interrupted")
         if self.plant is not None and self.plant.ended:
             raise _Stop("plant ended")
-        js = robot.read()
+        js = self._checked(robot.read())
         self.ring.write(js)
         t = js.t
         self._watch_frames(t, js.q)
@@ -239,11 +251,51 @@ class _Cut:
         return t
 
     def _watch_frames(self, t: float, q: Array) -> None:
-        """No frame at all for max_blind during the plunge or the cut: withdraw and stop."""
+        """No frame for max_blind once frames have come, or during the plunge or the cut at
+        all, or none in the first ``FIRST_FRAME_WAIT`` s: withdraw and stop."""
         ctrl, seen = self.ctrl, self.last_frame
         blind = ctrl.safety.max_blind
-        if ctrl.phase(t) in ("plunge", "cut") and ctrl.safe_stop is None and (seen is None or t - seen > blind):
+        if ctrl.safe_stop is not None:
+            return
+        if seen is None:
+            lost = ctrl.phase(t) in ("plunge", "cut") or t > FIRST_FRAME_WAIT
+        else:
+            lost = t - seen > blind
+        if lost:
             ctrl.begin_safe_stop(t, q, f"vision lost at t = {t:.3f} s (no frame for {blind:g} s)")
+
+    def _checked(self, js: JointState) -> JointState:
+        """The reading, or, when it is not finite or jumps faster than the joints can move, the
+        last good one carried on at its velocity, the safe stop begun (a withdrawal needs only
+        a few good readings to go on from). Readings bad for longer than ``ENCODER_BLIND``
+        stop the arm where it is."""
+        q, qd, good = js.q, js.qd, self._good
+        why = None
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+            why = "not finite"
+        elif good is not None:
+            dt = max(js.t - good.t, self.period)
+            lim = 2.0 * self.ctrl.arm.qd_limit * dt + 1e-3
+            jump = np.abs(q - good.q)
+            if np.any(jump > lim):
+                j = int(np.argmax(jump / lim))
+                why = f"joint {j + 1} jumped {jump[j]:.4f} rad in {dt * 1e3:.1f} ms"
+        if why is None:
+            self._good, self._bad_since = js, None
+            return js
+        if good is None:
+            raise _Stop(f"stopped: encoder reading {why} at t = {js.t:.3f} s, before any good one")
+        if self._bad_since is None:
+            self._bad_since = js.t
+            self.timing.encoder_faults.append(f"{why} at t = {js.t:.3f} s")
+        if js.t - self._bad_since > ENCODER_BLIND:
+            raise _Stop(
+                f"stopped: encoder readings bad for {js.t - self._bad_since:.3f} s from t = {self._bad_since:.3f} s "
+                f"({self.timing.encoder_faults[-1]}); the arm is held where it is"
+            )
+        if self.ctrl.safe_stop is None:
+            self.ctrl.begin_safe_stop(js.t, good.q, f"encoder reading {why} at t = {js.t:.3f} s")
+        return JointState(js.t, good.q + good.qd * (js.t - good.t), good.qd.copy(), js.force)
 
     def _check_command(self, t: float, u: Array, q: Array) -> None:
         arm = self.ctrl.arm  # the current calibration's (the knife mount)
@@ -303,6 +355,7 @@ class _Cut:
             res: VisionResult = msg[1]
             tm.frames += 1
             tm.frames_dropped = int(res.dropped)
+            tm.frames_out_of_order = int(res.out_of_order)
             if res.models:
                 self.adopter.learn(self.adopter.unpack(res.models))
             # the newest state supersedes the others not yet adopted, except those that carry
@@ -350,6 +403,8 @@ class _Cut:
             "jitter_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99), "max": _pct(st, 100)},
             "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
             "frames_dropped": int(tm.frames_dropped),
+            "frames_out_of_order": int(tm.frames_out_of_order),
+            "encoder_faults": tm.encoder_faults[:5],
             "plant_lag_max_ms": round(float(res.lag_max) * 1e3, 3) if res is not None else None,
             "plant_slip_ms": round(float(res.slip) * 1e3, 3) if res is not None else None,
             "vision_errors": tm.vision_errors[:5],

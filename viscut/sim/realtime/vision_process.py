@@ -45,6 +45,7 @@ class VisionResult:
     report: FrameReport
     truth: Capture | None
     dropped: int
+    out_of_order: int = 0
 
 
 def _send(out: Any, *msg: Any) -> bool:
@@ -128,6 +129,7 @@ def _frames(cam: FrameSource, worker: FrameWorker, ring: Readings, out: Any, tru
     """Each frame through the controller, its result to ``out``, until the camera ends or a
     failure (sent as an error)."""
     ema, n = 0.0, 0
+    last_t, late = float("-inf"), 0
     while True:
         try:
             fr = cam.grab(timeout=0.5)
@@ -139,9 +141,13 @@ def _frames(cam: FrameSource, worker: FrameWorker, ring: Readings, out: Any, tru
                 _send(out, "end")
                 return
             continue
+        if not fr.t > last_t:  # a stale or out-of-order frame: older than what was seen
+            late += 1
+            continue
         js = fr.joints if fr.joints is not None else ring.nearest(fr.t)
         if js is None:
             continue
+        last_t = fr.t
         if recorder is not None:
             if recorder.error is not None:
                 _send(out, "error", f"--record: {recorder.error}")
@@ -165,6 +171,7 @@ def _frames(cam: FrameSource, worker: FrameWorker, ring: Readings, out: Any, tru
                 rep,
                 None if truth is None else truth(fr.t),
                 cam.dropped,
+                late,
             )
         except Exception as e:
             _send(out, "error", f"{type(e).__name__}: {one_line(e)} at t = {fr.t:.3f} s")
