@@ -5,7 +5,8 @@ does each run end in the safe stop or in completion, with its files and no trace
 
 The scenario is the short path (tests/conftest.py's) with the lab calibration errors, online:
 a calibration motion and the touches, then the approach, the plunge and the cut, on a
-velocity arm at 500 Hz. The phases' times come from the lockstep run of the same scenario.
+velocity arm at 500 Hz. The phases' times (calibrate, the touches within it, plunge, cut)
+come from the lockstep run of the same scenario.
 Each case is one ``viscut cut`` in a subprocess (they share the two cores with nothing
 else: run it on a quiet machine). The table gives each case's outcome.
 """
@@ -28,8 +29,21 @@ from conftest import SHORT  # noqa: E402
 
 from viscut.io.faults import FAULT_KINDS  # noqa: E402
 
-EXTRA = ['robot.command="velocity"', "controller.max_blind=2.0"]
-#: the phases studied, as the run's timeseries names them
+EXTRA = ['robot.command="velocity"']
+#: s: each kind's duration: a camera that stops for good, frames stale for longer than the
+#: blind limit, a reordering and the other faults brief (the run rides them out or stops)
+DURATION = {
+    "robot_drop": 1.0,
+    "encoder_nan": 0.05,
+    "encoder_jump": 0.05,
+    "camera_stall": 100.0,
+    "camera_stale": 3.0,
+    "camera_reorder": 1.0,
+    "force_spike": 0.1,
+}
+#: each kind's size: the encoder's jump (rad), the force spike (N)
+SIZE = {"encoder_jump": 0.05, "force_spike": 0.5}
+#: the phases studied, as the run's timeseries names them (and the touches, within calibrate)
 PHASES = ("calibrate", "plunge", "cut")
 
 
@@ -42,13 +56,20 @@ def phase_windows() -> dict[str, tuple[float, float]]:
 
     rec = simulate(apply_overrides(default_scenario(), short_overrides(*EXTRA)), frame_path="inline")
     t, ph = np.asarray(rec.t), np.asarray(rec.phase)
-    return {p: (float(t[ph == p].min()), float(t[ph == p].max())) for p in PHASES if np.any(ph == p)}
+    wins = {p: (float(t[ph == p].min()), float(t[ph == p].max())) for p in PHASES if np.any(ph == p)}
+    probe = rec.controller.shared.probe if rec.controller is not None else None
+    if probe is not None:  # the touches, inside the calibrate phase: the wrist sensor's readings count there
+        wins["touch"] = (float(probe.t0), float(probe.motion_end))
+    return wins
 
 
-def one_case(kind: str, phase: str, at: float, work: Path) -> dict:
+def one_case(kind: str, phase: str, at: float, work: Path, max_blind: float) -> dict:
     out = work / f"{kind}-{phase}-{at:.3f}"
     args = ["--out", str(out), "--force"]
-    for s in [*SHORT, *EXTRA, f'fault.kind="{kind}"', f"fault.at={at:.4f}"]:
+    fault = [f'fault.kind="{kind}"', f"fault.at={at:.4f}", f"fault.duration={DURATION[kind]}"]
+    if kind in SIZE:
+        fault.append(f"fault.size={SIZE[kind]}")
+    for s in [*SHORT, *EXTRA, f"controller.max_blind={max_blind}", *fault]:
         args += ["--set", s]
     r = subprocess.run([sys.executable, "-m", "viscut.cli", "cut", *args], capture_output=True, text=True)
     files = {p.name for p in out.iterdir()} if out.is_dir() else set()
@@ -72,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--times", type=int, default=3, help="random times per kind and phase (default 3)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--kinds", nargs="+", default=list(FAULT_KINDS), choices=list(FAULT_KINDS))
+    ap.add_argument(
+        "--max-blind",
+        type=float,
+        default=0.5,
+        help="controller.max_blind (s; default the scenario's 0.5): no frame for this long is vision lost",
+    )
     ap.add_argument("--out", help="write the table to this file too")
     a = ap.parse_args(argv)
     if a.times < 1:
@@ -85,19 +112,20 @@ def main(argv: list[str] | None = None) -> int:
     for kind in a.kinds:
         for phase, (t0, t1) in wins.items():
             for at in np.sort(rng.uniform(t0, t1, a.times)):
-                row = one_case(kind, phase, float(at), work)
+                row = one_case(kind, phase, float(at), work, a.max_blind)
                 rows.append(row)
                 print(
                     f"{kind:15s} {phase:9s} t = {at:6.3f} s: {'ok ' if row['ok'] else 'BAD'} {row['status']}",
                     flush=True,
                 )
     lines = [
-        "| fault | phase | at (s) | outcome | files, no traceback |",
-        "|---|---|---|---|---|",
+        "| fault | phase | at (s) | lasting (s) | outcome | files, no traceback |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
         clean = "yes" if r["files"] and not r["traceback"] else "NO"
-        lines.append(f"| `{r['kind']}` | {r['phase']} | {r['at']:.2f} | {r['status']} | {clean} |")
+        dur = DURATION[r["kind"]]
+        lines.append(f"| `{r['kind']}` | {r['phase']} | {r['at']:.2f} | {dur:g} | {r['status']} | {clean} |")
     n_ok = sum(r["ok"] for r in rows)
     lines.append(
         f"\n{n_ok} of {len(rows)} cases ended in completion or a stop that names the fault; run folders in {work}"

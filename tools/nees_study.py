@@ -11,7 +11,9 @@ with 6 degrees of freedom. The table gives, per camera and noise, the mean NEES 
 band the mean of N consistent runs falls in (chi-square with 6 N dof, over N), and the share
 of runs whose NEES lies in the single run's 95 % band. With the whole run (``--duration`` 0,
 the default) it also gives the sag ratio's scatter against the truth beside the sd the
-controller stated (median over the runs), both relative to the true ratio.
+controller stated (median over the runs), both relative to the true ratio. The lab preset
+places the object at the believed height; ``--draw-table`` draws its height and tilt from the
+table prior (``calibration.table_sd``) per seed, which the sag's stated sd includes.
 """
 
 from __future__ import annotations
@@ -38,13 +40,24 @@ CAMERAS: dict[str, dict[str, Any]] = {
 }
 
 
-def one_run(args: tuple[str, float, int, float]) -> dict[str, Any]:
+def one_run(args: tuple[str, float, int, float, bool]) -> dict[str, Any]:
     """One seeded run; returns its camera NEES and the sag ratio's error and stated sd."""
     from viscut.scenario import apply_overrides, default_scenario
     from viscut.sim import simulate
 
-    cam, sigma, seed, duration = args
+    cam, sigma, seed, duration, draw_table = args
     over: dict[str, Any] = {"seed": seed, "noise": {"pixel_sigma": sigma}}
+    if draw_table:
+        # the object's height and tilt on the table off the belief as the table prior says they
+        # may be (calibration.table_sd), drawn per seed: the lab preset leaves them exact
+        base = default_scenario().calibration
+        h, a = base.table_sd
+        rng = np.random.default_rng([seed, 7])
+        dz, droll, dpitch = rng.normal(0.0, [h, a, a])
+        over["calibration"] = {
+            "object_xyz": [base.object_xyz[0], base.object_xyz[1], float(dz)],
+            "object_rpy": [float(droll), float(dpitch), base.object_rpy[2]],
+        }
     if CAMERAS[cam]:
         over["camera"] = CAMERAS[cam]
     rec = simulate(apply_overrides(default_scenario(), over), duration=duration or None, frame_path="inline")
@@ -96,12 +109,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cameras", nargs="+", default=list(CAMERAS), choices=list(CAMERAS))
     ap.add_argument("--duration", type=float, default=0.0, help="simulated seconds per run (0: the whole run)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--draw-table",
+        action="store_true",
+        help="draw the object's height and tilt on the table from the table prior per seed (default: exact)",
+    )
     ap.add_argument("--out", help="write the table to this file too")
     a = ap.parse_args(argv)
     if a.seeds < 1 or a.workers < 1 or a.duration < 0 or min(a.noise) < 0:
         print("nees_study: --seeds and --workers must be >= 1, --duration and --noise >= 0", file=sys.stderr)
         return 2
-    jobs = [(c, s, k, a.duration) for c in a.cameras for s in a.noise for k in range(a.seeds)]
+    jobs = [(c, s, k, a.duration, a.draw_table) for c in a.cameras for s in a.noise for k in range(a.seeds)]
     with mp.get_context("fork").Pool(a.workers) as pool:
         rows = []
         for i, r in enumerate(pool.imap_unordered(one_run, jobs), 1):
