@@ -540,18 +540,23 @@ def write_timeseries(rec, path: Path) -> None:
             "torque_saturated",
         ]
     )
+    n = len(t)
+    err = y - yd if n else np.zeros((0, 6))
+
+    def fixed(col) -> list[str]:
+        return [f"{v:.4f}" for v in col.tolist()]
+
+    def general(col) -> list[str]:
+        return [f"{v:.6g}" for v in col.tolist()]
+
+    # column by column (a row's csv.writer call per control step took most of the file's time)
+    cols: list[list[str]] = [fixed(t), [str(p) for p in rec.phase[:n]]]
+    cols += [fixed(a[:, j]) for a in (y, yd, err) for j in range(6)] if n else [[] for _ in range(18)]
+    cols += [general(c) for c in (th[:, 0], th[:, 1], ra, ex, fe, fo[:, 0], fo[:, 1], fo[:, 2], dep, dev)]
+    cols.append([str(int(v)) for v in rec.tau_sat[:n]])
     with open(path, "w", newline="", encoding="utf-8") as fh:
-        wr = csv.writer(fh)
-        wr.writerow(header)
-        for k in range(len(t)):
-            row = [f"{t[k]:.4f}", rec.phase[k]]
-            row += [f"{v:.4f}" for v in y[k]] + [f"{v:.4f}" for v in yd[k]] + [f"{v:.4f}" for v in y[k] - yd[k]]
-            row += [
-                f"{v:.6g}"
-                for v in (th[k, 0], th[k, 1], ra[k], ex[k], fe[k], fo[k, 0], fo[k, 1], fo[k, 2], dep[k], dev[k])
-            ]
-            row.append(int(rec.tau_sat[k]))
-            wr.writerow(row)
+        csv.writer(fh).writerow(header)
+        fh.writelines(",".join(r) + "\r\n" for r in zip(*cols))
 
 
 def save_figure_to(fig, path: Path) -> Path:
