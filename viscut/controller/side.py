@@ -263,11 +263,10 @@ class ControllerSide:
         elif t < s.schedule.t_approach and not self.touch.fitted:  # the knife away: the object at rest
             self._rest_frame(t, fuv, fvis)
         self._plan_touches_when_due(t, q)
-        feat_now = self._estimator_step(away, fuv, fvis)
-        if self.correction is not None:  # this frame's prediction as made before its image
-            feat_now = feat_now + self.correction.at_features
-            if s.started and not away and self.pred.anchored:
-                self.correction.update(self.belief.M_o, self.pred.features_now(), fuv, fvis, s.obs.pixel_sigma)
+        feat_model = self._estimator_step(away, fuv, fvis)
+        feat_now = self._corrected(feat_model)  # this frame's prediction as made before its image
+        if self.correction is not None and s.started and not away and self.pred.anchored:
+            self.correction.update(self.belief.M_o, feat_model, fuv, fvis, s.obs.pixel_sigma)
         if self._ready_for_visual(t, calibrating):
             self._replan(t, q, t_now)
         s.started = True
@@ -298,9 +297,7 @@ class ControllerSide:
         calibrating = self._calibrating(t)
         T_wk = b.arm.knife_pose(q)
         y_pred = s.obs.predict_image(q)
-        f_pred = self.pred.features_now()
-        if self.correction is not None:
-            f_pred = f_pred + self.correction.at_features
+        f_pred = self._corrected(self.pred.features_now())
         f_uv = project(b.M_o, f_pred, on_behind="nan")[0]
         X_k = (T_wk[:3, :3] @ b.arm.markers_knife.T).T + T_wk[:3, 3]
         z_k, z_f = depth(b.M, X_k), depth(b.M_o, f_pred)
@@ -321,6 +318,10 @@ class ControllerSide:
             b, c.feat_radius, f_pred, np.vstack([y_pred, f_uv]), r_px, np.concatenate([z_k, z_f]), kuv, kvis, fuv, fvis
         )
         return kuv, kvis, fuv, fvis, calibrating
+
+    def _corrected(self, feat: Array) -> Array:
+        """The model's feature positions ``feat`` (l, 3, F_o) with the in-cut correction, if any."""
+        return feat if self.correction is None else feat + self.correction.at_features
 
     def _first_frame(self, t: float, q: Array, kdet: Array) -> None:
         """Whether to run the calibration motion (online mode) and the touches, and the

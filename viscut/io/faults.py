@@ -56,14 +56,10 @@ class Fault:
         if not (at >= 0 and duration > 0 and math.isfinite(size)):
             raise ValueError(f"fault: at >= 0, duration > 0 and a finite size, got {at}, {duration}, {size}")
         self.kind, self.at, self.duration, self.size = kind, float(at), float(duration), float(size)
-        #: the run's time the fault first acted (None: not yet)
-        self.began: float | None = None
 
     def active(self, t: float) -> bool:
-        on = t >= self.at if self.kind == "robot_drop" else self.at <= t < self.at + self.duration
-        if on and self.began is None:
-            self.began = t
-        return on
+        """Whether the fault acts at the run's time ``t``."""
+        return t >= self.at if self.kind == "robot_drop" else self.at <= t < self.at + self.duration
 
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, "at_s": self.at, "duration_s": self.duration, "size": self.size}

@@ -428,7 +428,7 @@ def believed_sds(ce, oe) -> dict:
     ``oe``'s in the camera; None for what was not estimated (a calibration given)."""
 
     def r(v: float | None, scale: float) -> float | None:
-        return None if v is None or not np.isfinite(v) else round(float(v) * scale, 6)
+        return None if v is None else _round_or_none(float(v) * scale, 6)
 
     sd = {} if ce is None else ce.sd
     mm, deg = 1e3, float(np.degrees(1.0))
