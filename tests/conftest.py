@@ -57,6 +57,30 @@ def run_cut_on_a_shared_host(*args: str) -> subprocess.CompletedProcess:
     return r
 
 
+def cut_summary(m: dict) -> str:
+    """The stages a real-time cut's quality rests on, in one line, for an assertion's message:
+    the calibration, the touches, the material, and how the host ran the loop."""
+    c, mt, rt = m.get("calibration", {}), m.get("material", {}), m.get("realtime", {})
+    keys = ("camera_position_mm", "camera_rotation_deg", "object_in_camera_mm", "knife_mount_mm")
+    parts = [f"calibration {', '.join(f'{k} {c.get(k)}' for k in keys)}"]
+    parts.append(f"surface error {mt.get('surface_height_error_mm')} mm, ratio error {mt.get('ratio_error_pct')} %")
+    parts.append(f"touches {[(t.get('status'), t.get('offset_mm')) for t in mt.get('touch', {}).get('touches', [])]}")
+    rkeys = (
+        "deadline_miss_pct",
+        "plant_lag_max_ms",
+        "plant_slip_ms",
+        "frames",
+        "frames_dropped",
+        "frame_age_ms",
+        "frame_compute_ms",
+        "frame_gap_max_ms",
+        "frame_gap_at_s",
+        "encoder_faults",
+    )
+    parts.append(f"realtime {', '.join(f'{k} {rt.get(k)}' for k in rkeys)}")
+    return "; ".join(parts)
+
+
 def sets(extra=()) -> list[str]:
     """``--set`` arguments for the short scenario and ``extra``."""
     out: list[str] = []

@@ -13,6 +13,7 @@ from viscut.camera import projection_matrix
 from viscut.controller.belief import Belief
 from viscut.controller.material import MATERIAL_FACTOR, MaterialBelief, SagVerdict
 from viscut.controller.commands import COMMANDS
+from viscut.controller.plan import PosePlan
 from viscut.controller.phases import TRANSITIONS, Event, Phase, PhaseError, next_phase
 from viscut.controller.safety import SafeStop
 from viscut.controller.side import ControllerSide
@@ -197,15 +198,41 @@ def test_the_shared_state_sends_once_fields_only_when_replaced(world):
 
 
 # -- the first frame's decision, on rendered images --------------------------------------------
-def _first_frame(scen):
+def _first_frame(scen, clock=None):
     w = build_world(scen)
     obj = make_plant_object(w, np.random.default_rng(0))
     obj.settle(None)
     img = render(w.camera, scene_view(w, obj.node_pos, w.arm.knife_pose(w.q0)), noise_sigma=0.0)
     ctrl = ControllerSide(w.controller_setup, 1e-3)
+    ctrl.clock = clock
     assert ctrl.current_phase is Phase.HOLD
     ctrl.on_frame(0.0, img, w.q0, np.zeros_like(w.q0))
     return w, ctrl
+
+
+def test_a_path_planned_by_a_late_frame_starts_after_the_robots_time_now():
+    """Where the frames are processed apart from the control loop, a frame can hand its results
+    over long after its capture (here the robot's clock reads 0.8 s when the first frame's
+    processing ends). The calibration motion it plans then starts at the robot's time now, not
+    at the capture, and the approach moves as much. Until that start the
+    arm is held where the motion begins."""
+    s = default_scenario()
+    _, ref = _first_frame(s)
+    w, late = _first_frame(s, clock=lambda: 0.8)
+    m_ref, m_late = ref.shared.excitation, late.shared.excitation
+    assert m_late.t0 == pytest.approx(0.8)
+    dt = m_late.t0 - m_ref.t0
+    assert late.calibration_motions == (m_late,)
+    assert m_late.t_end == pytest.approx(m_ref.t_end + dt)
+    assert late.phases.start == pytest.approx(ref.phases.start + dt)
+    for t in np.linspace(m_ref.t0, m_ref.t_end, 7):
+        for a, b in zip(m_ref(t), m_late(t + dt)):
+            assert np.allclose(a, b)
+    q0 = np.zeros_like(w.q0)
+    assert np.allclose(m_late(0.799)[0], w.q0) and np.allclose(m_late(0.799)[1], q0)
+    # with the frame processed in time (the clock at the capture) nothing moves
+    _, on_time = _first_frame(s, clock=lambda: 0.0)
+    assert on_time.shared.excitation.t0 == m_ref.t0 and on_time.phases.start == ref.phases.start
 
 
 def test_a_camera_off_its_belief_calibrates_first():
@@ -232,3 +259,21 @@ def test_an_exact_online_calibration_measures_the_object_before_touching():
     assert ctrl.current_phase is Phase.AT_REST  # no calibration motion: the pose, then the touches
     assert ctrl.touch.due and ctrl.calibration_motions == ()
     assert ctrl.shared.object_estimate is not None and ctrl.shared.object_estimate.rms_px < 1.0
+
+
+@pytest.mark.parametrize("max_blind", [0.5, 1.6])
+def test_the_plan_reaches_past_the_longest_blind_stretch(max_blind):
+    """With no frame after the first, the controller rides blind for up to max_blind: its image
+    plan (eq. 13-15) still follows the predicted path's pose plan over all of that stretch (here
+    through the plunge's start), not held at the end of a shorter horizon."""
+    s = apply_overrides(
+        default_scenario("exact"), {"calibration": {"mode": "given"}, "controller": {"max_blind": max_blind}}
+    )
+    _, ctrl = _first_frame(s)
+    pl = ctrl.planner
+    ts = np.linspace(0.0, max_blind + 1.0 / s.rates.vision_hz, 60)
+    pose_plan = PosePlan(ctrl.predicted_path(), ctrl.phases, pl.T0, pl.depth, pl.tension)
+    want = pl.markers_images(pose_plan.many(ts))
+    got = np.array([pl(t)[0] for t in ts])
+    assert np.abs(want[-1] - want[0]).max() > 5.0  # the knife moves over the stretch
+    assert np.abs(got - want).max() < 0.02

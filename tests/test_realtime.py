@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import run_cli, run_cut_on_a_shared_host, sets
+from conftest import cut_summary, run_cli, run_cut_on_a_shared_host, sets
 from viscut.sim.realtime.shm import Seqlock as _Seqlock
 
 
@@ -51,9 +51,10 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     )
     assert r.returncode == 0, r.stderr + r.stdout
     m = json.loads((out / "metrics.json").read_text())
-    assert m["status"] == "completed"
-    assert m["cut"]["depth_error_mm"]["rms"] <= 0.27
-    assert m["cut"]["path_deviation_mm"]["rms"] <= 0.51
+    why = cut_summary(m)
+    assert m["status"] == "completed", why
+    assert m["cut"]["depth_error_mm"]["rms"] <= 0.27, why
+    assert m["cut"]["path_deviation_mm"]["rms"] <= 0.51, why
     assert 39.0 < m["cut"]["length_mm"] < 42.0
     rt = m["realtime"]
     assert rt["command"] == "velocity" and rt["period_s"] == 0.002

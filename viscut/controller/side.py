@@ -35,6 +35,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from typing import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -140,6 +142,9 @@ class ControllerSide:
             self.pred.obj.settle(None)
         self._set_belief(self.belief)
         warm_up(self.arm, self.camera, self.gains)
+        #: the robot's time now, where the frames are processed apart from the control loop
+        #: (the real-time runner's vision process); None where the results act at ``t_now``
+        self.clock: Callable[[], float | None] | None = None
 
     # -- what the rest of the program reads --------------------------------------------------
     @property
@@ -249,6 +254,7 @@ class ControllerSide:
         reading at capture (6,): the object's force on the blade (N) and its torque about the
         cutting point X_R (N m), robot base axes; used by the touches."""
         s = self.shared
+        paths = (self.calib.motion, s.probe)
         away = self._knife_away(t)  # calibrating or touching: the predictor does not follow it
         if s.started and not away:  # the deformation predictor with the knife where the encoders say
             self.pred.update(self.belief.T_obj_world @ self.arm.knife_pose(q), t, s.est.theta)
@@ -267,8 +273,9 @@ class ControllerSide:
         feat_now = self._corrected(feat_model)  # this frame's prediction as made before its image
         if self.correction is not None and s.started and not away and self.pred.anchored:
             self.correction.update(self.belief.M_o, feat_model, fuv, fvis, s.obs.pixel_sigma)
+        self._no_start_passed(paths)
         if self._ready_for_visual(t, calibrating):
-            self._replan(t, q, t_now)
+            self._replan(t, q, t_now if self.clock is None else max(t_now or t, self.clock() or t))
         s.started = True
         self._publish()
         pb = s.probe
@@ -276,6 +283,35 @@ class ControllerSide:
         return FrameReport(
             fuv, fvis, kuv, kvis, feat_now, s.est.theta.copy(), s.est.excitation, window, s.material.ratio
         )
+
+    def _no_start_passed(self, before: tuple[JointPath | None, JointPath | None]) -> None:
+        """A joint path planned in this frame (a calibration motion, the touches) starts no
+        earlier than the robot's time now (``clock``), and the schedule after it moves as much:
+        the arm holds where such a path begins, and a path whose start has passed while the
+        frame was processed (a calibration's solve can take most of a second) would command it
+        to where it should be by now. (The results reach the control loop a period or two
+        later: the path then starts a few ms in, where a minimum-jerk segment has barely
+        moved.)"""
+        if self.clock is None:
+            return
+        s = self.shared
+        motion, probe = self.calib.motion, s.probe
+        new = [p for p, b in zip((motion, probe), before) if p is not None and p is not b]
+        now = self.clock()
+        if not new or now is None:
+            return
+        late = now - min(p.t0 for p in new)
+        if late <= 0.0:
+            return
+        if motion is not None and motion is not before[0]:
+            moved = motion.shifted(late)
+            self.calib.motion = moved
+            self.calib.motions = tuple(moved if m is motion else m for m in self.calib.motions)
+        if probe is not None and probe is not before[1]:
+            s.probe = probe.shifted(late)
+            self.touch.shift(late)
+        self._reschedule(s.schedule.start + late)
+        s.vision.late_starts.append(round(late, 4))
 
     def _calibrating(self, t: float) -> bool:
         return self.calib.motion is not None and t < self.shared.schedule.start
@@ -535,6 +571,9 @@ class ControllerSide:
             s.schedule,
             self.c.depth,
             T_ok,
+            # the plan reaches past the longest the controller goes on without a frame: with
+            # the frames' results late it still moves along the path, never held at its end
+            horizon=max(1.0, self.safety.max_blind + 2.0 / self.c.vision_hz),
             blend=max(0.1, 1.0 / self.c.vision_hz),
         )
         self._enter(Event.READY)

@@ -44,6 +44,7 @@ class VisionStats:
     small_markers: bool = False  # the run detects with the small-marker detector
     longest_blind: float = 0.0  # s: the longest time without a knife marker seen
     reprojection_px: float = float("nan")  # the knife markers through the belief, first frame
+    late_starts: list[float] = field(default_factory=list)  # s: joint paths started later (clock)
 
 
 @dataclass

@@ -246,6 +246,11 @@ class TouchProbe:
             q_prev = q_above
         return touches, qs
 
+    def shift(self, dt: float) -> None:
+        """The planned touches ``dt`` s later (their path moved as much)."""
+        for tc in self.touches:
+            tc.t_down = (tc.t_down[0] + dt, tc.t_down[1] + dt)
+
     def record(self, t: float, T_wk: Array, force: Array | None) -> bool:
         """One frame of the touches (``T_wk`` the knife's pose from the encoders and the
         calibrated mount): during a descent, the blade face's height above the node it should

@@ -13,6 +13,9 @@ at the initial configuration and holds there.
 
 from __future__ import annotations
 
+import copy
+from typing import Self
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import lsq_linear
@@ -242,6 +245,13 @@ class JointPath:
         )
         return p
 
+    def shifted(self, dt: float) -> Self:
+        """The same path ``dt`` s later (a copy)."""
+        p = copy.copy(self)
+        p.t0 = self.t0 + float(dt)
+        p.knots = self.knots + float(dt)
+        return p
+
     @property
     def motion_end(self) -> float:
         """Time at which the motion is over (the last waypoint is held from then on)."""
@@ -321,6 +331,12 @@ class ExcitationPlan(JointPath):
         qs.append(q0)
         super().__init__(qs, t0, float(duration) - hold, arm.qd_limit)
         self.t_end = self.t0 + float(duration)
+
+    def shifted(self, dt: float) -> Self:
+        """The same motion ``dt`` s later (a copy)."""
+        p = super().shifted(dt)
+        p.t_end = self.t_end + float(dt)
+        return p
 
     @staticmethod
     def _sees(arm: Arm, camera: Camera | None, q: Array, margin_px: float) -> bool:

@@ -89,6 +89,11 @@ class _Timing:
     frames_out_of_order: int = 0
     vision_errors: list[str] = field(default_factory=list)
     encoder_faults: list[str] = field(default_factory=list)  # the first bad reading of each run of them
+    ages: list[float] = field(default_factory=list)  # s: each frame's result's age on arrival
+    took: list[float] = field(default_factory=list)  # s: each frame's processing in the vision process
+    gap_max: float = 0.0  # s: the longest time between two frames' results (robot's clock)
+    gap_at: float | None = None  # s: when the longest gap ended
+    last_result: float | None = None  # s: when the last result arrived (robot's clock)
 
 
 class _Stop(Exception):
@@ -239,7 +244,7 @@ class _Cut:
         # from the next period on (the frame's capture time and encoders are in it), only with
         # half the period left: a late period puts them off to the next
         if time.monotonic() - t_sched < 0.5 * self.period:
-            self._take_results()
+            self._take_results(t)
         if self.pending and time.monotonic() - t_sched < 0.5 * self.period:
             for st_b, _ in self.pending:
                 ctrl.adopt_frame_state(self.adopter.unpack(st_b))
@@ -337,9 +342,10 @@ class _Cut:
         rec.y_d.append(y_d.copy())
         rec.tau_sat.append(saturated)
 
-    def _take_results(self) -> None:
-        """The vision process's results that have arrived (never waiting for one): each
-        frame's records now, the newest state kept as bytes to adopt."""
+    def _take_results(self, t: float) -> None:
+        """The vision process's results that have arrived by the control time ``t`` (never
+        waiting for one): each frame's records now, the newest state kept as bytes to adopt,
+        its age and the gap since the last result counted."""
         tm = self.timing
         while self.res_r.poll(0):
             try:
@@ -354,6 +360,11 @@ class _Cut:
                 raise _Stop(f"failed: {msg[1]}")
             res: VisionResult = msg[1]
             tm.frames += 1
+            tm.ages.append(t - res.t)
+            tm.took.append(res.took)
+            if tm.last_result is not None and t - tm.last_result > tm.gap_max:
+                tm.gap_max, tm.gap_at = t - tm.last_result, t
+            tm.last_result = t
             tm.frames_dropped = int(res.dropped)
             tm.frames_out_of_order = int(res.out_of_order)
             if res.models:
@@ -391,6 +402,8 @@ class _Cut:
         tm = self.timing
         st = np.asarray(tm.starts) * 1e3
         cp = np.asarray(tm.computes) * 1e3
+        ag = np.asarray(tm.ages) * 1e3
+        tk = np.asarray(tm.took) * 1e3
         n = len(st)
         return {
             "frames": tm.frames,
@@ -402,9 +415,14 @@ class _Cut:
             "deadline_miss_pct": round(100.0 * tm.misses / n, 4) if n else None,
             "jitter_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99), "max": _pct(st, 100)},
             "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
+            "frame_age_ms": {"p50": _pct(ag, 50), "p99": _pct(ag, 99), "max": _pct(ag, 100)},
+            "frame_compute_ms": {"p50": _pct(tk, 50), "p99": _pct(tk, 99), "max": _pct(tk, 100)},
+            "frame_gap_max_ms": round(tm.gap_max * 1e3, 3),
+            "frame_gap_at_s": None if tm.gap_at is None else round(tm.gap_at, 4),
             "frames_dropped": int(tm.frames_dropped),
             "frames_out_of_order": int(tm.frames_out_of_order),
             "encoder_faults": tm.encoder_faults[:5],
+            "late_starts_s": list(self.ctrl.shared.vision.late_starts[:5]),
             "plant_lag_max_ms": round(float(res.lag_max) * 1e3, 3) if res is not None else None,
             "plant_slip_ms": round(float(res.slip) * 1e3, 3) if res is not None else None,
             "vision_errors": tm.vision_errors[:5],

@@ -46,6 +46,7 @@ class VisionResult:
     truth: Capture | None
     dropped: int
     out_of_order: int = 0
+    took: float = 0.0  # s: the frame's processing time (wall clock), from its grab to its result
 
 
 def _send(out: Any, *msg: Any) -> bool:
@@ -110,6 +111,9 @@ def vision_main(
         _send(out, "error", f"{type(e).__name__}: {one_line(e)}")
         return
     _send(out, "ids", [id(o) for o in _model_list(ctrl)])
+    # the control loop's latest reading is the robot's time now: a joint path planned by a
+    # frame whose processing took long starts after it, not in its past
+    ctrl.clock = ring.latest_t
     worker = FrameWorker(ctrl)
     try:
         cam = camera() if callable(camera) and not hasattr(camera, "grab") else camera
@@ -172,11 +176,12 @@ def _frames(cam: FrameSource, worker: FrameWorker, ring: Readings, out: Any, tru
                 None if truth is None else truth(fr.t),
                 cam.dropped,
                 late,
+                time.monotonic() - t_start,
             )
         except Exception as e:
             _send(out, "error", f"{type(e).__name__}: {one_line(e)} at t = {fr.t:.3f} s")
             return
-        took = time.monotonic() - t_start
+        took = res.took
         ema = took if n == 0 else 0.8 * ema + 0.2 * took
         n += 1
         if not _send(out, "ok", res):
