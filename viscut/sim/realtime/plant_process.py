@@ -19,7 +19,7 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -59,6 +59,8 @@ class PlantRecord(ObjectRecord):
 
     status: str | None = None  # why it ended early ("stopped: ...", "failed: plant: ...")
     lag_max: float = 0.0  # s: how far a step fell behind the wall clock at most
+    lag_at: float | None = None  # s: the plant's time of that step
+    step_max: dict[str, float] = field(default_factory=lambda: {"object": 0.0, "frame": 0.0, "arm": 0.0})
     slip: float = 0.0  # s: how far the plant's clock was set back in all (see SLIP)
     steps: int = 0
     frames_dropped: int = 0  # frames the camera's queue had no room for
@@ -133,15 +135,19 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
             if lag < 0:
                 time.sleep(-lag)
             else:
-                rec.lag_max = max(rec.lag_max, lag)
+                if lag > rec.lag_max:
+                    rec.lag_max, rec.lag_at = lag, t
                 if lag > SLIP:
                     t0 += lag
                     rec.slip += lag
             if k % n_obj == 0:
+                w0 = time.monotonic()
                 plant.update_and_record(t, rec, bool(flags[2]))  # flags[2]: the controller cuts
+                _longest(rec, "object", w0)
             q_enc, qd_enc = plant.read_encoders()
             state.write(np.concatenate([[t, 0.0], q_enc, qd_enc, plant.sim.q]), stamp=1)
             if k % n_vis == 0:
+                w0 = time.monotonic()
                 cap = plant.capture(t, q_enc, qd_enc)
                 img = render(
                     w.camera, frame_view(w, cap.scene), blur=scen.noise.blur, noise=cap.bank, noise_offset=cap.offset
@@ -149,6 +155,7 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
                 cap.scene = ()  # the node positions are the plant's, not sent
                 cap.bank = None
                 pending.append((t + r.vision_latency, cap, img))
+                _longest(rec, "frame", w0)
             while pending and pending[0][0] <= t + 1e-12:
                 _, cap, img = pending.popleft()
                 camera.put(cap, img, rec)
@@ -158,7 +165,9 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
                 plant.command(c[1 : 1 + nv])
             try:
                 if last_seq > 0:  # before its first command the arm is held where it is
+                    w0 = time.monotonic()
                     plant.step_arm()
+                    _longest(rec, "arm", w0)
             except ArmStopped as e:
                 rec.status = f"stopped: {e}"
                 break
@@ -176,6 +185,13 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
             pass
         if camera is not None:
             camera.end()
+
+
+def _longest(rec: PlantRecord, stage: str, w0: float) -> None:
+    """The wall time since ``w0`` kept if it is the longest ``stage`` has taken."""
+    d = time.monotonic() - w0
+    if d > rec.step_max[stage]:
+        rec.step_max[stage] = d
 
 
 class PlantProcess:

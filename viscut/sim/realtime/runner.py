@@ -424,6 +424,8 @@ class _Cut:
             "encoder_faults": tm.encoder_faults[:5],
             "late_starts_s": list(self.ctrl.shared.vision.late_starts[:5]),
             "plant_lag_max_ms": round(float(res.lag_max) * 1e3, 3) if res is not None else None,
+            "plant_lag_at_s": None if res is None or res.lag_at is None else round(float(res.lag_at), 3),
+            "plant_step_max_ms": None if res is None else {k: round(v * 1e3, 3) for k, v in res.step_max.items()},
             "plant_slip_ms": round(float(res.slip) * 1e3, 3) if res is not None else None,
             "vision_errors": tm.vision_errors[:5],
         }
