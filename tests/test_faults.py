@@ -14,6 +14,8 @@ from viscut.controller.probe import fit_touch
 from viscut.controller.touch import despike
 from viscut.io.base import Frame, JointState, RobotConnectionLost
 from viscut.io.faults import Fault, FaultyCamera, FaultyRobot, wrap_backends
+from viscut.controller.phases import Phase
+from viscut.sim.realtime.runner import PATH_BLIND, _Cut
 
 
 class _Arm:
@@ -181,3 +183,40 @@ def test_bad_encoder_readings_in_the_cut_withdraw_the_knife(tmp_path):
 def test_a_dropped_robot_connection_stops_the_run_and_says_so(tmp_path):
     m = _cut_with(tmp_path, "robot_drop", 1.5)
     assert m["status"].startswith("stopped: robot connection lost after t = 1.49"), m["status"]
+
+
+class _Watched:
+    """What the frame watch of the real-time loop reads of its controller: the phase, the
+    blind limit, and the safe stops it begins."""
+
+    def __init__(self, phase: Phase, sched: str):
+        self.current_phase, self._sched = phase, sched
+        self.safety = type("S", (), {"max_blind": 0.5})()
+        self.safe_stop = None
+        self.stops: list[str] = []
+
+    def phase(self, t):
+        return self._sched
+
+    def begin_safe_stop(self, t, q, reason):
+        self.stops.append(reason)
+
+
+@pytest.mark.parametrize(
+    "phase, sched, gap, lost",
+    [
+        (Phase.VISUAL, "cut", 0.49, False),
+        (Phase.VISUAL, "cut", 0.51, True),
+        (Phase.VISUAL, "approach", 0.51, True),
+        (Phase.CALIBRATING, "calibrate", 0.51, False),  # one frame's processing can take this long
+        (Phase.TOUCHING, "calibrate", PATH_BLIND - 0.01, False),
+        (Phase.TOUCHING, "calibrate", PATH_BLIND + 0.01, True),
+    ],
+)
+def test_vision_is_lost_after_max_blind_under_visual_control_and_later_on_a_joint_path(phase, sched, gap, lost):
+    ctrl = _Watched(phase, sched)
+    loop = type("L", (), {"ctrl": ctrl, "last_frame": 10.0})()
+    _Cut._watch_frames(loop, 10.0 + gap, np.zeros(6))
+    assert bool(ctrl.stops) == lost
+    if lost:
+        assert ctrl.stops[0].startswith("vision lost at t = ")

@@ -28,6 +28,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from viscut.controller.phases import Phase
 from viscut.controller.side import ControllerSide
 from viscut.errors import RunFailed, interrupt, one_line
 from viscut.io.base import FrameSource, JointState, Robot, RobotConnectionLost, command_problem
@@ -50,8 +51,17 @@ MISS_STREAK = 0.05
 #: s: encoder readings that are not finite or jump for longer than this stop the arm where it
 #: is; shorter, the last good reading carries the safe stop's withdrawal through them
 ENCODER_BLIND = 0.1
+#: s: the frames' results are taken and adopted at the latest this long after the last time,
+#: even in a period with less than half of it left
+RESULTS_WAIT = 0.01
 #: s: no camera frame by this time on the run's clock stops the run
 FIRST_FRAME_WAIT = 10.0
+#: s: while the arm follows a joint path planned ahead (the calibration motion, the touches,
+#: a hold), no frame's results for this long (or ``controller.max_blind``, if longer) is vision
+#: lost. The path needs no frame to be safe, and one frame's processing can take most of a
+#: second there (the calibration's solve and the touches' model forces): under visual control
+#: ``controller.max_blind`` holds
+PATH_BLIND = 3.0
 
 
 def workspace_box(w: World) -> tuple[Array, Array]:
@@ -81,6 +91,7 @@ class _Timing:
 
     starts: list[float] = field(default_factory=list)  # s: each period's wake-up after its tick
     computes: list[float] = field(default_factory=list)  # s: from the wake-up to the command sent
+    works: list[float] = field(default_factory=list)  # s: from the wake-up to the period's end
     misses: int = 0
     streak: int = 0  # deadlines missed in a row now
     frames: int = 0
@@ -91,6 +102,8 @@ class _Timing:
     encoder_faults: list[str] = field(default_factory=list)  # the first bad reading of each run of them
     ages: list[float] = field(default_factory=list)  # s: each frame's result's age on arrival
     took: list[float] = field(default_factory=list)  # s: each frame's processing in the vision process
+    took_max: float = 0.0
+    took_at: float | None = None  # s: the capture time of the frame that took longest
     gap_max: float = 0.0  # s: the longest time between two frames' results (robot's clock)
     gap_at: float | None = None  # s: when the longest gap ended
     last_result: float | None = None  # s: when the last result arrived (robot's clock)
@@ -122,6 +135,7 @@ class _Cut:
         self.status = "completed"
         self.pending: list[tuple[bytes, bool]] = []  # states not yet adopted: (bytes, sticky)
         self.last_frame: float | None = None  # the capture time of the last frame processed
+        self._taken = -np.inf  # s: when the frames' results were last taken (robot's clock)
         self._good: JointState | None = None  # the last encoder reading that passed the checks
         self._bad_since: float | None = None  # when the readings went bad, if they are
         self._fork_children(camera, truth, record)
@@ -241,27 +255,34 @@ class _Cut:
         t_done = time.monotonic()
         self.timing.computes.append(t_done - t_wake)
         # the frames' results that have arrived, the newest adopted after the command: it acts
-        # from the next period on (the frame's capture time and encoders are in it), only with
-        # half the period left: a late period puts them off to the next
-        if time.monotonic() - t_sched < 0.5 * self.period:
+        # from the next period on (the frame's capture time and encoders are in it), with half
+        # the period left: a late period puts them off to the next, but for no longer than
+        # RESULTS_WAIT (a loop busy period after period must not starve itself of frames)
+        due = t - self._taken >= RESULTS_WAIT
+        if due or time.monotonic() - t_sched < 0.5 * self.period:
             self._take_results(t)
-        if self.pending and time.monotonic() - t_sched < 0.5 * self.period:
+            self._taken = t
+        if self.pending and (due or time.monotonic() - t_sched < 0.5 * self.period):
             for st_b, _ in self.pending:
                 ctrl.adopt_frame_state(self.adopter.unpack(st_b))
             self.pending.clear()
         self._count_deadline(t, t_done > t_sched + self.period)
         self._record(t, js.q, out.saturated, y_d)
+        self.timing.works.append(time.monotonic() - t_wake)
         if ctrl.stop_reason is not None:
             raise _Stop(f"stopped: {ctrl.stop_reason}")
         return t
 
     def _watch_frames(self, t: float, q: Array) -> None:
-        """No frame for max_blind once frames have come, or during the plunge or the cut at
-        all, or none in the first ``FIRST_FRAME_WAIT`` s: withdraw and stop."""
+        """No frame for max_blind once frames have come (``PATH_BLIND`` while a joint path is
+        followed), or during the plunge or the cut at all, or none in the first
+        ``FIRST_FRAME_WAIT`` s: withdraw and stop."""
         ctrl, seen = self.ctrl, self.last_frame
         blind = ctrl.safety.max_blind
         if ctrl.safe_stop is not None:
             return
+        if ctrl.current_phase is not Phase.VISUAL:
+            blind = max(blind, PATH_BLIND)
         if seen is None:
             lost = ctrl.phase(t) in ("plunge", "cut") or t > FIRST_FRAME_WAIT
         else:
@@ -361,6 +382,8 @@ class _Cut:
             res: VisionResult = msg[1]
             tm.frames += 1
             tm.ages.append(t - res.t)
+            if res.took > tm.took_max:
+                tm.took_max, tm.took_at = res.took, res.t
             tm.took.append(res.took)
             if tm.last_result is not None and t - tm.last_result > tm.gap_max:
                 tm.gap_max, tm.gap_at = t - tm.last_result, t
@@ -402,6 +425,7 @@ class _Cut:
         tm = self.timing
         st = np.asarray(tm.starts) * 1e3
         cp = np.asarray(tm.computes) * 1e3
+        wk = np.asarray(tm.works) * 1e3
         ag = np.asarray(tm.ages) * 1e3
         tk = np.asarray(tm.took) * 1e3
         n = len(st)
@@ -415,8 +439,14 @@ class _Cut:
             "deadline_miss_pct": round(100.0 * tm.misses / n, 4) if n else None,
             "jitter_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99), "max": _pct(st, 100)},
             "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
+            "period_work_ms": {"p50": _pct(wk, 50), "p99": _pct(wk, 99), "max": _pct(wk, 100)},
             "frame_age_ms": {"p50": _pct(ag, 50), "p99": _pct(ag, 99), "max": _pct(ag, 100)},
-            "frame_compute_ms": {"p50": _pct(tk, 50), "p99": _pct(tk, 99), "max": _pct(tk, 100)},
+            "frame_compute_ms": {
+                "p50": _pct(tk, 50),
+                "p99": _pct(tk, 99),
+                "max": _pct(tk, 100),
+                "max_at_s": tm.took_at,
+            },
             "frame_gap_max_ms": round(tm.gap_max * 1e3, 3),
             "frame_gap_at_s": None if tm.gap_at is None else round(tm.gap_at, 4),
             "frames_dropped": int(tm.frames_dropped),
