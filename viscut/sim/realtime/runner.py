@@ -53,7 +53,7 @@ MISS_STREAK = 0.05
 ENCODER_BLIND = 0.1
 #: s: the frames' results are taken and adopted at the latest this long after the last time,
 #: even in a period with less than half of it left
-RESULTS_WAIT = 0.01
+RESULTS_WAIT = 0.05
 #: s: no camera frame by this time on the run's clock stops the run
 FIRST_FRAME_WAIT = 10.0
 #: s: while the arm follows a joint path planned ahead (the calibration motion, the touches,
