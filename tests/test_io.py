@@ -86,6 +86,7 @@ def test_ur_robot_torque_mode_uses_direct_torque_and_refuses_without_it():
     [
         (np.array([0.0, 0.0, 3.5, 0.0, 0.0, 0.0]), "joint 3: 3.5 rad/s beyond its limit 3"),
         (np.array([np.nan, 0, 0, 0, 0, 0]), "non-finite"),
+        (np.array([0.0, 0.0, 9.0, 0.0, -np.inf, 0.0]), "non-finite"),  # said before any limit
         (np.zeros(5), "5 values for 6 joints"),
     ],
 )

@@ -159,22 +159,24 @@ def command_problem(
     or None: one value per joint, finite, within the joints' speed (or torque) limits, and, given
     the joint angles ``q``, the tool point (``tool_position(q)``) inside the ``workspace`` box
     (min, max) one period on (velocity: q + u period; torque: where it is)."""
+    # it runs every control period: the passing case costs a few array operations (a NaN
+    # fails every comparison, so one test covers the finite values and the limits)
     u = np.asarray(u, float)
     n = len(qd_limit)
     if u.shape != (n,):
         return f"{u.shape[0] if u.ndim == 1 else u.shape} values for {n} joints"
-    if not np.all(np.isfinite(u)):
-        return "a non-finite value"
     lim = qd_limit if kind == "velocity" else tau_limit
-    over = np.flatnonzero(np.abs(u) > lim)
-    if len(over):
-        j = int(over[0])
+    within = np.abs(u) <= lim
+    if not within.all():
+        if not np.isfinite(u).all():
+            return "a non-finite value"
+        j = int(np.flatnonzero(~within)[0])
         unit = "rad/s" if kind == "velocity" else "N m"
         return f"joint {j + 1}: {u[j]:.4g} {unit} beyond its limit {lim[j]:.4g}"
     if workspace is not None and tool_position is not None and q is not None:
-        ahead = np.asarray(q, float) + (u * period if kind == "velocity" else 0.0)
+        ahead = q + u * period if kind == "velocity" else q
         p = np.asarray(tool_position(ahead), float)
         lo, hi = workspace
-        if np.any(p < lo) or np.any(p > hi):
+        if not ((p >= lo).all() and (p <= hi).all()):
             return f"the tool point {np.round(p, 4).tolist()} m would leave the workspace box"
     return None
