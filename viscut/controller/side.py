@@ -273,9 +273,12 @@ class ControllerSide:
         feat_now = self._corrected(feat_model)  # this frame's prediction as made before its image
         if self.correction is not None and s.started and not away and self.pred.anchored:
             self.correction.update(self.belief.M_o, feat_model, fuv, fvis, s.obs.pixel_sigma)
-        self._no_start_passed(paths)
+        now = None if self.clock is None else self.clock()
+        if now is not None:
+            self._no_start_passed(paths, now)
+            t_now = max(t_now or t, now)
         if self._ready_for_visual(t, calibrating):
-            self._replan(t, q, t_now if self.clock is None else max(t_now or t, self.clock() or t))
+            self._replan(t, q, t_now)
         s.started = True
         self._publish()
         pb = s.probe
@@ -284,30 +287,26 @@ class ControllerSide:
             fuv, fvis, kuv, kvis, feat_now, s.est.theta.copy(), s.est.excitation, window, s.material.ratio
         )
 
-    def _no_start_passed(self, before: tuple[JointPath | None, JointPath | None]) -> None:
+    def _no_start_passed(self, before: tuple[JointPath | None, JointPath | None], now: float) -> None:
         """A joint path planned in this frame (a calibration motion, the touches) starts no
-        earlier than the robot's time now (``clock``), and the schedule after it moves as much:
+        earlier than the robot's time ``now`` (``clock``), and the schedule after it moves as much:
         the arm holds where such a path begins, and a path whose start has passed while the
         frame was processed (a calibration's solve can take most of a second) would command it
         to where it should be by now. (The results reach the control loop a period or two
         later: the path then starts a few ms in, where a minimum-jerk segment has barely
         moved.)"""
-        if self.clock is None:
-            return
         s = self.shared
-        motion, probe = self.calib.motion, s.probe
-        new = [p for p, b in zip((motion, probe), before) if p is not None and p is not b]
-        now = self.clock()
-        if not new or now is None:
-            return
-        late = now - min(p.t0 for p in new)
+        motion = self.calib.motion if self.calib.motion is not before[0] else None
+        probe = s.probe if s.probe is not before[1] else None
+        new = [p for p in (motion, probe) if p is not None]
+        late = now - min(p.t0 for p in new) if new else 0.0
         if late <= 0.0:
             return
-        if motion is not None and motion is not before[0]:
+        if motion is not None:
             moved = motion.shifted(late)
             self.calib.motion = moved
             self.calib.motions = tuple(moved if m is motion else m for m in self.calib.motions)
-        if probe is not None and probe is not before[1]:
+        if probe is not None:
             s.probe = probe.shifted(late)
             self.touch.shift(late)
         self._reschedule(s.schedule.start + late)

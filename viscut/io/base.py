@@ -174,6 +174,7 @@ def command_problem(
         unit = "rad/s" if kind == "velocity" else "N m"
         return f"joint {j + 1}: {u[j]:.4g} {unit} beyond its limit {lim[j]:.4g}"
     if workspace is not None and tool_position is not None and q is not None:
+        q = np.asarray(q, float)
         ahead = q + u * period if kind == "velocity" else q
         p = np.asarray(tool_position(ahead), float)
         lo, hi = workspace
