@@ -130,3 +130,101 @@ def test_a_dry_run_on_an_arm_only_reads_it(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr()
     assert code == 0, out.err
     assert "dry run: nothing was moved" in out.out and "joint 6:" in out.out
+
+
+class _Published:
+    """A stand-in for the plant process: its readings' Seqlock, written by the test."""
+
+    nv = 1
+
+    def __init__(self):
+        self.state = _Seqlock(mp.get_context("fork"), 2 + 3 * self.nv)
+        self.ended = False
+
+    def publish(self, t: float) -> None:
+        self.state.write(np.array([t, 0.0, 0.0, 0.0, 0.0]), stamp=1)
+
+
+def test_a_loop_that_fell_behind_wakes_on_the_newest_reading_and_never_on_one_twice():
+    import threading
+
+    from viscut.sim.realtime.plant_process import SimRobot
+
+    plant = _Published()
+    robot = SimRobot(plant, 1e-3, "torque")  # type: ignore[arg-type]
+    plant.publish(0.0)
+    robot.wait_period()
+    assert robot.read().t == 0.0
+    plant.publish(0.005)  # the plant stepped on while the loop was busy
+    robot.wait_period()
+    assert robot.read().t == 0.005  # at once, on the newest
+    later = threading.Timer(0.05, plant.publish, args=(0.006,))
+    later.start()
+    t0 = __import__("time").monotonic()
+    robot.wait_period()  # not again on 0.005: the next period is one after it
+    waited = __import__("time").monotonic() - t0
+    later.join()
+    assert robot.read().t == 0.006
+    assert waited > 0.03
+
+
+@pytest.mark.parametrize(
+    "period, cmd_from, t, stale",
+    [
+        (1e-3, 0.010, 0.011, False),  # torque: the last reading's command, in time
+        (1e-3, 0.009, 0.011, True),  # the command of 0.010 did not come in its period
+        (2e-3, 0.010, 0.012, False),  # velocity at 500 Hz: the next reading is at 0.012
+        (2e-3, 0.010, 0.013, False),  # ... and its command is due at 0.014
+        (2e-3, 0.010, 0.014, True),
+    ],
+)
+def test_an_arm_step_on_a_command_whose_successor_is_overdue_is_stale(period, cmd_from, t, stale):
+    from viscut.sim.realtime.plant_process import stale_command
+
+    assert stale_command(cmd_from, t, period, 1e-3) is stale
+
+
+def test_the_control_thread_takes_a_realtime_priority_where_allowed_and_gives_it_back():
+    import os
+
+    from viscut.sim.sched import control_core, realtime_allowed, restore_cores
+
+    policy = os.sched_getscheduler(0)
+    allowed = realtime_allowed()
+    assert os.sched_getscheduler(0) == policy  # the probe leaves it as it was
+    cores = control_core(allowed)
+    try:
+        assert (os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK) == (os.SCHED_FIFO if allowed else policy)
+    finally:
+        restore_cores(cores)
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+def test_the_plants_object_solves_beside_the_arm_and_the_arm_waits_for_an_overdue_one():
+    import time
+
+    from viscut.sim.realtime.plant_process import PlantRecord, _ObjectThread
+
+    class Slow:
+        def __init__(self):
+            self.calls: list[tuple[float, float]] = []
+
+        def update_and_record(self, t, rec, cutting, q=None):
+            time.sleep(0.05)
+            self.calls.append((t, float(q[0])))
+            if t >= 0.02:
+                raise ValueError("solver broke")
+
+    plant, rec = Slow(), PlantRecord()
+    th = _ObjectThread(plant, rec)  # type: ignore[arg-type]
+    t0 = time.monotonic()
+    th.request(0.0, np.array([1.0]), False)
+    assert time.monotonic() - t0 < 0.02  # the arm steps on while it solves
+    th.request(0.01, np.array([2.0]), False)  # still solving the first: waits for it
+    assert rec.object_waits == 1 and rec.object_wait > 0.02
+    assert plant.calls[0] == (0.0, 1.0)
+    th.request(0.02, np.array([3.0]), True)
+    with pytest.raises(ValueError, match="solver broke"):
+        th.request(0.03, np.array([4.0]), True)  # the error reaches the plant's loop
+    th.stop()
+    assert [c[0] for c in plant.calls] == [0.0, 0.01, 0.02]

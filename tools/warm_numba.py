@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from viscut.bench import bench_deform
+from viscut.io._checks import warm_checks
 from viscut.scenario import apply_overrides, default_scenario, parse_set
 from viscut.sim import simulate
 
@@ -29,6 +30,7 @@ SHORT = [*TESTS_SHORT, 'calibration.mode="given"']
 def main() -> None:
     t0 = time.perf_counter()
     bench_deform(smoke=True)
+    warm_checks()  # the real-time runner's per-period checks
     base = default_scenario("exact")
     simulate(apply_overrides(base, parse_set(SHORT)), frame_path="inline")
     simulate(apply_overrides(base, parse_set(SHORT + ['robot.command="velocity"'])), duration=1.0, frame_path="inline")

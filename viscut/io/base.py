@@ -21,6 +21,8 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
+from viscut.io._checks import inside_box, value_fault
+
 Array = NDArray[np.float64]
 
 __all__ = [
@@ -159,18 +161,16 @@ def command_problem(
     or None: one value per joint, finite, within the joints' speed (or torque) limits, and, given
     the joint angles ``q``, the tool point (``tool_position(q)``) inside the ``workspace`` box
     (min, max) one period on (velocity: q + u period; torque: where it is)."""
-    # it runs every control period: the passing case costs a few array operations (a NaN
-    # fails every comparison, so one test covers the finite values and the limits)
+    # it runs every control period: the values' checks are one compiled call
     u = np.asarray(u, float)
     n = len(qd_limit)
     if u.shape != (n,):
         return f"{u.shape[0] if u.ndim == 1 else u.shape} values for {n} joints"
     lim = qd_limit if kind == "velocity" else tau_limit
-    within = np.abs(u) <= lim
-    if not within.all():
-        if not np.isfinite(u).all():
-            return "a non-finite value"
-        j = int(np.flatnonzero(~within)[0])
+    fault, j = value_fault(u, np.asarray(lim, float))
+    if fault == 1:
+        return "a non-finite value"
+    if fault == 2:
         unit = "rad/s" if kind == "velocity" else "N m"
         return f"joint {j + 1}: {u[j]:.4g} {unit} beyond its limit {lim[j]:.4g}"
     if workspace is not None and tool_position is not None and q is not None:
@@ -178,6 +178,6 @@ def command_problem(
         ahead = q + u * period if kind == "velocity" else q
         p = np.asarray(tool_position(ahead), float)
         lo, hi = workspace
-        if not ((p >= lo).all() and (p <= hi).all()):
+        if not inside_box(p, np.asarray(lo, float), np.asarray(hi, float)):
             return f"the tool point {np.round(p, 4).tolist()} m would leave the workspace box"
     return None

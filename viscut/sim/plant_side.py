@@ -120,10 +120,11 @@ class SimPlant:
         self.feat_rest_true = self.w.plant_feat_embed.positions(self.w.plant_mesh, self.obj.node_pos)
         return self.feat_rest_true
 
-    def update_object(self, t: float):
-        """The object solved to equilibrium with the knife where the arm is; the reaction on the
-        blade is held until the next update. Returns the solve's report."""
-        T_ok = self.T_ow @ self.w.arm.knife_pose(self.sim.q)
+    def update_object(self, t: float, q: Array | None = None):
+        """The object solved to equilibrium with the knife where the arm is (at the joint
+        angles ``q`` if given); the reaction on the blade is held until the next update.
+        Returns the solve's report."""
+        T_ok = self.T_ow @ self.w.arm.knife_pose(self.sim.q if q is None else q)
         rep = self.obj.settle(T_ok, t)
         self.f_w = self.R_wo @ rep.contact.force
         self.m_w = self.R_wo @ rep.contact.torque
@@ -131,14 +132,18 @@ class SimPlant:
         self.wrench = (self.f_w, self.m_w) if (self.f_w.any() or self.m_w.any()) else (None, None)
         return rep
 
-    def update_and_record(self, t: float, rec: ObjectRecord, cutting: bool, plan_y: Array | None = None) -> None:
+    def update_and_record(
+        self, t: float, rec: ObjectRecord, cutting: bool, plan_y: Array | None = None, q: Array | None = None
+    ) -> None:
         """One object update (:meth:`update_object`) into ``rec``; while ``cutting``, the cut
         measured too (:meth:`measure`), and, given the controller's image plan ``plan_y``
-        (6,) of the last control step, the error budget (:mod:`viscut.sim.budget`)."""
-        c0 = time.process_time()
+        (6,) of the last control step, the error budget (:mod:`viscut.sim.budget`). ``q``: the
+        arm's joint angles to take the knife's pose at (default: the arm's now)."""
+        q = self.sim.q if q is None else q
+        c0 = time.thread_time()
         n_cuts = len(self.obj.cuts)
-        rep = self.update_object(t)
-        rec.cpu_object += time.process_time() - c0
+        rep = self.update_object(t, q)
+        rec.cpu_object += time.thread_time() - c0
         for ev in self.obj.cuts[n_cuts:]:
             rec.cut_points.append(ev.point_material)
         if rep.rounds:  # a solve ran (not skipped: the blade clear of the object)
@@ -148,9 +153,9 @@ class SimPlant:
         rec.t_obj.append(t)
         rec.force.append(self.f_w.copy())
         if cutting:
-            c0 = time.process_time()
+            c0 = time.thread_time()
             # the knife's pose and the intact tetrahedra, once for the cut and its budget
-            T_wk = self.w.arm.knife_pose(self.sim.q)
+            T_wk = self.w.arm.knife_pose(q)
             usable = self.obj.intact_tets()
             cs = self.measure(T_wk, usable)
             rec.cut_t.append(t)
@@ -159,7 +164,7 @@ class SimPlant:
             rec.cut_s.append(cs.arclength)
             rec.cut_material.append(cs.material)
             self._budget(rec, plan_y, T_wk, usable)
-            rec.cpu_measure += time.process_time() - c0
+            rec.cpu_measure += time.thread_time() - c0
 
     def _budget(self, rec: ObjectRecord, plan_y: Array | None, T_wk: Array, usable) -> None:
         """The plan's share of the cut measured just now with the knife at ``T_wk`` (world)

@@ -7,7 +7,12 @@ import os
 import sys
 from typing import Any
 
-__all__ = ["control_core", "lower_priority", "fork"]
+__all__ = ["control_core", "restore_cores", "realtime_allowed", "lower_priority", "fork", "RT_PRIORITY"]
+
+#: the control thread's real-time priority (SCHED_FIFO, 1-99) where the host allows it: above
+#: every ordinary process, below the kernel's own real-time threads (which run at 50 and up on
+#: a PREEMPT_RT kernel, some at 99)
+RT_PRIORITY = 40
 
 
 def _cores() -> list[int]:
@@ -17,20 +22,39 @@ def _cores() -> list[int]:
         return []
 
 
-def control_core() -> set[int] | None:
+def realtime_allowed() -> bool:
+    """Whether this process may run at a real-time priority (SCHED_FIFO: root, CAP_SYS_NICE, or
+    an RLIMIT_RTPRIO of at least :data:`RT_PRIORITY`). Tried and undone at once."""
+    if not hasattr(os, "SCHED_FIFO"):  # pragma: no cover - not Linux
+        return False
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+    except (OSError, AttributeError):
+        return False
+    os.sched_setscheduler(0, old[0], old[1])
+    return True
+
+
+def control_core(realtime: bool) -> set[int] | None:
     """Keep the control thread's process on the first core it may use, the others for the
-    plant and the vision (a core of its own is what a real-time host gives its control loop);
-    returns the previous set, or None if there is only one core."""
+    vision (a core of its own is what a real-time host gives its control loop); with
+    ``realtime``, at the real-time priority :data:`RT_PRIORITY` too (SCHED_FIFO, not passed to
+    children it forks), so that it preempts every other process the moment its period comes.
+    Returns the previous set of cores, or None if there is only one core."""
     cores = _cores()
-    if len(cores) < 2:
-        return None
-    before = set(cores)
-    os.sched_setaffinity(0, {cores[0]})
+    before = set(cores) if len(cores) >= 2 else None
+    if before is not None:
+        os.sched_setaffinity(0, {cores[0]})
+    if realtime:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(RT_PRIORITY))
     return before
 
 
 def restore_cores(cores: set[int] | None) -> None:
-    """The set :func:`control_core` returned, back."""
+    """The ordinary priority and the set of cores :func:`control_core` returned, back."""
+    if hasattr(os, "SCHED_OTHER") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     if cores:
         os.sched_setaffinity(0, cores)
 
@@ -41,11 +65,12 @@ def _other_cores() -> None:
         os.sched_setaffinity(0, set(cores[1:]))
 
 
-def lower_priority(by: int) -> None:
-    """Run this process on the cores other than the control thread's, ``by`` nice levels below
-    it (no privileges needed), so that the control thread preempts it when both cores are
-    busy."""
-    _other_cores()
+def lower_priority(by: int, every_core: bool = False) -> None:
+    """Run this process ``by`` nice levels below the control thread (no privileges needed), on
+    the cores other than the control thread's, or on ``every_core`` (where the control thread
+    runs at a real-time priority, which preempts it there the moment its period comes)."""
+    if not every_core:
+        _other_cores()
     if by <= 0:
         return
     try:

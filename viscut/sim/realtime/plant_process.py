@@ -16,6 +16,7 @@ import multiprocessing as mp
 import pickle
 import queue
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -29,7 +30,7 @@ from viscut.errors import one_line
 from viscut.io.base import CommandKind, Frame, JointState
 from viscut.plant.arm import ArmStopped
 from viscut.plant.render import render
-from viscut.scenario import Scenario
+from viscut.scenario import Scenario, command_rate
 from viscut.sim.plant_side import Capture, ObjectRecord, SimPlant
 from viscut.sim.sched import fork, lower_priority
 from viscut.sim.realtime.shm import Seqlock
@@ -38,7 +39,7 @@ from viscut.sim.world import build_world
 
 Array = NDArray[np.float64]
 
-__all__ = ["PlantProcess", "PlantRecord", "SimRobot", "SimCamera", "NICE_PLANT"]
+__all__ = ["PlantProcess", "PlantRecord", "SimRobot", "SimCamera", "NICE_PLANT", "stale_command"]
 
 #: how much lower the plant's process runs than the control thread (the plant stands for the
 #: world: on a rig it is not on this computer)
@@ -50,7 +51,10 @@ _END = pickle.dumps(None)
 #: lag instead of catching up. A world does not run fast to make up for a slow simulation:
 #: catching up would run the plant's time faster than the wall clock's for a while, and the
 #: frames' processing, which takes wall time, would be late by more plant time than a rig's.
-SLIP = 0.005
+SLIP = 0.00025
+
+#: s: the plant process's GIL switch interval (see :class:`_ObjectThread`)
+SWITCH_INTERVAL = 2e-4
 
 
 @dataclass(kw_only=True)
@@ -63,6 +67,13 @@ class PlantRecord(ObjectRecord):
     step_max: dict[str, float] = field(default_factory=lambda: {"object": 0.0, "frame": 0.0, "arm": 0.0})
     slip: float = 0.0  # s: how far the plant's clock was set back in all (see SLIP)
     steps: int = 0
+    #: arm steps taken on a stale command: the newest was computed from a reading more than two
+    #: control periods less a step old, so the one a period later had not arrived in its period
+    #: (the arm's side of a missed deadline)
+    stale_steps: int = 0
+    commanded_steps: int = 0  # arm steps taken on a command (after the first one arrived)
+    object_waits: int = 0  # object updates the arm waited for: the one before was still solving
+    object_wait: float = 0.0  # s: how long the arm waited for them in all
     frames_dropped: int = 0  # frames the camera's queue had no room for
     feat_rest_true: Array | None = None
 
@@ -99,16 +110,24 @@ class _Camera:
             pass
 
 
-def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out, result_out, t0_box) -> None:
+def _plant_main(
+    scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out, result_out, t0_box, every_core: bool
+) -> None:
     """The plant process: after its setup it says it is ready (``flags[1]``) and waits for
     the clock's start ``t0_box[0]`` (monotonic); then the physics is stepped against the wall
     clock, readings published at every step, frames rendered and sent
-    ``rates.vision_latency`` after their capture, commands taken as they arrive. Ends when
-    ``flags[0]`` is set, and sends its records."""
+    ``rates.vision_latency`` after their capture, commands taken as they arrive, the object
+    solved beside the steps (:class:`_ObjectThread`). Ends when ``flags[0]`` is set, and sends
+    its records. ``every_core``: the process may run on the control thread's core too (it runs
+    at a real-time priority)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the runner's to handle
-    lower_priority(NICE_PLANT)
+    lower_priority(NICE_PLANT, every_core)
     rec = PlantRecord()
     camera: _Camera | None = None
+    objects: _ObjectThread | None = None
+    # the object's thread holds the GIL between its kernels: hand it back to the arm's steps
+    # within a fraction of a step, not the interpreter's default 5 ms
+    sys.setswitchinterval(SWITCH_INTERVAL)
     try:
         w = build_world(scen)
         plant = SimPlant(w, np.random.default_rng(scen.seed))
@@ -118,10 +137,13 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
         dt = plant.dt
         n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
         n_vis = max(int(round(r.physics_hz / r.vision_hz)), 1)
+        period = 1.0 / command_rate(scen)
+        cmd_from = -1.0  # the time of the reading the arm's command was computed from
         nv = w.arm.nv
         pending: deque = deque()
         last_seq = 0.0
         camera = _Camera(frames_out)
+        objects = _ObjectThread(plant, rec)
         gc.collect()
         gc.freeze()
         flags[1] = 1.0  # ready
@@ -141,9 +163,7 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
                     t0 += lag
                     rec.slip += lag
             if k % n_obj == 0:
-                w0 = time.monotonic()
-                plant.update_and_record(t, rec, bool(flags[2]))  # flags[2]: the controller cuts
-                _longest(rec, "object", w0)
+                objects.request(t, plant.sim.q, bool(flags[2]))  # flags[2]: the controller cuts
             q_enc, qd_enc = plant.read_encoders()
             state.write(np.concatenate([[t, 0.0], q_enc, qd_enc, plant.sim.q]), stamp=1)
             if k % n_vis == 0:
@@ -162,7 +182,11 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
             seq, c = cmd.read()
             if seq != last_seq and seq > 0:
                 last_seq = seq
+                cmd_from = float(c[0])
                 plant.command(c[1 : 1 + nv])
+            if last_seq > 0:
+                rec.commanded_steps += 1
+                rec.stale_steps += int(stale_command(cmd_from, t, period, dt))
             try:
                 if last_seq > 0:  # before its first command the arm is held where it is
                     w0 = time.monotonic()
@@ -176,6 +200,8 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
     except BaseException as e:  # the runner reports it and stops the controller
         rec.status = f"failed: plant: {type(e).__name__}: {one_line(e)}"
     finally:
+        if objects is not None:
+            objects.stop()
         flags[3] = 1.0  # ended
         # the records first (the runner waits for them); the camera's end only if its queue has
         # room: nothing here may block on a pipe nobody reads any more
@@ -185,6 +211,70 @@ def _plant_main(scen: Scenario, state: Seqlock, cmd: Seqlock, flags, frames_out,
             pass
         if camera is not None:
             camera.end()
+
+
+class _ObjectThread:
+    """The object's updates beside the arm's steps: a thread solves the object at the knife
+    pose of the step that asked (the solver's kernels release the GIL), while the arm steps on
+    with the last update's reaction on the blade. An update is due every object period, as in
+    the lockstep loop; one asked for while the one before is still solving waits for it
+    (``rec.object_waits``), so the blade's reaction is never more than one object period
+    older than in the lockstep loop."""
+
+    def __init__(self, plant: SimPlant, rec: PlantRecord):
+        self.plant, self.rec = plant, rec
+        self._job: tuple[float, Array, bool] | None = None
+        self._ready = threading.Event()
+        self._idle = threading.Event()
+        self._idle.set()
+        self._quit = False
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True, name="viscut-plant-object")
+        self._thread.start()
+
+    def request(self, t: float, q: Array, cutting: bool) -> None:
+        if self.error is not None:
+            raise self.error
+        if not self._idle.is_set():  # the update before is still solving: the world waits
+            w0 = time.monotonic()
+            self._idle.wait()
+            self.rec.object_waits += 1
+            self.rec.object_wait += time.monotonic() - w0
+            if self.error is not None:
+                raise self.error
+        self._idle.clear()
+        self._job = (t, q, cutting)
+        self._ready.set()
+
+    def _run(self) -> None:
+        while True:
+            self._ready.wait()
+            self._ready.clear()
+            if self._quit or self._job is None:
+                return
+            t, q, cutting = self._job
+            w0 = time.monotonic()
+            try:
+                self.plant.update_and_record(t, self.rec, cutting, q=q)
+            except BaseException as e:  # the main loop raises it at its next request
+                self.error = e
+            _longest(self.rec, "object", w0)
+            self._idle.set()
+
+    def stop(self) -> None:
+        """Wait for the update being solved, then end the thread."""
+        self._idle.wait(timeout=30.0)
+        self._quit = True
+        self._ready.set()
+        self._thread.join(timeout=5.0)
+
+
+def stale_command(cmd_from: float, t: float, period: float, dt: float) -> bool:
+    """Whether the arm's step at ``t`` runs on a stale command: the newest one arrived was
+    computed from the reading at ``cmd_from``, and the reading one control ``period`` after
+    it (at the latest ``t - period``, give or take the plant's step ``dt``) has had its period
+    to send a newer one."""
+    return cmd_from < t - (2.0 * period - dt) - 0.5 * dt
 
 
 def _longest(rec: PlantRecord, stage: str, w0: float) -> None:
@@ -205,7 +295,7 @@ class PlantProcess:
         # t (the plant's clock), the monotonic time it was published, q_enc, qd_enc, q (the
         # truth, for the records)
         self.state = Seqlock(ctx, 2 + 3 * nv)
-        self.cmd = Seqlock(ctx, 1 + nv)  # t_sent, u
+        self.cmd = Seqlock(ctx, 1 + nv)  # the time of the reading it was computed from, u
         self.flags = ctx.RawArray("d", 4)  # stop, ready, cutting, ended
         self._frames_r, frames_w = ctx.Pipe(duplex=False)
         self._result_r, result_w = ctx.Pipe(duplex=False)
@@ -214,15 +304,16 @@ class PlantProcess:
         self._ends = (frames_w, result_w)
         self._proc: Any = None
 
-    def launch(self) -> None:
-        """Fork the plant (it builds itself and waits for :meth:`start`)."""
+    def launch(self, every_core: bool = False) -> None:
+        """Fork the plant (it builds itself and waits for :meth:`start`); ``every_core``: it may
+        use the control thread's core too (see :func:`viscut.sim.sched.lower_priority`)."""
         if self._proc is not None:
             return
         frames_w, result_w = self._ends
         t0_box = self._t0_box = self._ctx.RawArray("d", 1)
         # the plant's clock starts once the plant is ready (its setup takes about a second), so
         # that its first steps are not run late
-        args = (self.scen, self.state, self.cmd, self.flags, frames_w, result_w, t0_box)
+        args = (self.scen, self.state, self.cmd, self.flags, frames_w, result_w, t0_box, every_core)
         self._proc = fork(self._ctx, _plant_main, args, "viscut-plant")
         frames_w.close()
         result_w.close()
@@ -297,6 +388,7 @@ class SimRobot:
         self._period = float(period)
         self._kind: CommandKind = kind
         self._next: float | None = None
+        self._read_t = 0.0  # the plant's time of the last reading
         self._stopped = False
 
     @property
@@ -314,28 +406,30 @@ class SimRobot:
     def read(self) -> JointState:
         _, v = self.plant.state.read()
         n = self.plant.nv
-        return JointState(float(v[0]), v[2 : 2 + n].copy(), v[2 + n : 2 + 2 * n].copy())
+        self._read_t = float(v[0])
+        return JointState(self._read_t, v[2 : 2 + n].copy(), v[2 + n : 2 + 2 * n].copy())
 
     def command(self, u: Array) -> None:
         if self._stopped:
             return
-        self.plant.cmd.write(np.concatenate([[time.monotonic() - self.plant.t0], np.asarray(u, float)]))
+        self.plant.cmd.write(np.concatenate([[self._read_t], np.asarray(u, float)]))
 
     def wait_period(self) -> float:
         """Block until the plant's clock reaches the next period; returns the monotonic time the
         plant published that step (the tick the period's jitter counts from). The controller
         keeps the plant's time, as it keeps a real arm's: a plant that falls behind the wall
         clock (its object's solves during the cut on a busy machine) slows the run down, it
-        does not squeeze the periods."""
+        does not squeeze the periods. The next period is one period after the reading this
+        returns: a loop that fell behind wakes on the newest reading, as on a real arm, and
+        never runs a period again on a reading it has had."""
         st = self.plant.state
         if self._next is None:
             _, v = st.read()
             self._next = float(v[0])
-        else:
-            self._next += self._period
         while True:
             _, v = st.read()
             if v[0] >= self._next - 1e-9 or self.plant.ended:
+                self._next = float(v[0]) + self._period
                 return float(v[1])
             time.sleep(0.0001)
 

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from viscut.controller.phases import Phase
 from viscut.controller.side import ControllerSide
 from viscut.errors import RunFailed, interrupt, one_line
+from viscut.io._checks import reading_fault, warm_checks
 from viscut.io.base import FrameSource, JointState, Robot, RobotConnectionLost, command_problem
 from viscut.scenario import Scenario
 from viscut.sim.frame_path import FrameAdopter, _model_list
@@ -39,7 +40,7 @@ from viscut.sim.plant_side import Capture
 from viscut.sim.realtime.plant_process import PlantProcess
 from viscut.sim.realtime.shm import Readings
 from viscut.sim.realtime.vision_process import VisionResult, vision_main
-from viscut.sim.sched import control_core, fork, restore_cores
+from viscut.sim.sched import control_core, fork, realtime_allowed, restore_cores
 from viscut.sim.world import World, build_world
 
 Array = NDArray[np.float64]
@@ -138,8 +139,13 @@ class _Cut:
         self._taken = -np.inf  # s: when the frames' results were last taken (robot's clock)
         self._good: JointState | None = None  # the last encoder reading that passed the checks
         self._bad_since: float | None = None  # when the readings went bad, if they are
+        self._lim_key: tuple[int, int] | None = None
+        self._lim = np.zeros(0)
+        #: whether the control thread runs at a real-time priority (SCHED_FIFO) where allowed
+        self.realtime = realtime_allowed()
         self._fork_children(camera, truth, record)
         self.ctrl = self._build_controller()
+        warm_checks()  # the per-period checks' kernels, before the first period
         self.rec = RunRecord(self.w, duration=duration, frame_path="process")
         self.rec.controller = self.ctrl
         self.box = workspace_box(self.w)
@@ -157,7 +163,7 @@ class _Cut:
         self.vproc = fork(ctx, vision_main, args, "viscut-vision")
         res_w.close()
         if self.plant is not None:
-            self.plant.launch()
+            self.plant.launch(every_core=self.realtime)
 
     def _abort(self) -> None:
         self.vproc.terminate()
@@ -196,7 +202,7 @@ class _Cut:
         if self.plant is not None:  # the plant's clock starts now that the controller is all set up
             t0 = self.plant.start()
             self.plant.wait_first_reading()
-        cores_before = control_core()
+        cores_before = control_core(self.realtime)
         t_first = time.monotonic() - t0
         tty = progress and sys.stderr.isatty()
         last_prog = -1.0
@@ -297,15 +303,15 @@ class _Cut:
         stop the arm where it is."""
         q, qd, good = js.q, js.qd, self._good
         why = None
-        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd))):
+        # one compiled call: the finite values, and no joint faster than twice its limit
+        dt = max(js.t - good.t, self.period) if good is not None else self.period
+        lim = self._step_limit(dt)
+        fault, j = reading_fault(q, qd, good.q if good is not None else _NO_JOINTS, lim)
+        if fault == 1:
             why = "not finite"
-        elif good is not None:
-            dt = max(js.t - good.t, self.period)
-            lim = 2.0 * self.ctrl.arm.qd_limit * dt + 1e-3
-            jump = np.abs(q - good.q)
-            if np.any(jump > lim):
-                j = int(np.argmax(jump / lim))
-                why = f"joint {j + 1} jumped {jump[j]:.4f} rad in {dt * 1e3:.1f} ms"
+        elif fault == 2:
+            jump = abs(q[j] - good.q[j])  # type: ignore[union-attr]
+            why = f"joint {j + 1} jumped {jump:.4f} rad in {dt * 1e3:.1f} ms"
         if why is None:
             self._good, self._bad_since = js, None
             return js
@@ -322,6 +328,16 @@ class _Cut:
         if self.ctrl.safe_stop is None:
             self.ctrl.begin_safe_stop(js.t, good.q, f"encoder reading {why} at t = {js.t:.3f} s")
         return JointState(js.t, good.q + good.qd * (js.t - good.t), good.qd.copy(), js.force)
+
+    def _step_limit(self, dt: float) -> Array:
+        """How far each joint may move between two readings ``dt`` apart: twice its speed
+        limit for that long, and a milliradian (the encoders' noise); kept per ``dt``."""
+        qd_limit = self.ctrl.arm.qd_limit
+        key = (round(dt * 1e6), id(qd_limit))
+        if self._lim_key != key:
+            self._lim = 2.0 * qd_limit * dt + 1e-3
+            self._lim_key = key
+        return self._lim
 
     def _check_command(self, t: float, u: Array, q: Array) -> None:
         arm = self.ctrl.arm  # the current calibration's (the knife mount)
@@ -434,6 +450,7 @@ class _Cut:
             "frame_errors": tm.frame_errors,
             "period_s": self.period,
             "command": self.robot.command_kind,
+            "scheduler": "fifo" if self.realtime else "normal",
             "control_steps": n,
             "deadline_misses": int(tm.misses),
             "deadline_miss_pct": round(100.0 * tm.misses / n, 4) if n else None,
@@ -457,8 +474,20 @@ class _Cut:
             "plant_lag_at_s": None if res is None or res.lag_at is None else round(float(res.lag_at), 3),
             "plant_step_max_ms": None if res is None else {k: round(v * 1e3, 3) for k, v in res.step_max.items()},
             "plant_slip_ms": round(float(res.slip) * 1e3, 3) if res is not None else None,
+            "stale_command_steps": None if res is None else int(res.stale_steps),
+            "object_waits": None if res is None else int(res.object_waits),
+            "object_wait_ms": None if res is None else round(float(res.object_wait) * 1e3, 3),
+            "stale_command_pct": _share(res.stale_steps, res.commanded_steps) if res is not None else None,
             "vision_errors": tm.vision_errors[:5],
         }
+
+
+_NO_JOINTS = np.zeros(0)  # no reading before: no jump to check
+
+
+def _share(k: int, n: int) -> float | None:
+    """``k`` of ``n`` in percent, None if n is 0."""
+    return round(100.0 * k / n, 4) if n else None
 
 
 def _pct(x: Array, q: float) -> float | None:
