@@ -161,6 +161,7 @@ def test_a_touch_fits_the_contact_height_of_a_hinge(world):
     tc.h, tc.f = list(h), list(f)
     tc.wrench = [np.array([0.0, 0.0, x, 0.0, 0.0, 0.0]) for x in f]
     tc.X_w = [np.zeros(3) for _ in f]
+    tc.n_w = [np.array([0.0, 0.0, 1.0]) for _ in f]  # the face level
     probe.touches = [tc]
     assert probe.finish(np.eye(4)) == 1
     (m,) = probe.measured
@@ -168,6 +169,35 @@ def test_a_touch_fits_the_contact_height_of_a_hinge(world):
     assert m.node == 5 and m.sd >= PROBE_SD_FLOOR
     assert m.z == pytest.approx(z_surf + contact - r0, abs=3 * max(m.sd, 2e-5))
     assert probe.report["status"] == "1 of 1 touches measured"
+
+
+@pytest.mark.parametrize("tilt", [0.026, -0.026, 0.0])
+def test_a_touch_with_its_face_tilted_on_the_top_measures_the_node_it_met(world, tilt):
+    """A believed tilt across the path that is off tilts the blade's face on the true top: the
+    face meets the top node 15 mm across from its cutting point X_R, at a height that differs
+    from X_R's by tan(tilt) 15 mm (0.39 mm at 1.5 deg). The touch reports the node's own
+    height, not X_R's."""
+    c = world.controller_setup
+    probe = TouchProbe(c)
+    rng = np.random.default_rng(4)
+    node, r0, k = 5, c.blade.contact_radius, 40.0
+    z_node = 0.0502  # the node's true height (world = object frame here)
+    X = c.mesh.node_rest[node] - np.array([0.0, 0.015, 0.0])  # X_R 15 mm across from the node
+    n = np.array([0.0, -np.sin(tilt), np.cos(tilt)])  # the face tilted about the path (x)
+    rise = np.tan(tilt) * 0.015  # the face over the node, above X_R
+    z_surf = 0.0497
+    h = np.arange(0.008, -0.004, -2.5e-5)  # X_R's height above z_surf
+    contact = z_node + r0 - rise - z_surf  # X_R's height when the face meets the node
+    f = k * np.maximum(0.0, contact - h) + rng.normal(0.0, c.force_sigma, len(h))
+    tc = Touch(np.eye(3), X, node, np.array([node]), z_surf, 0.0, (0.0, 1.0))
+    tc.h, tc.f = list(h), list(f)
+    tc.wrench = [np.array([0.0, 0.0, x, 0.0, 0.0, 0.0]) for x in f]
+    tc.X_w = [X.copy() for _ in f]
+    tc.n_w = [n for _ in f]
+    probe.touches = [tc]
+    assert probe.finish(np.eye(4)) == 1
+    (m,) = probe.measured
+    assert m.z == pytest.approx(z_node, abs=3 * max(m.sd, 2e-5))
 
 
 def test_a_touch_that_reads_nothing_is_not_believed(world):
@@ -178,6 +208,7 @@ def test_a_touch_that_reads_nothing_is_not_believed(world):
     tc.h, tc.f = list(h), list(np.random.default_rng(0).normal(0.0, c.force_sigma, len(h)))
     tc.wrench = [np.array([0.0, 0.0, x, 0, 0, 0]) for x in tc.f]
     tc.X_w = [np.zeros(3) for _ in h]
+    tc.n_w = [np.array([0.0, 0.0, 1.0]) for _ in h]
     probe.touches = [tc, Touch(np.eye(3), np.zeros(3), 6, np.array([6]), 0.05, 0.0, (0.0, 1.0))]
     assert probe.finish(np.eye(4)) == 0
     assert [r["status"] for r in probe.report["touches"]] == ["no contact resolved", "no measurement (0 readings)"]

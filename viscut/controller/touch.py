@@ -77,6 +77,7 @@ class Touch:
     f: list[float] = field(default_factory=list)  # the vertical force read (N)
     wrench: list[Array] = field(default_factory=list)  # (6,) the full reading
     X_w: list[Array] = field(default_factory=list)  # (3,) the cutting point in the base
+    n_w: list[Array] = field(default_factory=list)  # (3,) the blade face's normal in the base
     #: the model's force over the descent (the first touch only), heights above its first node
     h_model: Array | None = None
     f_model: Array | None = None
@@ -266,6 +267,7 @@ class TouchProbe:
                 tc.f.append(float(w[2]))
                 tc.wrench.append(w.copy())
                 tc.X_w.append(T_wk[:3, 3].copy())
+                tc.n_w.append(T_wk[:3, 1].copy())
         return t > self.touches[-1].t_down[1] and not self.fitted
 
     def finish(self, T_obj_world: Array) -> int:
@@ -300,7 +302,8 @@ class TouchProbe:
                 continue
             node = first_node(c, tc, fit.contact, sigma, T_obj_world)
             node = tc.node if node is None else node
-            self.measured.append(MeasuredTouch(node, tc.z_surface + fit.contact - r0, max(fit.sd, PROBE_SD_FLOOR)))
+            z = tc.z_surface + fit.contact - r0 + face_rise(c, tc, node, fit.contact, T_obj_world)
+            self.measured.append(MeasuredTouch(node, z, max(fit.sd, PROBE_SD_FLOOR)))
             reports.append({"status": "measured", "node": node, **rep})
         n_ok = sum(r["status"] == "measured" for r in reports)
         self.report = {"status": f"{n_ok} of {len(reports)} touches measured", "touches": reports}
@@ -334,6 +337,23 @@ def first_node(c: ControllerSetup, tc: Touch, contact: float, sigma: float, T_ob
     under = tc.under
     d = np.linalg.norm(c.mesh.node_rest[under, :2] - p_o[:2], axis=1)
     return int(under[int(np.argmin(d))])
+
+
+def face_rise(c: ControllerSetup, tc: Touch, node: int, contact: float, T_obj_world: Array) -> float:
+    """How much higher the blade's face is over the top node ``node`` than at its cutting
+    point X_R (m), at the reading nearest the contact. The face is held level in the believed
+    object frame; where that belief is tilted, the face is tilted on the true top by as much,
+    and the height of X_R the readings give is not the face's height where it met the node
+    (a 1.5 deg tilt across a 30 mm face: 0.8 mm from edge to edge). The face's plane is
+    through X_R with the knife frame's y axis as its normal (:meth:`TouchProbe.plan`)."""
+    h = np.array(tc.h)
+    i = int(np.argmin(np.abs(h - contact)))
+    n, X = tc.n_w[i], tc.X_w[i]
+    if abs(n[2]) < 1e-6:  # pragma: no cover - a face on edge; never planned
+        return 0.0
+    T_wo = np.linalg.inv(T_obj_world)
+    p = T_wo[:3, :3] @ c.mesh.node_rest[node] + T_wo[:3, 3]
+    return float(-(n[0] * (p[0] - X[0]) + n[1] * (p[1] - X[1])) / n[2])
 
 
 #: a force reading this many sensor sds off the median of its neighbourhood is a spike
