@@ -200,6 +200,32 @@ def test_a_touch_with_its_face_tilted_on_the_top_measures_the_node_it_met(world,
     assert m.z == pytest.approx(z_node, abs=3 * max(m.sd, 2e-5))
 
 
+def test_the_touchs_model_force_is_solved_a_step_a_frame_and_completed_before_the_fit(world):
+    """Planning the touches costs no model solve; each frame of the touches solves one height
+    of the model's force over the first descent, and the fit completes the rest: the force is
+    the same as solving them all at once."""
+    import copy
+
+    ctrl = ControllerSide(world.controller_setup, 1e-3)
+    before = copy.deepcopy(ctrl.pred.obj)
+    path = ctrl.touch.plan(0.0, world.q0, 8.0, ctrl.pred, (ctrl._tan_rest[0], ctrl._tan_rest[-1]), ctrl.belief)
+    assert not isinstance(path, str), path
+    tc = ctrl.touch.touches[0]
+    assert tc.f_model is None and tc.h_model is not None
+    for _ in range(5):
+        ctrl.touch.model_step()
+    assert tc.f_model is None and len(ctrl.touch._model.f) == 5  # type: ignore[union-attr]
+    ctrl.touch.finish(ctrl.belief.T_obj_world)  # no readings: nothing measured, the force done
+    assert tc.f_model is not None and len(tc.f_model) == len(tc.h_model)
+    n_up = np.array([0.0, 0.0, 1.0])
+    once = [
+        float(ctrl.belief.T_world_obj[2, :3] @ before.settle(make_T(tc.R, tc.X_R + h * n_up), 0.0).contact.force)
+        for h in tc.h_model - tc.h_offset
+    ]
+    np.testing.assert_array_equal(tc.f_model, once)
+    assert np.max(tc.f_model) > 0.1  # the model's blade pressed the top
+
+
 def test_a_touch_that_reads_nothing_is_not_believed(world):
     c = world.controller_setup
     probe = TouchProbe(c)

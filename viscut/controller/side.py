@@ -503,6 +503,7 @@ class ControllerSide:
     def _touch_frame(self, t: float, q: Array, force: Array | None) -> None:
         """A frame of the touches; after the last descent, the fits, and the object's pose and
         the predictor's anchor again with the heights they measured."""
+        self.touch.model_step()
         if not self.touch.record(t, self.arm.knife_pose(q), force):
             return
         if self.touch.finish(self.belief.T_obj_world):

@@ -140,6 +140,7 @@ class TouchProbe:
         self.fitted = False
         self.measured: list[MeasuredTouch] = []
         self.report: dict[str, Any] = {}
+        self._model: _ModelForce | None = None
 
     def schedule(self, duration: float) -> None:
         """At the first frame: touches for ``duration`` s before the approach, or none."""
@@ -165,8 +166,10 @@ class TouchProbe:
         (:func:`probe_place`) from ``PROBE_ABOVE`` above the believed surface to
         ``PROBE_BELOW`` below it; its face presses the material without cutting it. The arm
         then goes back to where it was. The model's force on the blade over the first descent
-        is computed now, on a copy of the predictor's object (its slope against the measured one
-        says how stiff the material is against the belief; :mod:`viscut.controller.probe`).
+        is computed on a copy of the predictor's object taken now, a solve a frame during the
+        touches (:meth:`model_step`) and the rest before the fits (its slope against the
+        measured one says how stiff the material is against the belief;
+        :mod:`viscut.controller.probe`).
 
         ``tan_ends``: the path's rest tangents at its two ends. Returns the joint path, or the
         reason there is none (then also in the report)."""
@@ -196,16 +199,12 @@ class TouchProbe:
             )
         for i, tc in enumerate(touches):
             tc.t_down = (float(path.knots[1 + 3 * i]), float(path.knots[2 + 3 * i]))
-        # the model's force over the first descent, heights above its first node
+        # the model's force over the first descent, heights above its first node: solved a
+        # step a frame during the touches (:meth:`model_step`), on a copy of the object now
         tc = touches[0]
         heights = np.arange(PROBE_ABOVE, -PROBE_MODEL_BELOW - 1e-9, -PROBE_STEP)
-        n = np.array([0.0, 0.0, 1.0])
-        model = copy.deepcopy(obj)
-        f_model = []
-        for h in heights:
-            rep = model.settle(make_T(tc.R, tc.X_R + h * n), 0.0)
-            f_model.append(float(T_wo[2, :3] @ rep.contact.force))
-        tc.h_model, tc.f_model = heights + tc.h_offset, np.array(f_model)
+        tc.h_model = heights + tc.h_offset
+        self._model = _ModelForce(copy.deepcopy(obj), tc, heights, T_wo)
         self.touches = touches
         self.report = {"status": "planned", "touches": len(touches)}
         return path
@@ -247,6 +246,12 @@ class TouchProbe:
             q_prev = q_above
         return touches, qs
 
+    def model_step(self, n: int = 1) -> None:
+        """Up to ``n`` more of the model's solves for the first descent's force (a frame's share:
+        all of them in one frame would stall the frame path for most of a second)."""
+        if self._model is not None:
+            self._model.step(n)
+
     def shift(self, dt: float) -> None:
         """The planned touches ``dt`` s later (their path moved as much)."""
         for tc in self.touches:
@@ -274,6 +279,8 @@ class TouchProbe:
         """Fit each touch's contact (:func:`~viscut.controller.probe.fit_touch`): the face
         meets the first node at its contact radius above it. Returns how many resolved."""
         self.fitted = True
+        if self._model is not None:  # the model's force over the first descent, all of it
+            self._model.step(len(self._model.heights))
         c = self.c
         sigma = max(c.force_sigma, 1e-6)
         r0 = c.blade.contact_radius
@@ -316,6 +323,27 @@ class TouchProbe:
         if not self.measured:
             return None
         return [(pos[m.node], np.array([0.0, 0.0, pos[m.node, 2] - rest[m.node, 2]]), m.z, m.sd) for m in self.measured]
+
+
+class _ModelForce:
+    """The model's vertical force on the blade over the first touch's descent, one height a
+    step, on its own copy of the predictor's object (warm-started from the height before);
+    ``touch.f_model`` once all are solved."""
+
+    def __init__(self, model: Any, touch: Touch, heights: Array, T_wo: Array):
+        self.model, self.touch, self.heights, self.T_wo = model, touch, heights, T_wo
+        self.f: list[float] = []
+
+    def step(self, n: int) -> None:
+        tc, n_up = self.touch, np.array([0.0, 0.0, 1.0])
+        while n > 0 and len(self.f) < len(self.heights):
+            h = self.heights[len(self.f)]
+            rep = self.model.settle(make_T(tc.R, tc.X_R + h * n_up), 0.0)
+            self.f.append(float(self.T_wo[2, :3] @ rep.contact.force))
+            n -= 1
+        if len(self.f) == len(self.heights) and tc.f_model is None:
+            tc.f_model = np.array(self.f)
+            self.model = None  # the copy is done with
 
 
 def first_node(c: ControllerSetup, tc: Touch, contact: float, sigma: float, T_obj_world: Array) -> int | None:

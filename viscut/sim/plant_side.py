@@ -213,8 +213,7 @@ class SimPlant:
             n_shown = n_feat - (int(hidden.sum()) if hidden is not None else 0)
             fj = rng.normal(0.0, nz.pixel_sigma, (n_shown, 2))
             kj = rng.normal(0.0, nz.pixel_sigma, (3, 2))
-        if self.bank is None and nz.image_sigma > 0:
-            self.bank = NoiseBank((w.camera.height, w.camera.width, 3), nz.image_sigma, rng)
+        self.draw_noise_bank()
         offset = self.bank.draw_offset(rng) if self.bank is not None else None
         scene = (self.obj.node_pos, T_wk, hidden, khidden, fj, kj)
         f_enc = np.concatenate([self.f_w, self.m_w])
@@ -224,6 +223,13 @@ class SimPlant:
         yk = w.camera.project(w.arm.markers_knife @ T_wk[:3, :3].T + T_wk[:3, 3])[0]
         yf = w.camera.project(feat_true @ self.R_wo.T + w.T_world_obj[:3, 3])[0]
         return Capture(t, scene, self.bank, offset, q_enc.copy(), qd_enc, f_enc, feat_true, yk, yf)
+
+    def draw_noise_bank(self) -> None:
+        """The image noise's bank, drawn once (at the first frame, unless drawn before: the
+        real-time plant draws it before its clock starts, as it takes 0.15 s at 640x480)."""
+        nz = self.noise
+        if self.bank is None and nz.image_sigma > 0:
+            self.bank = NoiseBank((self.w.camera.height, self.w.camera.width, 3), nz.image_sigma, self.rng)
 
     def command(self, u: Array) -> None:
         """The controller's command, computed from this step's reading."""

@@ -133,6 +133,7 @@ def _plant_main(
         plant = SimPlant(w, np.random.default_rng(scen.seed))
         plant.load_kernels()
         rec.feat_rest_true = plant.settle_rest()
+        plant.draw_noise_bank()  # not in the first step
         r = scen.rates
         dt = plant.dt
         n_obj = max(int(round(r.physics_hz / r.object_hz)), 1)
