@@ -66,7 +66,9 @@ def cut_summary(m: dict) -> str:
     parts.append(f"surface error {mt.get('surface_height_error_mm')} mm, ratio error {mt.get('ratio_error_pct')} %")
     parts.append(f"touches {[(t.get('status'), t.get('offset_mm')) for t in mt.get('touch', {}).get('touches', [])]}")
     rkeys = (
+        "scheduler",
         "deadline_miss_pct",
+        "stale_command_pct",
         "plant_lag_max_ms",
         "plant_slip_ms",
         "frames",

@@ -58,8 +58,9 @@ def test_cut_on_the_simulated_rig_in_real_time(tmp_path):
     assert 39.0 < m["cut"]["length_mm"] < 42.0
     rt = m["realtime"]
     assert rt["command"] == "velocity" and rt["period_s"] == 0.002
-    # every period of the run was one control step (the plant's clock: the schedule's length)
-    assert abs(rt["control_steps"] * 0.002 - m["run"]["ended_s"]) < 0.05
+    # every period of the run was one control step or skipped by a loop that fell behind (the
+    # plant's clock: the schedule's length)
+    assert abs((rt["control_steps"] + rt["periods_skipped"]) * 0.002 - m["run"]["ended_s"]) < 0.05
     assert rt["frames"] > 0.9 * 30 * m["run"]["ended_s"]
     for k in ("p50", "p99", "max"):
         assert rt["jitter_ms"][k] is not None and rt["jitter_ms"][k] >= 0

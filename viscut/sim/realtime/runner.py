@@ -95,6 +95,8 @@ class _Timing:
     works: list[float] = field(default_factory=list)  # s: from the wake-up to the period's end
     misses: int = 0
     streak: int = 0  # deadlines missed in a row now
+    skipped: int = 0  # robot periods passed without a control period
+    last_t: float | None = None  # the robot's time of the last period's reading
     frames: int = 0
     frame_errors: int = 0
     frames_dropped: int = 0
@@ -253,6 +255,7 @@ class _Cut:
         js = self._checked(robot.read())
         self.ring.write(js)
         t = js.t
+        self._count_skipped(t)
         self._watch_frames(t, js.q)
         out, y_d = ctrl.control(t, js.q, js.qd)
         u = out.command(robot.command_kind)
@@ -328,6 +331,14 @@ class _Cut:
         if self.ctrl.safe_stop is None:
             self.ctrl.begin_safe_stop(js.t, good.q, f"encoder reading {why} at t = {js.t:.3f} s")
         return JointState(js.t, good.q + good.qd * (js.t - good.t), good.qd.copy(), js.force)
+
+    def _count_skipped(self, t: float) -> None:
+        """The periods the robot's clock passed without a control period (a loop that fell
+        behind wakes on the newest reading)."""
+        tm = self.timing
+        if tm.last_t is not None:
+            tm.skipped += max(int(round((t - tm.last_t) / self.period)) - 1, 0)
+        tm.last_t = t
 
     def _step_limit(self, dt: float) -> Array:
         """How far each joint may move between two readings ``dt`` apart: twice its speed
@@ -454,6 +465,7 @@ class _Cut:
             "control_steps": n,
             "deadline_misses": int(tm.misses),
             "deadline_miss_pct": round(100.0 * tm.misses / n, 4) if n else None,
+            "periods_skipped": int(tm.skipped),
             "jitter_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99), "max": _pct(st, 100)},
             "compute_ms": {"p50": _pct(cp, 50), "p99": _pct(cp, 99), "max": _pct(cp, 100)},
             "period_work_ms": {"p50": _pct(wk, 50), "p99": _pct(wk, 99), "max": _pct(wk, 100)},
