@@ -26,7 +26,7 @@ from viscut.controller.plan.excitation import JointPath
 from viscut.controller.predict import DeformationPredictor
 from viscut.controller.probe import fit_touch
 from viscut.controller.setup import ControllerSetup
-from viscut.geometry import make_T
+from viscut.geometry import inv_T, make_T
 from viscut.robot import Arm
 
 Array = NDArray[np.float64]
@@ -379,7 +379,7 @@ def face_rise(c: ControllerSetup, tc: Touch, node: int, contact: float, T_obj_wo
     n, X = tc.n_w[i], tc.X_w[i]
     if abs(n[2]) < 1e-6:  # pragma: no cover - a face on edge; never planned
         return 0.0
-    T_wo = np.linalg.inv(T_obj_world)
+    T_wo = inv_T(T_obj_world)
     p = T_wo[:3, :3] @ c.mesh.node_rest[node] + T_wo[:3, 3]
     return float(-(n[0] * (p[0] - X[0]) + n[1] * (p[1] - X[1])) / n[2])
 

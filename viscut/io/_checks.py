@@ -11,16 +11,16 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def reading_fault(q, qd, q_last, step_limit):  # pragma: no cover (numba)
+def reading_fault(q, qd, q_last, speed, dt, slack):  # pragma: no cover (numba)
     """The first fault of a joint reading: (0, -1) none, (1, -1) a value not finite, (2, j)
-    joint j moved more than ``step_limit[j]`` from ``q_last`` (j the joint furthest beyond
-    its limit, relative to it). ``q_last`` None-like (empty) skips the jump check."""
+    joint j moved more than ``speed[j] dt + slack`` from ``q_last`` (j the joint furthest
+    beyond its limit, relative to it). An empty ``q_last`` skips the jump check."""
     for i in range(q.shape[0]):
         if not (np.isfinite(q[i]) and np.isfinite(qd[i])):
             return 1, -1
     worst, j = 1.0, -1
     for i in range(q_last.shape[0]):
-        r = abs(q[i] - q_last[i]) / step_limit[i]
+        r = abs(q[i] - q_last[i]) / (speed[i] * dt + slack)
         if r > worst:
             worst, j = r, i
     if j >= 0:
@@ -55,6 +55,6 @@ def warm_checks() -> None:
     cache now and not in a control period."""
     z = np.zeros(6)
     one = np.ones(6)
-    reading_fault(z, z, z, one)
+    reading_fault(z, z, z, one, 1e-3, 1e-3)
     value_fault(z, one)
     inside_box(z, -one, one)

@@ -185,11 +185,10 @@ def _plant_main(
                 last_seq = seq
                 cmd_from = float(c[0])
                 plant.command(c[1 : 1 + nv])
-            if last_seq > 0:
-                rec.commanded_steps += 1
-                rec.stale_steps += int(stale_command(cmd_from, t, period, dt))
             try:
                 if last_seq > 0:  # before its first command the arm is held where it is
+                    rec.commanded_steps += 1
+                    rec.stale_steps += int(stale_command(cmd_from, t, period, dt))
                     w0 = time.monotonic()
                     plant.step_arm()
                     _longest(rec, "arm", w0)
@@ -234,15 +233,13 @@ class _ObjectThread:
         self._thread.start()
 
     def request(self, t: float, q: Array, cutting: bool) -> None:
-        if self.error is not None:
-            raise self.error
         if not self._idle.is_set():  # the update before is still solving: the world waits
             w0 = time.monotonic()
             self._idle.wait()
             self.rec.object_waits += 1
             self.rec.object_wait += time.monotonic() - w0
-            if self.error is not None:
-                raise self.error
+        if self.error is not None:
+            raise self.error
         self._idle.clear()
         self._job = (t, q, cutting)
         self._ready.set()

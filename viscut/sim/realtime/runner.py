@@ -141,8 +141,6 @@ class _Cut:
         self._taken = -np.inf  # s: when the frames' results were last taken (robot's clock)
         self._good: JointState | None = None  # the last encoder reading that passed the checks
         self._bad_since: float | None = None  # when the readings went bad, if they are
-        self._lim_key: tuple[int, int] | None = None
-        self._lim = np.zeros(0)
         #: whether the control thread runs at a real-time priority (SCHED_FIFO) where allowed
         self.realtime = realtime_allowed()
         self._fork_children(camera, truth, record)
@@ -306,10 +304,11 @@ class _Cut:
         stop the arm where it is."""
         q, qd, good = js.q, js.qd, self._good
         why = None
-        # one compiled call: the finite values, and no joint faster than twice its limit
+        # one compiled call: the finite values, and no joint faster than twice its limit (plus
+        # a milliradian, the encoders' noise) since the last good reading
         dt = max(js.t - good.t, self.period) if good is not None else self.period
-        lim = self._step_limit(dt)
-        fault, j = reading_fault(q, qd, good.q if good is not None else _NO_JOINTS, lim)
+        last = good.q if good is not None else _NO_JOINTS
+        fault, j = reading_fault(q, qd, last, self.ctrl.arm.qd_limit, 2.0 * dt, 1e-3)
         if fault == 1:
             why = "not finite"
         elif fault == 2:
@@ -339,16 +338,6 @@ class _Cut:
         if tm.last_t is not None:
             tm.skipped += max(int(round((t - tm.last_t) / self.period)) - 1, 0)
         tm.last_t = t
-
-    def _step_limit(self, dt: float) -> Array:
-        """How far each joint may move between two readings ``dt`` apart: twice its speed
-        limit for that long, and a milliradian (the encoders' noise); kept per ``dt``."""
-        qd_limit = self.ctrl.arm.qd_limit
-        key = (round(dt * 1e6), id(qd_limit))
-        if self._lim_key != key:
-            self._lim = 2.0 * qd_limit * dt + 1e-3
-            self._lim_key = key
-        return self._lim
 
     def _check_command(self, t: float, u: Array, q: Array) -> None:
         arm = self.ctrl.arm  # the current calibration's (the knife mount)
